@@ -1,0 +1,13 @@
+//! # pas-plant — the plant backends
+//!
+//! The [`Plant`] trait is what the control loop talks to, once per tick: read both axes'
+//! positions (µm, from encoder counts), write both axes' duties (0..1). Two backends implement
+//! it: the simulated stage and the real device I/O.
+//!
+//! # Layout
+//! - [`plant`] — the [`Plant`] trait and its error type [`PlantError`] with a matchable
+//!   [`PlantErrorKind`].
+
+pub mod plant;
+
+pub use plant::{Plant, PlantError, PlantErrorKind};
