@@ -5,7 +5,31 @@
 //!
 //! # Layout
 //! - [`types`] — shared vocabulary: axes, [`Mode`], [`Breakdown`], [`Workspace`].
+//! - [`lffc`] — linear feedforward, eqs (1)–(2).
+//! - [`nn`] — the NN of eqs (5)–(15) and its BPG update.
+//! - [`compensator`] — NN feedforward for both axes (two networks or one).
+//! - [`turning`] — turning-value tracker.
+//! - [`pi`] — PI feedback with anti-windup.
+//! - [`limiter`] — output limiter.
+//! - [`setpoint`] — shaped moves and trajectories.
+//! - [`controller`] — per-axis controller by mode.
+//! - [`train`] — the training state machine.
+//! - [`weights`] — the weights file.
+//! - [`stage`] — the two-axis stage controller run by the daemon and the experiments.
+//! - [`rng`] — deterministic PRNG.
 
+pub mod compensator;
+pub mod controller;
+pub mod lffc;
+pub mod limiter;
+pub mod nn;
+pub mod pi;
+pub mod rng;
+pub mod setpoint;
+pub mod stage;
+pub mod train;
+pub mod turning;
 pub mod types;
+pub mod weights;
 
 pub use types::{Axes, Breakdown, Mode, Workspace, AXES};

@@ -7,7 +7,11 @@
 //! # Layout
 //! - [`plant`] — the [`Plant`] trait and its error type [`PlantError`] with a matchable
 //!   [`PlantErrorKind`].
+//! - [`sim`] — the simulated stage.
+//! - [`device`] — Linux sysfs PWM + counter device backend.
 
+pub mod device;
 pub mod plant;
+pub mod sim;
 
 pub use plant::{Plant, PlantError, PlantErrorKind};

@@ -1,0 +1,1 @@
+//! Per-axis controller composing LFFC, NN, PI and the limiter by mode.

@@ -1,0 +1,1 @@
+//! LFFC: the linear feedforward of eqs (1)-(2).

@@ -1,0 +1,1 @@
+//! PI feedback with anti-windup and bumpless switching.

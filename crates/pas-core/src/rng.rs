@@ -1,0 +1,1 @@
+//! A small deterministic PRNG for training sets and initial weights.

@@ -1,0 +1,1 @@
+//! Setpoint generators: shaped point-to-point moves, circle and sine trajectories.

@@ -1,0 +1,1 @@
+//! The two-axis stage controller that the daemon's control thread and the experiments run.

@@ -1,0 +1,1 @@
+//! Training as a tick-driven state machine (paper section 3).

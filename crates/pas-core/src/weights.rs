@@ -1,0 +1,1 @@
+//! The weights file: versioned, self-describing, checksummed.

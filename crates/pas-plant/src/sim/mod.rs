@@ -1,0 +1,1 @@
+//! The simulated stage: driver, Preisach hysteresis, creep, mechanics, encoder.
