@@ -1,4 +1,73 @@
 //! # pas-cli — the host command line
 //!
+//! One subcommand per user action on a running `pas-daemon` (status, move, drive, mode, servo,
+//! stop, reset, track, train, save, load, record, calibrate, watch), plus two offline ones:
+//! `plot` (draws an MCAP recording) and `experiment` (runs the paper's experiments on the
+//! simulated stage in simulated time and writes figures and `results.md`).
+//!
+//! Raw arguments ([`args`]) are validated into [`action::Action`] before anything else
+//! happens; errors map to the exit codes documented in [`error`].
+//!
 //! # Layout
-//! (filled in as the modules land)
+//! - [`args`] — clap's raw command line.
+//! - [`action`] — validated actions (finite numbers, duties in [0, 1], ...).
+//! - [`error`] — [`error::CliError`] and the exit codes.
+
+pub mod action;
+pub mod args;
+pub mod error;
+
+use clap::Parser;
+use error::{CliError, EXIT_OK};
+use std::ffi::OsString;
+
+/// Runs the CLI on `args` (including the program name) and returns the process exit code.
+pub fn run<I, T>(args: I) -> i32
+where
+    I: IntoIterator<Item = T>,
+    T: Into<OsString> + Clone,
+{
+    let cli = match args::Cli::try_parse_from(args) {
+        Ok(cli) => cli,
+        Err(e) => {
+            use clap::error::ErrorKind;
+            // Help and version go to stdout as clap renders them (exit 0); usage errors are
+            // reduced to one line on stderr (exit 2), like every other error of the CLI.
+            if matches!(
+                e.kind(),
+                ErrorKind::DisplayHelp
+                    | ErrorKind::DisplayVersion
+                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
+            ) {
+                let _ = e.print();
+            } else {
+                eprintln!("pas-cli: usage: {} (see --help)", clap_first_line(&e));
+            }
+            return e.exit_code();
+        }
+    };
+    match action::validate(cli).and_then(|(global, action)| execute(&global, action)) {
+        Ok(()) => EXIT_OK,
+        Err(e) => {
+            eprintln!("pas-cli: {e}");
+            e.exit_code()
+        }
+    }
+}
+
+fn execute(_global: &action::Global, action: action::Action) -> Result<(), CliError> {
+    Err(CliError::Failed(anyhow::anyhow!(
+        "{action:?}: not available in this build"
+    )))
+}
+
+/// The first meaningful line of a clap error, without clap's `error: ` prefix.
+fn clap_first_line(e: &clap::Error) -> String {
+    let rendered = e.render().to_string();
+    let line = rendered
+        .lines()
+        .map(str::trim)
+        .find(|l| !l.is_empty())
+        .unwrap_or("invalid arguments");
+    line.strip_prefix("error: ").unwrap_or(line).to_string()
+}

@@ -1,6 +1,5 @@
-//! `pas-cli` entry point.
+//! `pas-cli` entry point: everything lives in the library ([`pas_cli::run`]).
 
 fn main() {
-    eprintln!("pas-cli: not built yet");
-    std::process::exit(2);
+    std::process::exit(pas_cli::run(std::env::args_os()));
 }

@@ -1,0 +1,503 @@
+//! Validated actions: [`crate::args`] parsed into a type whose every value is usable.
+//!
+//! Non-finite numbers, duties outside [0, 1], non-positive frequencies, radii, tolerances and
+//! times are refused here as usage errors (exit 2) before any connection is made. Workspace
+//! limits are NOT checked here: the daemon owns the workspace and refuses out-of-range moves
+//! itself (exit 1), so the CLI never disagrees with the stage it talks to.
+
+use crate::args::{
+    AxisArg, AxisSel, Cli, ModeArg, OnOff, RawCommand, RawMove, RawRecord, RawTrack, VariantArg,
+};
+use crate::error::CliError;
+use pas_core::{Axes, Mode};
+use std::path::PathBuf;
+
+/// Global options shared by all daemon commands.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Global {
+    /// Daemon address HOST:PORT.
+    pub addr: String,
+    /// Token file, if any.
+    pub token_file: Option<PathBuf>,
+    /// JSON output.
+    pub json: bool,
+}
+
+/// Wait-for-target parameters of a move.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Wait {
+    /// On-target tolerance, µm (> 0).
+    pub tolerance_um: f64,
+    /// Give-up time, s (> 0).
+    pub timeout_s: f64,
+}
+
+/// A trajectory to track.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Trajectory {
+    /// Circle of `radius_um` at `freq_hz` for `cycles` revolutions around `center_um`
+    /// (`None`: the workspace centre).
+    Circle {
+        /// Radius, µm (> 0).
+        radius_um: f64,
+        /// Revolutions per second (> 0).
+        freq_hz: f64,
+        /// Revolutions (≥ 1).
+        cycles: u32,
+        /// Centre, µm.
+        center_um: Option<Axes<f64>>,
+    },
+    /// Per-axis sine `offset + amplitude·sin(2π f t + phase)` for `duration_s`.
+    Sine {
+        /// Amplitude per axis, µm (≥ 0).
+        amplitude_um: Axes<f64>,
+        /// Frequency per axis, Hz (> 0).
+        freq_hz: Axes<f64>,
+        /// Offset per axis, µm (`None`: the workspace centre).
+        offset_um: Option<Axes<f64>>,
+        /// Phase per axis, degrees.
+        phase_deg: Axes<f64>,
+        /// Duration, s (> 0).
+        duration_s: f64,
+    },
+}
+
+/// NN layout requested for training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Variant {
+    /// Two 2-input networks.
+    Two,
+    /// One 4-input 2-output network.
+    One,
+}
+
+impl Variant {
+    /// Wire name.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            Variant::Two => "two",
+            Variant::One => "one",
+        }
+    }
+}
+
+/// A validated action.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Action {
+    /// `status`.
+    Status,
+    /// `move`: target per axis (`None` = leave that axis alone), optional wait.
+    Move {
+        /// Target per axis, µm.
+        target_um: Axes<Option<f64>>,
+        /// Wait for on-target.
+        wait: Option<Wait>,
+    },
+    /// `drive`: open-loop duties in [0, 1].
+    Drive {
+        /// Duty per axis.
+        duty: Axes<f64>,
+    },
+    /// `mode`.
+    Mode(Mode),
+    /// `servo on|off`.
+    Servo(bool),
+    /// `stop`.
+    Stop,
+    /// `reset`.
+    Reset,
+    /// `track`.
+    Track(Trajectory),
+    /// `train`.
+    Train {
+        /// Budget, s (> 0).
+        seconds: f64,
+        /// Axes to train.
+        axes: Axes<bool>,
+        /// NN layout (None: the daemon's configuration).
+        variant: Option<Variant>,
+    },
+    /// `save [PATH]`.
+    Save(Option<PathBuf>),
+    /// `load PATH`.
+    Load(PathBuf),
+    /// `record start`.
+    RecordStart(Option<String>),
+    /// `record stop`.
+    RecordStop,
+    /// `calibrate`.
+    Calibrate,
+    /// `watch`.
+    Watch {
+        /// Updates per second (> 0, ≤ 1000).
+        rate_hz: f64,
+        /// Number of updates, or until Ctrl-C.
+        count: Option<u64>,
+    },
+    /// `plot FILE -o OUT`.
+    Plot {
+        /// Recording.
+        file: PathBuf,
+        /// Output image.
+        out: PathBuf,
+        /// Width, px.
+        width: u32,
+        /// Height, px.
+        height: u32,
+    },
+    /// `experiment`.
+    Experiment {
+        /// Output directory.
+        out: PathBuf,
+        /// Training budget per variant, s of simulated time.
+        train_s: f64,
+        /// Seed.
+        seed: u64,
+    },
+}
+
+impl Action {
+    /// Whether the action talks to the daemon.
+    pub fn needs_daemon(&self) -> bool {
+        !matches!(self, Action::Plot { .. } | Action::Experiment { .. })
+    }
+}
+
+fn finite(name: &str, v: f64) -> Result<f64, CliError> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(CliError::Usage(format!(
+            "{name} must be a finite number, got {v}"
+        )))
+    }
+}
+
+fn positive(name: &str, v: f64) -> Result<f64, CliError> {
+    let v = finite(name, v)?;
+    if v > 0.0 {
+        Ok(v)
+    } else {
+        Err(CliError::Usage(format!("{name} must be > 0, got {v}")))
+    }
+}
+
+fn pair(name: &str, v: &[f64]) -> Result<Axes<f64>, CliError> {
+    match v {
+        [x, y] => Ok([finite(name, *x)?, finite(name, *y)?]),
+        _ => Err(CliError::Usage(format!("{name} takes two values (X Y)"))),
+    }
+}
+
+fn duty(name: &str, v: f64) -> Result<f64, CliError> {
+    let v = finite(name, v)?;
+    if (0.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(CliError::Usage(format!(
+            "{name} must be a duty in [0, 1], got {v}"
+        )))
+    }
+}
+
+fn validate_move(m: RawMove) -> Result<Action, CliError> {
+    let target_um = match (m.axis, m.target_um.as_slice()) {
+        (None, [x, y]) => [Some(finite("X", *x)?), Some(finite("Y", *y)?)],
+        (None, [_]) => {
+            return Err(CliError::Usage(
+                "move takes two positions X Y, or one with --axis x|y".into(),
+            ))
+        }
+        (Some(AxisArg::X), [v]) => [Some(finite("X", *v)?), None],
+        (Some(AxisArg::Y), [v]) => [None, Some(finite("Y", *v)?)],
+        (Some(_), _) => {
+            return Err(CliError::Usage(
+                "with --axis, move takes exactly one position".into(),
+            ))
+        }
+        _ => return Err(CliError::Usage("move takes one or two positions".into())),
+    };
+    let wait = if m.wait {
+        Some(Wait {
+            tolerance_um: positive("--tolerance-um", m.tolerance_um)?,
+            timeout_s: positive("--timeout-s", m.timeout_s)?,
+        })
+    } else {
+        None
+    };
+    Ok(Action::Move { target_um, wait })
+}
+
+fn validate_track(t: RawTrack) -> Result<Trajectory, CliError> {
+    Ok(match t {
+        RawTrack::Circle {
+            radius_um,
+            freq_hz,
+            cycles,
+            center,
+        } => {
+            if cycles == 0 {
+                return Err(CliError::Usage("--cycles must be at least 1".into()));
+            }
+            Trajectory::Circle {
+                radius_um: positive("--radius-um", radius_um)?,
+                freq_hz: positive("--freq-hz", freq_hz)?,
+                cycles,
+                center_um: center.map(|c| pair("--center", &c)).transpose()?,
+            }
+        }
+        RawTrack::Sine {
+            amplitude_um,
+            freq_hz,
+            offset_um,
+            phase_deg,
+            duration_s,
+        } => {
+            let amplitude_um = pair("--amplitude-um", &amplitude_um)?;
+            if amplitude_um.iter().any(|a| *a < 0.0) {
+                return Err(CliError::Usage("--amplitude-um must be ≥ 0".into()));
+            }
+            let freq_hz = pair("--freq-hz", &freq_hz)?;
+            for f in freq_hz {
+                positive("--freq-hz", f)?;
+            }
+            Trajectory::Sine {
+                amplitude_um,
+                freq_hz,
+                offset_um: offset_um.map(|o| pair("--offset-um", &o)).transpose()?,
+                phase_deg: pair("--phase-deg", &phase_deg)?,
+                duration_s: positive("--duration-s", duration_s)?,
+            }
+        }
+    })
+}
+
+/// Validates the raw command line into the global options and one action.
+pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
+    let global = Global {
+        addr: cli.addr,
+        token_file: cli.token_file,
+        json: cli.json,
+    };
+    let action = match cli.command {
+        RawCommand::Status => Action::Status,
+        RawCommand::Move(m) => validate_move(m)?,
+        RawCommand::Drive { dx, dy } => Action::Drive {
+            duty: [duty("DX", dx)?, duty("DY", dy)?],
+        },
+        RawCommand::Mode { mode } => Action::Mode(match mode {
+            ModeArg::Open => Mode::Open,
+            ModeArg::Lffc => Mode::Lffc,
+            ModeArg::LffcNn => Mode::LffcNn,
+            ModeArg::Pi => Mode::Pi,
+            ModeArg::PiLffc => Mode::PiLffc,
+            ModeArg::PiNn => Mode::PiNn,
+        }),
+        RawCommand::Servo { state } => Action::Servo(state == OnOff::On),
+        RawCommand::Stop => Action::Stop,
+        RawCommand::Reset => Action::Reset,
+        RawCommand::Track(t) => Action::Track(validate_track(t)?),
+        RawCommand::Train(t) => Action::Train {
+            seconds: positive("--seconds", t.seconds)?,
+            axes: match t.axis {
+                AxisSel::X => [true, false],
+                AxisSel::Y => [false, true],
+                AxisSel::Both => [true, true],
+            },
+            variant: t.variant.map(|v| match v {
+                VariantArg::Two => Variant::Two,
+                VariantArg::One => Variant::One,
+            }),
+        },
+        RawCommand::Save { path } => Action::Save(path),
+        RawCommand::Load { path } => Action::Load(path),
+        RawCommand::Record(RawRecord::Start { name }) => {
+            if let Some(n) = &name {
+                if n.is_empty() || n.contains(['/', '\\']) || n == "." || n == ".." {
+                    return Err(CliError::Usage(format!(
+                        "--name must be a plain file name without path separators, got `{n}`"
+                    )));
+                }
+            }
+            Action::RecordStart(name)
+        }
+        RawCommand::Record(RawRecord::Stop) => Action::RecordStop,
+        RawCommand::Calibrate => Action::Calibrate,
+        RawCommand::Watch { rate_hz, count } => {
+            let rate_hz = positive("--rate-hz", rate_hz)?;
+            if rate_hz > 1000.0 {
+                return Err(CliError::Usage("--rate-hz must be ≤ 1000".into()));
+            }
+            Action::Watch { rate_hz, count }
+        }
+        RawCommand::Plot {
+            file,
+            out,
+            width,
+            height,
+        } => {
+            let ext = out
+                .extension()
+                .and_then(|e| e.to_str())
+                .map(str::to_ascii_lowercase);
+            if !matches!(ext.as_deref(), Some("png") | Some("svg")) {
+                return Err(CliError::Usage(format!(
+                    "-o must end in .png or .svg, got `{}`",
+                    out.display()
+                )));
+            }
+            if !(200..=8000).contains(&width) || !(200..=8000).contains(&height) {
+                return Err(CliError::Usage(
+                    "--width and --height must be within 200..8000 px".into(),
+                ));
+            }
+            Action::Plot {
+                file,
+                out,
+                width,
+                height,
+            }
+        }
+        RawCommand::Experiment(e) => Action::Experiment {
+            out: e.out,
+            train_s: positive("--train-s", e.train_s)?,
+            seed: e.seed,
+        },
+    };
+    Ok((global, action))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    fn parse(args: &[&str]) -> Result<Action, CliError> {
+        let mut v = vec!["pas-cli"];
+        v.extend_from_slice(args);
+        let cli = Cli::try_parse_from(v).map_err(|e| CliError::Usage(e.to_string()))?;
+        validate(cli).map(|(_, a)| a)
+    }
+
+    #[test]
+    fn move_both_axes_and_one_axis() {
+        assert_eq!(
+            parse(&["move", "10", "12.5"]).unwrap(),
+            Action::Move {
+                target_um: [Some(10.0), Some(12.5)],
+                wait: None
+            }
+        );
+        assert_eq!(
+            parse(&["move", "--axis", "y", "3", "--wait"]).unwrap(),
+            Action::Move {
+                target_um: [None, Some(3.0)],
+                wait: Some(Wait {
+                    tolerance_um: 0.1,
+                    timeout_s: 5.0
+                })
+            }
+        );
+    }
+
+    #[test]
+    fn move_refuses_non_finite_and_wrong_arity() {
+        for bad in [
+            &["move", "NaN", "1"][..],
+            &["move", "inf", "1"],
+            &["move", "1"],
+            &["move", "--axis", "x", "1", "2"],
+            &["move", "abc", "1"],
+            &["move", "1", "2", "--wait", "--tolerance-um", "0"],
+        ] {
+            assert!(
+                matches!(parse(bad), Err(CliError::Usage(_))),
+                "{bad:?} should be a usage error"
+            );
+        }
+        // Negative numbers parse (the daemon refuses them as out of range, not the CLI).
+        assert!(parse(&["move", "-1", "2"]).is_ok());
+    }
+
+    #[test]
+    fn drive_duty_must_be_in_unit_interval() {
+        assert!(parse(&["drive", "0", "1"]).is_ok());
+        assert!(matches!(
+            parse(&["drive", "1.01", "0.5"]),
+            Err(CliError::Usage(_))
+        ));
+        assert!(matches!(
+            parse(&["drive", "-0.1", "0.5"]),
+            Err(CliError::Usage(_))
+        ));
+        assert!(matches!(
+            parse(&["drive", "0.5", "NaN"]),
+            Err(CliError::Usage(_))
+        ));
+    }
+
+    #[test]
+    fn track_and_train_parameters() {
+        assert_eq!(
+            parse(&[
+                "track",
+                "circle",
+                "--radius-um",
+                "7.5",
+                "--freq-hz",
+                "2",
+                "--cycles",
+                "2",
+                "--center",
+                "9",
+                "9"
+            ])
+            .unwrap(),
+            Action::Track(Trajectory::Circle {
+                radius_um: 7.5,
+                freq_hz: 2.0,
+                cycles: 2,
+                center_um: Some([9.0, 9.0])
+            })
+        );
+        assert!(parse(&["track", "circle", "--radius-um", "0", "--freq-hz", "2"]).is_err());
+        assert!(parse(&["track", "sine", "--freq-hz", "1", "0"]).is_err());
+        assert!(parse(&["track", "sine"]).is_ok());
+        assert_eq!(
+            parse(&[
+                "train",
+                "--seconds",
+                "20",
+                "--axis",
+                "x",
+                "--variant",
+                "one"
+            ])
+            .unwrap(),
+            Action::Train {
+                seconds: 20.0,
+                axes: [true, false],
+                variant: Some(Variant::One)
+            }
+        );
+        assert!(parse(&["train", "--seconds", "-1"]).is_err());
+    }
+
+    #[test]
+    fn record_name_and_plot_output_are_checked() {
+        assert!(parse(&["record", "start", "--name", "../x"]).is_err());
+        assert!(parse(&["record", "start", "--name", "run1"]).is_ok());
+        assert!(parse(&["plot", "a.mcap", "-o", "a.jpg"]).is_err());
+        assert!(parse(&["plot", "a.mcap", "-o", "a.PNG"]).is_ok());
+    }
+
+    #[test]
+    fn modes_map_to_core_modes() {
+        assert_eq!(parse(&["mode", "pi-nn"]).unwrap(), Action::Mode(Mode::PiNn));
+        assert_eq!(
+            parse(&["mode", "lffc-nn"]).unwrap(),
+            Action::Mode(Mode::LffcNn)
+        );
+        assert!(parse(&["mode", "pid"]).is_err());
+    }
+}

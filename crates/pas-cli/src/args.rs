@@ -1,0 +1,316 @@
+//! Raw command-line arguments as clap parses them (the first of two types: [`crate::action`]
+//! validates these into what the commands run on).
+//!
+//! Every subcommand's help says what it does and in which units. Numbers are parsed as `f64`
+//! here (a non-numeric value is a clap usage error, exit 2); finiteness and ranges are checked
+//! in [`crate::action`].
+
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::path::PathBuf;
+
+/// Default daemon address: the daemon listens on loopback port 7700 by default.
+pub const DEFAULT_ADDR: &str = "127.0.0.1:7700";
+
+/// Host command line of the pas piezo stage controller.
+#[derive(Debug, Parser)]
+#[command(
+    name = "pas-cli",
+    version,
+    about = "Host command line of the pas two-axis piezo stage controller",
+    long_about = "Host command line of the pas two-axis piezo stage controller.\n\n\
+        Talks to a running pas-daemon over its NDJSON/TCP protocol (status, moves, training, \
+        weights, recordings), and works offline on recordings (plot) and on the simulated \
+        stage (experiment).\n\n\
+        Units: positions in µm, duties as fractions 0..1 of the PWM period, times in s, \
+        frequencies in Hz.\n\n\
+        Exit codes: 0 success, 1 the daemon refused or failed the command (its error code and \
+        message on stderr), 2 usage error, 3 cannot connect or authenticate.",
+    after_help = "Examples:\n  pas-cli status\n  pas-cli move 10 12 --wait\n  \
+        pas-cli train --seconds 60 && pas-cli save weights.json\n  \
+        pas-cli track circle --radius-um 7.5 --freq-hz 2 --cycles 3"
+)]
+pub struct Cli {
+    /// Daemon address HOST:PORT.
+    #[arg(long, global = true, env = "PAS_ADDR", default_value = DEFAULT_ADDR)]
+    pub addr: String,
+
+    /// File holding the daemon's access token (needed when the daemon listens beyond loopback).
+    #[arg(long, global = true, value_name = "FILE")]
+    pub token_file: Option<PathBuf>,
+
+    /// Print exactly one JSON object per result on stdout (JSON lines for streams).
+    #[arg(long, global = true)]
+    pub json: bool,
+
+    #[command(subcommand)]
+    pub command: RawCommand,
+}
+
+/// One subcommand per user action.
+#[derive(Debug, Subcommand)]
+pub enum RawCommand {
+    /// Show position, reference and duty per axis (µm, µm, 0..1), mode, servo, fault and the
+    /// control loop's timing (rate, ticks, missed deadlines, lateness percentiles in µs).
+    Status,
+
+    /// Move to an absolute position in µm (both axes `X Y`, or one axis with `--axis`).
+    ///
+    /// The daemon refuses targets outside its workspace (exit 1) and nothing moves. With
+    /// `--wait` the command returns once the stage is on target within `--tolerance-um`, or
+    /// fails after `--timeout-s`.
+    #[command(allow_negative_numbers = true)]
+    Move(RawMove),
+
+    /// Drive the actuators open loop with fixed PWM duties DX DY (fractions 0..1; the servo is
+    /// switched off).
+    #[command(allow_negative_numbers = true)]
+    Drive {
+        /// Duty of the X axis, 0..1.
+        dx: f64,
+        /// Duty of the Y axis, 0..1.
+        dy: f64,
+    },
+
+    /// Select the controller: open (fixed duty), lffc (linear feedforward, eqs 1–2), lffc-nn
+    /// (LFFC + NN, open loop), pi (PI feedback), pi-lffc (PI + LFFC), pi-nn (PI + LFFC + NN,
+    /// the paper's Fig. 8; needs trained weights).
+    Mode {
+        /// The controller mode.
+        #[arg(value_enum)]
+        mode: ModeArg,
+    },
+
+    /// Switch the servo on (the controller drives the actuators) or off (safe state).
+    Servo {
+        /// on or off.
+        #[arg(value_enum)]
+        state: OnOff,
+    },
+
+    /// Stop any move, trajectory or training and hold the current position.
+    Stop,
+
+    /// Clear a latched fault (encoder fault, missed deadlines) so the servo can be switched on.
+    Reset,
+
+    /// Track a trajectory and report the maximum and RMS tracking error per axis (µm).
+    #[command(subcommand)]
+    Track(RawTrack),
+
+    /// Train the NN feedforward online on the stage (the paper's section 3), showing the SSE
+    /// per axis (µm², eqs 18–19) on stderr. Ctrl-C stops the training cleanly and keeps the
+    /// weights learned so far in the daemon.
+    Train(RawTrain),
+
+    /// Save the NN weights: with PATH, fetch them and write the file on this host
+    /// (atomically); without PATH, the daemon persists them in its state directory.
+    Save {
+        /// Host file to write (JSON weights document).
+        path: Option<PathBuf>,
+    },
+
+    /// Load NN weights from a host file into the daemon (the daemon validates them; on
+    /// failure the weights in use stay).
+    Load {
+        /// Host file to read (JSON weights document written by `save PATH`).
+        path: PathBuf,
+    },
+
+    /// Start or stop an MCAP recording in the daemon's record directory.
+    #[command(subcommand)]
+    Record(RawRecord),
+
+    /// Measure the LFFC boundary pairs (duty at the workspace bounds, eqs 1–2) on the plant.
+    Calibrate,
+
+    /// Show the live status until Ctrl-C (JSON lines with --json).
+    Watch {
+        /// Status updates per second.
+        #[arg(long, default_value_t = 10.0, value_name = "HZ")]
+        rate_hz: f64,
+        /// Stop after this many updates (default: run until Ctrl-C).
+        #[arg(long, value_name = "N")]
+        count: Option<u64>,
+    },
+
+    /// Plot a recording (MCAP, channel /pas/sample): per axis reference and position vs time
+    /// (µm, s), tracking error vs time (µm), and duty vs position (the hysteresis loops of the
+    /// paper's Fig. 4). No daemon needed.
+    Plot {
+        /// The MCAP recording.
+        file: PathBuf,
+        /// Output image; the extension chooses the format (.png or .svg).
+        #[arg(short, long, value_name = "OUT")]
+        out: PathBuf,
+        /// Image width in pixels.
+        #[arg(long, default_value_t = 1000)]
+        width: u32,
+        /// Image height in pixels.
+        #[arg(long, default_value_t = 900)]
+        height: u32,
+    },
+
+    /// Run the paper's experiments in process on the simulated stage at 10 kHz in simulated
+    /// time (no daemon) and write figures and results.md into DIR.
+    Experiment(RawExperiment),
+}
+
+/// `move` arguments.
+#[derive(Debug, Args)]
+pub struct RawMove {
+    /// Target in µm: `X Y`, or one value with `--axis`.
+    #[arg(num_args = 1..=2, required = true, value_name = "UM")]
+    pub target_um: Vec<f64>,
+    /// Move only this axis (then give exactly one value).
+    #[arg(long, value_enum)]
+    pub axis: Option<AxisArg>,
+    /// Wait until the stage is on target.
+    #[arg(long)]
+    pub wait: bool,
+    /// On-target tolerance for --wait, µm.
+    #[arg(long, default_value_t = 0.1, value_name = "UM")]
+    pub tolerance_um: f64,
+    /// Give up waiting after this many seconds (exit 1).
+    #[arg(long, default_value_t = 5.0, value_name = "S")]
+    pub timeout_s: f64,
+}
+
+/// `track` shapes.
+#[derive(Debug, Subcommand)]
+pub enum RawTrack {
+    /// Circle: x = cx + r·cos(2π f t), y = cy + r·sin(2π f t) (the paper's Figs. 11–12 use
+    /// r = 7.5 µm at 2 Hz).
+    #[command(allow_negative_numbers = true)]
+    Circle {
+        /// Radius, µm.
+        #[arg(long, value_name = "UM")]
+        radius_um: f64,
+        /// Circular frequency, Hz (revolutions per second).
+        #[arg(long, value_name = "HZ")]
+        freq_hz: f64,
+        /// Number of revolutions.
+        #[arg(long, default_value_t = 3, value_name = "N")]
+        cycles: u32,
+        /// Centre X Y in µm (default: the centre of the workspace).
+        #[arg(long, num_args = 2, value_names = ["X", "Y"])]
+        center: Option<Vec<f64>>,
+    },
+    /// Sine per axis: p = offset + amplitude·sin(2π f t + phase). An axis with amplitude 0
+    /// holds its offset.
+    #[command(allow_negative_numbers = true)]
+    Sine {
+        /// Amplitude X Y, µm.
+        #[arg(long, num_args = 2, value_names = ["AX", "AY"], default_values_t = [5.0, 5.0])]
+        amplitude_um: Vec<f64>,
+        /// Frequency X Y, Hz.
+        #[arg(long, num_args = 2, value_names = ["FX", "FY"], default_values_t = [1.0, 1.0])]
+        freq_hz: Vec<f64>,
+        /// Offset (centre of the motion) X Y, µm (default: the centre of the workspace).
+        #[arg(long, num_args = 2, value_names = ["OX", "OY"])]
+        offset_um: Option<Vec<f64>>,
+        /// Phase X Y, degrees.
+        #[arg(long, num_args = 2, value_names = ["PX", "PY"], default_values_t = [0.0, 0.0])]
+        phase_deg: Vec<f64>,
+        /// Duration, s.
+        #[arg(long, default_value_t = 3.0, value_name = "S")]
+        duration_s: f64,
+    },
+}
+
+/// `train` arguments.
+#[derive(Debug, Args)]
+pub struct RawTrain {
+    /// Training time budget, s of plant time (the paper stops after about 60 s).
+    #[arg(long, default_value_t = 60.0, value_name = "S")]
+    pub seconds: f64,
+    /// Axes to train.
+    #[arg(long, value_enum, default_value_t = AxisSel::Both)]
+    pub axis: AxisSel,
+    /// Network layout: two 2-input nets (one per axis, eqs 6–7) or one 4-input 2-output net
+    /// (eq 5). Default: the daemon's configuration.
+    #[arg(long, value_enum)]
+    pub variant: Option<VariantArg>,
+}
+
+/// `record` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum RawRecord {
+    /// Start recording every sample (/pas/sample) and event (/pas/event) to MCAP.
+    Start {
+        /// File name in the daemon's record directory (no path separators; default: a
+        /// timestamped name).
+        #[arg(long)]
+        name: Option<String>,
+    },
+    /// Stop the recording and print the file's path on the daemon host.
+    Stop,
+}
+
+/// `experiment` arguments.
+#[derive(Debug, Args)]
+pub struct RawExperiment {
+    /// Output directory for the figures and results.md (created if missing).
+    #[arg(long, value_name = "DIR", default_value = "docs")]
+    pub out: PathBuf,
+    /// Training budget per NN variant, s of simulated time.
+    #[arg(long, default_value_t = 300.0, value_name = "S")]
+    pub train_s: f64,
+    /// Seed of the simulated plant and of the NN initialisation.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+}
+
+/// Controller mode names (the wire names of `pas_core::Mode`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    /// Fixed duty set by `drive`.
+    Open,
+    /// Linear feedforward only.
+    Lffc,
+    /// LFFC + NN feedforward, open loop.
+    LffcNn,
+    /// PI feedback.
+    Pi,
+    /// PI + LFFC.
+    PiLffc,
+    /// PI + LFFC + NN.
+    PiNn,
+}
+
+/// on / off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum OnOff {
+    /// Servo on.
+    On,
+    /// Servo off (safe state).
+    Off,
+}
+
+/// One axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AxisArg {
+    /// X axis.
+    X,
+    /// Y axis.
+    Y,
+}
+
+/// Axis selection for training.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum AxisSel {
+    /// X only.
+    X,
+    /// Y only.
+    Y,
+    /// Both axes.
+    Both,
+}
+
+/// NN layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum VariantArg {
+    /// Two 2-input networks, one per axis (eqs 6–7).
+    Two,
+    /// One 4-input, 2-output network (eq 5).
+    One,
+}
