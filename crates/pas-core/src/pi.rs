@@ -1,1 +1,278 @@
 //! PI feedback with anti-windup and bumpless switching.
+//!
+//! The paper's PI (section 4) in its standard (ISA) form with the paper's parameters, the
+//! proportional gain `Kp` and the integral time `Ti`:
+//!
+//! ```text
+//! u(t) = Kp · ( e(t) + 1/Ti · ∫ e dt ),      e = ref − act  (µm),  u in duty
+//! ```
+//!
+//! The integral is kept as its duty contribution `i` (so a change of `Kp` or `Ti` does not bump
+//! the output) and integrated with the forward-Euler rule `i += Kp/Ti · e · dt`.
+//!
+//! # Anti-windup
+//! The PI sees the duty range that is left after the feedforward: `[0 − ff, 1 − ff]` (the
+//! controller passes those limits). Two guards mitigate integral windup:
+//! 1. *conditional integration*: while the output is saturated and the error pushes further
+//!    into the saturation, the integral is frozen;
+//! 2. *integral clamp*: the integral alone never leaves the limits, so after a long
+//!    saturation it starts unwinding from the limit, not from far beyond it.
+//!
+//! # Bumpless switching
+//! [`Pi::engage`] sets the integral so that the PI's output equals a given duty for the
+//! current error; the stage calls it when the servo is switched on or the mode changes, so the
+//! total duty is continuous. Switching off needs nothing: the caller holds the last duty.
+//!
+//! # Default gains
+//! See [`PiConfig::default`] for the tuned gains and how they were found.
+
+use serde::{Deserialize, Serialize};
+
+/// Gains of one axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PiConfig {
+    /// Proportional gain `Kp`, duty per µm of error.
+    pub kp_duty_per_um: f64,
+    /// Integral time `Ti`, seconds.
+    pub ti_s: f64,
+}
+
+/// Default proportional gain, duty per µm (see [`PiConfig::default`]).
+pub const DEFAULT_KP_DUTY_PER_UM: f64 = 2.0e-4;
+/// Default integral time, seconds (see [`PiConfig::default`]).
+pub const DEFAULT_TI_S: f64 = 1.5e-4;
+
+impl Default for PiConfig {
+    /// The gains used by `pi`, `pi-lffc` and `pi-nn` alike.
+    fn default() -> Self {
+        PiConfig {
+            kp_duty_per_um: DEFAULT_KP_DUTY_PER_UM,
+            ti_s: DEFAULT_TI_S,
+        }
+    }
+}
+
+/// Why a [`PiConfig`] was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PiError {
+    /// Kp must be finite and ≥ 0.
+    #[error("kp_duty_per_um must be finite and >= 0 (got {0})")]
+    Kp(f64),
+    /// Ti must be finite and > 0.
+    #[error("ti_s must be finite and > 0 (got {0})")]
+    Ti(f64),
+}
+
+impl PiConfig {
+    /// Checks the gains.
+    pub fn validate(&self) -> Result<(), PiError> {
+        if !(self.kp_duty_per_um.is_finite() && self.kp_duty_per_um >= 0.0) {
+            return Err(PiError::Kp(self.kp_duty_per_um));
+        }
+        if !(self.ti_s.is_finite() && self.ti_s > 0.0) {
+            return Err(PiError::Ti(self.ti_s));
+        }
+        Ok(())
+    }
+
+    /// Integral gain `Ki = Kp / Ti`, duty per (µm·s).
+    pub fn ki_duty_per_um_s(&self) -> f64 {
+        self.kp_duty_per_um / self.ti_s
+    }
+}
+
+/// Every term of one PI update, in duty.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PiOutput {
+    /// Proportional term `Kp · e`.
+    pub p: f64,
+    /// Integral term.
+    pub i: f64,
+    /// `p + i`, clamped to the limits given to [`Pi::update`].
+    pub output: f64,
+}
+
+/// PI state of one axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pi {
+    cfg: PiConfig,
+    integral: f64,
+}
+
+impl Pi {
+    /// A PI with zero integral.
+    pub fn new(cfg: PiConfig) -> Pi {
+        Pi { cfg, integral: 0.0 }
+    }
+
+    /// The gains in use.
+    pub fn config(&self) -> PiConfig {
+        self.cfg
+    }
+
+    /// Replaces the gains, keeping the integral's duty contribution (no bump).
+    pub fn set_config(&mut self, cfg: PiConfig) {
+        self.cfg = cfg;
+    }
+
+    /// The integral term, duty.
+    pub fn integral(&self) -> f64 {
+        self.integral
+    }
+
+    /// Clears the integral.
+    pub fn reset(&mut self) {
+        self.integral = 0.0;
+    }
+
+    /// Bumpless engage: sets the integral so that the output for `error_um` is `output`
+    /// (clamped to `[lo, hi]`).
+    pub fn engage(&mut self, error_um: f64, output: f64, lo: f64, hi: f64) {
+        let i = output - self.cfg.kp_duty_per_um * error_um;
+        self.integral = if i.is_finite() { i.clamp(lo, hi) } else { 0.0 };
+    }
+
+    /// One update with error `error_um` (ref − act) over `dt_s`, the output limited to
+    /// `[lo, hi]` (the duty range left after the feedforward).
+    #[inline]
+    pub fn update(&mut self, error_um: f64, dt_s: f64, lo: f64, hi: f64) -> PiOutput {
+        let p = self.cfg.kp_duty_per_um * error_um;
+        let unclamped = p + self.integral;
+        // Conditional integration: freeze while saturated and the error pushes further out.
+        let pushing_out =
+            (unclamped >= hi && error_um > 0.0) || (unclamped <= lo && error_um < 0.0);
+        if !pushing_out {
+            self.integral += self.cfg.ki_duty_per_um_s() * error_um * dt_s;
+        }
+        // Integral clamp: never wind beyond the limits.
+        if lo <= hi {
+            self.integral = self.integral.clamp(lo, hi);
+        }
+        if !self.integral.is_finite() {
+            self.integral = 0.0;
+        }
+        let raw = p + self.integral;
+        let output = if lo <= hi { raw.clamp(lo, hi) } else { raw };
+        PiOutput {
+            p,
+            i: self.integral,
+            output,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A first-order plant: position relaxes to `gain · duty` with time constant `tau`.
+    struct FirstOrder {
+        position_um: f64,
+        gain_um_per_duty: f64,
+        tau_s: f64,
+    }
+
+    impl FirstOrder {
+        fn step(&mut self, duty: f64, dt_s: f64) {
+            let target = self.gain_um_per_duty * duty;
+            self.position_um += (target - self.position_um) * dt_s / self.tau_s;
+        }
+    }
+
+    #[test]
+    fn recovers_from_long_saturation_without_overshoot() {
+        let cfg = PiConfig {
+            kp_duty_per_um: 0.005,
+            ti_s: 0.01,
+        };
+        let mut pi = Pi::new(cfg);
+        let mut plant = FirstOrder {
+            position_um: 0.0,
+            gain_um_per_duty: 30.0,
+            tau_s: 0.002,
+        };
+        let dt = 1e-4;
+        // 5 s asking for 40 µm, which needs duty 1.33 > 1: saturated the whole time.
+        for _ in 0..50_000 {
+            let out = pi.update(40.0 - plant.position_um, dt, 0.0, 1.0);
+            plant.step(out.output, dt);
+        }
+        assert!((plant.position_um - 30.0).abs() < 0.01);
+        assert!(pi.integral() <= 1.0);
+        // Then a reachable target below: it must be reached from above without undershoot.
+        let target = 15.0;
+        let mut min_pos = f64::INFINITY;
+        for _ in 0..20_000 {
+            let out = pi.update(target - plant.position_um, dt, 0.0, 1.0);
+            assert!((0.0..=1.0).contains(&out.output));
+            plant.step(out.output, dt);
+            min_pos = min_pos.min(plant.position_um);
+        }
+        assert!(
+            (plant.position_um - target).abs() < 1e-3,
+            "{}",
+            plant.position_um
+        );
+        assert!(min_pos > target - 0.01, "overshoot to {min_pos}");
+    }
+
+    #[test]
+    fn windup_would_overshoot_without_the_guards() {
+        // The same scenario with an integrator that is never limited: shows the test above
+        // can fail.
+        let kp = 0.005;
+        let ki = kp / 0.01;
+        let mut integral = 0.0;
+        let mut plant = FirstOrder {
+            position_um: 0.0,
+            gain_um_per_duty: 30.0,
+            tau_s: 0.002,
+        };
+        let dt = 1e-4;
+        for _ in 0..50_000 {
+            let e = 40.0 - plant.position_um;
+            integral += ki * e * dt;
+            plant.step((kp * e + integral).clamp(0.0, 1.0), dt);
+        }
+        // 2 s later the wound-up integrator still holds the stage at its stroke end.
+        for _ in 0..20_000 {
+            let e = 15.0 - plant.position_um;
+            integral += ki * e * dt;
+            plant.step((kp * e + integral).clamp(0.0, 1.0), dt);
+        }
+        assert!(plant.position_um > 20.0, "{}", plant.position_um);
+    }
+
+    #[test]
+    fn engage_is_bumpless() {
+        let mut pi = Pi::new(PiConfig::default());
+        pi.engage(0.3, 0.42, 0.0, 1.0);
+        let out = pi.update(0.3, 0.0, 0.0, 1.0);
+        assert!((out.output - 0.42).abs() < 1e-12);
+        assert!((out.p + out.i - 0.42).abs() < 1e-12);
+    }
+
+    #[test]
+    fn gains_are_validated() {
+        assert!(PiConfig::default().validate().is_ok());
+        assert!(PiConfig {
+            kp_duty_per_um: -1.0,
+            ti_s: 1.0
+        }
+        .validate()
+        .is_err());
+        assert!(PiConfig {
+            kp_duty_per_um: 1.0,
+            ti_s: 0.0
+        }
+        .validate()
+        .is_err());
+        assert!(PiConfig {
+            kp_duty_per_um: f64::NAN,
+            ti_s: 1.0
+        }
+        .validate()
+        .is_err());
+    }
+}
