@@ -12,10 +12,14 @@
 //! - [`args`] — clap's raw command line.
 //! - [`action`] — validated actions (finite numbers, duties in [0, 1], ...).
 //! - [`error`] — [`error::CliError`] and the exit codes.
+//! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
+//! - [`plot`] — `plot`: draws an MCAP recording.
 
 pub mod action;
 pub mod args;
 pub mod error;
+pub mod figure;
+pub mod plot;
 
 use clap::Parser;
 use error::{CliError, EXIT_OK};
@@ -55,10 +59,30 @@ where
     }
 }
 
-fn execute(_global: &action::Global, action: action::Action) -> Result<(), CliError> {
-    Err(CliError::Failed(anyhow::anyhow!(
-        "{action:?}: not available in this build"
-    )))
+fn execute(global: &action::Global, action: action::Action) -> Result<(), CliError> {
+    use action::Action;
+    match action {
+        Action::Plot {
+            file,
+            out,
+            width,
+            height,
+        } => {
+            let n = plot::plot_file(&file, &out, (width, height))?;
+            if global.json {
+                println!(
+                    "{}",
+                    serde_json::json!({"path": out.display().to_string(), "samples": n})
+                );
+            } else {
+                println!("wrote {} ({n} samples)", out.display());
+            }
+            Ok(())
+        }
+        other => Err(CliError::Failed(anyhow::anyhow!(
+            "{other:?}: not available in this build"
+        ))),
+    }
 }
 
 /// The first meaningful line of a clap error, without clap's `error: ` prefix.
