@@ -1,0 +1,495 @@
+//! A small blocking client of the daemon's NDJSON protocol over `std::net`, for `pas-cli`,
+//! the end-to-end tests and any Rust host program.
+//!
+//! ```no_run
+//! use pas_daemon::client::{Client, ClientOptions};
+//! use serde_json::json;
+//!
+//! let mut client = Client::connect("127.0.0.1:7700", &ClientOptions::default())?;
+//! println!("stage workspace: {:?}", client.hello().workspace);
+//! let moved = client.request("move", json!({"x_um": 10.0, "wait": true}))?;
+//! println!("settled: {}", moved["settled"]);
+//! # Ok::<(), pas_daemon::client::ClientError>(())
+//! ```
+//!
+//! Event lines that arrive while a request waits for its response are queued (up to
+//! [`MAX_QUEUED_EVENTS`], oldest dropped first) and returned by [`Client::next_event`], or
+//! handed to a callback with [`Client::request_with_events`].
+
+use crate::protocol::{
+    ErrorBody, ErrorCode, EventLine, Hello, RequestId, ServerLine, MAX_LINE_BYTES, PROTOCOL_NAME,
+    PROTOCOL_VERSION,
+};
+use serde_json::{Map, Value};
+use std::collections::VecDeque;
+use std::io::{self, Read, Write};
+use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
+use std::time::{Duration, Instant};
+
+/// Most events kept while nobody reads them.
+pub const MAX_QUEUED_EVENTS: usize = 10_000;
+
+/// Errors of the client. [`ClientError::Refused`] is the daemon saying no (with its stable
+/// code); everything else is about reaching or talking to it.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// No connection could be made.
+    #[error("cannot connect to {addr}: {source}")]
+    Connect {
+        /// The address tried.
+        addr: String,
+        /// The OS error.
+        source: io::Error,
+    },
+    /// The daemon refused the token (or asked for one that was not given).
+    #[error("authentication failed: {0}")]
+    Auth(String),
+    /// The daemon answered with an error.
+    #[error("daemon refused `{cmd}`: {code}: {message}")]
+    Refused {
+        /// The command refused.
+        cmd: String,
+        /// Stable code.
+        code: ErrorCode,
+        /// Human explanation.
+        message: String,
+    },
+    /// No response in time.
+    #[error("no response from the daemon within {0:?}")]
+    Timeout(Duration),
+    /// The daemon closed the connection.
+    #[error("the daemon closed the connection")]
+    Closed,
+    /// The daemon sent something that is not this protocol.
+    #[error("protocol error: {0}")]
+    Protocol(String),
+    /// Reading or writing the socket failed.
+    #[error("connection error: {0}")]
+    Io(#[from] io::Error),
+}
+
+impl ClientError {
+    /// The daemon's error code if the daemon refused the request.
+    pub fn code(&self) -> Option<ErrorCode> {
+        match self {
+            ClientError::Refused { code, .. } => Some(*code),
+            _ => None,
+        }
+    }
+}
+
+/// How to connect.
+#[derive(Debug, Clone)]
+pub struct ClientOptions {
+    /// Time limit to establish the TCP connection and receive the hello.
+    pub connect_timeout: Duration,
+    /// Time limit for each response; `None` waits forever (long `track` or `calibrate`).
+    pub response_timeout: Option<Duration>,
+    /// Token to send with `auth` right after the hello (if the daemon requires one).
+    pub token: Option<String>,
+}
+
+impl Default for ClientOptions {
+    fn default() -> Self {
+        ClientOptions {
+            connect_timeout: Duration::from_secs(5),
+            response_timeout: Some(Duration::from_secs(120)),
+            token: None,
+        }
+    }
+}
+
+/// Reads newline-terminated lines of at most [`MAX_LINE_BYTES`] from a blocking stream whose
+/// read timeout may fire: partial lines stay buffered across timeouts.
+#[derive(Debug, Default)]
+pub struct LineBuffer {
+    buf: Vec<u8>,
+}
+
+impl LineBuffer {
+    /// Takes the next complete line out of the buffer, if there is one (without `\n`).
+    pub fn take_line(&mut self) -> Option<Vec<u8>> {
+        let pos = self.buf.iter().position(|&b| b == b'\n')?;
+        let mut line: Vec<u8> = self.buf.drain(..=pos).collect();
+        line.pop();
+        if line.last() == Some(&b'\r') {
+            line.pop();
+        }
+        Some(line)
+    }
+
+    /// Reads once from `r` into the buffer. `Ok(false)` at end of stream.
+    pub fn fill<R: Read>(&mut self, r: &mut R) -> io::Result<bool> {
+        let mut chunk = [0u8; 8192];
+        let n = r.read(&mut chunk)?;
+        if n == 0 {
+            return Ok(false);
+        }
+        self.buf.extend_from_slice(&chunk[..n]);
+        if self.buf.len() > MAX_LINE_BYTES && !self.buf[..MAX_LINE_BYTES].contains(&b'\n') {
+            return Err(io::Error::new(
+                io::ErrorKind::InvalidData,
+                format!("line longer than {MAX_LINE_BYTES} bytes"),
+            ));
+        }
+        Ok(true)
+    }
+}
+
+/// A connection to the daemon.
+#[derive(Debug)]
+pub struct Client {
+    stream: TcpStream,
+    lines: LineBuffer,
+    hello: Hello,
+    next_id: RequestId,
+    events: VecDeque<EventLine>,
+    response_timeout: Option<Duration>,
+    peer: SocketAddr,
+}
+
+fn is_timeout(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+    )
+}
+
+impl Client {
+    /// Connects, reads the hello and authenticates if a token is given.
+    pub fn connect(addr: impl ToSocketAddrs, opts: &ClientOptions) -> Result<Client, ClientError> {
+        let addrs: Vec<SocketAddr> = addr
+            .to_socket_addrs()
+            .map_err(|source| ClientError::Connect {
+                addr: "(unresolved)".into(),
+                source,
+            })?
+            .collect();
+        let mut last = None;
+        let mut stream = None;
+        for a in &addrs {
+            match TcpStream::connect_timeout(a, opts.connect_timeout) {
+                Ok(s) => {
+                    stream = Some((s, *a));
+                    break;
+                }
+                Err(e) => last = Some((a.to_string(), e)),
+            }
+        }
+        let (stream, peer) = match stream {
+            Some(s) => s,
+            None => {
+                let (addr, source) = last.unwrap_or_else(|| {
+                    (
+                        "(no address)".into(),
+                        io::Error::new(io::ErrorKind::NotFound, "address resolved to nothing"),
+                    )
+                });
+                return Err(ClientError::Connect { addr, source });
+            }
+        };
+        stream.set_nodelay(true)?;
+        let mut client = Client {
+            stream,
+            lines: LineBuffer::default(),
+            hello: Hello {
+                protocol: String::new(),
+                protocol_version: 0,
+                daemon_version: String::new(),
+                axes: Vec::new(),
+                workspace: Default::default(),
+                rate_hz: 0.0,
+                auth_required: false,
+            },
+            next_id: 1,
+            events: VecDeque::new(),
+            response_timeout: opts.response_timeout,
+            peer,
+        };
+        let deadline = Instant::now() + opts.connect_timeout;
+        loop {
+            match client.read_line(Some(deadline))? {
+                ServerLine::Hello(h) => {
+                    client.hello = h;
+                    break;
+                }
+                ServerLine::Response(r) => {
+                    // The daemon refuses a connection (too many clients) with one error line.
+                    let e = r.error.unwrap_or_else(|| {
+                        ErrorBody::new(ErrorCode::Internal, "response before hello")
+                    });
+                    return Err(ClientError::Refused {
+                        cmd: "connect".into(),
+                        code: e.code,
+                        message: e.message,
+                    });
+                }
+                ServerLine::Event(e) => client.push_event(e),
+            }
+        }
+        if client.hello.protocol != PROTOCOL_NAME {
+            return Err(ClientError::Protocol(format!(
+                "peer speaks `{}`, not `{PROTOCOL_NAME}`",
+                client.hello.protocol
+            )));
+        }
+        if client.hello.protocol_version != PROTOCOL_VERSION {
+            return Err(ClientError::Protocol(format!(
+                "daemon speaks protocol version {}, this client {PROTOCOL_VERSION}",
+                client.hello.protocol_version
+            )));
+        }
+        match (&opts.token, client.hello.auth_required) {
+            (Some(token), true) => client.auth(token)?,
+            (None, true) => {
+                return Err(ClientError::Auth(
+                    "the daemon requires a token (give one, e.g. from its token file)".into(),
+                ))
+            }
+            _ => {}
+        }
+        Ok(client)
+    }
+
+    /// The daemon's hello.
+    pub fn hello(&self) -> &Hello {
+        &self.hello
+    }
+
+    /// The daemon's address.
+    pub fn peer(&self) -> SocketAddr {
+        self.peer
+    }
+
+    /// Changes the response time limit (`None` = forever).
+    pub fn set_response_timeout(&mut self, timeout: Option<Duration>) {
+        self.response_timeout = timeout;
+    }
+
+    /// Sends `auth`. A wrong token is [`ClientError::Auth`].
+    pub fn auth(&mut self, token: &str) -> Result<(), ClientError> {
+        match self.request("auth", serde_json::json!({ "token": token })) {
+            Ok(_) => Ok(()),
+            Err(ClientError::Refused { message, .. }) => Err(ClientError::Auth(message)),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Sends `cmd` with `params` (a JSON object, or `null` for none) and waits for its
+    /// response; events that arrive meanwhile are queued for [`Client::next_event`].
+    pub fn request(&mut self, cmd: &str, params: Value) -> Result<Value, ClientError> {
+        let mut queued = Vec::new();
+        let r = self.request_with_events(cmd, params, |e| queued.push(e.clone()));
+        for e in queued {
+            self.push_event(e);
+        }
+        r
+    }
+
+    /// Like [`Client::request`], handing each event that arrives before the response to
+    /// `on_event` instead of queueing it.
+    pub fn request_with_events(
+        &mut self,
+        cmd: &str,
+        params: Value,
+        mut on_event: impl FnMut(&EventLine),
+    ) -> Result<Value, ClientError> {
+        let id = self.send(cmd, params)?;
+        let deadline = self.response_timeout.map(|t| Instant::now() + t);
+        loop {
+            match self.read_line(deadline)? {
+                ServerLine::Response(r) if r.id == Some(id) => {
+                    return if r.ok {
+                        Ok(r.result.unwrap_or(Value::Null))
+                    } else {
+                        let e = r.error.unwrap_or_else(|| {
+                            ErrorBody::new(ErrorCode::Internal, "failed response without error")
+                        });
+                        Err(ClientError::Refused {
+                            cmd: cmd.to_string(),
+                            code: e.code,
+                            message: e.message,
+                        })
+                    };
+                }
+                ServerLine::Response(r) => {
+                    return Err(ClientError::Protocol(format!(
+                        "response for id {:?} while waiting for id {id}: {:?}",
+                        r.id, r.error
+                    )))
+                }
+                ServerLine::Event(e) => on_event(&e),
+                ServerLine::Hello(_) => {
+                    return Err(ClientError::Protocol("second hello".into()));
+                }
+            }
+        }
+    }
+
+    /// Sends a request without waiting; returns its id. Use [`Client::read`] to read what the
+    /// daemon sends.
+    pub fn send(&mut self, cmd: &str, params: Value) -> Result<RequestId, ClientError> {
+        let mut map = match params {
+            Value::Object(m) => m,
+            Value::Null => Map::new(),
+            other => {
+                return Err(ClientError::Protocol(format!(
+                    "parameters must be a JSON object, got {other}"
+                )))
+            }
+        };
+        let id = self.next_id;
+        self.next_id += 1;
+        map.insert("id".into(), Value::from(id));
+        map.insert("cmd".into(), Value::from(cmd));
+        let mut line = serde_json::to_vec(&Value::Object(map))
+            .map_err(|e| ClientError::Protocol(e.to_string()))?;
+        line.push(b'\n');
+        self.stream.write_all(&line)?;
+        Ok(id)
+    }
+
+    /// The next event: a queued one, else one read from the socket within `timeout`
+    /// (`Ok(None)` when none came). A response line read here is a protocol error (no request
+    /// is outstanding through this API).
+    pub fn next_event(&mut self, timeout: Duration) -> Result<Option<EventLine>, ClientError> {
+        if let Some(e) = self.events.pop_front() {
+            return Ok(Some(e));
+        }
+        match self.read_line(Some(Instant::now() + timeout)) {
+            Ok(ServerLine::Event(e)) => Ok(Some(e)),
+            Ok(other) => Err(ClientError::Protocol(format!(
+                "expected an event, got {other:?}"
+            ))),
+            Err(ClientError::Timeout(_)) => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Reads the next line of any kind within `timeout`.
+    pub fn read(&mut self, timeout: Duration) -> Result<ServerLine, ClientError> {
+        self.read_line(Some(Instant::now() + timeout))
+    }
+
+    fn push_event(&mut self, e: EventLine) {
+        if self.events.len() >= MAX_QUEUED_EVENTS {
+            self.events.pop_front();
+        }
+        self.events.push_back(e);
+    }
+
+    fn read_line(&mut self, deadline: Option<Instant>) -> Result<ServerLine, ClientError> {
+        loop {
+            if let Some(line) = self.lines.take_line() {
+                let text = String::from_utf8(line)
+                    .map_err(|_| ClientError::Protocol("daemon sent non-UTF-8".into()))?;
+                if text.trim().is_empty() {
+                    continue;
+                }
+                return ServerLine::parse(&text).map_err(ClientError::Protocol);
+            }
+            let timeout = match deadline {
+                None => None,
+                Some(d) => {
+                    let now = Instant::now();
+                    if now >= d {
+                        return Err(ClientError::Timeout(
+                            self.response_timeout.unwrap_or_default(),
+                        ));
+                    }
+                    Some((d - now).max(Duration::from_millis(1)))
+                }
+            };
+            self.stream.set_read_timeout(timeout)?;
+            match self.lines.fill(&mut self.stream) {
+                Ok(true) => {}
+                Ok(false) => return Err(ClientError::Closed),
+                Err(e) if is_timeout(&e) => {}
+                Err(e) if e.kind() == io::ErrorKind::InvalidData => {
+                    return Err(ClientError::Protocol(e.to_string()))
+                }
+                Err(e) if e.kind() == io::ErrorKind::ConnectionReset => {
+                    return Err(ClientError::Closed)
+                }
+                Err(e) => return Err(ClientError::Io(e)),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::protocol::Response;
+    use pas_core::Workspace;
+    use std::io::BufRead;
+    use std::net::TcpListener;
+
+    #[test]
+    fn line_buffer_keeps_partial_lines() {
+        let mut lb = LineBuffer::default();
+        let mut data: &[u8] = b"{\"a\":1}\r\n{\"b\"";
+        lb.fill(&mut data).unwrap();
+        assert_eq!(lb.take_line().unwrap(), b"{\"a\":1}");
+        assert!(lb.take_line().is_none());
+        let mut more: &[u8] = b":2}\n";
+        lb.fill(&mut more).unwrap();
+        assert_eq!(lb.take_line().unwrap(), b"{\"b\":2}");
+    }
+
+    /// A fake daemon on loopback: hello, then answers one request with an event and an error.
+    #[test]
+    fn request_reports_refusals_and_queues_events() {
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap();
+        let server = std::thread::spawn(move || {
+            let (s, _) = listener.accept().unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+            let mut w = s.try_clone().unwrap();
+            let hello = Hello {
+                protocol: PROTOCOL_NAME.into(),
+                protocol_version: PROTOCOL_VERSION,
+                daemon_version: "test".into(),
+                axes: vec!["x".into(), "y".into()],
+                workspace: Workspace::default(),
+                rate_hz: 10_000.0,
+                auth_required: false,
+            };
+            writeln!(w, "{}", serde_json::to_string(&hello).unwrap()).unwrap();
+            let mut r = io::BufReader::new(s);
+            let mut line = String::new();
+            r.read_line(&mut line).unwrap();
+            let v: Value = serde_json::from_str(&line).unwrap();
+            let id = v["id"].as_i64().unwrap();
+            assert_eq!(v["cmd"], "move");
+            writeln!(w, r#"{{"event":"fault","fault":"encoder"}}"#).unwrap();
+            let resp = Response::err(Some(id), ErrorBody::new(ErrorCode::OutOfRange, "x_um 99"));
+            writeln!(w, "{}", resp.to_line()).unwrap();
+        });
+        let mut c = Client::connect(addr, &ClientOptions::default()).unwrap();
+        assert_eq!(c.hello().rate_hz, 10_000.0);
+        let err = c
+            .request("move", serde_json::json!({"x_um": 99.0}))
+            .unwrap_err();
+        assert_eq!(err.code(), Some(ErrorCode::OutOfRange));
+        let ev = c.next_event(Duration::from_millis(10)).unwrap().unwrap();
+        assert_eq!(ev.event, "fault");
+        server.join().unwrap();
+        assert!(matches!(
+            c.next_event(Duration::from_secs(2)),
+            Err(ClientError::Closed) | Ok(None)
+        ));
+    }
+
+    #[test]
+    fn connect_failure_is_a_connect_error() {
+        // Bind then drop to get a port nobody listens on.
+        let port = TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let err = Client::connect(("127.0.0.1", port), &ClientOptions::default()).unwrap_err();
+        assert!(matches!(err, ClientError::Connect { .. }), "{err:?}");
+    }
+}
