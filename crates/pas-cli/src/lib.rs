@@ -12,11 +12,13 @@
 //! - [`args`] — clap's raw command line.
 //! - [`action`] — validated actions (finite numbers, duties in [0, 1], ...).
 //! - [`error`] — [`error::CliError`] and the exit codes.
+//! - [`conn`] — blocking NDJSON connection to the daemon.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
 
 pub mod action;
 pub mod args;
+pub mod conn;
 pub mod error;
 pub mod figure;
 pub mod plot;
