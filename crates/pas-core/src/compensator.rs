@@ -1,1 +1,431 @@
-//! NN feedforward for both axes: two 2-input networks or one 4-input network.
+//! The NN feedforward of both axes (eqs 3–7): two 2-input networks or one 4-input network.
+//!
+//! [`Compensator`] owns the network(s), their configuration and the statistics of the training
+//! that produced them. It is fixed-capacity (no heap; see [`crate::nn`]) and `Clone`, so the
+//! daemon can hand it to the control thread and copy it back out without allocating there.
+//!
+//! - [`NnVariant::Two`] — the paper's choice (eqs 6–7): one net per axis, inputs
+//!   `{X_REF^n, X_T^n}` and `{Y_REF^n, Y_T^n}`, one output each.
+//! - [`NnVariant::One`] — eq (5): one net with inputs `{X_REF^n, Y_REF^n, X_T^n, Y_T^n}` and
+//!   two outputs (`NN^X`, `NN^Y`), kept so that the comparison of Fig. 7 can be run.
+//!
+//! Inputs are the reference and turning value normalized to [0, 1] over the workspace
+//! ([`crate::Workspace::normalize`]). Inputs are clamped to [[`INPUT_MIN`], [`INPUT_MAX`]]
+//! (a turning value may lie a little outside the workspace) and a non-finite input makes the
+//! output 0 for that axis, so the compensator never emits a non-finite duty term.
+
+// Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
+#![allow(clippy::needless_range_loop)]
+
+use crate::nn::{Activations, Net, NetShape, MAX_HIDDEN};
+use crate::rng::Rng;
+use crate::types::{Axes, AXES};
+use serde::{Deserialize, Serialize};
+
+/// Lowest normalized input the networks are fed (inputs below are clamped).
+pub const INPUT_MIN: f64 = -0.5;
+/// Highest normalized input the networks are fed (inputs above are clamped).
+pub const INPUT_MAX: f64 = 1.5;
+/// Largest normalized error magnitude one BPG step uses; larger errors (a fault, a bad
+/// measurement) are clipped so a single sample cannot throw the weights far.
+pub const MAX_ERROR_N: f64 = 0.5;
+
+/// Which network structure compensates the two axes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum NnVariant {
+    /// Two 2-input, 1-output networks, one per axis (eqs 6–7) — the paper's choice.
+    #[default]
+    Two,
+    /// One 4-input, 2-output network (eq 5).
+    One,
+}
+
+impl NnVariant {
+    /// The config / wire name.
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            NnVariant::Two => "two",
+            NnVariant::One => "one",
+        }
+    }
+}
+
+/// Configuration of the NN feedforward.
+///
+/// Defaults (and why):
+/// - `variant = two`: the paper's choice (Fig. 7: two nets learn faster and better, and the
+///   axes are mechanically uncoupled).
+/// - `hidden = 16`: the inverse of the plant over (reference, turning value) is a smooth 2-D
+///   surface with one steep band (the ridge of the hysteresis loop); 16 sigmoids fit it well
+///   offline while keeping the online BPG quick to converge (fewer weights to move per
+///   measurement) and a forward pass far below a microsecond. Capacity is
+///   [`MAX_HIDDEN`] = 32.
+/// - `bias = true`: a documented deviation from eq (9) (see [`crate::nn`]); without it every
+///   sigmoid's transition passes through the origin of the input square, and the fit and the
+///   online learning are markedly worse. `bias = false` is the paper's form.
+/// - `learning_rate`: ε of eqs (12)–(13), for errors in normalized units measured at the plant.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct NnConfig {
+    /// Two nets (eqs 6–7) or one (eq 5).
+    pub variant: NnVariant,
+    /// Hidden nodes `n` per network, 1..=32.
+    pub hidden: usize,
+    /// Append a constant-1 bias input (documented deviation; `false` = the paper's eq 9).
+    pub bias: bool,
+    /// Learning rate ε of eqs (12)–(13).
+    pub learning_rate: f64,
+}
+
+impl Default for NnConfig {
+    fn default() -> Self {
+        NnConfig {
+            variant: NnVariant::Two,
+            hidden: 16,
+            bias: true,
+            learning_rate: 2.0,
+        }
+    }
+}
+
+impl NnConfig {
+    /// The paper's form: two nets, no bias (eq 9 as printed), the default `n` and ε.
+    pub fn paper() -> Self {
+        NnConfig {
+            bias: false,
+            ..NnConfig::default()
+        }
+    }
+
+    /// Checks the ranges; `Err` names the offending field.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(1..=MAX_HIDDEN).contains(&self.hidden) {
+            return Err(format!(
+                "nn.hidden must be in 1..={MAX_HIDDEN}, got {}",
+                self.hidden
+            ));
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return Err(format!(
+                "nn.learning_rate must be finite and > 0, got {}",
+                self.learning_rate
+            ));
+        }
+        Ok(())
+    }
+
+    /// The shape of each network of this configuration.
+    pub fn net_shape(&self) -> NetShape {
+        let (inputs, outputs) = match self.variant {
+            NnVariant::Two => (2, 1),
+            NnVariant::One => (2 * AXES, AXES),
+        };
+        NetShape {
+            inputs,
+            hidden: self.hidden.clamp(1, MAX_HIDDEN),
+            outputs,
+            bias: self.bias,
+        }
+    }
+
+    /// How many networks this configuration uses (2 for `Two`, 1 for `One`).
+    pub fn net_count(&self) -> usize {
+        match self.variant {
+            NnVariant::Two => AXES,
+            NnVariant::One => 1,
+        }
+    }
+}
+
+/// What the training that produced the weights did (kept with the weights, saved in the file).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainStats {
+    /// BPG updates applied (per axis).
+    pub updates: Axes<u64>,
+    /// Plant time spent training, s.
+    pub elapsed_s: f64,
+    /// Last reported SSE per axis (eqs 18–19), normalized units².
+    pub last_sse: Axes<f64>,
+}
+
+/// The NN feedforward for both axes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Compensator {
+    cfg: NnConfig,
+    /// `Two`: net per axis; `One`: only `nets[0]` is used.
+    nets: [Net; AXES],
+    trained: bool,
+    stats: TrainStats,
+    /// Last outputs, duty units (diagnostics).
+    last_output: Axes<f64>,
+}
+
+fn clamp_input(v: f64) -> Option<f64> {
+    v.is_finite().then(|| v.clamp(INPUT_MIN, INPUT_MAX))
+}
+
+impl Compensator {
+    /// An untrained compensator (outputs 0) with hidden weights drawn from `seed`. An invalid
+    /// `hidden` is clamped into 1..=32 (call [`NnConfig::validate`] first to refuse it).
+    pub fn new(cfg: &NnConfig, seed: u64) -> Compensator {
+        let mut cfg = *cfg;
+        cfg.hidden = cfg.hidden.clamp(1, MAX_HIDDEN);
+        let shape = cfg.net_shape();
+        let mut rng = Rng::new(seed);
+        let a = Net::new(shape, &mut rng);
+        let b = Net::new(shape, &mut rng);
+        Compensator {
+            cfg,
+            nets: [a, b],
+            trained: false,
+            stats: TrainStats::default(),
+            last_output: [0.0; AXES],
+        }
+    }
+
+    /// Rebuilds a compensator from its parts (the weights file). `nets` must have
+    /// `cfg.net_count()` entries of shape `cfg.net_shape()`.
+    pub(crate) fn from_parts(
+        cfg: NnConfig,
+        nets: &[Net],
+        trained: bool,
+        stats: TrainStats,
+    ) -> Option<Compensator> {
+        if nets.len() != cfg.net_count() || nets.iter().any(|n| n.shape() != cfg.net_shape()) {
+            return None;
+        }
+        let first = nets[0].clone();
+        let second = nets.get(1).cloned().unwrap_or_else(|| first.clone());
+        Some(Compensator {
+            cfg,
+            nets: [first, second],
+            trained,
+            stats,
+            last_output: [0.0; AXES],
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &NnConfig {
+        &self.cfg
+    }
+
+    /// The networks in use (2 for `Two`: X then Y; 1 for `One`).
+    pub fn nets(&self) -> &[Net] {
+        &self.nets[..self.cfg.net_count()]
+    }
+
+    /// Whether at least one BPG update was applied (or trained weights were loaded).
+    pub fn is_trained(&self) -> bool {
+        self.trained
+    }
+
+    /// Training statistics.
+    pub fn stats(&self) -> &TrainStats {
+        &self.stats
+    }
+
+    /// Training statistics, for the trainer to update.
+    pub fn stats_mut(&mut self) -> &mut TrainStats {
+        &mut self.stats
+    }
+
+    /// The outputs of the last [`Compensator::output`] call, duty units.
+    pub fn last_output(&self) -> Axes<f64> {
+        self.last_output
+    }
+
+    fn inputs(&self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Option<[f64; 4]> {
+        let r0 = clamp_input(reference_n[0])?;
+        let r1 = clamp_input(reference_n[1])?;
+        let t0 = clamp_input(turning_n[0])?;
+        let t1 = clamp_input(turning_n[1])?;
+        Some([r0, r1, t0, t1])
+    }
+
+    fn axis_inputs(reference_n: f64, turning_n: f64) -> Option<[f64; 2]> {
+        Some([clamp_input(reference_n)?, clamp_input(turning_n)?])
+    }
+
+    fn forward_axis(&self, axis: usize, reference_n: f64, turning_n: f64) -> Option<Activations> {
+        Self::axis_inputs(reference_n, turning_n).map(|x| self.nets[axis].forward(&x))
+    }
+
+    /// The NN duty term per axis (eqs 8–11 with the 0.1 output gain) for normalized reference
+    /// and turning values. Non-finite inputs give 0 on the axes they concern.
+    pub fn output(&mut self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Axes<f64> {
+        let mut out = [0.0; AXES];
+        match self.cfg.variant {
+            NnVariant::Two => {
+                for (axis, o) in out.iter_mut().enumerate() {
+                    if let Some(a) = self.forward_axis(axis, reference_n[axis], turning_n[axis]) {
+                        *o = a.output[0];
+                    }
+                }
+            }
+            NnVariant::One => {
+                if let Some(x) = self.inputs(reference_n, turning_n) {
+                    let a = self.nets[0].forward(&x);
+                    out.copy_from_slice(&a.output[..AXES]);
+                }
+            }
+        }
+        for o in out.iter_mut() {
+            if !o.is_finite() {
+                *o = 0.0;
+            }
+        }
+        self.last_output = out;
+        out
+    }
+
+    /// One BPG step (eqs 12–17) on the axes selected by `axes_mask`, with `error_n` the
+    /// normalized error measured at the plant (`ref_n − act_n`, eqs 16–17) for the inputs
+    /// `reference_n`, `turning_n` that produced the output. Non-finite errors or inputs skip
+    /// the axis; errors are clipped to ±[`MAX_ERROR_N`]. Returns the number of axes updated.
+    pub fn learn(
+        &mut self,
+        reference_n: Axes<f64>,
+        turning_n: Axes<f64>,
+        error_n: Axes<f64>,
+        axes_mask: Axes<bool>,
+    ) -> usize {
+        let lr = self.cfg.learning_rate;
+        let mut e = [0.0; AXES];
+        let mut use_axis = [false; AXES];
+        for axis in 0..AXES {
+            if axes_mask[axis] && error_n[axis].is_finite() {
+                e[axis] = error_n[axis].clamp(-MAX_ERROR_N, MAX_ERROR_N);
+                use_axis[axis] = true;
+            }
+        }
+        let mut updated = 0;
+        match self.cfg.variant {
+            NnVariant::Two => {
+                for axis in 0..AXES {
+                    if !use_axis[axis] {
+                        continue;
+                    }
+                    if let Some(a) = self.forward_axis(axis, reference_n[axis], turning_n[axis]) {
+                        let before = self.nets[axis].clone();
+                        self.nets[axis].learn(&a, &e[axis..axis + 1], lr);
+                        if self.nets[axis].is_finite() {
+                            self.stats.updates[axis] += 1;
+                            updated += 1;
+                        } else {
+                            self.nets[axis] = before;
+                        }
+                    }
+                }
+            }
+            NnVariant::One => {
+                if use_axis.iter().any(|&u| u) {
+                    if let Some(x) = self.inputs(reference_n, turning_n) {
+                        let a = self.nets[0].forward(&x);
+                        let before = self.nets[0].clone();
+                        self.nets[0].learn(&a, &e, lr);
+                        if self.nets[0].is_finite() {
+                            for axis in 0..AXES {
+                                if use_axis[axis] {
+                                    self.stats.updates[axis] += 1;
+                                    updated += 1;
+                                }
+                            }
+                        } else {
+                            self.nets[0] = before;
+                        }
+                    }
+                }
+            }
+        }
+        if updated > 0 {
+            self.trained = true;
+        }
+        updated
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn untrained_outputs_zero_for_both_variants() {
+        for variant in [NnVariant::Two, NnVariant::One] {
+            let cfg = NnConfig {
+                variant,
+                ..NnConfig::default()
+            };
+            let mut c = Compensator::new(&cfg, 1);
+            assert!(!c.is_trained());
+            assert_eq!(c.output([0.2, 0.9], [0.5, 0.1]), [0.0, 0.0]);
+        }
+    }
+
+    #[test]
+    fn learning_moves_the_output_toward_the_error_on_masked_axes_only() {
+        for variant in [NnVariant::Two, NnVariant::One] {
+            let cfg = NnConfig {
+                variant,
+                ..NnConfig::default()
+            };
+            let mut c = Compensator::new(&cfg, 2);
+            let r = [0.4, 0.6];
+            let t = [0.1, 0.9];
+            // Positive error at X (position below the reference): more duty wanted.
+            for _ in 0..50 {
+                c.learn(r, t, [0.1, 0.1], [true, false]);
+            }
+            let y = c.output(r, t);
+            assert!(c.is_trained());
+            assert!(y[0] > 0.0, "{variant:?}: {y:?}");
+            if variant == NnVariant::Two {
+                assert_eq!(y[1], 0.0, "Y must not have learned");
+            }
+            assert_eq!(c.stats().updates, [50, 0]);
+        }
+    }
+
+    #[test]
+    fn non_finite_inputs_and_errors_are_harmless() {
+        let mut c = Compensator::new(&NnConfig::default(), 3);
+        c.learn([0.5, 0.5], [0.5, 0.5], [0.2, 0.2], [true, true]);
+        let y = c.output([f64::NAN, 0.5], [0.5, f64::INFINITY]);
+        assert_eq!(y, [0.0, 0.0]);
+        let before = c.clone();
+        assert_eq!(
+            c.learn([0.5, 0.5], [0.5, 0.5], [f64::NAN, f64::NAN], [true, true]),
+            0
+        );
+        assert_eq!(c, before);
+    }
+
+    #[test]
+    fn config_validation_and_serde_defaults() {
+        assert!(NnConfig::default().validate().is_ok());
+        assert!(NnConfig {
+            hidden: 0,
+            ..NnConfig::default()
+        }
+        .validate()
+        .is_err());
+        assert!(NnConfig {
+            hidden: 33,
+            ..NnConfig::default()
+        }
+        .validate()
+        .is_err());
+        assert!(NnConfig {
+            learning_rate: f64::NAN,
+            ..NnConfig::default()
+        }
+        .validate()
+        .is_err());
+        let c: NnConfig = serde_json::from_str(r#"{"variant":"one"}"#).unwrap();
+        assert_eq!(c.variant, NnVariant::One);
+        assert_eq!(c.hidden, NnConfig::default().hidden);
+        assert!(serde_json::from_str::<NnConfig>(r#"{"hiden":3}"#).is_err());
+    }
+}
