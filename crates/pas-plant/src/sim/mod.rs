@@ -1,1 +1,532 @@
-//! The simulated stage: driver, Preisach hysteresis, creep, mechanics, encoder.
+//! The simulated stage: two independent axes, each a chain, in the order the signal flows,
+//!
+//! 1. **driver** — duty 0..1 → −100..+100 V through the PWM filter's first-order low-pass
+//!    ([`DriverParams`]);
+//! 2. **hysteresis** — a classical Preisach operator of the filtered voltage, in µm
+//!    ([`HysteresisParams`], [`preisach`]);
+//! 3. **creep** — Kelvin–Voigt elements that deliver a small share of every displacement
+//!    change late ([`CreepParams`]);
+//! 4. **mechanics** — the flexure's lightly damped mode ([`MechanicsParams`]);
+//! 5. **encoder** — quadrature counting at 100 kHz, 0.061 µm counts, read noise
+//!    ([`EncoderParams`]).
+//!
+//! Every stage is discretised exactly at the tick period, so the simulator is stable and
+//! deterministic at any period; [`SimPlant::write_duties`] advances it by one period. The
+//! defaults ([`SimConfig::default`]) are the stage calibrated to the paper's section 2 — see
+//! the crate docs for the calibration table and `examples/calibrate.rs` for the fit.
+//!
+//! Coordinates are the paper's: after negative saturation (duty 0) the stage is at 0 µm, and
+//! the major loop's top (duty 1) is `stroke_um` = 30 µm. The simulator starts there: duty 0,
+//! every relay down, at rest at 0 µm.
+
+pub mod dynamics;
+pub mod encoder;
+pub mod preisach;
+
+use crate::plant::{Plant, PlantError, PlantErrorKind};
+use dynamics::{Creep, LowPass, Mode2, MAX_CREEP_ELEMENTS};
+use pas_core::Axes;
+use preisach::{Anchor, Component, Density, DensityError, Preisach, MAX_COMPONENTS};
+use serde::{Deserialize, Serialize};
+
+pub use dynamics::CreepElement;
+pub use encoder::EncoderParams;
+
+/// The PWM driver of one axis (paper section 1: a PWM signal filtered to ±10 V, amplified by a
+/// bridge of two PA-78 to ±100 V).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DriverParams {
+    /// Output voltage at duty 0, V.
+    pub voltage_min_v: f64,
+    /// Output voltage at duty 1, V.
+    pub voltage_max_v: f64,
+    /// Time constant of the PWM reconstruction filter, s (0 = none).
+    ///
+    /// Default 0.5 ms (corner 320 Hz). Why: the filter has to turn a 100 kHz PWM into a
+    /// smooth analogue voltage; a first-order filter at 320 Hz leaves a carrier ripple of
+    /// `200 V · D(1−D) · T_pwm/τ` ≤ 1 V peak-to-peak (0.5 % of the swing) at the amplifier,
+    /// which the 600 Hz flexure mode attenuates by a further ~90 dB, so the position ripple
+    /// is far below a count. A slower filter would cost phase in the position loop (0.5 ms
+    /// costs 9° at 50 Hz); a faster one would pass ripple into the high-voltage bridge.
+    pub filter_time_constant_s: f64,
+}
+
+impl Default for DriverParams {
+    fn default() -> Self {
+        DriverParams {
+            voltage_min_v: -100.0,
+            voltage_max_v: 100.0,
+            filter_time_constant_s: 0.5e-3,
+        }
+    }
+}
+
+impl DriverParams {
+    /// The voltage the driver settles to at `duty`, V.
+    pub fn voltage_v(&self, duty: f64) -> f64 {
+        self.voltage_min_v + duty * (self.voltage_max_v - self.voltage_min_v)
+    }
+}
+
+/// The Preisach hysteresis of one axis (see [`preisach`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct HysteresisParams {
+    /// Displacement at the top of the major loop (duty 1 after negative saturation), µm. The
+    /// paper: ±15 µm theoretical tip stroke = 30 µm.
+    pub stroke_um: f64,
+    /// The weight density's components (1..=6), over the driver's voltage range.
+    pub components: Vec<Component>,
+}
+
+impl Default for HysteresisParams {
+    fn default() -> Self {
+        x_axis_hysteresis()
+    }
+}
+
+/// The creep of one axis.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CreepParams {
+    /// The Kelvin–Voigt elements (0..=6). Default: 1 % of a change at each of 0.1, 1 and
+    /// 10 s — about 1 % of a step per decade of time from 0.1 s to 10 s, then at rest.
+    pub elements: Vec<CreepElement>,
+}
+
+impl Default for CreepParams {
+    fn default() -> Self {
+        CreepParams {
+            elements: [0.1, 1.0, 10.0]
+                .iter()
+                .map(|&tau| CreepElement {
+                    fraction: 0.01,
+                    time_constant_s: tau,
+                })
+                .collect(),
+        }
+    }
+}
+
+/// The flexure's dominant mode of one axis.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MechanicsParams {
+    /// Natural frequency, Hz. Default 600 Hz: a 1 mm photo-structured glass parallelogram
+    /// carrying two magnetic scales — some hundreds of Hz.
+    pub natural_frequency_hz: f64,
+    /// Damping ratio (dimensionless). Default 0.05: glass has very little internal damping.
+    pub damping_ratio: f64,
+}
+
+impl Default for MechanicsParams {
+    fn default() -> Self {
+        MechanicsParams {
+            natural_frequency_hz: 600.0,
+            damping_ratio: 0.05,
+        }
+    }
+}
+
+/// Everything about one axis, in signal order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(default, deny_unknown_fields)]
+pub struct AxisParams {
+    /// Duty → voltage.
+    pub driver: DriverParams,
+    /// Voltage → quasi-static displacement.
+    pub hysteresis: HysteresisParams,
+    /// Late share of every displacement change.
+    pub creep: CreepParams,
+    /// The flexure's mode.
+    pub mechanics: MechanicsParams,
+    /// Position → reading.
+    pub encoder: EncoderParams,
+}
+
+/// The simulated stage's configuration. `Default` is the calibrated stage: X fitted to the
+/// paper's section-2 numbers, Y a similar but not identical actuator.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SimConfig {
+    /// The X axis (PEA A).
+    pub x: AxisParams,
+    /// The Y axis (PEA B).
+    pub y: AxisParams,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        SimConfig {
+            x: AxisParams::default(),
+            y: y_axis_params(),
+        }
+    }
+}
+
+/// The calibrated hysteresis of the X axis (see the crate docs for the fit).
+pub fn x_axis_hysteresis() -> HysteresisParams {
+    HysteresisParams {
+        stroke_um: 30.0,
+        components: vec![
+            // Steep switch-up band: every upward branch climbs through here.
+            Component {
+                weight: 7.0,
+                anchor: Anchor::Alpha,
+                center_v: 54.0,
+                scale_v: 1.6,
+                width_min_v: 20.0,
+                width_max_v: 90.0,
+            },
+            // Broad near-diagonal background.
+            Component {
+                weight: 18.0,
+                anchor: Anchor::Center,
+                center_v: 40.0,
+                scale_v: 24.0,
+                width_min_v: 0.0,
+                width_max_v: 80.0,
+            },
+            // Reversible part (on the diagonal).
+            Component {
+                weight: 5.0,
+                anchor: Anchor::Center,
+                center_v: 0.0,
+                scale_v: 60.0,
+                width_min_v: 0.0,
+                width_max_v: 0.0,
+            },
+        ],
+    }
+}
+
+/// The Y axis: the X actuator with its thresholds shifted by +2 V, a 3 % shorter stroke, a
+/// stiffer flexure (640 Hz) with slightly less damping.
+pub fn y_axis_params() -> AxisParams {
+    let mut h = x_axis_hysteresis();
+    h.stroke_um = 29.1;
+    for c in &mut h.components {
+        c.center_v += 2.0;
+    }
+    AxisParams {
+        hysteresis: h,
+        mechanics: MechanicsParams {
+            natural_frequency_hz: 640.0,
+            damping_ratio: 0.045,
+        },
+        ..AxisParams::default()
+    }
+}
+
+/// Why a configuration could not be used.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SimConfigError {
+    /// The tick period is not finite and positive.
+    #[error("period_s must be finite and > 0, got {0}")]
+    Period(f64),
+    /// A parameter of an axis is out of range.
+    #[error("axis {axis}: {what}")]
+    Axis {
+        /// `"x"` or `"y"`.
+        axis: &'static str,
+        /// What is wrong.
+        what: String,
+    },
+}
+
+fn check_axis(p: &AxisParams, axis: &'static str) -> Result<Density, SimConfigError> {
+    let err = |what: String| SimConfigError::Axis { axis, what };
+    let d = &p.driver;
+    if !(d.voltage_min_v.is_finite() && d.voltage_max_v.is_finite())
+        || d.voltage_max_v <= d.voltage_min_v
+    {
+        return Err(err("driver: voltage_max_v must exceed voltage_min_v".into()));
+    }
+    if !(d.filter_time_constant_s.is_finite() && d.filter_time_constant_s >= 0.0) {
+        return Err(err("driver: filter_time_constant_s must be >= 0".into()));
+    }
+    if p.creep.elements.len() > MAX_CREEP_ELEMENTS {
+        return Err(err(format!(
+            "creep: at most {MAX_CREEP_ELEMENTS} elements, got {}",
+            p.creep.elements.len()
+        )));
+    }
+    let mut total = 0.0;
+    for (i, e) in p.creep.elements.iter().enumerate() {
+        if !(e.fraction.is_finite() && e.fraction >= 0.0) {
+            return Err(err(format!("creep element {i}: fraction must be >= 0")));
+        }
+        if !(e.time_constant_s.is_finite() && e.time_constant_s > 0.0) {
+            return Err(err(format!(
+                "creep element {i}: time_constant_s must be > 0"
+            )));
+        }
+        total += e.fraction;
+    }
+    if total >= 1.0 {
+        return Err(err("creep: the fractions must sum to less than 1".into()));
+    }
+    let m = &p.mechanics;
+    if !(m.natural_frequency_hz.is_finite() && m.natural_frequency_hz > 0.0) {
+        return Err(err("mechanics: natural_frequency_hz must be > 0".into()));
+    }
+    if !(m.damping_ratio.is_finite() && m.damping_ratio >= 0.0) {
+        return Err(err("mechanics: damping_ratio must be >= 0".into()));
+    }
+    let e = &p.encoder;
+    if !(e.resolution_um.is_finite() && e.resolution_um > 0.0) {
+        return Err(err("encoder: resolution_um must be > 0".into()));
+    }
+    if !(e.sample_rate_hz.is_finite() && e.sample_rate_hz > 0.0) {
+        return Err(err("encoder: sample_rate_hz must be > 0".into()));
+    }
+    if !(e.noise_counts_rms.is_finite() && e.noise_counts_rms >= 0.0) {
+        return Err(err("encoder: noise_counts_rms must be >= 0".into()));
+    }
+    if p.hysteresis.components.len() > MAX_COMPONENTS {
+        return Err(err(format!(
+            "hysteresis: at most {MAX_COMPONENTS} components"
+        )));
+    }
+    Density::new(
+        &p.hysteresis.components,
+        d.voltage_min_v,
+        d.voltage_max_v,
+        p.hysteresis.stroke_um,
+    )
+    .map_err(|e: DensityError| err(format!("hysteresis: {e}")))
+}
+
+impl SimConfig {
+    /// Checks every parameter (the same checks [`SimPlant::try_new`] makes).
+    pub fn validate(&self) -> Result<(), SimConfigError> {
+        check_axis(&self.x, "x")?;
+        check_axis(&self.y, "y")?;
+        Ok(())
+    }
+
+    /// The parameters of axis `i` (0 = X, 1 = Y).
+    pub fn axis(&self, i: usize) -> &AxisParams {
+        if i == 0 {
+            &self.x
+        } else {
+            &self.y
+        }
+    }
+}
+
+/// The state of one simulated axis.
+#[derive(Debug, Clone, Copy)]
+struct AxisSim {
+    voltage_min_v: f64,
+    voltage_span_v: f64,
+    driver: LowPass,
+    hysteresis: Preisach,
+    creep: Creep,
+    mechanics: Mode2,
+    encoder: encoder::Encoder,
+    duty: f64,
+}
+
+impl AxisSim {
+    fn new(p: &AxisParams, density: Density, period_s: f64) -> AxisSim {
+        let d = &p.driver;
+        AxisSim {
+            voltage_min_v: d.voltage_min_v,
+            voltage_span_v: d.voltage_max_v - d.voltage_min_v,
+            driver: LowPass::new(d.filter_time_constant_s, period_s, d.voltage_min_v),
+            hysteresis: Preisach::new(density),
+            creep: Creep::new(&p.creep.elements, period_s),
+            mechanics: Mode2::new(
+                p.mechanics.natural_frequency_hz,
+                p.mechanics.damping_ratio,
+                period_s,
+                0.0,
+            ),
+            encoder: encoder::Encoder::new(&p.encoder, period_s, 0.0),
+            duty: 0.0,
+        }
+    }
+
+    #[inline]
+    fn step(&mut self, duty: f64, normal: f64) {
+        self.duty = duty;
+        let v = self
+            .driver
+            .step(self.voltage_min_v + duty * self.voltage_span_v);
+        let h = self.hysteresis.apply(v);
+        let s = self.creep.step(h);
+        let x = self.mechanics.step(s);
+        self.encoder.update(x, normal);
+    }
+}
+
+/// SplitMix64 with Box–Muller normals: the simulator's own seeded noise source (tiny,
+/// allocation-free, the same sequence on every platform).
+#[derive(Debug, Clone, Copy)]
+struct Noise {
+    state: u64,
+    spare: Option<f64>,
+}
+
+impl Noise {
+    fn new(seed: u64) -> Noise {
+        Noise {
+            state: seed ^ 0x5DEE_CE66_D1CE_4E5B,
+            spare: None,
+        }
+    }
+
+    fn next_u64(&mut self) -> u64 {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in (0, 1].
+    fn uniform(&mut self) -> f64 {
+        ((self.next_u64() >> 11) as f64 + 1.0) * (1.0 / (1u64 << 53) as f64)
+    }
+
+    fn normal(&mut self) -> f64 {
+        if let Some(z) = self.spare.take() {
+            return z;
+        }
+        let r = (-2.0 * self.uniform().ln()).sqrt();
+        let t = 2.0 * std::f64::consts::PI * self.uniform();
+        self.spare = Some(r * t.sin());
+        r * t.cos()
+    }
+}
+
+/// The simulated two-axis stage. See the [module docs](self).
+#[derive(Debug, Clone)]
+pub struct SimPlant {
+    axes: [AxisSim; 2],
+    period_s: f64,
+    ticks: u64,
+    noise: Noise,
+}
+
+impl SimPlant {
+    /// A simulated stage advanced `period_s` per [`Plant::write_duties`], with read noise
+    /// seeded by `seed`.
+    ///
+    /// # Panics
+    /// If the configuration is invalid or the period is not finite and positive; use
+    /// [`SimPlant::try_new`] for configuration from a user.
+    pub fn new(cfg: &SimConfig, period_s: f64, seed: u64) -> SimPlant {
+        match SimPlant::try_new(cfg, period_s, seed) {
+            Ok(p) => p,
+            Err(e) => panic!("invalid simulator configuration: {e}"),
+        }
+    }
+
+    /// Like [`SimPlant::new`], returning an error for an invalid configuration.
+    pub fn try_new(cfg: &SimConfig, period_s: f64, seed: u64) -> Result<SimPlant, SimConfigError> {
+        if !(period_s.is_finite() && period_s > 0.0) {
+            return Err(SimConfigError::Period(period_s));
+        }
+        let dx = check_axis(&cfg.x, "x")?;
+        let dy = check_axis(&cfg.y, "y")?;
+        Ok(SimPlant {
+            axes: [
+                AxisSim::new(&cfg.x, dx, period_s),
+                AxisSim::new(&cfg.y, dy, period_s),
+            ],
+            period_s,
+            ticks: 0,
+            noise: Noise::new(seed),
+        })
+    }
+
+    /// The true positions, µm: noise-free, unquantised, unaffected by lost counts.
+    pub fn true_position_um(&self) -> Axes<f64> {
+        [
+            self.axes[0].mechanics.position_um,
+            self.axes[1].mechanics.position_um,
+        ]
+    }
+
+    /// The duties applied in the last period.
+    pub fn duty(&self) -> Axes<f64> {
+        [self.axes[0].duty, self.axes[1].duty]
+    }
+
+    /// The filtered driver voltages, V.
+    pub fn voltage_v(&self) -> Axes<f64> {
+        [self.axes[0].driver.value, self.axes[1].driver.value]
+    }
+
+    /// The hysteresis operators' outputs (quasi-static displacement before creep), µm.
+    pub fn hysteresis_um(&self) -> Axes<f64> {
+        [
+            self.axes[0].hysteresis.output_um(),
+            self.axes[1].hysteresis.output_um(),
+        ]
+    }
+
+    /// The hysteresis operator of `axis` (its memory, for diagnostics).
+    pub fn hysteresis(&self, axis: usize) -> &Preisach {
+        &self.axes[axis].hysteresis
+    }
+
+    /// Counts each encoder has lost by overspeed so far.
+    pub fn lost_counts(&self) -> Axes<u64> {
+        [
+            self.axes[0].encoder.lost_counts(),
+            self.axes[1].encoder.lost_counts(),
+        ]
+    }
+
+    /// Simulated time, s (ticks × period).
+    pub fn time_s(&self) -> f64 {
+        self.ticks as f64 * self.period_s
+    }
+
+    /// The tick period, s.
+    pub fn period_s(&self) -> f64 {
+        self.period_s
+    }
+}
+
+impl Plant for SimPlant {
+    fn read_positions(&mut self) -> Result<Axes<f64>, PlantError> {
+        Ok([
+            self.axes[0].encoder.position_um(),
+            self.axes[1].encoder.position_um(),
+        ])
+    }
+
+    fn write_duties(&mut self, duty: Axes<f64>) -> Result<(), PlantError> {
+        for (axis, d) in duty.iter().enumerate() {
+            if !d.is_finite() {
+                return Err(PlantError::new(
+                    PlantErrorKind::OutOfRange,
+                    Some(axis),
+                    "duty is not finite",
+                ));
+            }
+            if !(0.0..=1.0).contains(d) {
+                return Err(PlantError::new(
+                    PlantErrorKind::OutOfRange,
+                    Some(axis),
+                    "duty is outside [0, 1]",
+                ));
+            }
+        }
+        for (axis, d) in duty.iter().enumerate() {
+            let n = self.noise.normal();
+            self.axes[axis].step(*d, n);
+        }
+        self.ticks += 1;
+        Ok(())
+    }
+
+    fn name(&self) -> &'static str {
+        "sim"
+    }
+}

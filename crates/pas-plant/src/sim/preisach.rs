@@ -1,0 +1,472 @@
+//! The classical Preisach hysteresis operator of the simulated actuator.
+//!
+//! This module owns the weight density over the Preisach half-plane (in Everett-function
+//! form, [`Density`]) and the operator with its memory ([`Preisach`]).
+//!
+//! # The model
+//! A Preisach operator is a weighted continuum of relays `γ(α, β)`, `α ≥ β`: a relay switches
+//! up (to 1) when the input reaches `α` and down (to 0) when it falls to `β`. The output is the
+//! weight of the relays that are up. With the *Everett function*
+//! `E(α, β)` = the weight of the triangle `{β ≤ β' ≤ α' ≤ α}`, and the memory kept as the
+//! alternating sequence of dominant extrema `u_min = s₀ < s₁ > s₂ < … ` ending in the current
+//! input `s_n`, the output is (relays 0/1, negative saturation as the start)
+//!
+//! ```text
+//! y = Σ_{k=1..n} ±E(max(s_{k-1}, s_k), min(s_{k-1}, s_k))      (+ for rising, − for falling)
+//! ```
+//!
+//! New extrema are pushed on reversals and wiped out in pairs when the input passes the
+//! extremum two places back (the *wiping-out* property), so the stack holds only what can still
+//! influence the future. The sum over the finished segments is cached as a prefix sum next to
+//! each extremum, so a tick costs one Everett evaluation for the current segment (amortised
+//! O(1), worst case O(memory length) when a long run of extrema is wiped at once). There is no
+//! grid and no allocation.
+//!
+//! # The density
+//! The weight density is a mixture of [`Component`]s. Each is a *logistic bump* in one
+//! coordinate — the switch-up threshold `α`, the switch-down threshold `β`, or the loop centre
+//! `(α+β)/2` — times a *uniform band of loop widths* `α − β ∈ [width_min_v, width_max_v]`. The
+//! logistic distribution is Gaussian-like but has elementary antiderivatives (`σ`, softplus),
+//! so every component has a closed-form Everett function and the mixture's is their weighted
+//! sum. A centre-anchored component of zero width is a density on the diagonal `α = β`: the
+//! reversible (non-hysteretic) part of the actuator. Why these shapes: the paper's numbers need
+//! a wide, asymmetric loop with a steep rise on every upward branch near duty 0.75–0.79, i.e. a
+//! concentration of switch-up thresholds with switch-down thresholds spread below them — an
+//! α-anchored band — plus a broad near-diagonal background; see the crate docs for the fit.
+//!
+//! # Memory capacity
+//! The memory is a fixed array of [`MEMORY_CAPACITY`] extrema. When a reversal would overflow
+//! it, the innermost stored minor loop (the two most recent stored extrema before the current
+//! one) is forgotten first — exactly what wiping-out does when the input closes that loop. The
+//! output then changes by that loop's Everett weight, which is tiny for the 30th nested loop;
+//! [`Preisach::overflows`] counts these events.
+
+use serde::{Deserialize, Serialize};
+
+/// Number of extrema (including the start `u_min` and the current input) the memory holds.
+pub const MEMORY_CAPACITY: usize = 64;
+
+/// Maximum number of density components (fixed so the operator needs no heap).
+pub const MAX_COMPONENTS: usize = 6;
+
+/// Which coordinate of the Preisach half-plane a component's logistic bump is placed on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Anchor {
+    /// Bump on the switch-up threshold `α`; `β = α − width`.
+    Alpha,
+    /// Bump on the switch-down threshold `β`; `α = β + width`.
+    Beta,
+    /// Bump on the loop centre `(α + β)/2`; the loop extends `width/2` either side.
+    #[default]
+    Center,
+}
+
+/// One component of the Preisach weight density, in input volts.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Component {
+    /// Relative weight (dimensionless, ≥ 0). The mixture is normalised so that the major loop
+    /// spans the whole stroke; a component's share of the stroke is its weight times its
+    /// Everett value over the input range, divided by the same sum over all components.
+    pub weight: f64,
+    /// The coordinate the logistic bump is placed on.
+    pub anchor: Anchor,
+    /// Location of the bump, V (on the −100..+100 V driver range).
+    pub center_v: f64,
+    /// Logistic scale of the bump, V (standard deviation = scale·π/√3). Must be > 0.
+    pub scale_v: f64,
+    /// Smallest loop width `α − β` of the component's relays, V (≥ 0).
+    pub width_min_v: f64,
+    /// Largest loop width `α − β`, V (≥ `width_min_v`; equal = a single width).
+    pub width_max_v: f64,
+}
+
+impl Default for Component {
+    fn default() -> Self {
+        Component {
+            weight: 1.0,
+            anchor: Anchor::Center,
+            center_v: 0.0,
+            scale_v: 20.0,
+            width_min_v: 0.0,
+            width_max_v: 0.0,
+        }
+    }
+}
+
+/// Logistic sigmoid `1/(1+e^{−z})`.
+#[inline]
+fn sigmoid(z: f64) -> f64 {
+    if z >= 0.0 {
+        1.0 / (1.0 + (-z).exp())
+    } else {
+        let e = z.exp();
+        e / (1.0 + e)
+    }
+}
+
+/// Softplus `ln(1+e^z)`, the antiderivative of the sigmoid.
+#[inline]
+fn softplus(z: f64) -> f64 {
+    if z > 0.0 {
+        z + (-z).exp().ln_1p()
+    } else {
+        z.exp().ln_1p()
+    }
+}
+
+/// Widths below this (V) are treated as a single width (the band's linear ramp degenerates to
+/// a step).
+const WIDTH_EPS_V: f64 = 1e-9;
+
+impl Component {
+    /// CDF of the bump at `x` V.
+    #[inline]
+    fn cdf(&self, x: f64) -> f64 {
+        sigmoid((x - self.center_v) / self.scale_v)
+    }
+
+    /// Antiderivative of the CDF at `x`, V.
+    #[inline]
+    fn cdf_integral(&self, x: f64) -> f64 {
+        self.scale_v * softplus((x - self.center_v) / self.scale_v)
+    }
+
+    /// Everett function of the (unnormalised) component: its weight over the triangle
+    /// `{β ≤ β' ≤ α' ≤ α}`. Zero for `α ≤ β`.
+    pub fn everett(&self, alpha: f64, beta: f64) -> f64 {
+        let span = alpha - beta;
+        if span <= 0.0 || span < self.width_min_v {
+            return 0.0;
+        }
+        let r_lo = self.width_min_v;
+        let r_hi = self.width_max_v.max(r_lo);
+        let dr = r_hi - r_lo;
+        let e = match self.anchor {
+            Anchor::Alpha => {
+                // ∫_{β}^{α} p(a) F(a − β) da, F the width CDF (ramp over the band).
+                let a1 = beta + r_lo;
+                let a2 = beta + r_hi;
+                if dr < WIDTH_EPS_V {
+                    self.cdf(alpha) - self.cdf(a1)
+                } else {
+                    let top = alpha.min(a2);
+                    // J(a) = P(a)(a − a1) − ∫P, so the ramp part is (J(top) − J(a1))/dr.
+                    let ramp = (self.cdf(top) * (top - a1) - self.cdf_integral(top)
+                        + self.cdf_integral(a1))
+                        / dr;
+                    let full = if alpha > a2 {
+                        self.cdf(alpha) - self.cdf(a2)
+                    } else {
+                        0.0
+                    };
+                    ramp + full
+                }
+            }
+            Anchor::Beta => {
+                // ∫_{β}^{α} q(b) F(α − b) db.
+                let b1 = alpha - r_hi;
+                let b2 = alpha - r_lo;
+                if dr < WIDTH_EPS_V {
+                    self.cdf(b2) - self.cdf(beta)
+                } else {
+                    let low = beta.max(b1);
+                    // K(b) = Q(b)(b2 − b) + ∫Q; the ramp part is (K(b2) − K(low))/dr.
+                    let ramp = (self.cdf_integral(b2)
+                        - self.cdf(low) * (b2 - low)
+                        - self.cdf_integral(low))
+                        / dr;
+                    let full = if b1 > beta {
+                        self.cdf(b1) - self.cdf(beta)
+                    } else {
+                        0.0
+                    };
+                    ramp + full
+                }
+            }
+            Anchor::Center => {
+                // ∫_{r_lo}^{min(r_hi, α−β)} f(r) [G(α − r/2) − G(β + r/2)] dr.
+                if dr < WIDTH_EPS_V {
+                    let h = 0.5 * r_lo;
+                    self.cdf(alpha - h) - self.cdf(beta + h)
+                } else {
+                    let top = span.min(r_hi);
+                    let at = |r: f64| {
+                        self.cdf_integral(alpha - 0.5 * r) + self.cdf_integral(beta + 0.5 * r)
+                    };
+                    2.0 * (at(r_lo) - at(top)) / dr
+                }
+            }
+        };
+        // Rounding can leave a −1e-17 where the exact value is 0.
+        e.max(0.0)
+    }
+}
+
+/// The Preisach weight density: a normalised mixture of [`Component`]s over the input range
+/// `[input_min_v, input_max_v]`, scaled to `stroke_um`. Fixed-size, `Copy`, no heap.
+#[derive(Debug, Clone, Copy)]
+pub struct Density {
+    components: [Component; MAX_COMPONENTS],
+    /// Weight of each component divided by the mixture's total over the input range, times
+    /// the stroke: multiplying a component's Everett value by this gives µm.
+    gain_um: [f64; MAX_COMPONENTS],
+    count: usize,
+    input_min_v: f64,
+    input_max_v: f64,
+}
+
+/// Why a density could not be built.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum DensityError {
+    /// No components, or more than [`MAX_COMPONENTS`].
+    #[error("the density needs 1..={MAX_COMPONENTS} components, got {0}")]
+    Count(usize),
+    /// A component's parameter is not finite or out of its range.
+    #[error("component {index}: {what}")]
+    Component {
+        /// Index of the component in the list.
+        index: usize,
+        /// What is wrong.
+        what: &'static str,
+    },
+    /// The input range or the stroke is not usable.
+    #[error("{0}")]
+    Range(&'static str),
+}
+
+impl Density {
+    /// Builds the normalised density. `stroke_um` is the output of the major loop's top
+    /// (input at `input_max_v` after negative saturation at `input_min_v`).
+    pub fn new(
+        components: &[Component],
+        input_min_v: f64,
+        input_max_v: f64,
+        stroke_um: f64,
+    ) -> Result<Density, DensityError> {
+        if components.is_empty() || components.len() > MAX_COMPONENTS {
+            return Err(DensityError::Count(components.len()));
+        }
+        if !(input_min_v.is_finite() && input_max_v.is_finite() && input_max_v > input_min_v) {
+            return Err(DensityError::Range(
+                "input range must be finite with max > min",
+            ));
+        }
+        if !(stroke_um.is_finite() && stroke_um > 0.0) {
+            return Err(DensityError::Range("stroke_um must be finite and > 0"));
+        }
+        let mut arr = [Component::default(); MAX_COMPONENTS];
+        let mut total = 0.0;
+        for (index, c) in components.iter().enumerate() {
+            let bad = |what| Err(DensityError::Component { index, what });
+            if !(c.weight.is_finite() && c.weight >= 0.0) {
+                return bad("weight must be finite and >= 0");
+            }
+            if !c.center_v.is_finite() {
+                return bad("center_v must be finite");
+            }
+            if !(c.scale_v.is_finite() && c.scale_v > 0.0) {
+                return bad("scale_v must be finite and > 0");
+            }
+            if !(c.width_min_v.is_finite() && c.width_min_v >= 0.0) {
+                return bad("width_min_v must be finite and >= 0");
+            }
+            if !(c.width_max_v.is_finite() && c.width_max_v >= c.width_min_v) {
+                return bad("width_max_v must be finite and >= width_min_v");
+            }
+            arr[index] = *c;
+            total += c.weight * c.everett(input_max_v, input_min_v);
+        }
+        if !(total.is_finite() && total > 0.0) {
+            return Err(DensityError::Range(
+                "the density has no weight inside the input range",
+            ));
+        }
+        let mut gain_um = [0.0; MAX_COMPONENTS];
+        for (g, c) in gain_um.iter_mut().zip(components) {
+            *g = stroke_um * c.weight / total;
+        }
+        Ok(Density {
+            components: arr,
+            gain_um,
+            count: components.len(),
+            input_min_v,
+            input_max_v,
+        })
+    }
+
+    /// Everett function of the mixture, µm: the output contributed by the relays in the
+    /// triangle with vertex `(alpha, beta)`.
+    #[inline]
+    pub fn everett_um(&self, alpha: f64, beta: f64) -> f64 {
+        let mut e = 0.0;
+        for i in 0..self.count {
+            e += self.gain_um[i] * self.components[i].everett(alpha, beta);
+        }
+        e
+    }
+
+    /// Lower end of the input range, V (negative saturation).
+    pub fn input_min_v(&self) -> f64 {
+        self.input_min_v
+    }
+
+    /// Upper end of the input range, V (positive saturation).
+    pub fn input_max_v(&self) -> f64 {
+        self.input_max_v
+    }
+}
+
+/// The Preisach operator with its memory of dominant extrema. `Copy`, fixed size, no heap.
+#[derive(Debug, Clone, Copy)]
+pub struct Preisach {
+    density: Density,
+    /// Extrema `s₀ = u_min, s₁, …, s_n` where `s_n` is the current input, V.
+    stack: [f64; MEMORY_CAPACITY],
+    /// `prefix[k]` = output contributed by the finished segments `s₀→s₁ … s_{k-1}→s_k`, µm.
+    prefix: [f64; MEMORY_CAPACITY],
+    /// Index of the current input in `stack` (0 = at negative saturation).
+    top: usize,
+    /// Current output, µm.
+    output_um: f64,
+    overflows: u64,
+}
+
+impl Preisach {
+    /// A new operator in negative saturation: input at `u_min`, every relay down, output 0.
+    pub fn new(density: Density) -> Preisach {
+        let mut stack = [0.0; MEMORY_CAPACITY];
+        stack[0] = density.input_min_v;
+        Preisach {
+            density,
+            stack,
+            prefix: [0.0; MEMORY_CAPACITY],
+            top: 0,
+            output_um: 0.0,
+            overflows: 0,
+        }
+    }
+
+    /// The density the operator integrates.
+    pub fn density(&self) -> &Density {
+        &self.density
+    }
+
+    /// Current output, µm.
+    pub fn output_um(&self) -> f64 {
+        self.output_um
+    }
+
+    /// Current input, V.
+    pub fn input_v(&self) -> f64 {
+        self.stack[self.top]
+    }
+
+    /// Number of extrema held, including the start and the current input.
+    pub fn memory_len(&self) -> usize {
+        self.top + 1
+    }
+
+    /// The memory: `u_min`, the dominant extrema, and the current input, V.
+    pub fn memory_v(&self) -> &[f64] {
+        &self.stack[..=self.top]
+    }
+
+    /// How many times a full memory forgot its innermost loop (see the module docs).
+    pub fn overflows(&self) -> u64 {
+        self.overflows
+    }
+
+    /// Signed contribution of the segment `from → to`, µm.
+    #[inline]
+    fn segment_um(&self, from: f64, to: f64) -> f64 {
+        if to > from {
+            self.density.everett_um(to, from)
+        } else {
+            -self.density.everett_um(from, to)
+        }
+    }
+
+    /// Applies a new input (V, clamped to the input range; a non-finite input is ignored) and
+    /// returns the output, µm.
+    pub fn apply(&mut self, input_v: f64) -> f64 {
+        if !input_v.is_finite() {
+            return self.output_um;
+        }
+        let u = input_v.clamp(self.density.input_min_v, self.density.input_max_v);
+        let n = self.top;
+        if n == 0 {
+            if u > self.stack[0] {
+                self.stack[1] = u;
+                self.prefix[1] = 0.0;
+                self.top = 1;
+            } else {
+                return self.output_um;
+            }
+        } else {
+            let last = self.stack[n];
+            let rising = last > self.stack[n - 1];
+            let continues = if rising { u >= last } else { u <= last };
+            if continues {
+                self.stack[n] = u;
+            } else {
+                // `last` becomes an extremum; the segment into it is finished.
+                if n + 1 >= MEMORY_CAPACITY {
+                    self.forget_innermost();
+                }
+                let n = self.top;
+                self.prefix[n] =
+                    self.prefix[n - 1] + self.segment_um(self.stack[n - 1], self.stack[n]);
+                self.stack[n + 1] = u;
+                self.top = n + 1;
+            }
+            self.wipe_out();
+        }
+        let n = self.top;
+        self.output_um = if n == 0 {
+            0.0
+        } else {
+            self.prefix[n - 1] + self.segment_um(self.stack[n - 1], self.stack[n])
+        };
+        self.output_um
+    }
+
+    /// Wiping-out: while the current input passes the extremum two places back in its own
+    /// direction, the pair of extrema before it is removed.
+    fn wipe_out(&mut self) {
+        while self.top >= 2 {
+            let n = self.top;
+            let u = self.stack[n];
+            let rising = u > self.stack[n - 1];
+            let passed = if rising {
+                u >= self.stack[n - 2]
+            } else {
+                u <= self.stack[n - 2]
+            };
+            if !passed {
+                break;
+            }
+            // Remove s[n-2], s[n-1]: the current segment now starts at s[n-3].
+            if n == 2 {
+                // Fell back to u_min: negative saturation, every relay down.
+                self.stack[0] = self.density.input_min_v;
+                self.top = 0;
+                return;
+            }
+            self.stack[n - 2] = u;
+            self.top = n - 2;
+        }
+    }
+
+    /// Frees two slots by dropping the innermost stored loop: the two extrema just before
+    /// the current input's start. Keeps the alternation and the nesting.
+    fn forget_innermost(&mut self) {
+        let n = self.top;
+        // stack[n] is the extremum being finished; drop stack[n-2] and stack[n-1].
+        debug_assert!(n >= 3);
+        self.stack[n - 2] = self.stack[n];
+        self.top = n - 2;
+        self.overflows += 1;
+    }
+}
