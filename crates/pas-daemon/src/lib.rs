@@ -7,6 +7,10 @@
 //! # Layout
 //! - [`protocol`] — hello, requests with typed parameters, responses, events, error codes.
 //! - [`client`] — a blocking `std::net` client of the protocol.
+//! - [`ring`] — lock-free fixed-capacity SPSC ring (commands in, samples/events out).
+//! - [`triple`] — triple buffer for the state snapshot the control thread publishes.
+//! - [`histogram`] — lock-free lateness histogram and loop counters.
+//! - [`rt`] — monotonic clock, absolute sleeps, SCHED_FIFO / affinity / mlockall / slack.
 //!
 //! ```no_run
 //! use pas_daemon::client::{Client, ClientOptions};
@@ -17,4 +21,8 @@
 //! ```
 
 pub mod client;
+pub mod histogram;
 pub mod protocol;
+pub mod ring;
+pub mod rt;
+pub mod triple;
