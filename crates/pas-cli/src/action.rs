@@ -47,18 +47,18 @@ pub enum Trajectory {
         /// Centre, µm.
         center_um: Option<Axes<f64>>,
     },
-    /// Per-axis sine `offset + amplitude·sin(2π f t + phase)` for `duration_s`.
+    /// Sine `center + amplitude·sin(2π f t)` on the selected axes for `cycles` periods.
     Sine {
-        /// Amplitude per axis, µm (≥ 0).
-        amplitude_um: Axes<f64>,
-        /// Frequency per axis, Hz (> 0).
-        freq_hz: Axes<f64>,
-        /// Offset per axis, µm (`None`: the workspace centre).
-        offset_um: Option<Axes<f64>>,
-        /// Phase per axis, degrees.
-        phase_deg: Axes<f64>,
-        /// Duration, s (> 0).
-        duration_s: f64,
+        /// Amplitude, µm (> 0).
+        amplitude_um: f64,
+        /// Frequency, Hz (> 0).
+        freq_hz: f64,
+        /// Axes that move.
+        axes: Axes<bool>,
+        /// Centre, µm (`None`: the workspace centre).
+        center_um: Option<Axes<f64>>,
+        /// Periods (> 0).
+        cycles: f64,
     },
 }
 
@@ -200,6 +200,14 @@ fn duty(name: &str, v: f64) -> Result<f64, CliError> {
     }
 }
 
+fn axis_mask(a: AxisSel) -> Axes<bool> {
+    match a {
+        AxisSel::X => [true, false],
+        AxisSel::Y => [false, true],
+        AxisSel::Both => [true, true],
+    }
+}
+
 fn validate_move(m: RawMove) -> Result<Action, CliError> {
     let target_um = match (m.axis, m.target_um.as_slice()) {
         (None, [x, y]) => [Some(finite("X", *x)?), Some(finite("Y", *y)?)],
@@ -249,26 +257,16 @@ fn validate_track(t: RawTrack) -> Result<Trajectory, CliError> {
         RawTrack::Sine {
             amplitude_um,
             freq_hz,
-            offset_um,
-            phase_deg,
-            duration_s,
-        } => {
-            let amplitude_um = pair("--amplitude-um", &amplitude_um)?;
-            if amplitude_um.iter().any(|a| *a < 0.0) {
-                return Err(CliError::Usage("--amplitude-um must be ≥ 0".into()));
-            }
-            let freq_hz = pair("--freq-hz", &freq_hz)?;
-            for f in freq_hz {
-                positive("--freq-hz", f)?;
-            }
-            Trajectory::Sine {
-                amplitude_um,
-                freq_hz,
-                offset_um: offset_um.map(|o| pair("--offset-um", &o)).transpose()?,
-                phase_deg: pair("--phase-deg", &phase_deg)?,
-                duration_s: positive("--duration-s", duration_s)?,
-            }
-        }
+            axis,
+            cycles,
+            center,
+        } => Trajectory::Sine {
+            amplitude_um: positive("--amplitude-um", amplitude_um)?,
+            freq_hz: positive("--freq-hz", freq_hz)?,
+            axes: axis_mask(axis),
+            center_um: center.map(|c| pair("--center", &c)).transpose()?,
+            cycles: positive("--cycles", cycles)?,
+        },
     })
 }
 
@@ -299,11 +297,7 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
         RawCommand::Track(t) => Action::Track(validate_track(t)?),
         RawCommand::Train(t) => Action::Train {
             seconds: positive("--seconds", t.seconds)?,
-            axes: match t.axis {
-                AxisSel::X => [true, false],
-                AxisSel::Y => [false, true],
-                AxisSel::Both => [true, true],
-            },
+            axes: axis_mask(t.axis),
             variant: t.variant.map(|v| match v {
                 VariantArg::Two => Variant::Two,
                 VariantArg::One => Variant::One,
@@ -461,8 +455,8 @@ mod tests {
             })
         );
         assert!(parse(&["track", "circle", "--radius-um", "0", "--freq-hz", "2"]).is_err());
-        assert!(parse(&["track", "sine", "--freq-hz", "1", "0"]).is_err());
-        assert!(parse(&["track", "sine"]).is_ok());
+        assert!(parse(&["track", "sine", "--amplitude-um", "5", "--freq-hz", "0"]).is_err());
+        assert!(parse(&["track", "sine", "--amplitude-um", "5", "--freq-hz", "1"]).is_ok());
         assert_eq!(
             parse(&[
                 "train",

@@ -195,25 +195,26 @@ pub enum RawTrack {
         #[arg(long, num_args = 2, value_names = ["X", "Y"])]
         center: Option<Vec<f64>>,
     },
-    /// Sine per axis: p = offset + amplitude·sin(2π f t + phase). An axis with amplitude 0
-    /// holds its offset.
+    /// Sine on one or both axes: p = c + A·sin(2π f t), the same amplitude and frequency on
+    /// every selected axis (an unselected axis holds its centre). The protocol's sine carries
+    /// one amplitude and one frequency; per-axis centres come from --center.
     #[command(allow_negative_numbers = true)]
     Sine {
-        /// Amplitude X Y, µm.
-        #[arg(long, num_args = 2, value_names = ["AX", "AY"], default_values_t = [5.0, 5.0])]
-        amplitude_um: Vec<f64>,
-        /// Frequency X Y, Hz.
-        #[arg(long, num_args = 2, value_names = ["FX", "FY"], default_values_t = [1.0, 1.0])]
-        freq_hz: Vec<f64>,
-        /// Offset (centre of the motion) X Y, µm (default: the centre of the workspace).
-        #[arg(long, num_args = 2, value_names = ["OX", "OY"])]
-        offset_um: Option<Vec<f64>>,
-        /// Phase X Y, degrees.
-        #[arg(long, num_args = 2, value_names = ["PX", "PY"], default_values_t = [0.0, 0.0])]
-        phase_deg: Vec<f64>,
-        /// Duration, s.
-        #[arg(long, default_value_t = 3.0, value_name = "S")]
-        duration_s: f64,
+        /// Amplitude, µm.
+        #[arg(long, value_name = "UM")]
+        amplitude_um: f64,
+        /// Frequency, Hz.
+        #[arg(long, value_name = "HZ")]
+        freq_hz: f64,
+        /// Axes that move.
+        #[arg(long, value_enum, default_value_t = AxisSel::Both)]
+        axis: AxisSel,
+        /// Number of periods.
+        #[arg(long, default_value_t = 3.0, value_name = "N")]
+        cycles: f64,
+        /// Centre X Y in µm (default: the centre of the workspace).
+        #[arg(long, num_args = 2, value_names = ["X", "Y"])]
+        center: Option<Vec<f64>>,
     },
 }
 

@@ -12,16 +12,24 @@
 //! - [`args`] — clap's raw command line.
 //! - [`action`] — validated actions (finite numbers, duties in [0, 1], ...).
 //! - [`error`] — [`error::CliError`] and the exit codes.
-//! - [`conn`] — blocking NDJSON connection to the daemon.
+//! - [`daemon`] — the connection ([`pas_daemon::client::Client`]) and its error mapping.
+//! - [`commands`] — the daemon commands: requests built from the protocol's types, output.
+//! - [`output`] — human renderings of results.
+//! - [`fsutil`] — atomic host file writes.
+//! - [`sigint`] — Ctrl-C as a flag for `train` and `watch`.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
 
 pub mod action;
 pub mod args;
-pub mod conn;
+pub mod commands;
+pub mod daemon;
 pub mod error;
 pub mod figure;
+pub mod fsutil;
+pub mod output;
 pub mod plot;
+pub mod sigint;
 
 use clap::Parser;
 use error::{CliError, EXIT_OK};
@@ -81,9 +89,10 @@ fn execute(global: &action::Global, action: action::Action) -> Result<(), CliErr
             }
             Ok(())
         }
-        other => Err(CliError::Failed(anyhow::anyhow!(
-            "{other:?}: not available in this build"
+        Action::Experiment { .. } => Err(CliError::Failed(anyhow::anyhow!(
+            "experiment: not available in this build yet"
         ))),
+        other => commands::run(global, other),
     }
 }
 
