@@ -142,11 +142,15 @@ mod tests {
         let mut c = LffcConfig::default();
         c.b_max_um = c.b_min_um;
         assert!(matches!(c.validate(), Err(LffcError::Order { .. })));
-        let mut c = LffcConfig::default();
-        c.dv_min = f64::NAN;
+        let c = LffcConfig {
+            dv_min: f64::NAN,
+            ..LffcConfig::default()
+        };
         assert_eq!(c.validate(), Err(LffcError::NonFinite));
-        let mut c = LffcConfig::default();
-        c.dv_max = 1.2;
+        let c = LffcConfig {
+            dv_max: 1.2,
+            ..LffcConfig::default()
+        };
         assert_eq!(c.validate(), Err(LffcError::Duty(1.2)));
     }
 }

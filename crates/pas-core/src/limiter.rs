@@ -11,20 +11,12 @@
 use serde::{Deserialize, Serialize};
 
 /// Limiter settings (one for all axes).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LimiterConfig {
     /// Largest duty change per second; `None` (the default) = no slew limit. The setpoint
     /// profile already shapes moves, and a slew limit inside the PI loop adds lag.
     pub max_slew_duty_per_s: Option<f64>,
-}
-
-impl Default for LimiterConfig {
-    fn default() -> Self {
-        LimiterConfig {
-            max_slew_duty_per_s: None,
-        }
-    }
 }
 
 /// Why a [`LimiterConfig`] was refused.

@@ -1,15 +1,108 @@
 //! The two-axis stage controller that the daemon's control thread and the experiments run.
 //!
 //! [`Stage`] owns everything the control thread does between "read plant" and "write plant":
-//! command handling and validation, encoder-fault detection, setpoints, the controllers of
-//! both axes and the output limiter. It is plain data and math: no I/O, no clock (time comes
-//! in as `dt_s`), no allocation in [`Stage::tick`].
+//! command validation and handling, encoder-fault detection, setpoints (shaped moves,
+//! trajectories), the turning-value trackers, the NN compensator, the controllers of both
+//! axes and the output limiter, the training and the LFFC calibration procedures. It is plain
+//! data and math: no I/O, no clock (time comes in as `dt_s`), no allocation in
+//! [`Stage::tick`] (except handing out a weights snapshot, see below).
+//!
+//! # Tick
+//! 1. Check the measurement: a read failure (`None`), a non-finite value, or a jump faster
+//!    than `encoder_max_speed_um_per_s` (plus two counts for quantization and noise) latches a
+//!    [`FaultKind`].
+//! 2. Update the turning-value trackers with the valid position.
+//! 3. Reference and per-axis mode from the activity: hold, shaped move, trajectory,
+//!    training ([`Trainer`] decides: `Approach` = mode `pi`, `Step` = mode `lffc-nn`) or
+//!    calibration (mode `pi`).
+//! 4. NN feedforward (both axes, one call) when a mode uses it.
+//! 5. Per axis [`AxisController`]: LFFC + NN + PI, limiter. A mode switch engages the PI
+//!    bumplessly; a switch from closed loop to an open-loop feedforward mode blends the
+//!    duty over `mode_blend_s` (a raised cosine) instead of stepping it.
+//!
+//! # Commands and validation
+//! [`Stage::validate`] is a pure check; [`Stage::apply`] re-checks and then acts. The rules:
+//! - A latched fault refuses everything (`fault`) but `Reset`, `Stop`, `Servo(false)`,
+//!   `StopTraining`, `SnapshotWeights` and `Fault`.
+//! - While training or calibrating the stage is `busy` for everything but those same
+//!   commands; while a trajectory runs, `Move`, `Drive`, `Track`, `SetMode`, `Calibrate`,
+//!   `StartTraining` and `LoadWeights` are `busy` (stop it first).
+//! - `Move`/`Track` outside the workspace → `out_of_range`, nothing moves; non-finite
+//!   numbers → `bad_request`. `Drive` duties must be finite (`bad_request`) and in [0, 1]
+//!   (`out_of_range`).
+//! - `SetMode(lffc-nn | pi-nn)` while the compensator is untrained → `not_trained` (an
+//!   untrained NN outputs 0, so such a mode would silently be `lffc` / `pi-lffc`).
+//! - `Move`, `Track`, `StartTraining` and `Calibrate` switch the servo on (bumpless) if it is
+//!   off; `Move` and `Track` are refused in mode `open` (no reference to follow).
+//! - A `Move` during a move re-plans from the current reference at rest (the profile is
+//!   rest-to-rest; the velocity jumps to 0 there). `Stop` freezes the reference where it is.
+//!
+//! # Faults and the safe state
+//! A fault switches the servo off, aborts the activity (training ends with `requested`)
+//! and then ramps the duty from its last value to `safe_duty` (default 0.5 = 0 V on the
+//! bridge driver) at `safe_ramp_duty_per_s` (default 0.5 duty/s): the actuator is relieved
+//! without the violent jump a direct write of the safe duty would be (on the steep part of
+//! the hysteresis 0.1 duty is ~20 µm, and a step rings the flexure). The fault stays latched,
+//! reported in every [`Sample`] and in [`StageStatus`], until `Reset`; after `Reset` the
+//! servo is still off and holds the duty it had reached.
+//!
+//! # Weights
+//! `LoadWeights(box)` swaps the boxed compensator in; the old one leaves in that same box in
+//! the next [`Tick::weights`], so the caller frees it outside the control thread.
+//! `SnapshotWeights` copies the compensator into a box allocated in [`Stage::new`] (no
+//! allocation in the tick); a second snapshot before a `LoadWeights` returns a box
+//! allocates one box (rare, commanded by a user, never in steady state).
+//!
+//! # Calibration (the LFFC boundary pairs, paper section 2)
+//! Both axes at once, mode `pi`, each leg a shaped move: to `b_min + approach_um`, down to
+//! `b_min` (approached from above), settle `settle_s`, average the duty over `average_s`
+//! → `dv_min`; to `b_max − approach_um`, up to `b_max` (approached from below), settle,
+//! average → `dv_max`. The new LFFC is used from then on and reported in
+//! [`StageEvent::CalibrationDone`].
+//!
+//! # Default PI gains
+//! See [`crate::pi::PiConfig::default`].
 
+// Per-axis index loops read like the paper's per-DOF equations.
+#![allow(clippy::needless_range_loop)]
+
+use crate::compensator::{Compensator, NnConfig};
+use crate::controller::AxisController;
 use crate::lffc::LffcConfig;
-use crate::limiter::{Limiter, LimiterConfig};
-use crate::pi::{Pi, PiConfig};
+use crate::limiter::LimiterConfig;
+use crate::pi::PiConfig;
+use crate::setpoint::{ErrorStats, Profile, ProfileConfig, TrajectoryError, TrajectoryRun};
+use crate::train::{TrainConfig, TrainPhase, TrainProgress, TrainStopReason, Trainer};
+use crate::turning::{TurningConfig, TurningTracker, ENCODER_COUNT_UM};
 use crate::types::{Axes, Mode, Workspace, AXES};
 use serde::{Deserialize, Serialize};
+use std::f64::consts::PI;
+
+pub use crate::setpoint::Trajectory;
+
+/// Settings of the LFFC calibration procedure.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrateConfig {
+    /// Distance of the approach point beyond each boundary, µm.
+    pub approach_um: f64,
+    /// Settle time at each boundary before averaging, s.
+    pub settle_s: f64,
+    /// Averaging window of the duty at each boundary, s.
+    pub average_s: f64,
+}
+
+impl Default for CalibrateConfig {
+    /// 2 µm approach (well beyond the turning-value band), 0.5 s settle (the PI settles in
+    /// ~0.1–0.2 s; creep is then slow), 0.2 s average (2000 samples at 10 kHz).
+    fn default() -> Self {
+        CalibrateConfig {
+            approach_um: 2.0,
+            settle_s: 0.5,
+            average_s: 0.2,
+        }
+    }
+}
 
 /// Configuration of the stage. Every field has a default, so an empty TOML table is valid.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -23,17 +116,38 @@ pub struct StageConfig {
     pub pi: Axes<PiConfig>,
     /// Output limiter.
     pub limiter: LimiterConfig,
-    /// Mode at start.
+    /// Shaping of moves and trajectories.
+    pub profile: ProfileConfig,
+    /// Turning-value tracker.
+    pub turning: TurningConfig,
+    /// NN feedforward.
+    pub nn: NnConfig,
+    /// Training procedure.
+    pub train: TrainConfig,
+    /// LFFC calibration procedure.
+    pub calibrate: CalibrateConfig,
+    /// Mode at start. `lffc-nn` / `pi-nn` start as `lffc` / `pi-lffc` (the NN is untrained
+    /// until weights are loaded).
     pub mode: Mode,
-    /// Fastest motion the encoder can follow, µm/s (the paper: 6.1 mm/s at 100 kHz sampling);
-    /// a faster apparent jump between two ticks is an encoder fault.
+    /// Duty the plant is assumed to hold at start (the simulator starts at duty 0); the stage
+    /// holds it with the servo off, so starting moves nothing.
+    pub initial_duty: f64,
+    /// Fastest motion the encoder can follow, µm/s (the paper: 6.1 mm/s at 100 kHz
+    /// sampling); a faster apparent jump between two ticks is an encoder fault.
     pub encoder_max_speed_um_per_s: f64,
-    /// Duty the stage ramps to in its safe state (0.5 = 0 V on the bridge driver).
+    /// Duty of the safe state (0.5 = 0 V on the bridge driver).
     pub safe_duty: f64,
-    /// Rate of the ramp to `safe_duty`, duty per second.
+    /// Rate of the ramp to `safe_duty` after a fault, duty per second.
     pub safe_ramp_duty_per_s: f64,
-    /// |ref − act| within which an axis is on target, µm.
+    /// Rate at which a `Drive` duty is approached, duty per second (a duty step rings the
+    /// flexure and on the steep part moves the stage faster than the encoder follows).
+    pub drive_ramp_duty_per_s: f64,
+    /// Blend time of a switch from closed loop to an open-loop feedforward mode, s.
+    pub mode_blend_s: f64,
+    /// |target − act| within which an axis is on target, µm.
     pub on_target_tolerance_um: f64,
+    /// How long all axes must stay on target after a move for `MoveSettled`, s.
+    pub settle_hold_s: f64,
 }
 
 impl Default for StageConfig {
@@ -43,43 +157,93 @@ impl Default for StageConfig {
             lffc: [LffcConfig::default(); AXES],
             pi: [PiConfig::default(); AXES],
             limiter: LimiterConfig::default(),
+            profile: ProfileConfig::default(),
+            turning: TurningConfig::default(),
+            nn: NnConfig::default(),
+            train: TrainConfig::default(),
+            calibrate: CalibrateConfig::default(),
             mode: Mode::PiLffc,
+            initial_duty: 0.0,
             encoder_max_speed_um_per_s: 6100.0,
             safe_duty: 0.5,
-            safe_ramp_duty_per_s: 1.0,
-            on_target_tolerance_um: 0.1,
+            safe_ramp_duty_per_s: 0.5,
+            drive_ramp_duty_per_s: 2.0,
+            mode_blend_s: 0.02,
+            on_target_tolerance_um: 2.0 * ENCODER_COUNT_UM,
+            settle_hold_s: 0.01,
         }
     }
 }
 
-/// A shaped trajectory for `Track`.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "kebab-case")]
-pub enum Trajectory {
-    /// Circle: x = cx + r·cos θ, y = cy + r·sin θ (the paper's TT: r = 7.5 µm, 2 Hz).
-    Circle {
-        /// Radius, µm.
-        radius_um: f64,
-        /// Revolutions per second, Hz.
-        freq_hz: f64,
-        /// Centre, µm.
-        center_um: Axes<f64>,
-        /// Number of revolutions measured.
-        cycles: f64,
-    },
-    /// Sine per axis: p = c + A·sin(θ + φ).
-    Sine {
-        /// Amplitude per axis, µm (0 keeps the axis at its centre).
-        amplitude_um: Axes<f64>,
-        /// Frequency, Hz.
-        freq_hz: f64,
-        /// Centre per axis, µm.
-        center_um: Axes<f64>,
-        /// Phase per axis, radians.
-        phase_rad: Axes<f64>,
-        /// Number of periods measured.
-        cycles: f64,
-    },
+impl StageConfig {
+    /// Checks every field; `Err` names the offending one.
+    pub fn validate(&self) -> Result<(), String> {
+        for axis in 0..AXES {
+            let (lo, hi) = (self.workspace.min_um[axis], self.workspace.max_um[axis]);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Err(format!(
+                    "workspace axis {axis}: need finite min_um < max_um"
+                ));
+            }
+            self.lffc[axis]
+                .validate()
+                .map_err(|e| format!("lffc axis {axis}: {e}"))?;
+            self.pi[axis]
+                .validate()
+                .map_err(|e| format!("pi axis {axis}: {e}"))?;
+        }
+        self.limiter
+            .validate()
+            .map_err(|e| format!("limiter: {e}"))?;
+        self.profile
+            .validate()
+            .map_err(|e| format!("profile: {e}"))?;
+        self.turning
+            .validate()
+            .map_err(|e| format!("turning: {e}"))?;
+        self.nn.validate()?;
+        self.train.validate()?;
+        let c = &self.calibrate;
+        for (name, v) in [
+            ("calibrate.approach_um", c.approach_um),
+            ("calibrate.settle_s", c.settle_s),
+            ("calibrate.average_s", c.average_s),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{name} must be finite and >= 0, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("initial_duty", self.initial_duty),
+            ("safe_duty", self.safe_duty),
+        ] {
+            if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                return Err(format!("{name} must be in [0, 1], got {v}"));
+            }
+        }
+        for (name, v) in [
+            (
+                "encoder_max_speed_um_per_s",
+                self.encoder_max_speed_um_per_s,
+            ),
+            ("safe_ramp_duty_per_s", self.safe_ramp_duty_per_s),
+            ("drive_ramp_duty_per_s", self.drive_ramp_duty_per_s),
+            ("on_target_tolerance_um", self.on_target_tolerance_um),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(format!("{name} must be finite and > 0, got {v}"));
+            }
+        }
+        for (name, v) in [
+            ("mode_blend_s", self.mode_blend_s),
+            ("settle_hold_s", self.settle_hold_s),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(format!("{name} must be finite and >= 0, got {v}"));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// A command to the stage. No heap except the compensator a `LoadWeights` carries.
@@ -90,7 +254,7 @@ pub enum Command {
         /// Target per axis, µm.
         target_um: Axes<Option<f64>>,
     },
-    /// Open-loop duties; switches the servo off.
+    /// Open-loop duties (approached at `drive_ramp_duty_per_s`); switches the servo off.
     Drive {
         /// Duty per axis, 0..1.
         duty: Axes<f64>,
@@ -99,32 +263,45 @@ pub enum Command {
     SetMode(Mode),
     /// Servo on (closed loop in the current mode, bumpless) or off (hold the last duty).
     Servo(bool),
-    /// Abort any move, trajectory, training or calibration and hold where the stage is.
+    /// Abort any move, trajectory or calibration, stop a training, hold where the stage is.
     Stop,
     /// Clear a latched fault (the servo stays off).
     Reset,
-    /// Run a trajectory.
+    /// Run a trajectory; `TrackDone` reports its errors.
     Track(Trajectory),
-    /// Calibrate the LFFC boundary pairs on the plant.
+    /// Train the NN on the given axes for at most `budget_s` seconds of tick time.
+    StartTraining {
+        /// Axes to train.
+        axes: Axes<bool>,
+        /// Time budget, s.
+        budget_s: f64,
+    },
+    /// Stop a training (the weights learned so far stay).
+    StopTraining,
+    /// Measure the LFFC boundary pairs on the plant.
     Calibrate,
+    /// Use these weights; the old compensator comes back in [`Tick::weights`].
+    LoadWeights(Box<Compensator>),
+    /// Hand a copy of the compensator out in [`Tick::weights`].
+    SnapshotWeights,
     /// Fault reported by the caller (e.g. missed deadlines).
     Fault(FaultKind),
 }
 
 /// Why a command was refused. [`CommandError::code`] gives the protocol's error code.
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum CommandError {
-    /// A target outside the workspace.
+    /// A target outside the workspace (or a duty outside [0, 1]).
     #[error("{0}")]
     OutOfRange(&'static str),
-    /// A malformed parameter (non-finite number, bad duty, ...).
+    /// A malformed parameter (non-finite number, nothing to do, wrong mode, ...).
     #[error("{0}")]
     BadRequest(&'static str),
-    /// The stage is busy (training, calibrating).
+    /// The stage is busy (training, calibrating, tracking).
     #[error("{0}")]
     Busy(&'static str),
     /// A fault is latched; `Reset` first.
-    #[error("fault latched: {0}; send reset first")]
+    #[error("fault latched ({0}); send reset first")]
     Fault(FaultKind),
     /// The NN is untrained.
     #[error("{0}")]
@@ -184,16 +361,25 @@ impl std::fmt::Display for FaultKind {
 
 /// Something that happened in a tick.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
-#[serde(tag = "event", rename_all = "snake_case")]
+#[serde(rename_all = "snake_case")]
 pub enum StageEvent {
-    /// All axes of the last `Move` are on target.
+    /// All axes of the last `Move` are on target (for `settle_hold_s`).
     MoveSettled,
-    /// A trajectory finished.
+    /// A trajectory finished (errors over its measured window).
     TrackDone {
         /// Max |ref − act| per axis, µm.
         max_error_um: Axes<f64>,
         /// RMS of ref − act per axis, µm.
         rms_error_um: Axes<f64>,
+    },
+    /// An SSE report of the training (eqs 18–19).
+    TrainProgress(TrainProgress),
+    /// Training ended.
+    TrainDone {
+        /// Why.
+        reason: TrainStopReason,
+        /// The last reported SSE per axis.
+        sse: Axes<f64>,
     },
     /// Calibration finished and the LFFC was updated.
     CalibrationDone {
@@ -213,7 +399,7 @@ pub struct Sample {
     pub t_s: f64,
     /// Reference per axis, µm.
     pub reference_um: Axes<f64>,
-    /// Measured position per axis, µm.
+    /// Measured position per axis, µm (the last valid one after a read failure).
     pub position_um: Axes<f64>,
     /// Duty written per axis.
     pub duty: Axes<f64>,
@@ -227,7 +413,7 @@ pub struct Sample {
     pub i: Axes<f64>,
     /// Current turning value per axis, µm.
     pub turning_um: Axes<f64>,
-    /// Mode.
+    /// Mode selected by the user.
     pub mode: Mode,
     /// Servo on.
     pub servo: bool,
@@ -244,8 +430,26 @@ pub struct Tick {
     pub duty: Axes<f64>,
     /// The recording record.
     pub sample: Sample,
-    /// An event, if one happened.
+    /// An event, if one happened (several in one tick come out on consecutive ticks).
     pub event: Option<StageEvent>,
+    /// A compensator leaving the stage: the one replaced by `LoadWeights`, or a snapshot.
+    pub weights: Option<Box<Compensator>>,
+}
+
+/// What the stage is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Activity {
+    /// Holding the reference (or a duty, servo off).
+    Idle,
+    /// A shaped move.
+    Moving,
+    /// A trajectory.
+    Tracking,
+    /// Training the NN.
+    Training,
+    /// Calibrating the LFFC.
+    Calibrating,
 }
 
 /// A snapshot of the stage state.
@@ -255,9 +459,11 @@ pub struct StageStatus {
     pub position_um: Axes<f64>,
     /// Reference, µm.
     pub reference_um: Axes<f64>,
+    /// Final target of the current move (the reference when holding), µm.
+    pub target_um: Axes<f64>,
     /// Last duty written.
     pub duty: Axes<f64>,
-    /// Mode.
+    /// Mode selected by the user.
     pub mode: Mode,
     /// Servo on.
     pub servo: bool,
@@ -265,268 +471,855 @@ pub struct StageStatus {
     pub fault: Option<FaultKind>,
     /// Training running.
     pub training: bool,
-    /// |ref − act| within tolerance per axis.
+    /// Servo on, motion finished and |target − act| within tolerance, per axis.
     pub on_target: Axes<bool>,
     /// The NN compensator is trained.
     pub trained: bool,
+    /// What the stage is doing.
+    pub activity: Activity,
+    /// Turning value per axis, µm.
+    pub turning_um: Axes<f64>,
+    /// LFFC in use per axis.
+    pub lffc: Axes<LffcConfig>,
 }
 
-/// The two-axis stage controller.
+/// Small fixed-capacity event queue (no heap).
+#[derive(Debug, Clone, Copy)]
+struct Events {
+    buf: [Option<StageEvent>; 8],
+    head: usize,
+    len: usize,
+}
+
+impl Events {
+    fn new() -> Events {
+        Events {
+            buf: [None; 8],
+            head: 0,
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, e: StageEvent) {
+        if self.len == self.buf.len() {
+            // Full: drop the oldest (events are also reflected in the status).
+            self.head = (self.head + 1) % self.buf.len();
+            self.len -= 1;
+        }
+        let idx = (self.head + self.len) % self.buf.len();
+        self.buf[idx] = Some(e);
+        self.len += 1;
+    }
+
+    fn pop(&mut self) -> Option<StageEvent> {
+        if self.len == 0 {
+            return None;
+        }
+        let e = self.buf[self.head].take();
+        self.head = (self.head + 1) % self.buf.len();
+        self.len -= 1;
+        e
+    }
+}
+
+/// Legs of the calibration.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum CalLeg {
+    AboveMin,
+    AtMin,
+    BelowMax,
+    AtMax,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Calibration {
+    leg: CalLeg,
+    profiles: Axes<Profile>,
+    t_s: f64,
+    duty_sum: Axes<f64>,
+    samples: u64,
+    dv_min: Axes<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Tracking {
+    run: TrajectoryRun,
+    /// Shaped move to the start point still running.
+    approaching: bool,
+    profiles: Axes<Profile>,
+    t_s: f64,
+    stats: ErrorStats,
+}
+
+/// Effective per-axis control this tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AxisMode {
+    /// Servo off (or faulted): hold / ramp the open-loop duty.
+    Hold,
+    /// Servo on in a mode.
+    Run(Mode),
+}
+
+/// The two-axis stage controller. See the [module docs](self).
 #[derive(Debug, Clone)]
 pub struct Stage {
     cfg: StageConfig,
+    seed: u64,
+    trainings: u64,
     mode: Mode,
     servo: bool,
     fault: Option<FaultKind>,
+    activity: Activity,
     reference_um: Axes<f64>,
+    target_um: Axes<f64>,
     position_um: Axes<f64>,
     have_position: bool,
-    pi: Axes<Pi>,
-    limiter: Axes<Limiter>,
-    open_duty: Axes<f64>,
+    ctrl: Axes<AxisController>,
+    turning: Axes<TurningTracker>,
+    comp: Compensator,
+    spare: Option<Box<Compensator>>,
+    outgoing: Option<Box<Compensator>>,
+    /// Open-loop duty target (servo off) and where a fault ramps to.
+    open_target: Axes<f64>,
+    open_rate_duty_per_s: f64,
+    prev_mode: Axes<AxisMode>,
+    /// Raised-cosine blend per axis: (from duty, elapsed s), active while elapsed < blend.
+    blend: Axes<Option<(f64, f64)>>,
     t_s: f64,
-    pending: Option<StageEvent>,
-    moving: bool,
+    events: Events,
+    // Move.
+    profiles: Axes<Profile>,
+    move_t_s: f64,
+    settled_s: f64,
+    // Trajectory, training, calibration.
+    tracking: Option<Tracking>,
+    trainer: Option<Trainer>,
+    calibration: Option<Calibration>,
+    last_sse: Axes<f64>,
 }
 
+const X_OUT_OF_RANGE: [&str; AXES] = [
+    "x target is outside the workspace",
+    "y target is outside the workspace",
+];
+
 impl Stage {
-    /// A stage with the servo off, holding `cfg.safe_duty`.
-    pub fn new(cfg: &StageConfig, _seed: u64) -> Stage {
+    /// A stage with the servo off, holding `cfg.initial_duty`. `seed` seeds the NN's initial
+    /// weights and the training pairs. `cfg` should have passed [`StageConfig::validate`].
+    pub fn new(cfg: &StageConfig, seed: u64) -> Stage {
+        let comp = Compensator::new(&cfg.nn, seed);
+        let mode = match cfg.mode {
+            Mode::LffcNn => Mode::Lffc,
+            Mode::PiNn => Mode::PiLffc,
+            m => m,
+        };
+        let d0 = if cfg.initial_duty.is_finite() {
+            cfg.initial_duty.clamp(0.0, 1.0)
+        } else {
+            cfg.safe_duty
+        };
+        let mk = |a: usize| AxisController::new(cfg.lffc[a], cfg.pi[a], cfg.limiter, d0);
+        let centre = |a: usize| 0.5 * (cfg.workspace.min_um[a] + cfg.workspace.max_um[a]);
         Stage {
             cfg: cfg.clone(),
-            mode: cfg.mode,
+            seed,
+            trainings: 0,
+            mode,
             servo: false,
             fault: None,
-            reference_um: [0.0; AXES],
+            activity: Activity::Idle,
+            reference_um: [centre(0), centre(1)],
+            target_um: [centre(0), centre(1)],
             position_um: [0.0; AXES],
             have_position: false,
-            pi: [Pi::new(cfg.pi[0]), Pi::new(cfg.pi[1])],
-            limiter: [Limiter::new(cfg.limiter, cfg.safe_duty); AXES],
-            open_duty: [cfg.safe_duty; AXES],
+            ctrl: [mk(0), mk(1)],
+            turning: [TurningTracker::new(cfg.turning, 0.0); AXES],
+            spare: Some(Box::new(comp.clone())),
+            comp,
+            outgoing: None,
+            open_target: [d0; AXES],
+            open_rate_duty_per_s: cfg.drive_ramp_duty_per_s,
+            prev_mode: [AxisMode::Hold; AXES],
+            blend: [None; AXES],
             t_s: 0.0,
-            pending: None,
-            moving: false,
+            events: Events::new(),
+            profiles: [Profile::hold(0.0); AXES],
+            move_t_s: 0.0,
+            settled_s: 0.0,
+            tracking: None,
+            trainer: None,
+            calibration: None,
+            last_sse: [0.0; AXES],
+        }
+    }
+
+    /// The configuration in use (the LFFC in it is the one from start; see
+    /// [`StageStatus::lffc`] for the one in use after a calibration).
+    pub fn config(&self) -> &StageConfig {
+        &self.cfg
+    }
+
+    /// The compensator in use.
+    pub fn compensator(&self) -> &Compensator {
+        &self.comp
+    }
+
+    fn busy_training(&self) -> Option<CommandError> {
+        match self.activity {
+            Activity::Training => Some(CommandError::Busy("training is running; stop it first")),
+            Activity::Calibrating => {
+                Some(CommandError::Busy("calibration is running; stop it first"))
+            }
+            _ => None,
         }
     }
 
     /// Checks a command without changing anything.
     pub fn validate(&self, cmd: &Command) -> Result<(), CommandError> {
+        // Always allowed: they only make things safer or read state.
         match cmd {
-            Command::Fault(_) | Command::Reset | Command::Stop => Ok(()),
-            _ if self.fault.is_some() => Err(CommandError::Fault(self.fault.unwrap())),
+            Command::Fault(_)
+            | Command::Reset
+            | Command::Stop
+            | Command::Servo(false)
+            | Command::StopTraining
+            | Command::SnapshotWeights => return Ok(()),
+            _ => {}
+        }
+        if let Some(f) = self.fault {
+            return Err(CommandError::Fault(f));
+        }
+        if let Some(e) = self.busy_training() {
+            return Err(e);
+        }
+        let tracking = self.activity == Activity::Tracking;
+        let busy_tracking = CommandError::Busy("a trajectory is running; stop it first");
+        match cmd {
             Command::Move { target_um } => {
+                if tracking {
+                    return Err(busy_tracking);
+                }
+                if target_um.iter().all(|t| t.is_none()) {
+                    return Err(CommandError::BadRequest("move names no axis"));
+                }
+                for t in target_um.iter().flatten() {
+                    if !t.is_finite() {
+                        return Err(CommandError::BadRequest("move target is not finite"));
+                    }
+                }
                 for (axis, t) in target_um.iter().enumerate() {
                     if let Some(t) = t {
-                        if !t.is_finite() {
-                            return Err(CommandError::BadRequest("move target is not finite"));
-                        }
                         if !self.cfg.workspace.contains(axis, *t) {
-                            return Err(CommandError::OutOfRange(
-                                "move target is outside the workspace",
-                            ));
+                            return Err(CommandError::OutOfRange(X_OUT_OF_RANGE[axis]));
                         }
                     }
                 }
                 if self.mode == Mode::Open {
                     return Err(CommandError::BadRequest(
-                        "mode open has no reference; set another mode first",
+                        "mode open has no reference to follow; set another mode first",
                     ));
                 }
                 Ok(())
             }
             Command::Drive { duty } => {
-                if duty
-                    .iter()
-                    .all(|d| d.is_finite() && (0.0..=1.0).contains(d))
-                {
-                    Ok(())
-                } else {
-                    Err(CommandError::BadRequest(
-                        "drive duty must be finite and in [0, 1]",
-                    ))
+                if tracking {
+                    return Err(busy_tracking);
                 }
-            }
-            Command::SetMode(_) | Command::Servo(_) | Command::Calibrate | Command::Track(_) => {
+                if duty.iter().any(|d| !d.is_finite()) {
+                    return Err(CommandError::BadRequest("drive duty is not finite"));
+                }
+                if duty.iter().any(|d| !(0.0..=1.0).contains(d)) {
+                    return Err(CommandError::OutOfRange("drive duty must be in [0, 1]"));
+                }
                 Ok(())
             }
+            Command::SetMode(m) => {
+                if tracking {
+                    return Err(busy_tracking);
+                }
+                if m.uses_nn() && !self.comp.is_trained() {
+                    return Err(CommandError::NotTrained(
+                        "the NN is untrained; train or load weights first",
+                    ));
+                }
+                Ok(())
+            }
+            Command::Servo(_) => Ok(()),
+            Command::Track(traj) => {
+                if tracking {
+                    return Err(busy_tracking);
+                }
+                if self.mode == Mode::Open {
+                    return Err(CommandError::BadRequest(
+                        "mode open has no reference to follow; set another mode first",
+                    ));
+                }
+                traj.validate(&self.cfg.workspace, self.cfg.encoder_max_speed_um_per_s)
+                    .map_err(|e| match e {
+                        TrajectoryError::OutOfRange { .. } => {
+                            CommandError::OutOfRange("trajectory leaves the workspace")
+                        }
+                        TrajectoryError::TooFast(_) => CommandError::OutOfRange(
+                            "trajectory is faster than half the encoder's maximum speed",
+                        ),
+                        TrajectoryError::Bad(_) => CommandError::BadRequest(
+                            "trajectory parameters must be finite, frequency and cycles > 0",
+                        ),
+                    })
+            }
+            Command::StartTraining { axes, budget_s } => {
+                if tracking {
+                    return Err(busy_tracking);
+                }
+                if !(budget_s.is_finite() && *budget_s > 0.0) {
+                    return Err(CommandError::BadRequest(
+                        "training budget must be finite and > 0",
+                    ));
+                }
+                if !axes.iter().any(|&a| a) {
+                    return Err(CommandError::BadRequest("training names no axis"));
+                }
+                Ok(())
+            }
+            Command::Calibrate => {
+                if tracking {
+                    return Err(busy_tracking);
+                }
+                let ws = &self.cfg.workspace;
+                let a = self.cfg.calibrate.approach_um;
+                for axis in 0..AXES {
+                    let l = &self.ctrl[axis].lffc();
+                    let pts = [l.b_min_um, l.b_min_um + a, l.b_max_um, l.b_max_um - a];
+                    if pts.iter().any(|p| !ws.contains(axis, *p)) {
+                        return Err(CommandError::OutOfRange(
+                            "LFFC boundaries (with the approach distance) leave the workspace",
+                        ));
+                    }
+                }
+                Ok(())
+            }
+            Command::LoadWeights(_) => {
+                if tracking {
+                    return Err(busy_tracking);
+                }
+                Ok(())
+            }
+            Command::Fault(_)
+            | Command::Reset
+            | Command::Stop
+            | Command::StopTraining
+            | Command::SnapshotWeights => Ok(()),
         }
     }
 
-    /// Applies a command (re-checks it first).
+    /// Applies a command (re-checks it first; a refused command changes nothing).
     pub fn apply(&mut self, cmd: Command) -> Result<(), CommandError> {
         self.validate(&cmd)?;
         match cmd {
             Command::Move { target_um } => {
-                self.engage_if_off();
+                self.servo_on();
                 for axis in 0..AXES {
-                    if let Some(t) = target_um[axis] {
-                        self.reference_um[axis] = t;
-                    }
+                    let from = self.reference_um[axis];
+                    let to = target_um[axis].unwrap_or(from);
+                    self.profiles[axis] = Profile::plan(from, to, &self.cfg.profile);
+                    self.target_um[axis] = to;
                 }
-                self.moving = true;
+                self.move_t_s = 0.0;
+                self.settled_s = 0.0;
+                self.activity = Activity::Moving;
             }
             Command::Drive { duty } => {
+                self.abort_activity();
                 self.servo = false;
-                self.open_duty = duty;
+                self.open_target = duty;
+                self.open_rate_duty_per_s = self.cfg.drive_ramp_duty_per_s;
             }
             Command::SetMode(m) => {
-                self.mode = m;
-                self.pending = Some(StageEvent::ModeChanged(m));
-                if self.servo {
-                    self.servo = false;
-                    self.engage_if_off();
+                if m != self.mode {
+                    self.mode = m;
+                    self.events.push(StageEvent::ModeChanged(m));
                 }
             }
             Command::Servo(on) => {
                 if on {
-                    self.engage_if_off();
+                    self.servo_on();
                 } else {
-                    self.servo = false;
-                    self.open_duty = self.last_duty();
+                    self.abort_activity();
+                    self.servo_off();
                 }
             }
             Command::Stop => {
-                self.moving = false;
+                if self.activity == Activity::Training {
+                    if let Some(t) = self.trainer.as_mut() {
+                        t.request_stop();
+                    }
+                } else {
+                    self.abort_activity();
+                }
             }
             Command::Reset => {
-                self.fault = None;
+                if self.fault.take().is_some() {
+                    self.have_position = false;
+                }
+            }
+            Command::Track(traj) => {
+                self.servo_on();
+                let run = TrajectoryRun::new(traj, self.cfg.profile.track_ramp_cycles);
+                let start = run.start_um();
+                let mut profiles = [Profile::hold(0.0); AXES];
+                for axis in 0..AXES {
+                    profiles[axis] =
+                        Profile::plan(self.reference_um[axis], start[axis], &self.cfg.profile);
+                }
+                self.target_um = start;
+                self.tracking = Some(Tracking {
+                    run,
+                    approaching: true,
+                    profiles,
+                    t_s: 0.0,
+                    stats: ErrorStats::default(),
+                });
+                self.activity = Activity::Tracking;
+            }
+            Command::StartTraining { axes, budget_s } => {
+                self.servo_on();
+                let mut tc = self.cfg.train;
+                tc.budget_s = budget_s;
+                self.trainings += 1;
+                let seed = self
+                    .seed
+                    .wrapping_add(self.trainings.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                self.trainer = Some(Trainer::new(&tc, &self.cfg.workspace, axes, seed));
+                self.activity = Activity::Training;
+            }
+            Command::StopTraining => {
+                if let Some(t) = self.trainer.as_mut() {
+                    t.request_stop();
+                }
+            }
+            Command::Calibrate => {
+                self.servo_on();
+                self.calibration = Some(Calibration {
+                    leg: CalLeg::AboveMin,
+                    profiles: [Profile::hold(0.0); AXES],
+                    t_s: 0.0,
+                    duty_sum: [0.0; AXES],
+                    samples: 0,
+                    dv_min: [0.0; AXES],
+                });
+                self.plan_cal_leg(CalLeg::AboveMin);
+                self.activity = Activity::Calibrating;
+            }
+            Command::LoadWeights(mut comp) => {
+                std::mem::swap(&mut self.comp, &mut *comp);
+                self.outgoing = Some(comp);
+            }
+            Command::SnapshotWeights => {
+                let b = match self.spare.take() {
+                    Some(mut b) => {
+                        b.as_mut().clone_from(&self.comp);
+                        b
+                    }
+                    None => Box::new(self.comp.clone()),
+                };
+                self.outgoing = Some(b);
             }
             Command::Fault(kind) => self.latch(kind),
-            Command::Track(_) | Command::Calibrate => {}
         }
         Ok(())
     }
 
-    fn last_duty(&self) -> Axes<f64> {
-        [self.limiter[0].last_duty(), self.limiter[1].last_duty()]
-    }
-
-    fn engage_if_off(&mut self) {
+    fn servo_on(&mut self) {
         if self.servo {
             return;
         }
         self.servo = true;
-        let last = self.last_duty();
-        for axis in 0..AXES {
-            if self.have_position {
-                self.reference_um[axis] = self.position_um[axis];
-            }
-            let ff = if self.mode.uses_lffc() {
-                self.cfg.lffc[axis].output(self.reference_um[axis])
-            } else {
-                0.0
-            };
-            self.pi[axis].engage(0.0, last[axis] - ff, -ff, 1.0 - ff);
+        if self.have_position {
+            self.reference_um = self.position_um;
         }
+        self.target_um = self.reference_um;
+        // The next tick sees a switch from Hold and engages bumplessly.
+        self.prev_mode = [AxisMode::Hold; AXES];
+    }
+
+    fn servo_off(&mut self) {
+        self.servo = false;
+        for axis in 0..AXES {
+            self.open_target[axis] = self.ctrl[axis].last_duty();
+        }
+    }
+
+    /// Ends the current activity now, holding the reference where it is.
+    fn abort_activity(&mut self) {
+        if self.trainer.take().is_some() {
+            self.events.push(StageEvent::TrainDone {
+                reason: TrainStopReason::Requested,
+                sse: self.last_sse,
+            });
+        }
+        self.tracking = None;
+        self.calibration = None;
+        self.activity = Activity::Idle;
+        self.target_um = self.reference_um;
     }
 
     fn latch(&mut self, kind: FaultKind) {
         if self.fault.is_none() {
             self.fault = Some(kind);
-            self.pending = Some(StageEvent::Fault(kind));
+            self.events.push(StageEvent::Fault(kind));
         }
+        self.abort_activity();
         self.servo = false;
-        self.moving = false;
-        self.open_duty = self.last_duty();
+        self.open_target = [self.cfg.safe_duty; AXES];
+        self.open_rate_duty_per_s = self.cfg.safe_ramp_duty_per_s;
     }
 
-    /// One control tick: `measured_um` is `None` when the plant read failed.
-    pub fn tick(&mut self, measured_um: Option<Axes<f64>>, dt_s: f64) -> Tick {
-        self.t_s += dt_s;
+    fn plan_cal_leg(&mut self, leg: CalLeg) {
+        let a = self.cfg.calibrate.approach_um;
+        let Some(cal) = self.calibration.as_mut() else {
+            return;
+        };
+        cal.leg = leg;
+        cal.t_s = 0.0;
+        cal.duty_sum = [0.0; AXES];
+        cal.samples = 0;
+        for axis in 0..AXES {
+            let l = self.ctrl[axis].lffc();
+            let to = match leg {
+                CalLeg::AboveMin => l.b_min_um + a,
+                CalLeg::AtMin => l.b_min_um,
+                CalLeg::BelowMax => l.b_max_um - a,
+                CalLeg::AtMax => l.b_max_um,
+            };
+            cal.profiles[axis] = Profile::plan(self.reference_um[axis], to, &self.cfg.profile);
+            self.target_um[axis] = to;
+        }
+    }
+
+    /// Checks the measurement; returns the position to control with.
+    fn check_encoder(&mut self, measured_um: Option<Axes<f64>>, dt_s: f64) {
         match measured_um {
             None => self.latch(FaultKind::EncoderRead),
             Some(p) if p.iter().any(|v| !v.is_finite()) => self.latch(FaultKind::EncoderNonFinite),
             Some(p) => {
                 if self.have_position {
-                    let max_step = self.cfg.encoder_max_speed_um_per_s * dt_s;
+                    // Two counts of allowance for quantization and read noise.
+                    let max_step =
+                        self.cfg.encoder_max_speed_um_per_s * dt_s + 2.0 * ENCODER_COUNT_UM;
                     if (0..AXES).any(|a| (p[a] - self.position_um[a]).abs() > max_step) {
                         self.latch(FaultKind::EncoderJump);
+                    }
+                } else {
+                    for (axis, t) in self.turning.iter_mut().enumerate() {
+                        t.reset(p[axis]);
                     }
                 }
                 self.position_um = p;
                 self.have_position = true;
             }
         }
-        let mut lffc = [0.0; AXES];
-        let mut pterm = [0.0; AXES];
-        let mut iterm = [0.0; AXES];
-        let mut duty = [0.0; AXES];
-        for axis in 0..AXES {
-            let raw = if self.fault.is_some() {
-                let step = self.cfg.safe_ramp_duty_per_s * dt_s;
-                let d = self.limiter[axis].last_duty();
-                d + (self.cfg.safe_duty - d).clamp(-step, step)
-            } else if self.servo && self.mode != Mode::Open {
-                let ff = if self.mode.uses_lffc() {
-                    self.cfg.lffc[axis].output(self.reference_um[axis])
-                } else {
-                    0.0
-                };
-                lffc[axis] = ff;
-                if self.mode.uses_pi() {
-                    let e = self.reference_um[axis] - self.position_um[axis];
-                    let out = self.pi[axis].update(e, dt_s, -ff, 1.0 - ff);
-                    pterm[axis] = out.p;
-                    iterm[axis] = out.i;
-                    ff + out.output
-                } else {
-                    ff
+    }
+
+    /// Advances the activity; sets the reference and returns the per-axis mode.
+    fn advance_activity(&mut self, dt_s: f64, turning_n: Axes<f64>) -> Axes<Mode> {
+        let mut modes = [self.mode; AXES];
+        match self.activity {
+            Activity::Idle => {}
+            Activity::Moving => {
+                self.move_t_s += dt_s;
+                let mut done = true;
+                for axis in 0..AXES {
+                    self.reference_um[axis] = self.profiles[axis].sample(self.move_t_s).0;
+                    done &= self.profiles[axis].done(self.move_t_s);
                 }
-            } else {
-                self.open_duty[axis]
-            };
-            let l = self.limiter[axis].apply(raw, dt_s);
-            if l.non_finite {
-                self.latch(FaultKind::OutputNonFinite);
+                if done {
+                    if self.on_target().iter().all(|&b| b) {
+                        self.settled_s += dt_s;
+                    } else {
+                        self.settled_s = 0.0;
+                    }
+                    if self.settled_s >= self.cfg.settle_hold_s {
+                        self.activity = Activity::Idle;
+                        self.events.push(StageEvent::MoveSettled);
+                    }
+                }
             }
-            duty[axis] = l.duty;
+            Activity::Tracking => {
+                if let Some(tr) = self.tracking.as_mut() {
+                    tr.t_s += dt_s;
+                    if tr.approaching {
+                        let mut done = true;
+                        for axis in 0..AXES {
+                            self.reference_um[axis] = tr.profiles[axis].sample(tr.t_s).0;
+                            done &= tr.profiles[axis].done(tr.t_s);
+                        }
+                        if done {
+                            tr.approaching = false;
+                            tr.t_s = 0.0;
+                        }
+                    } else {
+                        let r = tr.run.reference_um(tr.t_s);
+                        if tr.run.measuring(tr.t_s) {
+                            let mut e = [0.0; AXES];
+                            for axis in 0..AXES {
+                                e[axis] = self.reference_um[axis] - self.position_um[axis];
+                            }
+                            tr.stats.add(e);
+                        }
+                        self.reference_um = r;
+                        self.target_um = r;
+                        if tr.run.done(tr.t_s) {
+                            let ev = StageEvent::TrackDone {
+                                max_error_um: tr.stats.max_um(),
+                                rms_error_um: tr.stats.rms_um(),
+                            };
+                            self.events.push(ev);
+                            self.tracking = None;
+                            self.activity = Activity::Idle;
+                        }
+                    }
+                }
+            }
+            Activity::Training => {
+                if let Some(tr) = self.trainer.as_mut() {
+                    let step = tr.tick(self.position_um, turning_n, &mut self.comp, dt_s);
+                    self.reference_um = step.reference_um;
+                    self.target_um = step.reference_um;
+                    for axis in 0..AXES {
+                        modes[axis] = match step.phase[axis] {
+                            TrainPhase::Approach => Mode::Pi,
+                            TrainPhase::Step => Mode::LffcNn,
+                        };
+                    }
+                    if let Some(p) = step.progress {
+                        self.last_sse = p.sse;
+                        self.events.push(StageEvent::TrainProgress(p));
+                    }
+                    if let Some(reason) = step.done {
+                        self.trainer = None;
+                        self.activity = Activity::Idle;
+                        self.events.push(StageEvent::TrainDone {
+                            reason,
+                            sse: self.last_sse,
+                        });
+                    }
+                }
+            }
+            Activity::Calibrating => {
+                modes = [Mode::Pi; AXES];
+                let cal_cfg = self.cfg.calibrate;
+                let mut next = None;
+                let mut finished = None;
+                if let Some(cal) = self.calibration.as_mut() {
+                    cal.t_s += dt_s;
+                    let mut done = true;
+                    let mut end_s: f64 = 0.0;
+                    for axis in 0..AXES {
+                        self.reference_um[axis] = cal.profiles[axis].sample(cal.t_s).0;
+                        done &= cal.profiles[axis].done(cal.t_s);
+                        end_s = end_s.max(cal.profiles[axis].duration_s());
+                    }
+                    let measuring = matches!(cal.leg, CalLeg::AtMin | CalLeg::AtMax);
+                    let settled_at = end_s + if measuring { cal_cfg.settle_s } else { 0.0 };
+                    if done && cal.t_s >= settled_at {
+                        if measuring && cal.t_s < settled_at + cal_cfg.average_s {
+                            for axis in 0..AXES {
+                                cal.duty_sum[axis] += self.ctrl[axis].last_duty();
+                            }
+                            cal.samples += 1;
+                        } else {
+                            let n = cal.samples.max(1) as f64;
+                            match cal.leg {
+                                CalLeg::AboveMin => next = Some(CalLeg::AtMin),
+                                CalLeg::AtMin => {
+                                    for axis in 0..AXES {
+                                        cal.dv_min[axis] = cal.duty_sum[axis] / n;
+                                    }
+                                    next = Some(CalLeg::BelowMax);
+                                }
+                                CalLeg::BelowMax => next = Some(CalLeg::AtMax),
+                                CalLeg::AtMax => {
+                                    let mut lffc = [LffcConfig::default(); AXES];
+                                    for axis in 0..AXES {
+                                        let old = self.ctrl[axis].lffc();
+                                        lffc[axis] = LffcConfig {
+                                            b_min_um: old.b_min_um,
+                                            dv_min: cal.dv_min[axis],
+                                            b_max_um: old.b_max_um,
+                                            dv_max: cal.duty_sum[axis] / n,
+                                        };
+                                    }
+                                    finished = Some(lffc);
+                                }
+                            }
+                        }
+                    }
+                }
+                if let Some(leg) = next {
+                    self.plan_cal_leg(leg);
+                }
+                if let Some(lffc) = finished {
+                    let valid = lffc.iter().all(|l| l.validate().is_ok());
+                    if valid {
+                        for axis in 0..AXES {
+                            self.ctrl[axis].set_lffc(lffc[axis]);
+                        }
+                    }
+                    self.calibration = None;
+                    self.activity = Activity::Idle;
+                    self.events.push(StageEvent::CalibrationDone { lffc });
+                }
+            }
         }
-        let status = self.status();
-        if self.moving && status.on_target.iter().all(|&b| b) {
-            self.moving = false;
-            if self.pending.is_none() {
-                self.pending = Some(StageEvent::MoveSettled);
+        modes
+    }
+
+    fn on_target(&self) -> Axes<bool> {
+        let mut on = [false; AXES];
+        for (axis, o) in on.iter_mut().enumerate() {
+            *o = self.servo
+                && self.fault.is_none()
+                && self.have_position
+                && (self.target_um[axis] - self.position_um[axis]).abs()
+                    <= self.cfg.on_target_tolerance_um
+                && (self.activity != Activity::Moving || self.profiles[axis].done(self.move_t_s));
+        }
+        on
+    }
+
+    /// One control tick: `measured_um` is `None` when the plant read failed; `dt_s` is the
+    /// tick period. Returns the duties to write and what happened.
+    pub fn tick(&mut self, measured_um: Option<Axes<f64>>, dt_s: f64) -> Tick {
+        let dt_s = if dt_s.is_finite() && dt_s > 0.0 {
+            dt_s
+        } else {
+            0.0
+        };
+        self.t_s += dt_s;
+        self.check_encoder(measured_um, dt_s);
+        if measured_um.is_some() && self.fault.is_none() {
+            for axis in 0..AXES {
+                self.turning[axis].update(self.position_um[axis]);
             }
+        }
+        let ws = self.cfg.workspace;
+        let mut turning_n = [0.0; AXES];
+        for axis in 0..AXES {
+            turning_n[axis] = self.turning[axis].current_n(&ws, axis);
+        }
+
+        let closed = self.servo && self.fault.is_none();
+        let modes = if closed {
+            self.advance_activity(dt_s, turning_n)
+        } else {
+            [self.mode; AXES]
+        };
+
+        let mut nn = [0.0; AXES];
+        if closed && modes.iter().any(|m| m.uses_nn()) {
+            let mut ref_n = [0.0; AXES];
+            for axis in 0..AXES {
+                ref_n[axis] = ws.normalize(axis, self.reference_um[axis]);
+            }
+            nn = self.comp.output(ref_n, turning_n);
+        }
+
+        let mut sample = Sample {
+            t_s: self.t_s,
+            reference_um: self.reference_um,
+            position_um: self.position_um,
+            duty: [0.0; AXES],
+            lffc: [0.0; AXES],
+            nn: [0.0; AXES],
+            p: [0.0; AXES],
+            i: [0.0; AXES],
+            turning_um: [self.turning[0].current_um(), self.turning[1].current_um()],
+            mode: self.mode,
+            servo: self.servo,
+            training: self.activity == Activity::Training,
+            fault: self.fault,
+        };
+        let mut non_finite = false;
+        for axis in 0..AXES {
+            let am = if closed && modes[axis] != Mode::Open {
+                AxisMode::Run(modes[axis])
+            } else {
+                AxisMode::Hold
+            };
+            let (r, p) = (self.reference_um[axis], self.position_um[axis]);
+            if am != self.prev_mode[axis] {
+                if let AxisMode::Run(m) = am {
+                    if m.uses_pi() {
+                        self.ctrl[axis].engage(m, r, p, nn[axis]);
+                        self.blend[axis] = None;
+                    } else if self.cfg.mode_blend_s > 0.0 {
+                        self.blend[axis] = Some((self.ctrl[axis].last_duty(), 0.0));
+                    }
+                } else {
+                    self.blend[axis] = None;
+                }
+                self.prev_mode[axis] = am;
+            }
+            let u = match am {
+                AxisMode::Run(m) => match self.blend[axis] {
+                    // Open-loop modes only (engaging a PI mode clears the blend): blend
+                    // from the duty held before to the feedforward.
+                    Some((from, t)) => {
+                        let t = t + dt_s;
+                        let s = 0.5 * (1.0 - (PI * (t / self.cfg.mode_blend_s).min(1.0)).cos());
+                        let (lffc, nn_term) = self.ctrl[axis].feedforward(m, r, nn[axis]);
+                        let mut u = self.ctrl[axis].hold(from + s * (lffc + nn_term - from), dt_s);
+                        u.breakdown.lffc = lffc;
+                        u.breakdown.nn = nn_term;
+                        self.blend[axis] = (t < self.cfg.mode_blend_s).then_some((from, t));
+                        u
+                    }
+                    None => self.ctrl[axis].update(m, r, p, nn[axis], dt_s),
+                },
+                AxisMode::Hold => {
+                    let last = self.ctrl[axis].last_duty();
+                    let step = self.open_rate_duty_per_s * dt_s;
+                    let d = last + (self.open_target[axis] - last).clamp(-step, step);
+                    self.ctrl[axis].hold(d, dt_s)
+                }
+            };
+            non_finite |= u.non_finite;
+            let b = u.breakdown;
+            sample.duty[axis] = b.total;
+            sample.lffc[axis] = b.lffc;
+            sample.nn[axis] = b.nn;
+            sample.p[axis] = b.p;
+            sample.i[axis] = b.i;
+        }
+        if non_finite {
+            self.latch(FaultKind::OutputNonFinite);
+            sample.servo = false;
+            sample.fault = self.fault;
         }
         Tick {
-            duty,
-            sample: Sample {
-                t_s: self.t_s,
-                reference_um: self.reference_um,
-                position_um: self.position_um,
-                duty,
-                lffc,
-                nn: [0.0; AXES],
-                p: pterm,
-                i: iterm,
-                turning_um: self.position_um,
-                mode: self.mode,
-                servo: self.servo,
-                training: false,
-                fault: self.fault,
-            },
-            event: self.pending.take(),
+            duty: sample.duty,
+            sample,
+            event: self.events.pop(),
+            weights: self.outgoing.take(),
         }
     }
 
     /// A snapshot of the stage state.
     pub fn status(&self) -> StageStatus {
-        let mut on_target = [false; AXES];
-        for (axis, on) in on_target.iter_mut().enumerate() {
-            *on = self.servo
-                && (self.reference_um[axis] - self.position_um[axis]).abs()
-                    <= self.cfg.on_target_tolerance_um;
-        }
         StageStatus {
             position_um: self.position_um,
             reference_um: self.reference_um,
-            duty: self.last_duty(),
+            target_um: self.target_um,
+            duty: [self.ctrl[0].last_duty(), self.ctrl[1].last_duty()],
             mode: self.mode,
             servo: self.servo,
             fault: self.fault,
-            training: false,
-            on_target,
-            trained: false,
+            training: self.activity == Activity::Training,
+            on_target: self.on_target(),
+            trained: self.comp.is_trained(),
+            activity: self.activity,
+            turning_um: [self.turning[0].current_um(), self.turning[1].current_um()],
+            lffc: [self.ctrl[0].lffc(), self.ctrl[1].lffc()],
         }
     }
 }
