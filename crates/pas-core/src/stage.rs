@@ -1323,3 +1323,393 @@ impl Stage {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const DT: f64 = 1e-4;
+
+    /// A test plant per axis: position relaxes to `gain · duty` with a 1 ms lag, plus a
+    /// monotone nonlinearity so that LFFC alone is not exact.
+    #[derive(Clone, Copy)]
+    struct TestPlant {
+        position_um: Axes<f64>,
+    }
+
+    impl TestPlant {
+        fn new() -> TestPlant {
+            TestPlant {
+                position_um: [0.0; AXES],
+            }
+        }
+        fn static_um(duty: f64) -> f64 {
+            30.0 * duty * duty
+        }
+        fn step(&mut self, duty: Axes<f64>) {
+            for a in 0..AXES {
+                let target = Self::static_um(duty[a]);
+                self.position_um[a] += (target - self.position_um[a]) * DT / 1e-3;
+            }
+        }
+    }
+
+    fn cfg() -> StageConfig {
+        let mut c = StageConfig::default();
+        c.pi = [PiConfig {
+            kp_duty_per_um: 0.005,
+            ti_s: 0.004,
+        }; AXES];
+        c
+    }
+
+    /// Runs `n` ticks, returning the events seen.
+    fn run(stage: &mut Stage, plant: &mut TestPlant, n: usize, events: &mut Vec<StageEvent>) {
+        for _ in 0..n {
+            let t = stage.tick(Some(plant.position_um), DT);
+            for d in t.duty {
+                assert!(d.is_finite() && (0.0..=1.0).contains(&d));
+            }
+            if let Some(e) = t.event {
+                events.push(e);
+            }
+            plant.step(t.duty);
+        }
+    }
+
+    fn started() -> (Stage, TestPlant) {
+        let mut s = Stage::new(&cfg(), 1);
+        let mut p = TestPlant::new();
+        run(&mut s, &mut p, 10, &mut Vec::new());
+        (s, p)
+    }
+
+    #[test]
+    fn out_of_range_and_nan_moves_are_refused_and_nothing_moves() {
+        let (mut s, mut p) = started();
+        let before = s.status();
+        let e = s
+            .apply(Command::Move {
+                target_um: [Some(30.0), Some(5.0)],
+            })
+            .unwrap_err();
+        assert_eq!(e.code(), "out_of_range");
+        let e = s
+            .apply(Command::Move {
+                target_um: [Some(f64::NAN), None],
+            })
+            .unwrap_err();
+        assert_eq!(e.code(), "bad_request");
+        let e = s.apply(Command::Drive { duty: [0.5, 1.5] }).unwrap_err();
+        assert_eq!(e.code(), "out_of_range");
+        let e = s
+            .apply(Command::Drive {
+                duty: [f64::INFINITY, 0.5],
+            })
+            .unwrap_err();
+        assert_eq!(e.code(), "bad_request");
+        run(&mut s, &mut p, 100, &mut Vec::new());
+        let after = s.status();
+        assert_eq!(before.servo, after.servo);
+        assert_eq!(before.duty, after.duty);
+        assert_eq!(after.activity, Activity::Idle);
+    }
+
+    #[test]
+    fn nn_modes_need_a_trained_compensator() {
+        let (mut s, _) = started();
+        let e = s.apply(Command::SetMode(Mode::PiNn)).unwrap_err();
+        assert_eq!(e.code(), "not_trained");
+        assert_eq!(s.status().mode, Mode::PiLffc);
+        assert!(s.apply(Command::SetMode(Mode::Pi)).is_ok());
+    }
+
+    #[test]
+    fn move_reaches_target_and_settles_in_every_pi_mode() {
+        for mode in [Mode::Pi, Mode::PiLffc] {
+            let (mut s, mut p) = started();
+            s.apply(Command::SetMode(mode)).unwrap();
+            s.apply(Command::Move {
+                target_um: [Some(10.0), Some(5.0)],
+            })
+            .unwrap();
+            assert!(s.status().servo);
+            let mut ev = Vec::new();
+            run(&mut s, &mut p, 20_000, &mut ev);
+            assert!(ev.contains(&StageEvent::MoveSettled), "{mode}: {ev:?}");
+            let st = s.status();
+            assert!((st.position_um[0] - 10.0).abs() < 0.05, "{mode} {st:?}");
+            assert!((st.position_um[1] - 5.0).abs() < 0.05, "{mode} {st:?}");
+            assert_eq!(st.on_target, [true, true]);
+            assert_eq!(st.activity, Activity::Idle);
+        }
+    }
+
+    #[test]
+    fn servo_on_is_bumpless() {
+        let (mut s, mut p) = started();
+        s.apply(Command::Drive { duty: [0.6, 0.4] }).unwrap();
+        run(&mut s, &mut p, 5_000, &mut Vec::new());
+        assert_eq!(s.status().duty, [0.6, 0.4]);
+        s.apply(Command::Servo(true)).unwrap();
+        let t = s.tick(Some(p.position_um), DT);
+        for a in 0..AXES {
+            assert!((t.duty[a] - s.status().duty[a]).abs() < 1e-3);
+            assert!((t.duty[a] - [0.6, 0.4][a]).abs() < 2e-3, "{:?}", t.duty);
+        }
+    }
+
+    #[test]
+    fn drive_ramps_instead_of_stepping() {
+        let (mut s, mut p) = started();
+        s.apply(Command::Drive { duty: [1.0, 0.0] }).unwrap();
+        let t = s.tick(Some(p.position_um), DT);
+        assert!(t.duty[0] <= cfg().drive_ramp_duty_per_s * DT + 1e-12);
+        run(&mut s, &mut p, 6_000, &mut Vec::new());
+        assert_eq!(s.status().duty, [1.0, 0.0]);
+    }
+
+    fn expect_fault(
+        s: &mut Stage,
+        p: &mut TestPlant,
+        measured: Option<Axes<f64>>,
+        kind: FaultKind,
+    ) {
+        s.apply(Command::Move {
+            target_um: [Some(12.0), Some(12.0)],
+        })
+        .unwrap();
+        run(s, p, 3_000, &mut Vec::new());
+        let duty_before = s.status().duty;
+        let t = s.tick(measured, DT);
+        assert_eq!(t.sample.fault, Some(kind));
+        assert!(!t.sample.servo);
+        // No violent jump: at most one ramp step towards the safe duty.
+        let step = cfg().safe_ramp_duty_per_s * DT + 1e-12;
+        for a in 0..AXES {
+            assert!((t.duty[a] - duty_before[a]).abs() <= step);
+        }
+        let mut ev = vec![t.event.unwrap()];
+        run(s, p, 100, &mut ev);
+        assert!(ev.contains(&StageEvent::Fault(kind)), "{ev:?}");
+        // Latched: motion refused until reset; the duty keeps ramping to the safe duty.
+        let e = s
+            .apply(Command::Move {
+                target_um: [Some(5.0), None],
+            })
+            .unwrap_err();
+        assert_eq!(e.code(), "fault");
+        assert_eq!(s.apply(Command::Servo(true)).unwrap_err().code(), "fault");
+        run(s, p, 20_000, &mut Vec::new());
+        assert_eq!(s.status().duty, [cfg().safe_duty; AXES]);
+        assert_eq!(s.status().fault, Some(kind));
+        s.apply(Command::Reset).unwrap();
+        run(s, p, 10, &mut Vec::new());
+        assert_eq!(s.status().fault, None);
+        assert!(!s.status().servo);
+        s.apply(Command::Move {
+            target_um: [Some(5.0), None],
+        })
+        .unwrap();
+    }
+
+    #[test]
+    fn encoder_faults_latch_until_reset() {
+        let (mut s, mut p) = started();
+        expect_fault(&mut s, &mut p, None, FaultKind::EncoderRead);
+        let (mut s, mut p) = started();
+        expect_fault(
+            &mut s,
+            &mut p,
+            Some([f64::NAN, 1.0]),
+            FaultKind::EncoderNonFinite,
+        );
+        let (mut s, mut p) = started();
+        let mut far = p.position_um;
+        far[1] += 2.0; // 2 µm in 0.1 ms = 20 mm/s > 6.1 mm/s
+        expect_fault(&mut s, &mut p, Some(far), FaultKind::EncoderJump);
+    }
+
+    #[test]
+    fn a_legal_fast_motion_is_no_jump() {
+        let (mut s, p) = started();
+        let mut pos = p.position_um;
+        for _ in 0..100 {
+            pos[0] += 0.5; // 5 mm/s
+            s.tick(Some(pos), DT);
+        }
+        assert_eq!(s.status().fault, None);
+    }
+
+    #[test]
+    fn daemon_faults_latch() {
+        let (mut s, mut p) = started();
+        s.apply(Command::Fault(FaultKind::MissedDeadlines)).unwrap();
+        let mut ev = Vec::new();
+        run(&mut s, &mut p, 10, &mut ev);
+        assert_eq!(ev, vec![StageEvent::Fault(FaultKind::MissedDeadlines)]);
+        assert_eq!(s.status().fault, Some(FaultKind::MissedDeadlines));
+    }
+
+    #[test]
+    fn circle_track_reports_errors() {
+        let (mut s, mut p) = started();
+        let traj = Trajectory::Circle {
+            radius_um: 5.0,
+            freq_hz: 2.0,
+            center_um: [9.0, 9.0],
+            cycles: 1.0,
+        };
+        s.apply(Command::Track(traj)).unwrap();
+        assert_eq!(
+            s.apply(Command::Move {
+                target_um: [Some(5.0), None]
+            })
+            .unwrap_err()
+            .code(),
+            "busy"
+        );
+        let mut ev = Vec::new();
+        run(&mut s, &mut p, 40_000, &mut ev);
+        let done = ev
+            .iter()
+            .find_map(|e| match e {
+                StageEvent::TrackDone {
+                    max_error_um,
+                    rms_error_um,
+                } => Some((*max_error_um, *rms_error_um)),
+                _ => None,
+            })
+            .expect("TrackDone");
+        for a in 0..AXES {
+            assert!(done.0[a] > 0.0 && done.0[a] < 2.0, "{done:?}");
+            assert!(done.1[a] > 0.0 && done.1[a] <= done.0[a]);
+        }
+        let bad = Trajectory::Circle {
+            radius_um: 9.0,
+            freq_hz: 2.0,
+            center_um: [9.0, 9.0],
+            cycles: 1.0,
+        };
+        assert_eq!(
+            s.apply(Command::Track(bad)).unwrap_err().code(),
+            "out_of_range"
+        );
+    }
+
+    #[test]
+    fn calibration_measures_the_plant() {
+        let (mut s, mut p) = started();
+        s.apply(Command::Calibrate).unwrap();
+        let mut ev = Vec::new();
+        run(&mut s, &mut p, 60_000, &mut ev);
+        let lffc = ev
+            .iter()
+            .find_map(|e| match e {
+                StageEvent::CalibrationDone { lffc } => Some(*lffc),
+                _ => None,
+            })
+            .expect("CalibrationDone");
+        for l in lffc {
+            // The test plant: duty = sqrt(pos / 30).
+            assert!(
+                (l.dv_min - (l.b_min_um / 30.0).sqrt()).abs() < 2e-3,
+                "{l:?}"
+            );
+            assert!(
+                (l.dv_max - (l.b_max_um / 30.0).sqrt()).abs() < 2e-3,
+                "{l:?}"
+            );
+        }
+        assert_eq!(s.status().lffc, lffc);
+    }
+
+    #[test]
+    fn training_runs_reports_and_stops() {
+        let mut c = cfg();
+        c.train.sse_window = 20;
+        c.train.plateau_stop = false;
+        let mut s = Stage::new(&c, 3);
+        let mut p = TestPlant::new();
+        run(&mut s, &mut p, 10, &mut Vec::new());
+        s.apply(Command::StartTraining {
+            axes: [true, true],
+            budget_s: 100.0,
+        })
+        .unwrap();
+        assert!(s.status().training);
+        assert_eq!(s.apply(Command::Calibrate).unwrap_err().code(), "busy");
+        let mut ev = Vec::new();
+        run(&mut s, &mut p, 30_000, &mut ev);
+        assert!(
+            ev.iter().any(|e| matches!(e, StageEvent::TrainProgress(_))),
+            "{ev:?}"
+        );
+        s.apply(Command::StopTraining).unwrap();
+        run(&mut s, &mut p, 10, &mut ev);
+        assert!(ev.iter().any(|e| matches!(
+            e,
+            StageEvent::TrainDone {
+                reason: TrainStopReason::Requested,
+                ..
+            }
+        )));
+        let st = s.status();
+        assert!(!st.training && st.trained && st.servo);
+        s.apply(Command::SetMode(Mode::PiNn)).unwrap();
+    }
+
+    #[test]
+    fn weights_are_swapped_and_snapshot() {
+        let (mut s, p) = started();
+        let fresh = Compensator::new(&NnConfig::default(), 99);
+        s.apply(Command::LoadWeights(Box::new(fresh.clone())))
+            .unwrap();
+        let t = s.tick(Some(p.position_um), DT);
+        let old = t.weights.expect("old compensator handed back");
+        assert_eq!(*old, Compensator::new(&NnConfig::default(), 1));
+        assert_eq!(*s.compensator(), fresh);
+        s.apply(Command::SnapshotWeights).unwrap();
+        let snap = s.tick(Some(p.position_um), DT).weights.expect("snapshot");
+        assert_eq!(*snap, fresh);
+    }
+
+    #[test]
+    fn config_is_strict_and_defaulted() {
+        let c: StageConfig = serde_json::from_str("{}").unwrap();
+        assert_eq!(c, StageConfig::default());
+        assert!(c.validate().is_ok());
+        assert!(serde_json::from_str::<StageConfig>(r#"{"safe_duty_typo": 0.5}"#).is_err());
+        let c = StageConfig {
+            safe_duty: 1.5,
+            ..StageConfig::default()
+        };
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn sample_serializes_with_the_contract_names() {
+        let (mut s, p) = started();
+        let t = s.tick(Some(p.position_um), DT);
+        let v = serde_json::to_value(t.sample).unwrap();
+        for k in [
+            "t_s",
+            "reference_um",
+            "position_um",
+            "duty",
+            "lffc",
+            "nn",
+            "p",
+            "i",
+            "turning_um",
+            "mode",
+            "servo",
+            "training",
+            "fault",
+        ] {
+            assert!(v.get(k).is_some(), "{k}");
+        }
+        assert_eq!(v["mode"], "pi-lffc");
+        assert!(v["fault"].is_null());
+    }
+}
