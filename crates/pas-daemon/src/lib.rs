@@ -7,6 +7,9 @@
 //! # Layout
 //! - [`protocol`] — hello, requests with typed parameters, responses, events, error codes.
 //! - [`client`] — a blocking `std::net` client of the protocol.
+//! - [`config`] — TOML configuration, command-line flags, start-up checks.
+//! - [`control`] — the control thread: absolute deadlines, the tick, lateness, skipping.
+//! - [`recorder`] — the recorder thread writing MCAP (samples and events).
 //! - [`ring`] — lock-free fixed-capacity SPSC ring (commands in, samples/events out).
 //! - [`triple`] — triple buffer for the state snapshot the control thread publishes.
 //! - [`histogram`] — lock-free lateness histogram and loop counters.
@@ -21,8 +24,11 @@
 //! ```
 
 pub mod client;
+pub mod config;
+pub mod control;
 pub mod histogram;
 pub mod protocol;
+pub mod recorder;
 pub mod ring;
 pub mod rt;
 pub mod triple;

@@ -1,0 +1,463 @@
+//! The control thread: a dedicated OS thread that runs the stage at a fixed rate on absolute
+//! deadlines, and the lock-free plumbing between it and the rest of the daemon.
+//!
+//! One tick, in order:
+//! 1. read the plant (encoder → µm; a read error becomes `None`, an encoder fault);
+//! 2. apply the commands waiting in the command ring (each answered in the out ring);
+//! 3. `Stage::tick` (setpoints, controllers, limiter, fault detection);
+//! 4. write the duties to the plant (the simulator advances one period here);
+//! 5. publish the state snapshot (triple buffer);
+//! 6. push the sample to the recorder ring when recording (a full ring counts a drop);
+//! 7. push the tick's event, if any, to the out ring.
+//!
+//! The loop's time is its tick count × the period (`dt_s` is constant), so a late tick delays
+//! the control but never distorts it. Wall-clock lateness of each tick start against its
+//! absolute deadline goes into the [`LoopStats`] histogram. After a tick that ends past the
+//! next deadline, the missed deadlines are skipped and counted — never made up by a burst of
+//! catch-up ticks; too many in a row latch a `missed_deadlines` fault.
+//!
+//! Nothing in [`ControlLoop::tick_once`] allocates, locks, logs or does I/O other than the
+//! plant's: `tests/no_alloc.rs` runs it under a counting allocator. Whatever heap the stage
+//! hands back travels out through the out ring and is dropped on the other side.
+
+use crate::histogram::LoopStats;
+use crate::protocol::RtStatus;
+use crate::ring::{self, Consumer, Producer};
+use crate::rt::{self, RtConfig};
+use crate::triple::{self, triple_buffer};
+use pas_core::compensator::Compensator;
+use pas_core::stage::{Command, CommandError, FaultKind, Sample, Stage, StageEvent, StageStatus};
+use pas_plant::Plant;
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
+use std::sync::Arc;
+
+/// Capacity of the command ring. The bridge keeps fewer commands than this outstanding.
+pub const COMMAND_RING: usize = 256;
+
+/// Capacity of the out ring (replies, events, returned heap): ≥ the command ring plus one
+/// event per tick for the bridge's longest wake-up interval.
+pub const OUT_RING: usize = 8192;
+
+/// A command for the control thread, tagged so its reply can be matched.
+#[derive(Debug)]
+pub struct ControlMsg {
+    /// Sequence number chosen by the sender.
+    pub seq: u64,
+    /// The stage command.
+    pub cmd: Command,
+}
+
+/// What leaves the control thread besides samples and the snapshot.
+#[derive(Debug)]
+pub enum Outgoing {
+    /// The stage's answer to command `seq`.
+    Reply {
+        /// The command's sequence number.
+        seq: u64,
+        /// `Stage::apply`'s verdict.
+        result: Result<(), CommandError>,
+        /// A refused command comes back whole, so that heap it carries (the compensator of
+        /// a refused `LoadWeights`) is freed outside the control thread.
+        refused: Option<Command>,
+    },
+    /// A compensator leaving the stage, to be dropped or used outside the control thread:
+    /// the snapshot asked for by `SnapshotWeights`, or the one replaced by `LoadWeights`.
+    Weights {
+        /// Sequence number of the weights command applied in the tick that returned it.
+        seq: Option<u64>,
+        /// The compensator.
+        weights: Box<Compensator>,
+    },
+    /// Something that happened in a tick.
+    Event {
+        /// Loop time of the tick, s.
+        t_s: f64,
+        /// The event.
+        event: StageEvent,
+    },
+}
+
+/// The state snapshot published every tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Snapshot {
+    /// The stage's status.
+    pub status: StageStatus,
+    /// Loop time, s.
+    pub t_s: f64,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Whether the last plant read failed.
+    pub read_failed: bool,
+}
+
+/// Counters and flags shared between the control thread and the rest of the daemon.
+pub struct LoopShared {
+    /// Lateness histogram, ticks, missed deadlines.
+    pub stats: LoopStats,
+    /// Whether samples go to the recorder ring (set by the recorder).
+    pub recording: AtomicBool,
+    /// Push one sample in this many ticks (≥ 1).
+    pub decimation: AtomicU32,
+    /// Samples the recorder ring could not take.
+    pub dropped_samples: AtomicU64,
+    /// Out-ring items the bridge could not take (should stay 0).
+    pub dropped_out: AtomicU64,
+    /// Asks the real-time loop to stop.
+    pub stop: AtomicBool,
+}
+
+impl Default for LoopShared {
+    fn default() -> Self {
+        LoopShared {
+            stats: LoopStats::new(),
+            recording: AtomicBool::new(false),
+            decimation: AtomicU32::new(1),
+            dropped_samples: AtomicU64::new(0),
+            dropped_out: AtomicU64::new(0),
+            stop: AtomicBool::new(false),
+        }
+    }
+}
+
+/// The other ends of the control loop's rings, for the non-real-time side.
+pub struct ControlEnds {
+    /// Commands in.
+    pub commands: Producer<ControlMsg>,
+    /// Replies and events out.
+    pub out: Consumer<Outgoing>,
+    /// Samples out (for the recorder).
+    pub samples: Consumer<Sample>,
+    /// The state snapshot.
+    pub snapshot: triple::Reader<Snapshot>,
+    /// Shared counters and flags.
+    pub shared: Arc<LoopShared>,
+}
+
+/// Loop parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoopConfig {
+    /// Period, ns.
+    pub period_ns: u64,
+    /// Consecutive skipped deadlines that latch a fault.
+    pub missed_deadline_fault: u64,
+    /// Capacity of the sample ring.
+    pub sample_ring: usize,
+}
+
+/// The control loop: the plant, the stage and the thread's ends of the rings.
+pub struct ControlLoop {
+    plant: Box<dyn Plant>,
+    stage: Stage,
+    period_ns: u64,
+    dt_s: f64,
+    commands: Consumer<ControlMsg>,
+    out: Producer<Outgoing>,
+    samples: Producer<Sample>,
+    snapshot: triple::Writer<Snapshot>,
+    shared: Arc<LoopShared>,
+    missed_deadline_fault: u64,
+    consecutive_missed: u64,
+    deadline_fault_sent: bool,
+    decimation_count: u32,
+    ticks: u64,
+}
+
+impl ControlLoop {
+    /// A loop around `plant` and `stage`, with its rings allocated now.
+    pub fn new(plant: Box<dyn Plant>, stage: Stage, cfg: LoopConfig) -> (ControlLoop, ControlEnds) {
+        let (cmd_tx, cmd_rx) = ring::channel(COMMAND_RING);
+        let (out_tx, out_rx) = ring::channel(OUT_RING);
+        let (sample_tx, sample_rx) = ring::channel(cfg.sample_ring);
+        let (snap_w, snap_r) = triple_buffer(Snapshot {
+            status: stage.status(),
+            t_s: 0.0,
+            ticks: 0,
+            read_failed: false,
+        });
+        let shared = Arc::new(LoopShared::default());
+        let lp = ControlLoop {
+            plant,
+            stage,
+            period_ns: cfg.period_ns,
+            dt_s: cfg.period_ns as f64 * 1e-9,
+            commands: cmd_rx,
+            out: out_tx,
+            samples: sample_tx,
+            snapshot: snap_w,
+            shared: shared.clone(),
+            missed_deadline_fault: cfg.missed_deadline_fault.max(1),
+            consecutive_missed: 0,
+            deadline_fault_sent: false,
+            decimation_count: 0,
+            ticks: 0,
+        };
+        let ends = ControlEnds {
+            commands: cmd_tx,
+            out: out_rx,
+            samples: sample_rx,
+            snapshot: snap_r,
+            shared,
+        };
+        (lp, ends)
+    }
+
+    /// The stage (for tests and experiments between ticks).
+    pub fn stage(&self) -> &Stage {
+        &self.stage
+    }
+
+    fn send_out(&mut self, item: Outgoing) {
+        if let Err(item) = self.out.push(item) {
+            self.shared.dropped_out.fetch_add(1, Ordering::Relaxed);
+            // Never free heap on this thread: a compensator that cannot leave is kept by
+            // leaking it (the out ring is sized so that this does not happen).
+            match item {
+                Outgoing::Weights { weights, .. } => std::mem::forget(weights),
+                Outgoing::Reply {
+                    refused: Some(cmd), ..
+                } => std::mem::forget(cmd),
+                _ => {}
+            }
+        }
+    }
+
+    /// One tick of the loop body (no waiting). Allocation-free.
+    pub fn tick_once(&mut self) {
+        let measured = self.plant.read_positions().ok();
+        let mut weights_seq = None;
+        while let Some(msg) = self.commands.pop() {
+            // At most one weights command per tick, so the compensator the tick hands back
+            // is known to answer it; later commands wait for the next tick.
+            let carries_weights =
+                matches!(msg.cmd, Command::LoadWeights(_) | Command::SnapshotWeights);
+            // Validate first so that a refused command is handed back, not dropped here.
+            let (result, refused) = match self.stage.validate(&msg.cmd) {
+                Ok(()) => (self.stage.apply(msg.cmd), None),
+                Err(e) => (Err(e), Some(msg.cmd)),
+            };
+            if carries_weights && result.is_ok() {
+                weights_seq = Some(msg.seq);
+            }
+            self.send_out(Outgoing::Reply {
+                seq: msg.seq,
+                result,
+                refused,
+            });
+            if carries_weights {
+                break;
+            }
+        }
+        let tick = self.stage.tick(measured, self.dt_s);
+        if self.plant.write_duties(tick.duty).is_err() {
+            // Latched now; the next tick ramps the output to the safe duty.
+            let _ = self.stage.apply(Command::Fault(FaultKind::PlantWrite));
+        }
+        self.ticks += 1;
+        self.shared.stats.count_tick();
+        self.snapshot.publish(Snapshot {
+            status: self.stage.status(),
+            t_s: tick.sample.t_s,
+            ticks: self.ticks,
+            read_failed: measured.is_none(),
+        });
+        if self.shared.recording.load(Ordering::Relaxed) {
+            self.decimation_count += 1;
+            if self.decimation_count >= self.shared.decimation.load(Ordering::Relaxed).max(1) {
+                self.decimation_count = 0;
+                if self.samples.push(tick.sample).is_err() {
+                    self.shared.dropped_samples.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        } else {
+            self.decimation_count = 0;
+        }
+        if let Some(weights) = tick.weights {
+            self.send_out(Outgoing::Weights {
+                seq: weights_seq,
+                weights,
+            });
+        }
+        if let Some(event) = tick.event {
+            self.send_out(Outgoing::Event {
+                t_s: tick.sample.t_s,
+                event,
+            });
+        }
+    }
+
+    /// Runs `n` ticks back to back, without a clock (tests, benchmarks, experiments: the
+    /// simulator advances one period per tick whatever the wall clock says).
+    pub fn run_ticks(&mut self, n: u64) {
+        for _ in 0..n {
+            self.tick_once();
+        }
+    }
+
+    /// Accounts for the deadlines between `deadline_ns` and `now_ns` that were missed, and
+    /// returns the next deadline to wait for. Latches a fault after too many in a row.
+    fn skip_missed(&mut self, mut deadline_ns: u64, now_ns: u64) -> u64 {
+        if now_ns > deadline_ns {
+            let skipped = (now_ns - deadline_ns) / self.period_ns + 1;
+            deadline_ns += skipped * self.period_ns;
+            self.shared.stats.count_missed(skipped);
+            self.consecutive_missed += skipped;
+            if self.consecutive_missed >= self.missed_deadline_fault && !self.deadline_fault_sent {
+                self.deadline_fault_sent = true;
+                let _ = self.stage.apply(Command::Fault(FaultKind::MissedDeadlines));
+            }
+        } else {
+            self.consecutive_missed = 0;
+            self.deadline_fault_sent = false;
+        }
+        deadline_ns
+    }
+
+    /// Runs on absolute deadlines until `shared.stop` is set, then puts the plant into its
+    /// safe state. Call on the dedicated thread after [`rt::apply_to_current_thread`].
+    pub fn run_realtime(&mut self, spin_us: u32) {
+        let spin_ns = u64::from(spin_us) * 1000;
+        let mut deadline = rt::now_ns() + self.period_ns;
+        while !self.shared.stop.load(Ordering::Relaxed) {
+            rt::wait_until_ns(deadline, spin_ns);
+            let start = rt::now_ns();
+            self.shared
+                .stats
+                .record_lateness(start.saturating_sub(deadline));
+            self.tick_once();
+            deadline += self.period_ns;
+            deadline = self.skip_missed(deadline, rt::now_ns());
+        }
+        let _ = self.plant.safe_state();
+    }
+
+    /// Starts the control thread: applies the real-time settings, then runs until stopped.
+    /// Returns the join handle (yielding the loop back) and what the settings obtained.
+    pub fn spawn(
+        mut self,
+        rt_cfg: RtConfig,
+    ) -> std::io::Result<(std::thread::JoinHandle<ControlLoop>, RtStatus)> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let handle = std::thread::Builder::new()
+            .name("pas-control".into())
+            .spawn(move || {
+                let st = rt::apply_to_current_thread(&rt_cfg);
+                let _ = tx.send(st);
+                self.run_realtime(rt_cfg.spin_us);
+                self
+            })?;
+        let st = rx.recv().unwrap_or_default();
+        Ok((handle, st))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use pas_core::stage::StageConfig;
+    use pas_plant::sim::{SimConfig, SimPlant};
+
+    fn make(period_ns: u64) -> (ControlLoop, ControlEnds) {
+        let dt = period_ns as f64 * 1e-9;
+        let plant = SimPlant::new(&SimConfig::default(), dt, 7);
+        let stage = Stage::new(&StageConfig::default(), 7);
+        ControlLoop::new(
+            Box::new(plant),
+            stage,
+            LoopConfig {
+                period_ns,
+                missed_deadline_fault: 5,
+                sample_ring: 1024,
+            },
+        )
+    }
+
+    #[test]
+    fn commands_are_answered_and_time_is_ticks_times_period() {
+        let (mut lp, mut ends) = make(100_000);
+        lp.run_ticks(10);
+        ends.commands
+            .push(ControlMsg {
+                seq: 1,
+                cmd: Command::Servo(true),
+            })
+            .unwrap();
+        ends.commands
+            .push(ControlMsg {
+                seq: 2,
+                cmd: Command::Move {
+                    target_um: [Some(99.0), None],
+                },
+            })
+            .unwrap();
+        lp.run_ticks(1);
+        match ends.out.pop() {
+            Some(Outgoing::Reply { seq: 1, result, .. }) => assert!(result.is_ok()),
+            other => panic!("{other:?}"),
+        }
+        match ends.out.pop() {
+            Some(Outgoing::Reply { seq: 2, result, .. }) => {
+                assert_eq!(result.unwrap_err().code(), "out_of_range")
+            }
+            other => panic!("{other:?}"),
+        }
+        let snap = ends.snapshot.read();
+        assert_eq!(snap.ticks, 11);
+        assert!((snap.t_s - 11.0 * 1e-4).abs() < 1e-12);
+        assert!(snap.status.servo);
+    }
+
+    #[test]
+    fn samples_flow_only_while_recording_and_drops_are_counted() {
+        let (mut lp, mut ends) = make(100_000);
+        lp.run_ticks(5);
+        assert!(ends.samples.pop().is_none());
+        ends.shared.recording.store(true, Ordering::Relaxed);
+        ends.shared.decimation.store(2, Ordering::Relaxed);
+        lp.run_ticks(10);
+        assert_eq!(ends.samples.len(), 5);
+        ends.shared.decimation.store(1, Ordering::Relaxed);
+        lp.run_ticks(2000);
+        assert_eq!(ends.samples.len(), 1024);
+        assert_eq!(
+            ends.shared.dropped_samples.load(Ordering::Relaxed),
+            2000 - (1024 - 5)
+        );
+    }
+
+    #[test]
+    fn missed_deadlines_are_skipped_counted_and_latch_a_fault() {
+        let (mut lp, ends) = make(100_000);
+        lp.run_ticks(3);
+        // On time: no skip.
+        assert_eq!(lp.skip_missed(1_000_000, 999_000), 1_000_000);
+        assert_eq!(ends.shared.stats.missed_deadlines(), 0);
+        // 2.5 periods past the deadline: three deadlines skipped, the next one is in the future.
+        let next = lp.skip_missed(1_000_000, 1_250_000);
+        assert_eq!(next, 1_300_000);
+        assert_eq!(ends.shared.stats.missed_deadlines(), 3);
+        assert!(lp.stage().status().fault.is_none());
+        // Two more: five in a row reaches the threshold.
+        lp.skip_missed(1_300_000, 1_350_000);
+        lp.skip_missed(1_400_000, 1_450_000);
+        assert_eq!(lp.stage().status().fault, Some(FaultKind::MissedDeadlines));
+    }
+
+    #[test]
+    fn realtime_thread_runs_and_stops() {
+        let (lp, ends) = make(1_000_000);
+        let cfg = RtConfig {
+            sched_fifo_priority: 0,
+            mlockall: false,
+            ..RtConfig::default()
+        };
+        let (h, st) = lp.spawn(cfg).unwrap();
+        assert_eq!(st.timer_slack_ns, Some(1));
+        std::thread::sleep(std::time::Duration::from_millis(50));
+        ends.shared.stop.store(true, Ordering::Relaxed);
+        let lp = h.join().unwrap();
+        let ticks = ends.shared.stats.ticks();
+        assert!(ticks >= 10, "only {ticks} ticks in 50 ms at 1 kHz");
+        assert_eq!(lp.ticks, ticks);
+        assert_eq!(ends.shared.stats.samples(), ticks);
+    }
+}

@@ -1,0 +1,452 @@
+//! The recorder thread: takes the control thread's samples from their ring and the daemon's
+//! events from a channel and writes them into an MCAP file, so the control thread never
+//! touches a file.
+//!
+//! Two channels, JSON message encoding, each with a `jsonschema` schema (what Foxglove and the
+//! `mcap` Python package read without plugins):
+//! - `/pas/sample` — one message per tick (or per `decimation` ticks): the stage's `Sample`.
+//! - `/pas/event` — `{"event": ..., ...}`: accepted commands, mode changes, faults, training
+//!   progress, calibration results.
+//!
+//! Log time is the loop's time (tick count × period) in ns, so samples are evenly spaced
+//! whatever the wall clock did. The writer is flushed every `flush_interval_s` (the mcap
+//! `Writer::flush` ends the current chunk and flushes the file), so a killed daemon leaves a
+//! file readable up to the last flush; `record_stop` and shutdown call `finish`, which writes
+//! the summary and index and whose error is reported (the `Drop` of the writer would hide it).
+//!
+//! Samples are dropped only if the ring is full (the recorder fell seconds behind): the
+//! control thread counts them and `status` reports them.
+
+use crate::control::LoopShared;
+use crate::protocol::{ErrorBody, ErrorCode, RecordResult};
+use crate::ring::Consumer;
+use pas_core::stage::Sample;
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+/// Topic of the per-tick samples.
+pub const SAMPLE_TOPIC: &str = "/pas/sample";
+/// Topic of the events.
+pub const EVENT_TOPIC: &str = "/pas/event";
+
+/// JSON Schema of `/pas/sample` (the fields of `pas_core::stage::Sample`).
+pub const SAMPLE_SCHEMA: &str = r##"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "pas.Sample",
+  "description": "One control tick of the pas stage; [x, y] arrays, positions in um, duties 0..1.",
+  "type": "object",
+  "properties": {
+    "t_s": {"type": "number", "description": "loop time, s"},
+    "reference_um": {"$ref": "#/$defs/xy"},
+    "position_um": {"$ref": "#/$defs/xy"},
+    "duty": {"$ref": "#/$defs/xy"},
+    "lffc": {"$ref": "#/$defs/xy"},
+    "nn": {"$ref": "#/$defs/xy"},
+    "p": {"$ref": "#/$defs/xy"},
+    "i": {"$ref": "#/$defs/xy"},
+    "turning_um": {"$ref": "#/$defs/xy"},
+    "mode": {"type": "string"},
+    "servo": {"type": "boolean"},
+    "training": {"type": "boolean"},
+    "fault": {"type": ["string", "null"]}
+  },
+  "required": ["t_s", "reference_um", "position_um", "duty", "lffc", "nn", "p", "i",
+               "turning_um", "mode", "servo", "training", "fault"],
+  "$defs": {
+    "xy": {"type": "array", "items": {"type": "number"}, "minItems": 2, "maxItems": 2}
+  }
+}"##;
+
+/// JSON Schema of `/pas/event`.
+pub const EVENT_SCHEMA: &str = r##"{
+  "$schema": "https://json-schema.org/draft/2020-12/schema",
+  "title": "pas.Event",
+  "description": "Something that happened: command, mode_changed, fault, train_progress, ...",
+  "type": "object",
+  "properties": {
+    "event": {"type": "string"},
+    "t_s": {"type": "number", "description": "loop time, s"}
+  },
+  "required": ["event"],
+  "additionalProperties": true
+}"##;
+
+/// Requests to the recorder thread.
+pub enum RecorderMsg {
+    /// Open `path` (which must not exist) and record from now on.
+    Start {
+        /// Full path of the new file.
+        path: PathBuf,
+        /// Keep one sample in this many ticks.
+        decimation: u32,
+        /// The answer.
+        reply: tokio::sync::oneshot::Sender<Result<RecordResult, ErrorBody>>,
+    },
+    /// Finish the open recording.
+    Stop {
+        /// The answer.
+        reply: tokio::sync::oneshot::Sender<Result<RecordResult, ErrorBody>>,
+    },
+    /// An event line (a JSON object) at loop time `t_s`.
+    Event {
+        /// Loop time, s.
+        t_s: f64,
+        /// The JSON object.
+        json: String,
+    },
+    /// Finish any recording and end the thread.
+    Shutdown,
+}
+
+/// What `status` shows about the recorder.
+#[derive(Default)]
+pub struct RecorderShared {
+    /// Path of the open recording.
+    pub path: Mutex<Option<String>>,
+    /// Samples written to the current or last recording.
+    pub samples_written: AtomicU64,
+}
+
+struct Open {
+    writer: mcap::Writer<BufWriter<File>>,
+    path: PathBuf,
+    sample_channel: u16,
+    event_channel: u16,
+    sample_seq: u32,
+    event_seq: u32,
+    dropped_at_start: u64,
+    last_flush: Instant,
+}
+
+fn io_err(what: &str, path: &Path, e: impl std::fmt::Display) -> ErrorBody {
+    ErrorBody::new(ErrorCode::Io, format!("{what} {}: {e}", path.display()))
+}
+
+impl Open {
+    fn create(path: &Path, dropped_at_start: u64) -> Result<Open, ErrorBody> {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| io_err("cannot create record directory", dir, e))?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .map_err(|e| {
+                if e.kind() == std::io::ErrorKind::AlreadyExists {
+                    ErrorBody::new(
+                        ErrorCode::Io,
+                        format!(
+                            "recording {} already exists; choose another name",
+                            path.display()
+                        ),
+                    )
+                } else {
+                    io_err("cannot create recording", path, e)
+                }
+            })?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(None)
+            .profile("")
+            .library(concat!("pas-daemon ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::with_capacity(1 << 20, file))
+            .map_err(|e| io_err("cannot start recording", path, e))?;
+        let mk = |w: &mut mcap::Writer<BufWriter<File>>, name: &str, schema: &str, topic: &str| {
+            let sid = w.add_schema(name, "jsonschema", schema.as_bytes())?;
+            w.add_channel(sid, topic, "json", &BTreeMap::new())
+        };
+        let sample_channel = mk(&mut writer, "pas.Sample", SAMPLE_SCHEMA, SAMPLE_TOPIC)
+            .map_err(|e| io_err("cannot write recording", path, e))?;
+        let event_channel = mk(&mut writer, "pas.Event", EVENT_SCHEMA, EVENT_TOPIC)
+            .map_err(|e| io_err("cannot write recording", path, e))?;
+        Ok(Open {
+            writer,
+            path: path.to_path_buf(),
+            sample_channel,
+            event_channel,
+            sample_seq: 0,
+            event_seq: 0,
+            dropped_at_start,
+            last_flush: Instant::now(),
+        })
+    }
+
+    fn write(&mut self, channel: u16, seq: u32, t_s: f64, data: &[u8]) -> mcap::McapResult<()> {
+        let log_time = (t_s.max(0.0) * 1e9) as u64;
+        self.writer.write_to_known_channel(
+            &mcap::records::MessageHeader {
+                channel_id: channel,
+                sequence: seq,
+                log_time,
+                publish_time: log_time,
+            },
+            data,
+        )
+    }
+}
+
+/// The recorder thread's state.
+pub struct Recorder {
+    samples: Consumer<Sample>,
+    rx: Receiver<RecorderMsg>,
+    loop_shared: Arc<LoopShared>,
+    shared: Arc<RecorderShared>,
+    flush_interval: Duration,
+    open: Option<Open>,
+    buf: Vec<u8>,
+}
+
+impl Recorder {
+    /// A recorder reading `samples` and `rx`.
+    pub fn new(
+        samples: Consumer<Sample>,
+        rx: Receiver<RecorderMsg>,
+        loop_shared: Arc<LoopShared>,
+        flush_interval_s: f64,
+    ) -> (Recorder, Arc<RecorderShared>) {
+        let shared = Arc::new(RecorderShared::default());
+        (
+            Recorder {
+                samples,
+                rx,
+                loop_shared,
+                shared: shared.clone(),
+                flush_interval: Duration::from_secs_f64(flush_interval_s),
+                open: None,
+                buf: Vec::with_capacity(1024),
+            },
+            shared,
+        )
+    }
+
+    /// Starts the thread.
+    pub fn spawn(self) -> std::io::Result<std::thread::JoinHandle<()>> {
+        std::thread::Builder::new()
+            .name("pas-recorder".into())
+            .spawn(move || self.run())
+    }
+
+    fn run(mut self) {
+        loop {
+            match self.rx.recv_timeout(Duration::from_millis(5)) {
+                Ok(RecorderMsg::Start {
+                    path,
+                    decimation,
+                    reply,
+                }) => {
+                    let r = self.start(&path, decimation);
+                    let _ = reply.send(r);
+                }
+                Ok(RecorderMsg::Stop { reply }) => {
+                    let r = self.stop();
+                    let _ = reply.send(r);
+                }
+                Ok(RecorderMsg::Event { t_s, json }) => {
+                    self.drain_samples();
+                    if let Some(open) = &mut self.open {
+                        let seq = open.event_seq;
+                        open.event_seq = open.event_seq.wrapping_add(1);
+                        let ch = open.event_channel;
+                        if let Err(e) = open.write(ch, seq, t_s, json.as_bytes()) {
+                            eprintln!("pas-daemon: recorder: {e}");
+                        }
+                    }
+                }
+                Ok(RecorderMsg::Shutdown) | Err(RecvTimeoutError::Disconnected) => {
+                    if self.open.is_some() {
+                        match self.stop() {
+                            Ok(r) => eprintln!(
+                                "pas-daemon: recording {} finished ({} samples, {} dropped)",
+                                r.path, r.samples_written, r.dropped_samples
+                            ),
+                            Err(e) => eprintln!("pas-daemon: recorder: {e}"),
+                        }
+                    }
+                    return;
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+            self.drain_samples();
+            if let Some(open) = &mut self.open {
+                if open.last_flush.elapsed() >= self.flush_interval {
+                    open.last_flush = Instant::now();
+                    if let Err(e) = open.writer.flush() {
+                        eprintln!("pas-daemon: recorder: flush {}: {e}", open.path.display());
+                    }
+                }
+            }
+        }
+    }
+
+    fn drain_samples(&mut self) {
+        while let Some(sample) = self.samples.pop() {
+            let Some(open) = &mut self.open else {
+                continue;
+            };
+            self.buf.clear();
+            if serde_json::to_writer(&mut self.buf, &sample).is_err() {
+                continue;
+            }
+            let seq = open.sample_seq;
+            open.sample_seq = open.sample_seq.wrapping_add(1);
+            let ch = open.sample_channel;
+            match open.write(ch, seq, sample.t_s, &self.buf) {
+                Ok(()) => {
+                    self.shared.samples_written.fetch_add(1, Ordering::Relaxed);
+                }
+                Err(e) => eprintln!("pas-daemon: recorder: {e}"),
+            }
+        }
+    }
+
+    fn start(&mut self, path: &Path, decimation: u32) -> Result<RecordResult, ErrorBody> {
+        if let Some(open) = &self.open {
+            return Err(ErrorBody::new(
+                ErrorCode::Busy,
+                format!("already recording to {}", open.path.display()),
+            ));
+        }
+        // Samples queued before this start belong to no recording.
+        self.drain_samples();
+        let dropped = self.loop_shared.dropped_samples.load(Ordering::Relaxed);
+        let open = Open::create(path, dropped)?;
+        self.shared.samples_written.store(0, Ordering::Relaxed);
+        *self.shared.path.lock().unwrap_or_else(|e| e.into_inner()) =
+            Some(path.display().to_string());
+        self.open = Some(open);
+        self.loop_shared
+            .decimation
+            .store(decimation.max(1), Ordering::Relaxed);
+        self.loop_shared.recording.store(true, Ordering::Release);
+        Ok(RecordResult {
+            path: path.display().to_string(),
+            samples_written: 0,
+            dropped_samples: 0,
+        })
+    }
+
+    fn stop(&mut self) -> Result<RecordResult, ErrorBody> {
+        if self.open.is_none() {
+            return Err(ErrorBody::new(ErrorCode::BadRequest, "not recording"));
+        }
+        self.loop_shared.recording.store(false, Ordering::Release);
+        // The control thread may have pushed a last sample after seeing the flag.
+        std::thread::sleep(Duration::from_millis(1));
+        self.drain_samples();
+        let mut open = self.open.take().expect("checked above");
+        *self.shared.path.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        let dropped =
+            self.loop_shared.dropped_samples.load(Ordering::Relaxed) - open.dropped_at_start;
+        let path = open.path.display().to_string();
+        open.writer
+            .finish()
+            .map_err(|e| io_err("cannot finish recording", &open.path, e))?;
+        let file = open.writer.into_inner();
+        file.into_inner()
+            .map_err(|e| io_err("cannot write recording", &open.path, e.error()))?
+            .sync_all()
+            .map_err(|e| io_err("cannot sync recording", &open.path, e))?;
+        Ok(RecordResult {
+            path,
+            samples_written: self.shared.samples_written.load(Ordering::Relaxed),
+            dropped_samples: dropped,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{ControlLoop, LoopConfig};
+    use pas_core::stage::{Stage, StageConfig};
+    use pas_plant::sim::{SimConfig, SimPlant};
+    use std::sync::mpsc;
+
+    #[test]
+    fn records_samples_and_events_into_a_readable_mcap() {
+        let dir = tempfile::tempdir().unwrap();
+        let plant = SimPlant::new(&SimConfig::default(), 1e-4, 3);
+        let stage = Stage::new(&StageConfig::default(), 3);
+        let (mut lp, ends) = ControlLoop::new(
+            Box::new(plant),
+            stage,
+            LoopConfig {
+                period_ns: 100_000,
+                missed_deadline_fault: 100,
+                sample_ring: 4096,
+            },
+        );
+        let (tx, rx) = mpsc::channel();
+        let (rec, rshared) = Recorder::new(ends.samples, rx, ends.shared.clone(), 0.05);
+        let h = rec.spawn().unwrap();
+        let path = dir.path().join("t.mcap");
+        let (otx, orx) = tokio::sync::oneshot::channel();
+        tx.send(RecorderMsg::Start {
+            path: path.clone(),
+            decimation: 1,
+            reply: otx,
+        })
+        .unwrap();
+        orx.blocking_recv().unwrap().unwrap();
+        lp.run_ticks(1000);
+        tx.send(RecorderMsg::Event {
+            t_s: 0.1,
+            json: r#"{"event":"command","cmd":"move"}"#.into(),
+        })
+        .unwrap();
+        // A second start is refused while recording.
+        let (otx, orx) = tokio::sync::oneshot::channel();
+        tx.send(RecorderMsg::Start {
+            path: dir.path().join("u.mcap"),
+            decimation: 1,
+            reply: otx,
+        })
+        .unwrap();
+        assert_eq!(
+            orx.blocking_recv().unwrap().unwrap_err().code,
+            ErrorCode::Busy
+        );
+        let (otx, orx) = tokio::sync::oneshot::channel();
+        tx.send(RecorderMsg::Stop { reply: otx }).unwrap();
+        let r = orx.blocking_recv().unwrap().unwrap();
+        assert_eq!(r.samples_written, 1000);
+        assert_eq!(r.dropped_samples, 0);
+        assert!(rshared.path.lock().unwrap().is_none());
+        tx.send(RecorderMsg::Shutdown).unwrap();
+        h.join().unwrap();
+
+        let bytes = std::fs::read(&path).unwrap();
+        let mut samples = 0;
+        let mut events = 0;
+        let mut last_t = -1.0;
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.unwrap();
+            let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+            match m.channel.topic.as_str() {
+                SAMPLE_TOPIC => {
+                    samples += 1;
+                    let t = v["t_s"].as_f64().unwrap();
+                    assert!(t > last_t);
+                    last_t = t;
+                    assert_eq!(v["position_um"].as_array().unwrap().len(), 2);
+                    assert_eq!(m.channel.message_encoding, "json");
+                    assert_eq!(m.channel.schema.as_ref().unwrap().encoding, "jsonschema");
+                }
+                EVENT_TOPIC => {
+                    events += 1;
+                    assert_eq!(v["event"], "command");
+                }
+                t => panic!("unexpected topic {t}"),
+            }
+        }
+        assert_eq!((samples, events), (1000, 1));
+        // Existing files are never overwritten.
+        assert_eq!(Open::create(&path, 0).err().unwrap().code, ErrorCode::Io);
+    }
+}

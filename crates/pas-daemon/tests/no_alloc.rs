@@ -1,0 +1,146 @@
+//! Proof that the control loop body does not allocate: a counting global allocator, the real
+//! `ControlLoop` with the simulated plant, commands arriving through the ring, recording on,
+//! a move and a trajectory in progress — and zero allocations (or frees) after warm-up.
+//!
+//! Only allocations made on the thread under test are counted, so the test harness's own
+//! threads cannot disturb the count.
+
+use pas_core::stage::{Command, Stage, StageConfig, Trajectory};
+use pas_daemon::control::{ControlLoop, ControlMsg, LoopConfig, Outgoing};
+use pas_plant::sim::{SimConfig, SimPlant};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+struct Counting;
+
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+static FREES: AtomicU64 = AtomicU64::new(0);
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn counting() -> bool {
+    COUNTING.try_with(|c| c.get()).unwrap_or(false)
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if counting() {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        System.alloc(layout)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if counting() {
+            FREES.fetch_add(1, Ordering::Relaxed);
+        }
+        System.dealloc(ptr, layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if counting() {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        System.realloc(ptr, layout, new_size)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn measure<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
+    let a0 = ALLOCS.load(Ordering::Relaxed);
+    let f0 = FREES.load(Ordering::Relaxed);
+    COUNTING.with(|c| c.set(true));
+    let r = f();
+    COUNTING.with(|c| c.set(false));
+    (
+        r,
+        ALLOCS.load(Ordering::Relaxed) - a0,
+        FREES.load(Ordering::Relaxed) - f0,
+    )
+}
+
+#[test]
+fn control_loop_body_does_not_allocate() {
+    // The counter works (so a zero below means something).
+    let (v, allocs, _) = measure(|| vec![1u8; 16]);
+    assert_eq!((v.len(), allocs), (16, 1));
+
+    let period_ns = 100_000;
+    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, 11);
+    let stage = Stage::new(&StageConfig::default(), 11);
+    let (mut lp, mut ends) = ControlLoop::new(
+        Box::new(plant),
+        stage,
+        LoopConfig {
+            period_ns,
+            missed_deadline_fault: 1000,
+            sample_ring: 1 << 16,
+        },
+    );
+    ends.shared
+        .recording
+        .store(true, std::sync::atomic::Ordering::Relaxed);
+    // Warm-up: first ticks may initialise lazily.
+    lp.run_ticks(100);
+    while ends.samples.pop().is_some() {}
+
+    let mut send = |seq, cmd| {
+        ends.commands
+            .push(ControlMsg { seq, cmd })
+            .expect("command ring has room");
+    };
+    send(1, Command::Servo(true));
+    send(
+        2,
+        Command::Move {
+            target_um: [Some(10.0), Some(6.0)],
+        },
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(3000));
+    assert_eq!(
+        (allocs, frees),
+        (0, 0),
+        "servo on + move: allocations in the tick"
+    );
+
+    send(
+        3,
+        Command::Track(Trajectory::Circle {
+            radius_um: 3.0,
+            freq_hz: 5.0,
+            center_um: [9.0, 9.0],
+            cycles: 1.0,
+        }),
+    );
+    // An out-of-range move is refused inside the loop: still no allocation.
+    send(
+        4,
+        Command::Move {
+            target_um: [Some(500.0), None],
+        },
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(5000));
+    assert_eq!(
+        (allocs, frees),
+        (0, 0),
+        "trajectory: allocations in the tick"
+    );
+
+    // Everything came out: replies for all four commands, samples recorded.
+    let mut replies = 0;
+    let mut refused = 0;
+    while let Some(o) = ends.out.pop() {
+        if let Outgoing::Reply { result, .. } = o {
+            replies += 1;
+            if result.is_err() {
+                refused += 1;
+            }
+        }
+    }
+    assert_eq!((replies, refused), (4, 1));
+    assert_eq!(ends.samples.len(), 8000);
+    assert!(lp.stage().status().servo);
+}
