@@ -293,6 +293,22 @@ impl Compensator {
         axes_mask: Axes<bool>,
     ) -> usize {
         let lr = self.cfg.learning_rate;
+        self.learn_with_rate(reference_n, turning_n, error_n, axes_mask, lr)
+    }
+
+    /// [`Compensator::learn`] with an explicit learning rate instead of the configured one
+    /// (the trainer scales it when it batches updates).
+    pub fn learn_with_rate(
+        &mut self,
+        reference_n: Axes<f64>,
+        turning_n: Axes<f64>,
+        error_n: Axes<f64>,
+        axes_mask: Axes<bool>,
+        lr: f64,
+    ) -> usize {
+        if !(lr.is_finite() && lr > 0.0) {
+            return 0;
+        }
         let mut e = [0.0; AXES];
         let mut use_axis = [false; AXES];
         for axis in 0..AXES {

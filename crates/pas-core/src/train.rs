@@ -27,6 +27,21 @@
 //! 4. **Settle** for [`TrainConfig::settle_s`] at `ref`, then measure `e = ref_n − act_n`
 //!    (eqs 16–17), make one BPG update ([`Compensator::learn`]).
 //!
+//! **Sweeps** ([`TrainConfig::sweep_cycles`], trajectory pairs only): before the final ramp
+//! to `ref`, the axis swings between `TV` and the other extreme that many full cycles, one
+//! half-cosine ramp per half-cycle — the motion of a sine trajectory — learning along the way.
+//!
+//! **Deferred updates** ([`TrainConfig::deferred_updates`]): the BPG updates go to a copy of
+//! the networks (the learner) with the learning rate scaled by
+//! `ramp_learn_interval_s / step_ramp_s`, and the learner is copied into the compensator the
+//! stage uses at the end of each ramp (at a turning point of the motion) and after each settled
+//! measurement. On a hysteretic plant an update applied immediately changes the duty while
+//! the step is under way; the small back-and-forth corrections create minor loops, so the
+//! error measured next no longer belongs to the (ref, TV) state being learned, and the net
+//! ends up *chasing* the error (low SSE while training, poor model) instead of fitting the
+//! inverse. Deferring makes each ramp one averaged gradient step on an unchanged feedforward.
+//! The copy is a plain copy of fixed-size arrays (no allocation).
+//!
 //! A repetition re-executes the whole sequence (approach, step, settle): repeating only the
 //! BPG update on a held step would learn from a plant state that the previous updates have
 //! already moved along a minor loop. After [`TrainConfig::repetitions`] repetitions (the paper:
@@ -179,6 +194,15 @@ pub struct TrainConfig {
     pub plateau_reports: u32,
     /// Relative improvement of the best SSE that resets the plateau count.
     pub plateau_rel: f64,
+    /// Apply the BPG updates (`false` = an evaluation run: the same schedule and SSE reports,
+    /// weights unchanged).
+    pub learn: bool,
+    /// Trajectory pairs: full cycles swept between the two extremes (tv → other → tv, each
+    /// half-cycle one ramp of `step_ramp_s`) before the final ramp to `ref` (0 = none).
+    pub sweep_cycles: u32,
+    /// Make the BPG updates on a copy of the networks and hand them to the compensator the
+    /// stage uses only at the end of each ramp (see the module docs).
+    pub deferred_updates: bool,
 }
 
 impl Default for TrainConfig {
@@ -204,6 +228,9 @@ impl Default for TrainConfig {
             plateau_stop: true,
             plateau_reports: 20,
             plateau_rel: 0.01,
+            learn: true,
+            sweep_cycles: 2,
+            deferred_updates: true,
         }
     }
 }
@@ -218,6 +245,8 @@ impl TrainConfig {
             repetitions: PAPER_REPETITIONS,
             step_ramp_s: 0.0,
             ramp_learn_interval_s: 0.0,
+            sweep_cycles: 0,
+            deferred_updates: false,
             ..TrainConfig::default()
         }
     }
@@ -301,6 +330,15 @@ pub struct Trainer {
     /// Time since the last ramp update, s.
     since_learn_s: f64,
     repetition: u32,
+    /// Current ramp: from, to (µm per axis) and ramps left after it.
+    seg_from_um: Axes<f64>,
+    seg_to_um: Axes<f64>,
+    segments_left: u32,
+    /// The copy the BPG updates go to when `deferred_updates` is set.
+    learner: Option<Compensator>,
+    /// Learning-rate factor of deferred updates: 1 / (updates per ramp), so that one ramp's
+    /// batch moves the weights as far as one immediate update would.
+    deferred_scale: f64,
     last_reference_um: Axes<f64>,
     elapsed_s: f64,
     measurements: u64,
@@ -345,6 +383,11 @@ impl Trainer {
             within_s: 0.0,
             since_learn_s: 0.0,
             repetition: 0,
+            seg_from_um: [0.0; AXES],
+            seg_to_um: [0.0; AXES],
+            segments_left: 0,
+            learner: None,
+            deferred_scale: 1.0,
             last_reference_um: [0.0; AXES],
             elapsed_s: 0.0,
             measurements: 0,
@@ -359,6 +402,10 @@ impl Trainer {
             t.set[k] = t.draw_pair();
         }
         t.set_len = t.cfg.set_size;
+        if t.cfg.ramp_learn_interval_s > 0.0 && t.cfg.step_ramp_s > 0.0 {
+            t.deferred_scale =
+                (t.cfg.ramp_learn_interval_s / t.cfg.step_ramp_s).clamp(f64::MIN_POSITIVE, 1.0);
+        }
         t
     }
 
@@ -475,6 +522,45 @@ impl Trainer {
         }
     }
 
+    /// Starts the ramps of a repetition at `TV`.
+    fn begin_ramps(&mut self) {
+        let sweeps = match self.cfg.pairs {
+            PairDistribution::Trajectory => self.cfg.sweep_cycles,
+            PairDistribution::Uniform => 0,
+        };
+        self.seg_from_um = self.pair.turning_um;
+        if sweeps > 0 {
+            self.seg_to_um = self.pair.pre_um;
+            self.segments_left = 2 * sweeps;
+        } else {
+            self.seg_to_um = self.pair.reference_um;
+            self.segments_left = 0;
+        }
+        self.enter(State::Ramp);
+    }
+
+    /// Moves to the next ramp of the sweep (the last one ends at `ref`).
+    fn next_ramp(&mut self) {
+        self.segments_left -= 1;
+        self.seg_from_um = self.seg_to_um;
+        self.seg_to_um = if self.segments_left == 0 {
+            self.pair.reference_um
+        } else if self.segments_left & 1 == 0 {
+            self.pair.pre_um
+        } else {
+            self.pair.turning_um
+        };
+        self.enter(State::Ramp);
+    }
+
+    /// Hands the learner's networks to the compensator the stage uses (deferred updates).
+    fn commit(&self, comp: &mut Compensator) {
+        if let Some(l) = &self.learner {
+            // A plain copy of fixed-size arrays: no allocation.
+            comp.clone_from(l);
+        }
+    }
+
     /// Reference and phase the current state asks for.
     fn command(&self) -> (Axes<f64>, Axes<TrainPhase>) {
         let mut r = self.hold_um;
@@ -494,7 +580,7 @@ impl Trainer {
                     } else {
                         1.0
                     };
-                    p.turning_um[axis] + s * (p.reference_um[axis] - p.turning_um[axis])
+                    self.seg_from_um[axis] + s * (self.seg_to_um[axis] - self.seg_from_um[axis])
                 }
                 State::Settle => {
                     ph[axis] = TrainPhase::Step;
@@ -523,7 +609,15 @@ impl Trainer {
             e[axis] = ref_n[axis] - self.workspace.normalize(axis, position_um[axis]);
             ok[axis] &= e[axis].is_finite();
         }
-        comp.learn(ref_n, turning_n, e, ok);
+        if self.cfg.learn {
+            match self.learner.as_mut() {
+                Some(l) => {
+                    let lr = l.config().learning_rate * self.deferred_scale;
+                    l.learn_with_rate(ref_n, turning_n, e, ok, lr)
+                }
+                None => comp.learn(ref_n, turning_n, e, ok),
+            };
+        }
         for axis in 0..AXES {
             if ok[axis] {
                 self.sse_acc[axis] += e[axis] * e[axis];
@@ -547,6 +641,9 @@ impl Trainer {
             self.reports_without_improvement += 1;
         }
         comp.stats_mut().last_sse = self.sse_acc;
+        if let Some(l) = self.learner.as_mut() {
+            l.stats_mut().last_sse = self.sse_acc;
+        }
         self.sse_acc = [0.0; AXES];
         self.window_count = 0;
         Some(report)
@@ -585,6 +682,9 @@ impl Trainer {
                 };
             }
             self.last_reference_um = self.hold_um;
+            if self.cfg.deferred_updates && self.cfg.learn {
+                self.learner = Some(comp.clone());
+            }
             self.pair = self.next_pair();
             self.begin_repetition();
         }
@@ -594,6 +694,9 @@ impl Trainer {
         }
         self.elapsed_s += dt_s;
         comp.stats_mut().elapsed_s += dt_s;
+        if let Some(l) = self.learner.as_mut() {
+            l.stats_mut().elapsed_s += dt_s;
+        }
         self.state_s += dt_s;
         let (applied, _) = self.command();
         match self.state {
@@ -612,7 +715,7 @@ impl Trainer {
                     if self.state == State::PreApproach {
                         self.enter(State::Approach);
                     } else {
-                        self.enter(State::Ramp);
+                        self.begin_ramps();
                     }
                 }
             }
@@ -628,7 +731,12 @@ impl Trainer {
                     }
                 }
                 if self.state_s >= self.cfg.step_ramp_s {
-                    self.enter(State::Settle);
+                    self.commit(comp);
+                    if self.segments_left > 0 {
+                        self.next_ramp();
+                    } else {
+                        self.enter(State::Settle);
+                    }
                 }
             }
             State::Settle => {
@@ -636,6 +744,7 @@ impl Trainer {
                     let r = self.pair.reference_um;
                     let p = self.measure(r, position_um, turning_n, comp);
                     progress = progress.or(p);
+                    self.commit(comp);
                     self.repetition += 1;
                     if self.repetition >= self.cfg.repetitions {
                         self.repetition = 0;
@@ -665,6 +774,7 @@ impl Trainer {
                     self.last_reference_um[axis] = self.clamp_ws(axis, p);
                 }
             }
+            self.commit(comp);
             self.state = State::Done(reason);
             return self.finished(reason, progress);
         }

@@ -554,10 +554,7 @@ mod tests {
         let at = t.find("\"hidden\": [").unwrap();
         let rest = &t[at..];
         let num_start = at + rest.find(|c: char| c == '-' || c.is_ascii_digit()).unwrap();
-        let num_end = num_start
-            + t[num_start..]
-                .find(|c: char| c == ',' || c == '\n' || c == ']')
-                .unwrap();
+        let num_end = num_start + t[num_start..].find([',', '\n', ']']).unwrap();
         for bad in ["null", "NaN", "1e999"] {
             let edited = format!("{}{}{}", &t[..num_start], bad, &t[num_end..]);
             let e = WeightsFile::parse(&edited).unwrap_err();
