@@ -1355,12 +1355,13 @@ mod tests {
     }
 
     fn cfg() -> StageConfig {
-        let mut c = StageConfig::default();
-        c.pi = [PiConfig {
-            kp_duty_per_um: 0.005,
-            ti_s: 0.004,
-        }; AXES];
-        c
+        StageConfig {
+            pi: [PiConfig {
+                kp_duty_per_um: 0.005,
+                ti_s: 0.004,
+            }; AXES],
+            ..StageConfig::default()
+        }
     }
 
     /// Runs `n` ticks, returning the events seen.
