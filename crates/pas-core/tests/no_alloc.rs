@@ -1,0 +1,155 @@
+//! Proves that the control tick allocates nothing: a counting global allocator counts the
+//! allocations made on this thread while a 2-axis `pi-nn` stage ticks, and while the stage
+//! trains (a training tick: trainer schedule + BPG + controllers).
+
+use pas_core::stage::{Command, Stage, StageConfig};
+use pas_core::{Axes, Mode, AXES};
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static COUNT: Cell<u64> = const { Cell::new(0) };
+}
+
+fn note() {
+    // `try_with`: the thread-locals may be gone while a thread shuts down.
+    let _ = COUNTING.try_with(|c| {
+        if c.get() {
+            let _ = COUNT.try_with(|n| n.set(n.get() + 1));
+        }
+    });
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note();
+        System.alloc(layout)
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note();
+        System.alloc_zeroed(layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note();
+        System.realloc(ptr, layout, new_size)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        note();
+        System.dealloc(ptr, layout)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Counts the allocations (and frees) `f` makes on this thread.
+fn count<F: FnOnce()>(f: F) -> u64 {
+    COUNT.with(|n| n.set(0));
+    COUNTING.with(|c| c.set(true));
+    f();
+    COUNTING.with(|c| c.set(false));
+    COUNT.with(|n| n.get())
+}
+
+const DT: f64 = 1e-4;
+
+/// A small plant with memory (a play operator, i.e. backlash hysteresis, then a lag) so the
+/// trainer and the turning values see real reversals.
+struct Plant {
+    play_um: Axes<f64>,
+    position_um: Axes<f64>,
+}
+
+impl Plant {
+    fn step(&mut self, duty: Axes<f64>) {
+        for a in 0..AXES {
+            let x = 30.0 * duty[a];
+            let half_width = 2.0;
+            self.play_um[a] = self.play_um[a].clamp(x - half_width, x + half_width);
+            self.position_um[a] += (self.play_um[a] - self.position_um[a]) * DT / 1e-3;
+        }
+    }
+    fn measured(&self) -> Axes<f64> {
+        let q = 0.061;
+        [
+            (self.position_um[0] / q).round() * q,
+            (self.position_um[1] / q).round() * q,
+        ]
+    }
+}
+
+fn tick(stage: &mut Stage, plant: &mut Plant) {
+    let t = stage.tick(Some(plant.measured()), DT);
+    plant.step(t.duty);
+    // Keep the event (Copy) and drop the tick; no weights are handed out here.
+    std::hint::black_box(t.event);
+}
+
+#[test]
+fn stage_and_training_ticks_do_not_allocate() {
+    let cfg = StageConfig::default();
+    let mut stage = Stage::new(&cfg, 5);
+    let mut plant = Plant {
+        play_um: [0.0; AXES],
+        position_um: [0.0; AXES],
+    };
+    for _ in 0..100 {
+        tick(&mut stage, &mut plant);
+    }
+
+    // Training ticks: warm up, then count over many ticks (several repetitions of the
+    // approach / step / settle cycle and several BPG updates).
+    stage
+        .apply(Command::StartTraining {
+            axes: [true, true],
+            budget_s: 1e6,
+        })
+        .unwrap();
+    for _ in 0..2_000 {
+        tick(&mut stage, &mut plant);
+    }
+    let n = count(|| {
+        for _ in 0..30_000 {
+            tick(&mut stage, &mut plant);
+        }
+    });
+    assert!(stage.status().training, "training ended early");
+    assert!(
+        stage.compensator().stats().updates[0] > 0,
+        "no BPG update made"
+    );
+    assert_eq!(n, 0, "training ticks allocated {n} times");
+    stage.apply(Command::StopTraining).unwrap();
+    for _ in 0..10 {
+        tick(&mut stage, &mut plant);
+    }
+    assert!(stage.status().trained);
+
+    // pi-nn ticks: a move and a hold, counted over many ticks.
+    stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
+    stage
+        .apply(Command::Move {
+            target_um: [Some(12.0), Some(6.0)],
+        })
+        .unwrap();
+    for _ in 0..100 {
+        tick(&mut stage, &mut plant);
+    }
+    let n = count(|| {
+        for _ in 0..20_000 {
+            tick(&mut stage, &mut plant);
+        }
+    });
+    assert_eq!(stage.status().mode, Mode::PiNn);
+    assert!(stage.status().servo);
+    assert_eq!(n, 0, "pi-nn ticks allocated {n} times");
+
+    // The counter does count: one Box is one allocation.
+    let n = count(|| {
+        std::hint::black_box(Box::new(1u8));
+    });
+    assert!(n >= 1);
+}
