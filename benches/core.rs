@@ -1,0 +1,95 @@
+//! Benchmarks of the control math: the whole 2-axis `pi-nn` stage tick (goal ≤ 1 µs, ~1 % of
+//! a 10 kHz period) and one per-axis controller update.
+
+// Per-axis index loops mirror the per-DOF equations.
+#![allow(clippy::needless_range_loop)]
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use pas::core::controller::AxisController;
+use pas::core::lffc::LffcConfig;
+use pas::core::limiter::LimiterConfig;
+use pas::core::pi::PiConfig;
+use pas::core::stage::{Command, Stage, StageConfig};
+use pas::core::{Mode, AXES};
+
+const DT: f64 = 1e-4;
+
+/// A stage in `pi-nn` with a trained compensator, tracking a circle; the measurement follows
+/// the reference with a small lag so every part (turning values, NN, PI) works.
+fn trained_stage() -> Stage {
+    let mut stage = Stage::new(&StageConfig::default(), 1);
+    // Train briefly against a lagging linear plant so the compensator counts as trained.
+    let mut pos = [0.0; AXES];
+    let step = |stage: &mut Stage, pos: &mut [f64; AXES]| {
+        let t = stage.tick(Some(*pos), DT);
+        for a in 0..AXES {
+            pos[a] += (30.0 * t.duty[a] - pos[a]) * 0.1;
+        }
+    };
+    for _ in 0..10 {
+        step(&mut stage, &mut pos);
+    }
+    stage
+        .apply(Command::StartTraining {
+            axes: [true, true],
+            budget_s: 2.0,
+        })
+        .unwrap();
+    for _ in 0..25_000 {
+        step(&mut stage, &mut pos);
+    }
+    assert!(stage.status().trained);
+    stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
+    stage
+        .apply(Command::Track(pas::core::stage::Trajectory::Circle {
+            radius_um: 7.5,
+            freq_hz: 2.0,
+            center_um: [9.25, 9.25],
+            cycles: 1e5,
+        }))
+        .unwrap();
+    for _ in 0..20_000 {
+        step(&mut stage, &mut pos);
+    }
+    stage
+}
+
+fn bench_stage(c: &mut Criterion) {
+    let mut stage = trained_stage();
+    let mut pos = stage.status().position_um;
+    c.bench_function("stage_tick_2axis_pi_nn", |b| {
+        b.iter(|| {
+            let t = stage.tick(Some(black_box(pos)), DT);
+            for a in 0..AXES {
+                pos[a] += (t.sample.reference_um[a] - pos[a]) * 0.2;
+            }
+            black_box(t.duty)
+        })
+    });
+}
+
+fn bench_controller(c: &mut Criterion) {
+    let mut ctrl = AxisController::new(
+        LffcConfig::default(),
+        PiConfig::default(),
+        LimiterConfig::default(),
+        0.5,
+    );
+    let mut k = 0u64;
+    c.bench_function("axis_controller_update_pi_nn", |b| {
+        b.iter(|| {
+            k = k.wrapping_add(1);
+            let r = 9.0 + (k % 1000) as f64 * 1e-3;
+            black_box(ctrl.update(
+                Mode::PiNn,
+                black_box(r),
+                black_box(r - 0.05),
+                black_box(0.01),
+                DT,
+            ))
+        })
+    });
+}
+
+criterion_group!(benches, bench_stage, bench_controller);
+criterion_main!(benches);
