@@ -17,6 +17,7 @@
 //! - [`output`] — human renderings of results.
 //! - [`fsutil`] — atomic host file writes.
 //! - [`sigint`] — Ctrl-C as a flag for `train` and `watch`.
+//! - [`experiment`] — `experiment`: the paper's experiments on the simulated stage.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
 
@@ -25,6 +26,7 @@ pub mod args;
 pub mod commands;
 pub mod daemon;
 pub mod error;
+pub mod experiment;
 pub mod figure;
 pub mod fsutil;
 pub mod output;
@@ -89,9 +91,27 @@ fn execute(global: &action::Global, action: action::Action) -> Result<(), CliErr
             }
             Ok(())
         }
-        Action::Experiment { .. } => Err(CliError::Failed(anyhow::anyhow!(
-            "experiment: not available in this build yet"
-        ))),
+        Action::Experiment { out, train_s, seed } => {
+            let r = experiment::run(&out, train_s, seed, global.json)?;
+            let results = out.join("results.md");
+            if global.json {
+                let circle: Vec<_> = r
+                    .circle
+                    .iter()
+                    .map(|c| {
+                        serde_json::json!({"mode": c.mode, "max_error_um": c.max_error_um,
+                            "rms_error_um": c.rms_error_um})
+                    })
+                    .collect();
+                println!(
+                    "{}",
+                    serde_json::json!({"results": results.display().to_string(), "circle": circle})
+                );
+            } else {
+                println!("wrote {} and its figures", results.display());
+            }
+            Ok(())
+        }
         other => commands::run(global, other),
     }
 }
