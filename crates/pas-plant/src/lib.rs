@@ -10,6 +10,7 @@
 //! - [`sim`] — the simulated stage.
 //! - [`device`] — Linux sysfs PWM + counter device backend.
 
+pub mod calibration;
 pub mod device;
 pub mod plant;
 pub mod sim;

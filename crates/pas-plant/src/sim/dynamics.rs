@@ -223,7 +223,7 @@ mod tests {
         });
         let period = 1e-3;
         let mut c = Creep::new(&elements, period);
-        let mut y_at = |c: &mut Creep, steps: usize| {
+        let y_at = |c: &mut Creep, steps: usize| {
             let mut y = 0.0;
             for _ in 0..steps {
                 y = c.step(10.0);

@@ -165,35 +165,47 @@ impl Default for SimConfig {
     }
 }
 
-/// The calibrated hysteresis of the X axis (see the crate docs for the fit).
+/// The calibrated hysteresis of the X axis: the result of `examples/calibrate.rs` (see the
+/// crate docs for the table against the paper).
 pub fn x_axis_hysteresis() -> HysteresisParams {
     HysteresisParams {
         stroke_um: 30.0,
         components: vec![
-            // Steep switch-up band: every upward branch climbs through here.
+            // Concentrated switch-up thresholds near duty 0.78 with switch-down thresholds
+            // spread 65–97 V below: the steep part of every upward branch from low down.
             Component {
-                weight: 7.0,
+                weight: 0.039_239_70,
                 anchor: Anchor::Alpha,
-                center_v: 54.0,
-                scale_v: 1.6,
-                width_min_v: 20.0,
-                width_max_v: 90.0,
+                center_v: 56.241_321,
+                scale_v: 2.011_697,
+                width_min_v: 65.133_264,
+                width_max_v: 97.025_729,
             },
-            // Broad near-diagonal background.
+            // Narrow loops (1–20 V) around duty 0.56: how a branch leaves a turning point.
             Component {
-                weight: 18.0,
+                weight: 0.024_084_15,
                 anchor: Anchor::Center,
-                center_v: 40.0,
-                scale_v: 24.0,
-                width_min_v: 0.0,
-                width_max_v: 80.0,
+                center_v: 11.494_716,
+                scale_v: 8.231_003,
+                width_min_v: 0.899_758,
+                width_max_v: 20.023_900,
             },
-            // Reversible part (on the diagonal).
+            // Wide loops (43–85 V) centred at the top of the range: the upper major loop and
+            // the wide gap between upward and downward branches.
             Component {
-                weight: 5.0,
+                weight: 0.911_776_22,
                 anchor: Anchor::Center,
-                center_v: 0.0,
-                scale_v: 60.0,
+                center_v: 99.722_552,
+                scale_v: 11.223_603,
+                width_min_v: 43.101_546,
+                width_max_v: 84.874_611,
+            },
+            // Reversible part (zero width, on the diagonal): 15 % of the stroke.
+            Component {
+                weight: 0.024_899_92,
+                anchor: Anchor::Center,
+                center_v: 10.837_936,
+                scale_v: 38.763_175,
                 width_min_v: 0.0,
                 width_max_v: 0.0,
             },

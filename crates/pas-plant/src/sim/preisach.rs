@@ -470,3 +470,293 @@ impl Preisach {
         self.overflows += 1;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn band(anchor: Anchor, center_v: f64, width: (f64, f64)) -> Component {
+        Component {
+            weight: 1.0,
+            anchor,
+            center_v,
+            scale_v: 7.0,
+            width_min_v: width.0,
+            width_max_v: width.1,
+        }
+    }
+
+    /// The density of a component at (α, β), written directly from its definition.
+    fn density_at(c: &Component, alpha: f64, beta: f64) -> f64 {
+        let r = alpha - beta;
+        let dr = c.width_max_v - c.width_min_v;
+        if r < c.width_min_v || r > c.width_max_v || dr <= 0.0 {
+            return 0.0;
+        }
+        let x = match c.anchor {
+            Anchor::Alpha => alpha,
+            Anchor::Beta => beta,
+            Anchor::Center => 0.5 * (alpha + beta),
+        };
+        let s = sigmoid((x - c.center_v) / c.scale_v);
+        s * (1.0 - s) / c.scale_v / dr
+    }
+
+    #[test]
+    fn everett_matches_quadrature_of_the_density() {
+        for c in [
+            band(Anchor::Alpha, 20.0, (10.0, 60.0)),
+            band(Anchor::Beta, -10.0, (5.0, 40.0)),
+            band(Anchor::Center, 5.0, (0.0, 50.0)),
+            band(Anchor::Center, 5.0, (20.0, 30.0)),
+        ] {
+            for (alpha, beta) in [(60.0, -60.0), (25.0, -5.0), (40.0, 10.0), (0.0, -30.0)] {
+                // Midpoint rule over the triangle β ≤ b ≤ a ≤ α.
+                let n = 800;
+                let h = (alpha - beta) / n as f64;
+                let mut sum = 0.0;
+                for i in 0..n {
+                    let a = beta + (i as f64 + 0.5) * h;
+                    for j in 0..n {
+                        let b = beta + (j as f64 + 0.5) * h;
+                        if b <= a {
+                            sum += density_at(&c, a, b) * h * h;
+                        }
+                    }
+                }
+                let e = c.everett(alpha, beta);
+                // The band edges cut the grid cells: a first-order quadrature error.
+                assert!(
+                    (e - sum).abs() < 3e-3 * sum.max(0.05),
+                    "{:?} at ({alpha}, {beta}): closed form {e}, quadrature {sum}",
+                    c.anchor
+                );
+                // In (width, anchor coordinate) the domain has straight edges along the grid
+                // and the integrand is smooth: a tight check of the antiderivatives.
+                let (r_lo, r_hi) = (c.width_min_v, c.width_max_v.min(alpha - beta));
+                let mut sum2 = 0.0;
+                if r_hi > r_lo {
+                    let m = 400;
+                    let hr = (r_hi - r_lo) / m as f64;
+                    for i in 0..m {
+                        let r = r_lo + (i as f64 + 0.5) * hr;
+                        let (x0, x1) = match c.anchor {
+                            Anchor::Alpha => (beta + r, alpha),
+                            Anchor::Beta => (beta, alpha - r),
+                            Anchor::Center => (beta + 0.5 * r, alpha - 0.5 * r),
+                        };
+                        let hx = (x1 - x0) / m as f64;
+                        for j in 0..m {
+                            let x = x0 + (j as f64 + 0.5) * hx;
+                            let sg = sigmoid((x - c.center_v) / c.scale_v);
+                            sum2 += sg * (1.0 - sg) / c.scale_v / (c.width_max_v - c.width_min_v)
+                                * hr
+                                * hx;
+                        }
+                    }
+                }
+                assert!(
+                    (e - sum2).abs() < 1e-5 * sum2.max(0.05),
+                    "{:?} at ({alpha}, {beta}): closed form {e}, quadrature {sum2}",
+                    c.anchor
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn single_width_components_are_limits_of_bands() {
+        let narrow = |anchor| band(anchor, 10.0, (20.0, 20.0 + 1e-6));
+        let single = |anchor| band(anchor, 10.0, (20.0, 20.0));
+        for anchor in [Anchor::Alpha, Anchor::Beta, Anchor::Center] {
+            for (a, b) in [(50.0, -50.0), (30.0, 5.0), (25.0, 0.0)] {
+                let x = narrow(anchor).everett(a, b);
+                let y = single(anchor).everett(a, b);
+                assert!((x - y).abs() < 1e-5, "{anchor:?} ({a},{b}): {x} vs {y}");
+            }
+        }
+    }
+
+    fn test_density() -> Density {
+        Density::new(
+            &[
+                band(Anchor::Alpha, 50.0, (40.0, 100.0)),
+                band(Anchor::Center, 0.0, (0.0, 60.0)),
+                Component {
+                    weight: 0.3,
+                    anchor: Anchor::Center,
+                    center_v: 0.0,
+                    scale_v: 40.0,
+                    width_min_v: 0.0,
+                    width_max_v: 0.0,
+                },
+            ],
+            -100.0,
+            100.0,
+            30.0,
+        )
+        .unwrap()
+    }
+
+    fn run(op: &mut Preisach, inputs: &[f64]) -> Vec<f64> {
+        inputs.iter().map(|&u| op.apply(u)).collect()
+    }
+
+    /// The memory is `u_min`, then strictly alternating, strictly nested extrema.
+    fn assert_memory_invariant(op: &Preisach) {
+        let m = op.memory_v();
+        assert_eq!(m[0], -100.0);
+        for k in 1..m.len() {
+            assert!(m[k] != m[k - 1], "zero-length segment in {m:?}");
+            if k >= 2 {
+                assert!(
+                    (m[k] - m[k - 1]) * (m[k - 1] - m[k - 2]) < 0.0,
+                    "not alternating: {m:?}"
+                );
+                assert!(
+                    (m[k] - m[k - 1]).abs() < (m[k - 1] - m[k - 2]).abs(),
+                    "not nested: {m:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn major_loop_spans_the_stroke_and_saturation_resets() {
+        let mut op = Preisach::new(test_density());
+        assert_eq!(op.apply(-100.0), 0.0);
+        assert!((op.apply(100.0) - 30.0).abs() < 1e-9);
+        let mid = op.apply(0.0);
+        assert!(mid > 0.0 && mid < 30.0);
+        assert_eq!(op.apply(-100.0), 0.0);
+        assert_eq!(op.memory_len(), 1);
+        // Rising from saturation again retraces the virgin curve.
+        let mut fresh = Preisach::new(test_density());
+        assert_eq!(op.apply(20.0), fresh.apply(20.0));
+    }
+
+    #[test]
+    fn full_memory_forgets_the_innermost_loop() {
+        let mut op = Preisach::new(test_density());
+        // A slowly decaying oscillation nests more loops than the memory holds.
+        for k in 0..200 {
+            let amp = 90.0 * 0.995f64.powi(k);
+            op.apply(if k % 2 == 0 { amp } else { -amp });
+            assert!(op.memory_len() <= MEMORY_CAPACITY);
+            assert!(op.output_um().is_finite());
+            assert_memory_invariant(&op);
+        }
+        assert!(op.overflows() > 0);
+    }
+
+    fn input() -> impl Strategy<Value = f64> {
+        -100.0f64..100.0
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+
+        /// Wiping-out: an input above every earlier input erases the whole history; what
+        /// follows is the same as from negative saturation.
+        #[test]
+        fn wiping_out(h1 in prop::collection::vec(input(), 0..30),
+                      h2 in prop::collection::vec(input(), 0..30),
+                      after in prop::collection::vec(input(), 1..20),
+                      top in 0.0f64..1.0) {
+            let max = h1.iter().chain(&h2).fold(-100.0f64, |m, &x| m.max(x));
+            let peak = max + top * (100.0 - max);
+            let (mut a, mut b) = (Preisach::new(test_density()), Preisach::new(test_density()));
+            run(&mut a, &h1);
+            run(&mut b, &h2);
+            a.apply(peak);
+            b.apply(peak);
+            assert_memory_invariant(&a);
+            let wiped: &[f64] = if peak > -100.0 { &[-100.0, peak] } else { &[-100.0] };
+            prop_assert_eq!(a.memory_v(), wiped);
+            prop_assert_eq!(b.memory_v(), wiped);
+            let ya = run(&mut a, &after);
+            let yb = run(&mut b, &after);
+            for (x, y) in ya.iter().zip(&yb) {
+                prop_assert!((x - y).abs() < 1e-9, "{} vs {}", x, y);
+            }
+        }
+
+        /// Congruency: minor loops between the same two inputs have the same shape after any
+        /// history.
+        #[test]
+        fn congruent_minor_loops(h1 in prop::collection::vec(input(), 0..30),
+                                 h2 in prop::collection::vec(input(), 0..30),
+                                 lo in -90.0f64..80.0, gap in 1.0f64..60.0) {
+            let hi = (lo + gap).min(100.0);
+            let path: Vec<f64> = (0..=20).map(|i| lo + (hi - lo) * i as f64 / 20.0)
+                .chain((0..=20).map(|i| hi - (hi - lo) * i as f64 / 20.0))
+                .collect();
+            let loop_of = |h: &[f64]| {
+                let mut op = Preisach::new(test_density());
+                run(&mut op, h);
+                op.apply(hi);
+                let y0 = op.apply(lo);
+                run(&mut op, &path).into_iter().map(|y| y - y0).collect::<Vec<_>>()
+            };
+            let (a, b) = (loop_of(&h1), loop_of(&h2));
+            for (x, y) in a.iter().zip(&b) {
+                prop_assert!((x - y).abs() < 1e-9, "{} vs {}", x, y);
+            }
+            // A closed loop: back at `lo` the output is where it started.
+            prop_assert!(a.last().unwrap().abs() < 1e-9);
+        }
+
+        /// Return-point memory: after a rise to `peak`, any excursion that stays between the
+        /// rise's start and `peak` returns the output exactly when the input returns to `peak`.
+        #[test]
+        fn return_point_memory(h in prop::collection::vec(input(), 0..30),
+                               rise in 0.01f64..1.0,
+                               excursion in prop::collection::vec(0.0f64..1.0, 0..30)) {
+            let mut op = Preisach::new(test_density());
+            run(&mut op, &h);
+            let start = op.input_v();
+            let peak = start + rise * (100.0 - start);
+            let y_peak = op.apply(peak);
+            for e in &excursion {
+                op.apply(start + e * (peak - start));
+                assert_memory_invariant(&op);
+            }
+            prop_assert!((op.apply(peak) - y_peak).abs() < 1e-9);
+        }
+
+        /// Monotone input gives monotone output, up or down, after any history.
+        #[test]
+        fn monotone(h in prop::collection::vec(input(), 0..30),
+                    mut steps in prop::collection::vec(input(), 2..40), up in any::<bool>()) {
+            steps.sort_by(f64::total_cmp);
+            if !up { steps.reverse(); }
+            let mut op = Preisach::new(test_density());
+            run(&mut op, &h);
+            let mut last = op.apply(steps[0]);
+            for &u in &steps[1..] {
+                let y = op.apply(u);
+                if up { prop_assert!(y >= last - 1e-12); } else { prop_assert!(y <= last + 1e-12); }
+                last = y;
+            }
+        }
+
+        /// Rate independence: the output depends on the path, not on how finely (how slowly)
+        /// it is sampled.
+        #[test]
+        fn rate_independent(points in prop::collection::vec(input(), 1..25), substeps in 2usize..15) {
+            let mut coarse = Preisach::new(test_density());
+            let mut fine = Preisach::new(test_density());
+            let mut prev = -100.0;
+            for &p in &points {
+                for k in 1..=substeps {
+                    fine.apply(prev + (p - prev) * k as f64 / substeps as f64);
+                }
+                let yc = coarse.apply(p);
+                prop_assert!((yc - fine.output_um()).abs() < 1e-9, "{} vs {}", yc, fine.output_um());
+                prev = p;
+            }
+            prop_assert_eq!(coarse.memory_len(), fine.memory_len());
+        }
+    }
+}
