@@ -6,13 +6,18 @@
 //!
 //! # Layout
 //! - [`protocol`] — hello, requests with typed parameters, responses, events, error codes.
+//! - [`bridge`] — the thread between client tasks and the control rings.
 //! - [`client`] — a blocking `std::net` client of the protocol.
 //! - [`config`] — TOML configuration, command-line flags, start-up checks.
 //! - [`control`] — the control thread: absolute deadlines, the tick, lateness, skipping.
 //! - [`recorder`] — the recorder thread writing MCAP (samples and events).
 //! - [`ring`] — lock-free fixed-capacity SPSC ring (commands in, samples/events out).
 //! - [`triple`] — triple buffer for the state snapshot the control thread publishes.
+//! - [`daemon`] — assembly and life cycle: threads, server, signals, shutdown order.
+//! - [`notify`] — systemd `sd_notify` (READY, WATCHDOG) over `$NOTIFY_SOCKET`.
 //! - [`histogram`] — lock-free lateness histogram and loop counters.
+//! - [`server`] — the tokio TCP server: sessions, auth, lease, commands, events.
+//! - [`state`] — atomic writes into the state directory (saved weights).
 //! - [`rt`] — monotonic clock, absolute sleeps, SCHED_FIFO / affinity / mlockall / slack.
 //!
 //! ```no_run
@@ -23,12 +28,17 @@
 //! # Ok::<(), pas_daemon::client::ClientError>(())
 //! ```
 
+pub mod bridge;
 pub mod client;
 pub mod config;
 pub mod control;
+pub mod daemon;
 pub mod histogram;
+pub mod notify;
 pub mod protocol;
 pub mod recorder;
 pub mod ring;
 pub mod rt;
+pub mod server;
+pub mod state;
 pub mod triple;

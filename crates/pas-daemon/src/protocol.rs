@@ -1012,6 +1012,8 @@ pub struct StatusResult {
     pub position_um: [f64; 2],
     /// Reference `[x, y]`, µm.
     pub reference_um: [f64; 2],
+    /// Final target of the current move (the reference when holding) `[x, y]`, µm.
+    pub target_um: [f64; 2],
     /// Duty sent to the plant `[x, y]`, 0..1.
     pub duty: [f64; 2],
     /// Controller mode.
@@ -1026,6 +1028,10 @@ pub struct StatusResult {
     pub trained: bool,
     /// Whether each axis is on target.
     pub on_target: [bool; 2],
+    /// What the stage is doing: `idle`, `moving`, `tracking`, `training`, `calibrating`.
+    pub activity: String,
+    /// Loop time (ticks × period), s.
+    pub t_s: f64,
     /// Control loop timing.
     #[serde(rename = "loop")]
     pub loop_: LoopStatus,

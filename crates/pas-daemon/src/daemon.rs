@@ -1,0 +1,251 @@
+//! Assembly and life cycle of the daemon: build the plant and the stage from the
+//! configuration, start the control, recorder and bridge threads and the tokio server, and
+//! on SIGINT/SIGTERM stop in order — stop accepting, let in-flight replies finish, stop the
+//! control loop (which puts the plant into its safe state), finish the recording, exit 0.
+
+use crate::bridge::Bridge;
+use crate::config::{DaemonConfig, PlantKind};
+use crate::control::{ControlLoop, LoopConfig};
+use crate::notify;
+use crate::protocol::{Hello, AXIS_NAMES, PROTOCOL_NAME, PROTOCOL_VERSION};
+use crate::recorder::{Recorder, RecorderMsg};
+use crate::server::{self, ServerState};
+use anyhow::{anyhow, bail, Context};
+use pas_core::stage::{Command, Stage};
+use pas_core::weights::WeightsFile;
+use pas_plant::sim::SimPlant;
+use pas_plant::Plant;
+use std::io::Write;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// How long connections get to finish their in-flight replies at shutdown.
+pub const SHUTDOWN_DRAIN: Duration = Duration::from_secs(3);
+
+/// A start-up failure caused by the configuration or its files (exit code 2), as opposed to
+/// a runtime failure (exit code 1).
+#[derive(Debug, thiserror::Error)]
+#[error("{0:#}")]
+pub struct ConfigError(pub anyhow::Error);
+
+/// Loads and validates a weights file for `stage`; refuses a file that does not validate or
+/// was made for another workspace.
+pub fn load_weights_file(
+    path: &Path,
+    stage: &Stage,
+) -> anyhow::Result<pas_core::compensator::Compensator> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read weights file {}", path.display()))?;
+    let doc = WeightsFile::parse(&text)
+        .map_err(|e| anyhow!("invalid weights file {}: {e}", path.display()))?;
+    let ws = stage.config().workspace;
+    if doc.workspace() != &ws {
+        bail!(
+            "weights file {} was made for workspace {:?}, the stage uses {:?}",
+            path.display(),
+            doc.workspace(),
+            ws
+        );
+    }
+    doc.into_compensator()
+        .map_err(|e| anyhow!("invalid weights file {}: {e}", path.display()))
+}
+
+fn build_plant(cfg: &DaemonConfig) -> anyhow::Result<Box<dyn Plant>> {
+    let period_s = cfg.period_ns() as f64 * 1e-9;
+    match cfg.plant.backend {
+        PlantKind::Sim => Ok(Box::new(
+            SimPlant::try_new(&cfg.plant.sim, period_s, cfg.seed)
+                .map_err(|e| anyhow!("invalid [plant.sim]: {e}"))?,
+        )),
+        PlantKind::Device => {
+            bail!("the device backend is not available in this build of pas-plant; use --plant sim")
+        }
+    }
+}
+
+/// Runs the daemon until SIGINT or SIGTERM. `Err(ConfigError)` means the configuration or a
+/// file it names is unusable.
+pub fn run(cfg: DaemonConfig) -> anyhow::Result<()> {
+    let token = cfg.read_token().map_err(ConfigError)?;
+    cfg.stage
+        .validate()
+        .map_err(|e| ConfigError(anyhow!("invalid [stage]: {e}")))?;
+    let plant = build_plant(&cfg).map_err(ConfigError)?;
+    let plant_name = plant.name();
+    let mut stage = Stage::new(&cfg.stage, cfg.seed);
+    if let Some(path) = &cfg.weights {
+        let comp = load_weights_file(path, &stage).map_err(ConfigError)?;
+        stage
+            .apply(Command::LoadWeights(Box::new(comp)))
+            .map_err(|e| ConfigError(anyhow!("cannot load weights {}: {e}", path.display())))?;
+        eprintln!("pas-daemon: loaded weights from {}", path.display());
+    }
+    let record_dir = std::path::absolute(&cfg.record_dir)
+        .with_context(|| format!("record dir {}", cfg.record_dir.display()))?;
+    let state_dir = std::path::absolute(&cfg.state_dir)
+        .with_context(|| format!("state dir {}", cfg.state_dir.display()))?;
+    let workspace = cfg.stage.workspace;
+
+    let (lp, ends) = ControlLoop::new(
+        plant,
+        stage,
+        LoopConfig {
+            period_ns: cfg.period_ns(),
+            missed_deadline_fault: cfg.missed_deadline_fault,
+            sample_ring: cfg.recorder.ring_capacity,
+        },
+    );
+    let loop_shared = ends.shared.clone();
+    let (control, rt_status) = lp
+        .spawn(cfg.rt.clone())
+        .context("cannot start the control thread")?;
+    for note in &rt_status.notes {
+        eprintln!("pas-daemon: real-time setting not obtained: {note}");
+    }
+
+    let (rec_tx, rec_rx) = std::sync::mpsc::channel();
+    let (recorder, recorder_shared) = Recorder::new(
+        ends.samples,
+        rec_rx,
+        loop_shared.clone(),
+        cfg.recorder.flush_interval_s,
+    );
+    let recorder = recorder
+        .spawn()
+        .context("cannot start the recorder thread")?;
+
+    let snapshot = Arc::new(Mutex::new(ends.snapshot));
+    let (bridge_tx, bridge_rx) = std::sync::mpsc::channel();
+    let (events_tx, _) = tokio::sync::broadcast::channel(1024);
+    let bridge_stop = Arc::new(AtomicBool::new(false));
+    let snap_for_bridge = snapshot.clone();
+    let bridge = Bridge::new(
+        ends.commands,
+        ends.out,
+        bridge_rx,
+        events_tx.clone(),
+        rec_tx.clone(),
+        Box::new(move || {
+            snap_for_bridge
+                .lock()
+                .unwrap_or_else(|e| e.into_inner())
+                .read()
+                .status
+                .position_um
+        }),
+        bridge_stop.clone(),
+    )
+    .spawn()
+    .context("cannot start the bridge thread")?;
+
+    let hello = Hello {
+        protocol: PROTOCOL_NAME.into(),
+        protocol_version: PROTOCOL_VERSION,
+        daemon_version: env!("CARGO_PKG_VERSION").into(),
+        axes: AXIS_NAMES.iter().map(|s| s.to_string()).collect(),
+        workspace,
+        rate_hz: cfg.rate_hz,
+        auth_required: token.is_some(),
+    };
+    let state = Arc::new(ServerState {
+        hello_line: serde_json::to_string(&hello)?,
+        token,
+        bridge: bridge_tx,
+        snapshot,
+        loop_shared: loop_shared.clone(),
+        rt: rt_status,
+        events: events_tx,
+        recorder: rec_tx.clone(),
+        recorder_shared,
+        lease: Mutex::new(None),
+        clients: AtomicUsize::new(0),
+        workspace,
+        rate_hz: cfg.rate_hz,
+        record_dir,
+        state_dir,
+        plant_name,
+        max_clients: cfg.max_clients,
+        shutting_down: AtomicBool::new(false),
+    });
+
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .thread_name("pas-server")
+        .build()
+        .context("cannot start the async runtime")?;
+    let served = runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(cfg.listen)
+            .await
+            .with_context(|| format!("cannot listen on {}", cfg.listen))?;
+        let addr = listener.local_addr()?;
+        // The one line on stdout: tests and scripts parse it to find a port chosen with :0.
+        println!("pas-daemon listening on {addr}");
+        let _ = std::io::stdout().flush();
+        eprintln!(
+            "pas-daemon: {} plant at {} Hz, workspace {:?}..{:?} µm",
+            plant_name, cfg.rate_hz, workspace.min_um, workspace.max_um
+        );
+        if let Err(e) = notify::notify("READY=1") {
+            eprintln!("pas-daemon: sd_notify READY=1: {e}");
+        }
+        if let Some(interval) = notify::watchdog_interval() {
+            let shared = loop_shared.clone();
+            tokio::spawn(async move {
+                let mut last = shared.stats.ticks();
+                let mut t = tokio::time::interval(interval / 2);
+                loop {
+                    t.tick().await;
+                    // Only a control loop that is still ticking is reported alive.
+                    let now = shared.stats.ticks();
+                    if now != last {
+                        let _ = notify::notify("WATCHDOG=1");
+                    }
+                    last = now;
+                }
+            });
+        }
+        server::run(listener, state.clone(), shutdown_signal(), SHUTDOWN_DRAIN).await;
+        anyhow::Ok(())
+    });
+    let _ = notify::notify("STOPPING=1");
+    drop(runtime);
+    drop(state);
+
+    // Stop the control loop (it writes the plant's safe state on its way out), then the
+    // bridge (forwarding the last events), then the recorder (finishing the file).
+    loop_shared.stop.store(true, Ordering::Relaxed);
+    let control_result = control.join();
+    bridge_stop.store(true, Ordering::Relaxed);
+    let _ = bridge.join();
+    let _ = rec_tx.send(RecorderMsg::Shutdown);
+    let _ = recorder.join();
+    if control_result.is_err() {
+        bail!("the control thread panicked");
+    }
+    served?;
+    eprintln!(
+        "pas-daemon: stopped after {} ticks ({} missed deadlines)",
+        loop_shared.stats.ticks(),
+        loop_shared.stats.missed_deadlines()
+    );
+    Ok(())
+}
+
+async fn shutdown_signal() {
+    use tokio::signal::unix::{signal, SignalKind};
+    let mut term = match signal(SignalKind::terminate()) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("pas-daemon: cannot watch SIGTERM: {e}");
+            return std::future::pending().await;
+        }
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => eprintln!("pas-daemon: SIGINT, stopping"),
+        _ = term.recv() => eprintln!("pas-daemon: SIGTERM, stopping"),
+    }
+}
