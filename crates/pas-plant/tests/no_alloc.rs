@@ -1,0 +1,96 @@
+//! The tick path of both backends allocates nothing: a counting global allocator watches
+//! `read_positions` + `write_duties` on the simulator and on the device backend (fake sysfs).
+
+use pas_plant::device::{DeviceAxisConfig, DeviceConfig, DevicePlant};
+use pas_plant::sim::{SimConfig, SimPlant};
+use pas_plant::Plant;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::fs;
+
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = COUNTING.try_with(|c| {
+            if c.get() {
+                ALLOCATIONS.with(|a| a.set(a.get() + 1));
+            }
+        });
+        System.alloc(layout)
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        System.dealloc(ptr, layout)
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = COUNTING.try_with(|c| {
+            if c.get() {
+                ALLOCATIONS.with(|a| a.set(a.get() + 1));
+            }
+        });
+        System.realloc(ptr, layout, new_size)
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Allocations made by `f` on this thread.
+fn allocations(f: impl FnOnce()) -> u64 {
+    ALLOCATIONS.with(|a| a.set(0));
+    COUNTING.with(|c| c.set(true));
+    f();
+    COUNTING.with(|c| c.set(false));
+    ALLOCATIONS.with(|a| a.get())
+}
+
+fn ticks(p: &mut impl Plant, n: usize) {
+    for k in 0..n {
+        let pos = p.read_positions().unwrap();
+        let d = 0.5 + 0.45 * ((k as f64) * 0.01).sin();
+        p.write_duties([d, 1.0 - d]).unwrap();
+        std::hint::black_box(pos);
+    }
+}
+
+#[test]
+fn simulator_ticks_do_not_allocate() {
+    let mut p = SimPlant::new(&SimConfig::default(), 1e-4, 3);
+    ticks(&mut p, 100); // warm up
+    assert_eq!(allocations(|| ticks(&mut p, 20_000)), 0);
+}
+
+#[test]
+fn device_ticks_do_not_allocate() {
+    let dir = tempfile::tempdir().unwrap();
+    let chip = dir.path().join("sys/class/pwm/pwmchip0");
+    for m in 0..2 {
+        let ch = chip.join(format!("pwm{m}"));
+        fs::create_dir_all(&ch).unwrap();
+        for name in ["period", "duty_cycle", "enable"] {
+            fs::write(ch.join(name), "0\n").unwrap();
+        }
+        let count = dir
+            .path()
+            .join(format!("sys/bus/counter/devices/counter0/count{m}"));
+        fs::create_dir_all(&count).unwrap();
+        fs::write(count.join("count"), "123\n").unwrap();
+    }
+    let cfg = DeviceConfig {
+        root: dir.path().to_path_buf(),
+        y: DeviceAxisConfig {
+            pwm_channel: 1,
+            counter_count: 1,
+            ..DeviceAxisConfig::default()
+        },
+        ..DeviceConfig::default()
+    };
+    let mut p = DevicePlant::open(&cfg).unwrap();
+    ticks(&mut p, 10);
+    assert_eq!(allocations(|| ticks(&mut p, 2_000)), 0);
+}
