@@ -324,3 +324,37 @@ fn encoder_loses_counts_beyond_its_speed_limit() {
     assert!(p.lost_counts()[0] > 0);
     assert_eq!(p.lost_counts()[1], 0);
 }
+
+#[test]
+fn config_from_toml_keeps_defaults_and_refuses_unknown_fields() {
+    let d = SimConfig::default();
+    let cfg: SimConfig = toml::from_str(
+        "[x.mechanics]\nnatural_frequency_hz = 500.0\n[y.encoder]\nnoise_counts_rms = 0.0\n",
+    )
+    .unwrap();
+    assert_eq!(cfg.x.mechanics.natural_frequency_hz, 500.0);
+    assert_eq!(cfg.x.hysteresis, d.x.hysteresis);
+    assert_eq!(cfg.y.encoder.noise_counts_rms, 0.0);
+    // A partial [y] keeps the Y defaults, not the X ones.
+    assert_eq!(cfg.y.hysteresis, d.y.hysteresis);
+    assert_eq!(cfg.y.mechanics, d.y.mechanics);
+    let empty: SimConfig = toml::from_str("").unwrap();
+    assert_eq!(empty, d);
+    let text = toml::to_string(&d).unwrap();
+    assert_eq!(toml::from_str::<SimConfig>(&text).unwrap(), d);
+    for bad in [
+        "[x.mechanics]\nfrequency = 1.0\n",
+        "[y.driver]\nfilter_s = 1.0\n",
+        "[z]\n",
+    ] {
+        assert!(toml::from_str::<SimConfig>(bad).is_err(), "{bad}");
+    }
+    // Values out of range are refused at construction.
+    let mut neg = d.clone();
+    neg.y.mechanics.damping_ratio = -0.1;
+    assert!(SimPlant::try_new(&neg, PERIOD_S, 1).is_err());
+    assert!(SimPlant::try_new(&d, 0.0, 1).is_err());
+    let mut none = d.clone();
+    none.x.hysteresis.components.clear();
+    assert!(none.validate().is_err());
+}

@@ -152,8 +152,35 @@ pub struct AxisParams {
 pub struct SimConfig {
     /// The X axis (PEA A).
     pub x: AxisParams,
-    /// The Y axis (PEA B).
+    /// The Y axis (PEA B). Fields a config file leaves out keep the Y defaults (not the X
+    /// ones that `AxisParams::default()` would give).
+    #[serde(deserialize_with = "deserialize_y")]
     pub y: AxisParams,
+}
+
+/// Deserializes the Y axis as a patch over [`y_axis_params`]: tables merge key by key, any
+/// other value (numbers, the component list) replaces the default.
+fn deserialize_y<'de, D: serde::Deserializer<'de>>(d: D) -> Result<AxisParams, D::Error> {
+    use serde::de::Error;
+    fn merge(base: &mut serde_json::Value, patch: serde_json::Value) {
+        match (base, patch) {
+            (serde_json::Value::Object(b), serde_json::Value::Object(p)) => {
+                for (k, v) in p {
+                    match b.get_mut(&k) {
+                        Some(slot) => merge(slot, v),
+                        None => {
+                            b.insert(k, v);
+                        }
+                    }
+                }
+            }
+            (slot, v) => *slot = v,
+        }
+    }
+    let patch = serde_json::Value::deserialize(d)?;
+    let mut base = serde_json::to_value(y_axis_params()).map_err(D::Error::custom)?;
+    merge(&mut base, patch);
+    AxisParams::deserialize(base).map_err(D::Error::custom)
 }
 
 impl Default for SimConfig {
