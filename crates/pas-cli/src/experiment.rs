@@ -85,6 +85,11 @@ impl Bench {
         self.last
     }
 
+    /// The simulator's noise-free, unquantized position, µm.
+    pub fn true_position_um(&self) -> Axes<f64> {
+        self.plant.true_position_um()
+    }
+
     /// The stage.
     pub fn stage(&self) -> &Stage {
         &self.stage
@@ -430,13 +435,15 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
         })?;
         let step_t0 = b.t_s();
         let mut last_outside = [step_t0; 2];
-        let mut k = 0u64;
-        let dt = 1.0 / RATE_HZ;
-        b.run_for(PTP_HOLD_S, |t| {
-            k += 1;
-            let now = step_t0 + k as f64 * dt;
+        let n = (PTP_HOLD_S * RATE_HZ).round() as u64;
+        for k in 1..=n {
+            let t = b.tick();
+            let now = step_t0 + k as f64 / RATE_HZ;
+            // Overshoot and settling on the simulator's true position: the encoder's
+            // quantization and read noise would otherwise count as overshoot.
+            let true_um = b.true_position_um();
             for axis in 0..2 {
-                let p = t.sample.position_um[axis];
+                let p = true_um[axis];
                 let dir = (target[axis] - from[axis]).signum();
                 let over = (p - target[axis]) * dir;
                 if over > max_overshoot_um[axis] {
@@ -446,10 +453,14 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
                     last_outside[axis] = now;
                 }
                 if k.is_multiple_of(FIGURE_DECIMATION) {
-                    trace[axis].push((now - t0, t.sample.reference_um[axis], p));
+                    trace[axis].push((
+                        now - t0,
+                        t.sample.reference_um[axis],
+                        t.sample.position_um[axis],
+                    ));
                 }
             }
-        });
+        }
         for axis in 0..2 {
             max_settle_s[axis] = max_settle_s[axis].max(last_outside[axis] - step_t0);
         }
@@ -874,7 +885,8 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
         "Both axes step together through {} targets, each held {PTP_HOLD_S} s, with the \
          jerk-limited move profile; `pi` and `pi-nn` use the same PI gains. Overshoot is \
          measured beyond the target in the direction of the move; settling is the time to \
-         get and stay within two encoder counts (0.122 µm). The paper: `pi` overshoots on \
+         get and stay within two encoder counts (0.122 µm); both on the simulator's true \
+         (noise-free, unquantized) position, since encoder noise is not overshoot. The paper: `pi` overshoots on \
          some steps, `pi-nn` does not on any.\n",
         PTP_TARGETS_UM.len()
     );
