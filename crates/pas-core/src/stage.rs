@@ -54,11 +54,15 @@
 //! allocates one box (rare, commanded by a user, never in steady state).
 //!
 //! # Calibration (the LFFC boundary pairs, paper section 2)
-//! Both axes at once, mode `pi`, each leg a shaped move: to `b_min + approach_um`, down to
-//! `b_min` (approached from above), settle `settle_s`, average the duty over `average_s`
-//! → `dv_min`; to `b_max − approach_um`, up to `b_max` (approached from below), settle,
-//! average → `dv_max`. The new LFFC is used from then on and reported in
-//! [`StageEvent::CalibrationDone`].
+//! Both axes at once, mode `pi`, each leg a shaped move. The LFFC is the chord of the minor
+//! loop between the two boundaries (the paper's Fig. 5 loop, 2 ↔ 16 µm): first to `b_max`
+//! (this makes `b_max` the upper turning value), then down to `b_min` — approached from
+//! above, on the branch that comes from `b_max` — settle `settle_s`, average the duty over
+//! `average_s` → `dv_min`; then up to `b_max` — approached from below, on the branch from
+//! `b_min` — settle, average → `dv_max`. By return-point memory the loop closes, so the pair
+//! is the same whatever the history before the procedure. The new LFFC is used from then on
+//! and reported in [`StageEvent::CalibrationDone`] (a result with a duty outside [0, 1] is
+//! reported but not used).
 //!
 //! # Default PI gains
 //! See [`crate::pi::PiConfig::default`].
@@ -84,8 +88,6 @@ pub use crate::setpoint::Trajectory;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct CalibrateConfig {
-    /// Distance of the approach point beyond each boundary, µm.
-    pub approach_um: f64,
     /// Settle time at each boundary before averaging, s.
     pub settle_s: f64,
     /// Averaging window of the duty at each boundary, s.
@@ -93,11 +95,10 @@ pub struct CalibrateConfig {
 }
 
 impl Default for CalibrateConfig {
-    /// 2 µm approach (well beyond the turning-value band), 0.5 s settle (the PI settles in
-    /// ~0.1–0.2 s; creep is then slow), 0.2 s average (2000 samples at 10 kHz).
+    /// 0.5 s settle (the PI settles in ~0.1–0.2 s; creep is then slow), 0.2 s average (2000
+    /// samples at 10 kHz).
     fn default() -> Self {
         CalibrateConfig {
-            approach_um: 2.0,
             settle_s: 0.5,
             average_s: 0.2,
         }
@@ -205,7 +206,6 @@ impl StageConfig {
         self.train.validate()?;
         let c = &self.calibrate;
         for (name, v) in [
-            ("calibrate.approach_um", c.approach_um),
             ("calibrate.settle_s", c.settle_s),
             ("calibrate.average_s", c.average_s),
         ] {
@@ -525,9 +525,8 @@ impl Events {
 /// Legs of the calibration.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum CalLeg {
-    AboveMin,
+    ToMax,
     AtMin,
-    BelowMax,
     AtMax,
 }
 
@@ -786,13 +785,11 @@ impl Stage {
                     return Err(busy_tracking);
                 }
                 let ws = &self.cfg.workspace;
-                let a = self.cfg.calibrate.approach_um;
                 for axis in 0..AXES {
                     let l = &self.ctrl[axis].lffc();
-                    let pts = [l.b_min_um, l.b_min_um + a, l.b_max_um, l.b_max_um - a];
-                    if pts.iter().any(|p| !ws.contains(axis, *p)) {
+                    if !(ws.contains(axis, l.b_min_um) && ws.contains(axis, l.b_max_um)) {
                         return Err(CommandError::OutOfRange(
-                            "LFFC boundaries (with the approach distance) leave the workspace",
+                            "LFFC boundaries leave the workspace",
                         ));
                     }
                 }
@@ -900,14 +897,14 @@ impl Stage {
             Command::Calibrate => {
                 self.servo_on();
                 self.calibration = Some(Calibration {
-                    leg: CalLeg::AboveMin,
+                    leg: CalLeg::ToMax,
                     profiles: [Profile::hold(0.0); AXES],
                     t_s: 0.0,
                     duty_sum: [0.0; AXES],
                     samples: 0,
                     dv_min: [0.0; AXES],
                 });
-                self.plan_cal_leg(CalLeg::AboveMin);
+                self.plan_cal_leg(CalLeg::ToMax);
                 self.activity = Activity::Calibrating;
             }
             Command::LoadWeights(mut comp) => {
@@ -975,7 +972,6 @@ impl Stage {
     }
 
     fn plan_cal_leg(&mut self, leg: CalLeg) {
-        let a = self.cfg.calibrate.approach_um;
         let Some(cal) = self.calibration.as_mut() else {
             return;
         };
@@ -986,10 +982,8 @@ impl Stage {
         for axis in 0..AXES {
             let l = self.ctrl[axis].lffc();
             let to = match leg {
-                CalLeg::AboveMin => l.b_min_um + a,
+                CalLeg::ToMax | CalLeg::AtMax => l.b_max_um,
                 CalLeg::AtMin => l.b_min_um,
-                CalLeg::BelowMax => l.b_max_um - a,
-                CalLeg::AtMax => l.b_max_um,
             };
             cal.profiles[axis] = Profile::plan(self.reference_um[axis], to, &self.cfg.profile);
             self.target_um[axis] = to;
@@ -1130,14 +1124,13 @@ impl Stage {
                         } else {
                             let n = cal.samples.max(1) as f64;
                             match cal.leg {
-                                CalLeg::AboveMin => next = Some(CalLeg::AtMin),
+                                CalLeg::ToMax => next = Some(CalLeg::AtMin),
                                 CalLeg::AtMin => {
                                     for axis in 0..AXES {
                                         cal.dv_min[axis] = cal.duty_sum[axis] / n;
                                     }
-                                    next = Some(CalLeg::BelowMax);
+                                    next = Some(CalLeg::AtMax);
                                 }
-                                CalLeg::BelowMax => next = Some(CalLeg::AtMax),
                                 CalLeg::AtMax => {
                                     let mut lffc = [LffcConfig::default(); AXES];
                                     for axis in 0..AXES {
