@@ -47,6 +47,9 @@ pub const CIRCLE_CYCLES: f64 = 3.0;
 /// The paper's LFFC duty for a 10 µm reference (section 2, Fig. 5).
 pub const PAPER_LFFC_DUTY_10UM: f64 = 0.59;
 
+/// The paper's training time before it stopped by hand (section 3), s.
+pub const PAPER_TRAIN_S: f64 = 60.0;
+
 /// Keep every n-th sample in the time series kept for figures (10 kHz → 1 kHz).
 const FIGURE_DECIMATION: u64 = 10;
 
@@ -135,6 +138,30 @@ impl Bench {
             }
         }
         false
+    }
+
+    /// Measures the LFFC boundary pairs on the plant (the stage's `Calibrate`, paper
+    /// section 2) and returns them.
+    pub fn calibrate(&mut self) -> Result<Axes<pas_core::lffc::LffcConfig>> {
+        self.apply(Command::Calibrate)?;
+        let mut lffc = None;
+        self.run_until(120.0, |t| {
+            if let Some(StageEvent::CalibrationDone { lffc: l }) = t.event {
+                lffc = Some(l);
+                true
+            } else {
+                false
+            }
+        });
+        lffc.context("calibration did not finish within 120 s")
+    }
+
+    /// A fresh bench with the LFFC calibrated: the starting point of every closed-loop
+    /// experiment (as in `examples/train_study.rs`).
+    pub fn calibrated(cfg: &StageConfig, seed: u64) -> Result<Bench> {
+        let mut b = Bench::new(cfg, seed);
+        b.calibrate()?;
+        Ok(b)
     }
 
     /// Moves (servo on in the current mode) and waits for `MoveSettled` (at most `max_s`).
@@ -262,20 +289,7 @@ fn crossing(trace: &[(f64, f64)], level: f64, key_is_position: bool) -> Option<f
 /// Fig. 5: the calibrated LFFC against the plant's branches 2 ↔ 16 µm (X).
 pub fn fig5(cfg: &StageConfig, seed: u64) -> Result<Fig5> {
     let mut b = Bench::new(cfg, seed);
-    b.run_for(0.1, |_| {});
-    b.apply(Command::SetMode(Mode::Pi))?;
-    b.apply(Command::Servo(true))?;
-    b.apply(Command::Calibrate)?;
-    let mut lffc = None;
-    b.run_until(120.0, |t| {
-        if let Some(StageEvent::CalibrationDone { lffc: l }) = t.event {
-            lffc = Some(l);
-            true
-        } else {
-            false
-        }
-    });
-    let lffc = lffc.context("calibration did not finish within 120 s")?[0];
+    let lffc = b.calibrate()?[0];
     let lffc_duty_10um = lffc.output(10.0);
     let ws = cfg.workspace;
     let lffc_line = (0..=50)
@@ -339,6 +353,8 @@ pub struct TrainRun {
     pub reason: String,
     /// Measurements at the end.
     pub measurements: u64,
+    /// Plant time the training ran, s.
+    pub elapsed_s: f64,
     /// The bench after training (the trained stage, for Figs. 9–12).
     pub bench: Bench,
 }
@@ -347,12 +363,7 @@ pub struct TrainRun {
 pub fn train(cfg: &StageConfig, variant: NnVariant, budget_s: f64, seed: u64) -> Result<TrainRun> {
     let mut cfg = cfg.clone();
     cfg.nn.variant = variant;
-    let mut b = Bench::new(&cfg, seed);
-    b.run_for(0.1, |_| {});
-    b.apply(Command::SetMode(Mode::PiLffc))?;
-    b.apply(Command::Servo(true))?;
-    let c = centre(&cfg);
-    b.move_to(c, 5.0)?;
+    let mut b = Bench::calibrated(&cfg, seed)?;
     b.apply(Command::StartTraining {
         axes: [true, true],
         budget_s,
@@ -360,6 +371,7 @@ pub fn train(cfg: &StageConfig, variant: NnVariant, budget_s: f64, seed: u64) ->
     let mut sse = Vec::new();
     let mut reason = None;
     let mut measurements = 0;
+    let t0 = b.t_s();
     b.run_until(budget_s + 30.0, |t| match t.event {
         Some(StageEvent::TrainProgress(p)) => {
             sse.push((p.elapsed_s, p.sse[0], p.sse[1]));
@@ -373,7 +385,9 @@ pub fn train(cfg: &StageConfig, variant: NnVariant, budget_s: f64, seed: u64) ->
         _ => false,
     });
     let reason = reason.context("training did not end within its budget + 30 s")?;
+    let elapsed_s = b.t_s() - t0;
     Ok(TrainRun {
+        elapsed_s,
         variant,
         sse,
         reason,
@@ -479,6 +493,8 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
 pub struct CircleRun {
     /// Mode.
     pub mode: Mode,
+    /// Plant time the NN was trained before this run, s (`None`: no NN in this mode).
+    pub trained_s: Option<f64>,
     /// Max |error| per axis over the measured revolutions, µm (the stage's `TrackDone`).
     pub max_error_um: Axes<f64>,
     /// RMS error per axis, µm.
@@ -490,21 +506,17 @@ pub struct CircleRun {
 /// The paper's circle in `mode` on `b`.
 pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun> {
     b.apply(Command::SetMode(mode))?;
-    b.apply(Command::Servo(true))?;
     let c = centre(cfg);
-    b.move_to([c[0] + CIRCLE_RADIUS_UM, c[1]], 5.0)?;
-    b.run_for(0.2, |_| {});
     b.apply(Command::Track(Trajectory::Circle {
         radius_um: CIRCLE_RADIUS_UM,
         freq_hz: CIRCLE_FREQ_HZ,
         center_um: c,
         cycles: CIRCLE_CYCLES,
     }))?;
-    let t0 = b.t_s();
     let mut error = Vec::new();
     let mut done = None;
     let mut k = 0u64;
-    let max_s = 4.0 * CIRCLE_CYCLES / CIRCLE_FREQ_HZ + 5.0;
+    let max_s = 2.0 * CIRCLE_CYCLES / CIRCLE_FREQ_HZ + 10.0;
     b.run_until(max_s, |t| {
         k += 1;
         if k.is_multiple_of(FIGURE_DECIMATION) {
@@ -525,11 +537,11 @@ pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun>
             false
         }
     });
-    let _ = t0;
     let (max_error_um, rms_error_um) =
         done.with_context(|| format!("circle in {mode} did not finish within {max_s} s"))?;
     Ok(CircleRun {
         mode,
+        trained_s: None,
         max_error_um,
         rms_error_um,
         error,
@@ -596,23 +608,39 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
         "Fig. 7: two NNs trained ({}, {} measurements)",
         two.reason, two.measurements
     ));
-    let train = vec![one.summary(), two.summary()];
+    let summaries = vec![one.summary(), two.summary()];
+
+    // Figs. 11–12 as in examples/train_study.rs: every run from a fresh, calibrated stage;
+    // pi-nn right after its training (two NNs), after the paper's 60 s and after `train_s`.
+    let mut circles = Vec::new();
+    for mode in [Mode::Pi, Mode::PiLffc] {
+        let mut b = Bench::calibrated(&cfg, seed)?;
+        circles.push(circle(&mut b, &cfg, mode).with_context(|| format!("Figs. 11–12, {mode}"))?);
+    }
+    if train_s > PAPER_TRAIN_S {
+        let mut short =
+            train(&cfg, NnVariant::Two, PAPER_TRAIN_S, seed).context("60 s training")?;
+        let mut c =
+            circle(&mut short.bench, &cfg, Mode::PiNn).context("Figs. 11–12, pi-nn 60 s")?;
+        c.trained_s = Some(short.elapsed_s);
+        circles.push(c);
+    }
     let mut bench = two.bench;
+    let mut c = circle(&mut bench, &cfg, Mode::PiNn).context("Figs. 11–12, pi-nn")?;
+    c.trained_s = Some(two.elapsed_s);
+    circles.push(c);
+    progress("Figs. 11–12: circle tracking done");
+
+    // Figs. 9–10 on the trained stage: the same gains with and without the NN.
     let mut ptp_runs = Vec::new();
     for mode in [Mode::Pi, Mode::PiNn] {
         ptp_runs.push(ptp(&mut bench, mode).with_context(|| format!("Figs. 9–10, {mode}"))?);
     }
     progress("Figs. 9–10: PTP responses done");
-    let mut circles = Vec::new();
-    for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
-        circles
-            .push(circle(&mut bench, &cfg, mode).with_context(|| format!("Figs. 11–12, {mode}"))?);
-    }
-    progress("Figs. 11–12: circle tracking done");
     Ok(Results {
         fig4,
         fig5,
-        train,
+        train: summaries,
         ptp: ptp_runs,
         circle: circles,
         train_s,
@@ -736,7 +764,7 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
             .iter()
             .map(|c| {
                 Series::new(
-                    c.mode.as_str(),
+                    circle_label(c),
                     c.error
                         .iter()
                         .map(|&(t, ex, ey)| (t, [ex, ey][axis]))
@@ -758,6 +786,13 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
         )?;
     }
     Ok(names)
+}
+
+fn circle_label(c: &CircleRun) -> String {
+    match c.trained_s {
+        Some(t) => format!("{} (trained {t:.0} s)", c.mode),
+        None => c.mode.to_string(),
+    }
 }
 
 fn pct(new: f64, base: f64) -> String {
@@ -943,7 +978,11 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
         let _ = writeln!(
             s,
             "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {mx} | {rx} |",
-            c.mode, c.max_error_um[0], c.max_error_um[1], c.rms_error_um[0], c.rms_error_um[1]
+            circle_label(c),
+            c.max_error_um[0],
+            c.max_error_um[1],
+            c.rms_error_um[0],
+            c.rms_error_um[1]
         );
     }
     let _ = writeln!(
