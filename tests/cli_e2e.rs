@@ -1,0 +1,499 @@
+//! End-to-end tests of `pas-cli` against the real `pas-daemon` binary (simulated stage) on
+//! loopback ports.
+//!
+//! - `usage_errors_exit_2` — unknown subcommand, non-numeric and non-finite positions, duty
+//!   outside [0, 1]: exit 2, one line on stderr, no daemon needed.
+//! - `no_daemon_exits_3` — nobody listening: exit 3, one line.
+//! - `session_status_move_record_plot` — `status --json` fields, `move --wait`, an
+//!   out-of-range move (exit 1, one line), a recording made during a move, `plot` of it to
+//!   PNG, and the recording read with the Python `mcap` package, every message checked
+//!   against its channel's JSON Schema.
+//! - `train_save_restart_track` — `train` on the live loop with SSE falling, `save w.json`,
+//!   a daemon restarted with `--weights w.json` reports trained, and circle tracking in
+//!   `pi-nn` beats `pi`.
+//!
+//! The binaries are found next to this test's own executable (`target/<profile>/`); the
+//! helper builds them once (`cargo build -p pas-cli -p pas-daemon`), because depending on the
+//! crates as libraries does not build their binaries.
+
+use std::io::Read;
+use std::net::{TcpListener, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// `target/<profile>/`, from `target/<profile>/deps/<this test>`.
+fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps/<test>")
+        .to_path_buf()
+}
+
+/// Builds `pas-cli` and `pas-daemon` once per test process.
+fn ensure_built() -> &'static PathBuf {
+    static BUILT: OnceLock<PathBuf> = OnceLock::new();
+    BUILT.get_or_init(|| {
+        let dir = bin_dir();
+        let target_dir = dir.parent().expect("target dir").to_path_buf();
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.args(["build", "--quiet", "-p", "pas-cli", "-p", "pas-daemon"])
+            .arg("--target-dir")
+            .arg(&target_dir)
+            .current_dir(env!("CARGO_MANIFEST_DIR"));
+        if dir.file_name().and_then(|n| n.to_str()) == Some("release") {
+            cmd.arg("--release");
+        }
+        let status = cmd.status().expect("running cargo build");
+        assert!(status.success(), "cargo build of the binaries failed");
+        dir
+    })
+}
+
+fn cli_path() -> PathBuf {
+    ensure_built().join("pas-cli")
+}
+
+fn daemon_path() -> PathBuf {
+    ensure_built().join("pas-daemon")
+}
+
+/// A loopback port nobody listens on (bound, then released).
+fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .expect("bind 127.0.0.1:0")
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A running daemon, stopped (SIGTERM, then SIGKILL) on drop.
+struct Daemon {
+    child: Child,
+    addr: String,
+    log: PathBuf,
+}
+
+impl Daemon {
+    /// Starts `pas-daemon` on a free loopback port with `dir/rec` and `dir/state`.
+    fn start(dir: &Path, extra: &[&str]) -> Daemon {
+        std::fs::create_dir_all(dir.join("rec")).unwrap();
+        std::fs::create_dir_all(dir.join("state")).unwrap();
+        for attempt in 0..3 {
+            let addr = format!("127.0.0.1:{}", free_port());
+            let log = dir.join(format!("daemon-{attempt}-{}.log", free_port()));
+            let child = Command::new(daemon_path())
+                .arg("--listen")
+                .arg(&addr)
+                .arg("--record-dir")
+                .arg(dir.join("rec"))
+                .arg("--state-dir")
+                .arg(dir.join("state"))
+                .args(extra)
+                .stdin(Stdio::null())
+                .stdout(Stdio::null())
+                .stderr(std::fs::File::create(&log).unwrap())
+                .spawn()
+                .expect("spawning pas-daemon");
+            let mut d = Daemon { child, addr, log };
+            if d.wait_ready(Duration::from_secs(15)) {
+                return d;
+            }
+            eprintln!("daemon did not come up; log:\n{}", d.log_text());
+        }
+        panic!("pas-daemon did not start");
+    }
+
+    /// Waits until the daemon accepts a connection and sends its hello line.
+    fn wait_ready(&mut self, within: Duration) -> bool {
+        let deadline = Instant::now() + within;
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return false;
+            }
+            if let Ok(mut s) = TcpStream::connect(&self.addr) {
+                s.set_read_timeout(Some(Duration::from_secs(2))).ok();
+                let mut b = [0u8; 1];
+                if s.read(&mut b).map(|n| n == 1).unwrap_or(false) {
+                    return true;
+                }
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        false
+    }
+
+    fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// SIGTERM and wait (bounded); returns the exit status.
+    fn stop(&mut self) -> Option<ExitStatus> {
+        // SAFETY: signalling our own child process by its pid.
+        unsafe {
+            libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
+        }
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            if let Ok(Some(st)) = self.child.try_wait() {
+                return Some(st);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        self.child.wait().ok()
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if let Ok(None) = self.child.try_wait() {
+            self.stop();
+        }
+    }
+}
+
+/// What one `pas-cli` run produced.
+struct Out {
+    code: i32,
+    stdout: String,
+    stderr: String,
+}
+
+impl Out {
+    fn json(&self) -> serde_json::Value {
+        let lines: Vec<&str> = self.stdout.lines().filter(|l| !l.is_empty()).collect();
+        assert_eq!(lines.len(), 1, "exactly one JSON object expected: {}", self.stdout);
+        serde_json::from_str(lines[0]).unwrap_or_else(|e| panic!("{e}: {}", self.stdout))
+    }
+
+    fn assert_one_line_error(&self, code: i32) {
+        assert_eq!(self.code, code, "stdout {} stderr {}", self.stdout, self.stderr);
+        assert_eq!(
+            self.stderr.trim_end().lines().count(),
+            1,
+            "one-line error expected: {:?}",
+            self.stderr
+        );
+        assert!(self.stderr.starts_with("pas-cli: "), "{:?}", self.stderr);
+    }
+}
+
+/// Runs `pas-cli` with `args` (plus `--addr` if given), killed after `timeout`.
+fn cli(addr: Option<&str>, args: &[&str], timeout: Duration) -> Out {
+    let dir = tempfile::tempdir().unwrap();
+    let (so, se) = (dir.path().join("out"), dir.path().join("err"));
+    let mut cmd = Command::new(cli_path());
+    if let Some(a) = addr {
+        cmd.arg("--addr").arg(a);
+    }
+    let mut child = cmd
+        .args(args)
+        .env_remove("PAS_ADDR")
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(&so).unwrap())
+        .stderr(std::fs::File::create(&se).unwrap())
+        .spawn()
+        .expect("spawning pas-cli");
+    let deadline = Instant::now() + timeout;
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!(
+                "pas-cli {args:?} did not finish within {timeout:?}; stderr: {}",
+                std::fs::read_to_string(&se).unwrap_or_default()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    Out {
+        code: status.code().unwrap_or(-1),
+        stdout: std::fs::read_to_string(&so).unwrap(),
+        stderr: std::fs::read_to_string(&se).unwrap(),
+    }
+}
+
+const SHORT: Duration = Duration::from_secs(20);
+
+#[test]
+fn usage_errors_exit_2() {
+    for args in [
+        &["frobnicate"][..],
+        &["move", "abc", "5"],
+        &["move", "NaN", "5"],
+        &["move", "--axis", "x", "1", "2"],
+        &["drive", "1.5", "0.5"],
+        &["mode", "pid"],
+        &["track", "circle", "--radius-um", "-1", "--freq-hz", "2"],
+    ] {
+        let out = cli(Some("127.0.0.1:9"), args, SHORT);
+        out.assert_one_line_error(2);
+        assert!(out.stdout.is_empty(), "{args:?}: {}", out.stdout);
+    }
+}
+
+#[test]
+fn no_daemon_exits_3() {
+    let addr = format!("127.0.0.1:{}", free_port());
+    let out = cli(Some(&addr), &["status"], SHORT);
+    out.assert_one_line_error(3);
+    assert!(out.stderr.contains("cannot connect"), "{}", out.stderr);
+}
+
+/// The Python check of a recording: every message of every channel decodes as JSON and
+/// satisfies its channel's JSON Schema (type, required, properties, items, enum, min/max
+/// items, anyOf/oneOf, local `$ref`s — what the recorder's schemas use).
+const PY_CHECK_MCAP: &str = r##"
+import json, sys
+from mcap.reader import make_reader
+
+TYPES = {"object": dict, "array": list, "string": str, "boolean": bool,
+         "null": type(None), "integer": int, "number": (int, float)}
+
+def resolve(root, s):
+    while "$ref" in s:
+        ref = s["$ref"]
+        assert ref.startswith("#/"), ref
+        node = root
+        for part in ref[2:].split("/"):
+            node = node[part]
+        s = node
+    return s
+
+def check(root, s, v, where):
+    s = resolve(root, s)
+    if s is True or s == {}:
+        return
+    for key in ("anyOf", "oneOf"):
+        if key in s:
+            errs = []
+            for alt in s[key]:
+                try:
+                    check(root, alt, v, where)
+                    break
+                except AssertionError as e:
+                    errs.append(str(e))
+            else:
+                raise AssertionError(f"{where}: no {key} branch matches: {errs}")
+    t = s.get("type")
+    if t is not None:
+        ts = t if isinstance(t, list) else [t]
+        ok = any(isinstance(v, TYPES[x]) and not (x in ("integer", "number") and isinstance(v, bool))
+                 for x in ts)
+        assert ok, f"{where}: {v!r} is not {ts}"
+    if "enum" in s:
+        assert v in s["enum"], f"{where}: {v!r} not in {s['enum']}"
+    if isinstance(v, dict):
+        for r in s.get("required", []):
+            assert r in v, f"{where}: missing {r}"
+        props = s.get("properties", {})
+        for k, sub in props.items():
+            if k in v:
+                check(root, sub, v[k], f"{where}.{k}")
+        if s.get("additionalProperties") is False:
+            extra = set(v) - set(props)
+            assert not extra, f"{where}: unexpected {extra}"
+    if isinstance(v, list):
+        if "minItems" in s:
+            assert len(v) >= s["minItems"], f"{where}: too few items"
+        if "maxItems" in s:
+            assert len(v) <= s["maxItems"], f"{where}: too many items"
+        if isinstance(s.get("items"), dict):
+            for i, x in enumerate(v):
+                check(root, s["items"], x, f"{where}[{i}]")
+
+counts = {}
+with open(sys.argv[1], "rb") as f:
+    for schema, channel, message in make_reader(f).iter_messages():
+        assert channel.message_encoding == "json", channel.message_encoding
+        assert schema is not None and schema.encoding == "jsonschema", channel.topic
+        root = json.loads(schema.data)
+        value = json.loads(message.data)
+        check(root, root, value, channel.topic)
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+print(json.dumps(counts))
+"##;
+
+#[test]
+fn session_status_move_record_plot() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = Daemon::start(dir.path(), &[]);
+    let addr = Some(d.addr.as_str());
+
+    // status --json: the interface's field names.
+    let out = cli(addr, &["--json", "status"], SHORT);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let s = out.json();
+    for key in ["position_um", "reference_um", "duty"] {
+        assert_eq!(s[key].as_array().map(Vec::len), Some(2), "{key}: {s}");
+    }
+    assert!(s["mode"].is_string() && s["servo"].is_boolean(), "{s}");
+    assert!(s["fault"].is_null() || s["fault"].is_string(), "{s}");
+    let l = &s["loop"];
+    assert!(l["rate_hz"].as_f64().unwrap() > 0.0, "{s}");
+    assert!(l["ticks"].as_u64().is_some() && l["missed_deadlines"].as_u64().is_some());
+    for p in ["p50", "p99", "p999", "max"] {
+        assert!(l["lateness_us"][p].as_f64().is_some(), "{p}: {s}");
+    }
+    // Human status: short.
+    let out = cli(addr, &["status"], SHORT);
+    assert_eq!(out.code, 0);
+    assert!(out.stdout.lines().count() <= 6, "{}", out.stdout);
+
+    // Out of range: refused by the daemon, one line, exit 1, nothing moved.
+    let out = cli(addr, &["servo", "on"], SHORT);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let out = cli(addr, &["move", "40", "5"], SHORT);
+    out.assert_one_line_error(1);
+    assert!(out.stderr.contains("out_of_range"), "{}", out.stderr);
+
+    // Record a move, then plot it.
+    let out = cli(addr, &["--json", "record", "start", "--name", "e2e"], SHORT);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let out = cli(
+        addr,
+        &["--json", "move", "10", "6", "--wait", "--timeout-s", "5"],
+        SHORT,
+    );
+    assert_eq!(out.code, 0, "{} {}", out.stdout, out.stderr);
+    let m = out.json();
+    assert_eq!(m["settled"], true, "{m}");
+    assert!(m["elapsed_s"].as_f64().unwrap() > 0.0, "{m}");
+    let pos = m["position_um"].as_array().unwrap();
+    assert!((pos[0].as_f64().unwrap() - 10.0).abs() < 0.2, "{m}");
+    assert!((pos[1].as_f64().unwrap() - 6.0).abs() < 0.2, "{m}");
+    let out = cli(addr, &["--json", "record", "stop"], SHORT);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let rec = PathBuf::from(out.json()["path"].as_str().unwrap());
+    assert!(rec.starts_with(dir.path().join("rec")), "{}", rec.display());
+
+    let png = dir.path().join("e2e.png");
+    let out = cli(
+        None,
+        &["plot", rec.to_str().unwrap(), "-o", png.to_str().unwrap()],
+        SHORT,
+    );
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    assert!(bytes.len() > 10_000);
+
+    // A standard reader opens it and every message matches its schema.
+    let py = Command::new("python3")
+        .arg("-c")
+        .arg(PY_CHECK_MCAP)
+        .arg(&rec)
+        .output()
+        .expect("python3 (with the `mcap` package; .ci/run installs it)");
+    assert!(
+        py.status.success(),
+        "python mcap check failed: {}",
+        String::from_utf8_lossy(&py.stderr)
+    );
+    let counts: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
+    assert!(
+        counts["/pas/sample"].as_u64().unwrap_or(0) > 1000,
+        "{counts}"
+    );
+}
+
+/// The SSE values (x, y) of the progress lines `train` writes on stderr.
+fn sse_reports(stderr: &str) -> Vec<(f64, f64)> {
+    stderr
+        .split(['\n', '\r'])
+        .filter_map(|l| {
+            let rest = &l[l.find("SSE x ")? + 6..];
+            let mut it = rest.split_whitespace();
+            let x: f64 = it.next()?.parse().ok()?;
+            let _unit = it.next()?;
+            let _y = it.next()?;
+            let y: f64 = it.next()?.parse().ok()?;
+            Some((x, y))
+        })
+        .collect()
+}
+
+#[test]
+fn train_save_restart_track() {
+    let dir = tempfile::tempdir().unwrap();
+    let weights = dir.path().join("w.json");
+    {
+        let d = Daemon::start(dir.path(), &[]);
+        let addr = Some(d.addr.as_str());
+        assert_eq!(cli(addr, &["servo", "on"], SHORT).code, 0);
+        let out = cli(
+            addr,
+            &["--json", "train", "--seconds", "25"],
+            Duration::from_secs(120),
+        );
+        assert_eq!(out.code, 0, "{}", out.stderr);
+        let t = out.json();
+        assert_eq!(t["sse"].as_array().map(Vec::len), Some(2), "{t}");
+        assert!(t["measurements"].as_u64().unwrap() > 0, "{t}");
+        let reports = sse_reports(&out.stderr);
+        assert!(reports.len() >= 4, "progress reports: {}", out.stderr);
+        let sum = |r: &[(f64, f64)]| r.iter().map(|(x, y)| x + y).sum::<f64>() / r.len() as f64;
+        let early = sum(&reports[..2]);
+        let late = sum(&reports[reports.len() - 2..]);
+        assert!(late < early, "SSE did not fall: {reports:?}");
+
+        let out = cli(addr, &["save", weights.to_str().unwrap()], SHORT);
+        assert_eq!(out.code, 0, "{}", out.stderr);
+        let doc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&weights).unwrap()).unwrap();
+        assert_eq!(doc["trained"], true, "{doc}");
+        drop(d);
+    }
+
+    let d = Daemon::start(dir.path(), &["--weights", weights.to_str().unwrap()]);
+    let addr = Some(d.addr.as_str());
+    let s = cli(addr, &["--json", "status"], SHORT).json();
+    assert_eq!(s["trained"], true, "{s}");
+
+    let mut max_err = Vec::new();
+    for mode in ["pi", "pi-nn"] {
+        let out = cli(addr, &["mode", mode], SHORT);
+        assert_eq!(out.code, 0, "mode {mode}: {}", out.stderr);
+        assert_eq!(cli(addr, &["servo", "on"], SHORT).code, 0);
+        let out = cli(
+            addr,
+            &[
+                "--json",
+                "track",
+                "circle",
+                "--radius-um",
+                "7.5",
+                "--freq-hz",
+                "2",
+                "--cycles",
+                "2",
+            ],
+            Duration::from_secs(30),
+        );
+        assert_eq!(out.code, 0, "track in {mode}: {}", out.stderr);
+        let r = out.json();
+        let m: Vec<f64> = r["max_error_um"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        assert!(r["rms_error_um"].as_array().is_some(), "{r}");
+        max_err.push(m);
+    }
+    for axis in 0..2 {
+        assert!(
+            max_err[1][axis] < max_err[0][axis],
+            "pi-nn max error {:?} does not beat pi {:?}",
+            max_err[1],
+            max_err[0]
+        );
+    }
+}
