@@ -26,9 +26,80 @@ use serde::{Deserialize, Serialize};
 pub const INPUT_MIN: f64 = -0.5;
 /// Highest normalized input the networks are fed (inputs above are clamped).
 pub const INPUT_MAX: f64 = 1.5;
+/// Largest NN duty term magnitude: the NN corrects the LFFC line, and no plausible correction
+/// is larger than half the duty range; a runaway output is clipped here.
+pub const MAX_OUTPUT_DUTY: f64 = 0.5;
 /// Largest normalized error magnitude one BPG step uses; larger errors (a fault, a bad
 /// measurement) are clipped so a single sample cannot throw the weights far.
 pub const MAX_ERROR_N: f64 = 0.5;
+
+/// Where the turning-value input of the networks comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum TurningSource {
+    /// The turning values the caller passes: the reversal points of the *measured* position
+    /// (the paper's section 2 definition).
+    Measured,
+    /// The reversal points of the *reference* the networks are fed, tracked inside the
+    /// compensator (see [`Compensator`]). A feedforward inverse model is a function of the
+    /// desired motion: when the reference reverses, the duty has to jump to the other branch
+    /// of the loop right away. Measured turning values are only confirmed once the position
+    /// has come back by the tracker's band, and just after a reversal the plant barely moves
+    /// (the reversal curves of the hysteresis start flat), so with them the network keeps
+    /// driving the old branch for a while and the error spikes at every reversal.
+    #[default]
+    Reference,
+}
+
+/// Reversal band of the reference turning-value tracker, normalized units (≈ 0.035 µm on the
+/// default 17.5 µm workspace): the reference is computed, not measured, so only rounding has
+/// to be rejected.
+pub const REFERENCE_REVERSAL_N: f64 = 0.002;
+
+/// Turning-value tracker on a noise-free signal (the normalized reference).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct ReferenceTurning {
+    started: bool,
+    /// +1 rising, −1 falling, 0 unknown.
+    direction: i8,
+    extreme_n: f64,
+    turning_n: f64,
+}
+
+impl ReferenceTurning {
+    fn update(&mut self, r: f64) -> f64 {
+        if !r.is_finite() {
+            return self.turning_n;
+        }
+        if !self.started {
+            *self = ReferenceTurning {
+                started: true,
+                direction: 0,
+                extreme_n: r,
+                turning_n: r,
+            };
+            return r;
+        }
+        match self.direction {
+            1 if r >= self.extreme_n => self.extreme_n = r,
+            -1 if r <= self.extreme_n => self.extreme_n = r,
+            _ => {
+                let back = (r - self.extreme_n) * f64::from(-self.direction);
+                let unknown = self.direction == 0;
+                if unknown && (r - self.extreme_n).abs() > REFERENCE_REVERSAL_N {
+                    self.direction = if r > self.extreme_n { 1 } else { -1 };
+                    self.turning_n = self.extreme_n;
+                    self.extreme_n = r;
+                } else if !unknown && back > REFERENCE_REVERSAL_N {
+                    self.turning_n = self.extreme_n;
+                    self.direction = -self.direction;
+                    self.extreme_n = r;
+                }
+            }
+        }
+        self.turning_n
+    }
+}
 
 /// Which network structure compensates the two axes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
@@ -64,7 +135,14 @@ impl NnVariant {
 /// - `bias = true`: a documented deviation from eq (9) (see [`crate::nn`]); without it every
 ///   sigmoid's transition passes through the origin of the input square, and the fit and the
 ///   online learning are markedly worse. `bias = false` is the paper's form.
-/// - `learning_rate`: ε of eqs (12)–(13), for errors in normalized units measured at the plant.
+/// - `learning_rate = 0.6`: ε of eqs (12)–(13), for errors in normalized units measured at
+///   the plant, with the trainer's default of one update every 2 ms along its ramps. The
+///   plant's local gain varies ~30× along the loop (≈ 6 µm per unit duty on the flat parts,
+///   ≈ 200 on the steep one), which multiplies ε; 0.3–1.0 trained well in the training study,
+///   2 was noisy and ≥ 6 diverged on the steep part.
+/// - `turning = reference`: see [`TurningSource::Reference`]; with measured turning values and
+///   per-tick learning the training study diverged (the NN's output moves the position,
+///   which moves the measured turning values, which are the NN's input).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NnConfig {
@@ -76,6 +154,8 @@ pub struct NnConfig {
     pub bias: bool,
     /// Learning rate ε of eqs (12)–(13).
     pub learning_rate: f64,
+    /// Turning values of the reference (default) or of the measured position (the paper).
+    pub turning: TurningSource,
 }
 
 impl Default for NnConfig {
@@ -84,16 +164,19 @@ impl Default for NnConfig {
             variant: NnVariant::Two,
             hidden: 16,
             bias: true,
-            learning_rate: 2.0,
+            learning_rate: 0.6,
+            turning: TurningSource::Reference,
         }
     }
 }
 
 impl NnConfig {
-    /// The paper's form: two nets, no bias (eq 9 as printed), the default `n` and ε.
+    /// The paper's form: two nets, no bias (eq 9 as printed), measured turning values, the
+    /// default `n` and ε.
     pub fn paper() -> Self {
         NnConfig {
             bias: false,
+            turning: TurningSource::Measured,
             ..NnConfig::default()
         }
     }
@@ -160,6 +243,10 @@ pub struct Compensator {
     stats: TrainStats,
     /// Last outputs, duty units (diagnostics).
     last_output: Axes<f64>,
+    /// Inputs of the last [`Compensator::output`] call (normalized reference, turning value).
+    last_inputs: (Axes<f64>, Axes<f64>),
+    /// Reference turning-value trackers ([`TurningSource::Reference`]).
+    reference_turning: [ReferenceTurning; AXES],
 }
 
 fn clamp_input(v: f64) -> Option<f64> {
@@ -182,6 +269,8 @@ impl Compensator {
             trained: false,
             stats: TrainStats::default(),
             last_output: [0.0; AXES],
+            last_inputs: ([0.0; AXES], [0.0; AXES]),
+            reference_turning: [ReferenceTurning::default(); AXES],
         }
     }
 
@@ -204,6 +293,8 @@ impl Compensator {
             trained,
             stats,
             last_output: [0.0; AXES],
+            last_inputs: ([0.0; AXES], [0.0; AXES]),
+            reference_turning: [ReferenceTurning::default(); AXES],
         })
     }
 
@@ -253,9 +344,44 @@ impl Compensator {
         Self::axis_inputs(reference_n, turning_n).map(|x| self.nets[axis].forward(&x))
     }
 
-    /// The NN duty term per axis (eqs 8–11 with the 0.1 output gain) for normalized reference
-    /// and turning values. Non-finite inputs give 0 on the axes they concern.
+    /// Feeds the reference to the reference turning-value trackers without evaluating the
+    /// networks (the trainer calls it while the stage servos with PI, so the trackers see the
+    /// whole reference history). Returns the turning values the networks would use.
+    pub fn observe_reference(&mut self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Axes<f64> {
+        match self.cfg.turning {
+            TurningSource::Measured => turning_n,
+            TurningSource::Reference => {
+                let mut t = [0.0; AXES];
+                for axis in 0..AXES {
+                    t[axis] = self.reference_turning[axis].update(reference_n[axis]);
+                }
+                t
+            }
+        }
+    }
+
+    /// The inputs (normalized reference, turning value) of the last [`Compensator::output`]
+    /// call — what the networks actually saw, which is what a BPG step must use.
+    pub fn last_inputs(&self) -> (Axes<f64>, Axes<f64>) {
+        self.last_inputs
+    }
+
+    /// Copies the learned state (networks, trained flag, statistics) of `other`, keeping this
+    /// compensator's runtime state (reference turning values, last output). No allocation.
+    pub fn copy_weights_from(&mut self, other: &Compensator) {
+        self.cfg = other.cfg;
+        self.nets.clone_from(&other.nets);
+        self.trained = other.trained;
+        self.stats = other.stats;
+    }
+
+    /// The NN duty term per axis (eqs 8–11 with the 0.1 output gain) for the normalized
+    /// reference and turning values. With [`TurningSource::Reference`] the turning values
+    /// passed are ignored and the reference's own are used. Non-finite inputs give 0 on the
+    /// axes they concern.
     pub fn output(&mut self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Axes<f64> {
+        let turning_n = self.observe_reference(reference_n, turning_n);
+        self.last_inputs = (reference_n, turning_n);
         let mut out = [0.0; AXES];
         match self.cfg.variant {
             NnVariant::Two => {
@@ -273,9 +399,11 @@ impl Compensator {
             }
         }
         for o in out.iter_mut() {
-            if !o.is_finite() {
-                *o = 0.0;
-            }
+            *o = if o.is_finite() {
+                o.clamp(-MAX_OUTPUT_DUTY, MAX_OUTPUT_DUTY)
+            } else {
+                0.0
+            };
         }
         self.last_output = out;
         out
@@ -406,16 +534,60 @@ mod tests {
 
     #[test]
     fn non_finite_inputs_and_errors_are_harmless() {
-        let mut c = Compensator::new(&NnConfig::default(), 3);
+        let cfg = NnConfig {
+            turning: TurningSource::Measured,
+            ..NnConfig::default()
+        };
+        let mut c = Compensator::new(&cfg, 3);
         c.learn([0.5, 0.5], [0.5, 0.5], [0.2, 0.2], [true, true]);
         let y = c.output([f64::NAN, 0.5], [0.5, f64::INFINITY]);
         assert_eq!(y, [0.0, 0.0]);
+        // With reference turning values the passed ones are ignored; a NaN reference still
+        // gives 0 and does not disturb the tracker.
+        let mut r = Compensator::new(&NnConfig::default(), 3);
+        r.learn([0.5, 0.5], [0.5, 0.5], [0.2, 0.2], [true, true]);
+        let y = r.output([f64::NAN, 0.5], [0.5, f64::INFINITY]);
+        assert_eq!(y[0], 0.0);
+        assert!(y[1].is_finite() && y[1] != 0.0);
+        assert_eq!(r.last_inputs().1[1], 0.5);
         let before = c.clone();
         assert_eq!(
             c.learn([0.5, 0.5], [0.5, 0.5], [f64::NAN, f64::NAN], [true, true]),
             0
         );
-        assert_eq!(c, before);
+        assert_eq!(c.nets(), before.nets());
+        assert_eq!(c.stats(), before.stats());
+    }
+
+    #[test]
+    fn reference_turning_values_follow_the_reference_reversals() {
+        let mut c = Compensator::new(&NnConfig::default(), 4);
+        // Up 0.2 → 0.8, down to 0.3, up to 0.6: turning values 0.2 (rising), 0.8 (falling),
+        // 0.3 (rising again).
+        let mut seen = Vec::new();
+        let path: Vec<f64> = (0..=60)
+            .map(|k| 0.2 + 0.01 * k as f64)
+            .chain((1..=50).map(|k| 0.8 - 0.01 * k as f64))
+            .chain((1..=30).map(|k| 0.3 + 0.01 * k as f64))
+            .collect();
+        for &r in &path {
+            c.output([r, 0.5], [0.0, 0.0]);
+            let t = c.last_inputs().1[0];
+            if seen.last() != Some(&t) {
+                seen.push(t);
+            }
+        }
+        let expect = [0.2, 0.8, 0.3];
+        assert_eq!(seen.len(), 3, "{seen:?}");
+        for (s, e) in seen.iter().zip(expect) {
+            assert!((s - e).abs() < 1e-9, "{seen:?}");
+        }
+        // Copying weights keeps the tracker state.
+        let other = Compensator::new(&NnConfig::default(), 5);
+        c.copy_weights_from(&other);
+        assert_eq!(c.nets(), other.nets());
+        c.output([0.61, 0.5], [0.0, 0.0]);
+        assert!((c.last_inputs().1[0] - 0.3).abs() < 1e-9);
     }
 
     #[test]

@@ -27,20 +27,26 @@
 //! 4. **Settle** for [`TrainConfig::settle_s`] at `ref`, then measure `e = ref_n − act_n`
 //!    (eqs 16–17), make one BPG update ([`Compensator::learn`]).
 //!
+//! Every BPG update uses the inputs the networks actually saw when they produced the duty
+//! being judged ([`Compensator::last_inputs`], the stage's `output` call of the previous tick,
+//! whose position this tick's measurement is) and the reference applied then. While the stage
+//! servos with PI the trainer feeds the reference to [`Compensator::observe_reference`], so
+//! reference turning values ([`crate::compensator::TurningSource`]) follow the whole motion.
+//!
 //! **Sweeps** ([`TrainConfig::sweep_cycles`], trajectory pairs only): before the final ramp
 //! to `ref`, the axis swings between `TV` and the other extreme that many full cycles, one
 //! half-cosine ramp per half-cycle — the motion of a sine trajectory — learning along the way.
 //!
-//! **Deferred updates** ([`TrainConfig::deferred_updates`]): the BPG updates go to a copy of
-//! the networks (the learner) with the learning rate scaled by
+//! **Deferred updates** ([`TrainConfig::deferred_updates`], off by default): the BPG updates
+//! go to a copy of the networks (the learner) with the learning rate scaled by
 //! `ramp_learn_interval_s / step_ramp_s`, and the learner is copied into the compensator the
 //! stage uses at the end of each ramp (at a turning point of the motion) and after each settled
-//! measurement. On a hysteretic plant an update applied immediately changes the duty while
-//! the step is under way; the small back-and-forth corrections create minor loops, so the
-//! error measured next no longer belongs to the (ref, TV) state being learned, and the net
-//! ends up *chasing* the error (low SSE while training, poor model) instead of fitting the
-//! inverse. Deferring makes each ramp one averaged gradient step on an unchanged feedforward.
-//! The copy is a plain copy of fixed-size arrays (no allocation).
+//! measurement, so that the open-loop step never sees its own corrections (which on a
+//! hysteretic plant can create minor loops). On the toy play-operator plant of the tests it
+//! generalizes better than immediate updates; on the simulated Preisach stage it is clearly
+//! worse (each ramp is only one averaged step, and the steep part of the loop needs many), so
+//! immediate updates are the default and this stays an option. The copy is a plain copy of
+//! fixed-size arrays (no allocation).
 //!
 //! A repetition re-executes the whole sequence (approach, step, settle): repeating only the
 //! BPG update on a held step would learn from a plant state that the previous updates have
@@ -52,7 +58,9 @@
 //! (500, eqs 18–19) measurements a [`TrainProgress`] is reported. Training stops when
 //! [`Trainer::request_stop`] was called, when the time budget (tick time, the sum of `dt_s`)
 //! is spent, or when the SSE plateaus: [`TrainConfig::plateau_reports`] reports in a row without
-//! improving on the best SSE by [`TrainConfig::plateau_rel`].
+//! improving the best *smoothed* SSE by [`TrainConfig::plateau_rel`]. The SSE of one window
+//! depends on which pairs fell into it, so the plateau test runs on an exponential moving
+//! average of the reports (weight [`PLATEAU_EMA_WEIGHT`] for the newest).
 //!
 //! # Training pairs
 //! - [`PairDistribution::Uniform`] — the paper: `ref` and `TV` independently uniform over the
@@ -64,6 +72,23 @@
 //!
 //! The paper draws pairs from a fixed training set; [`TrainConfig::set_size`] > 0 does that
 //! (the set is drawn once, up to [`MAX_SET_SIZE`] pairs), 0 draws a fresh pair every time.
+//!
+//! # Defaults (and why)
+//! Measured with `examples/train_study.rs` (circle r = 7.5 µm, 2 Hz, `pi-nn` against `pi` and
+//! `pi-lffc` on the simulated stage): the paper's procedure ([`TrainConfig::paper`]) spends
+//! almost all its time approaching and gets one measurement per repetition; what works is
+//! - trajectory-shaped pairs with a pre-approach at the opposite extreme, so the hysteresis
+//!   state is the one periodic motion has;
+//! - one repetition per pair (100 re-fit one pair and forget the others), 2 sweep cycles;
+//! - half-cosine ramps of 0.25 s (half a period at 2 Hz) with a BPG update every 2 ms along
+//!   them (125 measurements per ramp instead of one), immediate updates;
+//! - 50 ms settle (≈ 9 time constants of the 600 Hz, ζ = 0.05 mode);
+//! - approach: 0.1 µm tolerance (≈ 1.6 encoder counts, above PI jitter) held 5 ms, 1 s
+//!   timeout (the PI settles in 0.1–0.2 s);
+//! - plateau: 100 reports (≈ 2 min of training) without a 2% gain of the smoothed SSE.
+//!
+//! With the NN defaults (bias, reference turning values, ε = 0.6) this gives about −50 to −60%
+//! maximum error against `pi` after 60 s and −60 to −70% after 300 s.
 
 // Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
 #![allow(clippy::needless_range_loop)]
@@ -79,6 +104,8 @@ pub const MAX_SET_SIZE: usize = 256;
 pub const PAPER_SSE_WINDOW: u32 = 500;
 /// Repetitions of the BPG on one training pair, section 3.
 pub const PAPER_REPETITIONS: u32 = 100;
+/// Weight of the newest SSE report in the moving average the plateau test uses.
+pub const PLATEAU_EMA_WEIGHT: f64 = 0.1;
 
 /// What the stage does with an axis this tick.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -226,11 +253,11 @@ impl Default for TrainConfig {
             settle_s: 0.05,
             sse_window: PAPER_SSE_WINDOW,
             plateau_stop: true,
-            plateau_reports: 20,
-            plateau_rel: 0.01,
+            plateau_reports: 100,
+            plateau_rel: 0.02,
             learn: true,
             sweep_cycles: 2,
-            deferred_updates: true,
+            deferred_updates: false,
         }
     }
 }
@@ -345,6 +372,7 @@ pub struct Trainer {
     window_count: u32,
     sse_acc: Axes<f64>,
     best_sse: f64,
+    sse_ema: f64,
     reports_without_improvement: u32,
     approach_timeouts: u64,
     stop_requested: bool,
@@ -394,6 +422,7 @@ impl Trainer {
             window_count: 0,
             sse_acc: [0.0; AXES],
             best_sse: f64::INFINITY,
+            sse_ema: f64::NAN,
             reports_without_improvement: 0,
             approach_timeouts: 0,
             stop_requested: false,
@@ -557,7 +586,7 @@ impl Trainer {
     fn commit(&self, comp: &mut Compensator) {
         if let Some(l) = &self.learner {
             // A plain copy of fixed-size arrays: no allocation.
-            comp.clone_from(l);
+            comp.copy_weights_from(l);
         }
     }
 
@@ -609,13 +638,20 @@ impl Trainer {
             e[axis] = ref_n[axis] - self.workspace.normalize(axis, position_um[axis]);
             ok[axis] &= e[axis].is_finite();
         }
+        // Learn at the inputs the networks saw when they produced the duty being judged: the
+        // stage's last `output` call (its turning values may be the reference's own).
+        let (in_ref_n, in_turning_n) = comp.last_inputs();
+        for axis in 0..AXES {
+            ok[axis] &= (in_ref_n[axis] - ref_n[axis]).abs() < 1e-9;
+        }
+        let _ = turning_n;
         if self.cfg.learn {
             match self.learner.as_mut() {
                 Some(l) => {
                     let lr = l.config().learning_rate * self.deferred_scale;
-                    l.learn_with_rate(ref_n, turning_n, e, ok, lr)
+                    l.learn_with_rate(in_ref_n, in_turning_n, e, ok, lr)
                 }
-                None => comp.learn(ref_n, turning_n, e, ok),
+                None => comp.learn(in_ref_n, in_turning_n, e, ok),
             };
         }
         for axis in 0..AXES {
@@ -634,8 +670,13 @@ impl Trainer {
             elapsed_s: self.elapsed_s,
         };
         let total: f64 = self.sse_acc.iter().sum();
-        if total < self.best_sse * (1.0 - self.cfg.plateau_rel) {
-            self.best_sse = total;
+        self.sse_ema = if self.sse_ema.is_finite() {
+            self.sse_ema + PLATEAU_EMA_WEIGHT * (total - self.sse_ema)
+        } else {
+            total
+        };
+        if self.sse_ema < self.best_sse * (1.0 - self.cfg.plateau_rel) {
+            self.best_sse = self.sse_ema;
             self.reports_without_improvement = 0;
         } else {
             self.reports_without_improvement += 1;
@@ -780,6 +821,15 @@ impl Trainer {
         }
         let (reference_um, phase) = self.command();
         self.last_reference_um = reference_um;
+        if phase.iter().all(|&p| p == TrainPhase::Approach) {
+            // The stage will not evaluate the NN this tick; let its reference turning-value
+            // trackers see the reference anyway.
+            let mut ref_n = [0.0; AXES];
+            for axis in 0..AXES {
+                ref_n[axis] = self.workspace.normalize(axis, reference_um[axis]);
+            }
+            comp.observe_reference(ref_n, turning_n);
+        }
         TrainStep {
             reference_um,
             phase,

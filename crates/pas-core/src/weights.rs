@@ -7,7 +7,7 @@
 //! the statistics of the training, the weights themselves and a checksum.
 //!
 //! The checksum is FNV-1a 64 over a canonical binary encoding of everything that changes what
-//! the networks compute: variant, shape, bias, the normalization ranges and every weight as its
+//! the networks compute: variant, shape, bias, turning-value source, the normalization ranges and every weight as its
 //! IEEE-754 bit pattern (little-endian), in file order. JSON numbers written by `serde_json`
 //! round-trip exactly, so a file that was not edited always verifies, and a single changed digit
 //! in any weight does not.
@@ -31,7 +31,7 @@
 // Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
 #![allow(clippy::needless_range_loop)]
 
-use crate::compensator::{Compensator, NnConfig, NnVariant, TrainStats};
+use crate::compensator::{Compensator, NnConfig, NnVariant, TrainStats, TurningSource};
 use crate::nn::{Net, NetShape, MAX_HIDDEN, OUTPUT_GAIN};
 use crate::types::{Workspace, AXES};
 use serde::{Deserialize, Serialize};
@@ -102,6 +102,8 @@ pub struct WeightsFile {
     pub hidden: usize,
     /// Whether a constant-1 bias input is appended.
     pub bias: bool,
+    /// Where the turning-value input comes from (`reference` or `measured`).
+    pub turning: TurningSource,
     /// The output gain of eq (10) the weights were trained with (must be 0.1).
     pub output_gain: f64,
     /// The workspace the inputs are normalized over (`X^n = (X − min) / (max − min)`), µm.
@@ -200,6 +202,7 @@ impl WeightsFile {
             variant: cfg.variant,
             hidden: cfg.hidden,
             bias: cfg.bias,
+            turning: cfg.turning,
             output_gain: OUTPUT_GAIN,
             normalization: *workspace,
             learning_rate: cfg.learning_rate,
@@ -258,6 +261,7 @@ impl WeightsFile {
             hidden: self.hidden,
             bias: self.bias,
             learning_rate: self.learning_rate,
+            turning: self.turning,
         }
     }
 
@@ -386,6 +390,10 @@ impl WeightsFile {
         h.bytes(self.variant.as_str().as_bytes());
         h.u64(self.hidden as u64);
         h.u64(u64::from(self.bias));
+        h.bytes(match self.turning {
+            TurningSource::Measured => b"measured",
+            TurningSource::Reference => b"reference",
+        });
         h.f64(self.output_gain);
         for axis in 0..AXES {
             h.f64(self.normalization.min_um[axis]);

@@ -1,0 +1,393 @@
+//! Training study: does the NN feedforward beat PI and PI + LFFC on the paper's circle?
+//!
+//! Runs the [`Stage`] against the simulated stage ([`SimPlant`]) in simulated time at 10 kHz
+//! (no daemon, no clock), and prints a table of circle-tracking errors (r = 7.5 µm, 2 Hz,
+//! centred in the workspace) for `pi`, `pi-lffc` and `pi-nn` after training budgets of 60 s
+//! and 300 s of plant time. Every run starts from the same fresh stage: LFFC calibrated on
+//! the plant (`Calibrate`, paper section 2), then either tracking, or training
+//! (`StartTraining`) followed by tracking.
+//!
+//! ```text
+//! cargo run --release --example train_study [-- OPTIONS]
+//!   --budgets 60,300          training budgets, s of plant time
+//!   --cycles 3                measured circle revolutions
+//!   --seed 1                  seed of the plant and the stage
+//!   --paper                   train with the paper's procedure (TrainConfig::paper, no bias)
+//!   --set key.path=JSON       override a StageConfig field, e.g. --set nn.learning_rate=4
+//! ```
+//!
+//! The functions here ([`Sim`], [`Sim::calibrate`], [`Sim::track_circle`], [`Sim::train`])
+//! are the procedure the experiments of `pas-cli experiment` repeat.
+
+use pas_core::compensator::NnConfig;
+use pas_core::setpoint::Trajectory;
+use pas_core::stage::{Command, Sample, Stage, StageConfig, StageEvent, Tick};
+use pas_core::train::{TrainConfig, TrainStopReason};
+use pas_core::{Axes, Mode, AXES};
+use pas_plant::sim::{SimConfig, SimPlant};
+use pas_plant::Plant;
+use std::process::ExitCode;
+
+/// Tick period of the study, s (10 kHz, the daemon's default).
+pub const PERIOD_S: f64 = 1e-4;
+/// The paper's circle (section 4): radius, µm.
+pub const CIRCLE_RADIUS_UM: f64 = 7.5;
+/// The paper's circle: frequency, Hz.
+pub const CIRCLE_FREQ_HZ: f64 = 2.0;
+
+/// Circle-tracking errors per axis, µm.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackErrors {
+    /// Maximum |reference − position| over the measured revolutions, per axis.
+    pub max_um: Axes<f64>,
+    /// RMS error, per axis.
+    pub rms_um: Axes<f64>,
+}
+
+/// How a training ended.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrainOutcome {
+    /// Plant time spent training, s.
+    pub elapsed_s: f64,
+    /// Why it stopped.
+    pub reason: TrainStopReason,
+    /// SSE reports (eqs 18–19): first and last, summed over the axes.
+    pub first_sse: f64,
+    /// Last SSE report, summed over the axes.
+    pub last_sse: f64,
+    /// Number of SSE reports.
+    pub reports: usize,
+}
+
+/// A stage closed around a simulated plant, stepped in simulated time.
+pub struct Sim {
+    /// The controller.
+    pub stage: Stage,
+    /// The simulated stage.
+    pub plant: SimPlant,
+}
+
+impl Sim {
+    /// A fresh stage and plant.
+    pub fn new(stage_cfg: &StageConfig, sim_cfg: &SimConfig, seed: u64) -> Sim {
+        Sim {
+            stage: Stage::new(stage_cfg, seed),
+            plant: SimPlant::new(sim_cfg, PERIOD_S, seed),
+        }
+    }
+
+    /// One tick: read, control, write.
+    pub fn tick(&mut self) -> Tick {
+        let measured = self.plant.read_positions().ok();
+        let tick = self.stage.tick(measured, PERIOD_S);
+        // The simulator accepts any duty in [0, 1]; the stage's limiter guarantees that.
+        let _ = self.plant.write_duties(tick.duty);
+        tick
+    }
+
+    /// Ticks until `until` returns `Some` for an event, at most `max_s` of plant time;
+    /// `each` sees every tick.
+    pub fn run_until<T>(
+        &mut self,
+        max_s: f64,
+        mut each: impl FnMut(&Tick),
+        mut until: impl FnMut(&StageEvent) -> Option<T>,
+    ) -> Option<T> {
+        let ticks = (max_s / PERIOD_S).ceil() as u64;
+        for _ in 0..ticks {
+            let tick = self.tick();
+            each(&tick);
+            if let Some(ev) = &tick.event {
+                if let Some(t) = until(ev) {
+                    return Some(t);
+                }
+                if let StageEvent::Fault(kind) = ev {
+                    eprintln!("fault at t = {:.3} s: {kind:?}", self.plant.time_s());
+                }
+            }
+        }
+        None
+    }
+
+    /// Applies a command, with its error as a string.
+    pub fn command(&mut self, cmd: Command) -> Result<(), String> {
+        self.stage
+            .apply(cmd)
+            .map_err(|e| format!("{}: {e}", e.code()))
+    }
+
+    /// Measures the LFFC boundary pairs (paper section 2).
+    pub fn calibrate(&mut self) -> Result<(), String> {
+        self.command(Command::Calibrate)?;
+        self.run_until(
+            60.0,
+            |_| {},
+            |ev| matches!(ev, StageEvent::CalibrationDone { .. }).then_some(()),
+        )
+        .ok_or_else(|| "calibration did not finish".to_string())
+    }
+
+    /// Tracks the paper's circle in `mode` for `cycles` revolutions, centred in the workspace.
+    pub fn track_circle(&mut self, mode: Mode, cycles: f64) -> Result<TrackErrors, String> {
+        self.track_circle_with(mode, cycles, |_| {})
+    }
+
+    /// [`Sim::track_circle`], showing every tick's [`Sample`] to `each` (for plots).
+    pub fn track_circle_with(
+        &mut self,
+        mode: Mode,
+        cycles: f64,
+        mut each: impl FnMut(&Sample),
+    ) -> Result<TrackErrors, String> {
+        self.command(Command::SetMode(mode))?;
+        let ws = self.stage.config().workspace;
+        let center_um = [
+            0.5 * (ws.min_um[0] + ws.max_um[0]),
+            0.5 * (ws.min_um[1] + ws.max_um[1]),
+        ];
+        self.command(Command::Track(Trajectory::Circle {
+            radius_um: CIRCLE_RADIUS_UM,
+            freq_hz: CIRCLE_FREQ_HZ,
+            center_um,
+            cycles,
+        }))?;
+        let max_s = 10.0 + 2.0 * cycles / CIRCLE_FREQ_HZ;
+        self.run_until(
+            max_s,
+            |t| each(&t.sample),
+            |ev| match *ev {
+                StageEvent::TrackDone {
+                    max_error_um,
+                    rms_error_um,
+                } => Some(TrackErrors {
+                    max_um: max_error_um,
+                    rms_um: rms_error_um,
+                }),
+                _ => None,
+            },
+        )
+        .ok_or_else(|| "the circle did not finish".to_string())
+    }
+
+    /// Trains both axes for at most `budget_s` of plant time.
+    pub fn train(&mut self, budget_s: f64) -> Result<TrainOutcome, String> {
+        self.command(Command::StartTraining {
+            axes: [true; AXES],
+            budget_s,
+        })?;
+        let mut sse = Vec::new();
+        let t0 = self.plant.time_s();
+        let reason = self
+            .run_until(
+                budget_s + 5.0,
+                |_| {},
+                |ev| match *ev {
+                    StageEvent::TrainProgress(p) => {
+                        sse.push(p.sse[0] + p.sse[1]);
+                        None
+                    }
+                    StageEvent::TrainDone { reason, .. } => Some(reason),
+                    _ => None,
+                },
+            )
+            .ok_or_else(|| "training did not finish".to_string())?;
+        Ok(TrainOutcome {
+            elapsed_s: self.plant.time_s() - t0,
+            reason,
+            first_sse: sse.first().copied().unwrap_or(f64::NAN),
+            last_sse: sse.last().copied().unwrap_or(f64::NAN),
+            reports: sse.len(),
+        })
+    }
+}
+
+/// One row of the table.
+struct Row {
+    label: String,
+    train_s: Option<f64>,
+    errors: TrackErrors,
+}
+
+struct Args {
+    cfg: StageConfig,
+    budgets: Vec<f64>,
+    cycles: f64,
+    seed: u64,
+    trace: bool,
+}
+
+fn parse_args() -> Result<Args, String> {
+    let mut cfg = serde_json::to_value(StageConfig::default()).map_err(|e| e.to_string())?;
+    let mut budgets = vec![60.0, 300.0];
+    let mut cycles = 3.0;
+    let mut seed = 1;
+    let mut trace = false;
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = || args.next().ok_or_else(|| format!("{a} needs a value"));
+        match a.as_str() {
+            "--budgets" => {
+                budgets = value()?
+                    .split(',')
+                    .map(|s| {
+                        s.trim()
+                            .parse::<f64>()
+                            .map_err(|e| format!("--budgets: {e}"))
+                    })
+                    .collect::<Result<_, _>>()?
+            }
+            "--cycles" => cycles = value()?.parse().map_err(|e| format!("--cycles: {e}"))?,
+            "--trace" => trace = true,
+            "--seed" => seed = value()?.parse().map_err(|e| format!("--seed: {e}"))?,
+            "--paper" => {
+                cfg["train"] = serde_json::to_value(TrainConfig::paper()).unwrap();
+                cfg["nn"] = serde_json::to_value(NnConfig::paper()).unwrap();
+            }
+            "--set" => {
+                let v = value()?;
+                let (path, json) = v.split_once('=').ok_or("--set wants key.path=JSON")?;
+                let json: serde_json::Value =
+                    serde_json::from_str(json).map_err(|e| format!("--set {path}: {e}"))?;
+                let mut node = &mut cfg;
+                for key in path.split('.') {
+                    node = node
+                        .get_mut(key)
+                        .ok_or_else(|| format!("--set: no field `{path}`"))?;
+                }
+                *node = json;
+            }
+            other => return Err(format!("unknown argument `{other}`")),
+        }
+    }
+    let cfg: StageConfig = serde_json::from_value(cfg).map_err(|e| e.to_string())?;
+    cfg.validate()?;
+    Ok(Args {
+        cfg,
+        budgets,
+        cycles,
+        seed,
+        trace,
+    })
+}
+
+fn pct(v: f64, base: f64) -> String {
+    format!("{:+.0}%", 100.0 * (v / base - 1.0))
+}
+
+fn run() -> Result<(), String> {
+    let Args {
+        cfg,
+        budgets,
+        cycles,
+        seed,
+        trace,
+    } = parse_args()?;
+    let sim_cfg = SimConfig::default();
+    println!(
+        "nn: {}\ntrain: {}",
+        serde_json::to_string(&cfg.nn).unwrap(),
+        serde_json::to_string(&cfg.train).unwrap()
+    );
+    let fresh = || -> Result<Sim, String> {
+        let mut sim = Sim::new(&cfg, &sim_cfg, seed);
+        sim.calibrate()?;
+        Ok(sim)
+    };
+    let mut rows = Vec::new();
+    for mode in [Mode::Pi, Mode::PiLffc] {
+        let errors = fresh()?.track_circle(mode, cycles)?;
+        rows.push(Row {
+            label: mode.as_str().to_string(),
+            train_s: None,
+            errors,
+        });
+    }
+    for &budget in &budgets {
+        let mut sim = fresh()?;
+        let out = sim.train(budget)?;
+        println!(
+            "trained {:.1} s ({}): {} SSE reports, SSE {:.4} -> {:.4}",
+            out.elapsed_s,
+            out.reason.as_str(),
+            out.reports,
+            out.first_sse,
+            out.last_sse
+        );
+        let mut worst: Axes<(f64, Option<Sample>)> = [(0.0, None); AXES];
+        let mut bins = [[0.0f64; 24]; AXES];
+        let mut t_start = None;
+        let errors = sim.track_circle_with(Mode::PiNn, cycles, |s| {
+            if s.mode == Mode::PiNn {
+                let t0 = *t_start.get_or_insert(s.t_s);
+                let k = (((s.t_s - t0) * CIRCLE_FREQ_HZ).fract() * 24.0) as usize % 24;
+                for a in 0..AXES {
+                    let e = s.reference_um[a] - s.position_um[a];
+                    if e.abs() > bins[a][k].abs() {
+                        bins[a][k] = e;
+                    }
+                }
+                for a in 0..AXES {
+                    let e = (s.reference_um[a] - s.position_um[a]).abs();
+                    if e > worst[a].0 {
+                        worst[a] = (e, Some(*s));
+                    }
+                }
+            }
+        })?;
+        if trace {
+            for (a, b) in bins.iter().enumerate() {
+                let v: Vec<String> = b.iter().map(|e| format!("{e:+.1}")).collect();
+                println!("  error by phase {a}: {}", v.join(" "));
+            }
+            for (a, (e, s)) in worst.iter().enumerate() {
+                if let Some(s) = s {
+                    println!(
+                        "  worst {a}: {e:.3} µm at t {:.4} ref {:.3} pos {:.3} tv {:.3} duty {:.4} lffc {:.4} nn {:.4} p {:.4} i {:.4}",
+                        s.t_s, s.reference_um[a], s.position_um[a], s.turning_um[a], s.duty[a], s.lffc[a], s.nn[a], s.p[a], s.i[a]
+                    );
+                }
+            }
+        }
+        rows.push(Row {
+            label: "pi-nn".to_string(),
+            train_s: Some(out.elapsed_s),
+            errors,
+        });
+    }
+    let base = rows[0].errors;
+    println!(
+        "\ncircle r = {CIRCLE_RADIUS_UM} µm, {CIRCLE_FREQ_HZ} Hz, {cycles} revolutions; errors in µm (change vs pi)"
+    );
+    println!(
+        "{:<8} {:>8} | {:>14} {:>14} | {:>14} {:>14}",
+        "mode", "train_s", "max x", "max y", "rms x", "rms y"
+    );
+    for r in &rows {
+        let e = r.errors;
+        let t = r.train_s.map_or("-".to_string(), |t| format!("{t:.0}"));
+        println!(
+            "{:<8} {:>8} | {:>6.3} {:>7} {:>6.3} {:>7} | {:>6.3} {:>7} {:>6.3} {:>7}",
+            r.label,
+            t,
+            e.max_um[0],
+            pct(e.max_um[0], base.max_um[0]),
+            e.max_um[1],
+            pct(e.max_um[1], base.max_um[1]),
+            e.rms_um[0],
+            pct(e.rms_um[0], base.rms_um[0]),
+            e.rms_um[1],
+            pct(e.rms_um[1], base.rms_um[1]),
+        );
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("train_study: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
