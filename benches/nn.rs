@@ -1,0 +1,92 @@
+//! Benchmarks of the NN feedforward and its training: one forward pass (one net and the
+//! two-axis compensator), one BPG step on both axes, and one trainer tick.
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use pas::core::compensator::{Compensator, NnConfig, NnVariant};
+use pas::core::nn::{Net, NetShape};
+use pas::core::rng::Rng;
+use pas::core::train::{TrainConfig, Trainer};
+use pas::core::{Workspace, AXES};
+
+/// A compensator with non-zero output weights (as after training).
+fn trained(variant: NnVariant) -> Compensator {
+    let cfg = NnConfig {
+        variant,
+        ..NnConfig::default()
+    };
+    let mut c = Compensator::new(&cfg, 1);
+    let mut rng = Rng::new(2);
+    for _ in 0..1000 {
+        let r = [rng.uniform(), rng.uniform()];
+        let t = [rng.uniform(), rng.uniform()];
+        c.output(r, t);
+        c.learn(
+            r,
+            t,
+            [0.05 * rng.normal(), 0.05 * rng.normal()],
+            [true; AXES],
+        );
+    }
+    c
+}
+
+fn bench_nn(c: &mut Criterion) {
+    let shape = NetShape {
+        inputs: 2,
+        hidden: NnConfig::default().hidden,
+        outputs: 1,
+        bias: true,
+    };
+    let net = Net::new(shape, &mut Rng::new(3));
+    c.bench_function("nn/net_forward (2-16-1, bias)", |b| {
+        b.iter(|| black_box(net.forward(black_box(&[0.3, 0.7]))))
+    });
+
+    for (name, variant) in [("two", NnVariant::Two), ("one", NnVariant::One)] {
+        let mut comp = trained(variant);
+        c.bench_function(&format!("nn/compensator_output_2axes ({name})"), |b| {
+            b.iter(|| black_box(comp.output(black_box([0.3, 0.6]), black_box([0.1, 0.9]))))
+        });
+        let mut comp = trained(variant);
+        c.bench_function(&format!("nn/bpg_step_2axes ({name})"), |b| {
+            b.iter(|| {
+                black_box(comp.learn(
+                    black_box([0.3, 0.6]),
+                    black_box([0.1, 0.9]),
+                    black_box([1e-4, -1e-4]),
+                    [true; AXES],
+                ))
+            })
+        });
+    }
+
+    // One trainer tick in the middle of a ramp (a BPG update every 20th tick at 10 kHz, as
+    // in the default configuration), against a position that follows the reference.
+    let ws = Workspace::default();
+    let mut comp = trained(NnVariant::Two);
+    let mut trainer = Trainer::new(
+        &TrainConfig {
+            budget_s: 1e9,
+            plateau_stop: false,
+            ..TrainConfig::default()
+        },
+        &ws,
+        [true; AXES],
+        4,
+    );
+    let mut pos = [9.0; AXES];
+    c.bench_function("nn/trainer_tick (with the stage's NN output)", |b| {
+        b.iter(|| {
+            let step = trainer.tick(black_box(pos), [0.5; AXES], &mut comp, 1e-4);
+            let mut r = [0.0; AXES];
+            for a in 0..AXES {
+                r[a] = ws.normalize(a, step.reference_um[a]);
+                pos[a] += 0.2 * (step.reference_um[a] - pos[a]);
+            }
+            black_box(comp.output(r, [0.5; AXES]))
+        })
+    });
+}
+
+criterion_group!(benches, bench_nn);
+criterion_main!(benches);
