@@ -1,0 +1,304 @@
+//! Shared helpers of the end-to-end tests: start the real `pas-daemon` binary on a free
+//! loopback port with the simulated stage in a scratch directory, talk raw NDJSON to it,
+//! stop it with a signal. Every wait is bounded in time.
+//!
+//! The binary is found next to the test executable (`target/<profile>/`); [`daemon_path`]
+//! builds it once per test process with `cargo build -p pas-daemon`, because depending on the
+//! crate as a library does not build its binary.
+#![allow(dead_code)]
+
+use serde_json::Value;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// Longest time any helper waits for the daemon.
+pub const WAIT: Duration = Duration::from_secs(20);
+
+/// `target/<profile>/`, from `target/<profile>/deps/<this test>`.
+fn bin_dir() -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable path");
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>/deps/<test>")
+        .to_path_buf()
+}
+
+/// Path of the `pas-daemon` binary, built once per test process.
+pub fn daemon_path() -> &'static PathBuf {
+    static BUILT: OnceLock<PathBuf> = OnceLock::new();
+    BUILT.get_or_init(|| {
+        let dir = bin_dir();
+        let bin = dir.join("pas-daemon");
+        // Built in the same cargo invocation as this test (as `cargo test --workspace` does):
+        // a binary newer than the test executable is current.
+        let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        let exe = std::env::current_exe().expect("test executable path");
+        if let (Some(b), Some(t)) = (mtime(&bin), mtime(&exe)) {
+            if b >= t {
+                return bin;
+            }
+        }
+        let target_dir = dir.parent().expect("target dir").to_path_buf();
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.args([
+            "build",
+            "--quiet",
+            "-p",
+            "pas-daemon",
+            "--bin",
+            "pas-daemon",
+        ])
+        .arg("--target-dir")
+        .arg(&target_dir)
+        .current_dir(env!("CARGO_MANIFEST_DIR"));
+        if dir.file_name().and_then(|n| n.to_str()) == Some("release") {
+            cmd.arg("--release");
+        }
+        let status = cmd.status().expect("running cargo build");
+        assert!(status.success(), "cargo build -p pas-daemon failed");
+        bin
+    })
+}
+
+/// Config used by the tests: loop deadlines tolerant of a loaded test machine (the tests are
+/// about the protocol, not about the scheduler), no memory locking for many daemons at once.
+pub const TEST_CONFIG: &str = "\
+missed_deadline_fault = 1000000
+[rt]
+mlockall = false
+";
+
+/// A running daemon in its own scratch directory.
+pub struct Daemon {
+    child: Option<Child>,
+    /// The address it listens on.
+    pub addr: SocketAddr,
+    /// Scratch directory (config, recordings, state, stderr log).
+    pub dir: tempfile::TempDir,
+}
+
+impl Daemon {
+    /// Starts a daemon with the test config and `extra` flags.
+    pub fn start(extra: &[&str]) -> Daemon {
+        Self::start_with_config(TEST_CONFIG, extra)
+    }
+
+    /// Starts a daemon with `config` (TOML) and `extra` flags; panics with its stderr if it
+    /// does not come up within [`WAIT`].
+    pub fn start_with_config(config: &str, extra: &[&str]) -> Daemon {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let cfg_path = dir.path().join("pas.toml");
+        std::fs::write(&cfg_path, config).unwrap();
+        let stderr = std::fs::File::create(dir.path().join("stderr.log")).unwrap();
+        let mut child = Command::new(daemon_path())
+            .arg("--listen")
+            .arg("127.0.0.1:0")
+            .arg("--config")
+            .arg(&cfg_path)
+            .arg("--record-dir")
+            .arg(dir.path().join("rec"))
+            .arg("--state-dir")
+            .arg(dir.path().join("state"))
+            .args(extra)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(stderr)
+            .spawn()
+            .expect("spawn pas-daemon");
+        let stdout = child.stdout.take().unwrap();
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let mut r = BufReader::new(stdout);
+            let mut line = String::new();
+            let _ = r.read_line(&mut line);
+            let _ = tx.send(line);
+            // Keep draining so the daemon never blocks on a full pipe.
+            let mut sink = Vec::new();
+            let _ = r.read_to_end(&mut sink);
+        });
+        let line = rx.recv_timeout(WAIT).unwrap_or_default();
+        let addr = line
+            .trim()
+            .strip_prefix("pas-daemon listening on ")
+            .and_then(|a| a.parse().ok());
+        let Some(addr) = addr else {
+            let _ = child.kill();
+            let _ = child.wait();
+            let log = std::fs::read_to_string(dir.path().join("stderr.log")).unwrap_or_default();
+            panic!("daemon did not start (stdout {line:?}); stderr:\n{log}");
+        };
+        Daemon {
+            child: Some(child),
+            addr,
+            dir,
+        }
+    }
+
+    /// A raw NDJSON connection, hello already read.
+    pub fn connect(&self) -> Raw {
+        let mut raw = Raw::connect(self.addr);
+        let hello = raw.read_json();
+        assert_eq!(hello["protocol"], "pas", "hello: {hello}");
+        raw.hello = hello;
+        raw
+    }
+
+    /// The daemon's stderr so far.
+    pub fn stderr(&self) -> String {
+        std::fs::read_to_string(self.dir.path().join("stderr.log")).unwrap_or_default()
+    }
+
+    /// Sends `signal` and waits (bounded) for the exit.
+    pub fn stop_with(&mut self, signal: i32) -> ExitStatus {
+        let child = self.child.as_mut().expect("daemon running");
+        // SAFETY: kill(2) on our own child's pid.
+        unsafe { libc::kill(child.id() as i32, signal) };
+        let start = Instant::now();
+        loop {
+            if let Some(st) = child.try_wait().unwrap() {
+                self.child = None;
+                return st;
+            }
+            if start.elapsed() > WAIT {
+                let _ = child.kill();
+                panic!("daemon did not exit within {WAIT:?} of signal {signal}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+impl Drop for Daemon {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// A raw NDJSON connection.
+pub struct Raw {
+    /// The socket.
+    pub stream: TcpStream,
+    buf: Vec<u8>,
+    /// The hello line, once read.
+    pub hello: Value,
+    next_id: i64,
+}
+
+impl Raw {
+    /// Connects (no hello read).
+    pub fn connect(addr: SocketAddr) -> Raw {
+        let stream = TcpStream::connect_timeout(&addr, WAIT).expect("connect");
+        stream.set_read_timeout(Some(WAIT)).unwrap();
+        stream.set_nodelay(true).unwrap();
+        Raw {
+            stream,
+            buf: Vec::new(),
+            hello: Value::Null,
+            next_id: 1000,
+        }
+    }
+
+    /// Sends raw bytes (a newline is not added).
+    pub fn send_raw(&mut self, bytes: &[u8]) {
+        self.stream.write_all(bytes).expect("send");
+    }
+
+    /// Sends one JSON value as a line.
+    pub fn send(&mut self, v: &Value) {
+        let mut line = serde_json::to_vec(v).unwrap();
+        line.push(b'\n');
+        self.send_raw(&line);
+    }
+
+    /// Reads the next line as JSON (any kind), within [`WAIT`].
+    pub fn read_json(&mut self) -> Value {
+        self.try_read_json(WAIT).expect("a line from the daemon")
+    }
+
+    /// Reads the next line as JSON within `timeout`; `None` on timeout or end of stream.
+    pub fn try_read_json(&mut self, timeout: Duration) -> Option<Value> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(pos) = self.buf.iter().position(|&b| b == b'\n') {
+                let line: Vec<u8> = self.buf.drain(..=pos).collect();
+                return Some(serde_json::from_slice(&line).expect("daemon sent valid JSON"));
+            }
+            let left = deadline.checked_duration_since(Instant::now())?;
+            self.stream
+                .set_read_timeout(Some(left.max(Duration::from_millis(1))))
+                .unwrap();
+            let mut chunk = [0u8; 8192];
+            match self.stream.read(&mut chunk) {
+                Ok(0) => return None,
+                Ok(n) => self.buf.extend_from_slice(&chunk[..n]),
+                Err(e)
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(_) => return None,
+            }
+        }
+    }
+
+    /// Reads lines until a response (a line with `ok`), skipping events.
+    pub fn read_response(&mut self) -> Value {
+        loop {
+            let v = self.read_json();
+            if v.get("ok").is_some() {
+                return v;
+            }
+        }
+    }
+
+    /// Sends `{"id", "cmd", ...params}` and returns its response (events skipped); checks the
+    /// id is echoed.
+    pub fn request(&mut self, cmd: &str, params: Value) -> Value {
+        self.next_id += 1;
+        let id = self.next_id;
+        let mut obj = match params {
+            Value::Object(m) => m,
+            _ => serde_json::Map::new(),
+        };
+        obj.insert("id".into(), id.into());
+        obj.insert("cmd".into(), cmd.into());
+        self.send(&Value::Object(obj));
+        let r = self.read_response();
+        assert_eq!(r["id"], id, "response id for {cmd}: {r}");
+        r
+    }
+
+    /// Like [`Raw::request`], asserting success; returns the result.
+    pub fn ok(&mut self, cmd: &str, params: Value) -> Value {
+        let r = self.request(cmd, params);
+        assert_eq!(r["ok"], true, "{cmd} failed: {r}");
+        r["result"].clone()
+    }
+
+    /// Like [`Raw::request`], asserting failure with `code`; returns the message.
+    pub fn err(&mut self, cmd: &str, params: Value, code: &str) -> String {
+        let r = self.request(cmd, params);
+        assert_eq!(r["ok"], false, "{cmd} should fail with {code}: {r}");
+        assert_eq!(r["error"]["code"], code, "{cmd}: {r}");
+        r["error"]["message"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string()
+    }
+}
+
+/// `[x, y]` of a JSON array of numbers.
+pub fn xy(v: &Value) -> [f64; 2] {
+    [
+        v[0].as_f64().expect("number"),
+        v[1].as_f64().expect("number"),
+    ]
+}

@@ -1,0 +1,346 @@
+//! End-to-end tests of `pas-daemon`: the real binary, the simulated stage, raw NDJSON over
+//! loopback (helpers in `tests/common/mod.rs`).
+//!
+//! - `hello_status_move_settle` — hello fields, the status object's required fields, a
+//!   waiting move that settles within tolerance.
+//! - `lease_and_busy` — the first mutating connection takes the lease, another gets `busy`
+//!   naming it, closing the holder frees it; observers always work.
+//! - `refusals_change_nothing` — out-of-range, misspelled, wrong-type and
+//!   parameter-on-parameterless requests are refused and the stage does not move.
+//! - `broken_lines_while_another_client_works` — non-JSON, non-UTF-8, oversized lines get
+//!   `id: null` errors and the connection stays usable, while a second client moves.
+//! - `auth_token` — with a token nothing but `auth` is answered until it is right.
+//! - `client_limit` — one client too many gets one `busy` line and is closed.
+//! - `start_refusals` — non-loopback without token, a bad weights file: exit 2, clear text.
+//! - `weights_round_trip_and_subscribe` — weights_get / weights_put / tampered document,
+//!   save of untrained weights refused, subscribe gives status events at the asked rate.
+//! - `client_library_against_daemon` — `pas_daemon::client::Client` against the daemon.
+
+mod common;
+
+use common::{xy, Daemon, Raw, WAIT};
+use serde_json::{json, Value};
+use std::time::{Duration, Instant};
+
+#[test]
+fn hello_status_move_settle() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    assert_eq!(c.hello["protocol_version"], 1);
+    assert_eq!(c.hello["axes"], json!(["x", "y"]));
+    assert_eq!(c.hello["rate_hz"], 10000.0);
+    assert_eq!(c.hello["auth_required"], false);
+    assert!(c.hello["workspace"]["min_um"].is_array());
+
+    let st = c.ok("status", json!({}));
+    for key in [
+        "position_um",
+        "reference_um",
+        "duty",
+        "mode",
+        "servo",
+        "fault",
+        "loop",
+    ] {
+        assert!(st.get(key).is_some(), "status lacks {key}: {st}");
+    }
+    assert!(st["fault"].is_null());
+    for key in ["rate_hz", "ticks", "missed_deadlines", "lateness_us"] {
+        assert!(st["loop"].get(key).is_some(), "loop lacks {key}");
+    }
+    for key in ["p50", "p99", "p999", "max"] {
+        assert!(
+            st["loop"]["lateness_us"][key].is_number(),
+            "lateness lacks {key}"
+        );
+    }
+    assert_eq!(st["loop"]["rate_hz"], 10000.0);
+    assert!(st["loop"]["ticks"].as_u64().unwrap() > 0);
+
+    c.ok("servo", json!({"on": true}));
+    let r = c.ok(
+        "move",
+        json!({"x_um": 10.0, "y_um": 6.0, "wait": true, "tolerance_um": 0.2, "timeout_s": 10}),
+    );
+    assert_eq!(r["settled"], true, "{r}");
+    let p = xy(&r["position_um"]);
+    assert!(
+        (p[0] - 10.0).abs() <= 0.2 && (p[1] - 6.0).abs() <= 0.2,
+        "{r}"
+    );
+    assert!(r["elapsed_s"].as_f64().unwrap() > 0.0);
+    let st = c.ok("status", json!({}));
+    assert_eq!(xy(&st["reference_um"]), [10.0, 6.0]);
+    assert_eq!(st["servo"], true);
+    assert_eq!(st["lease_yours"], true);
+    // One axis only: Y keeps its target.
+    let r = c.ok("move", json!({"x_um": 8.0, "wait": true, "timeout_s": 10}));
+    assert_eq!(r["settled"], true, "{r}");
+    assert_eq!(xy(&r["target_um"]), [8.0, 6.0]);
+}
+
+#[test]
+fn lease_and_busy() {
+    let d = Daemon::start(&[]);
+    let mut a = d.connect();
+    let mut b = d.connect();
+    a.ok("servo", json!({"on": true}));
+    let msg = b.err("move", json!({"x_um": 5.0}), "busy");
+    assert!(msg.contains("lease"), "{msg}");
+    // Observers are not affected.
+    let st = b.ok("status", json!({}));
+    assert_eq!(st["lease_held"], true);
+    assert_eq!(st["lease_yours"], false);
+    // The holder closes: the lease is free for the next mutating command.
+    drop(a);
+    let deadline = Instant::now() + WAIT;
+    loop {
+        let r = b.request("move", json!({"x_um": 5.0}));
+        if r["ok"] == true {
+            break;
+        }
+        assert_eq!(r["error"]["code"], "busy", "{r}");
+        assert!(Instant::now() < deadline, "lease never released");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert_eq!(b.ok("status", json!({}))["lease_yours"], true);
+}
+
+#[test]
+fn refusals_change_nothing() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    let r = c.ok(
+        "move",
+        json!({"x_um": 5.0, "y_um": 5.0, "wait": true, "timeout_s": 10}),
+    );
+    assert_eq!(r["settled"], true, "{r}");
+    let before = c.ok("status", json!({}));
+
+    c.err("move", json!({"x_um": 40.0}), "out_of_range");
+    c.err("move", json!({"x_um": 6.0, "y_um": -3.0}), "out_of_range");
+    let msg = c.err("move", json!({"x": 6.0}), "bad_request");
+    assert!(msg.contains("x"), "{msg}");
+    c.err("move", json!({"x_um": "6"}), "bad_request");
+    c.err("move", json!({}), "bad_request");
+    c.err("status", json!({"verbose": true}), "bad_request");
+    c.err("drive", json!({"duty": [0.5, 1.5]}), "out_of_range");
+    c.err("mode", json!({"mode": "fast"}), "bad_request");
+    c.err("record_start", json!({"name": "../etc/x"}), "bad_request");
+    c.err("fly", json!({}), "unknown_command");
+    // A number too large for f64 is a parse error of the whole line: id null.
+    c.send_raw(b"{\"id\":5,\"cmd\":\"move\",\"x_um\":1e999}\n");
+    let r = c.read_response();
+    assert_eq!(
+        (r["id"].clone(), r["error"]["code"].clone()),
+        (Value::Null, json!("bad_request"))
+    );
+
+    std::thread::sleep(Duration::from_millis(200));
+    let after = c.ok("status", json!({}));
+    assert_eq!(after["reference_um"], before["reference_um"]);
+    assert_eq!(after["target_um"], before["target_um"]);
+    let (p0, p1) = (xy(&before["position_um"]), xy(&after["position_um"]));
+    assert!(
+        (p0[0] - p1[0]).abs() < 0.2 && (p0[1] - p1[1]).abs() < 0.2,
+        "{p0:?} {p1:?}"
+    );
+    assert_eq!(after["servo"], true);
+    assert!(after["fault"].is_null());
+}
+
+#[test]
+fn broken_lines_while_another_client_works() {
+    let d = Daemon::start(&[]);
+    let addr = d.addr;
+    let worker = std::thread::spawn(move || {
+        let mut c = Raw::connect(addr);
+        c.read_json();
+        c.ok("servo", json!({"on": true}));
+        let mut targets = 0;
+        for x in [4.0, 7.0, 5.0] {
+            let r = c.ok("move", json!({"x_um": x, "wait": true, "timeout_s": 10}));
+            assert_eq!(r["settled"], true, "{r}");
+            targets += 1;
+        }
+        targets
+    });
+    let mut c = d.connect();
+    let expect_null_error = |c: &mut Raw, bytes: &[u8], code: &str| {
+        c.send_raw(bytes);
+        let r = c.read_response();
+        assert!(r["id"].is_null(), "{r}");
+        assert_eq!(r["ok"], false);
+        assert_eq!(r["error"]["code"], code, "{r}");
+    };
+    expect_null_error(&mut c, b"not json at all\n", "bad_request");
+    expect_null_error(&mut c, b"[1, 2, 3]\n", "bad_request");
+    expect_null_error(&mut c, b"{\"cmd\":\"status\"}\n", "bad_request");
+    expect_null_error(
+        &mut c,
+        b"{\"id\":1,\"cmd\":\"st\xff\xfeatus\"}\n",
+        "bad_request",
+    );
+    let mut big = vec![b'{'; 70 * 1024];
+    big.push(b'\n');
+    expect_null_error(&mut c, &big, "too_large");
+    // An oversized line sent in pieces, then a valid request right after it on the same
+    // connection.
+    let mut big = br#"{"id":2,"cmd":"status","pad":""#.to_vec();
+    big.extend(std::iter::repeat(b'a').take(100 * 1024));
+    big.extend_from_slice(b"\"}\n");
+    for chunk in big.chunks(7000) {
+        c.send_raw(chunk);
+    }
+    let r = c.read_response();
+    assert_eq!(r["error"]["code"], "too_large", "{r}");
+    // Empty lines are ignored; the connection still works.
+    c.send_raw(b"\n\r\n");
+    let st = c.ok("status", json!({}));
+    assert!(st["ticks"].is_null() && st["loop"]["ticks"].as_u64().unwrap() > 0);
+    assert_eq!(worker.join().unwrap(), 3);
+}
+
+#[test]
+fn auth_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = dir.path().join("token");
+    std::fs::write(&token, "correct-horse\n").unwrap();
+    let d = Daemon::start(&["--token-file", token.to_str().unwrap()]);
+    let mut c = d.connect();
+    assert_eq!(c.hello["auth_required"], true);
+    c.err("status", json!({}), "unauthorized");
+    c.err("move", json!({"x_um": 5.0}), "unauthorized");
+    c.err("auth", json!({"token": "wrong"}), "unauthorized");
+    c.ok("auth", json!({"token": "correct-horse"}));
+    assert!(c.ok("status", json!({}))["loop"]["ticks"].as_u64().unwrap() > 0);
+    // Another connection is not authenticated by this one.
+    let mut other = d.connect();
+    other.err("status", json!({}), "unauthorized");
+}
+
+#[test]
+fn client_limit() {
+    let d = Daemon::start(&["--max-clients", "1"]);
+    let mut first = d.connect();
+    let mut second = Raw::connect(d.addr);
+    let line = second.read_json();
+    assert_eq!(line["ok"], false, "{line}");
+    assert_eq!(line["error"]["code"], "busy");
+    assert!(
+        second.try_read_json(Duration::from_secs(5)).is_none(),
+        "not closed"
+    );
+    first.ok("status", json!({}));
+}
+
+#[test]
+fn start_refusals() {
+    let run = |args: &[&str]| {
+        let out = std::process::Command::new(common::daemon_path())
+            .args(args)
+            .output()
+            .expect("run pas-daemon");
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).to_string(),
+        )
+    };
+    let (code, err) = run(&["--listen", "0.0.0.0:0"]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("token"), "{err}");
+    let dir = tempfile::tempdir().unwrap();
+    let w = dir.path().join("w.json");
+    std::fs::write(&w, "{\"format\": \"something else\"}").unwrap();
+    let (code, err) = run(&["--listen", "127.0.0.1:0", "--weights", w.to_str().unwrap()]);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(err.contains("weights"), "{err}");
+    // --print-config prints a complete TOML document and exits 0.
+    let out = std::process::Command::new(common::daemon_path())
+        .args(["--print-config", "--rate-hz", "5000"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8(out.stdout).unwrap();
+    let v: toml_like::Doc = toml_like::parse(&text);
+    assert_eq!(
+        v.get("rate_hz").map(String::as_str),
+        Some("5000.0"),
+        "{text}"
+    );
+    assert!(text.contains("[stage"), "{text}");
+    assert!(text.contains("[rt]"), "{text}");
+}
+
+/// A tiny reader of top-level `key = value` lines, enough to check `--print-config`
+/// without a TOML dependency in the root package.
+mod toml_like {
+    pub type Doc = std::collections::HashMap<String, String>;
+    pub fn parse(text: &str) -> Doc {
+        text.lines()
+            .take_while(|l| !l.starts_with('['))
+            .filter_map(|l| l.split_once(" = "))
+            .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
+            .collect()
+    }
+}
+
+#[test]
+fn weights_round_trip_and_subscribe() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    let doc = c.ok("weights_get", json!({}));
+    assert!(doc.get("checksum").is_some(), "{doc}");
+    let r = c.ok("weights_put", json!({ "weights": doc.clone() }));
+    assert_eq!(r["trained"], false);
+    // A tampered document is refused and the weights in use stay.
+    let mut bad = doc.clone();
+    bad["checksum"] = json!("fnv1a64:0000000000000000");
+    let msg = c.err("weights_put", json!({ "weights": bad }), "bad_request");
+    assert!(msg.contains("weights"), "{msg}");
+    assert_eq!(c.ok("weights_get", json!({})), doc);
+    c.err("save", json!({}), "not_trained");
+    assert!(!d.dir.path().join("state").join("weights.json").exists());
+
+    c.ok("subscribe", json!({"rate_hz": 20.0}));
+    let start = Instant::now();
+    let mut statuses = 0;
+    while statuses < 5 && start.elapsed() < WAIT {
+        if let Some(v) = c.try_read_json(Duration::from_secs(2)) {
+            if v["event"] == "status" {
+                assert!(v["position_um"].is_array(), "{v}");
+                statuses += 1;
+            }
+        }
+    }
+    assert_eq!(statuses, 5);
+    let took = start.elapsed();
+    assert!(
+        took >= Duration::from_millis(150),
+        "5 events at 20 Hz came in {took:?}"
+    );
+    c.ok("unsubscribe", json!({}));
+    // After the response no more status events arrive.
+    assert!(c.try_read_json(Duration::from_millis(300)).is_none());
+}
+
+#[test]
+fn client_library_against_daemon() {
+    use pas_daemon::client::{Client, ClientError, ClientOptions};
+    use pas_daemon::protocol::{ErrorCode, StatusResult};
+    let d = Daemon::start(&[]);
+    let mut c = Client::connect(d.addr, &ClientOptions::default()).unwrap();
+    assert_eq!(c.hello().axes, vec!["x", "y"]);
+    let st: StatusResult =
+        serde_json::from_value(c.request("status", Value::Null).unwrap()).unwrap();
+    assert_eq!(st.loop_.rate_hz, 10_000.0);
+    c.request("servo", json!({"on": true})).unwrap();
+    let err = c.request("move", json!({"x_um": 99.0})).unwrap_err();
+    assert_eq!(err.code(), Some(ErrorCode::OutOfRange));
+    assert!(matches!(err, ClientError::Refused { .. }));
+    let r = c
+        .request("move", json!({"x_um": 9.0, "wait": true, "timeout_s": 10}))
+        .unwrap();
+    assert_eq!(r["settled"], true);
+}

@@ -1,0 +1,193 @@
+//! End-to-end tests of recording and shutdown with the real `pas-daemon` binary.
+//!
+//! - `sigterm_finishes_recording_and_exits_0` — a recording open during a move, SIGTERM:
+//!   exit 0, the file has a summary (finished), samples evenly spaced at the loop period on
+//!   `/pas/sample`, accepted commands on `/pas/event`; read with the `mcap` crate and, when
+//!   python3 has the `mcap` package (`.ci/run` installs it), with Python too.
+//! - `record_stop_returns_path_and_counts` — `record_stop` returns the full path inside the
+//!   record directory and the number of samples; an existing name is not overwritten.
+//! - `sigkill_leaves_a_file_readable_to_the_last_flush` — the periodic flush works.
+
+mod common;
+
+use common::Daemon;
+use serde_json::{json, Value};
+use std::path::Path;
+use std::time::Duration;
+
+/// Reads every message with the mcap crate: (samples, events, sample times in s).
+fn read_mcap(path: &Path, tolerate_truncation: bool) -> (usize, Vec<Value>, Vec<f64>) {
+    let bytes = std::fs::read(path).expect("recording exists");
+    let mut times = Vec::new();
+    let mut events = Vec::new();
+    let mut samples = 0;
+    for m in mcap::MessageStream::new(&bytes).expect("MCAP magic") {
+        let m = match m {
+            Ok(m) => m,
+            Err(e) if tolerate_truncation => {
+                eprintln!("stream ends: {e}");
+                break;
+            }
+            Err(e) => panic!("bad MCAP: {e}"),
+        };
+        assert_eq!(m.channel.message_encoding, "json");
+        let schema = m.channel.schema.as_ref().expect("schema");
+        assert_eq!(schema.encoding, "jsonschema");
+        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
+        match m.channel.topic.as_str() {
+            "/pas/sample" => {
+                samples += 1;
+                for k in [
+                    "reference_um",
+                    "position_um",
+                    "duty",
+                    "lffc",
+                    "nn",
+                    "p",
+                    "i",
+                ] {
+                    assert_eq!(v[k].as_array().map(Vec::len), Some(2), "{k} in {v}");
+                }
+                assert!(v["mode"].is_string());
+                times.push(v["t_s"].as_f64().unwrap());
+                assert_eq!(m.log_time, (v["t_s"].as_f64().unwrap() * 1e9) as u64);
+            }
+            "/pas/event" => events.push(v),
+            t => panic!("unexpected topic {t}"),
+        }
+    }
+    (samples, events, times)
+}
+
+fn python_check(path: &Path) {
+    let have = std::process::Command::new("python3")
+        .args(["-c", "import mcap.reader"])
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if !have {
+        eprintln!("python3 with the mcap package not found; skipping the Python reader check");
+        return;
+    }
+    let script = r#"
+import json, sys
+from mcap.reader import make_reader
+with open(sys.argv[1], "rb") as f:
+    r = make_reader(f)
+    summary = r.get_summary()
+    assert summary is not None, "no summary"
+    counts = {}
+    for schema, channel, message in r.iter_messages():
+        assert schema.encoding == "jsonschema", schema.encoding
+        json.loads(schema.data)
+        json.loads(message.data)
+        counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    print(json.dumps(counts))
+"#;
+    let out = std::process::Command::new("python3")
+        .args(["-c", script])
+        .arg(path)
+        .output()
+        .expect("python3");
+    assert!(
+        out.status.success(),
+        "python mcap reader failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let counts: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(counts["/pas/sample"].as_u64().unwrap() > 1000, "{counts}");
+    assert!(counts["/pas/event"].as_u64().unwrap() >= 1, "{counts}");
+}
+
+#[test]
+fn sigterm_finishes_recording_and_exits_0() {
+    let mut d = Daemon::start(&[]);
+    let mut c = d.connect();
+    let path = c.ok("record_start", json!({"name": "shutdown-test"}))["path"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        Path::new(&path),
+        d.dir.path().join("rec").join("shutdown-test.mcap")
+    );
+    c.ok("servo", json!({"on": true}));
+    c.ok("move", json!({"x_um": 9.0, "y_um": 4.0}));
+    std::thread::sleep(Duration::from_millis(400));
+    let status = d.stop_with(libc::SIGTERM);
+    assert_eq!(status.code(), Some(0), "stderr:\n{}", d.stderr());
+    // The connection got a shutdown event, then end of stream.
+    let mut saw_shutdown = false;
+    while let Some(v) = c.try_read_json(Duration::from_secs(5)) {
+        saw_shutdown |= v["event"] == "shutdown";
+    }
+    assert!(saw_shutdown);
+
+    let bytes = std::fs::read(&path).unwrap();
+    let summary = mcap::Summary::read(&bytes)
+        .expect("readable summary")
+        .expect("the recording was finished (has a summary)");
+    assert!(summary.stats.is_some());
+    let (samples, events, times) = read_mcap(Path::new(&path), false);
+    assert!(samples > 1000, "only {samples} samples in 400 ms at 10 kHz");
+    for w in times.windows(2) {
+        assert!(
+            ((w[1] - w[0]) - 1e-4).abs() < 1e-9,
+            "uneven sample spacing {w:?}"
+        );
+    }
+    let cmds: Vec<&str> = events
+        .iter()
+        .filter(|e| e["event"] == "command")
+        .map(|e| e["cmd"].as_str().unwrap())
+        .collect();
+    assert!(
+        cmds.contains(&"servo") && cmds.contains(&"move"),
+        "{events:?}"
+    );
+    assert!(d.stderr().contains("SIGTERM"));
+    python_check(Path::new(&path));
+}
+
+#[test]
+fn record_stop_returns_path_and_counts() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.err("record_stop", json!({}), "bad_request");
+    c.ok("record_start", json!({"name": "a.mcap", "decimation": 10}));
+    c.err("record_start", json!({"name": "b"}), "busy");
+    std::thread::sleep(Duration::from_millis(300));
+    let r = c.ok("record_stop", json!({}));
+    let path = r["path"].as_str().unwrap();
+    assert_eq!(Path::new(path), d.dir.path().join("rec").join("a.mcap"));
+    let written = r["samples_written"].as_u64().unwrap();
+    let (samples, _, times) = read_mcap(Path::new(path), false);
+    assert_eq!(samples as u64, written);
+    assert!(samples > 100, "{samples}");
+    for w in times.windows(2) {
+        assert!(((w[1] - w[0]) - 1e-3).abs() < 1e-9, "decimation 10: {w:?}");
+    }
+    // The same name again: refused, the file is kept.
+    let msg = c.err("record_start", json!({"name": "a"}), "io");
+    assert!(msg.contains("exists"), "{msg}");
+    assert_eq!(read_mcap(Path::new(path), false).0, samples);
+}
+
+#[test]
+fn sigkill_leaves_a_file_readable_to_the_last_flush() {
+    let mut d = Daemon::start(&[]);
+    let mut c = d.connect();
+    let path = c.ok("record_start", json!({"name": "killed"}))["path"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // Flushes every 0.5 s: after 1.3 s at least two chunks are on disk.
+    std::thread::sleep(Duration::from_millis(1300));
+    let st = d.stop_with(libc::SIGKILL);
+    assert!(st.code().is_none());
+    let (samples, _, _) = read_mcap(Path::new(&path), true);
+    assert!(
+        samples >= 4000,
+        "only {samples} samples readable after a kill"
+    );
+}
