@@ -87,8 +87,12 @@
 //!   timeout (the PI settles in 0.1–0.2 s);
 //! - plateau: 100 reports (≈ 2 min of training) without a 2% gain of the smoothed SSE.
 //!
-//! With the NN defaults (bias, reference turning values, ε = 0.6) this gives about −50 to −60%
-//! maximum error against `pi` after 60 s and −60 to −70% after 300 s.
+//! With the NN defaults (bias, reference turning values, ε = 0.6), at the time of writing and
+//! over three seeds, this gives −62 to −66% maximum error against `pi` after 60 s and −67 to
+//! −73% after 300 s of training (RMS −75 to −87%), where `pi-lffc` alone gives −46 to −48%;
+//! the paper's procedure gives no gain over `pi-lffc` in the same time. Annealing
+//! ([`TrainConfig::learning_rate_decay_s`]) and deferred updates did not help there and are
+//! off.
 
 // Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
 #![allow(clippy::needless_range_loop)]
@@ -230,6 +234,9 @@ pub struct TrainConfig {
     /// Make the BPG updates on a copy of the networks and hand them to the compensator the
     /// stage uses only at the end of each ramp (see the module docs).
     pub deferred_updates: bool,
+    /// Annealing of the learning rate: ε_eff = ε / (1 + t / learning_rate_decay_s), t the
+    /// training time, s (0 = constant ε, the paper).
+    pub learning_rate_decay_s: f64,
 }
 
 impl Default for TrainConfig {
@@ -258,6 +265,7 @@ impl Default for TrainConfig {
             learn: true,
             sweep_cycles: 2,
             deferred_updates: false,
+            learning_rate_decay_s: 0.0,
         }
     }
 }
@@ -294,6 +302,7 @@ impl TrainConfig {
             ("ramp_learn_interval_s", self.ramp_learn_interval_s),
             ("settle_s", self.settle_s),
             ("plateau_rel", self.plateau_rel),
+            ("learning_rate_decay_s", self.learning_rate_decay_s),
         ];
         for (name, v) in non_neg {
             if !(v.is_finite() && v >= 0.0) {
@@ -646,12 +655,20 @@ impl Trainer {
         }
         let _ = turning_n;
         if self.cfg.learn {
+            let anneal = if self.cfg.learning_rate_decay_s > 0.0 {
+                1.0 / (1.0 + self.elapsed_s / self.cfg.learning_rate_decay_s)
+            } else {
+                1.0
+            };
             match self.learner.as_mut() {
                 Some(l) => {
-                    let lr = l.config().learning_rate * self.deferred_scale;
+                    let lr = l.config().learning_rate * self.deferred_scale * anneal;
                     l.learn_with_rate(in_ref_n, in_turning_n, e, ok, lr)
                 }
-                None => comp.learn(in_ref_n, in_turning_n, e, ok),
+                None => {
+                    let lr = comp.config().learning_rate * anneal;
+                    comp.learn_with_rate(in_ref_n, in_turning_n, e, ok, lr)
+                }
             };
         }
         for axis in 0..AXES {
@@ -851,5 +868,126 @@ impl Trainer {
             progress,
             done: Some(reason),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::compensator::NnConfig;
+
+    #[test]
+    fn config_defaults_validate_and_serde_refuses_unknown_fields() {
+        assert!(TrainConfig::default().validate().is_ok());
+        assert!(TrainConfig::paper().validate().is_ok());
+        let c: TrainConfig =
+            serde_json::from_str(r#"{"budget_s": 5, "pairs": "uniform"}"#).unwrap();
+        assert_eq!(c.budget_s, 5.0);
+        assert_eq!(c.pairs, PairDistribution::Uniform);
+        assert_eq!(c.repetitions, TrainConfig::default().repetitions);
+        assert!(serde_json::from_str::<TrainConfig>(r#"{"budget": 5}"#).is_err());
+        for bad in [
+            TrainConfig {
+                budget_s: f64::NAN,
+                ..TrainConfig::default()
+            },
+            TrainConfig {
+                settle_s: -1.0,
+                ..TrainConfig::default()
+            },
+            TrainConfig {
+                repetitions: 0,
+                ..TrainConfig::default()
+            },
+            TrainConfig {
+                sse_window: 0,
+                ..TrainConfig::default()
+            },
+            TrainConfig {
+                set_size: MAX_SET_SIZE + 1,
+                ..TrainConfig::default()
+            },
+            TrainConfig {
+                approach_tolerance_um: 0.0,
+                ..TrainConfig::default()
+            },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
+    }
+
+    #[test]
+    fn pairs_stay_in_the_workspace_and_trajectory_pairs_have_the_right_shape() {
+        let ws = Workspace::default();
+        for pairs in [PairDistribution::Uniform, PairDistribution::Trajectory] {
+            let cfg = TrainConfig {
+                pairs,
+                ..TrainConfig::default()
+            };
+            let mut t = Trainer::new(&cfg, &ws, [true, true], 9);
+            for _ in 0..1000 {
+                let p = t.draw_pair();
+                for a in 0..AXES {
+                    for v in [p.reference_um[a], p.turning_um[a], p.pre_um[a]] {
+                        assert!(ws.contains(a, v), "{pairs:?}: {v}");
+                    }
+                    let (r, tv, pre) = (p.reference_um[a], p.turning_um[a], p.pre_um[a]);
+                    // The pre-approach point lies on the reference's side of TV, so TV is a
+                    // reversal of the motion.
+                    assert!((pre - tv) * (r - tv) >= 0.0, "{pairs:?}: {r} {tv} {pre}");
+                    if pairs == PairDistribution::Trajectory {
+                        // ref lies between the two extremes.
+                        assert!(r >= tv.min(pre) - 1e-9 && r <= tv.max(pre) + 1e-9);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Drives the trainer against an ideal plant (position = reference, one tick late) and
+    /// records the phase sequence of axis X.
+    #[test]
+    fn a_repetition_is_approach_then_step_and_budget_stops_it() {
+        let ws = Workspace::default();
+        let cfg = TrainConfig {
+            budget_s: 3.0,
+            plateau_stop: false,
+            ..TrainConfig::default()
+        };
+        let mut comp = Compensator::new(&NnConfig::default(), 1);
+        let mut t = Trainer::new(&cfg, &ws, [true, false], 2);
+        let mut pos = [5.0, 7.0];
+        let mut phases = Vec::new();
+        let mut done = None;
+        let mut ticks = 0;
+        while done.is_none() && ticks < 40_000 {
+            let s = t.tick(pos, [0.5, 0.5], &mut comp, 1e-4);
+            ticks += 1;
+            if phases.last() != Some(&s.phase[0]) {
+                phases.push(s.phase[0]);
+            }
+            assert_eq!(s.phase[1], TrainPhase::Approach);
+            assert_eq!(s.reference_um[1], 7.0, "the untrained axis holds its start");
+            let mut r = [0.0; AXES];
+            for a in 0..AXES {
+                r[a] = ws.normalize(a, s.reference_um[a]);
+            }
+            if s.phase[0] == TrainPhase::Step {
+                comp.output(r, [0.5, 0.5]);
+            }
+            pos = s.reference_um;
+            done = s.done;
+        }
+        assert_eq!(done, Some(TrainStopReason::Budget));
+        assert!((t.elapsed_s() - 3.0).abs() < 1e-3);
+        assert_eq!(phases[0], TrainPhase::Approach);
+        assert!(phases.len() >= 4, "several repetitions: {phases:?}");
+        assert!(phases.windows(2).all(|w| w[0] != w[1]));
+        assert!(t.measurements() > 100);
+        assert_eq!(t.approach_timeouts(), 0);
+        // After the end: Approach (hold) with the same reason on every tick.
+        let s = t.tick(pos, [0.5, 0.5], &mut comp, 1e-4);
+        assert_eq!(s.done, Some(TrainStopReason::Budget));
+        assert_eq!(s.phase, [TrainPhase::Approach; AXES]);
     }
 }

@@ -511,6 +511,17 @@ mod tests {
     }
 
     #[test]
+    fn a_changed_turning_source_fails_the_checksum() {
+        let mut v: serde_json::Value = serde_json::from_str(&text()).unwrap();
+        assert_eq!(v["turning"], "reference");
+        v["turning"] = serde_json::json!("measured");
+        assert!(matches!(
+            WeightsFile::from_value(v).unwrap_err(),
+            WeightsError::Checksum { .. }
+        ));
+    }
+
+    #[test]
     fn bad_checksum_is_refused() {
         let mut v: serde_json::Value = serde_json::from_str(&text()).unwrap();
         v["checksum"] = serde_json::json!("fnv1a64:0000000000000000");
