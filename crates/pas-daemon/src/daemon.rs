@@ -69,6 +69,20 @@ fn build_plant(cfg: &DaemonConfig) -> anyhow::Result<Box<dyn Plant>> {
 /// Runs the daemon until SIGINT or SIGTERM. `Err(ConfigError)` means the configuration or a
 /// file it names is unusable.
 pub fn run(cfg: DaemonConfig) -> anyhow::Result<()> {
+    run_until(cfg, shutdown_signal(), |addr| {
+        // The one line on stdout: tests and scripts parse it to find a port chosen with :0.
+        println!("pas-daemon listening on {addr}");
+        let _ = std::io::stdout().flush();
+    })
+}
+
+/// Runs the daemon until `shutdown` resolves (in-process use: benchmarks, embedding);
+/// `on_listening` gets the bound address once the server accepts connections.
+pub fn run_until(
+    cfg: DaemonConfig,
+    shutdown: impl std::future::Future<Output = ()>,
+    on_listening: impl FnOnce(std::net::SocketAddr),
+) -> anyhow::Result<()> {
     let token = cfg.read_token().map_err(ConfigError)?;
     cfg.stage
         .validate()
@@ -182,9 +196,7 @@ pub fn run(cfg: DaemonConfig) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("cannot listen on {}", cfg.listen))?;
         let addr = listener.local_addr()?;
-        // The one line on stdout: tests and scripts parse it to find a port chosen with :0.
-        println!("pas-daemon listening on {addr}");
-        let _ = std::io::stdout().flush();
+        on_listening(addr);
         eprintln!(
             "pas-daemon: {} plant at {} Hz, workspace {:?}..{:?} µm",
             plant_name, cfg.rate_hz, workspace.min_um, workspace.max_um
@@ -208,7 +220,7 @@ pub fn run(cfg: DaemonConfig) -> anyhow::Result<()> {
                 }
             });
         }
-        server::run(listener, state.clone(), shutdown_signal(), SHUTDOWN_DRAIN).await;
+        server::run(listener, state.clone(), shutdown, SHUTDOWN_DRAIN).await;
         anyhow::Ok(())
     });
     let _ = notify::notify("STOPPING=1");
