@@ -15,6 +15,9 @@
 //! - `weights_round_trip_and_subscribe` — weights_get / weights_put / tampered document,
 //!   save of untrained weights refused, subscribe gives status events at the asked rate.
 //! - `client_library_against_daemon` — `pas_daemon::client::Client` against the daemon.
+//! - `train_and_track_events` — `train` answers at once, refuses motion while it runs
+//!   (`busy`), ends with a `train_done` event (budget, then `train_stop`); `track` with
+//!   `wait: false` answers at once and a `track_done` event with the errors follows.
 
 mod common;
 
@@ -343,4 +346,49 @@ fn client_library_against_daemon() {
         .request("move", json!({"x_um": 9.0, "wait": true, "timeout_s": 10}))
         .unwrap();
     assert_eq!(r["settled"], true);
+}
+
+/// Reads lines until an event named `name` (bounded by [`WAIT`]).
+fn wait_for_event(c: &mut Raw, name: &str) -> Value {
+    let deadline = Instant::now() + WAIT;
+    while Instant::now() < deadline {
+        if let Some(v) = c.try_read_json(Duration::from_millis(500)) {
+            if v["event"] == name {
+                return v;
+            }
+        }
+    }
+    panic!("no {name} event within {WAIT:?}");
+}
+
+#[test]
+fn train_and_track_events() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    let r = c.ok("train", json!({"budget_s": 1.0, "axes": ["x"]}));
+    assert_eq!(r["started"], true);
+    assert_eq!(c.ok("status", json!({}))["training"], true);
+    c.err("move", json!({"x_um": 5.0}), "busy");
+    c.err("train", json!({"budget_s": 0.0}), "bad_request");
+    let done = wait_for_event(&mut c, "train_done");
+    assert_eq!(done["reason"], "budget", "{done}");
+    assert_eq!(done["sse"].as_array().map(Vec::len), Some(2));
+    assert_eq!(c.ok("status", json!({}))["training"], false);
+
+    c.ok("train", json!({"budget_s": 600.0}));
+    c.ok("train_stop", json!({}));
+    let done = wait_for_event(&mut c, "train_done");
+    assert_eq!(done["reason"], "requested", "{done}");
+
+    let r = c.ok(
+        "track",
+        json!({"shape": "sine", "amplitude_um": 3.0, "frequency_hz": 4.0, "cycles": 2,
+               "axes": ["x"], "center_um": [9.0, 9.0], "wait": false}),
+    );
+    assert_eq!(r["started"], true);
+    assert_eq!(r["duration_s"], 0.5);
+    let done = wait_for_event(&mut c, "track_done");
+    let max = xy(&done["max_error_um"]);
+    let rms = xy(&done["rms_error_um"]);
+    assert!(max[0] > 0.0 && max[0] < 10.0 && rms[0] <= max[0], "{done}");
 }
