@@ -2,14 +2,17 @@
 //! table (paper vs fit) and the fitted components.
 //!
 //! ```text
-//! cargo run --release -p pas-plant --example calibrate [restarts] [evals-per-run] [seed]
+//! cargo run --release -p pas-plant --example calibrate [restarts] [evals-per-run] [seed] [refine]
 //! ```
 //!
-//! It starts from the current default ([`pas_plant::sim::x_axis_hysteresis`]); paste the
-//! printed components into `x_axis_hysteresis` to adopt a better fit.
+//! It starts from the hand-made [`pas_plant::calibration::initial_guess`] (or, with `seed`
+//! followed by `refine`, from the current default) and, with the default arguments, ends at
+//! the default X axis ([`pas_plant::sim::x_axis_hysteresis`]); paste the printed components
+//! there to adopt another fit.
 
 use pas_plant::calibration::{
-    fit, hysteresis_cost, reversible_share, FitOptions, Quantity, StaticAxis, PAPER_TARGETS,
+    fit, hysteresis_cost, initial_guess, reversible_share, FitOptions, Quantity, StaticAxis,
+    PAPER_TARGETS,
 };
 use pas_plant::sim::preisach::Density;
 use pas_plant::sim::{x_axis_hysteresis, DriverParams, HysteresisParams};
@@ -20,7 +23,11 @@ fn main() {
     let evals: usize = args.next().and_then(|a| a.parse().ok()).unwrap_or(4000);
     let seed: u64 = args.next().and_then(|a| a.parse().ok()).unwrap_or(1);
     let driver = DriverParams::default();
-    let start = x_axis_hysteresis();
+    let start = if args.next().as_deref() == Some("refine") {
+        x_axis_hysteresis()
+    } else {
+        initial_guess()
+    };
     let (c0, _) = hysteresis_cost(&start, &driver);
     println!("start cost {c0:.4}");
     let r = fit(

@@ -476,6 +476,30 @@ pub fn reversible_share(h: &HysteresisParams, driver: &DriverParams) -> f64 {
     }
 }
 
+/// The hand-made starting point of the fit (shares and locations read off the paper's
+/// numbers by eye: a steep switch-up band near duty 0.77, a broad background, wide loops near
+/// the top, a reversible part). [`fit`] from here with [`FitOptions::default`] gives the
+/// default X axis, [`crate::sim::x_axis_hysteresis`].
+pub fn initial_guess() -> HysteresisParams {
+    let c = |weight, anchor, center_v, scale_v, width_min_v, width_max_v| Component {
+        weight,
+        anchor,
+        center_v,
+        scale_v,
+        width_min_v,
+        width_max_v,
+    };
+    HysteresisParams {
+        stroke_um: 30.0,
+        components: vec![
+            c(7.0, Anchor::Alpha, 54.0, 1.6, 20.0, 90.0),
+            c(18.0, Anchor::Center, 40.0, 24.0, 0.0, 80.0),
+            c(5.0, Anchor::Center, 80.0, 15.0, 40.0, 80.0),
+            c(5.0, Anchor::Center, 0.0, 60.0, 0.0, 0.0),
+        ],
+    }
+}
+
 /// Result of [`fit`].
 #[derive(Debug, Clone)]
 pub struct FitResult {
@@ -580,5 +604,79 @@ pub fn fit(start: &HysteresisParams, driver: &DriverParams, opt: &FitOptions) ->
         values: values.unwrap_or([f64::NAN; 8]),
         cost,
         evaluations,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sim::x_axis_hysteresis;
+
+    fn density(h: &HysteresisParams, d: &DriverParams) -> Density {
+        Density::new(&h.components, d.voltage_min_v, d.voltage_max_v, h.stroke_um).unwrap()
+    }
+
+    #[test]
+    fn the_default_x_axis_is_the_fit_of_the_paper() {
+        let d = DriverParams::default();
+        let values = evaluate(density(&x_axis_hysteresis(), &d), &d);
+        for (t, v) in PAPER_TARGETS.iter().zip(values) {
+            let tol = match t.quantity {
+                Quantity::Duty => 0.005,
+                Quantity::PositionUm => 0.05,
+            };
+            assert!((v - t.paper).abs() < tol, "{}: {v} vs {}", t.key, t.paper);
+        }
+        assert!(reversible_share(&x_axis_hysteresis(), &d) >= REVERSIBLE_SHARE_MIN - 1e-3);
+    }
+
+    #[test]
+    fn the_initial_guess_is_far_from_the_paper() {
+        // So the fit, not the starting point, is what matches the paper.
+        let d = DriverParams::default();
+        assert!(hysteresis_cost(&initial_guess(), &d).0 > 50.0);
+    }
+
+    #[test]
+    fn nelder_mead_finds_the_rosenbrock_minimum() {
+        let mut f = |x: &[f64]| (1.0 - x[0]).powi(2) + 100.0 * (x[1] - x[0] * x[0]).powi(2);
+        let (x, fx) = nelder_mead(&mut f, &[-1.2, 1.0], &[0.1, 0.1], 5000);
+        assert!(fx < 1e-8, "{fx}");
+        assert!(
+            (x[0] - 1.0).abs() < 1e-3 && (x[1] - 1.0).abs() < 1e-3,
+            "{x:?}"
+        );
+    }
+
+    #[test]
+    fn fit_shape_round_trips() {
+        let d = DriverParams::default();
+        let h = x_axis_hysteresis();
+        let back = FitShape::decode(&FitShape::encode(&h, &d), &d, h.stroke_um);
+        for (a, b) in h.components.iter().zip(&back.components) {
+            assert_eq!(a.anchor, b.anchor);
+            for (x, y) in [
+                (a.center_v, b.center_v),
+                (a.scale_v, b.scale_v),
+                (a.width_min_v, b.width_min_v),
+                (a.width_max_v, b.width_max_v),
+            ] {
+                assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+            }
+        }
+    }
+
+    /// Re-runs the whole calibration from the hand-made guess (slow in the debug profile:
+    /// `cargo test --release -p pas-plant -- --ignored refit`).
+    #[test]
+    #[ignore]
+    fn refit_from_the_initial_guess_reproduces_the_default() {
+        let d = DriverParams::default();
+        let r = fit(&initial_guess(), &d, &FitOptions::default());
+        assert!(r.cost < 1e-3, "cost {}", r.cost);
+        let ours = evaluate(density(&x_axis_hysteresis(), &d), &d);
+        for (a, b) in r.values.iter().zip(ours) {
+            assert!((a - b).abs() < 0.01, "{a} vs {b}");
+        }
     }
 }

@@ -52,7 +52,7 @@ fn allocations(f: impl FnOnce()) -> u64 {
 fn ticks(p: &mut impl Plant, n: usize) {
     for k in 0..n {
         let pos = p.read_positions().unwrap();
-        let d = 0.5 + 0.45 * ((k as f64) * 0.01).sin();
+        let d = 0.5 + 0.45 * ((k as f64) * 0.001).sin(); // 1.6 Hz: within the encoder's speed
         p.write_duties([d, 1.0 - d]).unwrap();
         std::hint::black_box(pos);
     }

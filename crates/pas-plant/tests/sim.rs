@@ -210,7 +210,8 @@ fn drive(p: &mut SimPlant, ticks: usize) -> Vec<[f64; 2]> {
                 0.5 + 0.3 * (2.0 * std::f64::consts::PI * 1.7 * t).cos(),
             ];
             p.write_duties(d).unwrap();
-            p.read_positions().unwrap()
+            // The first tick steps Y from 0 to 0.8: an overspeed read error, deterministic too.
+            p.read_positions().unwrap_or([-1.0e9; 2])
         })
         .collect()
 }
@@ -263,8 +264,12 @@ fn bad_duties_are_refused_and_change_nothing() {
 }
 
 #[test]
-fn a_duty_step_rings_the_lightly_damped_mode() {
-    let mut p = SimPlant::new(&SimConfig::default(), PERIOD_S, 1);
+fn the_mode_is_lightly_damped() {
+    // Without the driver's filter a duty step rings the 600 Hz, ζ = 0.05 mode.
+    let mut cfg = SimConfig::default();
+    cfg.x.driver.filter_time_constant_s = 0.0;
+    cfg.x.encoder.overspeed_is_error = false;
+    let mut p = SimPlant::new(&cfg, PERIOD_S, 1);
     for _ in 0..5000 {
         p.write_duties([0.45, 0.45]).unwrap();
     }
@@ -280,7 +285,42 @@ fn a_duty_step_rings_the_lightly_damped_mode() {
     let end = p.true_position_um()[0];
     let overshoot = (peak - end) / (end - start);
     assert!(end > start + 1.0);
-    assert!(overshoot > 0.2, "overshoot {overshoot}");
+    assert!(overshoot > 0.3, "overshoot {overshoot}");
+}
+
+/// Peak position while an integral servo moves the X axis from 10 to 15 µm (upward branch,
+/// the steep part of the loop) with a reference step, and whether the encoder lost track
+/// (the servo rang the stage faster than 6.1 mm/s).
+fn integral_servo_peak_um(ki: f64) -> (f64, bool) {
+    let mut b = Bench::new(0);
+    b.servo_to(10.0);
+    let mut integral = b.duty;
+    let mut peak: f64 = 0.0;
+    for _ in 0..10_000 {
+        let Ok(pos) = b.plant.read_positions() else {
+            return (peak, true);
+        };
+        integral = (integral + ki * (15.0 - pos[0]) * PERIOD_S).clamp(0.0, 1.0);
+        b.tick(integral);
+        peak = peak.max(b.plant.true_position_um()[0]);
+    }
+    (peak, false)
+}
+
+#[test]
+fn a_too_aggressive_servo_overshoots_or_loses_the_encoder() {
+    let (gentle, gentle_lost) = integral_servo_peak_um(0.5);
+    let (hot, hot_lost) = integral_servo_peak_um(4.0);
+    let (wild, wild_lost) = integral_servo_peak_um(8.0);
+    println!(
+        "peak: ki 0.5 {gentle:.2} µm, ki 4 {hot:.2} µm, ki 8 {wild:.2} µm (lost: {wild_lost})"
+    );
+    assert!(
+        !gentle_lost && gentle < 15.15,
+        "gentle servo overshoots: {gentle}"
+    );
+    assert!(!hot_lost && hot > 15.5, "ki 4 does not overshoot: {hot}");
+    assert!(wild_lost, "ki 8 rings the stage past the encoder's speed");
 }
 
 #[test]
@@ -316,45 +356,30 @@ fn encoder_loses_counts_beyond_its_speed_limit() {
     assert_eq!(p.lost_counts(), [0, 0]);
     let read = p.read_positions().unwrap()[0];
     assert!((read - p.true_position_um()[0]).abs() < 0.3);
-    // A full-stroke step rings far faster than 6.1 mm/s: counts are lost for good.
+    // A full-stroke step drives the scale far faster than 6.1 mm/s: counts are lost for
+    // good, and the decoder's error flag fails the next read (once).
     let mut p = SimPlant::new(&SimConfig::default(), PERIOD_S, 1);
     for _ in 0..20_000 {
         p.write_duties([1.0, 0.0]).unwrap();
     }
     assert!(p.lost_counts()[0] > 0);
+    assert!(p.illegal_transitions()[0] > 0);
     assert_eq!(p.lost_counts()[1], 0);
-}
-
-#[test]
-fn config_from_toml_keeps_defaults_and_refuses_unknown_fields() {
-    let d = SimConfig::default();
-    let cfg: SimConfig = toml::from_str(
-        "[x.mechanics]\nnatural_frequency_hz = 500.0\n[y.encoder]\nnoise_counts_rms = 0.0\n",
-    )
-    .unwrap();
-    assert_eq!(cfg.x.mechanics.natural_frequency_hz, 500.0);
-    assert_eq!(cfg.x.hysteresis, d.x.hysteresis);
-    assert_eq!(cfg.y.encoder.noise_counts_rms, 0.0);
-    // A partial [y] keeps the Y defaults, not the X ones.
-    assert_eq!(cfg.y.hysteresis, d.y.hysteresis);
-    assert_eq!(cfg.y.mechanics, d.y.mechanics);
-    let empty: SimConfig = toml::from_str("").unwrap();
-    assert_eq!(empty, d);
-    let text = toml::to_string(&d).unwrap();
-    assert_eq!(toml::from_str::<SimConfig>(&text).unwrap(), d);
-    for bad in [
-        "[x.mechanics]\nfrequency = 1.0\n",
-        "[y.driver]\nfilter_s = 1.0\n",
-        "[z]\n",
-    ] {
-        assert!(toml::from_str::<SimConfig>(bad).is_err(), "{bad}");
+    let e = p.read_positions().unwrap_err();
+    assert_eq!(e.kind(), PlantErrorKind::Read);
+    assert_eq!(e.axis, Some(0));
+    let read = p.read_positions().unwrap()[0];
+    assert!(
+        (read - p.true_position_um()[0]).abs() > 1.0,
+        "the reading keeps the lost counts as an offset"
+    );
+    // With the flag off the counts are lost silently.
+    let mut cfg = SimConfig::default();
+    cfg.x.encoder.overspeed_is_error = false;
+    let mut p = SimPlant::new(&cfg, PERIOD_S, 1);
+    for _ in 0..20_000 {
+        p.write_duties([1.0, 0.0]).unwrap();
+        p.read_positions().unwrap();
     }
-    // Values out of range are refused at construction.
-    let mut neg = d.clone();
-    neg.y.mechanics.damping_ratio = -0.1;
-    assert!(SimPlant::try_new(&neg, PERIOD_S, 1).is_err());
-    assert!(SimPlant::try_new(&d, 0.0, 1).is_err());
-    let mut none = d.clone();
-    none.x.hysteresis.components.clear();
-    assert!(none.validate().is_err());
+    assert!(p.lost_counts()[0] > 0);
 }

@@ -7,8 +7,11 @@
 //! speed is `resolution × sample rate` = 0.061 µm × 100 kHz = 6.1 mm/s, the paper's figure.
 //! Faster motion makes the counter see a jump of two states (ambiguous: counted as nothing)
 //! or more (aliased: three forward look like one back), so counts are lost for good — the
-//! reading keeps an offset from the truth afterwards. That is the fault signature the
-//! controller must catch; [`Encoder::lost_counts`] tells a test how many were lost.
+//! reading keeps an offset from the truth afterwards. The reading itself never moves faster
+//! than the limit, so a jump check on positions cannot see this; the decoder's error flag
+//! can (an illegal two-state transition, [`EncoderParams::overspeed_is_error`]), and the
+//! simulator turns it into a read error — the fault signature the controller must act on.
+//! [`Encoder::lost_counts`] tells a test how many counts were lost.
 
 use serde::{Deserialize, Serialize};
 
@@ -23,6 +26,11 @@ pub struct EncoderParams {
     /// Standard deviation of the read noise, counts (0 = none). Each tick's reading is the
     /// count plus this noise rounded to whole counts; the true count is not disturbed.
     pub noise_counts_rms: f64,
+    /// Whether the decoder flags an illegal transition (both quadrature channels changed
+    /// between two samples: the scale moved two states, faster than the counter follows), as
+    /// decoder chips do with an error flag. The simulator then fails the next position read
+    /// with a read error, once per event (the flag clears on read); the counts stay lost.
+    pub overspeed_is_error: bool,
 }
 
 impl Default for EncoderParams {
@@ -33,6 +41,7 @@ impl Default for EncoderParams {
             resolution_um: 0.061,
             sample_rate_hz: 100_000.0,
             noise_counts_rms: 0.5,
+            overspeed_is_error: true,
         }
     }
 }
@@ -60,6 +69,9 @@ pub struct Encoder {
     /// Read noise of the current tick, counts.
     noise_counts: i64,
     lost_counts: u64,
+    illegal_transitions: u64,
+    /// An illegal transition happened since the flag was last taken.
+    overspeed_flag: bool,
 }
 
 impl Encoder {
@@ -77,6 +89,8 @@ impl Encoder {
             counter: index,
             noise_counts: 0,
             lost_counts: 0,
+            illegal_transitions: 0,
+            overspeed_flag: false,
         }
     }
 
@@ -115,7 +129,13 @@ impl Encoder {
             let seen = match step.rem_euclid(4) {
                 1 => 1,
                 3 => -1,
-                _ => 0, // no change, or an ambiguous two-state jump
+                2 => {
+                    // Both channels changed: ambiguous, not counted, flagged.
+                    self.illegal_transitions += 1;
+                    self.overspeed_flag = true;
+                    0
+                }
+                _ => 0, // no change (or four states: invisible)
             };
             self.counter += seen;
             self.lost_counts += (step - seen).unsigned_abs();
@@ -138,6 +158,17 @@ impl Encoder {
     /// follow.
     pub fn lost_counts(&self) -> u64 {
         self.lost_counts
+    }
+
+    /// Illegal transitions (two-state jumps) the decoder has seen so far.
+    pub fn illegal_transitions(&self) -> u64 {
+        self.illegal_transitions
+    }
+
+    /// Takes the decoder's error flag: whether an illegal transition happened since the last
+    /// call.
+    pub fn take_overspeed_flag(&mut self) -> bool {
+        std::mem::replace(&mut self.overspeed_flag, false)
     }
 }
 

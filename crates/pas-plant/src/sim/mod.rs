@@ -43,12 +43,15 @@ pub struct DriverParams {
     pub voltage_max_v: f64,
     /// Time constant of the PWM reconstruction filter, s (0 = none).
     ///
-    /// Default 0.5 ms (corner 320 Hz). Why: the filter has to turn a 100 kHz PWM into a
-    /// smooth analogue voltage; a first-order filter at 320 Hz leaves a carrier ripple of
-    /// `200 V · D(1−D) · T_pwm/τ` ≤ 1 V peak-to-peak (0.5 % of the swing) at the amplifier,
-    /// which the 600 Hz flexure mode attenuates by a further ~90 dB, so the position ripple
-    /// is far below a count. A slower filter would cost phase in the position loop (0.5 ms
-    /// costs 9° at 50 Hz); a faster one would pass ripple into the high-voltage bridge.
+    /// Default 1.25 ms (corner 127 Hz). Why: the filter turns the 100 kHz PWM into the
+    /// amplifier's input voltage, and a careful design keeps the carrier's ripple below the
+    /// voltage that moves the stage by one encoder count on average — 200 V / (30 µm /
+    /// 0.061 µm) = 0.41 V. A first-order filter leaves `ΔV · D(1−D) · T_pwm / τ` peak to peak,
+    /// at worst (D = 0.5) 200 V · 0.25 · 10 µs / τ, which is 0.41 V for τ = 1.22 ms. A slower
+    /// filter costs more phase in the position loop (1.25 ms costs 17° at 40 Hz, 1° at the
+    /// paper's 2 Hz circle); a faster one lets a duty step ring the 600 Hz mode harder and
+    /// drive the scale past the encoder's 6.1 mm/s. The ripple itself is not simulated (the
+    /// tick is 100 µs): its effect on the position, after the mode, is far below a count.
     pub filter_time_constant_s: f64,
 }
 
@@ -57,7 +60,7 @@ impl Default for DriverParams {
         DriverParams {
             voltage_min_v: -100.0,
             voltage_max_v: 100.0,
-            filter_time_constant_s: 0.5e-3,
+            filter_time_constant_s: 1.25e-3,
         }
     }
 }
@@ -365,6 +368,7 @@ struct AxisSim {
     creep: Creep,
     mechanics: Mode2,
     encoder: encoder::Encoder,
+    overspeed_is_error: bool,
     duty: f64,
 }
 
@@ -384,6 +388,7 @@ impl AxisSim {
                 0.0,
             ),
             encoder: encoder::Encoder::new(&p.encoder, period_s, 0.0),
+            overspeed_is_error: p.encoder.overspeed_is_error,
             duty: 0.0,
         }
     }
@@ -521,6 +526,14 @@ impl SimPlant {
         ]
     }
 
+    /// Illegal quadrature transitions each decoder has seen so far (overspeed events).
+    pub fn illegal_transitions(&self) -> Axes<u64> {
+        [
+            self.axes[0].encoder.illegal_transitions(),
+            self.axes[1].encoder.illegal_transitions(),
+        ]
+    }
+
     /// Simulated time, s (ticks × period).
     pub fn time_s(&self) -> f64 {
         self.ticks as f64 * self.period_s
@@ -534,6 +547,16 @@ impl SimPlant {
 
 impl Plant for SimPlant {
     fn read_positions(&mut self) -> Result<Axes<f64>, PlantError> {
+        for (axis, a) in self.axes.iter_mut().enumerate() {
+            if a.overspeed_is_error && a.encoder.take_overspeed_flag() {
+                return Err(PlantError::new(
+                    PlantErrorKind::Read,
+                    Some(axis),
+                    "encoder overspeed: the decoder saw an illegal quadrature transition \
+                     (motion faster than resolution × sample rate); counts were lost",
+                ));
+            }
+        }
         Ok([
             self.axes[0].encoder.position_um(),
             self.axes[1].encoder.position_um(),

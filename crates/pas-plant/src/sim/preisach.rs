@@ -133,6 +133,19 @@ impl Component {
         self.scale_v * softplus((x - self.center_v) / self.scale_v)
     }
 
+    /// The CDF and its antiderivative at `x`, sharing one exponential.
+    #[inline]
+    fn cdf_and_integral(&self, x: f64) -> (f64, f64) {
+        let z = (x - self.center_v) / self.scale_v;
+        let e = (-z.abs()).exp();
+        let cdf = if z >= 0.0 {
+            1.0 / (1.0 + e)
+        } else {
+            e / (1.0 + e)
+        };
+        (cdf, self.scale_v * (z.max(0.0) + e.ln_1p()))
+    }
+
     /// Everett function of the (unnormalised) component: its weight over the triangle
     /// `{β ≤ β' ≤ α' ≤ α}`. Zero for `α ≤ β`.
     pub fn everett(&self, alpha: f64, beta: f64) -> f64 {
@@ -153,9 +166,8 @@ impl Component {
                 } else {
                     let top = alpha.min(a2);
                     // J(a) = P(a)(a − a1) − ∫P, so the ramp part is (J(top) − J(a1))/dr.
-                    let ramp = (self.cdf(top) * (top - a1) - self.cdf_integral(top)
-                        + self.cdf_integral(a1))
-                        / dr;
+                    let (p_top, i_top) = self.cdf_and_integral(top);
+                    let ramp = (p_top * (top - a1) - i_top + self.cdf_integral(a1)) / dr;
                     let full = if alpha > a2 {
                         self.cdf(alpha) - self.cdf(a2)
                     } else {
@@ -173,10 +185,8 @@ impl Component {
                 } else {
                     let low = beta.max(b1);
                     // K(b) = Q(b)(b2 − b) + ∫Q; the ramp part is (K(b2) − K(low))/dr.
-                    let ramp = (self.cdf_integral(b2)
-                        - self.cdf(low) * (b2 - low)
-                        - self.cdf_integral(low))
-                        / dr;
+                    let (q_low, i_low) = self.cdf_and_integral(low);
+                    let ramp = (self.cdf_integral(b2) - q_low * (b2 - low) - i_low) / dr;
                     let full = if b1 > beta {
                         self.cdf(b1) - self.cdf(beta)
                     } else {
