@@ -12,53 +12,51 @@
 //!   a daemon restarted with `--weights w.json` reports trained, and circle tracking in
 //!   `pi-nn` beats `pi`.
 //!
-//! The binaries are found next to this test's own executable (`target/<profile>/`); the
-//! helper builds them once (`cargo build -p pas-cli -p pas-daemon`), because depending on the
-//! crates as libraries does not build their binaries.
+//! The daemon is started with the shared helpers of `tests/common` (free loopback port,
+//! scratch directory, a config tolerant of a loaded test machine). The `pas-cli` binary is
+//! found next to this test's own executable (`target/<profile>/`) and built once if needed,
+//! because depending on the crate as a library does not build its binary.
 
-use std::io::Read;
-use std::net::{TcpListener, TcpStream};
+mod common;
+
+use common::Daemon;
+use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-/// `target/<profile>/`, from `target/<profile>/deps/<this test>`.
-fn bin_dir() -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable path");
-    exe.parent()
-        .and_then(Path::parent)
-        .expect("target/<profile>/deps/<test>")
-        .to_path_buf()
-}
-
-/// Builds `pas-cli` and `pas-daemon` once per test process.
-fn ensure_built() -> &'static PathBuf {
+/// Path of the `pas-cli` binary (next to this test's executable), built once per test
+/// process unless it is already newer than this test.
+fn cli_path() -> &'static PathBuf {
     static BUILT: OnceLock<PathBuf> = OnceLock::new();
     BUILT.get_or_init(|| {
-        let dir = bin_dir();
-        let target_dir = dir.parent().expect("target dir").to_path_buf();
+        let exe = std::env::current_exe().expect("test executable path");
+        let dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("target/<profile>/deps/<test>")
+            .to_path_buf();
+        let bin = dir.join("pas-cli");
+        let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        if let (Some(b), Some(t)) = (mtime(&bin), mtime(&exe)) {
+            if b >= t {
+                return bin;
+            }
+        }
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "-p", "pas-cli", "-p", "pas-daemon"])
+        cmd.args(["build", "--quiet", "-p", "pas-cli", "--bin", "pas-cli"])
             .arg("--target-dir")
-            .arg(&target_dir)
+            .arg(dir.parent().expect("target dir"))
             .current_dir(env!("CARGO_MANIFEST_DIR"));
         if dir.file_name().and_then(|n| n.to_str()) == Some("release") {
             cmd.arg("--release");
         }
         let status = cmd.status().expect("running cargo build");
-        assert!(status.success(), "cargo build of the binaries failed");
-        dir
+        assert!(status.success(), "cargo build -p pas-cli failed");
+        bin
     })
-}
-
-fn cli_path() -> PathBuf {
-    ensure_built().join("pas-cli")
-}
-
-fn daemon_path() -> PathBuf {
-    ensure_built().join("pas-daemon")
 }
 
 /// A loopback port nobody listens on (bound, then released).
@@ -68,92 +66,6 @@ fn free_port() -> u16 {
         .local_addr()
         .unwrap()
         .port()
-}
-
-/// A running daemon, stopped (SIGTERM, then SIGKILL) on drop.
-struct Daemon {
-    child: Child,
-    addr: String,
-    log: PathBuf,
-}
-
-impl Daemon {
-    /// Starts `pas-daemon` on a free loopback port with `dir/rec` and `dir/state`.
-    fn start(dir: &Path, extra: &[&str]) -> Daemon {
-        std::fs::create_dir_all(dir.join("rec")).unwrap();
-        std::fs::create_dir_all(dir.join("state")).unwrap();
-        for attempt in 0..3 {
-            let addr = format!("127.0.0.1:{}", free_port());
-            let log = dir.join(format!("daemon-{attempt}-{}.log", free_port()));
-            let child = Command::new(daemon_path())
-                .arg("--listen")
-                .arg(&addr)
-                .arg("--record-dir")
-                .arg(dir.join("rec"))
-                .arg("--state-dir")
-                .arg(dir.join("state"))
-                .args(extra)
-                .stdin(Stdio::null())
-                .stdout(Stdio::null())
-                .stderr(std::fs::File::create(&log).unwrap())
-                .spawn()
-                .expect("spawning pas-daemon");
-            let mut d = Daemon { child, addr, log };
-            if d.wait_ready(Duration::from_secs(15)) {
-                return d;
-            }
-            eprintln!("daemon did not come up; log:\n{}", d.log_text());
-        }
-        panic!("pas-daemon did not start");
-    }
-
-    /// Waits until the daemon accepts a connection and sends its hello line.
-    fn wait_ready(&mut self, within: Duration) -> bool {
-        let deadline = Instant::now() + within;
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return false;
-            }
-            if let Ok(mut s) = TcpStream::connect(&self.addr) {
-                s.set_read_timeout(Some(Duration::from_secs(2))).ok();
-                let mut b = [0u8; 1];
-                if s.read(&mut b).map(|n| n == 1).unwrap_or(false) {
-                    return true;
-                }
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        false
-    }
-
-    fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-
-    /// SIGTERM and wait (bounded); returns the exit status.
-    fn stop(&mut self) -> Option<ExitStatus> {
-        // SAFETY: signalling our own child process by its pid.
-        unsafe {
-            libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
-        }
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while Instant::now() < deadline {
-            if let Ok(Some(st)) = self.child.try_wait() {
-                return Some(st);
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.child.kill();
-        self.child.wait().ok()
-    }
-}
-
-impl Drop for Daemon {
-    fn drop(&mut self) {
-        if let Ok(None) = self.child.try_wait() {
-            self.stop();
-        }
-    }
 }
 
 /// What one `pas-cli` run produced.
@@ -324,8 +236,9 @@ print(json.dumps(counts))
 #[test]
 fn session_status_move_record_plot() {
     let dir = tempfile::tempdir().unwrap();
-    let d = Daemon::start(dir.path(), &[]);
-    let addr = Some(d.addr.as_str());
+    let d = Daemon::start(&[]);
+    let addr_s = d.addr.to_string();
+    let addr = Some(addr_s.as_str());
 
     // status --json: the interface's field names.
     let out = cli(addr, &["--json", "status"], SHORT);
@@ -372,7 +285,7 @@ fn session_status_move_record_plot() {
     let out = cli(addr, &["--json", "record", "stop"], SHORT);
     assert_eq!(out.code, 0, "{}", out.stderr);
     let rec = PathBuf::from(out.json()["path"].as_str().unwrap());
-    assert!(rec.starts_with(dir.path().join("rec")), "{}", rec.display());
+    assert!(rec.starts_with(d.dir.path().join("rec")), "{}", rec.display());
 
     let png = dir.path().join("e2e.png");
     let out = cli(
@@ -425,8 +338,9 @@ fn train_save_restart_track() {
     let dir = tempfile::tempdir().unwrap();
     let weights = dir.path().join("w.json");
     {
-        let d = Daemon::start(dir.path(), &[]);
-        let addr = Some(d.addr.as_str());
+        let d = Daemon::start(&[]);
+        let addr_s = d.addr.to_string();
+        let addr = Some(addr_s.as_str());
         assert_eq!(cli(addr, &["servo", "on"], SHORT).code, 0);
         let out = cli(
             addr,
@@ -452,8 +366,9 @@ fn train_save_restart_track() {
         drop(d);
     }
 
-    let d = Daemon::start(dir.path(), &["--weights", weights.to_str().unwrap()]);
-    let addr = Some(d.addr.as_str());
+    let d = Daemon::start(&["--weights", weights.to_str().unwrap()]);
+    let addr_s = d.addr.to_string();
+    let addr = Some(addr_s.as_str());
     let s = cli(addr, &["--json", "status"], SHORT).json();
     assert_eq!(s["trained"], true, "{s}");
 
