@@ -358,22 +358,36 @@ pub const FIT_BANDS: [BandShape; 3] = [
 /// Smallest logistic scale of the reversible part, V.
 pub const REVERSIBLE_SCALE_MIN_V: f64 = 30.0;
 
-/// Encoding of [`FIT_BANDS`] + reversible part as a free vector (duty units for locations,
+/// A list of bands + a reversible part, encoded as a free vector (duty units for locations,
 /// logs of the excess over the floors for positive quantities), so the simplex moves freely.
-#[derive(Debug, Clone, Copy)]
-pub struct FitShape;
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitShape {
+    /// The bands, in the order of the hysteresis components; the reversible part follows.
+    pub bands: &'static [BandShape],
+}
 
 impl FitShape {
-    /// Length of the fit vector.
-    pub const LEN: usize = FIT_BANDS.len() * PARAMS_PER_BAND + 3;
+    /// The shape of the default stage: [`FIT_BANDS`] + reversible.
+    pub const STANDARD: FitShape = FitShape { bands: &FIT_BANDS };
 
-    /// Encodes `h`, whose components must follow [`FIT_BANDS`] then the reversible part.
-    pub fn encode(h: &HysteresisParams, driver: &DriverParams) -> Vec<f64> {
+    /// Length of the fit vector.
+    pub fn len(&self) -> usize {
+        self.bands.len() * PARAMS_PER_BAND + 3
+    }
+
+    /// Whether the vector is empty (never: the reversible part is always there).
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// Encodes `h`: its first components in the order of the bands, its last component as
+    /// the reversible part.
+    pub fn encode(&self, h: &HysteresisParams, driver: &DriverParams) -> Vec<f64> {
         let span = driver.voltage_max_v - driver.voltage_min_v;
         let to_duty = |v: f64| (v - driver.voltage_min_v) / span;
         let above = |v: f64, floor: f64| ((v - floor) / span).max(1e-6).ln();
-        let mut x = Vec::with_capacity(Self::LEN);
-        for (k, band) in FIT_BANDS.iter().enumerate() {
+        let mut x = Vec::with_capacity(self.len());
+        for (k, band) in self.bands.iter().enumerate() {
             let c = h.components.get(k).copied().unwrap_or_default();
             x.push(c.weight.max(1e-9).ln());
             x.push(to_duty(c.center_v));
@@ -381,11 +395,7 @@ impl FitShape {
             x.push(c.width_min_v / span);
             x.push(above(c.width_max_v - c.width_min_v, band.width_span_min_v));
         }
-        let r = h
-            .components
-            .get(FIT_BANDS.len())
-            .copied()
-            .unwrap_or_default();
+        let r = h.components.last().copied().unwrap_or_default();
         x.push(r.weight.max(1e-9).ln());
         x.push(to_duty(r.center_v));
         x.push(above(r.scale_v, REVERSIBLE_SCALE_MIN_V));
@@ -394,10 +404,11 @@ impl FitShape {
 
     /// Decodes a fit vector into hysteresis parameters with the given stroke; the weights
     /// are rescaled to sum to 1 (only their ratios matter).
-    pub fn decode(x: &[f64], driver: &DriverParams, stroke_um: f64) -> HysteresisParams {
+    pub fn decode(&self, x: &[f64], driver: &DriverParams, stroke_um: f64) -> HysteresisParams {
         let span = driver.voltage_max_v - driver.voltage_min_v;
         let to_v = |d: f64| driver.voltage_min_v + d * span;
-        let mut components: Vec<Component> = FIT_BANDS
+        let mut components: Vec<Component> = self
+            .bands
             .iter()
             .enumerate()
             .map(|(k, band)| {
@@ -413,7 +424,7 @@ impl FitShape {
                 }
             })
             .collect();
-        let r = &x[FIT_BANDS.len() * PARAMS_PER_BAND..];
+        let r = &x[self.bands.len() * PARAMS_PER_BAND..];
         components.push(Component {
             weight: r[0].exp(),
             anchor: Anchor::Center,
@@ -438,7 +449,7 @@ impl FitShape {
     /// something about them (a bump centred outside would put most of its weight on relays
     /// that never switch), the reversible share above [`REVERSIBLE_SHARE_MIN`], and the log
     /// weights from drifting off together.
-    pub fn penalty(x: &[f64], h: &HysteresisParams, driver: &DriverParams) -> f64 {
+    pub fn penalty(&self, x: &[f64], h: &HysteresisParams, driver: &DriverParams) -> f64 {
         let margin = 0.0;
         let location: f64 = h
             .components
@@ -450,10 +461,10 @@ impl FitShape {
                 (out / 5.0).powi(2)
             })
             .sum();
-        let mean_log_weight = (0..=FIT_BANDS.len())
+        let mean_log_weight = (0..=self.bands.len())
             .map(|k| x[k * PARAMS_PER_BAND])
             .sum::<f64>()
-            / (FIT_BANDS.len() + 1) as f64;
+            / (self.bands.len() + 1) as f64;
         let share = reversible_share(h, driver);
         let reversible = ((REVERSIBLE_SHARE_MIN - share).max(0.0) / 0.01).powi(2);
         location + reversible + 1e-4 * mean_log_weight.powi(2)
@@ -540,6 +551,8 @@ pub struct FitOptions {
     pub evals_per_run: usize,
     /// Seed of the perturbations.
     pub seed: u64,
+    /// The shape to fit.
+    pub shape: FitShape,
 }
 
 impl Default for FitOptions {
@@ -548,22 +561,24 @@ impl Default for FitOptions {
             restarts: 40,
             evals_per_run: 4000,
             seed: 1,
+            shape: FitShape::STANDARD,
         }
     }
 }
 
-/// Fits the [`FitShape`] of `start` (components in [`FIT_BANDS`] order, then the reversible
-/// part; missing ones start at defaults) to the paper's numbers by Nelder–Mead with seeded
-/// random restarts.
+/// Fits `opt.shape` from `start` (components in the shape's band order, the last one the
+/// reversible part; missing ones start at defaults) to the paper's numbers by Nelder–Mead
+/// with seeded random restarts.
 pub fn fit(start: &HysteresisParams, driver: &DriverParams, opt: &FitOptions) -> FitResult {
     let stroke = start.stroke_um;
+    let shape = opt.shape;
     let mut evaluations = 0usize;
     let mut objective = |v: &[f64]| {
         evaluations += 1;
-        let h = FitShape::decode(v, driver, stroke);
-        hysteresis_cost(&h, driver).0 + FitShape::penalty(v, &h, driver)
+        let h = shape.decode(v, driver, stroke);
+        hysteresis_cost(&h, driver).0 + shape.penalty(v, &h, driver)
     };
-    let step: Vec<f64> = (0..FitShape::LEN)
+    let step: Vec<f64> = (0..shape.len())
         .map(|i| match i % PARAMS_PER_BAND {
             1 | 3 => 0.04,
             _ => 0.5,
@@ -579,7 +594,7 @@ pub fn fit(start: &HysteresisParams, driver: &DriverParams, opt: &FitOptions) ->
     };
     let (mut best_x, mut best) = nelder_mead(
         &mut objective,
-        &FitShape::encode(start, driver),
+        &shape.encode(start, driver),
         &step,
         opt.evals_per_run,
     );
@@ -597,7 +612,7 @@ pub fn fit(start: &HysteresisParams, driver: &DriverParams, opt: &FitOptions) ->
             best_x = x;
         }
     }
-    let hysteresis = FitShape::decode(&best_x, driver, stroke);
+    let hysteresis = shape.decode(&best_x, driver, stroke);
     let (cost, values) = hysteresis_cost(&hysteresis, driver);
     FitResult {
         hysteresis,
@@ -652,7 +667,8 @@ mod tests {
     fn fit_shape_round_trips() {
         let d = DriverParams::default();
         let h = x_axis_hysteresis();
-        let back = FitShape::decode(&FitShape::encode(&h, &d), &d, h.stroke_um);
+        let shape = FitShape::STANDARD;
+        let back = shape.decode(&shape.encode(&h, &d), &d, h.stroke_um);
         for (a, b) in h.components.iter().zip(&back.components) {
             assert_eq!(a.anchor, b.anchor);
             for (x, y) in [

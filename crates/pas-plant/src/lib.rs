@@ -72,8 +72,10 @@
 //! | Fig. 5: duty holding 10 µm, trajectory 2 | 0.48 | 0.480 | 0.476 | 0.491 |
 //! | LFFC line (2 µm from above, 16 µm from below) at 10 µm | 0.59 | 0.590 | 0.590 | 0.598 |
 //!
-//! The fit has more parameters (18) than the paper has numbers (8), so it is exact and not
-//! unique: the shape between the measured points (e.g. the steepest upward slope, about
+//! Fewer bands do not fit (`calibrate -- --ablation`): one α band + reversible misses by
+//! up to 0.066 duty, α band + narrow loops + reversible by 0.038 duty; the wide-loop band
+//! closes the gap. The fit has more parameters (18) than the paper has numbers (8), so it is
+//! exact and not unique: the shape between the measured points (e.g. the steepest upward slope, about
 //! 215 µm per unit duty near duty 0.78, against 2–30 µm per unit duty elsewhere) comes from
 //! the floors and the starting point, not from the paper. The Y axis is the X actuator with
 //! its thresholds 2 V higher, a 3 % shorter stroke and a 640 Hz, ζ = 0.045 mode.

@@ -132,7 +132,8 @@ impl Default for MechanicsParams {
     }
 }
 
-/// Everything about one axis, in signal order.
+/// Everything about one axis, in signal order. `Default` is the calibrated X axis
+/// ([`y_axis_params`] is the Y one).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct AxisParams {
