@@ -8,6 +8,8 @@
 //!   out-of-range move (exit 1, one line), a recording made during a move, `plot` of it to
 //!   PNG, and the recording read with the Python `mcap` package, every message checked
 //!   against its channel's JSON Schema.
+//! - `python_example_client_moves_the_stage` — `examples/python/pas_client.py` (standard
+//!   library only) connects, moves with wait, and reports the settled position.
 //! - `train_save_restart_track` — `train` on the live loop with SSE falling, `save w.json`,
 //!   a daemon restarted with `--weights w.json` reports trained, and circle tracking in
 //!   `pi-nn` beats `pi`.
@@ -78,12 +80,21 @@ struct Out {
 impl Out {
     fn json(&self) -> serde_json::Value {
         let lines: Vec<&str> = self.stdout.lines().filter(|l| !l.is_empty()).collect();
-        assert_eq!(lines.len(), 1, "exactly one JSON object expected: {}", self.stdout);
+        assert_eq!(
+            lines.len(),
+            1,
+            "exactly one JSON object expected: {}",
+            self.stdout
+        );
         serde_json::from_str(lines[0]).unwrap_or_else(|e| panic!("{e}: {}", self.stdout))
     }
 
     fn assert_one_line_error(&self, code: i32) {
-        assert_eq!(self.code, code, "stdout {} stderr {}", self.stdout, self.stderr);
+        assert_eq!(
+            self.code, code,
+            "stdout {} stderr {}",
+            self.stdout, self.stderr
+        );
         assert_eq!(
             self.stderr.trim_end().lines().count(),
             1,
@@ -285,7 +296,11 @@ fn session_status_move_record_plot() {
     let out = cli(addr, &["--json", "record", "stop"], SHORT);
     assert_eq!(out.code, 0, "{}", out.stderr);
     let rec = PathBuf::from(out.json()["path"].as_str().unwrap());
-    assert!(rec.starts_with(d.dir.path().join("rec")), "{}", rec.display());
+    assert!(
+        rec.starts_with(d.dir.path().join("rec")),
+        "{}",
+        rec.display()
+    );
 
     let png = dir.path().join("e2e.png");
     let out = cli(
@@ -314,6 +329,36 @@ fn session_status_move_record_plot() {
     assert!(
         counts["/pas/sample"].as_u64().unwrap_or(0) > 1000,
         "{counts}"
+    );
+}
+
+#[test]
+fn python_example_client_moves_the_stage() {
+    let d = Daemon::start(&[]);
+    let out = Command::new("python3")
+        .arg(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/examples/python/pas_client.py"
+        ))
+        .args(["--addr", &d.addr.to_string(), "--x-um", "7", "--y-um", "11"])
+        .stdin(Stdio::null())
+        .output()
+        .expect("python3");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout} {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let result: serde_json::Value = stdout
+        .lines()
+        .find_map(|l| serde_json::from_str(l).ok())
+        .expect("the move result as a JSON line");
+    assert_eq!(result["settled"], true, "{result}");
+    let p = common::xy(&result["position_um"]);
+    assert!(
+        (p[0] - 7.0).abs() < 0.2 && (p[1] - 11.0).abs() < 0.2,
+        "{result}"
     );
 }
 

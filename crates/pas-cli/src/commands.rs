@@ -157,7 +157,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 }),
                 Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN,
             )?;
-            report(global, &r, || format!("calibrated: {}", r["lffc"]));
+            report(global, &r, || output::lffc_human(&r["lffc"]));
         }
         Action::Watch { rate_hz, count } => run_watch(&mut d, global, rate_hz, count)?,
         Action::Plot { .. } | Action::Experiment { .. } => {

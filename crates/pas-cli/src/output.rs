@@ -84,6 +84,22 @@ pub fn status_line(s: &Value) -> String {
     )
 }
 
+/// The calibrated LFFC boundary pairs (eqs 1–2), one line per axis.
+pub fn lffc_human(lffc: &Value) -> String {
+    let mut lines = vec!["LFFC calibrated (boundary pairs, eqs 1–2):".to_string()];
+    for (axis, name) in ["x", "y"].iter().enumerate() {
+        let a = &lffc[axis];
+        lines.push(format!(
+            "  {name}: duty {} at {} µm, duty {} at {} µm",
+            num(&a["dv_min"], 4),
+            num(&a["b_min_um"], 2),
+            num(&a["dv_max"], 4),
+            num(&a["b_max_um"], 2),
+        ));
+    }
+    lines.join("\n")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -104,6 +120,13 @@ mod tests {
         );
         assert!(h.contains("mode pi-lffc  servo on  fault none"));
         assert!(h.contains("p99.9 21.0 max 57.2"));
+        let lffc = json!([{"b_min_um":2.0,"dv_min":0.3173,"b_max_um":16.0,"dv_max":0.7915},
+            {"b_min_um":2.0,"dv_min":0.3257,"b_max_um":16.0,"dv_max":0.7984}]);
+        let h = lffc_human(&lffc);
+        assert!(
+            h.contains("x: duty 0.3173 at 2.00 µm, duty 0.7915 at 16.00 µm"),
+            "{h}"
+        );
         let l = status_line(&s);
         assert!(!l.contains('\n') && l.contains("pi-lffc servo on"), "{l}");
     }
