@@ -8,6 +8,7 @@
 use crate::rt::RtConfig;
 use anyhow::{bail, Context};
 use pas_core::stage::StageConfig;
+use pas_plant::device::DeviceConfig;
 use pas_plant::sim::SimConfig;
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
@@ -42,6 +43,8 @@ pub struct PlantConfig {
     pub backend: PlantKind,
     /// The simulated stage (`[plant.sim]`).
     pub sim: SimConfig,
+    /// The device I/O (`[plant.device]`): sysfs paths, PWM period, encoder scales.
+    pub device: DeviceConfig,
 }
 
 /// `[recorder]`: the MCAP recorder.
@@ -307,6 +310,12 @@ impl DaemonConfig {
             .sim
             .validate()
             .map_err(|e| anyhow::anyhow!("invalid [plant.sim]: {e}"))?;
+        if self.plant.backend == PlantKind::Device {
+            self.plant
+                .device
+                .validate()
+                .map_err(|e| anyhow::anyhow!("invalid [plant.device]: {e}"))?;
+        }
         Ok(())
     }
 

@@ -13,6 +13,7 @@ use crate::server::{self, ServerState};
 use anyhow::{anyhow, bail, Context};
 use pas_core::stage::{Command, Stage};
 use pas_core::weights::WeightsFile;
+use pas_plant::device::DevicePlant;
 use pas_plant::sim::SimPlant;
 use pas_plant::Plant;
 use std::io::Write;
@@ -60,9 +61,10 @@ fn build_plant(cfg: &DaemonConfig) -> anyhow::Result<Box<dyn Plant>> {
             SimPlant::try_new(&cfg.plant.sim, period_s, cfg.seed)
                 .map_err(|e| anyhow!("invalid [plant.sim]: {e}"))?,
         )),
-        PlantKind::Device => {
-            bail!("the device backend is not available in this build of pas-plant; use --plant sim")
-        }
+        PlantKind::Device => Ok(Box::new(
+            DevicePlant::open(&cfg.plant.device)
+                .map_err(|e| anyhow!("cannot open the device plant: {e}"))?,
+        )),
     }
 }
 

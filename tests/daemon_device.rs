@@ -1,0 +1,130 @@
+//! End-to-end test of `pas-daemon --plant device` against a fake sysfs tree (PWM class
+//! directory and counter devices as plain files in a temp dir): positions come from the
+//! counter files, duties land in the PWM `duty_cycle` files, an unreadable encoder latches
+//! an `encoder_read` fault and the output ramps to the safe duty, SIGTERM leaves the safe
+//! duty written and exits 0.
+
+mod common;
+
+use common::{xy, Daemon, Raw, WAIT};
+use serde_json::{json, Value};
+use std::os::unix::fs::FileExt;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+const PERIOD_NS: u64 = 10_000;
+
+struct Tree {
+    root: tempfile::TempDir,
+}
+
+impl Tree {
+    fn new() -> Tree {
+        let root = tempfile::tempdir().unwrap();
+        let chip = root.path().join("sys/class/pwm/pwmchip0");
+        for ch in 0..2 {
+            let d = chip.join(format!("pwm{ch}"));
+            std::fs::create_dir_all(&d).unwrap();
+            for f in ["duty_cycle", "period", "enable"] {
+                std::fs::write(d.join(f), "0\n").unwrap();
+            }
+        }
+        std::fs::write(chip.join("export"), "").unwrap();
+        for (i, count) in ["100", "200"].iter().enumerate() {
+            let d = root
+                .path()
+                .join(format!("sys/bus/counter/devices/counter0/count{i}"));
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join("count"), format!("{count}\n")).unwrap();
+        }
+        Tree { root }
+    }
+
+    fn duty_ns(&self, ch: usize) -> Option<u64> {
+        let p = self
+            .root
+            .path()
+            .join(format!("sys/class/pwm/pwmchip0/pwm{ch}/duty_cycle"));
+        std::fs::read_to_string(p).ok()?.trim().parse().ok()
+    }
+
+    fn count_path(&self, i: usize) -> PathBuf {
+        self.root
+            .path()
+            .join(format!("sys/bus/counter/devices/counter0/count{i}/count"))
+    }
+
+    /// Rewrites a count file in place (same length, no truncation), as the kernel would
+    /// present a new value behind the same open file.
+    fn set_count(&self, i: usize, text: &str) {
+        let f = std::fs::OpenOptions::new()
+            .write(true)
+            .open(self.count_path(i))
+            .unwrap();
+        f.write_all_at(text.as_bytes(), 0).unwrap();
+    }
+}
+
+fn wait_until(what: &str, mut f: impl FnMut() -> bool) {
+    let deadline = Instant::now() + WAIT;
+    while !f() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn status(c: &mut Raw) -> Value {
+    c.ok("status", json!({}))
+}
+
+#[test]
+fn device_backend_end_to_end() {
+    let tree = Tree::new();
+    let config = format!(
+        "{}\n[plant]\nbackend = \"device\"\n[plant.device]\nroot = {:?}\n",
+        common::TEST_CONFIG,
+        tree.root.path()
+    );
+    let mut d = Daemon::start_with_config(&config, &[]);
+    let mut c = d.connect();
+    let st = status(&mut c);
+    assert_eq!(st["plant"], "device");
+    let p = xy(&st["position_um"]);
+    assert!(
+        (p[0] - 6.1).abs() < 1e-9 && (p[1] - 12.2).abs() < 1e-9,
+        "{st}"
+    );
+    // The period was written.
+    let period =
+        std::fs::read_to_string(tree.root.path().join("sys/class/pwm/pwmchip0/pwm0/period"))
+            .unwrap();
+    assert_eq!(period.trim().parse::<u64>().unwrap(), PERIOD_NS);
+
+    // Open-loop duties reach the PWM files (after the stage's drive ramp).
+    c.ok("drive", json!({"duty": [0.3, 0.7]}));
+    wait_until("duties 0.3 / 0.7 in duty_cycle", || {
+        tree.duty_ns(0) == Some(3000) && tree.duty_ns(1) == Some(7000)
+    });
+    // A small encoder change is followed.
+    tree.set_count(0, "105");
+    wait_until("position from the new count", || {
+        (xy(&status(&mut c)["position_um"])[0] - 105.0 * 0.061).abs() < 1e-9
+    });
+
+    // An unreadable encoder: fault latched, output ramps to the safe duty (0.5).
+    tree.set_count(1, "xyz");
+    wait_until("encoder fault", || {
+        status(&mut c)["fault"] == "encoder_read"
+    });
+    c.err("move", json!({"x_um": 5.0}), "fault");
+    wait_until("safe duty after the fault", || {
+        tree.duty_ns(0) == Some(5000) && tree.duty_ns(1) == Some(5000)
+    });
+    tree.set_count(1, "200");
+    c.ok("reset", json!({}));
+    assert!(status(&mut c)["fault"].is_null());
+
+    let st = d.stop_with(libc::SIGTERM);
+    assert_eq!(st.code(), Some(0), "stderr:\n{}", d.stderr());
+    assert_eq!((tree.duty_ns(0), tree.duty_ns(1)), (Some(5000), Some(5000)));
+}
