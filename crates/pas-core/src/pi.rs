@@ -39,12 +39,30 @@ pub struct PiConfig {
 }
 
 /// Default proportional gain, duty per µm (see [`PiConfig::default`]).
-pub const DEFAULT_KP_DUTY_PER_UM: f64 = 2.0e-4;
+pub const DEFAULT_KP_DUTY_PER_UM: f64 = 4.0e-3;
 /// Default integral time, seconds (see [`PiConfig::default`]).
-pub const DEFAULT_TI_S: f64 = 1.5e-4;
+pub const DEFAULT_TI_S: f64 = 3.8e-3;
 
 impl Default for PiConfig {
-    /// The gains used by `pi`, `pi-lffc` and `pi-nn` alike.
+    /// The gains used by `pi`, `pi-lffc` and `pi-nn` alike, tuned as the paper did (section
+    /// 4) on the default simulated stage by `examples/tune_pi.rs`:
+    ///
+    /// 1. Ziegler–Nichols closed loop. P alone does not give a clean stability limit on this
+    ///    plant: at every reversal the Preisach branch starts flat, so a small oscillation
+    ///    loses its loop gain and dies out. The ultimate point was therefore measured with a
+    ///    relay in the loop (Åström–Hägglund's form of the ZN experiment), ±0.01 duty around
+    ///    the duty that holds 9 µm: limit cycle 0.14 µm amplitude, `Tu` = 1.65 ms (the 600 Hz
+    ///    flexure mode), `Ku = 4·d/(π·a)` = 8.9e-2 duty/µm. The ZN PI rule gives
+    ///    `Kp = 0.45·Ku` = 4.0e-2 duty/µm, `Ti = Tu/1.2` = 1.37 ms — far too aggressive here:
+    ///    the loop is unstable on steps (the steep part of the hysteresis has ~7× the local
+    ///    gain of the operating point).
+    /// 2. Then, as the paper did by hand, a search for no overshoot on steps to 5 and 10 µm
+    ///    (2 → 5 → 10 → 5 µm, mode `pi`, both axes, unshaped steps): `Kp` scaled by
+    ///    0.05–0.28 and `Ti` by 1–4 from the ZN values, keeping the fastest settling with
+    ///    overshoot ≤ 0.9 encoder count. Result: `Kp = 0.1·Kp_ZN` = 4.0e-3 duty/µm,
+    ///    `Ti = 2.8·Ti_ZN` = 3.8 ms (`Ki` = 1.05 duty/(µm·s)); overshoot 0.055 µm, settling
+    ///    (within 2 counts) 0.14 s. Faster settings overshoot; slower ones still overshoot
+    ///    ~0.04 µm (creep continues a move after the loop has stopped it).
     fn default() -> Self {
         PiConfig {
             kp_duty_per_um: DEFAULT_KP_DUTY_PER_UM,

@@ -39,6 +39,10 @@ pub struct ProfileConfig {
     pub max_jerk_um_per_s3: f64,
     /// Raised-cosine ramp of a trajectory's rate at its start and end, in periods.
     pub track_ramp_cycles: f64,
+    /// Length of the final approach of a move, µm (0 = none); see [`MovePlan`].
+    pub final_approach_um: f64,
+    /// Time constant of the critically damped final approach, s.
+    pub final_time_constant_s: f64,
 }
 
 impl Default for ProfileConfig {
@@ -49,6 +53,8 @@ impl Default for ProfileConfig {
             max_accel_um_per_s2: 500.0,
             max_jerk_um_per_s3: 10_000.0,
             track_ramp_cycles: 1.0,
+            final_approach_um: 2.0,
+            final_time_constant_s: 0.1,
         }
     }
 }
@@ -73,6 +79,12 @@ impl ProfileConfig {
         }
         if !(self.track_ramp_cycles.is_finite() && self.track_ramp_cycles >= 0.0) {
             return Err(ProfileError("track_ramp_cycles"));
+        }
+        if !(self.final_approach_um.is_finite() && self.final_approach_um >= 0.0) {
+            return Err(ProfileError("final_approach_um"));
+        }
+        if !ok(self.final_time_constant_s) {
+            return Err(ProfileError("final_time_constant_s"));
         }
         Ok(())
     }
@@ -209,6 +221,121 @@ impl Profile {
         let s = q.s + q.v * tau + q.a * tau * tau / 2.0 + jk * tau * tau * tau / 6.0;
         let v = q.v + q.a * tau + jk * tau * tau / 2.0;
         (self.start_um + self.sign * s, self.sign * v)
+    }
+}
+
+/// Remaining fraction of a critically damped approach ends the approach (the last 1/200 of
+/// it, at most 0.01 µm for the default 2 µm, is then a step far below a count).
+const APPROACH_END_FRACTION: f64 = 0.005;
+
+/// A point-to-point move: a jerk-limited [`Profile`] to `final_approach_um` short of the
+/// target, then a *critically damped* approach over the rest:
+///
+/// ```text
+/// r(t) = target − δ·(1 + t/T)·e^(−t/T),   δ = final_approach_um, T = final_time_constant_s
+/// ```
+///
+/// which starts at rest, and whose velocity is at most the remaining distance over `T`.
+///
+/// Why: with the LFFC in the loop, the feedforward's slope is the chord of the hysteresis
+/// loop, several times too steep on the steep part of the branch, so while the reference
+/// moves at `v` the position runs ahead of it by `k·v` (the integral has to cancel the
+/// excess slope: `k` ≈ (LFFC slope − branch slope)/Ki, some 0.04 s with the default gains),
+/// and after the steep part the PI, slow where the branch is flat, pulls a lead back only over
+/// a few hundred ms. Arriving at any constant speed, that lead becomes overshoot. On the
+/// critically damped approach the lead `k·v ≤ k·d/T` stays below the remaining distance `d`
+/// as long as `T > k`, so the target is approached from one side (precision stages approach
+/// a target slowly from one side for the same reason). Moves shorter than the final approach
+/// are made entirely this way. The approach ends (and the reference snaps to the target) when
+/// less than 0.5 % of it is left.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MovePlan {
+    first: Profile,
+    via_um: f64,
+    target_um: f64,
+    tau_s: f64,
+    approach_s: f64,
+}
+
+impl MovePlan {
+    /// A plan that stays at `position_um`.
+    pub fn hold(position_um: f64) -> MovePlan {
+        MovePlan {
+            first: Profile::hold(position_um),
+            via_um: position_um,
+            target_um: position_um,
+            tau_s: 1.0,
+            approach_s: 0.0,
+        }
+    }
+
+    /// Plans the move from `start_um` to `target_um` (both finite; `cfg` validated).
+    pub fn plan(start_um: f64, target_um: f64, cfg: &ProfileConfig) -> MovePlan {
+        let dist = target_um - start_um;
+        let (first, via_um) = if dist.abs() <= cfg.final_approach_um {
+            (Profile::hold(start_um), start_um)
+        } else {
+            let via = target_um - dist.signum() * cfg.final_approach_um;
+            (Profile::plan(start_um, via, cfg), via)
+        };
+        let tau_s = cfg.final_time_constant_s;
+        // Solve (1 + x)·e^(−x) = APPROACH_END_FRACTION for x by bisection (once per move).
+        let approach_s = if via_um == target_um {
+            0.0
+        } else {
+            let (mut lo, mut hi) = (0.0f64, 50.0f64);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if (1.0 + mid) * (-mid).exp() > APPROACH_END_FRACTION {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            hi * tau_s
+        };
+        MovePlan {
+            first,
+            via_um,
+            target_um,
+            tau_s,
+            approach_s,
+        }
+    }
+
+    /// Duration, s.
+    pub fn duration_s(&self) -> f64 {
+        self.first.duration_s() + self.approach_s
+    }
+
+    /// Target, µm.
+    pub fn target_um(&self) -> f64 {
+        self.target_um
+    }
+
+    /// Whether the move is over at `t_s` after its start.
+    pub fn done(&self, t_s: f64) -> bool {
+        t_s >= self.duration_s()
+    }
+
+    /// Position and velocity at `t_s` after the start (µm, µm/s).
+    #[inline]
+    pub fn sample(&self, t_s: f64) -> (f64, f64) {
+        let t1 = self.first.duration_s();
+        if t_s < t1 {
+            return self.first.sample(t_s);
+        }
+        let s = t_s - t1;
+        if s >= self.approach_s {
+            return (self.target_um, 0.0);
+        }
+        let x = s / self.tau_s;
+        let e = (-x).exp();
+        let delta = self.target_um - self.via_um;
+        (
+            self.target_um - delta * (1.0 + x) * e,
+            delta * x / self.tau_s * e,
+        )
     }
 }
 
@@ -557,6 +684,37 @@ mod tests {
             "{}",
             p.duration_s()
         );
+    }
+
+    #[test]
+    fn move_plan_creeps_in() {
+        let cfg = ProfileConfig::default();
+        let m = MovePlan::plan(2.0, 16.0, &cfg);
+        let mut last = 2.0;
+        let dt = 1e-4;
+        let mut t = 0.0;
+        while !m.done(t) {
+            let (p, v) = m.sample(t);
+            assert!(p >= last - 1e-12 && p <= 16.0 + 1e-12);
+            if p > 16.0 - cfg.final_approach_um + 1e-9 {
+                // Critically damped: velocity below remaining distance / T.
+                assert!(
+                    v <= (16.0 - p) / cfg.final_time_constant_s + 1e-9,
+                    "{p} {v}"
+                );
+            }
+            last = p;
+            t += dt;
+        }
+        assert_eq!(m.sample(t), (16.0, 0.0));
+        assert_eq!(m.target_um(), 16.0);
+        // Continuous where the approach ends: the last step is below 0.01 µm.
+        let d = m.duration_s();
+        assert!((m.sample(d - 1e-6).0 - 16.0).abs() < 0.011);
+        // A short move is the approach alone, starting at rest.
+        let m = MovePlan::plan(5.0, 4.0, &cfg);
+        assert_eq!(m.sample(0.0), (5.0, 0.0));
+        assert!(m.sample(0.05).0 < 5.0);
     }
 
     #[test]

@@ -75,7 +75,7 @@ use crate::controller::AxisController;
 use crate::lffc::LffcConfig;
 use crate::limiter::LimiterConfig;
 use crate::pi::PiConfig;
-use crate::setpoint::{ErrorStats, Profile, ProfileConfig, TrajectoryError, TrajectoryRun};
+use crate::setpoint::{ErrorStats, MovePlan, ProfileConfig, TrajectoryError, TrajectoryRun};
 use crate::train::{TrainConfig, TrainPhase, TrainProgress, TrainStopReason, Trainer};
 use crate::turning::{TurningConfig, TurningTracker, ENCODER_COUNT_UM};
 use crate::types::{Axes, Mode, Workspace, AXES};
@@ -533,7 +533,7 @@ enum CalLeg {
 #[derive(Debug, Clone, Copy)]
 struct Calibration {
     leg: CalLeg,
-    profiles: Axes<Profile>,
+    profiles: Axes<MovePlan>,
     t_s: f64,
     duty_sum: Axes<f64>,
     samples: u64,
@@ -545,7 +545,7 @@ struct Tracking {
     run: TrajectoryRun,
     /// Shaped move to the start point still running.
     approaching: bool,
-    profiles: Axes<Profile>,
+    profiles: Axes<MovePlan>,
     t_s: f64,
     stats: ErrorStats,
 }
@@ -587,7 +587,7 @@ pub struct Stage {
     t_s: f64,
     events: Events,
     // Move.
-    profiles: Axes<Profile>,
+    profiles: Axes<MovePlan>,
     move_t_s: f64,
     settled_s: f64,
     // Trajectory, training, calibration.
@@ -642,7 +642,7 @@ impl Stage {
             blend: [None; AXES],
             t_s: 0.0,
             events: Events::new(),
-            profiles: [Profile::hold(0.0); AXES],
+            profiles: [MovePlan::hold(0.0); AXES],
             move_t_s: 0.0,
             settled_s: 0.0,
             tracking: None,
@@ -818,7 +818,7 @@ impl Stage {
                 for axis in 0..AXES {
                     let from = self.reference_um[axis];
                     let to = target_um[axis].unwrap_or(from);
-                    self.profiles[axis] = Profile::plan(from, to, &self.cfg.profile);
+                    self.profiles[axis] = MovePlan::plan(from, to, &self.cfg.profile);
                     self.target_um[axis] = to;
                 }
                 self.move_t_s = 0.0;
@@ -863,10 +863,10 @@ impl Stage {
                 self.servo_on();
                 let run = TrajectoryRun::new(traj, self.cfg.profile.track_ramp_cycles);
                 let start = run.start_um();
-                let mut profiles = [Profile::hold(0.0); AXES];
+                let mut profiles = [MovePlan::hold(0.0); AXES];
                 for axis in 0..AXES {
                     profiles[axis] =
-                        Profile::plan(self.reference_um[axis], start[axis], &self.cfg.profile);
+                        MovePlan::plan(self.reference_um[axis], start[axis], &self.cfg.profile);
                 }
                 self.target_um = start;
                 self.tracking = Some(Tracking {
@@ -898,7 +898,7 @@ impl Stage {
                 self.servo_on();
                 self.calibration = Some(Calibration {
                     leg: CalLeg::ToMax,
-                    profiles: [Profile::hold(0.0); AXES],
+                    profiles: [MovePlan::hold(0.0); AXES],
                     t_s: 0.0,
                     duty_sum: [0.0; AXES],
                     samples: 0,
@@ -985,7 +985,7 @@ impl Stage {
                 CalLeg::ToMax | CalLeg::AtMax => l.b_max_um,
                 CalLeg::AtMin => l.b_min_um,
             };
-            cal.profiles[axis] = Profile::plan(self.reference_um[axis], to, &self.cfg.profile);
+            cal.profiles[axis] = MovePlan::plan(self.reference_um[axis], to, &self.cfg.profile);
             self.target_um[axis] = to;
         }
     }
