@@ -22,6 +22,7 @@
 //! the stage's `Calibrate` procedure on the default simulated stage (the root test
 //! `tests/core_defaults.rs` re-measures them and checks that they agree).
 
+use crate::types::AXES;
 use serde::{Deserialize, Serialize};
 
 /// Lower LFFC boundary of the paper's Fig. 5, µm.
@@ -44,22 +45,30 @@ pub struct LffcConfig {
 }
 
 impl Default for LffcConfig {
-    /// The line through the duties at 2 µm and 16 µm (the paper's boundaries, Fig. 5).
+    /// The X axis's default, [`DEFAULT_AXES`]`[0]`.
     fn default() -> Self {
-        LffcConfig {
-            b_min_um: PAPER_B_MIN_UM,
-            dv_min: DEFAULT_DV_MIN,
-            b_max_um: PAPER_B_MAX_UM,
-            dv_max: DEFAULT_DV_MAX,
-        }
+        DEFAULT_AXES[0]
     }
 }
 
-/// Default duty at the lower boundary (2 µm).
-pub const DEFAULT_DV_MIN: f64 = 0.35;
-/// Default duty at the upper boundary (16 µm). With [`DEFAULT_DV_MIN`] the line gives 0.59
-/// at 10 µm, as in the paper's Fig. 5.
-pub const DEFAULT_DV_MAX: f64 = 0.77;
+/// Default boundary pairs per axis (X, Y): the duties the stage's `Calibrate` procedure
+/// measures at 2 µm (approached from 16 µm above) and 16 µm (approached from 2 µm below) on
+/// the default simulated stage (X: 0.317 / 0.792, Y: 0.326 / 0.798). They give 0.588 (X)
+/// and 0.596 (Y) at 10 µm, the paper's 0.59 of Fig. 5.
+pub const DEFAULT_AXES: [LffcConfig; AXES] = [
+    LffcConfig {
+        b_min_um: PAPER_B_MIN_UM,
+        dv_min: 0.317,
+        b_max_um: PAPER_B_MAX_UM,
+        dv_max: 0.792,
+    },
+    LffcConfig {
+        b_min_um: PAPER_B_MIN_UM,
+        dv_min: 0.326,
+        b_max_um: PAPER_B_MAX_UM,
+        dv_max: 0.798,
+    },
+];
 
 /// Why an [`LffcConfig`] was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -132,9 +141,10 @@ mod tests {
 
     #[test]
     fn default_gives_the_papers_duty_at_10_um() {
-        let c = LffcConfig::default();
-        assert!(c.validate().is_ok());
-        assert!((c.output(10.0) - 0.59).abs() < 0.01, "{}", c.output(10.0));
+        for c in DEFAULT_AXES {
+            assert!(c.validate().is_ok());
+            assert!((c.output(10.0) - 0.59).abs() < 0.01, "{}", c.output(10.0));
+        }
     }
 
     #[test]

@@ -155,7 +155,7 @@ impl Default for StageConfig {
     fn default() -> Self {
         StageConfig {
             workspace: Workspace::default(),
-            lffc: [LffcConfig::default(); AXES],
+            lffc: crate::lffc::DEFAULT_AXES,
             pi: [PiConfig::default(); AXES],
             limiter: LimiterConfig::default(),
             profile: ProfileConfig::default(),
