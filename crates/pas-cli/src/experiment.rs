@@ -248,6 +248,8 @@ pub fn fig4(cfg: &StageConfig, seed: u64) -> Result<Fig4> {
 /// Results of Fig. 5.
 #[derive(Debug, Clone)]
 pub struct Fig5 {
+    /// The calibrated LFFC boundary pairs of X.
+    pub lffc: pas_core::lffc::LffcConfig,
     /// The calibrated LFFC duty for 10 µm, X axis.
     pub lffc_duty_10um: f64,
     /// The LFFC line (duty vs position) over the workspace.
@@ -332,6 +334,7 @@ pub fn fig5(cfg: &StageConfig, seed: u64) -> Result<Fig5> {
     b.open_loop_to(0, 16.0, 0.3, &mut scratch)?;
     let from_above = hold(&mut b)?;
     Ok(Fig5 {
+        lffc,
         lffc_duty_10um,
         lffc_line,
         traj1,
@@ -415,8 +418,8 @@ pub const PTP_TARGETS_UM: [Axes<f64>; 6] = [
     [12.0, 6.0],
     [8.0, 10.0],
 ];
-/// Hold time of each PTP target, s (a 15 µm move takes about 0.5 s with the default profile).
-pub const PTP_HOLD_S: f64 = 1.0;
+/// Hold time of each PTP target, s (longer than the default move profile takes for 12 µm).
+pub const PTP_HOLD_S: f64 = 1.5;
 
 /// PTP responses in one mode.
 #[derive(Debug, Clone)]
@@ -428,8 +431,14 @@ pub struct PtpRun {
     /// Largest overshoot per axis over all steps, µm (beyond the target in the direction of
     /// the move; 0 if none).
     pub max_overshoot_um: Axes<f64>,
-    /// Longest time to get and stay within two encoder counts of the target, per axis, s.
+    /// Longest time to get and stay within two encoder counts of the target, per axis, s,
+    /// counted from the command.
     pub max_settle_s: Axes<f64>,
+    /// Longest time the shaped reference took to reach the target, per axis, s.
+    pub max_profile_s: Axes<f64>,
+    /// Longest time from the reference reaching the target to staying within two encoder
+    /// counts, per axis, s (0 if the position was already there).
+    pub max_settle_after_profile_s: Axes<f64>,
 }
 
 /// Runs the PTP sequence in `mode` on `b`.
@@ -441,6 +450,8 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
     let mut trace = [Vec::new(), Vec::new()];
     let mut max_overshoot_um = [0.0f64; 2];
     let mut max_settle_s = [0.0f64; 2];
+    let mut max_profile_s = [0.0f64; 2];
+    let mut max_settle_after_profile_s = [0.0f64; 2];
     let t0 = b.t_s();
     let mut from = b.position_um();
     for target in PTP_TARGETS_UM {
@@ -449,6 +460,7 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
         })?;
         let step_t0 = b.t_s();
         let mut last_outside = [step_t0; 2];
+        let mut profile_done: Axes<Option<f64>> = [None; 2];
         let n = (PTP_HOLD_S * RATE_HZ).round() as u64;
         for k in 1..=n {
             let t = b.tick();
@@ -466,6 +478,11 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
                 if (p - target[axis]).abs() > 2.0 * ENCODER_COUNT_UM {
                     last_outside[axis] = now;
                 }
+                if profile_done[axis].is_none()
+                    && (t.sample.reference_um[axis] - target[axis]).abs() < 1e-9
+                {
+                    profile_done[axis] = Some(now);
+                }
                 if k.is_multiple_of(FIGURE_DECIMATION) {
                     trace[axis].push((
                         now - t0,
@@ -477,6 +494,10 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
         }
         for axis in 0..2 {
             max_settle_s[axis] = max_settle_s[axis].max(last_outside[axis] - step_t0);
+            let done = profile_done[axis].unwrap_or(step_t0 + PTP_HOLD_S);
+            max_profile_s[axis] = max_profile_s[axis].max(done - step_t0);
+            max_settle_after_profile_s[axis] =
+                max_settle_after_profile_s[axis].max((last_outside[axis] - done).max(0.0));
         }
         from = target;
     }
@@ -485,6 +506,8 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
         trace,
         max_overshoot_um,
         max_settle_s,
+        max_profile_s,
+        max_settle_after_profile_s,
     })
 }
 
@@ -661,6 +684,33 @@ fn single(title: &str, x_label: &str, y_label: &str, series: Vec<Series>) -> Fig
     }
 }
 
+/// Reports averaged in the SSE plot and in the table's "early" / "late" columns: one report
+/// (500 measurements, eqs 18–19) depends much on which five pairs it covered.
+const SSE_SMOOTHING_REPORTS: usize = 10;
+
+/// Trailing running mean over `window` values (shorter at the start).
+fn running_mean(v: &[f64], window: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(v.len());
+    let mut sum = 0.0;
+    for (i, x) in v.iter().enumerate() {
+        sum += x;
+        if i >= window {
+            sum -= v[i - window];
+        }
+        out.push(sum / (i + 1).min(window) as f64);
+    }
+    out
+}
+
+/// Mean of SSE x and y over `reports` (per axis).
+fn mean_sse(reports: &[(f64, f64, f64)]) -> (f64, f64) {
+    let n = reports.len().max(1) as f64;
+    let (x, y) = reports
+        .iter()
+        .fold((0.0, 0.0), |(x, y), &(_, sx, sy)| (x + sx, y + sy));
+    (x / n, y / n)
+}
+
 /// (duty, position) → (position, duty) for a duty-vs-displacement plot.
 fn swap(v: &[(f64, f64)]) -> Vec<(f64, f64)> {
     v.iter().map(|&(d, p)| (p, d)).collect()
@@ -705,10 +755,13 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
             NnVariant::One => "one NN",
         };
         for (axis, label) in ["x", "y"].iter().enumerate() {
+            let values: Vec<f64> = sse.iter().map(|&(_, sx, sy)| [sx, sy][axis]).collect();
+            let smooth = running_mean(&values, SSE_SMOOTHING_REPORTS);
             sse_series.push(Series::new(
                 format!("{name}, SSE {label}"),
                 sse.iter()
-                    .map(|&(t, sx, sy)| (t, [sx, sy][axis].max(1e-12).log10()))
+                    .zip(smooth)
+                    .map(|(&(t, _, _), v)| (t, v.max(1e-12).log10()))
                     .collect(),
             ));
         }
@@ -716,7 +769,7 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
     draw(
         "fig7_sse.png",
         single(
-            "Fig. 7: SSE during training (eqs 18–19, 500 measurements)",
+            "Fig. 7: SSE during training (eqs 18–19; running mean of 10 reports)",
             "training time [s]",
             "log10(SSE / µm²)",
             sse_series,
@@ -848,9 +901,10 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
     let _ = writeln!(s, "## Fig. 5 — the LFFC against the plant (X)\n");
     let _ = writeln!(
         s,
-        "The LFFC boundary pairs were measured by the stage's own `calibrate` (PI-held duty at \
-         the workspace bounds). Trajectory 1 is the open-loop branch 2→16 µm, trajectory 2 \
-         16→2 µm.\n"
+        "The LFFC boundary pairs were measured by the stage's own `calibrate` (the duty that \
+         holds each boundary under PI): X duty {:.3} at {:.1} µm and {:.3} at {:.1} µm. \
+         Trajectory 1 is the open-loop branch 2→16 µm, trajectory 2 16→2 µm.\n",
+        f5.lffc.dv_min, f5.lffc.b_min_um, f5.lffc.dv_max, f5.lffc.b_max_um
     );
     let _ = writeln!(s, "| quantity | ours | paper |");
     let _ = writeln!(s, "| --- | --- | --- |");
@@ -891,27 +945,41 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
     );
     let _ = writeln!(
         s,
-        "| layout | first SSE x / y [µm²] | last SSE x / y [µm²] | measurements | stopped because |"
+        "| layout | SSE x / y, first {k} reports [µm²] | SSE x / y, last {k} reports [µm²] | change x / y | measurements | stopped because |",
+        k = SSE_SMOOTHING_REPORTS
     );
-    let _ = writeln!(s, "| --- | --- | --- | --- | --- |");
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
+    let mut late_sum = Vec::new();
     for t in &r.train {
         let (variant, sse, reason, m) = (t.variant, &t.sse, &t.reason, t.measurements);
-        let first = sse.first().copied().unwrap_or((0.0, f64::NAN, f64::NAN));
-        let last = sse.last().copied().unwrap_or((0.0, f64::NAN, f64::NAN));
+        let k = SSE_SMOOTHING_REPORTS.min(sse.len());
+        let early = mean_sse(&sse[..k]);
+        let late = mean_sse(&sse[sse.len() - k..]);
+        late_sum.push((variant, late.0 + late.1));
         let _ = writeln!(
             s,
-            "| {} | {:.4} / {:.4} | {:.4} / {:.4} | {m} | {reason} |",
+            "| {} | {:.4} / {:.4} | {:.4} / {:.4} | {} / {} | {m} | {reason} |",
             variant.as_str(),
-            first.1,
-            first.2,
-            last.1,
-            last.2
+            early.0,
+            early.1,
+            late.0,
+            late.1,
+            pct(late.0, early.0),
+            pct(late.1, early.1)
         );
     }
-    let _ = writeln!(
-        s,
-        "\nThe paper chose two NNs because their SSE was lower than the single 4-input net's.\n"
-    );
+    if let [(va, a), (vb, b)] = late_sum[..] {
+        let best = if a <= b { va } else { vb };
+        let _ = writeln!(
+            s,
+            "\nThe paper chose two NNs because their SSE was lower than the single 4-input \
+             net's. Here the late SSE summed over both axes is lower with `{}` ({:.4} vs \
+             {:.4} µm²).\n",
+            best.as_str(),
+            a.min(b),
+            a.max(b)
+        );
+    }
     let _ = writeln!(s, "![Fig. 7]({figures_rel}/fig7_sse.png)\n");
 
     let _ = writeln!(s, "## Figs. 9–10 — PTP responses over the workspace\n");
@@ -927,18 +995,24 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
     );
     let _ = writeln!(
         s,
-        "| mode | max overshoot x / y [µm] | longest settling x / y [s] |"
+        "| mode | max overshoot x / y [µm] | within 1 count (0.061 µm)? | longest settling from the command x / y [s] | longest reference profile x / y [s] | longest settling after the profile x / y [s] |"
     );
-    let _ = writeln!(s, "| --- | --- | --- |");
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
     for p in &r.ptp {
+        let within = p.max_overshoot_um.iter().all(|o| *o <= ENCODER_COUNT_UM);
         let _ = writeln!(
             s,
-            "| {} | {:.3} / {:.3} | {:.3} / {:.3} |",
+            "| {} | {:.3} / {:.3} | {} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} |",
             p.mode,
             p.max_overshoot_um[0],
             p.max_overshoot_um[1],
+            if within { "yes" } else { "no" },
             p.max_settle_s[0],
-            p.max_settle_s[1]
+            p.max_settle_s[1],
+            p.max_profile_s[0],
+            p.max_profile_s[1],
+            p.max_settle_after_profile_s[0],
+            p.max_settle_after_profile_s[1]
         );
     }
     let _ = writeln!(
@@ -1010,6 +1084,15 @@ pub fn run(out: &Path, train_s: f64, seed: u64, quiet: bool) -> Result<Results> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn running_mean_and_mean_sse() {
+        assert_eq!(
+            running_mean(&[1.0, 3.0, 5.0, 7.0], 2),
+            vec![1.0, 2.0, 4.0, 6.0]
+        );
+        assert_eq!(mean_sse(&[(0.0, 1.0, 2.0), (1.0, 3.0, 4.0)]), (2.0, 3.0));
+    }
 
     #[test]
     fn crossing_interpolates() {
