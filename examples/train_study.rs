@@ -14,6 +14,7 @@
 //!   --seed 1                  seed of the plant and the stage
 //!   --paper                   train with the paper's procedure (TrainConfig::paper, no bias)
 //!   --set key.path=JSON       override a StageConfig field, e.g. --set nn.learning_rate=4
+//!   --trace                   print the worst `pi-nn` sample per axis
 //! ```
 //!
 //! The functions here ([`Sim`], [`Sim::calibrate`], [`Sim::track_circle`], [`Sim::train`])
@@ -313,37 +314,44 @@ fn run() -> Result<(), String> {
             out.first_sse,
             out.last_sse
         );
+        // The worst sample per axis while in `pi-nn` (the approach to the circle included).
         let mut worst: Axes<(f64, Option<Sample>)> = [(0.0, None); AXES];
-        let mut bins = [[0.0f64; 24]; AXES];
-        let mut t_start = None;
+        let mut last_nn: Option<Axes<f64>> = None;
+        let t_first = sim.plant.time_s();
+        let mut max_step_nn = [0.0f64; AXES];
         let errors = sim.track_circle_with(Mode::PiNn, cycles, |s| {
             if s.mode == Mode::PiNn {
-                let t0 = *t_start.get_or_insert(s.t_s);
-                let k = (((s.t_s - t0) * CIRCLE_FREQ_HZ).fract() * 24.0) as usize % 24;
-                for a in 0..AXES {
-                    let e = s.reference_um[a] - s.position_um[a];
-                    if e.abs() > bins[a][k].abs() {
-                        bins[a][k] = e;
+                if let Some(l) = last_nn.filter(|_| s.t_s > t_first + 1.0) {
+                    for a in 0..AXES {
+                        max_step_nn[a] = max_step_nn[a].max((s.nn[a] - l[a]).abs());
                     }
                 }
-                for a in 0..AXES {
-                    let e = (s.reference_um[a] - s.position_um[a]).abs();
-                    if e > worst[a].0 {
-                        worst[a] = (e, Some(*s));
-                    }
+                last_nn = Some(s.nn);
+            }
+            for a in 0..AXES {
+                let e = (s.reference_um[a] - s.position_um[a]).abs();
+                if s.mode == Mode::PiNn && e > worst[a].0 {
+                    worst[a] = (e, Some(*s));
                 }
             }
         })?;
         if trace {
-            for (a, b) in bins.iter().enumerate() {
-                let v: Vec<String> = b.iter().map(|e| format!("{e:+.1}")).collect();
-                println!("  error by phase {a}: {}", v.join(" "));
-            }
+            println!("  largest change of the NN term in one tick: {max_step_nn:.4?} duty");
             for (a, (e, s)) in worst.iter().enumerate() {
                 if let Some(s) = s {
                     println!(
-                        "  worst {a}: {e:.3} µm at t {:.4} ref {:.3} pos {:.3} tv {:.3} duty {:.4} lffc {:.4} nn {:.4} p {:.4} i {:.4}",
-                        s.t_s, s.reference_um[a], s.position_um[a], s.turning_um[a], s.duty[a], s.lffc[a], s.nn[a], s.p[a], s.i[a]
+                        "  worst error axis {a}: {e:.3} µm at t = {:.4} s: reference {:.3} µm, \
+                         position {:.3} µm, measured turning value {:.3} µm, duty {:.4} = \
+                         lffc {:.4} + nn {:.4} + p {:.4} + i {:.4}",
+                        s.t_s,
+                        s.reference_um[a],
+                        s.position_um[a],
+                        s.turning_um[a],
+                        s.duty[a],
+                        s.lffc[a],
+                        s.nn[a],
+                        s.p[a],
+                        s.i[a]
                     );
                 }
             }

@@ -51,6 +51,10 @@ pub enum TurningSource {
     Reference,
 }
 
+/// Default [`NnConfig::reversal_blend_n`]: 0.03 of the workspace (≈ 0.5 µm on the default
+/// 17.5 µm).
+pub const DEFAULT_REVERSAL_BLEND_N: f64 = 0.03;
+
 /// Reversal band of the reference turning-value tracker, normalized units (≈ 0.035 µm on the
 /// default 17.5 µm workspace): the reference is computed, not measured, so only rounding has
 /// to be rejected.
@@ -99,6 +103,47 @@ impl ReferenceTurning {
         }
         self.turning_n
     }
+}
+
+/// The current and the previous turning value of one axis, as the networks were fed them.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+struct TurningMemory {
+    started: bool,
+    current_n: f64,
+    previous_n: f64,
+}
+
+impl TurningMemory {
+    fn update(&mut self, t: f64) {
+        if !t.is_finite() {
+            return;
+        }
+        if !self.started {
+            *self = TurningMemory {
+                started: true,
+                current_n: t,
+                previous_n: t,
+            };
+        } else if t != self.current_n {
+            self.previous_n = self.current_n;
+            self.current_n = t;
+        }
+    }
+}
+
+/// What the networks were fed in one [`Compensator::output`] call; a BPG step must use the
+/// same ([`Compensator::learn_inputs`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct NnInputs {
+    /// Normalized reference per axis.
+    pub reference_n: Axes<f64>,
+    /// Normalized turning value per axis (the one that started the current segment).
+    pub turning_n: Axes<f64>,
+    /// The turning value before it (the start of the previous segment).
+    pub previous_turning_n: Axes<f64>,
+    /// Weight of `turning_n` in the output per axis, 0..1 (1 = no blending; see
+    /// [`NnConfig::reversal_blend_n`]).
+    pub blend: Axes<f64>,
 }
 
 /// Which network structure compensates the two axes.
@@ -156,6 +201,17 @@ pub struct NnConfig {
     pub learning_rate: f64,
     /// Turning values of the reference (default) or of the measured position (the paper).
     pub turning: TurningSource,
+    /// Reversal blend distance, normalized units (0 = off, the paper). Right after a reversal
+    /// the output is blended from the network evaluated with the *previous* turning value
+    /// (the branch the motion was on) to the one with the new turning value, linearly over
+    /// this distance of the reference from the new turning value: `NN = w·f(ref, TV) +
+    /// (1 − w)·f(ref, TV_prev)`, `w = min(1, |ref − TV| / reversal_blend_n)`. The true inverse
+    /// is continuous at a reversal, but steep, and a smooth network misses it by a little: the
+    /// missed part appeared as a duty jump of up to 0.18 in one tick at every reversal (tens of
+    /// µm on the steep part of the loop, ringing the flexure). The blend makes the output
+    /// continuous by construction; the BPG step distributes the error over both evaluations
+    /// with the same weights. The 4-input net of eq (5) is blended bilinearly over both axes.
+    pub reversal_blend_n: f64,
 }
 
 impl Default for NnConfig {
@@ -166,6 +222,7 @@ impl Default for NnConfig {
             bias: true,
             learning_rate: 0.6,
             turning: TurningSource::Reference,
+            reversal_blend_n: DEFAULT_REVERSAL_BLEND_N,
         }
     }
 }
@@ -177,6 +234,7 @@ impl NnConfig {
         NnConfig {
             bias: false,
             turning: TurningSource::Measured,
+            reversal_blend_n: 0.0,
             ..NnConfig::default()
         }
     }
@@ -187,6 +245,12 @@ impl NnConfig {
             return Err(format!(
                 "nn.hidden must be in 1..={MAX_HIDDEN}, got {}",
                 self.hidden
+            ));
+        }
+        if !(self.reversal_blend_n.is_finite() && (0.0..=1.0).contains(&self.reversal_blend_n)) {
+            return Err(format!(
+                "nn.reversal_blend_n must be in [0, 1], got {}",
+                self.reversal_blend_n
             ));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
@@ -243,8 +307,10 @@ pub struct Compensator {
     stats: TrainStats,
     /// Last outputs, duty units (diagnostics).
     last_output: Axes<f64>,
-    /// Inputs of the last [`Compensator::output`] call (normalized reference, turning value).
-    last_inputs: (Axes<f64>, Axes<f64>),
+    /// Inputs of the last [`Compensator::output`] call.
+    last_inputs: NnInputs,
+    /// Current and previous turning value fed to the networks, per axis.
+    turning_memory: [TurningMemory; AXES],
     /// Reference turning-value trackers ([`TurningSource::Reference`]).
     reference_turning: [ReferenceTurning; AXES],
 }
@@ -269,7 +335,8 @@ impl Compensator {
             trained: false,
             stats: TrainStats::default(),
             last_output: [0.0; AXES],
-            last_inputs: ([0.0; AXES], [0.0; AXES]),
+            last_inputs: NnInputs::default(),
+            turning_memory: [TurningMemory::default(); AXES],
             reference_turning: [ReferenceTurning::default(); AXES],
         }
     }
@@ -293,7 +360,8 @@ impl Compensator {
             trained,
             stats,
             last_output: [0.0; AXES],
-            last_inputs: ([0.0; AXES], [0.0; AXES]),
+            last_inputs: NnInputs::default(),
+            turning_memory: [TurningMemory::default(); AXES],
             reference_turning: [ReferenceTurning::default(); AXES],
         })
     }
@@ -328,6 +396,29 @@ impl Compensator {
         self.last_output
     }
 
+    /// The 4-input net of eq (5) sees both axes' turning values, so its blend is bilinear:
+    /// every combination of (current, previous) turning value per axis, weighted by the
+    /// product of the axes' blend weights (the weights sum to 1).
+    fn one_blend_terms(inputs: &NnInputs) -> [(f64, Axes<f64>); 4] {
+        let mut terms = [(0.0, [0.0; AXES]); 4];
+        for (k, term) in terms.iter_mut().enumerate() {
+            let mut weight = 1.0;
+            let mut tv = [0.0; AXES];
+            for axis in 0..AXES {
+                let w = inputs.blend[axis].clamp(0.0, 1.0);
+                if (k >> axis) & 1 == 0 {
+                    weight *= w;
+                    tv[axis] = inputs.turning_n[axis];
+                } else {
+                    weight *= 1.0 - w;
+                    tv[axis] = inputs.previous_turning_n[axis];
+                }
+            }
+            *term = (weight, tv);
+        }
+        terms
+    }
+
     fn inputs(&self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Option<[f64; 4]> {
         let r0 = clamp_input(reference_n[0])?;
         let r1 = clamp_input(reference_n[1])?;
@@ -348,7 +439,7 @@ impl Compensator {
     /// networks (the trainer calls it while the stage servos with PI, so the trackers see the
     /// whole reference history). Returns the turning values the networks would use.
     pub fn observe_reference(&mut self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Axes<f64> {
-        match self.cfg.turning {
+        let t = match self.cfg.turning {
             TurningSource::Measured => turning_n,
             TurningSource::Reference => {
                 let mut t = [0.0; AXES];
@@ -357,12 +448,16 @@ impl Compensator {
                 }
                 t
             }
+        };
+        for axis in 0..AXES {
+            self.turning_memory[axis].update(t[axis]);
         }
+        t
     }
 
-    /// The inputs (normalized reference, turning value) of the last [`Compensator::output`]
-    /// call — what the networks actually saw, which is what a BPG step must use.
-    pub fn last_inputs(&self) -> (Axes<f64>, Axes<f64>) {
+    /// The inputs of the last [`Compensator::output`] call — what the networks actually saw,
+    /// which is what a BPG step must use.
+    pub fn last_inputs(&self) -> NnInputs {
         self.last_inputs
     }
 
@@ -381,20 +476,52 @@ impl Compensator {
     /// axes they concern.
     pub fn output(&mut self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Axes<f64> {
         let turning_n = self.observe_reference(reference_n, turning_n);
-        self.last_inputs = (reference_n, turning_n);
+        let mut inputs = NnInputs {
+            reference_n,
+            turning_n,
+            previous_turning_n: turning_n,
+            blend: [1.0; AXES],
+        };
+        if self.cfg.reversal_blend_n > 0.0 {
+            for axis in 0..AXES {
+                let m = self.turning_memory[axis];
+                if m.started && m.current_n == turning_n[axis] {
+                    inputs.previous_turning_n[axis] = m.previous_n;
+                    let d = (reference_n[axis] - turning_n[axis]).abs();
+                    if d.is_finite() {
+                        inputs.blend[axis] = (d / self.cfg.reversal_blend_n).min(1.0);
+                    }
+                }
+            }
+        }
+        self.last_inputs = inputs;
         let mut out = [0.0; AXES];
         match self.cfg.variant {
             NnVariant::Two => {
                 for (axis, o) in out.iter_mut().enumerate() {
-                    if let Some(a) = self.forward_axis(axis, reference_n[axis], turning_n[axis]) {
-                        *o = a.output[0];
+                    let r = reference_n[axis];
+                    let w = inputs.blend[axis];
+                    if let Some(a) = self.forward_axis(axis, r, turning_n[axis]) {
+                        *o = w * a.output[0];
+                    }
+                    if w < 1.0 {
+                        let prev = inputs.previous_turning_n[axis];
+                        if let Some(a) = self.forward_axis(axis, r, prev) {
+                            *o += (1.0 - w) * a.output[0];
+                        }
                     }
                 }
             }
             NnVariant::One => {
-                if let Some(x) = self.inputs(reference_n, turning_n) {
-                    let a = self.nets[0].forward(&x);
-                    out.copy_from_slice(&a.output[..AXES]);
+                for (weight, tv) in Self::one_blend_terms(&inputs) {
+                    if weight > 0.0 {
+                        if let Some(x) = self.inputs(reference_n, tv) {
+                            let a = self.nets[0].forward(&x);
+                            for axis in 0..AXES {
+                                out[axis] += weight * a.output[axis];
+                            }
+                        }
+                    }
                 }
             }
         }
@@ -434,6 +561,28 @@ impl Compensator {
         axes_mask: Axes<bool>,
         lr: f64,
     ) -> usize {
+        let inputs = NnInputs {
+            reference_n,
+            turning_n,
+            previous_turning_n: turning_n,
+            blend: [1.0; AXES],
+        };
+        self.learn_inputs(&inputs, error_n, axes_mask, lr)
+    }
+
+    /// One BPG step for the output produced from `inputs` (usually
+    /// [`Compensator::last_inputs`]), blended outputs included: with `y = w·f(x₁) +
+    /// (1 − w)·f(x₂)` the gradient is `w·∇f(x₁) + (1 − w)·∇f(x₂)`, so each evaluation gets
+    /// its share of the error. Otherwise as [`Compensator::learn`], with learning rate `lr`.
+    pub fn learn_inputs(
+        &mut self,
+        inputs: &NnInputs,
+        error_n: Axes<f64>,
+        axes_mask: Axes<bool>,
+        lr: f64,
+    ) -> usize {
+        let reference_n = inputs.reference_n;
+        let turning_n = inputs.turning_n;
         if !(lr.is_finite() && lr > 0.0) {
             return 0;
         }
@@ -452,9 +601,19 @@ impl Compensator {
                     if !use_axis[axis] {
                         continue;
                     }
-                    if let Some(a) = self.forward_axis(axis, reference_n[axis], turning_n[axis]) {
+                    let w = inputs.blend[axis].clamp(0.0, 1.0);
+                    let r = reference_n[axis];
+                    if let Some(a) = self.forward_axis(axis, r, turning_n[axis]) {
                         let before = self.nets[axis].clone();
-                        self.nets[axis].learn(&a, &e[axis..axis + 1], lr);
+                        let prev = if w < 1.0 {
+                            self.forward_axis(axis, r, inputs.previous_turning_n[axis])
+                        } else {
+                            None
+                        };
+                        self.nets[axis].learn(&a, &[w * e[axis]], lr);
+                        if let Some(p) = prev {
+                            self.nets[axis].learn(&p, &[(1.0 - w) * e[axis]], lr);
+                        }
                         if self.nets[axis].is_finite() {
                             self.stats.updates[axis] += 1;
                             updated += 1;
@@ -465,21 +624,29 @@ impl Compensator {
                 }
             }
             NnVariant::One => {
-                if use_axis.iter().any(|&u| u) {
-                    if let Some(x) = self.inputs(reference_n, turning_n) {
-                        let a = self.nets[0].forward(&x);
-                        let before = self.nets[0].clone();
-                        self.nets[0].learn(&a, &e, lr);
-                        if self.nets[0].is_finite() {
-                            for axis in 0..AXES {
-                                if use_axis[axis] {
-                                    self.stats.updates[axis] += 1;
-                                    updated += 1;
-                                }
-                            }
-                        } else {
-                            self.nets[0] = before;
+                if use_axis.iter().any(|&u| u) && self.inputs(reference_n, turning_n).is_some() {
+                    let before = self.nets[0].clone();
+                    let terms = Self::one_blend_terms(inputs);
+                    let mut acts = [None; 4];
+                    for (act, (weight, tv)) in acts.iter_mut().zip(terms) {
+                        if weight > 0.0 {
+                            *act = self.inputs(reference_n, tv).map(|x| before.forward(&x));
                         }
+                    }
+                    for (act, (weight, _)) in acts.iter().zip(terms) {
+                        if let Some(a) = act {
+                            self.nets[0].learn(a, &[weight * e[0], weight * e[1]], lr);
+                        }
+                    }
+                    if self.nets[0].is_finite() {
+                        for axis in 0..AXES {
+                            if use_axis[axis] {
+                                self.stats.updates[axis] += 1;
+                                updated += 1;
+                            }
+                        }
+                    } else {
+                        self.nets[0] = before;
                     }
                 }
             }
@@ -549,7 +716,7 @@ mod tests {
         let y = r.output([f64::NAN, 0.5], [0.5, f64::INFINITY]);
         assert_eq!(y[0], 0.0);
         assert!(y[1].is_finite() && y[1] != 0.0);
-        assert_eq!(r.last_inputs().1[1], 0.5);
+        assert_eq!(r.last_inputs().turning_n[1], 0.5);
         let before = c.clone();
         assert_eq!(
             c.learn([0.5, 0.5], [0.5, 0.5], [f64::NAN, f64::NAN], [true, true]),
@@ -572,7 +739,7 @@ mod tests {
             .collect();
         for &r in &path {
             c.output([r, 0.5], [0.0, 0.0]);
-            let t = c.last_inputs().1[0];
+            let t = c.last_inputs().turning_n[0];
             if seen.last() != Some(&t) {
                 seen.push(t);
             }
@@ -587,7 +754,90 @@ mod tests {
         c.copy_weights_from(&other);
         assert_eq!(c.nets(), other.nets());
         c.output([0.61, 0.5], [0.0, 0.0]);
-        assert!((c.last_inputs().1[0] - 0.3).abs() < 1e-9);
+        assert!((c.last_inputs().turning_n[0] - 0.3).abs() < 1e-9);
+    }
+
+    /// With the reversal blend the output is continuous when the reference reverses (the
+    /// turning value flips); without it, it jumps. The BPG step of a blended output matches
+    /// the finite-difference gradient of ½e² through both evaluations.
+    #[test]
+    fn reversal_blend_makes_the_output_continuous_and_learns_through_both_terms() {
+        for variant in [NnVariant::Two, NnVariant::One] {
+            let mut max_step = [0.0f64; 2];
+            for (k, blend) in [0.0, DEFAULT_REVERSAL_BLEND_N].into_iter().enumerate() {
+                let cfg = NnConfig {
+                    variant,
+                    reversal_blend_n: blend,
+                    ..NnConfig::default()
+                };
+                let mut c = Compensator::new(&cfg, 6);
+                // Give the output layer random weights (as after training).
+                let mut rng = Rng::new(8);
+                for _ in 0..200 {
+                    let r = [rng.uniform(), rng.uniform()];
+                    let t = [rng.uniform(), rng.uniform()];
+                    c.learn(r, t, [0.3 * rng.normal(), 0.3 * rng.normal()], [true; AXES]);
+                }
+                // A slow sine on X (reversals at 0.2 and 0.8), Y fixed.
+                let mut last: Option<f64> = None;
+                for i in 0..4000 {
+                    let r = 0.5 + 0.3 * (i as f64 * 0.005).sin();
+                    let y = c.output([r, 0.5], [0.0, 0.0])[0];
+                    if let Some(l) = last {
+                        max_step[k] = max_step[k].max((y - l).abs());
+                    }
+                    last = Some(y);
+                }
+            }
+            assert!(
+                max_step[1] < 0.002,
+                "{variant:?}: blended step {}",
+                max_step[1]
+            );
+            assert!(max_step[0] > 5.0 * max_step[1], "{variant:?}: {max_step:?}");
+        }
+        // Gradient of a blended output (w strictly between 0 and 1).
+        let mut c = Compensator::new(&NnConfig::default(), 9);
+        let mut rng = Rng::new(10);
+        for _ in 0..200 {
+            let r = [rng.uniform(), rng.uniform()];
+            c.learn(
+                r,
+                [0.4, 0.4],
+                [0.3 * rng.normal(), 0.3 * rng.normal()],
+                [true; AXES],
+            );
+        }
+        let inputs = NnInputs {
+            reference_n: [0.61, 0.3],
+            turning_n: [0.6, 0.3],
+            previous_turning_n: [0.2, 0.3],
+            blend: [0.4, 1.0],
+        };
+        let eval = |c: &Compensator| {
+            let f = |tv: f64| c.nets[0].forward(&[0.61, tv]).output[0];
+            0.4 * f(0.6) + 0.6 * f(0.2)
+        };
+        let target = eval(&c) + 0.05;
+        let loss = |c: &Compensator| 0.5 * (target - eval(c)).powi(2);
+        let e = target - eval(&c);
+        let mut stepped = c.clone();
+        let lr = 1e-3;
+        stepped.learn_inputs(&inputs, [e, 0.0], [true, false], lr);
+        let h = 1e-6;
+        for j in 0..c.config().hidden {
+            let mut p = c.clone();
+            *p.nets[0].output_weight_mut(j, 0) += h;
+            let mut m = c.clone();
+            *m.nets[0].output_weight_mut(j, 0) -= h;
+            let grad = (loss(&p) - loss(&m)) / (2.0 * h);
+            let delta = stepped.nets[0].output_weight(j, 0) - c.nets[0].output_weight(j, 0);
+            assert!(
+                (delta + lr * grad).abs() < 1e-9,
+                "wL[{j}]: {delta:e} vs {:e}",
+                -lr * grad
+            );
+        }
     }
 
     #[test]

@@ -649,9 +649,9 @@ impl Trainer {
         }
         // Learn at the inputs the networks saw when they produced the duty being judged: the
         // stage's last `output` call (its turning values may be the reference's own).
-        let (in_ref_n, in_turning_n) = comp.last_inputs();
+        let inputs = comp.last_inputs();
         for axis in 0..AXES {
-            ok[axis] &= (in_ref_n[axis] - ref_n[axis]).abs() < 1e-9;
+            ok[axis] &= (inputs.reference_n[axis] - ref_n[axis]).abs() < 1e-9;
         }
         let _ = turning_n;
         if self.cfg.learn {
@@ -663,11 +663,11 @@ impl Trainer {
             match self.learner.as_mut() {
                 Some(l) => {
                     let lr = l.config().learning_rate * self.deferred_scale * anneal;
-                    l.learn_with_rate(in_ref_n, in_turning_n, e, ok, lr)
+                    l.learn_inputs(&inputs, e, ok, lr)
                 }
                 None => {
                     let lr = comp.config().learning_rate * anneal;
-                    comp.learn_with_rate(in_ref_n, in_turning_n, e, ok, lr)
+                    comp.learn_inputs(&inputs, e, ok, lr)
                 }
             };
         }

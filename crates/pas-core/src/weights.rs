@@ -7,7 +7,8 @@
 //! the statistics of the training, the weights themselves and a checksum.
 //!
 //! The checksum is FNV-1a 64 over a canonical binary encoding of everything that changes what
-//! the networks compute: variant, shape, bias, turning-value source, the normalization ranges and every weight as its
+//! the networks compute: variant, shape, bias, turning-value source, reversal blend, the
+//! normalization ranges and every weight as its
 //! IEEE-754 bit pattern (little-endian), in file order. JSON numbers written by `serde_json`
 //! round-trip exactly, so a file that was not edited always verifies, and a single changed digit
 //! in any weight does not.
@@ -104,6 +105,8 @@ pub struct WeightsFile {
     pub bias: bool,
     /// Where the turning-value input comes from (`reference` or `measured`).
     pub turning: TurningSource,
+    /// Reversal blend distance, normalized units (0 = off).
+    pub reversal_blend_n: f64,
     /// The output gain of eq (10) the weights were trained with (must be 0.1).
     pub output_gain: f64,
     /// The workspace the inputs are normalized over (`X^n = (X − min) / (max − min)`), µm.
@@ -203,6 +206,7 @@ impl WeightsFile {
             hidden: cfg.hidden,
             bias: cfg.bias,
             turning: cfg.turning,
+            reversal_blend_n: cfg.reversal_blend_n,
             output_gain: OUTPUT_GAIN,
             normalization: *workspace,
             learning_rate: cfg.learning_rate,
@@ -262,6 +266,7 @@ impl WeightsFile {
             bias: self.bias,
             learning_rate: self.learning_rate,
             turning: self.turning,
+            reversal_blend_n: self.reversal_blend_n,
         }
     }
 
@@ -292,6 +297,7 @@ impl WeightsFile {
         for (what, v) in [
             ("output_gain", self.output_gain),
             ("learning_rate", self.learning_rate),
+            ("reversal_blend_n", self.reversal_blend_n),
             ("training.elapsed_s", self.training.elapsed_s),
             ("training.last_sse[0]", self.training.last_sse[0]),
             ("training.last_sse[1]", self.training.last_sse[1]),
@@ -324,6 +330,7 @@ impl WeightsFile {
         }
         let shape = self.shape();
         let cfg = self.nn_config();
+        cfg.validate().map_err(WeightsError::Shape)?;
         if self.nets.len() != cfg.net_count() {
             return Err(WeightsError::Shape(format!(
                 "variant `{}` needs {} network(s), the file has {}",
@@ -394,6 +401,7 @@ impl WeightsFile {
             TurningSource::Measured => b"measured",
             TurningSource::Reference => b"reference",
         });
+        h.f64(self.reversal_blend_n);
         h.f64(self.output_gain);
         for axis in 0..AXES {
             h.f64(self.normalization.min_um[axis]);
