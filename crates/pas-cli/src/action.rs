@@ -156,13 +156,6 @@ pub enum Action {
     },
 }
 
-impl Action {
-    /// Whether the action talks to the daemon.
-    pub fn needs_daemon(&self) -> bool {
-        !matches!(self, Action::Plot { .. } | Action::Experiment { .. })
-    }
-}
-
 fn finite(name: &str, v: f64) -> Result<f64, CliError> {
     if v.is_finite() {
         Ok(v)

@@ -1086,6 +1086,40 @@ mod tests {
     use super::*;
 
     #[test]
+    fn experiment_runs_end_to_end_and_writes_its_report() {
+        let dir = tempfile::tempdir().unwrap();
+        let r = run(dir.path(), 10.0, 2, true).unwrap();
+        // Fig. 4: the hysteresis — 15 µm from the top takes a lower duty than from below.
+        let m = &r.fig4.moves;
+        assert!(m[2].1 < m[0].1 - 0.1, "{m:?}");
+        // Fig. 5: the two branches need different duties for 10 µm.
+        assert!(r.fig5.duty_at_10um[0] > r.fig5.duty_at_10um[1] + 0.1);
+        assert_eq!(r.train.len(), 2);
+        assert!(r.train.iter().all(|t| !t.sse.is_empty()));
+        // The LFFC alone removes a good part of the PI's circle error.
+        let c = |mode| r.circle.iter().find(|c| c.mode == mode).unwrap();
+        for axis in 0..2 {
+            assert!(c(Mode::PiLffc).max_error_um[axis] < c(Mode::Pi).max_error_um[axis]);
+        }
+        let md = std::fs::read_to_string(dir.path().join("results.md")).unwrap();
+        for section in ["Fig. 4", "Fig. 5", "Fig. 7", "Figs. 9–10", "Figs. 11–12"] {
+            assert!(md.contains(&format!("## {section}")), "{section}");
+        }
+        for f in [
+            "fig4_open_loop_ptp.png",
+            "fig5_lffc_vs_plant.png",
+            "fig7_sse.png",
+            "fig9_ptp_x.png",
+            "fig10_ptp_y.png",
+            "fig11_circle_x.png",
+            "fig12_circle_y.png",
+        ] {
+            assert!(md.contains(f), "{f} not linked");
+            assert!(dir.path().join("figures").join(f).is_file(), "{f}");
+        }
+    }
+
+    #[test]
     fn running_mean_and_mean_sse() {
         assert_eq!(
             running_mean(&[1.0, 3.0, 5.0, 7.0], 2),

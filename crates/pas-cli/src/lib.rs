@@ -20,6 +20,21 @@
 //! - [`experiment`] — `experiment`: the paper's experiments on the simulated stage.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
+//!
+//! # Example
+//! ```
+//! use clap::Parser;
+//! use pas_cli::action::{validate, Action};
+//! use pas_cli::args::Cli;
+//!
+//! let cli = Cli::try_parse_from(["pas-cli", "--json", "move", "10", "5", "--wait"]).unwrap();
+//! let (global, action) = validate(cli).unwrap();
+//! assert!(global.json);
+//! assert!(matches!(action, Action::Move { target_um: [Some(_), Some(_)], wait: Some(_) }));
+//! // A duty outside [0, 1] is a usage error (exit 2) before any connection is made.
+//! let cli = Cli::try_parse_from(["pas-cli", "drive", "1.5", "0.5"]).unwrap();
+//! assert_eq!(validate(cli).unwrap_err().exit_code(), 2);
+//! ```
 
 pub mod action;
 pub mod args;
@@ -99,8 +114,8 @@ fn execute(global: &action::Global, action: action::Action) -> Result<(), CliErr
                     .circle
                     .iter()
                     .map(|c| {
-                        serde_json::json!({"mode": c.mode, "max_error_um": c.max_error_um,
-                            "rms_error_um": c.rms_error_um})
+                        serde_json::json!({"mode": c.mode, "trained_s": c.trained_s,
+                            "max_error_um": c.max_error_um, "rms_error_um": c.rms_error_um})
                     })
                     .collect();
                 println!(
