@@ -173,10 +173,11 @@ impl NnVariant {
 /// - `variant = two`: the paper's choice (Fig. 7: two nets learn faster and better, and the
 ///   axes are mechanically uncoupled).
 /// - `hidden = 16`: the inverse of the plant over (reference, turning value) is a smooth 2-D
-///   surface with one steep band (the ridge of the hysteresis loop); 16 sigmoids fit it well
-///   offline while keeping the online BPG quick to converge (fewer weights to move per
-///   measurement) and a forward pass far below a microsecond. Capacity is
-///   [`MAX_HIDDEN`] = 32.
+///   surface with one steep band (the steep part of the loop) and a steep edge along the
+///   diagonal `ref = TV` (just after a reversal); 16 sigmoids with bias can place transitions
+///   on both. In the training study 24 and 32 nodes were no better within 300 s of online
+///   training (more weights to move per measurement), and a forward pass of 16 stays far
+///   below a microsecond. Capacity is [`MAX_HIDDEN`] = 32.
 /// - `bias = true`: a documented deviation from eq (9) (see [`crate::nn`]); without it every
 ///   sigmoid's transition passes through the origin of the input square, and the fit and the
 ///   online learning are markedly worse. `bias = false` is the paper's form.

@@ -87,12 +87,12 @@
 //!   timeout (the PI settles in 0.1–0.2 s);
 //! - plateau: 100 reports (≈ 2 min of training) without a 2% gain of the smoothed SSE.
 //!
-//! With the NN defaults (bias, reference turning values, ε = 0.6), at the time of writing and
-//! over three seeds, this gives −62 to −66% maximum error against `pi` after 60 s and −67 to
-//! −73% after 300 s of training (RMS −75 to −87%), where `pi-lffc` alone gives −46 to −48%;
-//! the paper's procedure gives no gain over `pi-lffc` in the same time. Annealing
-//! ([`TrainConfig::learning_rate_decay_s`]) and deferred updates did not help there and are
-//! off.
+//! With the NN defaults (bias, reference turning values, reversal blend, ε = 0.6), at the
+//! time of writing and over three seeds, this gives −53 to −64% maximum error against `pi`
+//! after 60 s and −62 to −70% after 300 s of training (RMS −70 to −83%), where `pi-lffc`
+//! alone gives −35 to −40%; the paper's procedure gives little over `pi-lffc` in the same
+//! time. Annealing ([`TrainConfig::learning_rate_decay_s`]) and deferred updates did not help
+//! there and are off.
 
 // Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
 #![allow(clippy::needless_range_loop)]
@@ -272,7 +272,10 @@ impl Default for TrainConfig {
 
 impl TrainConfig {
     /// The paper's procedure: uniform pairs from a fixed set, 100 repetitions per pair, a pure
-    /// step, one BPG update per repetition after settling.
+    /// step, one BPG update per repetition after settling. On the simulated stage it makes
+    /// about two measurements per second and gave no gain over `pi-lffc` within 300 s; with a
+    /// large ε (≥ 20) the pure open-loop steps plus a large NN term rang the flexure hard
+    /// enough to trip the encoder-overspeed fault.
     pub fn paper() -> Self {
         TrainConfig {
             pairs: PairDistribution::Uniform,
