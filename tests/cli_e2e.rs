@@ -5,9 +5,11 @@
 //!   outside [0, 1]: exit 2, one line on stderr, no daemon needed.
 //! - `no_daemon_exits_3` — nobody listening: exit 3, one line.
 //! - `session_status_move_record_plot` — `status --json` fields, `move --wait`, an
-//!   out-of-range move (exit 1, one line), a recording made during a move, `plot` of it to
+//!   out-of-range move (exit 1, one line), a wait that times out (exit 1), a recording made during a move, `plot` of it to
 //!   PNG, and the recording read with the Python `mcap` package, every message checked
 //!   against its channel's JSON Schema.
+//! - `token_file_authenticates` — a daemon with a token: no token or a wrong one exit 3, the
+//!   right one works.
 //! - `python_example_client_moves_the_stage` — `examples/python/pas_client.py` (standard
 //!   library only) connects, moves with wait, and reports the settled position.
 //! - `train_save_restart_track` — `train` on the live loop with SSE falling, `save w.json`,
@@ -293,6 +295,25 @@ fn session_status_move_record_plot() {
     let pos = m["position_um"].as_array().unwrap();
     assert!((pos[0].as_f64().unwrap() - 10.0).abs() < 0.2, "{m}");
     assert!((pos[1].as_f64().unwrap() - 6.0).abs() < 0.2, "{m}");
+    // A wait that cannot be met: the result is still printed, the exit code says failure.
+    let out = cli(
+        addr,
+        &[
+            "--json",
+            "move",
+            "11",
+            "6",
+            "--wait",
+            "--tolerance-um",
+            "0.0001",
+            "--timeout-s",
+            "0.3",
+        ],
+        SHORT,
+    );
+    out.assert_one_line_error(1);
+    assert_eq!(out.json()["settled"], false, "{}", out.stdout);
+
     let out = cli(addr, &["--json", "record", "stop"], SHORT);
     assert_eq!(out.code, 0, "{}", out.stderr);
     let rec = PathBuf::from(out.json()["path"].as_str().unwrap());
@@ -330,6 +351,32 @@ fn session_status_move_record_plot() {
         counts["/pas/sample"].as_u64().unwrap_or(0) > 1000,
         "{counts}"
     );
+}
+
+#[test]
+fn token_file_authenticates() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = dir.path().join("token");
+    std::fs::write(&token, "s3cret-token\n").unwrap();
+    let wrong = dir.path().join("wrong");
+    std::fs::write(&wrong, "nope\n").unwrap();
+    let d = Daemon::start(&["--token-file", token.to_str().unwrap()]);
+    let addr_s = d.addr.to_string();
+    let addr = Some(addr_s.as_str());
+    cli(addr, &["status"], SHORT).assert_one_line_error(3);
+    cli(
+        addr,
+        &["--token-file", wrong.to_str().unwrap(), "status"],
+        SHORT,
+    )
+    .assert_one_line_error(3);
+    let out = cli(
+        addr,
+        &["--json", "--token-file", token.to_str().unwrap(), "status"],
+        SHORT,
+    );
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    assert!(out.json()["loop"].is_object());
 }
 
 #[test]
