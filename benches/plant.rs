@@ -8,15 +8,19 @@ use pas::plant::Plant;
 
 const PERIOD_S: f64 = 1e-4;
 
-/// A plant driven through a few nested reversals (a memory of several extrema, as after a
-/// servoed move sequence), then held on a slow sine around mid-stroke.
+/// A plant ramped through a few nested reversals (a memory of several extrema, as after a
+/// servoed move sequence; ramps, not steps, so the encoder keeps up).
 fn plant_with_memory() -> SimPlant {
     let mut p = SimPlant::new(&SimConfig::default(), PERIOD_S, 1);
-    for &d in &[0.95, 0.2, 0.85, 0.35, 0.75, 0.5, 0.65] {
-        for _ in 0..2000 {
+    let mut d = 0.0;
+    for &to in &[0.95, 0.2, 0.85, 0.35, 0.75, 0.5, 0.65] {
+        let from = d;
+        for k in 1..=5000 {
+            d = from + (to - from) * f64::from(k) / 5000.0;
             p.write_duties([d, d]).unwrap();
         }
     }
+    p.read_positions().expect("no overspeed while ramping");
     p
 }
 

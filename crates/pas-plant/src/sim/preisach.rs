@@ -201,11 +201,16 @@ impl Component {
                     let h = 0.5 * r_lo;
                     self.cdf(alpha - h) - self.cdf(beta + h)
                 } else {
-                    let top = span.min(r_hi);
                     let at = |r: f64| {
                         self.cdf_integral(alpha - 0.5 * r) + self.cdf_integral(beta + 0.5 * r)
                     };
-                    2.0 * (at(r_lo) - at(top)) / dr
+                    // Up to the full span both ends meet at the midpoint: one evaluation.
+                    let at_top = if span <= r_hi {
+                        2.0 * self.cdf_integral(0.5 * (alpha + beta))
+                    } else {
+                        at(r_hi)
+                    };
+                    2.0 * (at(r_lo) - at_top) / dr
                 }
             }
         };
