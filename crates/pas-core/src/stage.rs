@@ -130,9 +130,13 @@ pub struct StageConfig {
     /// Mode at start. `lffc-nn` / `pi-nn` start as `lffc` / `pi-lffc` (the NN is untrained
     /// until weights are loaded).
     pub mode: Mode,
-    /// Duty the plant is assumed to hold at start (the simulator starts at duty 0); the stage
-    /// holds it with the servo off, so starting moves nothing.
+    /// Duty the plant is assumed to hold at start (the simulator starts at duty 0).
     pub initial_duty: f64,
+    /// At start, ramp from `initial_duty` to `safe_duty` at `safe_ramp_duty_per_s` (servo
+    /// off). Default true: duty 0 is the actuator's negative limit (−100 V); from there the
+    /// first closed-loop move has to climb the flat start of the hysteresis branch, winds up
+    /// the integral and overshoots by µm. `false` holds `initial_duty`.
+    pub start_in_safe_state: bool,
     /// Fastest motion the encoder can follow, µm/s (the paper: 6.1 mm/s at 100 kHz
     /// sampling); a faster apparent jump between two ticks is an encoder fault.
     pub encoder_max_speed_um_per_s: f64,
@@ -165,6 +169,7 @@ impl Default for StageConfig {
             calibrate: CalibrateConfig::default(),
             mode: Mode::PiLffc,
             initial_duty: 0.0,
+            start_in_safe_state: true,
             encoder_max_speed_um_per_s: 6100.0,
             safe_duty: 0.5,
             safe_ramp_duty_per_s: 0.5,
@@ -603,7 +608,8 @@ const X_OUT_OF_RANGE: [&str; AXES] = [
 ];
 
 impl Stage {
-    /// A stage with the servo off, holding `cfg.initial_duty`. `seed` seeds the NN's initial
+    /// A stage with the servo off, at `cfg.initial_duty` (ramping to `cfg.safe_duty` if
+    /// `cfg.start_in_safe_state`). `seed` seeds the NN's initial
     /// weights and the training pairs. `cfg` should have passed [`StageConfig::validate`].
     pub fn new(cfg: &StageConfig, seed: u64) -> Stage {
         let comp = Compensator::new(&cfg.nn, seed);
@@ -636,8 +642,12 @@ impl Stage {
             spare: Some(Box::new(comp.clone())),
             comp,
             outgoing: None,
-            open_target: [d0; AXES],
-            open_rate_duty_per_s: cfg.drive_ramp_duty_per_s,
+            open_target: [if cfg.start_in_safe_state {
+                cfg.safe_duty
+            } else {
+                d0
+            }; AXES],
+            open_rate_duty_per_s: cfg.safe_ramp_duty_per_s,
             prev_mode: [AxisMode::Hold; AXES],
             blend: [None; AXES],
             t_s: 0.0,
@@ -1405,8 +1415,34 @@ mod tests {
         run(&mut s, &mut p, 100, &mut Vec::new());
         let after = s.status();
         assert_eq!(before.servo, after.servo);
-        assert_eq!(before.duty, after.duty);
         assert_eq!(after.activity, Activity::Idle);
+        // Same duty as a twin stage that got no command (both ramp to the safe duty).
+        let (mut twin, mut tp) = started();
+        run(&mut twin, &mut tp, 100, &mut Vec::new());
+        assert_eq!(twin.status().duty, after.duty);
+        assert_eq!(twin.status().reference_um, after.reference_um);
+    }
+
+    #[test]
+    fn start_ramps_gently_to_the_safe_duty() {
+        let mut s = Stage::new(&cfg(), 1);
+        let mut p = TestPlant::new();
+        let mut last = 0.0;
+        for _ in 0..20_000 {
+            let t = s.tick(Some(p.position_um), DT);
+            assert!(t.duty[0] - last <= cfg().safe_ramp_duty_per_s * DT + 1e-12);
+            last = t.duty[0];
+            p.step(t.duty);
+        }
+        assert_eq!(s.status().duty, [cfg().safe_duty; AXES]);
+        assert!(!s.status().servo);
+        let held = StageConfig {
+            start_in_safe_state: false,
+            ..cfg()
+        };
+        let mut s = Stage::new(&held, 1);
+        s.tick(Some([0.0; AXES]), DT);
+        assert_eq!(s.status().duty, [0.0; AXES]);
     }
 
     #[test]
@@ -1456,9 +1492,11 @@ mod tests {
     #[test]
     fn drive_ramps_instead_of_stepping() {
         let (mut s, mut p) = started();
+        let before = s.status().duty;
         s.apply(Command::Drive { duty: [1.0, 0.0] }).unwrap();
         let t = s.tick(Some(p.position_um), DT);
-        assert!(t.duty[0] <= cfg().drive_ramp_duty_per_s * DT + 1e-12);
+        assert!(t.duty[0] - before[0] <= cfg().drive_ramp_duty_per_s * DT + 1e-12);
+        assert!(t.duty[0] > before[0]);
         run(&mut s, &mut p, 6_000, &mut Vec::new());
         assert_eq!(s.status().duty, [1.0, 0.0]);
     }
