@@ -60,7 +60,7 @@ fn bench_tick(c: &mut Criterion) {
             lp.tick_once();
             // Keep the rings from filling; the pops are outside the loop's cost in reality.
             n += 1;
-            if n % 512 == 0 {
+            if n & 511 == 0 {
                 while ends.samples.pop().is_some() {}
                 while ends.out.pop().is_some() {}
             }

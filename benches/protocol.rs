@@ -16,11 +16,13 @@ use std::time::{Duration, Instant};
 
 fn main() {
     let dir = tempfile::tempdir().expect("temp dir");
-    let mut cfg = DaemonConfig::default();
-    cfg.listen = "127.0.0.1:0".parse().unwrap();
-    cfg.record_dir = dir.path().join("rec");
-    cfg.state_dir = dir.path().join("state");
-    cfg.missed_deadline_fault = u64::MAX;
+    let cfg = DaemonConfig {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        record_dir: dir.path().join("rec"),
+        state_dir: dir.path().join("state"),
+        missed_deadline_fault: u64::MAX,
+        ..DaemonConfig::default()
+    };
     let (addr_tx, addr_rx) = std::sync::mpsc::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let daemon = std::thread::spawn(move || {

@@ -15,6 +15,9 @@
 //! - `weights_round_trip_and_subscribe` — weights_get / weights_put / tampered document,
 //!   save of untrained weights refused, subscribe gives status events at the asked rate.
 //! - `client_library_against_daemon` — `pas_daemon::client::Client` against the daemon.
+//! - `save_and_restart_with_weights` — a trained document put over the protocol is saved
+//!   atomically into the state directory, and a daemon started with `--weights` on that
+//!   file reports trained weights and accepts `pi-nn`.
 //! - `train_and_track_events` — `train` answers at once, refuses motion while it runs
 //!   (`busy`), ends with a `train_done` event (budget, then `train_stop`); `track` with
 //!   `wait: false` answers at once and a `track_done` event with the errors follows.
@@ -191,7 +194,7 @@ fn broken_lines_while_another_client_works() {
     // An oversized line sent in pieces, then a valid request right after it on the same
     // connection.
     let mut big = br#"{"id":2,"cmd":"status","pad":""#.to_vec();
-    big.extend(std::iter::repeat(b'a').take(100 * 1024));
+    big.extend_from_slice(&[b'a'; 100 * 1024]);
     big.extend_from_slice(b"\"}\n");
     for chunk in big.chunks(7000) {
         c.send_raw(chunk);
@@ -391,4 +394,44 @@ fn train_and_track_events() {
     let max = xy(&done["max_error_um"]);
     let rms = xy(&done["rms_error_um"]);
     assert!(max[0] > 0.0 && max[0] < 10.0 && rms[0] <= max[0], "{done}");
+}
+
+#[test]
+fn save_and_restart_with_weights() {
+    use pas_core::compensator::Compensator;
+    use pas_core::stage::StageConfig;
+    use pas_core::weights::WeightsFile;
+    let cfg = StageConfig::default();
+    let mut comp = Compensator::new(&cfg.nn, 3);
+    comp.learn([0.3, 0.6], [0.2, 0.5], [0.1, -0.1], [true, true]);
+    assert!(comp.is_trained());
+    let doc = serde_json::to_value(WeightsFile::from_compensator(&comp, &cfg.workspace)).unwrap();
+
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.err("mode", json!({"mode": "pi-nn"}), "not_trained");
+    assert_eq!(
+        c.ok("weights_put", json!({ "weights": doc }))["trained"],
+        true
+    );
+    assert_eq!(c.ok("status", json!({}))["trained"], true);
+    let path = c.ok("save", json!({}))["path"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert_eq!(
+        std::path::Path::new(&path),
+        d.dir.path().join("state").join("weights.json")
+    );
+    let saved = WeightsFile::parse(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert_eq!(
+        serde_json::to_value(&saved).unwrap(),
+        c.ok("weights_get", json!({}))
+    );
+    c.ok("mode", json!({"mode": "pi-nn"}));
+
+    let d2 = Daemon::start(&["--weights", &path]);
+    let mut c2 = d2.connect();
+    assert_eq!(c2.ok("status", json!({}))["trained"], true);
+    c2.ok("mode", json!({"mode": "pi-nn"}));
 }
