@@ -486,7 +486,9 @@ impl Compensator {
         if self.cfg.reversal_blend_n > 0.0 {
             for axis in 0..AXES {
                 let m = self.turning_memory[axis];
-                if m.started && m.current_n == turning_n[axis] {
+                // Blend only when there is a previous, different turning value (otherwise both
+                // evaluations would be the same).
+                if m.started && m.current_n == turning_n[axis] && m.previous_n != m.current_n {
                     inputs.previous_turning_n[axis] = m.previous_n;
                     let d = (reference_n[axis] - turning_n[axis]).abs();
                     if d.is_finite() {
