@@ -118,8 +118,11 @@ fn sigterm_finishes_recording_and_exits_0() {
     assert_eq!(status.code(), Some(0), "stderr:\n{}", d.stderr());
     // The connection got a shutdown event, then end of stream.
     let mut saw_shutdown = false;
-    while let Some(v) = c.try_read_json(Duration::from_secs(5)) {
-        saw_shutdown |= v["event"] == "shutdown";
+    for _ in 0..1000 {
+        match c.try_read_json(Duration::from_secs(5)) {
+            Some(v) => saw_shutdown |= v["event"] == "shutdown",
+            None => break,
+        }
     }
     assert!(saw_shutdown);
 
@@ -161,6 +164,7 @@ fn record_stop_returns_path_and_counts() {
     let path = r["path"].as_str().unwrap();
     assert_eq!(Path::new(path), d.dir.path().join("rec").join("a.mcap"));
     let written = r["samples_written"].as_u64().unwrap();
+    assert_eq!(r["dropped_samples"], 0, "{r}");
     let (samples, _, times) = read_mcap(Path::new(path), false);
     assert_eq!(samples as u64, written);
     assert!(samples > 100, "{samples}");

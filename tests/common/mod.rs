@@ -249,14 +249,17 @@ impl Raw {
         }
     }
 
-    /// Reads lines until a response (a line with `ok`), skipping events.
+    /// Reads lines until a response (a line with `ok`), skipping events; bounded by
+    /// [`WAIT`].
     pub fn read_response(&mut self) -> Value {
-        loop {
+        let deadline = Instant::now() + WAIT;
+        while Instant::now() < deadline {
             let v = self.read_json();
             if v.get("ok").is_some() {
                 return v;
             }
         }
+        panic!("no response within {WAIT:?}");
     }
 
     /// Sends `{"id", "cmd", ...params}` and returns its response (events skipped); checks the

@@ -122,6 +122,12 @@ fn control_loop_body_does_not_allocate() {
             target_um: [Some(500.0), None],
         },
     );
+    // Weights hand-off while the trajectory runs: a snapshot (the stage's spare box), and a
+    // `LoadWeights` that is refused (busy tracking) and must come back whole, not be freed
+    // on this thread. The box is allocated here, outside the measured region.
+    let spare = Box::new(lp.stage().compensator().clone());
+    send(5, Command::SnapshotWeights);
+    send(6, Command::LoadWeights(spare));
     let (_, allocs, frees) = measure(|| lp.run_ticks(5000));
     assert_eq!(
         (allocs, frees),
@@ -129,18 +135,31 @@ fn control_loop_body_does_not_allocate() {
         "trajectory: allocations in the tick"
     );
 
-    // Everything came out: replies for all four commands, samples recorded.
+    // Everything came out: a reply for each command (the refused weights whole), the
+    // snapshot, the samples.
     let mut replies = 0;
     let mut refused = 0;
+    let mut returned = 0;
+    let mut snapshots = 0;
     while let Some(o) = ends.out.pop() {
-        if let Outgoing::Reply { result, .. } = o {
-            replies += 1;
-            if result.is_err() {
-                refused += 1;
+        match o {
+            Outgoing::Reply {
+                result, refused: r, ..
+            } => {
+                replies += 1;
+                if result.is_err() {
+                    refused += 1;
+                }
+                if matches!(r, Some(Command::LoadWeights(_))) {
+                    returned += 1;
+                }
             }
+            Outgoing::Weights { seq: Some(5), .. } => snapshots += 1,
+            _ => {}
         }
     }
-    assert_eq!((replies, refused), (4, 1));
+    assert_eq!((replies, refused), (6, 2));
+    assert_eq!((returned, snapshots), (1, 1));
     assert_eq!(ends.samples.len(), 8000);
     assert!(lp.stage().status().servo);
 }
