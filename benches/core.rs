@@ -68,6 +68,31 @@ fn bench_stage(c: &mut Criterion) {
     });
 }
 
+fn bench_stage_pi_lffc(c: &mut Criterion) {
+    // The same tick without the NN, to show what the compensator costs.
+    let mut stage = trained_stage();
+    stage.apply(Command::Stop).unwrap();
+    stage.apply(Command::SetMode(Mode::PiLffc)).unwrap();
+    stage
+        .apply(Command::Track(pas::core::stage::Trajectory::Circle {
+            radius_um: 7.5,
+            freq_hz: 2.0,
+            center_um: [9.25, 9.25],
+            cycles: 1e5,
+        }))
+        .unwrap();
+    let mut pos = stage.status().position_um;
+    c.bench_function("stage_tick_2axis_pi_lffc", |b| {
+        b.iter(|| {
+            let t = stage.tick(Some(black_box(pos)), DT);
+            for a in 0..AXES {
+                pos[a] += (t.sample.reference_um[a] - pos[a]) * 0.2;
+            }
+            black_box(t.duty)
+        })
+    });
+}
+
 fn bench_controller(c: &mut Criterion) {
     let mut ctrl = AxisController::new(
         LffcConfig::default(),
@@ -91,5 +116,5 @@ fn bench_controller(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench_stage, bench_controller);
+criterion_group!(benches, bench_stage, bench_stage_pi_lffc, bench_controller);
 criterion_main!(benches);

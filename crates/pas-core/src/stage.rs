@@ -1064,9 +1064,11 @@ impl Stage {
                     } else {
                         let r = tr.run.reference_um(tr.t_s);
                         if tr.run.measuring(tr.t_s) {
+                            // The same pairing as a recorded Sample: this tick's reference
+                            // and this tick's measured position.
                             let mut e = [0.0; AXES];
                             for axis in 0..AXES {
-                                e[axis] = self.reference_um[axis] - self.position_um[axis];
+                                e[axis] = r[axis] - self.position_um[axis];
                             }
                             tr.stats.add(e);
                         }
