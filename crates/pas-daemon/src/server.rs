@@ -568,6 +568,11 @@ async fn wait_event<T>(
     let deadline = tokio::time::Instant::now() + timeout;
     let mut stop = stop.clone();
     let mut poll = tokio::time::interval(Duration::from_millis(20));
+    // The snapshot is published in the tick, the event reaches the broadcast up to a
+    // millisecond later (through the bridge): an activity that looks finished is only
+    // believed after this grace period without the event.
+    let grace = Duration::from_millis(200);
+    let mut gave_up_since: Option<Instant> = None;
     loop {
         tokio::select! {
             ev = events.recv() => match ev {
@@ -590,7 +595,12 @@ async fn wait_event<T>(
                     return Err(ErrorBody::new(ErrorCode::Fault, format!("fault latched during {what}: {k}")));
                 }
                 if gave_up(&snap) {
-                    return Err(ErrorBody::new(ErrorCode::Busy, format!("{what} was stopped")));
+                    let since = *gave_up_since.get_or_insert_with(Instant::now);
+                    if since.elapsed() >= grace {
+                        return Err(ErrorBody::new(ErrorCode::Busy, format!("{what} was stopped")));
+                    }
+                } else {
+                    gave_up_since = None;
                 }
             }
             _ = tokio::time::sleep_until(deadline) => {
@@ -617,6 +627,9 @@ async fn run_command(
             let start = Instant::now();
             let target = p.target_um();
             state.stage(StageCmd::Move { target_um: target }).await?;
+            // The reply leaves the control thread a moment before the tick that applied the
+            // command publishes its snapshot: judge only snapshots from later ticks.
+            let applied_after = state.snapshot().ticks;
             let tol = p.tolerance_um.unwrap_or(protocol::DEFAULT_TOLERANCE_UM);
             let timeout =
                 Duration::from_secs_f64(p.timeout_s.unwrap_or(protocol::DEFAULT_MOVE_TIMEOUT_S));
@@ -632,8 +645,10 @@ async fn run_command(
                             format!("fault latched during the move: {k}"),
                         ));
                     }
+                    let fresh = snap.ticks > applied_after;
                     let moving = snap.status.activity == Activity::Moving;
-                    settled = !moving
+                    settled = fresh
+                        && !moving
                         && (0..2).all(|a| match target[a] {
                             Some(t) => (snap.status.position_um[a] - t).abs() <= tol,
                             None => true,
@@ -739,27 +754,7 @@ async fn run_command(
                 |s| s.status.activity == Activity::Idle,
             )
             .await;
-            // The idle check can race the done event; look once more for it.
-            let r = match r {
-                Err(e) if e.code == ErrorCode::Busy => {
-                    let mut found = None;
-                    while let Ok(m) = events.try_recv() {
-                        if let StageEvent::TrackDone {
-                            max_error_um,
-                            rms_error_um,
-                        } = m.event
-                        {
-                            found = Some(TrackResult {
-                                max_error_um,
-                                rms_error_um,
-                            });
-                        }
-                    }
-                    found.ok_or(e)
-                }
-                other => other,
-            }?;
-            ok(serde_json::to_value(r).unwrap_or_default())
+            ok(serde_json::to_value(r?).unwrap_or_default())
         }
         Command::Train(p) => {
             state
