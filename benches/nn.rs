@@ -27,6 +27,12 @@ fn trained(variant: NnVariant) -> Compensator {
             [true; AXES],
         );
     }
+    // End on a long falling segment from 0.9: the turning value is far from the references
+    // the benchmarks use, so the output is not blended (the steady case).
+    for k in 0..=60 {
+        let r = 0.9 - 0.01 * k as f64;
+        c.output([r, r], [0.9, 0.9]);
+    }
     c
 }
 
@@ -47,6 +53,14 @@ fn bench_nn(c: &mut Criterion) {
         c.bench_function(&format!("nn/compensator_output_2axes ({name})"), |b| {
             b.iter(|| black_box(comp.output(black_box([0.3, 0.6]), black_box([0.1, 0.9]))))
         });
+        // Just after a reversal at 0.3 (reference 0.31): both evaluations of the blend.
+        let mut comp = trained(variant);
+        comp.output([0.31, 0.31], [0.3, 0.3]);
+        assert!(comp.last_inputs().blend.iter().all(|&w| w < 1.0));
+        c.bench_function(
+            &format!("nn/compensator_output_2axes ({name}, blending after a reversal)"),
+            |b| b.iter(|| black_box(comp.output(black_box([0.31, 0.31]), black_box([0.3, 0.3])))),
+        );
         let mut comp = trained(variant);
         c.bench_function(&format!("nn/bpg_step_2axes ({name})"), |b| {
             b.iter(|| {
