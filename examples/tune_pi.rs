@@ -1,16 +1,21 @@
 //! Tunes the PI as the paper did (section 4), on the simulated stage, in simulated time:
 //!
-//! 1. **Ziegler–Nichols closed loop**: P only (on top of the LFFC, which holds the operating
-//!    point), the gain raised until a small step leaves a sustained oscillation → the
-//!    ultimate gain `Ku` and period `Tu`; the ZN PI rule `Kp = 0.45·Ku`, `Ti = Tu/1.2`.
-//! 2. **By hand / search**: the ZN gains overshoot on this plant (its hysteresis ridge has a
-//!    local slope several times the average), so a grid around them — `Kp` scaled down, `Ti`
-//!    scaled up — is searched for the fastest settling with no overshoot beyond one encoder
-//!    count (0.061 µm) on steps to 5 and 10 µm (and back), mode `pi`, both axes.
+//! 1. **Ziegler–Nichols closed loop.** P alone gives no clean stability limit on this plant
+//!    (each reversal starts a flat Preisach branch, so small oscillations lose their gain and
+//!    die out), so the ultimate point is measured with a relay in the loop — the
+//!    Åström–Hägglund form of the ZN experiment: `Ku = 4·d/(π·a)` from the relay amplitude
+//!    `d` and the limit cycle's amplitude `a`, `Tu` its period — then the ZN PI rule
+//!    `Kp = 0.45·Ku`, `Ti = Tu/1.2`.
+//! 2. **By hand / search.** The ZN gains are unstable on steps here (the hysteresis ridge has
+//!    several times the local gain of the operating point), so a grid around them — `Kp`
+//!    scaled down, `Ti` up — is searched for the fastest settling with overshoot ≤ 0.9
+//!    encoder count on steps 2 → 5 → 10 → 5 µm (mode `pi`, both axes).
 //!
-//! It also measures the LFFC boundary pairs with the stage's `Calibrate` procedure.
+//! It also measures the LFFC boundary pairs with the stage's `Calibrate` procedure, and with
+//! `--ptp` runs shaped PTP moves across the workspace in `pi` and `pi-lffc` (overshoot per
+//! move). The results are the defaults of `PiConfig` and `LffcConfig` (see their docs).
 //!
-//! Run: `cargo run --release --example tune_pi`.
+//! Run: `cargo run --release --example tune_pi [-- --ptp]`.
 
 use pas::core::controller::AxisController;
 use pas::core::lffc::LffcConfig;
@@ -344,4 +349,11 @@ fn main() {
         ),
         None => println!("no gains without overshoot in the grid"),
     }
+    let defaults = PiConfig::default();
+    let (o, s) = step_test(defaults);
+    println!(
+        "defaults (StageConfig): Kp = {:.4e} duty/um, Ti = {:.4e} s: overshoot {o:.3} um, \
+         settling {s:.3} s",
+        defaults.kp_duty_per_um, defaults.ti_s
+    );
 }
