@@ -93,7 +93,7 @@ fn relay_cycle(relay_duty: f64) -> (f64, f64) {
     let bias = ctrl[0].last_duty();
     let n = 5_000;
     let mut x = vec![0.0; n];
-    for k in 0..n {
+    for xk in x.iter_mut() {
         let y = plant
             .read_positions()
             .expect("relay cycle too fast for the encoder")[0];
@@ -106,7 +106,7 @@ fn relay_cycle(relay_duty: f64) -> (f64, f64) {
         plant
             .write_duties([u.clamp(0.0, 1.0), bias])
             .expect("sim write");
-        x[k] = plant.true_position_um()[0];
+        *xk = plant.true_position_um()[0];
     }
     let w = &x[3000..];
     let (lo, hi) = w
