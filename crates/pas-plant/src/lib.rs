@@ -72,6 +72,9 @@
 //! | Fig. 5: duty holding 10 µm, trajectory 2 | 0.48 | 0.480 | 0.476 | 0.491 |
 //! | LFFC line (2 µm from above, 16 µm from below) at 10 µm | 0.59 | 0.590 | 0.590 | 0.598 |
 //!
+//! Applying the LFFC's 0.59 as a step from the turning points (the paper's reading of Fig. 5)
+//! instead of a ramp gives 6.41 / 13.85 µm on X and 6.16 / 13.54 µm on Y after 1 s.
+//!
 //! Fewer bands do not fit (`calibrate -- --ablation`): one α band + reversible misses by
 //! up to 0.066 duty, α band + narrow loops + reversible by 0.038 duty; the wide-loop band
 //! closes the gap. The fit has more parameters (18) than the paper has numbers (8), so it is

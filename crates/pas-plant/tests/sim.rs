@@ -137,6 +137,30 @@ fn fig5_lffc_positions_and_line() {
     }
 }
 
+/// The paper's own reading of Fig. 5: the LFFC's duty for 10 µm (0.59) applied at once from
+/// each turning point, then left to settle.
+#[test]
+fn fig5_lffc_steps_from_the_turning_points() {
+    for axis in [0, 1] {
+        let mut b = Bench::new(axis);
+        b.ramp_until(1.0, |_, p| p >= FIG5_HIGH_UM);
+        b.ramp_until(0.0, |_, p| p <= FIG5_LOW_UM);
+        let mut from_low = Bench {
+            plant: b.plant.clone(),
+            axis,
+            duty: b.duty,
+        };
+        b.ramp_until(1.0, |_, p| p >= FIG5_HIGH_UM);
+        let mut from_high = b;
+        for (bench, paper) in [(&mut from_low, 6.4), (&mut from_high, 13.8)] {
+            bench.tick(LFFC_DUTY_AT_10);
+            bench.hold(1.0);
+            let p = bench.position();
+            assert_near("LFFC step to duty 0.59, µm", p, paper, POSITION_TOL_UM);
+        }
+    }
+}
+
 #[test]
 fn fig5_duties_holding_10um() {
     for axis in [0, 1] {
