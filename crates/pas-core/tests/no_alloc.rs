@@ -2,6 +2,9 @@
 //! allocations made on this thread while a 2-axis `pi-nn` stage ticks, and while the stage
 //! trains (a training tick: trainer schedule + BPG + controllers).
 
+// Per-axis index loops mirror the per-DOF equations.
+#![allow(clippy::needless_range_loop)]
+
 use pas_core::stage::{Command, Stage, StageConfig};
 use pas_core::{Axes, Mode, AXES};
 use std::alloc::{GlobalAlloc, Layout, System};
