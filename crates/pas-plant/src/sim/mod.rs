@@ -1,4 +1,4 @@
-//! The simulated stage: two independent axes, each a chain, in the order the signal flows,
+//! The simulated stage: two independent axes, each a chain, in the order the signal flows:
 //!
 //! 1. **driver** — duty 0..1 → −100..+100 V through the PWM filter's first-order low-pass
 //!    ([`DriverParams`]);
@@ -9,6 +9,12 @@
 //! 4. **mechanics** — the flexure's lightly damped mode ([`MechanicsParams`]);
 //! 5. **encoder** — quadrature counting at 100 kHz, 0.061 µm counts, read noise
 //!    ([`EncoderParams`]).
+//!
+//! [`Plant`] behaviour: `write_duties` refuses a non-finite duty or one outside [0, 1] with
+//! [`PlantErrorKind::OutOfRange`] and then changes nothing (both axes are checked before
+//! either moves); `read_positions` returns the encoder readings, or — once per event — a
+//! [`PlantErrorKind::Read`] error when a decoder saw the scale move faster than it can
+//! count (the counts stay lost). Same seed, same duties: bit-identical readings.
 //!
 //! Every stage is discretised exactly at the tick period, so the simulator is stable and
 //! deterministic at any period; [`SimPlant::write_duties`] advances it by one period. The
