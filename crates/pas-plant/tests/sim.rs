@@ -407,3 +407,32 @@ fn encoder_loses_counts_beyond_its_speed_limit() {
     }
     assert!(p.lost_counts()[0] > 0);
 }
+
+#[test]
+fn slow_motion_does_not_depend_on_the_tick_period() {
+    // The same 4 s duty ramp (0 → 0.8 → 0.4) at 20 kHz, 10 kHz and 1 kHz (below the mode's
+    // Nyquist rate: exact discretisation keeps it stable) ends at the same place.
+    let end_at = |period_s: f64| {
+        let mut p = SimPlant::new(&SimConfig::default(), period_s, 1);
+        let n = (2.0 / period_s).round() as usize;
+        for k in 1..=n {
+            let d = 0.8 * k as f64 / n as f64;
+            p.write_duties([d, d]).unwrap();
+        }
+        for k in 1..=n {
+            let d = 0.8 - 0.4 * k as f64 / n as f64;
+            p.write_duties([d, d]).unwrap();
+        }
+        p.true_position_um()
+    };
+    let reference = end_at(1e-4);
+    for period_s in [5e-5, 1e-3] {
+        let e = end_at(period_s);
+        for axis in 0..2 {
+            assert!(
+                (e[axis] - reference[axis]).abs() < 0.05,
+                "period {period_s}: {e:?} vs {reference:?}"
+            );
+        }
+    }
+}
