@@ -327,8 +327,14 @@ fn weights_round_trip_and_subscribe() {
         "5 events at 20 Hz came in {took:?}"
     );
     c.ok("unsubscribe", json!({}));
-    // After the response no more status events arrive.
-    assert!(c.try_read_json(Duration::from_millis(300)).is_none());
+    // After the response no more status events arrive (one already on its way when the
+    // unsubscribe was answered is tolerated).
+    let mut late = 0;
+    while let Some(v) = c.try_read_json(Duration::from_millis(300)) {
+        assert_eq!(v["event"], "status", "{v}");
+        late += 1;
+        assert!(late <= 1, "status events keep coming after unsubscribe");
+    }
 }
 
 #[test]

@@ -452,7 +452,10 @@ async fn event_pump(
             }
             _ = status_due => {
                 let st = state.status(conn.id);
-                let _ = out.try_send(EventLine::new("status", &st).to_line());
+                // An `unsubscribe` may have been answered meanwhile.
+                if conn.subscribe_mhz.load(Ordering::Relaxed) > 0 {
+                    let _ = out.try_send(EventLine::new("status", &st).to_line());
+                }
             }
             changed = sub_rx.changed() => {
                 if changed.is_err() {
