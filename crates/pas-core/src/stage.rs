@@ -1478,6 +1478,43 @@ mod tests {
     }
 
     #[test]
+    fn stop_freezes_a_move_and_servo_off_ends_training() {
+        let (mut s, mut p) = started();
+        s.apply(Command::Move {
+            target_um: [Some(15.0), None],
+        })
+        .unwrap();
+        run(&mut s, &mut p, 1_500, &mut Vec::new());
+        let mid = s.status().reference_um[0];
+        assert!(mid > 1.0 && mid < 15.0, "{mid}");
+        s.apply(Command::Stop).unwrap();
+        run(&mut s, &mut p, 5_000, &mut Vec::new());
+        let st = s.status();
+        assert_eq!(st.activity, Activity::Idle);
+        assert_eq!(st.reference_um[0], mid);
+        assert!((st.position_um[0] - mid).abs() < 0.1);
+
+        s.apply(Command::StartTraining {
+            axes: [true, false],
+            budget_s: 10.0,
+        })
+        .unwrap();
+        run(&mut s, &mut p, 100, &mut Vec::new());
+        s.apply(Command::Servo(false)).unwrap();
+        let mut ev = Vec::new();
+        run(&mut s, &mut p, 10, &mut ev);
+        assert!(matches!(
+            ev.as_slice(),
+            [StageEvent::TrainDone {
+                reason: TrainStopReason::Requested,
+                ..
+            }]
+        ));
+        let st = s.status();
+        assert!(!st.training && !st.servo);
+    }
+
+    #[test]
     fn servo_on_is_bumpless() {
         let (mut s, mut p) = started();
         s.apply(Command::Drive { duty: [0.6, 0.4] }).unwrap();
