@@ -8,8 +8,10 @@
 //! velocity, acceleration and jerk ([`ProfileConfig`]). The flexure's mode is lightly damped
 //! (some hundreds of Hz, ζ of a few %): any feedforward that steps with the reference rings
 //! it, and with LFFC on the steep part of the hysteresis the PI has to cancel the feedforward's
-//! excess while the reference moves. A slow, jerk-limited profile keeps the feedforward smooth
-//! and gives the PI time to follow, so moves in `pi-lffc` / `pi-nn` settle without overshoot.
+//! excess while the reference moves. A slow, jerk-limited profile keeps the feedforward smooth;
+//! a [`MovePlan`] (what `Move` runs) ends it 2 µm short of the target and finishes with a
+//! critically damped approach, which gives the PI time to remove the lead the LFFC builds, so
+//! moves in `pi-lffc` / `pi-nn` settle without overshoot beyond one encoder count.
 //! When the distance is too short to reach the velocity (or acceleration) limit, the peak
 //! velocity is lowered (found by bisection when the move is planned — once per move, no
 //! allocation) so the profile stays time-optimal under the limits.
@@ -46,7 +48,12 @@ pub struct ProfileConfig {
 }
 
 impl Default for ProfileConfig {
-    /// A 15 µm move takes about 0.5 s; see the module docs for why moves are this gentle.
+    /// 50 µm/s, 500 µm/s², 10⁴ µm/s³ (a 13 µm first part takes ~0.45 s), then a 2 µm
+    /// critically damped approach with T = 0.1 s (~0.7 s): a 14 µm move reaches the target
+    /// in ~1.15 s and settles within 2 counts in ~1.1 s, with no overshoot beyond one count in
+    /// `pi`, `pi-lffc` and `pi-nn` on the default simulated stage (root test
+    /// `tests/core_ptp.rs`). See [`MovePlan`] and the module docs for why moves are this
+    /// gentle; a trajectory's rate ramps over one period.
     fn default() -> Self {
         ProfileConfig {
             max_velocity_um_per_s: 50.0,
