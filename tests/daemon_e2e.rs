@@ -313,7 +313,7 @@ fn weights_round_trip_and_subscribe() {
     let start = Instant::now();
     let mut statuses = 0;
     while statuses < 5 && start.elapsed() < WAIT {
-        if let Some(v) = c.try_read_json(Duration::from_secs(2)) {
+        if let Some(v) = c.next_event(Duration::from_secs(2)) {
             if v["event"] == "status" {
                 assert!(v["position_um"].is_array(), "{v}");
                 statuses += 1;
@@ -327,6 +327,7 @@ fn weights_round_trip_and_subscribe() {
         "5 events at 20 Hz came in {took:?}"
     );
     c.ok("unsubscribe", json!({}));
+    c.events.clear();
     // After the response no more status events arrive (one already on its way when the
     // unsubscribe was answered is tolerated).
     let mut late = 0;
@@ -360,14 +361,18 @@ fn client_library_against_daemon() {
 /// Reads lines until an event named `name` (bounded by [`WAIT`]).
 fn wait_for_event(c: &mut Raw, name: &str) -> Value {
     let deadline = Instant::now() + WAIT;
+    let mut seen = Vec::new();
     while Instant::now() < deadline {
-        if let Some(v) = c.try_read_json(Duration::from_millis(500)) {
+        if let Some(v) = c.next_event(Duration::from_millis(500)) {
             if v["event"] == name {
                 return v;
             }
+            if seen.len() < 20 {
+                seen.push(v);
+            }
         }
     }
-    panic!("no {name} event within {WAIT:?}");
+    panic!("no {name} event within {WAIT:?}; saw {seen:?}");
 }
 
 #[test]

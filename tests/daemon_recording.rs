@@ -119,7 +119,7 @@ fn sigterm_finishes_recording_and_exits_0() {
     // The connection got a shutdown event, then end of stream.
     let mut saw_shutdown = false;
     for _ in 0..1000 {
-        match c.try_read_json(Duration::from_secs(5)) {
+        match c.next_event(Duration::from_secs(5)) {
             Some(v) => saw_shutdown |= v["event"] == "shutdown",
             None => break,
         }

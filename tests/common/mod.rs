@@ -189,6 +189,9 @@ pub struct Raw {
     buf: Vec<u8>,
     /// The hello line, once read.
     pub hello: Value,
+    /// Events read while waiting for a response (an event may overtake the response to the
+    /// command that caused it), oldest first.
+    pub events: std::collections::VecDeque<Value>,
     next_id: i64,
 }
 
@@ -202,6 +205,7 @@ impl Raw {
             stream,
             buf: Vec::new(),
             hello: Value::Null,
+            events: std::collections::VecDeque::new(),
             next_id: 1000,
         }
     }
@@ -249,8 +253,8 @@ impl Raw {
         }
     }
 
-    /// Reads lines until a response (a line with `ok`), skipping events; bounded by
-    /// [`WAIT`].
+    /// Reads lines until a response (a line with `ok`), queueing events in
+    /// [`Raw::events`]; bounded by [`WAIT`].
     pub fn read_response(&mut self) -> Value {
         let deadline = Instant::now() + WAIT;
         while Instant::now() < deadline {
@@ -258,8 +262,19 @@ impl Raw {
             if v.get("ok").is_some() {
                 return v;
             }
+            if self.events.len() < 10_000 {
+                self.events.push_back(v);
+            }
         }
         panic!("no response within {WAIT:?}");
+    }
+
+    /// The next event: a queued one first, else one read within `timeout`.
+    pub fn next_event(&mut self, timeout: Duration) -> Option<Value> {
+        if let Some(v) = self.events.pop_front() {
+            return Some(v);
+        }
+        self.try_read_json(timeout)
     }
 
     /// Sends `{"id", "cmd", ...params}` and returns its response (events skipped); checks the
