@@ -8,6 +8,7 @@
 //!    reference), then the real control thread (`ControlLoop::spawn` with the simulator), each
 //!    for `PAS_BENCH_SECONDS` (default 3) seconds; printed side by side with the goals
 //!    (p99.9 within 1.5× the bare loop's, ≤ 1 missed deadline per 10 000 ticks).
+//!    `PAS_BENCH_SPIN_US=20` makes both loops sleep-then-spin for the last 20 µs.
 //!
 //! `cargo bench --bench loop_latency`. The lateness figures depend on the machine and on
 //! what else runs on it; SCHED_FIFO and mlockall are used when permitted (shown).
@@ -150,7 +151,14 @@ fn main() {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(3.0);
-    let cfg = RtConfig::default();
+    // `PAS_BENCH_SPIN_US` sets the sleep-then-spin margin of both loops (default 0).
+    let cfg = RtConfig {
+        spin_us: std::env::var("PAS_BENCH_SPIN_US")
+            .ok()
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(0),
+        ..RtConfig::default()
+    };
     let (bare, bare_ticks, bare_missed, st) = bare_loop(seconds, &cfg);
     let (ctl, ctl_ticks, ctl_missed, _) = control_thread(seconds, &cfg);
     println!();
