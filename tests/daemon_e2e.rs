@@ -18,6 +18,8 @@
 //! - `save_and_restart_with_weights` — a trained document put over the protocol is saved
 //!   atomically into the state directory, and a daemon started with `--weights` on that
 //!   file reports trained weights and accepts `pi-nn`.
+//! - `systemd_notify` — with `$NOTIFY_SOCKET` and `$WATCHDOG_USEC` the daemon sends
+//!   `READY=1`, then `WATCHDOG=1` while its loop ticks, and `STOPPING=1` at SIGTERM.
 //! - `train_and_track_events` — `train` answers at once, refuses motion while it runs
 //!   (`busy`), ends with a `train_done` event (budget, then `train_stop`); `track` with
 //!   `wait: false` answers at once and a `track_done` event with the errors follows.
@@ -445,4 +447,46 @@ fn save_and_restart_with_weights() {
     let mut c2 = d2.connect();
     assert_eq!(c2.ok("status", json!({}))["trained"], true);
     c2.ok("mode", json!({"mode": "pi-nn"}));
+}
+
+#[test]
+fn systemd_notify() {
+    use std::os::unix::net::UnixDatagram;
+    let sock_dir = tempfile::tempdir().unwrap();
+    let path = sock_dir.path().join("notify");
+    let sock = UnixDatagram::bind(&path).unwrap();
+    sock.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut d = Daemon::start_with_env(
+        common::TEST_CONFIG,
+        &[],
+        &[
+            ("NOTIFY_SOCKET", path.as_os_str()),
+            ("WATCHDOG_USEC", std::ffi::OsStr::new("400000")),
+        ],
+    );
+    let mut recv = || {
+        let mut buf = [0u8; 256];
+        let n = sock.recv(&mut buf).expect("a notification");
+        String::from_utf8_lossy(&buf[..n]).to_string()
+    };
+    assert_eq!(recv(), "READY=1");
+    // Every 200 ms while the loop ticks.
+    assert_eq!(recv(), "WATCHDOG=1");
+    assert_eq!(recv(), "WATCHDOG=1");
+    assert_eq!(d.stop_with(libc::SIGTERM).code(), Some(0));
+    let mut rest = Vec::new();
+    sock.set_read_timeout(Some(Duration::from_millis(500)))
+        .unwrap();
+    for _ in 0..100 {
+        let mut buf = [0u8; 256];
+        match sock.recv(&mut buf) {
+            Ok(n) => rest.push(String::from_utf8_lossy(&buf[..n]).to_string()),
+            Err(_) => break,
+        }
+    }
+    assert_eq!(
+        rest.last().map(String::as_str),
+        Some("STOPPING=1"),
+        "{rest:?}"
+    );
 }

@@ -91,6 +91,15 @@ impl Daemon {
     /// Starts a daemon with `config` (TOML) and `extra` flags; panics with its stderr if it
     /// does not come up within [`WAIT`].
     pub fn start_with_config(config: &str, extra: &[&str]) -> Daemon {
+        Self::start_with_env(config, extra, &[])
+    }
+
+    /// Like [`Daemon::start_with_config`] with extra environment variables.
+    pub fn start_with_env(
+        config: &str,
+        extra: &[&str],
+        env: &[(&str, &std::ffi::OsStr)],
+    ) -> Daemon {
         let dir = tempfile::tempdir().expect("temp dir");
         let cfg_path = dir.path().join("pas.toml");
         std::fs::write(&cfg_path, config).unwrap();
@@ -105,6 +114,7 @@ impl Daemon {
             .arg("--state-dir")
             .arg(dir.path().join("state"))
             .args(extra)
+            .envs(env.iter().copied())
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(stderr)
