@@ -464,7 +464,7 @@ fn systemd_notify() {
             ("WATCHDOG_USEC", std::ffi::OsStr::new("400000")),
         ],
     );
-    let mut recv = || {
+    let recv = || {
         let mut buf = [0u8; 256];
         let n = sock.recv(&mut buf).expect("a notification");
         String::from_utf8_lossy(&buf[..n]).to_string()
