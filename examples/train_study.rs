@@ -328,10 +328,10 @@ fn run() -> Result<(), String> {
                 }
                 last_nn = Some(s.nn);
             }
-            for a in 0..AXES {
+            for (a, w) in worst.iter_mut().enumerate() {
                 let e = (s.reference_um[a] - s.position_um[a]).abs();
-                if s.mode == Mode::PiNn && e > worst[a].0 {
-                    worst[a] = (e, Some(*s));
+                if s.mode == Mode::PiNn && e > w.0 {
+                    *w = (e, Some(*s));
                 }
             }
         })?;
