@@ -5,7 +5,7 @@
 //! Only allocations made on the thread under test are counted, so the test harness's own
 //! threads cannot disturb the count.
 
-use pas_core::stage::{Command, Stage, StageConfig, Trajectory};
+use pas_core::stage::{Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory};
 use pas_daemon::control::{ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -161,5 +161,111 @@ fn control_loop_body_does_not_allocate() {
     assert_eq!((replies, refused), (6, 2));
     assert_eq!((returned, snapshots), (1, 1));
     assert_eq!(ends.samples.len(), 8000);
+    assert!(lp.stage().status().servo);
+}
+
+/// Drains the out ring; returns the events seen and the replies that were refusals.
+fn drain(ends: &mut pas_daemon::control::ControlEnds) -> (Vec<StageEvent>, usize) {
+    let mut events = Vec::new();
+    let mut refused = 0;
+    while let Some(o) = ends.out.pop() {
+        match o {
+            Outgoing::Event { event, .. } => events.push(event),
+            Outgoing::Reply { result, .. } => refused += usize::from(result.is_err()),
+            Outgoing::Weights { .. } => {}
+        }
+    }
+    while ends.samples.pop().is_some() {}
+    (events, refused)
+}
+
+#[test]
+fn training_calibration_and_fault_ticks_do_not_allocate() {
+    let period_ns = 100_000;
+    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, 13);
+    let stage = Stage::new(&StageConfig::default(), 13);
+    let (mut lp, mut ends) = ControlLoop::new(
+        Box::new(plant),
+        stage,
+        LoopConfig {
+            period_ns,
+            missed_deadline_fault: 1000,
+            sample_ring: 1 << 16,
+        },
+    );
+    ends.shared.recording.store(true, Ordering::Relaxed);
+    lp.run_ticks(100);
+    drain(&mut ends);
+    let mut seq = 0;
+    let mut send = |ends: &mut pas_daemon::control::ControlEnds, cmd| {
+        seq += 1;
+        ends.commands
+            .push(ControlMsg { seq, cmd })
+            .expect("command ring has room");
+    };
+
+    // Training started through the ring (the trainer is built inside the tick), with BPG
+    // updates and progress events.
+    send(
+        &mut ends,
+        Command::StartTraining {
+            axes: [true, true],
+            budget_s: 1e6,
+        },
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(30_000));
+    assert_eq!((allocs, frees), (0, 0), "training: allocations in the tick");
+    assert!(lp.stage().status().training, "training ended early");
+    assert!(
+        lp.stage().compensator().stats().updates[0] > 0,
+        "no BPG update"
+    );
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 0);
+    assert!(events
+        .iter()
+        .any(|e| matches!(e, StageEvent::TrainProgress(_))));
+
+    // Stop the training, then a calibration run to its end.
+    send(&mut ends, Command::StopTraining);
+    let (_, allocs, frees) = measure(|| lp.run_ticks(1_000));
+    assert_eq!((allocs, frees), (0, 0), "stop training: allocations");
+    let (events, _) = drain(&mut ends);
+    assert!(events
+        .iter()
+        .any(|e| matches!(e, StageEvent::TrainDone { .. })));
+    send(&mut ends, Command::Calibrate);
+    let (_, allocs, frees) = measure(|| lp.run_ticks(60_000));
+    assert_eq!((allocs, frees), (0, 0), "calibration: allocations");
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 0);
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, StageEvent::CalibrationDone { .. })),
+        "calibration did not finish: {events:?}"
+    );
+
+    // Fault path: a latched fault, a command refused because of it, the ramp to the safe
+    // duty, then reset and servo on again.
+    send(&mut ends, Command::Fault(FaultKind::MissedDeadlines));
+    send(
+        &mut ends,
+        Command::Move {
+            target_um: [Some(10.0), None],
+        },
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(5_000));
+    assert_eq!((allocs, frees), (0, 0), "fault: allocations");
+    assert_eq!(lp.stage().status().fault, Some(FaultKind::MissedDeadlines));
+    assert!(!lp.stage().status().servo);
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 1, "the move while faulted is refused");
+    assert!(events.contains(&StageEvent::Fault(FaultKind::MissedDeadlines)));
+    send(&mut ends, Command::Reset);
+    send(&mut ends, Command::Servo(true));
+    let (_, allocs, frees) = measure(|| lp.run_ticks(1_000));
+    assert_eq!((allocs, frees), (0, 0), "reset: allocations");
+    assert!(lp.stage().status().fault.is_none());
     assert!(lp.stage().status().servo);
 }
