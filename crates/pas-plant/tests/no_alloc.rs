@@ -60,6 +60,8 @@ fn ticks(p: &mut impl Plant, n: usize) {
 
 #[test]
 fn simulator_ticks_do_not_allocate() {
+    // The counter counts (so the zero below means something).
+    assert_eq!(allocations(|| drop(std::hint::black_box(Box::new(1u8)))), 1);
     let mut p = SimPlant::new(&SimConfig::default(), 1e-4, 3);
     ticks(&mut p, 100); // warm up
     assert_eq!(allocations(|| ticks(&mut p, 20_000)), 0);
