@@ -843,6 +843,13 @@ impl Stage {
             }
             Command::SetMode(m) => {
                 if m != self.mode {
+                    if m == Mode::Open && self.servo {
+                        // Open loop from a running servo holds the duty it ends with;
+                        // the open-loop target may be stale (a drive or the start ramp).
+                        for axis in 0..AXES {
+                            self.open_target[axis] = self.ctrl[axis].last_duty();
+                        }
+                    }
                     self.mode = m;
                     self.events.push(StageEvent::ModeChanged(m));
                 }
@@ -1525,6 +1532,29 @@ mod tests {
         for a in 0..AXES {
             assert!((t.duty[a] - s.status().duty[a]).abs() < 1e-3);
             assert!((t.duty[a] - [0.6, 0.4][a]).abs() < 2e-3, "{:?}", t.duty);
+        }
+    }
+
+    /// Regression: switching to mode `open` with the servo on used to ramp the duty to the
+    /// stale open-loop target (the safe duty from start), moving the stage.
+    #[test]
+    fn mode_open_holds_the_last_duty() {
+        let (mut s, mut p) = started();
+        s.apply(Command::Move {
+            target_um: [Some(15.0), Some(4.0)],
+        })
+        .unwrap();
+        run(&mut s, &mut p, 20_000, &mut Vec::new());
+        let held = s.status().duty;
+        assert!((held[0] - 0.5).abs() > 0.1, "{held:?}");
+        s.apply(Command::SetMode(Mode::Open)).unwrap();
+        run(&mut s, &mut p, 5_000, &mut Vec::new());
+        for a in 0..AXES {
+            assert!(
+                (s.status().duty[a] - held[a]).abs() < 1e-9,
+                "{:?}",
+                s.status()
+            );
         }
     }
 
