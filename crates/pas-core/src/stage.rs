@@ -49,9 +49,10 @@
 //! # Weights
 //! `LoadWeights(box)` swaps the boxed compensator in; the old one leaves in that same box in
 //! the next [`Tick::weights`], so the caller frees it outside the control thread.
-//! `SnapshotWeights` copies the compensator into a box allocated in [`Stage::new`] (no
-//! allocation in the tick); a second snapshot before a `LoadWeights` returns a box
-//! allocates one box (rare, commanded by a user, never in steady state).
+//! `SnapshotWeights` copies the compensator into the stage's spare box (allocated in
+//! [`Stage::new`]), so the tick does not allocate; the caller gives a box back with
+//! `SpareWeights` once it has used the snapshot (or freed an old compensator's box). Only
+//! a snapshot while the stage holds no spare allocates a box.
 //!
 //! # Calibration (the LFFC boundary pairs, paper section 2)
 //! Both axes at once, mode `pi`, each leg a shaped move. The LFFC is the chord of the minor
@@ -289,6 +290,10 @@ pub enum Command {
     LoadWeights(Box<Compensator>),
     /// Hand a copy of the compensator out in [`Tick::weights`].
     SnapshotWeights,
+    /// Give the stage a box for its next `SnapshotWeights` (typically the box a snapshot or
+    /// a `LoadWeights` handed out), so that snapshots never allocate. Refused, and handed
+    /// back whole, while the stage already holds one.
+    SpareWeights(Box<Compensator>),
     /// Fault reported by the caller (e.g. missed deadlines).
     Fault(FaultKind),
 }
@@ -673,6 +678,12 @@ impl Stage {
         &self.comp
     }
 
+    /// Whether the stage holds a spare box, i.e. the next `SnapshotWeights` allocates
+    /// nothing.
+    pub fn holds_spare_weights(&self) -> bool {
+        self.spare.is_some()
+    }
+
     fn busy_training(&self) -> Option<CommandError> {
         match self.activity {
             Activity::Training => Some(CommandError::Busy("training is running; stop it first")),
@@ -693,6 +704,14 @@ impl Stage {
             | Command::Servo(false)
             | Command::StopTraining
             | Command::SnapshotWeights => return Ok(()),
+            Command::SpareWeights(_) => {
+                return match self.spare {
+                    Some(_) => Err(CommandError::BadRequest(
+                        "the stage already holds a spare weights box",
+                    )),
+                    None => Ok(()),
+                }
+            }
             _ => {}
         }
         if let Some(f) = self.fault {
@@ -815,7 +834,8 @@ impl Stage {
             | Command::Reset
             | Command::Stop
             | Command::StopTraining
-            | Command::SnapshotWeights => Ok(()),
+            | Command::SnapshotWeights
+            | Command::SpareWeights(_) => Ok(()),
         }
     }
 
@@ -938,6 +958,7 @@ impl Stage {
                 };
                 self.outgoing = Some(b);
             }
+            Command::SpareWeights(b) => self.spare = Some(b),
             Command::Fault(kind) => self.latch(kind),
         }
         Ok(())
@@ -1773,6 +1794,28 @@ mod tests {
         s.apply(Command::SnapshotWeights).unwrap();
         let snap = s.tick(Some(p.position_um), DT).weights.expect("snapshot");
         assert_eq!(*snap, fresh);
+    }
+
+    #[test]
+    fn a_returned_spare_box_serves_the_next_snapshot() {
+        let (mut s, p) = started();
+        s.apply(Command::SnapshotWeights).unwrap();
+        let first = s.tick(Some(p.position_um), DT).weights.expect("snapshot");
+        let addr = &*first as *const Compensator;
+        assert!(!s.holds_spare_weights());
+        s.apply(Command::SpareWeights(first)).unwrap();
+        assert!(s.holds_spare_weights());
+        // The stage holds one spare at most; a second comes back in the error path.
+        let extra = Box::new(s.compensator().clone());
+        let e = s.validate(&Command::SpareWeights(extra)).unwrap_err();
+        assert_eq!(e.code(), "bad_request");
+        s.apply(Command::SnapshotWeights).unwrap();
+        let second = s.tick(Some(p.position_um), DT).weights.expect("snapshot");
+        assert_eq!(
+            &*second as *const Compensator, addr,
+            "the spare box is reused"
+        );
+        assert_eq!(*second, *s.compensator());
     }
 
     #[test]

@@ -5,9 +5,11 @@
 //!   and pushes them into the single-producer command ring (keeping a backlog if the ring is
 //!   momentarily full), then answers each client when the control thread's reply comes back
 //!   through the out ring.
-//! - `SnapshotWeights` is answered with the compensator the tick hands out; the compensator
-//!   a `LoadWeights` replaces, and any refused command, are dropped here — heap never dies
-//!   on the control thread.
+//! - `SnapshotWeights` is answered with a copy of the compensator the tick hands out; that
+//!   box, or the one a `LoadWeights` replaced, goes back to the stage as `SpareWeights` so
+//!   the next snapshot does not allocate on the control thread. Refused commands (and a
+//!   spare the stage does not need) are dropped here — heap never dies on the control
+//!   thread.
 //! - Stage events become protocol event lines, broadcast to the client tasks and sent to the
 //!   recorder.
 //!
@@ -246,12 +248,17 @@ impl Bridge {
                             None
                         }
                     });
-                    match waiting {
-                        Some(p) => {
-                            let _ = p.reply.send(Ok(Accepted::Weights(weights)));
-                        }
-                        None => drop(weights),
+                    if let Some(p) = waiting {
+                        let copy = Box::new((*weights).clone());
+                        let _ = p.reply.send(Ok(Accepted::Weights(copy)));
                     }
+                    // Nobody waits for the answer: a refusal (a spare already held) only
+                    // brings the box back here to be dropped.
+                    let (reply, _) = oneshot::channel();
+                    self.enqueue(BridgeReq {
+                        cmd: Command::SpareWeights(weights),
+                        reply,
+                    });
                 }
                 Outgoing::Event { t_s, event } => {
                     let line = Arc::new(event_line(t_s, &event, (self.position)()));
@@ -321,10 +328,13 @@ mod tests {
         })
         .unwrap_err();
         assert_eq!(e.code(), "out_of_range");
-        assert!(matches!(
-            ask(Command::SnapshotWeights),
-            Ok(Accepted::Weights(_))
-        ));
+        // Repeated snapshots: each box goes back to the stage as its spare.
+        for _ in 0..3 {
+            assert!(matches!(
+                ask(Command::SnapshotWeights),
+                Ok(Accepted::Weights(_))
+            ));
+        }
         assert!(matches!(
             ask(Command::SetMode(pas_core::Mode::Pi)),
             Ok(Accepted::Done)
@@ -342,6 +352,10 @@ mod tests {
         stop.store(true, Ordering::Relaxed);
         shared.stop.store(true, Ordering::Relaxed);
         b.join().unwrap();
-        h.join().unwrap();
+        let lp = h.join().unwrap();
+        assert!(
+            lp.stage().holds_spare_weights(),
+            "the snapshot box came back"
+        );
     }
 }

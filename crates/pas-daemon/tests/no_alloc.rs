@@ -269,3 +269,49 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
     assert!(lp.stage().status().fault.is_none());
     assert!(lp.stage().status().servo);
 }
+
+/// Regression: the stage's spare weights box was used by the first `SnapshotWeights` only;
+/// every later snapshot (each `weights_get`, each `save`) allocated a box on the control
+/// thread. The non-real-time side now hands each box back with `SpareWeights`.
+#[test]
+fn repeated_weight_snapshots_do_not_allocate() {
+    let period_ns = 100_000;
+    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, 17);
+    let stage = Stage::new(&StageConfig::default(), 17);
+    let (mut lp, mut ends) = ControlLoop::new(
+        Box::new(plant),
+        stage,
+        LoopConfig {
+            period_ns,
+            missed_deadline_fault: 1000,
+            sample_ring: 1024,
+        },
+    );
+    lp.run_ticks(100);
+    drain(&mut ends);
+    for seq in 0..3 {
+        ends.commands
+            .push(ControlMsg {
+                seq,
+                cmd: Command::SnapshotWeights,
+            })
+            .expect("command ring has room");
+        let (_, allocs, frees) = measure(|| lp.run_ticks(10));
+        assert_eq!((allocs, frees), (0, 0), "snapshot {seq}: allocations");
+        let mut snapshot = None;
+        while let Some(o) = ends.out.pop() {
+            if let Outgoing::Weights { weights, .. } = o {
+                snapshot = Some(weights);
+            }
+        }
+        let snapshot = snapshot.expect("the snapshot came out");
+        // What the bridge does: keep a copy, give the box back.
+        let _copy = snapshot.clone();
+        ends.commands
+            .push(ControlMsg {
+                seq: 100 + seq,
+                cmd: Command::SpareWeights(snapshot),
+            })
+            .expect("command ring has room");
+    }
+}
