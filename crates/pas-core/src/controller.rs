@@ -69,11 +69,6 @@ impl AxisController {
         self.lffc = lffc;
     }
 
-    /// The PI gains in use.
-    pub fn pi_config(&self) -> PiConfig {
-        self.pi.config()
-    }
-
     /// The last duty written.
     pub fn last_duty(&self) -> f64 {
         self.limiter.last_duty()

@@ -65,11 +65,6 @@ impl Limiter {
         self.last_duty
     }
 
-    /// Overrides the last safe duty (e.g. when the servo is re-engaged from a held duty).
-    pub fn set_last_duty(&mut self, duty: f64) {
-        self.last_duty = sanitize(duty, self.last_duty);
-    }
-
     /// Limits `raw` for a tick of `dt_s`.
     #[inline]
     pub fn apply(&mut self, raw: f64, dt_s: f64) -> Limited {
