@@ -1,11 +1,12 @@
 //! Proves that the control tick allocates nothing: a counting global allocator counts the
-//! allocations made on this thread while a 2-axis `pi-nn` stage ticks, and while the stage
-//! trains (a training tick: trainer schedule + BPG + controllers).
+//! allocations made on this thread while a 2-axis `pi-nn` stage ticks, while the stage
+//! trains (a training tick: trainer schedule + BPG + controllers), and through an encoder
+//! fault and its reset.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
-use pas_core::stage::{Command, Stage, StageConfig};
+use pas_core::stage::{Command, FaultKind, Stage, StageConfig};
 use pas_core::{Axes, Mode, AXES};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -149,6 +150,31 @@ fn stage_and_training_ticks_do_not_allocate() {
     assert_eq!(stage.status().mode, Mode::PiNn);
     assert!(stage.status().servo);
     assert_eq!(n, 0, "pi-nn ticks allocated {n} times");
+
+    // Fault path: a non-finite reading latches a fault, the duty ramps to the safe duty,
+    // refused commands build their errors without allocating, then a reset.
+    let mut latched = None;
+    let n = count(|| {
+        let t = stage.tick(Some([f64::NAN, 5.0]), DT);
+        latched = stage.status().fault;
+        plant.step(t.duty);
+        std::hint::black_box(t.event);
+        for _ in 0..5_000 {
+            tick(&mut stage, &mut plant);
+        }
+        let refused = stage.apply(Command::Move {
+            target_um: [Some(5.0), None],
+        });
+        std::hint::black_box(refused.unwrap_err());
+        stage.apply(Command::Reset).unwrap();
+        for _ in 0..100 {
+            tick(&mut stage, &mut plant);
+        }
+    });
+    assert_eq!(latched, Some(FaultKind::EncoderNonFinite));
+    assert!(stage.status().fault.is_none());
+    assert!(!stage.status().servo);
+    assert_eq!(n, 0, "fault ticks allocated {n} times");
 
     // The counter does count: one Box is one allocation.
     let n = count(|| {
