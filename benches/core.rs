@@ -9,10 +9,21 @@ use pas::core::controller::AxisController;
 use pas::core::lffc::LffcConfig;
 use pas::core::limiter::LimiterConfig;
 use pas::core::pi::PiConfig;
-use pas::core::stage::{Command, Stage, StageConfig};
+use pas::core::stage::{Command, Stage, StageConfig, Trajectory};
 use pas::core::{Mode, AXES};
 
 const DT: f64 = 1e-4;
+
+/// The benchmarked trajectory: a 7.5 µm circle at 2 Hz around the workspace centre, long
+/// enough never to end during a run.
+fn circle() -> Trajectory {
+    Trajectory::Circle {
+        radius_um: 7.5,
+        freq_hz: 2.0,
+        center_um: [9.25, 9.25],
+        cycles: 1e5,
+    }
+}
 
 /// A stage in `pi-nn` with a trained compensator, tracking a circle; the measurement follows
 /// the reference with a small lag so every part (turning values, NN, PI) works.
@@ -40,24 +51,17 @@ fn trained_stage() -> Stage {
     }
     assert!(stage.status().trained);
     stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
-    stage
-        .apply(Command::Track(pas::core::stage::Trajectory::Circle {
-            radius_um: 7.5,
-            freq_hz: 2.0,
-            center_um: [9.25, 9.25],
-            cycles: 1e5,
-        }))
-        .unwrap();
+    stage.apply(Command::Track(circle())).unwrap();
     for _ in 0..20_000 {
         step(&mut stage, &mut pos);
     }
     stage
 }
 
-fn bench_stage(c: &mut Criterion) {
-    let mut stage = trained_stage();
+/// Benchmarks `stage.tick` with a measurement that follows the reference with a lag.
+fn bench_tick(c: &mut Criterion, name: &str, mut stage: Stage) {
     let mut pos = stage.status().position_um;
-    c.bench_function("stage_tick_2axis_pi_nn", |b| {
+    c.bench_function(name, |b| {
         b.iter(|| {
             let t = stage.tick(Some(black_box(pos)), DT);
             for a in 0..AXES {
@@ -66,6 +70,11 @@ fn bench_stage(c: &mut Criterion) {
             black_box(t.duty)
         })
     });
+}
+
+fn bench_stage(c: &mut Criterion) {
+    let stage = trained_stage();
+    bench_tick(c, "stage_tick_2axis_pi_nn", stage);
 }
 
 fn bench_stage_pi_lffc(c: &mut Criterion) {
@@ -73,24 +82,8 @@ fn bench_stage_pi_lffc(c: &mut Criterion) {
     let mut stage = trained_stage();
     stage.apply(Command::Stop).unwrap();
     stage.apply(Command::SetMode(Mode::PiLffc)).unwrap();
-    stage
-        .apply(Command::Track(pas::core::stage::Trajectory::Circle {
-            radius_um: 7.5,
-            freq_hz: 2.0,
-            center_um: [9.25, 9.25],
-            cycles: 1e5,
-        }))
-        .unwrap();
-    let mut pos = stage.status().position_um;
-    c.bench_function("stage_tick_2axis_pi_lffc", |b| {
-        b.iter(|| {
-            let t = stage.tick(Some(black_box(pos)), DT);
-            for a in 0..AXES {
-                pos[a] += (t.sample.reference_um[a] - pos[a]) * 0.2;
-            }
-            black_box(t.duty)
-        })
-    });
+    stage.apply(Command::Track(circle())).unwrap();
+    bench_tick(c, "stage_tick_2axis_pi_lffc", stage);
 }
 
 fn bench_controller(c: &mut Criterion) {
