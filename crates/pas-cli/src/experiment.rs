@@ -1015,6 +1015,20 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
             p.max_settle_after_profile_s[1]
         );
     }
+    let within = |m: Mode| {
+        r.ptp
+            .iter()
+            .find(|p| p.mode == m)
+            .map(|p| p.max_overshoot_um.iter().all(|o| *o <= ENCODER_COUNT_UM))
+    };
+    if within(Mode::Pi) == Some(true) && within(Mode::PiNn) == Some(true) {
+        let _ = writeln!(
+            s,
+            "\nWith the jerk-limited move profile neither mode overshoots beyond one count: \
+             unlike the paper's PI, ours follows a shaped reference, so the NN's benefit shows \
+             in tracking (below) rather than in the step responses."
+        );
+    }
     let _ = writeln!(
         s,
         "\n![Fig. 9]({figures_rel}/fig9_ptp_x.png)\n![Fig. 10]({figures_rel}/fig10_ptp_y.png)\n"
