@@ -6,7 +6,7 @@
 //! threads cannot disturb the count.
 
 use pas_core::stage::{Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory};
-use pas_daemon::control::{ControlLoop, ControlMsg, LoopConfig, Outgoing};
+use pas_daemon::control::{ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -62,24 +62,29 @@ fn measure<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
     )
 }
 
+/// The real control loop at 10 kHz on the default simulator and stage.
+fn control_loop(seed: u64, sample_ring: usize) -> (ControlLoop, ControlEnds) {
+    let period_ns = 100_000;
+    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, seed);
+    let stage = Stage::new(&StageConfig::default(), seed);
+    ControlLoop::new(
+        Box::new(plant),
+        stage,
+        LoopConfig {
+            period_ns,
+            missed_deadline_fault: 1000,
+            sample_ring,
+        },
+    )
+}
+
 #[test]
 fn control_loop_body_does_not_allocate() {
     // The counter works (so a zero below means something).
     let (v, allocs, _) = measure(|| vec![1u8; 16]);
     assert_eq!((v.len(), allocs), (16, 1));
 
-    let period_ns = 100_000;
-    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, 11);
-    let stage = Stage::new(&StageConfig::default(), 11);
-    let (mut lp, mut ends) = ControlLoop::new(
-        Box::new(plant),
-        stage,
-        LoopConfig {
-            period_ns,
-            missed_deadline_fault: 1000,
-            sample_ring: 1 << 16,
-        },
-    );
+    let (mut lp, mut ends) = control_loop(11, 1 << 16);
     ends.shared
         .recording
         .store(true, std::sync::atomic::Ordering::Relaxed);
@@ -165,7 +170,7 @@ fn control_loop_body_does_not_allocate() {
 }
 
 /// Drains the out ring; returns the events seen and the replies that were refusals.
-fn drain(ends: &mut pas_daemon::control::ControlEnds) -> (Vec<StageEvent>, usize) {
+fn drain(ends: &mut ControlEnds) -> (Vec<StageEvent>, usize) {
     let mut events = Vec::new();
     let mut refused = 0;
     while let Some(o) = ends.out.pop() {
@@ -181,23 +186,12 @@ fn drain(ends: &mut pas_daemon::control::ControlEnds) -> (Vec<StageEvent>, usize
 
 #[test]
 fn training_calibration_and_fault_ticks_do_not_allocate() {
-    let period_ns = 100_000;
-    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, 13);
-    let stage = Stage::new(&StageConfig::default(), 13);
-    let (mut lp, mut ends) = ControlLoop::new(
-        Box::new(plant),
-        stage,
-        LoopConfig {
-            period_ns,
-            missed_deadline_fault: 1000,
-            sample_ring: 1 << 16,
-        },
-    );
+    let (mut lp, mut ends) = control_loop(13, 1 << 16);
     ends.shared.recording.store(true, Ordering::Relaxed);
     lp.run_ticks(100);
     drain(&mut ends);
     let mut seq = 0;
-    let mut send = |ends: &mut pas_daemon::control::ControlEnds, cmd| {
+    let mut send = |ends: &mut ControlEnds, cmd| {
         seq += 1;
         ends.commands
             .push(ControlMsg { seq, cmd })
@@ -275,18 +269,7 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
 /// thread. The non-real-time side now hands each box back with `SpareWeights`.
 #[test]
 fn repeated_weight_snapshots_do_not_allocate() {
-    let period_ns = 100_000;
-    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, 17);
-    let stage = Stage::new(&StageConfig::default(), 17);
-    let (mut lp, mut ends) = ControlLoop::new(
-        Box::new(plant),
-        stage,
-        LoopConfig {
-            period_ns,
-            missed_deadline_fault: 1000,
-            sample_ring: 1024,
-        },
-    );
+    let (mut lp, mut ends) = control_loop(17, 1024);
     lp.run_ticks(100);
     drain(&mut ends);
     for seq in 0..3 {
