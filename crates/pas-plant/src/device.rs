@@ -16,8 +16,9 @@
 //!   wrapped below zero) is read as the negative number it stands for.
 //!
 //! The tick path neither opens files nor allocates: numbers are formatted into and parsed from
-//! stack buffers. Errors name the file; building the message allocates, which only happens on
-//! the way to the safe state. Every value written is `"<decimal>\n"`: sysfs accepts the
+//! stack buffers. Its errors name the file with messages built once at open (a latched fault
+//! goes on failing every tick, so building them per error would allocate at the loop rate);
+//! errors at open also carry the operating system's reason or the bytes read. Every value written is `"<decimal>\n"`: sysfs accepts the
 //! newline, and a reader of a plain file (the tests' fake tree) finds the value on the first
 //! line even when a shorter number is written over a longer one.
 //!
@@ -260,6 +261,47 @@ struct DeviceAxis {
     scale_um_per_count: f64,
     sign: f64,
     offset_um: f64,
+    messages: TickMessages,
+}
+
+/// The tick path's error messages, naming the axis's files. Built once at open and kept for
+/// the life of the process (a plant is opened once per daemon run), so that a failing tick
+/// allocates nothing.
+#[derive(Debug, Clone, Copy)]
+struct TickMessages {
+    write: &'static str,
+    read: &'static str,
+    unreadable: &'static str,
+}
+
+impl TickMessages {
+    fn new(duty_path: &Path, count_path: &Path) -> TickMessages {
+        let keep = |s: String| -> &'static str { Box::leak(s.into_boxed_str()) };
+        TickMessages {
+            write: keep(format!("cannot write {}", duty_path.display())),
+            read: keep(format!("cannot read {}", count_path.display())),
+            unreadable: keep(format!(
+                "unreadable count in {} (not an integer)",
+                count_path.display()
+            )),
+        }
+    }
+}
+
+/// A failed tick-path access, without allocation.
+#[derive(Debug)]
+enum AxisFault {
+    /// Writing the duty failed.
+    Write(std::io::Error),
+    /// Fewer bytes than the number were written.
+    ShortWrite { written: usize, len: usize },
+    /// Reading the count failed.
+    Read(std::io::Error),
+    /// The count file did not hold an integer (its first line, up to the buffer's length).
+    Unreadable {
+        bytes: [u8; NUMBER_BUF + 8],
+        len: usize,
+    },
 }
 
 /// The real stage: PWM sysfs out, counter sysfs in. See the [module docs](self).
@@ -322,6 +364,7 @@ impl DevicePlant {
             let count_file = File::open(&count_path)
                 .map_err(|e| setup_error(Some(i), "cannot open encoder count", &count_path, e))?;
             let axis = DeviceAxis {
+                messages: TickMessages::new(&duty_path, &count_path),
                 duty_file,
                 duty_path,
                 count_file,
@@ -330,16 +373,11 @@ impl DevicePlant {
                 sign: f64::from(a.sign),
                 offset_um: a.offset_um,
             };
-            axis.write_ns(safe_ns, i).map_err(|mut e| {
-                e.kind = PlantErrorKind::Setup;
-                e
-            })?;
+            axis.try_write_ns(safe_ns)
+                .map_err(|f| axis.setup_error(&f, i))?;
             write_attribute(&channel.join("enable"), 1, i)?;
             // A first read proves the count is readable before the loop relies on it.
-            axis.read_um(i).map_err(|mut e| {
-                e.kind = PlantErrorKind::Setup;
-                e
-            })?;
+            axis.try_read_um().map_err(|f| axis.setup_error(&f, i))?;
             axes.push(axis);
         }
         let [x, y]: [DeviceAxis; 2] = axes
@@ -365,55 +403,72 @@ fn duty_to_ns(duty: f64, period_ns: u64) -> u64 {
 
 impl DeviceAxis {
     #[inline]
-    fn write_ns(&self, ns: u64, axis: usize) -> Result<(), PlantError> {
+    fn try_write_ns(&self, ns: u64) -> Result<(), AxisFault> {
         let mut buf = [0u8; NUMBER_BUF];
         let n = format_u64(ns, &mut buf);
         match self.duty_file.write_at(&buf[..n], 0) {
             Ok(written) if written == n => Ok(()),
-            Ok(written) => Err(PlantError::new(
-                PlantErrorKind::Write,
-                Some(axis),
-                format!(
-                    "short write to {}: {written} of {n} bytes",
-                    self.duty_path.display()
-                ),
-            )),
-            Err(e) => Err(PlantError::new(
-                PlantErrorKind::Write,
-                Some(axis),
-                format!("cannot write {}: {e}", self.duty_path.display()),
-            )),
+            Ok(written) => Err(AxisFault::ShortWrite { written, len: n }),
+            Err(e) => Err(AxisFault::Write(e)),
         }
     }
 
     #[inline]
-    fn read_um(&self, axis: usize) -> Result<f64, PlantError> {
+    fn try_read_um(&self) -> Result<f64, AxisFault> {
         let mut buf = [0u8; NUMBER_BUF + 8];
-        let n = self.count_file.read_at(&mut buf, 0).map_err(|e| {
-            PlantError::new(
-                PlantErrorKind::Read,
-                Some(axis),
-                format!("cannot read {}: {e}", self.count_path.display()),
-            )
-        })?;
+        let n = self
+            .count_file
+            .read_at(&mut buf, 0)
+            .map_err(AxisFault::Read)?;
         // The value is the first line (a plain file may hold stale bytes after it).
-        let text = &buf[..n];
-        let line = match text.iter().position(|&c| c == b'\n') {
-            Some(end) => &text[..end],
-            None => text,
-        };
-        match parse_count(line) {
+        let line_len = buf[..n].iter().position(|&c| c == b'\n').unwrap_or(n);
+        match parse_count(&buf[..line_len]) {
             Some(count) => Ok(self.sign * count as f64 * self.scale_um_per_count + self.offset_um),
-            None => Err(PlantError::new(
-                PlantErrorKind::Read,
-                Some(axis),
-                format!(
-                    "unreadable count in {}: {:?}",
-                    self.count_path.display(),
-                    String::from_utf8_lossy(line)
-                ),
-            )),
+            None => Err(AxisFault::Unreadable {
+                bytes: buf,
+                len: line_len,
+            }),
         }
+    }
+
+    /// The tick path's error for `fault` (no allocation).
+    fn tick_error(&self, fault: &AxisFault, axis: usize) -> PlantError {
+        let (kind, detail) = match fault {
+            AxisFault::Write(_) | AxisFault::ShortWrite { .. } => {
+                (PlantErrorKind::Write, self.messages.write)
+            }
+            AxisFault::Read(_) => (PlantErrorKind::Read, self.messages.read),
+            AxisFault::Unreadable { .. } => (PlantErrorKind::Read, self.messages.unreadable),
+        };
+        PlantError::new(kind, Some(axis), detail)
+    }
+
+    /// The setup error for `fault` at open, with the reason in full.
+    fn setup_error(&self, fault: &AxisFault, axis: usize) -> PlantError {
+        let detail = match fault {
+            AxisFault::Write(e) => format!("cannot write {}: {e}", self.duty_path.display()),
+            AxisFault::ShortWrite { written, len } => format!(
+                "short write to {}: {written} of {len} bytes",
+                self.duty_path.display()
+            ),
+            AxisFault::Read(e) => format!("cannot read {}: {e}", self.count_path.display()),
+            AxisFault::Unreadable { bytes, len } => format!(
+                "unreadable count in {}: {:?}",
+                self.count_path.display(),
+                String::from_utf8_lossy(&bytes[..*len])
+            ),
+        };
+        PlantError::new(PlantErrorKind::Setup, Some(axis), detail)
+    }
+
+    #[inline]
+    fn write_ns(&self, ns: u64, axis: usize) -> Result<(), PlantError> {
+        self.try_write_ns(ns).map_err(|f| self.tick_error(&f, axis))
+    }
+
+    #[inline]
+    fn read_um(&self, axis: usize) -> Result<f64, PlantError> {
+        self.try_read_um().map_err(|f| self.tick_error(&f, axis))
     }
 }
 

@@ -95,4 +95,22 @@ fn device_ticks_do_not_allocate() {
     let mut p = DevicePlant::open(&cfg).unwrap();
     ticks(&mut p, 10);
     assert_eq!(allocations(|| ticks(&mut p, 2_000)), 0);
+
+    // Regression: a failing read built its message with `format!` on every tick of the
+    // fault (the control loop keeps reading while the fault is latched).
+    let count0 = dir
+        .path()
+        .join("sys/bus/counter/devices/counter0/count0/count");
+    fs::write(&count0, "garbage\n").unwrap();
+    let mut errors = 0;
+    let n = allocations(|| {
+        for _ in 0..100 {
+            if let Err(e) = p.read_positions() {
+                errors += 1;
+                std::hint::black_box(e);
+            }
+        }
+    });
+    assert_eq!(errors, 100, "the unreadable count is an error");
+    assert_eq!(n, 0, "a failing read allocated {n} times");
 }
