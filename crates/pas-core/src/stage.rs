@@ -44,7 +44,8 @@
 //! without the violent jump a direct write of the safe duty would be (on the steep part of
 //! the hysteresis 0.1 duty is ~20 µm, and a step rings the flexure). The fault stays latched,
 //! reported in every [`Sample`] and in [`StageStatus`], until `Reset`; after `Reset` the
-//! servo is still off and holds the duty it had reached.
+//! servo is still off, a ramp to the safe duty still under way goes on, and the duty then
+//! holds.
 //!
 //! # Weights
 //! `LoadWeights(box)` swaps the boxed compensator in; the old one leaves in that same box in
