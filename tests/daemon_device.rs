@@ -89,6 +89,10 @@ fn device_backend_end_to_end() {
     let mut c = d.connect();
     let st = status(&mut c);
     assert_eq!(st["plant"], "device");
+    // Regression: the device holds its safe duty from open on, and the stage starts from
+    // there; it used to start from `initial_duty` 0, stepping the output to −100 V.
+    assert_eq!(st["duty"], json!([0.5, 0.5]), "{st}");
+    assert_eq!((tree.duty_ns(0), tree.duty_ns(1)), (Some(5000), Some(5000)));
     let p = xy(&st["position_um"]);
     assert!(
         (p[0] - 6.1).abs() < 1e-9 && (p[1] - 12.2).abs() < 1e-9,

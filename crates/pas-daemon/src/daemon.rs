@@ -11,7 +11,7 @@ use crate::protocol::{Hello, AXIS_NAMES, PROTOCOL_NAME, PROTOCOL_VERSION};
 use crate::recorder::{Recorder, RecorderMsg};
 use crate::server::{self, ServerState};
 use anyhow::{anyhow, bail, Context};
-use pas_core::stage::{Command, Stage};
+use pas_core::stage::{Command, Stage, StageConfig};
 use pas_core::weights::WeightsFile;
 use pas_plant::device::DevicePlant;
 use pas_plant::sim::SimPlant;
@@ -68,6 +68,17 @@ fn build_plant(cfg: &DaemonConfig) -> anyhow::Result<Box<dyn Plant>> {
     }
 }
 
+/// The stage settings for `cfg`'s plant. The device backend writes its safe duty at open,
+/// so the stage starts from that duty: starting from the configured `initial_duty` (0 by
+/// default, the simulator's start) would step the real actuator on the first tick.
+fn stage_config(cfg: &DaemonConfig) -> StageConfig {
+    let mut stage = cfg.stage.clone();
+    if cfg.plant.backend == PlantKind::Device {
+        stage.initial_duty = cfg.plant.device.safe_duty;
+    }
+    stage
+}
+
 /// Runs the daemon until SIGINT or SIGTERM. `Err(ConfigError)` means the configuration or a
 /// file it names is unusable.
 pub fn run(cfg: DaemonConfig) -> anyhow::Result<()> {
@@ -91,7 +102,7 @@ pub fn run_until(
         .map_err(|e| ConfigError(anyhow!("invalid [stage]: {e}")))?;
     let plant = build_plant(&cfg).map_err(ConfigError)?;
     let plant_name = plant.name();
-    let mut stage = Stage::new(&cfg.stage, cfg.seed);
+    let mut stage = Stage::new(&stage_config(&cfg), cfg.seed);
     if let Some(path) = &cfg.weights {
         let comp = load_weights_file(path, &stage).map_err(ConfigError)?;
         stage
