@@ -124,16 +124,6 @@ impl Pi {
         Pi { cfg, integral: 0.0 }
     }
 
-    /// The gains in use.
-    pub fn config(&self) -> PiConfig {
-        self.cfg
-    }
-
-    /// Replaces the gains, keeping the integral's duty contribution (no bump).
-    pub fn set_config(&mut self, cfg: PiConfig) {
-        self.cfg = cfg;
-    }
-
     /// The integral term, duty.
     pub fn integral(&self) -> f64 {
         self.integral
