@@ -3,11 +3,16 @@
 //!
 //! The sequence is the classic one: write a temporary file in the same directory, `fsync`
 //! it, `rename` it over the target (atomic within a file system), `fsync` the directory so
-//! the rename itself is durable.
+//! the rename itself is durable. Each write has a temporary of its own (process id and a
+//! sequence number, created exclusively), so two saves at once cannot write into the same one.
 
 use std::fs::{self, File, OpenOptions};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+
+/// Sequence number of the temporary files of this process.
+static TMP_SEQ: AtomicU64 = AtomicU64::new(0);
 
 /// File name of the saved weights inside the state directory.
 pub const WEIGHTS_FILE: &str = "weights.json";
@@ -16,13 +21,10 @@ pub const WEIGHTS_FILE: &str = "weights.json";
 pub fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> io::Result<PathBuf> {
     fs::create_dir_all(dir)?;
     let target = dir.join(name);
-    let tmp = dir.join(format!(".{name}.tmp.{}", std::process::id()));
+    let seq = TMP_SEQ.fetch_add(1, Ordering::Relaxed);
+    let tmp = dir.join(format!(".{name}.tmp.{}.{seq}", std::process::id()));
+    let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
     let result = (|| {
-        let mut f = OpenOptions::new()
-            .write(true)
-            .create(true)
-            .truncate(true)
-            .open(&tmp)?;
         f.write_all(bytes)?;
         f.sync_all()?;
         drop(f);
@@ -53,6 +55,32 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names, vec![std::ffi::OsString::from("w.json")]);
+    }
+
+    /// Regression: the temporary file was named after the process only, so two saves at
+    /// once shared it: one renamed the other's half-written file or failed on a vanished one.
+    #[test]
+    fn concurrent_writes_each_succeed_whole() {
+        let dir = tempfile::tempdir().unwrap();
+        let sub = dir.path().join("state");
+        let contents: Vec<Vec<u8>> = (0..4u8).map(|k| vec![b'a' + k; 64 * 1024]).collect();
+        std::thread::scope(|s| {
+            for c in &contents {
+                let sub = &sub;
+                s.spawn(move || {
+                    for _ in 0..25 {
+                        write_atomic(sub, "w.json", c).expect("every save succeeds");
+                    }
+                });
+            }
+        });
+        let last = fs::read(sub.join("w.json")).unwrap();
+        assert!(contents.contains(&last), "a torn file");
+        assert_eq!(
+            fs::read_dir(&sub).unwrap().count(),
+            1,
+            "a temporary was left"
+        );
     }
 
     #[test]
