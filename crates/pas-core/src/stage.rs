@@ -1339,6 +1339,23 @@ impl Stage {
     }
 
     /// A snapshot of the stage state.
+    /// Begins an orderly shutdown: ends any activity, switches the servo off and ramps the
+    /// duty to `safe_duty` at `safe_ramp_duty_per_s`, exactly as a fault does but without
+    /// latching one. Keep ticking until [`Stage::at_safe_duty`]; the daemon does this on
+    /// SIGTERM so that stopping does not step the actuator voltage (a step on the steep part
+    /// of the hysteresis moves the stage by many µm and rings the flexure).
+    pub fn enter_safe_state(&mut self) {
+        self.abort_activity();
+        self.servo = false;
+        self.open_target = [self.cfg.safe_duty; AXES];
+        self.open_rate_duty_per_s = self.cfg.safe_ramp_duty_per_s;
+    }
+
+    /// Whether both axes' last duty is at `safe_duty` (within 1e-9).
+    pub fn at_safe_duty(&self) -> bool {
+        (0..AXES).all(|a| (self.ctrl[a].last_duty() - self.cfg.safe_duty).abs() <= 1e-9)
+    }
+
     pub fn status(&self) -> StageStatus {
         StageStatus {
             position_um: self.position_um,

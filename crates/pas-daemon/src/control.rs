@@ -133,6 +133,10 @@ pub struct ControlEnds {
     pub shared: Arc<LoopShared>,
 }
 
+/// Longest the shutdown ramp to the safe duty may take, s. At the default ramp rate
+/// (0.5 duty/s) a swing from either end of the duty range takes 1 s.
+pub const SHUTDOWN_RAMP_MAX_S: f64 = 2.0;
+
 /// Loop parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LoopConfig {
@@ -312,22 +316,49 @@ impl ControlLoop {
         deadline_ns
     }
 
-    /// Runs on absolute deadlines until `shared.stop` is set, then puts the plant into its
-    /// safe state. Call on the dedicated thread after [`rt::apply_to_current_thread`].
+    /// Runs on absolute deadlines until `shared.stop` is set, then ramps the output to the
+    /// stage's safe duty (at most [`SHUTDOWN_RAMP_MAX_S`], still on deadlines) and puts the
+    /// plant into its safe state. Call on the dedicated thread after [`rt::apply_to_current_thread`].
     pub fn run_realtime(&mut self, spin_us: u32) {
         let spin_ns = u64::from(spin_us) * 1000;
         let mut deadline = rt::now_ns() + self.period_ns;
         while !self.shared.stop.load(Ordering::Relaxed) {
-            rt::wait_until_ns(deadline, spin_ns);
-            let start = rt::now_ns();
-            self.shared
-                .stats
-                .record_lateness(start.saturating_sub(deadline));
-            self.tick_once();
-            deadline += self.period_ns;
-            deadline = self.skip_missed(deadline, rt::now_ns());
+            deadline = self.tick_on_deadline(deadline, spin_ns);
+        }
+        // Ramp the output to the safe duty on deadlines (no step at shutdown), bounded in
+        // time, then let the backend write its own safe state.
+        self.stage.enter_safe_state();
+        let max_ticks = (SHUTDOWN_RAMP_MAX_S / self.dt_s).ceil() as u64;
+        let mut n = 0;
+        while !self.stage.at_safe_duty() && n < max_ticks {
+            deadline = self.tick_on_deadline(deadline, spin_ns);
+            n += 1;
         }
         let _ = self.plant.safe_state();
+    }
+
+    /// Waits for `deadline_ns`, measures the lateness, runs one tick; returns the next
+    /// deadline (missed ones skipped).
+    fn tick_on_deadline(&mut self, deadline_ns: u64, spin_ns: u64) -> u64 {
+        rt::wait_until_ns(deadline_ns, spin_ns);
+        let start = rt::now_ns();
+        self.shared
+            .stats
+            .record_lateness(start.saturating_sub(deadline_ns));
+        self.tick_once();
+        self.skip_missed(deadline_ns + self.period_ns, rt::now_ns())
+    }
+
+    /// Runs `n` shutdown ticks without a clock: the ramp [`ControlLoop::run_realtime`] makes
+    /// on its way out. Returns the number of ticks the ramp took (at most `max_ticks`).
+    pub fn ramp_to_safe_ticks(&mut self, max_ticks: u64) -> u64 {
+        self.stage.enter_safe_state();
+        let mut n = 0;
+        while !self.stage.at_safe_duty() && n < max_ticks {
+            self.tick_once();
+            n += 1;
+        }
+        n
     }
 
     /// Starts the control thread: applies the real-time settings, then runs until stopped.
@@ -443,6 +474,43 @@ mod tests {
     }
 
     #[test]
+    fn shutdown_ramps_to_the_safe_duty_without_a_step() {
+        let (mut lp, mut ends) = make(100_000);
+        lp.run_ticks(15_000); // start-up ramp done
+        ends.commands
+            .push(ControlMsg {
+                seq: 1,
+                cmd: Command::Drive { duty: [0.9, 0.1] },
+            })
+            .unwrap();
+        lp.run_ticks(30_000);
+        let before = lp.stage().status().duty;
+        assert!((before[0] - 0.9).abs() < 1e-6 && (before[1] - 0.1).abs() < 1e-6);
+        let mut last = before;
+        let rate = StageConfig::default().safe_ramp_duty_per_s;
+        let mut ticks = 0;
+        while !lp.stage().at_safe_duty() && ticks < 30_000 {
+            lp.ramp_to_safe_ticks(1);
+            let d = lp.stage().status().duty;
+            for a in 0..2 {
+                assert!(
+                    (d[a] - last[a]).abs() <= rate * 1e-4 + 1e-12,
+                    "step {d:?} {last:?}"
+                );
+            }
+            last = d;
+            ticks += 1;
+        }
+        assert!(
+            lp.stage().at_safe_duty(),
+            "not at the safe duty after {ticks} ticks"
+        );
+        // 0.4 duty at 0.5 duty/s: 0.8 s = 8000 ticks.
+        assert!((7_900..=8_100).contains(&ticks), "{ticks} ticks");
+        assert_eq!(lp.stage().status().fault, None);
+    }
+
+    #[test]
     fn realtime_thread_runs_and_stops() {
         let (lp, ends) = make(1_000_000);
         let cfg = RtConfig {
@@ -459,5 +527,7 @@ mod tests {
         assert!(ticks >= 10, "only {ticks} ticks in 50 ms at 1 kHz");
         assert_eq!(lp.ticks, ticks);
         assert_eq!(ends.shared.stats.samples(), ticks);
+        // On its way out the loop ramped the output to the safe duty (no step at shutdown).
+        assert!(lp.stage().at_safe_duty(), "{:?}", lp.stage().status().duty);
     }
 }
