@@ -189,6 +189,37 @@ pub fn command_error(e: &CommandError) -> ErrorBody {
     )
 }
 
+/// Puts the numbers into an `out_of_range` refusal of a move: which axis, the target and
+/// the workspace, so a user sees at once what was refused (the stage's own message is fixed
+/// text, built without allocating on the control thread).
+fn explain_out_of_range(e: ErrorBody, target_um: &[Option<f64>; 2], ws: &Workspace) -> ErrorBody {
+    if e.code != ErrorCode::OutOfRange {
+        return e;
+    }
+    let outside: Vec<String> = target_um
+        .iter()
+        .enumerate()
+        .filter_map(|(a, t)| {
+            let t = (*t)?;
+            (!ws.contains(a, t)).then(|| {
+                format!(
+                    "{} target {t} µm is outside the workspace [{}, {}] µm",
+                    ["x", "y"][a],
+                    ws.min_um[a],
+                    ws.max_um[a]
+                )
+            })
+        })
+        .collect();
+    if outside.is_empty() {
+        return e;
+    }
+    ErrorBody::new(
+        ErrorCode::OutOfRange,
+        format!("{}; nothing moved", outside.join("; ")),
+    )
+}
+
 /// Per-connection state shared by its reader and its event pump.
 struct Conn {
     id: u64,
@@ -629,7 +660,10 @@ async fn run_command(
         Command::Move(p) => {
             let start = Instant::now();
             let target = p.target_um();
-            state.stage(StageCmd::Move { target_um: target }).await?;
+            state
+                .stage(StageCmd::Move { target_um: target })
+                .await
+                .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?;
             // The reply leaves the control thread a moment before the tick that applied the
             // command publishes its snapshot: judge only snapshots from later ticks.
             let applied_after = state.snapshot().ticks;
@@ -903,6 +937,23 @@ async fn snapshot_weights(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn out_of_range_moves_are_explained_with_numbers() {
+        let ws = Workspace::default();
+        let e = ErrorBody::new(ErrorCode::OutOfRange, "x target is outside the workspace");
+        let e = explain_out_of_range(e, &[Some(50.0), Some(3.0)], &ws);
+        assert_eq!(e.code, ErrorCode::OutOfRange);
+        assert_eq!(
+            e.message,
+            "x target 50 µm is outside the workspace [0.5, 18] µm; nothing moved"
+        );
+        let busy = ErrorBody::new(ErrorCode::Busy, "busy");
+        assert_eq!(
+            explain_out_of_range(busy.clone(), &[Some(50.0), None], &ws).message,
+            "busy"
+        );
+    }
 
     #[test]
     fn token_comparison() {
