@@ -410,6 +410,29 @@ fn train_and_track_events() {
 }
 
 #[test]
+fn train_variant_switches_the_nn_layout() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    let layout = |c: &mut Raw| c.ok("weights_get", json!({}))["variant"].clone();
+    assert_eq!(layout(&mut c), "two");
+    c.err(
+        "train",
+        json!({"budget_s": 1.0, "variant": "three"}),
+        "bad_request",
+    );
+    assert_eq!(layout(&mut c), "two", "a refused train changes nothing");
+    let r = c.ok("train", json!({"budget_s": 0.2, "variant": "one"}));
+    assert_eq!(r["fresh_layout"], true, "{r}");
+    let done = wait_for_event(&mut c, "train_done");
+    assert_eq!(done["reason"], "budget", "{done}");
+    assert_eq!(layout(&mut c), "one");
+    // The layout in use: trained further, not replaced.
+    let r = c.ok("train", json!({"budget_s": 0.2, "variant": "one"}));
+    assert_eq!(r["fresh_layout"], false, "{r}");
+    wait_for_event(&mut c, "train_done");
+}
+
+#[test]
 fn save_and_restart_with_weights() {
     use pas_core::compensator::Compensator;
     use pas_core::stage::StageConfig;

@@ -79,6 +79,14 @@ impl Variant {
             Variant::One => "one",
         }
     }
+
+    /// The protocol's layout.
+    pub const fn nn_variant(self) -> pas_core::compensator::NnVariant {
+        match self {
+            Variant::Two => pas_core::compensator::NnVariant::Two,
+            Variant::One => pas_core::compensator::NnVariant::One,
+        }
+    }
 }
 
 /// A validated action.

@@ -228,7 +228,8 @@ pub struct RawTrain {
     #[arg(long, value_enum, default_value_t = AxisSel::Both)]
     pub axis: AxisSel,
     /// Network layout: two 2-input nets (one per axis, eqs 6–7) or one 4-input 2-output net
-    /// (eq 5). Default: the daemon's configuration.
+    /// (eq 5). Default: the layout in use. Another layout than the one in use starts from
+    /// fresh, untrained weights.
     #[arg(long, value_enum)]
     pub variant: Option<VariantArg>,
 }

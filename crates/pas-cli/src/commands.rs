@@ -315,17 +315,21 @@ fn run_train(
     axes: Axes<bool>,
     variant: Option<Variant>,
 ) -> Result<(), CliError> {
-    if let Some(v) = variant {
-        check_variant(d, v)?;
-    }
     sigint::install();
-    d.request(
+    let started = d.request(
         "train",
         to_value(&TrainParams {
             budget_s: seconds,
             axes: axes_list(axes),
+            variant: variant.map(Variant::nn_variant),
         }),
     )?;
+    if started.get("fresh_layout").and_then(Value::as_bool) == Some(true) {
+        eprintln!(
+            "pas-cli: the daemon switched to the `{}` NN layout; training starts from untrained weights",
+            variant.map_or("?", Variant::as_str)
+        );
+    }
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut last_sse = json!([null, null]);
     let mut measurements = 0u64;
@@ -412,37 +416,6 @@ fn run_train(
     Ok(())
 }
 
-/// The protocol's `train` has no layout parameter: the layout is the daemon's configuration
-/// (`nn.variant`). `--variant` therefore checks that the daemon uses the requested layout and
-/// refuses to train otherwise, rather than silently training the other one.
-fn check_variant(d: &mut Daemon, v: Variant) -> Result<(), CliError> {
-    let doc = d.request("weights_get", Value::Null)?;
-    let found = find_variant(&doc);
-    match found.as_deref() {
-        Some(f) if f == v.as_str() => Ok(()),
-        Some(f) => Err(CliError::Failed(anyhow!(
-            "the daemon is configured for the `{f}` NN layout; restart it with nn.variant = \"{}\" to train that one",
-            v.as_str()
-        ))),
-        None => Err(CliError::Failed(anyhow!(
-            "the daemon's weights document does not say which NN layout it uses"
-        ))),
-    }
-}
-
-/// Finds the NN layout (`"two"` / `"one"`) in a weights document: a `variant` string at the
-/// top level or inside a `config`/`nn` object.
-fn find_variant(doc: &Value) -> Option<String> {
-    let direct = doc.get("variant");
-    let nested = ["config", "nn", "nn_config"]
-        .iter()
-        .find_map(|k| doc.get(k).and_then(|c| c.get("variant")));
-    direct
-        .or(nested)
-        .and_then(Value::as_str)
-        .map(str::to_ascii_lowercase)
-}
-
 fn run_watch(
     d: &mut Daemon,
     global: &Global,
@@ -519,19 +492,6 @@ mod tests {
         assert_eq!(civil_from_days(11_016), (2000, 2, 29));
         let n = default_record_name();
         assert!(pas_daemon::protocol::validate_file_name(&n).is_ok(), "{n}");
-    }
-
-    #[test]
-    fn variant_is_found_in_weights_documents() {
-        assert_eq!(
-            find_variant(&json!({"variant": "Two"})).as_deref(),
-            Some("two")
-        );
-        assert_eq!(
-            find_variant(&json!({"config": {"variant": "one"}})).as_deref(),
-            Some("one")
-        );
-        assert_eq!(find_variant(&json!({"x": 1})), None);
     }
 
     #[test]

@@ -196,6 +196,7 @@ pub fn run_until(
         plant_name,
         max_clients: cfg.max_clients,
         shutting_down: AtomicBool::new(false),
+        nn_seed: cfg.seed,
     });
 
     let runtime = tokio::runtime::Builder::new_multi_thread()

@@ -790,6 +790,11 @@ pub struct TrainParams {
     /// Axes to train (default both).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub axes: Option<Vec<AxisName>>,
+    /// NN layout to train: `"two"` (one 2-input net per axis, eqs 6–7) or `"one"` (a single
+    /// 4-input net, eq 5). Default: the layout in use. A layout other than the one in use
+    /// starts from fresh, untrained weights (the result says `fresh_layout: true`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<pas_core::compensator::NnVariant>,
 }
 
 impl Validate for TrainParams {

@@ -27,6 +27,7 @@ use crate::protocol::{
 use crate::recorder::{RecorderMsg, RecorderShared};
 use crate::state;
 use crate::triple;
+use pas_core::compensator::Compensator;
 use pas_core::stage::{Activity, Command as StageCmd, CommandError, StageEvent, Trajectory};
 use pas_core::weights::WeightsFile;
 use pas_core::Workspace;
@@ -85,6 +86,8 @@ pub struct ServerState {
     pub max_clients: usize,
     /// Set when shutdown begins.
     pub shutting_down: AtomicBool,
+    /// Seed of the initial hidden-layer weights when `train` switches the NN layout.
+    pub nn_seed: u64,
 }
 
 impl ServerState {
@@ -794,13 +797,25 @@ async fn run_command(
             ok(serde_json::to_value(r?).unwrap_or_default())
         }
         Command::Train(p) => {
+            let mut fresh_layout = false;
+            if let Some(variant) = p.variant {
+                let current = snapshot_weights(state).await?;
+                if current.config().variant != variant {
+                    // Another layout cannot inherit the weights in use: it starts untrained.
+                    let mut nn = *current.config();
+                    nn.variant = variant;
+                    let fresh = Compensator::new(&nn, state.nn_seed);
+                    state.stage(StageCmd::LoadWeights(Box::new(fresh))).await?;
+                    fresh_layout = true;
+                }
+            }
             state
                 .stage(StageCmd::StartTraining {
                     axes: axes_mask(&p.axes),
                     budget_s: p.budget_s,
                 })
                 .await?;
-            ok(json!({ "started": true, "budget_s": p.budget_s }))
+            ok(json!({ "started": true, "budget_s": p.budget_s, "fresh_layout": fresh_layout }))
         }
         Command::TrainStop => {
             state.stage(StageCmd::StopTraining).await?;
