@@ -249,7 +249,7 @@ fn calibrate_lffc() -> Axes<LffcConfig> {
     for _ in 0..200_000 {
         let t = stage.tick(plant.read_positions().ok(), DT);
         plant.write_duties(t.duty).unwrap();
-        if let Some(StageEvent::CalibrationDone { lffc }) = t.event {
+        if let Some(StageEvent::CalibrationDone { lffc, .. }) = t.event {
             return lffc;
         }
         if let Some(StageEvent::Fault(f)) = t.event {

@@ -21,7 +21,12 @@ fn default_lffc_matches_calibration_on_the_default_simulator() {
         let t = stage.tick(plant.read_positions().ok(), DT);
         plant.write_duties(t.duty).unwrap();
         match t.event {
-            Some(StageEvent::CalibrationDone { lffc }) => {
+            Some(StageEvent::CalibrationDone {
+                lffc,
+                applied,
+                max_error_um,
+            }) => {
+                assert!(applied, "not applied: servo error {max_error_um:?} µm");
                 measured = Some(lffc);
                 break;
             }

@@ -146,7 +146,7 @@ impl Bench {
         self.apply(Command::Calibrate)?;
         let mut lffc = None;
         self.run_until(120.0, |t| {
-            if let Some(StageEvent::CalibrationDone { lffc: l }) = t.event {
+            if let Some(StageEvent::CalibrationDone { lffc: l, .. }) = t.event {
                 lffc = Some(l);
                 true
             } else {

@@ -63,8 +63,10 @@
 //! `average_s` → `dv_min`; then up to `b_max` — approached from below, on the branch from
 //! `b_min` — settle, average → `dv_max`. By return-point memory the loop closes, so the pair
 //! is the same whatever the history before the procedure. The new LFFC is used from then on
-//! and reported in [`StageEvent::CalibrationDone`] (a result with a duty outside [0, 1] is
-//! reported but not used).
+//! and reported in [`StageEvent::CalibrationDone`]. A result is reported but not used
+//! (`applied: false`) when a boundary was not held within `calibrate.reach_tolerance_um`
+//! while averaging (a stroke too short or a saturated driver would otherwise measure the
+//! duty limit) or a line is invalid.
 //!
 //! # Default PI gains
 //! See [`crate::pi::PiConfig::default`].
@@ -94,6 +96,10 @@ pub struct CalibrateConfig {
     pub settle_s: f64,
     /// Averaging window of the duty at each boundary, s.
     pub average_s: f64,
+    /// Largest |reference − position| allowed during the averaging window, µm. A boundary
+    /// the servo did not hold (a stroke too short, a saturated driver) would measure the
+    /// duty limit instead of the boundary's duty; such a calibration is not applied.
+    pub reach_tolerance_um: f64,
 }
 
 impl Default for CalibrateConfig {
@@ -103,6 +109,8 @@ impl Default for CalibrateConfig {
         CalibrateConfig {
             settle_s: 0.5,
             average_s: 0.2,
+            // Eight encoder counts: well above noise, far below a missed boundary.
+            reach_tolerance_um: 0.5,
         }
     }
 }
@@ -215,6 +223,7 @@ impl StageConfig {
         for (name, v) in [
             ("calibrate.settle_s", c.settle_s),
             ("calibrate.average_s", c.average_s),
+            ("calibrate.reach_tolerance_um", c.reach_tolerance_um),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(format!("{name} must be finite and >= 0, got {v}"));
@@ -392,10 +401,16 @@ pub enum StageEvent {
         /// The last reported SSE per axis.
         sse: Axes<f64>,
     },
-    /// Calibration finished and the LFFC was updated.
+    /// Calibration finished; the LFFC was updated if `applied`.
     CalibrationDone {
         /// The measured boundary pairs.
         lffc: Axes<LffcConfig>,
+        /// Whether the measurement was used: every boundary held within
+        /// `calibrate.reach_tolerance_um` and both lines valid. Otherwise the LFFC in use
+        /// stays.
+        applied: bool,
+        /// Largest |reference − position| while averaging at the boundaries, per axis, µm.
+        max_error_um: Axes<f64>,
     },
     /// A fault was latched.
     Fault(FaultKind),
@@ -549,6 +564,8 @@ struct Calibration {
     duty_sum: Axes<f64>,
     samples: u64,
     dv_min: Axes<f64>,
+    /// Largest |reference − position| seen while averaging, per axis, over both boundaries.
+    max_error_um: Axes<f64>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -941,6 +958,7 @@ impl Stage {
                     duty_sum: [0.0; AXES],
                     samples: 0,
                     dv_min: [0.0; AXES],
+                    max_error_um: [0.0; AXES],
                 });
                 self.plan_cal_leg(CalLeg::ToMax);
                 self.activity = Activity::Calibrating;
@@ -1160,6 +1178,8 @@ impl Stage {
                         if measuring && cal.t_s < settled_at + cal_cfg.average_s {
                             for axis in 0..AXES {
                                 cal.duty_sum[axis] += self.ctrl[axis].last_duty();
+                                let e = (self.reference_um[axis] - self.position_um[axis]).abs();
+                                cal.max_error_um[axis] = cal.max_error_um[axis].max(e);
                             }
                             cal.samples += 1;
                         } else {
@@ -1183,7 +1203,7 @@ impl Stage {
                                             dv_max: cal.duty_sum[axis] / n,
                                         };
                                     }
-                                    finished = Some(lffc);
+                                    finished = Some((lffc, cal.max_error_um));
                                 }
                             }
                         }
@@ -1192,8 +1212,9 @@ impl Stage {
                 if let Some(leg) = next {
                     self.plan_cal_leg(leg);
                 }
-                if let Some(lffc) = finished {
-                    let valid = lffc.iter().all(|l| l.validate().is_ok());
+                if let Some((lffc, max_error_um)) = finished {
+                    let reached = (0..AXES).all(|a| max_error_um[a] <= cal_cfg.reach_tolerance_um);
+                    let valid = reached && lffc.iter().all(|l| l.validate().is_ok());
                     if valid {
                         for axis in 0..AXES {
                             self.ctrl[axis].set_lffc(lffc[axis]);
@@ -1201,7 +1222,11 @@ impl Stage {
                     }
                     self.calibration = None;
                     self.activity = Activity::Idle;
-                    self.events.push(StageEvent::CalibrationDone { lffc });
+                    self.events.push(StageEvent::CalibrationDone {
+                        lffc,
+                        applied: valid,
+                        max_error_um,
+                    });
                 }
             }
         }
@@ -1746,7 +1771,10 @@ mod tests {
         let lffc = ev
             .iter()
             .find_map(|e| match e {
-                StageEvent::CalibrationDone { lffc } => Some(*lffc),
+                StageEvent::CalibrationDone { lffc, applied, .. } => {
+                    assert!(*applied);
+                    Some(*lffc)
+                }
                 _ => None,
             })
             .expect("CalibrationDone");
@@ -1762,6 +1790,34 @@ mod tests {
             );
         }
         assert_eq!(s.status().lffc, lffc);
+    }
+
+    #[test]
+    fn calibration_that_cannot_reach_a_boundary_is_not_applied() {
+        let (mut s, mut p) = started();
+        let before = s.status().lffc;
+        s.apply(Command::Calibrate).unwrap();
+        let mut done = None;
+        for _ in 0..60_000 {
+            let t = s.tick(Some(p.position_um), DT);
+            if let Some(StageEvent::CalibrationDone {
+                applied,
+                max_error_um,
+                ..
+            }) = t.event
+            {
+                done = Some((applied, max_error_um));
+            }
+            p.step(t.duty);
+            // X's stroke ends at 12 µm: the upper boundary (16 µm) cannot be held.
+            p.position_um[0] = p.position_um[0].min(12.0);
+        }
+        let (applied, max_error_um) = done.expect("CalibrationDone");
+        assert!(!applied);
+        assert!(max_error_um[0] > 3.0, "{max_error_um:?}");
+        assert!(max_error_um[1] < 0.5, "{max_error_um:?}");
+        assert_eq!(s.status().lffc, before, "the LFFC in use stays");
+        assert_eq!(s.status().activity, Activity::Idle);
     }
 
     #[test]

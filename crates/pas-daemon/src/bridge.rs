@@ -86,7 +86,14 @@ pub fn event_line(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> EventL
             "train_done",
             json!({ "reason": reason.as_str(), "sse": sse }),
         ),
-        StageEvent::CalibrationDone { lffc } => ("calibration_done", json!({ "lffc": lffc })),
+        StageEvent::CalibrationDone {
+            lffc,
+            applied,
+            max_error_um,
+        } => (
+            "calibration_done",
+            json!({ "lffc": lffc, "applied": applied, "max_error_um": max_error_um }),
+        ),
         StageEvent::Fault(kind) => ("fault", json!({ "fault": kind.as_str() })),
         StageEvent::ModeChanged(mode) => ("mode_changed", json!({ "mode": mode })),
     };

@@ -915,13 +915,29 @@ async fn run_command(
                 timeout,
                 "the calibration",
                 |e| match e {
-                    StageEvent::CalibrationDone { lffc } => Some(*lffc),
+                    StageEvent::CalibrationDone {
+                        lffc,
+                        applied,
+                        max_error_um,
+                    } => Some((*lffc, *applied, *max_error_um)),
                     _ => None,
                 },
                 |_| false,
             )
             .await?;
-            ok(json!({ "lffc": lffc }))
+            let (lffc, applied, max_error_um) = lffc;
+            if !applied {
+                return Err(ErrorBody::new(
+                    ErrorCode::OutOfRange,
+                    format!(
+                        "calibration not applied: the servo did not hold the boundaries \
+                         (largest error x {:.3} µm, y {:.3} µm) or a measured line is invalid \
+                         ({lffc:?}); the LFFC in use is unchanged",
+                        max_error_um[0], max_error_um[1]
+                    ),
+                ));
+            }
+            ok(json!({ "lffc": lffc, "applied": true, "max_error_um": max_error_um }))
         }
         Command::Subscribe(p) => {
             let mhz = (p.rate_hz * 1000.0).round().max(1.0) as u64;
