@@ -66,6 +66,11 @@ fn python_check(path: &Path) {
         .map(|s| s.success())
         .unwrap_or(false);
     if !have {
+        // CI installs the package (.ci/run), so there a missing reader is a failure, not a skip.
+        assert!(
+            std::env::var_os("CI").is_none(),
+            "CI is set but python3 cannot import mcap.reader"
+        );
         eprintln!("python3 with the mcap package not found; skipping the Python reader check");
         return;
     }
