@@ -106,7 +106,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             let doc = d.request("weights_get", Value::Null)?;
             let mut text = serde_json::to_string_pretty(&doc).map_err(anyhow::Error::from)?;
             text.push('\n');
-            crate::fsutil::write_atomic(&path, text.as_bytes())
+            pas_daemon::state::write_file_atomic(&path, text.as_bytes())
                 .with_context(|| format!("writing {}", path.display()))?;
             let r = json!({"path": path.display().to_string(), "bytes": text.len()});
             report(global, &r, || {

@@ -15,7 +15,6 @@
 //! - [`daemon`] — the connection ([`pas_daemon::client::Client`]) and its error mapping.
 //! - [`commands`] — the daemon commands: requests built from the protocol's types, output.
 //! - [`output`] — human renderings of results.
-//! - [`fsutil`] — atomic host file writes.
 //! - [`sigint`] — Ctrl-C as a flag for `train` and `watch`.
 //! - [`experiment`] — `experiment`: the paper's experiments on the simulated stage.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
@@ -43,7 +42,6 @@ pub mod daemon;
 pub mod error;
 pub mod experiment;
 pub mod figure;
-pub mod fsutil;
 pub mod output;
 pub mod plot;
 pub mod sigint;
