@@ -8,54 +8,13 @@
 
 use pas_core::stage::{Command, FaultKind, Stage, StageConfig};
 use pas_core::{Axes, Mode, AXES};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
-struct Counting;
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static COUNT: Cell<u64> = const { Cell::new(0) };
-}
-
-fn note() {
-    // `try_with`: the thread-locals may be gone while a thread shuts down.
-    let _ = COUNTING.try_with(|c| {
-        if c.get() {
-            let _ = COUNT.try_with(|n| n.set(n.get() + 1));
-        }
-    });
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note();
-        System.alloc(layout)
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        note();
-        System.alloc_zeroed(layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note();
-        System.realloc(ptr, layout, new_size)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        note();
-        System.dealloc(ptr, layout)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: pas_testkit::CountingAlloc = pas_testkit::CountingAlloc;
 
 /// Counts the allocations (and frees) `f` makes on this thread.
 fn count<F: FnOnce()>(f: F) -> u64 {
-    COUNT.with(|n| n.set(0));
-    COUNTING.with(|c| c.set(true));
-    f();
-    COUNTING.with(|c| c.set(false));
-    COUNT.with(|n| n.get())
+    let ((), c) = pas_testkit::count(f);
+    c.allocs + c.frees
 }
 
 const DT: f64 = 1e-4;
@@ -176,9 +135,6 @@ fn stage_and_training_ticks_do_not_allocate() {
     assert!(!stage.status().servo);
     assert_eq!(n, 0, "fault ticks allocated {n} times");
 
-    // The counter does count: one Box is one allocation.
-    let n = count(|| {
-        std::hint::black_box(Box::new(1u8));
-    });
-    assert!(n >= 1);
+    // The counter does count: one Box is one allocation and one free.
+    pas_testkit::assert_counts();
 }

@@ -2,64 +2,21 @@
 //! `ControlLoop` with the simulated plant, commands arriving through the ring, recording on,
 //! a move and a trajectory in progress — and zero allocations (or frees) after warm-up.
 //!
-//! Only allocations made on the thread under test are counted, so the test harness's own
-//! threads cannot disturb the count.
+//! Only allocations made on the thread under test are counted (`pas_testkit`'s per-thread
+//! counters), so the other tests of this file, running in parallel, cannot disturb the count.
 
 use pas_core::stage::{Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory};
 use pas_daemon::control::{ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicU64, Ordering};
-
-struct Counting;
-
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-static FREES: AtomicU64 = AtomicU64::new(0);
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-fn counting() -> bool {
-    COUNTING.try_with(|c| c.get()).unwrap_or(false)
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if counting() {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        System.alloc(layout)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if counting() {
-            FREES.fetch_add(1, Ordering::Relaxed);
-        }
-        System.dealloc(ptr, layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if counting() {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        System.realloc(ptr, layout, new_size)
-    }
-}
+use std::sync::atomic::Ordering;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: pas_testkit::CountingAlloc = pas_testkit::CountingAlloc;
 
+/// Runs `f`; its result and the allocations and frees it made on this thread.
 fn measure<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
-    let a0 = ALLOCS.load(Ordering::Relaxed);
-    let f0 = FREES.load(Ordering::Relaxed);
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    (
-        r,
-        ALLOCS.load(Ordering::Relaxed) - a0,
-        FREES.load(Ordering::Relaxed) - f0,
-    )
+    let (r, c) = pas_testkit::count(f);
+    (r, c.allocs, c.frees)
 }
 
 /// The real control loop at 10 kHz on the default simulator and stage.
@@ -81,8 +38,7 @@ fn control_loop(seed: u64, sample_ring: usize) -> (ControlLoop, ControlEnds) {
 #[test]
 fn control_loop_body_does_not_allocate() {
     // The counter works (so a zero below means something).
-    let (v, allocs, _) = measure(|| vec![1u8; 16]);
-    assert_eq!((v.len(), allocs), (16, 1));
+    pas_testkit::assert_counts();
 
     let (mut lp, mut ends) = control_loop(11, 1 << 16);
     ends.shared

@@ -4,49 +4,15 @@
 use pas_plant::device::{DeviceAxisConfig, DeviceConfig, DevicePlant};
 use pas_plant::sim::{SimConfig, SimPlant};
 use pas_plant::Plant;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::fs;
 
-struct Counting;
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = COUNTING.try_with(|c| {
-            if c.get() {
-                ALLOCATIONS.with(|a| a.set(a.get() + 1));
-            }
-        });
-        System.alloc(layout)
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        System.dealloc(ptr, layout)
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = COUNTING.try_with(|c| {
-            if c.get() {
-                ALLOCATIONS.with(|a| a.set(a.get() + 1));
-            }
-        });
-        System.realloc(ptr, layout, new_size)
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: pas_testkit::CountingAlloc = pas_testkit::CountingAlloc;
 
-/// Allocations made by `f` on this thread.
+/// Allocations (and frees) made by `f` on this thread.
 fn allocations(f: impl FnOnce()) -> u64 {
-    ALLOCATIONS.with(|a| a.set(0));
-    COUNTING.with(|c| c.set(true));
-    f();
-    COUNTING.with(|c| c.set(false));
-    ALLOCATIONS.with(|a| a.get())
+    let ((), c) = pas_testkit::count(f);
+    c.allocs + c.frees
 }
 
 fn ticks(p: &mut impl Plant, n: usize) {
@@ -61,7 +27,7 @@ fn ticks(p: &mut impl Plant, n: usize) {
 #[test]
 fn simulator_ticks_do_not_allocate() {
     // The counter counts (so the zero below means something).
-    assert_eq!(allocations(|| drop(std::hint::black_box(Box::new(1u8)))), 1);
+    pas_testkit::assert_counts();
     let mut p = SimPlant::new(&SimConfig::default(), 1e-4, 3);
     ticks(&mut p, 100); // warm up
     assert_eq!(allocations(|| ticks(&mut p, 20_000)), 0);
