@@ -24,7 +24,6 @@
 mod common;
 
 use common::Daemon;
-use std::net::TcpListener;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
@@ -63,13 +62,16 @@ fn cli_path() -> &'static PathBuf {
     })
 }
 
-/// A loopback port nobody listens on (bound, then released).
-fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .expect("bind 127.0.0.1:0")
-        .local_addr()
-        .unwrap()
-        .port()
+/// A loopback address nobody listens on, reserved for as long as the returned socket lives:
+/// the port is bound (without `SO_REUSEADDR`) but never listened on, so a connect is refused
+/// and no parallel test can take the port meanwhile (a port bound, released and reused could
+/// be).
+fn refused_addr() -> (tokio::net::TcpSocket, std::net::SocketAddr) {
+    let sock = tokio::net::TcpSocket::new_v4().expect("a TCP socket");
+    sock.bind("127.0.0.1:0".parse().unwrap())
+        .expect("bind 127.0.0.1:0");
+    let addr = sock.local_addr().unwrap();
+    (sock, addr)
 }
 
 /// What one `pas-cli` run produced.
@@ -166,8 +168,8 @@ fn usage_errors_exit_2() {
 
 #[test]
 fn no_daemon_exits_3() {
-    let addr = format!("127.0.0.1:{}", free_port());
-    let out = cli(Some(&addr), &["status"], SHORT);
+    let (_reserved, addr) = refused_addr();
+    let out = cli(Some(&addr.to_string()), &["status"], SHORT);
     out.assert_one_line_error(3);
     assert!(out.stderr.contains("cannot connect"), "{}", out.stderr);
 }

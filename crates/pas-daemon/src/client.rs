@@ -483,13 +483,12 @@ mod tests {
 
     #[test]
     fn connect_failure_is_a_connect_error() {
-        // Bind then drop to get a port nobody listens on.
-        let port = TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let err = Client::connect(("127.0.0.1", port), &ClientOptions::default()).unwrap_err();
+        // A port bound but never listened on: refused, and reserved while `sock` lives (a
+        // port bound, released and reused could be taken by a parallel test meanwhile).
+        let sock = tokio::net::TcpSocket::new_v4().unwrap();
+        sock.bind("127.0.0.1:0".parse().unwrap()).unwrap();
+        let addr = sock.local_addr().unwrap();
+        let err = Client::connect(addr, &ClientOptions::default()).unwrap_err();
         assert!(matches!(err, ClientError::Connect { .. }), "{err:?}");
     }
 }
