@@ -6,8 +6,8 @@
 //! - `no_daemon_exits_3` — nobody listening: exit 3, one line.
 //! - `session_status_move_record_plot` — `status --json` fields, `move --wait`, an
 //!   out-of-range move (exit 1, one line), a wait that times out (exit 1), a recording made during a move, `plot` of it to
-//!   PNG, and the recording read with the Python `mcap` package, every message checked
-//!   against its channel's JSON Schema.
+//!   PNG, and the recording read with the Python `mcap` package (provisioned by
+//!   `tests/common/python.rs`), every message checked against its channel's JSON Schema.
 //! - `token_file_authenticates` — a daemon with a token: no token or a wrong one exit 3, the
 //!   right one works.
 //! - `python_example_client_moves_the_stage` — `examples/python/pas_client.py` (standard
@@ -337,12 +337,16 @@ fn session_status_move_record_plot() {
     assert!(bytes.len() > 10_000);
 
     // A standard reader opens it and every message matches its schema.
-    let py = Command::new("python3")
+    let Some(python) = common::python::mcap_python("the recording's Python schema check") else {
+        return;
+    };
+    let py = python
+        .command()
         .arg("-c")
         .arg(PY_CHECK_MCAP)
         .arg(&rec)
         .output()
-        .expect("python3 (with the `mcap` package; .ci/run installs it)");
+        .expect("python3");
     assert!(
         py.status.success(),
         "python mcap check failed: {}",

@@ -2,8 +2,8 @@
 //!
 //! - `sigterm_finishes_recording_and_exits_0` — a recording open during a move, SIGTERM:
 //!   exit 0, the file has a summary (finished), samples evenly spaced at the loop period on
-//!   `/pas/sample`, accepted commands on `/pas/event`; read with the `mcap` crate and, when
-//!   python3 has the `mcap` package (`.ci/run` installs it), with Python too.
+//!   `/pas/sample`, accepted commands on `/pas/event`; read with the `mcap` crate and with the
+//!   Python `mcap` package (provisioned by `tests/common/python.rs`).
 //! - `record_stop_returns_path_and_counts` — `record_stop` returns the full path inside the
 //!   record directory and the number of samples; an existing name is not overwritten.
 //! - `sigkill_leaves_a_file_readable_to_the_last_flush` — the periodic flush works.
@@ -60,20 +60,9 @@ fn read_mcap(path: &Path, tolerate_truncation: bool) -> (usize, Vec<Value>, Vec<
 }
 
 fn python_check(path: &Path) {
-    let have = std::process::Command::new("python3")
-        .args(["-c", "import mcap.reader"])
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if !have {
-        // CI installs the package (.ci/run), so there a missing reader is a failure, not a skip.
-        assert!(
-            std::env::var_os("CI").is_none(),
-            "CI is set but python3 cannot import mcap.reader"
-        );
-        eprintln!("python3 with the mcap package not found; skipping the Python reader check");
+    let Some(python) = common::python::mcap_python("the Python mcap reader check") else {
         return;
-    }
+    };
     let script = r#"
 import json, sys
 from mcap.reader import make_reader
@@ -89,7 +78,8 @@ with open(sys.argv[1], "rb") as f:
         counts[channel.topic] = counts.get(channel.topic, 0) + 1
     print(json.dumps(counts))
 "#;
-    let out = std::process::Command::new("python3")
+    let out = python
+        .command()
         .args(["-c", script])
         .arg(path)
         .output()

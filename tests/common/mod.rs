@@ -7,6 +7,8 @@
 //! crate as a library does not build its binary.
 #![allow(dead_code)]
 
+pub mod python;
+
 use serde_json::Value;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{SocketAddr, TcpStream};
