@@ -59,6 +59,21 @@ fn read_mcap(path: &Path, tolerate_truncation: bool) -> (usize, Vec<Value>, Vec<
     (samples, events, times)
 }
 
+/// Waits (bounded) until `status` reports at least `n` samples written to the open
+/// recording; returns the count seen.
+fn samples_written_at_least(c: &mut common::Raw, n: u64) -> u64 {
+    common::wait_until(&format!("{n} samples written"), || {
+        let w = c.ok("status", json!({}))["recording"]["samples_written"]
+            .as_u64()
+            .expect("recording.samples_written");
+        if w >= n {
+            Ok(w)
+        } else {
+            Err(w)
+        }
+    })
+}
+
 fn python_check(path: &Path) {
     let Some(python) = common::python::mcap_python("the Python mcap reader check") else {
         return;
@@ -108,7 +123,8 @@ fn sigterm_finishes_recording_and_exits_0() {
     );
     c.ok("servo", json!({"on": true}));
     c.ok("move", json!({"x_um": 9.0, "y_um": 4.0}));
-    std::thread::sleep(Duration::from_millis(400));
+    // At least 2000 samples (0.2 s of loop time) written before the signal.
+    let before = samples_written_at_least(&mut c, 2000);
     let status = d.stop_with(libc::SIGTERM);
     assert_eq!(status.code(), Some(0), "stderr:\n{}", d.stderr());
     // The connection got a shutdown event, then end of stream.
@@ -127,7 +143,10 @@ fn sigterm_finishes_recording_and_exits_0() {
         .expect("the recording was finished (has a summary)");
     assert!(summary.stats.is_some());
     let (samples, events, times) = read_mcap(Path::new(&path), false);
-    assert!(samples > 1000, "only {samples} samples in 400 ms at 10 kHz");
+    assert!(
+        samples as u64 >= before,
+        "the finished file has {samples} samples, {before} were written before SIGTERM"
+    );
     for w in times.windows(2) {
         assert!(
             ((w[1] - w[0]) - 1e-4).abs() < 1e-9,
@@ -154,15 +173,15 @@ fn record_stop_returns_path_and_counts() {
     c.err("record_stop", json!({}), "bad_request");
     c.ok("record_start", json!({"name": "a.mcap", "decimation": 10}));
     c.err("record_start", json!({"name": "b"}), "busy");
-    std::thread::sleep(Duration::from_millis(300));
+    samples_written_at_least(&mut c, 100);
     let r = c.ok("record_stop", json!({}));
     let path = r["path"].as_str().unwrap();
     assert_eq!(Path::new(path), d.dir.path().join("rec").join("a.mcap"));
     let written = r["samples_written"].as_u64().unwrap();
     assert_eq!(r["dropped_samples"], 0, "{r}");
+    assert!(written >= 100, "{r}");
     let (samples, _, times) = read_mcap(Path::new(path), false);
     assert_eq!(samples as u64, written);
-    assert!(samples > 100, "{samples}");
     for w in times.windows(2) {
         assert!(((w[1] - w[0]) - 1e-3).abs() < 1e-9, "decimation 10: {w:?}");
     }
@@ -176,17 +195,30 @@ fn record_stop_returns_path_and_counts() {
 fn sigkill_leaves_a_file_readable_to_the_last_flush() {
     let mut d = Daemon::start(&[]);
     let mut c = d.connect();
-    let path = c.ok("record_start", json!({"name": "killed"}))["path"]
+    // 10 samples per second of loop time: far too few to fill an MCAP chunk (768 KiB) in the
+    // test's time, so they become readable only by the recorder's periodic flush (every
+    // 0.5 s, wall clock).
+    let path = c.ok(
+        "record_start",
+        json!({"name": "killed", "decimation": 1000}),
+    )["path"]
         .as_str()
         .unwrap()
         .to_string();
-    // Flushes every 0.5 s: after 1.3 s at least two chunks are on disk.
-    std::thread::sleep(Duration::from_millis(1300));
+    samples_written_at_least(&mut c, 10);
+    let readable = common::wait_until("10 samples readable from the open recording", || {
+        let n = read_mcap(Path::new(&path), true).0;
+        if n >= 10 {
+            Ok(n)
+        } else {
+            Err(n)
+        }
+    });
     let st = d.stop_with(libc::SIGKILL);
     assert!(st.code().is_none());
     let (samples, _, _) = read_mcap(Path::new(&path), true);
     assert!(
-        samples >= 4000,
-        "only {samples} samples readable after a kill"
+        samples >= readable,
+        "only {samples} samples readable after a kill, {readable} before it"
     );
 }

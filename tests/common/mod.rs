@@ -332,3 +332,19 @@ pub fn xy(v: &Value) -> [f64; 2] {
         v[1].as_f64().expect("number"),
     ]
 }
+
+/// Polls `probe` (every 10 ms, for at most [`WAIT`]) until it returns `Some`; panics naming
+/// `what` and the last value seen otherwise. The condition-based wait the tests use instead
+/// of sleeping for a wall-clock time and asserting on what happened meanwhile.
+pub fn wait_until<T, S: std::fmt::Debug>(what: &str, mut probe: impl FnMut() -> Result<T, S>) -> T {
+    let deadline = Instant::now() + WAIT;
+    loop {
+        match probe() {
+            Ok(v) => return v,
+            Err(last) if Instant::now() > deadline => {
+                panic!("{what}: not within {WAIT:?}; last seen {last:?}")
+            }
+            Err(_) => std::thread::sleep(Duration::from_millis(10)),
+        }
+    }
+}
