@@ -406,7 +406,11 @@ fn train_and_track_events() {
     let done = wait_for_event(&mut c, "track_done");
     let max = xy(&done["max_error_um"]);
     let rms = xy(&done["rms_error_um"]);
-    assert!(max[0] > 0.0 && max[0] < 10.0 && rms[0] <= max[0], "{done}");
+    // The PI follows a 3 µm, 4 Hz sine to about 1.6 µm max / 0.6 µm RMS; a stage that stays
+    // at the centre has 3 µm max / 2.1 µm RMS. The untracked y axis holds its position.
+    assert!(max[0] > 0.0 && max[0] < 2.25, "x max error: {done}");
+    assert!(rms[0] > 0.0 && rms[0] < 1.2, "x RMS error: {done}");
+    assert!(max[1] < 0.5, "y (not tracked) moved: {done}");
 }
 
 #[test]
