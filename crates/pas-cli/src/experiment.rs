@@ -1115,6 +1115,25 @@ mod tests {
         for axis in 0..2 {
             assert!(c(Mode::PiLffc).max_error_um[axis] < c(Mode::Pi).max_error_um[axis]);
         }
+        // Training helps: 10 s of (simulated) training with this seed take the NN's circle
+        // error well below the LFFC's alone (max -33% / -37%, RMS -56% / -47% at the time of
+        // writing; an NN that learnt nothing adds nothing to the LFFC).
+        let (lffc, nn) = (c(Mode::PiLffc), c(Mode::PiNn));
+        assert_eq!(nn.trained_s.map(f64::round), Some(10.0), "{nn:?}");
+        for axis in 0..2 {
+            assert!(
+                nn.max_error_um[axis] < 0.85 * lffc.max_error_um[axis],
+                "axis {axis}: pi-nn max error {:?} vs pi-lffc {:?}",
+                nn.max_error_um,
+                lffc.max_error_um
+            );
+            assert!(
+                nn.rms_error_um[axis] < 0.75 * lffc.rms_error_um[axis],
+                "axis {axis}: pi-nn RMS error {:?} vs pi-lffc {:?}",
+                nn.rms_error_um,
+                lffc.rms_error_um
+            );
+        }
         let md = std::fs::read_to_string(dir.path().join("results.md")).unwrap();
         for section in ["Fig. 4", "Fig. 5", "Fig. 7", "Figs. 9–10", "Figs. 11–12"] {
             assert!(md.contains(&format!("## {section}")), "{section}");
