@@ -14,7 +14,7 @@
 //!   library only) connects, moves with wait, and reports the settled position.
 //! - `train_save_restart_track` — `train` on the live loop with SSE falling, `save w.json`,
 //!   a daemon restarted with `--weights w.json` reports trained, and circle tracking in
-//!   `pi-nn` beats `pi`.
+//!   `pi-nn` beats `pi-lffc` (the NN adds to the LFFC) and `pi` by a margin.
 //!
 //! The daemon is started with the shared helpers of `tests/common` (free loopback port,
 //! scratch directory, a config tolerant of a loaded test machine). The `pas-cli` binary is
@@ -293,7 +293,9 @@ fn session_status_move_record_plot() {
     assert_eq!(out.code, 0, "{} {}", out.stdout, out.stderr);
     let m = out.json();
     assert_eq!(m["settled"], true, "{m}");
-    assert!(m["elapsed_s"].as_f64().unwrap() > 0.0, "{m}");
+    // The jerk-limited profile of this move takes about 1 s of loop time, and the loop runs
+    // no faster than real time (a lower bound on wall time holds on a loaded machine).
+    assert!(m["elapsed_s"].as_f64().unwrap() >= 0.5, "{m}");
     let pos = m["position_um"].as_array().unwrap();
     assert!((pos[0].as_f64().unwrap() - 10.0).abs() < 0.2, "{m}");
     assert!((pos[1].as_f64().unwrap() - 6.0).abs() < 0.2, "{m}");
@@ -440,15 +442,20 @@ fn train_save_restart_track() {
         let addr_s = d.addr.to_string();
         let addr = Some(addr_s.as_str());
         assert_eq!(cli(addr, &["servo", "on"], SHORT).code, 0);
+        // 12 s of loop time (about 340 measurements per second); the time limit only guards
+        // against a hang: the loop skips the ticks a loaded machine makes it miss, so loop
+        // time may run well behind wall time.
         let out = cli(
             addr,
-            &["--json", "train", "--seconds", "25"],
-            Duration::from_secs(120),
+            &["--json", "train", "--seconds", "12"],
+            Duration::from_secs(300),
         );
         assert_eq!(out.code, 0, "{}", out.stderr);
         let t = out.json();
         assert_eq!(t["sse"].as_array().map(Vec::len), Some(2), "{t}");
-        assert!(t["measurements"].as_u64().unwrap() > 0, "{t}");
+        assert_eq!(t["reason"], "budget", "{t}");
+        let measurements = t["measurements"].as_u64().unwrap();
+        assert!(measurements >= 12 * 200, "{t}");
         let reports = sse_reports(&out.stderr);
         assert!(reports.len() >= 4, "progress reports: {}", out.stderr);
         let sum = |r: &[(f64, f64)]| r.iter().map(|(x, y)| x + y).sum::<f64>() / r.len() as f64;
@@ -470,8 +477,8 @@ fn train_save_restart_track() {
     let s = cli(addr, &["--json", "status"], SHORT).json();
     assert_eq!(s["trained"], true, "{s}");
 
-    let mut max_err = Vec::new();
-    for mode in ["pi", "pi-nn"] {
+    let mut errors = Vec::new();
+    for mode in ["pi", "pi-lffc", "pi-nn"] {
         let out = cli(addr, &["mode", mode], SHORT);
         assert_eq!(out.code, 0, "mode {mode}: {}", out.stderr);
         assert_eq!(cli(addr, &["servo", "on"], SHORT).code, 0);
@@ -488,25 +495,29 @@ fn train_save_restart_track() {
                 "--cycles",
                 "2",
             ],
-            Duration::from_secs(30),
+            Duration::from_secs(60),
         );
         assert_eq!(out.code, 0, "track in {mode}: {}", out.stderr);
         let r = out.json();
-        let m: Vec<f64> = r["max_error_um"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .map(|v| v.as_f64().unwrap())
-            .collect();
-        assert!(r["rms_error_um"].as_array().is_some(), "{r}");
-        max_err.push(m);
+        errors.push((
+            common::xy(&r["max_error_um"]),
+            common::xy(&r["rms_error_um"]),
+        ));
     }
+    // The trained NN adds to what the LFFC alone does (after 12 s about 2.0 / 1.9 µm max and
+    // 0.8 / 0.7 µm RMS for pi-nn; 2.4 / 2.5 and 1.2 / 1.2 for pi-lffc; 4.1 and 2.3 for pi):
+    // an NN that learnt nothing leaves pi-nn at pi-lffc's error.
+    let [(pi_max, _), (lffc_max, lffc_rms), (nn_max, nn_rms)] = errors[..] else {
+        unreachable!()
+    };
     for axis in 0..2 {
         assert!(
-            max_err[1][axis] < max_err[0][axis],
-            "pi-nn max error {:?} does not beat pi {:?}",
-            max_err[1],
-            max_err[0]
+            lffc_max[axis] < pi_max[axis] && nn_max[axis] < 0.75 * pi_max[axis],
+            "max errors: pi {pi_max:?}, pi-lffc {lffc_max:?}, pi-nn {nn_max:?}"
+        );
+        assert!(
+            nn_rms[axis] < 0.8 * lffc_rms[axis],
+            "RMS errors: pi-lffc {lffc_rms:?}, pi-nn {nn_rms:?}"
         );
     }
 }

@@ -520,11 +520,20 @@ mod tests {
         };
         let (h, st) = lp.spawn(cfg).unwrap();
         assert_eq!(st.timer_slack_ns, Some(1));
-        std::thread::sleep(std::time::Duration::from_millis(50));
+        // Runs: ticks are counted (a bounded wait for 10 of them, not a sleep).
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+        while ends.shared.stats.ticks() < 10 {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "only {} ticks in 20 s at 1 kHz",
+                ends.shared.stats.ticks()
+            );
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
         ends.shared.stop.store(true, Ordering::Relaxed);
         let lp = h.join().unwrap();
         let ticks = ends.shared.stats.ticks();
-        assert!(ticks >= 10, "only {ticks} ticks in 50 ms at 1 kHz");
+        assert!(ticks >= 10, "{ticks} ticks");
         assert_eq!(lp.ticks, ticks);
         assert_eq!(ends.shared.stats.samples(), ticks);
         // On its way out the loop ramped the output to the safe duty (no step at shutdown).

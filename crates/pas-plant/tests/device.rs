@@ -167,11 +167,22 @@ fn an_export_that_never_appears_is_a_clear_error() {
         export_timeout_ms: 30,
         ..t.config()
     };
+    // Opened on a thread so that a backend ignoring its timeout fails the test (bounded
+    // wait) instead of hanging it; the lower bound says it did wait (wall-clock lower bounds
+    // hold on a loaded machine, upper ones do not).
+    let (tx, rx) = std::sync::mpsc::channel();
     let start = Instant::now();
-    let e = DevicePlant::open(&cfg).unwrap_err();
-    assert!(start.elapsed() < Duration::from_secs(2));
+    std::thread::spawn(move || {
+        let _ = tx.send(DevicePlant::open(&cfg).map(drop));
+    });
+    let e = rx
+        .recv_timeout(Duration::from_secs(20))
+        .expect("open gave up within 20 s")
+        .unwrap_err();
+    assert!(start.elapsed() >= Duration::from_millis(30));
     assert_eq!(e.kind(), PlantErrorKind::Setup);
     assert!(e.detail.contains("pwm0/duty_cycle"), "{e}");
+    assert!(e.detail.contains("within 30 ms"), "{e}");
 }
 
 #[test]
