@@ -217,8 +217,20 @@ pub(crate) mod tests {
         let dir = tempfile::tempdir().unwrap();
         let rec = dir.path().join("t.mcap");
         write_recording(&rec, 500, false);
+        // What a writer killed mid-chunk leaves after the flushed part: a chunk record whose
+        // length was never filled in (all ones) and a few of its bytes.
+        let mut tail = vec![0x06u8];
+        tail.extend_from_slice(&u64::MAX.to_le_bytes());
+        tail.extend_from_slice(&[0x5a; 40]);
+        let mut f = std::fs::OpenOptions::new().append(true).open(&rec).unwrap();
+        std::io::Write::write_all(&mut f, &tail).unwrap();
+        drop(f);
+        // Every flushed sample is read, in order; the torn tail is dropped.
         let rows = read_samples(&rec).unwrap();
-        assert!(!rows.is_empty());
+        assert_eq!(rows.len(), 500);
+        for (k, row) in rows.iter().enumerate() {
+            assert!((row.t_s - k as f64 * 1e-3).abs() < 1e-12, "row {k}: {}", row.t_s);
+        }
     }
 
     #[test]
