@@ -265,7 +265,7 @@ fn session_status_move_record_plot() {
     assert!(s["mode"].is_string() && s["servo"].is_boolean(), "{s}");
     assert!(s["fault"].is_null() || s["fault"].is_string(), "{s}");
     let l = &s["loop"];
-    assert!(l["rate_hz"].as_f64().unwrap() > 0.0, "{s}");
+    assert_eq!(l["rate_hz"], 10_000.0, "{s}");
     assert!(l["ticks"].as_u64().is_some() && l["missed_deadlines"].as_u64().is_some());
     for p in ["p50", "p99", "p999", "max"] {
         assert!(l["lateness_us"][p].as_f64().is_some(), "{p}: {s}");
@@ -321,6 +321,9 @@ fn session_status_move_record_plot() {
     let out = cli(addr, &["--json", "record", "stop"], SHORT);
     assert_eq!(out.code, 0, "{}", out.stderr);
     let rec = PathBuf::from(out.json()["path"].as_str().unwrap());
+    let written = out.json()["samples_written"].as_u64().unwrap();
+    // A waiting move that settled (about 1 s of loop time at 10 kHz) was recorded.
+    assert!(written > 5_000, "{}", out.stdout);
     assert!(
         rec.starts_with(d.dir.path().join("rec")),
         "{}",
@@ -355,10 +358,7 @@ fn session_status_move_record_plot() {
         String::from_utf8_lossy(&py.stderr)
     );
     let counts: serde_json::Value = serde_json::from_slice(&py.stdout).unwrap();
-    assert!(
-        counts["/pas/sample"].as_u64().unwrap_or(0) > 1000,
-        "{counts}"
-    );
+    assert_eq!(counts["/pas/sample"], written, "{counts}");
 }
 
 #[test]

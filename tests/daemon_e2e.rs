@@ -76,7 +76,9 @@ fn hello_status_move_settle() {
         (p[0] - 10.0).abs() <= 0.2 && (p[1] - 6.0).abs() <= 0.2,
         "{r}"
     );
-    assert!(r["elapsed_s"].as_f64().unwrap() > 0.0);
+    // The move's jerk-limited profile takes about 1 s of loop time, and the loop runs no
+    // faster than real time (a lower bound on wall time holds on a loaded machine).
+    assert!(r["elapsed_s"].as_f64().unwrap() >= 0.5, "{r}");
     let st = c.ok("status", json!({}));
     assert_eq!(xy(&st["reference_um"]), [10.0, 6.0]);
     assert_eq!(st["servo"], true);

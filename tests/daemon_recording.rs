@@ -74,7 +74,8 @@ fn samples_written_at_least(c: &mut common::Raw, n: u64) -> u64 {
     })
 }
 
-fn python_check(path: &Path) {
+/// The Python reader reads `samples` samples and at least one event from `path`.
+fn python_check(path: &Path, samples: usize) {
     let Some(python) = common::python::mcap_python("the Python mcap reader check") else {
         return;
     };
@@ -105,7 +106,7 @@ with open(sys.argv[1], "rb") as f:
         String::from_utf8_lossy(&out.stderr)
     );
     let counts: Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert!(counts["/pas/sample"].as_u64().unwrap() > 1000, "{counts}");
+    assert_eq!(counts["/pas/sample"], samples, "{counts}");
     assert!(counts["/pas/event"].as_u64().unwrap() >= 1, "{counts}");
 }
 
@@ -163,7 +164,7 @@ fn sigterm_finishes_recording_and_exits_0() {
         "{events:?}"
     );
     assert!(d.stderr().contains("SIGTERM"));
-    python_check(Path::new(&path));
+    python_check(Path::new(&path), samples);
 }
 
 #[test]

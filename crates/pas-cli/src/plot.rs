@@ -229,7 +229,11 @@ pub(crate) mod tests {
         let rows = read_samples(&rec).unwrap();
         assert_eq!(rows.len(), 500);
         for (k, row) in rows.iter().enumerate() {
-            assert!((row.t_s - k as f64 * 1e-3).abs() < 1e-12, "row {k}: {}", row.t_s);
+            assert!(
+                (row.t_s - k as f64 * 1e-3).abs() < 1e-12,
+                "row {k}: {}",
+                row.t_s
+            );
         }
     }
 
