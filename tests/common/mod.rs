@@ -32,39 +32,42 @@ fn bin_dir() -> PathBuf {
 /// Path of the `pas-daemon` binary, built once per test process.
 pub fn daemon_path() -> &'static PathBuf {
     static BUILT: OnceLock<PathBuf> = OnceLock::new();
-    BUILT.get_or_init(|| {
-        let dir = bin_dir();
-        let bin = dir.join("pas-daemon");
-        // Built in the same cargo invocation as this test (as `cargo test --workspace` does):
-        // a binary newer than the test executable is current.
-        let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
-        let exe = std::env::current_exe().expect("test executable path");
-        if let (Some(b), Some(t)) = (mtime(&bin), mtime(&exe)) {
-            if b >= t {
-                return bin;
-            }
+    BUILT.get_or_init(|| built_bin("pas-daemon"))
+}
+
+/// Path of the `pas-cli` binary, built once per test process.
+pub fn cli_bin_path() -> &'static PathBuf {
+    static BUILT: OnceLock<PathBuf> = OnceLock::new();
+    BUILT.get_or_init(|| built_bin("pas-cli"))
+}
+
+/// `target/<profile>/<name>`, built with `cargo build -p <name>` unless it is newer than
+/// this test executable.
+fn built_bin(name: &str) -> PathBuf {
+    let dir = bin_dir();
+    let bin = dir.join(name);
+    // Built in the same cargo invocation as this test (as `cargo test --workspace` does):
+    // a binary newer than the test executable is current.
+    let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+    let exe = std::env::current_exe().expect("test executable path");
+    if let (Some(b), Some(t)) = (mtime(&bin), mtime(&exe)) {
+        if b >= t {
+            return bin;
         }
-        let target_dir = dir.parent().expect("target dir").to_path_buf();
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.args([
-            "build",
-            "--quiet",
-            "-p",
-            "pas-daemon",
-            "--bin",
-            "pas-daemon",
-        ])
+    }
+    let target_dir = dir.parent().expect("target dir").to_path_buf();
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let mut cmd = Command::new(cargo);
+    cmd.args(["build", "--quiet", "-p", name, "--bin", name])
         .arg("--target-dir")
         .arg(&target_dir)
         .current_dir(env!("CARGO_MANIFEST_DIR"));
-        if dir.file_name().and_then(|n| n.to_str()) == Some("release") {
-            cmd.arg("--release");
-        }
-        let status = cmd.status().expect("running cargo build");
-        assert!(status.success(), "cargo build -p pas-daemon failed");
-        bin
-    })
+    if dir.file_name().and_then(|n| n.to_str()) == Some("release") {
+        cmd.arg("--release");
+    }
+    let status = cmd.status().expect("running cargo build");
+    assert!(status.success(), "cargo build -p {name} failed");
+    bin
 }
 
 /// Config used by the tests: loop deadlines tolerant of a loaded test machine (the tests are

@@ -9,9 +9,9 @@ use crate::{output, sigint};
 use anyhow::{anyhow, Context};
 use pas_core::Axes;
 use pas_daemon::protocol::{
-    AxisName, CalibrateParams, DriveParams, ModeParams, MoveParams, RecordStartParams, ServoParams,
-    SubscribeParams, TrackParams, TrackShape, TrainParams, WeightsPutParams,
-    DEFAULT_CALIBRATE_TIMEOUT_S,
+    AxisName, CalibrateParams, DriveParams, ErrorBody, ErrorCode, ModeParams, MoveParams,
+    RecordStartParams, Response, ServerLine, ServoParams, SubscribeParams, TrackParams, TrackShape,
+    TrainParams, WeightsPutParams, DEFAULT_CALIBRATE_TIMEOUT_S,
 };
 use serde::Serialize;
 use serde_json::{json, Value};
@@ -149,13 +149,15 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
         }
         Action::Calibrate => {
             let timeout_s = DEFAULT_CALIBRATE_TIMEOUT_S;
-            let r = d.request_timeout(
+            let r = request_stoppable(
+                &mut d,
                 "calibrate",
                 to_value(&CalibrateParams {
                     wait: true,
                     timeout_s: Some(timeout_s),
                 }),
                 Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN,
+                "the calibration",
             )?;
             report(global, &r, || output::lffc_human(&r["lffc"]));
         }
@@ -275,7 +277,7 @@ fn run_track(d: &mut Daemon, global: &Global, t: Trajectory) -> Result<(), CliEr
         },
     };
     let timeout = Duration::from_secs_f64(params.duration_s().min(3600.0)) + RESPONSE_MARGIN;
-    let r = d.request_timeout("track", to_value(&params), timeout)?;
+    let r = request_stoppable(d, "track", to_value(&params), timeout, "the trajectory")?;
     let out = json!({"max_error_um": r["max_error_um"], "rms_error_um": r["rms_error_um"]});
     report(global, &out, || {
         format!(
@@ -285,6 +287,73 @@ fn run_track(d: &mut Daemon, global: &Global, t: Trajectory) -> Result<(), CliEr
         )
     });
     Ok(())
+}
+
+/// Sends a command that waits in the daemon (`track`, `calibrate`) and waits up to `timeout`
+/// for its response. Ctrl-C sends `stop` on the same connection (the daemon reads it while
+/// the command waits, and it ends the command); the run then ends with
+/// [`CliError::Interrupted`] (exit 130) once the daemon has confirmed the stop.
+fn request_stoppable(
+    d: &mut Daemon,
+    cmd: &str,
+    params: Value,
+    timeout: Duration,
+    what: &str,
+) -> Result<Value, CliError> {
+    sigint::install();
+    let id = d.send(cmd, params)?;
+    let give_up = Instant::now() + timeout;
+    let mut stop: Option<(i64, Instant)> = None;
+    let mut result: Option<Result<Value, CliError>> = None;
+    loop {
+        if sigint::interrupted() && stop.is_none() {
+            eprintln!();
+            eprintln!("pas-cli: Ctrl-C: stopping {what}");
+            stop = Some((d.send("stop", Value::Null)?, Instant::now()));
+        }
+        match (&result, stop) {
+            (Some(_), None) => break,
+            (_, Some((_, at))) if at.elapsed() > RESPONSE_MARGIN => {
+                return Err(CliError::Failed(anyhow!(
+                    "the daemon did not confirm the stop of {what}"
+                )))
+            }
+            (None, None) if Instant::now() > give_up => {
+                return Err(CliError::Failed(anyhow!(
+                    "no response from the daemon within {:.0} s",
+                    timeout.as_secs_f64()
+                )))
+            }
+            _ => {}
+        }
+        let Some(line) = d.next_line(POLL)? else {
+            continue;
+        };
+        let ServerLine::Response(r) = line else {
+            continue;
+        };
+        if r.id == Some(id) {
+            result = Some(response_result(r));
+        } else if stop.is_some_and(|(s, _)| r.id == Some(s)) {
+            response_result(r)?;
+            return Err(CliError::Interrupted(format!("{what} was stopped")));
+        }
+    }
+    result.expect("the loop ends with a result")
+}
+
+fn response_result(r: Response) -> Result<Value, CliError> {
+    if r.ok {
+        Ok(r.result.unwrap_or(Value::Null))
+    } else {
+        let e = r.error.unwrap_or_else(|| {
+            ErrorBody::new(ErrorCode::Internal, "failed response without error")
+        });
+        Err(CliError::Refused {
+            code: e.code.as_str().to_string(),
+            message: e.message,
+        })
+    }
 }
 
 /// One line of training progress on stderr (overwritten in place on a terminal).

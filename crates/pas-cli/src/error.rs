@@ -6,6 +6,7 @@
 //! | 1 | the daemon refused or failed the command (its code and message), or a local operation failed (file I/O, plot) |
 //! | 2 | usage error (clap's own errors exit 2 as well) |
 //! | 3 | cannot connect to or authenticate with the daemon |
+//! | 130 | interrupted by Ctrl-C (`track`, `calibrate`: the daemon confirmed the stop) |
 //!
 //! Every error prints as one line on stderr: `pas-cli: <detail>`.
 
@@ -19,6 +20,8 @@ pub const EXIT_FAILED: i32 = 1;
 pub const EXIT_USAGE: i32 = 2;
 /// Exit code: cannot connect or authenticate.
 pub const EXIT_CONNECT: i32 = 3;
+/// Exit code: interrupted by Ctrl-C (128 + SIGINT, as a shell reports a killed process).
+pub const EXIT_INTERRUPTED: i32 = 130;
 
 /// Why a CLI run failed.
 #[derive(Debug)]
@@ -36,6 +39,8 @@ pub enum CliError {
     Failed(anyhow::Error),
     /// Cannot connect or authenticate (exit 3).
     Connect(String),
+    /// Ctrl-C stopped the command (exit 130).
+    Interrupted(String),
 }
 
 impl CliError {
@@ -46,6 +51,7 @@ impl CliError {
             CliError::Refused { code, .. } if code == "unauthorized" => EXIT_CONNECT,
             CliError::Refused { .. } | CliError::Failed(_) => EXIT_FAILED,
             CliError::Connect(_) => EXIT_CONNECT,
+            CliError::Interrupted(_) => EXIT_INTERRUPTED,
         }
     }
 }
@@ -61,6 +67,7 @@ impl fmt::Display for CliError {
             }
             CliError::Failed(e) => write!(f, "{}", one_line(&format!("{e:#}"))),
             CliError::Connect(m) => write!(f, "cannot connect: {}", one_line(m)),
+            CliError::Interrupted(m) => write!(f, "interrupted: {}", one_line(m)),
         }
     }
 }

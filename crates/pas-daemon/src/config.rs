@@ -67,6 +67,24 @@ impl Default for RecorderConfig {
     }
 }
 
+/// `[server]`: client connections and the control lease.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    /// When the connection holding the lease closes (or dies) while one of its commands waits
+    /// (`move` with `wait`, `track`, `calibrate`), stop the activity that command started.
+    /// Default true: motion nobody watches any more is halted.
+    pub stop_on_disconnect: bool,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        ServerConfig {
+            stop_on_disconnect: true,
+        }
+    }
+}
+
 /// Everything the daemon runs with.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -99,6 +117,8 @@ pub struct DaemonConfig {
     pub rt: RtConfig,
     /// The recorder.
     pub recorder: RecorderConfig,
+    /// Client connections and the lease.
+    pub server: ServerConfig,
 }
 
 impl Default for DaemonConfig {
@@ -117,6 +137,7 @@ impl Default for DaemonConfig {
             stage: StageConfig::default(),
             rt: RtConfig::default(),
             recorder: RecorderConfig::default(),
+            server: ServerConfig::default(),
         }
     }
 }

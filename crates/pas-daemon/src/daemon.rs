@@ -197,6 +197,8 @@ pub fn run_until(
         max_clients: cfg.max_clients,
         shutting_down: AtomicBool::new(false),
         nn_seed: cfg.seed,
+        config: cfg.server.clone(),
+        stops: tokio::sync::watch::channel(0).0,
     });
 
     let runtime = tokio::runtime::Builder::new_multi_thread()

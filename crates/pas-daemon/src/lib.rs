@@ -16,7 +16,9 @@
 //! - [`daemon`] — assembly and life cycle: threads, server, signals, shutdown order.
 //! - [`notify`] — systemd `sd_notify` (READY, WATCHDOG) over `$NOTIFY_SOCKET`.
 //! - [`histogram`] — lock-free lateness histogram and loop counters.
-//! - [`server`] — the tokio TCP server: sessions, auth, lease, commands, events.
+//! - [`server`] — the server's shared state and its commands (what each request does, how
+//!   waits end).
+//! - [`session`] — the TCP connections: accept, framing, auth, lease, ordered answers, events.
 //! - [`state`] — atomic writes into the state directory (saved weights).
 //! - [`rt`] — monotonic clock, absolute sleeps, SCHED_FIFO / affinity / mlockall / slack.
 //!
@@ -40,5 +42,6 @@ pub mod recorder;
 pub mod ring;
 pub mod rt;
 pub mod server;
+pub mod session;
 pub mod state;
 pub mod triple;

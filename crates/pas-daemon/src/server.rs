@@ -1,30 +1,25 @@
-//! The TCP server: one tokio task per client, the hello, line framing, authentication, the
-//! control lease, and the commands.
+//! The server's shared state and its commands: what each request does, how a waiting
+//! command (`move` with `wait`, `track`, `calibrate`) waits, and what ends a wait early.
+//! The connections themselves (framing, authentication, the lease, ordering) are
+//! [`crate::session`]'s.
 //!
-//! - Connections are bounded by a semaphore (`max_clients`); one too many gets a single
-//!   `busy` response line instead of the hello and is closed.
-//! - Each connection has a reader (this task: reads a line, answers it, in order), a writer
-//!   task fed by a bounded channel (responses wait for room; events are dropped for a client
-//!   too slow to read them), and an event pump (stage events and `subscribe` status events).
-//! - Lines are at most [`MAX_LINE_BYTES`]; a longer one is answered with `too_large` and
-//!   skipped up to its newline, and the connection stays usable. Non-UTF-8 → `bad_request`.
-//! - Mutating commands need the control lease: the first connection to send one while it is
-//!   free takes it; it is released when that connection closes.
 //! - Every stage command is checked by the stage in the control thread before it acts
 //!   (`Stage::validate`, then `apply`), and the verdict comes back before the response is
 //!   sent: a refusal is synchronous and changes nothing.
-//! - Shutdown (the `shutdown` future of [`run`]): stop accepting, let each connection finish
-//!   the request it is answering (a waiting command ends with `shutting_down`), send a
-//!   `shutdown` event, close.
+//! - A waiting command ends early when the daemon shuts down (`shutting_down`), when any
+//!   connection's `stop` or `servo off` is accepted (`busy`: "... was stopped"), and when its
+//!   own connection closes — then, with `server.stop_on_disconnect` (the default), the
+//!   activity it started is stopped.
 
 use crate::bridge::{Accepted, BridgeReq, StageEventMsg};
+use crate::config::ServerConfig;
 use crate::control::{LoopShared, Snapshot};
 use crate::protocol::{
     self, axes_mask, Command, ErrorBody, ErrorCode, EventLine, LoopStatus, MoveResult,
-    RecordResult, RecordingStatus, Request, Response, RtStatus, StatusResult, TrackResult,
-    TrackShape, MAX_LINE_BYTES,
+    RecordResult, RecordingStatus, RtStatus, StatusResult, TrackResult, TrackShape,
 };
 use crate::recorder::{RecorderMsg, RecorderShared};
+use crate::session::Conn;
 use crate::state;
 use crate::triple;
 use pas_core::compensator::Compensator;
@@ -34,16 +29,12 @@ use pas_core::Workspace;
 use serde_json::{json, Value};
 use std::net::SocketAddr;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::tcp::OwnedReadHalf;
-use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::{broadcast, mpsc, oneshot, watch, Semaphore};
+use tokio::sync::{broadcast, oneshot, watch};
 
-/// Outgoing lines a connection may have queued before events to it are dropped.
-const CONN_QUEUE: usize = 1024;
+pub use crate::session::run;
 
 /// Time the control thread has to answer a command before the daemon calls it broken.
 const CONTROL_REPLY_TIMEOUT: Duration = Duration::from_secs(2);
@@ -88,6 +79,11 @@ pub struct ServerState {
     pub shutting_down: AtomicBool,
     /// Seed of the initial hidden-layer weights when `train` switches the NN layout.
     pub nn_seed: u64,
+    /// Connection and lease settings.
+    pub config: ServerConfig,
+    /// Counts the `stop`s and `servo off`s the stage accepted: a waiting command that sees
+    /// it change was stopped.
+    pub stops: watch::Sender<u64>,
 }
 
 impl ServerState {
@@ -141,7 +137,7 @@ impl ServerState {
     }
 
     /// Sends a stage command to the control thread and waits for its verdict.
-    async fn stage(&self, cmd: StageCmd) -> Result<Accepted, ErrorBody> {
+    pub(crate) async fn stage(&self, cmd: StageCmd) -> Result<Accepted, ErrorBody> {
         let (tx, rx) = oneshot::channel();
         self.bridge
             .send(BridgeReq { cmd, reply: tx })
@@ -160,8 +156,15 @@ impl ServerState {
         }
     }
 
+    /// Halts every activity (`Stop`) and tells the waiting commands.
+    pub(crate) async fn stop_all(&self, cmd: StageCmd) -> Result<(), ErrorBody> {
+        self.stage(cmd).await?;
+        self.stops.send_modify(|n| *n += 1);
+        Ok(())
+    }
+
     /// Records an accepted command in the recording's event channel.
-    fn log_command(&self, name: &str, params: Value) {
+    pub(crate) fn log_command(&self, name: &str, params: Value) {
         let t_s = self.snapshot().t_s;
         let line = EventLine::new(
             "command",
@@ -223,387 +226,122 @@ fn explain_out_of_range(e: ErrorBody, target_um: &[Option<f64>; 2], ws: &Workspa
     )
 }
 
-/// Per-connection state shared by its reader and its event pump.
-struct Conn {
-    id: u64,
-    peer: SocketAddr,
-    authed: AtomicBool,
-    /// Status event rate, mHz (0 = not subscribed).
-    subscribe_mhz: AtomicU64,
-    subscribe_changed: watch::Sender<()>,
-}
-
-/// Serves `listener` until `shutdown` resolves; then waits (at most `drain`) for the
-/// connections to finish.
-pub async fn run(
-    listener: TcpListener,
-    state: Arc<ServerState>,
-    shutdown: impl std::future::Future<Output = ()>,
-    drain: Duration,
-) {
-    let limit = Arc::new(Semaphore::new(state.max_clients));
-    let (stop_tx, stop_rx) = watch::channel(false);
-    let mut tasks = tokio::task::JoinSet::new();
-    let mut next_id = 1u64;
-    tokio::pin!(shutdown);
-    loop {
-        tokio::select! {
-            _ = &mut shutdown => break,
-            accepted = listener.accept() => {
-                let (stream, peer) = match accepted {
-                    Ok(a) => a,
-                    Err(e) => {
-                        eprintln!("pas-daemon: accept: {e}");
-                        tokio::time::sleep(Duration::from_millis(50)).await;
-                        continue;
-                    }
-                };
-                let _ = stream.set_nodelay(true);
-                let id = next_id;
-                next_id += 1;
-                match limit.clone().try_acquire_owned() {
-                    Ok(permit) => {
-                        let state = state.clone();
-                        let stop = stop_rx.clone();
-                        tasks.spawn(async move {
-                            serve(stream, peer, id, state, stop).await;
-                            drop(permit);
-                        });
-                    }
-                    Err(_) => {
-                        let max = state.max_clients;
-                        tasks.spawn(async move { refuse(stream, max).await });
-                    }
-                }
-                // Reap finished connections so the set does not grow.
-                while tasks.try_join_next().is_some() {}
-            }
-        }
-    }
-    drop(listener);
-    state.shutting_down.store(true, Ordering::SeqCst);
-    let _ = stop_tx.send(true);
-    let _ = tokio::time::timeout(drain, async { while tasks.join_next().await.is_some() {} }).await;
-    tasks.abort_all();
-}
-
-async fn refuse(mut stream: TcpStream, max: usize) {
-    let r = Response::err(
-        None,
-        ErrorBody::new(
-            ErrorCode::Busy,
-            format!("too many clients (at most {max}); try again later"),
-        ),
-    );
-    let _ = stream
-        .write_all(format!("{}\n", r.to_line()).as_bytes())
-        .await;
-    let _ = stream.shutdown().await;
-}
-
-/// What the line reader produced.
-enum LineItem {
-    Line(Vec<u8>),
-    TooLarge,
-    Eof,
-}
-
-/// Newline framing with a length limit over the read half.
-struct LineReader {
-    rd: OwnedReadHalf,
-    buf: Vec<u8>,
-    /// Inside an oversized line: drop bytes up to the next newline.
-    discarding: bool,
-}
-
-impl LineReader {
-    async fn next(&mut self) -> std::io::Result<LineItem> {
-        let mut chunk = [0u8; 8192];
-        loop {
-            if let Some(pos) = self.buf.iter().position(|&b| b == b'\n') {
-                let mut line: Vec<u8> = self.buf.drain(..=pos).collect();
-                if self.discarding {
-                    self.discarding = false;
-                    continue;
-                }
-                if line.len() > MAX_LINE_BYTES {
-                    return Ok(LineItem::TooLarge);
-                }
-                line.pop();
-                if line.last() == Some(&b'\r') {
-                    line.pop();
-                }
-                return Ok(LineItem::Line(line));
-            }
-            if self.buf.len() >= MAX_LINE_BYTES {
-                self.buf.clear();
-                if !self.discarding {
-                    self.discarding = true;
-                    return Ok(LineItem::TooLarge);
-                }
-            }
-            let n = self.rd.read(&mut chunk).await?;
-            if n == 0 {
-                if !self.buf.is_empty() && !self.discarding {
-                    // A last line without its newline still gets an answer.
-                    let line = std::mem::take(&mut self.buf);
-                    return Ok(LineItem::Line(line));
-                }
-                return Ok(LineItem::Eof);
-            }
-            self.buf.extend_from_slice(&chunk[..n]);
-        }
-    }
-}
-
-async fn serve(
-    stream: TcpStream,
-    peer: SocketAddr,
-    id: u64,
-    state: Arc<ServerState>,
-    mut stop: watch::Receiver<bool>,
-) {
-    state.clients.fetch_add(1, Ordering::Relaxed);
-    let (rd, mut wr) = stream.into_split();
-    let (out_tx, mut out_rx) = mpsc::channel::<String>(CONN_QUEUE);
-    let writer = tokio::spawn(async move {
-        let mut buf = Vec::with_capacity(4096);
-        while let Some(line) = out_rx.recv().await {
-            buf.clear();
-            buf.extend_from_slice(line.as_bytes());
-            buf.push(b'\n');
-            while let Ok(more) = out_rx.try_recv() {
-                buf.extend_from_slice(more.as_bytes());
-                buf.push(b'\n');
-            }
-            if wr.write_all(&buf).await.is_err() {
-                break;
-            }
-        }
-        let _ = wr.shutdown().await;
-    });
-    let (sub_tx, sub_rx) = watch::channel(());
-    let conn = Arc::new(Conn {
-        id,
-        peer,
-        authed: AtomicBool::new(state.token.is_none()),
-        subscribe_mhz: AtomicU64::new(0),
-        subscribe_changed: sub_tx,
-    });
-    let _ = out_tx.send(state.hello_line.clone()).await;
-    let pump = tokio::spawn(event_pump(
-        state.clone(),
-        conn.clone(),
-        out_tx.clone(),
-        sub_rx,
-    ));
-    let mut reader = LineReader {
-        rd,
-        buf: Vec::new(),
-        discarding: false,
-    };
-    loop {
-        let item = tokio::select! {
-            biased;
-            _ = stop.changed() => break,
-            item = reader.next() => item,
-        };
-        let response = match item {
-            Ok(LineItem::Eof) | Err(_) => break,
-            Ok(LineItem::TooLarge) => Response::err(
-                None,
-                ErrorBody::new(
-                    ErrorCode::TooLarge,
-                    format!(
-                        "line longer than {MAX_LINE_BYTES} bytes; it was discarded up to its newline"
-                    ),
-                ),
-            ),
-            Ok(LineItem::Line(line)) => {
-                if line.iter().all(|b| b.is_ascii_whitespace()) {
-                    continue;
-                }
-                answer(&state, &conn, &line, &stop).await
-            }
-        };
-        if out_tx.send(response.to_line()).await.is_err() {
-            break;
-        }
-    }
-    // Release the lease if this connection held it.
-    {
-        let mut lease = state.lease.lock().unwrap_or_else(|e| e.into_inner());
-        if lease.is_some_and(|(lid, _)| lid == id) {
-            *lease = None;
-        }
-    }
-    pump.abort();
-    if *stop.borrow() {
-        let _ = out_tx
-            .send(EventLine::new("shutdown", &json!({})).to_line())
-            .await;
-    }
-    drop(out_tx);
-    let _ = tokio::time::timeout(Duration::from_secs(2), writer).await;
-    state.clients.fetch_sub(1, Ordering::Relaxed);
-}
-
-/// Forwards stage events (to the lease holder and subscribers) and periodic status events
-/// (to subscribers).
-async fn event_pump(
-    state: Arc<ServerState>,
-    conn: Arc<Conn>,
-    out: mpsc::Sender<String>,
-    mut sub_rx: watch::Receiver<()>,
-) {
-    let mut events = state.events.subscribe();
-    let mut ticker: Option<tokio::time::Interval> = None;
-    loop {
-        let status_due = async {
-            match ticker.as_mut() {
-                Some(t) => {
-                    t.tick().await;
-                }
-                None => std::future::pending::<()>().await,
-            }
-        };
-        tokio::select! {
-            ev = events.recv() => {
-                let msg = match ev {
-                    Ok(m) => m,
-                    Err(broadcast::error::RecvError::Lagged(_)) => continue,
-                    Err(broadcast::error::RecvError::Closed) => return,
-                };
-                let holds_lease = state
-                    .lease
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .is_some_and(|(id, _)| id == conn.id);
-                let subscribed = conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
-                if (holds_lease || subscribed) && conn.authed.load(Ordering::Relaxed) {
-                    let _ = out.try_send(msg.line.to_line());
-                }
-            }
-            _ = status_due => {
-                let st = state.status(conn.id);
-                // An `unsubscribe` may have been answered meanwhile.
-                if conn.subscribe_mhz.load(Ordering::Relaxed) > 0 {
-                    let _ = out.try_send(EventLine::new("status", &st).to_line());
-                }
-            }
-            changed = sub_rx.changed() => {
-                if changed.is_err() {
-                    return;
-                }
-                let mhz = conn.subscribe_mhz.load(Ordering::Relaxed);
-                ticker = if mhz == 0 {
-                    None
-                } else {
-                    let period = Duration::from_secs_f64(1000.0 / mhz as f64);
-                    let mut t = tokio::time::interval(period);
-                    t.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-                    Some(t)
-                };
-            }
-        }
-    }
-}
-
-fn bad(message: impl Into<String>) -> ErrorBody {
+pub(crate) fn bad(message: impl Into<String>) -> ErrorBody {
     ErrorBody::new(ErrorCode::BadRequest, message)
 }
 
-/// Constant-time comparison, so the token cannot be guessed byte by byte from timing.
-fn token_eq(a: &str, b: &str) -> bool {
-    let (a, b) = (a.as_bytes(), b.as_bytes());
-    if a.len() != b.len() {
-        return false;
-    }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// Why a waiting command ended early.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Interrupt {
+    /// The daemon is shutting down.
+    Shutdown,
+    /// The command's own connection closed.
+    Closed,
+    /// A `stop` or `servo off` was accepted (from any connection).
+    Stopped,
 }
 
-async fn answer(
-    state: &Arc<ServerState>,
-    conn: &Arc<Conn>,
-    line: &[u8],
-    stop: &watch::Receiver<bool>,
-) -> Response {
-    let req = match Request::parse(line) {
-        Ok(r) => r,
-        Err(f) => return f.response(),
-    };
-    let id = req.id;
-    match execute(state, conn, req, stop).await {
-        Ok(v) => Response::ok(id, v),
-        Err(e) => Response::err(Some(id), e),
+/// What can end a waiting command early: the daemon's shutdown, the connection's end, and
+/// every accepted `stop` / `servo off`.
+#[derive(Clone)]
+pub(crate) struct Waits {
+    /// True once the daemon shuts down.
+    pub shutdown: watch::Receiver<bool>,
+    /// True once the connection's input ended.
+    pub closed: watch::Receiver<bool>,
+}
+
+impl Waits {
+    /// The guards of one command; arm before sending the command to the stage.
+    fn arm(&self, state: &ServerState) -> Armed {
+        Armed {
+            waits: self.clone(),
+            stops: state.stops.subscribe(),
+        }
     }
 }
 
-async fn execute(
-    state: &Arc<ServerState>,
-    conn: &Arc<Conn>,
-    req: Request,
-    stop: &watch::Receiver<bool>,
-) -> Result<Value, ErrorBody> {
-    if let Command::Auth(p) = &req.command {
-        return match &state.token {
-            None => Ok(json!({ "auth_required": false })),
-            Some(t) if token_eq(t, &p.token) => {
-                conn.authed.store(true, Ordering::Relaxed);
-                Ok(json!({}))
+/// The guards of one waiting command, with the stop count it was accepted after.
+struct Armed {
+    waits: Waits,
+    stops: watch::Receiver<u64>,
+}
+
+impl Armed {
+    /// The command was accepted: only a `stop` accepted from now on interrupts it.
+    fn accepted(&mut self) {
+        self.stops.borrow_and_update();
+    }
+
+    /// Resolves when the wait must end.
+    async fn interrupted(&mut self) -> Interrupt {
+        let Armed {
+            waits: Waits { shutdown, closed },
+            stops,
+        } = self;
+        // A dropped sender never fires (the guard is released before any await).
+        async fn became_true(rx: &mut watch::Receiver<bool>) {
+            if rx.wait_for(|v| *v).await.is_err() {
+                std::future::pending::<()>().await;
             }
-            Some(_) => Err(ErrorBody::new(ErrorCode::Unauthorized, "wrong token")),
-        };
+        }
+        async fn changed(rx: &mut watch::Receiver<u64>) {
+            if rx.changed().await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        }
+        tokio::select! {
+            biased;
+            _ = became_true(shutdown) => Interrupt::Shutdown,
+            _ = became_true(closed) => Interrupt::Closed,
+            _ = changed(stops) => Interrupt::Stopped,
+        }
     }
-    if !conn.authed.load(Ordering::Relaxed) {
-        return Err(ErrorBody::new(
-            ErrorCode::Unauthorized,
-            "authenticate first: {\"id\":1,\"cmd\":\"auth\",\"token\":\"...\"}",
-        ));
-    }
-    if state.shutting_down.load(Ordering::SeqCst) {
-        return Err(ErrorBody::new(
+}
+
+/// The error that ends a wait on `what` for `why`; a closed connection first stops the
+/// activity the command started (with `server.stop_on_disconnect`).
+async fn interrupted(state: &ServerState, what: &str, why: Interrupt) -> ErrorBody {
+    match why {
+        Interrupt::Shutdown => ErrorBody::new(
             ErrorCode::ShuttingDown,
-            "the daemon is shutting down",
-        ));
-    }
-    if req.command.is_mutating() {
-        let mut lease = state.lease.lock().unwrap_or_else(|e| e.into_inner());
-        match *lease {
-            None => *lease = Some((conn.id, conn.peer)),
-            Some((holder, _)) if holder == conn.id => {}
-            Some((_, peer)) => {
-                return Err(ErrorBody::new(
+            format!("the daemon is shutting down; {what} was interrupted"),
+        ),
+        Interrupt::Stopped => ErrorBody::new(
+            ErrorCode::Busy,
+            format!("{what} was stopped (a `stop` or `servo off` was accepted)"),
+        ),
+        Interrupt::Closed => {
+            if state.config.stop_on_disconnect {
+                if let Err(e) = state.stop_all(StageCmd::Stop).await {
+                    eprintln!("pas-daemon: stopping {what} of a closed connection: {e}");
+                }
+                state.log_command("stop", json!({ "reason": "connection closed" }));
+                ErrorBody::new(
                     ErrorCode::Busy,
-                    format!(
-                        "the control lease is held by another connection ({peer}); it is \
-                         released when that connection closes"
-                    ),
-                ))
+                    format!("the connection closed; {what} was stopped"),
+                )
+            } else {
+                ErrorBody::new(
+                    ErrorCode::Busy,
+                    format!("the connection closed; {what} goes on"),
+                )
             }
         }
     }
-    let name = req.command.name();
-    let params = req.command.params_value();
-    let result = run_command(state, conn, req.command, stop).await;
-    if result.is_ok() && !matches!(name, "status" | "weights_get" | "subscribe" | "unsubscribe") {
-        state.log_command(name, params);
-    }
-    result
 }
 
 /// Waits for a stage event matching `pick` (or a fault, or `until` passing, or shutdown).
 async fn wait_event<T>(
     state: &ServerState,
     events: &mut broadcast::Receiver<StageEventMsg>,
-    stop: &watch::Receiver<bool>,
+    armed: &mut Armed,
     timeout: Duration,
     what: &str,
     mut pick: impl FnMut(&StageEvent) -> Option<T>,
     mut gave_up: impl FnMut(&Snapshot) -> bool,
 ) -> Result<T, ErrorBody> {
     let deadline = tokio::time::Instant::now() + timeout;
-    let mut stop = stop.clone();
     let mut poll = tokio::time::interval(Duration::from_millis(20));
     // The snapshot is published in the tick, the event reaches the broadcast up to a
     // millisecond later (through the bridge): an activity that looks finished is only
@@ -643,18 +381,19 @@ async fn wait_event<T>(
             _ = tokio::time::sleep_until(deadline) => {
                 return Err(ErrorBody::new(ErrorCode::Internal, format!("{what} did not finish within {timeout:?}")));
             }
-            _ = stop.changed() => {
-                return Err(ErrorBody::new(ErrorCode::ShuttingDown, format!("the daemon is shutting down; {what} was interrupted")));
+            why = armed.interrupted() => {
+                return Err(interrupted(state, what, why).await);
             }
         }
     }
 }
 
-async fn run_command(
+/// Runs one parsed, authorised command and builds its result.
+pub(crate) async fn run_command(
     state: &Arc<ServerState>,
     conn: &Arc<Conn>,
     cmd: Command,
-    stop: &watch::Receiver<bool>,
+    waits: &Waits,
 ) -> Result<Value, ErrorBody> {
     let ok = |v: Value| Ok::<Value, ErrorBody>(v);
     match cmd {
@@ -663,10 +402,12 @@ async fn run_command(
         Command::Move(p) => {
             let start = Instant::now();
             let target = p.target_um();
+            let mut armed = waits.arm(state);
             state
                 .stage(StageCmd::Move { target_um: target })
                 .await
                 .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?;
+            armed.accepted();
             // The reply leaves the control thread a moment before the tick that applied the
             // command publishes its snapshot: judge only snapshots from later ticks.
             let applied_after = state.snapshot().ticks;
@@ -676,7 +417,6 @@ async fn run_command(
             let mut settled = false;
             let mut snap = state.snapshot();
             if p.wait {
-                let mut stop = stop.clone();
                 loop {
                     snap = state.snapshot();
                     if let Some(k) = snap.status.fault {
@@ -698,10 +438,9 @@ async fn run_command(
                     }
                     tokio::select! {
                         _ = tokio::time::sleep(Duration::from_millis(1)) => {}
-                        _ = stop.changed() => return Err(ErrorBody::new(
-                            ErrorCode::ShuttingDown,
-                            "the daemon is shutting down; the wait was interrupted",
-                        )),
+                        why = armed.interrupted() => {
+                            return Err(interrupted(state, "the move", why).await);
+                        }
                     }
                 }
             }
@@ -728,11 +467,15 @@ async fn run_command(
             ok(json!({ "mode": p.mode }))
         }
         Command::Servo(p) => {
-            state.stage(StageCmd::Servo(p.on)).await?;
+            if p.on {
+                state.stage(StageCmd::Servo(true)).await?;
+            } else {
+                state.stop_all(StageCmd::Servo(false)).await?;
+            }
             ok(json!({ "servo": p.on }))
         }
         Command::Stop => {
-            state.stage(StageCmd::Stop).await?;
+            state.stop_all(StageCmd::Stop).await?;
             ok(json!({ "position_um": state.snapshot().status.position_um }))
         }
         Command::Reset => {
@@ -769,7 +512,9 @@ async fn run_command(
             };
             // Subscribe before queueing so the end cannot be missed.
             let mut events = state.events.subscribe();
+            let mut armed = waits.arm(state);
             state.stage(StageCmd::Track(traj)).await?;
+            armed.accepted();
             let duration_s = p.duration_s();
             if !p.wait {
                 return ok(json!({ "started": true, "duration_s": duration_s }));
@@ -778,7 +523,7 @@ async fn run_command(
             let r = wait_event(
                 state,
                 &mut events,
-                stop,
+                &mut armed,
                 timeout,
                 "the trajectory",
                 |e| match e {
@@ -901,7 +646,9 @@ async fn run_command(
         }
         Command::Calibrate(p) => {
             let mut events = state.events.subscribe();
+            let mut armed = waits.arm(state);
             state.stage(StageCmd::Calibrate).await?;
+            armed.accepted();
             if !p.wait {
                 return ok(json!({ "started": true }));
             }
@@ -911,7 +658,7 @@ async fn run_command(
             let lffc = wait_event(
                 state,
                 &mut events,
-                stop,
+                &mut armed,
                 timeout,
                 "the calibration",
                 |e| match e {
@@ -984,12 +731,5 @@ mod tests {
             explain_out_of_range(busy.clone(), &[Some(50.0), None], &ws).message,
             "busy"
         );
-    }
-
-    #[test]
-    fn token_comparison() {
-        assert!(token_eq("abc", "abc"));
-        assert!(!token_eq("abc", "abd"));
-        assert!(!token_eq("abc", "abcd"));
     }
 }
