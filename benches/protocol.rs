@@ -1,5 +1,6 @@
 //! Protocol round-trip latency on loopback: a daemon run in this process
-//! (`pas_daemon::daemon::run_until`, simulated stage at 10 kHz) and the blocking client.
+//! (`pas_daemon::daemon::run_until`, simulated stage at 10 kHz) and the blocking client of
+//! `pas-protocol` with its typed calls.
 //!
 //! 1. Criterion: one `status` request → response round trip.
 //! 2. 10 000 `status` round trips measured one by one: p50 / p99 / p99.9 / max in µs, printed
@@ -8,10 +9,10 @@
 //! `cargo bench --bench protocol`.
 
 use criterion::Criterion;
-use pas_daemon::client::{Client, ClientOptions};
 use pas_daemon::config::DaemonConfig;
 use pas_daemon::histogram::LoopStats;
-use serde_json::Value;
+use pas_protocol::client::{Client, ClientOptions};
+use pas_protocol::Mode;
 use std::time::{Duration, Instant};
 
 fn main() {
@@ -45,7 +46,7 @@ fn main() {
         .configure_from_args()
         .measurement_time(Duration::from_secs(3));
     c.bench_function("status round trip (loopback)", |b| {
-        b.iter(|| client.request("status", Value::Null).expect("status"))
+        b.iter(|| client.status().expect("status"))
     });
     c.final_summary();
 
@@ -53,7 +54,7 @@ fn main() {
     let n = 10_000;
     for _ in 0..n {
         let t0 = Instant::now();
-        client.request("status", Value::Null).expect("status");
+        client.status().expect("status");
         stats.record_lateness(t0.elapsed().as_nanos() as u64);
     }
     let l = stats.lateness_us();
@@ -68,10 +69,7 @@ fn main() {
     for i in 0..2_000 {
         let t0 = Instant::now();
         client
-            .request(
-                "mode",
-                serde_json::json!({"mode": if i % 2 == 0 { "pi" } else { "pi-lffc" }}),
-            )
+            .set_mode(if i % 2 == 0 { Mode::Pi } else { Mode::PiLffc })
             .expect("mode");
         stats.record_lateness(t0.elapsed().as_nanos() as u64);
     }

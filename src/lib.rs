@@ -7,10 +7,12 @@
 //! - [`core`] — `pas-core`: the paper's control math (LFFC, NN, PI, turning values, setpoints,
 //!   training, weights file).
 //! - [`plant`] — `pas-plant`: the `Plant` trait, the simulated stage and the device backend.
-//! - [`daemon`] — `pas-daemon`: control thread, TCP protocol, recording.
+//! - [`protocol`] — `pas-protocol`: the wire types and the blocking client.
+//! - [`daemon`] — `pas-daemon`: control thread, TCP server, recording.
 //! - [`cli`] — `pas-cli`: the host command line.
 
 pub use pas_cli as cli;
 pub use pas_core as core;
 pub use pas_daemon as daemon;
 pub use pas_plant as plant;
+pub use pas_protocol as protocol;

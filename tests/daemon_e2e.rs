@@ -14,7 +14,7 @@
 //! - `start_refusals` — non-loopback without token, a bad weights file: exit 2, clear text.
 //! - `weights_round_trip_and_subscribe` — weights_get / weights_put / tampered document,
 //!   save of untrained weights refused, subscribe gives status events at the asked rate.
-//! - `client_library_against_daemon` — `pas_daemon::client::Client` against the daemon.
+//! - `client_library_against_daemon` — `pas_protocol::client::Client` against the daemon.
 //! - `save_and_restart_with_weights` — a trained document put over the protocol is saved
 //!   atomically into the state directory, and a daemon started with `--weights` on that
 //!   file reports trained weights and accepts `pi-nn`.
@@ -344,22 +344,34 @@ fn weights_round_trip_and_subscribe() {
 
 #[test]
 fn client_library_against_daemon() {
-    use pas_daemon::client::{Client, ClientError, ClientOptions};
-    use pas_daemon::protocol::{ErrorCode, StatusResult};
+    use pas_protocol::client::{Client, ClientError, ClientOptions};
+    use pas_protocol::{Activity, ErrorCode, Event, Mode, MoveParams};
     let d = Daemon::start(&[]);
     let mut c = Client::connect(d.addr, &ClientOptions::default()).unwrap();
     assert_eq!(c.hello().axes, vec!["x", "y"]);
-    let st: StatusResult =
-        serde_json::from_value(c.request("status", Value::Null).unwrap()).unwrap();
+    let st = c.status().unwrap();
     assert_eq!(st.loop_.rate_hz, 10_000.0);
-    c.request("servo", json!({"on": true})).unwrap();
-    let err = c.request("move", json!({"x_um": 99.0})).unwrap_err();
+    assert_eq!(st.activity, Activity::Idle);
+    assert_eq!(st.fault, None);
+    assert!(c.servo(true).unwrap().servo);
+    let err = c.move_to(&MoveParams::to([Some(99.0), None])).unwrap_err();
     assert_eq!(err.code(), Some(ErrorCode::OutOfRange));
     assert!(matches!(err, ClientError::Refused { .. }));
     let r = c
-        .request("move", json!({"x_um": 9.0, "wait": true, "timeout_s": 10}))
+        .move_to(&MoveParams::to([Some(9.0), None]).waiting(0.122, 10.0))
         .unwrap();
-    assert_eq!(r["settled"], true);
+    assert!(r.settled, "{r:?}");
+    assert!((r.position_um[0] - 9.0).abs() <= 0.122, "{r:?}");
+    assert_eq!(c.set_mode(Mode::Pi).unwrap().mode, Mode::Pi);
+    // The mode change comes back as a typed event (the lease holder gets stage events).
+    let deadline = Instant::now() + WAIT;
+    let mut changed = None;
+    while changed.is_none() && Instant::now() < deadline {
+        if let Some(Event::ModeChanged(m)) = c.next_event(Duration::from_millis(200)).unwrap() {
+            changed = Some(m.mode);
+        }
+    }
+    assert_eq!(changed, Some(Mode::Pi));
 }
 
 /// Reads lines until an event named `name` (bounded by [`WAIT`]).

@@ -9,7 +9,7 @@ use crate::args::{
     AxisArg, AxisSel, Cli, ModeArg, OnOff, RawCommand, RawMove, RawRecord, RawTrack, VariantArg,
 };
 use crate::error::CliError;
-use pas_core::{Axes, Mode};
+use pas_protocol::{Axes, Mode};
 use std::path::PathBuf;
 
 /// Global options shared by all daemon commands.
@@ -81,10 +81,10 @@ impl Variant {
     }
 
     /// The protocol's layout.
-    pub const fn nn_variant(self) -> pas_core::compensator::NnVariant {
+    pub const fn nn_variant(self) -> pas_protocol::NnVariant {
         match self {
-            Variant::Two => pas_core::compensator::NnVariant::Two,
-            Variant::One => pas_core::compensator::NnVariant::One,
+            Variant::Two => pas_protocol::NnVariant::Two,
+            Variant::One => pas_protocol::NnVariant::One,
         }
     }
 }

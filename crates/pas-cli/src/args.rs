@@ -8,8 +8,8 @@
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::path::PathBuf;
 
-/// Default daemon address: the daemon listens on loopback port 7700 by default.
-pub const DEFAULT_ADDR: &str = "127.0.0.1:7700";
+/// Default daemon address: where the daemon listens by default.
+pub const DEFAULT_ADDR: &str = pas_protocol::DEFAULT_ADDR;
 
 /// Host command line of the pas piezo stage controller.
 #[derive(Debug, Parser)]
@@ -262,7 +262,7 @@ pub struct RawExperiment {
     pub seed: u64,
 }
 
-/// Controller mode names (the wire names of `pas_core::Mode`).
+/// Controller mode names (the wire names of `pas_protocol::Mode`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum ModeArg {
     /// Fixed duty set by `drive`.

@@ -1,21 +1,24 @@
 //! The daemon commands: each validated [`Action`] becomes protocol requests, built from the
-//! protocol's own parameter types ([`pas_daemon::protocol`]) so a field name cannot drift, and
-//! its result is printed short for people or as exactly one JSON object with `--json`.
+//! protocol's own parameter types and read back as its result types ([`pas_protocol`]) so a
+//! field name cannot drift, and its result is printed short for people or as exactly one JSON
+//! object with `--json`.
 
 use crate::action::{Action, Global, Trajectory, Variant, Wait};
 use crate::daemon::Daemon;
 use crate::error::CliError;
 use crate::{output, sigint};
 use anyhow::{anyhow, Context};
-use pas_core::Axes;
-use pas_daemon::protocol::{
-    AxisName, CalibrateParams, DriveParams, ErrorBody, ErrorCode, ModeParams, MoveParams,
-    RecordStartParams, Response, ServerLine, ServoParams, SubscribeParams, TrackParams, TrackShape,
-    TrainParams, WeightsPutParams, DEFAULT_CALIBRATE_TIMEOUT_S,
+use pas_protocol::event::Event;
+use pas_protocol::{
+    axes_list, Axes, CalibrateParams, CalibrateReply, CommandName, ErrorBody, ErrorCode,
+    MoveParams, NoParams, RecordStartParams, Response, ServerLine, TrackParams, TrackReply,
+    TrackShape, TrainEndReason, TrainParams, DEFAULT_CALIBRATE_TIMEOUT_S,
 };
+use serde::de::DeserializeOwned;
 use serde::Serialize;
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::io::Write;
+use std::path::Path;
 use std::time::{Duration, Instant};
 
 /// Extra time granted beyond a command's own duration before the CLI gives up waiting for
@@ -28,22 +31,12 @@ const TRAIN_STOP_GRACE: Duration = Duration::from_secs(10);
 /// Poll interval for Ctrl-C while streaming.
 const POLL: Duration = Duration::from_millis(200);
 
-fn to_value<T: Serialize>(p: &T) -> Value {
-    serde_json::to_value(p).expect("protocol parameters always serialize")
-}
-
-fn axes_list(mask: Axes<bool>) -> Option<Vec<AxisName>> {
-    match mask {
-        [true, true] => None,
-        [true, false] => Some(vec![AxisName::X]),
-        [false, true] => Some(vec![AxisName::Y]),
-        [false, false] => Some(vec![]),
-    }
-}
-
 /// Prints one JSON object on stdout.
-fn print_json(v: &Value) {
-    println!("{v}");
+fn print_json<T: Serialize>(v: &T) {
+    println!(
+        "{}",
+        serde_json::to_string(v).expect("results always serialize")
+    );
 }
 
 /// Runs an action that talks to the daemon.
@@ -51,7 +44,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
     let mut d = Daemon::connect(global)?;
     match action {
         Action::Status => {
-            let s = d.request("status", Value::Null)?;
+            let s = d.with(|c| c.status())?;
             if global.json {
                 print_json(&s);
             } else {
@@ -60,31 +53,29 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
         }
         Action::Move { target_um, wait } => run_move(&mut d, global, target_um, wait)?,
         Action::Drive { duty } => {
-            let r = d.request("drive", to_value(&DriveParams { duty }))?;
+            let r = d.with(|c| c.drive(duty))?;
             report(global, &r, || {
-                format!("driving open loop, duty {}", fmt_pair(&r["duty"], 3))
+                format!("driving open loop, duty {}", fmt_pair(r.duty, 3))
             });
         }
         Action::Mode(mode) => {
-            let r = d.request("mode", to_value(&ModeParams { mode }))?;
-            report(global, &r, || {
-                format!("mode {}", r["mode"].as_str().unwrap_or("?"))
-            });
+            let r = d.with(|c| c.set_mode(mode))?;
+            report(global, &r, || format!("mode {}", r.mode));
         }
         Action::Servo(on) => {
-            let r = d.request("servo", to_value(&ServoParams { on }))?;
+            let r = d.with(|c| c.servo(on))?;
             report(global, &r, || {
-                format!("servo {}", if r["servo"] == true { "on" } else { "off" })
+                format!("servo {}", if r.servo { "on" } else { "off" })
             });
         }
         Action::Stop => {
-            let r = d.request("stop", Value::Null)?;
+            let r = d.with(|c| c.stop())?;
             report(global, &r, || {
-                format!("stopped at {} µm", fmt_pair(&r["position_um"], 3))
+                format!("stopped at {} µm", fmt_pair(r.position_um, 3))
             });
         }
         Action::Reset => {
-            let r = d.request("reset", Value::Null)?;
+            let r = d.with(|c| c.reset())?;
             report(global, &r, || "fault cleared (servo off)".into());
         }
         Action::Track(t) => run_track(&mut d, global, t)?,
@@ -94,21 +85,26 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             variant,
         } => run_train(&mut d, global, seconds, axes, variant)?,
         Action::Save(None) => {
-            let r = d.request("save", Value::Null)?;
+            let r = d.with(|c| c.save())?;
             report(global, &r, || {
-                format!(
-                    "weights saved on the daemon host: {}",
-                    r["path"].as_str().unwrap_or("?")
-                )
+                format!("weights saved on the daemon host: {}", r.path)
             });
         }
         Action::Save(Some(path)) => {
-            let doc = d.request("weights_get", Value::Null)?;
+            let doc = d.with(|c| c.weights_get())?;
             let mut text = serde_json::to_string_pretty(&doc).map_err(anyhow::Error::from)?;
             text.push('\n');
-            pas_daemon::state::write_file_atomic(&path, text.as_bytes())
+            write_file_atomic(&path, text.as_bytes())
                 .with_context(|| format!("writing {}", path.display()))?;
-            let r = json!({"path": path.display().to_string(), "bytes": text.len()});
+            #[derive(Serialize)]
+            struct Written {
+                path: String,
+                bytes: usize,
+            }
+            let r = Written {
+                path: path.display().to_string(),
+                bytes: text.len(),
+            };
             report(global, &r, || {
                 format!("weights written to {}", path.display())
             });
@@ -118,48 +114,48 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 .with_context(|| format!("reading {}", path.display()))?;
             let weights: Value = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a JSON weights document", path.display()))?;
-            let r = d.request("weights_put", to_value(&WeightsPutParams { weights }))?;
+            let r = d.with(|c| c.weights_put(weights))?;
             report(global, &r, || {
                 format!("weights loaded from {}", path.display())
             });
         }
         Action::RecordStart(name) => {
             let name = name.unwrap_or_else(default_record_name);
-            let r = d.request(
-                "record_start",
-                to_value(&RecordStartParams {
+            let r = d.with(|c| {
+                c.record_start(&RecordStartParams {
                     name,
                     decimation: None,
-                }),
-            )?;
-            report(global, &r, || {
-                format!("recording to {}", r["path"].as_str().unwrap_or("?"))
-            });
+                })
+            })?;
+            report(global, &r, || format!("recording to {}", r.path));
         }
         Action::RecordStop => {
-            let r = d.request("record_stop", Value::Null)?;
+            let r = d.with(|c| c.record_stop())?;
             report(global, &r, || {
                 format!(
                     "recorded {} samples ({} dropped) to {}",
-                    r["samples_written"],
-                    r["dropped_samples"],
-                    r["path"].as_str().unwrap_or("?")
+                    r.samples_written, r.dropped_samples, r.path
                 )
             });
         }
         Action::Calibrate => {
             let timeout_s = DEFAULT_CALIBRATE_TIMEOUT_S;
-            let r = request_stoppable(
+            let r: CalibrateReply = request_stoppable(
                 &mut d,
-                "calibrate",
-                to_value(&CalibrateParams {
+                CommandName::Calibrate,
+                &CalibrateParams {
                     wait: true,
                     timeout_s: Some(timeout_s),
-                }),
+                },
                 Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN,
                 "the calibration",
             )?;
-            report(global, &r, || output::lffc_human(&r["lffc"]));
+            let CalibrateReply::Done(r) = r else {
+                return Err(CliError::Failed(anyhow!(
+                    "the daemon answered a waiting calibrate with a start"
+                )));
+            };
+            report(global, &r, || output::lffc_human(&r.lffc));
         }
         Action::Watch { rate_hz, count } => run_watch(&mut d, global, rate_hz, count)?,
         Action::Plot { .. } | Action::Experiment { .. } => {
@@ -169,8 +165,25 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
     Ok(())
 }
 
+/// Writes `bytes` to `path` atomically: a temporary file in the same directory
+/// (`tempfile`), `fsync`, rename over `path`, `fsync` of the directory. A crash leaves the old
+/// file or the new one, never a torn one.
+pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let mut tmp = tempfile::Builder::new()
+        .prefix(".pas-cli.tmp.")
+        .tempfile_in(dir)?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    std::fs::File::open(dir)?.sync_all()
+}
+
 /// Prints a result: the object itself with `--json`, else the human line.
-fn report(global: &Global, r: &Value, human: impl FnOnce() -> String) {
+fn report<T: Serialize>(global: &Global, r: &T, human: impl FnOnce() -> String) {
     if global.json {
         print_json(r);
     } else {
@@ -178,14 +191,8 @@ fn report(global: &Global, r: &Value, human: impl FnOnce() -> String) {
     }
 }
 
-fn fmt_pair(v: &Value, decimals: usize) -> String {
-    match v.as_array().map(|a| a.as_slice()) {
-        Some([x, y]) => match (x.as_f64(), y.as_f64()) {
-            (Some(x), Some(y)) => format!("[{x:.decimals$}, {y:.decimals$}]"),
-            _ => v.to_string(),
-        },
-        _ => v.to_string(),
-    }
+fn fmt_pair(v: Axes<f64>, decimals: usize) -> String {
+    format!("[{:.decimals$}, {:.decimals$}]", v[0], v[1])
 }
 
 fn run_move(
@@ -194,39 +201,29 @@ fn run_move(
     target_um: Axes<Option<f64>>,
     wait: Option<Wait>,
 ) -> Result<(), CliError> {
-    let params = MoveParams {
-        x_um: target_um[0],
-        y_um: target_um[1],
-        wait: wait.is_some(),
-        tolerance_um: wait.map(|w| w.tolerance_um),
-        timeout_s: wait.map(|w| w.timeout_s),
-    };
+    let mut params = MoveParams::to(target_um);
+    if let Some(w) = wait {
+        params = params.waiting(w.tolerance_um, w.timeout_s);
+    }
     let timeout = wait.map_or(crate::daemon::RESPONSE_TIMEOUT, |w| {
         Duration::from_secs_f64(w.timeout_s) + RESPONSE_MARGIN
     });
-    let r = d.request_timeout("move", to_value(&params), timeout)?;
+    let r: pas_protocol::MoveResult = d.call_timeout(CommandName::Move, &params, timeout)?;
     let Some(w) = wait else {
         report(global, &r, || {
             format!("moving to {} µm", fmt_target(target_um))
         });
         return Ok(());
     };
-    let settled = r["settled"].as_bool().unwrap_or(false);
-    let out = json!({
-        "position_um": r["position_um"],
-        "target_um": r["target_um"],
-        "settled": settled,
-        "elapsed_s": r["elapsed_s"],
-    });
-    report(global, &out, || {
+    report(global, &r, || {
         format!(
             "{} at {} µm after {:.3} s",
-            if settled { "settled" } else { "NOT settled" },
-            fmt_pair(&r["position_um"], 3),
-            r["elapsed_s"].as_f64().unwrap_or(f64::NAN)
+            if r.settled { "settled" } else { "NOT settled" },
+            fmt_pair(r.position_um, 3),
+            r.elapsed_s
         )
     });
-    if settled {
+    if r.settled {
         Ok(())
     } else {
         Err(CliError::Failed(anyhow!(
@@ -277,31 +274,36 @@ fn run_track(d: &mut Daemon, global: &Global, t: Trajectory) -> Result<(), CliEr
         },
     };
     let timeout = Duration::from_secs_f64(params.duration_s().min(3600.0)) + RESPONSE_MARGIN;
-    let r = request_stoppable(d, "track", to_value(&params), timeout, "the trajectory")?;
-    let out = json!({"max_error_um": r["max_error_um"], "rms_error_um": r["rms_error_um"]});
-    report(global, &out, || {
+    let r: TrackReply =
+        request_stoppable(d, CommandName::Track, &params, timeout, "the trajectory")?;
+    let TrackReply::Done(r) = r else {
+        return Err(CliError::Failed(anyhow!(
+            "the daemon answered a waiting track with a start"
+        )));
+    };
+    report(global, &r, || {
         format!(
             "tracking error max {} µm, rms {} µm (x, y)",
-            fmt_pair(&r["max_error_um"], 3),
-            fmt_pair(&r["rms_error_um"], 3)
+            fmt_pair(r.max_error_um, 3),
+            fmt_pair(r.rms_error_um, 3)
         )
     });
     Ok(())
 }
 
 /// Sends a command that waits in the daemon (`track`, `calibrate`) and waits up to `timeout`
-/// for its response. Ctrl-C sends `stop` on the same connection (the daemon reads it while
+/// for its result. Ctrl-C sends `stop` on the same connection (the daemon reads it while
 /// the command waits, and it ends the command); the run then ends with
 /// [`CliError::Interrupted`] (exit 130) once the daemon has confirmed the stop.
-fn request_stoppable(
+fn request_stoppable<T: DeserializeOwned>(
     d: &mut Daemon,
-    cmd: &str,
-    params: Value,
+    name: CommandName,
+    params: &impl Serialize,
     timeout: Duration,
     what: &str,
-) -> Result<Value, CliError> {
+) -> Result<T, CliError> {
     sigint::install();
-    let id = d.send(cmd, params)?;
+    let id = d.send(name, params)?;
     let give_up = Instant::now() + timeout;
     let mut stop: Option<(i64, Instant)> = None;
     let mut result: Option<Result<Value, CliError>> = None;
@@ -309,7 +311,7 @@ fn request_stoppable(
         if sigint::interrupted() && stop.is_none() {
             eprintln!();
             eprintln!("pas-cli: Ctrl-C: stopping {what}");
-            stop = Some((d.send("stop", Value::Null)?, Instant::now()));
+            stop = Some((d.send(CommandName::Stop, &NoParams {})?, Instant::now()));
         }
         match (&result, stop) {
             (Some(_), None) => break,
@@ -339,7 +341,9 @@ fn request_stoppable(
             return Err(CliError::Interrupted(format!("{what} was stopped")));
         }
     }
-    result.expect("the loop ends with a result")
+    let value = result.expect("the loop ends with a result")?;
+    serde_json::from_value(value)
+        .map_err(|e| CliError::Failed(anyhow!("the daemon's result of `{name}` is malformed: {e}")))
 }
 
 fn response_result(r: Response) -> Result<Value, CliError> {
@@ -357,7 +361,12 @@ fn response_result(r: Response) -> Result<Value, CliError> {
 }
 
 /// One line of training progress on stderr (overwritten in place on a terminal).
-fn progress_line(sse: &Value, measurements: u64, elapsed_s: f64, budget_s: f64) -> String {
+fn progress_line(
+    sse: Option<Axes<f64>>,
+    measurements: u64,
+    elapsed_s: f64,
+    budget_s: f64,
+) -> String {
     const WIDTH: usize = 24;
     let frac = (elapsed_s / budget_s).clamp(0.0, 1.0);
     let filled = (frac * WIDTH as f64).round() as usize;
@@ -367,14 +376,24 @@ fn progress_line(sse: &Value, measurements: u64, elapsed_s: f64, budget_s: f64) 
         ".".repeat(WIDTH - filled),
         elapsed_s,
         budget_s,
-        fmt_sse(&sse[0]),
-        fmt_sse(&sse[1]),
+        fmt_sse(sse.map(|s| s[0])),
+        fmt_sse(sse.map(|s| s[1])),
     )
 }
 
-fn fmt_sse(v: &Value) -> String {
-    v.as_f64()
-        .map_or_else(|| "-".into(), |s| format!("{s:.4} µm²"))
+fn fmt_sse(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |s| format!("{s:.4} µm²"))
+}
+
+/// What `train` prints at the end (`--json`: this object).
+#[derive(Debug, Serialize)]
+struct TrainSummary {
+    /// The last SSE per axis.
+    sse: Axes<f64>,
+    /// Measurements, from the last `train_progress` (`train_done` does not carry them).
+    measurements: u64,
+    /// Why training ended.
+    reason: TrainEndReason,
 }
 
 fn run_train(
@@ -385,32 +404,29 @@ fn run_train(
     variant: Option<Variant>,
 ) -> Result<(), CliError> {
     sigint::install();
-    let started = d.request(
-        "train",
-        to_value(&TrainParams {
-            budget_s: seconds,
-            axes: axes_list(axes),
-            variant: variant.map(Variant::nn_variant),
-        }),
-    )?;
-    if started.get("fresh_layout").and_then(Value::as_bool) == Some(true) {
+    let params = TrainParams {
+        budget_s: seconds,
+        axes: axes_list(axes),
+        variant: variant.map(Variant::nn_variant),
+    };
+    let started = d.with(|c| c.train(&params))?;
+    if started.fresh_layout {
         eprintln!(
             "pas-cli: the daemon switched to the `{}` NN layout; training starts from untrained weights",
             variant.map_or("?", Variant::as_str)
         );
     }
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let mut last_sse = json!([null, null]);
     let mut measurements = 0u64;
     let mut stop_sent: Option<Instant> = None;
     // The daemon's budget is in plant time, which runs with the wall clock in the daemon;
     // give it the budget plus a margin before concluding the daemon went quiet.
     let give_up = Instant::now() + Duration::from_secs_f64(seconds) + Duration::from_secs(60);
-    let reason = loop {
+    let done = loop {
         if sigint::interrupted() && stop_sent.is_none() {
             eprintln!();
             eprintln!("pas-cli: stopping the training (weights learned so far are kept)");
-            d.request("train_stop", Value::Null)?;
+            d.with(|c| c.train_stop())?;
             stop_sent = Some(Instant::now());
         }
         if let Some(t) = stop_sent {
@@ -428,20 +444,10 @@ fn run_train(
         let Some(ev) = d.next_event(POLL)? else {
             continue;
         };
-        match ev.event.as_str() {
-            "train_progress" => {
-                last_sse = ev.body.get("sse").cloned().unwrap_or(Value::Null);
-                measurements = ev
-                    .body
-                    .get("measurements")
-                    .and_then(Value::as_u64)
-                    .unwrap_or(measurements);
-                let elapsed_s = ev
-                    .body
-                    .get("elapsed_s")
-                    .and_then(Value::as_f64)
-                    .unwrap_or(0.0);
-                let line = progress_line(&last_sse, measurements, elapsed_s, seconds);
+        match ev {
+            Event::TrainProgress(p) => {
+                measurements = p.measurements;
+                let line = progress_line(Some(p.sse), measurements, p.elapsed_s, seconds);
                 let mut err = std::io::stderr().lock();
                 if tty {
                     let _ = write!(err, "\r{line}");
@@ -450,21 +456,11 @@ fn run_train(
                 }
                 let _ = err.flush();
             }
-            "train_done" => {
-                if let Some(sse) = ev.body.get("sse") {
-                    if !sse.is_null() {
-                        last_sse = sse.clone();
-                    }
-                }
-                if let Some(m) = ev.body.get("measurements").and_then(Value::as_u64) {
-                    measurements = m;
-                }
-                break ev.body.get("reason").cloned().unwrap_or(Value::Null);
-            }
-            "fault" => {
+            Event::TrainDone(done) => break done,
+            Event::Fault(f) => {
                 return Err(CliError::Failed(anyhow!(
                     "the stage faulted during training: {}",
-                    ev.body.get("fault").cloned().unwrap_or(Value::Null)
+                    f.fault
                 )))
             }
             _ => {}
@@ -473,13 +469,17 @@ fn run_train(
     if tty {
         eprintln!();
     }
-    let out = json!({"sse": last_sse, "measurements": measurements, "reason": reason});
+    let out = TrainSummary {
+        sse: done.sse,
+        measurements,
+        reason: done.reason,
+    };
     report(global, &out, || {
         format!(
             "training done ({}): SSE x {}  y {}, {measurements} measurements",
-            reason.as_str().unwrap_or("?"),
-            fmt_sse(&last_sse[0]),
-            fmt_sse(&last_sse[1]),
+            done.reason,
+            fmt_sse(Some(done.sse[0])),
+            fmt_sse(Some(done.sse[1])),
         )
     });
     Ok(())
@@ -492,7 +492,7 @@ fn run_watch(
     count: Option<u64>,
 ) -> Result<(), CliError> {
     sigint::install();
-    d.request("subscribe", to_value(&SubscribeParams { rate_hz }))?;
+    d.with(|c| c.subscribe(rate_hz))?;
     let mut seen = 0u64;
     let quiet_limit = Duration::from_secs_f64(5.0 + 3.0 / rate_hz);
     let mut last = Instant::now();
@@ -506,16 +506,15 @@ fn run_watch(
             }
             continue;
         };
-        if ev.event != "status" {
+        let Event::Status(status) = ev else {
             continue;
-        }
+        };
         last = Instant::now();
         seen += 1;
-        let body = Value::Object(ev.body);
         if global.json {
-            print_json(&body);
+            print_json(&status);
         } else {
-            println!("{}", output::status_line(&body));
+            println!("{}", output::status_line(&status));
         }
     }
     Ok(())
@@ -560,12 +559,12 @@ mod tests {
         assert_eq!(civil_from_days(19_723), (2024, 1, 1));
         assert_eq!(civil_from_days(11_016), (2000, 2, 29));
         let n = default_record_name();
-        assert!(pas_daemon::protocol::validate_file_name(&n).is_ok(), "{n}");
+        assert!(pas_protocol::validate_file_name(&n).is_ok(), "{n}");
     }
 
     #[test]
     fn progress_line_shows_sse_per_axis() {
-        let l = progress_line(&json!([0.5, 0.25]), 1500, 30.0, 60.0);
+        let l = progress_line(Some([0.5, 0.25]), 1500, 30.0, 60.0);
         assert!(l.contains("SSE x 0.5000 µm²  y 0.2500 µm²"), "{l}");
         assert!(l.contains("############............"), "{l}");
         assert!(l.contains("1500 measurements"));

@@ -1,5 +1,5 @@
-//! The connection to the daemon: [`pas_daemon::client::Client`] (the protocol's own blocking
-//! client) with its errors mapped to the CLI's exit codes.
+//! The connection to the daemon: [`pas_protocol::client::Client`] (the protocol's own blocking
+//! client, with typed calls) with its errors mapped to the CLI's exit codes.
 //!
 //! - cannot connect, the daemon requires a token, the token is wrong → exit 3;
 //! - the daemon answered `ok: false` → exit 1 with its code and message;
@@ -8,9 +8,10 @@
 use crate::action::Global;
 use crate::error::CliError;
 use anyhow::anyhow;
-use pas_daemon::client::{Client, ClientError, ClientOptions};
-use pas_daemon::protocol::{ErrorCode, EventLine, ServerLine};
-use serde_json::Value;
+use pas_protocol::client::{Client, ClientError, ClientOptions};
+use pas_protocol::{CommandName, ErrorCode, Event, ServerLine, Workspace};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
 use std::path::Path;
 use std::time::Duration;
 
@@ -80,41 +81,35 @@ impl Daemon {
     }
 
     /// The daemon's workspace from its hello.
-    pub fn workspace(&self) -> pas_core::Workspace {
+    pub fn workspace(&self) -> Workspace {
         self.client.hello().workspace
     }
 
-    /// Sends `cmd` with `params` and waits up to `timeout` for its response.
-    pub fn request_timeout(
+    /// Runs typed calls of the client (default response timeout), its errors mapped to the
+    /// CLI's: `d.with(|c| c.servo(true))`.
+    pub fn with<T>(
         &mut self,
-        cmd: &str,
-        params: Value,
+        f: impl FnOnce(&mut Client) -> Result<T, ClientError>,
+    ) -> Result<T, CliError> {
+        f(&mut self.client).map_err(map_err)
+    }
+
+    /// Sends command `name` with `params` and waits up to `timeout` for its result.
+    pub fn call_timeout<T: DeserializeOwned>(
+        &mut self,
+        name: CommandName,
+        params: &impl Serialize,
         timeout: Duration,
-    ) -> Result<Value, CliError> {
+    ) -> Result<T, CliError> {
         self.client.set_response_timeout(Some(timeout));
-        let r = self.client.request(cmd, params).map_err(map_err);
+        let r = self.client.call(name, params).map_err(map_err);
         self.client.set_response_timeout(Some(RESPONSE_TIMEOUT));
         r
     }
 
-    /// Sends `cmd` with `params` and waits for its response (default timeout).
-    pub fn request(&mut self, cmd: &str, params: Value) -> Result<Value, CliError> {
-        self.request_timeout(cmd, params, RESPONSE_TIMEOUT)
-    }
-
     /// Sends a request without waiting; its response comes through [`Daemon::next_line`].
-    pub fn send(&mut self, cmd: &str, params: Value) -> Result<i64, CliError> {
-        self.client.send(cmd, params).map_err(map_err)
-    }
-
-    /// The next event within `timeout` (queued ones first); `Ok(None)` on timeout or when a
-    /// signal interrupted the wait, so callers can poll Ctrl-C.
-    pub fn next_event(&mut self, timeout: Duration) -> Result<Option<EventLine>, CliError> {
-        match self.client.next_event(timeout) {
-            Ok(e) => Ok(e),
-            Err(ClientError::Io(e)) if e.kind() == std::io::ErrorKind::Interrupted => Ok(None),
-            Err(e) => Err(map_err(e)),
-        }
+    pub fn send(&mut self, name: CommandName, params: &impl Serialize) -> Result<i64, CliError> {
+        self.client.send(name, params).map_err(map_err)
     }
 
     /// The next line of any kind within `timeout`; `Ok(None)` on timeout or interruption.
@@ -122,6 +117,16 @@ impl Daemon {
         match self.client.read(timeout) {
             Ok(l) => Ok(Some(l)),
             Err(ClientError::Timeout(_)) => Ok(None),
+            Err(ClientError::Io(e)) if e.kind() == std::io::ErrorKind::Interrupted => Ok(None),
+            Err(e) => Err(map_err(e)),
+        }
+    }
+
+    /// The next event within `timeout` (queued ones first); `Ok(None)` on timeout or when a
+    /// signal interrupted the wait, so callers can poll Ctrl-C.
+    pub fn next_event(&mut self, timeout: Duration) -> Result<Option<Event>, CliError> {
+        match self.client.next_event(timeout) {
+            Ok(e) => Ok(e),
             Err(ClientError::Io(e)) if e.kind() == std::io::ErrorKind::Interrupted => Ok(None),
             Err(e) => Err(map_err(e)),
         }

@@ -1090,7 +1090,7 @@ pub fn run(out: &Path, train_s: f64, seed: u64, quiet: bool) -> Result<Results> 
     })?;
     write_figures(&r, &out.join("figures"))?;
     let md = results_markdown(&r, "figures");
-    pas_daemon::state::write_file_atomic(&out.join("results.md"), md.as_bytes())
+    crate::commands::write_file_atomic(&out.join("results.md"), md.as_bytes())
         .with_context(|| format!("writing {}", out.join("results.md").display()))?;
     Ok(r)
 }

@@ -1,14 +1,9 @@
 //! Human-readable renderings of daemon results (the `--json` output prints them as is).
 
-use serde_json::Value;
+use pas_protocol::{Axes, LffcPair, StatusResult, AXIS_NAMES};
 
-fn num(v: &Value, decimals: usize) -> String {
-    v.as_f64()
-        .map_or_else(|| "-".into(), |x| format!("{x:.decimals$}"))
-}
-
-fn yes_no(v: &Value) -> &'static str {
-    if v.as_bool() == Some(true) {
+fn yes_no(v: bool) -> &'static str {
+    if v {
         "yes"
     } else {
         "no"
@@ -16,68 +11,50 @@ fn yes_no(v: &Value) -> &'static str {
 }
 
 /// The `status` result as a few short lines.
-pub fn status_human(s: &Value) -> String {
+pub fn status_human(s: &StatusResult) -> String {
     let mut out = String::new();
-    for (axis, name) in ["x", "y"].iter().enumerate() {
+    for (axis, name) in AXIS_NAMES.iter().enumerate() {
         out.push_str(&format!(
-            "{name}  {:>8} µm  ref {:>8} µm  duty {}{}\n",
-            num(&s["position_um"][axis], 3),
-            num(&s["reference_um"][axis], 3),
-            num(&s["duty"][axis], 4),
-            if s["on_target"][axis] == true {
-                "  on target"
-            } else {
-                ""
-            }
+            "{name}  {:>8.3} µm  ref {:>8.3} µm  duty {:.4}{}\n",
+            s.position_um[axis],
+            s.reference_um[axis],
+            s.duty[axis],
+            if s.on_target[axis] { "  on target" } else { "" }
         ));
     }
-    let fault = match &s["fault"] {
-        Value::Null => "none".to_string(),
-        Value::String(f) => f.clone(),
-        other => other.to_string(),
-    };
+    let fault = s.fault.map_or("none", |f| f.as_str());
     out.push_str(&format!(
         "mode {}  servo {}  fault {fault}  trained {}  training {}\n",
-        s["mode"].as_str().unwrap_or("?"),
-        if s["servo"] == true { "on" } else { "off" },
-        yes_no(&s["trained"]),
-        yes_no(&s["training"]),
+        s.mode,
+        if s.servo { "on" } else { "off" },
+        yes_no(s.trained),
+        yes_no(s.training),
     ));
-    let l = &s["loop"];
-    let lat = &l["lateness_us"];
+    let l = &s.loop_;
+    let lat = &l.lateness_us;
     out.push_str(&format!(
-        "loop {} Hz  ticks {}  missed {}  lateness µs p50 {} p99 {} p99.9 {} max {}\n",
-        num(&l["rate_hz"], 0),
-        l["ticks"],
-        l["missed_deadlines"],
-        num(&lat["p50"], 1),
-        num(&lat["p99"], 1),
-        num(&lat["p999"], 1),
-        num(&lat["max"], 1),
+        "loop {:.0} Hz  ticks {}  missed {}  lateness µs p50 {:.1} p99 {:.1} p99.9 {:.1} max {:.1}\n",
+        l.rate_hz, l.ticks, l.missed_deadlines, lat.p50, lat.p99, lat.p999, lat.max,
     ));
-    if let Some(p) = s["recording"]["path"].as_str() {
+    if let Some(p) = &s.recording.path {
         out.push_str(&format!("recording {p}\n"));
     }
     out
 }
 
 /// One line per status update for `watch`.
-pub fn status_line(s: &Value) -> String {
+pub fn status_line(s: &StatusResult) -> String {
     format!(
-        "x {:>8} (ref {:>8})  y {:>8} (ref {:>8}) µm  duty {} {}  {} {}{}",
-        num(&s["position_um"][0], 3),
-        num(&s["reference_um"][0], 3),
-        num(&s["position_um"][1], 3),
-        num(&s["reference_um"][1], 3),
-        num(&s["duty"][0], 4),
-        num(&s["duty"][1], 4),
-        s["mode"].as_str().unwrap_or("?"),
-        if s["servo"] == true {
-            "servo on"
-        } else {
-            "servo off"
-        },
-        match s["fault"].as_str() {
+        "x {:>8.3} (ref {:>8.3})  y {:>8.3} (ref {:>8.3}) µm  duty {:.4} {:.4}  {} {}{}",
+        s.position_um[0],
+        s.reference_um[0],
+        s.position_um[1],
+        s.reference_um[1],
+        s.duty[0],
+        s.duty[1],
+        s.mode,
+        if s.servo { "servo on" } else { "servo off" },
+        match s.fault {
             Some(f) => format!("  FAULT {f}"),
             None => String::new(),
         }
@@ -85,16 +62,12 @@ pub fn status_line(s: &Value) -> String {
 }
 
 /// The calibrated LFFC boundary pairs (eqs 1–2), one line per axis.
-pub fn lffc_human(lffc: &Value) -> String {
+pub fn lffc_human(lffc: &Axes<LffcPair>) -> String {
     let mut lines = vec!["LFFC calibrated (boundary pairs, eqs 1–2):".to_string()];
-    for (axis, name) in ["x", "y"].iter().enumerate() {
-        let a = &lffc[axis];
+    for (a, name) in lffc.iter().zip(AXIS_NAMES) {
         lines.push(format!(
-            "  {name}: duty {} at {} µm, duty {} at {} µm",
-            num(&a["dv_min"], 4),
-            num(&a["b_min_um"], 2),
-            num(&a["dv_max"], 4),
-            num(&a["b_max_um"], 2),
+            "  {name}: duty {:.4} at {:.2} µm, duty {:.4} at {:.2} µm",
+            a.dv_min, a.b_min_um, a.dv_max, a.b_max_um,
         ));
     }
     lines.join("\n")
@@ -107,11 +80,17 @@ mod tests {
 
     #[test]
     fn renders_the_status_object() {
-        let s = json!({"position_um":[10.004,4.98],"reference_um":[10.0,5.0],"duty":[0.61,0.55],
-            "mode":"pi-lffc","servo":true,"fault":null,"training":false,"trained":false,
-            "on_target":[true,false],
+        let s: StatusResult = serde_json::from_value(json!({
+            "position_um":[10.004,4.98],"reference_um":[10.0,5.0],"target_um":[10.0,5.0],
+            "duty":[0.61,0.55],"mode":"pi-lffc","servo":true,"fault":null,"training":false,
+            "trained":false,"on_target":[true,false],"activity":"idle","t_s":1.0,
             "loop":{"rate_hz":10000.0,"ticks":123456,"missed_deadlines":0,
-                    "lateness_us":{"p50":3.1,"p99":9.8,"p999":21.0,"max":57.2}}});
+                    "lateness_us":{"p50":3.1,"p99":9.8,"p999":21.0,"max":57.2}},
+            "rt":{"sched_fifo_priority":null,"cpu":null,"mlockall":false,"timer_slack_ns":1,
+                  "spin_us":0,"notes":[]},
+            "recording":{"path":null,"samples_written":0,"dropped_samples":0},
+            "plant":"sim","lease_held":false,"lease_yours":false,"clients":1}))
+        .unwrap();
         let h = status_human(&s);
         assert_eq!(h.lines().count(), 4);
         assert!(
@@ -120,8 +99,10 @@ mod tests {
         );
         assert!(h.contains("mode pi-lffc  servo on  fault none"));
         assert!(h.contains("p99.9 21.0 max 57.2"));
-        let lffc = json!([{"b_min_um":2.0,"dv_min":0.3173,"b_max_um":16.0,"dv_max":0.7915},
-            {"b_min_um":2.0,"dv_min":0.3257,"b_max_um":16.0,"dv_max":0.7984}]);
+        let lffc: Axes<LffcPair> = serde_json::from_value(json!([
+            {"b_min_um":2.0,"dv_min":0.3173,"b_max_um":16.0,"dv_max":0.7915},
+            {"b_min_um":2.0,"dv_min":0.3257,"b_max_um":16.0,"dv_max":0.7984}]))
+        .unwrap();
         let h = lffc_human(&lffc);
         assert!(
             h.contains("x: duty 0.3173 at 2.00 µm, duty 0.7915 at 16.00 µm"),

@@ -10,19 +10,17 @@
 //!   the next snapshot does not allocate on the control thread. Refused commands (and a
 //!   spare the stage does not need) are dropped here — heap never dies on the control
 //!   thread.
-//! - Stage events become protocol event lines, broadcast to the client tasks and sent to the
-//!   recorder.
+//! - Stage events become protocol event lines ([`crate::wire::stage_event`]), broadcast to
+//!   the client tasks and sent to the recorder.
 //!
 //! It wakes every [`IDLE_WAKE`] when idle (to forward events) and every [`BUSY_WAKE`] while a
 //! reply is outstanding, so a command is answered within about a tick plus that interval.
 
 use crate::control::{ControlMsg, Outgoing, COMMAND_RING};
-use crate::protocol::{EventLine, TrackResult};
 use crate::recorder::RecorderMsg;
 use crate::ring::{Consumer, Producer};
 use pas_core::compensator::Compensator;
 use pas_core::stage::{Command, CommandError, StageEvent};
-use serde_json::json;
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender};
@@ -59,48 +57,8 @@ pub struct StageEventMsg {
     pub t_s: f64,
     /// The stage event.
     pub event: StageEvent,
-    /// Its protocol line.
-    pub line: Arc<EventLine>,
-}
-
-/// Converts a stage event to its protocol event line (with the loop time `t_s`).
-pub fn event_line(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> EventLine {
-    let (name, mut body) = match event {
-        StageEvent::MoveSettled => ("move_settled", json!({ "position_um": position_um })),
-        StageEvent::TrackDone {
-            max_error_um,
-            rms_error_um,
-        } => (
-            "track_done",
-            serde_json::to_value(TrackResult {
-                max_error_um: *max_error_um,
-                rms_error_um: *rms_error_um,
-            })
-            .unwrap_or_default(),
-        ),
-        StageEvent::TrainProgress(p) => (
-            "train_progress",
-            json!({ "sse": p.sse, "measurements": p.measurements, "elapsed_s": p.elapsed_s }),
-        ),
-        StageEvent::TrainDone { reason, sse } => (
-            "train_done",
-            json!({ "reason": reason.as_str(), "sse": sse }),
-        ),
-        StageEvent::CalibrationDone {
-            lffc,
-            applied,
-            max_error_um,
-        } => (
-            "calibration_done",
-            json!({ "lffc": lffc, "applied": applied, "max_error_um": max_error_um }),
-        ),
-        StageEvent::Fault(kind) => ("fault", json!({ "fault": kind.as_str() })),
-        StageEvent::ModeChanged(mode) => ("mode_changed", json!({ "mode": mode })),
-    };
-    if let Some(m) = body.as_object_mut() {
-        m.insert("t_s".into(), json!(t_s));
-    }
-    EventLine::new(name, &body)
+    /// Its protocol line (without the newline), serialized once for every client.
+    pub line: Arc<str>,
 }
 
 struct Pending {
@@ -268,10 +226,12 @@ impl Bridge {
                     });
                 }
                 Outgoing::Event { t_s, event } => {
-                    let line = Arc::new(event_line(t_s, &event, (self.position)()));
+                    let line: Arc<str> = crate::wire::stage_event(t_s, &event, (self.position)())
+                        .to_line()
+                        .into();
                     let _ = self.recorder.send(RecorderMsg::Event {
                         t_s,
-                        json: line.to_line(),
+                        json: line.to_string(),
                     });
                     let _ = self.events.send(StageEventMsg { t_s, event, line });
                 }
@@ -334,7 +294,7 @@ mod tests {
             target_um: [Some(1e6), None],
         })
         .unwrap_err();
-        assert_eq!(e.code(), "out_of_range");
+        assert!(matches!(e, CommandError::OutOfRange(_)), "{e:?}");
         // Repeated snapshots: each box goes back to the stage as its spare.
         for _ in 0..3 {
             assert!(matches!(
@@ -351,7 +311,7 @@ mod tests {
         let mut saw_mode = false;
         while std::time::Instant::now() < deadline && !saw_mode {
             match ev_rx.try_recv() {
-                Ok(m) => saw_mode = m.line.event == "mode_changed",
+                Ok(m) => saw_mode = m.line.starts_with(r#"{"event":"mode_changed""#),
                 Err(_) => std::thread::sleep(Duration::from_millis(2)),
             }
         }

@@ -15,7 +15,7 @@ use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 /// Default listen address: loopback only.
-pub const DEFAULT_LISTEN: &str = "127.0.0.1:7700";
+pub const DEFAULT_LISTEN: &str = pas_protocol::DEFAULT_ADDR;
 
 /// Default loop rate, Hz (the paper's CVS samples at 100 kHz but computes far slower; 10 kHz
 /// is 16× the flexure's ~600 Hz mode).

@@ -21,13 +21,13 @@
 //! hands back travels out through the out ring and is dropped on the other side.
 
 use crate::histogram::LoopStats;
-use crate::protocol::RtStatus;
 use crate::ring::{self, Consumer, Producer};
 use crate::rt::{self, RtConfig};
 use crate::triple::{self, triple_buffer};
 use pas_core::compensator::Compensator;
 use pas_core::stage::{Command, CommandError, FaultKind, Sample, Stage, StageEvent, StageStatus};
 use pas_plant::Plant;
+use pas_protocol::RtStatus;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::Arc;
 

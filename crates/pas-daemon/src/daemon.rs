@@ -7,15 +7,16 @@ use crate::bridge::Bridge;
 use crate::config::{DaemonConfig, PlantKind};
 use crate::control::{ControlLoop, LoopConfig};
 use crate::notify;
-use crate::protocol::{Hello, AXIS_NAMES, PROTOCOL_NAME, PROTOCOL_VERSION};
 use crate::recorder::{Recorder, RecorderMsg};
 use crate::server::{self, ServerState};
+use crate::wire::ToWire;
 use anyhow::{anyhow, bail, Context};
 use pas_core::stage::{Command, Stage, StageConfig};
 use pas_core::weights::WeightsFile;
 use pas_plant::device::DevicePlant;
 use pas_plant::sim::SimPlant;
 use pas_plant::Plant;
+use pas_protocol::{Hello, AXIS_NAMES, PROTOCOL_NAME, PROTOCOL_VERSION};
 use std::io::Write;
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -173,7 +174,7 @@ pub fn run_until(
         protocol_version: PROTOCOL_VERSION,
         daemon_version: env!("CARGO_PKG_VERSION").into(),
         axes: AXIS_NAMES.iter().map(|s| s.to_string()).collect(),
-        workspace,
+        workspace: workspace.to_wire(),
         rate_hz: cfg.rate_hz,
         auth_required: token.is_some(),
     };

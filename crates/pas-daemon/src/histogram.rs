@@ -8,7 +8,7 @@
 //! store (no read-modify-write instruction needed); readers may see a histogram a few
 //! samples behind, which is fine for a status report.
 
-use crate::protocol::LatenessUs;
+use pas_protocol::LatenessUs;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 const FINE_BIN_NS: u64 = 250;

@@ -1,13 +1,12 @@
 //! # pas-daemon — the stand-alone control unit
 //!
-//! The hard-periodic control thread, the NDJSON/TCP protocol, the control lease and the MCAP
-//! recorder. The wire types in [`protocol`] and the blocking [`client`] are also what host
-//! programs (`pas-cli`) use, so the two sides cannot drift apart.
+//! The hard-periodic control thread, the NDJSON/TCP server, the control lease and the MCAP
+//! recorder. The wire types and the blocking client are the `pas-protocol` crate, which host
+//! programs (`pas-cli`) use too, so the two sides cannot drift apart; [`wire`] converts the
+//! stage's types into them.
 //!
 //! # Layout
-//! - [`protocol`] — hello, requests with typed parameters, responses, events, error codes.
 //! - [`bridge`] — the thread between client tasks and the control rings.
-//! - [`client`] — a blocking `std::net` client of the protocol.
 //! - [`config`] — TOML configuration, command-line flags, start-up checks.
 //! - [`control`] — the control thread: absolute deadlines, the tick, lateness, skipping.
 //! - [`recorder`] — the recorder thread writing MCAP (samples and events).
@@ -21,23 +20,22 @@
 //! - [`session`] — the TCP connections: accept, framing, auth, lease, ordered answers, events.
 //! - [`state`] — atomic writes into the state directory (saved weights).
 //! - [`rt`] — monotonic clock, absolute sleeps, SCHED_FIFO / affinity / mlockall / slack.
+//! - [`wire`] — stage types to and from their `pas-protocol` forms; stage errors to codes.
 //!
 //! ```no_run
-//! use pas_daemon::client::{Client, ClientOptions};
-//! let mut c = Client::connect("127.0.0.1:7700", &ClientOptions::default())?;
-//! let status = c.request("status", serde_json::Value::Null)?;
-//! println!("{}", status["position_um"]);
-//! # Ok::<(), pas_daemon::client::ClientError>(())
+//! use pas_protocol::client::{Client, ClientOptions};
+//! let mut c = Client::connect(pas_protocol::DEFAULT_ADDR, &ClientOptions::default())?;
+//! let status = c.status()?;
+//! println!("{:?} µm, {:?}", status.position_um, status.activity);
+//! # Ok::<(), pas_protocol::client::ClientError>(())
 //! ```
 
 pub mod bridge;
-pub mod client;
 pub mod config;
 pub mod control;
 pub mod daemon;
 pub mod histogram;
 pub mod notify;
-pub mod protocol;
 pub mod recorder;
 pub mod ring;
 pub mod rt;
@@ -45,3 +43,4 @@ pub mod server;
 pub mod session;
 pub mod state;
 pub mod triple;
+pub mod wire;

@@ -18,9 +18,9 @@
 //! control thread counts them and `status` reports them.
 
 use crate::control::LoopShared;
-use crate::protocol::{ErrorBody, ErrorCode, RecordResult};
 use crate::ring::Consumer;
 use pas_core::stage::Sample;
+use pas_protocol::{ErrorBody, ErrorCode, RecordResult};
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;

@@ -13,7 +13,7 @@
 //!   latency. Only the last few tens of µs: a `SCHED_FIFO` thread that spins all the time is
 //!   throttled by the kernel (`sched_rt_runtime_us`) and starves the rest of the machine.
 
-use crate::protocol::RtStatus;
+use pas_protocol::RtStatus;
 use serde::{Deserialize, Serialize};
 
 /// Nanoseconds per second.

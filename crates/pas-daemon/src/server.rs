@@ -14,19 +14,25 @@
 use crate::bridge::{Accepted, BridgeReq, StageEventMsg};
 use crate::config::ServerConfig;
 use crate::control::{LoopShared, Snapshot};
-use crate::protocol::{
-    self, axes_mask, Command, ErrorBody, ErrorCode, EventLine, LoopStatus, MoveResult,
-    RecordResult, RecordingStatus, RtStatus, StatusResult, TrackResult, TrackShape,
-};
 use crate::recorder::{RecorderMsg, RecorderShared};
 use crate::session::Conn;
 use crate::state;
 use crate::triple;
-use pas_core::compensator::Compensator;
-use pas_core::stage::{Activity, Command as StageCmd, CommandError, StageEvent, Trajectory};
+use crate::wire::{command_error, FromWire, ToWire};
+use pas_core::compensator::{Compensator, NnVariant};
+use pas_core::stage::{Activity, Command as StageCmd, StageEvent, Trajectory};
 use pas_core::weights::WeightsFile;
-use pas_core::Workspace;
-use serde_json::{json, Value};
+use pas_core::{Mode, Workspace};
+use pas_protocol::event::CommandEvent;
+use pas_protocol::{
+    self as protocol, axes_mask, CalibrateResult, Command, CommandName, DriveResult, Empty,
+    ErrorBody, ErrorCode, Event, LoopStatus, ModeResult, MoveResult, RecordResult, RecordingStatus,
+    ResetResult, RtStatus, SaveResult, ServoResult, Started, StatusResult, StopResult,
+    SubscribeResult, TrackResult, TrackShape, TrackStarted, TrainStarted, TrainStopped,
+    WeightsPutResult,
+};
+use serde::Serialize;
+use serde_json::Value;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -104,13 +110,13 @@ impl ServerState {
             reference_um: st.reference_um,
             target_um: st.target_um,
             duty: st.duty,
-            mode: st.mode,
+            mode: st.mode.to_wire(),
             servo: st.servo,
-            fault: st.fault.map(|f| f.as_str().to_string()),
+            fault: st.fault.map(|f| f.to_wire()),
             training: st.training,
             trained: st.trained,
             on_target: st.on_target,
-            activity: activity_name(st.activity).to_string(),
+            activity: st.activity.to_wire(),
             t_s: snap.t_s,
             loop_: LoopStatus {
                 rate_hz: self.rate_hz,
@@ -164,12 +170,13 @@ impl ServerState {
     }
 
     /// Records an accepted command in the recording's event channel.
-    pub(crate) fn log_command(&self, name: &str, params: Value) {
+    pub(crate) fn log_command(&self, name: CommandName, params: Value) {
         let t_s = self.snapshot().t_s;
-        let line = EventLine::new(
-            "command",
-            &json!({ "t_s": t_s, "cmd": name, "params": params }),
-        );
+        let line = Event::Command(CommandEvent {
+            t_s,
+            cmd: name.as_str().to_string(),
+            params,
+        });
         let _ = self.recorder.send(RecorderMsg::Event {
             t_s,
             json: line.to_line(),
@@ -177,22 +184,15 @@ impl ServerState {
     }
 }
 
-fn activity_name(a: Activity) -> &'static str {
-    match a {
-        Activity::Idle => "idle",
-        Activity::Moving => "moving",
-        Activity::Tracking => "tracking",
-        Activity::Training => "training",
-        Activity::Calibrating => "calibrating",
-    }
+/// A result in its JSON form.
+pub(crate) fn typed<T: Serialize>(result: &T) -> Value {
+    serde_json::to_value(result).expect("results always serialize")
 }
 
-/// The protocol error for a stage refusal.
-pub fn command_error(e: &CommandError) -> ErrorBody {
-    ErrorBody::new(
-        ErrorCode::from_wire(e.code()).unwrap_or(ErrorCode::Internal),
-        e.to_string(),
-    )
+/// Why an automatic `stop` was recorded.
+#[derive(Serialize)]
+struct StopReason {
+    reason: &'static str,
 }
 
 /// Puts the numbers into an `out_of_range` refusal of a move: which axis, the target and
@@ -210,7 +210,7 @@ fn explain_out_of_range(e: ErrorBody, target_um: &[Option<f64>; 2], ws: &Workspa
             (!ws.contains(a, t)).then(|| {
                 format!(
                     "{} target {t} µm is outside the workspace [{}, {}] µm",
-                    ["x", "y"][a],
+                    protocol::AXIS_NAMES[a],
                     ws.min_um[a],
                     ws.max_um[a]
                 )
@@ -316,7 +316,12 @@ async fn interrupted(state: &ServerState, what: &str, why: Interrupt) -> ErrorBo
                 if let Err(e) = state.stop_all(StageCmd::Stop).await {
                     eprintln!("pas-daemon: stopping {what} of a closed connection: {e}");
                 }
-                state.log_command("stop", json!({ "reason": "connection closed" }));
+                state.log_command(
+                    CommandName::Stop,
+                    typed(&StopReason {
+                        reason: "connection closed",
+                    }),
+                );
                 ErrorBody::new(
                     ErrorCode::Busy,
                     format!("the connection closed; {what} was stopped"),
@@ -398,7 +403,7 @@ pub(crate) async fn run_command(
     let ok = |v: Value| Ok::<Value, ErrorBody>(v);
     match cmd {
         Command::Auth(_) => unreachable!("handled before"),
-        Command::Status => ok(serde_json::to_value(state.status(conn.id)).unwrap_or_default()),
+        Command::Status => ok(typed(&state.status(conn.id))),
         Command::Move(p) => {
             let start = Instant::now();
             let target = p.target_um();
@@ -450,21 +455,22 @@ pub(crate) async fn run_command(
                     target_um[a] = t;
                 }
             }
-            ok(serde_json::to_value(MoveResult {
+            ok(typed(&MoveResult {
                 position_um: snap.status.position_um,
                 target_um,
                 settled,
                 elapsed_s: start.elapsed().as_secs_f64(),
-            })
-            .unwrap_or_default())
+            }))
         }
         Command::Drive(p) => {
             state.stage(StageCmd::Drive { duty: p.duty }).await?;
-            ok(json!({ "duty": p.duty }))
+            ok(typed(&DriveResult { duty: p.duty }))
         }
         Command::Mode(p) => {
-            state.stage(StageCmd::SetMode(p.mode)).await?;
-            ok(json!({ "mode": p.mode }))
+            state
+                .stage(StageCmd::SetMode(Mode::from_wire(p.mode)))
+                .await?;
+            ok(typed(&ModeResult { mode: p.mode }))
         }
         Command::Servo(p) => {
             if p.on {
@@ -472,22 +478,20 @@ pub(crate) async fn run_command(
             } else {
                 state.stop_all(StageCmd::Servo(false)).await?;
             }
-            ok(json!({ "servo": p.on }))
+            ok(typed(&ServoResult { servo: p.on }))
         }
         Command::Stop => {
             state.stop_all(StageCmd::Stop).await?;
-            ok(json!({ "position_um": state.snapshot().status.position_um }))
+            ok(typed(&StopResult {
+                position_um: state.snapshot().status.position_um,
+            }))
         }
         Command::Reset => {
             state.stage(StageCmd::Reset).await?;
-            ok(json!({ "fault": null }))
+            ok(typed(&ResetResult { fault: None }))
         }
         Command::Track(p) => {
-            let ws = &state.workspace;
-            let center = p.center_um.unwrap_or([
-                0.5 * (ws.min_um[0] + ws.max_um[0]),
-                0.5 * (ws.min_um[1] + ws.max_um[1]),
-            ]);
+            let center = p.center_um.unwrap_or(state.workspace.to_wire().center_um());
             let traj = match p.shape {
                 TrackShape::Circle => Trajectory::Circle {
                     radius_um: p.radius_um.unwrap_or_default(),
@@ -517,7 +521,10 @@ pub(crate) async fn run_command(
             armed.accepted();
             let duration_s = p.duration_s();
             if !p.wait {
-                return ok(json!({ "started": true, "duration_s": duration_s }));
+                return ok(typed(&TrackStarted {
+                    started: true,
+                    duration_s,
+                }));
             }
             let timeout = Duration::from_secs_f64(2.0 * duration_s + 60.0);
             let r = wait_event(
@@ -539,11 +546,11 @@ pub(crate) async fn run_command(
                 |s| s.status.activity == Activity::Idle,
             )
             .await;
-            ok(serde_json::to_value(r?).unwrap_or_default())
+            ok(typed(&r?))
         }
         Command::Train(p) => {
             let mut fresh_layout = false;
-            if let Some(variant) = p.variant {
+            if let Some(variant) = p.variant.map(NnVariant::from_wire) {
                 let current = snapshot_weights(state).await?;
                 if current.config().variant != variant {
                     // Another layout cannot inherit the weights in use: it starts untrained.
@@ -560,11 +567,15 @@ pub(crate) async fn run_command(
                     budget_s: p.budget_s,
                 })
                 .await?;
-            ok(json!({ "started": true, "budget_s": p.budget_s, "fresh_layout": fresh_layout }))
+            ok(typed(&TrainStarted {
+                started: true,
+                budget_s: p.budget_s,
+                fresh_layout,
+            }))
         }
         Command::TrainStop => {
             state.stage(StageCmd::StopTraining).await?;
-            ok(json!({ "stopped": true }))
+            ok(typed(&TrainStopped { stopped: true }))
         }
         Command::WeightsGet => {
             let comp = snapshot_weights(state).await?;
@@ -588,7 +599,7 @@ pub(crate) async fn run_command(
                 .map_err(|e| bad(format!("invalid weights document: {e}")))?;
             let trained = comp.is_trained();
             state.stage(StageCmd::LoadWeights(Box::new(comp))).await?;
-            ok(json!({ "trained": trained }))
+            ok(typed(&WeightsPutResult { trained }))
         }
         Command::Save => {
             let comp = snapshot_weights(state).await?;
@@ -615,7 +626,9 @@ pub(crate) async fn run_command(
                     ),
                 )
             })?;
-            ok(json!({ "path": path.display().to_string() }))
+            ok(typed(&SaveResult {
+                path: path.display().to_string(),
+            }))
         }
         Command::RecordStart(p) => {
             let path = state.record_dir.join(p.file_name());
@@ -631,7 +644,7 @@ pub(crate) async fn run_command(
             let r: RecordResult = rx.await.map_err(|_| {
                 ErrorBody::new(ErrorCode::ShuttingDown, "the recorder has stopped")
             })??;
-            ok(serde_json::to_value(r).unwrap_or_default())
+            ok(typed(&r))
         }
         Command::RecordStop => {
             let (tx, rx) = oneshot::channel();
@@ -642,7 +655,7 @@ pub(crate) async fn run_command(
             let r: RecordResult = rx.await.map_err(|_| {
                 ErrorBody::new(ErrorCode::ShuttingDown, "the recorder has stopped")
             })??;
-            ok(serde_json::to_value(r).unwrap_or_default())
+            ok(typed(&r))
         }
         Command::Calibrate(p) => {
             let mut events = state.events.subscribe();
@@ -650,7 +663,7 @@ pub(crate) async fn run_command(
             state.stage(StageCmd::Calibrate).await?;
             armed.accepted();
             if !p.wait {
-                return ok(json!({ "started": true }));
+                return ok(typed(&Started { started: true }));
             }
             let timeout = Duration::from_secs_f64(
                 p.timeout_s.unwrap_or(protocol::DEFAULT_CALIBRATE_TIMEOUT_S),
@@ -684,18 +697,22 @@ pub(crate) async fn run_command(
                     ),
                 ));
             }
-            ok(json!({ "lffc": lffc, "applied": true, "max_error_um": max_error_um }))
+            ok(typed(&CalibrateResult {
+                lffc: lffc.to_wire(),
+                applied: true,
+                max_error_um,
+            }))
         }
         Command::Subscribe(p) => {
             let mhz = (p.rate_hz * 1000.0).round().max(1.0) as u64;
             conn.subscribe_mhz.store(mhz, Ordering::Relaxed);
             let _ = conn.subscribe_changed.send(());
-            ok(json!({ "rate_hz": p.rate_hz }))
+            ok(typed(&SubscribeResult { rate_hz: p.rate_hz }))
         }
         Command::Unsubscribe => {
             conn.subscribe_mhz.store(0, Ordering::Relaxed);
             let _ = conn.subscribe_changed.send(());
-            ok(json!({}))
+            ok(typed(&Empty {}))
         }
     }
 }

@@ -25,11 +25,11 @@
 //!   the requests it has read (a waiting command ends with `shutting_down`), send a `shutdown`
 //!   event, close.
 
-use crate::protocol::{
-    Command, ErrorBody, ErrorCode, EventLine, Request, Response, MAX_LINE_BYTES,
+use crate::server::{run_command, typed, ServerState, Waits};
+use pas_protocol::{
+    AuthResult, Command, ErrorBody, ErrorCode, Event, Request, Response, MAX_LINE_BYTES,
 };
-use crate::server::{run_command, ServerState, Waits};
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
@@ -295,9 +295,7 @@ async fn serve(
     release_lease(&state, conn.id);
     pump.abort();
     if *shutdown.borrow() {
-        let _ = out_tx
-            .send(EventLine::new("shutdown", &json!({})).to_line())
-            .await;
+        let _ = out_tx.send(Event::Shutdown.to_line()).await;
     }
     drop(out_tx);
     let _ = tokio::time::timeout(Duration::from_secs(2), writer).await;
@@ -356,7 +354,7 @@ async fn read_requests(
                     Ok(req) => {
                         if let Command::Auth(p) = &req.command {
                             let r = match authenticate(state, conn, &p.token) {
-                                Ok(v) => Response::ok(req.id, v),
+                                Ok(v) => Response::ok_value(req.id, v),
                                 Err(e) => Response::err(Some(req.id), e),
                             };
                             Slot::Ready(r.to_line())
@@ -426,14 +424,14 @@ async fn event_pump(
                     .is_some_and(|(id, _)| id == conn.id);
                 let subscribed = conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
                 if (holds_lease || subscribed) && conn.authed.load(Ordering::Relaxed) {
-                    let _ = out.try_send(msg.line.to_line());
+                    let _ = out.try_send(msg.line.to_string());
                 }
             }
             _ = status_due => {
                 let st = state.status(conn.id);
                 // An `unsubscribe` may have been answered meanwhile.
                 if conn.subscribe_mhz.load(Ordering::Relaxed) > 0 {
-                    let _ = out.try_send(EventLine::new("status", &st).to_line());
+                    let _ = out.try_send(Event::Status(Box::new(st)).to_line());
                 }
             }
             changed = sub_rx.changed() => {
@@ -466,10 +464,12 @@ fn token_eq(a: &str, b: &str) -> bool {
 /// `auth`: checks the token and marks the connection authenticated.
 fn authenticate(state: &ServerState, conn: &Conn, token: &str) -> Result<Value, ErrorBody> {
     match &state.token {
-        None => Ok(json!({ "auth_required": false })),
+        None => Ok(typed(&AuthResult {
+            auth_required: Some(false),
+        })),
         Some(t) if token_eq(t, token) => {
             conn.authed.store(true, Ordering::Relaxed);
-            Ok(json!({}))
+            Ok(typed(&AuthResult::default()))
         }
         Some(_) => Err(ErrorBody::new(ErrorCode::Unauthorized, "wrong token")),
     }
@@ -483,7 +483,7 @@ async fn answer(
 ) -> Response {
     let id = req.id;
     match execute(state, conn, req, waits).await {
-        Ok(v) => Response::ok(id, v),
+        Ok(v) => Response::ok_value(id, v),
         Err(e) => Response::err(Some(id), e),
     }
 }
@@ -534,7 +534,7 @@ async fn execute(
     let name = req.command.name();
     let params = req.command.params_value();
     let result = run_command(state, conn, req.command, waits).await;
-    if result.is_ok() && !matches!(name, "status" | "weights_get" | "subscribe" | "unsubscribe") {
+    if result.is_ok() && name.is_mutating() {
         state.log_command(name, params);
     }
     result

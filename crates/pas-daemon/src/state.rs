@@ -3,16 +3,13 @@
 //!
 //! The sequence is the classic one: write a temporary file in the same directory, `fsync`
 //! it, `rename` it over the target (atomic within a file system), `fsync` the directory so
-//! the rename itself is durable. Each write has a temporary of its own (process id and a
-//! sequence number, created exclusively), so two saves at once cannot write into the same one.
+//! the rename itself is durable. The temporary is `tempfile`'s `NamedTempFile` (created
+//! exclusively with a random name, so two saves at once never share one, and removed if the
+//! write fails); `persist` is the rename.
 
-use std::fs::{self, File, OpenOptions};
+use std::fs::{self, File};
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
-
-/// Sequence number of the temporary files of this process.
-static TMP_SEQ: AtomicU64 = AtomicU64::new(0);
 
 /// File name of the saved weights inside the state directory.
 pub const WEIGHTS_FILE: &str = "weights.json";
@@ -25,8 +22,7 @@ pub fn write_atomic(dir: &Path, name: &str, bytes: &[u8]) -> io::Result<PathBuf>
     Ok(target)
 }
 
-/// Writes `bytes` to `path` atomically (the sequence above). The directory must exist. Also
-/// what `pas-cli save PATH` uses for host files.
+/// Writes `bytes` to `path` atomically (the sequence above). The directory must exist.
 pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
@@ -36,20 +32,13 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
         .file_name()
         .ok_or_else(|| io::Error::new(io::ErrorKind::InvalidInput, "path has no file name"))?
         .to_string_lossy();
-    let seq = TMP_SEQ.fetch_add(1, Ordering::Relaxed);
-    let tmp = dir.join(format!(".{name}.tmp.{}.{seq}", std::process::id()));
-    let mut f = OpenOptions::new().write(true).create_new(true).open(&tmp)?;
-    let result = (|| {
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        fs::rename(&tmp, path)?;
-        File::open(dir)?.sync_all()
-    })();
-    if result.is_err() {
-        let _ = fs::remove_file(&tmp);
-    }
-    result
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&format!(".{name}.tmp."))
+        .tempfile_in(dir)?;
+    tmp.write_all(bytes)?;
+    tmp.as_file().sync_all()?;
+    tmp.persist(path).map_err(|e| e.error)?;
+    File::open(dir)?.sync_all()
 }
 
 #[cfg(test)]

@@ -1,26 +1,38 @@
-//! A small blocking client of the daemon's NDJSON protocol over `std::net`, for `pas-cli`,
-//! the end-to-end tests and any Rust host program.
+//! A small blocking client of the protocol over `std::net`, with one typed method per
+//! command, for `pas-cli`, the end-to-end tests and any Rust host program.
 //!
 //! ```no_run
-//! use pas_daemon::client::{Client, ClientOptions};
-//! use serde_json::json;
+//! use pas_protocol::client::{Client, ClientOptions};
+//! use pas_protocol::{Event, MoveParams};
+//! use std::time::Duration;
 //!
 //! let mut client = Client::connect("127.0.0.1:7700", &ClientOptions::default())?;
-//! println!("stage workspace: {:?}", client.hello().workspace);
-//! let moved = client.request("move", json!({"x_um": 10.0, "wait": true}))?;
-//! println!("settled: {}", moved["settled"]);
-//! # Ok::<(), pas_daemon::client::ClientError>(())
+//! client.servo(true)?;
+//! client.move_to(&MoveParams::to([Some(10.0), Some(5.0)]))?;
+//! while let Some(event) = client.next_event(Duration::from_secs(5))? {
+//!     if let Event::MoveSettled(s) = event {
+//!         println!("settled at {:?} µm", s.position_um);
+//!         break;
+//!     }
+//! }
+//! # Ok::<(), pas_protocol::client::ClientError>(())
 //! ```
 //!
 //! Event lines that arrive while a request waits for its response are queued (up to
 //! [`MAX_QUEUED_EVENTS`], oldest dropped first) and returned by [`Client::next_event`], or
-//! handed to a callback with [`Client::request_with_events`].
+//! handed to a callback with [`Client::call_with_events`].
 
-use crate::protocol::{
-    ErrorBody, ErrorCode, EventLine, Hello, RequestId, ServerLine, MAX_LINE_BYTES, PROTOCOL_NAME,
-    PROTOCOL_VERSION,
-};
-use serde_json::{Map, Value};
+use crate::command::{request_value, CommandName};
+use crate::error::{ErrorBody, ErrorCode};
+use crate::event::Event;
+use crate::line::{Hello, ServerLine};
+use crate::params::*;
+use crate::results::*;
+use crate::values::{Axes, Mode, Workspace};
+use crate::{RequestId, MAX_LINE_BYTES, PROTOCOL_NAME, PROTOCOL_VERSION};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use serde_json::Value;
 use std::collections::VecDeque;
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, TcpStream, ToSocketAddrs};
@@ -143,7 +155,7 @@ pub struct Client {
     lines: LineBuffer,
     hello: Hello,
     next_id: RequestId,
-    events: VecDeque<EventLine>,
+    events: VecDeque<Event>,
     response_timeout: Option<Duration>,
     peer: SocketAddr,
 }
@@ -192,12 +204,16 @@ impl Client {
         let mut client = Client {
             stream,
             lines: LineBuffer::default(),
+            // Replaced by the daemon's hello below.
             hello: Hello {
                 protocol: String::new(),
                 protocol_version: 0,
                 daemon_version: String::new(),
                 axes: Vec::new(),
-                workspace: Default::default(),
+                workspace: Workspace {
+                    min_um: [0.0; 2],
+                    max_um: [0.0; 2],
+                },
                 rate_hz: 0.0,
                 auth_required: false,
             },
@@ -240,7 +256,9 @@ impl Client {
             )));
         }
         match (&opts.token, client.hello.auth_required) {
-            (Some(token), true) => client.auth(token)?,
+            (Some(token), true) => {
+                client.auth(token)?;
+            }
             (None, true) => {
                 return Err(ClientError::Auth(
                     "the daemon requires a token (give one, e.g. from its token file)".into(),
@@ -267,34 +285,67 @@ impl Client {
     }
 
     /// Sends `auth`. A wrong token is [`ClientError::Auth`].
-    pub fn auth(&mut self, token: &str) -> Result<(), ClientError> {
-        match self.request("auth", serde_json::json!({ "token": token })) {
-            Ok(_) => Ok(()),
+    pub fn auth(&mut self, token: &str) -> Result<AuthResult, ClientError> {
+        let params = AuthParams {
+            token: token.to_string(),
+        };
+        match self.call(CommandName::Auth, &params) {
             Err(ClientError::Refused { message, .. }) => Err(ClientError::Auth(message)),
-            Err(e) => Err(e),
+            r => r,
         }
     }
 
-    /// Sends `cmd` with `params` (a JSON object, or `null` for none) and waits for its
-    /// response; events that arrive meanwhile are queued for [`Client::next_event`].
-    pub fn request(&mut self, cmd: &str, params: Value) -> Result<Value, ClientError> {
+    /// Sends command `name` with `params` (a parameter type of [`crate::params`], or
+    /// [`NoParams`]) and waits for its response, read as `T`; events that arrive meanwhile
+    /// are queued for [`Client::next_event`].
+    pub fn call<T: DeserializeOwned>(
+        &mut self,
+        name: CommandName,
+        params: &impl Serialize,
+    ) -> Result<T, ClientError> {
         let mut queued = Vec::new();
-        let r = self.request_with_events(cmd, params, |e| queued.push(e.clone()));
+        let r = self.call_with_events(name, params, |e| queued.push(e.clone()));
         for e in queued {
             self.push_event(e);
         }
         r
     }
 
-    /// Like [`Client::request`], handing each event that arrives before the response to
+    /// Like [`Client::call`], handing each event that arrives before the response to
     /// `on_event` instead of queueing it.
-    pub fn request_with_events(
+    pub fn call_with_events<T: DeserializeOwned>(
         &mut self,
-        cmd: &str,
-        params: Value,
-        mut on_event: impl FnMut(&EventLine),
+        name: CommandName,
+        params: &impl Serialize,
+        on_event: impl FnMut(&Event),
+    ) -> Result<T, ClientError> {
+        let result = self.request_with_events(name, params, on_event)?;
+        serde_json::from_value(result)
+            .map_err(|e| ClientError::Protocol(format!("the result of `{name}` is malformed: {e}")))
+    }
+
+    /// Sends command `name` and returns its result as JSON (for results that are documents,
+    /// like `weights_get`, and for scripts that pass parameters through).
+    pub fn request(
+        &mut self,
+        name: CommandName,
+        params: &impl Serialize,
     ) -> Result<Value, ClientError> {
-        let id = self.send(cmd, params)?;
+        let mut queued = Vec::new();
+        let r = self.request_with_events(name, params, |e| queued.push(e.clone()));
+        for e in queued {
+            self.push_event(e);
+        }
+        r
+    }
+
+    fn request_with_events(
+        &mut self,
+        name: CommandName,
+        params: &impl Serialize,
+        mut on_event: impl FnMut(&Event),
+    ) -> Result<Value, ClientError> {
+        let id = self.send(name, params)?;
         let deadline = self.response_timeout.map(|t| Instant::now() + t);
         loop {
             match self.read_line(deadline)? {
@@ -306,7 +357,7 @@ impl Client {
                             ErrorBody::new(ErrorCode::Internal, "failed response without error")
                         });
                         Err(ClientError::Refused {
-                            cmd: cmd.to_string(),
+                            cmd: name.as_str().to_string(),
                             code: e.code,
                             message: e.message,
                         })
@@ -328,31 +379,124 @@ impl Client {
 
     /// Sends a request without waiting; returns its id. Use [`Client::read`] to read what the
     /// daemon sends.
-    pub fn send(&mut self, cmd: &str, params: Value) -> Result<RequestId, ClientError> {
-        let mut map = match params {
-            Value::Object(m) => m,
-            Value::Null => Map::new(),
-            other => {
-                return Err(ClientError::Protocol(format!(
-                    "parameters must be a JSON object, got {other}"
-                )))
-            }
-        };
+    pub fn send(
+        &mut self,
+        name: CommandName,
+        params: &impl Serialize,
+    ) -> Result<RequestId, ClientError> {
+        let params =
+            serde_json::to_value(params).map_err(|e| ClientError::Protocol(e.to_string()))?;
+        if !(params.is_object() || params.is_null()) {
+            return Err(ClientError::Protocol(format!(
+                "parameters must be a JSON object, got {params}"
+            )));
+        }
         let id = self.next_id;
         self.next_id += 1;
-        map.insert("id".into(), Value::from(id));
-        map.insert("cmd".into(), Value::from(cmd));
-        let mut line = serde_json::to_vec(&Value::Object(map))
+        let mut line = serde_json::to_vec(&request_value(id, name, params))
             .map_err(|e| ClientError::Protocol(e.to_string()))?;
         line.push(b'\n');
         self.stream.write_all(&line)?;
         Ok(id)
     }
 
+    /// `status`.
+    pub fn status(&mut self) -> Result<StatusResult, ClientError> {
+        self.call(CommandName::Status, &NoParams {})
+    }
+
+    /// `move`: a point-to-point move (with `wait`, answered when settled or at the timeout).
+    pub fn move_to(&mut self, params: &MoveParams) -> Result<MoveResult, ClientError> {
+        self.call(CommandName::Move, params)
+    }
+
+    /// `drive`: open-loop duties, servo off.
+    pub fn drive(&mut self, duty: Axes<f64>) -> Result<DriveResult, ClientError> {
+        self.call(CommandName::Drive, &DriveParams { duty })
+    }
+
+    /// `mode`.
+    pub fn set_mode(&mut self, mode: Mode) -> Result<ModeResult, ClientError> {
+        self.call(CommandName::Mode, &ModeParams { mode })
+    }
+
+    /// `servo`.
+    pub fn servo(&mut self, on: bool) -> Result<ServoResult, ClientError> {
+        self.call(CommandName::Servo, &ServoParams { on })
+    }
+
+    /// `stop`: end the activity, hold where the stage is.
+    pub fn stop(&mut self) -> Result<StopResult, ClientError> {
+        self.call(CommandName::Stop, &NoParams {})
+    }
+
+    /// `reset`: clear a latched fault.
+    pub fn reset(&mut self) -> Result<ResetResult, ClientError> {
+        self.call(CommandName::Reset, &NoParams {})
+    }
+
+    /// `track`: a trajectory (with `wait`, answered at its end with the errors).
+    pub fn track(&mut self, params: &TrackParams) -> Result<TrackReply, ClientError> {
+        self.call(CommandName::Track, params)
+    }
+
+    /// `train`: start training; `train_progress` and `train_done` events follow.
+    pub fn train(&mut self, params: &TrainParams) -> Result<TrainStarted, ClientError> {
+        self.call(CommandName::Train, params)
+    }
+
+    /// `train_stop`.
+    pub fn train_stop(&mut self) -> Result<TrainStopped, ClientError> {
+        self.call(CommandName::TrainStop, &NoParams {})
+    }
+
+    /// `weights_get`: the weights document in use.
+    pub fn weights_get(&mut self) -> Result<Value, ClientError> {
+        self.request(CommandName::WeightsGet, &NoParams {})
+    }
+
+    /// `weights_put`: validate and load a weights document.
+    pub fn weights_put(&mut self, weights: Value) -> Result<WeightsPutResult, ClientError> {
+        self.call(CommandName::WeightsPut, &WeightsPutParams { weights })
+    }
+
+    /// `save`: persist the weights in use on the daemon's host.
+    pub fn save(&mut self) -> Result<SaveResult, ClientError> {
+        self.call(CommandName::Save, &NoParams {})
+    }
+
+    /// `record_start`.
+    pub fn record_start(
+        &mut self,
+        params: &RecordStartParams,
+    ) -> Result<RecordResult, ClientError> {
+        self.call(CommandName::RecordStart, params)
+    }
+
+    /// `record_stop`.
+    pub fn record_stop(&mut self) -> Result<RecordResult, ClientError> {
+        self.call(CommandName::RecordStop, &NoParams {})
+    }
+
+    /// `calibrate`.
+    pub fn calibrate(&mut self, params: &CalibrateParams) -> Result<CalibrateReply, ClientError> {
+        self.call(CommandName::Calibrate, params)
+    }
+
+    /// `subscribe`: status events at `rate_hz` (and the stage's events).
+    pub fn subscribe(&mut self, rate_hz: f64) -> Result<SubscribeResult, ClientError> {
+        self.call(CommandName::Subscribe, &SubscribeParams { rate_hz })
+    }
+
+    /// `unsubscribe`.
+    pub fn unsubscribe(&mut self) -> Result<Empty, ClientError> {
+        self.call(CommandName::Unsubscribe, &NoParams {})
+    }
+
     /// The next event: a queued one, else one read from the socket within `timeout`
     /// (`Ok(None)` when none came). A response line read here is a protocol error (no request
     /// is outstanding through this API).
-    pub fn next_event(&mut self, timeout: Duration) -> Result<Option<EventLine>, ClientError> {
+    pub fn next_event(&mut self, timeout: Duration) -> Result<Option<Event>, ClientError> {
         if let Some(e) = self.events.pop_front() {
             return Ok(Some(e));
         }
@@ -371,7 +515,7 @@ impl Client {
         self.read_line(Some(Instant::now() + timeout))
     }
 
-    fn push_event(&mut self, e: EventLine) {
+    fn push_event(&mut self, e: Event) {
         if self.events.len() >= MAX_QUEUED_EVENTS {
             self.events.pop_front();
         }
@@ -420,8 +564,8 @@ impl Client {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::protocol::Response;
-    use pas_core::Workspace;
+    use crate::line::Response;
+    use crate::values::Fault;
     use std::io::BufRead;
     use std::net::TcpListener;
 
@@ -437,9 +581,10 @@ mod tests {
         assert_eq!(lb.take_line().unwrap(), b"{\"b\":2}");
     }
 
-    /// A fake daemon on loopback: hello, then answers one request with an event and an error.
+    /// A fake daemon on loopback: hello, then answers a request with an event and an error,
+    /// and a second one with a typed result.
     #[test]
-    fn request_reports_refusals_and_queues_events() {
+    fn calls_report_refusals_queue_events_and_type_results() {
         let listener = TcpListener::bind("127.0.0.1:0").unwrap();
         let addr = listener.local_addr().unwrap();
         let server = std::thread::spawn(move || {
@@ -451,7 +596,10 @@ mod tests {
                 protocol_version: PROTOCOL_VERSION,
                 daemon_version: "test".into(),
                 axes: vec!["x".into(), "y".into()],
-                workspace: Workspace::default(),
+                workspace: Workspace {
+                    min_um: [0.5; 2],
+                    max_um: [18.0; 2],
+                },
                 rate_hz: 10_000.0,
                 auth_required: false,
             };
@@ -462,18 +610,31 @@ mod tests {
             let v: Value = serde_json::from_str(&line).unwrap();
             let id = v["id"].as_i64().unwrap();
             assert_eq!(v["cmd"], "move");
-            writeln!(w, r#"{{"event":"fault","fault":"encoder"}}"#).unwrap();
+            assert_eq!(v["x_um"], 99.0);
+            writeln!(w, r#"{{"event":"fault","t_s":0.5,"fault":"encoder_read"}}"#).unwrap();
             let resp = Response::err(Some(id), ErrorBody::new(ErrorCode::OutOfRange, "x_um 99"));
             writeln!(w, "{}", resp.to_line()).unwrap();
+            line.clear();
+            r.read_line(&mut line).unwrap();
+            let v: Value = serde_json::from_str(&line).unwrap();
+            assert_eq!(v["cmd"], "servo");
+            let id = v["id"].as_i64().unwrap();
+            writeln!(
+                w,
+                "{}",
+                Response::ok(id, &ServoResult { servo: true }).to_line()
+            )
+            .unwrap();
         });
         let mut c = Client::connect(addr, &ClientOptions::default()).unwrap();
         assert_eq!(c.hello().rate_hz, 10_000.0);
-        let err = c
-            .request("move", serde_json::json!({"x_um": 99.0}))
-            .unwrap_err();
+        let err = c.move_to(&MoveParams::to([Some(99.0), None])).unwrap_err();
         assert_eq!(err.code(), Some(ErrorCode::OutOfRange));
-        let ev = c.next_event(Duration::from_millis(10)).unwrap().unwrap();
-        assert_eq!(ev.event, "fault");
+        assert_eq!(c.servo(true).unwrap(), ServoResult { servo: true });
+        match c.next_event(Duration::from_millis(10)).unwrap().unwrap() {
+            Event::Fault(f) => assert_eq!(f.fault, Fault::EncoderRead),
+            other => panic!("{other:?}"),
+        }
         server.join().unwrap();
         assert!(matches!(
             c.next_event(Duration::from_secs(2)),

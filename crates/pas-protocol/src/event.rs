@@ -1,0 +1,212 @@
+//! Every event line the daemon sends, as one enum tagged by its `event` member. Stage events
+//! carry `t_s`, the loop time of the tick in which they happened; a client ignores events it
+//! does not know ([`Event::Unknown`]).
+
+use crate::results::StatusResult;
+use crate::values::{Axes, Fault, LffcPair, Mode, TrainEndReason};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+
+/// An event line: `{"event": "<name>", <members>}`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum Event {
+    /// The status object, to subscribers at their rate.
+    Status(Box<StatusResult>),
+    /// All axes of the last move are on target.
+    MoveSettled(MoveSettled),
+    /// A trajectory finished.
+    TrackDone(TrackDone),
+    /// An SSE report of the training (eqs 18–19).
+    TrainProgress(TrainProgress),
+    /// Training ended.
+    TrainDone(TrainDone),
+    /// Calibration finished.
+    CalibrationDone(CalibrationDone),
+    /// A fault was latched.
+    Fault(FaultEvent),
+    /// The controller mode changed.
+    ModeChanged(ModeChanged),
+    /// A command the daemon accepted (in recordings only: the `/pas/event` channel).
+    Command(CommandEvent),
+    /// The daemon is shutting down; the connection closes next.
+    Shutdown,
+    /// An event this client version does not know (a newer daemon).
+    #[serde(other)]
+    Unknown,
+}
+
+impl Event {
+    /// The wire name of the event (`unknown` for [`Event::Unknown`]).
+    pub fn name(&self) -> &'static str {
+        match self {
+            Event::Status(_) => "status",
+            Event::MoveSettled(_) => "move_settled",
+            Event::TrackDone(_) => "track_done",
+            Event::TrainProgress(_) => "train_progress",
+            Event::TrainDone(_) => "train_done",
+            Event::CalibrationDone(_) => "calibration_done",
+            Event::Fault(_) => "fault",
+            Event::ModeChanged(_) => "mode_changed",
+            Event::Command(_) => "command",
+            Event::Shutdown => "shutdown",
+            Event::Unknown => "unknown",
+        }
+    }
+
+    /// The loop time of the tick the event belongs to, s (`None` for `shutdown` and unknown
+    /// events).
+    pub fn t_s(&self) -> Option<f64> {
+        match self {
+            Event::Status(s) => Some(s.t_s),
+            Event::MoveSettled(e) => Some(e.t_s),
+            Event::TrackDone(e) => Some(e.t_s),
+            Event::TrainProgress(e) => Some(e.t_s),
+            Event::TrainDone(e) => Some(e.t_s),
+            Event::CalibrationDone(e) => Some(e.t_s),
+            Event::Fault(e) => Some(e.t_s),
+            Event::ModeChanged(e) => Some(e.t_s),
+            Event::Command(e) => Some(e.t_s),
+            Event::Shutdown | Event::Unknown => None,
+        }
+    }
+
+    /// The line to send, without the newline.
+    pub fn to_line(&self) -> String {
+        serde_json::to_string(self).expect("an event always serializes")
+    }
+}
+
+/// `move_settled`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MoveSettled {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// Measured position in the tick the move settled, µm.
+    pub position_um: Axes<f64>,
+}
+
+/// `track_done`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrackDone {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// Largest |reference − position| per axis over the trajectory, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis over the trajectory, µm.
+    pub rms_error_um: Axes<f64>,
+}
+
+/// `train_progress`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrainProgress {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// Sum of squared normalized errors over the last window, per axis (eqs 18–19).
+    pub sse: Axes<f64>,
+    /// Measurements (BPG updates) since training started.
+    pub measurements: u64,
+    /// Loop time since training started, s.
+    pub elapsed_s: f64,
+}
+
+/// `train_done`. The number of measurements is in the last `train_progress`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrainDone {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// Why training ended.
+    pub reason: TrainEndReason,
+    /// The last reported SSE per axis.
+    pub sse: Axes<f64>,
+}
+
+/// `calibration_done`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationDone {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The measured boundary pairs per axis.
+    pub lffc: Axes<LffcPair>,
+    /// Whether the measurement became the LFFC in use.
+    pub applied: bool,
+    /// Largest |reference − position| while averaging at the boundaries, per axis, µm.
+    pub max_error_um: Axes<f64>,
+}
+
+/// `fault`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct FaultEvent {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The fault latched.
+    pub fault: Fault,
+}
+
+/// `mode_changed`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ModeChanged {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The new mode.
+    pub mode: Mode,
+}
+
+/// `command`: an accepted command as the recording keeps it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CommandEvent {
+    /// Loop time of the tick that applied the command, s.
+    pub t_s: f64,
+    /// The command's wire name.
+    pub cmd: String,
+    /// Its parameters as sent.
+    pub params: Value,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    #[test]
+    fn events_keep_their_wire_shape() {
+        let e = Event::Fault(FaultEvent {
+            t_s: 1.5,
+            fault: Fault::EncoderJump,
+        });
+        assert_eq!(
+            serde_json::to_value(&e).unwrap(),
+            json!({"event": "fault", "t_s": 1.5, "fault": "encoder_jump"})
+        );
+        assert_eq!(
+            serde_json::to_value(Event::Shutdown).unwrap(),
+            json!({"event": "shutdown"})
+        );
+        let back: Event = serde_json::from_str(&e.to_line()).unwrap();
+        assert_eq!(back, e);
+        assert_eq!(back.name(), "fault");
+        assert_eq!(back.t_s(), Some(1.5));
+    }
+
+    #[test]
+    fn unknown_events_are_ignorable() {
+        let e: Event =
+            serde_json::from_value(json!({"event": "teleported", "to": [1, 2]})).unwrap();
+        assert_eq!(e, Event::Unknown);
+    }
+
+    #[test]
+    fn train_done_parses_integers_as_numbers() {
+        let e: Event = serde_json::from_value(
+            json!({"event": "train_done", "t_s": 3, "reason": "budget", "sse": [0, 0.5]}),
+        )
+        .unwrap();
+        match e {
+            Event::TrainDone(d) => {
+                assert_eq!(d.reason, TrainEndReason::Budget);
+                assert_eq!(d.sse, [0.0, 0.5]);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+}
