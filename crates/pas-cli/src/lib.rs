@@ -12,7 +12,7 @@
 //! - [`args`] — clap's raw command line.
 //! - [`action`] — validated actions (finite numbers, duties in [0, 1], ...).
 //! - [`error`] — [`error::CliError`] and the exit codes.
-//! - [`daemon`] — the connection ([`pas_daemon::client::Client`]) and its error mapping.
+//! - [`daemon`] — the connection ([`pas_protocol::client::Client`]) and its error mapping.
 //! - [`commands`] — the daemon commands: requests built from the protocol's types, output.
 //! - [`output`] — human renderings of results.
 //! - [`sigint`] — Ctrl-C as a flag for `train` and `watch`.
