@@ -6,17 +6,40 @@
 //! normalization ranges (the workspace the inputs were normalized over), the learning rate and
 //! the statistics of the training, the weights themselves and a checksum.
 //!
-//! The checksum is FNV-1a 64 over a canonical binary encoding of everything that changes what
-//! the networks compute: variant, shape, bias, turning-value source, reversal blend, the
-//! normalization ranges and every weight as its
-//! IEEE-754 bit pattern (little-endian), in file order. JSON numbers written by `serde_json`
-//! round-trip exactly, so a file that was not edited always verifies, and a single changed digit
-//! in any weight does not.
+//! # Checksum
+//! The checksum is FNV-1a 64 over a canonical binary encoding of the document. Since version 2
+//! it covers **every field**, in file order: format, version, variant, hidden size, bias,
+//! turning-value source, reversal blend, output gain, normalization ranges, learning rate,
+//! `trained`, the training statistics, and per network its axes, its input names and every
+//! weight (numbers as IEEE-754 bit patterns, little-endian; strings and lists
+//! length-prefixed). JSON numbers written by `serde_json` round-trip exactly, so a file that was
+//! not edited always verifies, and a single changed digit anywhere does not.
+//!
+//! Version 1 files (written before version 2) still load: their checksum is verified as
+//! version 1 computed it, over everything that changes what the networks compute (variant,
+//! shape, bias, turning-value source, reversal blend, output gain, normalization, weights) —
+//! `learning_rate`, `trained` and `training` were outside it. This build writes version 2.
+//!
+//! # Physical bounds
+//! A file that verifies can still be absurd (±1e308 weights with a correct checksum would
+//! saturate the duty). The NN output is a *correction* of the LFFC duty (eqs 3–4), which the
+//! compensator clips to ±[`MAX_OUTPUT_DUTY`]; a file is refused when its weights are beyond
+//! what any such correction needs:
+//! - every output weight row must satisfy `0.1 · Σ_j |wL_jl| ≤` [`MAX_OUTPUT_SPAN_DUTY`]:
+//!   since every hidden activation lies in (0, 1), that sum is the largest `|NN|` the network
+//!   could produce for any input (eqs 10–11); [`MAX_OUTPUT_SPAN_DUTY`] is 100 (a hundred times
+//!   the whole duty range, two hundred times the clip), which leaves ample room for trained
+//!   nodes whose contributions cancel;
+//! - every hidden weight must satisfy `|wJ_ij| ≤` [`MAX_HIDDEN_WEIGHT`] (10⁴): the inputs are
+//!   normalized to the workspace, and a weight of 10⁴ already makes a sigmoid's transition
+//!   1/10⁴ of the workspace wide (≈ 2 nm on the default 17.5 µm, 35× finer than one encoder
+//!   count), so no measurement can have taught a steeper one;
+//! - `training.elapsed_s` and `training.last_sse` must be ≥ 0.
 //!
 //! [`WeightsFile::parse`] refuses — with a [`WeightsError`] that says why — anything that is
-//! not valid JSON, not this format, another version, a wrong shape, a non-finite value, a bad
-//! normalization range or a checksum mismatch. Refusing never touches the weights in use: the
-//! caller only swaps compensators once a file has parsed.
+//! not valid JSON, not this format, an unknown version, a wrong shape, a non-finite value, a bad
+//! normalization range, a checksum mismatch or a weight beyond the bounds. Refusing never
+//! touches the weights in use: the caller only swaps compensators once a file has parsed.
 //!
 //! ```
 //! use pas_core::compensator::{Compensator, NnConfig};
@@ -32,15 +55,25 @@
 // Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
 #![allow(clippy::needless_range_loop)]
 
-use crate::compensator::{Compensator, NnConfig, NnVariant, TrainStats, TurningSource};
+use crate::compensator::{
+    Compensator, NnConfig, NnVariant, TrainStats, TurningSource, MAX_OUTPUT_DUTY,
+};
 use crate::nn::{Net, NetShape, MAX_HIDDEN, OUTPUT_GAIN};
 use crate::types::{Workspace, AXES};
 use serde::{Deserialize, Serialize};
 
 /// The `format` field of every weights file.
 pub const FORMAT: &str = "pas-nn-weights";
-/// The version this build writes and the only one it reads.
-pub const VERSION: u32 = 1;
+/// The version this build writes (its checksum covers every field).
+pub const VERSION: u32 = 2;
+/// The oldest version this build reads (version 1: the checksum left out `learning_rate`,
+/// `trained` and `training`).
+pub const OLDEST_VERSION: u32 = 1;
+/// Largest worst-case NN output a file may describe, duty units: `0.1 · Σ_j |wL_jl|` per
+/// output (see the module docs, "Physical bounds").
+pub const MAX_OUTPUT_SPAN_DUTY: f64 = 100.0;
+/// Largest magnitude of a hidden-layer weight a file may hold (see the module docs).
+pub const MAX_HIDDEN_WEIGHT: f64 = 1e4;
 
 /// Why a weights file was refused.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -52,7 +85,9 @@ pub enum WeightsError {
     #[error("not a pas weights file: format is `{0}`, expected `{FORMAT}`")]
     Format(String),
     /// Another version of the format.
-    #[error("unsupported weights file version {0}; this build reads version {VERSION}")]
+    #[error(
+        "unsupported weights file version {0}; this build reads versions {OLDEST_VERSION} to {VERSION}"
+    )]
     Version(u64),
     /// The declared shape and the weights disagree, or the shape is out of capacity.
     #[error("weights file has a bad shape: {0}")]
@@ -63,6 +98,9 @@ pub enum WeightsError {
     /// The normalization ranges are not a usable workspace.
     #[error("weights file has a bad normalization range: {0}")]
     Normalization(String),
+    /// A weight or a statistic is beyond the physical bounds (see the module docs).
+    #[error("weights file is beyond the physical bounds: {0}")]
+    OutOfBounds(String),
     /// The checksum does not match the content.
     #[error("weights file checksum mismatch: file says {stored}, content gives {computed}")]
     Checksum {
@@ -95,7 +133,7 @@ pub struct NetWeights {
 pub struct WeightsFile {
     /// Always [`FORMAT`].
     pub format: String,
-    /// Always [`VERSION`].
+    /// [`VERSION`] when written by this build; [`OLDEST_VERSION`]..=[`VERSION`] are read.
     pub version: u32,
     /// Two nets (eqs 6–7) or one (eq 5).
     pub variant: NnVariant,
@@ -172,6 +210,18 @@ impl Fnv1a64 {
     fn f64(&mut self, v: f64) {
         self.u64(v.to_bits());
     }
+    /// A length-prefixed string.
+    fn str(&mut self, s: &str) {
+        self.u64(s.len() as u64);
+        self.bytes(s.as_bytes());
+    }
+}
+
+fn turning_name(t: TurningSource) -> &'static str {
+    match t {
+        TurningSource::Measured => "measured",
+        TurningSource::Reference => "reference",
+    }
 }
 
 impl WeightsFile {
@@ -244,7 +294,7 @@ impl WeightsFile {
             None => return Err(WeightsError::Format("<missing>".to_string())),
         }
         match obj.get("version").and_then(|v| v.as_u64()) {
-            Some(v) if v == u64::from(VERSION) => {}
+            Some(v) if (u64::from(OLDEST_VERSION)..=u64::from(VERSION)).contains(&v) => {}
             Some(v) => return Err(WeightsError::Version(v)),
             None => {
                 return Err(WeightsError::Json(
@@ -280,12 +330,13 @@ impl WeightsFile {
         self.nn_config().net_shape()
     }
 
-    /// Checks format, version, shape, finiteness, normalization and checksum.
+    /// Checks format, version, shape, finiteness, normalization, checksum and the physical
+    /// bounds.
     pub fn validate(&self) -> Result<(), WeightsError> {
         if self.format != FORMAT {
             return Err(WeightsError::Format(self.format.clone()));
         }
-        if self.version != VERSION {
+        if !(OLDEST_VERSION..=VERSION).contains(&self.version) {
             return Err(WeightsError::Version(u64::from(self.version)));
         }
         if !(1..=MAX_HIDDEN).contains(&self.hidden) {
@@ -386,21 +437,109 @@ impl WeightsFile {
                 computed,
             });
         }
+        self.check_bounds()
+    }
+
+    /// The physical bounds of the module docs.
+    fn check_bounds(&self) -> Result<(), WeightsError> {
+        for (what, v) in [
+            ("training.elapsed_s", self.training.elapsed_s),
+            ("training.last_sse[0]", self.training.last_sse[0]),
+            ("training.last_sse[1]", self.training.last_sse[1]),
+        ] {
+            if v < 0.0 {
+                return Err(WeightsError::OutOfBounds(format!(
+                    "{what} = {v} is negative"
+                )));
+            }
+        }
+        for (k, net) in self.nets.iter().enumerate() {
+            for (j, row) in net.hidden.iter().enumerate() {
+                if let Some(i) = row.iter().position(|w| w.abs() > MAX_HIDDEN_WEIGHT) {
+                    return Err(WeightsError::OutOfBounds(format!(
+                        "network {k} hidden weight [{j}][{i}] = {:e} exceeds ±{MAX_HIDDEN_WEIGHT:e}",
+                        row[i]
+                    )));
+                }
+            }
+            for (l, row) in net.output.iter().enumerate() {
+                let span = OUTPUT_GAIN * row.iter().map(|w| w.abs()).sum::<f64>();
+                if span > MAX_OUTPUT_SPAN_DUTY {
+                    return Err(WeightsError::OutOfBounds(format!(
+                        "network {k} output {l} could reach |NN| = {span:e} duty (0.1 · Σ|wL|), \
+                         beyond {MAX_OUTPUT_SPAN_DUTY} (the output is a duty correction, \
+                         clipped to ±{MAX_OUTPUT_DUTY})"
+                    )));
+                }
+            }
+        }
         Ok(())
     }
 
-    /// The checksum of the content (see the module docs for what it covers).
+    /// The checksum of the content as its version computes it (see the module docs for what
+    /// it covers).
     pub fn compute_checksum(&self) -> String {
+        if self.version == 1 {
+            self.checksum_v1()
+        } else {
+            self.checksum_v2()
+        }
+    }
+
+    /// Version 2 and later: every field, in file order.
+    fn checksum_v2(&self) -> String {
+        let mut h = Fnv1a64::new();
+        h.str(&self.format);
+        h.u64(u64::from(self.version));
+        h.str(self.variant.as_str());
+        h.u64(self.hidden as u64);
+        h.u64(u64::from(self.bias));
+        h.str(turning_name(self.turning));
+        h.f64(self.reversal_blend_n);
+        h.f64(self.output_gain);
+        for axis in 0..AXES {
+            h.f64(self.normalization.min_um[axis]);
+            h.f64(self.normalization.max_um[axis]);
+        }
+        h.f64(self.learning_rate);
+        h.u64(u64::from(self.trained));
+        for axis in 0..AXES {
+            h.u64(self.training.updates[axis]);
+        }
+        h.f64(self.training.elapsed_s);
+        for axis in 0..AXES {
+            h.f64(self.training.last_sse[axis]);
+        }
+        h.u64(self.nets.len() as u64);
+        for net in &self.nets {
+            for names in [&net.axes, &net.inputs] {
+                h.u64(names.len() as u64);
+                for name in names {
+                    h.str(name);
+                }
+            }
+            for rows in [&net.hidden, &net.output] {
+                h.u64(rows.len() as u64);
+                for row in rows {
+                    h.u64(row.len() as u64);
+                    for &w in row {
+                        h.f64(w);
+                    }
+                }
+            }
+        }
+        format!("fnv1a64:{:016x}", h.0)
+    }
+
+    /// Version 1: what changes what the networks compute (kept to verify version 1 files).
+    fn checksum_v1(&self) -> String {
         let mut h = Fnv1a64::new();
         h.bytes(FORMAT.as_bytes());
         h.u64(u64::from(self.version));
         h.bytes(self.variant.as_str().as_bytes());
         h.u64(self.hidden as u64);
         h.u64(u64::from(self.bias));
-        h.bytes(match self.turning {
-            TurningSource::Measured => b"measured",
-            TurningSource::Reference => b"reference",
-        });
+        h.bytes(turning_name(self.turning).as_bytes());
         h.f64(self.reversal_blend_n);
         h.f64(self.output_gain);
         for axis in 0..AXES {
@@ -582,13 +721,17 @@ mod tests {
         let rest = &t[at..];
         let num_start = at + rest.find(|c: char| c == '-' || c.is_ascii_digit()).unwrap();
         let num_end = num_start + t[num_start..].find([',', '\n', ']']).unwrap();
-        for bad in ["null", "NaN", "1e999"] {
+        // Each edit is refused by the JSON layer, each for its own reason.
+        for (bad, why) in [
+            ("null", "invalid type: null, expected f64"),
+            ("NaN", "expected value"),
+            ("1e999", "number out of range"),
+        ] {
             let edited = format!("{}{}{}", &t[..num_start], bad, &t[num_end..]);
-            let e = WeightsFile::parse(&edited).unwrap_err();
-            assert!(
-                matches!(e, WeightsError::Json(_) | WeightsError::NonFinite(_)),
-                "{bad}: {e}"
-            );
+            match WeightsFile::parse(&edited).unwrap_err() {
+                WeightsError::Json(msg) => assert!(msg.contains(why), "{bad}: {msg}"),
+                e => panic!("{bad}: expected a JSON error, got {e}"),
+            }
         }
         // A file built in code with a NaN (not through JSON) is refused by name.
         let mut f = WeightsFile::parse(&t).unwrap();
@@ -610,10 +753,16 @@ mod tests {
             WeightsError::Format(_)
         ));
         let mut v = base.clone();
-        v["version"] = serde_json::json!(2);
+        v["version"] = serde_json::json!(VERSION + 1);
         assert_eq!(
             WeightsFile::from_value(v).unwrap_err(),
-            WeightsError::Version(2)
+            WeightsError::Version(u64::from(VERSION + 1))
+        );
+        let mut v = base.clone();
+        v["version"] = serde_json::json!(0);
+        assert_eq!(
+            WeightsFile::from_value(v).unwrap_err(),
+            WeightsError::Version(0)
         );
         let mut v = base.clone();
         v["normalization"]["max_um"][1] = serde_json::json!(0.1);
@@ -631,5 +780,148 @@ mod tests {
             WeightsFile::parse("[1,2]").unwrap_err(),
             WeightsError::Json(_)
         ));
+    }
+
+    /// Decodes `v` without validating, applies `edit`, and re-signs it with a correct
+    /// checksum: what a careless (or malicious) tool that knows the checksum would write.
+    fn resigned(v: &serde_json::Value, edit: impl FnOnce(&mut WeightsFile)) -> serde_json::Value {
+        let mut f: WeightsFile = serde_json::from_value(v.clone()).unwrap();
+        edit(&mut f);
+        f.checksum = f.compute_checksum();
+        serde_json::to_value(&f).unwrap()
+    }
+
+    #[test]
+    fn this_build_writes_the_current_version() {
+        let v: serde_json::Value = serde_json::from_str(&text()).unwrap();
+        assert_eq!(v["version"], serde_json::json!(VERSION));
+        assert_eq!(VERSION, 2);
+    }
+
+    /// `learning_rate`, `trained` and the training statistics are inside the checksum.
+    #[test]
+    fn the_checksum_covers_every_field() {
+        let base: serde_json::Value = serde_json::from_str(&text()).unwrap();
+        type Edit = fn(&mut serde_json::Value);
+        let edits: [(&str, Edit); 7] = [
+            ("learning_rate", |v| {
+                v["learning_rate"] = serde_json::json!(0.61)
+            }),
+            ("trained", |v| v["trained"] = serde_json::json!(false)),
+            ("training.updates", |v| {
+                v["training"]["updates"][0] = serde_json::json!(21)
+            }),
+            ("training.elapsed_s", |v| {
+                v["training"]["elapsed_s"] = serde_json::json!(13.0)
+            }),
+            ("training.last_sse", |v| {
+                v["training"]["last_sse"][1] = serde_json::json!(0.5)
+            }),
+            ("reversal_blend_n", |v| {
+                v["reversal_blend_n"] = serde_json::json!(0.031)
+            }),
+            ("normalization", |v| {
+                v["normalization"]["min_um"][0] = serde_json::json!(0.25)
+            }),
+        ];
+        for (what, edit) in edits {
+            let mut v = base.clone();
+            edit(&mut v);
+            assert_ne!(v, base, "{what}: the edit must change the document");
+            match WeightsFile::from_value(v).unwrap_err() {
+                WeightsError::Checksum { .. } => {}
+                e => panic!("{what}: expected a checksum mismatch, got {e}"),
+            }
+        }
+    }
+
+    /// Files written by the previous build (version 1, whose checksum did not cover
+    /// `learning_rate`, `trained` and `training`) still load, and are still verified.
+    #[test]
+    fn version_1_files_still_load_and_verify() {
+        for text in [
+            include_str!("../tests/data/weights-v1-two.json"),
+            include_str!("../tests/data/weights-v1-one.json"),
+        ] {
+            let file = WeightsFile::parse(text).unwrap();
+            assert_eq!(file.version, 1);
+            let comp = file.clone().into_compensator().unwrap();
+            assert!(comp.is_trained());
+            assert_eq!(comp.stats().elapsed_s, 12.5);
+            assert_eq!(comp.stats().updates, [20, 20]);
+            // Written again, it is a version 2 file describing the same compensator.
+            let again = WeightsFile::from_compensator(&comp, file.workspace());
+            assert_eq!(again.version, VERSION);
+            assert_eq!(again.nets, file.nets);
+            let back = WeightsFile::parse(&again.to_json_string()).unwrap();
+            assert_eq!(back.into_compensator().unwrap(), comp);
+            // A changed weight still fails the version 1 checksum.
+            let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+            let w = &mut v["nets"][0]["output"][0][1];
+            *w = serde_json::json!(w.as_f64().unwrap() + 1e-9);
+            assert!(matches!(
+                WeightsFile::from_value(v).unwrap_err(),
+                WeightsError::Checksum { .. }
+            ));
+            // Relabelled as version 2 it does not verify (the version is inside both).
+            let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+            v["version"] = serde_json::json!(2);
+            assert!(matches!(
+                WeightsFile::from_value(v).unwrap_err(),
+                WeightsError::Checksum { .. }
+            ));
+        }
+    }
+
+    /// A correctly checksummed file whose weights could not be a duty correction is refused,
+    /// whatever its version.
+    #[test]
+    fn weights_beyond_the_physical_bounds_are_refused() {
+        let v2: serde_json::Value = serde_json::from_str(&text()).unwrap();
+        let v1: serde_json::Value =
+            serde_json::from_str(include_str!("../tests/data/weights-v1-two.json")).unwrap();
+        for base in [&v2, &v1] {
+            type Edit = fn(&mut WeightsFile);
+            let cases: [(&str, Edit); 5] = [
+                ("output +1e308", |f| f.nets[0].output[0][2] = 1e308),
+                ("output -1e308", |f| f.nets[1].output[0][0] = -1e308),
+                ("hidden 1e308", |f| f.nets[1].hidden[1][0] = 1e308),
+                ("hidden -2e4", |f| {
+                    f.nets[0].hidden[0][2] = -2.0 * MAX_HIDDEN_WEIGHT
+                }),
+                ("negative elapsed", |f| f.training.elapsed_s = -1.0),
+            ];
+            for (what, edit) in cases {
+                let v = resigned(base, edit);
+                match WeightsFile::from_value(v).unwrap_err() {
+                    WeightsError::OutOfBounds(msg) => assert!(!msg.is_empty()),
+                    e => panic!("{what}: expected out of bounds, got {e}"),
+                }
+            }
+            // The output bound is on the worst case 0.1 · Σ|wL|: just within it is accepted,
+            // just beyond it is not.
+            let hidden = base["hidden"].as_u64().unwrap() as usize;
+            let at = 0.99 * MAX_OUTPUT_SPAN_DUTY / OUTPUT_GAIN / hidden as f64;
+            let ok = resigned(base, |f| {
+                f.nets[0].output[0] = (0..hidden)
+                    .map(|j| if j % 2 == 0 { at } else { -at })
+                    .collect()
+            });
+            let comp = WeightsFile::from_value(ok)
+                .unwrap()
+                .into_compensator()
+                .unwrap();
+            assert!(comp.nets()[0].output_weight(0, 0) == at);
+            let over = resigned(base, |f| {
+                f.nets[0].output[0] = vec![1.02 * at; hidden];
+            });
+            assert!(matches!(
+                WeightsFile::from_value(over).unwrap_err(),
+                WeightsError::OutOfBounds(_)
+            ));
+            // Hidden weights right at the bound are accepted.
+            let ok = resigned(base, |f| f.nets[0].hidden[0][0] = -MAX_HIDDEN_WEIGHT);
+            assert!(WeightsFile::from_value(ok).is_ok());
+        }
     }
 }
