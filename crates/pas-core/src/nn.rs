@@ -1,10 +1,14 @@
 //! The feedforward network of eqs (8)–(15): one sigmoid hidden layer, a linear output layer
 //! with the paper's 0.1 gain, and the back-propagation (BPG) update.
 //!
-//! [`Net`] is a fixed-capacity value: every weight lives in fixed-size arrays sized by
-//! [`MAX_INPUTS`], [`MAX_HIDDEN`] and [`MAX_OUTPUTS`], so a net never touches the heap, is
-//! `Clone` by plain copy and can be moved in and out of the control thread freely. The shape
-//! actually used (inputs, hidden nodes `n`, outputs, bias) is chosen at construction.
+//! [`Net`] is a fixed-capacity value: the weight matrices are stack-allocated nalgebra
+//! [`SMatrix`] values sized by [`MAX_INPUTS`], [`MAX_HIDDEN`] and [`MAX_OUTPUTS`], so a net
+//! never touches the heap, is `Clone` by plain copy and can be moved in and out of the control
+//! thread freely. The shape actually used (inputs, hidden nodes `n`, outputs, bias) is chosen
+//! at construction. `wJ` is stored with one column per hidden node and `wL` with one column per
+//! output (the paper's `wJ_ij`, `wL_jl` indexing), so the forward pass and the BPG step are
+//! dot products and `axpy` updates of contiguous columns; entries outside the shape are 0 and
+//! stay 0.
 //!
 //! # The network (eqs 8–11)
 //! - hidden node j: `h_j = S_H(netJ_j)`, `S_H(x) = 1 / (1 + e^-x)` (eq 8),
@@ -41,10 +45,8 @@
 //! [`INIT_HIDDEN_SCALE`], so the sigmoids' transitions are spread over the normalized
 //! workspace instead of all crossing at the origin.
 
-// Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
-#![allow(clippy::needless_range_loop)]
-
 use crate::rng::Rng;
+use nalgebra::{SMatrix, SVector};
 
 /// Maximum number of hidden nodes a [`Net`] can hold (the fixed capacity of its arrays).
 pub const MAX_HIDDEN: usize = 32;
@@ -102,25 +104,36 @@ impl NetShape {
     }
 }
 
-/// Everything a forward pass computed, kept for the BPG step.
+/// The hidden-layer weight matrix `wJ` of eq (9): entry `(i, j)` = `wJ_ij`, input i (bias
+/// last) → hidden node j, so column j holds node j's input weights.
+pub type HiddenWeights = SMatrix<f64, MAX_INPUTS_WITH_BIAS, MAX_HIDDEN>;
+/// The output-layer weight matrix `wL` of eq (11): entry `(j, l)` = `wL_jl`, hidden node j →
+/// output l, so column l holds output l's weights.
+pub type OutputWeights = SMatrix<f64, MAX_HIDDEN, MAX_OUTPUTS>;
+
+/// Everything a forward pass computed, kept for the BPG step. Entries beyond the net's shape
+/// are 0.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Activations {
     /// The input vector as the hidden layer saw it (with the bias entry if any).
-    pub input: [f64; MAX_INPUTS_WITH_BIAS],
+    pub input: SVector<f64, MAX_INPUTS_WITH_BIAS>,
     /// Hidden activations `S_H(netJ_j)`, eq (8).
-    pub hidden: [f64; MAX_HIDDEN],
+    pub hidden: SVector<f64, MAX_HIDDEN>,
     /// Outputs `S_O(netL_l)`, eq (10).
-    pub output: [f64; MAX_OUTPUTS],
+    pub output: SVector<f64, MAX_OUTPUTS>,
 }
 
 /// A fixed-capacity 3-layer network (eqs 8–11) with its BPG update (eqs 12–15).
+///
+/// The weights are stack-allocated nalgebra matrices of the full capacity; the shape in use is
+/// their top-left block, and everything outside it is 0 (and stays 0 through [`Net::learn`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Net {
     shape: NetShape,
-    /// Hidden-layer weights, `w_j[j][i]` = `wJ_ij` of eq (9) (input i → hidden node j).
-    w_j: [[f64; MAX_INPUTS_WITH_BIAS]; MAX_HIDDEN],
-    /// Output-layer weights, `w_l[l][j]` = `wL_jl` of eq (11) (hidden node j → output l).
-    w_l: [[f64; MAX_HIDDEN]; MAX_OUTPUTS],
+    /// Hidden-layer weights `wJ` (see [`HiddenWeights`]).
+    w_j: HiddenWeights,
+    /// Output-layer weights `wL` (see [`OutputWeights`]).
+    w_l: OutputWeights,
 }
 
 impl Net {
@@ -133,27 +146,25 @@ impl Net {
             outputs: shape.outputs.clamp(1, MAX_OUTPUTS),
             bias: shape.bias,
         };
-        let mut w_j = [[0.0; MAX_INPUTS_WITH_BIAS]; MAX_HIDDEN];
-        for row in w_j.iter_mut().take(shape.hidden) {
+        let mut w_j = HiddenWeights::zeros();
+        for mut node in w_j.column_iter_mut().take(shape.hidden) {
             if shape.bias {
                 // Random direction, fixed steepness, hyperplane through a random point of the
                 // unit cube: sigmoid(k·u·(x − p)).
-                let mut dir = [0.0; MAX_INPUTS];
-                let mut norm2 = 0.0;
+                let mut dir = SVector::<f64, MAX_INPUTS>::zeros();
                 for d in dir.iter_mut().take(shape.inputs) {
                     *d = rng.normal();
-                    norm2 += *d * *d;
                 }
-                let norm = norm2.sqrt().max(1e-12);
+                let norm = dir.norm().max(1e-12);
                 let mut offset = 0.0;
                 for i in 0..shape.inputs {
                     let w = INIT_HIDDEN_SCALE * dir[i] / norm;
-                    row[i] = w;
+                    node[i] = w;
                     offset += w * rng.uniform();
                 }
-                row[shape.inputs] = -offset;
+                node[shape.inputs] = -offset;
             } else {
-                for w in row.iter_mut().take(shape.inputs) {
+                for w in node.iter_mut().take(shape.inputs) {
                     *w = INIT_HIDDEN_SCALE * rng.normal();
                 }
             }
@@ -161,7 +172,7 @@ impl Net {
         Net {
             shape,
             w_j,
-            w_l: [[0.0; MAX_HIDDEN]; MAX_OUTPUTS],
+            w_l: OutputWeights::zeros(),
         }
     }
 
@@ -177,14 +188,13 @@ impl Net {
             return None;
         }
         let fan_in = shape.hidden_fan_in();
-        let mut w_j = [[0.0; MAX_INPUTS_WITH_BIAS]; MAX_HIDDEN];
-        for (j, row) in w_j.iter_mut().take(shape.hidden).enumerate() {
-            row[..fan_in].copy_from_slice(&hidden[j * fan_in..(j + 1) * fan_in]);
-        }
-        let mut w_l = [[0.0; MAX_HIDDEN]; MAX_OUTPUTS];
-        for (l, row) in w_l.iter_mut().take(shape.outputs).enumerate() {
-            row[..shape.hidden].copy_from_slice(&output[l * shape.hidden..(l + 1) * shape.hidden]);
-        }
+        // Node by node and output by output: the columns of the matrices.
+        let mut w_j = HiddenWeights::zeros();
+        w_j.view_mut((0, 0), (fan_in, shape.hidden))
+            .copy_from_slice(hidden);
+        let mut w_l = OutputWeights::zeros();
+        w_l.view_mut((0, 0), (shape.hidden, shape.outputs))
+            .copy_from_slice(output);
         Some(Net { shape, w_j, w_l })
     }
 
@@ -193,82 +203,87 @@ impl Net {
         self.shape
     }
 
+    /// The hidden-layer weight matrix (full capacity; entries outside the shape are 0).
+    pub fn hidden_weights(&self) -> &HiddenWeights {
+        &self.w_j
+    }
+
+    /// The output-layer weight matrix (full capacity; entries outside the shape are 0).
+    pub fn output_weights(&self) -> &OutputWeights {
+        &self.w_l
+    }
+
     /// The hidden weight `wJ_ij` (input `i`, bias = index `inputs`; hidden node `j`).
     pub fn hidden_weight(&self, i: usize, j: usize) -> f64 {
-        self.w_j[j][i]
+        self.w_j[(i, j)]
     }
 
     /// The output weight `wL_jl` (hidden node `j` → output `l`).
     pub fn output_weight(&self, j: usize, l: usize) -> f64 {
-        self.w_l[l][j]
+        self.w_l[(j, l)]
     }
 
     /// Mutable access to one hidden weight (tests, finite differences).
     pub fn hidden_weight_mut(&mut self, i: usize, j: usize) -> &mut f64 {
-        &mut self.w_j[j][i]
+        &mut self.w_j[(i, j)]
     }
 
     /// Mutable access to one output weight (tests, finite differences).
     pub fn output_weight_mut(&mut self, j: usize, l: usize) -> &mut f64 {
-        &mut self.w_l[l][j]
+        &mut self.w_l[(j, l)]
     }
 
     /// Calls `f` on every hidden weight in canonical order (node by node, bias last).
     pub fn for_each_hidden_weight(&self, mut f: impl FnMut(f64)) {
         let fan_in = self.shape.hidden_fan_in();
-        for row in self.w_j.iter().take(self.shape.hidden) {
-            for &w in &row[..fan_in] {
-                f(w);
-            }
+        for node in self.w_j.column_iter().take(self.shape.hidden) {
+            node.iter().take(fan_in).for_each(|&w| f(w));
         }
     }
 
     /// Calls `f` on every output weight in canonical order (output by output).
     pub fn for_each_output_weight(&self, mut f: impl FnMut(f64)) {
-        for row in self.w_l.iter().take(self.shape.outputs) {
-            for &w in &row[..self.shape.hidden] {
-                f(w);
-            }
+        for out in self.w_l.column_iter().take(self.shape.outputs) {
+            out.iter().take(self.shape.hidden).for_each(|&w| f(w));
         }
     }
 
-    /// Whether every weight in use is finite.
+    /// Whether every weight is finite (the whole capacity: entries outside the shape take
+    /// part in the fixed-size products, so they must stay finite, and 0).
     pub fn is_finite(&self) -> bool {
-        let mut ok = true;
-        self.for_each_hidden_weight(|w| ok &= w.is_finite());
-        self.for_each_output_weight(|w| ok &= w.is_finite());
-        ok
+        self.w_j
+            .iter()
+            .chain(self.w_l.iter())
+            .all(|w| w.is_finite())
     }
 
     /// Forward pass, eqs (8)–(11). `input` holds the first `shape.inputs` values (missing
     /// entries count as 0, extra ones are ignored); the bias entry is added here.
     pub fn forward(&self, input: &[f64]) -> Activations {
         let s = self.shape;
-        let mut x = [0.0; MAX_INPUTS_WITH_BIAS];
+        let mut x = SVector::<f64, MAX_INPUTS_WITH_BIAS>::zeros();
         for (xi, &v) in x.iter_mut().zip(input.iter()).take(s.inputs) {
             *xi = v;
         }
         if s.bias {
             x[s.inputs] = 1.0;
         }
+        // Eq (9), netJ_j = wJ_jᵀ · in (node j's column), and eq (8); the hidden nodes not in
+        // use stay 0. (Dot products over the block in use: nalgebra's fixed-size dot of the
+        // whole capacity measured slower here.)
         let fan_in = s.hidden_fan_in();
-        let mut hidden = [0.0; MAX_HIDDEN];
-        for (h, row) in hidden.iter_mut().zip(self.w_j.iter()).take(s.hidden) {
-            let net_j: f64 = row[..fan_in]
-                .iter()
-                .zip(&x[..fan_in])
-                .map(|(w, v)| w * v)
-                .sum();
-            *h = sigmoid(net_j);
+        let mut hidden = SVector::<f64, MAX_HIDDEN>::zeros();
+        for (h, node) in hidden.iter_mut().zip(self.w_j.column_iter()).take(s.hidden) {
+            *h = sigmoid(node.rows(0, fan_in).dot(&x.rows(0, fan_in)));
         }
-        let mut output = [0.0; MAX_OUTPUTS];
-        for (y, row) in output.iter_mut().zip(self.w_l.iter()).take(s.outputs) {
-            let net_l: f64 = row[..s.hidden]
-                .iter()
-                .zip(&hidden[..s.hidden])
-                .map(|(w, h)| w * h)
-                .sum();
-            *y = OUTPUT_GAIN * net_l;
+        // Eq (11), netL_l = wL_lᵀ · h, then eq (10), y = 0.1 · netL.
+        let mut output = SVector::<f64, MAX_OUTPUTS>::zeros();
+        for (y, out) in output
+            .iter_mut()
+            .zip(self.w_l.column_iter())
+            .take(s.outputs)
+        {
+            *y = OUTPUT_GAIN * out.rows(0, s.hidden).dot(&hidden.rows(0, s.hidden));
         }
         Activations {
             input: x,
@@ -281,28 +296,26 @@ impl Net {
     /// output (`error[l]`, missing entries count as 0) with learning rate `learning_rate` (ε).
     pub fn learn(&mut self, act: &Activations, error: &[f64], learning_rate: f64) {
         let s = self.shape;
-        let mut e = [0.0; MAX_OUTPUTS];
-        for (el, &v) in e.iter_mut().zip(error.iter()).take(s.outputs) {
-            *el = v;
+        // The output error times S_O' (eq 13's factor) and times ε · S_O' (eq 12's); 0 for
+        // the outputs not in use.
+        let mut e_back = SVector::<f64, MAX_OUTPUTS>::zeros();
+        let mut e_step = SVector::<f64, MAX_OUTPUTS>::zeros();
+        for (l, &v) in error.iter().enumerate().take(s.outputs) {
+            e_back[l] = v * OUTPUT_GAIN;
+            e_step[l] = learning_rate * OUTPUT_GAIN * v;
         }
-        let fan_in = s.hidden_fan_in();
-        // Eq (13) first, with the output weights of step p.
+        // Eq (13) first, with the output weights of step p: the error back-propagated to each
+        // hidden node, `Σ_l e_l · S_O' · wL_jl` (row j of wL times e_back), times
+        // ε · S_H'(netJ_j) = ε · h_j (1 − h_j); then eq (15), wJ_j ← wJ_j + δ_j · in.
         for j in 0..s.hidden {
             let h = act.hidden[j];
-            let back: f64 = (0..s.outputs)
-                .map(|l| e[l] * OUTPUT_GAIN * self.w_l[l][j])
-                .sum();
+            let back = self.w_l.row(j).tr_dot(&e_back);
             let delta = learning_rate * h * (1.0 - h) * back;
-            for i in 0..fan_in {
-                self.w_j[j][i] += delta * act.input[i];
-            }
+            self.w_j.column_mut(j).axpy(delta, &act.input, 1.0);
         }
-        // Eq (12) and (14).
-        for l in 0..s.outputs {
-            let g = learning_rate * OUTPUT_GAIN * e[l];
-            for j in 0..s.hidden {
-                self.w_l[l][j] += g * act.hidden[j];
-            }
+        // Eqs (12) and (14): wL_l ← wL_l + ε · S_O' · e_l · h (h is 0 on the unused nodes).
+        for (l, &g) in e_step.iter().enumerate().take(s.outputs) {
+            self.w_l.column_mut(l).axpy(g, &act.hidden, 1.0);
         }
     }
 }
@@ -365,7 +378,7 @@ mod tests {
         for shape in shapes() {
             let net = Net::new(shape, &mut rng);
             let y = net.forward(&[0.3, 0.8, 0.1, 0.9]).output;
-            assert_eq!(y, [0.0; MAX_OUTPUTS]);
+            assert_eq!(y, SVector::<f64, MAX_OUTPUTS>::zeros());
         }
     }
 
@@ -434,6 +447,45 @@ mod tests {
                     check(delta, grad, &format!("wL[{j}][{l}]"));
                 }
             }
+        }
+    }
+
+    /// The fixed-size products run over the whole capacity: the weights and activations
+    /// outside the shape must be 0 after any number of steps.
+    #[test]
+    fn entries_outside_the_shape_stay_zero() {
+        for (k, shape) in shapes().into_iter().enumerate() {
+            let mut net = random_net(shape, 20 + k as u64);
+            let mut rng = Rng::new(30 + k as u64);
+            let mut last = None;
+            for _ in 0..200 {
+                let x = [rng.uniform(), rng.uniform(), rng.uniform(), rng.uniform()];
+                let act = net.forward(&x);
+                net.learn(&act, &[rng.normal(), rng.normal()], 0.5);
+                last = Some(act);
+            }
+            let act = last.unwrap();
+            let fan_in = shape.hidden_fan_in();
+            for j in 0..MAX_HIDDEN {
+                for i in 0..MAX_INPUTS_WITH_BIAS {
+                    if j >= shape.hidden || i >= fan_in {
+                        assert_eq!(net.hidden_weights()[(i, j)], 0.0, "{shape:?} wJ[{i}][{j}]");
+                    }
+                }
+                for l in 0..MAX_OUTPUTS {
+                    if j >= shape.hidden || l >= shape.outputs {
+                        assert_eq!(net.output_weights()[(j, l)], 0.0, "{shape:?} wL[{j}][{l}]");
+                    }
+                }
+                if j >= shape.hidden {
+                    assert_eq!(act.hidden[j], 0.0);
+                }
+            }
+            assert!(act.input.iter().skip(fan_in).all(|&v| v == 0.0));
+            assert!(act.output.iter().skip(shape.outputs).all(|&v| v == 0.0));
+            assert!(net.is_finite());
+            // Some weights in use did move.
+            assert_ne!(net, random_net(shape, 20 + k as u64));
         }
     }
 
