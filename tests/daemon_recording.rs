@@ -6,7 +6,9 @@
 //!   Python `mcap` package (provisioned by `tests/common/python.rs`).
 //! - `record_stop_returns_path_and_counts` — `record_stop` returns the full path inside the
 //!   record directory and the number of samples; an existing name is not overwritten.
-//! - `sigkill_leaves_a_file_readable_to_the_last_flush` — the periodic flush works.
+//! - `sigkill_leaves_a_file_readable_to_the_last_flush` — the periodic flush works, and the
+//!   killed file is complete: the Rust reader and the Python package's default reader read
+//!   every sample flushed before the kill.
 
 mod common;
 
@@ -217,9 +219,37 @@ fn sigkill_leaves_a_file_readable_to_the_last_flush() {
     });
     let st = d.stop_with(libc::SIGKILL);
     assert!(st.code().is_none());
-    let (samples, _, _) = read_mcap(Path::new(&path), true);
+    // A complete file (each flush is written whole with a provisional end): read strictly.
+    let (samples, _, _) = read_mcap(Path::new(&path), false);
     assert!(
         samples >= readable,
         "only {samples} samples readable after a kill, {readable} before it"
+    );
+    // The standard Python reader, used the default way, reads them all (it needs a footer
+    // and raised on the unfinished chunk a killed writer used to leave).
+    let Some(python) = common::python::mcap_python("the Python reader of a killed recording")
+    else {
+        return;
+    };
+    let out = python
+        .command()
+        .args([
+            "-c",
+            "import sys\nfrom mcap.reader import make_reader\n\
+             with open(sys.argv[1], 'rb') as f:\n\
+             \x20   print(sum(c.topic == '/pas/sample' for _, c, _ in make_reader(f).iter_messages()))",
+        ])
+        .arg(&path)
+        .output()
+        .expect("python3");
+    assert!(
+        out.status.success(),
+        "the Python reader failed on the killed recording: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let py: usize = String::from_utf8_lossy(&out.stdout).trim().parse().unwrap();
+    assert_eq!(
+        py, samples,
+        "Python read {py} samples, the Rust reader {samples}"
     );
 }

@@ -10,6 +10,7 @@
 //! - [`config`] — TOML configuration, command-line flags, start-up checks.
 //! - [`control`] — the control thread: absolute deadlines, the tick, lateness, skipping.
 //! - [`recorder`] — the recorder thread writing MCAP (samples and events).
+//! - [`chunk_file`] — the recorder's file: each flush on disk whole, with a provisional end.
 //! - [`ring`] — lock-free fixed-capacity SPSC ring (commands in, samples/events out).
 //! - [`triple`] — triple buffer for the state snapshot the control thread publishes.
 //! - [`daemon`] — assembly and life cycle: threads, server, signals, shutdown order.
@@ -31,6 +32,7 @@
 //! ```
 
 pub mod bridge;
+pub mod chunk_file;
 pub mod config;
 pub mod control;
 pub mod daemon;

@@ -10,20 +10,26 @@
 //!
 //! Log time is the loop's time (tick count × period) in ns, so samples are evenly spaced
 //! whatever the wall clock did. The writer is flushed every `flush_interval_s` (the mcap
-//! `Writer::flush` ends the current chunk and flushes the file), so a killed daemon leaves a
-//! file readable up to the last flush; `record_stop` and shutdown call `finish`, which writes
-//! the summary and index and whose error is reported (the `Drop` of the writer would hide it).
+//! `Writer::flush` ends the current chunk); under it a [`ChunkFile`] puts each flush on disk
+//! in one piece with a provisional end of file, so a killed daemon leaves a complete file
+//! that the standard readers read to the last flush. `record_start` commits the file's start
+//! at once, so a full disk refuses it with `io` (and the file is removed). `record_stop` and
+//! shutdown call `finish`, which writes the summary and index and whose error is reported.
+//!
+//! A write error ends the recording cleanly: the file keeps everything up to the last
+//! successful flush (a complete MCAP), `status` shows why under `recording.error`, the daemon
+//! logs one line, and the control loop goes on; the next `record_start` works again once
+//! there is room.
 //!
 //! Samples are dropped only if the ring is full (the recorder fell seconds behind): the
 //! control thread counts them and `status` reports them.
 
+use crate::chunk_file::{ChunkFile, Sink};
 use crate::control::LoopShared;
 use crate::ring::Consumer;
 use pas_core::stage::Sample;
 use pas_protocol::{ErrorBody, ErrorCode, RecordResult};
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
@@ -111,10 +117,26 @@ pub struct RecorderShared {
     pub path: Mutex<Option<String>>,
     /// Samples written to the current or last recording.
     pub samples_written: AtomicU64,
+    /// Why the last recording ended on its own (a write error); cleared by the next start.
+    pub error: Mutex<Option<String>>,
 }
 
+/// Opens the disk side of a new recording (which must not exist yet).
+pub type SinkFactory = Box<dyn FnMut(&Path) -> std::io::Result<Box<dyn Sink>> + Send>;
+
+/// The default [`SinkFactory`]: a new file.
+fn new_file(path: &Path) -> std::io::Result<Box<dyn Sink>> {
+    let file = std::fs::OpenOptions::new()
+        .write(true)
+        .create_new(true)
+        .open(path)?;
+    Ok(Box::new(file))
+}
+
+type McapWriter = mcap::Writer<ChunkFile<Box<dyn Sink>>>;
+
 struct Open {
-    writer: mcap::Writer<BufWriter<File>>,
+    writer: McapWriter,
     path: PathBuf,
     sample_channel: u16,
     event_channel: u16,
@@ -128,43 +150,61 @@ fn io_err(what: &str, path: &Path, e: impl std::fmt::Display) -> ErrorBody {
     ErrorBody::new(ErrorCode::Io, format!("{what} {}: {e}", path.display()))
 }
 
+/// An mcap error with its cause (its own text hides the I/O error, e.g. the full disk).
+fn describe(e: &mcap::McapError) -> String {
+    match std::error::Error::source(e) {
+        Some(cause) => cause.to_string(),
+        None => e.to_string(),
+    }
+}
+
 impl Open {
-    fn create(path: &Path, dropped_at_start: u64) -> Result<Open, ErrorBody> {
+    fn create(
+        path: &Path,
+        dropped_at_start: u64,
+        new_sink: &mut SinkFactory,
+    ) -> Result<Open, ErrorBody> {
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)
                 .map_err(|e| io_err("cannot create record directory", dir, e))?;
         }
-        let file = std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(path)
-            .map_err(|e| {
-                if e.kind() == std::io::ErrorKind::AlreadyExists {
-                    ErrorBody::new(
-                        ErrorCode::Io,
-                        format!(
-                            "recording {} already exists; choose another name",
-                            path.display()
-                        ),
-                    )
-                } else {
-                    io_err("cannot create recording", path, e)
-                }
-            })?;
-        let mut writer = mcap::WriteOptions::new()
-            .compression(None)
-            .profile("")
-            .library(concat!("pas-daemon ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(1 << 20, file))
-            .map_err(|e| io_err("cannot start recording", path, e))?;
-        let mk = |w: &mut mcap::Writer<BufWriter<File>>, name: &str, schema: &str, topic: &str| {
-            let sid = w.add_schema(name, "jsonschema", schema.as_bytes())?;
-            w.add_channel(sid, topic, "json", &BTreeMap::new())
+        let sink = new_sink(path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::AlreadyExists {
+                ErrorBody::new(
+                    ErrorCode::Io,
+                    format!(
+                        "recording {} already exists; choose another name",
+                        path.display()
+                    ),
+                )
+            } else {
+                io_err("cannot create recording", path, e)
+            }
+        })?;
+        // Everything below writes to memory; the flush at the end puts the file's start on
+        // disk, so a full disk refuses the start (and the file is removed again).
+        let started = (|| {
+            let mut writer = mcap::WriteOptions::new()
+                .compression(None)
+                .profile("")
+                .library(concat!("pas-daemon ", env!("CARGO_PKG_VERSION")))
+                .create(ChunkFile::new(sink))?;
+            let mk = |w: &mut McapWriter, name: &str, schema: &str, topic: &str| {
+                let sid = w.add_schema(name, "jsonschema", schema.as_bytes())?;
+                w.add_channel(sid, topic, "json", &BTreeMap::new())
+            };
+            let sample_channel = mk(&mut writer, "pas.Sample", SAMPLE_SCHEMA, SAMPLE_TOPIC)?;
+            let event_channel = mk(&mut writer, "pas.Event", EVENT_SCHEMA, EVENT_TOPIC)?;
+            writer.flush()?;
+            Ok::<_, mcap::McapError>((writer, sample_channel, event_channel))
+        })();
+        let (writer, sample_channel, event_channel) = match started {
+            Ok(w) => w,
+            Err(e) => {
+                let _ = std::fs::remove_file(path);
+                return Err(io_err("cannot write recording", path, describe(&e)));
+            }
         };
-        let sample_channel = mk(&mut writer, "pas.Sample", SAMPLE_SCHEMA, SAMPLE_TOPIC)
-            .map_err(|e| io_err("cannot write recording", path, e))?;
-        let event_channel = mk(&mut writer, "pas.Event", EVENT_SCHEMA, EVENT_TOPIC)
-            .map_err(|e| io_err("cannot write recording", path, e))?;
         Ok(Open {
             writer,
             path: path.to_path_buf(),
@@ -200,6 +240,7 @@ pub struct Recorder {
     flush_interval: Duration,
     open: Option<Open>,
     buf: Vec<u8>,
+    new_sink: SinkFactory,
 }
 
 impl Recorder {
@@ -220,9 +261,16 @@ impl Recorder {
                 flush_interval: Duration::from_secs_f64(flush_interval_s),
                 open: None,
                 buf: Vec::with_capacity(1024),
+                new_sink: Box::new(new_file),
             },
             shared,
         )
+    }
+
+    /// Replaces how recordings open their file (tests inject a full disk with it).
+    pub fn with_sink_factory(mut self, new_sink: SinkFactory) -> Recorder {
+        self.new_sink = new_sink;
+        self
     }
 
     /// Starts the thread.
@@ -254,7 +302,7 @@ impl Recorder {
                         open.event_seq = open.event_seq.wrapping_add(1);
                         let ch = open.event_channel;
                         if let Err(e) = open.write(ch, seq, t_s, json.as_bytes()) {
-                            eprintln!("pas-daemon: recorder: {e}");
+                            self.end_on_error("write", e);
                         }
                     }
                 }
@@ -277,11 +325,34 @@ impl Recorder {
                 if open.last_flush.elapsed() >= self.flush_interval {
                     open.last_flush = Instant::now();
                     if let Err(e) = open.writer.flush() {
-                        eprintln!("pas-daemon: recorder: flush {}: {e}", open.path.display());
+                        self.end_on_error("flush", e);
                     }
                 }
             }
         }
+    }
+
+    /// Ends the open recording after a write error: the file keeps what the last successful
+    /// flush put on disk (a complete MCAP, see [`ChunkFile`]), `status` says why, one log line.
+    fn end_on_error(&mut self, what: &str, e: mcap::McapError) {
+        self.loop_shared.recording.store(false, Ordering::Release);
+        let Some(open) = self.open.take() else {
+            return;
+        };
+        *self.shared.path.lock().unwrap_or_else(|e| e.into_inner()) = None;
+        let written = self.shared.samples_written.load(Ordering::Relaxed);
+        let msg = format!(
+            "recording {} ended: {what} failed: {}; the file holds what was flushed before \
+             ({written} samples counted)",
+            open.path.display(),
+            describe(&e)
+        );
+        eprintln!("pas-daemon: recorder: {msg}");
+        *self.shared.error.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
+        // Dropping the writer finishes it in memory only: the failed file discards it.
+        drop(open);
+        // Samples queued meanwhile belong to no recording.
+        while self.samples.pop().is_some() {}
     }
 
     fn drain_samples(&mut self) {
@@ -300,7 +371,10 @@ impl Recorder {
                 Ok(()) => {
                     self.shared.samples_written.fetch_add(1, Ordering::Relaxed);
                 }
-                Err(e) => eprintln!("pas-daemon: recorder: {e}"),
+                Err(e) => {
+                    self.end_on_error("write", e);
+                    return;
+                }
             }
         }
     }
@@ -315,8 +389,9 @@ impl Recorder {
         // Samples queued before this start belong to no recording.
         self.drain_samples();
         let dropped = self.loop_shared.dropped_samples.load(Ordering::Relaxed);
-        let open = Open::create(path, dropped)?;
+        let open = Open::create(path, dropped, &mut self.new_sink)?;
         self.shared.samples_written.store(0, Ordering::Relaxed);
+        *self.shared.error.lock().unwrap_or_else(|e| e.into_inner()) = None;
         *self.shared.path.lock().unwrap_or_else(|e| e.into_inner()) =
             Some(path.display().to_string());
         self.open = Some(open);
@@ -346,12 +421,10 @@ impl Recorder {
         let path = open.path.display().to_string();
         open.writer
             .finish()
-            .map_err(|e| io_err("cannot finish recording", &open.path, e))?;
+            .map_err(|e| io_err("cannot finish recording", &open.path, describe(&e)))?;
         let file = open.writer.into_inner();
-        file.into_inner()
-            .map_err(|e| io_err("cannot write recording", &open.path, e.error()))?
-            .sync_all()
-            .map_err(|e| io_err("cannot sync recording", &open.path, e))?;
+        file.finish()
+            .map_err(|e| io_err("cannot finish recording", &open.path, e))?;
         Ok(RecordResult {
             path,
             samples_written: self.shared.samples_written.load(Ordering::Relaxed),
@@ -447,6 +520,111 @@ mod tests {
         }
         assert_eq!((samples, events), (1000, 1));
         // Existing files are never overwritten.
-        assert_eq!(Open::create(&path, 0).err().unwrap().code, ErrorCode::Io);
+        let mut files: SinkFactory = Box::new(new_file);
+        assert_eq!(
+            Open::create(&path, 0, &mut files).err().unwrap().code,
+            ErrorCode::Io
+        );
+    }
+
+    fn ask(
+        tx: &mpsc::Sender<RecorderMsg>,
+        msg: impl FnOnce(tokio::sync::oneshot::Sender<Result<RecordResult, ErrorBody>>) -> RecorderMsg,
+    ) -> Result<RecordResult, ErrorBody> {
+        let (otx, orx) = tokio::sync::oneshot::channel();
+        tx.send(msg(otx)).unwrap();
+        orx.blocking_recv().expect("the recorder thread answers")
+    }
+
+    /// Regression: on a full disk the recording froze silently (status still showed it), the
+    /// log got a line per sample, and a later `record_start` panicked the recorder thread.
+    #[test]
+    fn a_full_disk_ends_the_recording_cleanly_and_start_works_again() {
+        use crate::chunk_file::tests::TinyDisk;
+        use std::sync::atomic::AtomicI64;
+        let dir = tempfile::tempdir().unwrap();
+        let plant = SimPlant::new(&SimConfig::default(), 1e-4, 3);
+        let stage = Stage::new(&StageConfig::default(), 3);
+        let (mut lp, ends) = ControlLoop::new(
+            Box::new(plant),
+            stage,
+            LoopConfig {
+                period_ns: 100_000,
+                missed_deadline_fault: 100,
+                sample_ring: 4096,
+            },
+        );
+        // A disk with room for about 300 samples.
+        let space = Arc::new(AtomicI64::new(150_000));
+        let disk = space.clone();
+        let (tx, rx) = mpsc::channel();
+        let (rec, rshared) = Recorder::new(ends.samples, rx, ends.shared.clone(), 0.02);
+        let rec = rec.with_sink_factory(Box::new(move |path: &Path| {
+            let file = std::fs::OpenOptions::new()
+                .write(true)
+                .read(true)
+                .create_new(true)
+                .open(path)?;
+            Ok(Box::new(TinyDisk {
+                file,
+                space: disk.clone(),
+            }) as Box<dyn Sink>)
+        }));
+        let h = rec.spawn().unwrap();
+        let start = |name: &str| {
+            let path = dir.path().join(name);
+            ask(&tx, |reply| RecorderMsg::Start {
+                path,
+                decimation: 1,
+                reply,
+            })
+        };
+        start("full.mcap").unwrap();
+        // Samples in batches until the recording ends on its own (bounded).
+        let deadline = Instant::now() + Duration::from_secs(20);
+        while rshared.error.lock().unwrap().is_none() {
+            assert!(Instant::now() < deadline, "the full disk was not noticed");
+            if ends.shared.recording.load(Ordering::Relaxed) {
+                lp.run_ticks(50);
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let error = rshared.error.lock().unwrap().clone().unwrap();
+        assert!(error.contains("No space left"), "{error}");
+        assert!(
+            rshared.path.lock().unwrap().is_none(),
+            "status still shows it"
+        );
+        assert!(!ends.shared.recording.load(Ordering::Relaxed));
+        // The file is a complete MCAP (no summary) with every flushed sample, in order.
+        let bytes = std::fs::read(dir.path().join("full.mcap")).unwrap();
+        assert_eq!(&bytes[bytes.len() - 8..], b"\x89MCAP0\r\n");
+        let mut samples = 0u64;
+        for m in mcap::MessageStream::new(&bytes).unwrap() {
+            let m = m.expect("a complete file");
+            assert_eq!(m.channel.topic, SAMPLE_TOPIC);
+            assert_eq!(m.sequence as u64, samples);
+            samples += 1;
+        }
+        assert!(samples > 0, "nothing was flushed before the disk filled");
+        assert!(samples < rshared.samples_written.load(Ordering::Relaxed));
+        // A full disk (what the cut-off tail freed is taken again): refused with `io`,
+        // nothing left behind.
+        space.store(0, Ordering::SeqCst);
+        let e = start("again.mcap").unwrap_err();
+        assert_eq!(e.code, ErrorCode::Io, "{e:?}");
+        assert!(!dir.path().join("again.mcap").exists());
+        // Room again: a recording works and clears the error.
+        space.store(100_000_000, Ordering::SeqCst);
+        start("again.mcap").unwrap();
+        assert!(rshared.error.lock().unwrap().is_none());
+        lp.run_ticks(100);
+        let r = ask(&tx, |reply| RecorderMsg::Stop { reply }).unwrap();
+        assert_eq!(r.samples_written, 100);
+        let bytes = std::fs::read(dir.path().join("again.mcap")).unwrap();
+        assert!(mcap::Summary::read(&bytes).unwrap().is_some(), "finished");
+        // The thread never panicked.
+        tx.send(RecorderMsg::Shutdown).unwrap();
+        h.join().expect("the recorder thread ended normally");
     }
 }

@@ -134,6 +134,12 @@ impl ServerState {
                     .clone(),
                 samples_written: self.recorder_shared.samples_written.load(Ordering::Relaxed),
                 dropped_samples: self.loop_shared.dropped_samples.load(Ordering::Relaxed),
+                error: self
+                    .recorder_shared
+                    .error
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .clone(),
             },
             plant: self.plant_name.to_string(),
             lease_held: lease.is_some(),

@@ -56,6 +56,10 @@ pub struct RecordingStatus {
     pub samples_written: u64,
     /// Samples the control thread could not hand to the recorder (ring full) since start.
     pub dropped_samples: u64,
+    /// Why the last recording ended on its own (a write error, e.g. a full disk), `null` if
+    /// it did not; cleared by the next `record_start`.
+    #[serde(default)]
+    pub error: Option<String>,
 }
 
 /// The `status` result (and the body of `status` events).
