@@ -580,8 +580,20 @@ mod tests {
             })
         };
         start("full.mcap").unwrap();
-        // Samples in batches until the recording ends on its own (bounded).
+        let on_disk = || {
+            let bytes = std::fs::read(dir.path().join("full.mcap")).unwrap();
+            mcap::MessageStream::new(&bytes)
+                .map(|m| m.filter(|m| m.is_ok()).count())
+                .unwrap_or(0)
+        };
+        // 100 samples, flushed (a bounded wait for the periodic flush).
+        lp.run_ticks(100);
         let deadline = Instant::now() + Duration::from_secs(20);
+        while on_disk() < 100 {
+            assert!(Instant::now() < deadline, "no flush");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // Samples in batches until the recording ends on its own (bounded).
         while rshared.error.lock().unwrap().is_none() {
             assert!(Instant::now() < deadline, "the full disk was not noticed");
             if ends.shared.recording.load(Ordering::Relaxed) {
@@ -606,7 +618,7 @@ mod tests {
             assert_eq!(m.sequence as u64, samples);
             samples += 1;
         }
-        assert!(samples > 0, "nothing was flushed before the disk filled");
+        assert!(samples >= 100, "{samples}: the first flush was lost");
         assert!(samples < rshared.samples_written.load(Ordering::Relaxed));
         // A full disk (what the cut-off tail freed is taken again): refused with `io`,
         // nothing left behind.
