@@ -115,6 +115,17 @@ pub fn run_until(
         .with_context(|| format!("record dir {}", cfg.record_dir.display()))?;
     let state_dir = std::path::absolute(&cfg.state_dir)
         .with_context(|| format!("state dir {}", cfg.state_dir.display()))?;
+    match crate::state::remove_stale_temporaries(&state_dir, crate::state::WEIGHTS_FILE) {
+        Ok(0) => {}
+        Ok(n) => eprintln!(
+            "pas-daemon: removed {n} temporary file(s) of interrupted saves from {}",
+            state_dir.display()
+        ),
+        Err(e) => eprintln!(
+            "pas-daemon: cannot clear temporaries of interrupted saves in {}: {e}",
+            state_dir.display()
+        ),
+    }
     let workspace = cfg.stage.workspace;
 
     let (lp, ends) = ControlLoop::new(

@@ -5,7 +5,8 @@
 //! it, `rename` it over the target (atomic within a file system), `fsync` the directory so
 //! the rename itself is durable. The temporary is `tempfile`'s `NamedTempFile` (created
 //! exclusively with a random name, so two saves at once never share one, and removed if the
-//! write fails); `persist` is the rename.
+//! write fails); `persist` is the rename. A process killed in between leaves its temporary:
+//! [`remove_stale_temporaries`] clears those at daemon start.
 
 use std::fs::{self, File};
 use std::io::{self, Write};
@@ -41,9 +42,71 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     File::open(dir)?.sync_all()
 }
 
+/// Removes what interrupted saves left in `dir`: the temporaries of [`write_file_atomic`]
+/// for `name` (`.{name}.tmp.*`; a process killed between creating and renaming one leaves it
+/// behind). Returns how many were removed; a missing `dir` is none. Run at daemon start, when
+/// no save of this daemon can be in progress.
+pub fn remove_stale_temporaries(dir: &Path, name: &str) -> io::Result<usize> {
+    let prefix = format!(".{name}.tmp.");
+    let entries = match fs::read_dir(dir) {
+        Ok(e) => e,
+        Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e),
+    };
+    let mut removed = 0;
+    for entry in entries {
+        let entry = entry?;
+        let stale = entry
+            .file_name()
+            .to_str()
+            .is_some_and(|n| n.starts_with(&prefix))
+            && entry.file_type()?.is_file();
+        if stale {
+            fs::remove_file(entry.path())?;
+            removed += 1;
+        }
+    }
+    Ok(removed)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stale_temporaries_of_interrupted_saves_are_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(
+            remove_stale_temporaries(&dir.path().join("missing"), WEIGHTS_FILE).unwrap(),
+            0
+        );
+        for n in [
+            ".weights.json.tmp.a1B2c3",
+            ".weights.json.tmp.zz",
+            "weights.json",
+            "keep.tmp.x",
+        ] {
+            fs::write(dir.path().join(n), "x").unwrap();
+        }
+        // A real temporary of an interrupted write (created, never persisted).
+        let (_, tmp) = tempfile::Builder::new()
+            .prefix(&format!(".{WEIGHTS_FILE}.tmp."))
+            .tempfile_in(dir.path())
+            .unwrap()
+            .keep()
+            .unwrap();
+        assert_eq!(
+            remove_stale_temporaries(dir.path(), WEIGHTS_FILE).unwrap(),
+            3
+        );
+        assert!(!tmp.exists());
+        let mut left: Vec<_> = fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
+        left.sort();
+        assert_eq!(left, ["keep.tmp.x", "weights.json"]);
+    }
 
     #[test]
     fn a_file_path_in_a_missing_directory_is_an_error() {
