@@ -42,6 +42,9 @@ impl Plant for FailingPlant {
     }
 }
 
+/// A command's sequence number and the stage's verdict (its error code).
+type Verdict = (u64, Result<(), &'static str>);
+
 struct Rig {
     lp: ControlLoop,
     ends: ControlEnds,
@@ -92,7 +95,7 @@ impl Rig {
     }
 
     /// Drains the out ring: events, and the verdict of each command by sequence number.
-    fn drain(&mut self) -> (Vec<StageEvent>, Vec<(u64, Result<(), &'static str>)>) {
+    fn drain(&mut self) -> (Vec<StageEvent>, Vec<Verdict>) {
         let mut events = Vec::new();
         let mut replies = Vec::new();
         while let Some(o) = self.ends.out.pop() {
