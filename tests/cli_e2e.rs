@@ -15,6 +15,10 @@
 //! - `train_save_restart_track` — `train` on the live loop with SSE falling, `save w.json`,
 //!   a daemon restarted with `--weights w.json` reports trained, and circle tracking in
 //!   `pi-nn` beats `pi-lffc` (the NN adds to the LFFC) and `pi` by a margin.
+//! - `calibrate_measures_the_simulators_boundary_pairs` — `calibrate` (JSON and human):
+//!   applied, the simulated stage's documented boundary pairs to 0.01, small servo error.
+//! - `watch_prints_counted_updates_and_stops_on_ctrl_c` — `watch --count 5` prints five JSON
+//!   statuses with advancing loop time; without `--count` SIGINT ends it with exit 0.
 //!
 //! The daemon is started with the shared helpers of `tests/common` (free loopback port,
 //! scratch directory, a config tolerant of a loaded test machine). The `pas-cli` binary is
@@ -520,4 +524,105 @@ fn train_save_restart_track() {
             "RMS errors: pi-lffc {lffc_rms:?}, pi-nn {nn_rms:?}"
         );
     }
+}
+
+#[test]
+fn calibrate_measures_the_simulators_boundary_pairs() {
+    let d = Daemon::start(&[]);
+    let addr_s = d.addr.to_string();
+    let addr = Some(addr_s.as_str());
+    assert_eq!(cli(addr, &["servo", "on"], SHORT).code, 0);
+    let out = cli(addr, &["--json", "calibrate"], Duration::from_secs(120));
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let r = out.json();
+    assert_eq!(r["applied"], true, "{r}");
+    // The default simulated stage's pairs (documented in pas_core::lffc::DEFAULT_AXES):
+    // X 0.317 / 0.792, Y 0.326 / 0.798 at 2 / 16 µm; a measurement, so not exactly those.
+    let want = [(0.317, 0.792), (0.326, 0.798)];
+    for (axis, (lo, hi)) in want.into_iter().enumerate() {
+        let p = &r["lffc"][axis];
+        assert_eq!(
+            (p["b_min_um"].as_f64(), p["b_max_um"].as_f64()),
+            (Some(2.0), Some(16.0))
+        );
+        let (dv_min, dv_max) = (p["dv_min"].as_f64().unwrap(), p["dv_max"].as_f64().unwrap());
+        assert!(
+            (dv_min - lo).abs() < 0.01 && (dv_max - hi).abs() < 0.01,
+            "axis {axis}: {r}"
+        );
+        assert!(
+            dv_min != lo || dv_max != hi,
+            "axis {axis}: the defaults, not a measurement"
+        );
+        assert!(r["max_error_um"][axis].as_f64().unwrap() < 0.5, "{r}");
+    }
+    // Human output names both axes.
+    let out = cli(addr, &["calibrate"], Duration::from_secs(120));
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    assert!(
+        out.stdout.contains("x: duty") && out.stdout.contains("y: duty"),
+        "{}",
+        out.stdout
+    );
+}
+
+#[test]
+fn watch_prints_counted_updates_and_stops_on_ctrl_c() {
+    let d = Daemon::start(&[]);
+    let addr_s = d.addr.to_string();
+    let out = cli(
+        Some(&addr_s),
+        &["--json", "watch", "--rate-hz", "50", "--count", "5"],
+        SHORT,
+    );
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let t: Vec<f64> = out
+        .stdout
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).expect("a JSON status per line");
+            assert_eq!(v["position_um"].as_array().map(Vec::len), Some(2), "{v}");
+            v["t_s"].as_f64().expect("t_s")
+        })
+        .collect();
+    assert_eq!(t.len(), 5, "{}", out.stdout);
+    assert!(
+        t.windows(2).all(|w| w[1] > w[0]),
+        "loop time must advance: {t:?}"
+    );
+
+    // Without --count: runs until SIGINT, then exits 0.
+    let dir = tempfile::tempdir().unwrap();
+    let so = dir.path().join("out");
+    let mut child = Command::new(cli_path())
+        .args(["--addr", &addr_s, "--json", "watch", "--rate-hz", "50"])
+        .env_remove("PAS_ADDR")
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(&so).unwrap())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("spawning pas-cli");
+    let deadline = Instant::now() + SHORT;
+    while std::fs::read_to_string(&so)
+        .unwrap_or_default()
+        .lines()
+        .count()
+        < 2
+    {
+        assert!(Instant::now() < deadline, "watch printed nothing");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("watch did not stop on SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    assert_eq!(status.code(), Some(0), "{status:?}");
 }
