@@ -1,34 +1,35 @@
-//! Ctrl-C (SIGINT) as a flag: long-running commands (`train`, `watch`) poll
-//! [`interrupted`] between bounded reads and finish cleanly instead of dying mid-protocol.
+//! Ctrl-C (SIGINT) as a flag: long-running commands (`train`, `watch`, `track`, `calibrate`)
+//! poll [`interrupted`] between bounded reads and finish cleanly instead of dying
+//! mid-protocol.
 //!
-//! The handler only stores to an atomic (async-signal-safe). Installed with `sigaction`
-//! without `SA_RESETHAND`, so a second Ctrl-C does not kill the process mid-cleanup; the
-//! cleanup paths themselves are bounded in time.
+//! The handler is `signal-hook`'s flag handler: it only stores to an atomic
+//! (async-signal-safe) and stays installed, so a second Ctrl-C does not kill the process
+//! mid-cleanup; the cleanup paths themselves are bounded in time.
 
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, OnceLock};
 
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_sigint(_signal: libc::c_int) {
-    INTERRUPTED.store(true, Ordering::SeqCst);
-}
+/// The flag, registered with the handler on first [`install`].
+static INTERRUPTED: OnceLock<Option<Arc<AtomicBool>>> = OnceLock::new();
 
 /// Installs the SIGINT handler (idempotent). Returns false if the OS refused it.
 pub fn install() -> bool {
-    // SAFETY: `sigaction` with a zeroed struct, an empty mask and a handler that only
-    // stores to an atomic is the documented way to install an async-signal-safe handler.
-    unsafe {
-        let mut action: libc::sigaction = std::mem::zeroed();
-        action.sa_sigaction = on_sigint as extern "C" fn(libc::c_int) as libc::sighandler_t;
-        action.sa_flags = libc::SA_RESTART;
-        libc::sigemptyset(&mut action.sa_mask);
-        libc::sigaction(libc::SIGINT, &action, std::ptr::null_mut()) == 0
-    }
+    INTERRUPTED
+        .get_or_init(|| {
+            let flag = Arc::new(AtomicBool::new(false));
+            signal_hook::flag::register(signal_hook::consts::SIGINT, flag.clone())
+                .ok()
+                .map(|_| flag)
+        })
+        .is_some()
 }
 
 /// Whether Ctrl-C was pressed since the handler was installed.
 pub fn interrupted() -> bool {
-    INTERRUPTED.load(Ordering::SeqCst)
+    INTERRUPTED
+        .get()
+        .and_then(Option::as_ref)
+        .is_some_and(|f| f.load(Ordering::SeqCst))
 }
 
 #[cfg(test)]
@@ -38,10 +39,7 @@ mod tests {
     #[test]
     fn sigint_sets_the_flag() {
         assert!(install());
-        // SAFETY: raising a signal whose handler only sets an atomic.
-        unsafe {
-            libc::raise(libc::SIGINT);
-        }
+        signal_hook::low_level::raise(signal_hook::consts::SIGINT).unwrap();
         assert!(interrupted());
     }
 }

@@ -1,106 +1,36 @@
-//! A fixed-capacity, lock-free single-producer single-consumer ring: how commands reach the
+//! A fixed-capacity, wait-free single-producer single-consumer ring: how commands reach the
 //! control thread and how samples, events and replies leave it.
 //!
-//! The buffer is allocated once in [`channel`]; [`Producer::push`] and [`Consumer::pop`] never
+//! A thin wrapper over the `rtrb` crate (a well-tested wait-free SPSC ring buffer): the
+//! buffer is allocated once in [`channel`]; [`Producer::push`] and [`Consumer::pop`] never
 //! allocate, lock or make a system call, so the control thread may use either end. A full
 //! ring refuses the push and hands the value back: the caller decides (the control thread
-//! counts a dropped sample; it never waits).
-//!
-//! Memory ordering: the producer writes the slot, then publishes `tail` with `Release`; the
-//! consumer reads `tail` with `Acquire` before reading the slot, and publishes `head` with
-//! `Release` after moving the value out, which the producer reads with `Acquire` before reusing
-//! the slot. Each index is written by one side only.
-
-use std::cell::UnsafeCell;
-use std::mem::MaybeUninit;
-use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Arc;
-
-struct Shared<T> {
-    slots: Box<[UnsafeCell<MaybeUninit<T>>]>,
-    /// Next slot to read; written by the consumer only. Counts up without wrapping into the
-    /// slot range (indices are taken modulo the capacity).
-    head: AtomicUsize,
-    /// Next slot to write; written by the producer only.
-    tail: AtomicUsize,
-}
-
-// SAFETY: a slot is accessed by the producer only while it is outside [head, tail) and by the
-// consumer only while inside; the acquire/release pairs on head and tail order those accesses.
-unsafe impl<T: Send> Sync for Shared<T> {}
-unsafe impl<T: Send> Send for Shared<T> {}
-
-impl<T> Drop for Shared<T> {
-    fn drop(&mut self) {
-        let head = *self.head.get_mut();
-        let tail = *self.tail.get_mut();
-        let cap = self.slots.len();
-        for i in head..tail {
-            // SAFETY: slots in [head, tail) hold initialized values nobody else can reach now.
-            unsafe { (*self.slots[i % cap].get()).assume_init_drop() };
-        }
-    }
-}
+//! counts a dropped sample; it never waits). The wrapper keeps the daemon's small API
+//! (`push` gives the value back, `pop` is an `Option`) so the call sites read the same.
 
 /// The writing end.
-pub struct Producer<T> {
-    shared: Arc<Shared<T>>,
-    /// Cached copy of `head` to avoid touching the consumer's cache line on every push.
-    head_cache: usize,
-}
+pub struct Producer<T>(rtrb::Producer<T>);
 
 /// The reading end.
-pub struct Consumer<T> {
-    shared: Arc<Shared<T>>,
-    /// Cached copy of `tail`.
-    tail_cache: usize,
-}
+pub struct Consumer<T>(rtrb::Consumer<T>);
 
 /// A new ring holding at most `capacity` values (at least 1).
 pub fn channel<T: Send>(capacity: usize) -> (Producer<T>, Consumer<T>) {
-    let capacity = capacity.max(1);
-    let slots: Box<[UnsafeCell<MaybeUninit<T>>]> = (0..capacity)
-        .map(|_| UnsafeCell::new(MaybeUninit::uninit()))
-        .collect();
-    let shared = Arc::new(Shared {
-        slots,
-        head: AtomicUsize::new(0),
-        tail: AtomicUsize::new(0),
-    });
-    (
-        Producer {
-            shared: shared.clone(),
-            head_cache: 0,
-        },
-        Consumer {
-            shared,
-            tail_cache: 0,
-        },
-    )
+    let (p, c) = rtrb::RingBuffer::new(capacity.max(1));
+    (Producer(p), Consumer(c))
 }
 
 impl<T: Send> Producer<T> {
     /// Appends `value`, or gives it back if the ring is full.
     pub fn push(&mut self, value: T) -> Result<(), T> {
-        let s = &*self.shared;
-        let cap = s.slots.len();
-        let tail = s.tail.load(Ordering::Relaxed);
-        if tail - self.head_cache >= cap {
-            self.head_cache = s.head.load(Ordering::Acquire);
-            if tail - self.head_cache >= cap {
-                return Err(value);
-            }
-        }
-        // SAFETY: the slot at `tail` is outside [head, tail), so the consumer does not touch it.
-        unsafe { (*s.slots[tail % cap].get()).write(value) };
-        s.tail.store(tail + 1, Ordering::Release);
-        Ok(())
+        self.0
+            .push(value)
+            .map_err(|rtrb::PushError::Full(value)| value)
     }
 
     /// Values currently in the ring (a snapshot).
     pub fn len(&self) -> usize {
-        let s = &*self.shared;
-        s.tail.load(Ordering::Relaxed) - s.head.load(Ordering::Acquire)
+        self.capacity() - self.0.slots()
     }
 
     /// Whether the ring is empty (a snapshot).
@@ -110,33 +40,19 @@ impl<T: Send> Producer<T> {
 
     /// Capacity.
     pub fn capacity(&self) -> usize {
-        self.shared.slots.len()
+        self.0.buffer().capacity()
     }
 }
 
 impl<T: Send> Consumer<T> {
     /// Takes the oldest value, if any.
     pub fn pop(&mut self) -> Option<T> {
-        let s = &*self.shared;
-        let cap = s.slots.len();
-        let head = s.head.load(Ordering::Relaxed);
-        if head == self.tail_cache {
-            self.tail_cache = s.tail.load(Ordering::Acquire);
-            if head == self.tail_cache {
-                return None;
-            }
-        }
-        // SAFETY: the slot at `head` is inside [head, tail): initialized, and the producer does
-        // not touch it until `head` moves past it.
-        let value = unsafe { (*s.slots[head % cap].get()).assume_init_read() };
-        s.head.store(head + 1, Ordering::Release);
-        Some(value)
+        self.0.pop().ok()
     }
 
     /// Values currently in the ring (a snapshot).
     pub fn len(&self) -> usize {
-        let s = &*self.shared;
-        s.tail.load(Ordering::Acquire) - s.head.load(Ordering::Relaxed)
+        self.0.slots()
     }
 
     /// Whether the ring is empty (a snapshot).
@@ -148,6 +64,7 @@ impl<T: Send> Consumer<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::sync::Arc;
 
     #[test]
     fn fifo_and_full() {
@@ -163,6 +80,20 @@ mod tests {
             (c.pop(), c.pop(), c.pop(), c.pop()),
             (Some(2), Some(3), Some(4), None)
         );
+    }
+
+    #[test]
+    fn lengths_and_capacity() {
+        let (mut p, mut c) = channel::<u8>(4);
+        assert_eq!((p.len(), c.len(), p.capacity()), (0, 0, 4));
+        assert!(p.is_empty() && c.is_empty());
+        p.push(1).unwrap();
+        p.push(2).unwrap();
+        assert_eq!((p.len(), c.len()), (2, 2));
+        c.pop();
+        assert_eq!((p.len(), c.len()), (1, 1));
+        let (p, _c) = channel::<u8>(0);
+        assert_eq!(p.capacity(), 1, "a ring holds at least one value");
     }
 
     #[test]
