@@ -494,8 +494,15 @@ impl Plant for DevicePlant {
     }
 
     fn safe_state(&mut self) -> Result<(), PlantError> {
-        let d = self.safe_duty;
-        self.write_duties([d, d])
+        // Every axis, even after one failed: a failing X must not leave Y at its last duty.
+        let ns = duty_to_ns(self.safe_duty, self.period_ns);
+        let mut first_error = None;
+        for (axis, a) in self.axes.iter().enumerate() {
+            if let Err(e) = a.write_ns(ns, axis) {
+                first_error.get_or_insert(e);
+            }
+        }
+        first_error.map_or(Ok(()), Err)
     }
 
     fn name(&self) -> &'static str {
@@ -537,5 +544,81 @@ mod tests {
         assert_eq!(duty_to_ns(1.0, 10_000), 10_000);
         assert_eq!(duty_to_ns(0.00004, 10_000), 0);
         assert_eq!(duty_to_ns(0.12345, 10_000), 1235);
+    }
+
+    /// A device backend on a fake sysfs tree in `dir` (two exported channels, counts 0).
+    fn fake_device(dir: &Path) -> DevicePlant {
+        let chip = dir.join("sys/class/pwm/pwmchip0");
+        for m in 0..2 {
+            let ch = chip.join(format!("pwm{m}"));
+            std::fs::create_dir_all(&ch).unwrap();
+            for name in ["period", "duty_cycle", "enable"] {
+                std::fs::write(ch.join(name), "0\n").unwrap();
+            }
+            let count = dir.join(format!("sys/bus/counter/devices/counter0/count{m}"));
+            std::fs::create_dir_all(&count).unwrap();
+            std::fs::write(count.join("count"), "0\n").unwrap();
+        }
+        DevicePlant::open(&DeviceConfig {
+            root: dir.to_path_buf(),
+            y: DeviceAxisConfig {
+                pwm_channel: 1,
+                counter_count: 1,
+                ..DeviceAxisConfig::default()
+            },
+            ..DeviceConfig::default()
+        })
+        .unwrap()
+    }
+
+    fn duty_ns(dir: &Path, m: u32) -> u64 {
+        let p = dir.join(format!("sys/class/pwm/pwmchip0/pwm{m}/duty_cycle"));
+        let text = std::fs::read_to_string(p).unwrap();
+        text.lines().next().unwrap().trim().parse().unwrap()
+    }
+
+    /// A duty write failing in the tick (here: axis 1's file behaves like a full device, as
+    /// a sysfs write refused by the driver would) is an error naming the axis and the file,
+    /// after axis 0 was written; `safe_state` reports the failure too; dropping the plant
+    /// does not panic.
+    #[test]
+    fn a_failing_duty_write_is_an_error_for_its_axis() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = fake_device(dir.path());
+        let period = p.period_ns();
+        p.write_duties([0.25, 0.75]).unwrap();
+        assert_eq!(duty_ns(dir.path(), 1), duty_to_ns(0.75, period));
+        p.axes[1].duty_file = OpenOptions::new().write(true).open("/dev/full").unwrap();
+        let e = p.write_duties([0.3, 0.6]).unwrap_err();
+        assert_eq!((e.kind(), e.axis), (PlantErrorKind::Write, Some(1)), "{e}");
+        assert!(e.detail.contains("pwm1/duty_cycle"), "{e}");
+        assert_eq!(
+            duty_ns(dir.path(), 0),
+            duty_to_ns(0.3, period),
+            "axis 0 written"
+        );
+        assert_eq!(
+            duty_ns(dir.path(), 1),
+            duty_to_ns(0.75, period),
+            "axis 1 unchanged"
+        );
+        let e = p.safe_state().unwrap_err();
+        assert_eq!((e.kind(), e.axis), (PlantErrorKind::Write, Some(1)), "{e}");
+        assert_eq!(duty_ns(dir.path(), 0), duty_to_ns(p.safe_duty, period));
+        drop(p);
+    }
+
+    /// Regression: `safe_state` stopped at the first axis that failed, so a failing X left
+    /// Y at its last (possibly full) duty.
+    #[test]
+    fn safe_state_still_writes_the_other_axis_when_one_fails() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut p = fake_device(dir.path());
+        let period = p.period_ns();
+        p.write_duties([0.2, 0.9]).unwrap();
+        p.axes[0].duty_file = OpenOptions::new().write(true).open("/dev/full").unwrap();
+        let e = p.safe_state().unwrap_err();
+        assert_eq!((e.kind(), e.axis), (PlantErrorKind::Write, Some(0)), "{e}");
+        assert_eq!(duty_ns(dir.path(), 1), duty_to_ns(p.safe_duty, period));
     }
 }
