@@ -6,9 +6,9 @@
 //! never touches the heap, is `Clone` by plain copy and can be moved in and out of the control
 //! thread freely. The shape actually used (inputs, hidden nodes `n`, outputs, bias) is chosen
 //! at construction. `wJ` is stored with one column per hidden node and `wL` with one column per
-//! output (the paper's `wJ_ij`, `wL_jl` indexing), so the forward pass and the BPG step are
-//! dot products and `axpy` updates of contiguous columns; entries outside the shape are 0 and
-//! stay 0.
+//! output (the paper's `wJ_ij`, `wL_jl` indexing): the forward pass sums over contiguous
+//! columns, and the BPG step is nalgebra `axpy` updates of those columns; entries outside the
+//! shape are 0 and stay 0.
 //!
 //! # The network (eqs 8–11)
 //! - hidden node j: `h_j = S_H(netJ_j)`, `S_H(x) = 1 / (1 + e^-x)` (eq 8),
@@ -233,28 +233,42 @@ impl Net {
         &mut self.w_l[(j, l)]
     }
 
+    /// The columns of `wJ` in use (one per hidden node, `hidden_fan_in` weights each), as
+    /// slices of the contiguous column-major storage.
+    fn hidden_columns(&self) -> impl Iterator<Item = &[f64]> {
+        let fan_in = self.shape.hidden_fan_in();
+        self.w_j
+            .as_slice()
+            .chunks_exact(MAX_INPUTS_WITH_BIAS)
+            .take(self.shape.hidden)
+            .map(move |c| &c[..fan_in])
+    }
+
+    /// The columns of `wL` in use (one per output, `hidden` weights each).
+    fn output_columns(&self) -> impl Iterator<Item = &[f64]> {
+        let hidden = self.shape.hidden;
+        self.w_l
+            .as_slice()
+            .chunks_exact(MAX_HIDDEN)
+            .take(self.shape.outputs)
+            .map(move |c| &c[..hidden])
+    }
+
     /// Calls `f` on every hidden weight in canonical order (node by node, bias last).
     pub fn for_each_hidden_weight(&self, mut f: impl FnMut(f64)) {
-        let fan_in = self.shape.hidden_fan_in();
-        for node in self.w_j.column_iter().take(self.shape.hidden) {
-            node.iter().take(fan_in).for_each(|&w| f(w));
-        }
+        self.hidden_columns().flatten().for_each(|&w| f(w));
     }
 
     /// Calls `f` on every output weight in canonical order (output by output).
     pub fn for_each_output_weight(&self, mut f: impl FnMut(f64)) {
-        for out in self.w_l.column_iter().take(self.shape.outputs) {
-            out.iter().take(self.shape.hidden).for_each(|&w| f(w));
-        }
+        self.output_columns().flatten().for_each(|&w| f(w));
     }
 
-    /// Whether every weight is finite (the whole capacity: entries outside the shape take
-    /// part in the fixed-size products, so they must stay finite, and 0).
+    /// Whether every weight in use is finite.
     pub fn is_finite(&self) -> bool {
-        self.w_j
-            .iter()
-            .chain(self.w_l.iter())
-            .all(|w| w.is_finite())
+        self.hidden_columns()
+            .chain(self.output_columns())
+            .all(|c| c.iter().all(|w| w.is_finite()))
     }
 
     /// Forward pass, eqs (8)–(11). `input` holds the first `shape.inputs` values (missing
@@ -262,28 +276,25 @@ impl Net {
     pub fn forward(&self, input: &[f64]) -> Activations {
         let s = self.shape;
         let mut x = SVector::<f64, MAX_INPUTS_WITH_BIAS>::zeros();
-        for (xi, &v) in x.iter_mut().zip(input.iter()).take(s.inputs) {
+        for (xi, &v) in x.as_mut_slice().iter_mut().zip(input).take(s.inputs) {
             *xi = v;
         }
         if s.bias {
             x[s.inputs] = 1.0;
         }
-        // Eq (9), netJ_j = wJ_jᵀ · in (node j's column), and eq (8); the hidden nodes not in
-        // use stay 0. (Dot products over the block in use: nalgebra's fixed-size dot of the
-        // whole capacity measured slower here.)
-        let fan_in = s.hidden_fan_in();
+        // Eq (9), netJ_j = Σ_i wJ_ij · in_i over node j's column, and eq (8); the hidden
+        // nodes not in use stay 0. The sums run over slices of the matrices' storage: for
+        // these few entries nalgebra's generic dot products measured slower in the tick.
+        let xs = &x.as_slice()[..s.hidden_fan_in()];
         let mut hidden = SVector::<f64, MAX_HIDDEN>::zeros();
-        for (h, node) in hidden.iter_mut().zip(self.w_j.column_iter()).take(s.hidden) {
-            *h = sigmoid(node.rows(0, fan_in).dot(&x.rows(0, fan_in)));
+        for (h, node) in hidden.as_mut_slice().iter_mut().zip(self.hidden_columns()) {
+            *h = sigmoid(node.iter().zip(xs).map(|(w, v)| w * v).sum());
         }
-        // Eq (11), netL_l = wL_lᵀ · h, then eq (10), y = 0.1 · netL.
+        // Eq (11), netL_l = Σ_j wL_jl · h_j, then eq (10), y = 0.1 · netL.
+        let hs = &hidden.as_slice()[..s.hidden];
         let mut output = SVector::<f64, MAX_OUTPUTS>::zeros();
-        for (y, out) in output
-            .iter_mut()
-            .zip(self.w_l.column_iter())
-            .take(s.outputs)
-        {
-            *y = OUTPUT_GAIN * out.rows(0, s.hidden).dot(&hidden.rows(0, s.hidden));
+        for (y, out) in output.as_mut_slice().iter_mut().zip(self.output_columns()) {
+            *y = OUTPUT_GAIN * out.iter().zip(hs).map(|(w, h)| w * h).sum::<f64>();
         }
         Activations {
             input: x,
