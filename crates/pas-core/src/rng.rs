@@ -1,9 +1,12 @@
-//! A small deterministic PRNG for training sets and initial weights.
+//! The project's one deterministic PRNG: training sets, initial weights, the simulator's
+//! encoder noise, the calibration fit's restarts, tests.
 //!
 //! [`Rng`] is xoshiro256** seeded through SplitMix64 (the seeding its authors recommend), so
 //! any `u64` seed — including 0 — gives a well-mixed state. It is `Copy`, allocation-free and
 //! reproducible across platforms: the same seed gives the same sequence everywhere, which makes
-//! training runs and tests repeatable.
+//! training runs, simulations and tests repeatable. Users that share a seed but must not share
+//! a stream (the stage and the simulator are both seeded from `--seed`) mix a constant of their
+//! own into it.
 
 /// Deterministic pseudo-random number generator (xoshiro256**).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -65,6 +68,16 @@ impl Rng {
         (-2.0 * u1.ln()).sqrt() * (core::f64::consts::TAU * u2).cos()
     }
 
+    /// Two independent standard normals, by the Box–Muller transform (both of the pair, for
+    /// the cost of one [`Rng::normal`]).
+    pub fn normal_pair(&mut self) -> [f64; 2] {
+        let u1 = 1.0 - self.uniform();
+        let u2 = self.uniform();
+        let r = (-2.0 * u1.ln()).sqrt();
+        let (s, c) = (core::f64::consts::TAU * u2).sin_cos();
+        [r * c, r * s]
+    }
+
     /// Uniform integer in `0..n` (`n` > 0), by Lemire's multiply-shift (bias below 2^-64·n).
     pub fn below(&mut self, n: u64) -> u64 {
         ((self.next_u64() as u128 * n as u128) >> 64) as u64
@@ -121,6 +134,32 @@ mod tests {
         let var = sum2 / n as f64 - mean * mean;
         assert!(mean.abs() < 0.02, "mean {mean}");
         assert!((var - 1.0).abs() < 0.03, "var {var}");
+    }
+
+    #[test]
+    fn normal_pairs_are_standard_and_uncorrelated() {
+        let mut r = Rng::new(9);
+        let n = 50_000;
+        let (mut s, mut s2, mut sxy) = ([0.0; 2], [0.0; 2], 0.0);
+        for _ in 0..n {
+            let z = r.normal_pair();
+            for k in 0..2 {
+                assert!(z[k].is_finite());
+                s[k] += z[k];
+                s2[k] += z[k] * z[k];
+            }
+            sxy += z[0] * z[1];
+        }
+        let n = n as f64;
+        for k in 0..2 {
+            let mean = s[k] / n;
+            let var = s2[k] / n - mean * mean;
+            assert!(mean.abs() < 0.02, "mean[{k}] {mean}");
+            assert!((var - 1.0).abs() < 0.03, "var[{k}] {var}");
+        }
+        assert!((sxy / n).abs() < 0.02, "correlation {}", sxy / n);
+        // The first of a pair is what `normal` gives from the same state.
+        assert_eq!(Rng::new(4).normal_pair()[0], Rng::new(4).normal());
     }
 
     #[test]

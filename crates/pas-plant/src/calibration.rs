@@ -17,6 +17,7 @@
 
 use crate::sim::preisach::{Anchor, Component, Density, Preisach};
 use crate::sim::{DriverParams, HysteresisParams};
+use pas_core::rng::Rng;
 
 /// What a target measures.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -584,14 +585,7 @@ pub fn fit(start: &HysteresisParams, driver: &DriverParams, opt: &FitOptions) ->
             _ => 0.5,
         })
         .collect();
-    let mut rng = opt.seed ^ 0x2545_F491_4F6C_DD1D;
-    let mut uniform = move || {
-        // xorshift64*: a few lines of seeded noise for the restarts.
-        rng ^= rng >> 12;
-        rng ^= rng << 25;
-        rng ^= rng >> 27;
-        (rng.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut rng = Rng::new(opt.seed);
     let (mut best_x, mut best) = nelder_mead(
         &mut objective,
         &shape.encode(start, driver),
@@ -604,7 +598,7 @@ pub fn fit(start: &HysteresisParams, driver: &DriverParams, opt: &FitOptions) ->
         let x0: Vec<f64> = best_x
             .iter()
             .zip(&step)
-            .map(|(x, s)| x + jump * s * (2.0 * uniform() - 1.0))
+            .map(|(x, s)| x + jump * s * rng.uniform_in(-1.0, 1.0))
             .collect();
         let (x, fx) = nelder_mead(&mut objective, &x0, &step, opt.evals_per_run);
         if fx < best {

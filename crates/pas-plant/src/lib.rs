@@ -63,17 +63,17 @@
 //!
 //! | paper, section 2 | paper | static fit | simulator X | simulator Y |
 //! | --- | --- | --- | --- | --- |
-//! | Fig. 4: duty reaching 15 µm from below (0 → 15) | 0.79 | 0.790 | 0.782 | 0.790 |
+//! | Fig. 4: duty reaching 15 µm from below (0 → 15) | 0.79 | 0.790 | 0.783 | 0.790 |
 //! | Fig. 4: duty reaching 15 µm from the top (30 → 15) | 0.55 | 0.550 | 0.554 | 0.555 |
 //! | Fig. 4: duty reaching 15 µm from 10 µm | 0.65 | 0.650 | 0.650 | 0.649 |
-//! | Fig. 5: position at LFFC duty 0.59, trajectory 1 (2 → 16 µm) | 6.4 µm | 6.40 µm | 6.28 µm | 6.16 µm |
-//! | Fig. 5: position at LFFC duty 0.59, trajectory 2 (16 → 2 µm) | 13.8 µm | 13.80 µm | 13.85 µm | 13.54 µm |
-//! | Fig. 5: duty holding 10 µm, trajectory 1 | 0.75 | 0.750 | 0.748 | 0.748 |
+//! | Fig. 5: position at LFFC duty 0.59, trajectory 1 (2 → 16 µm) | 6.4 µm | 6.40 µm | 6.34 µm | 6.10 µm |
+//! | Fig. 5: position at LFFC duty 0.59, trajectory 2 (16 → 2 µm) | 13.8 µm | 13.80 µm | 13.91 µm | 13.48 µm |
+//! | Fig. 5: duty holding 10 µm, trajectory 1 | 0.75 | 0.750 | 0.747 | 0.749 |
 //! | Fig. 5: duty holding 10 µm, trajectory 2 | 0.48 | 0.480 | 0.476 | 0.491 |
 //! | LFFC line (2 µm from above, 16 µm from below) at 10 µm | 0.59 | 0.590 | 0.590 | 0.598 |
 //!
 //! Applying the LFFC's 0.59 as a step from the turning points (the paper's reading of Fig. 5)
-//! instead of a ramp gives 6.41 / 13.85 µm on X and 6.16 / 13.54 µm on Y after 1 s.
+//! instead of a ramp gives 6.34 / 13.91 µm on X and 6.16 / 13.48 µm on Y after 1 s.
 //!
 //! Fewer bands do not fit (`calibrate -- --ablation`): one α band + reversible misses by
 //! up to 0.066 duty, α band + narrow loops + reversible by 0.038 duty; the wide-loop band

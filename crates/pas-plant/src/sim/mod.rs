@@ -31,6 +31,7 @@ pub mod preisach;
 
 use crate::plant::{Plant, PlantError, PlantErrorKind};
 use dynamics::{Creep, LowPass, Mode2, MAX_CREEP_ELEMENTS};
+use pas_core::rng::Rng;
 use pas_core::Axes;
 use preisach::{Anchor, Component, Density, DensityError, Preisach, MAX_COMPONENTS};
 use serde::{Deserialize, Serialize};
@@ -413,45 +414,9 @@ impl AxisSim {
     }
 }
 
-/// SplitMix64 with Box–Muller normals: the simulator's own seeded noise source (tiny,
-/// allocation-free, the same sequence on every platform).
-#[derive(Debug, Clone, Copy)]
-struct Noise {
-    state: u64,
-    spare: Option<f64>,
-}
-
-impl Noise {
-    fn new(seed: u64) -> Noise {
-        Noise {
-            state: seed ^ 0x5DEE_CE66_D1CE_4E5B,
-            spare: None,
-        }
-    }
-
-    fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in (0, 1].
-    fn uniform(&mut self) -> f64 {
-        ((self.next_u64() >> 11) as f64 + 1.0) * (1.0 / (1u64 << 53) as f64)
-    }
-
-    fn normal(&mut self) -> f64 {
-        if let Some(z) = self.spare.take() {
-            return z;
-        }
-        let r = (-2.0 * self.uniform().ln()).sqrt();
-        let t = 2.0 * std::f64::consts::PI * self.uniform();
-        self.spare = Some(r * t.sin());
-        r * t.cos()
-    }
-}
+/// Mixed into the seed of the simulator's noise, so that a stage and a simulator built from the
+/// same seed do not draw the same stream.
+const NOISE_SEED_MIX: u64 = 0x5DEE_CE66_D1CE_4E5B;
 
 /// The simulated two-axis stage. See the [module docs](self).
 #[derive(Debug, Clone)]
@@ -459,7 +424,8 @@ pub struct SimPlant {
     axes: [AxisSim; 2],
     period_s: f64,
     ticks: u64,
-    noise: Noise,
+    /// The encoder read noise: one standard normal per axis per tick.
+    noise: Rng,
 }
 
 impl SimPlant {
@@ -490,7 +456,7 @@ impl SimPlant {
             ],
             period_s,
             ticks: 0,
-            noise: Noise::new(seed),
+            noise: Rng::new(seed ^ NOISE_SEED_MIX),
         })
     }
 
@@ -587,9 +553,9 @@ impl Plant for SimPlant {
                 ));
             }
         }
+        let noise = self.noise.normal_pair();
         for (axis, d) in duty.iter().enumerate() {
-            let n = self.noise.normal();
-            self.axes[axis].step(*d, n);
+            self.axes[axis].step(*d, noise[axis]);
         }
         self.ticks += 1;
         Ok(())
