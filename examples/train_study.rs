@@ -21,12 +21,12 @@
 //! are the procedure the experiments of `pas-cli experiment` repeat.
 
 use pas_core::compensator::NnConfig;
+use pas_core::runner::ClosedLoop;
 use pas_core::setpoint::Trajectory;
 use pas_core::stage::{Command, Sample, Stage, StageConfig, StageEvent, Tick};
 use pas_core::train::{TrainConfig, TrainStopReason};
 use pas_core::{Axes, Mode, AXES};
 use pas_plant::sim::{SimConfig, SimPlant};
-use pas_plant::Plant;
 use std::process::ExitCode;
 
 /// Tick period of the study, s (10 kHz, the daemon's default).
@@ -60,30 +60,28 @@ pub struct TrainOutcome {
     pub reports: usize,
 }
 
-/// A stage closed around a simulated plant, stepped in simulated time.
+/// A stage closed around a simulated plant by pas-core's closed-loop runner, stepped in
+/// simulated time.
 pub struct Sim {
-    /// The controller.
-    pub stage: Stage,
-    /// The simulated stage.
-    pub plant: SimPlant,
+    /// The controller and the simulated stage.
+    pub lp: ClosedLoop<SimPlant>,
 }
 
 impl Sim {
     /// A fresh stage and plant.
     pub fn new(stage_cfg: &StageConfig, sim_cfg: &SimConfig, seed: u64) -> Sim {
         Sim {
-            stage: Stage::new(stage_cfg, seed),
-            plant: SimPlant::new(sim_cfg, PERIOD_S, seed),
+            lp: ClosedLoop::new(
+                Stage::new(stage_cfg, seed),
+                SimPlant::new(sim_cfg, PERIOD_S, seed),
+                PERIOD_S,
+            ),
         }
     }
 
     /// One tick: read, control, write.
     pub fn tick(&mut self) -> Tick {
-        let measured = self.plant.read_positions().ok();
-        let tick = self.stage.tick(measured, PERIOD_S);
-        // The simulator accepts any duty in [0, 1]; the stage's limiter guarantees that.
-        let _ = self.plant.write_duties(tick.duty);
-        tick
+        self.lp.tick()
     }
 
     /// Ticks until `until` returns `Some` for an event, at most `max_s` of plant time;
@@ -103,7 +101,7 @@ impl Sim {
                     return Some(t);
                 }
                 if let StageEvent::Fault(kind) = ev {
-                    eprintln!("fault at t = {:.3} s: {kind:?}", self.plant.time_s());
+                    eprintln!("fault at t = {:.3} s: {kind:?}", self.lp.plant().time_s());
                 }
             }
         }
@@ -112,7 +110,8 @@ impl Sim {
 
     /// Applies a command, with its error as a string.
     pub fn command(&mut self, cmd: Command) -> Result<(), String> {
-        self.stage
+        self.lp
+            .stage_mut()
             .apply(cmd)
             .map_err(|e| format!("{}: {e}", e.code()))
     }
@@ -141,7 +140,7 @@ impl Sim {
         mut each: impl FnMut(&Sample),
     ) -> Result<TrackErrors, String> {
         self.command(Command::SetMode(mode))?;
-        let ws = self.stage.config().workspace;
+        let ws = self.lp.stage().config().workspace;
         let center_um = [
             0.5 * (ws.min_um[0] + ws.max_um[0]),
             0.5 * (ws.min_um[1] + ws.max_um[1]),
@@ -177,7 +176,7 @@ impl Sim {
             budget_s,
         })?;
         let mut sse = Vec::new();
-        let t0 = self.plant.time_s();
+        let t0 = self.lp.plant().time_s();
         let reason = self
             .run_until(
                 budget_s + 5.0,
@@ -193,7 +192,7 @@ impl Sim {
             )
             .ok_or_else(|| "training did not finish".to_string())?;
         Ok(TrainOutcome {
-            elapsed_s: self.plant.time_s() - t0,
+            elapsed_s: self.lp.plant().time_s() - t0,
             reason,
             first_sse: sse.first().copied().unwrap_or(f64::NAN),
             last_sse: sse.last().copied().unwrap_or(f64::NAN),
@@ -317,7 +316,7 @@ fn run() -> Result<(), String> {
         // The worst sample per axis while in `pi-nn` (the approach to the circle included).
         let mut worst: Axes<(f64, Option<Sample>)> = [(0.0, None); AXES];
         let mut last_nn: Option<Axes<f64>> = None;
-        let t_first = sim.plant.time_s();
+        let t_first = sim.lp.plant().time_s();
         let mut max_step_nn = [0.0f64; AXES];
         let errors = sim.track_circle_with(Mode::PiNn, cycles, |s| {
             if s.mode == Mode::PiNn {

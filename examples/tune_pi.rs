@@ -21,6 +21,7 @@ use pas::core::controller::AxisController;
 use pas::core::lffc::LffcConfig;
 use pas::core::limiter::LimiterConfig;
 use pas::core::pi::PiConfig;
+use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent};
 use pas::core::{Axes, Mode, AXES};
 use pas::plant::sim::{SimConfig, SimPlant};
@@ -188,8 +189,7 @@ fn ptp_moves(mode: Mode, cfg: &StageConfig, verbose: bool) -> f64 {
     // From the simulator's start (duty 0, negative saturation) to the safe duty first.
     stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
     for _ in 0..10_000 {
-        let t = stage.tick(plant.read_positions().ok(), DT);
-        plant.write_duties(t.duty).unwrap();
+        runner::step(&mut stage, &mut plant, DT);
     }
     let mut here = plant.true_position_um()[0];
     let mut worst: f64 = 0.0;
@@ -203,8 +203,7 @@ fn ptp_moves(mode: Mode, cfg: &StageConfig, verbose: bool) -> f64 {
         let mut over = [0.0f64; AXES];
         let mut settled_at = None;
         for k in 0..15_000 {
-            let t = stage.tick(plant.read_positions().ok(), DT);
-            plant.write_duties(t.duty).unwrap();
+            let t = runner::step(&mut stage, &mut plant, DT).tick;
             if let Some(StageEvent::Fault(f)) = t.event {
                 panic!("fault {f}");
             }
@@ -247,8 +246,7 @@ fn calibrate_lffc() -> Axes<LffcConfig> {
     stage.apply(Command::SetMode(Mode::Pi)).unwrap();
     stage.apply(Command::Calibrate).unwrap();
     for _ in 0..200_000 {
-        let t = stage.tick(plant.read_positions().ok(), DT);
-        plant.write_duties(t.duty).unwrap();
+        let t = runner::step(&mut stage, &mut plant, DT).tick;
         if let Some(StageEvent::CalibrationDone { lffc, .. }) = t.event {
             return lffc;
         }

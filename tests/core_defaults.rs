@@ -1,9 +1,9 @@
 //! The stage's default LFFC boundary pairs agree with what the `Calibrate` procedure measures
 //! on the default simulated stage, and give the paper's duty at 10 µm (Fig. 5: 0.59).
 
+use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent};
 use pas::plant::sim::{SimConfig, SimPlant};
-use pas::plant::Plant;
 
 const DT: f64 = 1e-4;
 /// Agreement required between the defaults and a fresh measurement, duty.
@@ -18,8 +18,9 @@ fn default_lffc_matches_calibration_on_the_default_simulator() {
     let mut measured = None;
     // Bounded: the procedure takes ~4 s of simulated time.
     for _ in 0..100_000 {
-        let t = stage.tick(plant.read_positions().ok(), DT);
-        plant.write_duties(t.duty).unwrap();
+        let step = runner::step(&mut stage, &mut plant, DT);
+        assert!(!step.write_failed);
+        let t = step.tick;
         match t.event {
             Some(StageEvent::CalibrationDone {
                 lffc,

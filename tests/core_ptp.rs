@@ -5,10 +5,10 @@
 //! simulator's true (noise-free) position, both axes, in `pi-lffc` (PI + feedforward, the
 //! hard case) and `pi` with the same default gains.
 
+use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent};
 use pas::core::{Mode, AXES};
 use pas::plant::sim::{SimConfig, SimPlant};
-use pas::plant::Plant;
 
 const DT: f64 = 1e-4;
 /// One encoder count, µm.
@@ -23,8 +23,9 @@ fn moves(mode: Mode) -> (f64, usize) {
     let mut stage = Stage::new(&StageConfig::default(), 21);
     let mut plant = SimPlant::new(&SimConfig::default(), DT, 21);
     let step = |stage: &mut Stage, plant: &mut SimPlant| {
-        let t = stage.tick(plant.read_positions().ok(), DT);
-        plant.write_duties(t.duty).unwrap();
+        let step = runner::step(stage, plant, DT);
+        assert!(!step.write_failed);
+        let t = step.tick;
         if let Some(StageEvent::Fault(f)) = t.event {
             panic!("{mode}: fault {f}");
         }

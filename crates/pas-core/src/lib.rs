@@ -16,7 +16,8 @@
 //! - [`train`] — the training state machine.
 //! - [`weights`] — the weights file.
 //! - [`stage`] — the two-axis stage controller run by the daemon and the experiments.
-//! - [`rng`] — deterministic PRNG.
+//! - [`runner`] — the closed loop read → tick → write, for the daemon, experiments and tests.
+//! - [`rng`] — the one deterministic PRNG.
 
 pub mod compensator;
 pub mod controller;
@@ -25,6 +26,7 @@ pub mod limiter;
 pub mod nn;
 pub mod pi;
 pub mod rng;
+pub mod runner;
 pub mod setpoint;
 pub mod stage;
 pub mod train;

@@ -121,3 +121,28 @@ impl<P: Plant + ?Sized> Plant for Box<P> {
         (**self).name()
     }
 }
+
+/// Every backend drives pas-core's closed loop ([`pas_core::runner`]): a failed read is no
+/// measurement, a failed write is `false` (the loop latches the plant-write fault). A new
+/// backend adds its type to the list.
+macro_rules! loop_io {
+    ($($t:ty),* $(,)?) => {$(
+        impl pas_core::runner::LoopIo for $t {
+            #[inline]
+            fn read_um(&mut self) -> Option<Axes<f64>> {
+                Plant::read_positions(self).ok()
+            }
+            #[inline]
+            fn write_duty(&mut self, duty: Axes<f64>) -> bool {
+                Plant::write_duties(self, duty).is_ok()
+            }
+        }
+    )*};
+}
+
+loop_io!(
+    dyn Plant,
+    Box<dyn Plant>,
+    crate::sim::SimPlant,
+    crate::device::DevicePlant,
+);

@@ -1,0 +1,246 @@
+//! `experiment`: the paper's experiments, run in process on the simulated stage
+//! ([`pas_plant::sim::SimPlant`]) driven by the daemon's own controller
+//! ([`pas_core::stage::Stage`]) at 10 kHz in simulated time — no daemon, no clock, much faster
+//! than real time — writing figures and a `results.md` that puts the paper's numbers beside
+//! ours.
+//!
+//! | experiment | paper | what runs here |
+//! | --- | --- | --- |
+//! | [`fig4`] | Fig. 4 | six open-loop PTP moves of X, 0→15→30→15→10→15 µm: the duty is ramped slowly (quasi-static) until the encoder reaches the target |
+//! | [`fig5`] | Fig. 5 | calibrated LFFC (eqs 1–2) against the plant: open-loop branches 2→16 µm (trajectory 1) and 16→2 µm (trajectory 2); the LFFC duty for 10 µm applied from 2 µm and from 16 µm |
+//! | [`fig7`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
+//! | [`fig9_10`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
+//! | [`fig11_12`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc` and `pi-nn` |
+//!
+//! Choices where the paper is vague: the open-loop "PTP moves" of Figs. 4–5 ramp the duty at
+//! [`OPEN_LOOP_RAMP_DUTY_PER_S`] (slow enough that the mode and the driver filter play no part;
+//! creep adds a little during each hold) and stop at the first encoder reading at or beyond the
+//! target. The trained compensator of Figs. 9–12 is the two-NN one from Fig. 7 (the paper's
+//! choice), used on the same simulated stage right after its training.
+//!
+//! Layout: [`bench`] (the simulated stage behind pas-core's closed-loop runner), [`runs`] (one
+//! function per experiment), [`report`] (figures and `results.md`).
+
+pub mod bench;
+pub mod report;
+pub mod runs;
+
+pub use bench::Bench;
+pub use report::{results_markdown, write_figures};
+pub use runs::*;
+
+use anyhow::{Context, Result};
+use pas_core::compensator::NnVariant;
+use pas_core::stage::StageConfig;
+use pas_core::Mode;
+use std::path::Path;
+
+/// Control rate of the experiments, Hz (the daemon's default).
+pub const RATE_HZ: f64 = 10_000.0;
+
+/// Duty ramp rate of the open-loop moves of Figs. 4–5, duty per second.
+pub const OPEN_LOOP_RAMP_DUTY_PER_S: f64 = 0.05;
+
+/// One encoder count, µm (paper section 1).
+pub const ENCODER_COUNT_UM: f64 = 0.061;
+
+/// The paper's circle (Figs. 11–12): radius, µm.
+pub const CIRCLE_RADIUS_UM: f64 = 7.5;
+/// The paper's circle: frequency, Hz.
+pub const CIRCLE_FREQ_HZ: f64 = 2.0;
+/// Revolutions measured per circle run.
+pub const CIRCLE_CYCLES: f64 = 3.0;
+
+/// The paper's LFFC duty for a 10 µm reference (section 2, Fig. 5).
+pub const PAPER_LFFC_DUTY_10UM: f64 = 0.59;
+
+/// The paper's training time before it stopped by hand (section 3), s.
+pub const PAPER_TRAIN_S: f64 = 60.0;
+
+/// Keep every n-th sample in the time series kept for figures (10 kHz → 1 kHz).
+const FIGURE_DECIMATION: u64 = 10;
+
+/// Figure size, px.
+const FIG_SIZE: (u32, u32) = (800, 500);
+
+/// Everything `experiment` measured.
+pub struct Results {
+    /// Fig. 4.
+    pub fig4: Fig4,
+    /// Fig. 5.
+    pub fig5: Fig5,
+    /// Fig. 7 (one NN, two NNs).
+    pub train: Vec<TrainSummary>,
+    /// Figs. 9–10.
+    pub ptp: Vec<PtpRun>,
+    /// Figs. 11–12.
+    pub circle: Vec<CircleRun>,
+    /// Training budget, s.
+    pub train_s: f64,
+    /// Seed.
+    pub seed: u64,
+}
+
+/// Runs every experiment. `progress` gets one line per finished step.
+pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Result<Results> {
+    let cfg = StageConfig::default();
+    let fig4 = fig4(&cfg, seed).context("Fig. 4")?;
+    progress("Fig. 4: open-loop PTP moves done");
+    let fig5 = fig5(&cfg, seed).context("Fig. 5")?;
+    progress("Fig. 5: LFFC vs plant done");
+    let one = train(&cfg, NnVariant::One, train_s, seed).context("Fig. 7, one NN")?;
+    progress(&format!(
+        "Fig. 7: one NN trained ({}, {} measurements)",
+        one.reason, one.measurements
+    ));
+    let two = train(&cfg, NnVariant::Two, train_s, seed).context("Fig. 7, two NNs")?;
+    progress(&format!(
+        "Fig. 7: two NNs trained ({}, {} measurements)",
+        two.reason, two.measurements
+    ));
+    let summaries = vec![one.summary(), two.summary()];
+
+    // Figs. 11–12 as in examples/train_study.rs: every run from a fresh, calibrated stage;
+    // pi-nn right after its training (two NNs), after the paper's 60 s and after `train_s`.
+    let mut circles = Vec::new();
+    for mode in [Mode::Pi, Mode::PiLffc] {
+        let mut b = Bench::calibrated(&cfg, seed)?;
+        circles.push(circle(&mut b, &cfg, mode).with_context(|| format!("Figs. 11–12, {mode}"))?);
+    }
+    if train_s > PAPER_TRAIN_S {
+        let mut short =
+            train(&cfg, NnVariant::Two, PAPER_TRAIN_S, seed).context("60 s training")?;
+        let mut c =
+            circle(&mut short.bench, &cfg, Mode::PiNn).context("Figs. 11–12, pi-nn 60 s")?;
+        c.trained_s = Some(short.elapsed_s);
+        circles.push(c);
+    }
+    let mut bench = two.bench;
+    let mut c = circle(&mut bench, &cfg, Mode::PiNn).context("Figs. 11–12, pi-nn")?;
+    c.trained_s = Some(two.elapsed_s);
+    circles.push(c);
+    progress("Figs. 11–12: circle tracking done");
+
+    // Figs. 9–10 on the trained stage: the same gains with and without the NN.
+    let mut ptp_runs = Vec::new();
+    for mode in [Mode::Pi, Mode::PiNn] {
+        ptp_runs.push(ptp(&mut bench, mode).with_context(|| format!("Figs. 9–10, {mode}"))?);
+    }
+    progress("Figs. 9–10: PTP responses done");
+    Ok(Results {
+        fig4,
+        fig5,
+        train: summaries,
+        ptp: ptp_runs,
+        circle: circles,
+        train_s,
+        seed,
+    })
+}
+
+/// `experiment --out DIR`: runs everything, writes `DIR/figures/*.png` and `DIR/results.md`.
+pub fn run(out: &Path, train_s: f64, seed: u64, quiet: bool) -> Result<Results> {
+    let started = std::time::Instant::now();
+    let r = run_all(train_s, seed, |line| {
+        if !quiet {
+            eprintln!("[{:6.1} s] {line}", started.elapsed().as_secs_f64());
+        }
+    })?;
+    write_figures(&r, &out.join("figures"))?;
+    let md = results_markdown(&r, "figures");
+    crate::commands::write_file_atomic(&out.join("results.md"), md.as_bytes())
+        .with_context(|| format!("writing {}", out.join("results.md").display()))?;
+    Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::report::{mean_sse, running_mean};
+    use super::runs::crossing;
+    use super::*;
+
+    #[test]
+    fn experiment_runs_end_to_end_and_writes_its_report() {
+        let dir = tempfile::tempdir().unwrap();
+        let r = run(dir.path(), 10.0, 2, true).unwrap();
+        // Fig. 4: the hysteresis — 15 µm from the top takes a lower duty than from below.
+        let m = &r.fig4.moves;
+        assert!(m[2].1 < m[0].1 - 0.1, "{m:?}");
+        // Fig. 5: the two branches need different duties for 10 µm.
+        assert!(r.fig5.duty_at_10um[0] > r.fig5.duty_at_10um[1] + 0.1);
+        assert_eq!(r.train.len(), 2);
+        assert!(r.train.iter().all(|t| !t.sse.is_empty()));
+        // The LFFC alone removes a good part of the PI's circle error.
+        let c = |mode| r.circle.iter().find(|c| c.mode == mode).unwrap();
+        for axis in 0..2 {
+            assert!(c(Mode::PiLffc).max_error_um[axis] < c(Mode::Pi).max_error_um[axis]);
+        }
+        // Training helps: 10 s of (simulated) training with this seed take the NN's circle
+        // error well below the LFFC's alone (max -33% / -37%, RMS -56% / -47% at the time of
+        // writing; an NN that learnt nothing adds nothing to the LFFC).
+        let (lffc, nn) = (c(Mode::PiLffc), c(Mode::PiNn));
+        assert_eq!(nn.trained_s.map(f64::round), Some(10.0), "{nn:?}");
+        for axis in 0..2 {
+            assert!(
+                nn.max_error_um[axis] < 0.85 * lffc.max_error_um[axis],
+                "axis {axis}: pi-nn max error {:?} vs pi-lffc {:?}",
+                nn.max_error_um,
+                lffc.max_error_um
+            );
+            assert!(
+                nn.rms_error_um[axis] < 0.75 * lffc.rms_error_um[axis],
+                "axis {axis}: pi-nn RMS error {:?} vs pi-lffc {:?}",
+                nn.rms_error_um,
+                lffc.rms_error_um
+            );
+        }
+        let md = std::fs::read_to_string(dir.path().join("results.md")).unwrap();
+        for section in ["Fig. 4", "Fig. 5", "Fig. 7", "Figs. 9–10", "Figs. 11–12"] {
+            assert!(md.contains(&format!("## {section}")), "{section}");
+        }
+        for f in [
+            "fig4_open_loop_ptp.png",
+            "fig5_lffc_vs_plant.png",
+            "fig7_sse.png",
+            "fig9_ptp_x.png",
+            "fig10_ptp_y.png",
+            "fig11_circle_x.png",
+            "fig12_circle_y.png",
+        ] {
+            assert!(md.contains(f), "{f} not linked");
+            assert!(dir.path().join("figures").join(f).is_file(), "{f}");
+        }
+    }
+
+    #[test]
+    fn running_mean_and_mean_sse() {
+        assert_eq!(
+            running_mean(&[1.0, 3.0, 5.0, 7.0], 2),
+            vec![1.0, 2.0, 4.0, 6.0]
+        );
+        assert_eq!(mean_sse(&[(0.0, 1.0, 2.0), (1.0, 3.0, 4.0)]), (2.0, 3.0));
+    }
+
+    #[test]
+    fn crossing_interpolates() {
+        let tr = [(0.0, 0.0), (1.0, 10.0), (2.0, 20.0)];
+        assert_eq!(crossing(&tr, 5.0, true), Some(0.5));
+        assert_eq!(crossing(&tr, 1.5, false), Some(15.0));
+        assert_eq!(crossing(&tr, 30.0, true), None);
+    }
+
+    #[test]
+    fn open_loop_ramp_reaches_its_target_and_shows_hysteresis() {
+        let cfg = StageConfig::default();
+        let mut b = Bench::new(&cfg, 3);
+        b.run_for(0.05, |_| {});
+        let mut tr = Vec::new();
+        let up = b.open_loop_to(0, 12.0, 0.05, &mut tr).unwrap();
+        assert!(b.position_um()[0] >= 11.5, "{:?}", b.position_um());
+        b.open_loop_to(0, 16.0, 0.05, &mut tr).unwrap();
+        let down = b.open_loop_to(0, 12.0, 0.05, &mut tr).unwrap();
+        // The descending branch holds 12 µm at a lower duty than the ascending one.
+        assert!(down < up - 0.05, "up {up}, down {down}");
+        assert!(tr.iter().all(|(d, _)| (0.0..=1.0).contains(d)));
+    }
+}

@@ -1,0 +1,415 @@
+//! The figures (PNG, via [`crate::figure`]) and the `results.md` report of `experiment`,
+//! from its [`Results`].
+
+use super::*;
+use crate::figure::{self, Figure, Panel, Series};
+use std::fmt::Write as _;
+
+fn single(title: &str, x_label: &str, y_label: &str, series: Vec<Series>) -> Figure {
+    Figure {
+        title: String::new(),
+        cols: 1,
+        panels: vec![Panel {
+            title: title.into(),
+            x_label: x_label.into(),
+            y_label: y_label.into(),
+            series,
+        }],
+    }
+}
+
+/// Reports averaged in the SSE plot and in the table's "early" / "late" columns: one report
+/// (500 measurements, eqs 18–19) depends much on which five pairs it covered.
+const SSE_SMOOTHING_REPORTS: usize = 10;
+
+/// Trailing running mean over `window` values (shorter at the start).
+pub(super) fn running_mean(v: &[f64], window: usize) -> Vec<f64> {
+    let mut out = Vec::with_capacity(v.len());
+    let mut sum = 0.0;
+    for (i, x) in v.iter().enumerate() {
+        sum += x;
+        if i >= window {
+            sum -= v[i - window];
+        }
+        out.push(sum / (i + 1).min(window) as f64);
+    }
+    out
+}
+
+/// Mean of SSE x and y over `reports` (per axis).
+pub(super) fn mean_sse(reports: &[(f64, f64, f64)]) -> (f64, f64) {
+    let n = reports.len().max(1) as f64;
+    let (x, y) = reports
+        .iter()
+        .fold((0.0, 0.0), |(x, y), &(_, sx, sy)| (x + sx, y + sy));
+    (x / n, y / n)
+}
+
+/// (duty, position) → (position, duty) for a duty-vs-displacement plot.
+fn swap(v: &[(f64, f64)]) -> Vec<(f64, f64)> {
+    v.iter().map(|&(d, p)| (p, d)).collect()
+}
+
+/// Draws every figure into `dir` and returns their file names.
+pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut names = Vec::new();
+    let mut draw = |name: &str, fig: Figure| -> Result<()> {
+        figure::draw(&fig, &dir.join(name), FIG_SIZE)?;
+        names.push(name.to_string());
+        Ok(())
+    };
+    draw(
+        "fig4_open_loop_ptp.png",
+        single(
+            "Fig. 4: six open-loop PTP moves, X (0→15→30→15→10→15→0 µm)",
+            "displacement x [µm]",
+            "PWM duty",
+            vec![Series::new("", swap(&r.fig4.trace))],
+        ),
+    )?;
+    draw(
+        "fig5_lffc_vs_plant.png",
+        single(
+            "Fig. 5: LFFC (eq 1) vs the plant, X",
+            "displacement x [µm]",
+            "PWM duty",
+            vec![
+                Series::new("trajectory 1 (2→16 µm)", swap(&r.fig5.traj1)),
+                Series::new("trajectory 2 (16→2 µm)", swap(&r.fig5.traj2)),
+                Series::new("LFFC", swap(&r.fig5.lffc_line)),
+            ],
+        ),
+    )?;
+    let mut sse_series = Vec::new();
+    for t in &r.train {
+        let sse = &t.sse;
+        let name = match t.variant {
+            NnVariant::Two => "two NNs",
+            NnVariant::One => "one NN",
+        };
+        for (axis, label) in ["x", "y"].iter().enumerate() {
+            let values: Vec<f64> = sse.iter().map(|&(_, sx, sy)| [sx, sy][axis]).collect();
+            let smooth = running_mean(&values, SSE_SMOOTHING_REPORTS);
+            sse_series.push(Series::new(
+                format!("{name}, SSE {label}"),
+                sse.iter()
+                    .zip(smooth)
+                    .map(|(&(t, _, _), v)| (t, v.max(1e-12).log10()))
+                    .collect(),
+            ));
+        }
+    }
+    draw(
+        "fig7_sse.png",
+        single(
+            "Fig. 7: SSE during training (eqs 18–19; running mean of 10 reports)",
+            "training time [s]",
+            "log10(SSE / µm²)",
+            sse_series,
+        ),
+    )?;
+    for (axis, (fig, name)) in [("fig9_ptp_x.png", "X"), ("fig10_ptp_y.png", "Y")]
+        .iter()
+        .enumerate()
+    {
+        let mut series = Vec::new();
+        if let Some(first) = r.ptp.first() {
+            series.push(Series::new(
+                "reference",
+                first.trace[axis]
+                    .iter()
+                    .map(|&(t, rf, _)| (t, rf))
+                    .collect(),
+            ));
+        }
+        for run in &r.ptp {
+            series.push(Series::new(
+                run.mode.as_str(),
+                run.trace[axis].iter().map(|&(t, _, p)| (t, p)).collect(),
+            ));
+        }
+        draw(
+            fig,
+            single(
+                &format!(
+                    "Fig. {}: PTP responses, {name} (pi and pi-nn, same gains)",
+                    9 + axis
+                ),
+                "t [s]",
+                &format!("{} [µm]", name.to_lowercase()),
+                series,
+            ),
+        )?;
+    }
+    for (axis, (fig, name)) in [("fig11_circle_x.png", "X"), ("fig12_circle_y.png", "Y")]
+        .iter()
+        .enumerate()
+    {
+        let series = r
+            .circle
+            .iter()
+            .map(|c| {
+                Series::new(
+                    circle_label(c),
+                    c.error
+                        .iter()
+                        .map(|&(t, ex, ey)| (t, [ex, ey][axis]))
+                        .collect(),
+                )
+            })
+            .collect();
+        draw(
+            fig,
+            single(
+                &format!(
+                    "Fig. {}: circle r = 7.5 µm at 2 Hz, tracking error {name}",
+                    11 + axis
+                ),
+                "t [s]",
+                "reference − position [µm]",
+                series,
+            ),
+        )?;
+    }
+    Ok(names)
+}
+
+fn circle_label(c: &CircleRun) -> String {
+    match c.trained_s {
+        Some(t) => format!("{} (trained {t:.0} s)", c.mode),
+        None => c.mode.to_string(),
+    }
+}
+
+fn pct(new: f64, base: f64) -> String {
+    format!("{:+.0}%", 100.0 * (new - base) / base)
+}
+
+/// The `results.md` text. `figures_rel` is the figures' directory relative to results.md.
+pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "# Results: the paper's experiments on the simulated stage\n"
+    );
+    let _ = writeln!(
+        s,
+        "Generated by `pas-cli experiment --out <dir> --train-s {} --seed {}`: the daemon's \
+         controller (`pas_core::stage::Stage`) drives the calibrated simulator \
+         (`pas_plant::sim::SimPlant`) at {} kHz in simulated time, with the default \
+         configuration (the same PI gains in `pi`, `pi-lffc` and `pi-nn`). Numbers are from \
+         the encoder (0.061 µm counts) unless said otherwise. Re-run the command to \
+         reproduce them; the run is deterministic for a given seed.\n",
+        r.train_s,
+        r.seed,
+        RATE_HZ / 1000.0
+    );
+
+    let _ = writeln!(s, "## Fig. 4 — hysteresis of X in open loop\n");
+    let _ = writeln!(
+        s,
+        "Six PTP moves 0→15→30→15→10→15→0 µm, each an open-loop duty ramp at {} duty/s \
+         stopped at the first encoder reading at the target, then held 0.5 s.\n",
+        OPEN_LOOP_RAMP_DUTY_PER_S
+    );
+    let _ = writeln!(
+        s,
+        "| move | target [µm] | duty at arrival (ours) | duty (paper) | position after 0.5 s hold [µm] |"
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- |");
+    let paper = ["0.79", "—", "0.55", "—", "0.65", "—"];
+    let mut prev = 0.0;
+    for (k, (target, duty, pos)) in r.fig4.moves.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "| {} | {prev:.0} → {target:.0} | {duty:.3} | {} | {pos:.2} |",
+            k + 1,
+            paper[k]
+        );
+        prev = *target;
+    }
+    let _ = writeln!(s, "\n![Fig. 4]({figures_rel}/fig4_open_loop_ptp.png)\n");
+
+    let f5 = &r.fig5;
+    let _ = writeln!(s, "## Fig. 5 — the LFFC against the plant (X)\n");
+    let _ = writeln!(
+        s,
+        "The LFFC boundary pairs were measured by the stage's own `calibrate` (the duty that \
+         holds each boundary under PI): X duty {:.3} at {:.1} µm and {:.3} at {:.1} µm. \
+         Trajectory 1 is the open-loop branch 2→16 µm, trajectory 2 16→2 µm.\n",
+        f5.lffc.dv_min, f5.lffc.b_min_um, f5.lffc.dv_max, f5.lffc.b_max_um
+    );
+    let _ = writeln!(s, "| quantity | ours | paper |");
+    let _ = writeln!(s, "| --- | --- | --- |");
+    let _ = writeln!(
+        s,
+        "| LFFC duty for 10 µm | {:.3} | 0.59 |",
+        f5.lffc_duty_10um
+    );
+    let _ = writeln!(
+        s,
+        "| duty that holds 10 µm, trajectory 1 / 2 | {:.3} / {:.3} | 0.75 / 0.48 |",
+        f5.duty_at_10um[0], f5.duty_at_10um[1]
+    );
+    let _ = writeln!(
+        s,
+        "| position at the LFFC duty on trajectory 1 / 2 [µm] | {:.2} / {:.2} | 6.4 / 13.8 |",
+        f5.lffc_position_on_branch_um[0], f5.lffc_position_on_branch_um[1]
+    );
+    let _ = writeln!(
+        s,
+        "| position at duty 0.59 (the paper's LFFC value) on trajectory 1 / 2 [µm] | {:.2} / {:.2} | 6.4 / 13.8 |",
+        f5.paper_duty_position_on_branch_um[0], f5.paper_duty_position_on_branch_um[1]
+    );
+    let _ = writeln!(
+        s,
+        "| our LFFC duty for 10 µm applied from 2 µm / from 16 µm, after 1 s [µm] | {:.2} / {:.2} | 6.4 / 13.8 |",
+        f5.lffc_hold_position_um[0], f5.lffc_hold_position_um[1]
+    );
+    let _ = writeln!(s, "\n![Fig. 5]({figures_rel}/fig5_lffc_vs_plant.png)\n");
+
+    let _ = writeln!(s, "## Fig. 7 — SSE during training\n");
+    let _ = writeln!(
+        s,
+        "Online training as the daemon runs it (`pas_core::train`, default `TrainConfig`), \
+         budget {} s of plant time per layout, both axes at once. SSE per eqs (18)–(19): the \
+         sum of squared errors over 500 measurements.\n",
+        r.train_s
+    );
+    let _ = writeln!(
+        s,
+        "| layout | SSE x / y, first {k} reports [µm²] | SSE x / y, last {k} reports [µm²] | change x / y | measurements | stopped because |",
+        k = SSE_SMOOTHING_REPORTS
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
+    let mut late_sum = Vec::new();
+    for t in &r.train {
+        let (variant, sse, reason, m) = (t.variant, &t.sse, &t.reason, t.measurements);
+        let k = SSE_SMOOTHING_REPORTS.min(sse.len());
+        let early = mean_sse(&sse[..k]);
+        let late = mean_sse(&sse[sse.len() - k..]);
+        late_sum.push((variant, late.0 + late.1));
+        let _ = writeln!(
+            s,
+            "| {} | {:.4} / {:.4} | {:.4} / {:.4} | {} / {} | {m} | {reason} |",
+            variant.as_str(),
+            early.0,
+            early.1,
+            late.0,
+            late.1,
+            pct(late.0, early.0),
+            pct(late.1, early.1)
+        );
+    }
+    if let [(va, a), (vb, b)] = late_sum[..] {
+        let best = if a <= b { va } else { vb };
+        let _ = writeln!(
+            s,
+            "\nThe paper chose two NNs because their SSE was lower than the single 4-input \
+             net's. Here the late SSE summed over both axes is lower with `{}` ({:.4} vs \
+             {:.4} µm²).\n",
+            best.as_str(),
+            a.min(b),
+            a.max(b)
+        );
+    }
+    let _ = writeln!(s, "![Fig. 7]({figures_rel}/fig7_sse.png)\n");
+
+    let _ = writeln!(s, "## Figs. 9–10 — PTP responses over the workspace\n");
+    let _ = writeln!(
+        s,
+        "Both axes step together through {} targets, each held {PTP_HOLD_S} s, with the \
+         jerk-limited move profile; `pi` and `pi-nn` use the same PI gains. Overshoot is \
+         measured beyond the target in the direction of the move; settling is the time to \
+         get and stay within two encoder counts (0.122 µm); both on the simulator's true \
+         (noise-free, unquantized) position, since encoder noise is not overshoot. The paper: `pi` overshoots on \
+         some steps, `pi-nn` does not on any.\n",
+        PTP_TARGETS_UM.len()
+    );
+    let _ = writeln!(
+        s,
+        "| mode | max overshoot x / y [µm] | within 1 count (0.061 µm)? | longest settling from the command x / y [s] | longest reference profile x / y [s] | longest settling after the profile x / y [s] |"
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
+    for p in &r.ptp {
+        let within = p.max_overshoot_um.iter().all(|o| *o <= ENCODER_COUNT_UM);
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} / {:.3} | {} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} |",
+            p.mode,
+            p.max_overshoot_um[0],
+            p.max_overshoot_um[1],
+            if within { "yes" } else { "no" },
+            p.max_settle_s[0],
+            p.max_settle_s[1],
+            p.max_profile_s[0],
+            p.max_profile_s[1],
+            p.max_settle_after_profile_s[0],
+            p.max_settle_after_profile_s[1]
+        );
+    }
+    let within = |m: Mode| {
+        r.ptp
+            .iter()
+            .find(|p| p.mode == m)
+            .map(|p| p.max_overshoot_um.iter().all(|o| *o <= ENCODER_COUNT_UM))
+    };
+    if within(Mode::Pi) == Some(true) && within(Mode::PiNn) == Some(true) {
+        let _ = writeln!(
+            s,
+            "\nWith the jerk-limited move profile neither mode overshoots beyond one count: \
+             unlike the paper's PI, ours follows a shaped reference, so the NN's benefit shows \
+             in tracking (below) rather than in the step responses."
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n![Fig. 9]({figures_rel}/fig9_ptp_x.png)\n![Fig. 10]({figures_rel}/fig10_ptp_y.png)\n"
+    );
+
+    let _ = writeln!(s, "## Figs. 11–12 — circle tracking, r = 7.5 µm at 2 Hz\n");
+    let _ = writeln!(
+        s,
+        "Centred in the workspace, {CIRCLE_CYCLES} measured revolutions (after the \
+         trajectory's lead-in), errors = reference − encoder position. The paper reports a \
+         20% lower maximum error with the NN than with PI alone.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| mode | max error x [µm] | max error y [µm] | RMS x [µm] | RMS y [µm] | max vs pi x / y | RMS vs pi x / y |"
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
+    let base = r.circle.iter().find(|c| c.mode == Mode::Pi);
+    for c in &r.circle {
+        let (mx, rx) = match base {
+            Some(b) => (
+                format!(
+                    "{} / {}",
+                    pct(c.max_error_um[0], b.max_error_um[0]),
+                    pct(c.max_error_um[1], b.max_error_um[1])
+                ),
+                format!(
+                    "{} / {}",
+                    pct(c.rms_error_um[0], b.rms_error_um[0]),
+                    pct(c.rms_error_um[1], b.rms_error_um[1])
+                ),
+            ),
+            None => ("—".into(), "—".into()),
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {:.3} | {:.3} | {:.3} | {:.3} | {mx} | {rx} |",
+            circle_label(c),
+            c.max_error_um[0],
+            c.max_error_um[1],
+            c.rms_error_um[0],
+            c.rms_error_um[1]
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\n![Fig. 11]({figures_rel}/fig11_circle_x.png)\n![Fig. 12]({figures_rel}/fig12_circle_y.png)"
+    );
+    s
+}
