@@ -15,6 +15,7 @@
 //! - [`controller`] — per-axis controller by mode.
 //! - [`train`] — the training state machine.
 //! - [`weights`] — the weights file.
+//! - [`lsq`] — linear least squares (SVD; with box bounds) for offline identification fits.
 //! - [`stage`] — the two-axis stage controller run by the daemon and the experiments.
 //! - [`runner`] — the closed loop read → tick → write, for the daemon, experiments and tests.
 //! - [`rng`] — the one deterministic PRNG.
@@ -23,6 +24,7 @@ pub mod compensator;
 pub mod controller;
 pub mod lffc;
 pub mod limiter;
+pub mod lsq;
 pub mod nn;
 pub mod pi;
 pub mod rng;
