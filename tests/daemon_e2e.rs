@@ -9,7 +9,7 @@
 //!   parameter-on-parameterless requests are refused and the stage does not move.
 //! - `broken_lines_while_another_client_works` — non-JSON, non-UTF-8, oversized lines get
 //!   `id: null` errors and the connection stays usable, while a second client moves.
-//! - `auth_token` — with a token nothing but `auth` is answered until it is right.
+//! - `auth_token` — with a token nothing but `auth` is read until it is right.
 //! - `client_limit` — one client too many gets one `busy` line and is closed.
 //! - `start_refusals` — non-loopback without token, a bad weights file: exit 2, clear text.
 //! - `weights_round_trip_and_subscribe` — weights_get / weights_put / tampered document,
@@ -217,17 +217,25 @@ fn auth_token() {
     let dir = tempfile::tempdir().unwrap();
     let token = dir.path().join("token");
     std::fs::write(&token, "correct-horse\n").unwrap();
+    use std::os::unix::fs::PermissionsExt;
+    std::fs::set_permissions(&token, std::fs::Permissions::from_mode(0o600)).unwrap();
     let d = Daemon::start(&["--token-file", token.to_str().unwrap()]);
     let mut c = d.connect();
     assert_eq!(c.hello["auth_required"], true);
-    c.err("status", json!({}), "unauthorized");
-    c.err("move", json!({"x_um": 5.0}), "unauthorized");
+    // Before auth a request is not even read: a bare `unauthorized` without its id.
+    c.send(&json!({"id": 1, "cmd": "status"}));
+    let r = c.read_response();
+    assert_eq!(
+        (&r["id"], &r["error"]["code"]),
+        (&Value::Null, &json!("unauthorized"))
+    );
     c.err("auth", json!({"token": "wrong"}), "unauthorized");
     c.ok("auth", json!({"token": "correct-horse"}));
     assert!(c.ok("status", json!({}))["loop"]["ticks"].as_u64().unwrap() > 0);
     // Another connection is not authenticated by this one.
     let mut other = d.connect();
-    other.err("status", json!({}), "unauthorized");
+    other.send(&json!({"id": 1, "cmd": "status"}));
+    assert_eq!(other.read_response()["error"]["code"], "unauthorized");
 }
 
 #[test]

@@ -75,12 +75,28 @@ pub struct ServerConfig {
     /// (`move` with `wait`, `track`, `calibrate`), stop the activity that command started.
     /// Default true: motion nobody watches any more is halted.
     pub stop_on_disconnect: bool,
+    /// With a token: seconds a new connection has to authenticate before it is closed.
+    pub auth_timeout_s: f64,
+    /// Wrong tokens after which a connection is closed (each also delays the next wrong
+    /// answer to the same address, doubling from 50 ms up to 5 s).
+    pub max_auth_failures: u32,
+    /// Seconds a connection may stay idle before it is closed (0 = never). Idle means: no
+    /// request read, none running, and not subscribed — a `subscribe`d observer receiving
+    /// status events is not idle (TCP keepalive finds a dead one).
+    pub idle_timeout_s: f64,
+    /// TCP keepalive: seconds of silence before the first probe (then every 10 s, 3 probes;
+    /// a dead peer is found within this + 30 s). 0 = off.
+    pub keepalive_s: f64,
 }
 
 impl Default for ServerConfig {
     fn default() -> Self {
         ServerConfig {
             stop_on_disconnect: true,
+            auth_timeout_s: 5.0,
+            max_auth_failures: 3,
+            idle_timeout_s: 300.0,
+            keepalive_s: 30.0,
         }
     }
 }
@@ -302,6 +318,19 @@ impl DaemonConfig {
         if self.max_clients == 0 {
             bail!("max_clients must be at least 1");
         }
+        let sv = &self.server;
+        for (name, v, lo) in [
+            ("server.auth_timeout_s", sv.auth_timeout_s, 0.01),
+            ("server.idle_timeout_s", sv.idle_timeout_s, 0.0),
+            ("server.keepalive_s", sv.keepalive_s, 0.0),
+        ] {
+            if !(v.is_finite() && v >= lo && v <= 86_400.0) {
+                bail!("{name} must be within [{lo}, 86400] s, got {v}");
+            }
+        }
+        if sv.max_auth_failures == 0 {
+            bail!("server.max_auth_failures must be at least 1");
+        }
         if self.missed_deadline_fault == 0 {
             bail!("missed_deadline_fault must be at least 1");
         }
@@ -354,8 +383,21 @@ impl DaemonConfig {
     }
 }
 
-/// Reads a token file: surrounding whitespace trimmed, must not be empty.
+/// Reads a token file: surrounding whitespace trimmed, must not be empty, and readable by
+/// its owner only (the daemon refuses to start otherwise: a secret every local user can read
+/// protects nothing).
 pub fn read_token_file(path: &Path) -> anyhow::Result<String> {
+    use std::os::unix::fs::PermissionsExt;
+    let meta = std::fs::metadata(path)
+        .with_context(|| format!("cannot read token file {}", path.display()))?;
+    let mode = meta.permissions().mode() & 0o777;
+    if mode & 0o077 != 0 {
+        bail!(
+            "token file {} is accessible by group or others (mode {mode:04o});              `chmod 600 {}` it",
+            path.display(),
+            path.display()
+        );
+    }
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read token file {}", path.display()))?;
     let token = text.trim();
@@ -439,7 +481,15 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("token");
         std::fs::write(&p, "  s3cret\n").unwrap();
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).unwrap();
         assert_eq!(read_token_file(&p).unwrap(), "s3cret");
+        for mode in [0o640, 0o604, 0o666] {
+            std::fs::set_permissions(&p, std::fs::Permissions::from_mode(mode)).unwrap();
+            let e = read_token_file(&p).unwrap_err().to_string();
+            assert!(e.contains("chmod 600"), "{mode:o}: {e}");
+        }
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o600)).unwrap();
         std::fs::write(&p, "\n").unwrap();
         assert!(read_token_file(&p).is_err());
     }

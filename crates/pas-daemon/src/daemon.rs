@@ -191,7 +191,7 @@ pub fn run_until(
     };
     let state = Arc::new(ServerState {
         hello_line: serde_json::to_string(&hello)?,
-        token,
+        auth: token.map(crate::auth::Auth::new),
         bridge: bridge_tx,
         snapshot,
         loop_shared: loop_shared.clone(),

@@ -6,6 +6,7 @@
 //! stage's types into them.
 //!
 //! # Layout
+//! - [`auth`] — token check (constant time), per-address failure delays, pre-auth parsing.
 //! - [`bridge`] — the thread between client tasks and the control rings.
 //! - [`config`] — TOML configuration, command-line flags, start-up checks.
 //! - [`control`] — the control thread: absolute deadlines, the tick, lateness, skipping.
@@ -31,6 +32,7 @@
 //! # Ok::<(), pas_protocol::client::ClientError>(())
 //! ```
 
+pub mod auth;
 pub mod bridge;
 pub mod chunk_file;
 pub mod config;

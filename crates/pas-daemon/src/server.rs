@@ -49,8 +49,8 @@ const CONTROL_REPLY_TIMEOUT: Duration = Duration::from_secs(2);
 pub struct ServerState {
     /// The hello line (without newline).
     pub hello_line: String,
-    /// The token clients must send, if any.
-    pub token: Option<String>,
+    /// The token clients must send (and its brake), if any.
+    pub auth: Option<crate::auth::Auth>,
     /// Commands to the control thread.
     pub bridge: std::sync::mpsc::Sender<BridgeReq>,
     /// The control thread's state snapshot.

@@ -1,8 +1,20 @@
 //! The TCP connections: accepting within `max_clients`, one session per client (the hello,
 //! line framing, authentication, the control lease, answering in order), and the event pump.
 //!
-//! - Connections are bounded by a semaphore (`max_clients`); one too many gets a single
-//!   `busy` response line naming the limit instead of the hello and is closed.
+//! - Connections are bounded by a semaphore (`max_clients`); a slot is free as soon as its
+//!   session has ended, and a connection that finds none waits [`ACCEPT_GRACE`] for one (a
+//!   client that closes and reconnects at once is not refused for the moment the server takes
+//!   to see the close); then it gets a single `busy` response line naming the limit instead of
+//!   the hello and is closed.
+//! - No squatting: with a token, a connection that has not authenticated within
+//!   `server.auth_timeout_s` is closed; a connection idle for `server.idle_timeout_s` (no
+//!   request read, none running, not subscribed) is closed; TCP keepalive
+//!   (`server.keepalive_s`) finds peers that vanished. Each close is announced by a
+//!   `{"event":"closing","reason":...}` line.
+//! - Before authentication nothing but a well-formed `auth` request is read: any other line is
+//!   answered `unauthorized` (`id: null`, no detail) and counts as a failure; after
+//!   `server.max_auth_failures` failures the connection is closed. Wrong tokens are delayed
+//!   and logged ([`crate::auth`]).
 //! - A session reads its socket all the time, also while one of its commands waits (a `move`
 //!   with `wait`, a `track`): its own `stop` and its disconnect are seen at once.
 //!   - `stop` and `servo off` are emergency commands: accepted from any authenticated
@@ -25,13 +37,15 @@
 //!   the requests it has read (a waiting command ends with `shutting_down`), send a `shutdown`
 //!   event, close.
 
+use crate::auth::parse_auth_line;
 use crate::server::{run_command, typed, ServerState, Waits};
+use pas_protocol::event::Closing;
 use pas_protocol::{
     AuthResult, Command, ErrorBody, ErrorCode, Event, Request, Response, MAX_LINE_BYTES,
 };
 use serde_json::Value;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -45,6 +59,9 @@ const CONN_QUEUE: usize = 1024;
 /// Requests one connection may have read and not yet answered; beyond this the session stops
 /// reading until the client reads its responses.
 const MAX_PIPELINED: usize = 64;
+
+/// How long a connection waits for a free slot before it is refused with `busy`.
+pub const ACCEPT_GRACE: Duration = Duration::from_millis(250);
 
 /// Per-connection state shared by its reader, its worker and its event pump.
 pub struct Conn {
@@ -60,6 +77,8 @@ pub struct Conn {
     pub subscribe_changed: watch::Sender<()>,
     /// True once the client's stream ended.
     closed: watch::Sender<bool>,
+    /// Requests read and not yet answered.
+    pending: AtomicUsize,
 }
 
 impl Conn {
@@ -94,22 +113,25 @@ pub async fn run(
                     }
                 };
                 let _ = stream.set_nodelay(true);
+                if let Err(e) = set_keepalive(&stream, state.config.keepalive_s) {
+                    eprintln!("pas-daemon: TCP keepalive for {peer}: {e}");
+                }
                 let id = next_id;
                 next_id += 1;
-                match limit.clone().try_acquire_owned() {
-                    Ok(permit) => {
-                        let state = state.clone();
-                        let stop = stop_rx.clone();
-                        tasks.spawn(async move {
-                            serve(stream, peer, id, state, stop).await;
-                            drop(permit);
-                        });
+                let (state, stop, limit) = (state.clone(), stop_rx.clone(), limit.clone());
+                tasks.spawn(async move {
+                    let permit = match limit.clone().try_acquire_owned() {
+                        Ok(p) => Some(p),
+                        Err(_) => tokio::time::timeout(ACCEPT_GRACE, limit.acquire_owned())
+                            .await
+                            .ok()
+                            .and_then(Result::ok),
+                    };
+                    match permit {
+                        Some(permit) => serve(stream, peer, id, state, stop, permit).await,
+                        None => refuse(stream, state.max_clients).await,
                     }
-                    Err(_) => {
-                        let max = state.max_clients;
-                        tasks.spawn(async move { refuse(stream, max).await });
-                    }
-                }
+                });
                 // Reap finished connections so the set does not grow.
                 while tasks.try_join_next().is_some() {}
             }
@@ -120,6 +142,40 @@ pub async fn run(
     let _ = stop_tx.send(true);
     let _ = tokio::time::timeout(drain, async { while tasks.join_next().await.is_some() {} }).await;
     tasks.abort_all();
+}
+
+/// Turns on TCP keepalive: first probe after `idle_s` of silence, then every 10 s, 3 probes.
+fn set_keepalive(stream: &TcpStream, idle_s: f64) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    if idle_s <= 0.0 {
+        return Ok(());
+    }
+    let fd = stream.as_raw_fd();
+    let set = |level: libc::c_int, name: libc::c_int, v: libc::c_int| {
+        // SAFETY: `fd` is an open socket for the duration of the call; `v` outlives it.
+        let r = unsafe {
+            libc::setsockopt(
+                fd,
+                level,
+                name,
+                (&v as *const libc::c_int).cast(),
+                std::mem::size_of::<libc::c_int>() as libc::socklen_t,
+            )
+        };
+        if r == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error())
+        }
+    };
+    set(libc::SOL_SOCKET, libc::SO_KEEPALIVE, 1)?;
+    set(
+        libc::IPPROTO_TCP,
+        libc::TCP_KEEPIDLE,
+        idle_s.ceil().max(1.0) as libc::c_int,
+    )?;
+    set(libc::IPPROTO_TCP, libc::TCP_KEEPINTVL, 10)?;
+    set(libc::IPPROTO_TCP, libc::TCP_KEEPCNT, 3)
 }
 
 async fn refuse(mut stream: TcpStream, max: usize) {
@@ -213,6 +269,7 @@ async fn serve(
     id: u64,
     state: Arc<ServerState>,
     shutdown: watch::Receiver<bool>,
+    permit: tokio::sync::OwnedSemaphorePermit,
 ) {
     state.clients.fetch_add(1, Ordering::Relaxed);
     let (rd, mut wr) = stream.into_split();
@@ -238,10 +295,11 @@ async fn serve(
     let conn = Arc::new(Conn {
         id,
         peer,
-        authed: AtomicBool::new(state.token.is_none()),
+        authed: AtomicBool::new(state.auth.is_none()),
         subscribe_mhz: AtomicU64::new(0),
         subscribe_changed: sub_tx,
         closed: closed_tx,
+        pending: AtomicUsize::new(0),
     });
     let _ = out_tx.send(state.hello_line.clone()).await;
     let pump = tokio::spawn(event_pump(
@@ -281,25 +339,32 @@ async fn serve(
     let responder = async {
         while let Some(slot) = slots_rx.recv().await {
             let line = match slot {
-                Slot::Ready(l) => l,
-                Slot::Pending(rx) => match rx.await {
-                    Ok(l) => l,
-                    Err(_) => continue,
-                },
+                Slot::Ready(l) => Some(l),
+                Slot::Pending(rx) => rx.await.ok(),
             };
-            // A writer that has gone (the client left) still lets the queue drain.
-            let _ = out_tx.send(line).await;
+            if let Some(line) = line {
+                // A writer that has gone (the client left) still lets the queue drain.
+                let _ = out_tx.send(line).await;
+            }
+            conn.pending.fetch_sub(1, Ordering::Relaxed);
         }
     };
-    tokio::join!(reader, worker, responder);
+    let closing = tokio::join!(reader, worker, responder).0;
     release_lease(&state, conn.id);
     pump.abort();
+    // The slot is free now; what is left is flushing the last lines.
+    state.clients.fetch_sub(1, Ordering::Relaxed);
+    drop(permit);
+    if let Some(reason) = closing {
+        let _ = out_tx
+            .send(Event::Closing(Closing { reason }).to_line())
+            .await;
+    }
     if *shutdown.borrow() {
         let _ = out_tx.send(Event::Shutdown.to_line()).await;
     }
     drop(out_tx);
     let _ = tokio::time::timeout(Duration::from_secs(2), writer).await;
-    state.clients.fetch_sub(1, Ordering::Relaxed);
 }
 
 fn release_lease(state: &ServerState, conn_id: u64) {
@@ -309,9 +374,10 @@ fn release_lease(state: &ServerState, conn_id: u64) {
     }
 }
 
-/// The session's reader: reads lines until the stream ends or the daemon shuts down, answers
-/// what needs no work at once, runs emergency commands at once, and queues the rest for the
-/// worker; every response takes its place in `slots` in request order.
+/// The session's reader: reads lines until the stream ends, the daemon shuts down or the
+/// connection must close; answers what needs no work at once, runs emergency commands at once,
+/// and queues the rest for the worker; every response takes its place in `slots` in request
+/// order. Returns why the daemon closes the connection, if it does.
 async fn read_requests(
     state: &Arc<ServerState>,
     conn: &Arc<Conn>,
@@ -320,67 +386,165 @@ async fn read_requests(
     waits: &Waits,
     slots: mpsc::Sender<Slot>,
     work: mpsc::Sender<(Request, oneshot::Sender<String>)>,
-) {
+) -> Option<String> {
+    let cfg = &state.config;
+    let auth_deadline = tokio::time::Instant::now() + Duration::from_secs_f64(cfg.auth_timeout_s);
+    let idle_limit =
+        (cfg.idle_timeout_s > 0.0).then(|| Duration::from_secs_f64(cfg.idle_timeout_s));
+    let mut last_read = tokio::time::Instant::now();
+    let mut auth_failures = 0u32;
     loop {
+        let authed = conn.authed.load(Ordering::Relaxed);
+        let idle_at = idle_limit.map(|l| last_read + l);
         let item = tokio::select! {
             biased;
-            _ = shutdown_began(&mut shutdown) => return,
+            _ = shutdown_began(&mut shutdown) => return None,
+            _ = tokio::time::sleep_until(auth_deadline), if !authed => {
+                conn.closed.send_replace(true);
+                return Some(format!(
+                    "not authenticated within {} s", cfg.auth_timeout_s
+                ));
+            }
+            _ = sleep_until_opt(idle_at) => {
+                let busy = conn.pending.load(Ordering::Relaxed) > 0
+                    || conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
+                if busy {
+                    last_read = tokio::time::Instant::now();
+                    continue;
+                }
+                conn.closed.send_replace(true);
+                return Some(format!("idle for {} s", cfg.idle_timeout_s));
+            }
             item = reader.next() => item,
         };
-        let slot = match item {
+        let line = match item {
             Ok(LineItem::Eof) | Err(_) => {
                 // The client closed its side or died: waiting commands end now.
                 conn.closed.send_replace(true);
-                return;
+                return None;
             }
-            Ok(LineItem::TooLarge) => Slot::Ready(
-                Response::err(
-                    None,
-                    ErrorBody::new(
-                        ErrorCode::TooLarge,
-                        format!(
-                            "line longer than {MAX_LINE_BYTES} bytes; it was discarded up to its newline"
-                        ),
-                    ),
-                )
-                .to_line(),
-            ),
+            Ok(LineItem::TooLarge) => None,
             Ok(LineItem::Line(line)) => {
                 if line.iter().all(|b| b.is_ascii_whitespace()) {
                     continue;
                 }
-                match Request::parse(&line) {
-                    Err(f) => Slot::Ready(f.response().to_line()),
-                    Ok(req) => {
-                        if let Command::Auth(p) = &req.command {
-                            let r = match authenticate(state, conn, &p.token) {
-                                Ok(v) => Response::ok_value(req.id, v),
-                                Err(e) => Response::err(Some(req.id), e),
-                            };
-                            Slot::Ready(r.to_line())
-                        } else if is_emergency(&req.command) && conn.authed.load(Ordering::Relaxed)
-                        {
-                            let (tx, rx) = oneshot::channel();
-                            let (state, conn, waits) = (state.clone(), conn.clone(), waits.clone());
-                            tokio::spawn(async move {
-                                let r = answer(&state, &conn, req, &waits).await;
-                                let _ = tx.send(r.to_line());
-                            });
-                            Slot::Pending(rx)
-                        } else {
-                            let (tx, rx) = oneshot::channel();
-                            if work.send((req, tx)).await.is_err() {
-                                return;
-                            }
-                            Slot::Pending(rx)
-                        }
+                Some(line)
+            }
+        };
+        last_read = tokio::time::Instant::now();
+        if !authed {
+            let (slot, close) = before_auth(state, conn, line.as_deref(), &mut auth_failures).await;
+            conn.pending.fetch_add(1, Ordering::Relaxed);
+            if slots.send(slot).await.is_err() {
+                return None;
+            }
+            if close {
+                conn.closed.send_replace(true);
+                return Some(format!("{auth_failures} failed authentications"));
+            }
+            continue;
+        }
+        let Some(line) = line else {
+            let too_large = ErrorBody::new(
+                ErrorCode::TooLarge,
+                format!(
+                    "line longer than {MAX_LINE_BYTES} bytes; it was discarded up to its newline"
+                ),
+            );
+            conn.pending.fetch_add(1, Ordering::Relaxed);
+            if slots
+                .send(Slot::Ready(Response::err(None, too_large).to_line()))
+                .await
+                .is_err()
+            {
+                return None;
+            }
+            continue;
+        };
+        let slot = match Request::parse(&line) {
+            Err(f) => Slot::Ready(f.response().to_line()),
+            Ok(req) => {
+                if let Command::Auth(_) = &req.command {
+                    let r = Response::ok_value(
+                        req.id,
+                        typed(&AuthResult {
+                            auth_required: state.auth.is_none().then_some(false),
+                        }),
+                    );
+                    Slot::Ready(r.to_line())
+                } else if is_emergency(&req.command) {
+                    let (tx, rx) = oneshot::channel();
+                    let (state, conn, waits) = (state.clone(), conn.clone(), waits.clone());
+                    tokio::spawn(async move {
+                        let r = answer(&state, &conn, req, &waits).await;
+                        let _ = tx.send(r.to_line());
+                    });
+                    Slot::Pending(rx)
+                } else {
+                    let (tx, rx) = oneshot::channel();
+                    if work.send((req, tx)).await.is_err() {
+                        return None;
                     }
+                    Slot::Pending(rx)
                 }
             }
         };
+        conn.pending.fetch_add(1, Ordering::Relaxed);
         if slots.send(slot).await.is_err() {
-            return;
+            return None;
         }
+    }
+}
+
+/// A line read before authentication (`None`: an oversized one): only a well-formed `auth`
+/// is looked at. Returns its response and whether to close the connection now.
+async fn before_auth(
+    state: &ServerState,
+    conn: &Conn,
+    line: Option<&[u8]>,
+    failures: &mut u32,
+) -> (Slot, bool) {
+    let Some(auth) = &state.auth else {
+        unreachable!("a connection is unauthenticated only when the daemon has a token")
+    };
+    let max = state.config.max_auth_failures;
+    let refused = |id: Option<i64>, m: &str| {
+        Slot::Ready(Response::err(id, ErrorBody::new(ErrorCode::Unauthorized, m)).to_line())
+    };
+    match line.and_then(parse_auth_line) {
+        Some((id, token)) if auth.check(&token) => {
+            auth.succeeded(conn.peer.ip());
+            conn.authed.store(true, Ordering::Relaxed);
+            let ok = Response::ok_value(id, typed(&AuthResult::default()));
+            (Slot::Ready(ok.to_line()), false)
+        }
+        Some((id, _)) => {
+            *failures += 1;
+            let (from_address, delay) = auth.failed(conn.peer.ip());
+            eprintln!(
+                "pas-daemon: wrong token from {} (failure {} on this connection, {} from this \
+                 address; answered after {} ms)",
+                conn.peer,
+                failures,
+                from_address,
+                delay.as_millis()
+            );
+            tokio::time::sleep(delay).await;
+            (refused(Some(id), "wrong token"), *failures >= max)
+        }
+        None => {
+            *failures += 1;
+            let m = "authenticate first: {\"id\":1,\"cmd\":\"auth\",\"token\":\"...\"}";
+            (refused(None, m), *failures >= max)
+        }
+    }
+}
+
+/// Sleeps until `at`, or forever without one.
+async fn sleep_until_opt(at: Option<tokio::time::Instant>) {
+    match at {
+        Some(t) => tokio::time::sleep_until(t).await,
+        None => std::future::pending().await,
     }
 }
 
@@ -452,29 +616,6 @@ async fn event_pump(
     }
 }
 
-/// Constant-time comparison, so the token cannot be guessed byte by byte from timing.
-fn token_eq(a: &str, b: &str) -> bool {
-    let (a, b) = (a.as_bytes(), b.as_bytes());
-    if a.len() != b.len() {
-        return false;
-    }
-    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
-/// `auth`: checks the token and marks the connection authenticated.
-fn authenticate(state: &ServerState, conn: &Conn, token: &str) -> Result<Value, ErrorBody> {
-    match &state.token {
-        None => Ok(typed(&AuthResult {
-            auth_required: Some(false),
-        })),
-        Some(t) if token_eq(t, token) => {
-            conn.authed.store(true, Ordering::Relaxed);
-            Ok(typed(&AuthResult::default()))
-        }
-        Some(_) => Err(ErrorBody::new(ErrorCode::Unauthorized, "wrong token")),
-    }
-}
-
 async fn answer(
     state: &Arc<ServerState>,
     conn: &Arc<Conn>,
@@ -538,16 +679,4 @@ async fn execute(
         state.log_command(name, params);
     }
     result
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn token_comparison() {
-        assert!(token_eq("abc", "abc"));
-        assert!(!token_eq("abc", "abd"));
-        assert!(!token_eq("abc", "abcd"));
-    }
 }

@@ -31,6 +31,9 @@ pub enum Event {
     Command(CommandEvent),
     /// The daemon is shutting down; the connection closes next.
     Shutdown,
+    /// The daemon closes this connection (not authenticated in time, idle, too many failed
+    /// authentications); the connection closes next.
+    Closing(Closing),
     /// An event this client version does not know (a newer daemon).
     #[serde(other)]
     Unknown,
@@ -50,6 +53,7 @@ impl Event {
             Event::ModeChanged(_) => "mode_changed",
             Event::Command(_) => "command",
             Event::Shutdown => "shutdown",
+            Event::Closing(_) => "closing",
             Event::Unknown => "unknown",
         }
     }
@@ -67,7 +71,7 @@ impl Event {
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),
             Event::Command(e) => Some(e.t_s),
-            Event::Shutdown | Event::Unknown => None,
+            Event::Shutdown | Event::Closing(_) | Event::Unknown => None,
         }
     }
 
@@ -141,6 +145,13 @@ pub struct FaultEvent {
     pub t_s: f64,
     /// The fault latched.
     pub fault: Fault,
+}
+
+/// `closing`: why the daemon closes the connection.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Closing {
+    /// For people: "idle for 300 s", "not authenticated within 5 s", ...
+    pub reason: String,
 }
 
 /// `mode_changed`.
