@@ -147,8 +147,17 @@ fn refusals_change_nothing() {
         (Value::Null, json!("bad_request"))
     );
 
-    std::thread::sleep(Duration::from_millis(200));
-    let after = c.ok("status", json!({}));
+    // 0.2 s of loop time after the refusals (a bounded wait on the loop's clock, not a
+    // sleep: a loaded machine runs fewer ticks per wall second): nothing moved.
+    let t0 = before["t_s"].as_f64().unwrap();
+    let after = common::wait_until("0.2 s of loop time", || {
+        let st = c.ok("status", json!({}));
+        if st["t_s"].as_f64().unwrap() >= t0 + 0.2 {
+            Ok(st)
+        } else {
+            Err(st["t_s"].clone())
+        }
+    });
     assert_eq!(after["reference_um"], before["reference_um"]);
     assert_eq!(after["target_um"], before["target_um"]);
     let (p0, p1) = (xy(&before["position_um"]), xy(&after["position_um"]));
