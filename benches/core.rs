@@ -1,5 +1,22 @@
 //! Benchmarks of the control math: the whole 2-axis `pi-nn` stage tick (goal ≤ 1 µs, ~1 % of
 //! a 10 kHz period) and one per-axis controller update.
+//!
+//! NN layers on nalgebra (`SMatrix` weights, issue 8 item 7), before / after on the shared
+//! 2-core host (load ≈ 7–12 from parallel builds), `--warm-up-time 1 --measurement-time 3`,
+//! the two builds' binaries run alternately twice; the figure is the fastest criterion sample
+//! (time / iterations) over both runs, since medians moved by 2× with the host's load:
+//!
+//! | benchmark | before | after |
+//! | --- | --- | --- |
+//! | `stage_tick_2axis_pi_nn` | 396 ns | 356 ns |
+//! | `stage_tick_2axis_pi_lffc` | 68.7 ns | 68.2 ns |
+//! | `axis_controller_update_pi_nn` | 13.1 ns | 13.8 ns |
+//!
+//! An interleaved in-process comparison of the old and new `Compensator` (same binary,
+//! fastest of 400 batches of 100 calls): output of both axes 320 ns vs 322 ns (old), BPG step
+//! of both axes 577 ns vs 585 ns (old). The first nalgebra version (generic fixed-size dot
+//! products and iterators) cost +12 % on the output and 2× on the BPG step; the forward pass
+//! now sums over slices of the matrices' column storage.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]

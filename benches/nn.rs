@@ -1,5 +1,19 @@
 //! Benchmarks of the NN feedforward and its training: one forward pass (one net and the
 //! two-axis compensator), one BPG step on both axes, and one trainer tick.
+//!
+//! NN layers on nalgebra, before / after (see `benches/core.rs` for the method: fastest
+//! criterion sample over two alternating runs on the loaded shared host):
+//!
+//! | benchmark | before | after |
+//! | --- | --- | --- |
+//! | `net_forward (2-16-1, bias)` | 148 ns | 147 ns |
+//! | `compensator_output_2axes (two)` | 299 ns | 316 ns |
+//! | `compensator_output_2axes (two, blending after a reversal)` | 700 ns | 545 ns |
+//! | `compensator_output_2axes (one)` | 222 ns | 198 ns |
+//! | `compensator_output_2axes (one, blending after a reversal)` | 674 ns | 691 ns |
+//! | `bpg_step_2axes (two)` | 527 ns | 534 ns |
+//! | `bpg_step_2axes (one)` | 415 ns | 339 ns |
+//! | `trainer_tick` | 377 ns | 386 ns |
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion};
 use pas::core::compensator::{Compensator, NnConfig, NnVariant};
