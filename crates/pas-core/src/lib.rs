@@ -17,7 +17,7 @@
 //! - [`weights`] — the weights file.
 //! - [`lsq`] — linear least squares (SVD; with box bounds) for offline identification fits.
 //! - [`stage`] — the two-axis stage controller run by the daemon and the experiments.
-//! - [`runner`] — the closed loop read → tick → write, for the daemon, experiments and tests.
+//! - [`runner`] — the closed loop read → tick → write, for the experiments, examples and tests.
 //! - [`rng`] — the one deterministic PRNG.
 
 pub mod compensator;

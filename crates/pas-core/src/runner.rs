@@ -1,9 +1,10 @@
 //! The closed loop, once: read the plant → tick the [`Stage`] → write the duties.
 //!
-//! Everything that runs a stage against a plant goes through [`step`] (or [`step_with`]): the
-//! daemon's control thread (which adds its timing and its command rings around it), the
-//! in-process experiments of `pas-cli`, the examples and the tests. So a read failure, a write
-//! failure and the order of the three calls mean the same everywhere:
+//! The in-process experiments of `pas-cli`, the examples and the tests run a stage against a
+//! plant through [`step`] or [`ClosedLoop`]; [`step_with`] is the form for a loop that applies
+//! queued commands between the read and the tick, as the daemon's control thread does (today
+//! its `ControlLoop::tick_once` still spells the same three calls out itself). A read failure,
+//! a write failure and the order of the three calls mean:
 //! - a failed read ticks the stage with no measurement (the stage counts it and, after its
 //!   configured number in a row, latches a read fault);
 //! - a failed write latches the plant-write fault at once ([`FaultKind::PlantWrite`]): the
@@ -14,8 +15,8 @@
 //! and such a plant and steps them in simulated time (tick count × period), with the
 //! bounded `run_for` / `run_until` loops the experiments and tests need.
 //!
-//! Allocation-free: [`step`] adds nothing to [`Stage::tick`] (the counting-allocator test of
-//! the daemon's loop runs through it).
+//! Allocation-free: [`step`] adds nothing to [`Stage::tick`] (pas-core's counting-allocator
+//! test, `tests/no_alloc.rs`, ticks the stage through it).
 
 use crate::stage::{Command, FaultKind, Stage, Tick};
 use crate::types::Axes;

@@ -1,11 +1,13 @@
 //! Proves that the control tick allocates nothing: a counting global allocator counts the
-//! allocations made on this thread while a 2-axis `pi-nn` stage ticks, while the stage
+//! allocations made on this thread while a 2-axis `pi-nn` stage ticks through the closed-loop
+//! runner (`pas_core::runner::step`), while the stage
 //! trains (a training tick: trainer schedule + BPG + controllers), and through an encoder
 //! fault and its reset.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
+use pas_core::runner::{self, LoopIo};
 use pas_core::stage::{Command, FaultKind, Stage, StageConfig};
 use pas_core::{Axes, Mode, AXES};
 #[global_allocator]
@@ -44,11 +46,22 @@ impl Plant {
     }
 }
 
+impl LoopIo for Plant {
+    fn read_um(&mut self) -> Option<Axes<f64>> {
+        Some(self.measured())
+    }
+    fn write_duty(&mut self, duty: Axes<f64>) -> bool {
+        self.step(duty);
+        true
+    }
+}
+
+/// One period through pas-core's closed-loop runner (read → tick → write), as every user of
+/// the stage runs it.
 fn tick(stage: &mut Stage, plant: &mut Plant) {
-    let t = stage.tick(Some(plant.measured()), DT);
-    plant.step(t.duty);
+    let s = runner::step(stage, plant, DT);
     // Keep the event (Copy) and drop the tick; no weights are handed out here.
-    std::hint::black_box(t.event);
+    std::hint::black_box(s.tick.event);
 }
 
 #[test]
