@@ -8,7 +8,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use pas_core::runner::{self, LoopIo};
-use pas_core::stage::{Command, FaultKind, Stage, StageConfig};
+use pas_core::stage::{ActivityKind, Command, FaultKind, PlantFacts, Stage, StageConfig};
 use pas_core::{Axes, Mode, AXES};
 #[global_allocator]
 static GLOBAL: pas_testkit::CountingAlloc = pas_testkit::CountingAlloc;
@@ -67,7 +67,11 @@ fn tick(stage: &mut Stage, plant: &mut Plant) {
 #[test]
 fn stage_and_training_ticks_do_not_allocate() {
     let cfg = StageConfig::default();
-    let mut stage = Stage::new(&cfg, 5);
+    let facts = PlantFacts {
+        safe_duty: 0.5,
+        resolution_um: 0.061,
+    };
+    let mut stage = Stage::new(&cfg, facts, 5);
     let mut plant = Plant {
         play_um: [0.0; AXES],
         position_um: [0.0; AXES],
@@ -76,23 +80,26 @@ fn stage_and_training_ticks_do_not_allocate() {
         tick(&mut stage, &mut plant);
     }
 
-    // Training ticks: warm up, then count over many ticks (several repetitions of the
-    // approach / step / settle cycle and several BPG updates).
-    stage
-        .apply(Command::StartTraining {
-            axes: [true, true],
-            budget_s: 1e6,
-        })
-        .unwrap();
-    for _ in 0..2_000 {
-        tick(&mut stage, &mut plant);
-    }
+    // Training ticks: starting the training (the trainer and its training set are built in
+    // the stage), then many ticks (several repetitions of the approach / step / settle
+    // cycle and several BPG updates).
+    stage.apply(Command::Servo(true)).unwrap();
     let n = count(|| {
-        for _ in 0..30_000 {
+        stage
+            .apply(Command::StartTraining {
+                axes: [true, true],
+                budget_s: 1e6,
+            })
+            .unwrap();
+        for _ in 0..32_000 {
             tick(&mut stage, &mut plant);
         }
     });
-    assert!(stage.status().training, "training ended early");
+    assert_eq!(
+        stage.status().activity,
+        ActivityKind::Training,
+        "training ended early"
+    );
     assert!(
         stage.compensator().stats().updates[0] > 0,
         "no BPG update made"
@@ -103,6 +110,15 @@ fn stage_and_training_ticks_do_not_allocate() {
         tick(&mut stage, &mut plant);
     }
     assert!(stage.status().trained);
+
+    // Weights by value: a snapshot is a copy, a load a move; neither allocates or frees.
+    let copy = stage.compensator().clone();
+    let n = count(|| {
+        let snapshot = stage.compensator().clone();
+        stage.load_weights(copy).unwrap();
+        std::hint::black_box(snapshot);
+    });
+    assert_eq!(n, 0, "weights snapshot and load allocated {n} times");
 
     // pi-nn ticks: a move and a hold, counted over many ticks.
     stage.apply(Command::SetMode(Mode::PiNn)).unwrap();

@@ -196,24 +196,26 @@ impl ToyStage {
 /// Runs a training for at most `budget_s` of tick time; returns the SSE reports and the reason.
 fn run(
     cfg: &TrainConfig,
+    budget_s: f64,
     nn: &NnConfig,
     seed: u64,
 ) -> (Vec<TrainProgress>, TrainStopReason, Compensator) {
-    run_with(cfg, Compensator::new(nn, seed), seed)
+    run_with(cfg, budget_s, Compensator::new(nn, seed), seed)
 }
 
 /// Runs `cfg` with a given compensator.
 fn run_with(
     cfg: &TrainConfig,
+    budget_s: f64,
     mut comp: Compensator,
     seed: u64,
 ) -> (Vec<TrainProgress>, TrainStopReason, Compensator) {
     let ws = Workspace::default();
     let dt_s = 1e-4;
-    let mut trainer = Trainer::new(cfg, &ws, [true, true], seed);
+    let mut trainer = Trainer::new(cfg, &ws, [true, true], budget_s, seed);
     let mut stage = ToyStage::new();
     let mut reports = Vec::new();
-    let max_ticks = ((cfg.budget_s + 1.0) / dt_s) as u64;
+    let max_ticks = ((budget_s + 1.0) / dt_s) as u64;
     for _ in 0..max_ticks {
         let step = trainer.tick(stage.position_um, stage.turning_n(&ws), &mut comp, dt_s);
         for a in 0..AXES {
@@ -245,14 +247,13 @@ fn evaluate(comp: &Compensator, paper: bool) -> f64 {
         TrainConfig::default()
     };
     let cfg = TrainConfig {
-        budget_s: 20.0,
         sse_window: 50,
         plateau_stop: false,
         learn: false,
         repetitions: 1,
         ..base
     };
-    let (reports, _, after) = run_with(&cfg, comp.clone(), 99);
+    let (reports, _, after) = run_with(&cfg, 20.0, comp.clone(), 99);
     assert_eq!(after.nets(), comp.nets(), "evaluation must not learn");
     mean_sse(&reports)
 }
@@ -263,14 +264,13 @@ fn default_training_drives_the_sse_down() {
     // untrained network: with a BPG update every 2 ms a 500-measurement window is already
     // mostly trained.
     let cfg = TrainConfig {
-        budget_s: 30.0,
         plateau_stop: false,
         sse_window: 50,
         ..TrainConfig::default()
     };
     let nn = NnConfig::default();
     let before = evaluate(&Compensator::new(&nn, 1), false);
-    let (reports, reason, comp) = run(&cfg, &nn, 1);
+    let (reports, reason, comp) = run(&cfg, 30.0, &nn, 1);
     assert_eq!(reason, TrainStopReason::Budget);
     assert!(comp.is_trained());
     assert!(reports.len() >= 10, "only {} reports", reports.len());
@@ -301,14 +301,13 @@ fn paper_procedure_drives_the_sse_down() {
     // per repetition) is slow: one measurement per approach + step. Judge it on evaluation
     // runs of the same schedule before and after 60 s.
     let cfg = TrainConfig {
-        budget_s: 60.0,
         sse_window: 50,
         plateau_stop: false,
         ..TrainConfig::paper()
     };
     let nn = NnConfig::paper();
     let before = evaluate(&Compensator::new(&nn, 2), true);
-    let (reports, reason, comp) = run(&cfg, &nn, 2);
+    let (reports, reason, comp) = run(&cfg, 60.0, &nn, 2);
     assert_eq!(reason, TrainStopReason::Budget);
     assert!(reports.len() >= 6, "only {} reports", reports.len());
     let after = evaluate(&comp, true);
@@ -326,7 +325,7 @@ fn paper_procedure_drives_the_sse_down() {
 fn stops_on_request_and_on_plateau() {
     let ws = Workspace::default();
     let mut comp = Compensator::new(&NnConfig::default(), 3);
-    let mut trainer = Trainer::new(&TrainConfig::default(), &ws, [true, false], 3);
+    let mut trainer = Trainer::new(&TrainConfig::default(), &ws, [true, false], 60.0, 3);
     let mut stage = ToyStage::new();
     for k in 0..5000 {
         if k == 4000 {
@@ -345,7 +344,6 @@ fn stops_on_request_and_on_plateau() {
     }
     // A plateau: a tiny learning rate cannot improve, so the SSE reports stall.
     let cfg = TrainConfig {
-        budget_s: 600.0,
         sse_window: 20,
         plateau_reports: 5,
         ..TrainConfig::default()
@@ -354,7 +352,7 @@ fn stops_on_request_and_on_plateau() {
         learning_rate: 1e-9,
         ..NnConfig::default()
     };
-    let (reports, reason, _) = run(&cfg, &nn, 4);
+    let (reports, reason, _) = run(&cfg, 600.0, &nn, 4);
     assert_eq!(
         reason,
         TrainStopReason::Plateau,
@@ -371,7 +369,7 @@ fn a_training_tick_allocates_nothing() {
         ..TrainConfig::default()
     };
     let mut comp = Compensator::new(&NnConfig::default(), 5);
-    let mut trainer = Trainer::new(&cfg, &ws, [true, true], 5);
+    let mut trainer = Trainer::new(&cfg, &ws, [true, true], 60.0, 5);
     let mut stage = ToyStage::new();
     let before = allocations();
     let mut reports = 0;

@@ -37,17 +37,6 @@
 //! to `ref`, the axis swings between `TV` and the other extreme that many full cycles, one
 //! half-cosine ramp per half-cycle — the motion of a sine trajectory — learning along the way.
 //!
-//! **Deferred updates** ([`TrainConfig::deferred_updates`], off by default): the BPG updates
-//! go to a copy of the networks (the learner) with the learning rate scaled by
-//! `ramp_learn_interval_s / step_ramp_s`, and the learner is copied into the compensator the
-//! stage uses at the end of each ramp (at a turning point of the motion) and after each settled
-//! measurement, so that the open-loop step never sees its own corrections (which on a
-//! hysteretic plant can create minor loops). On the toy play-operator plant of the tests it
-//! generalizes better than immediate updates; on the simulated Preisach stage it is clearly
-//! worse (each ramp is only one averaged step, and the steep part of the loop needs many), so
-//! immediate updates are the default and this stays an option. The copy is a plain copy of
-//! fixed-size arrays (no allocation).
-//!
 //! A repetition re-executes the whole sequence (approach, step, settle): repeating only the
 //! BPG update on a held step would learn from a plant state that the previous updates have
 //! already moved along a minor loop. After [`TrainConfig::repetitions`] repetitions (the paper:
@@ -91,246 +80,25 @@
 //! time of writing and over three seeds, this gives −53 to −64% maximum error against `pi`
 //! after 60 s and −62 to −70% after 300 s of training (RMS −70 to −83%), where `pi-lffc`
 //! alone gives −35 to −40%; the paper's procedure gives little over `pi-lffc` in the same
-//! time. Annealing ([`TrainConfig::learning_rate_decay_s`]) and deferred updates did not help
-//! there and are off.
+//! time. Annealing of the learning rate and deferred updates (the BPG updates made on a copy
+//! of the networks and handed over at the end of each ramp) were tried and did not help there;
+//! they were removed.
 
 // Index loops over axes, inputs and nodes mirror the paper's subscripts (eqs 9-19).
 #![allow(clippy::needless_range_loop)]
 
+mod config;
+#[cfg(test)]
+mod tests;
+
+pub use config::{
+    PairDistribution, TrainConfig, TrainPhase, TrainProgress, TrainStep, TrainStopReason,
+    MAX_SET_SIZE, PAPER_REPETITIONS, PAPER_SSE_WINDOW, PLATEAU_EMA_WEIGHT,
+};
+
 use crate::compensator::Compensator;
 use crate::rng::Rng;
 use crate::types::{Axes, Workspace, AXES};
-use serde::{Deserialize, Serialize};
-
-/// Largest fixed training set ([`TrainConfig::set_size`]).
-pub const MAX_SET_SIZE: usize = 256;
-/// Number of measurements per SSE value, eqs (18)–(19).
-pub const PAPER_SSE_WINDOW: u32 = 500;
-/// Repetitions of the BPG on one training pair, section 3.
-pub const PAPER_REPETITIONS: u32 = 100;
-/// Weight of the newest SSE report in the moving average the plateau test uses.
-pub const PLATEAU_EMA_WEIGHT: f64 = 0.1;
-
-/// What the stage does with an axis this tick.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TrainPhase {
-    /// Servo the axis to `reference_um` with PI (mode `pi`).
-    Approach,
-    /// Apply LFFC + NN open loop for `reference_um` (mode `lffc-nn`, Fig. 6).
-    Step,
-}
-
-/// Why training ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum TrainStopReason {
-    /// [`Trainer::request_stop`] was called.
-    Requested,
-    /// The time budget is spent.
-    Budget,
-    /// The SSE stopped improving.
-    Plateau,
-}
-
-impl TrainStopReason {
-    /// The wire name.
-    pub const fn as_str(self) -> &'static str {
-        match self {
-            TrainStopReason::Requested => "requested",
-            TrainStopReason::Budget => "budget",
-            TrainStopReason::Plateau => "plateau",
-        }
-    }
-}
-
-/// One SSE report (eqs 18–19).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-pub struct TrainProgress {
-    /// Sum of squared normalized errors over the last window, per axis (0 for axes not
-    /// trained).
-    pub sse: Axes<f64>,
-    /// Measurements (BPG updates) since training started.
-    pub measurements: u64,
-    /// Tick time since training started, s.
-    pub elapsed_s: f64,
-}
-
-/// What the trainer asks of the stage this tick.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct TrainStep {
-    /// Reference per axis, µm (always inside the workspace).
-    pub reference_um: Axes<f64>,
-    /// Phase per axis.
-    pub phase: Axes<TrainPhase>,
-    /// An SSE report, every [`TrainConfig::sse_window`] measurements.
-    pub progress: Option<TrainProgress>,
-    /// Set once when training ends (and on every tick after).
-    pub done: Option<TrainStopReason>,
-}
-
-/// How training pairs are drawn.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
-#[serde(rename_all = "kebab-case")]
-pub enum PairDistribution {
-    /// `ref` and `TV` uniform over the workspace (the paper).
-    Uniform,
-    /// Pairs shaped like sine / circle trajectories (see the module docs).
-    #[default]
-    Trajectory,
-}
-
-/// Configuration of the training. Every field has a default; [`TrainConfig::paper`] is the
-/// paper's procedure as closely as it is described.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrainConfig {
-    /// Time budget, s of tick time (the paper stopped by hand after ~60 s).
-    pub budget_s: f64,
-    /// How pairs are drawn.
-    pub pairs: PairDistribution,
-    /// Fixed training set size (0 = a fresh random pair every time), at most 256.
-    pub set_size: usize,
-    /// Repetitions per pair (the paper: 100).
-    pub repetitions: u32,
-    /// Margin kept from the workspace bounds when drawing pairs, µm.
-    pub margin_um: f64,
-    /// Smallest |ref − TV| of a uniform pair, µm.
-    pub min_step_um: f64,
-    /// Trajectory pairs: smallest amplitude, µm.
-    pub min_amplitude_um: f64,
-    /// Trajectory pairs: largest amplitude, µm (clipped to what fits in the workspace).
-    pub max_amplitude_um: f64,
-    /// Approach `TV` from the reference's side (see the module docs).
-    pub pre_approach: bool,
-    /// Uniform pairs: distance of the pre-approach point from `TV`, µm.
-    pub pre_approach_um: f64,
-    /// Arrival tolerance of an approach, µm.
-    pub approach_tolerance_um: f64,
-    /// How long the axis must stay within tolerance to count as arrived, s.
-    pub approach_hold_s: f64,
-    /// After this long an approach is given up and the trainer proceeds, s.
-    pub approach_timeout_s: f64,
-    /// Duration of the half-cosine ramp from `TV` to `ref`, s (0 = the paper's pure step).
-    pub step_ramp_s: f64,
-    /// Interval of BPG updates along the ramp, s (0 = none, only the settled one).
-    pub ramp_learn_interval_s: f64,
-    /// Settle time at `ref` before the measurement, s.
-    pub settle_s: f64,
-    /// Measurements per SSE report (eqs 18–19: 500).
-    pub sse_window: u32,
-    /// Stop when the SSE plateaus.
-    pub plateau_stop: bool,
-    /// Reports in a row without relative improvement `plateau_rel` that count as a plateau.
-    pub plateau_reports: u32,
-    /// Relative improvement of the best SSE that resets the plateau count.
-    pub plateau_rel: f64,
-    /// Apply the BPG updates (`false` = an evaluation run: the same schedule and SSE reports,
-    /// weights unchanged).
-    pub learn: bool,
-    /// Trajectory pairs: full cycles swept between the two extremes (tv → other → tv, each
-    /// half-cycle one ramp of `step_ramp_s`) before the final ramp to `ref` (0 = none).
-    pub sweep_cycles: u32,
-    /// Make the BPG updates on a copy of the networks and hand them to the compensator the
-    /// stage uses only at the end of each ramp (see the module docs).
-    pub deferred_updates: bool,
-    /// Annealing of the learning rate: ε_eff = ε / (1 + t / learning_rate_decay_s), t the
-    /// training time, s (0 = constant ε, the paper).
-    pub learning_rate_decay_s: f64,
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        TrainConfig {
-            budget_s: 60.0,
-            pairs: PairDistribution::Trajectory,
-            set_size: 0,
-            repetitions: 1,
-            margin_um: 0.25,
-            min_step_um: 0.5,
-            min_amplitude_um: 1.0,
-            max_amplitude_um: 8.75,
-            pre_approach: true,
-            pre_approach_um: 1.0,
-            approach_tolerance_um: 0.1,
-            approach_hold_s: 0.005,
-            approach_timeout_s: 1.0,
-            step_ramp_s: 0.25,
-            ramp_learn_interval_s: 0.002,
-            settle_s: 0.05,
-            sse_window: PAPER_SSE_WINDOW,
-            plateau_stop: true,
-            plateau_reports: 100,
-            plateau_rel: 0.02,
-            learn: true,
-            sweep_cycles: 2,
-            deferred_updates: false,
-            learning_rate_decay_s: 0.0,
-        }
-    }
-}
-
-impl TrainConfig {
-    /// The paper's procedure: uniform pairs from a fixed set, 100 repetitions per pair, a pure
-    /// step, one BPG update per repetition after settling. On the simulated stage it makes
-    /// about two measurements per second and gave no gain over `pi-lffc` within 300 s; with a
-    /// large ε (≥ 20) the pure open-loop steps plus a large NN term rang the flexure hard
-    /// enough to trip the encoder-overspeed fault.
-    pub fn paper() -> Self {
-        TrainConfig {
-            pairs: PairDistribution::Uniform,
-            set_size: 50,
-            repetitions: PAPER_REPETITIONS,
-            step_ramp_s: 0.0,
-            ramp_learn_interval_s: 0.0,
-            sweep_cycles: 0,
-            deferred_updates: false,
-            ..TrainConfig::default()
-        }
-    }
-
-    /// Checks the ranges; `Err` names the offending field.
-    pub fn validate(&self) -> Result<(), String> {
-        let non_neg = [
-            ("budget_s", self.budget_s),
-            ("margin_um", self.margin_um),
-            ("min_step_um", self.min_step_um),
-            ("min_amplitude_um", self.min_amplitude_um),
-            ("max_amplitude_um", self.max_amplitude_um),
-            ("pre_approach_um", self.pre_approach_um),
-            ("approach_tolerance_um", self.approach_tolerance_um),
-            ("approach_hold_s", self.approach_hold_s),
-            ("approach_timeout_s", self.approach_timeout_s),
-            ("step_ramp_s", self.step_ramp_s),
-            ("ramp_learn_interval_s", self.ramp_learn_interval_s),
-            ("settle_s", self.settle_s),
-            ("plateau_rel", self.plateau_rel),
-            ("learning_rate_decay_s", self.learning_rate_decay_s),
-        ];
-        for (name, v) in non_neg {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("train.{name} must be finite and >= 0, got {v}"));
-            }
-        }
-        if self.set_size > MAX_SET_SIZE {
-            return Err(format!(
-                "train.set_size must be at most {MAX_SET_SIZE}, got {}",
-                self.set_size
-            ));
-        }
-        if self.repetitions == 0 {
-            return Err("train.repetitions must be at least 1".into());
-        }
-        if self.sse_window == 0 {
-            return Err("train.sse_window must be at least 1".into());
-        }
-        if self.approach_tolerance_um == 0.0 {
-            return Err("train.approach_tolerance_um must be > 0".into());
-        }
-        Ok(())
-    }
-}
-
 /// One training pair, per axis, µm.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 struct Pair {
@@ -373,11 +141,8 @@ pub struct Trainer {
     seg_from_um: Axes<f64>,
     seg_to_um: Axes<f64>,
     segments_left: u32,
-    /// The copy the BPG updates go to when `deferred_updates` is set.
-    learner: Option<Compensator>,
-    /// Learning-rate factor of deferred updates: 1 / (updates per ramp), so that one ramp's
-    /// batch moves the weights as far as one immediate update would.
-    deferred_scale: f64,
+    /// Time budget, s of tick time.
+    budget_s: f64,
     last_reference_um: Axes<f64>,
     elapsed_s: f64,
     measurements: u64,
@@ -395,13 +160,15 @@ fn half_cosine(s: f64) -> f64 {
 }
 
 impl Trainer {
-    /// A trainer for the axes in `axes_mask` over `workspace`, drawing pairs from `seed`.
-    /// An invalid configuration is used as given but clamped where a value would break the
-    /// schedule (call [`TrainConfig::validate`] first to refuse it).
+    /// A trainer for the axes in `axes_mask` over `workspace` for at most `budget_s` s of
+    /// tick time, drawing pairs from `seed`. An invalid configuration is used as given but
+    /// clamped where a value would break the schedule (call [`TrainConfig::validate`] first
+    /// to refuse it).
     pub fn new(
         cfg: &TrainConfig,
         workspace: &Workspace,
         axes_mask: Axes<bool>,
+        budget_s: f64,
         seed: u64,
     ) -> Trainer {
         let mut cfg = *cfg;
@@ -426,8 +193,7 @@ impl Trainer {
             seg_from_um: [0.0; AXES],
             seg_to_um: [0.0; AXES],
             segments_left: 0,
-            learner: None,
-            deferred_scale: 1.0,
+            budget_s: if budget_s.is_finite() { budget_s.max(0.0) } else { 0.0 },
             last_reference_um: [0.0; AXES],
             elapsed_s: 0.0,
             measurements: 0,
@@ -443,10 +209,6 @@ impl Trainer {
             t.set[k] = t.draw_pair();
         }
         t.set_len = t.cfg.set_size;
-        if t.cfg.ramp_learn_interval_s > 0.0 && t.cfg.step_ramp_s > 0.0 {
-            t.deferred_scale =
-                (t.cfg.ramp_learn_interval_s / t.cfg.step_ramp_s).clamp(f64::MIN_POSITIVE, 1.0);
-        }
         t
     }
 
@@ -594,14 +356,6 @@ impl Trainer {
         self.enter(State::Ramp);
     }
 
-    /// Hands the learner's networks to the compensator the stage uses (deferred updates).
-    fn commit(&self, comp: &mut Compensator) {
-        if let Some(l) = &self.learner {
-            // A plain copy of fixed-size arrays: no allocation.
-            comp.copy_weights_from(l);
-        }
-    }
-
     /// Reference and phase the current state asks for.
     fn command(&self) -> (Axes<f64>, Axes<TrainPhase>) {
         let mut r = self.hold_um;
@@ -658,21 +412,8 @@ impl Trainer {
         }
         let _ = turning_n;
         if self.cfg.learn {
-            let anneal = if self.cfg.learning_rate_decay_s > 0.0 {
-                1.0 / (1.0 + self.elapsed_s / self.cfg.learning_rate_decay_s)
-            } else {
-                1.0
-            };
-            match self.learner.as_mut() {
-                Some(l) => {
-                    let lr = l.config().learning_rate * self.deferred_scale * anneal;
-                    l.learn_inputs(&inputs, e, ok, lr)
-                }
-                None => {
-                    let lr = comp.config().learning_rate * anneal;
-                    comp.learn_inputs(&inputs, e, ok, lr)
-                }
-            };
+            let lr = comp.config().learning_rate;
+            comp.learn_inputs(&inputs, e, ok, lr);
         }
         for axis in 0..AXES {
             if ok[axis] {
@@ -702,9 +443,6 @@ impl Trainer {
             self.reports_without_improvement += 1;
         }
         comp.stats_mut().last_sse = self.sse_acc;
-        if let Some(l) = self.learner.as_mut() {
-            l.stats_mut().last_sse = self.sse_acc;
-        }
         self.sse_acc = [0.0; AXES];
         self.window_count = 0;
         Some(report)
@@ -743,9 +481,6 @@ impl Trainer {
                 };
             }
             self.last_reference_um = self.hold_um;
-            if self.cfg.deferred_updates && self.cfg.learn {
-                self.learner = Some(comp.clone());
-            }
             self.pair = self.next_pair();
             self.begin_repetition();
         }
@@ -755,9 +490,6 @@ impl Trainer {
         }
         self.elapsed_s += dt_s;
         comp.stats_mut().elapsed_s += dt_s;
-        if let Some(l) = self.learner.as_mut() {
-            l.stats_mut().elapsed_s += dt_s;
-        }
         self.state_s += dt_s;
         let (applied, _) = self.command();
         match self.state {
@@ -792,7 +524,6 @@ impl Trainer {
                     }
                 }
                 if self.state_s >= self.cfg.step_ramp_s {
-                    self.commit(comp);
                     if self.segments_left > 0 {
                         self.next_ramp();
                     } else {
@@ -805,7 +536,6 @@ impl Trainer {
                     let r = self.pair.reference_um;
                     let p = self.measure(r, position_um, turning_n, comp);
                     progress = progress.or(p);
-                    self.commit(comp);
                     self.repetition += 1;
                     if self.repetition >= self.cfg.repetitions {
                         self.repetition = 0;
@@ -818,7 +548,7 @@ impl Trainer {
         }
         let stop = if self.stop_requested {
             Some(TrainStopReason::Requested)
-        } else if self.elapsed_s >= self.cfg.budget_s {
+        } else if self.elapsed_s >= self.budget_s {
             Some(TrainStopReason::Budget)
         } else if self.cfg.plateau_stop
             && self.reports_without_improvement >= self.cfg.plateau_reports.max(1)
@@ -835,7 +565,6 @@ impl Trainer {
                     self.last_reference_um[axis] = self.clamp_ws(axis, p);
                 }
             }
-            self.commit(comp);
             self.state = State::Done(reason);
             return self.finished(reason, progress);
         }
@@ -871,126 +600,5 @@ impl Trainer {
             progress,
             done: Some(reason),
         }
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::compensator::NnConfig;
-
-    #[test]
-    fn config_defaults_validate_and_serde_refuses_unknown_fields() {
-        assert!(TrainConfig::default().validate().is_ok());
-        assert!(TrainConfig::paper().validate().is_ok());
-        let c: TrainConfig =
-            serde_json::from_str(r#"{"budget_s": 5, "pairs": "uniform"}"#).unwrap();
-        assert_eq!(c.budget_s, 5.0);
-        assert_eq!(c.pairs, PairDistribution::Uniform);
-        assert_eq!(c.repetitions, TrainConfig::default().repetitions);
-        assert!(serde_json::from_str::<TrainConfig>(r#"{"budget": 5}"#).is_err());
-        for bad in [
-            TrainConfig {
-                budget_s: f64::NAN,
-                ..TrainConfig::default()
-            },
-            TrainConfig {
-                settle_s: -1.0,
-                ..TrainConfig::default()
-            },
-            TrainConfig {
-                repetitions: 0,
-                ..TrainConfig::default()
-            },
-            TrainConfig {
-                sse_window: 0,
-                ..TrainConfig::default()
-            },
-            TrainConfig {
-                set_size: MAX_SET_SIZE + 1,
-                ..TrainConfig::default()
-            },
-            TrainConfig {
-                approach_tolerance_um: 0.0,
-                ..TrainConfig::default()
-            },
-        ] {
-            assert!(bad.validate().is_err(), "{bad:?}");
-        }
-    }
-
-    #[test]
-    fn pairs_stay_in_the_workspace_and_trajectory_pairs_have_the_right_shape() {
-        let ws = Workspace::default();
-        for pairs in [PairDistribution::Uniform, PairDistribution::Trajectory] {
-            let cfg = TrainConfig {
-                pairs,
-                ..TrainConfig::default()
-            };
-            let mut t = Trainer::new(&cfg, &ws, [true, true], 9);
-            for _ in 0..1000 {
-                let p = t.draw_pair();
-                for a in 0..AXES {
-                    for v in [p.reference_um[a], p.turning_um[a], p.pre_um[a]] {
-                        assert!(ws.contains(a, v), "{pairs:?}: {v}");
-                    }
-                    let (r, tv, pre) = (p.reference_um[a], p.turning_um[a], p.pre_um[a]);
-                    // The pre-approach point lies on the reference's side of TV, so TV is a
-                    // reversal of the motion.
-                    assert!((pre - tv) * (r - tv) >= 0.0, "{pairs:?}: {r} {tv} {pre}");
-                    if pairs == PairDistribution::Trajectory {
-                        // ref lies between the two extremes.
-                        assert!(r >= tv.min(pre) - 1e-9 && r <= tv.max(pre) + 1e-9);
-                    }
-                }
-            }
-        }
-    }
-
-    /// Drives the trainer against an ideal plant (position = reference, one tick late) and
-    /// records the phase sequence of axis X.
-    #[test]
-    fn a_repetition_is_approach_then_step_and_budget_stops_it() {
-        let ws = Workspace::default();
-        let cfg = TrainConfig {
-            budget_s: 3.0,
-            plateau_stop: false,
-            ..TrainConfig::default()
-        };
-        let mut comp = Compensator::new(&NnConfig::default(), 1);
-        let mut t = Trainer::new(&cfg, &ws, [true, false], 2);
-        let mut pos = [5.0, 7.0];
-        let mut phases = Vec::new();
-        let mut done = None;
-        let mut ticks = 0;
-        while done.is_none() && ticks < 40_000 {
-            let s = t.tick(pos, [0.5, 0.5], &mut comp, 1e-4);
-            ticks += 1;
-            if phases.last() != Some(&s.phase[0]) {
-                phases.push(s.phase[0]);
-            }
-            assert_eq!(s.phase[1], TrainPhase::Approach);
-            assert_eq!(s.reference_um[1], 7.0, "the untrained axis holds its start");
-            let mut r = [0.0; AXES];
-            for a in 0..AXES {
-                r[a] = ws.normalize(a, s.reference_um[a]);
-            }
-            if s.phase[0] == TrainPhase::Step {
-                comp.output(r, [0.5, 0.5]);
-            }
-            pos = s.reference_um;
-            done = s.done;
-        }
-        assert_eq!(done, Some(TrainStopReason::Budget));
-        assert!((t.elapsed_s() - 3.0).abs() < 1e-3);
-        assert_eq!(phases[0], TrainPhase::Approach);
-        assert!(phases.len() >= 4, "several repetitions: {phases:?}");
-        assert!(phases.windows(2).all(|w| w[0] != w[1]));
-        assert!(t.measurements() > 100);
-        assert_eq!(t.approach_timeouts(), 0);
-        // After the end: Approach (hold) with the same reason on every tick.
-        let s = t.tick(pos, [0.5, 0.5], &mut comp, 1e-4);
-        assert_eq!(s.done, Some(TrainStopReason::Budget));
-        assert_eq!(s.phase, [TrainPhase::Approach; AXES]);
     }
 }

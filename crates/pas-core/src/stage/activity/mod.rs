@@ -1,0 +1,219 @@
+//! What the stage is doing: exactly one [`Activity`] at a time, each a self-contained state
+//! machine in its own module.
+//!
+//! | activity | module | reference | per-axis mode | ends with |
+//! | --- | --- | --- | --- | --- |
+//! | idle | — | held | the user's | — |
+//! | move | [`moving`] | shaped move | the user's | `MoveSettled` |
+//! | track | [`tracking`] | approach, then the trajectory | the user's | `TrackDone` |
+//! | train | [`training`] | the [`crate::train::Trainer`]'s | `pi` / `lffc-nn` | `TrainDone` |
+//! | calibrate | [`calibrating`] | three shaped legs | `pi` | `CalibrationDone` |
+//!
+//! The stage advances its activity once per tick, only while the servo is on and no fault
+//! is latched (a fault or `Servo(false)` ends the activity first). It hands the activity a
+//! [`Ctx`] — what the tick measured and what the stage holds — and gets back a [`Step`]: the
+//! reference and target per axis, optionally per-axis modes that override the user's mode,
+//! an event, an LFFC to use from now on, and `end` (the final event) when the activity is
+//! over; the stage is then idle. [`Activity::abort`] ends an activity early (`Stop`,
+//! `Servo(false)`, a fault, a new activity) and says what to report and whether to hold the
+//! measured position instead of the last reference.
+//!
+//! Whether an activity keeps other commands from running ("busy") is decided in one place,
+//! [`super::command::busy`].
+//!
+//! # Adding an activity (identify, learn-track, reference, scan...)
+//! 1. A module here with a `pub struct XActivity` (plain data, no heap: it lives inside the
+//!    stage, which must not allocate in a tick), a constructor taking what the command
+//!    carries, `advance(&mut self, ctx: &mut Ctx) -> Step`, and unit tests driving `advance`
+//!    tick by tick against [`testkit::TestPlant`].
+//! 2. A variant of [`Activity`] and of [`ActivityKind`] (its wire name, kebab-case), and the
+//!    arms of the `match`es below (the compiler lists them).
+//! 3. Its command (a [`super::Command`] variant and [`super::CommandKind`]), its arm in
+//!    [`super::command::busy`] and its parameter check in [`super::Stage::validate`], and
+//!    the line in [`super::Stage::apply`] that starts it.
+//! 4. Its events in [`super::StageEvent`].
+
+pub mod calibrating;
+pub mod moving;
+pub mod tracking;
+pub mod training;
+
+#[cfg(test)]
+pub(crate) mod testkit;
+
+use super::config::StageConfig;
+use super::report::StageEvent;
+use crate::compensator::Compensator;
+use crate::lffc::LffcConfig;
+use crate::types::{Axes, Mode};
+use serde::{Deserialize, Serialize};
+
+pub use calibrating::CalibrateActivity;
+pub use moving::MoveActivity;
+pub use tracking::TrackActivity;
+pub use training::TrainActivity;
+
+/// What the stage is doing, as reported in the status and on the wire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActivityKind {
+    /// Holding the reference (or a duty, servo off).
+    Idle,
+    /// A shaped move.
+    Moving,
+    /// A trajectory.
+    Tracking,
+    /// Training the NN.
+    Training,
+    /// Calibrating the LFFC.
+    Calibrating,
+}
+
+impl ActivityKind {
+    /// The wire name (as serialized).
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            ActivityKind::Idle => "idle",
+            ActivityKind::Moving => "moving",
+            ActivityKind::Tracking => "tracking",
+            ActivityKind::Training => "training",
+            ActivityKind::Calibrating => "calibrating",
+        }
+    }
+}
+
+impl std::fmt::Display for ActivityKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// What an activity sees in a tick.
+#[derive(Debug)]
+pub struct Ctx<'a> {
+    /// The stage configuration.
+    pub cfg: &'a StageConfig,
+    /// |target − act| within which an axis is on target, µm.
+    pub on_target_tolerance_um: f64,
+    /// Tick period, s.
+    pub dt_s: f64,
+    /// Position measured this tick, µm.
+    pub position_um: Axes<f64>,
+    /// The reference of the previous tick, µm.
+    pub reference_um: Axes<f64>,
+    /// The target of the previous tick, µm.
+    pub target_um: Axes<f64>,
+    /// Normalized turning values fed to the NN.
+    pub turning_n: Axes<f64>,
+    /// The duty written on the previous tick.
+    pub duty: Axes<f64>,
+    /// The LFFC in use.
+    pub lffc: Axes<LffcConfig>,
+    /// The NN compensator (the training updates it).
+    pub comp: &'a mut Compensator,
+}
+
+/// What an activity asks of the stage this tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    /// Reference per axis, µm.
+    pub reference_um: Axes<f64>,
+    /// Final target per axis, µm (status and on-target).
+    pub target_um: Axes<f64>,
+    /// Per-axis mode overriding the user's (`None`: the user's mode).
+    pub modes: Option<Axes<Mode>>,
+    /// An event to report.
+    pub event: Option<StageEvent>,
+    /// An LFFC to use from now on (calibration).
+    pub lffc: Option<Axes<LffcConfig>>,
+    /// The activity is over: its final event. The stage is idle from the next tick.
+    pub end: Option<StageEvent>,
+}
+
+impl Step {
+    /// Follow `reference_um` towards `target_um` in the user's mode, nothing to report.
+    pub fn follow(reference_um: Axes<f64>, target_um: Axes<f64>) -> Step {
+        Step {
+            reference_um,
+            target_um,
+            modes: None,
+            event: None,
+            lffc: None,
+            end: None,
+        }
+    }
+}
+
+/// What ending an activity early leaves behind.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Aborted {
+    /// The event to report (a training reports `TrainDone` with `requested`).
+    pub event: Option<StageEvent>,
+    /// Hold the measured position rather than the last reference (an activity whose axes ran
+    /// open loop: its reference may be far from where the stage is).
+    pub hold_position: bool,
+}
+
+/// The activity in progress. Each variant owns all of its state.
+// The training carries its fixed training set inline: boxing it would allocate when a
+// training starts inside a tick.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug, Clone)]
+pub enum Activity {
+    /// Holding the reference.
+    Idle,
+    /// A shaped move.
+    Move(MoveActivity),
+    /// A trajectory.
+    Track(TrackActivity),
+    /// NN training.
+    Train(TrainActivity),
+    /// LFFC calibration.
+    Calibrate(CalibrateActivity),
+}
+
+impl Activity {
+    /// What it is.
+    pub fn kind(&self) -> ActivityKind {
+        match self {
+            Activity::Idle => ActivityKind::Idle,
+            Activity::Move(_) => ActivityKind::Moving,
+            Activity::Track(_) => ActivityKind::Tracking,
+            Activity::Train(_) => ActivityKind::Training,
+            Activity::Calibrate(_) => ActivityKind::Calibrating,
+        }
+    }
+
+    /// One tick (servo on, no fault).
+    pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
+        match self {
+            Activity::Idle => Step::follow(ctx.reference_um, ctx.target_um),
+            Activity::Move(a) => a.advance(ctx),
+            Activity::Track(a) => a.advance(ctx),
+            Activity::Train(a) => a.advance(ctx),
+            Activity::Calibrate(a) => a.advance(ctx),
+        }
+    }
+
+    /// Whether the reference of `axis` has come to rest (a move's profile is done; every
+    /// other activity counts as at rest, so that on-target is judged on the position alone).
+    pub fn at_rest(&self, axis: usize) -> bool {
+        match self {
+            Activity::Move(a) => a.at_rest(axis),
+            _ => true,
+        }
+    }
+
+    /// Ends the activity now.
+    pub fn abort(&self) -> Aborted {
+        match self {
+            Activity::Train(a) => a.abort(),
+            Activity::Idle | Activity::Move(_) | Activity::Track(_) | Activity::Calibrate(_) => {
+                Aborted {
+                    event: None,
+                    hold_position: false,
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,317 @@
+//! Commands to the stage ([`Command`]), their kinds ([`CommandKind`]), why one is refused
+//! ([`CommandError`]) and the one place that decides whether a command is admitted now
+//! ([`Stage::validate`]).
+//!
+//! # The rules, in the order they are checked
+//! 1. `Fault`, `Reset`, `Stop`, `Servo(false)` and `StopTraining` are always accepted: they
+//!    only make things safer.
+//! 2. A latched fault refuses everything else (`fault`).
+//! 3. **Busy** ([`busy`], the only place it is decided): while training or calibrating every
+//!    other command is `busy`; while a trajectory runs everything but `Servo(true)` is.
+//!    A move is never busy: a `Move` re-plans it, a `Drive` or an activity replaces it.
+//! 4. **No implicit servo**: `Move`, `Track`, `StartTraining` and `Calibrate` need the servo
+//!    on; with it off they are refused (`bad_request`) with a message that says to switch it
+//!    on (`pas-cli servo on`). Nothing switches the servo on but `Servo(true)`.
+//! 5. The parameters: `Move`/`Track` outside the workspace → `out_of_range`; non-finite
+//!    numbers → `bad_request`; `Drive` duties finite (`bad_request`) and in [0, 1]
+//!    (`out_of_range`); `Move`/`Track` in mode `open` → `bad_request` (no reference to
+//!    follow); `SetMode(lffc-nn | pi-nn)` with an untrained NN → `not_trained` (an untrained
+//!    NN outputs 0, so such a mode would silently be `lffc` / `pi-lffc`).
+
+use super::activity::ActivityKind;
+use super::report::FaultKind;
+use super::Stage;
+use crate::setpoint::{Trajectory, TrajectoryError};
+use crate::types::{Axes, Mode, AXES};
+
+/// A command to the stage. Plain data, no heap (weights go in by
+/// [`Stage::load_weights`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    /// Shaped move to an absolute target; `None` leaves that axis where it is.
+    Move {
+        /// Target per axis, µm.
+        target_um: Axes<Option<f64>>,
+    },
+    /// Open-loop duties (approached at `drive_ramp_duty_per_s`); ends any activity and
+    /// switches the servo off.
+    Drive {
+        /// Duty per axis, 0..1.
+        duty: Axes<f64>,
+    },
+    /// Controller mode of both axes.
+    SetMode(Mode),
+    /// Servo on (closed loop in the current mode, bumpless) or off (ends any activity, holds
+    /// the last duty).
+    Servo(bool),
+    /// Ends any activity in the tick it is applied (a training too) and holds the position.
+    Stop,
+    /// Clear a latched fault (the servo stays off).
+    Reset,
+    /// Run a trajectory; `TrackDone` reports its errors.
+    Track(Trajectory),
+    /// Train the NN on the given axes for at most `budget_s` seconds of tick time.
+    StartTraining {
+        /// Axes to train.
+        axes: Axes<bool>,
+        /// Time budget, s.
+        budget_s: f64,
+    },
+    /// End a training now (the weights learned so far stay); nothing else is stopped.
+    StopTraining,
+    /// Measure the LFFC boundary pairs on the plant.
+    Calibrate,
+    /// Fault reported by the caller (e.g. missed deadlines).
+    Fault(FaultKind),
+}
+
+/// What a command is, for the admission rules (also names [`Stage::load_weights`], which
+/// is not a [`Command`] because it carries the compensator).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum CommandKind {
+    /// [`Command::Move`].
+    Move,
+    /// [`Command::Drive`].
+    Drive,
+    /// [`Command::SetMode`].
+    SetMode,
+    /// `Servo(true)`.
+    ServoOn,
+    /// `Servo(false)`.
+    ServoOff,
+    /// [`Command::Stop`].
+    Stop,
+    /// [`Command::Reset`].
+    Reset,
+    /// [`Command::Track`].
+    Track,
+    /// [`Command::StartTraining`].
+    StartTraining,
+    /// [`Command::StopTraining`].
+    StopTraining,
+    /// [`Command::Calibrate`].
+    Calibrate,
+    /// [`Stage::load_weights`].
+    LoadWeights,
+    /// [`Command::Fault`].
+    Fault,
+}
+
+impl CommandKind {
+    /// Accepted in any state, faulted or busy: these only make things safer.
+    pub const fn always_accepted(self) -> bool {
+        matches!(
+            self,
+            CommandKind::Fault
+                | CommandKind::Reset
+                | CommandKind::Stop
+                | CommandKind::ServoOff
+                | CommandKind::StopTraining
+        )
+    }
+
+    /// Needs the servo on (there is no implicit servo on).
+    pub const fn needs_servo(self) -> bool {
+        matches!(
+            self,
+            CommandKind::Move
+                | CommandKind::Track
+                | CommandKind::StartTraining
+                | CommandKind::Calibrate
+        )
+    }
+}
+
+impl Command {
+    /// What the command is.
+    pub const fn kind(&self) -> CommandKind {
+        match self {
+            Command::Move { .. } => CommandKind::Move,
+            Command::Drive { .. } => CommandKind::Drive,
+            Command::SetMode(_) => CommandKind::SetMode,
+            Command::Servo(true) => CommandKind::ServoOn,
+            Command::Servo(false) => CommandKind::ServoOff,
+            Command::Stop => CommandKind::Stop,
+            Command::Reset => CommandKind::Reset,
+            Command::Track(_) => CommandKind::Track,
+            Command::StartTraining { .. } => CommandKind::StartTraining,
+            Command::StopTraining => CommandKind::StopTraining,
+            Command::Calibrate => CommandKind::Calibrate,
+            Command::Fault(_) => CommandKind::Fault,
+        }
+    }
+}
+
+/// Why a command was refused. [`CommandError::code`] gives the protocol's error code.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum CommandError {
+    /// A target outside the workspace (or a duty outside [0, 1]).
+    #[error("{0}")]
+    OutOfRange(&'static str),
+    /// A malformed parameter (non-finite number, nothing to do, wrong mode, servo off...).
+    #[error("{0}")]
+    BadRequest(&'static str),
+    /// The stage is busy (training, calibrating, tracking).
+    #[error("{0}")]
+    Busy(&'static str),
+    /// A fault is latched; `Reset` first.
+    #[error("fault latched ({0}); send reset first")]
+    Fault(FaultKind),
+    /// The NN is untrained.
+    #[error("{0}")]
+    NotTrained(&'static str),
+}
+
+impl CommandError {
+    /// The protocol's stable error code.
+    pub const fn code(&self) -> &'static str {
+        match self {
+            CommandError::OutOfRange(_) => "out_of_range",
+            CommandError::BadRequest(_) => "bad_request",
+            CommandError::Busy(_) => "busy",
+            CommandError::Fault(_) => "fault",
+            CommandError::NotTrained(_) => "not_trained",
+        }
+    }
+}
+
+/// The refusal of a motion command while the servo is off.
+pub const SERVO_OFF: CommandError = CommandError::BadRequest(
+    "the servo is off; switch it on first (pas-cli servo on, or the servo command)",
+);
+
+const OUT_OF_RANGE: [&str; AXES] = [
+    "x target is outside the workspace",
+    "y target is outside the workspace",
+];
+
+const MODE_OPEN: CommandError = CommandError::BadRequest(
+    "mode open has no reference to follow; set another mode first",
+);
+
+/// Whether `activity` keeps `cmd` from running now: the one place "busy" is decided. A new
+/// activity adds its arm here.
+pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
+    if cmd.always_accepted() {
+        return None;
+    }
+    match activity {
+        ActivityKind::Idle | ActivityKind::Moving => None,
+        ActivityKind::Tracking if cmd == CommandKind::ServoOn => None,
+        ActivityKind::Tracking => Some(CommandError::Busy(
+            "a trajectory is running; stop it first",
+        )),
+        ActivityKind::Training => Some(CommandError::Busy("training is running; stop it first")),
+        ActivityKind::Calibrating => Some(CommandError::Busy(
+            "calibration is running; stop it first",
+        )),
+    }
+}
+
+impl Stage {
+    /// Whether a command of this kind is admitted in the current state (rules 1–4 of the
+    /// [module docs](self)); the parameters are not looked at.
+    pub fn admit(&self, kind: CommandKind) -> Result<(), CommandError> {
+        if kind.always_accepted() {
+            return Ok(());
+        }
+        if let Some(f) = self.fault {
+            return Err(CommandError::Fault(f));
+        }
+        if let Some(e) = busy(self.activity.kind(), kind) {
+            return Err(e);
+        }
+        if kind.needs_servo() && !self.servo {
+            return Err(SERVO_OFF);
+        }
+        Ok(())
+    }
+
+    /// Checks a command without changing anything (the rules of the [module docs](self)).
+    pub fn validate(&self, cmd: &Command) -> Result<(), CommandError> {
+        self.admit(cmd.kind())?;
+        match cmd {
+            Command::Move { target_um } => {
+                if target_um.iter().all(|t| t.is_none()) {
+                    return Err(CommandError::BadRequest("move names no axis"));
+                }
+                if target_um.iter().flatten().any(|t| !t.is_finite()) {
+                    return Err(CommandError::BadRequest("move target is not finite"));
+                }
+                for (axis, t) in target_um.iter().enumerate() {
+                    if let Some(t) = t {
+                        if !self.cfg.workspace.contains(axis, *t) {
+                            return Err(CommandError::OutOfRange(OUT_OF_RANGE[axis]));
+                        }
+                    }
+                }
+                if self.mode == Mode::Open {
+                    return Err(MODE_OPEN);
+                }
+                Ok(())
+            }
+            Command::Drive { duty } => {
+                if duty.iter().any(|d| !d.is_finite()) {
+                    return Err(CommandError::BadRequest("drive duty is not finite"));
+                }
+                if duty.iter().any(|d| !(0.0..=1.0).contains(d)) {
+                    return Err(CommandError::OutOfRange("drive duty must be in [0, 1]"));
+                }
+                Ok(())
+            }
+            Command::SetMode(m) => {
+                if m.uses_nn() && !self.comp.is_trained() {
+                    return Err(CommandError::NotTrained(
+                        "the NN is untrained; train or load weights first",
+                    ));
+                }
+                Ok(())
+            }
+            Command::Track(traj) => {
+                if self.mode == Mode::Open {
+                    return Err(MODE_OPEN);
+                }
+                traj.validate(&self.cfg.workspace, self.cfg.encoder_max_speed_um_per_s)
+                    .map_err(|e| match e {
+                        TrajectoryError::OutOfRange { .. } => {
+                            CommandError::OutOfRange("trajectory leaves the workspace")
+                        }
+                        TrajectoryError::TooFast(_) => CommandError::OutOfRange(
+                            "trajectory is faster than half the encoder's maximum speed",
+                        ),
+                        TrajectoryError::Bad(_) => CommandError::BadRequest(
+                            "trajectory parameters must be finite, frequency and cycles > 0",
+                        ),
+                    })
+            }
+            Command::StartTraining { axes, budget_s } => {
+                if !(budget_s.is_finite() && *budget_s > 0.0) {
+                    return Err(CommandError::BadRequest(
+                        "training budget must be finite and > 0",
+                    ));
+                }
+                if !axes.iter().any(|&a| a) {
+                    return Err(CommandError::BadRequest("training names no axis"));
+                }
+                Ok(())
+            }
+            Command::Calibrate => {
+                let ws = &self.cfg.workspace;
+                for axis in 0..AXES {
+                    let l = self.ctrl[axis].lffc();
+                    if !(ws.contains(axis, l.b_min_um) && ws.contains(axis, l.b_max_um)) {
+                        return Err(CommandError::OutOfRange(
+                            "LFFC boundaries leave the workspace",
+                        ));
+                    }
+                }
+                Ok(())
+            }
+            Command::Servo(_)
+            | Command::Stop
+            | Command::Reset
+            | Command::StopTraining
+            | Command::Fault(_) => Ok(()),
+        }
+    }
+}

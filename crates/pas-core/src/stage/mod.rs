@@ -1,0 +1,585 @@
+//! The two-axis stage controller that the daemon's control thread and the experiments run.
+//!
+//! [`Stage`] owns what the control thread does between "read plant" and "write plant". It is
+//! plain data and math: no I/O, no clock (time comes in as `dt_s`), no allocation in
+//! [`Stage::tick`]. Its parts:
+//! - [`config`] — [`StageConfig`] and its typed validation error;
+//! - [`command`] — [`Command`], [`CommandError`] and the admission rules (busy is decided
+//!   there, in one place; nothing switches the servo on implicitly);
+//! - [`activity`] — what the stage is doing: exactly one [`Activity`] (idle, move, track,
+//!   train, calibrate), each a self-contained state machine in its own module;
+//! - [`report`] — faults, events, the per-tick [`Sample`] and the [`StageStatus`];
+//! - this module — the tick, the fault latch, the encoder check and the axis control.
+//!
+//! # Facts from the plant
+//! The plant backend owns its safe duty and its position resolution ([`PlantFacts`]); the
+//! stage takes them at construction. Faults and shutdown ramp to that safe duty; the encoder
+//! jump allowance and the default on-target tolerance are two counts of that resolution.
+//!
+//! # Tick
+//! 1. Check the measurement: a read failure (`None`), a non-finite value, or a jump faster
+//!    than `encoder_max_speed_um_per_s` (plus two counts for quantization and noise) latches a
+//!    [`FaultKind`].
+//! 2. Update the turning-value trackers with the valid position.
+//! 3. With the servo on and no fault, advance the activity: it sets the reference, the target
+//!    and optionally per-axis modes (training: `pi` / `lffc-nn`; calibration: `pi`).
+//! 4. NN feedforward (both axes, one call) when a mode uses it.
+//! 5. Per axis [`AxisController`]: LFFC + NN + PI, limiter. A mode switch engages the PI
+//!    bumplessly; a switch from closed loop to an open-loop feedforward mode blends the
+//!    duty over `mode_blend_s` (a raised cosine) instead of stepping it.
+//!
+//! # Stop
+//! `Stop` ends any activity in the tick it is applied — a training too — and holds: the
+//! reference stays where it is (a move or trajectory freezes), or, after a training whose
+//! axes may have run open loop, it becomes the measured position. `Servo(false)` ends the
+//! activity the same way and holds the last duty.
+//!
+//! # Faults and the safe state
+//! A fault switches the servo off, aborts the activity (training ends with `requested`)
+//! and then ramps the duty from its last value to the plant's safe duty at
+//! `safe_ramp_duty_per_s` (default 0.5 duty/s): the actuator is relieved without the violent
+//! jump a direct write of the safe duty would be (on the steep part of the hysteresis 0.1
+//! duty is ~20 µm, and a step rings the flexure). The fault stays latched, reported in every
+//! [`Sample`] and in [`StageStatus`], until `Reset`; after `Reset` the servo is still off, a
+//! ramp to the safe duty still under way goes on, and the duty then holds.
+//! [`Stage::enter_safe_state`] makes the same ramp at shutdown, without a fault.
+//!
+//! # Weights
+//! The compensator is fixed-size data: [`Stage::load_weights`] takes one by value (the old
+//! one is dropped, which frees nothing), [`Stage::compensator`] lends the one in use (a
+//! `clone` of it is a plain copy, no heap).
+//!
+//! # Default PI gains
+//! See [`crate::pi::PiConfig::default`].
+
+// Per-axis index loops read like the paper's per-DOF equations.
+#![allow(clippy::needless_range_loop)]
+
+pub mod activity;
+pub mod command;
+pub mod config;
+pub mod report;
+
+#[cfg(test)]
+mod tests;
+
+use crate::compensator::Compensator;
+use crate::controller::AxisController;
+use crate::lffc::LffcConfig;
+use crate::turning::TurningTracker;
+use crate::types::{Axes, Mode, AXES};
+use std::f64::consts::PI;
+
+pub use crate::setpoint::Trajectory;
+pub use activity::{
+    Activity, ActivityKind, CalibrateActivity, MoveActivity, TrackActivity, TrainActivity,
+};
+pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
+pub use config::{CalibrateConfig, ConfigError, StageConfig};
+pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick};
+
+use report::Events;
+
+/// What the stage takes from the plant backend, which owns these facts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PlantFacts {
+    /// Duty of the actuators' safe state (0 V on the driver): where faults and shutdown
+    /// ramp the output to.
+    pub safe_duty: f64,
+    /// Position resolution, µm per encoder count.
+    pub resolution_um: f64,
+}
+
+/// Effective per-axis control this tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum AxisMode {
+    /// Servo off (or faulted): hold / ramp the open-loop duty.
+    Hold,
+    /// Servo on in a mode.
+    Run(Mode),
+}
+
+/// The two-axis stage controller. See the [module docs](self).
+#[derive(Debug, Clone)]
+pub struct Stage {
+    cfg: StageConfig,
+    facts: PlantFacts,
+    on_target_tolerance_um: f64,
+    seed: u64,
+    trainings: u64,
+    mode: Mode,
+    servo: bool,
+    fault: Option<FaultKind>,
+    activity: Activity,
+    reference_um: Axes<f64>,
+    target_um: Axes<f64>,
+    position_um: Axes<f64>,
+    have_position: bool,
+    ctrl: Axes<AxisController>,
+    turning: Axes<TurningTracker>,
+    comp: Compensator,
+    /// Open-loop duty target (servo off) and where a fault ramps to.
+    open_target: Axes<f64>,
+    open_rate_duty_per_s: f64,
+    prev_mode: Axes<AxisMode>,
+    /// Raised-cosine blend per axis: (from duty, elapsed s), active while elapsed < blend.
+    blend: Axes<Option<(f64, f64)>>,
+    t_s: f64,
+    events: Events,
+}
+
+impl Stage {
+    /// A stage with the servo off, at `cfg.initial_duty` (ramping to the plant's safe duty
+    /// if `cfg.start_in_safe_state`). `seed` seeds the NN's initial weights and the training
+    /// pairs. `cfg` should have passed [`StageConfig::validate`].
+    pub fn new(cfg: &StageConfig, facts: PlantFacts, seed: u64) -> Stage {
+        let comp = Compensator::new(&cfg.nn, seed);
+        let mode = match cfg.mode {
+            Mode::LffcNn => Mode::Lffc,
+            Mode::PiNn => Mode::PiLffc,
+            m => m,
+        };
+        let safe = if facts.safe_duty.is_finite() {
+            facts.safe_duty.clamp(0.0, 1.0)
+        } else {
+            0.5
+        };
+        let facts = PlantFacts {
+            safe_duty: safe,
+            ..facts
+        };
+        let d0 = if cfg.initial_duty.is_finite() {
+            cfg.initial_duty.clamp(0.0, 1.0)
+        } else {
+            safe
+        };
+        let mk = |a: usize| AxisController::new(cfg.lffc[a], cfg.pi[a], cfg.limiter, d0);
+        let centre = |a: usize| 0.5 * (cfg.workspace.min_um[a] + cfg.workspace.max_um[a]);
+        Stage {
+            cfg: cfg.clone(),
+            facts,
+            on_target_tolerance_um: cfg
+                .on_target_tolerance_um
+                .unwrap_or(2.0 * facts.resolution_um),
+            seed,
+            trainings: 0,
+            mode,
+            servo: false,
+            fault: None,
+            activity: Activity::Idle,
+            reference_um: [centre(0), centre(1)],
+            target_um: [centre(0), centre(1)],
+            position_um: [0.0; AXES],
+            have_position: false,
+            ctrl: [mk(0), mk(1)],
+            turning: [TurningTracker::new(cfg.turning, 0.0); AXES],
+            comp,
+            open_target: [if cfg.start_in_safe_state { safe } else { d0 }; AXES],
+            open_rate_duty_per_s: cfg.safe_ramp_duty_per_s,
+            prev_mode: [AxisMode::Hold; AXES],
+            blend: [None; AXES],
+            t_s: 0.0,
+            events: Events::new(),
+        }
+    }
+
+    /// The configuration in use (the LFFC in it is the one from start; see
+    /// [`StageStatus::lffc`] for the one in use after a calibration).
+    pub fn config(&self) -> &StageConfig {
+        &self.cfg
+    }
+
+    /// The facts taken from the plant.
+    pub fn plant_facts(&self) -> PlantFacts {
+        self.facts
+    }
+
+    /// The compensator in use.
+    pub fn compensator(&self) -> &Compensator {
+        &self.comp
+    }
+
+    /// The activity in progress.
+    pub fn activity(&self) -> &Activity {
+        &self.activity
+    }
+
+    /// Uses `comp` from now on (admitted as [`CommandKind::LoadWeights`]: refused while
+    /// faulted, tracking, training or calibrating). The compensator in use is replaced by
+    /// value; nothing is allocated or freed.
+    pub fn load_weights(&mut self, comp: Compensator) -> Result<(), CommandError> {
+        self.admit(CommandKind::LoadWeights)?;
+        self.comp = comp;
+        Ok(())
+    }
+
+    /// Applies a command (checks it first with [`Stage::validate`]; a refused command changes
+    /// nothing).
+    pub fn apply(&mut self, cmd: Command) -> Result<(), CommandError> {
+        self.validate(&cmd)?;
+        match cmd {
+            Command::Move { target_um } => {
+                let m = MoveActivity::new(self.reference_um, target_um, &self.cfg.profile);
+                self.start(Activity::Move(m));
+            }
+            Command::Drive { duty } => {
+                self.abort_activity();
+                self.servo = false;
+                self.open_target = duty;
+                self.open_rate_duty_per_s = self.cfg.drive_ramp_duty_per_s;
+            }
+            Command::SetMode(m) => {
+                if m != self.mode {
+                    if m == Mode::Open && self.servo {
+                        // Open loop from a running servo holds the duty it ends with;
+                        // the open-loop target may be stale (a drive or the start ramp).
+                        for axis in 0..AXES {
+                            self.open_target[axis] = self.ctrl[axis].last_duty();
+                        }
+                    }
+                    self.mode = m;
+                    self.events.push(StageEvent::ModeChanged(m));
+                }
+            }
+            Command::Servo(true) => self.servo_on(),
+            Command::Servo(false) => {
+                self.abort_activity();
+                self.servo_off();
+            }
+            Command::Stop => self.abort_activity(),
+            Command::StopTraining => {
+                if self.activity.kind() == ActivityKind::Training {
+                    self.abort_activity();
+                }
+            }
+            Command::Reset => {
+                if self.fault.take().is_some() {
+                    self.have_position = false;
+                }
+            }
+            Command::Track(traj) => {
+                let t = TrackActivity::new(traj, self.reference_um, &self.cfg.profile);
+                self.start(Activity::Track(t));
+            }
+            Command::StartTraining { axes, budget_s } => {
+                self.trainings += 1;
+                let seed = self
+                    .seed
+                    .wrapping_add(self.trainings.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+                let t = TrainActivity::new(
+                    &self.cfg.train,
+                    &self.cfg.workspace,
+                    axes,
+                    budget_s,
+                    seed,
+                );
+                self.start(Activity::Train(t));
+            }
+            Command::Calibrate => {
+                let c = CalibrateActivity::new(self.lffc(), self.reference_um, &self.cfg.profile);
+                self.start(Activity::Calibrate(c));
+            }
+            Command::Fault(kind) => self.latch(kind),
+        }
+        Ok(())
+    }
+
+    /// Replaces the activity in progress (a move being replaced reports nothing).
+    fn start(&mut self, activity: Activity) {
+        self.abort_activity();
+        self.target_um = match &activity {
+            Activity::Move(m) => m.target_um(),
+            Activity::Track(t) => t.start_um(),
+            _ => self.reference_um,
+        };
+        self.activity = activity;
+    }
+
+    fn lffc(&self) -> Axes<LffcConfig> {
+        [self.ctrl[0].lffc(), self.ctrl[1].lffc()]
+    }
+
+    fn servo_on(&mut self) {
+        if self.servo {
+            return;
+        }
+        self.servo = true;
+        if self.have_position {
+            self.reference_um = self.position_um;
+        }
+        self.target_um = self.reference_um;
+        // The next tick sees a switch from Hold and engages bumplessly.
+        self.prev_mode = [AxisMode::Hold; AXES];
+    }
+
+    fn servo_off(&mut self) {
+        self.servo = false;
+        for axis in 0..AXES {
+            self.open_target[axis] = self.ctrl[axis].last_duty();
+        }
+    }
+
+    /// Ends the current activity now and holds (see [`Activity::abort`]).
+    fn abort_activity(&mut self) {
+        let aborted = self.activity.abort();
+        self.activity = Activity::Idle;
+        if let Some(e) = aborted.event {
+            self.events.push(e);
+        }
+        if aborted.hold_position && self.have_position {
+            for axis in 0..AXES {
+                let ws = &self.cfg.workspace;
+                self.reference_um[axis] =
+                    self.position_um[axis].clamp(ws.min_um[axis], ws.max_um[axis]);
+            }
+        }
+        self.target_um = self.reference_um;
+    }
+
+    fn latch(&mut self, kind: FaultKind) {
+        if self.fault.is_none() {
+            self.fault = Some(kind);
+            self.events.push(StageEvent::Fault(kind));
+        }
+        self.abort_activity();
+        self.ramp_to_safe_duty();
+    }
+
+    fn ramp_to_safe_duty(&mut self) {
+        self.servo = false;
+        self.open_target = [self.facts.safe_duty; AXES];
+        self.open_rate_duty_per_s = self.cfg.safe_ramp_duty_per_s;
+    }
+
+    /// Checks the measurement, latching a fault if it is unusable, and keeps the valid one.
+    fn check_encoder(&mut self, measured_um: Option<Axes<f64>>, dt_s: f64) {
+        match measured_um {
+            None => self.latch(FaultKind::EncoderRead),
+            Some(p) if p.iter().any(|v| !v.is_finite()) => self.latch(FaultKind::EncoderNonFinite),
+            Some(p) => {
+                if self.have_position {
+                    // Two counts of allowance for quantization and read noise.
+                    let max_step = self.cfg.encoder_max_speed_um_per_s * dt_s
+                        + 2.0 * self.facts.resolution_um;
+                    if (0..AXES).any(|a| (p[a] - self.position_um[a]).abs() > max_step) {
+                        self.latch(FaultKind::EncoderJump);
+                    }
+                } else {
+                    for (axis, t) in self.turning.iter_mut().enumerate() {
+                        t.reset(p[axis]);
+                    }
+                }
+                self.position_um = p;
+                self.have_position = true;
+            }
+        }
+    }
+
+    /// Advances the activity; sets the reference and returns the per-axis mode.
+    fn advance_activity(&mut self, dt_s: f64, turning_n: Axes<f64>) -> Axes<Mode> {
+        let lffc = self.lffc();
+        let duty = [self.ctrl[0].last_duty(), self.ctrl[1].last_duty()];
+        let mut ctx = activity::Ctx {
+            cfg: &self.cfg,
+            on_target_tolerance_um: self.on_target_tolerance_um,
+            dt_s,
+            position_um: self.position_um,
+            reference_um: self.reference_um,
+            target_um: self.target_um,
+            turning_n,
+            duty,
+            lffc,
+            comp: &mut self.comp,
+        };
+        let step = self.activity.advance(&mut ctx);
+        self.reference_um = step.reference_um;
+        self.target_um = step.target_um;
+        if let Some(e) = step.event {
+            self.events.push(e);
+        }
+        if let Some(l) = step.lffc {
+            for axis in 0..AXES {
+                self.ctrl[axis].set_lffc(l[axis]);
+            }
+        }
+        if let Some(e) = step.end {
+            self.events.push(e);
+            self.activity = Activity::Idle;
+        }
+        step.modes.unwrap_or([self.mode; AXES])
+    }
+
+    fn on_target(&self) -> Axes<bool> {
+        let mut on = [false; AXES];
+        for (axis, o) in on.iter_mut().enumerate() {
+            *o = self.servo
+                && self.fault.is_none()
+                && self.have_position
+                && (self.target_um[axis] - self.position_um[axis]).abs()
+                    <= self.on_target_tolerance_um
+                && self.activity.at_rest(axis);
+        }
+        on
+    }
+
+    /// One control tick: `measured_um` is `None` when the plant read failed; `dt_s` is the
+    /// tick period. Returns the duties to write and what happened.
+    pub fn tick(&mut self, measured_um: Option<Axes<f64>>, dt_s: f64) -> Tick {
+        let dt_s = if dt_s.is_finite() && dt_s > 0.0 {
+            dt_s
+        } else {
+            0.0
+        };
+        self.t_s += dt_s;
+        self.check_encoder(measured_um, dt_s);
+        if measured_um.is_some() && self.fault.is_none() {
+            for axis in 0..AXES {
+                self.turning[axis].update(self.position_um[axis]);
+            }
+        }
+        let ws = self.cfg.workspace;
+        let mut turning_n = [0.0; AXES];
+        for axis in 0..AXES {
+            turning_n[axis] = self.turning[axis].current_n(&ws, axis);
+        }
+
+        let closed = self.servo && self.fault.is_none();
+        let modes = if closed {
+            self.advance_activity(dt_s, turning_n)
+        } else {
+            [self.mode; AXES]
+        };
+
+        let mut nn = [0.0; AXES];
+        if closed && modes.iter().any(|m| m.uses_nn()) {
+            let mut ref_n = [0.0; AXES];
+            for axis in 0..AXES {
+                ref_n[axis] = ws.normalize(axis, self.reference_um[axis]);
+            }
+            nn = self.comp.output(ref_n, turning_n);
+        }
+
+        let mut sample = Sample {
+            t_s: self.t_s,
+            reference_um: self.reference_um,
+            position_um: self.position_um,
+            duty: [0.0; AXES],
+            lffc: [0.0; AXES],
+            nn: [0.0; AXES],
+            p: [0.0; AXES],
+            i: [0.0; AXES],
+            turning_um: [self.turning[0].current_um(), self.turning[1].current_um()],
+            mode: self.mode,
+            servo: self.servo,
+            training: self.activity.kind() == ActivityKind::Training,
+            fault: self.fault,
+        };
+        let mut non_finite = false;
+        for axis in 0..AXES {
+            let am = if closed && modes[axis] != Mode::Open {
+                AxisMode::Run(modes[axis])
+            } else {
+                AxisMode::Hold
+            };
+            let u = self.control_axis(axis, am, nn[axis], dt_s);
+            non_finite |= u.non_finite;
+            let b = u.breakdown;
+            sample.duty[axis] = b.total;
+            sample.lffc[axis] = b.lffc;
+            sample.nn[axis] = b.nn;
+            sample.p[axis] = b.p;
+            sample.i[axis] = b.i;
+        }
+        if non_finite {
+            self.latch(FaultKind::OutputNonFinite);
+            sample.servo = false;
+            sample.fault = self.fault;
+        }
+        Tick {
+            duty: sample.duty,
+            sample,
+            event: self.events.pop(),
+        }
+    }
+
+    /// One axis's controller update in the effective mode `am` (engaging bumplessly or
+    /// blending on a mode switch).
+    fn control_axis(
+        &mut self,
+        axis: usize,
+        am: AxisMode,
+        nn: f64,
+        dt_s: f64,
+    ) -> crate::controller::Update {
+        let (r, p) = (self.reference_um[axis], self.position_um[axis]);
+        if am != self.prev_mode[axis] {
+            if let AxisMode::Run(m) = am {
+                if m.uses_pi() {
+                    self.ctrl[axis].engage(m, r, p, nn);
+                    self.blend[axis] = None;
+                } else if self.cfg.mode_blend_s > 0.0 {
+                    self.blend[axis] = Some((self.ctrl[axis].last_duty(), 0.0));
+                }
+            } else {
+                self.blend[axis] = None;
+            }
+            self.prev_mode[axis] = am;
+        }
+        match am {
+            AxisMode::Run(m) => match self.blend[axis] {
+                // Open-loop modes only (engaging a PI mode clears the blend): blend from the
+                // duty held before to the feedforward.
+                Some((from, t)) => {
+                    let t = t + dt_s;
+                    let s = 0.5 * (1.0 - (PI * (t / self.cfg.mode_blend_s).min(1.0)).cos());
+                    let (lffc, nn_term) = self.ctrl[axis].feedforward(m, r, nn);
+                    let mut u = self.ctrl[axis].hold(from + s * (lffc + nn_term - from), dt_s);
+                    u.breakdown.lffc = lffc;
+                    u.breakdown.nn = nn_term;
+                    self.blend[axis] = (t < self.cfg.mode_blend_s).then_some((from, t));
+                    u
+                }
+                None => self.ctrl[axis].update(m, r, p, nn, dt_s),
+            },
+            AxisMode::Hold => {
+                let last = self.ctrl[axis].last_duty();
+                let step = self.open_rate_duty_per_s * dt_s;
+                let d = last + (self.open_target[axis] - last).clamp(-step, step);
+                self.ctrl[axis].hold(d, dt_s)
+            }
+        }
+    }
+
+    /// Begins an orderly shutdown: ends any activity, switches the servo off and ramps the
+    /// duty to the plant's safe duty at `safe_ramp_duty_per_s`, exactly as a fault does but
+    /// without latching one. Keep ticking until [`Stage::at_safe_duty`]; the daemon does this
+    /// on SIGTERM so that stopping does not step the actuator voltage (a step on the steep
+    /// part of the hysteresis moves the stage by many µm and rings the flexure).
+    pub fn enter_safe_state(&mut self) {
+        self.abort_activity();
+        self.ramp_to_safe_duty();
+    }
+
+    /// Whether both axes' last duty is at the plant's safe duty (within 1e-9).
+    pub fn at_safe_duty(&self) -> bool {
+        (0..AXES).all(|a| (self.ctrl[a].last_duty() - self.facts.safe_duty).abs() <= 1e-9)
+    }
+
+    /// A snapshot of the stage state.
+    pub fn status(&self) -> StageStatus {
+        StageStatus {
+            position_um: self.position_um,
+            reference_um: self.reference_um,
+            target_um: self.target_um,
+            duty: [self.ctrl[0].last_duty(), self.ctrl[1].last_duty()],
+            mode: self.mode,
+            servo: self.servo,
+            fault: self.fault,
+            on_target: self.on_target(),
+            trained: self.comp.is_trained(),
+            activity: self.activity.kind(),
+            turning_um: [self.turning[0].current_um(), self.turning[1].current_um()],
+            lffc: self.lffc(),
+        }
+    }
+}

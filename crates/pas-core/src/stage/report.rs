@@ -1,0 +1,196 @@
+//! What the stage reports: latched faults ([`FaultKind`]), events ([`StageEvent`]), the
+//! per-tick record ([`Sample`], [`Tick`]), the state snapshot ([`StageStatus`]) and the small
+//! fixed-capacity event queue the tick drains.
+
+use super::activity::ActivityKind;
+use crate::lffc::LffcConfig;
+use crate::train::{TrainProgress, TrainStopReason};
+use crate::types::{Axes, Mode};
+use serde::{Deserialize, Serialize};
+
+/// A latched fault.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FaultKind {
+    /// The plant could not read the encoders.
+    EncoderRead,
+    /// An encoder reported a non-finite position.
+    EncoderNonFinite,
+    /// An encoder jumped faster than `encoder_max_speed_um_per_s`.
+    EncoderJump,
+    /// The controller computed a non-finite duty.
+    OutputNonFinite,
+    /// The control loop missed too many deadlines.
+    MissedDeadlines,
+    /// Writing the duties failed.
+    PlantWrite,
+}
+
+impl FaultKind {
+    /// Stable name (as serialized).
+    pub const fn as_str(self) -> &'static str {
+        match self {
+            FaultKind::EncoderRead => "encoder_read",
+            FaultKind::EncoderNonFinite => "encoder_non_finite",
+            FaultKind::EncoderJump => "encoder_jump",
+            FaultKind::OutputNonFinite => "output_non_finite",
+            FaultKind::MissedDeadlines => "missed_deadlines",
+            FaultKind::PlantWrite => "plant_write",
+        }
+    }
+}
+
+impl std::fmt::Display for FaultKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Something that happened in a tick.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StageEvent {
+    /// All axes of the last `Move` are on target (for `settle_hold_s`).
+    MoveSettled,
+    /// A trajectory finished (errors over its measured window).
+    TrackDone {
+        /// Max |ref − act| per axis, µm.
+        max_error_um: Axes<f64>,
+        /// RMS of ref − act per axis, µm.
+        rms_error_um: Axes<f64>,
+    },
+    /// An SSE report of the training (eqs 18–19).
+    TrainProgress(TrainProgress),
+    /// Training ended.
+    TrainDone {
+        /// Why.
+        reason: TrainStopReason,
+        /// The last reported SSE per axis.
+        sse: Axes<f64>,
+    },
+    /// Calibration finished; the LFFC was updated if `applied`.
+    CalibrationDone {
+        /// The measured boundary pairs.
+        lffc: Axes<LffcConfig>,
+        /// Whether the measurement was used: every boundary held within
+        /// `calibrate.reach_tolerance_um` and both lines valid. Otherwise the LFFC in use
+        /// stays.
+        applied: bool,
+        /// Largest |reference − position| while averaging at the boundaries, per axis, µm.
+        max_error_um: Axes<f64>,
+    },
+    /// A fault was latched.
+    Fault(FaultKind),
+    /// The mode changed.
+    ModeChanged(Mode),
+}
+
+/// The per-tick recording record. Field names are a contract with the recorder and the plot.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Sample {
+    /// Stage time, s (sum of the `dt_s` of all ticks).
+    pub t_s: f64,
+    /// Reference per axis, µm.
+    pub reference_um: Axes<f64>,
+    /// Measured position per axis, µm (the last valid one after a read failure).
+    pub position_um: Axes<f64>,
+    /// Duty written per axis.
+    pub duty: Axes<f64>,
+    /// LFFC term per axis.
+    pub lffc: Axes<f64>,
+    /// NN term per axis.
+    pub nn: Axes<f64>,
+    /// P term per axis.
+    pub p: Axes<f64>,
+    /// I term per axis.
+    pub i: Axes<f64>,
+    /// Current turning value per axis, µm.
+    pub turning_um: Axes<f64>,
+    /// Mode selected by the user.
+    pub mode: Mode,
+    /// Servo on.
+    pub servo: bool,
+    /// Training running.
+    pub training: bool,
+    /// Latched fault, if any.
+    pub fault: Option<FaultKind>,
+}
+
+/// What one tick produced.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tick {
+    /// Duties to write, finite and in [0, 1].
+    pub duty: Axes<f64>,
+    /// The recording record.
+    pub sample: Sample,
+    /// An event, if one happened (several in one tick come out on consecutive ticks).
+    pub event: Option<StageEvent>,
+}
+
+/// A snapshot of the stage state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StageStatus {
+    /// Last measured position, µm.
+    pub position_um: Axes<f64>,
+    /// Reference, µm.
+    pub reference_um: Axes<f64>,
+    /// Final target of the current move (the reference when holding), µm.
+    pub target_um: Axes<f64>,
+    /// Last duty written.
+    pub duty: Axes<f64>,
+    /// Mode selected by the user.
+    pub mode: Mode,
+    /// Servo on.
+    pub servo: bool,
+    /// Latched fault.
+    pub fault: Option<FaultKind>,
+    /// Servo on, motion finished and |target − act| within tolerance, per axis.
+    pub on_target: Axes<bool>,
+    /// The NN compensator is trained.
+    pub trained: bool,
+    /// What the stage is doing.
+    pub activity: ActivityKind,
+    /// Turning value per axis, µm.
+    pub turning_um: Axes<f64>,
+    /// LFFC in use per axis.
+    pub lffc: Axes<LffcConfig>,
+}
+
+/// Small fixed-capacity event queue (no heap).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Events {
+    buf: [Option<StageEvent>; 8],
+    head: usize,
+    len: usize,
+}
+
+impl Events {
+    pub(crate) fn new() -> Events {
+        Events {
+            buf: [None; 8],
+            head: 0,
+            len: 0,
+        }
+    }
+
+    pub(crate) fn push(&mut self, e: StageEvent) {
+        if self.len == self.buf.len() {
+            // Full: drop the oldest (events are also reflected in the status).
+            self.head = (self.head + 1) % self.buf.len();
+            self.len -= 1;
+        }
+        let idx = (self.head + self.len) % self.buf.len();
+        self.buf[idx] = Some(e);
+        self.len += 1;
+    }
+
+    pub(crate) fn pop(&mut self) -> Option<StageEvent> {
+        if self.len == 0 {
+            return None;
+        }
+        let e = self.buf[self.head].take();
+        self.head = (self.head + 1) % self.buf.len();
+        self.len -= 1;
+        e
+    }
+}

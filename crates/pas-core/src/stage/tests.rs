@@ -1,0 +1,737 @@
+//! The stage's own tests: commands, faults, modes and activities driven through
+//! [`Stage::tick`] against a small test plant.
+
+use super::*;
+use crate::compensator::NnConfig;
+use crate::pi::PiConfig;
+use crate::train::TrainStopReason;
+
+/// The facts of the test plant.
+const FACTS: PlantFacts = PlantFacts {
+    safe_duty: 0.5,
+    resolution_um: 0.061,
+};
+
+const DT: f64 = 1e-4;
+
+/// A test plant per axis: position relaxes to `gain · duty` with a 1 ms lag, plus a
+/// monotone nonlinearity so that LFFC alone is not exact.
+#[derive(Clone, Copy)]
+struct TestPlant {
+    position_um: Axes<f64>,
+}
+
+impl TestPlant {
+    fn new() -> TestPlant {
+        TestPlant {
+            position_um: [0.0; AXES],
+        }
+    }
+    fn static_um(duty: f64) -> f64 {
+        30.0 * duty * duty
+    }
+    fn step(&mut self, duty: Axes<f64>) {
+        for a in 0..AXES {
+            let target = Self::static_um(duty[a]);
+            self.position_um[a] += (target - self.position_um[a]) * DT / 1e-3;
+        }
+    }
+}
+
+fn cfg() -> StageConfig {
+    StageConfig {
+        pi: [PiConfig {
+            kp_duty_per_um: 0.005,
+            ti_s: 0.004,
+        }; AXES],
+        ..StageConfig::default()
+    }
+}
+
+/// Runs `n` ticks, returning the events seen.
+fn run(stage: &mut Stage, plant: &mut TestPlant, n: usize, events: &mut Vec<StageEvent>) {
+    for _ in 0..n {
+        let t = stage.tick(Some(plant.position_um), DT);
+        for d in t.duty {
+            assert!(d.is_finite() && (0.0..=1.0).contains(&d));
+        }
+        if let Some(e) = t.event {
+            events.push(e);
+        }
+        plant.step(t.duty);
+    }
+}
+
+fn started() -> (Stage, TestPlant) {
+    let mut s = Stage::new(&cfg(), FACTS, 1);
+    let mut p = TestPlant::new();
+    run(&mut s, &mut p, 10, &mut Vec::new());
+    (s, p)
+}
+
+/// Started, with the servo switched on.
+fn servoed() -> (Stage, TestPlant) {
+    let (mut s, mut p) = started();
+    s.apply(Command::Servo(true)).unwrap();
+    run(&mut s, &mut p, 1, &mut Vec::new());
+    (s, p)
+}
+
+#[test]
+fn out_of_range_and_nan_moves_are_refused_and_nothing_moves() {
+    let (mut s, mut p) = servoed();
+    let before = s.status();
+    let e = s
+        .apply(Command::Move {
+            target_um: [Some(30.0), Some(5.0)],
+        })
+        .unwrap_err();
+    assert_eq!(e.code(), "out_of_range");
+    let e = s
+        .apply(Command::Move {
+            target_um: [Some(f64::NAN), None],
+        })
+        .unwrap_err();
+    assert_eq!(e.code(), "bad_request");
+    let e = s.apply(Command::Drive { duty: [0.5, 1.5] }).unwrap_err();
+    assert_eq!(e.code(), "out_of_range");
+    let e = s
+        .apply(Command::Drive {
+            duty: [f64::INFINITY, 0.5],
+        })
+        .unwrap_err();
+    assert_eq!(e.code(), "bad_request");
+    run(&mut s, &mut p, 100, &mut Vec::new());
+    let after = s.status();
+    assert_eq!(before.servo, after.servo);
+    assert_eq!(after.activity, ActivityKind::Idle);
+    // Same duty as a twin stage that got no command (both hold with the servo).
+    let (mut twin, mut tp) = servoed();
+    run(&mut twin, &mut tp, 100, &mut Vec::new());
+    assert_eq!(twin.status().duty, after.duty);
+    assert_eq!(twin.status().reference_um, after.reference_um);
+}
+
+#[test]
+fn start_ramps_gently_to_the_safe_duty() {
+    let mut s = Stage::new(&cfg(), FACTS, 1);
+    let mut p = TestPlant::new();
+    let mut last = 0.0;
+    for _ in 0..20_000 {
+        let t = s.tick(Some(p.position_um), DT);
+        assert!(t.duty[0] - last <= cfg().safe_ramp_duty_per_s * DT + 1e-12);
+        last = t.duty[0];
+        p.step(t.duty);
+    }
+    assert_eq!(s.status().duty, [FACTS.safe_duty; AXES]);
+    assert!(!s.status().servo);
+    let held = StageConfig {
+        start_in_safe_state: false,
+        ..cfg()
+    };
+    let mut s = Stage::new(&held, FACTS, 1);
+    s.tick(Some([0.0; AXES]), DT);
+    assert_eq!(s.status().duty, [0.0; AXES]);
+}
+
+#[test]
+fn nn_modes_need_a_trained_compensator() {
+    let (mut s, _) = started();
+    let e = s.apply(Command::SetMode(Mode::PiNn)).unwrap_err();
+    assert_eq!(e.code(), "not_trained");
+    assert_eq!(s.status().mode, Mode::PiLffc);
+    assert!(s.apply(Command::SetMode(Mode::Pi)).is_ok());
+}
+
+#[test]
+fn move_reaches_target_and_settles_in_every_pi_mode() {
+    for mode in [Mode::Pi, Mode::PiLffc] {
+        let (mut s, mut p) = servoed();
+        s.apply(Command::SetMode(mode)).unwrap();
+        s.apply(Command::Move {
+            target_um: [Some(10.0), Some(5.0)],
+        })
+        .unwrap();
+        assert!(s.status().servo);
+        let mut ev = Vec::new();
+        run(&mut s, &mut p, 20_000, &mut ev);
+        assert!(ev.contains(&StageEvent::MoveSettled), "{mode}: {ev:?}");
+        let st = s.status();
+        assert!((st.position_um[0] - 10.0).abs() < 0.05, "{mode} {st:?}");
+        assert!((st.position_um[1] - 5.0).abs() < 0.05, "{mode} {st:?}");
+        assert_eq!(st.on_target, [true, true]);
+        assert_eq!(st.activity, ActivityKind::Idle);
+    }
+}
+
+#[test]
+fn stop_freezes_a_move_and_servo_off_ends_training() {
+    let (mut s, mut p) = servoed();
+    s.apply(Command::Move {
+        target_um: [Some(15.0), None],
+    })
+    .unwrap();
+    run(&mut s, &mut p, 1_500, &mut Vec::new());
+    let mid = s.status().reference_um[0];
+    assert!(mid > 1.0 && mid < 15.0, "{mid}");
+    s.apply(Command::Stop).unwrap();
+    run(&mut s, &mut p, 5_000, &mut Vec::new());
+    let st = s.status();
+    assert_eq!(st.activity, ActivityKind::Idle);
+    assert_eq!(st.reference_um[0], mid);
+    assert!((st.position_um[0] - mid).abs() < 0.1);
+
+    s.apply(Command::StartTraining {
+        axes: [true, false],
+        budget_s: 10.0,
+    })
+    .unwrap();
+    run(&mut s, &mut p, 100, &mut Vec::new());
+    s.apply(Command::Servo(false)).unwrap();
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 10, &mut ev);
+    assert!(matches!(
+        ev.as_slice(),
+        [StageEvent::TrainDone {
+            reason: TrainStopReason::Requested,
+            ..
+        }]
+    ));
+    let st = s.status();
+    assert!(st.activity == ActivityKind::Idle && !st.servo);
+}
+
+#[test]
+fn servo_on_is_bumpless() {
+    let (mut s, mut p) = started();
+    s.apply(Command::Drive { duty: [0.6, 0.4] }).unwrap();
+    run(&mut s, &mut p, 5_000, &mut Vec::new());
+    assert_eq!(s.status().duty, [0.6, 0.4]);
+    s.apply(Command::Servo(true)).unwrap();
+    let t = s.tick(Some(p.position_um), DT);
+    for a in 0..AXES {
+        assert!((t.duty[a] - s.status().duty[a]).abs() < 1e-3);
+        assert!((t.duty[a] - [0.6, 0.4][a]).abs() < 2e-3, "{:?}", t.duty);
+    }
+}
+
+/// Regression: switching to mode `open` with the servo on used to ramp the duty to the
+/// stale open-loop target (the safe duty from start), moving the stage.
+#[test]
+fn mode_open_holds_the_last_duty() {
+    let (mut s, mut p) = servoed();
+    s.apply(Command::Move {
+        target_um: [Some(15.0), Some(4.0)],
+    })
+    .unwrap();
+    run(&mut s, &mut p, 20_000, &mut Vec::new());
+    let held = s.status().duty;
+    assert!((held[0] - 0.5).abs() > 0.1, "{held:?}");
+    s.apply(Command::SetMode(Mode::Open)).unwrap();
+    run(&mut s, &mut p, 5_000, &mut Vec::new());
+    for a in 0..AXES {
+        assert!(
+            (s.status().duty[a] - held[a]).abs() < 1e-9,
+            "{:?}",
+            s.status()
+        );
+    }
+}
+
+#[test]
+fn drive_ramps_instead_of_stepping() {
+    let (mut s, mut p) = started();
+    let before = s.status().duty;
+    s.apply(Command::Drive { duty: [1.0, 0.0] }).unwrap();
+    let t = s.tick(Some(p.position_um), DT);
+    assert!(t.duty[0] - before[0] <= cfg().drive_ramp_duty_per_s * DT + 1e-12);
+    assert!(t.duty[0] > before[0]);
+    run(&mut s, &mut p, 6_000, &mut Vec::new());
+    assert_eq!(s.status().duty, [1.0, 0.0]);
+}
+
+fn expect_fault(
+    s: &mut Stage,
+    p: &mut TestPlant,
+    measured: Option<Axes<f64>>,
+    kind: FaultKind,
+) {
+    s.apply(Command::Servo(true)).unwrap();
+    s.apply(Command::Move {
+        target_um: [Some(12.0), Some(12.0)],
+    })
+    .unwrap();
+    run(s, p, 3_000, &mut Vec::new());
+    let duty_before = s.status().duty;
+    let t = s.tick(measured, DT);
+    assert_eq!(t.sample.fault, Some(kind));
+    assert!(!t.sample.servo);
+    // No violent jump: at most one ramp step towards the safe duty.
+    let step = cfg().safe_ramp_duty_per_s * DT + 1e-12;
+    for a in 0..AXES {
+        assert!((t.duty[a] - duty_before[a]).abs() <= step);
+    }
+    let mut ev = vec![t.event.unwrap()];
+    run(s, p, 100, &mut ev);
+    assert!(ev.contains(&StageEvent::Fault(kind)), "{ev:?}");
+    // Latched: motion refused until reset; the duty keeps ramping to the safe duty.
+    let e = s
+        .apply(Command::Move {
+            target_um: [Some(5.0), None],
+        })
+        .unwrap_err();
+    assert_eq!(e.code(), "fault");
+    assert_eq!(s.apply(Command::Servo(true)).unwrap_err().code(), "fault");
+    run(s, p, 20_000, &mut Vec::new());
+    assert_eq!(s.status().duty, [FACTS.safe_duty; AXES]);
+    assert_eq!(s.status().fault, Some(kind));
+    s.apply(Command::Reset).unwrap();
+    run(s, p, 10, &mut Vec::new());
+    assert_eq!(s.status().fault, None);
+    assert!(!s.status().servo);
+    // Regression (no implicit servo): a move after the reset used to switch the servo on and
+    // start moving at once. It is refused until the servo is switched on.
+    let e = s
+        .apply(Command::Move {
+            target_um: [Some(5.0), None],
+        })
+        .unwrap_err();
+    assert_eq!(e, SERVO_OFF);
+    assert!(!s.status().servo);
+    s.apply(Command::Servo(true)).unwrap();
+    s.apply(Command::Move {
+        target_um: [Some(5.0), None],
+    })
+    .unwrap();
+}
+
+#[test]
+fn encoder_faults_latch_until_reset() {
+    let (mut s, mut p) = started();
+    expect_fault(&mut s, &mut p, None, FaultKind::EncoderRead);
+    let (mut s, mut p) = started();
+    expect_fault(
+        &mut s,
+        &mut p,
+        Some([f64::NAN, 1.0]),
+        FaultKind::EncoderNonFinite,
+    );
+    let (mut s, mut p) = started();
+    let mut far = p.position_um;
+    far[1] += 2.0; // 2 µm in 0.1 ms = 20 mm/s > 6.1 mm/s
+    expect_fault(&mut s, &mut p, Some(far), FaultKind::EncoderJump);
+}
+
+#[test]
+fn a_legal_fast_motion_is_no_jump() {
+    let (mut s, p) = started();
+    let mut pos = p.position_um;
+    for _ in 0..100 {
+        pos[0] += 0.5; // 5 mm/s
+        s.tick(Some(pos), DT);
+    }
+    assert_eq!(s.status().fault, None);
+}
+
+#[test]
+fn daemon_faults_latch() {
+    let (mut s, mut p) = started();
+    s.apply(Command::Fault(FaultKind::MissedDeadlines)).unwrap();
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 10, &mut ev);
+    assert_eq!(ev, vec![StageEvent::Fault(FaultKind::MissedDeadlines)]);
+    assert_eq!(s.status().fault, Some(FaultKind::MissedDeadlines));
+}
+
+#[test]
+fn circle_track_reports_errors() {
+    let (mut s, mut p) = servoed();
+    let traj = Trajectory::Circle {
+        radius_um: 5.0,
+        freq_hz: 2.0,
+        center_um: [9.0, 9.0],
+        cycles: 1.0,
+    };
+    s.apply(Command::Track(traj)).unwrap();
+    assert_eq!(
+        s.apply(Command::Move {
+            target_um: [Some(5.0), None]
+        })
+        .unwrap_err()
+        .code(),
+        "busy"
+    );
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 40_000, &mut ev);
+    let done = ev
+        .iter()
+        .find_map(|e| match e {
+            StageEvent::TrackDone {
+                max_error_um,
+                rms_error_um,
+            } => Some((*max_error_um, *rms_error_um)),
+            _ => None,
+        })
+        .expect("TrackDone");
+    for a in 0..AXES {
+        assert!(done.0[a] > 0.0 && done.0[a] < 2.0, "{done:?}");
+        assert!(done.1[a] > 0.0 && done.1[a] <= done.0[a]);
+    }
+    let bad = Trajectory::Circle {
+        radius_um: 9.0,
+        freq_hz: 2.0,
+        center_um: [9.0, 9.0],
+        cycles: 1.0,
+    };
+    assert_eq!(
+        s.apply(Command::Track(bad)).unwrap_err().code(),
+        "out_of_range"
+    );
+}
+
+#[test]
+fn calibration_measures_the_plant() {
+    let (mut s, mut p) = servoed();
+    s.apply(Command::Calibrate).unwrap();
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 60_000, &mut ev);
+    let lffc = ev
+        .iter()
+        .find_map(|e| match e {
+            StageEvent::CalibrationDone { lffc, applied, .. } => {
+                assert!(*applied);
+                Some(*lffc)
+            }
+            _ => None,
+        })
+        .expect("CalibrationDone");
+    for l in lffc {
+        // The test plant: duty = sqrt(pos / 30).
+        assert!(
+            (l.dv_min - (l.b_min_um / 30.0).sqrt()).abs() < 2e-3,
+            "{l:?}"
+        );
+        assert!(
+            (l.dv_max - (l.b_max_um / 30.0).sqrt()).abs() < 2e-3,
+            "{l:?}"
+        );
+    }
+    assert_eq!(s.status().lffc, lffc);
+}
+
+#[test]
+fn calibration_that_cannot_reach_a_boundary_is_not_applied() {
+    let (mut s, mut p) = servoed();
+    let before = s.status().lffc;
+    s.apply(Command::Calibrate).unwrap();
+    let mut done = None;
+    for _ in 0..60_000 {
+        let t = s.tick(Some(p.position_um), DT);
+        if let Some(StageEvent::CalibrationDone {
+            applied,
+            max_error_um,
+            ..
+        }) = t.event
+        {
+            done = Some((applied, max_error_um));
+        }
+        p.step(t.duty);
+        // X's stroke ends at 12 µm: the upper boundary (16 µm) cannot be held.
+        p.position_um[0] = p.position_um[0].min(12.0);
+    }
+    let (applied, max_error_um) = done.expect("CalibrationDone");
+    assert!(!applied);
+    assert!(max_error_um[0] > 3.0, "{max_error_um:?}");
+    assert!(max_error_um[1] < 0.5, "{max_error_um:?}");
+    assert_eq!(s.status().lffc, before, "the LFFC in use stays");
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+}
+
+#[test]
+fn training_runs_reports_and_stops() {
+    let mut c = cfg();
+    c.train.sse_window = 20;
+    c.train.plateau_stop = false;
+    let mut s = Stage::new(&c, FACTS, 3);
+    let mut p = TestPlant::new();
+    run(&mut s, &mut p, 10, &mut Vec::new());
+    s.apply(Command::Servo(true)).unwrap();
+    s.apply(Command::StartTraining {
+        axes: [true, true],
+        budget_s: 100.0,
+    })
+    .unwrap();
+    assert_eq!(s.status().activity, ActivityKind::Training);
+    assert_eq!(s.apply(Command::Calibrate).unwrap_err().code(), "busy");
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 30_000, &mut ev);
+    assert!(
+        ev.iter().any(|e| matches!(e, StageEvent::TrainProgress(_))),
+        "{ev:?}"
+    );
+    s.apply(Command::StopTraining).unwrap();
+    run(&mut s, &mut p, 10, &mut ev);
+    assert!(ev.iter().any(|e| matches!(
+        e,
+        StageEvent::TrainDone {
+            reason: TrainStopReason::Requested,
+            ..
+        }
+    )));
+    let st = s.status();
+    assert!(st.activity == ActivityKind::Idle && st.trained && st.servo);
+    s.apply(Command::SetMode(Mode::PiNn)).unwrap();
+}
+
+#[test]
+fn weights_are_loaded_by_value_and_refused_while_busy() {
+    let (mut s, mut p) = servoed();
+    let fresh = Compensator::new(&NnConfig::default(), 99);
+    s.load_weights(fresh.clone()).unwrap();
+    assert_eq!(*s.compensator(), fresh);
+    // A snapshot is a plain copy.
+    let snap = s.compensator().clone();
+    assert_eq!(snap, fresh);
+    s.apply(Command::Track(Trajectory::Circle {
+        radius_um: 2.0,
+        freq_hz: 2.0,
+        center_um: [9.0, 9.0],
+        cycles: 1.0,
+    }))
+    .unwrap();
+    run(&mut s, &mut p, 10, &mut Vec::new());
+    let other = Compensator::new(&NnConfig::default(), 5);
+    assert_eq!(s.load_weights(other).unwrap_err().code(), "busy");
+    assert_eq!(*s.compensator(), fresh, "the weights in use stay");
+    s.apply(Command::Fault(FaultKind::MissedDeadlines)).unwrap();
+    let other = Compensator::new(&NnConfig::default(), 5);
+    assert_eq!(s.load_weights(other).unwrap_err().code(), "fault");
+}
+
+#[test]
+fn config_is_strict_and_defaulted() {
+    let c: StageConfig = serde_json::from_str("{}").unwrap();
+    assert_eq!(c, StageConfig::default());
+    assert!(c.validate().is_ok());
+    assert!(serde_json::from_str::<StageConfig>(r#"{"safe_duty_typo": 0.5}"#).is_err());
+    let c = StageConfig {
+        initial_duty: 1.5,
+        ..StageConfig::default()
+    };
+    assert_eq!(
+        c.validate(),
+        Err(ConfigError::Range {
+            field: "initial_duty",
+            domain: "in [0, 1]",
+            value: 1.5
+        })
+    );
+    // The safe duty is the plant's, not the stage's.
+    assert!(serde_json::from_str::<StageConfig>(r#"{"safe_duty": 0.5}"#).is_err());
+}
+
+#[test]
+fn sample_serializes_with_the_contract_names() {
+    let (mut s, p) = started();
+    let t = s.tick(Some(p.position_um), DT);
+    let v = serde_json::to_value(t.sample).unwrap();
+    for k in [
+        "t_s",
+        "reference_um",
+        "position_um",
+        "duty",
+        "lffc",
+        "nn",
+        "p",
+        "i",
+        "turning_um",
+        "mode",
+        "servo",
+        "training",
+        "fault",
+    ] {
+        assert!(v.get(k).is_some(), "{k}");
+    }
+    assert_eq!(v["mode"], "pi-lffc");
+    assert!(v["fault"].is_null());
+}
+
+/// Regression (no implicit servo): `Move`, `Track`, `Calibrate` and `StartTraining` used to
+/// switch the servo on. With the servo off they are refused, saying how to switch it on,
+/// and nothing changes.
+#[test]
+fn motion_commands_need_the_servo_on() {
+    let (mut s, mut p) = started();
+    let before = s.status();
+    let circle = Trajectory::Circle {
+        radius_um: 2.0,
+        freq_hz: 2.0,
+        center_um: [9.0, 9.0],
+        cycles: 1.0,
+    };
+    for cmd in [
+        Command::Move {
+            target_um: [Some(8.0), Some(8.0)],
+        },
+        Command::Track(circle),
+        Command::Calibrate,
+        Command::StartTraining {
+            axes: [true, true],
+            budget_s: 10.0,
+        },
+    ] {
+        let e = s.apply(cmd).unwrap_err();
+        assert_eq!(e.code(), "bad_request", "{cmd:?}");
+        assert!(e.to_string().contains("pas-cli servo on"), "{e}");
+        let st = s.status();
+        assert!(!st.servo, "{cmd:?} switched the servo on");
+        assert_eq!(st.activity, ActivityKind::Idle);
+        assert_eq!(st.target_um, before.target_um);
+    }
+    run(&mut s, &mut p, 100, &mut Vec::new());
+    assert!(!s.status().servo);
+    s.apply(Command::Servo(true)).unwrap();
+    s.apply(Command::Move {
+        target_um: [Some(8.0), Some(8.0)],
+    })
+    .unwrap();
+    assert_eq!(s.status().activity, ActivityKind::Moving);
+}
+
+fn start_training(s: &mut Stage, p: &mut TestPlant) {
+    s.apply(Command::StartTraining {
+        axes: [true, true],
+        budget_s: 100.0,
+    })
+    .unwrap();
+    run(s, p, 3_000, &mut Vec::new());
+    assert_eq!(s.status().activity, ActivityKind::Training);
+}
+
+/// Regression: `Stop` during a training only asked the trainer to stop; it now ends it in the
+/// tick it is applied, like every other activity, and the stage holds where it is.
+#[test]
+fn stop_ends_every_activity_at_once_and_holds() {
+    let circle = Trajectory::Circle {
+        radius_um: 3.0,
+        freq_hz: 1.0,
+        center_um: [9.0, 9.0],
+        cycles: 3.0,
+    };
+    for (name, cmd) in [
+        (
+            "move",
+            Some(Command::Move {
+                target_um: [Some(15.0), Some(3.0)],
+            }),
+        ),
+        ("track", Some(Command::Track(circle))),
+        ("calibrate", Some(Command::Calibrate)),
+        ("train", None),
+    ] {
+        let (mut s, mut p) = servoed();
+        match cmd {
+            Some(c) => {
+                s.apply(c).unwrap();
+                run(&mut s, &mut p, 3_000, &mut Vec::new());
+            }
+            None => start_training(&mut s, &mut p),
+        }
+        assert_ne!(s.status().activity, ActivityKind::Idle, "{name}");
+        s.apply(Command::Stop).unwrap();
+        // Ended before the next tick runs.
+        let st = s.status();
+        assert_eq!(st.activity, ActivityKind::Idle, "{name}");
+        assert_eq!(st.target_um, st.reference_um, "{name}");
+        assert!(st.servo, "{name}: stop keeps the servo on");
+        let t = s.tick(Some(p.position_um), DT);
+        assert!(!t.sample.training, "{name}");
+        if name == "train" {
+            assert!(
+                matches!(
+                    t.event,
+                    Some(StageEvent::TrainDone {
+                        reason: TrainStopReason::Requested,
+                        ..
+                    })
+                ),
+                "{:?}",
+                t.event
+            );
+            // It holds the measured position (the axes may have run open loop).
+            for a in 0..AXES {
+                assert!((st.reference_um[a] - st.position_um[a]).abs() < 1e-9);
+            }
+        }
+        let held = s.status().reference_um;
+        p.step(t.duty);
+        run(&mut s, &mut p, 5_000, &mut Vec::new());
+        let st = s.status();
+        assert_eq!(st.reference_um, held, "{name}: the reference holds");
+        for a in 0..AXES {
+            assert!((st.position_um[a] - held[a]).abs() < 0.2, "{name}: {st:?}");
+        }
+    }
+}
+
+/// `Servo(false)` ends a training (or any activity) at once too; `StopTraining` ends only a
+/// training.
+#[test]
+fn servo_off_and_stop_training_end_a_training_at_once() {
+    let (mut s, mut p) = servoed();
+    start_training(&mut s, &mut p);
+    s.apply(Command::Servo(false)).unwrap();
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+    assert!(!s.status().servo);
+    let (mut s, mut p) = servoed();
+    start_training(&mut s, &mut p);
+    s.apply(Command::StopTraining).unwrap();
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+    assert!(s.status().servo);
+    s.apply(Command::Move {
+        target_um: [Some(12.0), None],
+    })
+    .unwrap();
+    s.apply(Command::StopTraining).unwrap();
+    assert_eq!(s.status().activity, ActivityKind::Moving, "not a training");
+}
+
+/// The busy table: what each activity lets through.
+#[test]
+fn busy_is_decided_by_the_activity_kind() {
+    use command::busy;
+    for kind in [
+        CommandKind::Stop,
+        CommandKind::ServoOff,
+        CommandKind::Reset,
+        CommandKind::Fault,
+        CommandKind::StopTraining,
+    ] {
+        for a in [
+            ActivityKind::Idle,
+            ActivityKind::Moving,
+            ActivityKind::Tracking,
+            ActivityKind::Training,
+            ActivityKind::Calibrating,
+        ] {
+            assert_eq!(busy(a, kind), None, "{kind:?} in {a}");
+        }
+    }
+    for kind in [
+        CommandKind::Move,
+        CommandKind::Drive,
+        CommandKind::Track,
+        CommandKind::LoadWeights,
+    ] {
+        assert_eq!(busy(ActivityKind::Moving, kind), None, "{kind:?}");
+        for a in [
+            ActivityKind::Tracking,
+            ActivityKind::Training,
+            ActivityKind::Calibrating,
+        ] {
+            assert_eq!(busy(a, kind).map(|e| e.code()), Some("busy"), "{kind:?} in {a}");
+        }
+    }
+    assert_eq!(busy(ActivityKind::Tracking, CommandKind::ServoOn), None);
+    assert!(busy(ActivityKind::Training, CommandKind::ServoOn).is_some());
+}
