@@ -68,7 +68,7 @@ fn tick(stage: &mut Stage, plant: &mut Plant) {
 fn stage_and_training_ticks_do_not_allocate() {
     let cfg = StageConfig::default();
     let facts = PlantFacts {
-        safe_duty: 0.5,
+        safe_duty: [0.5; AXES],
         resolution_um: 0.061,
     };
     let mut stage = Stage::new(&cfg, facts, 5);

@@ -5,18 +5,17 @@
 //!   and pushes them into the single-producer command ring (keeping a backlog if the ring is
 //!   momentarily full), then answers each client when the control thread's reply comes back
 //!   through the out ring.
-//! - `SnapshotWeights` is answered with a copy of the compensator the tick hands out; that
-//!   box, or the one a `LoadWeights` replaced, goes back to the stage as `SpareWeights` so
-//!   the next snapshot does not allocate on the control thread. Refused commands (and a
-//!   spare the stage does not need) are dropped here — heap never dies on the control
-//!   thread.
-//! - Stage events become protocol event lines ([`crate::wire::stage_event`]), broadcast to
-//!   the client tasks and sent to the recorder.
+//! - Weights travel by value in their own rings: for a `LoadWeights` the bridge moves the
+//!   compensator into the weights-in ring just before the command; a `SnapshotWeights` is
+//!   answered with the copy the control thread put in the weights-out ring before its reply.
+//!   At most [`WEIGHTS_RING`] weights commands are outstanding, so the rings never overflow.
+//! - Stage events become protocol event lines, broadcast to the client tasks and sent to the
+//!   recorder.
 //!
 //! It wakes every [`IDLE_WAKE`] when idle (to forward events) and every [`BUSY_WAKE`] while a
 //! reply is outstanding, so a command is answered within about a tick plus that interval.
 
-use crate::control::{ControlMsg, Outgoing, COMMAND_RING};
+use crate::control::{ControlCmd, ControlMsg, Outgoing, COMMAND_RING, WEIGHTS_RING};
 use crate::recorder::RecorderMsg;
 use crate::ring::{Consumer, Producer};
 use pas_core::compensator::Compensator;
@@ -42,10 +41,28 @@ pub enum Accepted {
     Weights(Box<Compensator>),
 }
 
+/// What a client task asks of the control thread.
+#[derive(Debug)]
+pub enum BridgeCmd {
+    /// A stage command.
+    Stage(Command),
+    /// Use these weights (boxed only on this side; they cross to the control thread by
+    /// value).
+    LoadWeights(Box<Compensator>),
+    /// A copy of the weights in use.
+    SnapshotWeights,
+}
+
+impl From<Command> for BridgeCmd {
+    fn from(cmd: Command) -> Self {
+        BridgeCmd::Stage(cmd)
+    }
+}
+
 /// A command and where to send its answer.
 pub struct BridgeReq {
-    /// The stage command.
-    pub cmd: Command,
+    /// The command.
+    pub cmd: BridgeCmd,
     /// The answer.
     pub reply: oneshot::Sender<Result<Accepted, CommandError>>,
 }
@@ -63,13 +80,18 @@ pub struct StageEventMsg {
 
 struct Pending {
     reply: oneshot::Sender<Result<Accepted, CommandError>>,
+    /// A weights command (counted against [`WEIGHTS_RING`]).
+    weights: bool,
+    /// A snapshot: the answer is the copy in the weights-out ring.
     wants_weights: bool,
 }
 
 /// The bridge's state; run it with [`Bridge::spawn`].
 pub struct Bridge {
     commands: Producer<ControlMsg>,
+    weights_in: Producer<Compensator>,
     out: Consumer<Outgoing>,
+    weights_out: Consumer<Compensator>,
     rx: Receiver<BridgeReq>,
     events: broadcast::Sender<StageEventMsg>,
     recorder: Sender<RecorderMsg>,
@@ -77,14 +99,19 @@ pub struct Bridge {
     stop: Arc<AtomicBool>,
     pending: HashMap<u64, Pending>,
     backlog: VecDeque<(u64, BridgeReq)>,
+    /// Weights commands in flight.
+    weights_pending: usize,
     next_seq: u64,
 }
 
 impl Bridge {
     /// A bridge over the rings. `position` reads the current position (for `move_settled`).
+    #[allow(clippy::too_many_arguments)]
     pub fn new(
         commands: Producer<ControlMsg>,
+        weights_in: Producer<Compensator>,
         out: Consumer<Outgoing>,
+        weights_out: Consumer<Compensator>,
         rx: Receiver<BridgeReq>,
         events: broadcast::Sender<StageEventMsg>,
         recorder: Sender<RecorderMsg>,
@@ -93,7 +120,9 @@ impl Bridge {
     ) -> Bridge {
         Bridge {
             commands,
+            weights_in,
             out,
+            weights_out,
             rx,
             events,
             recorder,
@@ -101,6 +130,7 @@ impl Bridge {
             stop,
             pending: HashMap::new(),
             backlog: VecDeque::new(),
+            weights_pending: 0,
             next_seq: 1,
         }
     }
@@ -149,81 +179,68 @@ impl Bridge {
         self.backlog.push_back((seq, req));
     }
 
-    /// Moves backlog into the command ring while fewer than its capacity are outstanding.
+    /// Moves backlog into the command ring while fewer than its capacity are outstanding
+    /// (and fewer than [`WEIGHTS_RING`] weights commands), in order.
     fn feed(&mut self) {
         while self.pending.len() < COMMAND_RING / 2 {
+            let Some((_, req)) = self.backlog.front() else {
+                return;
+            };
+            let weights = !matches!(req.cmd, BridgeCmd::Stage(_));
+            if weights && self.weights_pending >= WEIGHTS_RING {
+                return;
+            }
+            if self.commands.len() >= self.commands.capacity()
+                || (weights && self.weights_in.len() >= self.weights_in.capacity())
+            {
+                return;
+            }
             let Some((seq, req)) = self.backlog.pop_front() else {
                 return;
             };
-            let wants_weights = matches!(req.cmd, Command::SnapshotWeights);
-            match self.commands.push(ControlMsg { seq, cmd: req.cmd }) {
-                Ok(()) => {
-                    self.pending.insert(
-                        seq,
-                        Pending {
-                            reply: req.reply,
-                            wants_weights,
-                        },
-                    );
+            let (cmd, wants_weights) = match req.cmd {
+                BridgeCmd::Stage(c) => (ControlCmd::Stage(c), false),
+                BridgeCmd::LoadWeights(comp) => {
+                    // Room was checked above and this is the ring's only producer.
+                    let _ = self.weights_in.push(*comp);
+                    (ControlCmd::LoadWeights, false)
                 }
-                Err(msg) => {
-                    self.backlog.push_front((
-                        seq,
-                        BridgeReq {
-                            cmd: msg.cmd,
-                            reply: req.reply,
-                        },
-                    ));
-                    return;
-                }
-            }
+                BridgeCmd::SnapshotWeights => (ControlCmd::SnapshotWeights, true),
+            };
+            // Room was checked above and this is the ring's only producer.
+            let _ = self.commands.push(ControlMsg { seq, cmd });
+            self.weights_pending += usize::from(weights);
+            self.pending.insert(
+                seq,
+                Pending {
+                    reply: req.reply,
+                    weights,
+                    wants_weights,
+                },
+            );
         }
     }
 
     fn drain_out(&mut self) {
         while let Some(item) = self.out.pop() {
             match item {
-                Outgoing::Reply {
-                    seq,
-                    result,
-                    refused,
-                } => {
-                    drop(refused);
+                Outgoing::Reply { seq, result } => {
                     let Some(p) = self.pending.remove(&seq) else {
                         continue;
                     };
-                    match result {
-                        Err(e) => {
-                            let _ = p.reply.send(Err(e));
-                        }
-                        Ok(()) if p.wants_weights => {
-                            // The compensator follows in the same tick's Weights item.
-                            self.pending.insert(seq, p);
-                        }
-                        Ok(()) => {
-                            let _ = p.reply.send(Ok(Accepted::Done));
-                        }
-                    }
-                }
-                Outgoing::Weights { seq, weights } => {
-                    let waiting = seq.and_then(|s| {
-                        if self.pending.get(&s).is_some_and(|p| p.wants_weights) {
-                            self.pending.remove(&s)
-                        } else {
-                            None
-                        }
-                    });
-                    if let Some(p) = waiting {
-                        let copy = Box::new((*weights).clone());
-                        let _ = p.reply.send(Ok(Accepted::Weights(copy)));
-                    }
-                    // Nobody waits for the answer: a refusal (a spare already held) only
-                    // brings the box back here to be dropped.
-                    let (reply, _) = oneshot::channel();
-                    self.enqueue(BridgeReq {
-                        cmd: Command::SpareWeights(weights),
-                        reply,
-                    });
+                    self.weights_pending -= usize::from(p.weights);
+                    let answer = match result {
+                        Err(e) => Err(e),
+                        // The control thread put the copy in the ring before its reply.
+                        Ok(()) if p.wants_weights => match self.weights_out.pop() {
+                            Some(comp) => Ok(Accepted::Weights(Box::new(comp))),
+                            None => Err(CommandError::BadRequest(
+                                "the control loop returned no weights snapshot",
+                            )),
+                        },
+                        Ok(()) => Ok(Accepted::Done),
+                    };
+                    let _ = p.reply.send(answer);
                 }
                 Outgoing::Event { t_s, event } => {
                     let line: Arc<str> = crate::wire::stage_event(t_s, &event, (self.position)())
@@ -246,12 +263,13 @@ mod tests {
     use crate::control::{ControlLoop, LoopConfig};
     use pas_core::stage::{Stage, StageConfig};
     use pas_plant::sim::{SimConfig, SimPlant};
+    use pas_plant::Plant;
     use std::sync::mpsc;
 
     #[test]
     fn commands_round_trip_through_the_rings() {
         let plant = SimPlant::new(&SimConfig::default(), 1e-4, 5);
-        let stage = Stage::new(&StageConfig::default(), 5);
+        let stage = Stage::new(&StageConfig::default(), plant.facts(), 5);
         let (lp, ends) = ControlLoop::new(
             Box::new(plant),
             stage,
@@ -275,7 +293,9 @@ mod tests {
         let stop = Arc::new(AtomicBool::new(false));
         let b = Bridge::new(
             ends.commands,
+            ends.weights_in,
             ends.out,
+            ends.weights_out,
             rx,
             ev_tx,
             rec_tx,
@@ -284,26 +304,44 @@ mod tests {
         )
         .spawn()
         .unwrap();
-        let ask = |cmd| {
+        let send = |cmd: BridgeCmd| {
             let (otx, orx) = oneshot::channel();
             tx.send(BridgeReq { cmd, reply: otx }).unwrap();
-            orx.blocking_recv().unwrap()
+            orx
         };
-        assert!(matches!(ask(Command::Servo(true)), Ok(Accepted::Done)));
+        let ask = |cmd: BridgeCmd| send(cmd).blocking_recv().unwrap();
+        assert!(matches!(
+            ask(Command::Servo(true).into()),
+            Ok(Accepted::Done)
+        ));
         let e = ask(Command::Move {
             target_um: [Some(1e6), None],
-        })
+        }
+        .into())
         .unwrap_err();
         assert!(matches!(e, CommandError::OutOfRange(_)), "{e:?}");
-        // Repeated snapshots: each box goes back to the stage as its spare.
-        for _ in 0..3 {
-            assert!(matches!(
-                ask(Command::SnapshotWeights),
-                Ok(Accepted::Weights(_))
-            ));
+        // Weights by value: several loads and snapshots queued at once (more than the weights
+        // rings hold) are each answered, in order, with the weights loaded just before.
+        let mut answers = Vec::new();
+        for seed in 0..5u64 {
+            let comp = pas_core::compensator::Compensator::new(&Default::default(), 100 + seed);
+            answers.push((seed, send(BridgeCmd::LoadWeights(Box::new(comp)))));
+            answers.push((seed, send(BridgeCmd::SnapshotWeights)));
+        }
+        for (k, (seed, rx)) in answers.into_iter().enumerate() {
+            match rx.blocking_recv().unwrap() {
+                Ok(Accepted::Done) => assert_eq!(k % 2, 0),
+                Ok(Accepted::Weights(c)) => {
+                    assert_eq!(k % 2, 1);
+                    let expected =
+                        pas_core::compensator::Compensator::new(&Default::default(), 100 + seed);
+                    assert_eq!(c.nets(), expected.nets(), "snapshot {seed}");
+                }
+                Err(e) => panic!("{k}: {e}"),
+            }
         }
         assert!(matches!(
-            ask(Command::SetMode(pas_core::Mode::Pi)),
+            ask(Command::SetMode(pas_core::Mode::Pi).into()),
             Ok(Accepted::Done)
         ));
         // The mode change comes out as an event.
@@ -320,9 +358,7 @@ mod tests {
         shared.stop.store(true, Ordering::Relaxed);
         b.join().unwrap();
         let lp = h.join().unwrap();
-        assert!(
-            lp.stage().holds_spare_weights(),
-            "the snapshot box came back"
-        );
+        let last = pas_core::compensator::Compensator::new(&Default::default(), 104);
+        assert_eq!(lp.stage().compensator().nets(), last.nets());
     }
 }

@@ -3,7 +3,9 @@
 //!
 //! One tick, in order:
 //! 1. read the plant (encoder → µm; a read error becomes `None`, an encoder fault);
-//! 2. apply the commands waiting in the command ring (each answered in the out ring);
+//! 2. apply the commands waiting in the command ring (each answered in the out ring; a
+//!    weights load takes its compensator from the weights-in ring, a snapshot puts a copy
+//!    into the weights-out ring);
 //! 3. `Stage::tick` (setpoints, controllers, limiter, fault detection);
 //! 4. write the duties to the plant (the simulator advances one period here);
 //! 5. publish the state snapshot (triple buffer);
@@ -17,8 +19,10 @@
 //! catch-up ticks; too many in a row latch a `missed_deadlines` fault.
 //!
 //! Nothing in [`ControlLoop::tick_once`] allocates, locks, logs or does I/O other than the
-//! plant's: `tests/no_alloc.rs` runs it under a counting allocator. Whatever heap the stage
-//! hands back travels out through the out ring and is dropped on the other side.
+//! plant's: `tests/no_alloc.rs` runs it under a counting allocator. Nothing that crosses the
+//! rings owns heap: the compensator is fixed-size data and travels by value in its own
+//! small rings ([`WEIGHTS_RING`] slots each way, so the command and out rings keep small
+//! slots); what the control thread drops frees nothing.
 
 use crate::histogram::LoopStats;
 use crate::ring::{self, Consumer, Producer};
@@ -34,39 +38,51 @@ use std::sync::Arc;
 /// Capacity of the command ring. The bridge keeps fewer commands than this outstanding.
 pub const COMMAND_RING: usize = 256;
 
-/// Capacity of the out ring (replies, events, returned heap): ≥ the command ring plus one
-/// event per tick for the bridge's longest wake-up interval.
+/// Capacity of the out ring (replies and events): ≥ the command ring plus one event per
+/// tick for the bridge's longest wake-up interval.
 pub const OUT_RING: usize = 8192;
 
+/// Capacity of each weights ring (in and out). A compensator is a few KiB, so these rings
+/// are kept apart from the command and out rings; the sender keeps at most this many weights
+/// commands outstanding.
+pub const WEIGHTS_RING: usize = 2;
+
+/// What the control thread is asked to do.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ControlCmd {
+    /// A stage command.
+    Stage(Command),
+    /// Use the next compensator of the weights-in ring (pushed there before this command).
+    LoadWeights,
+    /// Put a copy of the compensator in use into the weights-out ring.
+    SnapshotWeights,
+}
+
+impl From<Command> for ControlCmd {
+    fn from(cmd: Command) -> Self {
+        ControlCmd::Stage(cmd)
+    }
+}
+
 /// A command for the control thread, tagged so its reply can be matched.
-#[derive(Debug)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ControlMsg {
     /// Sequence number chosen by the sender.
     pub seq: u64,
-    /// The stage command.
-    pub cmd: Command,
+    /// The command.
+    pub cmd: ControlCmd,
 }
 
-/// What leaves the control thread besides samples and the snapshot.
-#[derive(Debug)]
+/// What leaves the control thread besides samples, weights snapshots and the state snapshot.
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Outgoing {
-    /// The stage's answer to command `seq`.
+    /// The stage's answer to command `seq`. For an accepted `SnapshotWeights` the copy is
+    /// already in the weights-out ring.
     Reply {
         /// The command's sequence number.
         seq: u64,
-        /// `Stage::apply`'s verdict.
+        /// The stage's verdict.
         result: Result<(), CommandError>,
-        /// A refused command comes back whole, so that heap it carries (the compensator of
-        /// a refused `LoadWeights`) is freed outside the control thread.
-        refused: Option<Command>,
-    },
-    /// A compensator leaving the stage, to be dropped or used outside the control thread:
-    /// the snapshot asked for by `SnapshotWeights`, or the one replaced by `LoadWeights`.
-    Weights {
-        /// Sequence number of the weights command applied in the tick that returned it.
-        seq: Option<u64>,
-        /// The compensator.
-        weights: Box<Compensator>,
     },
     /// Something that happened in a tick.
     Event {
@@ -123,8 +139,12 @@ impl Default for LoopShared {
 pub struct ControlEnds {
     /// Commands in.
     pub commands: Producer<ControlMsg>,
+    /// Compensators in, each taken by one `LoadWeights` command (push it first).
+    pub weights_in: Producer<Compensator>,
     /// Replies and events out.
     pub out: Consumer<Outgoing>,
+    /// Weights snapshots out, one per accepted `SnapshotWeights`.
+    pub weights_out: Consumer<Compensator>,
     /// Samples out (for the recorder).
     pub samples: Consumer<Sample>,
     /// The state snapshot.
@@ -155,7 +175,9 @@ pub struct ControlLoop {
     period_ns: u64,
     dt_s: f64,
     commands: Consumer<ControlMsg>,
+    weights_in: Consumer<Compensator>,
     out: Producer<Outgoing>,
+    weights_out: Producer<Compensator>,
     samples: Producer<Sample>,
     snapshot: triple::Writer<Snapshot>,
     shared: Arc<LoopShared>,
@@ -171,6 +193,8 @@ impl ControlLoop {
     pub fn new(plant: Box<dyn Plant>, stage: Stage, cfg: LoopConfig) -> (ControlLoop, ControlEnds) {
         let (cmd_tx, cmd_rx) = ring::channel(COMMAND_RING);
         let (out_tx, out_rx) = ring::channel(OUT_RING);
+        let (win_tx, win_rx) = ring::channel(WEIGHTS_RING);
+        let (wout_tx, wout_rx) = ring::channel(WEIGHTS_RING);
         let (sample_tx, sample_rx) = ring::channel(cfg.sample_ring);
         let (snap_w, snap_r) = triple_buffer(Snapshot {
             status: stage.status(),
@@ -185,7 +209,9 @@ impl ControlLoop {
             period_ns: cfg.period_ns,
             dt_s: cfg.period_ns as f64 * 1e-9,
             commands: cmd_rx,
+            weights_in: win_rx,
             out: out_tx,
+            weights_out: wout_tx,
             samples: sample_tx,
             snapshot: snap_w,
             shared: shared.clone(),
@@ -197,7 +223,9 @@ impl ControlLoop {
         };
         let ends = ControlEnds {
             commands: cmd_tx,
+            weights_in: win_tx,
             out: out_rx,
+            weights_out: wout_rx,
             samples: sample_rx,
             snapshot: snap_r,
             shared,
@@ -211,45 +239,39 @@ impl ControlLoop {
     }
 
     fn send_out(&mut self, item: Outgoing) {
-        if let Err(item) = self.out.push(item) {
+        if self.out.push(item).is_err() {
             self.shared.dropped_out.fetch_add(1, Ordering::Relaxed);
-            // Never free heap on this thread: a compensator that cannot leave is kept by
-            // leaking it (the out ring is sized so that this does not happen).
-            match item {
-                Outgoing::Weights { weights, .. } => std::mem::forget(weights),
-                Outgoing::Reply {
-                    refused: Some(cmd), ..
-                } => std::mem::forget(cmd),
-                _ => {}
-            }
+        }
+    }
+
+    /// Carries out one command (allocation-free: a compensator moves by value).
+    fn execute(&mut self, cmd: ControlCmd) -> Result<(), CommandError> {
+        match cmd {
+            ControlCmd::Stage(cmd) => self.stage.apply(cmd),
+            ControlCmd::LoadWeights => match self.weights_in.pop() {
+                Some(comp) => self.stage.load_weights(comp),
+                None => Err(CommandError::BadRequest(
+                    "load_weights without a compensator in the weights ring",
+                )),
+            },
+            ControlCmd::SnapshotWeights => self
+                .weights_out
+                .push(self.stage.compensator().clone())
+                .map_err(|_| {
+                    CommandError::Busy("the weights ring is full; collect the snapshots first")
+                }),
         }
     }
 
     /// One tick of the loop body (no waiting). Allocation-free.
     pub fn tick_once(&mut self) {
         let measured = self.plant.read_positions().ok();
-        let mut weights_seq = None;
         while let Some(msg) = self.commands.pop() {
-            // At most one weights command per tick, so the compensator the tick hands back
-            // is known to answer it; later commands wait for the next tick.
-            let carries_weights =
-                matches!(msg.cmd, Command::LoadWeights(_) | Command::SnapshotWeights);
-            // Validate first so that a refused command is handed back, not dropped here.
-            let (result, refused) = match self.stage.validate(&msg.cmd) {
-                Ok(()) => (self.stage.apply(msg.cmd), None),
-                Err(e) => (Err(e), Some(msg.cmd)),
-            };
-            if carries_weights && result.is_ok() {
-                weights_seq = Some(msg.seq);
-            }
+            let result = self.execute(msg.cmd);
             self.send_out(Outgoing::Reply {
                 seq: msg.seq,
                 result,
-                refused,
             });
-            if carries_weights {
-                break;
-            }
         }
         let tick = self.stage.tick(measured, self.dt_s);
         if self.plant.write_duties(tick.duty).is_err() {
@@ -274,12 +296,6 @@ impl ControlLoop {
             }
         } else {
             self.decimation_count = 0;
-        }
-        if let Some(weights) = tick.weights {
-            self.send_out(Outgoing::Weights {
-                seq: weights_seq,
-                weights,
-            });
         }
         if let Some(event) = tick.event {
             self.send_out(Outgoing::Event {
@@ -390,7 +406,7 @@ mod tests {
     fn make(period_ns: u64) -> (ControlLoop, ControlEnds) {
         let dt = period_ns as f64 * 1e-9;
         let plant = SimPlant::new(&SimConfig::default(), dt, 7);
-        let stage = Stage::new(&StageConfig::default(), 7);
+        let stage = Stage::new(&StageConfig::default(), plant.facts(), 7);
         ControlLoop::new(
             Box::new(plant),
             stage,
@@ -409,7 +425,7 @@ mod tests {
         ends.commands
             .push(ControlMsg {
                 seq: 1,
-                cmd: Command::Servo(true),
+                cmd: Command::Servo(true).into(),
             })
             .unwrap();
         ends.commands
@@ -417,7 +433,8 @@ mod tests {
                 seq: 2,
                 cmd: Command::Move {
                     target_um: [Some(99.0), None],
-                },
+                }
+                .into(),
             })
             .unwrap();
         lp.run_ticks(1);
@@ -480,7 +497,7 @@ mod tests {
         ends.commands
             .push(ControlMsg {
                 seq: 1,
-                cmd: Command::Drive { duty: [0.9, 0.1] },
+                cmd: Command::Drive { duty: [0.9, 0.1] }.into(),
             })
             .unwrap();
         lp.run_ticks(30_000);

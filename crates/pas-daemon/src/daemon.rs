@@ -11,7 +11,7 @@ use crate::recorder::{Recorder, RecorderMsg};
 use crate::server::{self, ServerState};
 use crate::wire::ToWire;
 use anyhow::{anyhow, bail, Context};
-use pas_core::stage::{Command, Stage, StageConfig};
+use pas_core::stage::{PlantFacts, Stage, StageConfig};
 use pas_core::weights::WeightsFile;
 use pas_plant::device::DevicePlant;
 use pas_plant::sim::SimPlant;
@@ -72,10 +72,10 @@ fn build_plant(cfg: &DaemonConfig) -> anyhow::Result<Box<dyn Plant>> {
 /// The stage settings for `cfg`'s plant. The device backend writes its safe duty at open,
 /// so the stage starts from that duty: starting from the configured `initial_duty` (0 by
 /// default, the simulator's start) would step the real actuator on the first tick.
-fn stage_config(cfg: &DaemonConfig) -> StageConfig {
+fn stage_config(cfg: &DaemonConfig, facts: &PlantFacts) -> StageConfig {
     let mut stage = cfg.stage.clone();
     if cfg.plant.backend == PlantKind::Device {
-        stage.initial_duty = cfg.plant.device.safe_duty;
+        stage.initial_duty = facts.safe_duty[0];
     }
     stage
 }
@@ -103,11 +103,12 @@ pub fn run_until(
         .map_err(|e| ConfigError(anyhow!("invalid [stage]: {e}")))?;
     let plant = build_plant(&cfg).map_err(ConfigError)?;
     let plant_name = plant.name();
-    let mut stage = Stage::new(&stage_config(&cfg), cfg.seed);
+    let facts = plant.facts();
+    let mut stage = Stage::new(&stage_config(&cfg, &facts), facts, cfg.seed);
     if let Some(path) = &cfg.weights {
         let comp = load_weights_file(path, &stage).map_err(ConfigError)?;
         stage
-            .apply(Command::LoadWeights(Box::new(comp)))
+            .load_weights(comp)
             .map_err(|e| ConfigError(anyhow!("cannot load weights {}: {e}", path.display())))?;
         eprintln!("pas-daemon: loaded weights from {}", path.display());
     }
@@ -163,7 +164,9 @@ pub fn run_until(
     let snap_for_bridge = snapshot.clone();
     let bridge = Bridge::new(
         ends.commands,
+        ends.weights_in,
         ends.out,
+        ends.weights_out,
         bridge_rx,
         events_tx.clone(),
         rec_tx.clone(),

@@ -11,7 +11,7 @@
 //!   own connection closes — then, with `server.stop_on_disconnect` (the default), the
 //!   activity it started is stopped.
 
-use crate::bridge::{Accepted, BridgeReq, StageEventMsg};
+use crate::bridge::{Accepted, BridgeCmd, BridgeReq, StageEventMsg};
 use crate::config::ServerConfig;
 use crate::control::{LoopShared, Snapshot};
 use crate::recorder::{RecorderMsg, RecorderShared};
@@ -20,7 +20,7 @@ use crate::state;
 use crate::triple;
 use crate::wire::{command_error, FromWire, ToWire};
 use pas_core::compensator::{Compensator, NnVariant};
-use pas_core::stage::{Activity, Command as StageCmd, StageEvent, Trajectory};
+use pas_core::stage::{ActivityKind, Command as StageCmd, StageEvent, Trajectory};
 use pas_core::weights::WeightsFile;
 use pas_core::{Mode, Workspace};
 use pas_protocol::event::CommandEvent;
@@ -113,7 +113,7 @@ impl ServerState {
             mode: st.mode.to_wire(),
             servo: st.servo,
             fault: st.fault.map(|f| f.to_wire()),
-            training: st.training,
+            training: st.activity == ActivityKind::Training,
             trained: st.trained,
             on_target: st.on_target,
             activity: st.activity.to_wire(),
@@ -149,10 +149,13 @@ impl ServerState {
     }
 
     /// Sends a stage command to the control thread and waits for its verdict.
-    pub(crate) async fn stage(&self, cmd: StageCmd) -> Result<Accepted, ErrorBody> {
+    pub(crate) async fn stage(&self, cmd: impl Into<BridgeCmd>) -> Result<Accepted, ErrorBody> {
         let (tx, rx) = oneshot::channel();
         self.bridge
-            .send(BridgeReq { cmd, reply: tx })
+            .send(BridgeReq {
+                cmd: cmd.into(),
+                reply: tx,
+            })
             .map_err(|_| ErrorBody::new(ErrorCode::ShuttingDown, "the control loop has stopped"))?;
         match tokio::time::timeout(CONTROL_REPLY_TIMEOUT, rx).await {
             Ok(Ok(Ok(a))) => Ok(a),
@@ -437,7 +440,7 @@ pub(crate) async fn run_command(
                         ));
                     }
                     let fresh = snap.ticks > applied_after;
-                    let moving = snap.status.activity == Activity::Moving;
+                    let moving = snap.status.activity == ActivityKind::Moving;
                     settled = fresh
                         && !moving
                         && (0..2).all(|a| match target[a] {
@@ -549,7 +552,7 @@ pub(crate) async fn run_command(
                     }),
                     _ => None,
                 },
-                |s| s.status.activity == Activity::Idle,
+                |s| s.status.activity == ActivityKind::Idle,
             )
             .await;
             ok(typed(&r?))
@@ -563,7 +566,7 @@ pub(crate) async fn run_command(
                     let mut nn = *current.config();
                     nn.variant = variant;
                     let fresh = Compensator::new(&nn, state.nn_seed);
-                    state.stage(StageCmd::LoadWeights(Box::new(fresh))).await?;
+                    state.stage(BridgeCmd::LoadWeights(Box::new(fresh))).await?;
                     fresh_layout = true;
                 }
             }
@@ -604,7 +607,7 @@ pub(crate) async fn run_command(
                 .into_compensator()
                 .map_err(|e| bad(format!("invalid weights document: {e}")))?;
             let trained = comp.is_trained();
-            state.stage(StageCmd::LoadWeights(Box::new(comp))).await?;
+            state.stage(BridgeCmd::LoadWeights(Box::new(comp))).await?;
             ok(typed(&WeightsPutResult { trained }))
         }
         Command::Save => {
@@ -726,7 +729,7 @@ pub(crate) async fn run_command(
 async fn snapshot_weights(
     state: &ServerState,
 ) -> Result<Box<pas_core::compensator::Compensator>, ErrorBody> {
-    match state.stage(StageCmd::SnapshotWeights).await? {
+    match state.stage(BridgeCmd::SnapshotWeights).await? {
         Accepted::Weights(c) => Ok(c),
         Accepted::Done => Err(ErrorBody::new(
             ErrorCode::Internal,

@@ -7,7 +7,7 @@
 
 use pas_core::compensator::NnVariant;
 use pas_core::lffc::LffcConfig;
-use pas_core::stage::{Activity, CommandError, FaultKind, StageEvent};
+use pas_core::stage::{ActivityKind, CommandError, FaultKind, StageEvent};
 use pas_core::train::TrainStopReason;
 use pas_core::{Mode, Workspace};
 use pas_protocol as wire;
@@ -90,15 +90,15 @@ impl ToWire for FaultKind {
     }
 }
 
-impl ToWire for Activity {
+impl ToWire for ActivityKind {
     type Wire = wire::Activity;
     fn to_wire(&self) -> wire::Activity {
         match self {
-            Activity::Idle => wire::Activity::Idle,
-            Activity::Moving => wire::Activity::Moving,
-            Activity::Tracking => wire::Activity::Tracking,
-            Activity::Training => wire::Activity::Training,
-            Activity::Calibrating => wire::Activity::Calibrating,
+            ActivityKind::Idle => wire::Activity::Idle,
+            ActivityKind::Moving => wire::Activity::Moving,
+            ActivityKind::Tracking => wire::Activity::Tracking,
+            ActivityKind::Training => wire::Activity::Training,
+            ActivityKind::Calibrating => wire::Activity::Calibrating,
         }
     }
 }
@@ -238,11 +238,11 @@ mod tests {
             assert_eq!(r.to_wire().as_str(), r.as_str());
         }
         for a in [
-            Activity::Idle,
-            Activity::Moving,
-            Activity::Tracking,
-            Activity::Training,
-            Activity::Calibrating,
+            ActivityKind::Idle,
+            ActivityKind::Moving,
+            ActivityKind::Tracking,
+            ActivityKind::Training,
+            ActivityKind::Calibrating,
         ] {
             assert_eq!(
                 serde_json::to_value(a.to_wire()).unwrap(),

@@ -5,9 +5,10 @@
 //! Only allocations made on the thread under test are counted (`pas_testkit`'s per-thread
 //! counters), so the other tests of this file, running in parallel, cannot disturb the count.
 
-use pas_core::stage::{Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory};
-use pas_daemon::control::{ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
+use pas_core::stage::{ActivityKind, Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory};
+use pas_daemon::control::{ControlCmd, ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
+use pas_plant::Plant;
 use std::sync::atomic::Ordering;
 
 #[global_allocator]
@@ -23,7 +24,7 @@ fn measure<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
 fn control_loop(seed: u64, sample_ring: usize) -> (ControlLoop, ControlEnds) {
     let period_ns = 100_000;
     let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, seed);
-    let stage = Stage::new(&StageConfig::default(), seed);
+    let stage = Stage::new(&StageConfig::default(), plant.facts(), seed);
     ControlLoop::new(
         Box::new(plant),
         stage,
@@ -48,17 +49,18 @@ fn control_loop_body_does_not_allocate() {
     lp.run_ticks(100);
     while ends.samples.pop().is_some() {}
 
-    let mut send = |seq, cmd| {
+    let mut send = |seq, cmd: ControlCmd| {
         ends.commands
             .push(ControlMsg { seq, cmd })
             .expect("command ring has room");
     };
-    send(1, Command::Servo(true));
+    send(1, Command::Servo(true).into());
     send(
         2,
         Command::Move {
             target_um: [Some(10.0), Some(6.0)],
-        },
+        }
+        .into(),
     );
     let (_, allocs, frees) = measure(|| lp.run_ticks(3000));
     assert_eq!(
@@ -74,21 +76,25 @@ fn control_loop_body_does_not_allocate() {
             freq_hz: 5.0,
             center_um: [9.0, 9.0],
             cycles: 1.0,
-        }),
+        })
+        .into(),
     );
     // An out-of-range move is refused inside the loop: still no allocation.
     send(
         4,
         Command::Move {
             target_um: [Some(500.0), None],
-        },
+        }
+        .into(),
     );
-    // Weights hand-off while the trajectory runs: a snapshot (the stage's spare box), and a
-    // `LoadWeights` that is refused (busy tracking) and must come back whole, not be freed
-    // on this thread. The box is allocated here, outside the measured region.
-    let spare = Box::new(lp.stage().compensator().clone());
-    send(5, Command::SnapshotWeights);
-    send(6, Command::LoadWeights(spare));
+    // Weights by value while the trajectory runs, in the same tick: a snapshot (a copy into
+    // the weights-out ring) and a load that is refused (busy tracking; the compensator it
+    // took from the weights-in ring is dropped, which frees nothing).
+    ends.weights_in
+        .push(lp.stage().compensator().clone())
+        .expect("weights ring has room");
+    send(5, ControlCmd::SnapshotWeights);
+    send(6, ControlCmd::LoadWeights);
     let (_, allocs, frees) = measure(|| lp.run_ticks(5000));
     assert_eq!(
         (allocs, frees),
@@ -96,31 +102,20 @@ fn control_loop_body_does_not_allocate() {
         "trajectory: allocations in the tick"
     );
 
-    // Everything came out: a reply for each command (the refused weights whole), the
-    // snapshot, the samples.
+    // Everything came out: a reply for each command, the snapshot, the samples.
     let mut replies = 0;
-    let mut refused = 0;
-    let mut returned = 0;
-    let mut snapshots = 0;
+    let mut refused = Vec::new();
     while let Some(o) = ends.out.pop() {
-        match o {
-            Outgoing::Reply {
-                result, refused: r, ..
-            } => {
-                replies += 1;
-                if result.is_err() {
-                    refused += 1;
-                }
-                if matches!(r, Some(Command::LoadWeights(_))) {
-                    returned += 1;
-                }
+        if let Outgoing::Reply { seq, result } = o {
+            replies += 1;
+            if result.is_err() {
+                refused.push(seq);
             }
-            Outgoing::Weights { seq: Some(5), .. } => snapshots += 1,
-            _ => {}
         }
     }
-    assert_eq!((replies, refused), (6, 2));
-    assert_eq!((returned, snapshots), (1, 1));
+    assert_eq!((replies, refused), (6, vec![4, 6]));
+    assert!(ends.weights_out.pop().is_some(), "the snapshot came out");
+    assert!(ends.weights_in.is_empty(), "the refused load took its weights");
     assert_eq!(ends.samples.len(), 8000);
     assert!(lp.stage().status().servo);
 }
@@ -133,7 +128,6 @@ fn drain(ends: &mut ControlEnds) -> (Vec<StageEvent>, usize) {
         match o {
             Outgoing::Event { event, .. } => events.push(event),
             Outgoing::Reply { result, .. } => refused += usize::from(result.is_err()),
-            Outgoing::Weights { .. } => {}
         }
     }
     while ends.samples.pop().is_some() {}
@@ -147,8 +141,9 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
     lp.run_ticks(100);
     drain(&mut ends);
     let mut seq = 0;
-    let mut send = |ends: &mut ControlEnds, cmd| {
+    let mut send = |ends: &mut ControlEnds, cmd: Command| {
         seq += 1;
+        let cmd = cmd.into();
         ends.commands
             .push(ControlMsg { seq, cmd })
             .expect("command ring has room");
@@ -156,6 +151,7 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
 
     // Training started through the ring (the trainer is built inside the tick), with BPG
     // updates and progress events.
+    send(&mut ends, Command::Servo(true));
     send(
         &mut ends,
         Command::StartTraining {
@@ -165,7 +161,11 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
     );
     let (_, allocs, frees) = measure(|| lp.run_ticks(30_000));
     assert_eq!((allocs, frees), (0, 0), "training: allocations in the tick");
-    assert!(lp.stage().status().training, "training ended early");
+    assert_eq!(
+        lp.stage().status().activity,
+        ActivityKind::Training,
+        "training ended early"
+    );
     assert!(
         lp.stage().compensator().stats().updates[0] > 0,
         "no BPG update"
@@ -220,37 +220,33 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
     assert!(lp.stage().status().servo);
 }
 
-/// Regression: the stage's spare weights box was used by the first `SnapshotWeights` only;
-/// every later snapshot (each `weights_get`, each `save`) allocated a box on the control
-/// thread. The non-real-time side now hands each box back with `SpareWeights`.
+/// Weights loads and snapshots, several in one tick and repeated (each `weights_get`, each
+/// `save`, each `weights_put`): none allocates or frees on the control thread.
 #[test]
-fn repeated_weight_snapshots_do_not_allocate() {
+fn repeated_weight_loads_and_snapshots_do_not_allocate() {
     let (mut lp, mut ends) = control_loop(17, 1024);
     lp.run_ticks(100);
     drain(&mut ends);
-    for seq in 0..3 {
-        ends.commands
-            .push(ControlMsg {
-                seq,
-                cmd: Command::SnapshotWeights,
-            })
-            .expect("command ring has room");
-        let (_, allocs, frees) = measure(|| lp.run_ticks(10));
-        assert_eq!((allocs, frees), (0, 0), "snapshot {seq}: allocations");
-        let mut snapshot = None;
-        while let Some(o) = ends.out.pop() {
-            if let Outgoing::Weights { weights, .. } = o {
-                snapshot = Some(weights);
-            }
+    for round in 0..3u64 {
+        let comp = pas_core::compensator::Compensator::new(&Default::default(), 40 + round);
+        ends.weights_in.push(comp).expect("weights ring has room");
+        for (k, cmd) in [ControlCmd::LoadWeights, ControlCmd::SnapshotWeights]
+            .into_iter()
+            .enumerate()
+        {
+            ends.commands
+                .push(ControlMsg {
+                    seq: 10 * round + k as u64,
+                    cmd,
+                })
+                .expect("command ring has room");
         }
-        let snapshot = snapshot.expect("the snapshot came out");
-        // What the bridge does: keep a copy, give the box back.
-        let _copy = snapshot.clone();
-        ends.commands
-            .push(ControlMsg {
-                seq: 100 + seq,
-                cmd: Command::SpareWeights(snapshot),
-            })
-            .expect("command ring has room");
+        let (_, allocs, frees) = measure(|| lp.run_ticks(10));
+        assert_eq!((allocs, frees), (0, 0), "round {round}: allocations");
+        let (_, refused) = drain(&mut ends);
+        assert_eq!(refused, 0);
+        let snapshot = ends.weights_out.pop().expect("the snapshot came out");
+        let expected = pas_core::compensator::Compensator::new(&Default::default(), 40 + round);
+        assert_eq!(snapshot.nets(), expected.nets(), "the snapshot is the loaded one");
     }
 }

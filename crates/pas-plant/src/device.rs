@@ -26,6 +26,7 @@
 //! channel enabled — disabling a PWM output drives it low, i.e. duty 0 = −100 V.
 
 use crate::plant::{Plant, PlantError, PlantErrorKind};
+use pas_core::stage::PlantFacts;
 use pas_core::Axes;
 use serde::{Deserialize, Serialize};
 use std::fs::{File, OpenOptions};
@@ -503,6 +504,16 @@ impl Plant for DevicePlant {
             }
         }
         first_error.map_or(Ok(()), Err)
+    }
+
+    fn facts(&self) -> PlantFacts {
+        PlantFacts {
+            safe_duty: [self.safe_duty; 2],
+            resolution_um: self.axes[0]
+                .scale_um_per_count
+                .abs()
+                .max(self.axes[1].scale_um_per_count.abs()),
+        }
     }
 
     fn name(&self) -> &'static str {

@@ -1,6 +1,7 @@
 //! The [`Plant`] trait: the small surface the control loop needs from a stage, shared by the
 //! simulator and the device backend.
 
+use pas_core::stage::PlantFacts;
 use pas_core::Axes;
 use std::borrow::Cow;
 use std::fmt;
@@ -96,11 +97,15 @@ pub trait Plant: Send {
     /// Applies both axes' duties (each in [0, 1]) for the next tick period.
     fn write_duties(&mut self, duty: Axes<f64>) -> Result<(), PlantError>;
 
-    /// Puts the actuators into their safe state (the duty that gives 0 V). Called when the
-    /// servo stops on a fault or at shutdown. The default writes duty 0.5 (0 V on a
-    /// −100..+100 V bridge driver) on both axes.
+    /// What the stage takes from the backend, which owns these facts: the safe duty (the
+    /// duty that gives 0 V, where faults and shutdown ramp to) and the position resolution
+    /// (µm per count; the coarser axis's if they differ).
+    fn facts(&self) -> PlantFacts;
+
+    /// Puts the actuators into their safe state: writes [`PlantFacts::safe_duty`]. Called at
+    /// shutdown after the stage has ramped the output there, so it steps nothing.
     fn safe_state(&mut self) -> Result<(), PlantError> {
-        self.write_duties([0.5, 0.5])
+        self.write_duties(self.facts().safe_duty)
     }
 
     /// Short name of the backend for status (`"sim"`, `"device"`).
@@ -113,6 +118,9 @@ impl<P: Plant + ?Sized> Plant for Box<P> {
     }
     fn write_duties(&mut self, duty: Axes<f64>) -> Result<(), PlantError> {
         (**self).write_duties(duty)
+    }
+    fn facts(&self) -> PlantFacts {
+        (**self).facts()
     }
     fn safe_state(&mut self) -> Result<(), PlantError> {
         (**self).safe_state()

@@ -83,9 +83,9 @@ use report::Events;
 /// What the stage takes from the plant backend, which owns these facts.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlantFacts {
-    /// Duty of the actuators' safe state (0 V on the driver): where faults and shutdown
-    /// ramp the output to.
-    pub safe_duty: f64,
+    /// Duty of each axis's safe state (0 V on the driver): where faults and shutdown ramp
+    /// the output to.
+    pub safe_duty: Axes<f64>,
     /// Position resolution, µm per encoder count.
     pub resolution_um: f64,
 }
@@ -139,11 +139,10 @@ impl Stage {
             Mode::PiNn => Mode::PiLffc,
             m => m,
         };
-        let safe = if facts.safe_duty.is_finite() {
-            facts.safe_duty.clamp(0.0, 1.0)
-        } else {
-            0.5
-        };
+        let mut safe = facts.safe_duty;
+        for d in safe.iter_mut() {
+            *d = if d.is_finite() { d.clamp(0.0, 1.0) } else { 0.5 };
+        }
         let facts = PlantFacts {
             safe_duty: safe,
             ..facts
@@ -151,7 +150,7 @@ impl Stage {
         let d0 = if cfg.initial_duty.is_finite() {
             cfg.initial_duty.clamp(0.0, 1.0)
         } else {
-            safe
+            0.0
         };
         let mk = |a: usize| AxisController::new(cfg.lffc[a], cfg.pi[a], cfg.limiter, d0);
         let centre = |a: usize| 0.5 * (cfg.workspace.min_um[a] + cfg.workspace.max_um[a]);
@@ -174,7 +173,11 @@ impl Stage {
             ctrl: [mk(0), mk(1)],
             turning: [TurningTracker::new(cfg.turning, 0.0); AXES],
             comp,
-            open_target: [if cfg.start_in_safe_state { safe } else { d0 }; AXES],
+            open_target: if cfg.start_in_safe_state {
+                safe
+            } else {
+                [d0; AXES]
+            },
             open_rate_duty_per_s: cfg.safe_ramp_duty_per_s,
             prev_mode: [AxisMode::Hold; AXES],
             blend: [None; AXES],
@@ -347,7 +350,7 @@ impl Stage {
 
     fn ramp_to_safe_duty(&mut self) {
         self.servo = false;
-        self.open_target = [self.facts.safe_duty; AXES];
+        self.open_target = self.facts.safe_duty;
         self.open_rate_duty_per_s = self.cfg.safe_ramp_duty_per_s;
     }
 
@@ -562,7 +565,7 @@ impl Stage {
 
     /// Whether both axes' last duty is at the plant's safe duty (within 1e-9).
     pub fn at_safe_duty(&self) -> bool {
-        (0..AXES).all(|a| (self.ctrl[a].last_duty() - self.facts.safe_duty).abs() <= 1e-9)
+        (0..AXES).all(|a| (self.ctrl[a].last_duty() - self.facts.safe_duty[a]).abs() <= 1e-9)
     }
 
     /// A snapshot of the stage state.

@@ -8,7 +8,7 @@ use crate::train::TrainStopReason;
 
 /// The facts of the test plant.
 const FACTS: PlantFacts = PlantFacts {
-    safe_duty: 0.5,
+    safe_duty: [0.5; AXES],
     resolution_um: 0.061,
 };
 
@@ -123,7 +123,7 @@ fn start_ramps_gently_to_the_safe_duty() {
         last = t.duty[0];
         p.step(t.duty);
     }
-    assert_eq!(s.status().duty, [FACTS.safe_duty; AXES]);
+    assert_eq!(s.status().duty, FACTS.safe_duty);
     assert!(!s.status().servo);
     let held = StageConfig {
         start_in_safe_state: false,
@@ -283,7 +283,7 @@ fn expect_fault(
     assert_eq!(e.code(), "fault");
     assert_eq!(s.apply(Command::Servo(true)).unwrap_err().code(), "fault");
     run(s, p, 20_000, &mut Vec::new());
-    assert_eq!(s.status().duty, [FACTS.safe_duty; AXES]);
+    assert_eq!(s.status().duty, FACTS.safe_duty);
     assert_eq!(s.status().fault, Some(kind));
     s.apply(Command::Reset).unwrap();
     run(s, p, 10, &mut Vec::new());

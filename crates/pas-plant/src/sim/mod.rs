@@ -32,6 +32,7 @@ pub mod preisach;
 use crate::plant::{Plant, PlantError, PlantErrorKind};
 use dynamics::{Creep, LowPass, Mode2, MAX_CREEP_ELEMENTS};
 use pas_core::rng::Rng;
+use pas_core::stage::PlantFacts;
 use pas_core::Axes;
 use preisach::{Anchor, Component, Density, DensityError, Preisach, MAX_COMPONENTS};
 use serde::{Deserialize, Serialize};
@@ -422,6 +423,7 @@ const NOISE_SEED_MIX: u64 = 0x5DEE_CE66_D1CE_4E5B;
 #[derive(Debug, Clone)]
 pub struct SimPlant {
     axes: [AxisSim; 2],
+    facts: PlantFacts,
     period_s: f64,
     ticks: u64,
     /// The encoder read noise: one standard normal per axis per tick.
@@ -449,11 +451,21 @@ impl SimPlant {
         }
         let dx = check_axis(&cfg.x, "x")?;
         let dy = check_axis(&cfg.y, "y")?;
+        // The duty that gives 0 V on each axis's driver.
+        let zero_volt = |p: &AxisParams| {
+            let d = &p.driver;
+            (-d.voltage_min_v / (d.voltage_max_v - d.voltage_min_v)).clamp(0.0, 1.0)
+        };
+        let facts = PlantFacts {
+            safe_duty: [zero_volt(&cfg.x), zero_volt(&cfg.y)],
+            resolution_um: cfg.x.encoder.resolution_um.max(cfg.y.encoder.resolution_um),
+        };
         Ok(SimPlant {
             axes: [
                 AxisSim::new(&cfg.x, dx, period_s),
                 AxisSim::new(&cfg.y, dy, period_s),
             ],
+            facts,
             period_s,
             ticks: 0,
             noise: Rng::new(seed ^ NOISE_SEED_MIX),
@@ -559,6 +571,10 @@ impl Plant for SimPlant {
         }
         self.ticks += 1;
         Ok(())
+    }
+
+    fn facts(&self) -> PlantFacts {
+        self.facts
     }
 
     fn name(&self) -> &'static str {
