@@ -26,7 +26,7 @@ use pas::core::controller::AxisController;
 use pas::core::lffc::LffcConfig;
 use pas::core::limiter::LimiterConfig;
 use pas::core::pi::PiConfig;
-use pas::core::stage::{Command, Stage, StageConfig, Trajectory};
+use pas::core::stage::{Command, PlantFacts, Stage, StageConfig, Trajectory};
 use pas::core::{Mode, AXES};
 
 const DT: f64 = 1e-4;
@@ -45,7 +45,12 @@ fn circle() -> Trajectory {
 /// A stage in `pi-nn` with a trained compensator, tracking a circle; the measurement follows
 /// the reference with a small lag so every part (turning values, NN, PI) works.
 fn trained_stage() -> Stage {
-    let mut stage = Stage::new(&StageConfig::default(), 1);
+    let facts = PlantFacts {
+        safe_duty: [0.5; AXES],
+        resolution_um: 0.061,
+    };
+    let mut stage = Stage::new(&StageConfig::default(), facts, 1);
+    stage.apply(Command::Servo(true)).unwrap();
     // Train briefly against a lagging linear plant so the compensator counts as trained.
     let mut pos = [0.0; AXES];
     let step = |stage: &mut Stage, pos: &mut [f64; AXES]| {

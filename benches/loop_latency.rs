@@ -19,6 +19,7 @@ use pas_daemon::control::{ControlLoop, ControlMsg, LoopConfig};
 use pas_daemon::histogram::LoopStats;
 use pas_daemon::rt::{self, RtConfig};
 use pas_plant::sim::{SimConfig, SimPlant};
+use pas_plant::Plant;
 use pas_protocol::{LatenessUs, RtStatus};
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
@@ -28,7 +29,7 @@ const PERIOD_NS: u64 = 100_000;
 
 fn make_loop(sample_ring: usize) -> (ControlLoop, pas_daemon::control::ControlEnds) {
     let plant = SimPlant::new(&SimConfig::default(), PERIOD_NS as f64 * 1e-9, 1);
-    let stage = Stage::new(&StageConfig::default(), 1);
+    let stage = Stage::new(&StageConfig::default(), plant.facts(), 1);
     ControlLoop::new(
         Box::new(plant),
         stage,
@@ -51,7 +52,12 @@ fn bench_tick(c: &mut Criterion) {
             },
         ),
     ] {
-        ends.commands.push(ControlMsg { seq, cmd }).unwrap();
+        ends.commands
+            .push(ControlMsg {
+                seq,
+                cmd: cmd.into(),
+            })
+            .unwrap();
     }
     lp.run_ticks(10);
     ends.shared.recording.store(true, Ordering::Relaxed);
@@ -111,7 +117,7 @@ fn control_thread(seconds: f64, cfg: &RtConfig) -> (LatenessUs, u64, u64, RtStat
     ends.commands
         .push(ControlMsg {
             seq: 1,
-            cmd: Command::Servo(true),
+            cmd: Command::Servo(true).into(),
         })
         .unwrap();
     let (h, st) = lp.spawn(cfg.clone()).expect("control thread");

@@ -94,12 +94,12 @@ fn bench_nn(c: &mut Criterion) {
     let mut comp = trained(NnVariant::Two);
     let mut trainer = Trainer::new(
         &TrainConfig {
-            budget_s: 1e9,
             plateau_stop: false,
             ..TrainConfig::default()
         },
         &ws,
         [true; AXES],
+        1e9,
         4,
     );
     let mut pos = [9.0; AXES];

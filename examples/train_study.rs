@@ -70,12 +70,9 @@ pub struct Sim {
 impl Sim {
     /// A fresh stage and plant.
     pub fn new(stage_cfg: &StageConfig, sim_cfg: &SimConfig, seed: u64) -> Sim {
+        let plant = SimPlant::new(sim_cfg, PERIOD_S, seed);
         Sim {
-            lp: ClosedLoop::new(
-                Stage::new(stage_cfg, seed),
-                SimPlant::new(sim_cfg, PERIOD_S, seed),
-                PERIOD_S,
-            ),
+            lp: ClosedLoop::new(Stage::new(stage_cfg, plant.facts(), seed), plant, PERIOD_S),
         }
     }
 
@@ -118,6 +115,7 @@ impl Sim {
 
     /// Measures the LFFC boundary pairs (paper section 2).
     pub fn calibrate(&mut self) -> Result<(), String> {
+        self.command(Command::Servo(true))?;
         self.command(Command::Calibrate)?;
         self.run_until(
             60.0,
@@ -140,6 +138,7 @@ impl Sim {
         mut each: impl FnMut(&Sample),
     ) -> Result<TrackErrors, String> {
         self.command(Command::SetMode(mode))?;
+        self.command(Command::Servo(true))?;
         let ws = self.lp.stage().config().workspace;
         let center_um = [
             0.5 * (ws.min_um[0] + ws.max_um[0]),
@@ -260,7 +259,7 @@ fn parse_args() -> Result<Args, String> {
         }
     }
     let cfg: StageConfig = serde_json::from_value(cfg).map_err(|e| e.to_string())?;
-    cfg.validate()?;
+    cfg.validate().map_err(|e| e.to_string())?;
     Ok(Args {
         cfg,
         budgets,

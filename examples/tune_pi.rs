@@ -183,14 +183,15 @@ fn step_test(pi: PiConfig) -> (f64, f64) {
 /// PTP moves across the workspace through the stage (shaped profile) in `mode`; returns the
 /// worst overshoot of the true position beyond the target, µm.
 fn ptp_moves(mode: Mode, cfg: &StageConfig, verbose: bool) -> f64 {
-    let mut stage = Stage::new(cfg, 1);
     let mut plant = sim(4);
+    let mut stage = Stage::new(cfg, plant.facts(), 1);
     stage.apply(Command::SetMode(mode)).unwrap();
     // From the simulator's start (duty 0, negative saturation) to the safe duty first.
     stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
     for _ in 0..10_000 {
         runner::step(&mut stage, &mut plant, DT);
     }
+    stage.apply(Command::Servo(true)).unwrap();
     let mut here = plant.true_position_um()[0];
     let mut worst: f64 = 0.0;
     for target in [2.0, 16.0, 5.0, 10.0, 17.5, 1.0, 9.0, 12.0, 3.0, 15.0] {
@@ -241,9 +242,10 @@ fn ptp_moves(mode: Mode, cfg: &StageConfig, verbose: bool) -> f64 {
 }
 
 fn calibrate_lffc() -> Axes<LffcConfig> {
-    let mut stage = Stage::new(&StageConfig::default(), 1);
     let mut plant = sim(3);
+    let mut stage = Stage::new(&StageConfig::default(), plant.facts(), 1);
     stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
     stage.apply(Command::Calibrate).unwrap();
     for _ in 0..200_000 {
         let t = runner::step(&mut stage, &mut plant, DT).tick;

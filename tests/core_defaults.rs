@@ -12,8 +12,9 @@ const DUTY_TOL: f64 = 0.01;
 #[test]
 fn default_lffc_matches_calibration_on_the_default_simulator() {
     let cfg = StageConfig::default();
-    let mut stage = Stage::new(&cfg, 11);
     let mut plant = SimPlant::new(&SimConfig::default(), DT, 11);
+    let mut stage = Stage::new(&cfg, plant.facts(), 11);
+    stage.apply(Command::Servo(true)).unwrap();
     stage.apply(Command::Calibrate).unwrap();
     let mut measured = None;
     // Bounded: the procedure takes ~4 s of simulated time.

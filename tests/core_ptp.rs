@@ -20,8 +20,8 @@ const TICKS_PER_MOVE: usize = 15_000;
 
 /// Runs the moves in `mode`; returns (worst overshoot µm, number of moves that settled).
 fn moves(mode: Mode) -> (f64, usize) {
-    let mut stage = Stage::new(&StageConfig::default(), 21);
     let mut plant = SimPlant::new(&SimConfig::default(), DT, 21);
+    let mut stage = Stage::new(&StageConfig::default(), plant.facts(), 21);
     let step = |stage: &mut Stage, plant: &mut SimPlant| {
         let step = runner::step(stage, plant, DT);
         assert!(!step.write_failed);
@@ -38,6 +38,7 @@ fn moves(mode: Mode) -> (f64, usize) {
         step(&mut stage, &mut plant);
     }
     stage.apply(Command::SetMode(mode)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
     let mut worst: f64 = 0.0;
     let mut settled = 0;
     let mut here = plant.true_position_um();

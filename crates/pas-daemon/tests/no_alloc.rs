@@ -5,7 +5,9 @@
 //! Only allocations made on the thread under test are counted (`pas_testkit`'s per-thread
 //! counters), so the other tests of this file, running in parallel, cannot disturb the count.
 
-use pas_core::stage::{ActivityKind, Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory};
+use pas_core::stage::{
+    ActivityKind, Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory,
+};
 use pas_daemon::control::{ControlCmd, ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
 use pas_plant::Plant;
@@ -115,7 +117,10 @@ fn control_loop_body_does_not_allocate() {
     }
     assert_eq!((replies, refused), (6, vec![4, 6]));
     assert!(ends.weights_out.pop().is_some(), "the snapshot came out");
-    assert!(ends.weights_in.is_empty(), "the refused load took its weights");
+    assert!(
+        ends.weights_in.is_empty(),
+        "the refused load took its weights"
+    );
     assert_eq!(ends.samples.len(), 8000);
     assert!(lp.stage().status().servo);
 }
@@ -247,6 +252,10 @@ fn repeated_weight_loads_and_snapshots_do_not_allocate() {
         assert_eq!(refused, 0);
         let snapshot = ends.weights_out.pop().expect("the snapshot came out");
         let expected = pas_core::compensator::Compensator::new(&Default::default(), 40 + round);
-        assert_eq!(snapshot.nets(), expected.nets(), "the snapshot is the loaded one");
+        assert_eq!(
+            snapshot.nets(),
+            expected.nets(),
+            "the snapshot is the loaded one"
+        );
     }
 }

@@ -8,6 +8,7 @@ use pas_core::runner::ClosedLoop;
 use pas_core::stage::{Command, Stage, StageConfig, StageEvent, Tick};
 use pas_core::Axes;
 use pas_plant::sim::{SimConfig, SimPlant};
+use pas_plant::Plant;
 
 /// The simulated stage and its controller, stepped in simulated time.
 pub struct Bench {
@@ -18,12 +19,9 @@ impl Bench {
     /// A bench with the default (calibrated) simulator and `cfg`.
     pub fn new(cfg: &StageConfig, seed: u64) -> Bench {
         let dt_s = 1.0 / RATE_HZ;
+        let plant = SimPlant::new(&SimConfig::default(), dt_s, seed);
         Bench {
-            lp: ClosedLoop::new(
-                Stage::new(cfg, seed),
-                SimPlant::new(&SimConfig::default(), dt_s, seed),
-                dt_s,
-            ),
+            lp: ClosedLoop::new(Stage::new(cfg, plant.facts(), seed), plant, dt_s),
         }
     }
 
@@ -71,9 +69,10 @@ impl Bench {
         self.lp.run_until(max_s, |t| f(t).then_some(())).is_some()
     }
 
-    /// Measures the LFFC boundary pairs on the plant (the stage's `Calibrate`, paper
-    /// section 2) and returns them.
+    /// Switches the servo on and measures the LFFC boundary pairs on the plant (the stage's
+    /// `Calibrate`, paper section 2); returns them.
     pub fn calibrate(&mut self) -> Result<Axes<pas_core::lffc::LffcConfig>> {
+        self.apply(Command::Servo(true))?;
         self.apply(Command::Calibrate)?;
         let lffc = self.lp.run_until(120.0, |t| match t.event {
             Some(StageEvent::CalibrationDone { lffc, .. }) => Some(lffc),
@@ -90,8 +89,10 @@ impl Bench {
         Ok(b)
     }
 
-    /// Moves (servo on in the current mode) and waits for `MoveSettled` (at most `max_s`).
+    /// Switches the servo on (in the current mode), moves and waits for `MoveSettled` (at
+    /// most `max_s`).
     pub fn move_to(&mut self, target_um: Axes<f64>, max_s: f64) -> Result<()> {
+        self.apply(Command::Servo(true))?;
         self.apply(Command::Move {
             target_um: [Some(target_um[0]), Some(target_um[1])],
         })?;

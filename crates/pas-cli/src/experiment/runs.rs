@@ -315,6 +315,7 @@ pub struct CircleRun {
 /// The paper's circle in `mode` on `b`.
 pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun> {
     b.apply(Command::SetMode(mode))?;
+    b.apply(Command::Servo(true))?;
     let c = centre(cfg);
     b.apply(Command::Track(Trajectory::Circle {
         radius_um: CIRCLE_RADIUS_UM,

@@ -185,9 +185,8 @@ const OUT_OF_RANGE: [&str; AXES] = [
     "y target is outside the workspace",
 ];
 
-const MODE_OPEN: CommandError = CommandError::BadRequest(
-    "mode open has no reference to follow; set another mode first",
-);
+const MODE_OPEN: CommandError =
+    CommandError::BadRequest("mode open has no reference to follow; set another mode first");
 
 /// Whether `activity` keeps `cmd` from running now: the one place "busy" is decided. A new
 /// activity adds its arm here.
@@ -198,13 +197,13 @@ pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
     match activity {
         ActivityKind::Idle | ActivityKind::Moving => None,
         ActivityKind::Tracking if cmd == CommandKind::ServoOn => None,
-        ActivityKind::Tracking => Some(CommandError::Busy(
-            "a trajectory is running; stop it first",
-        )),
+        ActivityKind::Tracking => {
+            Some(CommandError::Busy("a trajectory is running; stop it first"))
+        }
         ActivityKind::Training => Some(CommandError::Busy("training is running; stop it first")),
-        ActivityKind::Calibrating => Some(CommandError::Busy(
-            "calibration is running; stop it first",
-        )),
+        ActivityKind::Calibrating => {
+            Some(CommandError::Busy("calibration is running; stop it first"))
+        }
     }
 }
 

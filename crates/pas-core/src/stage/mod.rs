@@ -141,7 +141,11 @@ impl Stage {
         };
         let mut safe = facts.safe_duty;
         for d in safe.iter_mut() {
-            *d = if d.is_finite() { d.clamp(0.0, 1.0) } else { 0.5 };
+            *d = if d.is_finite() {
+                d.clamp(0.0, 1.0)
+            } else {
+                0.5
+            };
         }
         let facts = PlantFacts {
             safe_duty: safe,
@@ -269,13 +273,8 @@ impl Stage {
                 let seed = self
                     .seed
                     .wrapping_add(self.trainings.wrapping_mul(0x9E37_79B9_7F4A_7C15));
-                let t = TrainActivity::new(
-                    &self.cfg.train,
-                    &self.cfg.workspace,
-                    axes,
-                    budget_s,
-                    seed,
-                );
+                let t =
+                    TrainActivity::new(&self.cfg.train, &self.cfg.workspace, axes, budget_s, seed);
                 self.start(Activity::Train(t));
             }
             Command::Calibrate => {
@@ -362,8 +361,8 @@ impl Stage {
             Some(p) => {
                 if self.have_position {
                     // Two counts of allowance for quantization and read noise.
-                    let max_step = self.cfg.encoder_max_speed_um_per_s * dt_s
-                        + 2.0 * self.facts.resolution_um;
+                    let max_step =
+                        self.cfg.encoder_max_speed_um_per_s * dt_s + 2.0 * self.facts.resolution_um;
                     if (0..AXES).any(|a| (p[a] - self.position_um[a]).abs() > max_step) {
                         self.latch(FaultKind::EncoderJump);
                     }

@@ -250,12 +250,7 @@ fn drive_ramps_instead_of_stepping() {
     assert_eq!(s.status().duty, [1.0, 0.0]);
 }
 
-fn expect_fault(
-    s: &mut Stage,
-    p: &mut TestPlant,
-    measured: Option<Axes<f64>>,
-    kind: FaultKind,
-) {
+fn expect_fault(s: &mut Stage, p: &mut TestPlant, measured: Option<Axes<f64>>, kind: FaultKind) {
     s.apply(Command::Servo(true)).unwrap();
     s.apply(Command::Move {
         target_um: [Some(12.0), Some(12.0)],
@@ -729,7 +724,11 @@ fn busy_is_decided_by_the_activity_kind() {
             ActivityKind::Training,
             ActivityKind::Calibrating,
         ] {
-            assert_eq!(busy(a, kind).map(|e| e.code()), Some("busy"), "{kind:?} in {a}");
+            assert_eq!(
+                busy(a, kind).map(|e| e.code()),
+                Some("busy"),
+                "{kind:?} in {a}"
+            );
         }
     }
     assert_eq!(busy(ActivityKind::Tracking, CommandKind::ServoOn), None);

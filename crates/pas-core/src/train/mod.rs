@@ -193,7 +193,11 @@ impl Trainer {
             seg_from_um: [0.0; AXES],
             seg_to_um: [0.0; AXES],
             segments_left: 0,
-            budget_s: if budget_s.is_finite() { budget_s.max(0.0) } else { 0.0 },
+            budget_s: if budget_s.is_finite() {
+                budget_s.max(0.0)
+            } else {
+                0.0
+            },
             last_reference_um: [0.0; AXES],
             elapsed_s: 0.0,
             measurements: 0,

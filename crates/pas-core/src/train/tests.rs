@@ -7,8 +7,7 @@ use crate::compensator::NnConfig;
 fn config_defaults_validate_and_serde_refuses_unknown_fields() {
     assert!(TrainConfig::default().validate().is_ok());
     assert!(TrainConfig::paper().validate().is_ok());
-    let c: TrainConfig =
-        serde_json::from_str(r#"{"settle_s": 0.1, "pairs": "uniform"}"#).unwrap();
+    let c: TrainConfig = serde_json::from_str(r#"{"settle_s": 0.1, "pairs": "uniform"}"#).unwrap();
     assert_eq!(c.settle_s, 0.1);
     assert_eq!(c.pairs, PairDistribution::Uniform);
     assert_eq!(c.repetitions, TrainConfig::default().repetitions);

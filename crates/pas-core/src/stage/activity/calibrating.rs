@@ -179,8 +179,14 @@ mod tests {
         assert!(applied, "{max_error_um:?}");
         for l in lffc {
             // The test plant: duty = sqrt(pos / 30).
-            assert!((l.dv_min - (l.b_min_um / 30.0).sqrt()).abs() < 2e-3, "{l:?}");
-            assert!((l.dv_max - (l.b_max_um / 30.0).sqrt()).abs() < 2e-3, "{l:?}");
+            assert!(
+                (l.dv_min - (l.b_min_um / 30.0).sqrt()).abs() < 2e-3,
+                "{l:?}"
+            );
+            assert!(
+                (l.dv_max - (l.b_max_um / 30.0).sqrt()).abs() < 2e-3,
+                "{l:?}"
+            );
         }
         assert_eq!(plant.cfg.lffc, lffc, "the stage is handed the new LFFC");
     }

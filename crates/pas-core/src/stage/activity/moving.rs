@@ -95,7 +95,10 @@ mod tests {
             assert_eq!(step.target_um, [12.0, 5.0]);
             assert_eq!(step.modes, None);
             assert_eq!(step.reference_um[1], 5.0, "the axis without a target stays");
-            assert!(step.reference_um[0] >= last - 1e-12, "monotone towards the target");
+            assert!(
+                step.reference_um[0] >= last - 1e-12,
+                "monotone towards the target"
+            );
             last = step.reference_um[0];
             if step.end.is_some() {
                 end = Some((tick, step.end));

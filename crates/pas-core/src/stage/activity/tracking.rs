@@ -109,7 +109,10 @@ mod tests {
                 let r = ((step.reference_um[0] - c[0]).powi(2)
                     + (step.reference_um[1] - c[1]).powi(2))
                 .sqrt();
-                assert!(r <= 4.0 + 1e-9, "the reference stays on or inside the circle");
+                assert!(
+                    r <= 4.0 + 1e-9,
+                    "the reference stays on or inside the circle"
+                );
             }
             end = step.end;
         }
@@ -123,7 +126,10 @@ mod tests {
         };
         // The plant lags 1 ms behind a 5 Hz, 4 µm circle: ~0.13 µm of error.
         for a in 0..AXES {
-            assert!(max_error_um[a] > 0.05 && max_error_um[a] < 0.3, "{max_error_um:?}");
+            assert!(
+                max_error_um[a] > 0.05 && max_error_um[a] < 0.3,
+                "{max_error_um:?}"
+            );
             assert!(rms_error_um[a] > 0.0 && rms_error_um[a] <= max_error_um[a]);
         }
         // One cycle at 5 Hz plus the ramp-in and the approach.
