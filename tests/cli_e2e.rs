@@ -279,6 +279,14 @@ fn session_status_move_record_plot() {
     assert_eq!(out.code, 0);
     assert!(out.stdout.lines().count() <= 6, "{}", out.stdout);
 
+    // No implicit servo: with the servo off a move is refused, saying how to switch it on,
+    // and the CLI does not switch it on by itself.
+    let out = cli(addr, &["move", "8", "8"], SHORT);
+    out.assert_one_line_error(1);
+    assert!(out.stderr.contains("pas-cli servo on"), "{}", out.stderr);
+    let out = cli(addr, &["--json", "status"], SHORT);
+    assert_eq!(out.json()["servo"], false, "the move switched the servo on");
+
     // Out of range: refused by the daemon, one line, exit 1, nothing moved.
     let out = cli(addr, &["servo", "on"], SHORT);
     assert_eq!(out.code, 0, "{}", out.stderr);

@@ -408,10 +408,37 @@ fn wait_for_event(c: &mut Raw, name: &str) -> Value {
     panic!("no {name} event within {WAIT:?}; saw {seen:?}");
 }
 
+/// Regression (no implicit servo): `move`, `track`, `calibrate` and `train` used to switch the
+/// servo on by themselves — after a fault and `reset` ("servo off") a `move` started moving at
+/// once. With the servo off they are refused with a message that says how to switch it on.
+#[test]
+fn motion_is_refused_with_the_servo_off() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    for (cmd, params) in [
+        ("move", json!({"x_um": 8.0, "y_um": 8.0})),
+        (
+            "track",
+            json!({"shape": "circle", "radius_um": 2.0, "frequency_hz": 1.0, "wait": false}),
+        ),
+        ("calibrate", json!({"wait": false})),
+        ("train", json!({"budget_s": 1.0})),
+    ] {
+        let msg = c.err(cmd, params, "bad_request");
+        assert!(msg.contains("pas-cli servo on"), "{cmd}: {msg}");
+        let st = c.ok("status", json!({}));
+        assert_eq!(st["servo"], false, "{cmd} switched the servo on");
+        assert_eq!(st["activity"], "idle", "{cmd}");
+    }
+    c.ok("servo", json!({"on": true}));
+    c.ok("move", json!({"x_um": 8.0, "y_um": 8.0}));
+}
+
 #[test]
 fn train_and_track_events() {
     let d = Daemon::start(&[]);
     let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
     let r = c.ok("train", json!({"budget_s": 1.0, "axes": ["x"]}));
     assert_eq!(r["started"], true);
     assert_eq!(c.ok("status", json!({}))["training"], true);
@@ -456,6 +483,7 @@ fn train_variant_switches_the_nn_layout() {
         "bad_request",
     );
     assert_eq!(layout(&mut c), "two", "a refused train changes nothing");
+    c.ok("servo", json!({"on": true}));
     let r = c.ok("train", json!({"budget_s": 0.2, "variant": "one"}));
     assert_eq!(r["fresh_layout"], true, "{r}");
     let done = wait_for_event(&mut c, "train_done");
