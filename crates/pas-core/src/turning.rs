@@ -6,36 +6,30 @@
 //! current monotone segment: while rising, the lower turning value; while falling, the upper.
 //!
 //! # Robustness
-//! The measured position is quantized (0.061 µm per encoder count) and jitters by a few counts
-//! when the stage holds still under PI. A reversal is therefore *confirmed* only when the
-//! motion has come back from its running extreme by more than `reversal_threshold_um`
-//! (a hysteresis band, default 5 counts): jitter inside the band never creates a turning
-//! value, and a confirmed reversal records the extreme itself (not the point of
-//! confirmation) as the turning value. Until the first confirmed motion the direction is
-//! unknown and the turning value is the starting position.
+//! The measured position is quantized (the paper's encoders: 0.061 µm per count; the plant
+//! backend says its resolution) and jitters by a few counts when the stage holds still under
+//! PI. A reversal is therefore *confirmed* only when the motion has come back from its running
+//! extreme by more than the reversal threshold (a hysteresis band, default 5 counts of the
+//! plant's resolution): jitter inside the band never creates a turning value, and a confirmed
+//! reversal records the extreme itself (not the point of confirmation) as the turning value.
+//! Until the first confirmed motion the direction is unknown and the turning value is the
+//! starting position.
 
 use crate::types::Workspace;
 use serde::{Deserialize, Serialize};
 
-/// One encoder count, µm (the paper's linear encoders: 0.061 µm resolution).
-pub const ENCODER_COUNT_UM: f64 = 0.061;
+/// Encoder counts in the default reversal threshold.
+pub const DEFAULT_THRESHOLD_COUNTS: f64 = 5.0;
 
 /// Tracker settings.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
 #[serde(default, deny_unknown_fields)]
 pub struct TurningConfig {
     /// The motion must come back by more than this from its extreme before a reversal is
-    /// confirmed, µm. Default 5 encoder counts (0.305 µm): above the few counts of jitter of a
-    /// held position, far below the µm scale on which the hysteresis branches differ.
-    pub reversal_threshold_um: f64,
-}
-
-impl Default for TurningConfig {
-    fn default() -> Self {
-        TurningConfig {
-            reversal_threshold_um: 5.0 * ENCODER_COUNT_UM,
-        }
-    }
+    /// confirmed, µm. `None` (the default): [`DEFAULT_THRESHOLD_COUNTS`] counts of the plant's
+    /// position resolution (0.305 µm for the paper's encoders): above the few counts of jitter
+    /// of a held position, far below the µm scale on which the hysteresis branches differ.
+    pub reversal_threshold_um: Option<f64>,
 }
 
 /// Why a [`TurningConfig`] was refused.
@@ -46,11 +40,16 @@ pub struct TurningError(pub f64);
 impl TurningConfig {
     /// Checks the settings.
     pub fn validate(&self) -> Result<(), TurningError> {
-        if self.reversal_threshold_um.is_finite() && self.reversal_threshold_um >= 0.0 {
-            Ok(())
-        } else {
-            Err(TurningError(self.reversal_threshold_um))
+        match self.reversal_threshold_um {
+            Some(t) if !(t.is_finite() && t >= 0.0) => Err(TurningError(t)),
+            _ => Ok(()),
         }
+    }
+
+    /// The reversal threshold for a plant of resolution `resolution_um` (µm per count), µm.
+    pub fn threshold_um(&self, resolution_um: f64) -> f64 {
+        self.reversal_threshold_um
+            .unwrap_or(DEFAULT_THRESHOLD_COUNTS * resolution_um)
     }
 }
 
@@ -81,10 +80,15 @@ pub struct TurningTracker {
 }
 
 impl TurningTracker {
-    /// A tracker that starts at `position_um` with unknown direction.
-    pub fn new(cfg: TurningConfig, position_um: f64) -> TurningTracker {
+    /// A tracker with reversal threshold `threshold_um` (see
+    /// [`TurningConfig::threshold_um`]) that starts at `position_um` with unknown direction.
+    pub fn new(threshold_um: f64, position_um: f64) -> TurningTracker {
         let mut t = TurningTracker {
-            threshold_um: cfg.reversal_threshold_um,
+            threshold_um: if threshold_um.is_finite() {
+                threshold_um.max(0.0)
+            } else {
+                0.0
+            },
             direction: Direction::Unknown,
             extreme_um: 0.0,
             seen_min_um: 0.0,
@@ -188,14 +192,41 @@ mod tests {
     use super::*;
     use crate::rng::Rng;
 
+    /// One encoder count, µm (the paper's linear encoders).
+    const ENCODER_COUNT_UM: f64 = 0.061;
+
     fn quantize(p: f64) -> f64 {
         (p / ENCODER_COUNT_UM).round() * ENCODER_COUNT_UM
     }
 
     #[test]
+    fn the_default_threshold_is_five_counts_of_the_plants_resolution() {
+        let c = TurningConfig::default();
+        assert!((c.threshold_um(0.061) - 0.305).abs() < 1e-12);
+        assert!((c.threshold_um(0.5) - 2.5).abs() < 1e-12);
+        let fixed = TurningConfig {
+            reversal_threshold_um: Some(0.2),
+        };
+        assert_eq!(fixed.threshold_um(0.5), 0.2);
+        assert!(TurningConfig {
+            reversal_threshold_um: Some(-1.0)
+        }
+        .validate()
+        .is_err());
+        // A coarse encoder's jitter of a few counts is no reversal.
+        let res = 0.5;
+        let mut t = TurningTracker::new(c.threshold_um(res), 5.0);
+        for k in 0..100 {
+            t.update(5.0 + res * [0.0, 2.0, -2.0, 1.0][k % 4]);
+        }
+        assert_eq!(t.direction(), Direction::Unknown);
+    }
+
+    #[test]
     fn noise_of_a_few_counts_makes_no_false_reversal() {
         let mut rng = Rng::new(7);
-        let mut t = TurningTracker::new(TurningConfig::default(), 5.0);
+        let mut t =
+            TurningTracker::new(TurningConfig::default().threshold_um(ENCODER_COUNT_UM), 5.0);
         // Ramp up 5 → 12 µm with ±2 counts of noise, then hold with the same noise.
         for k in 0..=7000 {
             let p = 5.0 + 7.0 * k as f64 / 7000.0;
@@ -215,7 +246,8 @@ mod tests {
     #[test]
     fn real_reversals_are_caught_at_their_extremes() {
         let mut rng = Rng::new(3);
-        let mut t = TurningTracker::new(TurningConfig::default(), 2.0);
+        let mut t =
+            TurningTracker::new(TurningConfig::default().threshold_um(ENCODER_COUNT_UM), 2.0);
         let mut path = |from: f64, to: f64, t: &mut TurningTracker| {
             for k in 0..=2000 {
                 let p = from + (to - from) * k as f64 / 2000.0;
@@ -250,7 +282,10 @@ mod tests {
     #[test]
     fn normalized_over_the_workspace() {
         let ws = Workspace::default();
-        let t = TurningTracker::new(TurningConfig::default(), ws.max_um[1]);
+        let t = TurningTracker::new(
+            TurningConfig::default().threshold_um(ENCODER_COUNT_UM),
+            ws.max_um[1],
+        );
         assert!((t.current_n(&ws, 1) - 1.0).abs() < 1e-12);
     }
 }

@@ -175,7 +175,8 @@ impl Stage {
             position_um: [0.0; AXES],
             have_position: false,
             ctrl: [mk(0), mk(1)],
-            turning: [TurningTracker::new(cfg.turning, 0.0); AXES],
+            turning: [TurningTracker::new(cfg.turning.threshold_um(facts.resolution_um), 0.0);
+                AXES],
             comp,
             open_target: if cfg.start_in_safe_state {
                 safe

@@ -734,3 +734,41 @@ fn busy_is_decided_by_the_activity_kind() {
     assert_eq!(busy(ActivityKind::Tracking, CommandKind::ServoOn), None);
     assert!(busy(ActivityKind::Training, CommandKind::ServoOn).is_some());
 }
+
+/// One owner per fact: the encoder-jump allowance and the default on-target tolerance are two
+/// counts of the plant's resolution, the safe duty is the plant's.
+#[test]
+fn the_plants_facts_set_the_allowances_and_the_safe_duty() {
+    let coarse = PlantFacts {
+        safe_duty: [0.3, 0.6],
+        resolution_um: 1.0,
+    };
+    for (facts, faults) in [(FACTS, true), (coarse, false)] {
+        let mut s = Stage::new(&cfg(), facts, 1);
+        let mut pos = [5.0; AXES];
+        s.tick(Some(pos), DT);
+        // 2 µm in one tick: 20 mm/s, beyond 6.1 mm/s + two counts of 0.061 µm, within two
+        // counts of 1 µm.
+        pos[0] += 2.0;
+        s.tick(Some(pos), DT);
+        assert_eq!(s.status().fault.is_some(), faults, "{facts:?}");
+    }
+    let mut s = Stage::new(&cfg(), coarse, 1);
+    let mut p = TestPlant::new();
+    run(&mut s, &mut p, 20_000, &mut Vec::new());
+    assert_eq!(
+        s.status().duty,
+        coarse.safe_duty,
+        "the start ramp ends at the plant's"
+    );
+    assert!(s.at_safe_duty());
+    s.apply(Command::Servo(true)).unwrap();
+    run(&mut s, &mut p, 2_000, &mut Vec::new());
+    // Held within 2 µm (two counts of 1 µm) of the target: on target.
+    let st = s.status();
+    for a in 0..AXES {
+        assert!((st.position_um[a] - st.target_um[a]).abs() < 2.0, "{st:?}");
+    }
+    assert_eq!(st.on_target, [true, true]);
+    assert_eq!(s.on_target_tolerance_um, 2.0);
+}
