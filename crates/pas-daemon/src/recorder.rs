@@ -544,7 +544,7 @@ mod tests {
         use std::sync::atomic::AtomicI64;
         let dir = tempfile::tempdir().unwrap();
         let plant = SimPlant::new(&SimConfig::default(), 1e-4, 3);
-        let stage = Stage::new(&StageConfig::default(), 3);
+        let stage = Stage::new(&StageConfig::default(), pas_plant::Plant::facts(&plant), 3);
         let (mut lp, ends) = ControlLoop::new(
             Box::new(plant),
             stage,

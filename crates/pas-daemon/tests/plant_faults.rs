@@ -4,7 +4,7 @@
 //! duty to the safe value without a step, refuses motion until `reset`, and keeps ticking.
 //! Counted in simulated ticks (`run_ticks`), so the machine's load does not matter.
 
-use pas_core::stage::{Command, FaultKind, Stage, StageConfig, StageEvent};
+use pas_core::stage::{Command, FaultKind, PlantFacts, Stage, StageConfig, StageEvent};
 use pas_core::Axes;
 use pas_daemon::control::{ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
@@ -37,6 +37,9 @@ impl Plant for FailingPlant {
         self.written.lock().unwrap().push(duty);
         self.inner.write_duties(duty)
     }
+    fn facts(&self) -> PlantFacts {
+        self.inner.facts()
+    }
     fn name(&self) -> &'static str {
         "failing-sim"
     }
@@ -60,15 +63,17 @@ impl Rig {
         let writes = Arc::new(AtomicU64::new(0));
         let fail_on = Arc::new(AtomicU64::new(0));
         let written = Arc::new(Mutex::new(Vec::new()));
+        let inner = SimPlant::new(&SimConfig::default(), 1e-4, 5);
+        let facts = inner.facts();
         let plant = FailingPlant {
-            inner: SimPlant::new(&SimConfig::default(), 1e-4, 5),
+            inner,
             writes: writes.clone(),
             fail_on: fail_on.clone(),
             written: written.clone(),
         };
         let (lp, ends) = ControlLoop::new(
             Box::new(plant),
-            Stage::new(&StageConfig::default(), 5),
+            Stage::new(&StageConfig::default(), facts, 5),
             LoopConfig {
                 period_ns,
                 missed_deadline_fault: 1000,
@@ -89,7 +94,10 @@ impl Rig {
         self.seq += 1;
         self.ends
             .commands
-            .push(ControlMsg { seq: self.seq, cmd })
+            .push(ControlMsg {
+                seq: self.seq,
+                cmd: cmd.into(),
+            })
             .expect("command ring has room");
         self.seq
     }
@@ -101,10 +109,9 @@ impl Rig {
         while let Some(o) = self.ends.out.pop() {
             match o {
                 Outgoing::Event { event, .. } => events.push(event),
-                Outgoing::Reply { seq, result, .. } => {
+                Outgoing::Reply { seq, result } => {
                     replies.push((seq, result.map_err(|e| e.code())))
                 }
-                _ => {}
             }
         }
         while self.ends.samples.pop().is_some() {}
@@ -122,9 +129,9 @@ fn a_failed_duty_write_latches_plant_write_and_ramps_to_the_safe_duty() {
     r.lp.run_ticks(15_000);
     let before = r.lp.stage().status();
     assert!(before.servo && before.fault.is_none(), "{before:?}");
-    let safe = StageConfig::default().safe_duty;
+    let safe = r.lp.stage().plant_facts().safe_duty;
     assert!(
-        (before.duty[0] - safe).abs() > 0.1,
+        (before.duty[0] - safe[0]).abs() > 0.1,
         "the duty must start away from the safe value: {:?}",
         before.duty
     );
@@ -174,11 +181,7 @@ fn a_failed_duty_write_latches_plant_write_and_ramps_to_the_safe_duty() {
         }
         last = *d;
     }
-    assert_eq!(
-        *written.last().unwrap(),
-        [safe, safe],
-        "ends at the safe duty"
-    );
+    assert_eq!(*written.last().unwrap(), safe, "ends at the safe duty");
     assert!(r.lp.stage().at_safe_duty());
 
     // Reset clears it; the servo can be switched on again and the stage moves.
