@@ -27,6 +27,7 @@ use pas_core::stage::{Command, Sample, Stage, StageConfig, StageEvent, Tick};
 use pas_core::train::{TrainConfig, TrainStopReason};
 use pas_core::{Axes, Mode, AXES};
 use pas_plant::sim::{SimConfig, SimPlant};
+use pas_plant::Plant;
 use std::process::ExitCode;
 
 /// Tick period of the study, s (10 kHz, the daemon's default).

@@ -4,6 +4,7 @@
 use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent};
 use pas::plant::sim::{SimConfig, SimPlant};
+use pas::plant::Plant;
 
 const DT: f64 = 1e-4;
 /// Agreement required between the defaults and a fresh measurement, duty.

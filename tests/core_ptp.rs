@@ -9,6 +9,7 @@ use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent};
 use pas::core::{Mode, AXES};
 use pas::plant::sim::{SimConfig, SimPlant};
+use pas::plant::Plant;
 
 const DT: f64 = 1e-4;
 /// One encoder count, µm.

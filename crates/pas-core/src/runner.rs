@@ -214,8 +214,18 @@ mod tests {
         }
     }
 
+    /// The toy plant's facts: a 0 V safe duty of 0.5 and the paper's encoder count.
+    const TOY_FACTS: crate::stage::PlantFacts = crate::stage::PlantFacts {
+        safe_duty: [0.5; crate::AXES],
+        resolution_um: 0.061,
+    };
+
     fn closed() -> ClosedLoop<Toy> {
-        ClosedLoop::new(Stage::new(&StageConfig::default(), 1), toy(), 1e-4)
+        ClosedLoop::new(
+            Stage::new(&StageConfig::default(), TOY_FACTS, 1),
+            toy(),
+            1e-4,
+        )
     }
 
     #[test]
@@ -246,7 +256,7 @@ mod tests {
         assert_eq!(l.position_um(), [10.0, 10.0]);
         assert_eq!(l.stage().status().position_um, [10.0, 10.0]);
         l.plant_mut().fail_reads = true;
-        let mut stage = Stage::new(&StageConfig::default(), 1);
+        let mut stage = Stage::new(&StageConfig::default(), TOY_FACTS, 1);
         let s = step(&mut stage, l.plant_mut(), 1e-4);
         assert_eq!(s.measured_um, None);
         assert!(!s.write_failed);
@@ -271,7 +281,7 @@ mod tests {
 
     #[test]
     fn step_with_runs_its_hook_after_the_read_and_before_the_tick() {
-        let mut stage = Stage::new(&StageConfig::default(), 1);
+        let mut stage = Stage::new(&StageConfig::default(), TOY_FACTS, 1);
         let mut plant = toy();
         let mut order = Vec::new();
         let s = step_with(&mut stage, &mut plant, 1e-4, |st| {
