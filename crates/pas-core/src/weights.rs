@@ -36,6 +36,11 @@
 //!   count), so no measurement can have taught a steeper one;
 //! - `training.elapsed_s` and `training.last_sse` must be ≥ 0.
 //!
+//! Measured for scale: after the default 300 s of training on the simulator (seed 1, as in
+//! `docs/results.md`), `0.1 · Σ_j |wL_jl|` is 0.97 / 1.12 duty (two nets, X / Y) and 0.94 /
+//! 0.65 (one net), and the largest `|wJ_ij|` is 7.3: the bounds leave margins of about 90× and
+//! 1400× over trained weights.
+//!
 //! [`WeightsFile::parse`] refuses — with a [`WeightsError`] that says why — anything that is
 //! not valid JSON, not this format, an unknown version, a wrong shape, a non-finite value, a bad
 //! normalization range, a checksum mismatch or a weight beyond the bounds. Refusing never
