@@ -35,7 +35,7 @@ fn make_loop(sample_ring: usize) -> (ControlLoop, pas_daemon::control::ControlEn
         stage,
         LoopConfig {
             period_ns: PERIOD_NS,
-            missed_deadline_fault: u64::MAX,
+            stall_fault_ns: None,
             sample_ring,
         },
     )

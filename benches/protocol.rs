@@ -21,7 +21,6 @@ fn main() {
         listen: "127.0.0.1:0".parse().unwrap(),
         record_dir: dir.path().join("rec"),
         state_dir: dir.path().join("state"),
-        missed_deadline_fault: u64::MAX,
         ..DaemonConfig::default()
     };
     let (addr_tx, addr_rx) = std::sync::mpsc::channel();

@@ -15,6 +15,9 @@
 //!   the trajectory goes on.
 //! - `ctrl_c_stops_cli_track_and_calibrate` — SIGINT on `pas-cli track` and on
 //!   `pas-cli calibrate`: the stage goes idle, the CLI exits 130.
+//! - `a_frozen_simulated_daemon_reports_the_stall_and_does_not_fault` — SIGSTOP for ~50 ms,
+//!   SIGCONT: no fault (the simulator advances with the ticks), `status` reports the stall
+//!   (count, longest ≥ 40 ms), and the daemon logs it.
 
 mod common;
 
@@ -323,4 +326,45 @@ fn ctrl_c_stops_cli_track_and_calibrate() {
         let st = observer.ok("status", json!({}));
         assert_eq!(st["activity"], "idle", "{args:?}: {st}");
     }
+}
+
+#[test]
+fn a_frozen_simulated_daemon_reports_the_stall_and_does_not_fault() {
+    // The default stall policy, not the tests' tolerant one.
+    let d = Daemon::start_with_config("[rt]\nmlockall = false\n", &[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    wait_status(&mut c, Duration::from_secs(10), "ticking", |s| {
+        s["loop"]["ticks"].as_u64().unwrap() > 1000
+    });
+    let pid = d.pid() as i32;
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(50));
+    // SAFETY: as above.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let st = wait_status(&mut c, Duration::from_secs(10), "a stall", |s| {
+        s["loop"]["stalls"].as_u64().unwrap_or(0) >= 1
+    });
+    assert_eq!(st["fault"], Value::Null, "{st}");
+    assert!(
+        st["loop"]["longest_stall_ms"].as_f64().unwrap() >= 40.0,
+        "{st}"
+    );
+    assert_eq!(st["loop"]["stall_fault_ms"], Value::Null, "{st}");
+    assert!(
+        st["loop"]["missed_deadlines"].as_u64().unwrap() >= 400,
+        "{st}"
+    );
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !d.stderr().contains("stalled the control loop") {
+        assert!(
+            Instant::now() < deadline,
+            "no stall in the log: {}",
+            d.stderr()
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // Still serving and controlling.
+    c.ok("move", json!({"x_um": 6.0, "wait": true, "timeout_s": 5}));
 }

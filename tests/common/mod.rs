@@ -71,9 +71,11 @@ fn built_bin(name: &str) -> PathBuf {
 }
 
 /// Config used by the tests: loop deadlines tolerant of a loaded test machine (the tests are
-/// about the protocol, not about the scheduler), no memory locking for many daemons at once.
+/// about the protocol, not about the scheduler: with the device backend a stall faults only
+/// after a second; the simulated plant never faults on one), no memory locking for many
+/// daemons at once.
 pub const TEST_CONFIG: &str = "\
-missed_deadline_fault = 1000000
+stall_fault_ms = 1000.0
 [rt]
 mlockall = false
 ";
@@ -161,6 +163,11 @@ impl Daemon {
         assert_eq!(hello["protocol"], "pas", "hello: {hello}");
         raw.hello = hello;
         raw
+    }
+
+    /// The daemon's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().expect("daemon running").id()
     }
 
     /// The daemon's stderr so far.

@@ -243,6 +243,10 @@ impl Bridge {
                     let _ = p.reply.send(answer);
                 }
                 Outgoing::Event { t_s, event } => {
+                    if let StageEvent::Fault(kind) = &event {
+                        // The control thread never logs; its faults are logged here.
+                        eprintln!("pas-daemon: fault latched at t = {t_s:.4} s: {kind}");
+                    }
                     let line: Arc<str> = crate::wire::stage_event(t_s, &event, (self.position)())
                         .to_line()
                         .into();
@@ -275,7 +279,7 @@ mod tests {
             stage,
             LoopConfig {
                 period_ns: 100_000,
-                missed_deadline_fault: 1_000_000,
+                stall_fault_ns: None,
                 sample_ring: 1024,
             },
         );

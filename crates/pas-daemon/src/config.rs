@@ -119,10 +119,13 @@ pub struct DaemonConfig {
     pub weights: Option<PathBuf>,
     /// Most simultaneous client connections.
     pub max_clients: usize,
-    /// Consecutive skipped deadlines that latch a `missed_deadlines` fault (default 200 =
-    /// 20 ms without control at 10 kHz: far longer than scheduler noise, far shorter than
-    /// anything the stage's mechanics would let drift).
-    pub missed_deadline_fault: u64,
+    /// With the device backend, a host stall this long (ms, from the first deadline the loop
+    /// missed to the tick that ran at last) latches a `missed_deadlines` fault. Default 5 ms:
+    /// 50 periods at 10 kHz, longer than a VM's or laptop's usual hiccups (a few ms), far
+    /// shorter than anything the stage's mechanics would let drift. With the simulated plant a
+    /// stall is counted and reported (`status.loop.stalls`, `longest_stall_ms`), never a
+    /// fault: the simulator advances with the ticks, so a stall only pauses it.
+    pub stall_fault_ms: f64,
     /// Seed of the simulator's noise and the NN initialisation.
     pub seed: u64,
     /// The plant backend.
@@ -147,7 +150,7 @@ impl Default for DaemonConfig {
             token_file: None,
             weights: None,
             max_clients: 16,
-            missed_deadline_fault: 200,
+            stall_fault_ms: 5.0,
             seed: 1,
             plant: PlantConfig::default(),
             stage: StageConfig::default(),
@@ -331,8 +334,11 @@ impl DaemonConfig {
         if sv.max_auth_failures == 0 {
             bail!("server.max_auth_failures must be at least 1");
         }
-        if self.missed_deadline_fault == 0 {
-            bail!("missed_deadline_fault must be at least 1");
+        if !(self.stall_fault_ms.is_finite() && self.stall_fault_ms > 0.0) {
+            bail!(
+                "stall_fault_ms must be finite and > 0, got {}",
+                self.stall_fault_ms
+            );
         }
         if !(1..=99).contains(&self.rt.sched_fifo_priority) && self.rt.sched_fifo_priority != 0 {
             bail!(

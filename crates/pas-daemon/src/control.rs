@@ -24,7 +24,7 @@
 //! small rings ([`WEIGHTS_RING`] slots each way, so the command and out rings keep small
 //! slots); what the control thread drops frees nothing.
 
-use crate::histogram::LoopStats;
+use crate::histogram::{LoopStats, STALL_REPORT_NS};
 use crate::ring::{self, Consumer, Producer};
 use crate::rt::{self, RtConfig};
 use crate::triple::{self, triple_buffer};
@@ -162,8 +162,10 @@ pub const SHUTDOWN_RAMP_MAX_S: f64 = 2.0;
 pub struct LoopConfig {
     /// Period, ns.
     pub period_ns: u64,
-    /// Consecutive skipped deadlines that latch a fault.
-    pub missed_deadline_fault: u64,
+    /// A stall (from the first deadline a run of late ticks missed to the tick that ran)
+    /// this long latches `missed_deadlines`; `None` never faults (the simulated plant, which
+    /// advances with the ticks, so a host stall only delays it).
+    pub stall_fault_ns: Option<u64>,
     /// Capacity of the sample ring.
     pub sample_ring: usize,
 }
@@ -181,8 +183,9 @@ pub struct ControlLoop {
     samples: Producer<Sample>,
     snapshot: triple::Writer<Snapshot>,
     shared: Arc<LoopShared>,
-    missed_deadline_fault: u64,
-    consecutive_missed: u64,
+    stall_fault_ns: Option<u64>,
+    /// The first deadline the current stall missed.
+    stall_from_ns: Option<u64>,
     deadline_fault_sent: bool,
     decimation_count: u32,
     ticks: u64,
@@ -215,8 +218,8 @@ impl ControlLoop {
             samples: sample_tx,
             snapshot: snap_w,
             shared: shared.clone(),
-            missed_deadline_fault: cfg.missed_deadline_fault.max(1),
-            consecutive_missed: 0,
+            stall_fault_ns: cfg.stall_fault_ns,
+            stall_from_ns: None,
             deadline_fault_sent: false,
             decimation_count: 0,
             ticks: 0,
@@ -314,19 +317,29 @@ impl ControlLoop {
     }
 
     /// Accounts for the deadlines between `deadline_ns` and `now_ns` that were missed, and
-    /// returns the next deadline to wait for. Latches a fault after too many in a row.
+    /// returns the next deadline to wait for. A run of late ticks is one stall, measured in
+    /// time from the first deadline it missed; it latches a fault when it reaches
+    /// `stall_fault_ns` (if set).
     fn skip_missed(&mut self, mut deadline_ns: u64, now_ns: u64) -> u64 {
         if now_ns > deadline_ns {
+            let from = *self.stall_from_ns.get_or_insert(deadline_ns);
+            let stall_ns = now_ns - from;
             let skipped = (now_ns - deadline_ns) / self.period_ns + 1;
             deadline_ns += skipped * self.period_ns;
             self.shared.stats.count_missed(skipped);
-            self.consecutive_missed += skipped;
-            if self.consecutive_missed >= self.missed_deadline_fault && !self.deadline_fault_sent {
+            self.shared.stats.record_stall(stall_ns);
+            if self.stall_fault_ns.is_some_and(|limit| stall_ns >= limit)
+                && !self.deadline_fault_sent
+            {
                 self.deadline_fault_sent = true;
                 let _ = self.stage.apply(Command::Fault(FaultKind::MissedDeadlines));
             }
         } else {
-            self.consecutive_missed = 0;
+            if let Some(from) = self.stall_from_ns.take() {
+                if now_ns.saturating_sub(from) >= STALL_REPORT_NS {
+                    self.shared.stats.count_stall();
+                }
+            }
             self.deadline_fault_sent = false;
         }
         deadline_ns
@@ -387,9 +400,14 @@ impl ControlLoop {
         let handle = std::thread::Builder::new()
             .name("pas-control".into())
             .spawn(move || {
-                let st = rt::apply_to_current_thread(&rt_cfg);
+                let mut st = rt::apply_to_current_thread(&rt_cfg);
+                // Held while the loop runs; closing the file withdraws the request.
+                let dma = rt_cfg
+                    .cpu_dma_latency_us
+                    .and_then(|us| rt::hold_cpu_dma_latency(us, &mut st));
                 let _ = tx.send(st);
                 self.run_realtime(rt_cfg.spin_us);
+                drop(dma);
                 self
             })?;
         let st = rx.recv().unwrap_or_default();
@@ -412,7 +430,7 @@ mod tests {
             stage,
             LoopConfig {
                 period_ns,
-                missed_deadline_fault: 5,
+                stall_fault_ns: None,
                 sample_ring: 1024,
             },
         )
@@ -473,8 +491,9 @@ mod tests {
     }
 
     #[test]
-    fn missed_deadlines_are_skipped_counted_and_latch_a_fault() {
+    fn missed_deadlines_are_skipped_counted_and_a_long_stall_latches_a_fault() {
         let (mut lp, ends) = make(100_000);
+        lp.stall_fault_ns = Some(500_000);
         lp.run_ticks(3);
         // On time: no skip.
         assert_eq!(lp.skip_missed(1_000_000, 999_000), 1_000_000);
@@ -484,10 +503,28 @@ mod tests {
         assert_eq!(next, 1_300_000);
         assert_eq!(ends.shared.stats.missed_deadlines(), 3);
         assert!(lp.stage().status().fault.is_none());
-        // Two more: five in a row reaches the threshold.
+        // Still late: one stall of 350 µs, then 550 µs since its first missed deadline.
         lp.skip_missed(1_300_000, 1_350_000);
-        lp.skip_missed(1_400_000, 1_450_000);
+        assert!(lp.stage().status().fault.is_none());
+        lp.skip_missed(1_400_000, 1_550_000);
         assert_eq!(lp.stage().status().fault, Some(FaultKind::MissedDeadlines));
+        assert_eq!(ends.shared.stats.longest_stall_ns(), 550_000);
+    }
+
+    #[test]
+    fn without_a_stall_limit_a_long_stall_is_counted_not_faulted() {
+        let (mut lp, ends) = make(100_000);
+        lp.run_ticks(3);
+        // A 50 ms host stall, then on time again.
+        lp.skip_missed(1_000_000, 51_000_000);
+        lp.skip_missed(51_100_000, 51_050_000);
+        assert!(lp.stage().status().fault.is_none());
+        assert_eq!(ends.shared.stats.longest_stall_ns(), 50_000_000);
+        assert_eq!(ends.shared.stats.stalls(), 1);
+        // A short one (under a millisecond) is not a reported stall.
+        lp.skip_missed(51_200_000, 51_350_000);
+        lp.skip_missed(51_400_000, 51_390_000);
+        assert_eq!(ends.shared.stats.stalls(), 1);
     }
 
     #[test]

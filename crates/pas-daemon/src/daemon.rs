@@ -134,7 +134,8 @@ pub fn run_until(
         stage,
         LoopConfig {
             period_ns: cfg.period_ns(),
-            missed_deadline_fault: cfg.missed_deadline_fault,
+            stall_fault_ns: (cfg.plant.backend == PlantKind::Device)
+                .then(|| (cfg.stall_fault_ms * 1e6).round() as u64),
             sample_ring: cfg.recorder.ring_capacity,
         },
     );
@@ -213,6 +214,7 @@ pub fn run_until(
         shutting_down: AtomicBool::new(false),
         nn_seed: cfg.seed,
         config: cfg.server.clone(),
+        stall_fault_ms: (cfg.plant.backend == PlantKind::Device).then_some(cfg.stall_fault_ms),
         stops: tokio::sync::watch::channel(0).0,
     });
 
@@ -235,6 +237,7 @@ pub fn run_until(
         if let Err(e) = notify::notify("READY=1") {
             eprintln!("pas-daemon: sd_notify READY=1: {e}");
         }
+        tokio::spawn(log_stalls(loop_shared.clone()));
         if let Some(interval) = notify::watchdog_interval() {
             let shared = loop_shared.clone();
             tokio::spawn(async move {
@@ -276,6 +279,27 @@ pub fn run_until(
         loop_shared.stats.missed_deadlines()
     );
     Ok(())
+}
+
+/// Logs the control loop's stalls from here (the control thread never logs): every new
+/// stall of at least 1 ms since the last look, with the longest so far.
+async fn log_stalls(shared: Arc<crate::control::LoopShared>) {
+    let mut seen = shared.stats.stalls();
+    let mut t = tokio::time::interval(Duration::from_millis(500));
+    loop {
+        t.tick().await;
+        let now = shared.stats.stalls();
+        if now != seen {
+            eprintln!(
+                "pas-daemon: the host stalled the control loop {} time(s) for 1 ms or more \
+                 ({now} since start, longest {:.1} ms, {} deadlines missed since start)",
+                now - seen,
+                shared.stats.longest_stall_ns() as f64 * 1e-6,
+                shared.stats.missed_deadlines()
+            );
+            seen = now;
+        }
+    }
 }
 
 async fn shutdown_signal() {

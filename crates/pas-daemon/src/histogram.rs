@@ -11,6 +11,9 @@
 use pas_protocol::LatenessUs;
 use std::sync::atomic::{AtomicU64, Ordering};
 
+/// A stall at least this long is counted in `stalls` and logged (by a non-real-time thread).
+pub const STALL_REPORT_NS: u64 = 1_000_000;
+
 const FINE_BIN_NS: u64 = 250;
 const FINE_LIMIT_NS: u64 = 250_000;
 const MID_BIN_NS: u64 = 10_000;
@@ -62,6 +65,8 @@ pub struct LoopStats {
     max_ns: AtomicU64,
     ticks: AtomicU64,
     missed_deadlines: AtomicU64,
+    stalls: AtomicU64,
+    longest_stall_ns: AtomicU64,
 }
 
 impl Default for LoopStats {
@@ -78,7 +83,31 @@ impl LoopStats {
             max_ns: AtomicU64::new(0),
             ticks: AtomicU64::new(0),
             missed_deadlines: AtomicU64::new(0),
+            stalls: AtomicU64::new(0),
+            longest_stall_ns: AtomicU64::new(0),
         }
+    }
+
+    /// A stall that has lasted `ns` so far (updates the longest). Writer only.
+    pub fn record_stall(&self, ns: u64) {
+        if ns > self.longest_stall_ns.load(Ordering::Relaxed) {
+            self.longest_stall_ns.store(ns, Ordering::Relaxed);
+        }
+    }
+
+    /// Counts one finished stall of at least [`STALL_REPORT_NS`]. Writer only.
+    pub fn count_stall(&self) {
+        bump(&self.stalls, 1);
+    }
+
+    /// Stalls of at least [`STALL_REPORT_NS`] since start.
+    pub fn stalls(&self) -> u64 {
+        self.stalls.load(Ordering::Relaxed)
+    }
+
+    /// The longest stall since start, ns.
+    pub fn longest_stall_ns(&self) -> u64 {
+        self.longest_stall_ns.load(Ordering::Relaxed)
     }
 
     /// Records one tick that started `lateness_ns` after its deadline. Writer only.

@@ -451,7 +451,7 @@ mod tests {
             stage,
             LoopConfig {
                 period_ns: 100_000,
-                missed_deadline_fault: 100,
+                stall_fault_ns: None,
                 sample_ring: 4096,
             },
         );
@@ -550,7 +550,7 @@ mod tests {
             stage,
             LoopConfig {
                 period_ns: 100_000,
-                missed_deadline_fault: 100,
+                stall_fault_ns: None,
                 sample_ring: 4096,
             },
         );

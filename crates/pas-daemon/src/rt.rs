@@ -9,6 +9,12 @@
 //!   needed). `SCHED_FIFO` threads get no slack anyway.
 //! - `SCHED_FIFO`: the thread preempts normal work when its deadline comes.
 //! - `mlockall`: no page fault (a disk read) in the middle of a tick.
+//! - `/dev/cpu_dma_latency`: a PM QoS request that keeps the CPUs out of idle states whose
+//!   exit latency exceeds the value (0 = no deep idle). Without it a sleeping CPU's wake-up
+//!   costs tens of µs and the loop misses several times more deadlines than the machine
+//!   allows (cyclictest holds this request too; see FINDINGS). The request lasts as long as the
+//!   file stays open, so the control thread holds it for its life ([`hold_cpu_dma_latency`]).
+//!   Needs root (or the device's permission); skipped with a note otherwise.
 //! - Spinning: the last `spin_us` before a deadline are busy-waited to hide the wake-up
 //!   latency. Only the last few tens of µs: a `SCHED_FIFO` thread that spins all the time is
 //!   throttled by the kernel (`sched_rt_runtime_us`) and starves the rest of the machine.
@@ -36,6 +42,9 @@ pub struct RtConfig {
     pub spin_us: u32,
     /// Set the thread's timer slack to 1 ns.
     pub timer_slack: bool,
+    /// Hold a `/dev/cpu_dma_latency` request of this many µs while the loop runs (`None` =
+    /// do not ask). Default 0: no deep CPU idle states, the wake-up latency cyclictest gets.
+    pub cpu_dma_latency_us: Option<i32>,
 }
 
 impl Default for RtConfig {
@@ -46,6 +55,7 @@ impl Default for RtConfig {
             mlockall: true,
             spin_us: 0,
             timer_slack: true,
+            cpu_dma_latency_us: Some(0),
         }
     }
 }
@@ -114,6 +124,29 @@ pub fn apply_to_current_thread(cfg: &RtConfig) -> RtStatus {
         }
     }
     st
+}
+
+/// Asks the kernel (PM QoS) to keep CPU wake-up latency at most `us` µs for as long as the
+/// returned file stays open. Records the outcome in `st`.
+pub fn hold_cpu_dma_latency(us: i32, st: &mut RtStatus) -> Option<std::fs::File> {
+    use std::io::Write;
+    let held = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .and_then(|mut f| {
+            f.write_all(&us.to_ne_bytes())?;
+            Ok(f)
+        });
+    match held {
+        Ok(f) => {
+            st.cpu_dma_latency_us = Some(us);
+            Some(f)
+        }
+        Err(e) => {
+            st.notes.push(format!("/dev/cpu_dma_latency {us} µs: {e}"));
+            None
+        }
+    }
 }
 
 /// Monotonic time, ns (a vDSO call: no system call, no allocation).
@@ -192,6 +225,7 @@ mod tests {
             mlockall: false,
             spin_us: 5,
             timer_slack: true,
+            cpu_dma_latency_us: None,
         };
         // Run in a scratch thread so the test runner's thread keeps its settings.
         let st = std::thread::spawn(move || apply_to_current_thread(&cfg))

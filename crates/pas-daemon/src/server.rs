@@ -87,6 +87,8 @@ pub struct ServerState {
     pub nn_seed: u64,
     /// Connection and lease settings.
     pub config: ServerConfig,
+    /// The stall that faults the loop, ms (`None`: the simulated plant never faults on one).
+    pub stall_fault_ms: Option<f64>,
     /// Counts the `stop`s and `servo off`s the stage accepted: a waiting command that sees
     /// it change was stopped.
     pub stops: watch::Sender<u64>,
@@ -123,6 +125,9 @@ impl ServerState {
                 ticks: self.loop_shared.stats.ticks(),
                 missed_deadlines: self.loop_shared.stats.missed_deadlines(),
                 lateness_us: self.loop_shared.stats.lateness_us(),
+                stalls: self.loop_shared.stats.stalls(),
+                longest_stall_ms: self.loop_shared.stats.longest_stall_ns() as f64 * 1e-6,
+                stall_fault_ms: self.stall_fault_ms,
             },
             rt: self.rt.clone(),
             recording: RecordingStatus {

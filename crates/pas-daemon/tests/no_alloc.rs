@@ -32,7 +32,7 @@ fn control_loop(seed: u64, sample_ring: usize) -> (ControlLoop, ControlEnds) {
         stage,
         LoopConfig {
             period_ns,
-            missed_deadline_fault: 1000,
+            stall_fault_ns: None,
             sample_ring,
         },
     )

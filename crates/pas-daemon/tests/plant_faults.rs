@@ -76,7 +76,7 @@ impl Rig {
             Stage::new(&StageConfig::default(), facts, 5),
             LoopConfig {
                 period_ns,
-                missed_deadline_fault: 1000,
+                stall_fault_ns: None,
                 sample_ring: 1024,
             },
         );

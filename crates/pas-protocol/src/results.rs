@@ -28,6 +28,17 @@ pub struct LoopStatus {
     pub missed_deadlines: u64,
     /// Lateness of the tick starts since start.
     pub lateness_us: LatenessUs,
+    /// Host stalls: runs of late ticks that skipped deadlines, each at least 1 ms long.
+    #[serde(default)]
+    pub stalls: u64,
+    /// The longest stall since start, ms (from the first deadline it missed to the tick that
+    /// ran at last).
+    #[serde(default)]
+    pub longest_stall_ms: f64,
+    /// With the device backend, a stall this long latches `missed_deadlines`; `null` with the
+    /// simulated plant, which advances with the ticks (a stall there is counted, never a fault).
+    #[serde(default)]
+    pub stall_fault_ms: Option<f64>,
 }
 
 /// Real-time settings the control thread asked for and what it obtained.
@@ -43,6 +54,10 @@ pub struct RtStatus {
     pub timer_slack_ns: Option<u64>,
     /// Busy-wait before each deadline, µs.
     pub spin_us: u32,
+    /// The `/dev/cpu_dma_latency` request the daemon holds, µs (`null` if none: not asked for,
+    /// or not permitted — see `notes`).
+    #[serde(default)]
+    pub cpu_dma_latency_us: Option<i32>,
     /// Why a requested setting was not obtained (empty when all were).
     pub notes: Vec<String>,
 }
