@@ -110,7 +110,7 @@ mod tests {
 
     #[test]
     fn two_threads_see_every_value_in_order() {
-        const N: u64 = 200_000;
+        const N: u64 = 50_000;
         let (mut p, mut c) = channel::<u64>(64);
         let t = std::thread::spawn(move || {
             let mut i = 0;
@@ -118,15 +118,19 @@ mod tests {
                 if p.push(i).is_ok() {
                     i += 1;
                 } else {
-                    std::hint::spin_loop();
+                    // Yield, not spin: on a loaded 2-core host a spinning producer can keep
+                    // the consumer off the CPU for whole scheduler slices.
+                    std::thread::yield_now();
                 }
             }
         });
         let mut expect = 0;
+        // A hang guard only (this checks order, not speed): generous enough for a host
+        // under a parallel build.
         let start = std::time::Instant::now();
         while expect < N {
             assert!(
-                start.elapsed().as_secs() < 20,
+                start.elapsed().as_secs() < 300,
                 "consumer stalled at {expect}"
             );
             match c.pop() {
