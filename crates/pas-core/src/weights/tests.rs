@@ -1,0 +1,345 @@
+//! Tests of the weights document: round trips, checksums, versions, bounds, refusals.
+use super::*;
+
+fn trained(variant: NnVariant, bias: bool) -> Compensator {
+    let cfg = NnConfig {
+        variant,
+        bias,
+        hidden: 9,
+        ..NnConfig::default()
+    };
+    let mut c = Compensator::new(&cfg, 11);
+    for k in 0..20 {
+        let r = [0.05 * k as f64, 1.0 - 0.04 * k as f64];
+        c.learn(r, [0.3, 0.6], [0.1, -0.05], [true, true]);
+    }
+    c.stats_mut().elapsed_s = 12.5;
+    c.stats_mut().last_sse = [0.25, 0.125];
+    c
+}
+
+fn text() -> String {
+    WeightsFile::from_compensator(&trained(NnVariant::Two, true), &Workspace::default())
+        .to_json_string()
+}
+
+#[test]
+fn round_trip_all_variants() {
+    for variant in [NnVariant::Two, NnVariant::One] {
+        for bias in [false, true] {
+            let c = trained(variant, bias);
+            let ws = Workspace {
+                min_um: [1.0, 2.0],
+                max_um: [17.0, 19.5],
+            };
+            let text = WeightsFile::from_compensator(&c, &ws).to_json_string();
+            let file = WeightsFile::parse(&text).unwrap();
+            assert_eq!(file.workspace(), &ws);
+            let back = file.into_compensator().unwrap();
+            assert_eq!(back.config(), c.config());
+            assert_eq!(back.nets(), c.nets());
+            assert!(back.is_trained());
+            assert_eq!(back.stats(), c.stats());
+        }
+    }
+}
+
+#[test]
+fn truncated_files_are_refused() {
+    let t = text();
+    for cut in [0, 1, t.len() / 3, t.len() / 2, t.len() - 2] {
+        let e = WeightsFile::parse(&t[..cut]).unwrap_err();
+        assert!(matches!(e, WeightsError::Json(_)), "cut {cut}: {e}");
+    }
+}
+
+#[test]
+fn a_changed_weight_fails_the_checksum() {
+    let mut v: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    let w = &mut v["nets"][1]["hidden"][3][1];
+    *w = serde_json::json!(w.as_f64().unwrap() + 1e-9);
+    let e = WeightsFile::from_value(v).unwrap_err();
+    assert!(matches!(e, WeightsError::Checksum { .. }), "{e}");
+}
+
+#[test]
+fn a_corrupted_byte_is_refused() {
+    // Flip one digit inside the weights region of the text.
+    let t = text();
+    let at = t.find("\"output\"").unwrap() + 20;
+    let mut bytes = t.into_bytes();
+    let pos = (at..bytes.len())
+        .find(|&i| bytes[i].is_ascii_digit())
+        .unwrap();
+    bytes[pos] = if bytes[pos] == b'7' { b'3' } else { b'7' };
+    let e = WeightsFile::parse(std::str::from_utf8(&bytes).unwrap()).unwrap_err();
+    assert!(matches!(e, WeightsError::Checksum { .. }), "{e}");
+}
+
+#[test]
+fn a_changed_turning_source_fails_the_checksum() {
+    let mut v: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    assert_eq!(v["turning"], "reference");
+    v["turning"] = serde_json::json!("measured");
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Checksum { .. }
+    ));
+}
+
+#[test]
+fn bad_checksum_is_refused() {
+    let mut v: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    v["checksum"] = serde_json::json!("fnv1a64:0000000000000000");
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Checksum { .. }
+    ));
+}
+
+#[test]
+fn wrong_shapes_are_refused() {
+    let base: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    let mut cases = Vec::new();
+    let mut v = base.clone();
+    v["hidden"] = serde_json::json!(10);
+    cases.push(v);
+    let mut v = base.clone();
+    v["nets"][0]["hidden"].as_array_mut().unwrap().pop();
+    cases.push(v);
+    let mut v = base.clone();
+    v["nets"][0]["output"][0]
+        .as_array_mut()
+        .unwrap()
+        .push(serde_json::json!(0.5));
+    cases.push(v);
+    let mut v = base.clone();
+    v["nets"].as_array_mut().unwrap().pop();
+    cases.push(v);
+    let mut v = base.clone();
+    v["bias"] = serde_json::json!(false);
+    cases.push(v);
+    let mut v = base.clone();
+    v["variant"] = serde_json::json!("one");
+    cases.push(v);
+    let mut v = base.clone();
+    v["hidden"] = serde_json::json!(MAX_HIDDEN + 1);
+    cases.push(v);
+    for (k, v) in cases.into_iter().enumerate() {
+        let e = WeightsFile::from_value(v).unwrap_err();
+        assert!(matches!(e, WeightsError::Shape(_)), "case {k}: {e}");
+    }
+}
+
+#[test]
+fn non_finite_values_are_refused() {
+    // JSON has no NaN literal; serde_json writes it as null, which is refused as a type
+    // error, and a huge literal overflows to infinity on parse.
+    let t = text();
+    let at = t.find("\"hidden\": [").unwrap();
+    let rest = &t[at..];
+    let num_start = at + rest.find(|c: char| c == '-' || c.is_ascii_digit()).unwrap();
+    let num_end = num_start + t[num_start..].find([',', '\n', ']']).unwrap();
+    // Each edit is refused by the JSON layer, each for its own reason.
+    for (bad, why) in [
+        ("null", "invalid type: null, expected f64"),
+        ("NaN", "expected value"),
+        ("1e999", "number out of range"),
+    ] {
+        let edited = format!("{}{}{}", &t[..num_start], bad, &t[num_end..]);
+        match WeightsFile::parse(&edited).unwrap_err() {
+            WeightsError::Json(msg) => assert!(msg.contains(why), "{bad}: {msg}"),
+            e => panic!("{bad}: expected a JSON error, got {e}"),
+        }
+    }
+    // A file built in code with a NaN (not through JSON) is refused by name.
+    let mut f = WeightsFile::parse(&t).unwrap();
+    f.nets[0].output[0][2] = f64::NAN;
+    assert!(matches!(
+        f.validate().unwrap_err(),
+        WeightsError::NonFinite(_)
+    ));
+    assert!(f.into_compensator().is_err());
+}
+
+#[test]
+fn other_formats_versions_and_ranges_are_refused() {
+    let base: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    let mut v = base.clone();
+    v["format"] = serde_json::json!("something-else");
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Format(_)
+    ));
+    let mut v = base.clone();
+    v["version"] = serde_json::json!(VERSION + 1);
+    assert_eq!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Version(u64::from(VERSION + 1))
+    );
+    let mut v = base.clone();
+    v["version"] = serde_json::json!(0);
+    assert_eq!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Version(0)
+    );
+    let mut v = base.clone();
+    v["normalization"]["max_um"][1] = serde_json::json!(0.1);
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Normalization(_)
+    ));
+    let mut v = base.clone();
+    v["extra"] = serde_json::json!(1);
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Json(_)
+    ));
+    assert!(matches!(
+        WeightsFile::parse("[1,2]").unwrap_err(),
+        WeightsError::Json(_)
+    ));
+}
+
+/// Decodes `v` without validating, applies `edit`, and re-signs it with a correct
+/// checksum: what a careless (or malicious) tool that knows the checksum would write.
+fn resigned(v: &serde_json::Value, edit: impl FnOnce(&mut WeightsFile)) -> serde_json::Value {
+    let mut f: WeightsFile = serde_json::from_value(v.clone()).unwrap();
+    edit(&mut f);
+    f.checksum = f.compute_checksum();
+    serde_json::to_value(&f).unwrap()
+}
+
+#[test]
+fn this_build_writes_the_current_version() {
+    let v: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    assert_eq!(v["version"], serde_json::json!(VERSION));
+    assert_eq!(VERSION, 2);
+}
+
+/// `learning_rate`, `trained` and the training statistics are inside the checksum.
+#[test]
+fn the_checksum_covers_every_field() {
+    let base: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    type Edit = fn(&mut serde_json::Value);
+    let edits: [(&str, Edit); 7] = [
+        ("learning_rate", |v| {
+            v["learning_rate"] = serde_json::json!(0.61)
+        }),
+        ("trained", |v| v["trained"] = serde_json::json!(false)),
+        ("training.updates", |v| {
+            v["training"]["updates"][0] = serde_json::json!(21)
+        }),
+        ("training.elapsed_s", |v| {
+            v["training"]["elapsed_s"] = serde_json::json!(13.0)
+        }),
+        ("training.last_sse", |v| {
+            v["training"]["last_sse"][1] = serde_json::json!(0.5)
+        }),
+        ("reversal_blend_n", |v| {
+            v["reversal_blend_n"] = serde_json::json!(0.031)
+        }),
+        ("normalization", |v| {
+            v["normalization"]["min_um"][0] = serde_json::json!(0.25)
+        }),
+    ];
+    for (what, edit) in edits {
+        let mut v = base.clone();
+        edit(&mut v);
+        assert_ne!(v, base, "{what}: the edit must change the document");
+        match WeightsFile::from_value(v).unwrap_err() {
+            WeightsError::Checksum { .. } => {}
+            e => panic!("{what}: expected a checksum mismatch, got {e}"),
+        }
+    }
+}
+
+/// Files written by the previous build (version 1, whose checksum did not cover
+/// `learning_rate`, `trained` and `training`) still load, and are still verified.
+#[test]
+fn version_1_files_still_load_and_verify() {
+    for text in [
+        include_str!("../../tests/data/weights-v1-two.json"),
+        include_str!("../../tests/data/weights-v1-one.json"),
+    ] {
+        let file = WeightsFile::parse(text).unwrap();
+        assert_eq!(file.version, 1);
+        let comp = file.clone().into_compensator().unwrap();
+        assert!(comp.is_trained());
+        assert_eq!(comp.stats().elapsed_s, 12.5);
+        assert_eq!(comp.stats().updates, [20, 20]);
+        // Written again, it is a version 2 file describing the same compensator.
+        let again = WeightsFile::from_compensator(&comp, file.workspace());
+        assert_eq!(again.version, VERSION);
+        assert_eq!(again.nets, file.nets);
+        let back = WeightsFile::parse(&again.to_json_string()).unwrap();
+        assert_eq!(back.into_compensator().unwrap(), comp);
+        // A changed weight still fails the version 1 checksum.
+        let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+        let w = &mut v["nets"][0]["output"][0][1];
+        *w = serde_json::json!(w.as_f64().unwrap() + 1e-9);
+        assert!(matches!(
+            WeightsFile::from_value(v).unwrap_err(),
+            WeightsError::Checksum { .. }
+        ));
+        // Relabelled as version 2 it does not verify (the version is inside both).
+        let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+        v["version"] = serde_json::json!(2);
+        assert!(matches!(
+            WeightsFile::from_value(v).unwrap_err(),
+            WeightsError::Checksum { .. }
+        ));
+    }
+}
+
+/// A correctly checksummed file whose weights could not be a duty correction is refused,
+/// whatever its version.
+#[test]
+fn weights_beyond_the_physical_bounds_are_refused() {
+    let v2: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    let v1: serde_json::Value =
+        serde_json::from_str(include_str!("../../tests/data/weights-v1-two.json")).unwrap();
+    for base in [&v2, &v1] {
+        type Edit = fn(&mut WeightsFile);
+        let cases: [(&str, Edit); 5] = [
+            ("output +1e308", |f| f.nets[0].output[0][2] = 1e308),
+            ("output -1e308", |f| f.nets[1].output[0][0] = -1e308),
+            ("hidden 1e308", |f| f.nets[1].hidden[1][0] = 1e308),
+            ("hidden -2e4", |f| {
+                f.nets[0].hidden[0][2] = -2.0 * MAX_HIDDEN_WEIGHT
+            }),
+            ("negative elapsed", |f| f.training.elapsed_s = -1.0),
+        ];
+        for (what, edit) in cases {
+            let v = resigned(base, edit);
+            match WeightsFile::from_value(v).unwrap_err() {
+                WeightsError::OutOfBounds(msg) => assert!(!msg.is_empty()),
+                e => panic!("{what}: expected out of bounds, got {e}"),
+            }
+        }
+        // The output bound is on the worst case 0.1 · Σ|wL|: just within it is accepted,
+        // just beyond it is not.
+        let hidden = base["hidden"].as_u64().unwrap() as usize;
+        let at = 0.99 * MAX_OUTPUT_SPAN_DUTY / OUTPUT_GAIN / hidden as f64;
+        let ok = resigned(base, |f| {
+            f.nets[0].output[0] = (0..hidden)
+                .map(|j| if j % 2 == 0 { at } else { -at })
+                .collect()
+        });
+        let comp = WeightsFile::from_value(ok)
+            .unwrap()
+            .into_compensator()
+            .unwrap();
+        assert!(comp.nets()[0].output_weight(0, 0) == at);
+        let over = resigned(base, |f| {
+            f.nets[0].output[0] = vec![1.02 * at; hidden];
+        });
+        assert!(matches!(
+            WeightsFile::from_value(over).unwrap_err(),
+            WeightsError::OutOfBounds(_)
+        ));
+        // Hidden weights right at the bound are accepted.
+        let ok = resigned(base, |f| f.nets[0].hidden[0][0] = -MAX_HIDDEN_WEIGHT);
+        assert!(WeightsFile::from_value(ok).is_ok());
+    }
+}
