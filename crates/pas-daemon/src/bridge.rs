@@ -12,20 +12,37 @@
 //! - Stage events become protocol event lines, broadcast to the client tasks and sent to the
 //!   recorder.
 //!
+//! - One ordered path: at each wake the bridge reads the control thread's snapshot first,
+//!   takes exactly the out-ring items that snapshot counts ([`Snapshot::out_items`]: they are
+//!   all in the ring before it is published), handles them in ring order — each reply, each
+//!   event — then republishes the snapshot on a tokio `watch`, then answers the replies taken.
+//!   So the server sees events and snapshots in tick order (a snapshot never overtakes an
+//!   event of its own or an earlier tick), and when a reply arrives the snapshot of the tick
+//!   that applied its command is already published (a `status` after a reply reflects it).
+//! - The recording's `command` events are written here too, in the same order: an accepted
+//!   command's [`Recorded`] goes to the recorder with the loop time of the tick that applied
+//!   it, before the events of that tick; one without a stage command (`record_start`, `save`)
+//!   gets the loop time of the last snapshot republished.
+//!
 //! It wakes every [`IDLE_WAKE`] when idle (to forward events) and every [`BUSY_WAKE`] while a
 //! reply is outstanding, so a command is answered within about a tick plus that interval.
 
+use crate::control::Snapshot;
 use crate::control::{ControlCmd, ControlMsg, Outgoing, COMMAND_RING, WEIGHTS_RING};
 use crate::recorder::RecorderMsg;
 use crate::ring::{Consumer, Producer};
+use crate::triple;
 use pas_core::compensator::Compensator;
 use pas_core::stage::{Command, CommandError, StageEvent};
+use pas_protocol::event::CommandEvent;
+use pas_protocol::{CommandName, Event};
+use serde_json::Value;
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, Sender};
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::sync::{broadcast, oneshot};
+use tokio::sync::{broadcast, oneshot, watch};
 
 /// Wake-up interval with nothing outstanding.
 pub const IDLE_WAKE: Duration = Duration::from_millis(1);
@@ -51,6 +68,8 @@ pub enum BridgeCmd {
     LoadWeights(Box<Compensator>),
     /// A copy of the weights in use.
     SnapshotWeights,
+    /// Nothing for the control thread: only write the request's `record`.
+    RecordOnly,
 }
 
 impl From<Command> for BridgeCmd {
@@ -63,8 +82,32 @@ impl From<Command> for BridgeCmd {
 pub struct BridgeReq {
     /// The command.
     pub cmd: BridgeCmd,
+    /// Recorded as a `command` event if the stage accepts `cmd`.
+    pub record: Option<Recorded>,
     /// The answer.
-    pub reply: oneshot::Sender<Result<Accepted, CommandError>>,
+    pub reply: Answer,
+}
+
+/// Where a command's answer goes.
+pub type Answer = oneshot::Sender<Result<Applied, CommandError>>;
+
+/// An accepted command with the loop time of the tick that applied it.
+#[derive(Debug)]
+pub struct Applied {
+    /// Loop time of the tick that applied the command, s (for [`BridgeCmd::RecordOnly`]: of
+    /// the last snapshot republished).
+    pub t_s: f64,
+    /// What the command returned.
+    pub accepted: Accepted,
+}
+
+/// A protocol command as the recording keeps it (a `command` event).
+#[derive(Debug, Clone)]
+pub struct Recorded {
+    /// The command.
+    pub name: CommandName,
+    /// Its parameters.
+    pub params: Value,
 }
 
 /// A stage event as broadcast to client tasks.
@@ -74,12 +117,15 @@ pub struct StageEventMsg {
     pub t_s: f64,
     /// The stage event.
     pub event: StageEvent,
+    /// Measured position in the event's tick, µm.
+    pub position_um: [f64; 2],
     /// Its protocol line (without the newline), serialized once for every client.
     pub line: Arc<str>,
 }
 
 struct Pending {
-    reply: oneshot::Sender<Result<Accepted, CommandError>>,
+    reply: Answer,
+    record: Option<Recorded>,
     /// A weights command (counted against [`WEIGHTS_RING`]).
     weights: bool,
     /// A snapshot: the answer is the copy in the weights-out ring.
@@ -95,7 +141,14 @@ pub struct Bridge {
     rx: Receiver<BridgeReq>,
     events: broadcast::Sender<StageEventMsg>,
     recorder: Sender<RecorderMsg>,
-    position: Box<dyn FnMut() -> [f64; 2] + Send>,
+    snapshot: triple::Reader<Snapshot>,
+    snapshots: watch::Sender<Snapshot>,
+    /// Out-ring items taken so far.
+    consumed: u64,
+    /// Loop time of the last snapshot republished, s.
+    last_t_s: f64,
+    /// Answers taken in this round, sent after the snapshot is republished.
+    answers: Vec<(Answer, Result<Applied, CommandError>)>,
     stop: Arc<AtomicBool>,
     pending: HashMap<u64, Pending>,
     backlog: VecDeque<(u64, BridgeReq)>,
@@ -115,7 +168,8 @@ impl Bridge {
         rx: Receiver<BridgeReq>,
         events: broadcast::Sender<StageEventMsg>,
         recorder: Sender<RecorderMsg>,
-        position: Box<dyn FnMut() -> [f64; 2] + Send>,
+        snapshot: triple::Reader<Snapshot>,
+        snapshots: watch::Sender<Snapshot>,
         stop: Arc<AtomicBool>,
     ) -> Bridge {
         Bridge {
@@ -126,7 +180,11 @@ impl Bridge {
             rx,
             events,
             recorder,
-            position,
+            snapshot,
+            snapshots,
+            consumed: 0,
+            last_t_s: 0.0,
+            answers: Vec::new(),
             stop,
             pending: HashMap::new(),
             backlog: VecDeque::new(),
@@ -174,6 +232,17 @@ impl Bridge {
     }
 
     fn enqueue(&mut self, req: BridgeReq) {
+        if matches!(req.cmd, BridgeCmd::RecordOnly) {
+            // Nothing for the control thread: record it after everything republished so far.
+            if let Some(r) = req.record {
+                self.record(self.last_t_s, r);
+            }
+            let _ = req.reply.send(Ok(Applied {
+                t_s: self.last_t_s,
+                accepted: Accepted::Done,
+            }));
+            return;
+        }
         let seq = self.next_seq;
         self.next_seq += 1;
         self.backlog.push_back((seq, req));
@@ -206,6 +275,7 @@ impl Bridge {
                     (ControlCmd::LoadWeights, false)
                 }
                 BridgeCmd::SnapshotWeights => (ControlCmd::SnapshotWeights, true),
+                BridgeCmd::RecordOnly => continue,
             };
             // Room was checked above and this is the ring's only producer.
             let _ = self.commands.push(ControlMsg { seq, cmd });
@@ -214,6 +284,7 @@ impl Bridge {
                 seq,
                 Pending {
                     reply: req.reply,
+                    record: req.record,
                     weights,
                     wants_weights,
                 },
@@ -221,41 +292,89 @@ impl Bridge {
         }
     }
 
+    /// Writes a `command` event into the recording.
+    fn record(&self, t_s: f64, r: Recorded) {
+        let line = Event::Command(CommandEvent {
+            t_s,
+            cmd: r.name.as_str().to_string(),
+            params: r.params,
+        });
+        let _ = self.recorder.send(RecorderMsg::Event {
+            t_s,
+            json: line.to_line(),
+        });
+    }
+
+    /// Takes the out-ring items the current snapshot counts, handles them in order,
+    /// republishes the snapshot, then answers.
     fn drain_out(&mut self) {
-        while let Some(item) = self.out.pop() {
-            match item {
-                Outgoing::Reply { seq, result } => {
-                    let Some(p) = self.pending.remove(&seq) else {
-                        continue;
-                    };
-                    self.weights_pending -= usize::from(p.weights);
-                    let answer = match result {
-                        Err(e) => Err(e),
-                        // The control thread put the copy in the ring before its reply.
-                        Ok(()) if p.wants_weights => match self.weights_out.pop() {
-                            Some(comp) => Ok(Accepted::Weights(Box::new(comp))),
-                            None => Err(CommandError::BadRequest(
-                                "the control loop returned no weights snapshot",
-                            )),
-                        },
-                        Ok(()) => Ok(Accepted::Done),
-                    };
-                    let _ = p.reply.send(answer);
-                }
-                Outgoing::Event { t_s, event } => {
-                    if let StageEvent::Fault(kind) = &event {
-                        // The control thread never logs; its faults are logged here.
-                        eprintln!("pas-daemon: fault latched at t = {t_s:.4} s: {kind}");
+        let snap = self.snapshot.read();
+        while self.consumed < snap.out_items {
+            let Some(item) = self.out.pop() else {
+                // Cannot happen (the items are pushed before the snapshot is published);
+                // never wait for them.
+                break;
+            };
+            self.consumed += 1;
+            self.handle(item);
+        }
+        if snap.ticks > 0 {
+            self.last_t_s = snap.t_s;
+            self.snapshots.send_replace(snap);
+        }
+        for (reply, answer) in self.answers.drain(..) {
+            let _ = reply.send(answer);
+        }
+    }
+
+    fn handle(&mut self, item: Outgoing) {
+        match item {
+            Outgoing::Reply { seq, result, t_s } => {
+                let Some(mut p) = self.pending.remove(&seq) else {
+                    return;
+                };
+                self.weights_pending -= usize::from(p.weights);
+                if result.is_ok() {
+                    if let Some(r) = p.record.take() {
+                        self.record(t_s, r);
                     }
-                    let line: Arc<str> = crate::wire::stage_event(t_s, &event, (self.position)())
-                        .to_line()
-                        .into();
-                    let _ = self.recorder.send(RecorderMsg::Event {
-                        t_s,
-                        json: line.to_string(),
-                    });
-                    let _ = self.events.send(StageEventMsg { t_s, event, line });
                 }
+                let answer = match result {
+                    Err(e) => Err(e),
+                    // The control thread put the copy in the ring before its reply.
+                    Ok(()) if p.wants_weights => match self.weights_out.pop() {
+                        Some(comp) => Ok(Accepted::Weights(Box::new(comp))),
+                        None => Err(CommandError::BadRequest(
+                            "the control loop returned no weights snapshot",
+                        )),
+                    },
+                    Ok(()) => Ok(Accepted::Done),
+                };
+                let answer = answer.map(|accepted| Applied { t_s, accepted });
+                self.answers.push((p.reply, answer));
+            }
+            Outgoing::Event {
+                t_s,
+                event,
+                position_um,
+            } => {
+                if let StageEvent::Fault(kind) = &event {
+                    // The control thread never logs; its faults are logged here.
+                    eprintln!("pas-daemon: fault latched at t = {t_s:.4} s: {kind}");
+                }
+                let line: Arc<str> = crate::wire::stage_event(t_s, &event, position_um)
+                    .to_line()
+                    .into();
+                let _ = self.recorder.send(RecorderMsg::Event {
+                    t_s,
+                    json: line.to_string(),
+                });
+                let _ = self.events.send(StageEventMsg {
+                    t_s,
+                    event,
+                    position_um,
+                    line,
+                });
             }
         }
     }
@@ -274,7 +393,7 @@ mod tests {
     fn commands_round_trip_through_the_rings() {
         let plant = SimPlant::new(&SimConfig::default(), 1e-4, 5);
         let stage = Stage::new(&StageConfig::default(), plant.facts(), 5);
-        let (lp, ends) = ControlLoop::new(
+        let (lp, mut ends) = ControlLoop::new(
             Box::new(plant),
             stage,
             LoopConfig {
@@ -295,6 +414,7 @@ mod tests {
         let (ev_tx, mut ev_rx) = broadcast::channel(64);
         let (rec_tx, _rec_rx) = mpsc::channel();
         let stop = Arc::new(AtomicBool::new(false));
+        let (snap_tx, _snap_rx) = watch::channel(ends.snapshot.read());
         let b = Bridge::new(
             ends.commands,
             ends.weights_in,
@@ -303,17 +423,23 @@ mod tests {
             rx,
             ev_tx,
             rec_tx,
-            Box::new(|| [0.0, 0.0]),
+            ends.snapshot,
+            snap_tx,
             stop.clone(),
         )
         .spawn()
         .unwrap();
         let send = |cmd: BridgeCmd| {
             let (otx, orx) = oneshot::channel();
-            tx.send(BridgeReq { cmd, reply: otx }).unwrap();
+            tx.send(BridgeReq {
+                cmd,
+                record: None,
+                reply: otx,
+            })
+            .unwrap();
             orx
         };
-        let ask = |cmd: BridgeCmd| send(cmd).blocking_recv().unwrap();
+        let ask = |cmd: BridgeCmd| send(cmd).blocking_recv().unwrap().map(|a| a.accepted);
         assert!(matches!(
             ask(Command::Servo(true).into()),
             Ok(Accepted::Done)
@@ -333,7 +459,7 @@ mod tests {
             answers.push((seed, send(BridgeCmd::SnapshotWeights)));
         }
         for (k, (seed, rx)) in answers.into_iter().enumerate() {
-            match rx.blocking_recv().unwrap() {
+            match rx.blocking_recv().unwrap().map(|a| a.accepted) {
                 Ok(Accepted::Done) => assert_eq!(k % 2, 0),
                 Ok(Accepted::Weights(c)) => {
                     assert_eq!(k % 2, 1);

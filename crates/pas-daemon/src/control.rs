@@ -8,9 +8,15 @@
 //!    into the weights-out ring);
 //! 3. `Stage::tick` (setpoints, controllers, limiter, fault detection);
 //! 4. write the duties to the plant (the simulator advances one period here);
-//! 5. publish the state snapshot (triple buffer);
-//! 6. push the sample to the recorder ring when recording (a full ring counts a drop);
-//! 7. push the tick's event, if any, to the out ring.
+//! 5. push the tick's event, if any, to the out ring;
+//! 6. publish the state snapshot (triple buffer), which counts the out-ring items pushed so
+//!    far ([`Snapshot::out_items`]);
+//! 7. push the sample to the recorder ring when recording (a full ring counts a drop).
+//!
+//! Replies, events and snapshots so leave in tick order: every out-ring item counted by a
+//! snapshot is in the ring before the snapshot is visible, and the bridge republishes them
+//! in that order (see [`crate::bridge`]). A reply carries the loop time of the tick that
+//! applied its command; an event carries its tick's loop time and measured position.
 //!
 //! The loop's time is its tick count × the period (`dt_s` is constant), so a late tick delays
 //! the control but never distorts it. Wall-clock lateness of each tick start against its
@@ -83,6 +89,8 @@ pub enum Outgoing {
         seq: u64,
         /// The stage's verdict.
         result: Result<(), CommandError>,
+        /// Loop time of the tick that applied (or refused) the command, s.
+        t_s: f64,
     },
     /// Something that happened in a tick.
     Event {
@@ -90,6 +98,8 @@ pub enum Outgoing {
         t_s: f64,
         /// The event.
         event: StageEvent,
+        /// Measured position in that tick, µm.
+        position_um: [f64; 2],
     },
 }
 
@@ -104,6 +114,9 @@ pub struct Snapshot {
     pub ticks: u64,
     /// Whether the last plant read failed.
     pub read_failed: bool,
+    /// Out-ring items pushed up to and including this tick: all of them are in the ring
+    /// before this snapshot is published.
+    pub out_items: u64,
 }
 
 /// Counters and flags shared between the control thread and the rest of the daemon.
@@ -189,6 +202,10 @@ pub struct ControlLoop {
     deadline_fault_sent: bool,
     decimation_count: u32,
     ticks: u64,
+    /// Loop time of the last tick, s (the stage's: the sum of `dt_s`).
+    t_s: f64,
+    /// Out-ring items pushed so far.
+    out_items: u64,
 }
 
 impl ControlLoop {
@@ -204,6 +221,7 @@ impl ControlLoop {
             t_s: 0.0,
             ticks: 0,
             read_failed: false,
+            out_items: 0,
         });
         let shared = Arc::new(LoopShared::default());
         let lp = ControlLoop {
@@ -223,6 +241,8 @@ impl ControlLoop {
             deadline_fault_sent: false,
             decimation_count: 0,
             ticks: 0,
+            t_s: 0.0,
+            out_items: 0,
         };
         let ends = ControlEnds {
             commands: cmd_tx,
@@ -242,8 +262,11 @@ impl ControlLoop {
     }
 
     fn send_out(&mut self, item: Outgoing) {
-        if self.out.push(item).is_err() {
-            self.shared.dropped_out.fetch_add(1, Ordering::Relaxed);
+        match self.out.push(item) {
+            Ok(()) => self.out_items += 1,
+            Err(_) => {
+                self.shared.dropped_out.fetch_add(1, Ordering::Relaxed);
+            }
         }
     }
 
@@ -269,11 +292,14 @@ impl ControlLoop {
     /// One tick of the loop body (no waiting). Allocation-free.
     pub fn tick_once(&mut self) {
         let measured = self.plant.read_positions().ok();
+        // The stage's clock of this tick (it adds `dt_s` first thing in `tick`).
+        let tick_t_s = self.t_s + self.dt_s;
         while let Some(msg) = self.commands.pop() {
             let result = self.execute(msg.cmd);
             self.send_out(Outgoing::Reply {
                 seq: msg.seq,
                 result,
+                t_s: tick_t_s,
             });
         }
         let tick = self.stage.tick(measured, self.dt_s);
@@ -282,12 +308,22 @@ impl ControlLoop {
             let _ = self.stage.apply(Command::Fault(FaultKind::PlantWrite));
         }
         self.ticks += 1;
+        self.t_s = tick.sample.t_s;
         self.shared.stats.count_tick();
+        let status = self.stage.status();
+        if let Some(event) = tick.event {
+            self.send_out(Outgoing::Event {
+                t_s: tick.sample.t_s,
+                event,
+                position_um: status.position_um,
+            });
+        }
         self.snapshot.publish(Snapshot {
-            status: self.stage.status(),
+            status,
             t_s: tick.sample.t_s,
             ticks: self.ticks,
             read_failed: measured.is_none(),
+            out_items: self.out_items,
         });
         if self.shared.recording.load(Ordering::Relaxed) {
             self.decimation_count += 1;
@@ -299,12 +335,6 @@ impl ControlLoop {
             }
         } else {
             self.decimation_count = 0;
-        }
-        if let Some(event) = tick.event {
-            self.send_out(Outgoing::Event {
-                t_s: tick.sample.t_s,
-                event,
-            });
         }
     }
 

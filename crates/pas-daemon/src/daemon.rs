@@ -158,11 +158,13 @@ pub fn run_until(
         .spawn()
         .context("cannot start the recorder thread")?;
 
-    let snapshot = Arc::new(Mutex::new(ends.snapshot));
+    // The bridge owns the control thread's snapshot and republishes it, in order with the
+    // replies and events, on this watch.
+    let mut snapshot_reader = ends.snapshot;
+    let (snapshot_tx, snapshot) = tokio::sync::watch::channel(snapshot_reader.read());
     let (bridge_tx, bridge_rx) = std::sync::mpsc::channel();
     let (events_tx, _) = tokio::sync::broadcast::channel(1024);
     let bridge_stop = Arc::new(AtomicBool::new(false));
-    let snap_for_bridge = snapshot.clone();
     let bridge = Bridge::new(
         ends.commands,
         ends.weights_in,
@@ -171,14 +173,8 @@ pub fn run_until(
         bridge_rx,
         events_tx.clone(),
         rec_tx.clone(),
-        Box::new(move || {
-            snap_for_bridge
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .read()
-                .status
-                .position_um
-        }),
+        snapshot_reader,
+        snapshot_tx,
         bridge_stop.clone(),
     )
     .spawn()
@@ -225,6 +221,18 @@ pub fn run_until(
         .build()
         .context("cannot start the async runtime")?;
     let served = runtime.block_on(async {
+        // Serve only once the bridge republishes the loop's state (a snapshot after a tick),
+        // so the first `status` shows what the plant reads.
+        let mut published = state.snapshot.clone();
+        match tokio::time::timeout(
+            std::time::Duration::from_secs(5),
+            published.wait_for(|s| s.ticks > 0),
+        )
+        .await
+        {
+            Ok(Ok(_)) => {}
+            _ => bail!("the control loop published no state within 5 s"),
+        }
         let listener = tokio::net::TcpListener::bind(cfg.listen)
             .await
             .with_context(|| format!("cannot listen on {}", cfg.listen))?;

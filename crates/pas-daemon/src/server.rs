@@ -11,22 +11,20 @@
 //!   own connection closes — then, with `server.stop_on_disconnect` (the default), the
 //!   activity it started is stopped.
 
-use crate::bridge::{Accepted, BridgeCmd, BridgeReq, StageEventMsg};
+use crate::bridge::{Accepted, Applied, BridgeCmd, BridgeReq, Recorded, StageEventMsg};
 use crate::config::ServerConfig;
 use crate::control::{LoopShared, Snapshot};
 use crate::recorder::{RecorderMsg, RecorderShared};
 use crate::session::Conn;
 use crate::state;
-use crate::triple;
 use crate::wire::{command_error, FromWire, ToWire};
 use pas_core::compensator::{Compensator, NnVariant};
 use pas_core::stage::{ActivityKind, Command as StageCmd, StageEvent, Trajectory};
 use pas_core::weights::WeightsFile;
 use pas_core::{Mode, Workspace};
-use pas_protocol::event::CommandEvent;
 use pas_protocol::{
     self as protocol, axes_mask, CalibrateResult, Command, CommandName, DriveResult, Empty,
-    ErrorBody, ErrorCode, Event, LoopStatus, ModeResult, MoveResult, RecordResult, RecordingStatus,
+    ErrorBody, ErrorCode, LoopStatus, ModeResult, MoveResult, RecordResult, RecordingStatus,
     ResetResult, RtStatus, SaveResult, ServoResult, Started, StatusResult, StopResult,
     SubscribeResult, TrackResult, TrackShape, TrackStarted, TrainStarted, TrainStopped,
     WeightsPutResult,
@@ -53,8 +51,9 @@ pub struct ServerState {
     pub auth: Option<crate::auth::Auth>,
     /// Commands to the control thread.
     pub bridge: std::sync::mpsc::Sender<BridgeReq>,
-    /// The control thread's state snapshot.
-    pub snapshot: Arc<Mutex<triple::Reader<Snapshot>>>,
+    /// The control thread's state snapshot, republished by the bridge in order with the
+    /// replies and events.
+    pub snapshot: watch::Receiver<Snapshot>,
     /// Loop counters.
     pub loop_shared: Arc<LoopShared>,
     /// Real-time settings obtained.
@@ -96,10 +95,17 @@ pub struct ServerState {
 
 impl ServerState {
     fn snapshot(&self) -> Snapshot {
-        self.snapshot
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .read()
+        *self.snapshot.borrow()
+    }
+
+    /// What the control thread publishes from now on, in tick order: subscribe before
+    /// sending the command whose consequences are awaited.
+    fn follow(&self) -> Follow {
+        Follow {
+            events: self.events.subscribe(),
+            snapshots: self.snapshot.clone(),
+            since_t_s: f64::INFINITY,
+        }
     }
 
     /// The status object for connection `conn_id`.
@@ -154,11 +160,30 @@ impl ServerState {
     }
 
     /// Sends a stage command to the control thread and waits for its verdict.
-    pub(crate) async fn stage(&self, cmd: impl Into<BridgeCmd>) -> Result<Accepted, ErrorBody> {
+    pub(crate) async fn stage(&self, cmd: impl Into<BridgeCmd>) -> Result<Applied, ErrorBody> {
+        self.stage_as(cmd, &mut None).await
+    }
+
+    /// Like [`ServerState::stage`]; if the stage accepts `cmd`, the protocol command in
+    /// `record` (taken) is recorded with the loop time of the tick that applied it.
+    pub(crate) async fn stage_as(
+        &self,
+        cmd: impl Into<BridgeCmd>,
+        record: &mut Option<Recorded>,
+    ) -> Result<Applied, ErrorBody> {
+        self.send_bridge(cmd.into(), record.take()).await
+    }
+
+    async fn send_bridge(
+        &self,
+        cmd: BridgeCmd,
+        record: Option<Recorded>,
+    ) -> Result<Applied, ErrorBody> {
         let (tx, rx) = oneshot::channel();
         self.bridge
             .send(BridgeReq {
-                cmd: cmd.into(),
+                cmd,
+                record,
                 reply: tx,
             })
             .map_err(|_| ErrorBody::new(ErrorCode::ShuttingDown, "the control loop has stopped"))?;
@@ -177,24 +202,70 @@ impl ServerState {
     }
 
     /// Halts every activity (`Stop`) and tells the waiting commands.
-    pub(crate) async fn stop_all(&self, cmd: StageCmd) -> Result<(), ErrorBody> {
-        self.stage(cmd).await?;
+    pub(crate) async fn stop_all(
+        &self,
+        cmd: StageCmd,
+        record: &mut Option<Recorded>,
+    ) -> Result<(), ErrorBody> {
+        self.stage_as(cmd, record).await?;
         self.stops.send_modify(|n| *n += 1);
         Ok(())
     }
 
-    /// Records an accepted command in the recording's event channel.
-    pub(crate) fn log_command(&self, name: CommandName, params: Value) {
-        let t_s = self.snapshot().t_s;
-        let line = Event::Command(CommandEvent {
-            t_s,
-            cmd: name.as_str().to_string(),
-            params,
-        });
-        let _ = self.recorder.send(RecorderMsg::Event {
-            t_s,
-            json: line.to_line(),
-        });
+    /// Records an accepted command that sent nothing to the stage (`record_start`, `save`)
+    /// in the recording's event channel, after everything the bridge has passed on so far.
+    pub(crate) async fn log_command(&self, record: Recorded) {
+        let _ = self.send_bridge(BridgeCmd::RecordOnly, Some(record)).await;
+    }
+}
+
+/// What the control thread publishes after a command, in tick order: its events (the
+/// broadcast) and its snapshots (the watch). The bridge sends an event before the snapshot
+/// of its tick, so a snapshot seen here comes after every event of its tick and before.
+pub(crate) struct Follow {
+    events: broadcast::Receiver<StageEventMsg>,
+    snapshots: watch::Receiver<Snapshot>,
+    /// Loop time of the tick that applied the command: older events are not its doing.
+    since_t_s: f64,
+}
+
+/// What [`Follow::next`] saw.
+enum Seen {
+    /// A stage event of the applying tick or later.
+    Event(StageEventMsg),
+    /// A snapshot published after the command's reply.
+    Snapshot(Snapshot),
+}
+
+impl Follow {
+    /// The command was applied in the tick at loop time `t_s`.
+    fn applied(&mut self, t_s: f64) {
+        self.since_t_s = t_s;
+        // Every snapshot from now on was republished after the reply, so after the tick
+        // that applied the command.
+        self.snapshots.borrow_and_update();
+    }
+
+    /// The next event (first, in order) or, when none is waiting, the next snapshot.
+    async fn next(&mut self) -> Result<Seen, ErrorBody> {
+        let stopped = || ErrorBody::new(ErrorCode::ShuttingDown, "the control loop has stopped");
+        loop {
+            tokio::select! {
+                biased;
+                ev = self.events.recv() => match ev {
+                    Ok(m) if m.t_s >= self.since_t_s => return Ok(Seen::Event(m)),
+                    Ok(_) => {}
+                    Err(broadcast::error::RecvError::Lagged(n)) => {
+                        eprintln!("pas-daemon: a waiting command missed {n} stage events");
+                    }
+                    Err(broadcast::error::RecvError::Closed) => return Err(stopped()),
+                },
+                changed = self.snapshots.changed() => {
+                    changed.map_err(|_| stopped())?;
+                    return Ok(Seen::Snapshot(*self.snapshots.borrow_and_update()));
+                }
+            }
+        }
     }
 }
 
@@ -327,15 +398,15 @@ async fn interrupted(state: &ServerState, what: &str, why: Interrupt) -> ErrorBo
         ),
         Interrupt::Closed => {
             if state.config.stop_on_disconnect {
-                if let Err(e) = state.stop_all(StageCmd::Stop).await {
-                    eprintln!("pas-daemon: stopping {what} of a closed connection: {e}");
-                }
-                state.log_command(
-                    CommandName::Stop,
-                    typed(&StopReason {
+                let mut record = Some(Recorded {
+                    name: CommandName::Stop,
+                    params: typed(&StopReason {
                         reason: "connection closed",
                     }),
-                );
+                });
+                if let Err(e) = state.stop_all(StageCmd::Stop, &mut record).await {
+                    eprintln!("pas-daemon: stopping {what} of a closed connection: {e}");
+                }
                 ErrorBody::new(
                     ErrorCode::Busy,
                     format!("the connection closed; {what} was stopped"),
@@ -350,53 +421,46 @@ async fn interrupted(state: &ServerState, what: &str, why: Interrupt) -> ErrorBo
     }
 }
 
-/// Waits for a stage event matching `pick` (or a fault, or `until` passing, or shutdown).
+/// Waits for the stage event `pick` accepts (or a fault, or an interrupt, or the timeout)
+/// among what `follow` sees after the command was applied. A snapshot on which `ended`
+/// holds means the activity ended without that event: every event of its tick and before
+/// came first (one ordered path), so it was stopped.
 async fn wait_event<T>(
     state: &ServerState,
-    events: &mut broadcast::Receiver<StageEventMsg>,
+    follow: &mut Follow,
     armed: &mut Armed,
     timeout: Duration,
     what: &str,
     mut pick: impl FnMut(&StageEvent) -> Option<T>,
-    mut gave_up: impl FnMut(&Snapshot) -> bool,
+    mut ended: impl FnMut(&Snapshot) -> bool,
 ) -> Result<T, ErrorBody> {
     let deadline = tokio::time::Instant::now() + timeout;
-    let mut poll = tokio::time::interval(Duration::from_millis(20));
-    // The snapshot is published in the tick, the event reaches the broadcast up to a
-    // millisecond later (through the bridge): an activity that looks finished is only
-    // believed after this grace period without the event.
-    let grace = Duration::from_millis(200);
-    let mut gave_up_since: Option<Instant> = None;
+    let fault = |k| {
+        ErrorBody::new(
+            ErrorCode::Fault,
+            format!("fault latched during {what}: {k}"),
+        )
+    };
     loop {
         tokio::select! {
-            ev = events.recv() => match ev {
-                Ok(m) => {
+            seen = follow.next() => match seen? {
+                Seen::Event(m) => {
                     if let Some(t) = pick(&m.event) {
                         return Ok(t);
                     }
                     if let StageEvent::Fault(k) = m.event {
-                        return Err(ErrorBody::new(ErrorCode::Fault, format!("fault latched during {what}: {k}")));
+                        return Err(fault(k));
                     }
                 }
-                Err(broadcast::error::RecvError::Lagged(_)) => {}
-                Err(broadcast::error::RecvError::Closed) => {
-                    return Err(ErrorBody::new(ErrorCode::ShuttingDown, "the control loop has stopped"));
-                }
-            },
-            _ = poll.tick() => {
-                let snap = state.snapshot();
-                if let Some(k) = snap.status.fault {
-                    return Err(ErrorBody::new(ErrorCode::Fault, format!("fault latched during {what}: {k}")));
-                }
-                if gave_up(&snap) {
-                    let since = *gave_up_since.get_or_insert_with(Instant::now);
-                    if since.elapsed() >= grace {
+                Seen::Snapshot(snap) => {
+                    if let Some(k) = snap.status.fault {
+                        return Err(fault(k));
+                    }
+                    if ended(&snap) {
                         return Err(ErrorBody::new(ErrorCode::Busy, format!("{what} was stopped")));
                     }
-                } else {
-                    gave_up_since = None;
                 }
-            }
+            },
             _ = tokio::time::sleep_until(deadline) => {
                 return Err(ErrorBody::new(ErrorCode::Internal, format!("{what} did not finish within {timeout:?}")));
             }
@@ -408,11 +472,15 @@ async fn wait_event<T>(
 }
 
 /// Runs one parsed, authorised command and builds its result.
+/// `record` is the command as the recording keeps it: the arm that sends the command's own
+/// stage command takes it (so it is recorded with the tick that applied it); the caller
+/// records what is left.
 pub(crate) async fn run_command(
     state: &Arc<ServerState>,
     conn: &Arc<Conn>,
     cmd: Command,
     waits: &Waits,
+    record: &mut Option<Recorded>,
 ) -> Result<Value, ErrorBody> {
     let ok = |v: Value| Ok::<Value, ErrorBody>(v);
     match cmd {
@@ -422,46 +490,66 @@ pub(crate) async fn run_command(
             let start = Instant::now();
             let target = p.target_um();
             let mut armed = waits.arm(state);
-            state
-                .stage(StageCmd::Move { target_um: target })
+            let mut follow = state.follow();
+            let applied = state
+                .stage_as(StageCmd::Move { target_um: target }, record)
                 .await
                 .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?;
             armed.accepted();
-            // The reply leaves the control thread a moment before the tick that applied the
-            // command publishes its snapshot: judge only snapshots from later ticks.
-            let applied_after = state.snapshot().ticks;
+            follow.applied(applied.t_s);
             let tol = p.tolerance_um.unwrap_or(protocol::DEFAULT_TOLERANCE_UM);
+            let within = |pos: &[f64; 2]| {
+                (0..2).all(|a| match target[a] {
+                    Some(t) => (pos[a] - t).abs() <= tol,
+                    None => true,
+                })
+            };
             let timeout =
                 Duration::from_secs_f64(p.timeout_s.unwrap_or(protocol::DEFAULT_MOVE_TIMEOUT_S));
-            let mut settled = false;
+            let deadline = tokio::time::Instant::now() + timeout;
             let mut snap = state.snapshot();
-            if p.wait {
-                loop {
-                    snap = state.snapshot();
-                    if let Some(k) = snap.status.fault {
-                        return Err(ErrorBody::new(
-                            ErrorCode::Fault,
-                            format!("fault latched during the move: {k}"),
-                        ));
-                    }
-                    let fresh = snap.ticks > applied_after;
-                    let moving = snap.status.activity == ActivityKind::Moving;
-                    settled = fresh
-                        && !moving
-                        && (0..2).all(|a| match target[a] {
-                            Some(t) => (snap.status.position_um[a] - t).abs() <= tol,
-                            None => true,
-                        });
-                    if settled || start.elapsed() >= timeout {
-                        break;
-                    }
-                    tokio::select! {
-                        _ = tokio::time::sleep(Duration::from_millis(1)) => {}
-                        why = armed.interrupted() => {
-                            return Err(interrupted(state, "the move", why).await);
+            let mut position_um = snap.status.position_um;
+            let mut settled = false;
+            // The stage says when the move settled (`move_settled`); if its position is not
+            // within this request's tolerance, the snapshots after it tell when it is.
+            let mut settle_seen = false;
+            let fault = |k| {
+                ErrorBody::new(
+                    ErrorCode::Fault,
+                    format!("fault latched during the move: {k}"),
+                )
+            };
+            while p.wait && !settled {
+                tokio::select! {
+                    seen = follow.next() => match seen? {
+                        Seen::Event(m) => match m.event {
+                            StageEvent::MoveSettled => {
+                                settle_seen = true;
+                                position_um = m.position_um;
+                                settled = within(&m.position_um);
+                            }
+                            StageEvent::Fault(k) => return Err(fault(k)),
+                            _ => {}
+                        },
+                        Seen::Snapshot(s) => {
+                            snap = s;
+                            position_um = s.status.position_um;
+                            if let Some(k) = s.status.fault {
+                                return Err(fault(k));
+                            }
+                            settled = settle_seen
+                                && s.status.activity != ActivityKind::Moving
+                                && within(&s.status.position_um);
                         }
+                    },
+                    _ = tokio::time::sleep_until(deadline) => break,
+                    why = armed.interrupted() => {
+                        return Err(interrupted(state, "the move", why).await);
                     }
                 }
+            }
+            if !p.wait {
+                position_um = state.snapshot().status.position_um;
             }
             let mut target_um = snap.status.target_um;
             for a in 0..2 {
@@ -470,38 +558,40 @@ pub(crate) async fn run_command(
                 }
             }
             ok(typed(&MoveResult {
-                position_um: snap.status.position_um,
+                position_um,
                 target_um,
                 settled,
                 elapsed_s: start.elapsed().as_secs_f64(),
             }))
         }
         Command::Drive(p) => {
-            state.stage(StageCmd::Drive { duty: p.duty }).await?;
+            state
+                .stage_as(StageCmd::Drive { duty: p.duty }, record)
+                .await?;
             ok(typed(&DriveResult { duty: p.duty }))
         }
         Command::Mode(p) => {
             state
-                .stage(StageCmd::SetMode(Mode::from_wire(p.mode)))
+                .stage_as(StageCmd::SetMode(Mode::from_wire(p.mode)), record)
                 .await?;
             ok(typed(&ModeResult { mode: p.mode }))
         }
         Command::Servo(p) => {
             if p.on {
-                state.stage(StageCmd::Servo(true)).await?;
+                state.stage_as(StageCmd::Servo(true), record).await?;
             } else {
-                state.stop_all(StageCmd::Servo(false)).await?;
+                state.stop_all(StageCmd::Servo(false), record).await?;
             }
             ok(typed(&ServoResult { servo: p.on }))
         }
         Command::Stop => {
-            state.stop_all(StageCmd::Stop).await?;
+            state.stop_all(StageCmd::Stop, record).await?;
             ok(typed(&StopResult {
                 position_um: state.snapshot().status.position_um,
             }))
         }
         Command::Reset => {
-            state.stage(StageCmd::Reset).await?;
+            state.stage_as(StageCmd::Reset, record).await?;
             ok(typed(&ResetResult { fault: None }))
         }
         Command::Track(p) => {
@@ -528,11 +618,12 @@ pub(crate) async fn run_command(
                     }
                 }
             };
-            // Subscribe before queueing so the end cannot be missed.
-            let mut events = state.events.subscribe();
+            // Follow before queueing so the end cannot be missed.
+            let mut follow = state.follow();
             let mut armed = waits.arm(state);
-            state.stage(StageCmd::Track(traj)).await?;
+            let applied = state.stage_as(StageCmd::Track(traj), record).await?;
             armed.accepted();
+            follow.applied(applied.t_s);
             let duration_s = p.duration_s();
             if !p.wait {
                 return ok(typed(&TrackStarted {
@@ -543,7 +634,7 @@ pub(crate) async fn run_command(
             let timeout = Duration::from_secs_f64(2.0 * duration_s + 60.0);
             let r = wait_event(
                 state,
-                &mut events,
+                &mut follow,
                 &mut armed,
                 timeout,
                 "the trajectory",
@@ -557,7 +648,7 @@ pub(crate) async fn run_command(
                     }),
                     _ => None,
                 },
-                |s| s.status.activity == ActivityKind::Idle,
+                |s| s.status.activity != ActivityKind::Tracking,
             )
             .await;
             ok(typed(&r?))
@@ -576,10 +667,13 @@ pub(crate) async fn run_command(
                 }
             }
             state
-                .stage(StageCmd::StartTraining {
-                    axes: axes_mask(&p.axes),
-                    budget_s: p.budget_s,
-                })
+                .stage_as(
+                    StageCmd::StartTraining {
+                        axes: axes_mask(&p.axes),
+                        budget_s: p.budget_s,
+                    },
+                    record,
+                )
                 .await?;
             ok(typed(&TrainStarted {
                 started: true,
@@ -588,7 +682,7 @@ pub(crate) async fn run_command(
             }))
         }
         Command::TrainStop => {
-            state.stage(StageCmd::StopTraining).await?;
+            state.stage_as(StageCmd::StopTraining, record).await?;
             ok(typed(&TrainStopped { stopped: true }))
         }
         Command::WeightsGet => {
@@ -612,7 +706,9 @@ pub(crate) async fn run_command(
                 .into_compensator()
                 .map_err(|e| bad(format!("invalid weights document: {e}")))?;
             let trained = comp.is_trained();
-            state.stage(BridgeCmd::LoadWeights(Box::new(comp))).await?;
+            state
+                .stage_as(BridgeCmd::LoadWeights(Box::new(comp)), record)
+                .await?;
             ok(typed(&WeightsPutResult { trained }))
         }
         Command::Save => {
@@ -672,10 +768,11 @@ pub(crate) async fn run_command(
             ok(typed(&r))
         }
         Command::Calibrate(p) => {
-            let mut events = state.events.subscribe();
+            let mut follow = state.follow();
             let mut armed = waits.arm(state);
-            state.stage(StageCmd::Calibrate).await?;
+            let applied = state.stage_as(StageCmd::Calibrate, record).await?;
             armed.accepted();
+            follow.applied(applied.t_s);
             if !p.wait {
                 return ok(typed(&Started { started: true }));
             }
@@ -684,7 +781,7 @@ pub(crate) async fn run_command(
             );
             let lffc = wait_event(
                 state,
-                &mut events,
+                &mut follow,
                 &mut armed,
                 timeout,
                 "the calibration",
@@ -696,7 +793,7 @@ pub(crate) async fn run_command(
                     } => Some((*lffc, *applied, *max_error_um)),
                     _ => None,
                 },
-                |_| false,
+                |s| s.status.activity != ActivityKind::Calibrating,
             )
             .await?;
             let (lffc, applied, max_error_um) = lffc;
@@ -734,7 +831,7 @@ pub(crate) async fn run_command(
 async fn snapshot_weights(
     state: &ServerState,
 ) -> Result<Box<pas_core::compensator::Compensator>, ErrorBody> {
-    match state.stage(BridgeCmd::SnapshotWeights).await? {
+    match state.stage(BridgeCmd::SnapshotWeights).await?.accepted {
         Accepted::Weights(c) => Ok(c),
         Accepted::Done => Err(ErrorBody::new(
             ErrorCode::Internal,

@@ -38,6 +38,7 @@
 //!   event, close.
 
 use crate::auth::parse_auth_line;
+use crate::bridge::Recorded;
 use crate::server::{run_command, typed, ServerState, Waits};
 use pas_protocol::event::Closing;
 use pas_protocol::{
@@ -672,11 +673,16 @@ async fn execute(
             }
         }
     }
+    // A mutating command is recorded (the `command` event) once accepted: with the tick
+    // that applied its stage command, or after the fact if it sent none.
     let name = req.command.name();
-    let params = req.command.params_value();
-    let result = run_command(state, conn, req.command, waits).await;
-    if result.is_ok() && name.is_mutating() {
-        state.log_command(name, params);
+    let mut record = name.is_mutating().then(|| Recorded {
+        name,
+        params: req.command.params_value(),
+    });
+    let result = run_command(state, conn, req.command, waits, &mut record).await;
+    if let (Ok(_), Some(record)) = (&result, record) {
+        state.log_command(record).await;
     }
     result
 }

@@ -108,7 +108,7 @@ fn control_loop_body_does_not_allocate() {
     let mut replies = 0;
     let mut refused = Vec::new();
     while let Some(o) = ends.out.pop() {
-        if let Outgoing::Reply { seq, result } = o {
+        if let Outgoing::Reply { seq, result, .. } = o {
             replies += 1;
             if result.is_err() {
                 refused.push(seq);

@@ -109,7 +109,7 @@ impl Rig {
         while let Some(o) = self.ends.out.pop() {
             match o {
                 Outgoing::Event { event, .. } => events.push(event),
-                Outgoing::Reply { seq, result } => {
+                Outgoing::Reply { seq, result, .. } => {
                     replies.push((seq, result.map_err(|e| e.code())))
                 }
             }
