@@ -379,6 +379,20 @@ fn client_library_against_daemon() {
         .unwrap();
     assert!(r.settled, "{r:?}");
     assert!((r.position_um[0] - 9.0).abs() <= 0.122, "{r:?}");
+    // The recent window covers the time since start (under 10 s here): its ticks are the
+    // ticks run in it, no more than since start.
+    let st = c.status().unwrap();
+    let recent = st.loop_.recent;
+    assert!(
+        recent.window_s > 0.0 && recent.window_s <= 10.0 + 1e-6,
+        "{recent:?}"
+    );
+    assert!(
+        recent.ticks > 0 && recent.ticks <= st.loop_.ticks,
+        "{recent:?} vs {:?}",
+        st.loop_
+    );
+    assert!(recent.missed_deadlines <= st.loop_.missed_deadlines);
     assert_eq!(c.set_mode(Mode::Pi).unwrap().mode, Mode::Pi);
     // The mode change comes back as a typed event (the lease holder gets stage events).
     let deadline = Instant::now() + WAIT;
@@ -575,4 +589,50 @@ fn systemd_notify() {
         Some("STOPPING=1"),
         "{rest:?}"
     );
+}
+
+/// A burst of requests written at once — worker commands, answers the reader gives itself
+/// (a malformed line, `auth`), an emergency `stop` and a `move` that waits — is answered once
+/// each, in request order, with nothing lost.
+#[test]
+fn pipelined_requests_are_answered_in_order() {
+    let d = Daemon::start(&[]);
+    let mut c = Raw::connect(d.addr);
+    let hello = c.read_json();
+    assert!(hello.get("protocol").is_some(), "{hello}");
+    let mut burst = Vec::new();
+    let mut expect = Vec::new();
+    for i in 0..40i64 {
+        let line = match i % 8 {
+            0 => json!({"id": i, "cmd": "status"}),
+            1 => json!({"id": i, "cmd": "servo", "on": true}),
+            2 => {
+                json!({"id": i, "cmd": "mode", "mode": if i % 16 == 2 { "pi" } else { "pi-lffc" }})
+            }
+            3 => json!({"id": i, "cmd": "move", "target_um": [5.0 + (i % 5) as f64, 5.0],
+                        "wait": true, "tolerance_um": 0.122, "timeout_s": 10.0}),
+            4 => json!({"id": i, "cmd": "stop"}),
+            5 => json!({"id": i, "cmd": "auth", "token": "x"}),
+            6 => json!({"id": i, "cmd": "no_such_command"}),
+            _ => json!({"id": i, "cmd": "status"}),
+        };
+        burst.extend_from_slice(serde_json::to_string(&line).unwrap().as_bytes());
+        burst.push(b'\n');
+        expect.push(i);
+        if i == 20 {
+            // A malformed line in the middle is answered in its place, without an id.
+            burst.extend_from_slice(b"{not json\n");
+            expect.push(-1);
+        }
+    }
+    c.send_raw(&burst);
+    let mut got = Vec::new();
+    for _ in 0..expect.len() {
+        let r = c.read_response();
+        got.push(r["id"].as_i64().unwrap_or(-1));
+    }
+    assert_eq!(got, expect);
+    // Nothing more is owed: the connection is still usable and answers the next request.
+    c.send(&json!({"id": 99, "cmd": "status"}));
+    assert_eq!(c.read_response()["id"], 99);
 }

@@ -189,12 +189,14 @@ pub fn run_until(
         rate_hz: cfg.rate_hz,
         auth_required: token.is_some(),
     };
+    let loop_window = Arc::new(crate::loop_window::LoopWindow::new(loop_shared.clone()));
     let state = Arc::new(ServerState {
         hello_line: serde_json::to_string(&hello)?,
         auth: token.map(crate::auth::Auth::new),
         bridge: bridge_tx,
         snapshot,
         loop_shared: loop_shared.clone(),
+        loop_window: loop_window.clone(),
         rt: rt_status,
         events: events_tx,
         recorder: rec_tx.clone(),
@@ -246,6 +248,7 @@ pub fn run_until(
             eprintln!("pas-daemon: sd_notify READY=1: {e}");
         }
         tokio::spawn(log_stalls(loop_shared.clone()));
+        tokio::spawn(crate::loop_window::run_sampler(loop_window));
         if let Some(interval) = notify::watchdog_interval() {
             let shared = loop_shared.clone();
             tokio::spawn(async move {

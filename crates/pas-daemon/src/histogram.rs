@@ -143,22 +143,74 @@ impl LoopStats {
         self.bins.iter().map(|b| b.load(Ordering::Relaxed)).sum()
     }
 
-    /// Lateness percentiles in µs (all zero before the first measurement).
+    /// Lateness percentiles in µs since start (all zero before the first measurement).
     pub fn lateness_us(&self) -> LatenessUs {
-        let counts: Vec<u64> = self
+        self.counts().lateness_us()
+    }
+
+    /// A copy of the counts (allocates: for readers off the control thread).
+    pub fn counts(&self) -> Counts {
+        Counts {
+            bins: self
+                .bins
+                .iter()
+                .map(|b| b.load(Ordering::Relaxed))
+                .collect(),
+            ticks: self.ticks(),
+            missed_deadlines: self.missed_deadlines(),
+            max_ns: self.max_ns.load(Ordering::Relaxed),
+        }
+    }
+}
+
+/// The histogram and counters at one moment, or the difference of two moments.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Counts {
+    bins: Vec<u64>,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Deadlines skipped.
+    pub missed_deadlines: u64,
+    /// The largest lateness, ns: exact since start; over a difference, the upper edge of the
+    /// highest bin that filled in between (never flattering), at most the exact maximum.
+    max_ns: u64,
+}
+
+impl Counts {
+    /// What was counted after `earlier` up to `self` (`earlier` must be an older copy of the
+    /// same statistics).
+    pub fn since(&self, earlier: &Counts) -> Counts {
+        let bins: Vec<u64> = self
             .bins
             .iter()
-            .map(|b| b.load(Ordering::Relaxed))
+            .zip(&earlier.bins)
+            .map(|(now, then)| now.saturating_sub(*then))
             .collect();
-        let total: u64 = counts.iter().sum();
+        let max_ns = bins
+            .iter()
+            .rposition(|&c| c > 0)
+            .map_or(0, |b| upper_edge_ns(b).min(self.max_ns));
+        Counts {
+            bins,
+            ticks: self.ticks.saturating_sub(earlier.ticks),
+            missed_deadlines: self
+                .missed_deadlines
+                .saturating_sub(earlier.missed_deadlines),
+            max_ns,
+        }
+    }
+
+    /// Lateness percentiles in µs (all zero without a measurement).
+    pub fn lateness_us(&self) -> LatenessUs {
+        let total: u64 = self.bins.iter().sum();
         if total == 0 {
             return LatenessUs::default();
         }
-        let max_ns = self.max_ns.load(Ordering::Relaxed);
+        let max_ns = self.max_ns;
         let pct = |q: f64| -> f64 {
             let rank = ((q * total as f64).ceil() as u64).clamp(1, total);
             let mut seen = 0;
-            for (bin, &c) in counts.iter().enumerate() {
+            for (bin, &c) in self.bins.iter().enumerate() {
                 seen += c;
                 if seen >= rank {
                     return upper_edge_ns(bin).min(max_ns.max(1)) as f64 / 1000.0;
@@ -222,5 +274,32 @@ mod tests {
     #[test]
     fn empty_is_zero() {
         assert_eq!(LoopStats::new().lateness_us(), LatenessUs::default());
+    }
+
+    #[test]
+    fn a_difference_counts_only_what_came_between() {
+        let s = LoopStats::new();
+        for _ in 0..100 {
+            s.record_lateness(3_000_000);
+            s.count_tick();
+        }
+        s.count_missed(30);
+        let then = s.counts();
+        for _ in 0..1000 {
+            s.record_lateness(2_000);
+            s.count_tick();
+        }
+        s.count_missed(2);
+        let d = s.counts().since(&then);
+        assert_eq!((d.ticks, d.missed_deadlines), (1000, 2));
+        let l = d.lateness_us();
+        assert_eq!((l.p50, l.p999), (2.25, 2.25));
+        // The 3 ms ticks before the window do not count in its maximum; since start they do.
+        assert_eq!(l.max, 2.25);
+        assert_eq!(s.lateness_us().max, 3000.0);
+        assert_eq!(
+            s.counts().since(&s.counts()).lateness_us(),
+            LatenessUs::default()
+        );
     }
 }

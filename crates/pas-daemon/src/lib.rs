@@ -17,6 +17,7 @@
 //! - [`daemon`] — assembly and life cycle: threads, server, signals, shutdown order.
 //! - [`notify`] — systemd `sd_notify` (READY, WATCHDOG) over `$NOTIFY_SOCKET`.
 //! - [`histogram`] — lock-free lateness histogram and loop counters.
+//! - [`loop_window`] — the loop timing `status` reports, since start and over the last 10 s.
 //! - [`server`] — the server's shared state and its commands (what each request does, how
 //!   waits end).
 //! - [`session`] — the TCP connections: accept, framing, auth, lease, ordered answers, events.
@@ -39,6 +40,7 @@ pub mod config;
 pub mod control;
 pub mod daemon;
 pub mod histogram;
+pub mod loop_window;
 pub mod notify;
 pub mod recorder;
 pub mod ring;

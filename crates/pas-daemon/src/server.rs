@@ -56,6 +56,8 @@ pub struct ServerState {
     pub snapshot: watch::Receiver<Snapshot>,
     /// Loop counters.
     pub loop_shared: Arc<LoopShared>,
+    /// The loop's timing since start and over the recent window, as `status` reports it.
+    pub loop_window: Arc<crate::loop_window::LoopWindow>,
     /// Real-time settings obtained.
     pub rt: RtStatus,
     /// Stage events.
@@ -113,6 +115,7 @@ impl ServerState {
         let snap = self.snapshot();
         let st = snap.status;
         let lease = *self.lease.lock().unwrap_or_else(|e| e.into_inner());
+        let (lateness_us, recent) = self.loop_window.report();
         StatusResult {
             position_um: st.position_um,
             reference_um: st.reference_um,
@@ -130,10 +133,11 @@ impl ServerState {
                 rate_hz: self.rate_hz,
                 ticks: self.loop_shared.stats.ticks(),
                 missed_deadlines: self.loop_shared.stats.missed_deadlines(),
-                lateness_us: self.loop_shared.stats.lateness_us(),
+                lateness_us,
                 stalls: self.loop_shared.stats.stalls(),
                 longest_stall_ms: self.loop_shared.stats.longest_stall_ns() as f64 * 1e-6,
                 stall_fault_ms: self.stall_fault_ms,
+                recent,
             },
             rt: self.rt.clone(),
             recording: RecordingStatus {

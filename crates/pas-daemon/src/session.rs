@@ -45,7 +45,10 @@ use pas_protocol::{
     AuthResult, Command, ErrorBody, ErrorCode, Event, Request, Response, MAX_LINE_BYTES,
 };
 use serde_json::Value;
+use std::collections::VecDeque;
+use std::future::Future;
 use std::net::SocketAddr;
+use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -249,10 +252,15 @@ impl LineReader {
     }
 }
 
-/// A response in the connection's ordered output: ready, or still being computed.
+/// A response in the connection's ordered output.
 enum Slot {
+    /// Answered.
     Ready(String),
-    Pending(oneshot::Receiver<String>),
+    /// A request queued for the worker; the worker answers in request order, so its response
+    /// fills the first `Work` slot.
+    Work,
+    /// An emergency command, running in a task of its own.
+    Emergency(oneshot::Receiver<String>),
 }
 
 /// `stop` and `servo off`: accepted without the lease and run the moment they are read.
@@ -264,6 +272,13 @@ fn is_emergency(cmd: &Command) -> bool {
     }
 }
 
+/// The answer of the request the worker is running.
+type Working<'a> = Pin<Box<dyn Future<Output = Response> + Send + 'a>>;
+
+/// One connection, in a single task: the reader, the worker and the ordered output are
+/// branches of one `select!` loop, not tasks or futures joined by channels (a message between
+/// futures of one task wakes the task while it runs, which made the runtime wake its other
+/// worker thread on every request and doubled the `status` round trip).
 async fn serve(
     stream: TcpStream,
     peer: SocketAddr,
@@ -313,44 +328,82 @@ async fn serve(
         shutdown: shutdown.clone(),
         closed: closed_rx,
     };
-    let (slots_tx, mut slots_rx) = mpsc::channel::<Slot>(MAX_PIPELINED);
-    let (work_tx, mut work_rx) = mpsc::channel::<(Request, oneshot::Sender<String>)>(MAX_PIPELINED);
-
-    let reader = read_requests(
+    let mut reader = Reader::new(
         &state,
-        &conn,
         LineReader {
             rd,
             buf: Vec::new(),
             discarding: false,
         },
         shutdown.clone(),
-        &waits,
-        slots_tx,
-        work_tx,
     );
-    let worker = async {
-        while let Some((req, reply)) = work_rx.recv().await {
-            let r = answer(&state, &conn, req, &waits).await;
-            let _ = reply.send(r.to_line());
+    let mut slots: VecDeque<Slot> = VecDeque::new();
+    let mut work: VecDeque<Request> = VecDeque::new();
+    let mut working: Option<Working<'_>> = None;
+    let mut reading = true;
+    let mut closing = None;
+    loop {
+        if working.is_none() {
+            if let Some(req) = work.pop_front() {
+                working = Some(Box::pin(answer(&state, &conn, req, &waits)));
+            }
         }
-        // Nothing of this connection runs any more: the lease is free.
-        release_lease(&state, conn.id);
-    };
-    let responder = async {
-        while let Some(slot) = slots_rx.recv().await {
-            let line = match slot {
-                Slot::Ready(l) => Some(l),
-                Slot::Pending(rx) => rx.await.ok(),
-            };
-            if let Some(line) = line {
+        while matches!(slots.front(), Some(Slot::Ready(_))) {
+            if let Some(Slot::Ready(line)) = slots.pop_front() {
                 // A writer that has gone (the client left) still lets the queue drain.
                 let _ = out_tx.send(line).await;
             }
             conn.pending.fetch_sub(1, Ordering::Relaxed);
         }
-    };
-    let closing = tokio::join!(reader, worker, responder).0;
+        if !reading && working.is_none() {
+            // Nothing of this connection runs any more: the lease is free.
+            release_lease(&state, conn.id);
+            if slots.is_empty() {
+                break;
+            }
+        }
+        let may_read = reading && slots.len() < MAX_PIPELINED;
+        let emergency = match slots.front_mut() {
+            Some(Slot::Emergency(rx)) => Some(rx),
+            _ => None,
+        };
+        let has_emergency = emergency.is_some();
+        tokio::select! {
+            biased;
+            response = async { working.as_mut().expect("guarded").await }, if working.is_some() => {
+                working = None;
+                if let Some(slot) = slots.iter_mut().find(|s| matches!(s, Slot::Work)) {
+                    *slot = Slot::Ready(response.to_line());
+                }
+            }
+            line = async { emergency.expect("guarded").await }, if has_emergency => {
+                slots.pop_front();
+                conn.pending.fetch_sub(1, Ordering::Relaxed);
+                if let Ok(line) = line {
+                    let _ = out_tx.send(line).await;
+                }
+            }
+            read = reader.next(&conn), if may_read => match read {
+                Read::End(reason) => {
+                    reading = false;
+                    closing = reason;
+                }
+                Read::Line(line) => {
+                    let (slot, close) = reader
+                        .take(&state, &conn, line, &waits, &mut work)
+                        .await;
+                    conn.pending.fetch_add(1, Ordering::Relaxed);
+                    slots.push_back(slot);
+                    if let Some(reason) = close {
+                        conn.closed.send_replace(true);
+                        reading = false;
+                        closing = Some(reason);
+                    }
+                }
+            },
+        }
+    }
+    drop(working);
     release_lease(&state, conn.id);
     pump.abort();
     // The slot is free now; what is left is flushing the last lines.
@@ -375,75 +428,119 @@ fn release_lease(state: &ServerState, conn_id: u64) {
     }
 }
 
+/// What the session's reader read.
+enum Read {
+    /// A line with something in it (`None`: an oversized one, discarded).
+    Line(Option<Vec<u8>>),
+    /// Reading ends: the stream ended, the daemon shuts down, or the connection must close
+    /// (with the reason, announced to the client).
+    End(Option<String>),
+}
+
 /// The session's reader: reads lines until the stream ends, the daemon shuts down or the
-/// connection must close; answers what needs no work at once, runs emergency commands at once,
-/// and queues the rest for the worker; every response takes its place in `slots` in request
-/// order. Returns why the daemon closes the connection, if it does.
-async fn read_requests(
-    state: &Arc<ServerState>,
-    conn: &Arc<Conn>,
-    mut reader: LineReader,
-    mut shutdown: watch::Receiver<bool>,
-    waits: &Waits,
-    slots: mpsc::Sender<Slot>,
-    work: mpsc::Sender<(Request, oneshot::Sender<String>)>,
-) -> Option<String> {
-    let cfg = &state.config;
-    let auth_deadline = tokio::time::Instant::now() + Duration::from_secs_f64(cfg.auth_timeout_s);
-    let idle_limit =
-        (cfg.idle_timeout_s > 0.0).then(|| Duration::from_secs_f64(cfg.idle_timeout_s));
-    let mut last_read = tokio::time::Instant::now();
-    let mut auth_failures = 0u32;
-    loop {
-        let authed = conn.authed.load(Ordering::Relaxed);
-        let idle_at = idle_limit.map(|l| last_read + l);
-        let item = tokio::select! {
-            biased;
-            _ = shutdown_began(&mut shutdown) => return None,
-            _ = tokio::time::sleep_until(auth_deadline), if !authed => {
-                conn.closed.send_replace(true);
-                return Some(format!(
-                    "not authenticated within {} s", cfg.auth_timeout_s
-                ));
-            }
-            _ = sleep_until_opt(idle_at) => {
-                let busy = conn.pending.load(Ordering::Relaxed) > 0
-                    || conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
-                if busy {
-                    last_read = tokio::time::Instant::now();
-                    continue;
+/// connection must close (not authenticated in time, idle); answers what needs no work at
+/// once, starts emergency commands at once, and queues the rest for the worker.
+struct Reader {
+    lines: LineReader,
+    shutdown: watch::Receiver<bool>,
+    auth_timeout_s: f64,
+    idle_timeout_s: f64,
+    idle_limit: Option<Duration>,
+    /// The timers live as long as the connection and are re-armed only when they fire (a
+    /// timer registered per request wakes the runtime's timer driver on every line).
+    auth_timer: Pin<Box<tokio::time::Sleep>>,
+    idle_timer: Pin<Box<tokio::time::Sleep>>,
+    last_read: tokio::time::Instant,
+    auth_failures: u32,
+}
+
+impl Reader {
+    fn new(state: &ServerState, lines: LineReader, shutdown: watch::Receiver<bool>) -> Self {
+        let cfg = &state.config;
+        let now = tokio::time::Instant::now();
+        let auth_deadline = now + Duration::from_secs_f64(cfg.auth_timeout_s);
+        let idle_limit =
+            (cfg.idle_timeout_s > 0.0).then(|| Duration::from_secs_f64(cfg.idle_timeout_s));
+        Reader {
+            lines,
+            shutdown,
+            auth_timeout_s: cfg.auth_timeout_s,
+            idle_timeout_s: cfg.idle_timeout_s,
+            idle_limit,
+            auth_timer: Box::pin(tokio::time::sleep_until(auth_deadline)),
+            idle_timer: Box::pin(tokio::time::sleep_until(
+                idle_limit.map_or(auth_deadline, |l| now + l),
+            )),
+            last_read: now,
+            auth_failures: 0,
+        }
+    }
+
+    /// The next line worth answering, or the end of reading. Cancel-safe.
+    async fn next(&mut self, conn: &Conn) -> Read {
+        loop {
+            let authed = conn.authed.load(Ordering::Relaxed);
+            let item = tokio::select! {
+                biased;
+                _ = shutdown_began(&mut self.shutdown) => return Read::End(None),
+                _ = self.auth_timer.as_mut(), if !authed => {
+                    conn.closed.send_replace(true);
+                    return Read::End(Some(format!(
+                        "not authenticated within {} s", self.auth_timeout_s
+                    )));
                 }
-                conn.closed.send_replace(true);
-                return Some(format!("idle for {} s", cfg.idle_timeout_s));
-            }
-            item = reader.next() => item,
-        };
-        let line = match item {
-            Ok(LineItem::Eof) | Err(_) => {
-                // The client closed its side or died: waiting commands end now.
-                conn.closed.send_replace(true);
-                return None;
-            }
-            Ok(LineItem::TooLarge) => None,
-            Ok(LineItem::Line(line)) => {
-                if line.iter().all(|b| b.is_ascii_whitespace()) {
-                    continue;
+                _ = self.idle_timer.as_mut(), if self.idle_limit.is_some() => {
+                    let limit = self.idle_limit.unwrap_or_default();
+                    let now = tokio::time::Instant::now();
+                    let busy = conn.pending.load(Ordering::Relaxed) > 0
+                        || conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
+                    if busy {
+                        self.last_read = now;
+                    }
+                    if now < self.last_read + limit {
+                        // Lines were read since the timer was armed: idle only from the last.
+                        self.idle_timer.as_mut().reset(self.last_read + limit);
+                        continue;
+                    }
+                    conn.closed.send_replace(true);
+                    return Read::End(Some(format!("idle for {} s", self.idle_timeout_s)));
                 }
-                Some(line)
-            }
-        };
-        last_read = tokio::time::Instant::now();
-        if !authed {
-            let (slot, close) = before_auth(state, conn, line.as_deref(), &mut auth_failures).await;
-            conn.pending.fetch_add(1, Ordering::Relaxed);
-            if slots.send(slot).await.is_err() {
-                return None;
-            }
-            if close {
-                conn.closed.send_replace(true);
-                return Some(format!("{auth_failures} failed authentications"));
-            }
-            continue;
+                item = self.lines.next() => item,
+            };
+            let line = match item {
+                Ok(LineItem::Eof) | Err(_) => {
+                    // The client closed its side or died: waiting commands end now.
+                    conn.closed.send_replace(true);
+                    return Read::End(None);
+                }
+                Ok(LineItem::TooLarge) => None,
+                Ok(LineItem::Line(line)) => {
+                    if line.iter().all(|b| b.is_ascii_whitespace()) {
+                        continue;
+                    }
+                    Some(line)
+                }
+            };
+            self.last_read = tokio::time::Instant::now();
+            return Read::Line(line);
+        }
+    }
+
+    /// Handles a line read: its response slot, and the reason to close the connection now
+    /// (too many failed authentications).
+    async fn take(
+        &mut self,
+        state: &Arc<ServerState>,
+        conn: &Arc<Conn>,
+        line: Option<Vec<u8>>,
+        waits: &Waits,
+        work: &mut VecDeque<Request>,
+    ) -> (Slot, Option<String>) {
+        if !conn.authed.load(Ordering::Relaxed) {
+            let (slot, close) =
+                before_auth(state, conn, line.as_deref(), &mut self.auth_failures).await;
+            let reason = close.then(|| format!("{} failed authentications", self.auth_failures));
+            return (slot, reason);
         }
         let Some(line) = line else {
             let too_large = ErrorBody::new(
@@ -452,15 +549,7 @@ async fn read_requests(
                     "line longer than {MAX_LINE_BYTES} bytes; it was discarded up to its newline"
                 ),
             );
-            conn.pending.fetch_add(1, Ordering::Relaxed);
-            if slots
-                .send(Slot::Ready(Response::err(None, too_large).to_line()))
-                .await
-                .is_err()
-            {
-                return None;
-            }
-            continue;
+            return (Slot::Ready(Response::err(None, too_large).to_line()), None);
         };
         let slot = match Request::parse(&line) {
             Err(f) => Slot::Ready(f.response().to_line()),
@@ -480,20 +569,14 @@ async fn read_requests(
                         let r = answer(&state, &conn, req, &waits).await;
                         let _ = tx.send(r.to_line());
                     });
-                    Slot::Pending(rx)
+                    Slot::Emergency(rx)
                 } else {
-                    let (tx, rx) = oneshot::channel();
-                    if work.send((req, tx)).await.is_err() {
-                        return None;
-                    }
-                    Slot::Pending(rx)
+                    work.push_back(req);
+                    Slot::Work
                 }
             }
         };
-        conn.pending.fetch_add(1, Ordering::Relaxed);
-        if slots.send(slot).await.is_err() {
-            return None;
-        }
+        (slot, None)
     }
 }
 
@@ -538,14 +621,6 @@ async fn before_auth(
             let m = "authenticate first: {\"id\":1,\"cmd\":\"auth\",\"token\":\"...\"}";
             (refused(None, m), *failures >= max)
         }
-    }
-}
-
-/// Sleeps until `at`, or forever without one.
-async fn sleep_until_opt(at: Option<tokio::time::Instant>) {
-    match at {
-        Some(t) => tokio::time::sleep_until(t).await,
-        None => std::future::pending().await,
     }
 }
 

@@ -39,6 +39,24 @@ pub struct LoopStatus {
     /// simulated plant, which advances with the ticks (a stall there is counted, never a fault).
     #[serde(default)]
     pub stall_fault_ms: Option<f64>,
+    /// The same timing over the last few seconds (see [`RecentLoop`]).
+    #[serde(default)]
+    pub recent: RecentLoop,
+}
+
+/// Control loop timing over a recent window (the last 10 s; shorter just after start), next
+/// to the since-start figures of [`LoopStatus`]: whether the loop is healthy now.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct RecentLoop {
+    /// Length of the window, s.
+    pub window_s: f64,
+    /// Ticks run in the window.
+    pub ticks: u64,
+    /// Deadlines skipped in the window.
+    pub missed_deadlines: u64,
+    /// Lateness of the tick starts in the window (`max` is the upper edge of the highest
+    /// histogram bin that filled, at most the exact maximum since start).
+    pub lateness_us: LatenessUs,
 }
 
 /// Real-time settings the control thread asked for and what it obtained.
