@@ -111,7 +111,7 @@ impl Sim {
         self.lp
             .stage_mut()
             .apply(cmd)
-            .map_err(|e| format!("{}: {e}", e.code()))
+            .map_err(|e| format!("{e:?}"))
     }
 
     /// Measures the LFFC boundary pairs (paper section 2).

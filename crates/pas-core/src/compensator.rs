@@ -215,6 +215,21 @@ pub struct NnConfig {
     pub reversal_blend_n: f64,
 }
 
+/// Why an [`NnConfig`] is invalid; the message names the field as the `[stage.nn]` table
+/// spells it.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum NnConfigError {
+    /// [`NnConfig::hidden`] is outside `1..=MAX_HIDDEN`.
+    #[error("nn.hidden must be in 1..={MAX_HIDDEN}, got {0}")]
+    Hidden(usize),
+    /// [`NnConfig::reversal_blend_n`] is outside [0, 1] (or not finite).
+    #[error("nn.reversal_blend_n must be in [0, 1], got {0}")]
+    ReversalBlend(f64),
+    /// [`NnConfig::learning_rate`] is not a finite number above 0.
+    #[error("nn.learning_rate must be finite and > 0, got {0}")]
+    LearningRate(f64),
+}
+
 impl Default for NnConfig {
     fn default() -> Self {
         NnConfig {
@@ -240,25 +255,16 @@ impl NnConfig {
         }
     }
 
-    /// Checks the ranges; `Err` names the offending field.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the ranges; the error names the offending field.
+    pub fn validate(&self) -> Result<(), NnConfigError> {
         if !(1..=MAX_HIDDEN).contains(&self.hidden) {
-            return Err(format!(
-                "nn.hidden must be in 1..={MAX_HIDDEN}, got {}",
-                self.hidden
-            ));
+            return Err(NnConfigError::Hidden(self.hidden));
         }
         if !(self.reversal_blend_n.is_finite() && (0.0..=1.0).contains(&self.reversal_blend_n)) {
-            return Err(format!(
-                "nn.reversal_blend_n must be in [0, 1], got {}",
-                self.reversal_blend_n
-            ));
+            return Err(NnConfigError::ReversalBlend(self.reversal_blend_n));
         }
         if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
-            return Err(format!(
-                "nn.learning_rate must be finite and > 0, got {}",
-                self.learning_rate
-            ));
+            return Err(NnConfigError::LearningRate(self.learning_rate));
         }
         Ok(())
     }
@@ -846,24 +852,37 @@ mod tests {
     #[test]
     fn config_validation_and_serde_defaults() {
         assert!(NnConfig::default().validate().is_ok());
-        assert!(NnConfig {
-            hidden: 0,
-            ..NnConfig::default()
-        }
-        .validate()
-        .is_err());
-        assert!(NnConfig {
-            hidden: 33,
-            ..NnConfig::default()
-        }
-        .validate()
-        .is_err());
-        assert!(NnConfig {
-            learning_rate: f64::NAN,
-            ..NnConfig::default()
-        }
-        .validate()
-        .is_err());
+        assert!(NnConfig::paper().validate().is_ok());
+        let with = |f: fn(&mut NnConfig)| {
+            let mut c = NnConfig::default();
+            f(&mut c);
+            c.validate()
+        };
+        assert_eq!(with(|c| c.hidden = 0), Err(NnConfigError::Hidden(0)));
+        assert_eq!(
+            with(|c| c.hidden = MAX_HIDDEN + 1),
+            Err(NnConfigError::Hidden(MAX_HIDDEN + 1))
+        );
+        assert_eq!(
+            with(|c| c.reversal_blend_n = 1.5),
+            Err(NnConfigError::ReversalBlend(1.5))
+        );
+        assert!(matches!(
+            with(|c| c.reversal_blend_n = f64::NAN),
+            Err(NnConfigError::ReversalBlend(_))
+        ));
+        assert_eq!(
+            with(|c| c.learning_rate = 0.0),
+            Err(NnConfigError::LearningRate(0.0))
+        );
+        assert!(matches!(
+            with(|c| c.learning_rate = f64::NAN),
+            Err(NnConfigError::LearningRate(_))
+        ));
+        assert_eq!(
+            NnConfigError::Hidden(0).to_string(),
+            format!("nn.hidden must be in 1..={MAX_HIDDEN}, got 0")
+        );
         let c: NnConfig = serde_json::from_str(r#"{"variant":"one"}"#).unwrap();
         assert_eq!(c.variant, NnVariant::One);
         assert_eq!(c.hidden, NnConfig::default().hidden);

@@ -492,7 +492,7 @@ mod tests {
         }
         match ends.out.pop() {
             Some(Outgoing::Reply { seq: 2, result, .. }) => {
-                assert_eq!(result.unwrap_err().code(), "out_of_range")
+                assert!(matches!(result, Err(CommandError::OutOfRange(_))))
             }
             other => panic!("{other:?}"),
         }

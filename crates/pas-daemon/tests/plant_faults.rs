@@ -7,8 +7,10 @@
 use pas_core::stage::{Command, FaultKind, PlantFacts, Stage, StageConfig, StageEvent};
 use pas_core::Axes;
 use pas_daemon::control::{ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
+use pas_daemon::wire::error_code;
 use pas_plant::sim::{SimConfig, SimPlant};
 use pas_plant::{Plant, PlantError, PlantErrorKind};
+use pas_protocol::ErrorCode;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 
@@ -46,7 +48,7 @@ impl Plant for FailingPlant {
 }
 
 /// A command's sequence number and the stage's verdict (its error code).
-type Verdict = (u64, Result<(), &'static str>);
+type Verdict = (u64, Result<(), ErrorCode>);
 
 struct Rig {
     lp: ControlLoop,
@@ -110,7 +112,7 @@ impl Rig {
             match o {
                 Outgoing::Event { event, .. } => events.push(event),
                 Outgoing::Reply { seq, result, .. } => {
-                    replies.push((seq, result.map_err(|e| e.code())))
+                    replies.push((seq, result.map_err(|e| error_code(&e))))
                 }
             }
         }
@@ -156,7 +158,7 @@ fn a_failed_duty_write_latches_plant_write_and_ramps_to_the_safe_duty() {
     });
     r.lp.run_ticks(20_000);
     let (_, replies) = r.drain();
-    assert_eq!(replies, vec![(refused, Err("fault"))]);
+    assert_eq!(replies, vec![(refused, Err(ErrorCode::Fault))]);
     let written = r.written.lock().unwrap()[from..].to_vec();
     assert_eq!(written.len(), 20_001, "every later tick wrote a duty");
     // The ramp starts where the servo left the duty (the duty of the failed write, one servo

@@ -45,13 +45,13 @@ impl Bench {
         self.lp.stage()
     }
 
-    /// Applies a command; a refusal is an error naming its code.
+    /// Applies a command; a refusal is an error naming its kind and its message.
     pub fn apply(&mut self, cmd: Command) -> Result<()> {
         let name = format!("{cmd:?}");
         self.lp
             .stage_mut()
             .apply(cmd)
-            .map_err(|e| anyhow!("stage refused {name}: {}: {e}", e.code()))
+            .map_err(|e| anyhow!("stage refused {name}: {e:?}"))
     }
 
     /// One control period: read the plant, tick the stage, write the plant.

@@ -142,7 +142,8 @@ impl Command {
     }
 }
 
-/// Why a command was refused. [`CommandError::code`] gives the protocol's error code.
+/// Why a command was refused. The variant is the kind of refusal (the daemon maps each to
+/// its protocol error code, exhaustively, in `pas_daemon::wire`); the text says what to do.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum CommandError {
     /// A target outside the workspace (or a duty outside [0, 1]).
@@ -160,19 +161,6 @@ pub enum CommandError {
     /// The NN is untrained.
     #[error("{0}")]
     NotTrained(&'static str),
-}
-
-impl CommandError {
-    /// The protocol's stable error code.
-    pub const fn code(&self) -> &'static str {
-        match self {
-            CommandError::OutOfRange(_) => "out_of_range",
-            CommandError::BadRequest(_) => "bad_request",
-            CommandError::Busy(_) => "busy",
-            CommandError::Fault(_) => "fault",
-            CommandError::NotTrained(_) => "not_trained",
-        }
-    }
 }
 
 /// The refusal of a motion command while the servo is off.

@@ -1,12 +1,12 @@
 //! The stage's configuration ([`StageConfig`], [`CalibrateConfig`]) and its typed validation
 //! error ([`ConfigError`]).
 
-use crate::compensator::NnConfig;
+use crate::compensator::{NnConfig, NnConfigError};
 use crate::lffc::{LffcConfig, LffcError};
 use crate::limiter::{LimiterConfig, LimiterError};
 use crate::pi::{PiConfig, PiError};
 use crate::setpoint::{ProfileConfig, ProfileError};
-use crate::train::TrainConfig;
+use crate::train::{TrainConfig, TrainConfigError};
 use crate::turning::{TurningConfig, TurningError};
 use crate::types::{Axes, Mode, Workspace, AXES};
 use serde::{Deserialize, Serialize};
@@ -152,10 +152,10 @@ pub enum ConfigError {
     Turning(TurningError),
     /// The NN configuration is invalid.
     #[error("{0}")]
-    Nn(String),
+    Nn(NnConfigError),
     /// The training configuration is invalid.
     #[error("{0}")]
-    Train(String),
+    Train(TrainConfigError),
     /// A number outside its domain.
     #[error("{field} must be {domain}, got {value}")]
     Range {

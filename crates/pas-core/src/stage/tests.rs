@@ -86,21 +86,21 @@ fn out_of_range_and_nan_moves_are_refused_and_nothing_moves() {
             target_um: [Some(30.0), Some(5.0)],
         })
         .unwrap_err();
-    assert_eq!(e.code(), "out_of_range");
+    assert!(matches!(e, CommandError::OutOfRange(_)));
     let e = s
         .apply(Command::Move {
             target_um: [Some(f64::NAN), None],
         })
         .unwrap_err();
-    assert_eq!(e.code(), "bad_request");
+    assert!(matches!(e, CommandError::BadRequest(_)));
     let e = s.apply(Command::Drive { duty: [0.5, 1.5] }).unwrap_err();
-    assert_eq!(e.code(), "out_of_range");
+    assert!(matches!(e, CommandError::OutOfRange(_)));
     let e = s
         .apply(Command::Drive {
             duty: [f64::INFINITY, 0.5],
         })
         .unwrap_err();
-    assert_eq!(e.code(), "bad_request");
+    assert!(matches!(e, CommandError::BadRequest(_)));
     run(&mut s, &mut p, 100, &mut Vec::new());
     let after = s.status();
     assert_eq!(before.servo, after.servo);
@@ -138,7 +138,7 @@ fn start_ramps_gently_to_the_safe_duty() {
 fn nn_modes_need_a_trained_compensator() {
     let (mut s, _) = started();
     let e = s.apply(Command::SetMode(Mode::PiNn)).unwrap_err();
-    assert_eq!(e.code(), "not_trained");
+    assert!(matches!(e, CommandError::NotTrained(_)));
     assert_eq!(s.status().mode, Mode::PiLffc);
     assert!(s.apply(Command::SetMode(Mode::Pi)).is_ok());
 }
@@ -275,8 +275,11 @@ fn expect_fault(s: &mut Stage, p: &mut TestPlant, measured: Option<Axes<f64>>, k
             target_um: [Some(5.0), None],
         })
         .unwrap_err();
-    assert_eq!(e.code(), "fault");
-    assert_eq!(s.apply(Command::Servo(true)).unwrap_err().code(), "fault");
+    assert!(matches!(e, CommandError::Fault(_)));
+    assert!(matches!(
+        s.apply(Command::Servo(true)).unwrap_err(),
+        CommandError::Fault(_)
+    ));
     run(s, p, 20_000, &mut Vec::new());
     assert_eq!(s.status().duty, FACTS.safe_duty);
     assert_eq!(s.status().fault, Some(kind));
@@ -348,14 +351,13 @@ fn circle_track_reports_errors() {
         cycles: 1.0,
     };
     s.apply(Command::Track(traj)).unwrap();
-    assert_eq!(
+    assert!(matches!(
         s.apply(Command::Move {
             target_um: [Some(5.0), None]
         })
-        .unwrap_err()
-        .code(),
-        "busy"
-    );
+        .unwrap_err(),
+        CommandError::Busy(_)
+    ));
     let mut ev = Vec::new();
     run(&mut s, &mut p, 40_000, &mut ev);
     let done = ev
@@ -378,10 +380,10 @@ fn circle_track_reports_errors() {
         center_um: [9.0, 9.0],
         cycles: 1.0,
     };
-    assert_eq!(
-        s.apply(Command::Track(bad)).unwrap_err().code(),
-        "out_of_range"
-    );
+    assert!(matches!(
+        s.apply(Command::Track(bad)).unwrap_err(),
+        CommandError::OutOfRange(_)
+    ));
 }
 
 #[test]
@@ -457,7 +459,10 @@ fn training_runs_reports_and_stops() {
     })
     .unwrap();
     assert_eq!(s.status().activity, ActivityKind::Training);
-    assert_eq!(s.apply(Command::Calibrate).unwrap_err().code(), "busy");
+    assert!(matches!(
+        s.apply(Command::Calibrate).unwrap_err(),
+        CommandError::Busy(_)
+    ));
     let mut ev = Vec::new();
     run(&mut s, &mut p, 30_000, &mut ev);
     assert!(
@@ -496,11 +501,17 @@ fn weights_are_loaded_by_value_and_refused_while_busy() {
     .unwrap();
     run(&mut s, &mut p, 10, &mut Vec::new());
     let other = Compensator::new(&NnConfig::default(), 5);
-    assert_eq!(s.load_weights(other).unwrap_err().code(), "busy");
+    assert!(matches!(
+        s.load_weights(other).unwrap_err(),
+        CommandError::Busy(_)
+    ));
     assert_eq!(*s.compensator(), fresh, "the weights in use stay");
     s.apply(Command::Fault(FaultKind::MissedDeadlines)).unwrap();
     let other = Compensator::new(&NnConfig::default(), 5);
-    assert_eq!(s.load_weights(other).unwrap_err().code(), "fault");
+    assert!(matches!(
+        s.load_weights(other).unwrap_err(),
+        CommandError::Fault(_)
+    ));
 }
 
 #[test]
@@ -520,6 +531,26 @@ fn config_is_strict_and_defaulted() {
             domain: "in [0, 1]",
             value: 1.5
         })
+    );
+    // The NN's and the training's errors arrive typed, with their own messages.
+    let mut c = StageConfig::default();
+    c.nn.hidden = 0;
+    let e = c.validate().unwrap_err();
+    assert_eq!(
+        e,
+        ConfigError::Nn(crate::compensator::NnConfigError::Hidden(0))
+    );
+    assert!(
+        e.to_string().starts_with("nn.hidden must be in 1..="),
+        "{e}"
+    );
+    let mut c = StageConfig::default();
+    c.train.repetitions = 0;
+    assert_eq!(
+        c.validate(),
+        Err(ConfigError::Train(
+            crate::train::TrainConfigError::NoRepetitions
+        ))
     );
     // The safe duty is the plant's, not the stage's.
     assert!(serde_json::from_str::<StageConfig>(r#"{"safe_duty": 0.5}"#).is_err());
@@ -576,7 +607,7 @@ fn motion_commands_need_the_servo_on() {
         },
     ] {
         let e = s.apply(cmd).unwrap_err();
-        assert_eq!(e.code(), "bad_request", "{cmd:?}");
+        assert!(matches!(e, CommandError::BadRequest(_)), "{cmd:?}");
         assert!(e.to_string().contains("pas-cli servo on"), "{e}");
         let st = s.status();
         assert!(!st.servo, "{cmd:?} switched the servo on");
@@ -724,9 +755,8 @@ fn busy_is_decided_by_the_activity_kind() {
             ActivityKind::Training,
             ActivityKind::Calibrating,
         ] {
-            assert_eq!(
-                busy(a, kind).map(|e| e.code()),
-                Some("busy"),
+            assert!(
+                matches!(busy(a, kind), Some(CommandError::Busy(_))),
                 "{kind:?} in {a}"
             );
         }

@@ -179,8 +179,8 @@ impl TrainConfig {
         }
     }
 
-    /// Checks the ranges; `Err` names the offending field.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Checks the ranges; the error names the offending field.
+    pub fn validate(&self) -> Result<(), TrainConfigError> {
         let non_neg = [
             ("margin_um", self.margin_um),
             ("min_step_um", self.min_step_um),
@@ -195,26 +195,49 @@ impl TrainConfig {
             ("settle_s", self.settle_s),
             ("plateau_rel", self.plateau_rel),
         ];
-        for (name, v) in non_neg {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("train.{name} must be finite and >= 0, got {v}"));
+        for (field, value) in non_neg {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(TrainConfigError::Negative { field, value });
             }
         }
         if self.set_size > MAX_SET_SIZE {
-            return Err(format!(
-                "train.set_size must be at most {MAX_SET_SIZE}, got {}",
-                self.set_size
-            ));
+            return Err(TrainConfigError::SetSize(self.set_size));
         }
         if self.repetitions == 0 {
-            return Err("train.repetitions must be at least 1".into());
+            return Err(TrainConfigError::NoRepetitions);
         }
         if self.sse_window == 0 {
-            return Err("train.sse_window must be at least 1".into());
+            return Err(TrainConfigError::EmptySseWindow);
         }
         if self.approach_tolerance_um == 0.0 {
-            return Err("train.approach_tolerance_um must be > 0".into());
+            return Err(TrainConfigError::ZeroApproachTolerance);
         }
         Ok(())
     }
+}
+
+/// Why a [`TrainConfig`] is invalid; the message names the field as the `[stage.train]`
+/// table spells it.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum TrainConfigError {
+    /// A length, duration or ratio that must be finite and not negative is not.
+    #[error("train.{field} must be finite and >= 0, got {value}")]
+    Negative {
+        /// The field's name.
+        field: &'static str,
+        /// The value found.
+        value: f64,
+    },
+    /// [`TrainConfig::set_size`] is above [`MAX_SET_SIZE`].
+    #[error("train.set_size must be at most {MAX_SET_SIZE}, got {0}")]
+    SetSize(usize),
+    /// [`TrainConfig::repetitions`] is 0.
+    #[error("train.repetitions must be at least 1")]
+    NoRepetitions,
+    /// [`TrainConfig::sse_window`] is 0.
+    #[error("train.sse_window must be at least 1")]
+    EmptySseWindow,
+    /// [`TrainConfig::approach_tolerance_um`] is 0: no approach could ever arrive.
+    #[error("train.approach_tolerance_um must be > 0")]
+    ZeroApproachTolerance,
 }

@@ -92,8 +92,8 @@ mod config;
 mod tests;
 
 pub use config::{
-    PairDistribution, TrainConfig, TrainPhase, TrainProgress, TrainStep, TrainStopReason,
-    MAX_SET_SIZE, PAPER_REPETITIONS, PAPER_SSE_WINDOW, PLATEAU_EMA_WEIGHT,
+    PairDistribution, TrainConfig, TrainConfigError, TrainPhase, TrainProgress, TrainStep,
+    TrainStopReason, MAX_SET_SIZE, PAPER_REPETITIONS, PAPER_SSE_WINDOW, PLATEAU_EMA_WEIGHT,
 };
 
 use crate::compensator::Compensator;

@@ -14,34 +14,45 @@ fn config_defaults_validate_and_serde_refuses_unknown_fields() {
     assert!(serde_json::from_str::<TrainConfig>(r#"{"settle": 5}"#).is_err());
     // The budget is the command's, not the configuration's.
     assert!(serde_json::from_str::<TrainConfig>(r#"{"budget_s": 5}"#).is_err());
-    for bad in [
-        TrainConfig {
-            step_ramp_s: f64::NAN,
-            ..TrainConfig::default()
-        },
-        TrainConfig {
-            settle_s: -1.0,
-            ..TrainConfig::default()
-        },
-        TrainConfig {
-            repetitions: 0,
-            ..TrainConfig::default()
-        },
-        TrainConfig {
-            sse_window: 0,
-            ..TrainConfig::default()
-        },
-        TrainConfig {
-            set_size: MAX_SET_SIZE + 1,
-            ..TrainConfig::default()
-        },
-        TrainConfig {
-            approach_tolerance_um: 0.0,
-            ..TrainConfig::default()
-        },
-    ] {
-        assert!(bad.validate().is_err(), "{bad:?}");
-    }
+    let with = |f: fn(&mut TrainConfig)| {
+        let mut c = TrainConfig::default();
+        f(&mut c);
+        c.validate()
+    };
+    assert!(matches!(
+        with(|c| c.step_ramp_s = f64::NAN),
+        Err(TrainConfigError::Negative {
+            field: "step_ramp_s",
+            ..
+        })
+    ));
+    assert_eq!(
+        with(|c| c.settle_s = -1.0),
+        Err(TrainConfigError::Negative {
+            field: "settle_s",
+            value: -1.0
+        })
+    );
+    assert_eq!(
+        with(|c| c.repetitions = 0),
+        Err(TrainConfigError::NoRepetitions)
+    );
+    assert_eq!(
+        with(|c| c.sse_window = 0),
+        Err(TrainConfigError::EmptySseWindow)
+    );
+    assert_eq!(
+        with(|c| c.set_size = MAX_SET_SIZE + 1),
+        Err(TrainConfigError::SetSize(MAX_SET_SIZE + 1))
+    );
+    assert_eq!(
+        with(|c| c.approach_tolerance_um = 0.0),
+        Err(TrainConfigError::ZeroApproachTolerance)
+    );
+    assert_eq!(
+        with(|c| c.settle_s = -1.0).unwrap_err().to_string(),
+        "train.settle_s must be finite and >= 0, got -1"
+    );
 }
 
 #[test]

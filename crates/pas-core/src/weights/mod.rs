@@ -61,7 +61,7 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::compensator::{
-    Compensator, NnConfig, NnVariant, TrainStats, TurningSource, MAX_OUTPUT_DUTY,
+    Compensator, NnConfig, NnConfigError, NnVariant, TrainStats, TurningSource, MAX_OUTPUT_DUTY,
 };
 use crate::nn::{Net, NetShape, MAX_HIDDEN, OUTPUT_GAIN};
 use crate::types::{Workspace, AXES};
@@ -97,6 +97,9 @@ pub enum WeightsError {
     /// The declared shape and the weights disagree, or the shape is out of capacity.
     #[error("weights file has a bad shape: {0}")]
     Shape(String),
+    /// The NN parameters the file declares are outside their domain.
+    #[error("weights file has a bad NN parameter: {0}")]
+    Nn(NnConfigError),
     /// A weight or a parameter is NaN or infinite.
     #[error("weights file contains a non-finite value in {0}")]
     NonFinite(String),
@@ -386,7 +389,7 @@ impl WeightsFile {
         }
         let shape = self.shape();
         let cfg = self.nn_config();
-        cfg.validate().map_err(WeightsError::Shape)?;
+        cfg.validate().map_err(WeightsError::Nn)?;
         if self.nets.len() != cfg.net_count() {
             return Err(WeightsError::Shape(format!(
                 "variant `{}` needs {} network(s), the file has {}",

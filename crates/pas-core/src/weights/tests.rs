@@ -132,6 +132,16 @@ fn wrong_shapes_are_refused() {
 }
 
 #[test]
+fn nn_parameters_outside_their_domain_are_refused_with_the_typed_error() {
+    let mut v: serde_json::Value = serde_json::from_str(&text()).unwrap();
+    v["learning_rate"] = serde_json::json!(0.0);
+    assert_eq!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Nn(NnConfigError::LearningRate(0.0))
+    );
+}
+
+#[test]
 fn non_finite_values_are_refused() {
     // JSON has no NaN literal; serde_json writes it as null, which is refused as a type
     // error, and a huge literal overflows to infinity on parse.
