@@ -108,10 +108,7 @@ impl Sim {
 
     /// Applies a command, with its error as a string.
     pub fn command(&mut self, cmd: Command) -> Result<(), String> {
-        self.lp
-            .stage_mut()
-            .apply(cmd)
-            .map_err(|e| format!("{e:?}"))
+        self.lp.stage_mut().apply(cmd).map_err(|e| format!("{e:?}"))
     }
 
     /// Measures the LFFC boundary pairs (paper section 2).

@@ -97,6 +97,10 @@ pub struct Applied {
     /// Loop time of the tick that applied the command, s (for [`BridgeCmd::RecordOnly`]: of
     /// the last snapshot republished).
     pub t_s: f64,
+    /// The command's place in the order the control thread applies commands in (0 for
+    /// [`BridgeCmd::RecordOnly`], which the control thread never sees): of two applied
+    /// commands, the one with the larger `seq` was applied after the other.
+    pub seq: u64,
     /// What the command returned.
     pub accepted: Accepted,
 }
@@ -239,6 +243,7 @@ impl Bridge {
             }
             let _ = req.reply.send(Ok(Applied {
                 t_s: self.last_t_s,
+                seq: 0,
                 accepted: Accepted::Done,
             }));
             return;
@@ -350,7 +355,7 @@ impl Bridge {
                     },
                     Ok(()) => Ok(Accepted::Done),
                 };
-                let answer = answer.map(|accepted| Applied { t_s, accepted });
+                let answer = answer.map(|accepted| Applied { t_s, seq, accepted });
                 self.answers.push((p.reply, answer));
             }
             Outgoing::Event {

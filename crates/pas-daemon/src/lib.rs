@@ -23,6 +23,7 @@
 //! - [`session`] — the TCP connections: accept, framing, auth, lease, ordered answers, events.
 //! - [`state`] — atomic writes into the state directory (saved weights).
 //! - [`rt`] — monotonic clock, absolute sleeps, SCHED_FIFO / affinity / mlockall / slack.
+//! - [`waits`] — what ends a waiting command early: shutdown, disconnect, a later stop.
 //! - [`wire`] — stage types to and from their `pas-protocol` forms; stage errors to codes.
 //!
 //! ```no_run
@@ -49,4 +50,5 @@ pub mod server;
 pub mod session;
 pub mod state;
 pub mod triple;
+pub mod waits;
 pub mod wire;

@@ -17,6 +17,8 @@ use crate::control::{LoopShared, Snapshot};
 use crate::recorder::{RecorderMsg, RecorderShared};
 use crate::session::Conn;
 use crate::state;
+pub(crate) use crate::waits::Waits;
+use crate::waits::{Armed, Interrupt};
 use crate::wire::{command_error, FromWire, ToWire};
 use pas_core::compensator::{Compensator, NnVariant};
 use pas_core::stage::{ActivityKind, Command as StageCmd, StageEvent, Trajectory};
@@ -90,8 +92,8 @@ pub struct ServerState {
     pub config: ServerConfig,
     /// The stall that faults the loop, ms (`None`: the simulated plant never faults on one).
     pub stall_fault_ms: Option<f64>,
-    /// Counts the `stop`s and `servo off`s the stage accepted: a waiting command that sees
-    /// it change was stopped.
+    /// The order of application (`Applied::seq`) of the last `stop` or `servo off` the stage
+    /// accepted: a waiting command applied before it was stopped.
     pub stops: watch::Sender<u64>,
 }
 
@@ -211,8 +213,12 @@ impl ServerState {
         cmd: StageCmd,
         record: &mut Option<Recorded>,
     ) -> Result<(), ErrorBody> {
-        self.stage_as(cmd, record).await?;
-        self.stops.send_modify(|n| *n += 1);
+        let applied = self.stage_as(cmd, record).await?;
+        // Waits end only for a stop applied after their own command (by order of
+        // application, not of this call: a command applied after this stop but accepted
+        // before this line runs is not stopped by it).
+        self.stops
+            .send_modify(|last| *last = (*last).max(applied.seq));
         Ok(())
     }
 
@@ -317,75 +323,6 @@ fn explain_out_of_range(e: ErrorBody, target_um: &[Option<f64>; 2], ws: &Workspa
 
 pub(crate) fn bad(message: impl Into<String>) -> ErrorBody {
     ErrorBody::new(ErrorCode::BadRequest, message)
-}
-
-/// Why a waiting command ended early.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Interrupt {
-    /// The daemon is shutting down.
-    Shutdown,
-    /// The command's own connection closed.
-    Closed,
-    /// A `stop` or `servo off` was accepted (from any connection).
-    Stopped,
-}
-
-/// What can end a waiting command early: the daemon's shutdown, the connection's end, and
-/// every accepted `stop` / `servo off`.
-#[derive(Clone)]
-pub(crate) struct Waits {
-    /// True once the daemon shuts down.
-    pub shutdown: watch::Receiver<bool>,
-    /// True once the connection's input ended.
-    pub closed: watch::Receiver<bool>,
-}
-
-impl Waits {
-    /// The guards of one command; arm before sending the command to the stage.
-    fn arm(&self, state: &ServerState) -> Armed {
-        Armed {
-            waits: self.clone(),
-            stops: state.stops.subscribe(),
-        }
-    }
-}
-
-/// The guards of one waiting command, with the stop count it was accepted after.
-struct Armed {
-    waits: Waits,
-    stops: watch::Receiver<u64>,
-}
-
-impl Armed {
-    /// The command was accepted: only a `stop` accepted from now on interrupts it.
-    fn accepted(&mut self) {
-        self.stops.borrow_and_update();
-    }
-
-    /// Resolves when the wait must end.
-    async fn interrupted(&mut self) -> Interrupt {
-        let Armed {
-            waits: Waits { shutdown, closed },
-            stops,
-        } = self;
-        // A dropped sender never fires (the guard is released before any await).
-        async fn became_true(rx: &mut watch::Receiver<bool>) {
-            if rx.wait_for(|v| *v).await.is_err() {
-                std::future::pending::<()>().await;
-            }
-        }
-        async fn changed(rx: &mut watch::Receiver<u64>) {
-            if rx.changed().await.is_err() {
-                std::future::pending::<()>().await;
-            }
-        }
-        tokio::select! {
-            biased;
-            _ = became_true(shutdown) => Interrupt::Shutdown,
-            _ = became_true(closed) => Interrupt::Closed,
-            _ = changed(stops) => Interrupt::Stopped,
-        }
-    }
 }
 
 /// The error that ends a wait on `what` for `why`; a closed connection first stops the
@@ -493,13 +430,13 @@ pub(crate) async fn run_command(
         Command::Move(p) => {
             let start = Instant::now();
             let target = p.target_um();
-            let mut armed = waits.arm(state);
+            let mut armed = waits.arm(&state.stops);
             let mut follow = state.follow();
             let applied = state
                 .stage_as(StageCmd::Move { target_um: target }, record)
                 .await
                 .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?;
-            armed.accepted();
+            armed.accepted(&applied);
             follow.applied(applied.t_s);
             let tol = p.tolerance_um.unwrap_or(protocol::DEFAULT_TOLERANCE_UM);
             let within = |pos: &[f64; 2]| {
@@ -624,9 +561,9 @@ pub(crate) async fn run_command(
             };
             // Follow before queueing so the end cannot be missed.
             let mut follow = state.follow();
-            let mut armed = waits.arm(state);
+            let mut armed = waits.arm(&state.stops);
             let applied = state.stage_as(StageCmd::Track(traj), record).await?;
-            armed.accepted();
+            armed.accepted(&applied);
             follow.applied(applied.t_s);
             let duration_s = p.duration_s();
             if !p.wait {
@@ -773,9 +710,9 @@ pub(crate) async fn run_command(
         }
         Command::Calibrate(p) => {
             let mut follow = state.follow();
-            let mut armed = waits.arm(state);
+            let mut armed = waits.arm(&state.stops);
             let applied = state.stage_as(StageCmd::Calibrate, record).await?;
-            armed.accepted();
+            armed.accepted(&applied);
             follow.applied(applied.t_s);
             if !p.wait {
                 return ok(typed(&Started { started: true }));
