@@ -244,3 +244,27 @@ fn a_closed_connection_frees_its_slot_at_once() {
         "{refused} of 200 connections refused with one slot free"
     );
 }
+
+/// A `train` is answered at once and runs for its budget while its client only reads
+/// progress events: that connection is in use, not idle (a 300 s `pas-cli train` on the
+/// default daemon was cut off at 300 s by the idle timeout).
+#[test]
+fn a_connection_whose_training_runs_is_not_idle() {
+    let config = format!("{TEST_CONFIG}[server]\nidle_timeout_s = 0.5\n");
+    let d = Daemon::start_with_config(&config, &[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    c.ok("train", json!({"budget_s": 3.0}));
+    let deadline = Instant::now() + common::WAIT;
+    let mut done = false;
+    while !done && Instant::now() < deadline {
+        if let Some(v) = c.next_event(Duration::from_millis(200)) {
+            assert_ne!(v["event"], "closing", "closed during training: {v}");
+            done = v["event"] == "train_done";
+        }
+    }
+    assert!(done, "no train_done within {:?}", common::WAIT);
+    // Once the activity is over the connection is idle again and is closed.
+    let lines = lines_until_closed(&mut c, Duration::from_secs(10)).expect("closed when idle");
+    assert!(closing_reason(&lines).contains("idle"), "{lines:?}");
+}

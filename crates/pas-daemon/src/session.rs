@@ -8,7 +8,7 @@
 //!   the hello and is closed.
 //! - No squatting: with a token, a connection that has not authenticated within
 //!   `server.auth_timeout_s` is closed; a connection idle for `server.idle_timeout_s` (no
-//!   request read, none running, not subscribed) is closed; TCP keepalive
+//!   request read, none running, not subscribed, no activity of its own running) is closed; TCP keepalive
 //!   (`server.keepalive_s`) finds peers that vanished. Each close is announced by a
 //!   `{"event":"closing","reason":...}` line.
 //! - Before authentication nothing but a well-formed `auth` request is read: any other line is
@@ -383,7 +383,7 @@ async fn serve(
                     let _ = out_tx.send(line).await;
                 }
             }
-            read = reader.next(&conn), if may_read => match read {
+            read = reader.next(&state, &conn), if may_read => match read {
                 Read::End(reason) => {
                     reading = false;
                     closing = reason;
@@ -426,6 +426,17 @@ fn release_lease(state: &ServerState, conn_id: u64) {
     if lease.is_some_and(|(lid, _)| lid == conn_id) {
         *lease = None;
     }
+}
+
+/// Whether `conn` holds the lease while the stage runs an activity (a `train` answered at
+/// once whose progress events the client is reading): such a connection is not idle.
+fn runs_an_activity(state: &ServerState, conn: &Conn) -> bool {
+    let holds = state
+        .lease
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .is_some_and(|(id, _)| id == conn.id);
+    holds && state.snapshot.borrow().status.activity != pas_core::stage::ActivityKind::Idle
 }
 
 /// What the session's reader read.
@@ -477,7 +488,7 @@ impl Reader {
     }
 
     /// The next line worth answering, or the end of reading. Cancel-safe.
-    async fn next(&mut self, conn: &Conn) -> Read {
+    async fn next(&mut self, state: &ServerState, conn: &Conn) -> Read {
         loop {
             let authed = conn.authed.load(Ordering::Relaxed);
             let item = tokio::select! {
@@ -493,7 +504,8 @@ impl Reader {
                     let limit = self.idle_limit.unwrap_or_default();
                     let now = tokio::time::Instant::now();
                     let busy = conn.pending.load(Ordering::Relaxed) > 0
-                        || conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
+                        || conn.subscribe_mhz.load(Ordering::Relaxed) > 0
+                        || runs_an_activity(state, conn);
                     if busy {
                         self.last_read = now;
                     }
