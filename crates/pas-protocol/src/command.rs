@@ -281,10 +281,10 @@ fn params<P: DeserializeOwned + Validate>(
             format!("bad parameters for `{cmd}`: {e}"),
         )
     })?;
-    p.validate().map_err(|m| {
+    p.validate().map_err(|e| {
         ErrorBody::new(
             ErrorCode::BadRequest,
-            format!("bad parameters for `{cmd}`: {m}"),
+            format!("bad parameters for `{cmd}`: {e}"),
         )
     })?;
     Ok(p)

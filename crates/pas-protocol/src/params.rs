@@ -1,6 +1,6 @@
 //! The typed parameters of each command and their checks beyond types (finiteness,
-//! positivity, bounds). Range checks that depend on the stage (the workspace) are the
-//! stage's own.
+//! positivity, bounds), with the typed error of those checks ([`ParamError`]). Range checks
+//! that depend on the stage (the workspace) are the stage's own.
 
 use crate::values::{Axes, AxisName, Mode, NnVariant};
 use serde::{Deserialize, Serialize};
@@ -9,24 +9,120 @@ use serde_json::Value;
 /// Semantic checks of parameters beyond their types (finiteness, positivity). Range checks
 /// that depend on the stage (workspace) are done by the stage itself.
 pub trait Validate {
-    /// `Err(message)` names the offending field.
-    fn validate(&self) -> Result<(), String>;
+    /// The error names the offending field.
+    fn validate(&self) -> Result<(), ParamError>;
 }
 
-fn finite(name: &str, v: f64) -> Result<(), String> {
+/// Why a command's parameters were refused (answered as `bad_request`, with this message
+/// after "bad parameters for `<cmd>`: "). Each message names the offending field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ParamError {
+    /// A number is NaN or infinite.
+    #[error("`{0}` must be a finite number")]
+    NotFinite(&'static str),
+    /// A number that must be above 0 is not.
+    #[error("`{field}` must be > 0, got {value}")]
+    NotPositive {
+        /// The field.
+        field: &'static str,
+        /// The value given.
+        value: f64,
+    },
+    /// A number is above its largest allowed value.
+    #[error("`{field}` must be at most {max}")]
+    AboveMax {
+        /// The field.
+        field: &'static str,
+        /// The largest allowed value.
+        max: f64,
+    },
+    /// A number is outside its interval.
+    #[error("`{field}` must be within [{min}, {max}]")]
+    OutsideBounds {
+        /// The field.
+        field: &'static str,
+        /// The smallest allowed value.
+        min: f64,
+        /// The largest allowed value.
+        max: f64,
+    },
+    /// A `move` names no axis.
+    #[error("give `x_um`, `y_um` or both")]
+    NoTarget,
+    /// `tolerance_um` or `timeout_s` without `wait`.
+    #[error("`tolerance_um` and `timeout_s` need `\"wait\": true`")]
+    NeedsWait,
+    /// A trajectory shape without the field that sizes it.
+    #[error("a {shape} needs `{field}`")]
+    ShapeNeeds {
+        /// `circle` or `sine`.
+        shape: &'static str,
+        /// The missing field.
+        field: &'static str,
+    },
+    /// A trajectory shape given the other shape's size field.
+    #[error("a {shape} takes `{takes}`, not `{given}`")]
+    ShapeTakes {
+        /// `circle` or `sine`.
+        shape: &'static str,
+        /// The field this shape takes.
+        takes: &'static str,
+        /// The field given instead.
+        given: &'static str,
+    },
+    /// `axes` given for a circle.
+    #[error("a circle always moves both axes; drop `axes`")]
+    CircleAxes,
+    /// An empty `axes` list.
+    #[error("`axes` must name at least one axis")]
+    NoAxes,
+    /// A trajectory longer than [`MAX_TRACK_S`].
+    #[error("the trajectory lasts {0} s; at most {MAX_TRACK_S} s (cycles / frequency_hz)")]
+    TrackTooLong(f64),
+    /// `weights` is not a JSON object.
+    #[error("`weights` must be a JSON object (a weights document)")]
+    WeightsNotObject,
+    /// `decimation` is 0.
+    #[error("`decimation` must be >= 1")]
+    ZeroDecimation,
+    /// An empty file name.
+    #[error("`name` must not be empty")]
+    EmptyName,
+    /// A file name longer than [`MAX_RECORD_NAME_BYTES`].
+    #[error("`name` is longer than {MAX_RECORD_NAME_BYTES} bytes")]
+    NameTooLong,
+    /// A hidden file name.
+    #[error("`name` must not start with `.`")]
+    HiddenName,
+    /// A character outside the file-name set.
+    #[error(
+        "`name` may only contain ASCII letters, digits, `-`, `_` and `.`; found {0:?} (it is a file name in the daemon's record directory, not a path)"
+    )]
+    NameCharacter(char),
+}
+
+fn finite(field: &'static str, v: f64) -> Result<(), ParamError> {
     if v.is_finite() {
         Ok(())
     } else {
-        Err(format!("`{name}` must be a finite number"))
+        Err(ParamError::NotFinite(field))
     }
 }
 
-fn positive(name: &str, v: f64) -> Result<(), String> {
-    finite(name, v)?;
+fn positive(field: &'static str, v: f64) -> Result<(), ParamError> {
+    finite(field, v)?;
     if v > 0.0 {
         Ok(())
     } else {
-        Err(format!("`{name}` must be > 0, got {v}"))
+        Err(ParamError::NotPositive { field, value: v })
+    }
+}
+
+fn at_most(field: &'static str, v: f64, max: f64) -> Result<(), ParamError> {
+    if v > max {
+        Err(ParamError::AboveMax { field, max })
+    } else {
+        Ok(())
     }
 }
 
@@ -36,7 +132,7 @@ fn positive(name: &str, v: f64) -> Result<(), String> {
 pub struct NoParams {}
 
 impl Validate for NoParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         Ok(())
     }
 }
@@ -50,7 +146,7 @@ pub struct AuthParams {
 }
 
 impl Validate for AuthParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         Ok(())
     }
 }
@@ -116,9 +212,9 @@ impl MoveParams {
 }
 
 impl Validate for MoveParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         if self.x_um.is_none() && self.y_um.is_none() {
-            return Err("give `x_um`, `y_um` or both".into());
+            return Err(ParamError::NoTarget);
         }
         if let Some(x) = self.x_um {
             finite("x_um", x)?;
@@ -131,12 +227,10 @@ impl Validate for MoveParams {
         }
         if let Some(t) = self.timeout_s {
             positive("timeout_s", t)?;
-            if t > MAX_WAIT_S {
-                return Err(format!("`timeout_s` must be at most {MAX_WAIT_S}"));
-            }
+            at_most("timeout_s", t, MAX_WAIT_S)?;
         }
         if !self.wait && (self.tolerance_um.is_some() || self.timeout_s.is_some()) {
-            return Err("`tolerance_um` and `timeout_s` need `\"wait\": true`".into());
+            return Err(ParamError::NeedsWait);
         }
         Ok(())
     }
@@ -151,7 +245,7 @@ pub struct DriveParams {
 }
 
 impl Validate for DriveParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         finite("duty[0]", self.duty[0])?;
         finite("duty[1]", self.duty[1])
     }
@@ -166,7 +260,7 @@ pub struct ModeParams {
 }
 
 impl Validate for ModeParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         Ok(())
     }
 }
@@ -180,7 +274,7 @@ pub struct ServoParams {
 }
 
 impl Validate for ServoParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         Ok(())
     }
 }
@@ -244,7 +338,7 @@ impl TrackParams {
 }
 
 impl Validate for TrackParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         positive("frequency_hz", self.frequency_hz)?;
         if let Some(c) = self.cycles {
             positive("cycles", c)?;
@@ -255,33 +349,43 @@ impl Validate for TrackParams {
         }
         match self.shape {
             TrackShape::Circle => {
-                let r = self.radius_um.ok_or("a circle needs `radius_um`")?;
+                let r = self.radius_um.ok_or(ParamError::ShapeNeeds {
+                    shape: "circle",
+                    field: "radius_um",
+                })?;
                 positive("radius_um", r)?;
                 if self.amplitude_um.is_some() {
-                    return Err("a circle takes `radius_um`, not `amplitude_um`".into());
+                    return Err(ParamError::ShapeTakes {
+                        shape: "circle",
+                        takes: "radius_um",
+                        given: "amplitude_um",
+                    });
                 }
                 if self.axes.is_some() {
-                    return Err("a circle always moves both axes; drop `axes`".into());
+                    return Err(ParamError::CircleAxes);
                 }
             }
             TrackShape::Sine => {
-                let a = self.amplitude_um.ok_or("a sine needs `amplitude_um`")?;
+                let a = self.amplitude_um.ok_or(ParamError::ShapeNeeds {
+                    shape: "sine",
+                    field: "amplitude_um",
+                })?;
                 positive("amplitude_um", a)?;
                 if self.radius_um.is_some() {
-                    return Err("a sine takes `amplitude_um`, not `radius_um`".into());
+                    return Err(ParamError::ShapeTakes {
+                        shape: "sine",
+                        takes: "amplitude_um",
+                        given: "radius_um",
+                    });
                 }
-                if let Some(list) = &self.axes {
-                    if list.is_empty() {
-                        return Err("`axes` must name at least one axis".into());
-                    }
+                if self.axes.as_ref().is_some_and(|list| list.is_empty()) {
+                    return Err(ParamError::NoAxes);
                 }
             }
         }
         let d = self.duration_s();
         if !(d.is_finite() && d <= MAX_TRACK_S) {
-            return Err(format!(
-                "the trajectory lasts {d} s; at most {MAX_TRACK_S} s (cycles / frequency_hz)"
-            ));
+            return Err(ParamError::TrackTooLong(d));
         }
         Ok(())
     }
@@ -307,15 +411,11 @@ pub struct TrainParams {
 }
 
 impl Validate for TrainParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         positive("budget_s", self.budget_s)?;
-        if self.budget_s > MAX_TRAIN_BUDGET_S {
-            return Err(format!("`budget_s` must be at most {MAX_TRAIN_BUDGET_S}"));
-        }
-        if let Some(list) = &self.axes {
-            if list.is_empty() {
-                return Err("`axes` must name at least one axis".into());
-            }
+        at_most("budget_s", self.budget_s, MAX_TRAIN_BUDGET_S)?;
+        if self.axes.as_ref().is_some_and(|list| list.is_empty()) {
+            return Err(ParamError::NoAxes);
         }
         Ok(())
     }
@@ -331,11 +431,11 @@ pub struct WeightsPutParams {
 }
 
 impl Validate for WeightsPutParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         if self.weights.is_object() {
             Ok(())
         } else {
-            Err("`weights` must be a JSON object (a weights document)".into())
+            Err(ParamError::WeightsNotObject)
         }
     }
 }
@@ -367,10 +467,10 @@ impl RecordStartParams {
 }
 
 impl Validate for RecordStartParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         validate_file_name(&self.name)?;
         if self.decimation == Some(0) {
-            return Err("`decimation` must be >= 1".into());
+            return Err(ParamError::ZeroDecimation);
         }
         Ok(())
     }
@@ -379,25 +479,21 @@ impl Validate for RecordStartParams {
 /// Checks a client-given file name: no path separators, no `..`, no hidden names, a small
 /// character set. The daemon never opens a path a client names; it only joins such a name to
 /// its own directory.
-pub fn validate_file_name(name: &str) -> Result<(), String> {
+pub fn validate_file_name(name: &str) -> Result<(), ParamError> {
     if name.is_empty() {
-        return Err("`name` must not be empty".into());
+        return Err(ParamError::EmptyName);
     }
     if name.len() > MAX_RECORD_NAME_BYTES {
-        return Err(format!(
-            "`name` is longer than {MAX_RECORD_NAME_BYTES} bytes"
-        ));
+        return Err(ParamError::NameTooLong);
     }
     if name.starts_with('.') {
-        return Err("`name` must not start with `.`".into());
+        return Err(ParamError::HiddenName);
     }
     if let Some(c) = name
         .chars()
         .find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.')))
     {
-        return Err(format!(
-            "`name` may only contain ASCII letters, digits, `-`, `_` and `.`; found {c:?} (it is a file name in the daemon's record directory, not a path)"
-        ));
+        return Err(ParamError::NameCharacter(c));
     }
     Ok(())
 }
@@ -428,12 +524,10 @@ impl Default for CalibrateParams {
 }
 
 impl Validate for CalibrateParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         if let Some(t) = self.timeout_s {
             positive("timeout_s", t)?;
-            if t > MAX_WAIT_S {
-                return Err(format!("`timeout_s` must be at most {MAX_WAIT_S}"));
-            }
+            at_most("timeout_s", t, MAX_WAIT_S)?;
         }
         Ok(())
     }
@@ -451,11 +545,15 @@ pub struct SubscribeParams {
 }
 
 impl Validate for SubscribeParams {
-    fn validate(&self) -> Result<(), String> {
+    fn validate(&self) -> Result<(), ParamError> {
         positive("rate_hz", self.rate_hz)?;
-        let (lo, hi) = SUBSCRIBE_RATE_HZ;
-        if self.rate_hz < lo || self.rate_hz > hi {
-            return Err(format!("`rate_hz` must be within [{lo}, {hi}]"));
+        let (min, max) = SUBSCRIBE_RATE_HZ;
+        if self.rate_hz < min || self.rate_hz > max {
+            return Err(ParamError::OutsideBounds {
+                field: "rate_hz",
+                min,
+                max,
+            });
         }
         Ok(())
     }
@@ -482,6 +580,71 @@ mod tests {
         assert_eq!(m.target_um(), [Some(3.0), None]);
         assert_eq!((m.tolerance_um, m.timeout_s), (Some(0.2), Some(4.0)));
         assert!(MoveParams::to([None, None]).validate().is_err());
+    }
+
+    #[test]
+    fn refusals_are_typed_and_their_messages_name_the_field() {
+        let m = MoveParams::to([Some(1.0), None]).waiting(0.1, MAX_WAIT_S + 1.0);
+        let e = m.validate().unwrap_err();
+        assert_eq!(
+            e,
+            ParamError::AboveMax {
+                field: "timeout_s",
+                max: MAX_WAIT_S
+            }
+        );
+        assert_eq!(e.to_string(), "`timeout_s` must be at most 3600");
+        let mut m = MoveParams::to([Some(1.0), None]);
+        m.tolerance_um = Some(0.1);
+        assert_eq!(m.validate(), Err(ParamError::NeedsWait));
+        let sine = TrackParams {
+            shape: TrackShape::Sine,
+            center_um: None,
+            radius_um: Some(2.0),
+            amplitude_um: Some(2.0),
+            frequency_hz: 1.0,
+            cycles: None,
+            axes: None,
+            wait: true,
+        };
+        let e = sine.validate().unwrap_err();
+        assert_eq!(
+            e,
+            ParamError::ShapeTakes {
+                shape: "sine",
+                takes: "amplitude_um",
+                given: "radius_um"
+            }
+        );
+        assert_eq!(
+            e.to_string(),
+            "a sine takes `amplitude_um`, not `radius_um`"
+        );
+        let e = SubscribeParams { rate_hz: 0.01 }.validate().unwrap_err();
+        assert!(matches!(
+            e,
+            ParamError::OutsideBounds {
+                field: "rate_hz",
+                ..
+            }
+        ));
+        assert_eq!(e.to_string(), "`rate_hz` must be within [0.1, 1000]");
+        let t = TrainParams {
+            budget_s: -1.0,
+            axes: Some(Vec::new()),
+            variant: None,
+        };
+        assert_eq!(
+            t.validate(),
+            Err(ParamError::NotPositive {
+                field: "budget_s",
+                value: -1.0
+            })
+        );
+        assert_eq!(
+            validate_file_name("a b"),
+            Err(ParamError::NameCharacter(' '))
+        );
     }
 
     #[test]
