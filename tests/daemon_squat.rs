@@ -14,6 +14,15 @@
 //!   subscribed observer stays.
 //! - `a_closed_connection_frees_its_slot_at_once` — with `max_clients = 1`, 200 connections
 //!   one after the other (each closed before the next opens) all get the hello.
+//! - `auth_without_a_token_configured_is_answered_and_never_counted` — no token: `auth` is
+//!   answered `{"auth_required": false}` whatever its token, more often than
+//!   `max_auth_failures`, nothing is logged and the connection is served.
+//! - `a_wrong_token_after_the_right_one_changes_nothing` — once authenticated a connection
+//!   stays so: later `auth`s are answered `{}` whatever their token, without a delay, a log
+//!   line or a close.
+//! - `empty_and_non_string_tokens_are_failures` — an empty token is a wrong token (its id,
+//!   "wrong token", logged); a number or `null` as token is not an `auth` line (the bare
+//!   answer); three of them close the connection.
 
 mod common;
 
@@ -267,4 +276,88 @@ fn a_connection_whose_training_runs_is_not_idle() {
     // Once the activity is over the connection is idle again and is closed.
     let lines = lines_until_closed(&mut c, Duration::from_secs(10)).expect("closed when idle");
     assert!(closing_reason(&lines).contains("idle"), "{lines:?}");
+}
+
+#[test]
+fn auth_without_a_token_configured_is_answered_and_never_counted() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    assert_eq!(c.hello["auth_required"], false);
+    // More than `max_auth_failures` (3): none is a failure.
+    for token in ["", "anything", "correct-horse", "x", "y"] {
+        let r = c.ok("auth", json!({ "token": token }));
+        assert_eq!(r, json!({"auth_required": false}), "token {token:?}");
+    }
+    assert!(c.ok("status", json!({}))["loop"]["ticks"].as_u64().unwrap() > 0);
+    c.ok("servo", json!({"on": true}));
+    assert!(!d.stderr().contains("wrong token"), "{}", d.stderr());
+}
+
+#[test]
+fn a_wrong_token_after_the_right_one_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = token_file(&dir, "correct-horse");
+    let d = Daemon::start(&["--token-file", token.to_str().unwrap()]);
+    let mut c = d.connect();
+    c.ok("auth", json!({"token": "correct-horse"}));
+    // Four wrong tokens (more than `max_auth_failures`) on the authenticated connection.
+    for i in 0..4 {
+        let r = c.ok("auth", json!({ "token": format!("guess-{i}") }));
+        assert_eq!(r, json!({}), "{r}");
+    }
+    c.ok("auth", json!({"token": ""}));
+    // Still authenticated and open: commands are served, the lease can be taken.
+    assert_eq!(c.ok("servo", json!({"on": true}))["servo"], true);
+    assert!(c.ok("status", json!({}))["loop"]["ticks"].as_u64().unwrap() > 0);
+    assert!(!d.stderr().contains("wrong token"), "{}", d.stderr());
+    // Nothing was counted against the address either: a new connection's wrong token is the
+    // address's first failure.
+    let mut other = d.connect();
+    other.err("auth", json!({"token": "guess-5"}), "unauthorized");
+    let log = d.stderr();
+    assert!(
+        log.contains("(failure 1 on this connection, 1 from this address"),
+        "{log}"
+    );
+}
+
+#[test]
+fn empty_and_non_string_tokens_are_failures() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = token_file(&dir, "correct-horse");
+    let d = Daemon::start(&["--token-file", token.to_str().unwrap()]);
+    let mut c = d.connect();
+    // An empty token is a wrong token: answered with its id, logged.
+    c.send(&json!({"id": 5, "cmd": "auth", "token": ""}));
+    let r = c.read_json();
+    assert_eq!(r["id"], 5, "{r}");
+    assert_eq!(r["error"]["code"], "unauthorized", "{r}");
+    assert_eq!(r["error"]["message"], "wrong token", "{r}");
+    assert_eq!(d.stderr().matches("wrong token from").count(), 1);
+    // A token that is not a string is no `auth` line: the bare answer, not logged as a
+    // wrong token.
+    for (id, tok) in [(6, json!(5)), (7, Value::Null)] {
+        c.send(&json!({"id": id, "cmd": "auth", "token": tok}));
+        let r = c.read_json();
+        assert_eq!(r["ok"], false, "{r}");
+        assert_eq!(r["id"], Value::Null, "{r}");
+        assert_eq!(r["error"]["code"], "unauthorized", "{r}");
+        assert!(
+            r["error"]["message"]
+                .as_str()
+                .unwrap()
+                .starts_with("authenticate first"),
+            "{r}"
+        );
+    }
+    // Each counted as a failure: the third closed the connection.
+    let lines = lines_until_closed(&mut c, Duration::from_secs(10)).expect("closed");
+    assert!(
+        closing_reason(&lines).contains("3 failed authentications"),
+        "{lines:?}"
+    );
+    assert_eq!(d.stderr().matches("wrong token from").count(), 1);
+    // The right token still works on a new connection.
+    let mut ok = d.connect();
+    ok.ok("auth", json!({"token": "correct-horse"}));
 }

@@ -252,16 +252,13 @@ pub fn run_until(
         if let Some(interval) = notify::watchdog_interval() {
             let shared = loop_shared.clone();
             tokio::spawn(async move {
-                let mut last = shared.stats.ticks();
+                let mut watch = LoopWatch::new(shared.stats.ticks());
                 let mut t = tokio::time::interval(interval / 2);
                 loop {
                     t.tick().await;
-                    // Only a control loop that is still ticking is reported alive.
-                    let now = shared.stats.ticks();
-                    if now != last {
+                    if watch.alive(shared.stats.ticks()) {
                         let _ = notify::notify("WATCHDOG=1");
                     }
-                    last = now;
                 }
             });
         }
@@ -290,6 +287,26 @@ pub fn run_until(
         loop_shared.stats.missed_deadlines()
     );
     Ok(())
+}
+
+/// The systemd watchdog's judgement of the control loop: only a loop that is still ticking
+/// is reported alive, so a stalled loop (a hung plant read, a blocked control thread) lets
+/// the watchdog expire and systemd restart the daemon, although the server still answers.
+struct LoopWatch {
+    last_ticks: u64,
+}
+
+impl LoopWatch {
+    fn new(ticks: u64) -> LoopWatch {
+        LoopWatch { last_ticks: ticks }
+    }
+
+    /// Whether the loop ticked since the last look (then `WATCHDOG=1` is sent).
+    fn alive(&mut self, ticks: u64) -> bool {
+        let alive = ticks != self.last_ticks;
+        self.last_ticks = ticks;
+        alive
+    }
 }
 
 /// Logs the control loop's stalls from here (the control thread never logs): every new
@@ -325,5 +342,36 @@ async fn shutdown_signal() {
     tokio::select! {
         _ = tokio::signal::ctrl_c() => eprintln!("pas-daemon: SIGINT, stopping"),
         _ = term.recv() => eprintln!("pas-daemon: SIGTERM, stopping"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The watchdog is fed while the real control loop ticks and withheld while it stalls
+    /// (no tick between two looks), and fed again once it ticks.
+    #[test]
+    fn the_watchdog_is_withheld_while_the_loop_stalls() {
+        let plant = SimPlant::new(&pas_plant::sim::SimConfig::default(), 1e-4, 3);
+        let stage = Stage::new(&StageConfig::default(), plant.facts(), 3);
+        let (mut lp, ends) = ControlLoop::new(
+            Box::new(plant),
+            stage,
+            LoopConfig {
+                period_ns: 100_000,
+                stall_fault_ns: None,
+                sample_ring: 16,
+            },
+        );
+        let stats = &ends.shared.stats;
+        let mut watch = LoopWatch::new(stats.ticks());
+        lp.run_ticks(3);
+        assert!(watch.alive(stats.ticks()), "ticking");
+        // The loop stalls: no tick between looks.
+        assert!(!watch.alive(stats.ticks()), "stalled, first look");
+        assert!(!watch.alive(stats.ticks()), "still stalled");
+        lp.run_ticks(1);
+        assert!(watch.alive(stats.ticks()), "ticking again");
     }
 }

@@ -639,4 +639,193 @@ mod tests {
         tx.send(RecorderMsg::Shutdown).unwrap();
         h.join().expect("the recorder thread ended normally");
     }
+
+    /// A sink that fails where told: its `sync` (the last step of finishing a file) with
+    /// EIO, or blocks its `n`-th write until released (a recorder thread stuck on a slow
+    /// disk).
+    struct Faulty {
+        file: std::fs::File,
+        fail_sync: bool,
+        writes: u32,
+        block_write: Option<Gate>,
+    }
+
+    /// Where [`Faulty`] blocks: its `at`-th write says so on `entered`, then waits for
+    /// `release` (at most 20 s).
+    struct Gate {
+        at: u32,
+        entered: mpsc::Sender<()>,
+        release: Arc<Mutex<mpsc::Receiver<()>>>,
+    }
+
+    impl Sink for Faulty {
+        fn write_all_at(&mut self, data: &[u8], offset: u64) -> std::io::Result<()> {
+            self.writes += 1;
+            if let Some(gate) = &self.block_write {
+                if self.writes == gate.at {
+                    let _ = gate.entered.send(());
+                    let _ = gate
+                        .release
+                        .lock()
+                        .unwrap()
+                        .recv_timeout(Duration::from_secs(20));
+                }
+            }
+            std::os::unix::fs::FileExt::write_all_at(&self.file, data, offset)
+        }
+        fn set_len(&mut self, len: u64) -> std::io::Result<()> {
+            self.file.set_len(len)
+        }
+        fn sync(&mut self) -> std::io::Result<()> {
+            if self.fail_sync {
+                return Err(std::io::Error::from_raw_os_error(libc::EIO));
+            }
+            Ok(())
+        }
+    }
+
+    /// A control loop on the simulator with a sample ring of `ring` and a recorder whose
+    /// files are made by `sink` (from a new file).
+    fn rig(
+        ring: usize,
+        sink: impl FnMut(std::fs::File) -> Box<dyn Sink> + Send + 'static,
+    ) -> (
+        ControlLoop,
+        Arc<LoopShared>,
+        mpsc::Sender<RecorderMsg>,
+        Arc<RecorderShared>,
+        std::thread::JoinHandle<()>,
+    ) {
+        let plant = SimPlant::new(&SimConfig::default(), 1e-4, 3);
+        let stage = Stage::new(&StageConfig::default(), pas_plant::Plant::facts(&plant), 3);
+        let (lp, ends) = ControlLoop::new(
+            Box::new(plant),
+            stage,
+            LoopConfig {
+                period_ns: 100_000,
+                stall_fault_ns: None,
+                sample_ring: ring,
+            },
+        );
+        let (tx, rx) = mpsc::channel();
+        let (rec, rshared) = Recorder::new(ends.samples, rx, ends.shared.clone(), 0.02);
+        let mut sink = sink;
+        let rec = rec.with_sink_factory(Box::new(move |path: &Path| {
+            let file = std::fs::OpenOptions::new()
+                .write(true)
+                .read(true)
+                .create_new(true)
+                .open(path)?;
+            Ok(sink(file))
+        }));
+        let h = rec.spawn().unwrap();
+        (lp, ends.shared, tx, rshared, h)
+    }
+
+    fn start_msg(
+        path: PathBuf,
+    ) -> impl FnOnce(tokio::sync::oneshot::Sender<Result<RecordResult, ErrorBody>>) -> RecorderMsg
+    {
+        move |reply| RecorderMsg::Start {
+            path,
+            decimation: 1,
+            reply,
+        }
+    }
+
+    /// `record_stop` on a disk whose sync fails: answered `io` naming the file and the
+    /// cause; the recorder goes on and the next recording (a good disk again) works.
+    #[test]
+    fn a_failed_sync_at_finish_is_an_io_error_and_the_recorder_goes_on() {
+        let dir = tempfile::tempdir().unwrap();
+        let fail = Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let failing = fail.clone();
+        let (mut lp, _shared, tx, rshared, h) = rig(4096, move |file| {
+            Box::new(Faulty {
+                file,
+                fail_sync: failing.load(Ordering::SeqCst),
+                writes: 0,
+                block_write: None,
+            })
+        });
+        ask(&tx, start_msg(dir.path().join("a.mcap"))).unwrap();
+        lp.run_ticks(100);
+        let e = ask(&tx, |reply| RecorderMsg::Stop { reply }).unwrap_err();
+        assert_eq!(e.code, ErrorCode::Io, "{e:?}");
+        assert!(e.message.contains("cannot finish recording"), "{e:?}");
+        assert!(e.message.contains("a.mcap"), "{e:?}");
+        assert!(e.message.contains("Input/output error"), "{e:?}");
+        assert!(rshared.path.lock().unwrap().is_none(), "still shown open");
+        // Not recording any more: a stop is refused, a start works.
+        assert_eq!(
+            ask(&tx, |reply| RecorderMsg::Stop { reply })
+                .unwrap_err()
+                .code,
+            ErrorCode::BadRequest
+        );
+        fail.store(false, Ordering::SeqCst);
+        ask(&tx, start_msg(dir.path().join("b.mcap"))).unwrap();
+        lp.run_ticks(100);
+        let r = ask(&tx, |reply| RecorderMsg::Stop { reply }).unwrap();
+        assert_eq!(r.samples_written, 100);
+        let bytes = std::fs::read(dir.path().join("b.mcap")).unwrap();
+        assert!(mcap::Summary::read(&bytes).unwrap().is_some(), "finished");
+        // A failing finish at shutdown does not panic the thread either.
+        fail.store(true, Ordering::SeqCst);
+        ask(&tx, start_msg(dir.path().join("c.mcap"))).unwrap();
+        lp.run_ticks(10);
+        tx.send(RecorderMsg::Shutdown).unwrap();
+        h.join().expect("the recorder thread ended normally");
+    }
+
+    /// A recorder stuck on a slow disk: the control thread goes on, the samples its ring
+    /// cannot take are counted as dropped, and `record_stop` reports them — every tick of
+    /// the recording is either written or counted dropped.
+    #[test]
+    fn samples_a_stuck_recorder_cannot_take_are_counted_dropped() {
+        const RING: usize = 16;
+        let dir = tempfile::tempdir().unwrap();
+        let (entered_tx, entered) = mpsc::channel();
+        let (release, release_rx) = mpsc::channel();
+        let release_rx = Arc::new(Mutex::new(release_rx));
+        let (mut lp, shared, tx, _rshared, h) = rig(RING, move |file| {
+            // Write 1 is the start of the file (at `record_start`), write 2 the first
+            // periodic flush: that one hangs.
+            Box::new(Faulty {
+                file,
+                fail_sync: false,
+                writes: 0,
+                block_write: Some(Gate {
+                    at: 2,
+                    entered: entered_tx.clone(),
+                    release: release_rx.clone(),
+                }),
+            })
+        });
+        ask(&tx, start_msg(dir.path().join("slow.mcap"))).unwrap();
+        lp.run_ticks(10);
+        entered
+            .recv_timeout(Duration::from_secs(20))
+            .expect("the recorder reached its flush");
+        // Stuck: the ring fills, the rest is dropped.
+        lp.run_ticks(1000);
+        let dropped = shared.dropped_samples.load(Ordering::Relaxed);
+        assert!(
+            dropped >= 1000 - RING as u64,
+            "{dropped} dropped of 1000 ticks into a ring of {RING}"
+        );
+        release.send(()).unwrap();
+        let r = ask(&tx, |reply| RecorderMsg::Stop { reply }).unwrap();
+        assert_eq!(r.dropped_samples, dropped);
+        assert_eq!(r.samples_written + r.dropped_samples, 1010, "{r:?}");
+        // The file holds exactly the samples written, in order, sequence gaps and all.
+        let bytes = std::fs::read(dir.path().join("slow.mcap")).unwrap();
+        let samples = mcap::MessageStream::new(&bytes)
+            .unwrap()
+            .filter(|m| m.as_ref().unwrap().channel.topic == SAMPLE_TOPIC)
+            .count() as u64;
+        assert_eq!(samples, r.samples_written);
+        tx.send(RecorderMsg::Shutdown).unwrap();
+        h.join().unwrap();
+    }
 }

@@ -50,12 +50,15 @@ fn read_value(path: &Path) -> u64 {
 }
 
 fn make_channel(chip: &Path, m: u32) {
-    let ch = chip.join(format!("pwm{m}"));
-    fs::create_dir_all(&ch).unwrap();
+    // Made aside and renamed into place, so the channel appears with its files at once (a
+    // backend polling for `pwmM` could otherwise find it before `enable` exists).
+    let tmp = chip.join(format!(".pwm{m}.new"));
+    fs::create_dir_all(&tmp).unwrap();
     // A channel fresh from export: period 0, duty 0, disabled.
     for (name, value) in [("period", "0\n"), ("duty_cycle", "0\n"), ("enable", "0\n")] {
-        fs::write(ch.join(name), value).unwrap();
+        fs::write(tmp.join(name), value).unwrap();
     }
+    fs::rename(&tmp, chip.join(format!("pwm{m}"))).unwrap();
 }
 
 fn tree(exported: bool) -> Tree {
