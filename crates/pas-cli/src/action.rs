@@ -26,8 +26,8 @@ pub struct Global {
 /// Wait-for-target parameters of a move.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Wait {
-    /// On-target tolerance, µm (> 0).
-    pub tolerance_um: f64,
+    /// On-target tolerance, µm (> 0; `None`: the daemon's on-target window).
+    pub tolerance_um: Option<f64>,
     /// Give-up time, s (> 0).
     pub timeout_s: f64,
 }
@@ -228,7 +228,10 @@ fn validate_move(m: RawMove) -> Result<Action, CliError> {
     };
     let wait = if m.wait {
         Some(Wait {
-            tolerance_um: positive("--tolerance-um", m.tolerance_um)?,
+            tolerance_um: m
+                .tolerance_um
+                .map(|t| positive("--tolerance-um", t))
+                .transpose()?,
             timeout_s: positive("--timeout-s", m.timeout_s)?,
         })
     } else {
@@ -388,7 +391,7 @@ mod tests {
             Action::Move {
                 target_um: [None, Some(3.0)],
                 wait: Some(Wait {
-                    tolerance_um: 0.1,
+                    tolerance_um: None,
                     timeout_s: 5.0
                 })
             }

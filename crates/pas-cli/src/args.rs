@@ -167,9 +167,10 @@ pub struct RawMove {
     /// Wait until the stage is on target.
     #[arg(long)]
     pub wait: bool,
-    /// On-target tolerance for --wait, µm.
-    #[arg(long, default_value_t = 0.1, value_name = "UM")]
-    pub tolerance_um: f64,
+    /// On-target tolerance for --wait, µm [default: the daemon's on-target window, two
+    /// encoder counts: 0.122 on the default stage].
+    #[arg(long, value_name = "UM")]
+    pub tolerance_um: Option<f64>,
     /// Give up waiting after this many seconds (exit 1).
     #[arg(long, default_value_t = 5.0, value_name = "S")]
     pub timeout_s: f64,

@@ -226,9 +226,11 @@ fn run_move(
     if r.settled {
         Ok(())
     } else {
+        let window = w
+            .tolerance_um
+            .map_or("the on-target window".to_string(), |t| format!("{t} µm"));
         Err(CliError::Failed(anyhow!(
-            "not on target within {} µm after {} s (the move goes on)",
-            w.tolerance_um,
+            "not on target within {window} after {} s (the move goes on)",
             w.timeout_s
         )))
     }

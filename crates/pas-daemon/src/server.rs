@@ -58,6 +58,8 @@ pub struct ServerState {
     pub snapshot: watch::Receiver<Snapshot>,
     /// Loop counters.
     pub loop_shared: Arc<LoopShared>,
+    /// The stage's on-target window, µm: the default tolerance of a waiting `move`.
+    pub on_target_tolerance_um: f64,
     /// The loop's timing since start and over the recent window, as `status` reports it.
     pub loop_window: Arc<crate::loop_window::LoopWindow>,
     /// Real-time settings obtained.
@@ -438,7 +440,7 @@ pub(crate) async fn run_command(
                 .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?;
             armed.accepted(&applied);
             follow.applied(applied.t_s);
-            let tol = p.tolerance_um.unwrap_or(protocol::DEFAULT_TOLERANCE_UM);
+            let tol = p.tolerance_um.unwrap_or(state.on_target_tolerance_um);
             let within = |pos: &[f64; 2]| {
                 (0..2).all(|a| match target[a] {
                     Some(t) => (pos[a] - t).abs() <= tol,

@@ -151,9 +151,6 @@ impl Validate for AuthParams {
     }
 }
 
-/// Default position tolerance for `move` with `wait`, µm: two encoder counts (0.061 µm each).
-pub const DEFAULT_TOLERANCE_UM: f64 = 0.122;
-
 /// Default time limit of a waiting `move`, s.
 pub const DEFAULT_MOVE_TIMEOUT_S: f64 = 5.0;
 
@@ -174,7 +171,9 @@ pub struct MoveParams {
     /// `timeout_s`); otherwise answer as soon as the move is queued.
     #[serde(default)]
     pub wait: bool,
-    /// On-target tolerance for `wait`, µm (default [`DEFAULT_TOLERANCE_UM`]).
+    /// On-target tolerance for `wait`, µm (default: the daemon's on-target window, two
+    /// counts of its plant's position resolution unless configured — 0.122 µm on the
+    /// default stage).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub tolerance_um: Option<f64>,
     /// Time limit for `wait`, s (default [`DEFAULT_MOVE_TIMEOUT_S`]).
@@ -196,10 +195,10 @@ impl MoveParams {
 
     /// The same move, answered when the moved axes are within `tolerance_um` of their
     /// targets or after `timeout_s`.
-    pub fn waiting(self, tolerance_um: f64, timeout_s: f64) -> MoveParams {
+    pub fn waiting(self, tolerance_um: impl Into<Option<f64>>, timeout_s: f64) -> MoveParams {
         MoveParams {
             wait: true,
-            tolerance_um: Some(tolerance_um),
+            tolerance_um: tolerance_um.into(),
             timeout_s: Some(timeout_s),
             ..self
         }

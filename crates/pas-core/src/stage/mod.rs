@@ -202,6 +202,12 @@ impl Stage {
         self.facts
     }
 
+    /// |target − position| within which an axis is on target, µm (the configured window, or
+    /// two counts of the plant's resolution).
+    pub fn on_target_tolerance_um(&self) -> f64 {
+        self.on_target_tolerance_um
+    }
+
     /// The compensator in use.
     pub fn compensator(&self) -> &Compensator {
         &self.comp
