@@ -15,6 +15,19 @@
 //!   the trajectory goes on.
 //! - `ctrl_c_stops_cli_track_and_calibrate` — SIGINT on `pas-cli track` and on
 //!   `pas-cli calibrate`: the stage goes idle, the CLI exits 130.
+//! - `ctrl_c_on_cli_train_stops_the_training` — SIGINT on `pas-cli train`: it sends
+//!   `train_stop`, reports the training ended `requested` and exits 0; the daemon is no
+//!   longer training.
+//! - `ctrl_c_on_cli_train_waits_the_grace_period_for_the_end` — against a fake daemon that
+//!   confirms `train_stop` but never sends `train_done`: the CLI waits its grace period
+//!   (10 s) for the end, then exits 1 saying the daemon did not confirm it.
+//! - `cli_train_exits_1_when_the_stage_faults` — `--plant device` on a fake sysfs tree; once
+//!   the daemon is training, a counter becomes unreadable (`encoder_read`): `pas-cli train`
+//!   says the stage faulted during training and exits 1.
+//! - `requests_read_before_a_shutdown_are_answered_shutting_down` — a `track` waits with a
+//!   `status` and a `mode` queued behind it on the same connection; SIGTERM: the track ends
+//!   with `shutting_down`, the queued requests are answered `shutting_down` in order, then
+//!   the `shutdown` event comes and the daemon exits 0.
 //! - `a_frozen_simulated_daemon_reports_the_stall_and_does_not_fault` — SIGSTOP for ~50 ms,
 //!   SIGCONT: no fault (the simulator advances with the ticks), `status` reports the stall
 //!   (count, longest ≥ 40 ms), and the daemon logs it.
@@ -367,4 +380,279 @@ fn a_frozen_simulated_daemon_reports_the_stall_and_does_not_fault() {
     }
     // Still serving and controlling.
     c.ok("move", json!({"x_um": 6.0, "wait": true, "timeout_s": 5}));
+}
+
+#[test]
+fn requests_read_before_a_shutdown_are_answered_shutting_down() {
+    let mut d = Daemon::start(&[]);
+    let mut holder = d.connect();
+    let mut observer = d.connect();
+    holder.ok("servo", json!({"on": true}));
+    // One write: the track and the two requests queued behind it are read together.
+    let mut lines = Vec::new();
+    for v in [
+        json!({"id": 1, "cmd": "track", "shape": "circle", "radius_um": 5.0,
+               "frequency_hz": 0.5, "cycles": 15, "wait": true}),
+        json!({"id": 2, "cmd": "status"}),
+        json!({"id": 3, "cmd": "mode", "mode": "pi"}),
+    ] {
+        lines.extend(serde_json::to_vec(&v).unwrap());
+        lines.push(b'\n');
+    }
+    holder.send_raw(&lines);
+    wait_status(
+        &mut observer,
+        Duration::from_secs(10),
+        "tracking",
+        is_tracking,
+    );
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(d.pid() as i32, libc::SIGTERM) };
+    let mut answers = Vec::new();
+    let mut shutdown_event = false;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline && !shutdown_event {
+        let Some(v) = holder.try_read_json(Duration::from_secs(1)) else {
+            continue;
+        };
+        if v.get("ok").is_some() {
+            answers.push(v);
+        } else if v["event"] == "shutdown" {
+            shutdown_event = true;
+        }
+    }
+    let ids: Vec<&Value> = answers.iter().map(|a| &a["id"]).collect();
+    assert_eq!(ids, [&json!(1), &json!(2), &json!(3)], "{answers:?}");
+    for a in &answers {
+        assert_eq!(a["ok"], false, "{a}");
+        assert_eq!(a["error"]["code"], "shutting_down", "{a}");
+    }
+    assert!(shutdown_event, "no shutdown event: {answers:?}");
+    assert_eq!(d.stop_with(libc::SIGTERM).code(), Some(0));
+}
+
+/// `pas-cli` with stdout and stderr into `out` and `err` in `dir`.
+fn spawn_cli_logged(addr: &str, args: &[&str], dir: &Path) -> Child {
+    Command::new(cli_bin_path())
+        .arg("--addr")
+        .arg(addr)
+        .args(args)
+        .env_remove("PAS_ADDR")
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(dir.join("out")).unwrap())
+        .stderr(std::fs::File::create(dir.join("err")).unwrap())
+        .spawn()
+        .expect("spawning pas-cli")
+}
+
+fn read(dir: &Path, name: &str) -> String {
+    std::fs::read_to_string(dir.join(name)).unwrap_or_default()
+}
+
+/// Waits (bounded) until `pas-cli train` logged to `dir` has printed a progress line: it has
+/// its `train` response and waits for events (a Ctrl-C during the read of a response ends it
+/// with a connection error instead).
+fn wait_for_progress_line(dir: &Path, timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    while !read(dir, "err").contains(" measurements)") {
+        assert!(
+            Instant::now() < deadline,
+            "no progress line within {timeout:?}: {}",
+            read(dir, "err")
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+#[test]
+fn ctrl_c_on_cli_train_stops_the_training() {
+    let d = Daemon::start(&[]);
+    let mut observer = d.connect();
+    servo_on_and_leave(&d, &mut observer);
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = spawn_cli_logged(
+        &d.addr.to_string(),
+        &["--json", "train", "--seconds", "3600"],
+        dir.path(),
+    );
+    wait_status(&mut observer, Duration::from_secs(10), "training", |s| {
+        s["training"] == true
+    });
+    // The Ctrl-C must come while the CLI waits for events, not while it reads the response
+    // to `train`: wait (bounded) for its first progress line (500 measurements).
+    wait_for_progress_line(dir.path(), Duration::from_secs(60));
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let code = wait_exit(&mut child, Duration::from_secs(20));
+    let (out, err) = (read(dir.path(), "out"), read(dir.path(), "err"));
+    assert_eq!(code, Some(0), "stdout {out}; stderr {err}");
+    assert!(err.contains("stopping the training"), "{err}");
+    let summary: Value = serde_json::from_str(out.trim()).expect("one JSON summary");
+    assert_eq!(summary["reason"], "requested", "{summary}");
+    let st = observer.ok("status", json!({}));
+    assert_eq!(st["training"], false, "{st}");
+    assert_eq!(st["activity"], "idle", "{st}");
+}
+
+/// A fake sysfs tree for `--plant device` (PWM channels and counters as plain files, as in
+/// `daemon_device.rs`); the counters read 100 and 200 counts.
+fn fake_device_tree() -> tempfile::TempDir {
+    let root = tempfile::tempdir().unwrap();
+    let chip = root.path().join("sys/class/pwm/pwmchip0");
+    for ch in 0..2 {
+        let d = chip.join(format!("pwm{ch}"));
+        std::fs::create_dir_all(&d).unwrap();
+        for f in ["duty_cycle", "period", "enable"] {
+            std::fs::write(d.join(f), "0\n").unwrap();
+        }
+    }
+    std::fs::write(chip.join("export"), "").unwrap();
+    for (i, count) in ["100", "200"].iter().enumerate() {
+        let d = root
+            .path()
+            .join(format!("sys/bus/counter/devices/counter0/count{i}"));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("count"), format!("{count}\n")).unwrap();
+    }
+    root
+}
+
+#[test]
+fn cli_train_exits_1_when_the_stage_faults() {
+    use std::os::unix::fs::FileExt;
+    // The device backend on a fake sysfs tree: the fault is injected when the test chooses,
+    // once the daemon is training, by making a counter unreadable.
+    let tree = fake_device_tree();
+    let config = format!(
+        "{TEST_CONFIG}[plant]\nbackend = \"device\"\n[plant.device]\nroot = {:?}\n",
+        tree.path()
+    );
+    let d = Daemon::start_with_config(&config, &[]);
+    let mut observer = d.connect();
+    servo_on_and_leave(&d, &mut observer);
+    assert_eq!(observer.ok("status", json!({}))["fault"], Value::Null);
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = spawn_cli_logged(
+        &d.addr.to_string(),
+        &["train", "--seconds", "3600"],
+        dir.path(),
+    );
+    wait_status(&mut observer, Duration::from_secs(20), "training", |s| {
+        s["training"] == true
+    });
+    // Rewritten in place (same length), as the kernel presents a new value behind the same
+    // open file: the next read fails to parse.
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(
+            tree.path()
+                .join("sys/bus/counter/devices/counter0/count1/count"),
+        )
+        .unwrap()
+        .write_all_at(b"xyz", 0)
+        .unwrap();
+    let code = wait_exit(&mut child, Duration::from_secs(20));
+    let err = read(dir.path(), "err");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("the stage faulted during training: encoder_read"),
+        "{err}"
+    );
+    let st = observer.ok("status", json!({}));
+    assert_eq!(st["fault"], "encoder_read", "{st}");
+    assert_eq!(st["training"], false, "{st}");
+}
+
+/// A fake daemon on loopback for one connection: the hello, then `train` and `train_stop`
+/// answered as the real one does, one `train_progress` after the `train`, and no other event
+/// (so no `train_done`). Each command read is sent on the channel.
+fn fake_daemon_without_train_done() -> (std::net::SocketAddr, std::sync::mpsc::Receiver<String>) {
+    use std::io::{BufRead, BufReader, Write};
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        listener.set_nonblocking(true).unwrap();
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let mut stream = loop {
+            match listener.accept() {
+                Ok((s, _)) => break s,
+                Err(_) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(5)),
+                Err(e) => panic!("no client: {e}"),
+            }
+        };
+        stream.set_nonblocking(false).unwrap();
+        stream
+            .set_read_timeout(Some(Duration::from_secs(60)))
+            .unwrap();
+        let hello = json!({"protocol": "pas", "protocol_version": 1, "daemon_version": "0.1.0",
+            "axes": ["x", "y"], "workspace": {"min_um": [0.5, 0.5], "max_um": [18.0, 18.0]},
+            "rate_hz": 10000.0, "auth_required": false});
+        writeln!(stream, "{hello}").unwrap();
+        let mut reader = BufReader::new(stream.try_clone().unwrap());
+        for _ in 0..100 {
+            let mut line = String::new();
+            if reader.read_line(&mut line).unwrap_or(0) == 0 {
+                return;
+            }
+            let req: Value = serde_json::from_str(&line).unwrap();
+            let cmd = req["cmd"].as_str().unwrap_or_default().to_string();
+            let reply = match cmd.as_str() {
+                "train" => json!({"id": req["id"], "ok": true,
+                    "result": {"started": true, "budget_s": 3600.0, "fresh_layout": false}}),
+                "train_stop" => json!({"id": req["id"], "ok": true, "result": {"stopped": true}}),
+                _ => json!({"id": req["id"], "ok": false,
+                    "error": {"code": "bad_request", "message": "not in this fake"}}),
+            };
+            writeln!(stream, "{reply}").unwrap();
+            if cmd == "train" {
+                // One progress event: the CLI prints it once it waits in its event loop.
+                let progress = json!({"event": "train_progress", "t_s": 0.5,
+                    "sse": [0.5, 0.25], "measurements": 7, "elapsed_s": 0.5});
+                writeln!(stream, "{progress}").unwrap();
+            }
+            let _ = tx.send(cmd);
+        }
+    });
+    (addr, rx)
+}
+
+#[test]
+fn ctrl_c_on_cli_train_waits_the_grace_period_for_the_end() {
+    /// `TRAIN_STOP_GRACE` of pas-cli.
+    const GRACE: Duration = Duration::from_secs(10);
+    let (addr, commands) = fake_daemon_without_train_done();
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = spawn_cli_logged(
+        &addr.to_string(),
+        &["train", "--seconds", "3600"],
+        dir.path(),
+    );
+    let first = commands.recv_timeout(Duration::from_secs(20));
+    assert_eq!(first.as_deref(), Ok("train"));
+    // The Ctrl-C must come while the CLI waits for events, not while it reads the response
+    // to `train`: wait (bounded) for its progress line.
+    wait_for_progress_line(dir.path(), Duration::from_secs(20));
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let interrupted = Instant::now();
+    let next = commands.recv_timeout(Duration::from_secs(20));
+    assert_eq!(
+        next.as_deref(),
+        Ok("train_stop"),
+        "{}",
+        read(dir.path(), "err")
+    );
+    let code = wait_exit(&mut child, GRACE + Duration::from_secs(20));
+    let waited = interrupted.elapsed();
+    let err = read(dir.path(), "err");
+    assert_eq!(code, Some(1), "{err}");
+    assert!(
+        err.contains("the daemon did not confirm the end of the training"),
+        "{err}"
+    );
+    assert!(
+        waited >= GRACE,
+        "gave up after {waited:?}, before the grace period"
+    );
 }
