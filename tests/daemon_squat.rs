@@ -205,12 +205,17 @@ fn idle_connections_are_closed_but_subscribers_are_not() {
     // A slowloris: bytes, never a whole line.
     let mut closed_slow = false;
     while start.elapsed() < Duration::from_secs(10) {
-        if slow.stream.write_all(b" ").is_err() {
+        // Read first, then write: a byte written after the daemon closed its end draws a
+        // reset, which discards the `closing` line still unread in our receive buffer.
+        if let Some(lines) = lines_until_closed(&mut slow, Duration::from_millis(100)) {
+            // Empty only when our last byte raced the close and the reset took the line.
+            if !lines.is_empty() {
+                assert!(closing_reason(&lines).contains("idle"), "{lines:?}");
+            }
             closed_slow = true;
             break;
         }
-        if let Some(lines) = lines_until_closed(&mut slow, Duration::from_millis(100)) {
-            assert!(closing_reason(&lines).contains("idle"), "{lines:?}");
+        if slow.stream.write_all(b" ").is_err() {
             closed_slow = true;
             break;
         }

@@ -110,8 +110,7 @@ pub enum RecorderMsg {
     Shutdown,
 }
 
-/// What `status` shows about the recorder.
-#[derive(Default)]
+/// What `status` shows about the recorder, and its announcements to the clients.
 pub struct RecorderShared {
     /// Path of the open recording.
     pub path: Mutex<Option<String>>,
@@ -119,6 +118,19 @@ pub struct RecorderShared {
     pub samples_written: AtomicU64,
     /// Why the last recording ended on its own (a write error); cleared by the next start.
     pub error: Mutex<Option<String>>,
+    /// Event lines for the clients (`recording_ended`), sent by the recorder thread.
+    pub events: tokio::sync::broadcast::Sender<Arc<str>>,
+}
+
+impl Default for RecorderShared {
+    fn default() -> Self {
+        RecorderShared {
+            path: Mutex::new(None),
+            samples_written: AtomicU64::new(0),
+            error: Mutex::new(None),
+            events: tokio::sync::broadcast::channel(16).0,
+        }
+    }
 }
 
 /// Opens the disk side of a new recording (which must not exist yet).
@@ -348,7 +360,14 @@ impl Recorder {
             describe(&e)
         );
         eprintln!("pas-daemon: recorder: {msg}");
+        let ended = pas_protocol::Event::RecordingEnded(pas_protocol::event::RecordingEnded {
+            path: open.path.display().to_string(),
+            samples_written: written,
+            error: msg.clone(),
+        });
         *self.shared.error.lock().unwrap_or_else(|e| e.into_inner()) = Some(msg);
+        // No receiver (no client connected) is fine: `status` keeps the error.
+        let _ = self.shared.events.send(ended.to_line().into());
         // Dropping the writer finishes it in memory only: the failed file discards it.
         drop(open);
         // Samples queued meanwhile belong to no recording.
@@ -570,6 +589,7 @@ mod tests {
                 space: disk.clone(),
             }) as Box<dyn Sink>)
         }));
+        let mut announced = rshared.events.subscribe();
         let h = rec.spawn().unwrap();
         let start = |name: &str| {
             let path = dir.path().join(name);
@@ -603,6 +623,16 @@ mod tests {
         }
         let error = rshared.error.lock().unwrap().clone().unwrap();
         assert!(error.contains("No space left"), "{error}");
+        // The clients are told, with the same words as `status`.
+        let line = announced.try_recv().expect("a recording_ended event");
+        match pas_protocol::ServerLine::parse(&line).unwrap() {
+            pas_protocol::ServerLine::Event(pas_protocol::Event::RecordingEnded(e)) => {
+                assert!(e.path.ends_with("full.mcap"), "{e:?}");
+                assert_eq!(e.error, error);
+                assert!(e.samples_written >= 100, "{e:?}");
+            }
+            other => panic!("not a recording_ended event: {other:?}"),
+        }
         assert!(
             rshared.path.lock().unwrap().is_none(),
             "status still shows it"

@@ -431,12 +431,17 @@ fn release_lease(state: &ServerState, conn_id: u64) {
 /// Whether `conn` holds the lease while the stage runs an activity (a `train` answered at
 /// once whose progress events the client is reading): such a connection is not idle.
 fn runs_an_activity(state: &ServerState, conn: &Conn) -> bool {
-    let holds = state
+    holds_lease(state, conn)
+        && state.snapshot.borrow().status.activity != pas_core::stage::ActivityKind::Idle
+}
+
+/// Whether `conn` holds the control lease.
+fn holds_lease(state: &ServerState, conn: &Conn) -> bool {
+    state
         .lease
         .lock()
         .unwrap_or_else(|e| e.into_inner())
-        .is_some_and(|(id, _)| id == conn.id);
-    holds && state.snapshot.borrow().status.activity != pas_core::stage::ActivityKind::Idle
+        .is_some_and(|(id, _)| id == conn.id)
 }
 
 /// What the session's reader read.
@@ -652,6 +657,7 @@ async fn event_pump(
     mut sub_rx: watch::Receiver<()>,
 ) {
     let mut events = state.events.subscribe();
+    let mut daemon_events = state.recorder_shared.events.subscribe();
     let mut ticker: Option<tokio::time::Interval> = None;
     loop {
         let status_due = async {
@@ -669,14 +675,22 @@ async fn event_pump(
                     Err(broadcast::error::RecvError::Lagged(_)) => continue,
                     Err(broadcast::error::RecvError::Closed) => return,
                 };
-                let holds_lease = state
-                    .lease
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .is_some_and(|(id, _)| id == conn.id);
+                let holds_lease = holds_lease(&state, &conn);
                 let subscribed = conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
                 if (holds_lease || subscribed) && conn.authed.load(Ordering::Relaxed) {
                     let _ = out.try_send(msg.line.to_string());
+                }
+            }
+            ev = daemon_events.recv() => {
+                let line = match ev {
+                    Ok(l) => l,
+                    Err(broadcast::error::RecvError::Lagged(_)) => continue,
+                    Err(broadcast::error::RecvError::Closed) => return,
+                };
+                if (holds_lease(&state, &conn) || conn.subscribe_mhz.load(Ordering::Relaxed) > 0)
+                    && conn.authed.load(Ordering::Relaxed)
+                {
+                    let _ = out.try_send(line.to_string());
                 }
             }
             _ = status_due => {

@@ -31,6 +31,8 @@ pub enum Event {
     Command(CommandEvent),
     /// The daemon is shutting down; the connection closes next.
     Shutdown,
+    /// A recording ended on its own: writing it failed (a full disk, an I/O error).
+    RecordingEnded(RecordingEnded),
     /// The daemon closes this connection (not authenticated in time, idle, too many failed
     /// authentications); the connection closes next.
     Closing(Closing),
@@ -54,6 +56,7 @@ impl Event {
             Event::Command(_) => "command",
             Event::Shutdown => "shutdown",
             Event::Closing(_) => "closing",
+            Event::RecordingEnded(_) => "recording_ended",
             Event::Unknown => "unknown",
         }
     }
@@ -71,7 +74,7 @@ impl Event {
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),
             Event::Command(e) => Some(e.t_s),
-            Event::Shutdown | Event::Closing(_) | Event::Unknown => None,
+            Event::Shutdown | Event::Closing(_) | Event::RecordingEnded(_) | Event::Unknown => None,
         }
     }
 
@@ -145,6 +148,18 @@ pub struct FaultEvent {
     pub t_s: f64,
     /// The fault latched.
     pub fault: Fault,
+}
+
+/// `recording_ended`: a recording ended on a write error; the file holds what was flushed
+/// before it, readable by standard MCAP readers.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RecordingEnded {
+    /// The recording's path on the daemon's host.
+    pub path: String,
+    /// Samples counted into it.
+    pub samples_written: u64,
+    /// What failed, for people (also in `status.recording.error`).
+    pub error: String,
 }
 
 /// `closing`: why the daemon closes the connection.
