@@ -28,9 +28,8 @@ use pas::plant::sim::{SimConfig, SimPlant};
 use pas::plant::Plant;
 
 const DT: f64 = 1e-4;
-const COUNT_UM: f64 = 0.061;
-/// Overshoot allowed in the search: 0.9 count, a margin below the one-count goal.
-const MAX_OVERSHOOT_UM: f64 = 0.9 * COUNT_UM;
+/// Overshoot allowed in the search, in encoder counts: a margin below the one-count goal.
+const MAX_OVERSHOOT_COUNTS: f64 = 0.9;
 
 fn sim(seed: u64) -> SimPlant {
     SimPlant::new(&SimConfig::default(), DT, seed)
@@ -148,6 +147,7 @@ fn step_test(pi: PiConfig) -> (f64, f64) {
     }
     let mut worst_over: f64 = 0.0;
     let mut worst_settle: f64 = 0.0;
+    let settle_band_um = 2.0 * plant.facts().resolution_um;
     let mut from = 2.0;
     for to in [5.0, 10.0, 5.0] {
         let n = 10_000;
@@ -158,7 +158,7 @@ fn step_test(pi: PiConfig) -> (f64, f64) {
             for a in 0..AXES {
                 let beyond = if up { p[a] - to } else { to - p[a] };
                 over[a] = over[a].max(beyond);
-                if (p[a] - to).abs() > 2.0 * COUNT_UM {
+                if (p[a] - to).abs() > settle_band_um {
                     last_out[a] = k + 1;
                 }
             }
@@ -323,6 +323,7 @@ fn main() {
     println!("  ZN PI steps: overshoot {o:.3} um, settling {s:.3} s");
 
     // 2. Search around ZN for no overshoot (≤ 1 count) and the fastest settling.
+    let max_overshoot_um = MAX_OVERSHOOT_COUNTS * sim(0).facts().resolution_um;
     let mut best: Option<(PiConfig, f64, f64)> = None;
     for kp_scale in [0.05, 0.07, 0.1, 0.14, 0.2, 0.28] {
         for ti_scale in [1.0, 1.4, 2.0, 2.8, 4.0] {
@@ -334,7 +335,7 @@ fn main() {
             println!(
                 "  Kp x{kp_scale:<5} Ti x{ti_scale:<5}: overshoot {o:.3} um, settling {s:.3} s"
             );
-            if o <= MAX_OVERSHOOT_UM && s.is_finite() && best.is_none_or(|(_, _, bs)| s < bs) {
+            if o <= max_overshoot_um && s.is_finite() && best.is_none_or(|(_, _, bs)| s < bs) {
                 best = Some((pi, o, s));
             }
         }

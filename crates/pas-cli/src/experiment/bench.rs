@@ -40,6 +40,12 @@ impl Bench {
         self.lp.plant().true_position_um()
     }
 
+    /// Length of one encoder count, µm: the plant's own
+    /// [`PlantFacts::resolution_um`](pas_core::stage::PlantFacts::resolution_um).
+    pub fn resolution_um(&self) -> f64 {
+        self.lp.plant().facts().resolution_um
+    }
+
     /// The stage.
     pub fn stage(&self) -> &Stage {
         self.lp.stage()

@@ -41,9 +41,6 @@ pub const RATE_HZ: f64 = 10_000.0;
 /// Duty ramp rate of the open-loop moves of Figs. 4–5, duty per second.
 pub const OPEN_LOOP_RAMP_DUTY_PER_S: f64 = 0.05;
 
-/// One encoder count, µm (paper section 1).
-pub const ENCODER_COUNT_UM: f64 = 0.061;
-
 /// The paper's circle (Figs. 11–12): radius, µm.
 pub const CIRCLE_RADIUS_UM: f64 = 7.5;
 /// The paper's circle: frequency, Hz.
@@ -75,6 +72,9 @@ pub struct Results {
     pub ptp: Vec<PtpRun>,
     /// Figs. 11–12.
     pub circle: Vec<CircleRun>,
+    /// Length of one encoder count of the bench's plant, µm (its
+    /// [`PlantFacts::resolution_um`](pas_core::stage::PlantFacts::resolution_um)).
+    pub resolution_um: f64,
     /// Training budget, s.
     pub train_s: f64,
     /// Seed.
@@ -133,6 +133,7 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
         train: summaries,
         ptp: ptp_runs,
         circle: circles,
+        resolution_um: bench.resolution_um(),
         train_s,
         seed,
     })
@@ -195,6 +196,10 @@ mod tests {
             );
         }
         let md = std::fs::read_to_string(dir.path().join("results.md")).unwrap();
+        // The encoder count is the plant's: the report quotes it and judges by it.
+        let count_um = pas_plant::sim::SimConfig::default().x.encoder.resolution_um;
+        assert_eq!(r.resolution_um, count_um);
+        assert!(md.contains(&format!("({count_um} µm counts)")), "{md}");
         for section in ["Fig. 4", "Fig. 5", "Fig. 7", "Figs. 9–10", "Figs. 11–12"] {
             assert!(md.contains(&format!("## {section}")), "{section}");
         }
@@ -210,6 +215,29 @@ mod tests {
             assert!(md.contains(f), "{f} not linked");
             assert!(dir.path().join("figures").join(f).is_file(), "{f}");
         }
+        // Given a count smaller than every overshoot, the same runs are reported in it and
+        // judged by it: no mode stays within one count.
+        let mut r = r;
+        let smallest_overshoot_um = r
+            .ptp
+            .iter()
+            .flat_map(|p| p.max_overshoot_um)
+            .fold(f64::INFINITY, f64::min);
+        assert!(smallest_overshoot_um > 0.0, "{smallest_overshoot_um}");
+        r.resolution_um = smallest_overshoot_um / 2.0;
+        let md_small = results_markdown(&r, "figures");
+        for quoted in [
+            format!("the encoder ({} µm counts)", r.resolution_um),
+            format!("two encoder counts ({} µm)", 2.0 * r.resolution_um),
+            format!("within 1 count ({} µm)?", r.resolution_um),
+        ] {
+            assert!(md_small.contains(&quoted), "{quoted}");
+        }
+        assert_eq!(
+            md_small.matches(" | no | ").count(),
+            r.ptp.len(),
+            "{md_small}"
+        );
     }
 
     #[test]

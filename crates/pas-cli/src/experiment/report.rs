@@ -199,11 +199,12 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
          controller (`pas_core::stage::Stage`) drives the calibrated simulator \
          (`pas_plant::sim::SimPlant`) at {} kHz in simulated time, with the default \
          configuration (the same PI gains in `pi`, `pi-lffc` and `pi-nn`). Numbers are from \
-         the encoder (0.061 µm counts) unless said otherwise. Re-run the command to \
+         the encoder ({} µm counts) unless said otherwise. Re-run the command to \
          reproduce them; the run is deterministic for a given seed.\n",
         r.train_s,
         r.seed,
-        RATE_HZ / 1000.0
+        RATE_HZ / 1000.0,
+        r.resolution_um
     );
 
     let _ = writeln!(s, "## Fig. 4 — hysteresis of X in open loop\n");
@@ -322,18 +323,20 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
         "Both axes step together through {} targets, each held {PTP_HOLD_S} s, with the \
          jerk-limited move profile; `pi` and `pi-nn` use the same PI gains. Overshoot is \
          measured beyond the target in the direction of the move; settling is the time to \
-         get and stay within two encoder counts (0.122 µm); both on the simulator's true \
+         get and stay within two encoder counts ({} µm); both on the simulator's true \
          (noise-free, unquantized) position, since encoder noise is not overshoot. The paper: `pi` overshoots on \
          some steps, `pi-nn` does not on any.\n",
-        PTP_TARGETS_UM.len()
+        PTP_TARGETS_UM.len(),
+        2.0 * r.resolution_um
     );
     let _ = writeln!(
         s,
-        "| mode | max overshoot x / y [µm] | within 1 count (0.061 µm)? | longest settling from the command x / y [s] | longest reference profile x / y [s] | longest settling after the profile x / y [s] |"
+        "| mode | max overshoot x / y [µm] | within 1 count ({} µm)? | longest settling from the command x / y [s] | longest reference profile x / y [s] | longest settling after the profile x / y [s] |",
+        r.resolution_um
     );
     let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
     for p in &r.ptp {
-        let within = p.max_overshoot_um.iter().all(|o| *o <= ENCODER_COUNT_UM);
+        let within = p.max_overshoot_um.iter().all(|o| *o <= r.resolution_um);
         let _ = writeln!(
             s,
             "| {} | {:.3} / {:.3} | {} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} / {:.3} |",
@@ -353,7 +356,7 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
         r.ptp
             .iter()
             .find(|p| p.mode == m)
-            .map(|p| p.max_overshoot_um.iter().all(|o| *o <= ENCODER_COUNT_UM))
+            .map(|p| p.max_overshoot_um.iter().all(|o| *o <= r.resolution_um))
     };
     if within(Mode::Pi) == Some(true) && within(Mode::PiNn) == Some(true) {
         let _ = writeln!(

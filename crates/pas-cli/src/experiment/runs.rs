@@ -240,6 +240,7 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
     let mut max_settle_after_profile_s = [0.0f64; 2];
     let t0 = b.t_s();
     let mut from = b.position_um();
+    let settle_band_um = 2.0 * b.resolution_um();
     for target in PTP_TARGETS_UM {
         b.apply(Command::Move {
             target_um: [Some(target[0]), Some(target[1])],
@@ -261,7 +262,7 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
                 if over > max_overshoot_um[axis] {
                     max_overshoot_um[axis] = over;
                 }
-                if (p - target[axis]).abs() > 2.0 * ENCODER_COUNT_UM {
+                if (p - target[axis]).abs() > settle_band_um {
                     last_outside[axis] = now;
                 }
                 if profile_done[axis].is_none()
