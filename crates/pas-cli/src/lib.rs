@@ -16,7 +16,8 @@
 //! - [`commands`] — the daemon commands: requests built from the protocol's types, output.
 //! - [`output`] — human renderings of results.
 //! - [`sigint`] — Ctrl-C as a flag for `train` and `watch`.
-//! - [`experiment`] — `experiment`: the paper's experiments on the simulated stage.
+//! - [`experiment`] — `experiment`: the paper's experiments on the simulated stage
+//!   ([`experiment::bench`], [`experiment::runs`], [`experiment::report`]).
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
 //!

@@ -16,7 +16,10 @@
 //! - [`train`] — the training state machine.
 //! - [`weights`] — the weights file.
 //! - [`lsq`] — linear least squares (SVD; with box bounds) for offline identification fits.
-//! - [`stage`] — the two-axis stage controller run by the daemon and the experiments.
+//! - [`stage`] — the two-axis stage controller run by the daemon and the experiments: the
+//!   tick and the [`stage::PlantFacts`] it takes from the plant; [`stage::command`] (commands
+//!   and their admission), [`stage::config`], [`stage::report`] (faults, events, samples,
+//!   status), [`stage::activity`] (one self-contained state machine per activity).
 //! - [`runner`] — the closed loop read → tick → write, for the experiments, examples and tests.
 //! - [`rng`] — the one deterministic PRNG.
 

@@ -7,12 +7,14 @@
 //!
 //! # Layout
 //! - [`auth`] — token check (constant time), per-address failure delays, pre-auth parsing.
-//! - [`bridge`] — the thread between client tasks and the control rings.
+//! - [`bridge`] — the thread between client tasks and the control rings: replies, events
+//!   and snapshots reach the server (and the recorder) in tick order.
 //! - [`config`] — TOML configuration, command-line flags, start-up checks.
 //! - [`control`] — the control thread: absolute deadlines, the tick, lateness, skipping.
 //! - [`recorder`] — the recorder thread writing MCAP (samples and events).
 //! - [`chunk_file`] — the recorder's file: each flush on disk whole, with a provisional end.
-//! - [`ring`] — lock-free fixed-capacity SPSC ring (commands in, samples/events out).
+//! - [`ring`] — wait-free fixed-capacity SPSC ring over `rtrb` (commands in; replies,
+//!   events, samples out; compensators by value both ways).
 //! - [`triple`] — triple buffer for the state snapshot the control thread publishes.
 //! - [`daemon`] — assembly and life cycle: threads, server, signals, shutdown order.
 //! - [`notify`] — systemd `sd_notify` (READY, WATCHDOG) over `$NOTIFY_SOCKET`.

@@ -25,7 +25,7 @@ pub enum ErrorCode {
     Io,
     /// Authentication is required first, or the token is wrong.
     Unauthorized,
-    /// The line is longer than [`MAX_LINE_BYTES`].
+    /// The line is longer than [`MAX_LINE_BYTES`](crate::MAX_LINE_BYTES).
     TooLarge,
     /// The daemon is shutting down and no longer takes commands.
     ShuttingDown,

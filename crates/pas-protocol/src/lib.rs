@@ -37,7 +37,7 @@
 //! - [`params`] — the typed parameters of each command and their checks.
 //! - [`results`] — the typed result of each command, the status object.
 //! - [`event`] — [`Event`], every event line the daemon sends.
-//! - [`line`] — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
+//! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
 //! - [`client`] — the blocking `std::net` client with typed calls.
 //!
 //! ```no_run

@@ -8,9 +8,9 @@
 //! | --- | --- | --- |
 //! | [`fig4`] | Fig. 4 | six open-loop PTP moves of X, 0→15→30→15→10→15 µm: the duty is ramped slowly (quasi-static) until the encoder reaches the target |
 //! | [`fig5`] | Fig. 5 | calibrated LFFC (eqs 1–2) against the plant: open-loop branches 2→16 µm (trajectory 1) and 16→2 µm (trajectory 2); the LFFC duty for 10 µm applied from 2 µm and from 16 µm |
-//! | [`fig7`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
-//! | [`fig9_10`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
-//! | [`fig11_12`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc` and `pi-nn` |
+//! | [`train`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
+//! | [`ptp`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
+//! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc` and `pi-nn` |
 //!
 //! Choices where the paper is vague: the open-loop "PTP moves" of Figs. 4–5 ramp the duty at
 //! [`OPEN_LOOP_RAMP_DUTY_PER_S`] (slow enough that the mode and the driver filter play no part;
@@ -18,7 +18,7 @@
 //! target. The trained compensator of Figs. 9–12 is the two-NN one from Fig. 7 (the paper's
 //! choice), used on the same simulated stage right after its training.
 //!
-//! Layout: [`bench`] (the simulated stage behind pas-core's closed-loop runner), [`runs`] (one
+//! Layout: [`bench`](mod@bench) (the simulated stage behind pas-core's closed-loop runner), [`runs`] (one
 //! function per experiment), [`report`] (figures and `results.md`).
 
 pub mod bench;

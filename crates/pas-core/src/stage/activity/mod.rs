@@ -25,7 +25,7 @@
 //! 1. A module here with a `pub struct XActivity` (plain data, no heap: it lives inside the
 //!    stage, which must not allocate in a tick), a constructor taking what the command
 //!    carries, `advance(&mut self, ctx: &mut Ctx) -> Step`, and unit tests driving `advance`
-//!    tick by tick against [`testkit::TestPlant`].
+//!    tick by tick against `testkit::TestPlant` (this module's test plant).
 //! 2. A variant of [`Activity`] and of [`ActivityKind`] (its wire name, kebab-case), and the
 //!    arms of the `match`es below (the compiler lists them).
 //! 3. Its command (a [`super::Command`] variant and [`super::CommandKind`]), its arm in
