@@ -317,11 +317,33 @@ impl Client {
         &mut self,
         name: CommandName,
         params: &impl Serialize,
-        on_event: impl FnMut(&Event),
+        mut on_event: impl FnMut(&Event),
     ) -> Result<T, ClientError> {
-        let result = self.request_with_events(name, params, on_event)?;
-        serde_json::from_value(result)
-            .map_err(|e| ClientError::Protocol(format!("the result of `{name}` is malformed: {e}")))
+        let malformed = |e: serde_json::Error| {
+            ClientError::Protocol(format!("the result of `{name}` is malformed: {e}"))
+        };
+        let id = self.send(name, params)?;
+        let deadline = self.response_timeout.map(|t| Instant::now() + t);
+        loop {
+            let text = self.read_text(deadline)?;
+            // The daemon writes a response's `id` first (an event's `event`): read the
+            // answer straight into `T`, without the JSON tree in between.
+            if text.starts_with("{\"id\":") {
+                if let Ok(r) = serde_json::from_str::<TypedResponse<T>>(&text) {
+                    if r.id == Some(id) {
+                        return match (r.ok, r.result) {
+                            (true, Some(v)) => Ok(v),
+                            (true, None) => serde_json::from_value(Value::Null).map_err(malformed),
+                            (false, _) => Err(refusal(name, r.error)),
+                        };
+                    }
+                }
+            }
+            let line = ServerLine::parse(&text).map_err(ClientError::Protocol)?;
+            if let Some(result) = self.answer_of(name, id, line, &mut on_event)? {
+                return serde_json::from_value(result).map_err(malformed);
+            }
+        }
     }
 
     /// Sends command `name` and returns its result as JSON (for results that are documents,
@@ -348,32 +370,40 @@ impl Client {
         let id = self.send(name, params)?;
         let deadline = self.response_timeout.map(|t| Instant::now() + t);
         loop {
-            match self.read_line(deadline)? {
-                ServerLine::Response(r) if r.id == Some(id) => {
-                    return if r.ok {
-                        Ok(r.result.unwrap_or(Value::Null))
-                    } else {
-                        let e = r.error.unwrap_or_else(|| {
-                            ErrorBody::new(ErrorCode::Internal, "failed response without error")
-                        });
-                        Err(ClientError::Refused {
-                            cmd: name.as_str().to_string(),
-                            code: e.code,
-                            message: e.message,
-                        })
-                    };
-                }
-                ServerLine::Response(r) => {
-                    return Err(ClientError::Protocol(format!(
-                        "response for id {:?} while waiting for id {id}: {:?}",
-                        r.id, r.error
-                    )))
-                }
-                ServerLine::Event(e) => on_event(&e),
-                ServerLine::Hello(_) => {
-                    return Err(ClientError::Protocol("second hello".into()));
+            let line = self.read_line(deadline)?;
+            if let Some(result) = self.answer_of(name, id, line, &mut on_event)? {
+                return Ok(result);
+            }
+        }
+    }
+
+    /// What `line` means to a caller waiting for the response `id` to `name`: its result
+    /// (`Some`), its refusal or a protocol error (`Err`), or nothing yet (`None`: an event,
+    /// handed to `on_event`).
+    fn answer_of(
+        &mut self,
+        name: CommandName,
+        id: RequestId,
+        line: ServerLine,
+        on_event: &mut impl FnMut(&Event),
+    ) -> Result<Option<Value>, ClientError> {
+        match line {
+            ServerLine::Response(r) if r.id == Some(id) => {
+                if r.ok {
+                    Ok(Some(r.result.unwrap_or(Value::Null)))
+                } else {
+                    Err(refusal(name, r.error))
                 }
             }
+            ServerLine::Response(r) => Err(ClientError::Protocol(format!(
+                "response for id {:?} while waiting for id {id}: {:?}",
+                r.id, r.error
+            ))),
+            ServerLine::Event(e) => {
+                on_event(&e);
+                Ok(None)
+            }
+            ServerLine::Hello(_) => Err(ClientError::Protocol("second hello".into())),
         }
     }
 
@@ -523,6 +553,12 @@ impl Client {
     }
 
     fn read_line(&mut self, deadline: Option<Instant>) -> Result<ServerLine, ClientError> {
+        let text = self.read_text(deadline)?;
+        ServerLine::parse(&text).map_err(ClientError::Protocol)
+    }
+
+    /// The next non-empty line, as text.
+    fn read_text(&mut self, deadline: Option<Instant>) -> Result<String, ClientError> {
         loop {
             if let Some(line) = self.lines.take_line() {
                 let text = String::from_utf8(line)
@@ -530,7 +566,7 @@ impl Client {
                 if text.trim().is_empty() {
                     continue;
                 }
-                return ServerLine::parse(&text).map_err(ClientError::Protocol);
+                return Ok(text);
             }
             let timeout = match deadline {
                 None => None,
@@ -558,6 +594,32 @@ impl Client {
                 Err(e) => return Err(ClientError::Io(e)),
             }
         }
+    }
+}
+
+/// A response line read straight into the result type of its command.
+#[derive(serde::Deserialize)]
+struct TypedResponse<T> {
+    id: Option<RequestId>,
+    ok: bool,
+    #[serde(default = "none")]
+    result: Option<T>,
+    #[serde(default)]
+    error: Option<ErrorBody>,
+}
+
+fn none<T>() -> Option<T> {
+    None
+}
+
+/// The refusal a failed response to `name` stands for.
+fn refusal(name: CommandName, error: Option<ErrorBody>) -> ClientError {
+    let e = error
+        .unwrap_or_else(|| ErrorBody::new(ErrorCode::Internal, "failed response without error"));
+    ClientError::Refused {
+        cmd: name.as_str().to_string(),
+        code: e.code,
+        message: e.message,
     }
 }
 
