@@ -21,24 +21,9 @@ struct Tree {
 
 impl Tree {
     fn new() -> Tree {
-        let root = tempfile::tempdir().unwrap();
-        let chip = root.path().join("sys/class/pwm/pwmchip0");
-        for ch in 0..2 {
-            let d = chip.join(format!("pwm{ch}"));
-            std::fs::create_dir_all(&d).unwrap();
-            for f in ["duty_cycle", "period", "enable"] {
-                std::fs::write(d.join(f), "0\n").unwrap();
-            }
+        Tree {
+            root: common::fake_device_tree(),
         }
-        std::fs::write(chip.join("export"), "").unwrap();
-        for (i, count) in ["100", "200"].iter().enumerate() {
-            let d = root
-                .path()
-                .join(format!("sys/bus/counter/devices/counter0/count{i}"));
-            std::fs::create_dir_all(&d).unwrap();
-            std::fs::write(d.join("count"), format!("{count}\n")).unwrap();
-        }
-        Tree { root }
     }
 
     fn duty_ns(&self, ch: usize) -> Option<u64> {

@@ -494,35 +494,12 @@ fn ctrl_c_on_cli_train_stops_the_training() {
     assert_eq!(st["activity"], "idle", "{st}");
 }
 
-/// A fake sysfs tree for `--plant device` (PWM channels and counters as plain files, as in
-/// `daemon_device.rs`); the counters read 100 and 200 counts.
-fn fake_device_tree() -> tempfile::TempDir {
-    let root = tempfile::tempdir().unwrap();
-    let chip = root.path().join("sys/class/pwm/pwmchip0");
-    for ch in 0..2 {
-        let d = chip.join(format!("pwm{ch}"));
-        std::fs::create_dir_all(&d).unwrap();
-        for f in ["duty_cycle", "period", "enable"] {
-            std::fs::write(d.join(f), "0\n").unwrap();
-        }
-    }
-    std::fs::write(chip.join("export"), "").unwrap();
-    for (i, count) in ["100", "200"].iter().enumerate() {
-        let d = root
-            .path()
-            .join(format!("sys/bus/counter/devices/counter0/count{i}"));
-        std::fs::create_dir_all(&d).unwrap();
-        std::fs::write(d.join("count"), format!("{count}\n")).unwrap();
-    }
-    root
-}
-
 #[test]
 fn cli_train_exits_1_when_the_stage_faults() {
     use std::os::unix::fs::FileExt;
     // The device backend on a fake sysfs tree: the fault is injected when the test chooses,
     // once the daemon is training, by making a counter unreadable.
-    let tree = fake_device_tree();
+    let tree = common::fake_device_tree();
     let config = format!(
         "{TEST_CONFIG}[plant]\nbackend = \"device\"\n[plant.device]\nroot = {:?}\n",
         tree.path()

@@ -358,3 +358,26 @@ pub fn wait_until<T, S: std::fmt::Debug>(what: &str, mut probe: impl FnMut() -> 
         }
     }
 }
+
+/// A fake sysfs tree for `--plant device`: PWM channels and counters as plain files (what
+/// the device backend opens); the counters read 100 and 200 counts.
+pub fn fake_device_tree() -> tempfile::TempDir {
+    let root = tempfile::tempdir().unwrap();
+    let chip = root.path().join("sys/class/pwm/pwmchip0");
+    for ch in 0..2 {
+        let d = chip.join(format!("pwm{ch}"));
+        std::fs::create_dir_all(&d).unwrap();
+        for f in ["duty_cycle", "period", "enable"] {
+            std::fs::write(d.join(f), "0\n").unwrap();
+        }
+    }
+    std::fs::write(chip.join("export"), "").unwrap();
+    for (i, count) in ["100", "200"].iter().enumerate() {
+        let d = root
+            .path()
+            .join(format!("sys/bus/counter/devices/counter0/count{i}"));
+        std::fs::create_dir_all(&d).unwrap();
+        std::fs::write(d.join("count"), format!("{count}\n")).unwrap();
+    }
+    root
+}
