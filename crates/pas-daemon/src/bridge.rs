@@ -388,25 +388,11 @@ impl Bridge {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::{ControlLoop, LoopConfig};
-    use pas_core::stage::{Stage, StageConfig};
-    use pas_plant::sim::{SimConfig, SimPlant};
-    use pas_plant::Plant;
     use std::sync::mpsc;
 
     #[test]
     fn commands_round_trip_through_the_rings() {
-        let plant = SimPlant::new(&SimConfig::default(), 1e-4, 5);
-        let stage = Stage::new(&StageConfig::default(), plant.facts(), 5);
-        let (lp, mut ends) = ControlLoop::new(
-            Box::new(plant),
-            stage,
-            LoopConfig {
-                period_ns: 100_000,
-                stall_fault_ns: None,
-                sample_ring: 1024,
-            },
-        );
+        let (lp, mut ends) = crate::control::sim_loop(100_000, 1024, 5);
         let shared = ends.shared.clone();
         let (h, _) = lp
             .spawn(crate::rt::RtConfig {

@@ -445,25 +445,39 @@ impl ControlLoop {
     }
 }
 
+/// A control loop on the simulated stage (default configs) for the crate's unit tests: period
+/// `period_ns`, sample ring of `sample_ring`, plant and stage seeded with `seed`.
+#[cfg(test)]
+pub(crate) fn sim_loop(
+    period_ns: u64,
+    sample_ring: usize,
+    seed: u64,
+) -> (ControlLoop, ControlEnds) {
+    use pas_plant::sim::{SimConfig, SimPlant};
+    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, seed);
+    let stage = Stage::new(
+        &pas_core::stage::StageConfig::default(),
+        plant.facts(),
+        seed,
+    );
+    ControlLoop::new(
+        Box::new(plant),
+        stage,
+        LoopConfig {
+            period_ns,
+            stall_fault_ns: None,
+            sample_ring,
+        },
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use pas_core::stage::StageConfig;
-    use pas_plant::sim::{SimConfig, SimPlant};
 
     fn make(period_ns: u64) -> (ControlLoop, ControlEnds) {
-        let dt = period_ns as f64 * 1e-9;
-        let plant = SimPlant::new(&SimConfig::default(), dt, 7);
-        let stage = Stage::new(&StageConfig::default(), plant.facts(), 7);
-        ControlLoop::new(
-            Box::new(plant),
-            stage,
-            LoopConfig {
-                period_ns,
-                stall_fault_ns: None,
-                sample_ring: 1024,
-            },
-        )
+        sim_loop(period_ns, 1024, 7)
     }
 
     #[test]

@@ -355,17 +355,7 @@ mod tests {
     /// (no tick between two looks), and fed again once it ticks.
     #[test]
     fn the_watchdog_is_withheld_while_the_loop_stalls() {
-        let plant = SimPlant::new(&pas_plant::sim::SimConfig::default(), 1e-4, 3);
-        let stage = Stage::new(&StageConfig::default(), plant.facts(), 3);
-        let (mut lp, ends) = ControlLoop::new(
-            Box::new(plant),
-            stage,
-            LoopConfig {
-                period_ns: 100_000,
-                stall_fault_ns: None,
-                sample_ring: 16,
-            },
-        );
+        let (mut lp, ends) = crate::control::sim_loop(100_000, 16, 3);
         let stats = &ends.shared.stats;
         let mut watch = LoopWatch::new(stats.ticks());
         lp.run_ticks(3);

@@ -455,25 +455,13 @@ impl Recorder {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::control::{ControlLoop, LoopConfig};
-    use pas_core::stage::{Stage, StageConfig};
-    use pas_plant::sim::{SimConfig, SimPlant};
+    use crate::control::ControlLoop;
     use std::sync::mpsc;
 
     #[test]
     fn records_samples_and_events_into_a_readable_mcap() {
         let dir = tempfile::tempdir().unwrap();
-        let plant = SimPlant::new(&SimConfig::default(), 1e-4, 3);
-        let stage = Stage::new(&StageConfig::default(), pas_plant::Plant::facts(&plant), 3);
-        let (mut lp, ends) = ControlLoop::new(
-            Box::new(plant),
-            stage,
-            LoopConfig {
-                period_ns: 100_000,
-                stall_fault_ns: None,
-                sample_ring: 4096,
-            },
-        );
+        let (mut lp, ends) = crate::control::sim_loop(100_000, 4096, 3);
         let (tx, rx) = mpsc::channel();
         let (rec, rshared) = Recorder::new(ends.samples, rx, ends.shared.clone(), 0.05);
         let h = rec.spawn().unwrap();
@@ -562,17 +550,7 @@ mod tests {
         use crate::chunk_file::tests::TinyDisk;
         use std::sync::atomic::AtomicI64;
         let dir = tempfile::tempdir().unwrap();
-        let plant = SimPlant::new(&SimConfig::default(), 1e-4, 3);
-        let stage = Stage::new(&StageConfig::default(), pas_plant::Plant::facts(&plant), 3);
-        let (mut lp, ends) = ControlLoop::new(
-            Box::new(plant),
-            stage,
-            LoopConfig {
-                period_ns: 100_000,
-                stall_fault_ns: None,
-                sample_ring: 4096,
-            },
-        );
+        let (mut lp, ends) = crate::control::sim_loop(100_000, 4096, 3);
         // A disk with room for about 300 samples.
         let space = Arc::new(AtomicI64::new(150_000));
         let disk = space.clone();
@@ -726,17 +704,7 @@ mod tests {
         Arc<RecorderShared>,
         std::thread::JoinHandle<()>,
     ) {
-        let plant = SimPlant::new(&SimConfig::default(), 1e-4, 3);
-        let stage = Stage::new(&StageConfig::default(), pas_plant::Plant::facts(&plant), 3);
-        let (lp, ends) = ControlLoop::new(
-            Box::new(plant),
-            stage,
-            LoopConfig {
-                period_ns: 100_000,
-                stall_fault_ns: None,
-                sample_ring: ring,
-            },
-        );
+        let (lp, ends) = crate::control::sim_loop(100_000, ring, 3);
         let (tx, rx) = mpsc::channel();
         let (rec, rshared) = Recorder::new(ends.samples, rx, ends.shared.clone(), 0.02);
         let mut sink = sink;
