@@ -584,7 +584,11 @@ impl Client {
             match self.lines.fill(&mut self.stream) {
                 Ok(true) => {}
                 Ok(false) => return Err(ClientError::Closed),
-                Err(e) if is_timeout(&e) => {}
+                // A signal handled while the read waits (Ctrl-C in `pas-cli train`, whose
+                // handler only sets a flag): a read with a timeout is not restarted by the
+                // kernel even under SA_RESTART. Read again; the deadline still holds, and the
+                // caller polls its flag when the call returns.
+                Err(e) if is_timeout(&e) || e.kind() == io::ErrorKind::Interrupted => {}
                 Err(e) if e.kind() == io::ErrorKind::InvalidData => {
                     return Err(ClientError::Protocol(e.to_string()))
                 }
@@ -643,6 +647,23 @@ mod tests {
         assert_eq!(lb.take_line().unwrap(), b"{\"b\":2}");
     }
 
+    /// The greeting of the fake daemons below.
+    fn test_hello() -> String {
+        let hello = Hello {
+            protocol: PROTOCOL_NAME.into(),
+            protocol_version: PROTOCOL_VERSION,
+            daemon_version: "test".into(),
+            axes: vec!["x".into(), "y".into()],
+            workspace: Workspace {
+                min_um: [0.5; 2],
+                max_um: [18.0; 2],
+            },
+            rate_hz: 10_000.0,
+            auth_required: false,
+        };
+        serde_json::to_string(&hello).unwrap()
+    }
+
     /// A fake daemon on loopback: hello, then answers a request with an event and an error,
     /// and a second one with a typed result.
     #[test]
@@ -653,19 +674,7 @@ mod tests {
             let (s, _) = listener.accept().unwrap();
             s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
             let mut w = s.try_clone().unwrap();
-            let hello = Hello {
-                protocol: PROTOCOL_NAME.into(),
-                protocol_version: PROTOCOL_VERSION,
-                daemon_version: "test".into(),
-                axes: vec!["x".into(), "y".into()],
-                workspace: Workspace {
-                    min_um: [0.5; 2],
-                    max_um: [18.0; 2],
-                },
-                rate_hz: 10_000.0,
-                auth_required: false,
-            };
-            writeln!(w, "{}", serde_json::to_string(&hello).unwrap()).unwrap();
+            writeln!(w, "{}", test_hello()).unwrap();
             let mut r = io::BufReader::new(s);
             let mut line = String::new();
             r.read_line(&mut line).unwrap();
@@ -702,6 +711,59 @@ mod tests {
             c.next_event(Duration::from_secs(2)),
             Err(ClientError::Closed) | Ok(None)
         ));
+    }
+
+    /// A signal handled while a call waits for its response (Ctrl-C under a flag handler)
+    /// does not fail the call: the read with a timeout returns EINTR and is read again.
+    #[test]
+    fn a_signal_during_a_call_does_not_fail_it() {
+        // SA_RESTART (as signal-hook sets it) does not restart a read with SO_RCVTIMEO.
+        let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        signal_hook::flag::register(signal_hook::consts::SIGUSR1, flag.clone()).unwrap();
+        let listener = TcpListener::bind("127.0.0.1:0").unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (got_request, request_seen) = std::sync::mpsc::channel();
+        let (may_answer, answer) = std::sync::mpsc::channel::<()>();
+        let server = std::thread::spawn(move || {
+            let (s, _) = listener.accept().unwrap();
+            s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+            let mut w = s.try_clone().unwrap();
+            writeln!(w, "{}", test_hello()).unwrap();
+            let mut r = io::BufReader::new(s);
+            let mut line = String::new();
+            r.read_line(&mut line).unwrap();
+            let v: Value = serde_json::from_str(&line).unwrap();
+            got_request.send(()).unwrap();
+            answer.recv_timeout(Duration::from_secs(10)).unwrap();
+            let id = v["id"].as_i64().unwrap();
+            let resp = Response::ok(id, &ServoResult { servo: true });
+            writeln!(w, "{}", resp.to_line()).unwrap();
+        });
+        let (tid_tx, tid_rx) = std::sync::mpsc::channel();
+        let client = std::thread::spawn(move || {
+            // SAFETY: pthread_self has no preconditions.
+            tid_tx.send(unsafe { libc::pthread_self() }).unwrap();
+            let mut c = Client::connect(addr, &ClientOptions::default()).unwrap();
+            c.servo(true)
+        });
+        let tid = tid_rx.recv_timeout(Duration::from_secs(10)).unwrap();
+        request_seen.recv_timeout(Duration::from_secs(10)).unwrap();
+        // The client is about to block (or blocks) in its read: signal it a few times, so
+        // that at least one signal lands while it waits.
+        for _ in 0..20 {
+            // SAFETY: `tid` is the client thread, alive until it has its response, which the
+            // server sends only after this loop.
+            assert_eq!(unsafe { libc::pthread_kill(tid, libc::SIGUSR1) }, 0);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        may_answer.send(()).unwrap();
+        let result = client.join().unwrap();
+        server.join().unwrap();
+        assert!(
+            flag.load(std::sync::atomic::Ordering::SeqCst),
+            "the signal was handled"
+        );
+        assert_eq!(result.unwrap(), ServoResult { servo: true });
     }
 
     #[test]
