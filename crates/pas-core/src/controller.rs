@@ -69,6 +69,16 @@ impl AxisController {
         self.lffc = lffc;
     }
 
+    /// The PI gains in use.
+    pub fn pi(&self) -> PiConfig {
+        self.pi.config()
+    }
+
+    /// Replaces the PI gains (the integral's duty is kept: no bump).
+    pub fn set_pi(&mut self, pi: PiConfig) {
+        self.pi.set_config(pi);
+    }
+
     /// The last duty written.
     pub fn last_duty(&self) -> f64 {
         self.limiter.last_duty()

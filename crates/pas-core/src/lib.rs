@@ -11,7 +11,9 @@
 //! - [`turning`] — turning-value tracker.
 //! - [`pi`] — PI feedback with anti-windup.
 //! - [`limiter`] — output limiter.
-//! - [`setpoint`] — shaped moves and trajectories.
+//! - [`setpoint`] — move profiles and trajectories.
+//! - [`shaper`] — input shapers (ZV / ZVD / EI) of moves, the servo output's notch, and
+//!   their configuration [`shaper::ShapingConfig`].
 //! - [`controller`] — per-axis controller by mode.
 //! - [`train`] — the training state machine.
 //! - [`weights`] — the weights file.
@@ -33,6 +35,7 @@ pub mod pi;
 pub mod rng;
 pub mod runner;
 pub mod setpoint;
+pub mod shaper;
 pub mod stage;
 pub mod train;
 pub mod turning;

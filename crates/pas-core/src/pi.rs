@@ -124,6 +124,17 @@ impl Pi {
         Pi { cfg, integral: 0.0 }
     }
 
+    /// The gains in use.
+    pub fn config(&self) -> PiConfig {
+        self.cfg
+    }
+
+    /// Replaces the gains. The integral is kept as its duty contribution, so the output does
+    /// not jump beyond the change of `Kp · e`.
+    pub fn set_config(&mut self, cfg: PiConfig) {
+        self.cfg = cfg;
+    }
+
     /// The integral term, duty.
     pub fn integral(&self) -> f64 {
         self.integral

@@ -66,7 +66,7 @@ pub enum Command {
 }
 
 /// What a command is, for the admission rules (also names [`Stage::load_weights`], which
-/// is not a [`Command`] because it carries the compensator).
+/// is not a [`Command`] because it carries the compensator, and [`Stage::apply_tuning`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum CommandKind {
     /// [`Command::Move`].
@@ -93,6 +93,8 @@ pub enum CommandKind {
     Calibrate,
     /// [`Stage::load_weights`].
     LoadWeights,
+    /// [`Stage::apply_tuning`].
+    ApplyTuning,
     /// [`Command::Fault`].
     Fault,
 }

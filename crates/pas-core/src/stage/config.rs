@@ -6,6 +6,7 @@ use crate::lffc::{LffcConfig, LffcError};
 use crate::limiter::{LimiterConfig, LimiterError};
 use crate::pi::{PiConfig, PiError};
 use crate::setpoint::{ProfileConfig, ProfileError};
+use crate::shaper::{ShapingConfig, ShapingError};
 use crate::train::{TrainConfig, TrainConfigError};
 use crate::turning::{TurningConfig, TurningError};
 use crate::types::{Axes, Mode, Workspace, AXES};
@@ -55,6 +56,9 @@ pub struct StageConfig {
     pub limiter: LimiterConfig,
     /// Shaping of moves and trajectories.
     pub profile: ProfileConfig,
+    /// Input shaper, modes, driver lag and notch per axis (replaced per axis at run time by
+    /// [`super::Stage::apply_tuning`]).
+    pub shaping: ShapingConfig,
     /// Turning-value tracker.
     pub turning: TurningConfig,
     /// NN feedforward.
@@ -99,6 +103,7 @@ impl Default for StageConfig {
             pi: [PiConfig::default(); AXES],
             limiter: LimiterConfig::default(),
             profile: ProfileConfig::default(),
+            shaping: ShapingConfig::default(),
             turning: TurningConfig::default(),
             nn: NnConfig::default(),
             train: TrainConfig::default(),
@@ -147,6 +152,9 @@ pub enum ConfigError {
     /// The motion profile is invalid.
     #[error("profile: {0}")]
     Profile(ProfileError),
+    /// The shaping is invalid.
+    #[error("{0}")]
+    Shaping(ShapingError),
     /// The turning-value tracker is invalid.
     #[error("turning: {0}")]
     Turning(TurningError),
@@ -185,6 +193,7 @@ impl StageConfig {
         }
         self.limiter.validate().map_err(ConfigError::Limiter)?;
         self.profile.validate().map_err(ConfigError::Profile)?;
+        self.shaping.validate().map_err(ConfigError::Shaping)?;
         self.turning.validate().map_err(ConfigError::Turning)?;
         self.nn.validate().map_err(ConfigError::Nn)?;
         self.train.validate().map_err(ConfigError::Train)?;

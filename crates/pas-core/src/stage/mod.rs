@@ -9,6 +9,8 @@
 //! - [`activity`] — what the stage is doing: exactly one [`Activity`] (idle, move, track,
 //!   train, calibrate), each a self-contained state machine in its own module;
 //! - [`report`] — faults, events, the per-tick [`Sample`] and the [`StageStatus`];
+//! - [`tuning`] — [`Stage::apply_tuning`]: an axis's PI gains, shaping mode and driver lag
+//!   replaced at run time;
 //! - this module — the tick, the fault latch, the encoder check and the axis control.
 //!
 //! # Facts from the plant
@@ -59,6 +61,7 @@ pub mod activity;
 pub mod command;
 pub mod config;
 pub mod report;
+pub mod tuning;
 
 #[cfg(test)]
 mod tests;
@@ -66,6 +69,7 @@ mod tests;
 use crate::compensator::Compensator;
 use crate::controller::AxisController;
 use crate::lffc::LffcConfig;
+use crate::shaper::Shaper;
 use crate::turning::TurningTracker;
 use crate::types::{Axes, Mode, AXES};
 use std::f64::consts::PI;
@@ -77,6 +81,7 @@ pub use activity::{
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
 pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick};
+pub use tuning::AxisTuning;
 
 use report::Events;
 
@@ -116,6 +121,8 @@ pub struct Stage {
     position_um: Axes<f64>,
     have_position: bool,
     ctrl: Axes<AxisController>,
+    /// The input shaper of each axis's moves (from `cfg.shaping`).
+    shapers: Axes<Shaper>,
     turning: Axes<TurningTracker>,
     comp: Compensator,
     /// Open-loop duty target (servo off) and where a fault ramps to.
@@ -175,6 +182,7 @@ impl Stage {
             position_um: [0.0; AXES],
             have_position: false,
             ctrl: [mk(0), mk(1)],
+            shapers: [0, 1].map(|a| Shaper::new(cfg.shaping.shaper, cfg.shaping.mode[a])),
             turning: [TurningTracker::new(cfg.turning.threshold_um(facts.resolution_um), 0.0);
                 AXES],
             comp,
