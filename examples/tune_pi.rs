@@ -208,7 +208,7 @@ fn ptp_moves(mode: Mode, cfg: &StageConfig, verbose: bool) -> f64 {
             if let Some(StageEvent::Fault(f)) = t.event {
                 panic!("fault {f}");
             }
-            if t.event == Some(StageEvent::MoveSettled) && settled_at.is_none() {
+            if matches!(t.event, Some(StageEvent::MoveSettled { .. })) && settled_at.is_none() {
                 settled_at = Some(k as f64 * DT);
             }
             let p = plant.true_position_um();

@@ -308,6 +308,9 @@ fn session_status_move_record_plot() {
     // The jerk-limited profile of this move takes about 1 s of loop time, and the loop runs
     // no faster than real time (a lower bound on wall time holds on a loaded machine).
     assert!(m["elapsed_s"].as_f64().unwrap() >= 0.5, "{m}");
+    // The daemon's settle time, in loop time, beside the wall-clock elapsed time.
+    let settle_s = m["settle_s"].as_f64().expect("settle_s");
+    assert!(settle_s > 0.0 && settle_s < 5.0, "{m}");
     let pos = m["position_um"].as_array().unwrap();
     assert!((pos[0].as_f64().unwrap() - 10.0).abs() < 0.2, "{m}");
     assert!((pos[1].as_f64().unwrap() - 6.0).abs() < 0.2, "{m}");

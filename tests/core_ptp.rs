@@ -52,7 +52,10 @@ fn moves(mode: Mode) -> (f64, usize) {
         let mut over = [0.0f64; AXES];
         let mut done = false;
         for _ in 0..TICKS_PER_MOVE {
-            done |= step(&mut stage, &mut plant) == Some(StageEvent::MoveSettled);
+            done |= matches!(
+                step(&mut stage, &mut plant),
+                Some(StageEvent::MoveSettled { .. })
+            );
             let p = plant.true_position_um();
             for a in 0..AXES {
                 let beyond = if target > here[a] {

@@ -216,8 +216,11 @@ fn run_move(
         return Ok(());
     };
     report(global, &r, || {
+        let settle = r
+            .settle_s
+            .map_or(String::new(), |s| format!(" (settle {:.1} ms)", s * 1e3));
         format!(
-            "{} at {} µm after {:.3} s",
+            "{} at {} µm after {:.3} s{settle}",
             if r.settled { "settled" } else { "NOT settled" },
             fmt_pair(r.position_um, 3),
             r.elapsed_s

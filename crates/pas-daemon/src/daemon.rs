@@ -105,7 +105,7 @@ pub fn run_until(
     let plant_name = plant.name();
     let facts = plant.facts();
     let mut stage = Stage::new(&stage_config(&cfg, &facts), facts, cfg.seed);
-    let on_target_tolerance_um = stage.on_target_tolerance_um();
+    let on_target_window_um = stage.settle_rule().map(|r| r.window_um);
     if let Some(path) = &cfg.weights {
         let comp = load_weights_file(path, &stage).map_err(ConfigError)?;
         stage
@@ -197,7 +197,7 @@ pub fn run_until(
         bridge: bridge_tx,
         snapshot,
         loop_shared: loop_shared.clone(),
-        on_target_tolerance_um,
+        on_target_window_um,
         loop_window: loop_window.clone(),
         rt: rt_status,
         events: events_tx,

@@ -58,8 +58,8 @@ pub struct ServerState {
     pub snapshot: watch::Receiver<Snapshot>,
     /// Loop counters.
     pub loop_shared: Arc<LoopShared>,
-    /// The stage's on-target window, µm: the default tolerance of a waiting `move`.
-    pub on_target_tolerance_um: f64,
+    /// The stage's settle window per axis, µm: the default tolerance of a waiting `move`.
+    pub on_target_window_um: [f64; 2],
     /// The loop's timing since start and over the recent window, as `status` reports it.
     pub loop_window: Arc<crate::loop_window::LoopWindow>,
     /// Real-time settings obtained.
@@ -414,6 +414,14 @@ async fn wait_event<T>(
     }
 }
 
+/// A move's settle time: the latest of its moved axes' (an axis not moved does not count).
+fn moved_settle_s(target: &[Option<f64>; 2], per_axis: [f64; 2]) -> Option<f64> {
+    (0..2)
+        .filter(|&a| target[a].is_some())
+        .map(|a| per_axis[a])
+        .reduce(f64::max)
+}
+
 /// Runs one parsed, authorised command and builds its result.
 /// `record` is the command as the recording keeps it: the arm that sends the command's own
 /// stage command takes it (so it is recorded with the tick that applied it); the caller
@@ -440,10 +448,10 @@ pub(crate) async fn run_command(
                 .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?;
             armed.accepted(&applied);
             follow.applied(applied.t_s);
-            let tol = p.tolerance_um.unwrap_or(state.on_target_tolerance_um);
+            let tol = |a: usize| p.tolerance_um.unwrap_or(state.on_target_window_um[a]);
             let within = |pos: &[f64; 2]| {
                 (0..2).all(|a| match target[a] {
-                    Some(t) => (pos[a] - t).abs() <= tol,
+                    Some(t) => (pos[a] - t).abs() <= tol(a),
                     None => true,
                 })
             };
@@ -453,9 +461,11 @@ pub(crate) async fn run_command(
             let mut snap = state.snapshot();
             let mut position_um = snap.status.position_um;
             let mut settled = false;
-            // The stage says when the move settled (`move_settled`); if its position is not
-            // within this request's tolerance, the snapshots after it tell when it is.
+            // The stage says when the move settled (`move_settled`, with its settle time by
+            // the stage's rule); if its position is not within this request's tolerance, the
+            // snapshots after it tell when it is.
             let mut settle_seen = false;
+            let mut settle_s = None;
             let fault = |k| {
                 ErrorBody::new(
                     ErrorCode::Fault,
@@ -466,8 +476,9 @@ pub(crate) async fn run_command(
                 tokio::select! {
                     seen = follow.next() => match seen? {
                         Seen::Event(m) => match m.event {
-                            StageEvent::MoveSettled => {
+                            StageEvent::MoveSettled { settle_s: per_axis } => {
                                 settle_seen = true;
+                                settle_s = moved_settle_s(&target, per_axis);
                                 position_um = m.position_um;
                                 settled = within(&m.position_um);
                             }
@@ -505,6 +516,7 @@ pub(crate) async fn run_command(
                 target_um,
                 settled,
                 elapsed_s: start.elapsed().as_secs_f64(),
+                settle_s: if settled { settle_s } else { None },
             }))
         }
         Command::Drive(p) => {

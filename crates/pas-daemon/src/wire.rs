@@ -163,7 +163,11 @@ pub fn command_error(e: &CommandError) -> ErrorBody {
 /// measured position was `position_um`.
 pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event {
     match *event {
-        StageEvent::MoveSettled => Event::MoveSettled(MoveSettled { t_s, position_um }),
+        StageEvent::MoveSettled { settle_s } => Event::MoveSettled(MoveSettled {
+            t_s,
+            position_um,
+            settle_s,
+        }),
         StageEvent::TrackDone {
             max_error_um,
             rms_error_um,
@@ -273,10 +277,14 @@ mod tests {
 
     #[test]
     fn stage_events_become_typed_event_lines() {
-        let e = stage_event(1.25, &StageEvent::MoveSettled, [3.0, 4.0]);
+        let settled = StageEvent::MoveSettled {
+            settle_s: [0.0035, 0.0],
+        };
+        let e = stage_event(1.25, &settled, [3.0, 4.0]);
         assert_eq!(
             serde_json::to_value(&e).unwrap(),
-            serde_json::json!({"event": "move_settled", "t_s": 1.25, "position_um": [3.0, 4.0]})
+            serde_json::json!({"event": "move_settled", "t_s": 1.25, "position_um": [3.0, 4.0],
+                               "settle_s": [0.0035, 0.0]})
         );
         let e = stage_event(
             2.0,

@@ -91,6 +91,9 @@ pub struct MoveSettled {
     pub t_s: f64,
     /// Measured position in the tick the move settled, µm.
     pub position_um: Axes<f64>,
+    /// Per axis, loop time from the tick that applied the move to the tick the position
+    /// entered its settle window and stayed, s (0 for an axis that never left it).
+    pub settle_s: Axes<f64>,
 }
 
 /// `track_done`.

@@ -116,7 +116,8 @@ pub struct StatusResult {
     pub training: bool,
     /// Whether NN weights are trained / loaded.
     pub trained: bool,
-    /// Whether each axis is on target.
+    /// Whether each axis is on target: inside its settle window for its settle time, the
+    /// motion profile done, the servo on (the stage's on-target rule).
     pub on_target: Axes<bool>,
     /// What the stage is doing.
     pub activity: Activity,
@@ -150,6 +151,12 @@ pub struct MoveResult {
     pub settled: bool,
     /// Time from queueing to answering, s.
     pub elapsed_s: f64,
+    /// The daemon's settle time of the move when `settled`: loop time from the tick that
+    /// applied it to the tick the last moved axis entered its settle window and stayed (the
+    /// stage's on-target rule, whatever `tolerance_um` asked), s. `None` without `wait` or
+    /// when it did not settle in time.
+    #[serde(default)]
+    pub settle_s: Option<f64>,
 }
 
 /// Result of a waiting `track` (and, with `t_s`, the body of the `track_done` event).

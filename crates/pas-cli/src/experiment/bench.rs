@@ -102,7 +102,9 @@ impl Bench {
         self.apply(Command::Move {
             target_um: [Some(target_um[0]), Some(target_um[1])],
         })?;
-        if !self.run_until(max_s, |t| matches!(t.event, Some(StageEvent::MoveSettled))) {
+        if !self.run_until(max_s, |t| {
+            matches!(t.event, Some(StageEvent::MoveSettled { .. }))
+        }) {
             bail!("move to {target_um:?} did not settle within {max_s} s");
         }
         Ok(())

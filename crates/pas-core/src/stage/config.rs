@@ -1,6 +1,7 @@
 //! The stage's configuration ([`StageConfig`], [`CalibrateConfig`]) and its typed validation
 //! error ([`ConfigError`]).
 
+use super::settle::SettleConfig;
 use crate::compensator::{NnConfig, NnConfigError};
 use crate::lffc::{LffcConfig, LffcError};
 use crate::limiter::{LimiterConfig, LimiterError};
@@ -88,11 +89,10 @@ pub struct StageConfig {
     pub drive_ramp_duty_per_s: f64,
     /// Blend time of a switch from closed loop to an open-loop feedforward mode, s.
     pub mode_blend_s: f64,
-    /// |target − act| within which an axis is on target, µm. `None` (the default): two
-    /// counts of the plant's position resolution.
-    pub on_target_tolerance_um: Option<f64>,
-    /// How long all axes must stay on target after a move for `MoveSettled`, s.
-    pub settle_hold_s: f64,
+    /// The on-target rule per axis: a settle window around the target and how long the
+    /// position must stay inside it (`status.on_target`, `MoveSettled`, a move's settle
+    /// time; see [`super::settle`]).
+    pub settle: Axes<SettleConfig>,
 }
 
 impl Default for StageConfig {
@@ -115,8 +115,7 @@ impl Default for StageConfig {
             safe_ramp_duty_per_s: 0.5,
             drive_ramp_duty_per_s: 2.0,
             mode_blend_s: 0.02,
-            on_target_tolerance_um: None,
-            settle_hold_s: 0.01,
+            settle: [SettleConfig::default(); AXES],
         }
     }
 }
@@ -210,7 +209,8 @@ impl StageConfig {
             ("calibrate.average_s", c.average_s),
             ("calibrate.reach_tolerance_um", c.reach_tolerance_um),
             ("mode_blend_s", self.mode_blend_s),
-            ("settle_hold_s", self.settle_hold_s),
+            ("settle[0].time_s", self.settle[0].time_s),
+            ("settle[1].time_s", self.settle[1].time_s),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(range(name, at_least_0, v));
@@ -227,8 +227,12 @@ impl StageConfig {
             ("safe_ramp_duty_per_s", self.safe_ramp_duty_per_s),
             ("drive_ramp_duty_per_s", self.drive_ramp_duty_per_s),
             (
-                "on_target_tolerance_um",
-                self.on_target_tolerance_um.unwrap_or(1.0),
+                "settle[0].window_um",
+                self.settle[0].window_um.unwrap_or(1.0),
+            ),
+            (
+                "settle[1].window_um",
+                self.settle[1].window_um.unwrap_or(1.0),
             ),
         ] {
             if !(v.is_finite() && v > 0.0) {

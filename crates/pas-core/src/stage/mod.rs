@@ -11,19 +11,22 @@
 //! - [`report`] — faults, events, the per-tick [`Sample`] and the [`StageStatus`];
 //! - [`tuning`] — [`Stage::apply_tuning`]: an axis's PI gains, shaping mode and driver lag
 //!   replaced at run time;
+//! - [`settle`] — the on-target rule (a window held for a settle time, per axis) and the
+//!   clock that measures a move's settle time;
 //! - this module — the tick, the fault latch, the encoder check and the axis control.
 //!
 //! # Facts from the plant
 //! The plant backend owns its safe duty and its position resolution ([`PlantFacts`]); the
 //! stage takes them at construction. Faults and shutdown ramp to that safe duty; the encoder
-//! jump allowance and the default on-target tolerance are two counts of that resolution.
+//! jump allowance and the default settle window are two counts of that resolution.
 //!
 //! # Tick
 //! 1. Check the measurement: a read failure (`None`), a non-finite value, or a jump faster
 //!    than `encoder_max_speed_um_per_s` (plus two counts for quantization and noise) latches a
 //!    [`FaultKind`].
 //! 2. Update the turning-value trackers with the valid position.
-//! 3. With the servo on and no fault, advance the activity: it sets the reference, the target
+//! 3. With the servo on and no fault, update each axis's settle clock (the position against
+//!    the target), then advance the activity: it sets the reference, the target
 //!    and optionally per-axis modes (training: `pi` / `lffc-nn`; calibration: `pi`).
 //! 4. NN feedforward (both axes, one call) when a mode uses it.
 //! 5. Per axis [`AxisController`]: LFFC + NN + PI, limiter. A mode switch engages the PI
@@ -61,6 +64,7 @@ pub mod activity;
 pub mod command;
 pub mod config;
 pub mod report;
+pub mod settle;
 pub mod tuning;
 
 #[cfg(test)]
@@ -81,6 +85,7 @@ pub use activity::{
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
 pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick};
+pub use settle::{SettleClock, SettleConfig, SettleRule, Settled};
 pub use tuning::AxisTuning;
 
 use report::Events;
@@ -109,7 +114,10 @@ enum AxisMode {
 pub struct Stage {
     cfg: StageConfig,
     facts: PlantFacts,
-    on_target_tolerance_um: f64,
+    /// Per-axis on-target rule and the settle time of the last move.
+    settle: Axes<SettleClock>,
+    /// The tick period of the last tick (the settle clock's half-tick slack).
+    dt_s: f64,
     seed: u64,
     trainings: u64,
     mode: Mode,
@@ -168,9 +176,8 @@ impl Stage {
         Stage {
             cfg: cfg.clone(),
             facts,
-            on_target_tolerance_um: cfg
-                .on_target_tolerance_um
-                .unwrap_or(2.0 * facts.resolution_um),
+            settle: [0, 1].map(|a| SettleClock::new(cfg.settle[a].rule(facts.resolution_um))),
+            dt_s: 0.0,
             seed,
             trainings: 0,
             mode,
@@ -210,10 +217,10 @@ impl Stage {
         self.facts
     }
 
-    /// |target − position| within which an axis is on target, µm (the configured window, or
-    /// two counts of the plant's resolution).
-    pub fn on_target_tolerance_um(&self) -> f64 {
-        self.on_target_tolerance_um
+    /// The on-target rule per axis (the configured window, or two counts of the plant's
+    /// resolution, held for the settle time).
+    pub fn settle_rule(&self) -> Axes<SettleRule> {
+        [self.settle[0].rule(), self.settle[1].rule()]
     }
 
     /// The compensator in use.
@@ -310,6 +317,15 @@ impl Stage {
             _ => self.reference_um,
         };
         self.activity = activity;
+        self.restart_settle();
+    }
+
+    /// The next tick is the applying tick of a new target: on target again only after the
+    /// settle time inside the window.
+    fn restart_settle(&mut self) {
+        for c in self.settle.iter_mut() {
+            c.restart();
+        }
     }
 
     fn lffc(&self) -> Axes<LffcConfig> {
@@ -325,6 +341,7 @@ impl Stage {
             self.reference_um = self.position_um;
         }
         self.target_um = self.reference_um;
+        self.restart_settle();
         // The next tick sees a switch from Hold and engages bumplessly.
         self.prev_mode = [AxisMode::Hold; AXES];
     }
@@ -349,6 +366,9 @@ impl Stage {
                 self.reference_um[axis] =
                     self.position_um[axis].clamp(ws.min_um[axis], ws.max_um[axis]);
             }
+        }
+        if self.target_um != self.reference_um {
+            self.restart_settle();
         }
         self.target_um = self.reference_um;
     }
@@ -398,7 +418,7 @@ impl Stage {
         let duty = [self.ctrl[0].last_duty(), self.ctrl[1].last_duty()];
         let mut ctx = activity::Ctx {
             cfg: &self.cfg,
-            on_target_tolerance_um: self.on_target_tolerance_um,
+            settle: self.settle,
             dt_s,
             position_um: self.position_um,
             reference_um: self.reference_um,
@@ -432,8 +452,7 @@ impl Stage {
             *o = self.servo
                 && self.fault.is_none()
                 && self.have_position
-                && (self.target_um[axis] - self.position_um[axis]).abs()
-                    <= self.on_target_tolerance_um
+                && self.settle[axis].on_target(self.dt_s)
                 && self.activity.at_rest(axis);
         }
         on
@@ -460,7 +479,13 @@ impl Stage {
             turning_n[axis] = self.turning[axis].current_n(&ws, axis);
         }
 
+        self.dt_s = dt_s;
         let closed = self.servo && self.fault.is_none();
+        if closed {
+            for axis in 0..AXES {
+                self.settle[axis].update(self.target_um[axis], self.position_um[axis], dt_s);
+            }
+        }
         let modes = if closed {
             self.advance_activity(dt_s, turning_n)
         } else {

@@ -50,8 +50,13 @@ impl std::fmt::Display for FaultKind {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 #[serde(rename_all = "snake_case")]
 pub enum StageEvent {
-    /// All axes of the last `Move` are on target (for `settle_hold_s`).
-    MoveSettled,
+    /// All axes of the last `Move` are on target: inside their settle window for their
+    /// settle time (see [`super::settle`]).
+    MoveSettled {
+        /// Per axis, from the tick that applied the move to the tick the position entered
+        /// the window and stayed, s of loop time.
+        settle_s: Axes<f64>,
+    },
     /// A trajectory finished (errors over its measured window).
     TrackDone {
         /// Max |ref − act| per axis, µm.
@@ -144,7 +149,8 @@ pub struct StageStatus {
     pub servo: bool,
     /// Latched fault.
     pub fault: Option<FaultKind>,
-    /// Servo on, motion finished and |target − act| within tolerance, per axis.
+    /// Per axis: servo on, motion finished and the position inside the settle window for
+    /// the settle time (see [`super::settle`]).
     pub on_target: Axes<bool>,
     /// The NN compensator is trained.
     pub trained: bool,

@@ -155,7 +155,11 @@ fn move_reaches_target_and_settles_in_every_pi_mode() {
         assert!(s.status().servo);
         let mut ev = Vec::new();
         run(&mut s, &mut p, 20_000, &mut ev);
-        assert!(ev.contains(&StageEvent::MoveSettled), "{mode}: {ev:?}");
+        assert!(
+            ev.iter()
+                .any(|e| matches!(e, StageEvent::MoveSettled { .. })),
+            "{mode}: {ev:?}"
+        );
         let st = s.status();
         assert!((st.position_um[0] - 10.0).abs() < 0.05, "{mode} {st:?}");
         assert!((st.position_um[1] - 5.0).abs() < 0.05, "{mode} {st:?}");
@@ -800,5 +804,63 @@ fn the_plants_facts_set_the_allowances_and_the_safe_duty() {
         assert!((st.position_um[a] - st.target_um[a]).abs() < 2.0, "{st:?}");
     }
     assert_eq!(st.on_target, [true, true]);
-    assert_eq!(s.on_target_tolerance_um, 2.0);
+    assert_eq!(s.settle_rule()[0].window_um, 2.0);
+}
+
+/// Ticks until `status.on_target` is true on both axes (bounded by `max`).
+fn ticks_until_on_target(s: &mut Stage, p: &mut TestPlant, max: usize) -> Option<usize> {
+    for n in 0..max {
+        if s.status().on_target == [true, true] {
+            return Some(n);
+        }
+        run(s, p, 1, &mut Vec::new());
+    }
+    None
+}
+
+#[test]
+fn on_target_is_the_window_held_for_the_settle_time() {
+    let (mut s, mut p) = servoed();
+    s.apply(Command::Move {
+        target_um: [Some(10.0), Some(5.0)],
+    })
+    .unwrap();
+    assert!(ticks_until_on_target(&mut s, &mut p, 40_000).is_some());
+    let hold_ticks = (s.config().settle[0].time_s / DT).round() as usize;
+    // A move to where the stage is: in the window from the applying tick, but on target (and
+    // settled) only after the settle time.
+    let here = s.status().target_um;
+    s.apply(Command::Move {
+        target_um: [Some(here[0]), Some(here[1])],
+    })
+    .unwrap();
+    assert_eq!(
+        s.status().on_target,
+        [false, false],
+        "a new move restarts it"
+    );
+    let mut ev = Vec::new();
+    let mut on_at = None;
+    for n in 0..2 * hold_ticks {
+        run(&mut s, &mut p, 1, &mut ev);
+        if on_at.is_none() && s.status().on_target == [true, true] {
+            on_at = Some(n);
+        }
+    }
+    // The applying tick is tick 0; the settle time has passed in tick `hold_ticks`.
+    assert_eq!(on_at, Some(hold_ticks));
+    assert!(
+        ev.contains(&StageEvent::MoveSettled {
+            settle_s: [0.0, 0.0]
+        }),
+        "{ev:?}"
+    );
+    // One tick outside X's window (a disturbance the encoder sees) restarts X's settle time
+    // and leaves Y on target.
+    p.position_um[0] += 3.0 * s.settle_rule()[0].window_um;
+    run(&mut s, &mut p, 1, &mut Vec::new());
+    assert_eq!(s.status().on_target, [false, true]);
+    p.position_um[0] = s.status().target_um[0];
+    let back = ticks_until_on_target(&mut s, &mut p, 20_000).expect("on target again");
+    assert!(back >= hold_ticks, "{back} < {hold_ticks}");
 }

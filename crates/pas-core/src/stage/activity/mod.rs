@@ -93,8 +93,9 @@ impl std::fmt::Display for ActivityKind {
 pub struct Ctx<'a> {
     /// The stage configuration.
     pub cfg: &'a StageConfig,
-    /// |target − act| within which an axis is on target, µm.
-    pub on_target_tolerance_um: f64,
+    /// The settle clock per axis, updated this tick with the position and the previous
+    /// tick's target (the on-target rule; a move's settle time).
+    pub settle: Axes<super::settle::SettleClock>,
     /// Tick period, s.
     pub dt_s: f64,
     /// Position measured this tick, µm.

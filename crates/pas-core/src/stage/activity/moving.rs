@@ -1,5 +1,8 @@
 //! The move activity: a shaped, rest-to-rest move of both axes to a target, ending with
-//! `MoveSettled` once every axis has stayed on target for `settle_hold_s`.
+//! `MoveSettled` once every axis's profile is done and its position has stayed inside its
+//! settle window for its settle time (the stage's [`crate::stage::settle`] rule, the same
+//! that `status.on_target` reports). The event carries each axis's settle time: from the
+//! tick that applied the move to the tick the position entered the window and stayed.
 //!
 //! A `Move` during a move re-plans from the current reference (the profile is rest-to-rest;
 //! the velocity jumps to 0 there).
@@ -15,7 +18,6 @@ pub struct MoveActivity {
     profiles: Axes<MovePlan>,
     target_um: Axes<f64>,
     t_s: f64,
-    settled_s: f64,
 }
 
 impl MoveActivity {
@@ -36,7 +38,6 @@ impl MoveActivity {
             profiles,
             target_um: target,
             t_s: 0.0,
-            settled_s: 0.0,
         }
     }
 
@@ -61,16 +62,16 @@ impl MoveActivity {
         }
         let mut step = Step::follow(reference, self.target_um);
         if done {
-            let on_target = (0..AXES).all(|a| {
-                (self.target_um[a] - ctx.position_um[a]).abs() <= ctx.on_target_tolerance_um
-            });
-            if on_target {
-                self.settled_s += ctx.dt_s;
-            } else {
-                self.settled_s = 0.0;
+            let mut settle_s = [0.0; AXES];
+            let mut settled = true;
+            for axis in 0..AXES {
+                match ctx.settle[axis].settled(ctx.dt_s) {
+                    Some(s) => settle_s[axis] = s.s,
+                    None => settled = false,
+                }
             }
-            if self.settled_s >= ctx.cfg.settle_hold_s {
-                step.end = Some(StageEvent::MoveSettled);
+            if settled {
+                step.end = Some(StageEvent::MoveSettled { settle_s });
             }
         }
         step
@@ -81,6 +82,7 @@ impl MoveActivity {
 mod tests {
     use super::*;
     use crate::stage::activity::testkit::{TestPlant, DT};
+    use crate::stage::{SettleClock, SettleRule};
 
     #[test]
     fn the_reference_follows_the_profile_and_the_move_ends_settled() {
@@ -88,9 +90,18 @@ mod tests {
         let cfg = plant.cfg.clone();
         let mut m = MoveActivity::new([5.0, 5.0], [Some(12.0), None], &cfg.profile);
         assert_eq!(m.target_um(), [12.0, 5.0]);
+        // As the stage does when it starts the move.
+        plant.target_um = m.target_um();
+        let window_um = plant.settle[0].rule().window_um;
         let mut end = None;
         let mut last = 5.0;
-        for tick in 0..20_000 {
+        // The tick after which X was last outside its window (as the clock sees it: the
+        // position before the tick's step).
+        let mut last_outside = None;
+        for tick in 0..20_000u64 {
+            if (12.0 - plant.position_um[0]).abs() > window_um {
+                last_outside = Some(tick);
+            }
             let step = plant.advance(|ctx| m.advance(ctx));
             assert_eq!(step.target_um, [12.0, 5.0]);
             assert_eq!(step.modes, None);
@@ -106,11 +117,54 @@ mod tests {
             }
         }
         let (tick, ev) = end.expect("the move ended");
-        assert_eq!(ev, Some(StageEvent::MoveSettled));
+        let Some(StageEvent::MoveSettled { settle_s }) = ev else {
+            panic!("{ev:?}");
+        };
         assert!(m.at_rest(0) && m.at_rest(1));
-        // Not before the profile's end plus the hold time.
-        let min_ticks = ((m.profiles[0].duration_s() + cfg.settle_hold_s) / DT) as usize;
-        assert!(tick + 2 >= min_ticks, "{tick} < {min_ticks}");
+        // The settle time is the entry into the window that stayed, counted from the
+        // applying tick (tick 0); Y never left its window.
+        let entry = last_outside.expect("X started outside") + 1;
+        assert!(
+            (settle_s[0] - entry as f64 * DT).abs() < 1e-9,
+            "{settle_s:?} {entry}"
+        );
+        assert_eq!(settle_s[1], 0.0);
+        // Not before the profile's end, nor before the settle time after the entry.
+        let hold_ticks = (cfg.settle[0].time_s / DT).round() as u64;
+        let profile_ticks = (m.profiles[0].duration_s() / DT) as u64;
+        assert!(
+            tick >= entry + hold_ticks,
+            "{tick} < {entry} + {hold_ticks}"
+        );
+        assert!(tick + 1 >= profile_ticks, "{tick} < {profile_ticks}");
+    }
+
+    #[test]
+    fn a_move_settles_by_each_axis_rule() {
+        // Y's window is wide and held for no time: its settle time is where it first came
+        // within 1 µm, long before X's.
+        let mut plant = TestPlant::at([5.0, 5.0]);
+        plant.settle[1] = SettleClock::new(SettleRule {
+            window_um: 1.0,
+            time_s: 0.0,
+        });
+        let cfg = plant.cfg.clone();
+        let mut m = MoveActivity::new([5.0, 5.0], [Some(12.0), Some(12.0)], &cfg.profile);
+        plant.target_um = m.target_um();
+        let mut first_within_1um = None;
+        for tick in 0..20_000u64 {
+            if first_within_1um.is_none() && (12.0 - plant.position_um[1]).abs() <= 1.0 {
+                first_within_1um = Some(tick);
+            }
+            let step = plant.advance(|ctx| m.advance(ctx));
+            if let Some(StageEvent::MoveSettled { settle_s }) = step.end {
+                let y = first_within_1um.expect("Y came within 1 µm") as f64 * DT;
+                assert!((settle_s[1] - y).abs() < 1e-9, "{settle_s:?} vs {y}");
+                assert!(settle_s[0] > settle_s[1] + 0.01, "{settle_s:?}");
+                return;
+            }
+        }
+        panic!("the move did not settle");
     }
 
     #[test]

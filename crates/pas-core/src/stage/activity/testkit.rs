@@ -4,7 +4,7 @@
 
 use super::{Ctx, Step};
 use crate::compensator::Compensator;
-use crate::stage::StageConfig;
+use crate::stage::{SettleClock, StageConfig};
 use crate::types::{Axes, AXES};
 
 /// Tick period of the tests, s.
@@ -23,12 +23,16 @@ pub struct TestPlant {
     pub comp: Compensator,
     /// Largest position per axis (a stroke that ends early).
     pub limit_um: Axes<f64>,
+    /// The settle clocks, updated as the stage does (before the activity, against the
+    /// previous tick's target).
+    pub settle: Axes<SettleClock>,
 }
 
 impl TestPlant {
     /// At rest at `position_um`, reference there.
     pub fn at(position_um: Axes<f64>) -> TestPlant {
         let cfg = StageConfig::default();
+        let settle = [0, 1].map(|a| SettleClock::new(cfg.settle[a].rule(RESOLUTION_UM)));
         let comp = Compensator::new(&cfg.nn, 1);
         let mut p = TestPlant {
             cfg,
@@ -38,6 +42,7 @@ impl TestPlant {
             duty: [0.0; AXES],
             comp,
             limit_um: [f64::INFINITY; AXES],
+            settle,
         };
         p.update_duty();
         p
@@ -52,9 +57,12 @@ impl TestPlant {
     /// One tick: builds the context, runs `f` (the activity's `advance`), then lets the plant
     /// follow the reference it returned.
     pub fn advance(&mut self, f: impl FnOnce(&mut Ctx) -> Step) -> Step {
+        for a in 0..AXES {
+            self.settle[a].update(self.target_um[a], self.position_um[a], DT);
+        }
         let mut ctx = Ctx {
             cfg: &self.cfg,
-            on_target_tolerance_um: 2.0 * RESOLUTION_UM,
+            settle: self.settle,
             dt_s: DT,
             position_um: self.position_um,
             reference_um: self.reference_um,
