@@ -1,8 +1,10 @@
 //! End-to-end tests of `pas-cli` against the real `pas-daemon` binary (simulated stage) on
 //! loopback ports.
 //!
-//! - `usage_errors_exit_2` — unknown subcommand, non-numeric and non-finite positions, duty
-//!   outside [0, 1]: exit 2, one line on stderr, no daemon needed.
+//! - `usage_errors_exit_2` — exit 2, nothing on stdout, no daemon needed: what the CLI
+//!   checks (non-finite positions, duty outside [0, 1], a negative time) in one line on
+//!   stderr; what the argument parser refuses (an unknown or misspelt command, a missing
+//!   argument, an invalid value) in its whole message, naming what is wrong.
 //! - `no_daemon_exits_3` — nobody listening: exit 3, one line.
 //! - `session_status_move_record_plot` — `status --json` fields, `move --wait`, an
 //!   out-of-range move (exit 1, one line), a wait that times out (exit 1), a recording made during a move, `plot` of it to
@@ -155,18 +157,38 @@ const SHORT: Duration = Duration::from_secs(20);
 
 #[test]
 fn usage_errors_exit_2() {
+    // What the CLI itself checks: one line.
     for args in [
-        &["frobnicate"][..],
-        &["move", "abc", "5"],
-        &["move", "NaN", "5"],
+        &["move", "NaN", "5"][..],
         &["move", "--axis", "x", "1", "2"],
         &["drive", "1.5", "0.5"],
-        &["mode", "pid"],
         &["track", "circle", "--radius-um", "-1", "--freq-hz", "2"],
+        &["train", "--seconds", "-5"],
     ] {
         let out = cli(Some("127.0.0.1:9"), args, SHORT);
         out.assert_one_line_error(2);
         assert!(out.stdout.is_empty(), "{args:?}: {}", out.stdout);
+    }
+    // What the argument parser refuses: its whole message, which names what is wrong (the
+    // missing argument, the valid values, the command meant) and points to `--help`.
+    for (args, names) in [
+        (&["frobnicate"][..], "frobnicate"),
+        (&["moev", "1", "2"], "'move'"),
+        (&["move", "abc", "5"], "abc"),
+        (&["mode", "pid"], "pi-lffc"),
+        (&["servo"], "<STATE>"),
+        (&["plot", "rec.mcap"], "--out"),
+    ] {
+        let out = cli(Some("127.0.0.1:9"), args, SHORT);
+        assert_eq!(out.code, 2, "{args:?}: {}", out.stderr);
+        assert!(out.stdout.is_empty(), "{args:?}: {}", out.stdout);
+        assert!(
+            out.stderr.starts_with("error: "),
+            "{args:?}: {}",
+            out.stderr
+        );
+        assert!(out.stderr.contains(names), "{args:?}: {}", out.stderr);
+        assert!(out.stderr.contains("--help"), "{args:?}: {}", out.stderr);
     }
 }
 

@@ -223,7 +223,12 @@ pub enum RawTrack {
 #[derive(Debug, Args)]
 pub struct RawTrain {
     /// Training time budget, s of plant time (the paper stops after about 60 s).
-    #[arg(long, default_value_t = 60.0, value_name = "S")]
+    #[arg(
+        long,
+        default_value_t = 60.0,
+        value_name = "S",
+        allow_negative_numbers = true
+    )]
     pub seconds: f64,
     /// Axes to train.
     #[arg(long, value_enum, default_value_t = AxisSel::Both)]

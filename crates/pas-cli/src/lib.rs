@@ -60,18 +60,13 @@ where
     let cli = match args::Cli::try_parse_from(args) {
         Ok(cli) => cli,
         Err(e) => {
-            use clap::error::ErrorKind;
-            // Help and version go to stdout as clap renders them (exit 0); usage errors are
-            // reduced to one line on stderr (exit 2), like every other error of the CLI.
-            if matches!(
-                e.kind(),
-                ErrorKind::DisplayHelp
-                    | ErrorKind::DisplayVersion
-                    | ErrorKind::DisplayHelpOnMissingArgumentOrSubcommand
-            ) {
-                let _ = e.print();
+            // Help and version go to stdout (exit 0); a usage error goes to stderr whole, as
+            // clap renders it: the missing argument's name, the valid values, a suggestion
+            // for a misspelt command, the usage line (exit 2).
+            if e.use_stderr() {
+                eprint!("{}", usage_text(&e));
             } else {
-                eprintln!("pas-cli: usage: {} (see --help)", clap_first_line(&e));
+                let _ = e.print();
             }
             return e.exit_code();
         }
@@ -130,13 +125,42 @@ fn execute(global: &action::Global, action: action::Action) -> Result<(), CliErr
     }
 }
 
-/// The first meaningful line of a clap error, without clap's `error: ` prefix.
-fn clap_first_line(e: &clap::Error) -> String {
-    let rendered = e.render().to_string();
-    let line = rendered
-        .lines()
-        .map(str::trim)
-        .find(|l| !l.is_empty())
-        .unwrap_or("invalid arguments");
-    line.strip_prefix("error: ").unwrap_or(line).to_string()
+/// A usage error as the CLI prints it: clap's whole message, plain text.
+fn usage_text(e: &clap::Error) -> String {
+    e.render().to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser;
+
+    /// What the CLI prints for a usage error: clap's whole message.
+    fn usage_error(args: &[&str]) -> String {
+        let e = super::args::Cli::try_parse_from(
+            std::iter::once("pas-cli").chain(args.iter().copied()),
+        )
+        .expect_err("a usage error");
+        assert_eq!(e.exit_code(), super::error::EXIT_USAGE, "{args:?}");
+        super::usage_text(&e)
+    }
+
+    #[test]
+    fn usage_errors_name_the_argument_the_values_and_a_suggestion() {
+        let servo = usage_error(&["servo"]);
+        assert!(servo.contains("<STATE>"), "{servo}");
+        assert!(servo.contains("Usage: pas-cli servo"), "{servo}");
+        let mode = usage_error(&["mode", "pid"]);
+        assert!(mode.contains("pi-lffc") && mode.contains("pi-nn"), "{mode}");
+        let axis = usage_error(&["train", "--axis", "z"]);
+        assert!(axis.contains("both"), "{axis}");
+        let typo = usage_error(&["moev"]);
+        assert!(typo.contains("'move'"), "{typo}");
+        // A negative number is a value, which the CLI then checks (not an unknown option).
+        let negative = super::args::Cli::try_parse_from(["pas-cli", "train", "--seconds", "-5"])
+            .map(|cli| super::action::validate(cli).map(|_| ()));
+        match negative {
+            Ok(Err(e)) => assert!(e.to_string().contains("--seconds must be > 0"), "{e}"),
+            other => panic!("{other:?}"),
+        }
+    }
 }
