@@ -95,6 +95,14 @@ impl Bench {
         Ok(b)
     }
 
+    /// Uses `comp` as the stage's compensator (a trained one from another bench).
+    pub fn load_weights(&mut self, comp: pas_core::compensator::Compensator) -> Result<()> {
+        self.lp
+            .stage_mut()
+            .load_weights(comp)
+            .map_err(|e| anyhow!("stage refused the weights: {e:?}"))
+    }
+
     /// Switches the servo on (in the current mode), moves and waits for `MoveSettled` (at
     /// most `max_s`).
     pub fn move_to(&mut self, target_um: Axes<f64>, max_s: f64) -> Result<()> {

@@ -11,6 +11,7 @@
 //! | [`train`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
 //! | [`ptp`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
 //! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc` and `pi-nn` |
+//! | [`steps`](mod@steps) | — | steps of 1, 5, 10 and 15 µm up and down across the workspace in `pi`, `pi-lffc` and `pi-nn`, shaping off and on: settle time, overshoot, duty |
 //!
 //! Choices where the paper is vague: the open-loop "PTP moves" of Figs. 4–5 ramp the duty at
 //! [`OPEN_LOOP_RAMP_DUTY_PER_S`] (slow enough that the mode and the driver filter play no part;
@@ -19,11 +20,13 @@
 //! choice), used on the same simulated stage right after its training.
 //!
 //! Layout: [`bench`](mod@bench) (the simulated stage behind pas-core's closed-loop runner), [`runs`] (one
-//! function per experiment), [`report`] (figures and `results.md`).
+//! function per experiment), [`steps`](mod@steps) (the step-response experiment, its table
+//! and figure), [`report`] (figures and `results.md`).
 
 pub mod bench;
 pub mod report;
 pub mod runs;
+pub mod steps;
 
 pub use bench::Bench;
 pub use report::{results_markdown, write_figures};
@@ -72,6 +75,10 @@ pub struct Results {
     pub ptp: Vec<PtpRun>,
     /// Figs. 11–12.
     pub circle: Vec<CircleRun>,
+    /// The step responses.
+    pub steps: Vec<steps::StepRun>,
+    /// Training time of the NN the step responses use in `pi-nn`, s.
+    pub steps_trained_s: f64,
     /// Length of one encoder count of the bench's plant, µm (its
     /// [`PlantFacts::resolution_um`](pas_core::stage::PlantFacts::resolution_um)).
     pub resolution_um: f64,
@@ -103,6 +110,8 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
     // Figs. 11–12 as in examples/train_study.rs: every run from a fresh, calibrated stage;
     // pi-nn right after its training (two NNs), after the paper's 60 s and after `train_s`.
     let mut circles = Vec::new();
+    // The step responses' NN: trained for the paper's 60 s when the budget allows.
+    let mut steps_nn = (two.bench.stage().compensator().clone(), two.elapsed_s);
     for mode in [Mode::Pi, Mode::PiLffc] {
         let mut b = Bench::calibrated(&cfg, seed)?;
         circles.push(circle(&mut b, &cfg, mode).with_context(|| format!("Figs. 11–12, {mode}"))?);
@@ -114,6 +123,7 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
             circle(&mut short.bench, &cfg, Mode::PiNn).context("Figs. 11–12, pi-nn 60 s")?;
         c.trained_s = Some(short.elapsed_s);
         circles.push(c);
+        steps_nn = (short.bench.stage().compensator().clone(), short.elapsed_s);
     }
     let mut bench = two.bench;
     let mut c = circle(&mut bench, &cfg, Mode::PiNn).context("Figs. 11–12, pi-nn")?;
@@ -127,12 +137,15 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
         ptp_runs.push(ptp(&mut bench, mode).with_context(|| format!("Figs. 9–10, {mode}"))?);
     }
     progress("Figs. 9–10: PTP responses done");
+    let step_runs = steps::run(&cfg, seed, &steps_nn.0, &mut progress).context("steps")?;
     Ok(Results {
         fig4,
         fig5,
         train: summaries,
         ptp: ptp_runs,
         circle: circles,
+        steps: step_runs,
+        steps_trained_s: steps_nn.1,
         resolution_um: bench.resolution_um(),
         train_s,
         seed,
@@ -195,12 +208,33 @@ mod tests {
                 lffc.rms_error_um
             );
         }
+        // The step responses: every mode with shaping off and on, every step in the table.
+        assert_eq!(r.steps.len(), 2 * 3, "{:?}", r.steps.len());
+        for run in &r.steps {
+            assert_eq!(
+                run.steps.len(),
+                2 * steps::plan(&StageConfig::default()).len()
+            );
+        }
+        assert_eq!(r.steps_trained_s.round(), 10.0);
         let md = std::fs::read_to_string(dir.path().join("results.md")).unwrap();
         // The encoder count is the plant's: the report quotes it and judges by it.
         let count_um = pas_plant::sim::SimConfig::default().x.encoder.resolution_um;
         assert_eq!(r.resolution_um, count_um);
         assert!(md.contains(&format!("({count_um} µm counts)")), "{md}");
-        for section in ["Fig. 4", "Fig. 5", "Fig. 7", "Figs. 9–10", "Figs. 11–12"] {
+        let step_rows = md
+            .lines()
+            .filter(|l| l.contains(" | off | ") || l.contains(" | zvd | "))
+            .count();
+        assert_eq!(step_rows, 2 * 3 * steps::STEP_SIZES_UM.len(), "{md}");
+        for section in [
+            "Fig. 4",
+            "Fig. 5",
+            "Fig. 7",
+            "Figs. 9–10",
+            "Figs. 11–12",
+            "Step responses",
+        ] {
             assert!(md.contains(&format!("## {section}")), "{section}");
         }
         for f in [
@@ -211,6 +245,8 @@ mod tests {
             "fig10_ptp_y.png",
             "fig11_circle_x.png",
             "fig12_circle_y.png",
+            steps::FIGURE_FILE,
+            steps::ERROR_FIGURE_FILE,
         ] {
             assert!(md.contains(f), "{f} not linked");
             assert!(dir.path().join("figures").join(f).is_file(), "{f}");

@@ -172,6 +172,8 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
             ),
         )?;
     }
+    draw(steps::FIGURE_FILE, steps::figure(&r.steps, false))?;
+    draw(steps::ERROR_FIGURE_FILE, steps::figure(&r.steps, true))?;
     Ok(names)
 }
 
@@ -412,7 +414,13 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
     }
     let _ = writeln!(
         s,
-        "\n![Fig. 11]({figures_rel}/fig11_circle_x.png)\n![Fig. 12]({figures_rel}/fig12_circle_y.png)"
+        "\n![Fig. 11]({figures_rel}/fig11_circle_x.png)\n![Fig. 12]({figures_rel}/fig12_circle_y.png)\n"
     );
+    s.push_str(&steps::markdown(
+        &r.steps,
+        r.resolution_um,
+        r.steps_trained_s,
+        figures_rel,
+    ));
     s
 }

@@ -1,0 +1,548 @@
+//! The step-response experiment: steps of [`STEP_SIZES_UM`] up and down, low, in the middle
+//! and high in the workspace, both axes at once, in `pi`, `pi-lffc` and `pi-nn`, with the
+//! moves' input shaping off and on ([`pas_core::shaper::ShapingConfig`]); per step the settle
+//! time by the stage's on-target rule (two counts held 10 ms by default) measured from the
+//! recorded encoder positions, the overshoot on the simulator's true position and on a 1 ms
+//! mean of the encoder, and the duty's range. This module owns the runs ([`steps`]), their
+//! summary table and their figure ([`markdown`], [`figure`]).
+//!
+//! Each timed step starts from rest: the stage first moves to the step's start (untimed) and
+//! rests [`REST_S`]; the step up is then timed, and the step down back to the start follows
+//! it. A step is observed until the stage reports `MoveSettled` (at most [`STEP_MAX_S`]) and
+//! [`AFTER_SETTLED_S`] beyond, so that a position leaving the window again after the stage
+//! called it settled counts against the settle time. The settle time is the loop time from
+//! the tick that applied the move to the tick after the last encoder sample outside the
+//! window — the stage's own rule applied to the recording. At the `MoveSettled`, that figure
+//! must equal the `settle_s` the stage reported (a run stops with an error otherwise); the
+//! table gives the later one when the position left the window again afterwards.
+
+use super::bench::Bench;
+use super::RATE_HZ;
+use crate::figure::{Figure, Panel, Series};
+use anyhow::{bail, Result};
+use pas_core::compensator::Compensator;
+use pas_core::shaper::ShaperKind;
+use pas_core::stage::{Command, StageConfig, StageEvent};
+use pas_core::{Axes, Mode};
+use std::fmt::Write as _;
+
+/// Step sizes, µm.
+pub const STEP_SIZES_UM: [f64; 4] = [1.0, 5.0, 10.0, 15.0];
+
+/// Distance of the low and high steps from the workspace's edges, µm.
+const EDGE_MARGIN_UM: f64 = 1.5;
+
+/// Rest at the start of a step before it is commanded, s.
+pub const REST_S: f64 = 0.05;
+
+/// Longest a step is observed for `MoveSettled`, s (the default profile of the move takes
+/// about 1.1 s for 15 µm).
+pub const STEP_MAX_S: f64 = 3.0;
+
+/// Observation after `MoveSettled`, s.
+pub const AFTER_SETTLED_S: f64 = 0.02;
+
+/// The encoder mean over which the overshoot of the goal is judged, ticks (1 ms).
+const MEAN_TICKS: usize = 10;
+
+/// The step drawn in the figure: 10 µm in the middle of the workspace.
+const FIGURE_SIZE_UM: f64 = 10.0;
+
+/// The shaping settings compared.
+pub const SHAPERS: [ShaperKind; 2] = [ShaperKind::Off, ShaperKind::Zvd];
+
+/// One axis of one timed step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisStep {
+    /// Settle time from the recorded encoder positions, s (`None`: not settled within
+    /// [`STEP_MAX_S`]).
+    pub settle_s: Option<f64>,
+    /// The settle time the stage reported in its `MoveSettled`, s.
+    pub stage_settle_s: Option<f64>,
+    /// Largest excursion of the true position beyond the target in the direction of the
+    /// step, µm (0 if none).
+    pub overshoot_true_um: f64,
+    /// The same on a 1 ms running mean of the encoder, µm.
+    pub overshoot_mean_um: f64,
+    /// Smallest and largest duty written during the step.
+    pub duty_range: (f64, f64),
+}
+
+/// One timed step of both axes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step {
+    /// Size, µm.
+    pub size_um: f64,
+    /// Up (towards larger positions) or down.
+    pub up: bool,
+    /// Start and target per axis, µm.
+    pub from_um: Axes<f64>,
+    /// Target per axis, µm.
+    pub to_um: Axes<f64>,
+    /// Per axis.
+    pub axis: Axes<AxisStep>,
+}
+
+/// The steps of one mode with one shaping.
+#[derive(Debug, Clone)]
+pub struct StepRun {
+    /// Controller mode.
+    pub mode: Mode,
+    /// Input shaper of the moves.
+    pub shaper: ShaperKind,
+    /// Every timed step.
+    pub steps: Vec<Step>,
+    /// X of the figure's step up and step down: (t s from the command, reference, true
+    /// position) per tick.
+    pub trace: [Vec<(f64, f64, f64)>; 2],
+    /// X's target of the figure's step up and step down, µm.
+    pub trace_target_um: [f64; 2],
+}
+
+/// The step plan: per size, starts low, in the middle and high (both axes alike).
+pub fn plan(cfg: &StageConfig) -> Vec<(f64, Axes<f64>)> {
+    let ws = cfg.workspace;
+    let mut out = Vec::new();
+    for size in STEP_SIZES_UM {
+        let lo = [0, 1].map(|a| ws.min_um[a] + EDGE_MARGIN_UM);
+        let hi = [0, 1].map(|a| ws.max_um[a] - EDGE_MARGIN_UM - size);
+        let mid = [0, 1].map(|a| 0.5 * (ws.min_um[a] + ws.max_um[a]) - 0.5 * size);
+        for start in [lo, mid, hi] {
+            out.push((size, [0, 1].map(|a| start[a].max(ws.min_um[a]))));
+        }
+    }
+    out
+}
+
+/// The stage configuration of a run with `shaper`.
+pub fn config_with(cfg: &StageConfig, shaper: ShaperKind) -> StageConfig {
+    let mut c = cfg.clone();
+    c.shaping.shaper = shaper;
+    c
+}
+
+/// Moves to `target_um` and observes the step; `trace` gets X's (t, reference, true
+/// position) per tick when given.
+fn timed_step(
+    b: &mut Bench,
+    from_um: Axes<f64>,
+    to_um: Axes<f64>,
+    mut trace: Option<&mut Vec<(f64, f64, f64)>>,
+) -> Result<Axes<AxisStep>> {
+    let window_um = b.stage().settle_rule().map(|r| r.window_um);
+    b.apply(Command::Move {
+        target_um: [Some(to_um[0]), Some(to_um[1])],
+    })?;
+    let dt_s = 1.0 / RATE_HZ;
+    let max_ticks = (STEP_MAX_S * RATE_HZ).round() as u64;
+    let after_ticks = (AFTER_SETTLED_S * RATE_HZ).round() as u64;
+    let dir = [0, 1].map(|a| (to_um[a] - from_um[a]).signum());
+    let mut last_outside: Axes<Option<u64>> = [None; 2];
+    let mut over_true = [0.0f64; 2];
+    let mut over_mean = [0.0f64; 2];
+    let mut duty_range = [(f64::INFINITY, f64::NEG_INFINITY); 2];
+    let mut recent = [[0.0f64; MEAN_TICKS]; 2];
+    let mut reported: Option<Axes<f64>> = None;
+    let mut end = max_ticks;
+    let mut k = 0u64;
+    while k < end {
+        let t = b.tick();
+        let true_um = b.true_position_um();
+        for a in 0..2 {
+            let enc = t.sample.position_um[a];
+            if (enc - to_um[a]).abs() > window_um[a] {
+                last_outside[a] = Some(k);
+            }
+            over_true[a] = over_true[a].max((true_um[a] - to_um[a]) * dir[a]);
+            recent[a][k as usize % MEAN_TICKS] = enc;
+            if k as usize + 1 >= MEAN_TICKS {
+                let mean = recent[a].iter().sum::<f64>() / MEAN_TICKS as f64;
+                over_mean[a] = over_mean[a].max((mean - to_um[a]) * dir[a]);
+            }
+            let d = t.sample.duty[a];
+            duty_range[a] = (duty_range[a].0.min(d), duty_range[a].1.max(d));
+        }
+        if let Some(tr) = trace.as_deref_mut() {
+            tr.push((k as f64 * dt_s, t.sample.reference_um[0], true_um[0]));
+        }
+        if t.sample.fault.is_some() {
+            bail!(
+                "fault during the step {from_um:?} → {to_um:?}: {:?}",
+                t.sample.fault
+            );
+        }
+        if let Some(StageEvent::MoveSettled { settle_s }) = t.event {
+            // The stage's rule on the samples so far must give what the stage reported.
+            for a in 0..2 {
+                let recorded = last_outside[a].map_or(0.0, |i| (i + 1) as f64 * dt_s);
+                if (recorded - settle_s[a]).abs() > 0.5 * dt_s {
+                    bail!(
+                        "axis {a}: settle time from the samples {recorded} s, the stage's {} s",
+                        settle_s[a]
+                    );
+                }
+            }
+            reported = Some(settle_s);
+            end = k + 1 + after_ticks;
+        }
+        k += 1;
+    }
+    let settled = reported.is_some();
+    let mut out = [AxisStep {
+        settle_s: None,
+        stage_settle_s: None,
+        overshoot_true_um: 0.0,
+        overshoot_mean_um: 0.0,
+        duty_range: (0.0, 0.0),
+    }; 2];
+    for a in 0..2 {
+        // Later than the stage's if the position left the window again after the stage
+        // called it settled.
+        let settle_s = settled.then(|| last_outside[a].map_or(0.0, |i| (i + 1) as f64 * dt_s));
+        out[a] = AxisStep {
+            settle_s,
+            stage_settle_s: reported.map(|r| r[a]),
+            overshoot_true_um: over_true[a],
+            overshoot_mean_um: over_mean[a],
+            duty_range: duty_range[a],
+        };
+    }
+    Ok(out)
+}
+
+/// Runs every step of [`plan`] in `mode` on `b` (whose configuration sets the shaping).
+pub fn steps(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<StepRun> {
+    b.apply(Command::SetMode(mode))?;
+    b.apply(Command::Servo(true))?;
+    let mut steps = Vec::new();
+    let mut trace = [Vec::new(), Vec::new()];
+    let mut trace_target_um = [f64::NAN; 2];
+    let ws = cfg.workspace;
+    let mid = 0.5 * (ws.min_um[0] + ws.max_um[0]) - 0.5 * FIGURE_SIZE_UM;
+    for (size, start) in plan(cfg) {
+        b.move_to(start, STEP_MAX_S)?;
+        b.run_for(REST_S, |_| {});
+        let top = [start[0] + size, start[1] + size];
+        let drawn = size == FIGURE_SIZE_UM && (start[0] - mid).abs() < 1e-9;
+        for (up, from, to) in [(true, start, top), (false, top, start)] {
+            if drawn {
+                trace_target_um[usize::from(!up)] = to[0];
+            }
+            let tr = drawn.then_some(&mut trace[usize::from(!up)]);
+            let axis = timed_step(b, from, to, tr)?;
+            steps.push(Step {
+                size_um: size,
+                up,
+                from_um: from,
+                to_um: to,
+                axis,
+            });
+        }
+    }
+    Ok(StepRun {
+        mode,
+        shaper: b.stage().config().shaping.shaper,
+        steps,
+        trace,
+        trace_target_um,
+    })
+}
+
+/// Every mode with every shaping in [`SHAPERS`], each on a freshly calibrated bench, with
+/// `comp` (a trained compensator) loaded for `pi-nn`.
+pub fn run(
+    cfg: &StageConfig,
+    seed: u64,
+    comp: &Compensator,
+    mut progress: impl FnMut(&str),
+) -> Result<Vec<StepRun>> {
+    let mut runs = Vec::new();
+    for shaper in SHAPERS {
+        let c = config_with(cfg, shaper);
+        let mut b = Bench::calibrated(&c, seed)?;
+        b.load_weights(comp.clone())?;
+        for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
+            runs.push(steps(&mut b, &c, mode)?);
+            progress(&format!(
+                "steps: {mode}, shaping {} done",
+                shaper_name(shaper)
+            ));
+        }
+    }
+    Ok(runs)
+}
+
+/// The wire name of a shaper kind.
+pub fn shaper_name(k: ShaperKind) -> &'static str {
+    match k {
+        ShaperKind::Off => "off",
+        ShaperKind::Zv => "zv",
+        ShaperKind::Zvd => "zvd",
+        ShaperKind::Ei => "ei",
+    }
+}
+
+/// Per size and direction: the longest settle time (`None` if a step did not settle), the
+/// largest overshoots and the duty's range, over both axes and every start.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Summary {
+    /// Longest settle time, s.
+    pub settle_s: Option<f64>,
+    /// Largest overshoot of the true position, µm.
+    pub overshoot_true_um: f64,
+    /// Largest overshoot of the 1 ms encoder mean, µm.
+    pub overshoot_mean_um: f64,
+    /// Duty range.
+    pub duty_range: (f64, f64),
+}
+
+/// The summary of the steps of `run` of `size_um` going `up`.
+pub fn summarize(run: &StepRun, size_um: f64, up: bool) -> Summary {
+    let mut s = Summary {
+        settle_s: Some(0.0),
+        overshoot_true_um: 0.0,
+        overshoot_mean_um: 0.0,
+        duty_range: (f64::INFINITY, f64::NEG_INFINITY),
+    };
+    for st in run
+        .steps
+        .iter()
+        .filter(|st| st.size_um == size_um && st.up == up)
+    {
+        for a in &st.axis {
+            s.settle_s = match (s.settle_s, a.settle_s) {
+                (Some(x), Some(y)) => Some(x.max(y)),
+                _ => None,
+            };
+            s.overshoot_true_um = s.overshoot_true_um.max(a.overshoot_true_um);
+            s.overshoot_mean_um = s.overshoot_mean_um.max(a.overshoot_mean_um);
+            s.duty_range = (
+                s.duty_range.0.min(a.duty_range.0),
+                s.duty_range.1.max(a.duty_range.1),
+            );
+        }
+    }
+    s
+}
+
+fn ms(v: Option<f64>) -> String {
+    v.map_or("not settled".to_string(), |s| format!("{:.1}", s * 1e3))
+}
+
+/// The section of `results.md`: the table, the figure's link and what it shows.
+pub fn markdown(runs: &[StepRun], resolution_um: f64, trained_s: f64, figures_rel: &str) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "## Step responses: settle time, overshoot and duty\n");
+    let _ = writeln!(
+        s,
+        "Steps of {sizes} µm, up and then back down, starting low ({EDGE_MARGIN_UM} µm from \
+         the workspace's lower edge), in the middle and high ({EDGE_MARGIN_UM} µm below the \
+         upper edge), both axes at once, each from rest; `pi`, `pi-lffc` and `pi-nn` (the NN \
+         trained {trained_s:.0} s, two NNs) with the same PI gains, with the moves' input \
+         shaping off and `zvd`, each on a freshly calibrated stage. Settle time: from the \
+         command (the tick that applied it) to the entry into ±2 encoder counts ({w} µm) \
+         that then held for 10 ms, from the encoder — the stage's on-target rule; the longest \
+         over both axes and the three starts. Overshoot beyond the target in the direction of \
+         the step, on the simulator's true position and on a 1 ms mean of the encoder (the \
+         goal: within one count, {resolution_um} µm). Duty: the range written.\n",
+        sizes = STEP_SIZES_UM.map(|v| format!("{v}")).join(", "),
+        w = 2.0 * resolution_um,
+    );
+    let _ = writeln!(
+        s,
+        "| mode | shaping | step [µm] | settle up / down [ms] | overshoot true up / down [µm] | overshoot 1 ms mean up / down [µm] | duty min – max |"
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
+    for run in runs {
+        for size in STEP_SIZES_UM {
+            let (u, d) = (summarize(run, size, true), summarize(run, size, false));
+            let _ = writeln!(
+                s,
+                "| {} | {} | {size} | {} / {} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} – {:.3} |",
+                run.mode,
+                shaper_name(run.shaper),
+                ms(u.settle_s),
+                ms(d.settle_s),
+                u.overshoot_true_um,
+                d.overshoot_true_um,
+                u.overshoot_mean_um,
+                d.overshoot_mean_um,
+                u.duty_range.0.min(d.duty_range.0),
+                u.duty_range.1.max(d.duty_range.1),
+            );
+        }
+    }
+    let _ = writeln!(s);
+    let _ = writeln!(s, "{}", verdict(runs, resolution_um));
+    let _ = writeln!(
+        s,
+        "\n![Step responses]({figures_rel}/{FIGURE_FILE})\n![Step responses, error]({figures_rel}/{ERROR_FIGURE_FILE})\n"
+    );
+    s
+}
+
+/// The figure's file name.
+pub const FIGURE_FILE: &str = "steps_x_10um.png";
+
+/// Whether the paper's Figs. 9–10 contrast (PI overshoots, PI + NN does not) appears, per
+/// shaping, judged by one count on the true position.
+fn verdict(runs: &[StepRun], resolution_um: f64) -> String {
+    let mut out = String::new();
+    for shaper in SHAPERS {
+        let worst = |mode| {
+            runs.iter()
+                .filter(|r| r.mode == mode && r.shaper == shaper)
+                .flat_map(|r| r.steps.iter())
+                .flat_map(|st| st.axis.iter().map(|a| a.overshoot_true_um))
+                .fold(0.0f64, f64::max)
+        };
+        let slowest = |mode| {
+            runs.iter()
+                .filter(|r| r.mode == mode && r.shaper == shaper)
+                .flat_map(|r| r.steps.iter())
+                .flat_map(|st| st.axis.iter().map(|a| a.settle_s.unwrap_or(f64::INFINITY)))
+                .fold(0.0f64, f64::max)
+        };
+        let (pi, nn) = (worst(Mode::Pi), worst(Mode::PiNn));
+        let contrast = pi > resolution_um && nn <= resolution_um;
+        let _ = write!(
+            out,
+            "Shaping {}: largest overshoot `pi` {pi:.3} µm, `pi-nn` {nn:.3} µm; longest settle \
+             `pi` {}, `pi-nn` {} ms. The paper's Figs. 9–10 contrast (PI overshoots by more \
+             than a count, PI + NN does not) {}. ",
+            shaper_name(shaper),
+            ms(Some(slowest(Mode::Pi)).filter(|v| v.is_finite())),
+            ms(Some(slowest(Mode::PiNn)).filter(|v| v.is_finite())),
+            if contrast {
+                "appears"
+            } else {
+                "does not appear"
+            },
+        );
+    }
+    out.trim_end().to_string()
+}
+
+/// The figure's second file: the error near the target.
+pub const ERROR_FIGURE_FILE: &str = "steps_x_10um_error.png";
+
+/// The band the error figure shows, µm (errors beyond it are drawn at its edge).
+const ERROR_BAND_UM: f64 = 0.5;
+
+/// The figure: X's 10 µm step up and down in the middle of the workspace, true position
+/// against the reference, per shaping and mode, over the slowest of the drawn steps' settle
+/// time plus 20 ms; with `error`, the true position's distance beyond the target in the
+/// direction of the step (positive: overshoot), clipped to ±[`ERROR_BAND_UM`].
+pub fn figure(runs: &[StepRun], error: bool) -> Figure {
+    let mut panels = Vec::new();
+    for shaper in SHAPERS {
+        for (dir, name) in [(0usize, "up"), (1, "down")] {
+            let mine: Vec<&StepRun> = runs.iter().filter(|r| r.shaper == shaper).collect();
+            let horizon = mine
+                .iter()
+                .flat_map(|r| r.steps.iter())
+                .filter(|st| st.size_um == FIGURE_SIZE_UM && st.up == (dir == 0))
+                .filter_map(|st| st.axis[0].settle_s)
+                .fold(0.0f64, f64::max)
+                + 0.02;
+            let mut series = Vec::new();
+            let sign = if dir == 0 { 1.0 } else { -1.0 };
+            if error {
+                for r in &mine {
+                    let to = r.trace_target_um[dir];
+                    series.push(Series::new(
+                        r.mode.as_str(),
+                        r.trace[dir]
+                            .iter()
+                            .filter(|p| p.0 <= horizon)
+                            .map(|&(t, _, p)| {
+                                let e = ((p - to) * sign).clamp(-ERROR_BAND_UM, ERROR_BAND_UM);
+                                (t * 1e3, e)
+                            })
+                            .collect(),
+                    ));
+                }
+                panels.push(Panel {
+                    title: format!("10 µm {name}, shaping {}", shaper_name(shaper)),
+                    x_label: "t from the command [ms]".into(),
+                    y_label: "beyond the target [µm]".into(),
+                    series,
+                });
+                continue;
+            }
+            if let Some(first) = mine.first() {
+                series.push(Series::new(
+                    "reference",
+                    first.trace[dir]
+                        .iter()
+                        .filter(|p| p.0 <= horizon)
+                        .map(|&(t, r, _)| (t * 1e3, r))
+                        .collect(),
+                ));
+            }
+            for r in &mine {
+                series.push(Series::new(
+                    r.mode.as_str(),
+                    r.trace[dir]
+                        .iter()
+                        .filter(|p| p.0 <= horizon)
+                        .map(|&(t, _, p)| (t * 1e3, p))
+                        .collect(),
+                ));
+            }
+            panels.push(Panel {
+                title: format!("10 µm {name}, shaping {}", shaper_name(shaper)),
+                x_label: "t from the command [ms]".into(),
+                y_label: "x, true position [µm]".into(),
+                series,
+            });
+        }
+    }
+    Figure {
+        title: if error {
+            format!("X beyond its target, true position (clipped to ±{ERROR_BAND_UM} µm)")
+        } else {
+            "Step responses of X (middle of the workspace)".into()
+        },
+        cols: 2,
+        panels,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_plan_stays_in_the_workspace_and_covers_every_size_three_times() {
+        let cfg = StageConfig::default();
+        let p = plan(&cfg);
+        assert_eq!(p.len(), 3 * STEP_SIZES_UM.len());
+        let ws = cfg.workspace;
+        for (size, start) in p {
+            for (a, s) in start.into_iter().enumerate() {
+                assert!(s >= ws.min_um[a] && s + size <= ws.max_um[a]);
+            }
+        }
+    }
+
+    #[test]
+    fn steps_measure_what_the_stage_reports() {
+        // One run (pi-lffc, shaping as configured): every step settles (and at the
+        // `MoveSettled`, the settle time from the samples equals the stage's: checked inside,
+        // an error otherwise), never earlier than the stage said, the duty stays in [0, 1].
+        let cfg = StageConfig::default();
+        let mut b = Bench::calibrated(&cfg, 1).unwrap();
+        let run = steps(&mut b, &cfg, Mode::PiLffc).unwrap();
+        assert_eq!(run.steps.len(), 2 * plan(&cfg).len());
+        for st in &run.steps {
+            for a in &st.axis {
+                assert!(a.settle_s.is_some(), "{st:?}");
+                let (s, r) = (a.settle_s.unwrap(), a.stage_settle_s.unwrap());
+                assert!(s >= r - 0.5 / RATE_HZ, "{st:?}");
+                assert!(a.duty_range.0 >= 0.0 && a.duty_range.1 <= 1.0, "{st:?}");
+            }
+        }
+        assert!(!run.trace[0].is_empty() && !run.trace[1].is_empty());
+    }
+}
