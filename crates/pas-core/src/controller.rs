@@ -42,6 +42,8 @@ pub struct AxisController {
     lffc: LffcConfig,
     pi: Pi,
     limiter: Limiter,
+    /// Duty added before the limiter in closed-loop modes (identification's excitation).
+    excitation: f64,
 }
 
 impl AxisController {
@@ -56,6 +58,7 @@ impl AxisController {
             lffc,
             pi: Pi::new(pi),
             limiter: Limiter::new(limiter, initial_duty),
+            excitation: 0.0,
         }
     }
 
@@ -77,6 +80,12 @@ impl AxisController {
     /// Replaces the PI gains (the integral's duty is kept: no bump).
     pub fn set_pi(&mut self, pi: PiConfig) {
         self.pi.set_config(pi);
+    }
+
+    /// Sets the duty added to the output before the limiter in the closed-loop modes from
+    /// the next update (identification's excitation; 0 otherwise).
+    pub fn set_excitation(&mut self, duty: f64) {
+        self.excitation = duty;
     }
 
     /// The last duty written.
@@ -129,7 +138,7 @@ impl AxisController {
         let raw = if mode == Mode::Open {
             self.limiter.last_duty()
         } else {
-            ff + fb
+            ff + fb + self.excitation
         };
         let l = self.limiter.apply(raw, dt_s);
         Update {

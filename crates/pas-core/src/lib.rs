@@ -17,6 +17,8 @@
 //! - [`controller`] — per-axis controller by mode.
 //! - [`train`] — the training state machine.
 //! - [`weights`] — the weights file.
+//! - [`identify`] — what the `identify` activity measured turned into a model (gain, driver
+//!   lag, lowest mode), PI gains and a plausibility verdict.
 //! - [`lsq`] — linear least squares (SVD; with box bounds) for offline identification fits.
 //! - [`stage`] — the two-axis stage controller run by the daemon and the experiments: the
 //!   tick and the [`stage::PlantFacts`] it takes from the plant; [`stage::command`] (commands
@@ -27,6 +29,7 @@
 
 pub mod compensator;
 pub mod controller;
+pub mod identify;
 pub mod lffc;
 pub mod limiter;
 pub mod lsq;

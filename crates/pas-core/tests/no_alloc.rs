@@ -1,14 +1,16 @@
 //! Proves that the control tick allocates nothing: a counting global allocator counts the
 //! allocations made on this thread while a 2-axis `pi-nn` stage ticks through the closed-loop
 //! runner (`pas_core::runner::step`), while the stage
-//! trains (a training tick: trainer schedule + BPG + controllers), and through an encoder
-//! fault and its reset.
+//! trains (a training tick: trainer schedule + BPG + controllers), while it identifies (the
+//! identify activity's sweep), and through an encoder fault and its reset.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
 use pas_core::runner::{self, LoopIo};
-use pas_core::stage::{ActivityKind, Command, FaultKind, PlantFacts, Stage, StageConfig};
+use pas_core::stage::{
+    ActivityKind, Command, FaultKind, PlantFacts, Stage, StageConfig, StageEvent,
+};
 use pas_core::{Axes, Mode, AXES};
 #[global_allocator]
 static GLOBAL: pas_testkit::CountingAlloc = pas_testkit::CountingAlloc;
@@ -138,6 +140,39 @@ fn stage_and_training_ticks_do_not_allocate() {
     assert_eq!(stage.status().mode, Mode::PiNn);
     assert!(stage.status().servo);
     assert_eq!(n, 0, "pi-nn ticks allocated {n} times");
+
+    // Identification ticks: the sweep's windows, the points and the relay leave as events;
+    // the activity keeps running sums only. Counted from the start through the first points.
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage
+        .apply(Command::Move {
+            target_um: [Some(9.0), Some(9.0)],
+        })
+        .unwrap();
+    for _ in 0..5_000 {
+        tick(&mut stage, &mut plant);
+    }
+    let (mut points, mut ended) = (0, false);
+    let n = count(|| {
+        stage
+            .apply(Command::Identify { axes: [true, true] })
+            .unwrap();
+        for _ in 0..40_000 {
+            let s = runner::step(&mut stage, &mut plant, DT);
+            match s.tick.event {
+                Some(StageEvent::IdentifyPoint { .. }) => points += 1,
+                Some(StageEvent::IdentifyDone { .. }) => ended = true,
+                _ => {}
+            }
+        }
+    });
+    // This plant's play hides small excitations; the sweep still measures and may end early
+    // on the excursion guard, which is allocation-free too.
+    assert!(points >= 3, "only {points} identify points");
+    std::hint::black_box(ended);
+    assert_eq!(n, 0, "identify ticks allocated {n} times");
+    stage.apply(Command::Stop).unwrap();
+    stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
 
     // Fault path: a non-finite reading latches a fault, the duty ramps to the safe duty,
     // refused commands build their errors without allocating, then a reset.

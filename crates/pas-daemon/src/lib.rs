@@ -18,6 +18,7 @@
 //! - [`triple`] — triple buffer for the state snapshot the control thread publishes.
 //! - [`daemon`] — assembly and life cycle: threads, server, signals, shutdown order.
 //! - [`notify`] — systemd `sd_notify` (READY, WATCHDOG) over `$NOTIFY_SOCKET`.
+//! - [`identify`] — `identify`'s wire forms and its applied result in the state directory.
 //! - [`histogram`] — lock-free lateness histogram and loop counters.
 //! - [`loop_window`] — the loop timing `status` reports, since start and over the last 10 s.
 //! - [`server`] — the server's shared state and its commands (what each request does, how
@@ -43,6 +44,7 @@ pub mod config;
 pub mod control;
 pub mod daemon;
 pub mod histogram;
+pub mod identify;
 pub mod loop_window;
 pub mod notify;
 pub mod recorder;

@@ -21,6 +21,7 @@ pub(crate) use crate::waits::Waits;
 use crate::waits::{Armed, Interrupt};
 use crate::wire::{command_error, FromWire, ToWire};
 use pas_core::compensator::{Compensator, NnVariant};
+use pas_core::identify::Capture;
 use pas_core::stage::{ActivityKind, Command as StageCmd, StageEvent, Trajectory};
 use pas_core::weights::WeightsFile;
 use pas_core::{Mode, Workspace};
@@ -768,6 +769,30 @@ pub(crate) async fn run_command(
                 applied: true,
                 max_error_um,
             }))
+        }
+        Command::Identify(p) => {
+            let axes = axes_mask(&p.axes);
+            let mut follow = state.follow();
+            let mut armed = waits.arm(&state.stops);
+            let applied = state.stage_as(StageCmd::Identify { axes }, record).await?;
+            armed.accepted(&applied);
+            follow.applied(applied.t_s);
+            let timeout = Duration::from_secs_f64(
+                p.timeout_s.unwrap_or(protocol::DEFAULT_IDENTIFY_TIMEOUT_S),
+            );
+            let mut capture = Capture::default();
+            wait_event(
+                state,
+                &mut follow,
+                &mut armed,
+                timeout,
+                "the identification",
+                |e| capture.take(e).then_some(()),
+                |s| s.status.activity != ActivityKind::Identifying,
+            )
+            .await?;
+            let result = crate::identify::finish(state, capture, p.apply).await?;
+            ok(typed(&result))
         }
         Command::Subscribe(p) => {
             let mhz = (p.rate_hz * 1000.0).round().max(1.0) as u64;

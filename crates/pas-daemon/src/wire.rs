@@ -12,9 +12,12 @@ use pas_core::train::TrainStopReason;
 use pas_core::{Mode, Workspace};
 use pas_protocol as wire;
 use pas_protocol::event::{
-    CalibrationDone, FaultEvent, ModeChanged, MoveSettled, TrackDone, TrainDone, TrainProgress,
+    CalibrationDone, FaultEvent, IdentifyDone, IdentifyPoint, IdentifyRelay, ModeChanged,
+    MoveSettled, TrackDone, TrainDone, TrainProgress,
 };
 use pas_protocol::{ErrorBody, ErrorCode, Event};
+
+pub use crate::identify::axis_name;
 
 /// The wire form of a stage value.
 pub trait ToWire {
@@ -99,6 +102,7 @@ impl ToWire for ActivityKind {
             ActivityKind::Tracking => wire::Activity::Tracking,
             ActivityKind::Training => wire::Activity::Training,
             ActivityKind::Calibrating => wire::Activity::Calibrating,
+            ActivityKind::Identifying => wire::Activity::Identifying,
         }
     }
 }
@@ -197,6 +201,26 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             applied,
             max_error_um,
         }),
+        StageEvent::IdentifyPoint { axis, point } => Event::IdentifyPoint(IdentifyPoint {
+            t_s,
+            axis: axis_name(axis),
+            point: point.to_wire(),
+        }),
+        StageEvent::IdentifyRelay { axis, relay } => Event::IdentifyRelay(IdentifyRelay {
+            t_s,
+            axis: axis_name(axis),
+            relay: relay.to_wire(),
+        }),
+        StageEvent::IdentifyDone {
+            axes,
+            operating_point_um,
+            stopped,
+        } => Event::IdentifyDone(IdentifyDone {
+            t_s,
+            axes,
+            operating_point_um,
+            stopped: stopped.map(|s| s.to_wire()),
+        }),
         StageEvent::Fault(kind) => Event::Fault(FaultEvent {
             t_s,
             fault: kind.to_wire(),
@@ -247,6 +271,7 @@ mod tests {
             ActivityKind::Tracking,
             ActivityKind::Training,
             ActivityKind::Calibrating,
+            ActivityKind::Identifying,
         ] {
             assert_eq!(
                 serde_json::to_value(a.to_wire()).unwrap(),

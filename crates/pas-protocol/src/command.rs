@@ -49,6 +49,8 @@ pub enum CommandName {
     RecordStop,
     /// `calibrate {wait?, timeout_s?}` — measure the LFFC boundary pairs on the plant.
     Calibrate,
+    /// `identify {axes?, apply?, timeout_s?}` — measure the axes' dynamics, tune the PI.
+    Identify,
     /// `subscribe {rate_hz}` — status events at a rate (plus stage events).
     Subscribe,
     /// `unsubscribe {}` — stop status events.
@@ -57,7 +59,7 @@ pub enum CommandName {
 
 impl CommandName {
     /// All commands, in documentation order.
-    pub const ALL: [CommandName; 19] = [
+    pub const ALL: [CommandName; 20] = [
         CommandName::Auth,
         CommandName::Status,
         CommandName::Move,
@@ -75,6 +77,7 @@ impl CommandName {
         CommandName::RecordStart,
         CommandName::RecordStop,
         CommandName::Calibrate,
+        CommandName::Identify,
         CommandName::Subscribe,
         CommandName::Unsubscribe,
     ];
@@ -99,6 +102,7 @@ impl CommandName {
             CommandName::RecordStart => "record_start",
             CommandName::RecordStop => "record_stop",
             CommandName::Calibrate => "calibrate",
+            CommandName::Identify => "identify",
             CommandName::Subscribe => "subscribe",
             CommandName::Unsubscribe => "unsubscribe",
         }
@@ -173,6 +177,8 @@ pub enum Command {
     RecordStop,
     /// See [`CommandName::Calibrate`].
     Calibrate(CalibrateParams),
+    /// See [`CommandName::Identify`].
+    Identify(crate::identify::IdentifyParams),
     /// See [`CommandName::Subscribe`].
     Subscribe(SubscribeParams),
     /// See [`CommandName::Unsubscribe`].
@@ -200,6 +206,7 @@ impl Command {
             Command::RecordStart(_) => CommandName::RecordStart,
             Command::RecordStop => CommandName::RecordStop,
             Command::Calibrate(_) => CommandName::Calibrate,
+            Command::Identify(_) => CommandName::Identify,
             Command::Subscribe(_) => CommandName::Subscribe,
             Command::Unsubscribe => CommandName::Unsubscribe,
         }
@@ -237,6 +244,7 @@ impl Command {
             CommandName::RecordStart => Command::RecordStart(params(name, map)?),
             CommandName::RecordStop => none(map).map(|_| Command::RecordStop)?,
             CommandName::Calibrate => Command::Calibrate(params(name, map)?),
+            CommandName::Identify => Command::Identify(params(name, map)?),
             CommandName::Subscribe => Command::Subscribe(params(name, map)?),
             CommandName::Unsubscribe => none(map).map(|_| Command::Unsubscribe)?,
         })
@@ -258,6 +266,7 @@ impl Command {
             Command::WeightsPut(p) => v(p),
             Command::RecordStart(p) => v(p),
             Command::Calibrate(p) => v(p),
+            Command::Identify(p) => v(p),
             Command::Subscribe(p) => v(p),
             Command::Status
             | Command::Stop

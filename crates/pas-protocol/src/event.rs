@@ -2,8 +2,9 @@
 //! carry `t_s`, the loop time of the tick in which they happened; a client ignores events it
 //! does not know ([`Event::Unknown`]).
 
+use crate::identify::{IdentifyStop, RelayCycle, ResponsePoint};
 use crate::results::StatusResult;
-use crate::values::{Axes, Fault, LffcPair, Mode, TrainEndReason};
+use crate::values::{Axes, AxisName, Fault, LffcPair, Mode, TrainEndReason};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
@@ -23,6 +24,12 @@ pub enum Event {
     TrainDone(TrainDone),
     /// Calibration finished.
     CalibrationDone(CalibrationDone),
+    /// Identification measured a point of an axis's frequency response.
+    IdentifyPoint(IdentifyPoint),
+    /// Identification measured an axis's relay limit cycle.
+    IdentifyRelay(IdentifyRelay),
+    /// Identification ended.
+    IdentifyDone(IdentifyDone),
     /// A fault was latched.
     Fault(FaultEvent),
     /// The controller mode changed.
@@ -51,6 +58,9 @@ impl Event {
             Event::TrainProgress(_) => "train_progress",
             Event::TrainDone(_) => "train_done",
             Event::CalibrationDone(_) => "calibration_done",
+            Event::IdentifyPoint(_) => "identify_point",
+            Event::IdentifyRelay(_) => "identify_relay",
+            Event::IdentifyDone(_) => "identify_done",
             Event::Fault(_) => "fault",
             Event::ModeChanged(_) => "mode_changed",
             Event::Command(_) => "command",
@@ -71,6 +81,9 @@ impl Event {
             Event::TrainProgress(e) => Some(e.t_s),
             Event::TrainDone(e) => Some(e.t_s),
             Event::CalibrationDone(e) => Some(e.t_s),
+            Event::IdentifyPoint(e) => Some(e.t_s),
+            Event::IdentifyRelay(e) => Some(e.t_s),
+            Event::IdentifyDone(e) => Some(e.t_s),
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),
             Event::Command(e) => Some(e.t_s),
@@ -82,6 +95,41 @@ impl Event {
     pub fn to_line(&self) -> String {
         serde_json::to_string(self).expect("an event always serializes")
     }
+}
+
+/// `identify_point`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct IdentifyPoint {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The axis.
+    pub axis: AxisName,
+    /// The point.
+    pub point: ResponsePoint,
+}
+
+/// `identify_relay`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct IdentifyRelay {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The axis.
+    pub axis: AxisName,
+    /// The limit cycle.
+    pub relay: RelayCycle,
+}
+
+/// `identify_done`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct IdentifyDone {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The axes asked for.
+    pub axes: Axes<bool>,
+    /// The operating point held, µm.
+    pub operating_point_um: Axes<f64>,
+    /// Why it ended early, if it did.
+    pub stopped: Option<IdentifyStop>,
 }
 
 /// `move_settled`.

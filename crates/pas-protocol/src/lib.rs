@@ -37,6 +37,7 @@
 //! - [`params`] — the typed parameters of each command and their checks.
 //! - [`results`] — the typed result of each command, the status object.
 //! - [`event`] — [`Event`], every event line the daemon sends.
+//! - [`identify`] — `identify`'s parameters, result and event values.
 //! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
 //! - [`client`] — the blocking `std::net` client with typed calls.
 //!
@@ -58,6 +59,7 @@ pub mod client;
 pub mod command;
 pub mod error;
 pub mod event;
+pub mod identify;
 pub mod line;
 pub mod params;
 pub mod results;
@@ -66,6 +68,7 @@ pub mod values;
 pub use command::{Command, CommandName, ParseFailure, Request};
 pub use error::{ErrorBody, ErrorCode};
 pub use event::Event;
+pub use identify::*;
 pub use line::{Hello, Response, ServerLine};
 pub use params::*;
 pub use results::*;

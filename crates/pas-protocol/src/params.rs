@@ -109,7 +109,7 @@ fn finite(field: &'static str, v: f64) -> Result<(), ParamError> {
     }
 }
 
-fn positive(field: &'static str, v: f64) -> Result<(), ParamError> {
+pub(crate) fn positive(field: &'static str, v: f64) -> Result<(), ParamError> {
     finite(field, v)?;
     if v > 0.0 {
         Ok(())
@@ -118,7 +118,7 @@ fn positive(field: &'static str, v: f64) -> Result<(), ParamError> {
     }
 }
 
-fn at_most(field: &'static str, v: f64, max: f64) -> Result<(), ParamError> {
+pub(crate) fn at_most(field: &'static str, v: f64, max: f64) -> Result<(), ParamError> {
     if v > max {
         Err(ParamError::AboveMax { field, max })
     } else {

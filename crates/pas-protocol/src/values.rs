@@ -181,6 +181,8 @@ pub enum Activity {
     Training,
     /// Calibrating the LFFC.
     Calibrating,
+    /// Identifying the axes' dynamics.
+    Identifying,
     /// An activity this client version does not know (a newer daemon). Never sent by this
     /// daemon.
     #[serde(other)]
@@ -193,6 +195,7 @@ wire_names!(Activity {
     Tracking => "tracking",
     Training => "training",
     Calibrating => "calibrating",
+    Identifying => "identifying",
     Unknown => "unknown",
 });
 
@@ -286,7 +289,7 @@ mod tests {
 
     #[test]
     fn values_from_a_newer_daemon_are_unknown() {
-        let a: Activity = serde_json::from_value(json!("identifying")).unwrap();
+        let a: Activity = serde_json::from_value(json!("scanning")).unwrap();
         assert_eq!(a, Activity::Unknown);
         let f: Fault = serde_json::from_value(json!("overheat")).unwrap();
         assert_eq!(f, Fault::Unknown);

@@ -61,6 +61,11 @@ pub enum Command {
     StopTraining,
     /// Measure the LFFC boundary pairs on the plant.
     Calibrate,
+    /// Identify the dynamics of the given axes (gain, driver lag, lowest mode, relay).
+    Identify {
+        /// Axes to identify.
+        axes: Axes<bool>,
+    },
     /// Fault reported by the caller (e.g. missed deadlines).
     Fault(FaultKind),
 }
@@ -91,6 +96,8 @@ pub enum CommandKind {
     StopTraining,
     /// [`Command::Calibrate`].
     Calibrate,
+    /// [`Command::Identify`].
+    Identify,
     /// [`Stage::load_weights`].
     LoadWeights,
     /// [`Stage::apply_tuning`].
@@ -120,6 +127,7 @@ impl CommandKind {
                 | CommandKind::Track
                 | CommandKind::StartTraining
                 | CommandKind::Calibrate
+                | CommandKind::Identify
         )
     }
 }
@@ -139,6 +147,7 @@ impl Command {
             Command::StartTraining { .. } => CommandKind::StartTraining,
             Command::StopTraining => CommandKind::StopTraining,
             Command::Calibrate => CommandKind::Calibrate,
+            Command::Identify { .. } => CommandKind::Identify,
             Command::Fault(_) => CommandKind::Fault,
         }
     }
@@ -194,6 +203,9 @@ pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
         ActivityKind::Calibrating => {
             Some(CommandError::Busy("calibration is running; stop it first"))
         }
+        ActivityKind::Identifying => Some(CommandError::Busy(
+            "identification is running; stop it first",
+        )),
     }
 }
 
@@ -291,6 +303,23 @@ impl Stage {
                     if !(ws.contains(axis, l.b_min_um) && ws.contains(axis, l.b_max_um)) {
                         return Err(CommandError::OutOfRange(
                             "LFFC boundaries leave the workspace",
+                        ));
+                    }
+                }
+                Ok(())
+            }
+            Command::Identify { axes } => {
+                if !axes.iter().any(|&a| a) {
+                    return Err(CommandError::BadRequest("identify names no axis"));
+                }
+                let ws = &self.cfg.workspace;
+                let room = self.cfg.identify.max_excursion_um;
+                for axis in 0..AXES {
+                    let r = self.reference_um[axis];
+                    if axes[axis] && !(ws.contains(axis, r - room) && ws.contains(axis, r + room)) {
+                        return Err(CommandError::OutOfRange(
+                            "identify needs the stage at least identify.max_excursion_um \
+                             inside the workspace; move there first",
                         ));
                     }
                 }

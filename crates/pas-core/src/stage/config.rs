@@ -1,6 +1,7 @@
 //! The stage's configuration ([`StageConfig`], [`CalibrateConfig`]) and its typed validation
 //! error ([`ConfigError`]).
 
+use super::activity::{IdentifyConfig, IdentifyConfigError};
 use super::settle::SettleConfig;
 use crate::compensator::{NnConfig, NnConfigError};
 use crate::lffc::{LffcConfig, LffcError};
@@ -68,6 +69,8 @@ pub struct StageConfig {
     pub train: TrainConfig,
     /// LFFC calibration procedure.
     pub calibrate: CalibrateConfig,
+    /// Identification procedure.
+    pub identify: IdentifyConfig,
     /// Mode at start. `lffc-nn` / `pi-nn` start as `lffc` / `pi-lffc` (the NN is untrained
     /// until weights are loaded).
     pub mode: Mode,
@@ -108,6 +111,7 @@ impl Default for StageConfig {
             nn: NnConfig::default(),
             train: TrainConfig::default(),
             calibrate: CalibrateConfig::default(),
+            identify: IdentifyConfig::default(),
             mode: Mode::PiLffc,
             initial_duty: 0.0,
             start_in_safe_state: true,
@@ -163,6 +167,9 @@ pub enum ConfigError {
     /// The training configuration is invalid.
     #[error("{0}")]
     Train(TrainConfigError),
+    /// The identification configuration is invalid.
+    #[error("{0}")]
+    Identify(IdentifyConfigError),
     /// A number outside its domain.
     #[error("{field} must be {domain}, got {value}")]
     Range {
@@ -196,6 +203,7 @@ impl StageConfig {
         self.turning.validate().map_err(ConfigError::Turning)?;
         self.nn.validate().map_err(ConfigError::Nn)?;
         self.train.validate().map_err(ConfigError::Train)?;
+        self.identify.validate().map_err(ConfigError::Identify)?;
         let range = |field, domain, value| ConfigError::Range {
             field,
             domain,

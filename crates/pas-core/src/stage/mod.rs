@@ -7,7 +7,7 @@
 //! - [`command`] — [`Command`], [`CommandError`] and the admission rules (busy is decided
 //!   there, in one place; nothing switches the servo on implicitly);
 //! - [`activity`] — what the stage is doing: exactly one [`Activity`] (idle, move, track,
-//!   train, calibrate), each a self-contained state machine in its own module;
+//!   train, calibrate, identify), each a self-contained state machine in its own module;
 //! - [`report`] — faults, events, the per-tick [`Sample`] and the [`StageStatus`];
 //! - [`tuning`] — [`Stage::apply_tuning`]: an axis's PI gains, shaping mode and driver lag
 //!   replaced at run time;
@@ -80,7 +80,8 @@ use std::f64::consts::PI;
 
 pub use crate::setpoint::Trajectory;
 pub use activity::{
-    Activity, ActivityKind, CalibrateActivity, MoveActivity, TrackActivity, TrainActivity,
+    Activity, ActivityKind, CalibrateActivity, IdentifyActivity, IdentifyConfig, IdentifyStop,
+    MoveActivity, TrackActivity, TrainActivity,
 };
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
@@ -303,6 +304,10 @@ impl Stage {
                 let c = CalibrateActivity::new(self.lffc(), self.reference_um, &self.cfg.profile);
                 self.start(Activity::Calibrate(c));
             }
+            Command::Identify { axes } => {
+                let i = IdentifyActivity::new(axes, self.reference_um);
+                self.start(Activity::Identify(i));
+            }
             Command::Fault(kind) => self.latch(kind),
         }
         Ok(())
@@ -419,6 +424,7 @@ impl Stage {
         let mut ctx = activity::Ctx {
             cfg: &self.cfg,
             settle: self.settle,
+            resolution_um: self.facts.resolution_um,
             dt_s,
             position_um: self.position_um,
             reference_um: self.reference_um,
@@ -429,6 +435,9 @@ impl Stage {
             comp: &mut self.comp,
         };
         let step = self.activity.advance(&mut ctx);
+        for axis in 0..AXES {
+            self.ctrl[axis].set_excitation(step.excitation_duty[axis]);
+        }
         self.reference_um = step.reference_um;
         self.target_um = step.target_um;
         if let Some(e) = step.event {
@@ -489,6 +498,9 @@ impl Stage {
         let modes = if closed {
             self.advance_activity(dt_s, turning_n)
         } else {
+            for axis in 0..AXES {
+                self.ctrl[axis].set_excitation(0.0);
+            }
             [self.mode; AXES]
         };
 

@@ -3,9 +3,12 @@
 //! fixed-capacity event queue the tick drains.
 
 use super::activity::ActivityKind;
+use super::activity::IdentifyStop;
+use crate::identify::{RelayMeasurement, ResponsePoint};
 use crate::lffc::LffcConfig;
 use crate::train::{TrainProgress, TrainStopReason};
 use crate::types::{Axes, Mode};
+
 use serde::{Deserialize, Serialize};
 
 /// A latched fault.
@@ -83,6 +86,29 @@ pub enum StageEvent {
         applied: bool,
         /// Largest |reference − position| while averaging at the boundaries, per axis, µm.
         max_error_um: Axes<f64>,
+    },
+    /// Identification measured a point of an axis's frequency response.
+    IdentifyPoint {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+        /// The point.
+        point: ResponsePoint,
+    },
+    /// Identification measured an axis's relay limit cycle.
+    IdentifyRelay {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+        /// The cycle.
+        relay: RelayMeasurement,
+    },
+    /// Identification ended (its points and relays came before, as events).
+    IdentifyDone {
+        /// The axes asked for.
+        axes: Axes<bool>,
+        /// The operating point held, µm.
+        operating_point_um: Axes<f64>,
+        /// Why it ended early (`None`: complete).
+        stopped: Option<IdentifyStop>,
     },
     /// A fault was latched.
     Fault(FaultKind),

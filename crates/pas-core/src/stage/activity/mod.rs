@@ -8,12 +8,14 @@
 //! | track | [`tracking`] | approach, then the trajectory | the user's | `TrackDone` |
 //! | train | [`training`] | the [`crate::train::Trainer`]'s | `pi` / `lffc-nn` | `TrainDone` |
 //! | calibrate | [`calibrating`] | three shaped legs | `pi` | `CalibrationDone` |
+//! | identify | [`identifying`] | held, a bounded excitation added to the duty | `pi` | `IdentifyDone` |
 //!
 //! The stage advances its activity once per tick, only while the servo is on and no fault
 //! is latched (a fault or `Servo(false)` ends the activity first). It hands the activity a
 //! [`Ctx`] — what the tick measured and what the stage holds — and gets back a [`Step`]: the
 //! reference and target per axis, optionally per-axis modes that override the user's mode,
-//! an event, an LFFC to use from now on, and `end` (the final event) when the activity is
+//! an excitation added to the duty (identification), an event, an LFFC to use from now on,
+//! and `end` (the final event) when the activity is
 //! over; the stage is then idle. [`Activity::abort`] ends an activity early (`Stop`,
 //! `Servo(false)`, a fault, a new activity) and says what to report and whether to hold the
 //! measured position instead of the last reference.
@@ -34,6 +36,7 @@
 //! 4. Its events in [`super::StageEvent`].
 
 pub mod calibrating;
+pub mod identifying;
 pub mod moving;
 pub mod tracking;
 pub mod training;
@@ -45,10 +48,11 @@ use super::config::StageConfig;
 use super::report::StageEvent;
 use crate::compensator::Compensator;
 use crate::lffc::LffcConfig;
-use crate::types::{Axes, Mode};
+use crate::types::{Axes, Mode, AXES};
 use serde::{Deserialize, Serialize};
 
 pub use calibrating::CalibrateActivity;
+pub use identifying::{IdentifyActivity, IdentifyConfig, IdentifyConfigError, IdentifyStop};
 pub use moving::MoveActivity;
 pub use tracking::TrackActivity;
 pub use training::TrainActivity;
@@ -67,6 +71,8 @@ pub enum ActivityKind {
     Training,
     /// Calibrating the LFFC.
     Calibrating,
+    /// Identifying the axes' dynamics.
+    Identifying,
 }
 
 impl ActivityKind {
@@ -78,6 +84,7 @@ impl ActivityKind {
             ActivityKind::Tracking => "tracking",
             ActivityKind::Training => "training",
             ActivityKind::Calibrating => "calibrating",
+            ActivityKind::Identifying => "identifying",
         }
     }
 }
@@ -96,6 +103,8 @@ pub struct Ctx<'a> {
     /// The settle clock per axis, updated this tick with the position and the previous
     /// tick's target (the on-target rule; a move's settle time).
     pub settle: Axes<super::settle::SettleClock>,
+    /// The plant's position resolution, µm per count.
+    pub resolution_um: f64,
     /// Tick period, s.
     pub dt_s: f64,
     /// Position measured this tick, µm.
@@ -127,6 +136,9 @@ pub struct Step {
     pub event: Option<StageEvent>,
     /// An LFFC to use from now on (calibration).
     pub lffc: Option<Axes<LffcConfig>>,
+    /// Duty added to the controller's output before the limiter, per axis (identification's
+    /// excitation; 0 otherwise).
+    pub excitation_duty: Axes<f64>,
     /// The activity is over: its final event. The stage is idle from the next tick.
     pub end: Option<StageEvent>,
 }
@@ -140,6 +152,7 @@ impl Step {
             modes: None,
             event: None,
             lffc: None,
+            excitation_duty: [0.0; AXES],
             end: None,
         }
     }
@@ -171,6 +184,8 @@ pub enum Activity {
     Train(TrainActivity),
     /// LFFC calibration.
     Calibrate(CalibrateActivity),
+    /// Identification.
+    Identify(IdentifyActivity),
 }
 
 impl Activity {
@@ -182,6 +197,7 @@ impl Activity {
             Activity::Track(_) => ActivityKind::Tracking,
             Activity::Train(_) => ActivityKind::Training,
             Activity::Calibrate(_) => ActivityKind::Calibrating,
+            Activity::Identify(_) => ActivityKind::Identifying,
         }
     }
 
@@ -193,6 +209,7 @@ impl Activity {
             Activity::Track(a) => a.advance(ctx),
             Activity::Train(a) => a.advance(ctx),
             Activity::Calibrate(a) => a.advance(ctx),
+            Activity::Identify(a) => a.advance(ctx),
         }
     }
 
@@ -209,12 +226,14 @@ impl Activity {
     pub fn abort(&self) -> Aborted {
         match self {
             Activity::Train(a) => a.abort(),
-            Activity::Idle | Activity::Move(_) | Activity::Track(_) | Activity::Calibrate(_) => {
-                Aborted {
-                    event: None,
-                    hold_position: false,
-                }
-            }
+            Activity::Idle
+            | Activity::Move(_)
+            | Activity::Track(_)
+            | Activity::Calibrate(_)
+            | Activity::Identify(_) => Aborted {
+                event: None,
+                hold_position: false,
+            },
         }
     }
 }

@@ -63,6 +63,7 @@ impl TestPlant {
         let mut ctx = Ctx {
             cfg: &self.cfg,
             settle: self.settle,
+            resolution_um: RESOLUTION_UM,
             dt_s: DT,
             position_um: self.position_um,
             reference_um: self.reference_um,
