@@ -30,42 +30,13 @@
 mod common;
 
 use common::Daemon;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Command, Stdio};
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-/// Path of the `pas-cli` binary (next to this test's executable), built once per test
-/// process unless it is already newer than this test.
+/// Path of the `pas-cli` binary (next to this test's executable), built once if needed.
 fn cli_path() -> &'static PathBuf {
-    static BUILT: OnceLock<PathBuf> = OnceLock::new();
-    BUILT.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test executable path");
-        let dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>/deps/<test>")
-            .to_path_buf();
-        let bin = dir.join("pas-cli");
-        let mtime = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
-        if let (Some(b), Some(t)) = (mtime(&bin), mtime(&exe)) {
-            if b >= t {
-                return bin;
-            }
-        }
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.args(["build", "--quiet", "-p", "pas-cli", "--bin", "pas-cli"])
-            .arg("--target-dir")
-            .arg(dir.parent().expect("target dir"))
-            .current_dir(env!("CARGO_MANIFEST_DIR"));
-        if dir.file_name().and_then(|n| n.to_str()) == Some("release") {
-            cmd.arg("--release");
-        }
-        let status = cmd.status().expect("running cargo build");
-        assert!(status.success(), "cargo build -p pas-cli failed");
-        bin
-    })
+    common::cli_bin_path()
 }
 
 /// A loopback address nobody listens on, reserved for as long as the returned socket lives:
