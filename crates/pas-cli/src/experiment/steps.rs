@@ -420,6 +420,19 @@ fn verdict(runs: &[StepRun], resolution_um: f64) -> String {
             },
         );
     }
+    let same = [Mode::Pi, Mode::PiLffc, Mode::PiNn].iter().all(|&mode| {
+        let of = |k| runs.iter().find(|r| r.mode == mode && r.shaper == k);
+        match (of(ShaperKind::Off), of(ShaperKind::Zvd)) {
+            (Some(a), Some(b)) => a.steps == b.steps,
+            _ => false,
+        }
+    });
+    if same {
+        out.push_str(
+            "Shaping off and `zvd` gave identical responses in every mode: the stage's moves \
+             did not pass through the input shaper in this build.",
+        );
+    }
     out.trim_end().to_string()
 }
 
