@@ -26,7 +26,7 @@ use pas::core::controller::AxisController;
 use pas::core::lffc::LffcConfig;
 use pas::core::limiter::LimiterConfig;
 use pas::core::pi::PiConfig;
-use pas::core::stage::{Command, PlantFacts, Stage, StageConfig, Trajectory};
+use pas::core::stage::{ActivityKind, Command, PlantFacts, Stage, StageConfig, Trajectory};
 use pas::core::{Mode, AXES};
 
 const DT: f64 = 1e-4;
@@ -45,11 +45,16 @@ fn circle() -> Trajectory {
 /// A stage in `pi-nn` with a trained compensator, tracking a circle; the measurement follows
 /// the reference with a small lag so every part (turning values, NN, PI) works.
 fn trained_stage() -> Stage {
+    trained_stage_with(&StageConfig::default())
+}
+
+/// [`trained_stage`] with `cfg`.
+fn trained_stage_with(cfg: &StageConfig) -> Stage {
     let facts = PlantFacts {
         safe_duty: [0.5; AXES],
         resolution_um: 0.061,
     };
-    let mut stage = Stage::new(&StageConfig::default(), facts, 1);
+    let mut stage = Stage::new(cfg, facts, 1);
     stage.apply(Command::Servo(true)).unwrap();
     // Train briefly against a lagging linear plant so the compensator counts as trained.
     let mut pos = [0.0; AXES];
@@ -108,6 +113,41 @@ fn bench_stage_pi_lffc(c: &mut Criterion) {
     bench_tick(c, "stage_tick_2axis_pi_lffc", stage);
 }
 
+/// Targets of the benchmarked moves: 1–15 µm long, up and down.
+const MOVE_TARGETS_UM: [f64; 6] = [3.0, 15.0, 10.0, 16.0, 5.0, 12.0];
+
+fn bench_stage_moves_shaped_notch(c: &mut Criterion) {
+    // `pi-nn` moves with the input shaper (ZVD, the default) and the notch on both axes; a
+    // new move is applied when the last one has settled, so the figure includes planning a
+    // move once every few hundred ticks.
+    let mut cfg = StageConfig::default();
+    for n in cfg.shaping.notch.iter_mut() {
+        n.enabled = true;
+    }
+    let mut stage = trained_stage_with(&cfg);
+    stage.apply(Command::Stop).unwrap();
+    let mut pos = stage.status().position_um;
+    let mut k = 0;
+    c.bench_function("stage_tick_2axis_pi_nn_shaped_moves_notch", |b| {
+        b.iter(|| {
+            if stage.activity().kind() == ActivityKind::Idle {
+                k = (k + 1) % MOVE_TARGETS_UM.len();
+                let target = MOVE_TARGETS_UM[k];
+                stage
+                    .apply(Command::Move {
+                        target_um: [Some(target), Some(target + 1.0)],
+                    })
+                    .unwrap();
+            }
+            let t = stage.tick(Some(black_box(pos)), DT);
+            for a in 0..AXES {
+                pos[a] += (t.sample.reference_um[a] - pos[a]) * 0.2;
+            }
+            black_box(t.duty)
+        })
+    });
+}
+
 fn bench_controller(c: &mut Criterion) {
     let mut ctrl = AxisController::new(
         LffcConfig::default(),
@@ -123,6 +163,7 @@ fn bench_controller(c: &mut Criterion) {
             black_box(ctrl.update(
                 Mode::PiNn,
                 black_box(r),
+                black_box(r),
                 black_box(r - 0.05),
                 black_box(0.01),
                 DT,
@@ -131,5 +172,11 @@ fn bench_controller(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench_stage, bench_stage_pi_lffc, bench_controller);
+criterion_group!(
+    benches,
+    bench_stage,
+    bench_stage_pi_lffc,
+    bench_stage_moves_shaped_notch,
+    bench_controller
+);
 criterion_main!(benches);

@@ -58,7 +58,7 @@ fn run(
         let mut duty = [0.0; AXES];
         for a in 0..AXES {
             duty[a] = ctrl[a]
-                .update(mode, reference_um[a], pos[a], 0.0, DT)
+                .update(mode, reference_um[a], reference_um[a], pos[a], 0.0, DT)
                 .breakdown
                 .total;
         }
@@ -79,7 +79,7 @@ fn relay_cycle(relay_duty: f64) -> (f64, f64) {
     let mut plant = sim(1);
     let mut ctrl = controllers(slow);
     for c in ctrl.iter_mut() {
-        c.engage(Mode::Pi, 0.0, 0.0, 0.0);
+        c.engage(Mode::Pi, 0.0, 0.0, 0.0, 0.0);
     }
     let r = 9.0;
     assert!(run(
@@ -133,7 +133,7 @@ fn step_test(pi: PiConfig) -> (f64, f64) {
     let mut ctrl = controllers(pi);
     // Start: servo to 2 µm and settle.
     for c in ctrl.iter_mut() {
-        c.engage(Mode::Pi, 0.0, 0.0, 0.0);
+        c.engage(Mode::Pi, 0.0, 0.0, 0.0, 0.0);
     }
     if !run(
         &mut plant,

@@ -21,10 +21,22 @@
 //! anti-windup acts on the real actuator limits; the sum passes the output [`Limiter`].
 //! The NN term is computed by the caller (one [`crate::compensator::Compensator`] call
 //! for both axes) and passed in.
+//!
+//! # Feedforward reference
+//! The feedforward (LFFC, and the NN's input, computed by the caller) is evaluated at its own
+//! reference, `ff_reference_um`: the stage passes the reference led by the driver's lag
+//! (`r + lag·ṙ`, the inverse of a first-order lag), while the PI acts on `r − act`.
+//!
+//! # Notch
+//! With a [`Notch`] set ([`AxisController::set_notch`]), the feedback `p + i` passes it
+//! before it is added to the feedforward: `duty = limit(ff + notch(p + i))`. The breakdown's
+//! `p` and `i` are the PI's terms before the notch. Engaging settles the notch at the
+//! feedback it engages with, so the switch stays bumpless.
 
 use crate::lffc::LffcConfig;
 use crate::limiter::{Limiter, LimiterConfig};
 use crate::pi::{Pi, PiConfig};
+use crate::shaper::Notch;
 use crate::types::{Breakdown, Mode};
 
 /// Result of one controller update.
@@ -41,6 +53,7 @@ pub struct Update {
 pub struct AxisController {
     lffc: LffcConfig,
     pi: Pi,
+    notch: Option<Notch>,
     limiter: Limiter,
     /// Duty added before the limiter in closed-loop modes (identification's excitation).
     excitation: f64,
@@ -57,6 +70,7 @@ impl AxisController {
         AxisController {
             lffc,
             pi: Pi::new(pi),
+            notch: None,
             limiter: Limiter::new(limiter, initial_duty),
             excitation: 0.0,
         }
@@ -88,6 +102,24 @@ impl AxisController {
         self.excitation = duty;
     }
 
+    /// The notch on the feedback (`None`: none).
+    pub fn notch(&self) -> Option<&Notch> {
+        self.notch.as_ref()
+    }
+
+    /// Sets (or removes) the notch on the feedback. A notch replaced by one of another
+    /// frequency keeps its state (no bump).
+    pub fn set_notch(&mut self, frequency_hz: Option<f64>, width_hz: f64) {
+        self.notch = match (frequency_hz, self.notch) {
+            (None, _) => None,
+            (Some(f), Some(mut n)) => {
+                n.retune(f, width_hz);
+                Some(n)
+            }
+            (Some(f), None) => Some(Notch::new(f, width_hz)),
+        };
+    }
+
     /// The last duty written.
     pub fn last_duty(&self) -> f64 {
         self.limiter.last_duty()
@@ -107,31 +139,47 @@ impl AxisController {
 
     /// Bumpless engage of `mode`: sets the PI integral so that the next update with the same
     /// inputs gives the last duty written.
-    pub fn engage(&mut self, mode: Mode, reference_um: f64, position_um: f64, nn: f64) {
-        let (lffc, nn) = self.feedforward(mode, reference_um, nn);
+    pub fn engage(
+        &mut self,
+        mode: Mode,
+        reference_um: f64,
+        ff_reference_um: f64,
+        position_um: f64,
+        nn: f64,
+    ) {
+        let (lffc, nn) = self.feedforward(mode, ff_reference_um, nn);
         let ff = lffc + nn;
         let last = self.limiter.last_duty();
         self.pi
             .engage(reference_um - position_um, last - ff, -ff, 1.0 - ff);
+        if let Some(n) = &mut self.notch {
+            n.settle_at(last - ff);
+        }
     }
 
-    /// One update in `mode` (not `open`; see [`AxisController::hold`]).
+    /// One update in `mode` (not `open`; see [`AxisController::hold`]): the feedforward at
+    /// `ff_reference_um`, the PI on `reference_um − position_um`.
     #[inline]
     pub fn update(
         &mut self,
         mode: Mode,
         reference_um: f64,
+        ff_reference_um: f64,
         position_um: f64,
         nn: f64,
         dt_s: f64,
     ) -> Update {
-        let (lffc, nn) = self.feedforward(mode, reference_um, nn);
+        let (lffc, nn) = self.feedforward(mode, ff_reference_um, nn);
         let ff = lffc + nn;
         let (p, i, fb) = if mode.uses_pi() {
             let out = self
                 .pi
                 .update(reference_um - position_um, dt_s, -ff, 1.0 - ff);
-            (out.p, out.i, out.output)
+            let fb = match &mut self.notch {
+                Some(n) => n.update(out.output, dt_s),
+                None => out.output,
+            };
+            (out.p, out.i, fb)
         } else {
             (0.0, 0.0, 0.0)
         };
@@ -188,7 +236,7 @@ mod tests {
         let lffc = LffcConfig::default();
         for mode in Mode::ALL {
             let mut c = ctrl();
-            let u = c.update(mode, 10.0, 9.0, 0.02, 1e-4).breakdown;
+            let u = c.update(mode, 10.0, 10.0, 9.0, 0.02, 1e-4).breakdown;
             assert_eq!(u.lffc != 0.0, mode.uses_lffc(), "{mode}");
             assert_eq!(u.nn != 0.0, mode.uses_nn(), "{mode}");
             assert_eq!(u.p != 0.0, mode.uses_pi(), "{mode}");
@@ -209,8 +257,8 @@ mod tests {
         let mut c = ctrl();
         c.hold(0.63, 1e-4);
         for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
-            c.engage(mode, 10.0, 9.5, 0.03);
-            let u = c.update(mode, 10.0, 9.5, 0.03, 0.0);
+            c.engage(mode, 10.0, 10.0, 9.5, 0.03);
+            let u = c.update(mode, 10.0, 10.0, 9.5, 0.03, 0.0);
             assert!((u.breakdown.total - 0.63).abs() < 1e-9, "{mode}");
         }
     }
@@ -218,10 +266,72 @@ mod tests {
     #[test]
     fn output_stays_in_range_and_non_finite_is_held() {
         let mut c = ctrl();
-        let u = c.update(Mode::PiNn, 1e9, 0.0, 0.0, 1e-4);
+        let u = c.update(Mode::PiNn, 1e9, 1e9, 0.0, 0.0, 1e-4);
         assert_eq!(u.breakdown.total, 1.0);
-        let u = c.update(Mode::PiNn, 10.0, 10.0, f64::NAN, 1e-4);
+        let u = c.update(Mode::PiNn, 10.0, 10.0, 10.0, f64::NAN, 1e-4);
         assert!(u.non_finite);
         assert_eq!(u.breakdown.total, 1.0);
+    }
+
+    #[test]
+    fn the_notch_filters_the_feedback_only_and_engages_bumplessly() {
+        let dt = 1e-4;
+        // A 600 Hz error of 0.1 µm: the feedback's 600 Hz part is removed, the LFFC stays.
+        let peak = |notch: bool| {
+            let mut c = ctrl();
+            if notch {
+                c.set_notch(Some(600.0), 300.0);
+            }
+            c.engage(Mode::PiLffc, 10.0, 10.0, 10.0, 0.0);
+            let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+            for k in 0..2000 {
+                let e = 0.1 * (2.0 * std::f64::consts::PI * 600.0 * k as f64 * dt).sin();
+                let u = c.update(Mode::PiLffc, 10.0, 10.0, 10.0 - e, 0.0, dt);
+                if k > 1000 {
+                    let fb = u.breakdown.total - u.breakdown.lffc;
+                    lo = lo.min(fb);
+                    hi = hi.max(fb);
+                }
+            }
+            hi - lo
+        };
+        let (off, on) = (peak(false), peak(true));
+        assert!(
+            on < 0.1 * off,
+            "feedback swing at 600 Hz: {off} without, {on} with the notch"
+        );
+        // Bumpless with the notch: engaging at a held duty keeps it.
+        let mut c = ctrl();
+        c.set_notch(Some(600.0), 300.0);
+        assert_eq!(c.notch().map(|n| n.frequency_hz()), Some(600.0));
+        for _ in 0..10 {
+            c.update(Mode::PiLffc, 10.0, 10.0, 10.0, 0.0, dt);
+        }
+        c.hold(0.63, dt);
+        c.engage(Mode::PiLffc, 10.0, 10.0, 9.5, 0.0);
+        for _ in 0..3 {
+            // The integral adds Kp/Ti·e·dt = 5e-5 per tick.
+            let u = c.update(Mode::PiLffc, 10.0, 10.0, 9.5, 0.0, dt);
+            assert!(
+                (u.breakdown.total - 0.63).abs() < 1e-3,
+                "{}",
+                u.breakdown.total
+            );
+        }
+        c.set_notch(None, 300.0);
+        assert!(c.notch().is_none());
+    }
+
+    #[test]
+    fn the_feedforward_follows_its_own_reference() {
+        let mut c = ctrl();
+        let u = c
+            .update(Mode::PiLffc, 10.0, 12.0, 10.0, 0.0, 1e-4)
+            .breakdown;
+        assert!((u.lffc - LffcConfig::default().output(12.0)).abs() < 1e-12);
+        assert_eq!(
+            u.p, 0.0,
+            "the PI sees reference − position, not the led reference"
+        );
     }
 }

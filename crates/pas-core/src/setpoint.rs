@@ -29,10 +29,42 @@ use crate::types::{Axes, Workspace, AXES};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::PI;
 
+/// Fraction of the encoder's maximum speed a derived profile may reach
+/// ([`ProfileConfig::limits`]): the stage's true velocity runs ahead of the reference while
+/// the feedforward leads the driver and the mode's residual swings, and a reading past the
+/// encoder's speed is a fault.
+pub const VELOCITY_MARGIN: f64 = 0.5;
+
+/// Time over which a derived profile's velocity ramps up (and down), in driver lags: the
+/// feedforward's lead `lag·ṙ` then grows over a lag instead of jumping.
+pub const ACCEL_TIME_LAGS: f64 = 1.0;
+/// Floor of the derived acceleration time, s (a plant without a lag still gets a smooth
+/// profile that the shaper can shape).
+pub const MIN_ACCEL_TIME_S: f64 = 0.5e-3;
+
 /// Limits of point-to-point moves (one set for both axes).
+///
+/// Two kinds of profile:
+/// - the default, **gentle**: the configured limits (default 50 µm/s, 500 µm/s², 10⁴ µm/s³)
+///   and a 2 µm critically damped final approach (T = 0.1 s): a 14 µm move settles in
+///   ~0.9–1.1 s without overshoot beyond about one count in `pi`, `pi-lffc` and `pi-nn`;
+/// - **derived** (`derive_from_stage = true`): velocity [`VELOCITY_MARGIN`] of the encoder's
+///   maximum speed, reached in one driver lag ([`ProfileConfig::limits`]), and the
+///   configured final approach (0 for none): a 14 µm reference takes ~6 ms (7.5 ms shaped).
+///
+/// Why the gentle one is the default: a fast move is only as good as the feedforward on its
+/// path. On the default simulated stage the LFFC (a chord of the hysteresis loop) has ~7× the
+/// plant's slope on the ridge of the upward branches (10 → 15 µm within 0.04 duty), so in
+/// `pi-lffc` (and in `pi-nn` after 60 s of training) a fast reference drives the stage across
+/// the ridge 7–20× faster than itself — past the encoder's 6.1 mm/s (a fault) at 1000 µm/s,
+/// and overshooting by µm at 300 µm/s — while the default PI takes hundreds of ms to remove
+/// the feedforward's error. See `examples/ptp_fast.rs` for the figures.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ProfileConfig {
+    /// Derive the velocity, acceleration and jerk limits from the stage (the encoder's speed
+    /// and the axis's driver lag) instead of the three limits below.
+    pub derive_from_stage: bool,
     /// Velocity limit, µm/s.
     pub max_velocity_um_per_s: f64,
     /// Acceleration limit, µm/s².
@@ -48,20 +80,17 @@ pub struct ProfileConfig {
 }
 
 impl Default for ProfileConfig {
-    /// 50 µm/s, 500 µm/s², 10⁴ µm/s³ (a 13 µm first part takes ~0.45 s), then a 2 µm
-    /// critically damped approach with T = 0.1 s (~0.7 s): a 14 µm move reaches the target
-    /// in ~1.15 s and settles within 2 counts in ~1.1 s, with no overshoot beyond one count in
-    /// `pi`, `pi-lffc` and `pi-nn` on the default simulated stage (root test
-    /// `tests/core_ptp.rs`). See [`MovePlan`] and the module docs for why moves are this
-    /// gentle; a trajectory's rate ramps over one period.
+    /// The gentle profile ([`MoveLimits::GENTLE`]); a trajectory's rate ramps over one period.
     fn default() -> Self {
+        let g = MoveLimits::GENTLE;
         ProfileConfig {
-            max_velocity_um_per_s: 50.0,
-            max_accel_um_per_s2: 500.0,
-            max_jerk_um_per_s3: 10_000.0,
+            derive_from_stage: false,
+            max_velocity_um_per_s: g.max_velocity_um_per_s,
+            max_accel_um_per_s2: g.max_accel_um_per_s2,
+            max_jerk_um_per_s3: g.max_jerk_um_per_s3,
             track_ramp_cycles: 1.0,
-            final_approach_um: 2.0,
-            final_time_constant_s: 0.1,
+            final_approach_um: g.final_approach_um,
+            final_time_constant_s: g.final_time_constant_s,
         }
     }
 }
@@ -72,6 +101,15 @@ impl Default for ProfileConfig {
 pub struct ProfileError(pub &'static str);
 
 impl ProfileConfig {
+    /// The derived profile: limits from the stage, no final approach.
+    pub fn derived() -> ProfileConfig {
+        ProfileConfig {
+            derive_from_stage: true,
+            final_approach_um: 0.0,
+            ..ProfileConfig::default()
+        }
+    }
+
     /// Checks the limits.
     pub fn validate(&self) -> Result<(), ProfileError> {
         let ok = |v: f64| v.is_finite() && v > 0.0;
@@ -95,6 +133,62 @@ impl ProfileConfig {
         }
         Ok(())
     }
+
+    /// The limits of a move on an axis whose encoder follows at most
+    /// `encoder_max_speed_um_per_s` and whose driver lags by `driver_lag_s`: the configured
+    /// ones, or with `derive_from_stage`
+    /// - velocity `v`: [`VELOCITY_MARGIN`] × the encoder's maximum speed;
+    /// - `v` reached from rest in `t = max(ACCEL_TIME_LAGS·lag, MIN_ACCEL_TIME_S)`, all of it
+    ///   in the two jerk phases: acceleration `2v/t`, jerk `4v/t²`.
+    pub fn limits(&self, encoder_max_speed_um_per_s: f64, driver_lag_s: f64) -> MoveLimits {
+        let (v, a, j) = if self.derive_from_stage {
+            let v = VELOCITY_MARGIN * encoder_max_speed_um_per_s;
+            let t = (ACCEL_TIME_LAGS * driver_lag_s).max(MIN_ACCEL_TIME_S);
+            (v, 2.0 * v / t, 4.0 * v / (t * t))
+        } else {
+            (
+                self.max_velocity_um_per_s,
+                self.max_accel_um_per_s2,
+                self.max_jerk_um_per_s3,
+            )
+        };
+        MoveLimits {
+            max_velocity_um_per_s: v,
+            max_accel_um_per_s2: a,
+            max_jerk_um_per_s3: j,
+            final_approach_um: self.final_approach_um,
+            final_time_constant_s: self.final_time_constant_s,
+        }
+    }
+}
+
+/// The limits a move is planned with (what [`ProfileConfig::limits`] resolves).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MoveLimits {
+    /// Velocity limit, µm/s.
+    pub max_velocity_um_per_s: f64,
+    /// Acceleration limit, µm/s².
+    pub max_accel_um_per_s2: f64,
+    /// Jerk limit, µm/s³.
+    pub max_jerk_um_per_s3: f64,
+    /// Length of the final approach, µm (0 = none); see [`MovePlan`].
+    pub final_approach_um: f64,
+    /// Time constant of the critically damped final approach, s.
+    pub final_time_constant_s: f64,
+}
+
+impl MoveLimits {
+    /// Gentle, slow moves: 50 µm/s, 500 µm/s², 10⁴ µm/s³, then a 2 µm critically damped
+    /// approach with T = 0.1 s (a 14 µm move reaches its target in ~1.15 s): the default
+    /// [`ProfileConfig`], and how the LFFC calibration moves (unshaped, in `pi`, approaching
+    /// each boundary from one side).
+    pub const GENTLE: MoveLimits = MoveLimits {
+        max_velocity_um_per_s: 50.0,
+        max_accel_um_per_s2: 500.0,
+        max_jerk_um_per_s3: 10_000.0,
+        final_approach_um: 2.0,
+        final_time_constant_s: 0.1,
+    };
 }
 
 /// Kinematic state at a phase boundary (distance along the move, from the start).
@@ -140,8 +234,8 @@ impl Profile {
         }
     }
 
-    /// Plans the move from `start_um` to `target_um` (both finite; `cfg` validated).
-    pub fn plan(start_um: f64, target_um: f64, cfg: &ProfileConfig) -> Profile {
+    /// Plans the move from `start_um` to `target_um` (both finite; limits finite and > 0).
+    pub fn plan(start_um: f64, target_um: f64, cfg: &MoveLimits) -> Profile {
         let dist = (target_um - start_um).abs();
         if !(dist.is_finite() && dist > 0.0) {
             return Profile::hold(target_um);
@@ -276,8 +370,8 @@ impl MovePlan {
         }
     }
 
-    /// Plans the move from `start_um` to `target_um` (both finite; `cfg` validated).
-    pub fn plan(start_um: f64, target_um: f64, cfg: &ProfileConfig) -> MovePlan {
+    /// Plans the move from `start_um` to `target_um` (both finite; limits finite and > 0).
+    pub fn plan(start_um: f64, target_um: f64, cfg: &MoveLimits) -> MovePlan {
         let dist = target_um - start_um;
         let (first, via_um) = if dist.abs() <= cfg.final_approach_um {
             (Profile::hold(start_um), start_um)
@@ -637,7 +731,7 @@ impl ErrorStats {
 mod tests {
     use super::*;
 
-    fn check_profile(start: f64, target: f64, cfg: &ProfileConfig) {
+    fn check_profile(start: f64, target: f64, cfg: &MoveLimits) {
         let p = Profile::plan(start, target, cfg);
         let dt = 1e-5;
         let n = (p.duration_s() / dt) as usize + 10;
@@ -661,17 +755,18 @@ mod tests {
             last_a = a;
         }
         assert_eq!(p.sample(p.duration_s() + 1.0), (target, 0.0));
-        // Velocity continuous at the end.
-        assert!(p.sample(p.duration_s() - 1e-6).1.abs() < 1e-3);
+        // Velocity continuous at the end: 1 µs before it, what the jerk builds in 1 µs.
+        let v_end = p.sample(p.duration_s() - 1e-6).1.abs();
+        assert!(v_end < cfg.max_jerk_um_per_s3 * 1e-12 + 1e-3, "{v_end}");
     }
 
     #[test]
     fn profiles_respect_limits_long_and_short() {
-        let cfg = ProfileConfig::default();
+        let cfg = MoveLimits::GENTLE;
         check_profile(1.0, 17.0, &cfg); // reaches the velocity limit
         check_profile(10.0, 9.0, &cfg); // short, downward
         check_profile(5.0, 5.01, &cfg); // tiny
-        let stiff = ProfileConfig {
+        let stiff = MoveLimits {
             max_jerk_um_per_s3: 1e7,
             ..cfg
         };
@@ -680,7 +775,7 @@ mod tests {
 
     #[test]
     fn long_move_reaches_the_velocity_limit_and_takes_the_expected_time() {
-        let cfg = ProfileConfig::default();
+        let cfg = MoveLimits::GENTLE;
         let p = Profile::plan(0.0, 15.0, &cfg);
         let (_, v_mid) = p.sample(p.duration_s() / 2.0);
         assert!((v_mid - cfg.max_velocity_um_per_s).abs() < 1e-9);
@@ -695,7 +790,7 @@ mod tests {
 
     #[test]
     fn move_plan_creeps_in() {
-        let cfg = ProfileConfig::default();
+        let cfg = MoveLimits::GENTLE;
         let m = MovePlan::plan(2.0, 16.0, &cfg);
         let mut last = 2.0;
         let dt = 1e-4;
@@ -725,8 +820,35 @@ mod tests {
     }
 
     #[test]
+    fn derived_limits_follow_the_encoder_and_the_driver_lag() {
+        let l = ProfileConfig::derived().limits(6100.0, 1.25e-3);
+        assert!((l.max_velocity_um_per_s - 3050.0).abs() < 1e-9);
+        assert_eq!(l.final_approach_um, 0.0);
+        // The velocity is reached in one lag, all of it under the jerk limit.
+        let p = Profile::plan(2.0, 16.0, &l);
+        let (_, v) = p.sample(1.25e-3);
+        assert!((v - 3050.0).abs() < 1e-6, "{v}");
+        assert!(p.sample(1.0e-3).1 < 3050.0);
+        check_profile(2.0, 16.0, &l);
+        check_profile(9.0, 8.0, &l);
+        // 14 µm: 1.25 ms up, 1.25 ms down, the rest at 3050 µm/s.
+        let expected = 1.25e-3 + (14.0 - 3050.0 * 1.25e-3) / 3050.0 + 1.25e-3;
+        assert!(
+            (p.duration_s() - expected).abs() < 1e-9,
+            "{}",
+            p.duration_s()
+        );
+        // No lag: the floor.
+        let l0 = ProfileConfig::derived().limits(6100.0, 0.0);
+        assert!((l0.max_accel_um_per_s2 - 2.0 * 3050.0 / MIN_ACCEL_TIME_S).abs() < 1e-6);
+        // Not derived: the configured limits, whatever the stage.
+        let g = ProfileConfig::default().limits(6100.0, 1.25e-3);
+        assert_eq!(g, MoveLimits::GENTLE);
+    }
+
+    #[test]
     fn zero_move_holds() {
-        let p = Profile::plan(3.0, 3.0, &ProfileConfig::default());
+        let p = Profile::plan(3.0, 3.0, &MoveLimits::GENTLE);
         assert_eq!(p.duration_s(), 0.0);
         assert_eq!(p.sample(0.5).0, 3.0);
     }

@@ -372,8 +372,8 @@ impl Shaper {
     }
 }
 
-/// A second-order notch filter (direct form II transposed), its coefficients recomputed
-/// only when its frequency, width or the tick period changes.
+/// A second-order notch filter (direct form I: the last two inputs and outputs), its
+/// coefficients recomputed only when its frequency, width or the tick period changes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Notch {
     frequency_hz: f64,
@@ -381,11 +381,14 @@ pub struct Notch {
     dt_s: f64,
     b: [f64; 3],
     a: [f64; 2],
-    s: [f64; 2],
+    /// x[n−1], x[n−2].
+    x: [f64; 2],
+    /// y[n−1], y[n−2].
+    y: [f64; 2],
 }
 
 impl Notch {
-    /// A notch at `frequency_hz`, `width_hz` wide (−3 dB), passing its first input through.
+    /// A notch at `frequency_hz`, `width_hz` wide (−3 dB), at rest at 0.
     pub fn new(frequency_hz: f64, width_hz: f64) -> Notch {
         Notch {
             frequency_hz,
@@ -393,7 +396,8 @@ impl Notch {
             dt_s: 0.0,
             b: [1.0, 0.0, 0.0],
             a: [0.0, 0.0],
-            s: [0.0; 2],
+            x: [0.0; 2],
+            y: [0.0; 2],
         }
     }
 
@@ -407,6 +411,11 @@ impl Notch {
     /// Centre frequency, Hz.
     pub fn frequency_hz(&self) -> f64 {
         self.frequency_hz
+    }
+
+    /// Width between the −3 dB points, Hz.
+    pub fn width_hz(&self) -> f64 {
+        self.width_hz
     }
 
     fn design(&mut self, dt_s: f64) {
@@ -428,14 +437,11 @@ impl Notch {
     }
 
     /// Sets the state to the steady state of a constant input `x` (DC gain 1: the output is
-    /// `x` from the next update on): a bumpless start.
-    pub fn settle_at(&mut self, x: f64, dt_s: f64) {
-        if dt_s != self.dt_s && dt_s > 0.0 {
-            self.design(dt_s);
-        }
-        let (b, a) = (self.b, self.a);
-        self.s[1] = (b[2] - a[1]) * x;
-        self.s[0] = (b[1] - a[0]) * x + self.s[1];
+    /// `x` from the next update on, whatever the coefficients): a bumpless start.
+    pub fn settle_at(&mut self, x: f64) {
+        let x = if x.is_finite() { x } else { 0.0 };
+        self.x = [x; 2];
+        self.y = [x; 2];
     }
 
     /// One sample.
@@ -445,11 +451,12 @@ impl Notch {
             self.design(dt_s);
         }
         let (b, a) = (self.b, self.a);
-        let y = b[0] * x + self.s[0];
-        self.s[0] = b[1] * x - a[0] * y + self.s[1];
-        self.s[1] = b[2] * x - a[1] * y;
+        let y =
+            b[0] * x + b[1] * self.x[0] + b[2] * self.x[1] - a[0] * self.y[0] - a[1] * self.y[1];
+        self.x = [x, self.x[0]];
+        self.y = [y, self.y[0]];
         if !y.is_finite() {
-            self.s = [0.0; 2];
+            self.settle_at(0.0);
         }
         y
     }
@@ -583,7 +590,7 @@ mod tests {
         assert!(g > 0.5 && g < 0.8, "{g}");
         // Bumpless: settled at a constant, the output is that constant.
         let mut n = Notch::new(600.0, 300.0);
-        n.settle_at(0.37, dt);
+        n.settle_at(0.37);
         for _ in 0..100 {
             assert!((n.update(0.37, dt) - 0.37).abs() < 1e-12);
         }

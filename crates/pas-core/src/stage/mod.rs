@@ -73,6 +73,7 @@ mod tests;
 use crate::compensator::Compensator;
 use crate::controller::AxisController;
 use crate::lffc::LffcConfig;
+use crate::setpoint::MoveLimits;
 use crate::shaper::Shaper;
 use crate::turning::TurningTracker;
 use crate::types::{Axes, Mode, AXES};
@@ -132,6 +133,12 @@ pub struct Stage {
     ctrl: Axes<AxisController>,
     /// The input shaper of each axis's moves (from `cfg.shaping`).
     shapers: Axes<Shaper>,
+    /// The limits each axis's moves are planned with (`cfg.profile` resolved for the
+    /// encoder's speed and the axis's driver lag).
+    move_limits: Axes<MoveLimits>,
+    /// Velocity of the reference this tick (from the activity), µm/s: the feedforward leads
+    /// by `driver_lag_s` times it.
+    velocity_um_per_s: Axes<f64>,
     turning: Axes<TurningTracker>,
     comp: Compensator,
     /// Open-loop duty target (servo off) and where a fault ramps to.
@@ -172,7 +179,18 @@ impl Stage {
         } else {
             0.0
         };
-        let mk = |a: usize| AxisController::new(cfg.lffc[a], cfg.pi[a], cfg.limiter, d0);
+        let mk = |a: usize| {
+            let mut c = AxisController::new(cfg.lffc[a], cfg.pi[a], cfg.limiter, d0);
+            let n = cfg.shaping.notch[a];
+            if n.enabled {
+                c.set_notch(Some(cfg.shaping.notch_frequency_hz(a)), n.width_hz);
+            }
+            c
+        };
+        let limits = |a: usize| {
+            cfg.profile
+                .limits(cfg.encoder_max_speed_um_per_s, cfg.shaping.driver_lag_s[a])
+        };
         let centre = |a: usize| 0.5 * (cfg.workspace.min_um[a] + cfg.workspace.max_um[a]);
         Stage {
             cfg: cfg.clone(),
@@ -191,6 +209,8 @@ impl Stage {
             have_position: false,
             ctrl: [mk(0), mk(1)],
             shapers: [0, 1].map(|a| Shaper::new(cfg.shaping.shaper, cfg.shaping.mode[a])),
+            move_limits: [limits(0), limits(1)],
+            velocity_um_per_s: [0.0; AXES],
             turning: [TurningTracker::new(cfg.turning.threshold_um(facts.resolution_um), 0.0);
                 AXES],
             comp,
@@ -249,7 +269,12 @@ impl Stage {
         self.validate(&cmd)?;
         match cmd {
             Command::Move { target_um } => {
-                let m = MoveActivity::new(self.reference_um, target_um, &self.cfg.profile);
+                let m = MoveActivity::new(
+                    self.reference_um,
+                    target_um,
+                    &self.move_limits,
+                    &self.shapers,
+                );
                 self.start(Activity::Move(m));
             }
             Command::Drive { duty } => {
@@ -288,7 +313,13 @@ impl Stage {
                 }
             }
             Command::Track(traj) => {
-                let t = TrackActivity::new(traj, self.reference_um, &self.cfg.profile);
+                let t = TrackActivity::new(
+                    traj,
+                    self.reference_um,
+                    &self.move_limits,
+                    &self.shapers,
+                    self.cfg.profile.track_ramp_cycles,
+                );
                 self.start(Activity::Track(t));
             }
             Command::StartTraining { axes, budget_s } => {
@@ -301,7 +332,7 @@ impl Stage {
                 self.start(Activity::Train(t));
             }
             Command::Calibrate => {
-                let c = CalibrateActivity::new(self.lffc(), self.reference_um, &self.cfg.profile);
+                let c = CalibrateActivity::new(self.lffc(), self.reference_um, &MoveLimits::GENTLE);
                 self.start(Activity::Calibrate(c));
             }
             Command::Identify { axes } => {
@@ -439,6 +470,7 @@ impl Stage {
             self.ctrl[axis].set_excitation(step.excitation_duty[axis]);
         }
         self.reference_um = step.reference_um;
+        self.velocity_um_per_s = step.velocity_um_per_s;
         self.target_um = step.target_um;
         if let Some(e) = step.event {
             self.events.push(e);
@@ -501,14 +533,21 @@ impl Stage {
             for axis in 0..AXES {
                 self.ctrl[axis].set_excitation(0.0);
             }
+            self.velocity_um_per_s = [0.0; AXES];
             [self.mode; AXES]
         };
+        // The feedforward's reference, led by the driver lag.
+        let mut ff_reference_um = self.reference_um;
+        for axis in 0..AXES {
+            ff_reference_um[axis] +=
+                self.cfg.shaping.driver_lag_s[axis] * self.velocity_um_per_s[axis];
+        }
 
         let mut nn = [0.0; AXES];
         if closed && modes.iter().any(|m| m.uses_nn()) {
             let mut ref_n = [0.0; AXES];
             for axis in 0..AXES {
-                ref_n[axis] = ws.normalize(axis, self.reference_um[axis]);
+                ref_n[axis] = ws.normalize(axis, ff_reference_um[axis]);
             }
             nn = self.comp.output(ref_n, turning_n);
         }
@@ -535,7 +574,7 @@ impl Stage {
             } else {
                 AxisMode::Hold
             };
-            let u = self.control_axis(axis, am, nn[axis], dt_s);
+            let u = self.control_axis(axis, am, ff_reference_um[axis], nn[axis], dt_s);
             non_finite |= u.non_finite;
             let b = u.breakdown;
             sample.duty[axis] = b.total;
@@ -557,11 +596,12 @@ impl Stage {
     }
 
     /// One axis's controller update in the effective mode `am` (engaging bumplessly or
-    /// blending on a mode switch).
+    /// blending on a mode switch), the feedforward at `rf`.
     fn control_axis(
         &mut self,
         axis: usize,
         am: AxisMode,
+        rf: f64,
         nn: f64,
         dt_s: f64,
     ) -> crate::controller::Update {
@@ -569,7 +609,7 @@ impl Stage {
         if am != self.prev_mode[axis] {
             if let AxisMode::Run(m) = am {
                 if m.uses_pi() {
-                    self.ctrl[axis].engage(m, r, p, nn);
+                    self.ctrl[axis].engage(m, r, rf, p, nn);
                     self.blend[axis] = None;
                 } else if self.cfg.mode_blend_s > 0.0 {
                     self.blend[axis] = Some((self.ctrl[axis].last_duty(), 0.0));
@@ -586,14 +626,14 @@ impl Stage {
                 Some((from, t)) => {
                     let t = t + dt_s;
                     let s = 0.5 * (1.0 - (PI * (t / self.cfg.mode_blend_s).min(1.0)).cos());
-                    let (lffc, nn_term) = self.ctrl[axis].feedforward(m, r, nn);
+                    let (lffc, nn_term) = self.ctrl[axis].feedforward(m, rf, nn);
                     let mut u = self.ctrl[axis].hold(from + s * (lffc + nn_term - from), dt_s);
                     u.breakdown.lffc = lffc;
                     u.breakdown.nn = nn_term;
                     self.blend[axis] = (t < self.cfg.mode_blend_s).then_some((from, t));
                     u
                 }
-                None => self.ctrl[axis].update(m, r, p, nn, dt_s),
+                None => self.ctrl[axis].update(m, r, rf, p, nn, dt_s),
             },
             AxisMode::Hold => {
                 let last = self.ctrl[axis].last_duty();

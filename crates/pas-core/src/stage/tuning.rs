@@ -7,8 +7,10 @@
 //! - the PI gains, from the next tick; the integral keeps its duty, so the output changes
 //!   only by the change of `Kp · e` (none at rest);
 //! - the mode: the input shaper of every move planned from now on (a move already running
-//!   keeps the shaper it was planned with);
-//! - the driver lag: the feedforward's lead from the next tick.
+//!   keeps the shaper it was planned with), and the notch when it is on and follows the
+//!   mode (no `frequency_hz` of its own), from the next tick;
+//! - the driver lag: the feedforward's lead from the next tick, and the limits of moves
+//!   planned from now on when they are derived from the lag.
 //!
 //! [`Stage::config`] reports the tuning in use (its `pi`, `shaping.mode` and
 //! `shaping.driver_lag_s`).
@@ -68,6 +70,15 @@ impl Stage {
         self.cfg.shaping.mode[axis] = tuning.mode;
         self.cfg.shaping.driver_lag_s[axis] = tuning.driver_lag_s;
         self.shapers[axis] = Shaper::new(self.cfg.shaping.shaper, tuning.mode);
+        self.move_limits[axis] = self
+            .cfg
+            .profile
+            .limits(self.cfg.encoder_max_speed_um_per_s, tuning.driver_lag_s);
+        let notch = self.cfg.shaping.notch[axis];
+        if notch.enabled {
+            let f = self.cfg.shaping.notch_frequency_hz(axis);
+            self.ctrl[axis].set_notch(Some(f), notch.width_hz);
+        }
         Ok(())
     }
 }
@@ -140,6 +151,22 @@ mod tests {
     }
 
     #[test]
+    fn a_notch_that_follows_the_mode_moves_with_it() {
+        let mut cfg = StageConfig::default();
+        cfg.shaping.notch[0].enabled = true;
+        cfg.shaping.notch[1].enabled = true;
+        cfg.shaping.notch[1].frequency_hz = Some(700.0);
+        let mut s = Stage::new(&cfg, FACTS, 1);
+        let f = |s: &Stage, a: usize| s.ctrl[a].notch().map(|n| n.frequency_hz());
+        assert_eq!([f(&s, 0), f(&s, 1)], [Some(600.0), Some(700.0)]);
+        s.apply_tuning(0, tuning()).unwrap();
+        s.apply_tuning(1, tuning()).unwrap();
+        assert_eq!(f(&s, 0), Some(450.0), "follows the mode");
+        assert_eq!(f(&s, 1), Some(700.0), "its own frequency");
+        assert!(holding().ctrl[0].notch().is_none(), "off by default");
+    }
+
+    #[test]
     fn the_stage_config_checks_its_shaping() {
         let mut cfg = StageConfig::default();
         cfg.shaping.mode[1].damping_ratio = -0.1;
@@ -194,5 +221,68 @@ mod tests {
         })
         .unwrap();
         assert_eq!(s.apply_tuning(0, tuning()), Ok(()));
+    }
+
+    #[test]
+    fn the_feedforward_leads_a_move_by_the_driver_lag() {
+        // Two stages in pi-lffc on a test plant that follows the reference exactly, one with
+        // the lead and one without: the LFFC differs by slope·lag·velocity while moving, and
+        // not at rest.
+        let run = |lag_s: f64| {
+            let cfg = StageConfig {
+                mode: Mode::PiLffc,
+                start_in_safe_state: false,
+                initial_duty: 0.5,
+                // The derived limits for a 1.25 ms lag, for both stages.
+                profile: crate::setpoint::ProfileConfig {
+                    derive_from_stage: false,
+                    max_velocity_um_per_s: 3050.0,
+                    max_accel_um_per_s2: 2.0 * 3050.0 / 1.25e-3,
+                    max_jerk_um_per_s3: 4.0 * 3050.0 / (1.25e-3 * 1.25e-3),
+                    final_approach_um: 0.0,
+                    ..Default::default()
+                },
+                shaping: crate::shaper::ShapingConfig {
+                    driver_lag_s: [lag_s; AXES],
+                    ..Default::default()
+                },
+                ..StageConfig::default()
+            };
+            let mut s = Stage::new(&cfg, FACTS, 1);
+            s.tick(Some([5.0; AXES]), DT);
+            s.apply(Command::Servo(true)).unwrap();
+            s.tick(Some([5.0; AXES]), DT);
+            s.apply(Command::Move {
+                target_um: [Some(12.0), None],
+            })
+            .unwrap();
+            let mut pos = [5.0; AXES];
+            let mut lffc = Vec::new();
+            for _ in 0..200 {
+                let t = s.tick(Some(pos), DT);
+                pos = t.sample.reference_um;
+                lffc.push((t.sample.reference_um[0], t.sample.lffc[0]));
+            }
+            lffc
+        };
+        let (led, plain) = (run(1.25e-3), run(0.0));
+        let slope = {
+            let l = crate::lffc::DEFAULT_AXES[0];
+            (l.dv_max - l.dv_min) / (l.b_max_um - l.b_min_um)
+        };
+        let mut largest: f64 = 0.0;
+        for k in 1..led.len() {
+            assert_eq!(led[k].0, plain[k].0, "the reference is the same");
+            let v = (led[k].0 - led[k - 1].0) / DT;
+            let lead = led[k].1 - plain[k].1;
+            assert!((lead - slope * 1.25e-3 * v).abs() < 0.05 * slope * 1.25e-3 * 3050.0 + 1e-12);
+            largest = largest.max(lead);
+        }
+        assert!(largest > 0.9 * slope * 1.25e-3 * 3050.0, "{largest}");
+        assert_eq!(
+            led.last().unwrap().1,
+            plain.last().unwrap().1,
+            "no lead at rest"
+        );
     }
 }

@@ -1,6 +1,8 @@
 //! The calibrate activity: measures the LFFC boundary pairs (paper section 2) on the plant.
 //!
-//! Both axes at once, mode `pi`, each leg a shaped move. The LFFC is the chord of the minor
+//! Both axes at once, mode `pi`, each leg a gentle move ([`MoveLimits::GENTLE`]: unshaped,
+//! slow, ending in a one-sided approach, so each boundary is reached on its branch without
+//! passing it). The LFFC is the chord of the minor
 //! loop between the two boundaries (the paper's Fig. 5 loop, 2 ↔ 16 µm): first to `b_max`
 //! (this makes `b_max` the upper turning value), then down to `b_min` — approached from
 //! above, on the branch that comes from `b_max` — settle `settle_s`, average the duty over
@@ -14,7 +16,7 @@
 
 use super::{Ctx, Step};
 use crate::lffc::LffcConfig;
-use crate::setpoint::{MovePlan, ProfileConfig};
+use crate::setpoint::{MoveLimits, MovePlan};
 use crate::stage::StageEvent;
 use crate::types::{Axes, Mode, AXES};
 
@@ -44,11 +46,7 @@ pub struct CalibrateActivity {
 
 impl CalibrateActivity {
     /// A calibration of the boundaries of `lffc`, starting from the reference `from_um`.
-    pub fn new(
-        lffc: Axes<LffcConfig>,
-        from_um: Axes<f64>,
-        cfg: &ProfileConfig,
-    ) -> CalibrateActivity {
+    pub fn new(lffc: Axes<LffcConfig>, from_um: Axes<f64>, cfg: &MoveLimits) -> CalibrateActivity {
         let mut c = CalibrateActivity {
             leg: Leg::ToMax,
             boundaries: lffc,
@@ -64,7 +62,7 @@ impl CalibrateActivity {
         c
     }
 
-    fn plan(&mut self, leg: Leg, from_um: Axes<f64>, cfg: &ProfileConfig) {
+    fn plan(&mut self, leg: Leg, from_um: Axes<f64>, cfg: &MoveLimits) {
         self.leg = leg;
         self.t_s = 0.0;
         self.duty_sum = [0.0; AXES];
@@ -110,12 +108,12 @@ impl CalibrateActivity {
         }
         let n = self.samples.max(1) as f64;
         match self.leg {
-            Leg::ToMax => self.plan(Leg::AtMin, reference, &ctx.cfg.profile),
+            Leg::ToMax => self.plan(Leg::AtMin, reference, &MoveLimits::GENTLE),
             Leg::AtMin => {
                 for axis in 0..AXES {
                     self.dv_min[axis] = self.duty_sum[axis] / n;
                 }
-                self.plan(Leg::AtMax, reference, &ctx.cfg.profile);
+                self.plan(Leg::AtMax, reference, &MoveLimits::GENTLE);
             }
             Leg::AtMax => {
                 let mut lffc = [LffcConfig::default(); AXES];
@@ -154,8 +152,7 @@ mod tests {
     fn run(plant: &mut TestPlant) -> (Axes<LffcConfig>, bool, Axes<f64>) {
         let lffc = plant.cfg.lffc;
         let start = plant.reference_um;
-        let profile = plant.cfg.profile;
-        let mut c = CalibrateActivity::new(lffc, start, &profile);
+        let mut c = CalibrateActivity::new(lffc, start, &MoveLimits::GENTLE);
         for _ in 0..100_000 {
             let step = plant.advance(|ctx| c.advance(ctx));
             assert_eq!(step.modes, Some([Mode::Pi; AXES]));

@@ -128,6 +128,9 @@ pub struct Ctx<'a> {
 pub struct Step {
     /// Reference per axis, µm.
     pub reference_um: Axes<f64>,
+    /// Velocity of the reference per axis, µm/s: the stage leads the feedforward by
+    /// `driver_lag_s · velocity` (0 from [`Step::follow`]: no lead).
+    pub velocity_um_per_s: Axes<f64>,
     /// Final target per axis, µm (status and on-target).
     pub target_um: Axes<f64>,
     /// Per-axis mode overriding the user's (`None`: the user's mode).
@@ -148,6 +151,7 @@ impl Step {
     pub fn follow(reference_um: Axes<f64>, target_um: Axes<f64>) -> Step {
         Step {
             reference_um,
+            velocity_um_per_s: [0.0; crate::types::AXES],
             target_um,
             modes: None,
             event: None,

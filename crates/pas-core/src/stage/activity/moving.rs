@@ -4,11 +4,19 @@
 //! that `status.on_target` reports). The event carries each axis's settle time: from the
 //! tick that applied the move to the tick the position entered the window and stayed.
 //!
+//! # The reference
+//! Per axis, a jerk-limited [`MovePlan`] within the stage's [`MoveLimits`], passed through
+//! the axis's input [`Shaper`]: `r_s(t) = Σ Aᵢ·r(t − tᵢ)`, sampled from the closed-form plan
+//! at the delayed times (no history). The step also carries the shaped velocity
+//! `Σ Aᵢ·ṙ(t − tᵢ)`, from which the stage leads the feedforward by the driver lag. The
+//! reference is at rest once the plan is done and the shaper's last impulse has passed.
+//!
 //! A `Move` during a move re-plans from the current reference (the profile is rest-to-rest;
 //! the velocity jumps to 0 there).
 
 use super::{Ctx, Step};
-use crate::setpoint::{MovePlan, ProfileConfig};
+use crate::setpoint::{MoveLimits, MovePlan};
+use crate::shaper::Shaper;
 use crate::stage::StageEvent;
 use crate::types::{Axes, AXES};
 
@@ -16,29 +24,38 @@ use crate::types::{Axes, AXES};
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MoveActivity {
     profiles: Axes<MovePlan>,
+    shapers: Axes<Shaper>,
     target_um: Axes<f64>,
     t_s: f64,
 }
 
 impl MoveActivity {
-    /// A move from `from_um` (the reference now) to `target_um` (`None`: the axis stays).
+    /// A move from `from_um` (the reference now) to `target_um` (`None`: the axis stays),
+    /// each axis planned within `limits` and shaped by `shapers`.
     pub fn new(
         from_um: Axes<f64>,
         target_um: Axes<Option<f64>>,
-        cfg: &ProfileConfig,
+        limits: &Axes<MoveLimits>,
+        shapers: &Axes<Shaper>,
     ) -> MoveActivity {
         let mut profiles = [MovePlan::hold(0.0); AXES];
         let mut target = from_um;
         for axis in 0..AXES {
             let to = target_um[axis].unwrap_or(from_um[axis]);
-            profiles[axis] = MovePlan::plan(from_um[axis], to, cfg);
+            profiles[axis] = MovePlan::plan(from_um[axis], to, &limits[axis]);
             target[axis] = to;
         }
         MoveActivity {
             profiles,
+            shapers: *shapers,
             target_um: target,
             t_s: 0.0,
         }
+    }
+
+    /// Duration of the shaped reference of `axis`, s.
+    pub fn duration_s(&self, axis: usize) -> f64 {
+        self.profiles[axis].duration_s() + self.shapers[axis].duration_s()
     }
 
     /// The final target, µm.
@@ -46,21 +63,28 @@ impl MoveActivity {
         self.target_um
     }
 
-    /// Whether the profile of `axis` is done.
+    /// Whether the shaped reference of `axis` has come to rest.
     pub fn at_rest(&self, axis: usize) -> bool {
-        self.profiles[axis].done(self.t_s)
+        self.t_s >= self.duration_s(axis)
     }
 
     /// One tick.
     pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
         self.t_s += ctx.dt_s;
         let mut reference = [0.0; AXES];
+        let mut velocity = [0.0; AXES];
         let mut done = true;
         for axis in 0..AXES {
-            reference[axis] = self.profiles[axis].sample(self.t_s).0;
-            done &= self.profiles[axis].done(self.t_s);
+            let plan = &self.profiles[axis];
+            (reference[axis], velocity[axis]) = if self.at_rest(axis) {
+                (plan.target_um(), 0.0)
+            } else {
+                self.shapers[axis].shape(self.t_s, |t| plan.sample(t))
+            };
+            done &= self.at_rest(axis);
         }
         let mut step = Step::follow(reference, self.target_um);
+        step.velocity_um_per_s = velocity;
         if done {
             let mut settle_s = [0.0; AXES];
             let mut settled = true;
@@ -81,14 +105,27 @@ impl MoveActivity {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::shaper::{ShaperKind, DEFAULT_MODES};
     use crate::stage::activity::testkit::{TestPlant, DT};
+    use crate::stage::StageConfig;
     use crate::stage::{SettleClock, SettleRule};
+
+    /// The default stage's limits and shapers.
+    fn planning(cfg: &StageConfig) -> (Axes<MoveLimits>, Axes<Shaper>) {
+        let l = |a: usize| {
+            cfg.profile
+                .limits(cfg.encoder_max_speed_um_per_s, cfg.shaping.driver_lag_s[a])
+        };
+        let s = |a: usize| Shaper::new(cfg.shaping.shaper, cfg.shaping.mode[a]);
+        ([l(0), l(1)], [s(0), s(1)])
+    }
 
     #[test]
     fn the_reference_follows_the_profile_and_the_move_ends_settled() {
         let mut plant = TestPlant::at([5.0, 5.0]);
         let cfg = plant.cfg.clone();
-        let mut m = MoveActivity::new([5.0, 5.0], [Some(12.0), None], &cfg.profile);
+        let (limits, shapers) = planning(&cfg);
+        let mut m = MoveActivity::new([5.0, 5.0], [Some(12.0), None], &limits, &shapers);
         assert_eq!(m.target_um(), [12.0, 5.0]);
         // As the stage does when it starts the move.
         plant.target_um = m.target_um();
@@ -131,7 +168,7 @@ mod tests {
         assert_eq!(settle_s[1], 0.0);
         // Not before the profile's end, nor before the settle time after the entry.
         let hold_ticks = (cfg.settle[0].time_s / DT).round() as u64;
-        let profile_ticks = (m.profiles[0].duration_s() / DT) as u64;
+        let profile_ticks = (m.duration_s(0) / DT) as u64;
         assert!(
             tick >= entry + hold_ticks,
             "{tick} < {entry} + {hold_ticks}"
@@ -149,7 +186,8 @@ mod tests {
             time_s: 0.0,
         });
         let cfg = plant.cfg.clone();
-        let mut m = MoveActivity::new([5.0, 5.0], [Some(12.0), Some(12.0)], &cfg.profile);
+        let (limits, shapers) = planning(&cfg);
+        let mut m = MoveActivity::new([5.0, 5.0], [Some(12.0), Some(12.0)], &limits, &shapers);
         plant.target_um = m.target_um();
         let mut first_within_1um = None;
         for tick in 0..20_000u64 {
@@ -171,7 +209,8 @@ mod tests {
     fn a_move_off_target_does_not_settle() {
         let mut plant = TestPlant::at([5.0, 5.0]);
         let cfg = plant.cfg.clone();
-        let mut m = MoveActivity::new([5.0, 5.0], [Some(8.0), Some(8.0)], &cfg.profile);
+        let (limits, shapers) = planning(&cfg);
+        let mut m = MoveActivity::new([5.0, 5.0], [Some(8.0), Some(8.0)], &limits, &shapers);
         // The plant cannot reach 8 µm on Y.
         plant.limit_um = [f64::INFINITY, 7.0];
         for _ in 0..20_000 {
@@ -179,5 +218,57 @@ mod tests {
             assert_eq!(step.end, None);
         }
         assert!(m.at_rest(1));
+    }
+
+    #[test]
+    fn the_reference_is_the_plan_through_the_shaper_with_its_velocity() {
+        let cfg = StageConfig {
+            profile: crate::setpoint::ProfileConfig::derived(),
+            ..StageConfig::default()
+        };
+        let (limits, shapers) = planning(&cfg);
+        assert_eq!(shapers[0], Shaper::new(ShaperKind::Zvd, DEFAULT_MODES[0]));
+        let mut m = MoveActivity::new([3.0, 15.0], [Some(15.0), Some(4.0)], &limits, &shapers);
+        let plan = [
+            MovePlan::plan(3.0, 15.0, &limits[0]),
+            MovePlan::plan(15.0, 4.0, &limits[1]),
+        ];
+        let mut plant = TestPlant::at([3.0, 15.0]);
+        let mut last = [3.0, 15.0];
+        let mut t = 0.0;
+        let mut ticks = 0;
+        while !(m.at_rest(0) && m.at_rest(1)) {
+            let step = plant.advance(|ctx| m.advance(ctx));
+            t += DT;
+            ticks += 1;
+            for a in 0..AXES {
+                let mut expected = 0.0;
+                for (amp, delay) in shapers[a].impulses() {
+                    expected += amp * plan[a].sample(t - delay).0;
+                }
+                let r = step.reference_um[a];
+                assert!(
+                    (r - expected).abs() < 1e-9,
+                    "axis {a} at {t}: {r} vs {expected}"
+                );
+                // The velocity is the reference's rate (within the change of acceleration
+                // over a tick).
+                let rate = (r - last[a]) / DT;
+                let v = step.velocity_um_per_s[a];
+                assert!(
+                    (rate - v).abs() < 0.05 * limits[a].max_velocity_um_per_s,
+                    "{rate} vs {v}"
+                );
+                last[a] = r;
+            }
+            assert!(ticks < 1000, "a 12 µm move takes under 0.1 s");
+        }
+        // The plan plus one damped period of the slower mode.
+        let td = 1.0 / (DEFAULT_MODES[0].frequency_hz * (1.0f64 - 0.05 * 0.05).sqrt());
+        assert!((m.duration_s(0) - plan[0].duration_s() - td).abs() < 1e-12);
+        assert!((ticks as f64 * DT - m.duration_s(0).max(m.duration_s(1))).abs() < 2.0 * DT);
+        let step = plant.advance(|ctx| m.advance(ctx));
+        assert_eq!(step.reference_um, [15.0, 4.0]);
+        assert_eq!(step.velocity_um_per_s, [0.0; AXES]);
     }
 }

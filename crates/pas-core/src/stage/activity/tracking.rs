@@ -1,10 +1,20 @@
 //! The track activity: a shaped move to the trajectory's start point, then the trajectory
 //! itself; the errors over its measured window (after the ramp-in) end it in `TrackDone`.
+//!
+//! The approach is planned and shaped like a move ([`super::moving`]). The trajectory itself
+//! is not shaped (it is smooth, with nothing near the mode, and a shaper's delay would show
+//! as tracking error); its velocity goes with the reference so that the stage leads the
+//! feedforward by the driver lag, which removes the lag's share of the tracking error.
 
 use super::{Ctx, Step};
-use crate::setpoint::{ErrorStats, MovePlan, ProfileConfig, Trajectory, TrajectoryRun};
+use crate::setpoint::{ErrorStats, MoveLimits, MovePlan, Trajectory, TrajectoryRun};
+use crate::shaper::Shaper;
 use crate::stage::StageEvent;
 use crate::types::{Axes, AXES};
+
+/// Half the interval of the central difference that gives a trajectory's velocity, s (far
+/// below the period of any trajectory the encoder can follow; far above rounding).
+const VELOCITY_STEP_S: f64 = 1e-6;
 
 /// A trajectory in progress.
 #[derive(Debug, Clone, Copy)]
@@ -13,23 +23,32 @@ pub struct TrackActivity {
     /// The shaped move to the start point is still running.
     approaching: bool,
     profiles: Axes<MovePlan>,
+    shapers: Axes<Shaper>,
     t_s: f64,
     stats: ErrorStats,
 }
 
 impl TrackActivity {
-    /// `traj` from the reference `from_um` (it moves to the start point first).
-    pub fn new(traj: Trajectory, from_um: Axes<f64>, cfg: &ProfileConfig) -> TrackActivity {
-        let run = TrajectoryRun::new(traj, cfg.track_ramp_cycles);
+    /// `traj` from the reference `from_um` (it moves to the start point first, planned
+    /// within `limits` and shaped by `shapers`), its rate ramped over `ramp_cycles` periods.
+    pub fn new(
+        traj: Trajectory,
+        from_um: Axes<f64>,
+        limits: &Axes<MoveLimits>,
+        shapers: &Axes<Shaper>,
+        ramp_cycles: f64,
+    ) -> TrackActivity {
+        let run = TrajectoryRun::new(traj, ramp_cycles);
         let start = run.start_um();
         let mut profiles = [MovePlan::hold(0.0); AXES];
         for axis in 0..AXES {
-            profiles[axis] = MovePlan::plan(from_um[axis], start[axis], cfg);
+            profiles[axis] = MovePlan::plan(from_um[axis], start[axis], &limits[axis]);
         }
         TrackActivity {
             run,
             approaching: true,
             profiles,
+            shapers: *shapers,
             t_s: 0.0,
             stats: ErrorStats::default(),
         }
@@ -45,18 +64,32 @@ impl TrackActivity {
         self.t_s += ctx.dt_s;
         if self.approaching {
             let mut reference = [0.0; AXES];
+            let mut velocity = [0.0; AXES];
             let mut done = true;
             for axis in 0..AXES {
-                reference[axis] = self.profiles[axis].sample(self.t_s).0;
-                done &= self.profiles[axis].done(self.t_s);
+                let plan = &self.profiles[axis];
+                let shaper = &self.shapers[axis];
+                if self.t_s >= plan.duration_s() + shaper.duration_s() {
+                    reference[axis] = plan.target_um();
+                } else {
+                    (reference[axis], velocity[axis]) = shaper.shape(self.t_s, |t| plan.sample(t));
+                    done = false;
+                }
             }
             if done {
                 self.approaching = false;
                 self.t_s = 0.0;
             }
-            return Step::follow(reference, self.run.start_um());
+            let mut step = Step::follow(reference, self.run.start_um());
+            step.velocity_um_per_s = velocity;
+            return step;
         }
         let r = self.run.reference_um(self.t_s);
+        let h = VELOCITY_STEP_S;
+        let (ahead, behind) = (
+            self.run.reference_um(self.t_s + h),
+            self.run.reference_um(self.t_s - h),
+        );
         if self.run.measuring(self.t_s) {
             // The same pairing as a recorded Sample: this tick's reference and this tick's
             // measured position.
@@ -67,6 +100,9 @@ impl TrackActivity {
             self.stats.add(e);
         }
         let mut step = Step::follow(r, r);
+        for axis in 0..AXES {
+            step.velocity_um_per_s[axis] = (ahead[axis] - behind[axis]) / (2.0 * h);
+        }
         if self.run.done(self.t_s) {
             step.end = Some(StageEvent::TrackDone {
                 max_error_um: self.stats.max_um(),
@@ -91,8 +127,8 @@ mod tests {
             center_um: [9.0, 9.0],
             cycles: 1.0,
         };
-        let cfg = plant.cfg.profile;
-        let mut t = TrackActivity::new(traj, [3.0, 3.0], &cfg);
+        let limits = [MoveLimits::GENTLE; AXES];
+        let mut t = TrackActivity::new(traj, [3.0, 3.0], &limits, &[Shaper::identity(); AXES], 1.0);
         let start = t.start_um();
         let mut ticks = 0;
         let mut end = None;

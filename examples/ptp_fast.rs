@@ -1,0 +1,266 @@
+//! Random point-to-point moves on the simulated stage, in simulated time, with the figures of
+//! a fast move per move and summed up: settle time from the command (the first entry into
+//! ±2 counts of the encoder reading that is held 10 ms), overshoot (1 ms mean of the encoder, and the true
+//! position), duty range, peak true speed, faults.
+//!
+//! Run: `cargo run --release --example ptp_fast -- [pi|pi-lffc|pi-nn] [moves]`. Settings by
+//! environment (unset: the stage's defaults with the derived profile,
+//! `ProfileConfig::derived`): `PTP_GENTLE` (1: the default gentle profile), `PTP_SHAPER` (off|zv|zvd|ei), `PTP_V` (µm/s), `PTP_A`, `PTP_J`, `PTP_FA` / `PTP_FT` (final approach µm / s),
+//! `PTP_WATCH_MS` (how long each move is watched, default 50),
+//! `PTP_LAG` (driver lag the feedforward leads, s), `PTP_NOTCH` (1: on), `PTP_KP`, `PTP_TI`,
+//! `PTP_TRAIN_S` (training time for pi-nn, default 60), `PTP_SEED`, `PTP_VERBOSE` (1: each
+//! move).
+
+use pas::core::rng::Rng;
+use pas::core::runner;
+use pas::core::shaper::ShaperKind;
+use pas::core::stage::{Command, Stage, StageConfig, StageEvent};
+use pas::core::{Mode, AXES};
+use pas::plant::sim::{SimConfig, SimPlant};
+use pas::plant::Plant;
+
+const DT: f64 = 1e-4;
+/// Ticks the settle window must be held (10 ms).
+const HOLD_TICKS: usize = 100;
+/// Ticks of the encoder mean the overshoot is judged on (1 ms).
+const MEAN_TICKS: usize = 10;
+
+fn env<T: std::str::FromStr>(name: &str) -> Option<T> {
+    std::env::var(name).ok().and_then(|v| v.parse().ok())
+}
+
+/// Replaces derived limits by their values, so that one of them can be overridden.
+fn freeze(cfg: &mut StageConfig) {
+    let l = cfg
+        .profile
+        .limits(cfg.encoder_max_speed_um_per_s, cfg.shaping.driver_lag_s[0]);
+    cfg.profile.derive_from_stage = false;
+    cfg.profile.max_velocity_um_per_s = l.max_velocity_um_per_s;
+    cfg.profile.max_accel_um_per_s2 = l.max_accel_um_per_s2;
+    cfg.profile.max_jerk_um_per_s3 = l.max_jerk_um_per_s3;
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let mode: Mode = args
+        .get(1)
+        .and_then(|m| m.parse().ok())
+        .unwrap_or(Mode::PiLffc);
+    let n_moves: usize = args.get(2).and_then(|m| m.parse().ok()).unwrap_or(40);
+    let seed: u64 = env("PTP_SEED").unwrap_or(7);
+    // Ticks a move is watched for (default 50 ms).
+    let ticks_per_move = (env::<f64>("PTP_WATCH_MS").unwrap_or(50.0) * 10.0) as usize;
+    let verbose = env::<u32>("PTP_VERBOSE") == Some(1);
+    let mut cfg = StageConfig::default();
+    // The derived profile unless PTP_GENTLE=1.
+    if env::<u32>("PTP_GENTLE") != Some(1) {
+        cfg.profile = pas::core::setpoint::ProfileConfig::derived();
+    }
+    if let Ok(s) = std::env::var("PTP_SHAPER") {
+        cfg.shaping.shaper = ShaperKind::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .expect("PTP_SHAPER: off|zv|zvd|ei");
+    }
+    if let Some(v) = env("PTP_V") {
+        freeze(&mut cfg);
+        cfg.profile.max_velocity_um_per_s = v;
+    }
+    if let Some(v) = env("PTP_A") {
+        freeze(&mut cfg);
+        cfg.profile.max_accel_um_per_s2 = v;
+    }
+    if let Some(v) = env("PTP_J") {
+        freeze(&mut cfg);
+        cfg.profile.max_jerk_um_per_s3 = v;
+    }
+    if let Some(v) = env("PTP_FA") {
+        cfg.profile.final_approach_um = v;
+    }
+    if let Some(v) = env("PTP_FT") {
+        cfg.profile.final_time_constant_s = v;
+    }
+    if let Some(l) = env("PTP_LAG") {
+        cfg.shaping.driver_lag_s = [l; AXES];
+    }
+    if env::<u32>("PTP_NOTCH") == Some(1) {
+        for n in cfg.shaping.notch.iter_mut() {
+            n.enabled = true;
+        }
+    }
+    for pi in cfg.pi.iter_mut() {
+        if let Some(kp) = env("PTP_KP") {
+            pi.kp_duty_per_um = kp;
+        }
+        if let Some(ti) = env("PTP_TI") {
+            pi.ti_s = ti;
+        }
+    }
+    let sim = SimConfig::default();
+    let mut plant = SimPlant::new(&sim, DT, seed);
+    let mut stage = Stage::new(&cfg, plant.facts(), seed);
+    let count_um = plant.facts().resolution_um;
+    let window_um = 2.0 * count_um;
+    let tick = |stage: &mut Stage, plant: &mut SimPlant| {
+        let t = runner::step(stage, plant, DT).tick;
+        if let Some(StageEvent::Fault(f)) = t.event {
+            println!("FAULT {f} at t = {:.4} s", plant.time_s());
+            std::process::exit(1);
+        }
+        t
+    };
+    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
+    for _ in 0..10_000 {
+        tick(&mut stage, &mut plant);
+    }
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
+    if mode.uses_lffc() {
+        stage.apply(Command::Calibrate).unwrap();
+        for _ in 0..400_000 {
+            if let Some(StageEvent::CalibrationDone { .. }) = tick(&mut stage, &mut plant).event {
+                break;
+            }
+        }
+    }
+    if mode.uses_nn() {
+        let train_s: f64 = env("PTP_TRAIN_S").unwrap_or(60.0);
+        stage
+            .apply(Command::StartTraining {
+                axes: [true; AXES],
+                budget_s: train_s,
+            })
+            .unwrap();
+        for _ in 0..((train_s / DT) as usize + 100_000) {
+            if let Some(StageEvent::TrainDone { .. }) = tick(&mut stage, &mut plant).event {
+                break;
+            }
+        }
+    }
+    stage.apply(Command::SetMode(mode)).unwrap();
+    stage
+        .apply(Command::Move {
+            target_um: [Some(9.0); AXES],
+        })
+        .unwrap();
+    for _ in 0..5_000 {
+        tick(&mut stage, &mut plant);
+    }
+    let ws = cfg.workspace;
+    let mut rng = Rng::new(seed);
+    let mut here = [9.0; AXES];
+    let mut settles = Vec::new();
+    let (mut worst_over, mut worst_over_true, mut dmin, mut dmax, mut vmax) =
+        (0.0f64, 0.0f64, 1.0f64, 0.0f64, 0.0f64);
+    let mut unsettled = 0;
+    for _ in 0..n_moves {
+        let mut target = [0.0; AXES];
+        for a in 0..AXES {
+            // 1–15 µm away, inside the workspace.
+            loop {
+                let len = 1.0 + 14.0 * rng.uniform();
+                let sign = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+                let t = here[a] + sign * len;
+                if t >= ws.min_um[a] + 0.5 && t <= ws.max_um[a] - 0.5 {
+                    target[a] = t;
+                    break;
+                }
+            }
+        }
+        stage
+            .apply(Command::Move {
+                target_um: [Some(target[0]), Some(target[1])],
+            })
+            .unwrap();
+        let mut enc = Vec::with_capacity(ticks_per_move);
+        let mut over = [0.0f64; AXES];
+        let mut over_true = [0.0f64; AXES];
+        let mut last_true = plant.true_position_um();
+        for k in 0..ticks_per_move {
+            let t = tick(&mut stage, &mut plant);
+            let p = t.sample.position_um;
+            enc.push(p);
+            let tp = plant.true_position_um();
+            for a in 0..AXES {
+                let dir = (target[a] - here[a]).signum();
+                over_true[a] = over_true[a].max(dir * (tp[a] - target[a]));
+                if k + 1 >= MEAN_TICKS {
+                    let m: f64 = enc[k + 1 - MEAN_TICKS..=k]
+                        .iter()
+                        .map(|e| e[a])
+                        .sum::<f64>()
+                        / MEAN_TICKS as f64;
+                    over[a] = over[a].max(dir * (m - target[a]));
+                }
+                dmin = dmin.min(t.duty[a]);
+                dmax = dmax.max(t.duty[a]);
+                vmax = vmax.max((tp[a] - last_true[a]).abs() / DT);
+            }
+            last_true = tp;
+        }
+        // Settled: the first tick that starts HOLD_TICKS readings in the window.
+        let mut settle = [None; AXES];
+        for a in 0..AXES {
+            let mut run = 0;
+            for (k, e) in enc.iter().enumerate() {
+                run = if (e[a] - target[a]).abs() <= window_um {
+                    run + 1
+                } else {
+                    0
+                };
+                if run == HOLD_TICKS {
+                    settle[a] = Some((k + 2 - HOLD_TICKS) as f64 * DT);
+                    break;
+                }
+            }
+        }
+        let s = match settle {
+            [Some(x), Some(y)] => Some(x.max(y)),
+            _ => None,
+        };
+        match s {
+            Some(s) => settles.push(s),
+            None => unsettled += 1,
+        }
+        let o = over[0].max(over[1]);
+        worst_over = worst_over.max(o);
+        worst_over_true = worst_over_true.max(over_true[0].max(over_true[1]));
+        if verbose {
+            println!(
+                "{:5.2},{:5.2} -> {:5.2},{:5.2}: settle {} over {:.3} (true {:.3}) µm",
+                here[0],
+                here[1],
+                target[0],
+                target[1],
+                s.map_or("   --   ".to_string(), |s| format!("{:6.2} ms", s * 1e3)),
+                o,
+                over_true[0].max(over_true[1])
+            );
+        }
+        here = target;
+    }
+    settles.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let pct = |q: f64| {
+        settles
+            .get(((settles.len() as f64 - 1.0) * q).round() as usize)
+            .map_or(f64::NAN, |s| s * 1e3)
+    };
+    println!(
+        "{mode} shaper {} v {:.0}: {n_moves} moves, {unsettled} unsettled; settle \
+         median {:.2} ms, p90 {:.2}, max {:.2}; overshoot (1 ms mean) {:.3} µm = {:.2} counts, \
+         true {:.3} µm; duty {:.3}..{:.3}; peak true speed {:.0} µm/s",
+        cfg.shaping.shaper,
+        cfg.profile
+            .limits(cfg.encoder_max_speed_um_per_s, cfg.shaping.driver_lag_s[0])
+            .max_velocity_um_per_s,
+        pct(0.5),
+        pct(0.9),
+        pct(1.0),
+        worst_over,
+        worst_over / count_um,
+        worst_over_true,
+        dmin,
+        dmax,
+        vmax
+    );
+}
