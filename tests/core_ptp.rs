@@ -4,6 +4,13 @@
 //! PI remove the lead the LFFC builds on the steep part of the hysteresis. Checked on the
 //! simulator's true (noise-free) position, both axes, in `pi-lffc` (PI + feedforward, the
 //! hard case) and `pi` with the same default gains.
+//!
+//! Then: random moves (1–15 µm, both axes) in `pi`, `pi-lffc` and `pi-nn` (calibrated, 60 s
+//! of training) never fault and keep the duty in [0, 1], with their settle times (±2 counts
+//! of the encoder, held 10 ms) and overshoot (1 ms mean) held to what they measured; fast
+//! moves (the derived profile) in `pi`; on variants of the simulator (300–1200 Hz, ζ
+//! 0.01–0.1) the input shaper set to the true mode removes most of a fast move's ringing; the
+//! circle with the feedforward led by the driver lag tracks no worse.
 
 use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent};
@@ -89,4 +96,357 @@ fn pi_moves_do_not_overshoot() {
     let (worst, settled) = moves(Mode::Pi);
     assert_eq!(settled, TARGETS_UM.len(), "every move settles");
     assert!(worst <= COUNT_UM, "worst overshoot {worst:.4} µm");
+}
+
+// ---------------------------------------------------------------------------------------
+// Random moves, shaped moves on variants of the simulator, trajectories with the lead.
+
+use pas::core::rng::Rng;
+use pas::core::setpoint::{ProfileConfig, Trajectory};
+use pas::core::shaper::{ModeParams, ShaperKind};
+
+/// How long each random move is watched (the gentle profile settles in under 1 s).
+const WATCH_TICKS: usize = 12_000;
+/// Ticks the settle window (±2 counts of the encoder reading) must be held: 10 ms.
+const HOLD_TICKS: usize = 100;
+/// Ticks of the encoder mean the overshoot is judged on: 1 ms.
+const MEAN_TICKS: usize = 10;
+
+/// What a run of moves measured.
+#[derive(Debug, Default)]
+struct Figures {
+    /// Settle time of each move that settled, s (first entry into the window held 10 ms).
+    settle_s: Vec<f64>,
+    /// Moves that did not settle while watched.
+    unsettled: usize,
+    /// Worst overshoot beyond the target, on a 1 ms mean of the encoder, µm.
+    overshoot_um: f64,
+    /// Duty range written.
+    duty: (f64, f64),
+}
+
+impl Figures {
+    fn max_settle_s(&self) -> f64 {
+        self.settle_s.iter().copied().fold(0.0, f64::max)
+    }
+    fn median_settle_s(&self) -> f64 {
+        let mut s = self.settle_s.clone();
+        s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+        s.get(s.len() / 2).copied().unwrap_or(f64::NAN)
+    }
+}
+
+/// A stage on `sim` at the safe duty, servo on in `pi`; with `lffc`, calibrated; with
+/// `train_s`, trained that long.
+fn prepared(
+    cfg: &StageConfig,
+    sim: &SimConfig,
+    lffc: bool,
+    train_s: Option<f64>,
+) -> (Stage, SimPlant) {
+    let mut plant = SimPlant::new(sim, DT, 5);
+    let mut stage = Stage::new(cfg, plant.facts(), 5);
+    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
+    for _ in 0..10_000 {
+        tick(&mut stage, &mut plant);
+    }
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
+    let wait_for = |stage: &mut Stage,
+                    plant: &mut SimPlant,
+                    max_ticks: usize,
+                    done: fn(&StageEvent) -> bool| {
+        for _ in 0..max_ticks {
+            if tick(stage, plant).is_some_and(|e| done(&e)) {
+                return;
+            }
+        }
+        panic!("not done in {max_ticks} ticks");
+    };
+    if lffc {
+        stage.apply(Command::Calibrate).unwrap();
+        wait_for(&mut stage, &mut plant, 400_000, |e| {
+            matches!(e, StageEvent::CalibrationDone { applied: true, .. })
+        });
+    }
+    if let Some(budget_s) = train_s {
+        stage
+            .apply(Command::StartTraining {
+                axes: [true; AXES],
+                budget_s,
+            })
+            .unwrap();
+        wait_for(
+            &mut stage,
+            &mut plant,
+            (budget_s / DT) as usize + 100_000,
+            |e| matches!(e, StageEvent::TrainDone { .. }),
+        );
+        assert!(stage.status().trained);
+    }
+    (stage, plant)
+}
+
+/// One tick; panics on a fault (an encoder overspeed reads as `encoder_read`).
+fn tick(stage: &mut Stage, plant: &mut SimPlant) -> Option<StageEvent> {
+    let step = runner::step(stage, plant, DT);
+    assert!(!step.write_failed);
+    let t = step.tick;
+    if let Some(StageEvent::Fault(f)) = t.event {
+        panic!("fault {f} at {:.4} s", plant.time_s());
+    }
+    for d in t.duty {
+        assert!((0.0..=1.0).contains(&d), "duty {d}");
+    }
+    t.event
+}
+
+/// `n` random moves of both axes, each 1–15 µm long, in `mode` (the stage prepared by
+/// [`prepared`]); every tick is checked by [`tick`].
+fn random_moves(
+    stage: &mut Stage,
+    plant: &mut SimPlant,
+    mode: Mode,
+    n: usize,
+    watch_ticks: usize,
+    seed: u64,
+) -> Figures {
+    stage.apply(Command::SetMode(mode)).unwrap();
+    let ws = stage.config().workspace;
+    let window_um = 2.0 * plant.facts().resolution_um;
+    let mut rng = Rng::new(seed);
+    let mut here = stage.status().reference_um;
+    let mut f = Figures {
+        duty: (1.0, 0.0),
+        ..Figures::default()
+    };
+    for _ in 0..n {
+        let mut target = here;
+        for a in 0..AXES {
+            // Bounded: the workspace is 17.5 µm long, so one of the two directions fits.
+            for _ in 0..100 {
+                let sign = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
+                let t = here[a] + sign * rng.uniform_in(1.0, 15.0);
+                if t >= ws.min_um[a] + 0.5 && t <= ws.max_um[a] - 0.5 {
+                    target[a] = t;
+                    break;
+                }
+            }
+        }
+        stage
+            .apply(Command::Move {
+                target_um: [Some(target[0]), Some(target[1])],
+            })
+            .unwrap();
+        let mut run = [0usize; AXES];
+        let mut settled: [Option<usize>; AXES] = [None; AXES];
+        let mut recent = [[0.0f64; MEAN_TICKS]; AXES];
+        for k in 0..watch_ticks {
+            tick(stage, plant);
+            let s = stage.status();
+            for a in 0..AXES {
+                let p = s.position_um[a];
+                f.duty.0 = f.duty.0.min(s.duty[a]);
+                f.duty.1 = f.duty.1.max(s.duty[a]);
+                recent[a][k % MEAN_TICKS] = p;
+                if k + 1 >= MEAN_TICKS {
+                    let mean = recent[a].iter().sum::<f64>() / MEAN_TICKS as f64;
+                    let dir = (target[a] - here[a]).signum();
+                    f.overshoot_um = f.overshoot_um.max(dir * (mean - target[a]));
+                }
+                run[a] = if (p - target[a]).abs() <= window_um {
+                    run[a] + 1
+                } else {
+                    0
+                };
+                if run[a] == HOLD_TICKS && settled[a].is_none() {
+                    settled[a] = Some(k + 2 - HOLD_TICKS);
+                }
+            }
+        }
+        match settled {
+            [Some(x), Some(y)] => f.settle_s.push(x.max(y) as f64 * DT),
+            _ => f.unsettled += 1,
+        }
+        here = target;
+    }
+    f
+}
+
+fn report(name: &str, f: &Figures) {
+    println!(
+        "{name}: {} moves settled (median {:.1} ms, max {:.1} ms), {} unsettled; overshoot \
+         {:.3} µm ({:.2} counts, 1 ms mean); duty {:.3}..{:.3}",
+        f.settle_s.len(),
+        f.median_settle_s() * 1e3,
+        f.max_settle_s() * 1e3,
+        f.unsettled,
+        f.overshoot_um,
+        f.overshoot_um / COUNT_UM,
+        f.duty.0,
+        f.duty.1
+    );
+}
+
+/// Random moves with the default (gentle, ZVD-shaped, lag-led) profile never fault and keep
+/// the duty in [0, 1] in `pi`, `pi-lffc` and `pi-nn` (calibrated, 60 s of training); settle
+/// times (first entry into ±2 counts held 10 ms) and overshoot (1 ms mean of the encoder)
+/// are held to what they measured, with a margin.
+#[test]
+fn random_moves_never_fault_in_pi_pi_lffc_and_pi_nn() {
+    let cfg = StageConfig::default();
+    let sim = SimConfig::default();
+    // (mode, calibrate, train, measured max settle s, measured overshoot counts)
+    for (mode, lffc, train) in [
+        (Mode::Pi, false, None),
+        (Mode::PiLffc, true, None),
+        (Mode::PiNn, true, Some(60.0)),
+    ] {
+        let (mut stage, mut plant) = prepared(&cfg, &sim, lffc, train);
+        let f = random_moves(&mut stage, &mut plant, mode, 12, WATCH_TICKS, 11);
+        report(&format!("{mode} default profile"), &f);
+        assert_eq!(f.unsettled, 0, "{mode}: every move settles within 1.2 s");
+        // Measured: max 0.91–0.94 s.
+        assert!(f.max_settle_s() < 1.1, "{mode}: {f:?}");
+        // Measured 1.00–1.21 counts.
+        assert!(f.overshoot_um <= 2.0 * COUNT_UM, "{mode}: {f:?}");
+    }
+}
+
+/// Fast moves (the derived profile: half the encoder's speed, reached in one driver lag,
+/// ZVD-shaped) in `pi` never fault; they settle as fast as the default PI allows.
+#[test]
+fn fast_moves_in_pi_never_fault() {
+    let cfg = StageConfig {
+        profile: ProfileConfig::derived(),
+        ..StageConfig::default()
+    };
+    let (mut stage, mut plant) = prepared(&cfg, &SimConfig::default(), false, None);
+    let f = random_moves(&mut stage, &mut plant, Mode::Pi, 12, 6_000, 13);
+    report("pi derived profile", &f);
+    assert_eq!(f.unsettled, 0);
+    // Measured: median 0.18 s, max 0.33 s; overshoot 1.22 counts.
+    assert!(f.max_settle_s() < 0.45, "{f:?}");
+    assert!(f.overshoot_um <= 2.0 * COUNT_UM, "{f:?}");
+}
+
+/// Residual vibration of the true position after a fast 1 µm move in `pi-lffc` on a
+/// simulator whose X and Y modes are `mode`, with the shaper `kind` set to that mode: over
+/// the 10 ms after the reference stops, the largest distance of X from the straight line
+/// fitted to it (the line takes out the slow motion of the loop removing the feedforward's
+/// error; what is left is the mode's ringing).
+fn ringing_um(mode: ModeParams, kind: ShaperKind) -> f64 {
+    let mut sim = SimConfig::default();
+    for ax in [&mut sim.x, &mut sim.y] {
+        ax.mechanics.natural_frequency_hz = mode.frequency_hz;
+        ax.mechanics.damping_ratio = mode.damping_ratio;
+    }
+    let mut cfg = StageConfig {
+        profile: ProfileConfig::derived(),
+        ..StageConfig::default()
+    };
+    cfg.shaping.shaper = kind;
+    cfg.shaping.mode = [mode; AXES];
+    let (mut stage, mut plant) = prepared(&cfg, &sim, false, None);
+    stage.apply(Command::SetMode(Mode::PiLffc)).unwrap();
+    for _ in 0..5_000 {
+        tick(&mut stage, &mut plant);
+    }
+    let from = stage.status().reference_um;
+    stage
+        .apply(Command::Move {
+            target_um: [Some(from[0] - 1.0), Some(from[1] - 1.0)],
+        })
+        .unwrap();
+    let mut ticks = 0;
+    while !(0..AXES).all(|a| stage.activity().at_rest(a)) {
+        tick(&mut stage, &mut plant);
+        ticks += 1;
+        assert!(ticks < 1_000);
+    }
+    let mut xs = Vec::new();
+    for _ in 0..100 {
+        tick(&mut stage, &mut plant);
+        xs.push(plant.true_position_um()[0]);
+    }
+    let n = xs.len() as f64;
+    let t_mean = (n - 1.0) / 2.0;
+    let x_mean = xs.iter().sum::<f64>() / n;
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (k, x) in xs.iter().enumerate() {
+        sxy += (k as f64 - t_mean) * (x - x_mean);
+        sxx += (k as f64 - t_mean).powi(2);
+    }
+    let slope = sxy / sxx;
+    xs.iter().enumerate().fold(0.0, |m, (k, x)| {
+        m.max((x - x_mean - slope * (k as f64 - t_mean)).abs())
+    })
+}
+
+/// On variants of the simulator (300–1200 Hz, ζ 0.01–0.1) a shaper set to the variant's
+/// true mode removes most of the ringing an unshaped fast move leaves.
+#[test]
+fn the_shaper_set_to_the_true_mode_removes_the_ringing_on_variants() {
+    // Measured: off 0.016–0.22 µm; zvd and ei 3–24 % of it (the most at 1200 Hz, where the
+    // driver's lag already filters the mode).
+    for (f_hz, zeta) in [
+        (300.0, 0.05),
+        (600.0, 0.01),
+        (600.0, 0.05),
+        (900.0, 0.1),
+        (1200.0, 0.02),
+    ] {
+        let mode = ModeParams {
+            frequency_hz: f_hz,
+            damping_ratio: zeta,
+        };
+        let off = ringing_um(mode, ShaperKind::Off);
+        let zvd = ringing_um(mode, ShaperKind::Zvd);
+        let ei = ringing_um(mode, ShaperKind::Ei);
+        println!("{f_hz} Hz, ζ {zeta}: ringing off {off:.4} µm, zvd {zvd:.4}, ei {ei:.4}");
+        assert!(off > 0.01, "an unshaped move rings: {off}");
+        assert!(zvd <= 0.35 * off, "zvd {zvd} vs off {off}");
+        assert!(ei <= 0.35 * off, "ei {ei} vs off {off}");
+    }
+}
+
+/// The circle (the paper's TT, 7.5 µm at 2 Hz) with the feedforward led by the driver lag
+/// tracks no worse than without the lead, in `pi-lffc`: a lower RMS error, the same max
+/// error within one count.
+#[test]
+fn the_lead_keeps_the_circle_no_worse() {
+    let circle = Trajectory::Circle {
+        radius_um: 7.5,
+        freq_hz: 2.0,
+        center_um: [9.25, 9.25],
+        cycles: 2.0,
+    };
+    let errors = |lag_s: f64| {
+        let mut cfg = StageConfig::default();
+        cfg.shaping.driver_lag_s = [lag_s; AXES];
+        let (mut stage, mut plant) = prepared(&cfg, &SimConfig::default(), true, None);
+        stage.apply(Command::SetMode(Mode::PiLffc)).unwrap();
+        stage.apply(Command::Track(circle)).unwrap();
+        for _ in 0..100_000 {
+            if let Some(StageEvent::TrackDone {
+                max_error_um,
+                rms_error_um,
+            }) = tick(&mut stage, &mut plant)
+            {
+                return (max_error_um, rms_error_um);
+            }
+        }
+        panic!("the circle did not end");
+    };
+    let (led_max, led_rms) = errors(pas::core::shaper::DEFAULT_DRIVER_LAG_S);
+    let (max, rms) = errors(0.0);
+    println!("circle: max {led_max:?} rms {led_rms:?} µm with the lead, {max:?} {rms:?} without");
+    for a in 0..AXES {
+        // The max error is a count-quantized peak on the hysteresis ridge: within a count.
+        assert!(
+            led_max[a] <= max[a] + COUNT_UM + 1e-9,
+            "axis {a}: {led_max:?} vs {max:?}"
+        );
+        assert!(led_rms[a] <= rms[a], "axis {a}: {led_rms:?} vs {rms:?}");
+    }
 }
