@@ -16,6 +16,12 @@
 //! velocity is lowered (found by bisection when the move is planned — once per move, no
 //! allocation) so the profile stays time-optimal under the limits.
 //!
+//! The stage passes every move's plan through the axis's input shaper
+//! ([`crate::shaper`]) and leads the feedforward by the driver lag. The limits are the
+//! configured ones (the gentle default) or, with `derive_from_stage`, derived from the
+//! encoder's maximum speed and the driver lag ([`ProfileConfig::limits`]); the
+//! [`ProfileConfig`] docs say why the gentle profile is still the default.
+//!
 //! # Trajectories
 //! [`Trajectory::Circle`] (the paper's TT experiment: r = 7.5 µm at 2 Hz) and
 //! [`Trajectory::Sine`] (per axis amplitude and phase, common frequency) are functions of a
