@@ -9,6 +9,11 @@
 //! - `sigkill_leaves_a_file_readable_to_the_last_flush` — the periodic flush works, and the
 //!   killed file is complete: the Rust reader and the Python package's default reader read
 //!   every sample flushed before the kill.
+//! - `a_recording_ended_by_a_write_error_is_announced` — a daemon whose files may not grow
+//!   past 6 MB (a disk that fills): the recording ends by itself, the lease holder and a
+//!   subscribed observer both get `recording_ended` with the path, the samples written and
+//!   the error, `status` says the same, the file reads to its last flush, and a new recording
+//!   can start.
 
 mod common;
 
@@ -252,4 +257,48 @@ fn sigkill_leaves_a_file_readable_to_the_last_flush() {
         py, samples,
         "Python read {py} samples, the Rust reader {samples}"
     );
+}
+
+#[test]
+fn a_recording_ended_by_a_write_error_is_announced() {
+    let d = Daemon::start_with_file_size_limit(6 << 20);
+    let mut holder = d.connect();
+    let mut observer = d.connect();
+    observer.ok("subscribe", json!({"rate_hz": 1.0}));
+    let r = holder.ok("record_start", json!({"name": "big.mcap"}));
+    let path = r["path"].as_str().expect("path").to_string();
+    // Uncompressed samples flushed every 0.5 s: 6 MB holds one or two flushes.
+    let ended = |c: &mut common::Raw, who: &str| -> Value {
+        let deadline = std::time::Instant::now() + Duration::from_secs(60);
+        loop {
+            assert!(
+                std::time::Instant::now() < deadline,
+                "{who}: no recording_ended"
+            );
+            if let Some(e) = c.next_event(Duration::from_secs(1)) {
+                if e["event"] == "recording_ended" {
+                    return e;
+                }
+            }
+        }
+    };
+    let to_holder = ended(&mut holder, "lease holder");
+    let to_observer = ended(&mut observer, "observer");
+    assert_eq!(to_holder, to_observer);
+    assert_eq!(to_holder["path"], path.as_str(), "{to_holder}");
+    let written = to_holder["samples_written"]
+        .as_u64()
+        .expect("samples_written");
+    assert!(written > 0, "{to_holder}");
+    let error = to_holder["error"].as_str().expect("error");
+    assert!(error.to_lowercase().contains("too large"), "{error}");
+    let st = holder.ok("status", json!({}));
+    assert_eq!(st["recording"]["error"], error, "{st}");
+    // The file holds what was flushed before the error.
+    let (samples, _, _) = read_mcap(Path::new(&path), false);
+    assert!(
+        samples > 0 && samples as u64 <= written,
+        "{samples} of {written}"
+    );
+    holder.ok("record_start", json!({"name": "next.mcap"}));
 }

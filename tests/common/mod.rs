@@ -107,11 +107,46 @@ impl Daemon {
         extra: &[&str],
         env: &[(&str, &std::ffi::OsStr)],
     ) -> Daemon {
+        Self::spawn(config, extra, env, None)
+    }
+
+    /// Like [`Daemon::start`], with the size of every file the daemon writes limited to
+    /// `bytes` (`RLIMIT_FSIZE`, SIGXFSZ ignored): a write past it fails with `EFBIG`, the
+    /// way a full disk fails it, without needing a small filesystem.
+    pub fn start_with_file_size_limit(bytes: u64) -> Daemon {
+        Self::spawn(TEST_CONFIG, &[], &[], Some(bytes))
+    }
+
+    fn spawn(
+        config: &str,
+        extra: &[&str],
+        env: &[(&str, &std::ffi::OsStr)],
+        file_size_limit: Option<u64>,
+    ) -> Daemon {
+        use std::os::unix::process::CommandExt;
         let dir = tempfile::tempdir().expect("temp dir");
         let cfg_path = dir.path().join("pas.toml");
         std::fs::write(&cfg_path, config).unwrap();
         let stderr = std::fs::File::create(dir.path().join("stderr.log")).unwrap();
-        let mut child = Command::new(daemon_path())
+        let mut cmd = Command::new(daemon_path());
+        if let Some(bytes) = file_size_limit {
+            // SAFETY: between fork and exec only async-signal-safe calls (setrlimit, signal).
+            unsafe {
+                cmd.pre_exec(move || {
+                    let lim = libc::rlimit {
+                        rlim_cur: bytes as libc::rlim_t,
+                        rlim_max: bytes as libc::rlim_t,
+                    };
+                    if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
+                        return Err(std::io::Error::last_os_error());
+                    }
+                    // Ignored dispositions survive exec: the write fails instead of killing.
+                    libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+                    Ok(())
+                });
+            }
+        }
+        let mut child = cmd
             .arg("--listen")
             .arg("127.0.0.1:0")
             .arg("--config")
