@@ -107,14 +107,20 @@ impl Daemon {
         extra: &[&str],
         env: &[(&str, &std::ffi::OsStr)],
     ) -> Daemon {
-        Self::spawn(config, extra, env, None)
+        Self::spawn(config, extra, env, None, None)
     }
 
     /// Like [`Daemon::start`], with the size of every file the daemon writes limited to
     /// `bytes` (`RLIMIT_FSIZE`, SIGXFSZ ignored): a write past it fails with `EFBIG`, the
     /// way a full disk fails it, without needing a small filesystem.
     pub fn start_with_file_size_limit(bytes: u64) -> Daemon {
-        Self::spawn(TEST_CONFIG, &[], &[], Some(bytes))
+        Self::spawn(TEST_CONFIG, &[], &[], Some(bytes), None)
+    }
+
+    /// Like [`Daemon::start_with_config`] with the state directory `state` (which outlives
+    /// the daemon: a restart test starts the next daemon on it).
+    pub fn start_with_state(config: &str, extra: &[&str], state: &Path) -> Daemon {
+        Self::spawn(config, extra, &[], None, Some(state))
     }
 
     fn spawn(
@@ -122,9 +128,11 @@ impl Daemon {
         extra: &[&str],
         env: &[(&str, &std::ffi::OsStr)],
         file_size_limit: Option<u64>,
+        state: Option<&Path>,
     ) -> Daemon {
         use std::os::unix::process::CommandExt;
         let dir = tempfile::tempdir().expect("temp dir");
+        let state = state.map_or_else(|| dir.path().join("state"), Path::to_path_buf);
         let cfg_path = dir.path().join("pas.toml");
         std::fs::write(&cfg_path, config).unwrap();
         let stderr = std::fs::File::create(dir.path().join("stderr.log")).unwrap();
@@ -154,7 +162,7 @@ impl Daemon {
             .arg("--record-dir")
             .arg(dir.path().join("rec"))
             .arg("--state-dir")
-            .arg(dir.path().join("state"))
+            .arg(&state)
             .args(extra)
             .envs(env.iter().copied())
             .stdin(Stdio::null())

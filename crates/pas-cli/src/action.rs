@@ -135,6 +135,15 @@ pub enum Action {
     RecordStop,
     /// `calibrate`.
     Calibrate,
+    /// `identify`.
+    Identify {
+        /// Axes to identify.
+        axes: Axes<bool>,
+        /// Apply a plausible result.
+        apply: bool,
+        /// Directory for the CSV and the Bode figure.
+        out: Option<PathBuf>,
+    },
     /// `watch`.
     Watch {
         /// Updates per second (> 0, ≤ 1000).
@@ -321,6 +330,11 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
         }
         RawCommand::Record(RawRecord::Stop) => Action::RecordStop,
         RawCommand::Calibrate => Action::Calibrate,
+        RawCommand::Identify { axis, apply, out } => Action::Identify {
+            axes: axis_mask(axis),
+            apply,
+            out,
+        },
         RawCommand::Watch { rate_hz, count } => {
             let rate_hz = positive("--rate-hz", rate_hz)?;
             if rate_hz > 1000.0 {

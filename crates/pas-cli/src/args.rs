@@ -123,6 +123,23 @@ pub enum RawCommand {
     /// Measure the LFFC boundary pairs (duty at the workspace bounds, eqs 1–2) on the plant.
     Calibrate,
 
+    /// Identify the axes where the stage holds: small-signal gain, driver lag, lowest
+    /// lightly damped mode (a stepped sine) and the PI from a relay test. Prints what was
+    /// found with uncertainties; changes nothing unless --apply (and the result is plausible).
+    Identify {
+        /// Axes to identify.
+        #[arg(long, value_enum, default_value_t = AxisSel::Both)]
+        axis: AxisSel,
+        /// Apply the tempered PI gains, the mode (input shaper) and the driver lag, and keep
+        /// them in the daemon's state directory so that a restart applies them again.
+        #[arg(long)]
+        apply: bool,
+        /// Also write the measured frequency response (identify_<axis>.csv) and a Bode
+        /// figure (identify_bode.png) into this directory.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
+
     /// Show the live status until Ctrl-C (JSON lines with --json).
     Watch {
         /// Status updates per second.

@@ -157,6 +157,21 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             };
             report(global, &r, || output::lffc_human(&r.lffc));
         }
+        Action::Identify { axes, apply, out } => {
+            let timeout_s = pas_protocol::DEFAULT_IDENTIFY_TIMEOUT_S;
+            let r: pas_protocol::IdentifyResult = request_stoppable(
+                &mut d,
+                CommandName::Identify,
+                &pas_protocol::IdentifyParams {
+                    axes: pas_protocol::axes_list(axes),
+                    apply,
+                    timeout_s: Some(timeout_s),
+                },
+                Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN,
+                "the identification",
+            )?;
+            crate::identify::finish(global, &r, apply, out.as_deref())?;
+        }
         Action::Watch { rate_hz, count } => run_watch(&mut d, global, rate_hz, count)?,
         Action::Plot { .. } | Action::Experiment { .. } => {
             unreachable!("offline actions do not connect")

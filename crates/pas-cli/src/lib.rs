@@ -18,6 +18,7 @@
 //! - [`sigint`] — Ctrl-C as a flag for `train` and `watch`.
 //! - [`experiment`] — `experiment`: the paper's experiments on the simulated stage
 //!   ([`experiment::bench`], [`experiment::runs`], [`experiment::report`]).
+//! - [`identify`] — `identify`'s output: the result, its CSV and Bode figure.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
 //!
@@ -43,6 +44,7 @@ pub mod daemon;
 pub mod error;
 pub mod experiment;
 pub mod figure;
+pub mod identify;
 pub mod output;
 pub mod plot;
 pub mod sigint;

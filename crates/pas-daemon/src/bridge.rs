@@ -68,6 +68,13 @@ pub enum BridgeCmd {
     LoadWeights(Box<Compensator>),
     /// A copy of the weights in use.
     SnapshotWeights,
+    /// Replace an axis's tuning (an applied identification).
+    ApplyTuning {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+        /// The tuning.
+        tuning: pas_core::stage::AxisTuning,
+    },
     /// Nothing for the control thread: only write the request's `record`.
     RecordOnly,
 }
@@ -260,7 +267,10 @@ impl Bridge {
             let Some((_, req)) = self.backlog.front() else {
                 return;
             };
-            let weights = !matches!(req.cmd, BridgeCmd::Stage(_));
+            let weights = matches!(
+                req.cmd,
+                BridgeCmd::LoadWeights(_) | BridgeCmd::SnapshotWeights | BridgeCmd::RecordOnly
+            );
             if weights && self.weights_pending >= WEIGHTS_RING {
                 return;
             }
@@ -280,6 +290,9 @@ impl Bridge {
                     (ControlCmd::LoadWeights, false)
                 }
                 BridgeCmd::SnapshotWeights => (ControlCmd::SnapshotWeights, true),
+                BridgeCmd::ApplyTuning { axis, tuning } => {
+                    (ControlCmd::ApplyTuning { axis, tuning }, false)
+                }
                 BridgeCmd::RecordOnly => continue,
             };
             // Room was checked above and this is the ring's only producer.

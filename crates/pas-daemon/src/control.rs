@@ -62,6 +62,13 @@ pub enum ControlCmd {
     LoadWeights,
     /// Put a copy of the compensator in use into the weights-out ring.
     SnapshotWeights,
+    /// Replace an axis's tuning (an applied identification): [`Stage::apply_tuning`].
+    ApplyTuning {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+        /// The tuning.
+        tuning: pas_core::stage::AxisTuning,
+    },
 }
 
 impl From<Command> for ControlCmd {
@@ -286,6 +293,7 @@ impl ControlLoop {
                 .map_err(|_| {
                     CommandError::Busy("the weights ring is full; collect the snapshots first")
                 }),
+            ControlCmd::ApplyTuning { axis, tuning } => self.stage.apply_tuning(axis, tuning),
         }
     }
 

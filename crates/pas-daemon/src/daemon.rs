@@ -128,6 +128,14 @@ pub fn run_until(
             state_dir.display()
         ),
     }
+    match crate::identify::reapply(&state_dir, &mut stage) {
+        Ok(axes) if axes.is_empty() => {}
+        Ok(axes) => eprintln!(
+            "pas-daemon: applied the identification kept in {} (axes {axes:?})",
+            state_dir.join(crate::identify::IDENTIFY_FILE).display()
+        ),
+        Err(e) => return Err(ConfigError(e).into()),
+    }
     let workspace = cfg.stage.workspace;
 
     let (lp, ends) = ControlLoop::new(

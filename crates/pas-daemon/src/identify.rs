@@ -10,9 +10,11 @@
 use crate::wire::ToWire;
 use pas_core::identify::{Estimate, Identification, ModelFit, RelayMeasurement, ResponsePoint};
 use pas_core::pi::PiConfig;
-use pas_core::stage::IdentifyStop;
+use pas_core::shaper::ModeParams;
+use pas_core::stage::{AxisTuning, IdentifyStop, Stage};
 use pas_protocol as wire;
 use pas_protocol::AxisName;
+use std::path::Path;
 
 /// File name of the applied identification inside the state directory.
 pub const IDENTIFY_FILE: &str = "identify.json";
@@ -95,6 +97,7 @@ impl ToWire for ModelFit {
             frequency_hz: self.frequency_hz.to_wire(),
             damping_ratio: self.damping_ratio.to_wire(),
             delay_s: self.delay_s.to_wire(),
+            phase_rad: self.phase_rad.to_wire(),
             rms: self.rms,
         }
     }
@@ -119,8 +122,85 @@ pub fn axis_identification(
     }
 }
 
+/// What an identification of one axis sets when applied.
+pub fn tuning_of(id: &Identification) -> Option<AxisTuning> {
+    let m = id.model.as_ref()?;
+    Some(AxisTuning {
+        pi: id.pi?,
+        mode: ModeParams {
+            frequency_hz: m.frequency_hz.value,
+            damping_ratio: m.damping_ratio.value,
+        },
+        driver_lag_s: m.driver_lag_s.value,
+    })
+}
+
+fn tuning_to_wire(t: &AxisTuning) -> wire::AxisTuningWire {
+    wire::AxisTuningWire {
+        pi: t.pi.to_wire(),
+        frequency_hz: t.mode.frequency_hz,
+        damping_ratio: t.mode.damping_ratio,
+        driver_lag_s: t.driver_lag_s,
+    }
+}
+
+fn tuning_from_wire(t: &wire::AxisTuningWire) -> AxisTuning {
+    AxisTuning {
+        pi: PiConfig {
+            kp_duty_per_um: t.pi.kp_duty_per_um,
+            ti_s: t.pi.ti_s,
+        },
+        mode: ModeParams {
+            frequency_hz: t.frequency_hz,
+            damping_ratio: t.damping_ratio,
+        },
+        driver_lag_s: t.driver_lag_s,
+    }
+}
+
+/// Reads the applied identification kept in `state_dir` (`Ok(None)`: there is none).
+pub fn read_applied(state_dir: &Path) -> anyhow::Result<Option<wire::AppliedIdentification>> {
+    let path = state_dir.join(IDENTIFY_FILE);
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(anyhow::anyhow!("cannot read {}: {e}", path.display())),
+    };
+    let doc: wire::AppliedIdentification = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("invalid {}: {e}", path.display()))?;
+    if doc.version != wire::APPLIED_IDENTIFICATION_VERSION {
+        anyhow::bail!(
+            "{}: version {} (this daemon reads {})",
+            path.display(),
+            doc.version,
+            wire::APPLIED_IDENTIFICATION_VERSION
+        );
+    }
+    Ok(Some(doc))
+}
+
+/// Applies at start what `identify --apply` kept in `state_dir`; returns the axes applied. A
+/// file that cannot be read or applied is an error: the daemon refuses to start rather than
+/// run silently with other gains than the ones the user applied.
+pub fn reapply(state_dir: &Path, stage: &mut Stage) -> anyhow::Result<Vec<usize>> {
+    let Some(doc) = read_applied(state_dir)? else {
+        return Ok(Vec::new());
+    };
+    let mut applied = Vec::new();
+    for (axis, t) in doc.axes.iter().enumerate() {
+        if let Some(t) = t {
+            stage
+                .apply_tuning(axis, tuning_from_wire(t))
+                .map_err(|e| anyhow::anyhow!("{}: axis {axis}: {e}", IDENTIFY_FILE))?;
+            applied.push(axis);
+        }
+    }
+    Ok(applied)
+}
+
 /// Analyses what an identification captured (in a blocking task: the fit allocates and takes
-/// milliseconds), applies it if asked and plausible, and builds the result.
+/// milliseconds), applies it if asked and every axis is plausible, keeps the applied tuning in
+/// the state directory, and builds the result.
 pub(crate) async fn finish(
     state: &crate::server::ServerState,
     capture: pas_core::identify::Capture,
@@ -135,11 +215,59 @@ pub(crate) async fn finish(
         .iter()
         .map(|id| axis_identification(id, operating_point_um[id.axis]))
         .collect();
-    let _ = apply;
-    Ok(wire::IdentifyResult {
+    let tunings: Vec<(usize, Option<AxisTuning>)> = ids
+        .iter()
+        .map(|id| (id.axis, id.plausible().then(|| tuning_of(id)).flatten()))
+        .collect();
+    let plausible = stopped.is_none() && !ids.is_empty() && tunings.iter().all(|t| t.1.is_some());
+    let mut result = wire::IdentifyResult {
         axes,
         stopped: stopped.map(|s| s.to_wire()),
         applied: false,
         state_file: None,
+    };
+    if !(apply && plausible) {
+        return Ok(result);
+    }
+    // Keep first, then apply: a restart then applies what this one did.
+    let dir = state.state_dir.clone();
+    let kept: Vec<(usize, AxisTuning)> = tunings
+        .iter()
+        .filter_map(|(a, t)| t.map(|t| (*a, t)))
+        .collect();
+    let to_keep = kept.clone();
+    let path = tokio::task::spawn_blocking(move || -> anyhow::Result<std::path::PathBuf> {
+        let mut doc = read_applied(&dir)?.unwrap_or(wire::AppliedIdentification {
+            version: wire::APPLIED_IDENTIFICATION_VERSION,
+            axes: [None, None],
+        });
+        for (axis, t) in &to_keep {
+            doc.axes[*axis] = Some(tuning_to_wire(t));
+        }
+        let text = serde_json::to_string_pretty(&doc)?;
+        Ok(crate::state::write_atomic(
+            &dir,
+            IDENTIFY_FILE,
+            text.as_bytes(),
+        )?)
     })
+    .await
+    .map_err(|e| wire::ErrorBody::new(wire::ErrorCode::Internal, e.to_string()))?
+    .map_err(|e| {
+        wire::ErrorBody::new(
+            wire::ErrorCode::Io,
+            format!(
+                "identification not applied: cannot keep it in {}: {e}",
+                state.state_dir.display()
+            ),
+        )
+    })?;
+    for (axis, tuning) in kept {
+        state
+            .stage(crate::bridge::BridgeCmd::ApplyTuning { axis, tuning })
+            .await?;
+    }
+    result.applied = true;
+    result.state_file = Some(path.display().to_string());
+    Ok(result)
 }

@@ -119,6 +119,8 @@ pub struct IdentifiedModel {
     pub damping_ratio: Estimate,
     /// The loop's delay θ, s (fitted; σ 0 when it was given).
     pub delay_s: Estimate,
+    /// The gain's constant phase (the hysteresis's loss angle at the excitation's size), rad.
+    pub phase_rad: Estimate,
     /// Weighted RMS of the fit's residual (about 1: the points' errors explain the misfit).
     pub rms: f64,
 }
