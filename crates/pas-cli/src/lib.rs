@@ -1,7 +1,7 @@
 //! # pas-cli — the host command line
 //!
 //! One subcommand per user action on a running `pas-daemon` (status, move, drive, mode, servo,
-//! stop, reset, track, train, save, load, record, calibrate, watch), plus two offline ones:
+//! stop, reset, track, train, save, load, record, calibrate, identify, watch), plus two offline ones:
 //! `plot` (draws an MCAP recording) and `experiment` (runs the paper's experiments on the
 //! simulated stage in simulated time and writes figures and `results.md`).
 //!
