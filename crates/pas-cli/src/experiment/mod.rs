@@ -11,7 +11,7 @@
 //! | [`train`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
 //! | [`ptp`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
 //! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc` and `pi-nn` |
-//! | [`steps`](mod@steps) | — | steps of 1, 5, 10 and 15 µm up and down across the workspace in `pi`, `pi-lffc` and `pi-nn`, shaping off and on: settle time, overshoot, duty |
+//! | [`steps`](mod@steps) | — | steps of 1, 5, 10 and 15 µm up and down across the workspace in `pi`, `pi-lffc` and `pi-nn`, gentle and fast move profile, shaping off and on: settle time, overshoot, duty, faults |
 //!
 //! Choices where the paper is vague: the open-loop "PTP moves" of Figs. 4–5 ramp the duty at
 //! [`OPEN_LOOP_RAMP_DUTY_PER_S`] (slow enough that the mode and the driver filter play no part;
@@ -209,10 +209,17 @@ mod tests {
             );
         }
         // The step responses: every mode with shaping off and on, every step in the table.
-        assert_eq!(r.steps.len(), 2 * 3, "{:?}", r.steps.len());
+        assert_eq!(r.steps.len(), 2 * 2 * 3, "{:?}", r.steps.len());
         for run in &r.steps {
+            // A step up that faults or does not settle (or whose start was not reached)
+            // skips its step down.
+            let skipped = run
+                .steps
+                .iter()
+                .filter(|s| s.up && (s.faulted || s.axis.iter().any(|a| a.settle_s.is_none())))
+                .count();
             assert_eq!(
-                run.steps.len(),
+                run.steps.len() + skipped,
                 2 * steps::plan(&StageConfig::default()).len()
             );
         }
@@ -226,7 +233,7 @@ mod tests {
             .lines()
             .filter(|l| l.contains(" | off | ") || l.contains(" | zvd | "))
             .count();
-        assert_eq!(step_rows, 2 * 3 * steps::STEP_SIZES_UM.len(), "{md}");
+        assert_eq!(step_rows, 2 * 2 * 3 * steps::STEP_SIZES_UM.len(), "{md}");
         for section in [
             "Fig. 4",
             "Fig. 5",

@@ -3,8 +3,12 @@
 //! moves' input shaping off and on ([`pas_core::shaper::ShapingConfig`]); per step the settle
 //! time by the stage's on-target rule (two counts held 10 ms by default) measured from the
 //! recorded encoder positions, the overshoot on the simulator's true position and on a 1 ms
-//! mean of the encoder, and the duty's range. This module owns the runs ([`steps`]), their
-//! summary table and their figure ([`markdown`], [`figure`]).
+//! mean of the encoder, and the duty's range; with the gentle default move profile and with
+//! the fast one derived from the stage ([`Profile`]). This module owns the runs ([`steps`]),
+//! their summary table and their figure ([`markdown`], [`figure`]).
+//!
+//! A step that latches a fault (an encoder overspeed: a fast move across the hysteresis
+//! ridge) is counted as such; the stage is reset and the run goes on with the next start.
 //!
 //! Each timed step starts from rest: the stage first moves to the step's start (untimed) and
 //! rests [`REST_S`]; the step up is then timed, and the step down back to the start follows
@@ -21,6 +25,7 @@ use super::RATE_HZ;
 use crate::figure::{Figure, Panel, Series};
 use anyhow::{bail, Result};
 use pas_core::compensator::Compensator;
+use pas_core::setpoint::ProfileConfig;
 use pas_core::shaper::ShaperKind;
 use pas_core::stage::{Command, StageConfig, StageEvent};
 use pas_core::{Axes, Mode};
@@ -50,6 +55,29 @@ const FIGURE_SIZE_UM: f64 = 10.0;
 
 /// The shaping settings compared.
 pub const SHAPERS: [ShaperKind; 2] = [ShaperKind::Off, ShaperKind::Zvd];
+
+/// The move profiles compared.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Profile {
+    /// The configured (default: gentle) limits.
+    Gentle,
+    /// Limits derived from the stage ([`ProfileConfig::derived`]): half the encoder's speed,
+    /// reached in one driver lag, no final approach.
+    Fast,
+}
+
+impl Profile {
+    /// Both, in the order of the table.
+    pub const ALL: [Profile; 2] = [Profile::Gentle, Profile::Fast];
+
+    /// The table's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Profile::Gentle => "gentle",
+            Profile::Fast => "fast",
+        }
+    }
+}
 
 /// One axis of one timed step.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -81,6 +109,8 @@ pub struct Step {
     pub to_um: Axes<f64>,
     /// Per axis.
     pub axis: Axes<AxisStep>,
+    /// Whether the step latched a fault (then nothing else of it counts).
+    pub faulted: bool,
 }
 
 /// The steps of one mode with one shaping.
@@ -90,6 +120,8 @@ pub struct StepRun {
     pub mode: Mode,
     /// Input shaper of the moves.
     pub shaper: ShaperKind,
+    /// Move profile.
+    pub profile: Profile,
     /// Every timed step.
     pub steps: Vec<Step>,
     /// X of the figure's step up and step down: (t s from the command, reference, true
@@ -114,21 +146,24 @@ pub fn plan(cfg: &StageConfig) -> Vec<(f64, Axes<f64>)> {
     out
 }
 
-/// The stage configuration of a run with `shaper`.
-pub fn config_with(cfg: &StageConfig, shaper: ShaperKind) -> StageConfig {
+/// The stage configuration of a run with `shaper` and `profile`.
+pub fn config_with(cfg: &StageConfig, shaper: ShaperKind, profile: Profile) -> StageConfig {
     let mut c = cfg.clone();
     c.shaping.shaper = shaper;
+    if profile == Profile::Fast {
+        c.profile = ProfileConfig::derived();
+    }
     c
 }
 
 /// Moves to `target_um` and observes the step; `trace` gets X's (t, reference, true
-/// position) per tick when given.
+/// position) per tick when given. `None`: the step latched a fault.
 fn timed_step(
     b: &mut Bench,
     from_um: Axes<f64>,
     to_um: Axes<f64>,
     mut trace: Option<&mut Vec<(f64, f64, f64)>>,
-) -> Result<Axes<AxisStep>> {
+) -> Result<Option<Axes<AxisStep>>> {
     let window_um = b.stage().settle_rule().map(|r| r.window_um);
     b.apply(Command::Move {
         target_um: [Some(to_um[0]), Some(to_um[1])],
@@ -166,10 +201,7 @@ fn timed_step(
             tr.push((k as f64 * dt_s, t.sample.reference_um[0], true_um[0]));
         }
         if t.sample.fault.is_some() {
-            bail!(
-                "fault during the step {from_um:?} → {to_um:?}: {:?}",
-                t.sample.fault
-            );
+            return Ok(None);
         }
         if let Some(StageEvent::MoveSettled { settle_s }) = t.event {
             // The stage's rule on the samples so far must give what the stage reported.
@@ -207,11 +239,46 @@ fn timed_step(
             duty_range: duty_range[a],
         };
     }
-    Ok(out)
+    Ok(Some(out))
 }
 
-/// Runs every step of [`plan`] in `mode` on `b` (whose configuration sets the shaping).
-pub fn steps(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<StepRun> {
+/// A step that was not measured (a fault, or a start not reached).
+const NOT_MEASURED: AxisStep = AxisStep {
+    settle_s: None,
+    stage_settle_s: None,
+    overshoot_true_um: 0.0,
+    overshoot_mean_um: 0.0,
+    duty_range: (f64::NAN, f64::NAN),
+};
+
+/// Back to a working stage after a fault: the safe ramp ends, the fault is cleared.
+fn recover(b: &mut Bench) -> Result<()> {
+    b.run_for(3.0, |_| {});
+    b.apply(Command::Reset)
+}
+
+/// Moves (untimed) to a step's start. `None`: there and settled; `Some(faulted)`: not
+/// reached within [`STEP_MAX_S`] (after a fault, the stage is recovered).
+fn approach(b: &mut Bench, start: Axes<f64>) -> Result<Option<bool>> {
+    b.apply(Command::Servo(true))?;
+    b.apply(Command::Move {
+        target_um: [Some(start[0]), Some(start[1])],
+    })?;
+    let mut faulted = false;
+    let settled = b.run_until(STEP_MAX_S, |t| {
+        faulted |= t.sample.fault.is_some();
+        faulted || matches!(t.event, Some(StageEvent::MoveSettled { .. }))
+    });
+    if faulted {
+        recover(b)?;
+        return Ok(Some(true));
+    }
+    Ok((!settled).then_some(false))
+}
+
+/// Runs every step of [`plan`] in `mode` on `b` (whose configuration sets the shaping and
+/// the profile, named by `profile`).
+pub fn steps(b: &mut Bench, cfg: &StageConfig, mode: Mode, profile: Profile) -> Result<StepRun> {
     b.apply(Command::SetMode(mode))?;
     b.apply(Command::Servo(true))?;
     let mut steps = Vec::new();
@@ -220,9 +287,20 @@ pub fn steps(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<StepRun> {
     let ws = cfg.workspace;
     let mid = 0.5 * (ws.min_um[0] + ws.max_um[0]) - 0.5 * FIGURE_SIZE_UM;
     for (size, start) in plan(cfg) {
-        b.move_to(start, STEP_MAX_S)?;
-        b.run_for(REST_S, |_| {});
         let top = [start[0] + size, start[1] + size];
+        if let Some(faulted) = approach(b, start)? {
+            // The start was not reached: the step counts as faulted or not settled.
+            steps.push(Step {
+                size_um: size,
+                up: true,
+                from_um: start,
+                to_um: top,
+                axis: [NOT_MEASURED; 2],
+                faulted,
+            });
+            continue;
+        }
+        b.run_for(REST_S, |_| {});
         let drawn = size == FIGURE_SIZE_UM && (start[0] - mid).abs() < 1e-9;
         for (up, from, to) in [(true, start, top), (false, top, start)] {
             if drawn {
@@ -235,13 +313,24 @@ pub fn steps(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<StepRun> {
                 up,
                 from_um: from,
                 to_um: to,
-                axis,
+                axis: axis.unwrap_or([NOT_MEASURED; 2]),
+                faulted: axis.is_none(),
             });
+            match axis {
+                None => {
+                    recover(b)?;
+                    break;
+                }
+                // Not settled: the step down would not start from rest.
+                Some(a) if a.iter().any(|a| a.settle_s.is_none()) => break,
+                Some(_) => {}
+            }
         }
     }
     Ok(StepRun {
         mode,
         shaper: b.stage().config().shaping.shaper,
+        profile,
         steps,
         trace,
         trace_target_um,
@@ -257,16 +346,19 @@ pub fn run(
     mut progress: impl FnMut(&str),
 ) -> Result<Vec<StepRun>> {
     let mut runs = Vec::new();
-    for shaper in SHAPERS {
-        let c = config_with(cfg, shaper);
-        let mut b = Bench::calibrated(&c, seed)?;
-        b.load_weights(comp.clone())?;
-        for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
-            runs.push(steps(&mut b, &c, mode)?);
-            progress(&format!(
-                "steps: {mode}, shaping {} done",
-                shaper_name(shaper)
-            ));
+    for profile in Profile::ALL {
+        for shaper in SHAPERS {
+            let c = config_with(cfg, shaper, profile);
+            let mut b = Bench::calibrated(&c, seed)?;
+            b.load_weights(comp.clone())?;
+            for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
+                runs.push(steps(&mut b, &c, mode, profile)?);
+                progress(&format!(
+                    "steps: {mode}, {} profile, shaping {} done",
+                    profile.name(),
+                    shaper_name(shaper)
+                ));
+            }
         }
     }
     Ok(runs)
@@ -283,7 +375,8 @@ pub fn shaper_name(k: ShaperKind) -> &'static str {
 }
 
 /// Per size and direction: the longest settle time (`None` if a step did not settle), the
-/// largest overshoots and the duty's range, over both axes and every start.
+/// largest overshoots and the duty's range, over both axes and every start that did not
+/// fault, and the number of faulted steps.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Summary {
     /// Longest settle time, s.
@@ -294,6 +387,10 @@ pub struct Summary {
     pub overshoot_mean_um: f64,
     /// Duty range.
     pub duty_range: (f64, f64),
+    /// Steps that latched a fault.
+    pub faults: usize,
+    /// Steps measured (the others faulted).
+    pub measured: usize,
 }
 
 /// The summary of the steps of `run` of `size_um` going `up`.
@@ -303,12 +400,19 @@ pub fn summarize(run: &StepRun, size_um: f64, up: bool) -> Summary {
         overshoot_true_um: 0.0,
         overshoot_mean_um: 0.0,
         duty_range: (f64::INFINITY, f64::NEG_INFINITY),
+        faults: 0,
+        measured: 0,
     };
     for st in run
         .steps
         .iter()
         .filter(|st| st.size_um == size_um && st.up == up)
     {
+        if st.faulted {
+            s.faults += 1;
+            continue;
+        }
+        s.measured += 1;
         for a in &st.axis {
             s.settle_s = match (s.settle_s, a.settle_s) {
                 (Some(x), Some(y)) => Some(x.max(y)),
@@ -329,6 +433,27 @@ fn ms(v: Option<f64>) -> String {
     v.map_or("not settled".to_string(), |s| format!("{:.1}", s * 1e3))
 }
 
+/// A settle time with its unit.
+fn ms_unit(v: Option<f64>) -> String {
+    v.map_or("not settled".to_string(), |s| format!("{:.1} ms", s * 1e3))
+}
+
+/// One direction's cells: settle, true overshoot, mean overshoot (— when every step
+/// faulted).
+fn cells(u: &Summary) -> [String; 3] {
+    if u.measured == 0 {
+        return ["—".into(), "—".into(), "—".into()];
+    }
+    [
+        ms(u.settle_s),
+        format!("{:.3}", u.overshoot_true_um),
+        format!("{:.3}", u.overshoot_mean_um),
+    ]
+}
+
+/// The modes of the experiment.
+const MODES: [Mode; 3] = [Mode::Pi, Mode::PiLffc, Mode::PiNn];
+
 /// The section of `results.md`: the table, the figure's link and what it shows.
 pub fn markdown(runs: &[StepRun], resolution_um: f64, trained_s: f64, figures_rel: &str) -> String {
     let mut s = String::new();
@@ -338,42 +463,65 @@ pub fn markdown(runs: &[StepRun], resolution_um: f64, trained_s: f64, figures_re
         "Steps of {sizes} µm, up and then back down, starting low ({EDGE_MARGIN_UM} µm from \
          the workspace's lower edge), in the middle and high ({EDGE_MARGIN_UM} µm below the \
          upper edge), both axes at once, each from rest; `pi`, `pi-lffc` and `pi-nn` (the NN \
-         trained {trained_s:.0} s, two NNs) with the same PI gains, with the moves' input \
-         shaping off and `zvd`, each on a freshly calibrated stage. Settle time: from the \
-         command (the tick that applied it) to the entry into ±2 encoder counts ({w} µm) \
-         that then held for 10 ms, from the encoder — the stage's on-target rule; the longest \
-         over both axes and the three starts. Overshoot beyond the target in the direction of \
-         the step, on the simulator's true position and on a 1 ms mean of the encoder (the \
-         goal: within one count, {resolution_um} µm). Duty: the range written.\n",
+         trained {trained_s:.0} s, two NNs) with the same PI gains; with the gentle default \
+         move profile and with the fast one derived from the stage \
+         (`stage.profile.derive_from_stage`: half the encoder's speed, reached in one driver \
+         lag, no final approach); with the moves' input shaping off and `zvd`; each \
+         combination on a freshly calibrated stage. Settle time: from the command (the tick \
+         that applied it) to the entry into ±2 encoder counts ({w} µm) that then held for \
+         10 ms, from the encoder — the stage's on-target rule; the longest over both axes and \
+         the three starts. Overshoot beyond the target in the direction of the step, on the \
+         simulator's true position and on a 1 ms mean of the encoder (the goal: within one \
+         count, {resolution_um} µm). Duty: the range written. Faults: steps (of 3) that \
+         latched a fault (an encoder overspeed), left out of the other columns.\n",
         sizes = STEP_SIZES_UM.map(|v| format!("{v}")).join(", "),
         w = 2.0 * resolution_um,
     );
     let _ = writeln!(
         s,
-        "| mode | shaping | step [µm] | settle up / down [ms] | overshoot true up / down [µm] | overshoot 1 ms mean up / down [µm] | duty min – max |"
+        "| mode | profile | shaping | step [µm] | settle up / down [ms] | overshoot true up / down [µm] | overshoot 1 ms mean up / down [µm] | duty min – max | faults up / down |"
     );
-    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for run in runs {
         for size in STEP_SIZES_UM {
             let (u, d) = (summarize(run, size, true), summarize(run, size, false));
-            let _ = writeln!(
-                s,
-                "| {} | {} | {size} | {} / {} | {:.3} / {:.3} | {:.3} / {:.3} | {:.3} – {:.3} |",
-                run.mode,
-                shaper_name(run.shaper),
-                ms(u.settle_s),
-                ms(d.settle_s),
-                u.overshoot_true_um,
-                d.overshoot_true_um,
-                u.overshoot_mean_um,
-                d.overshoot_mean_um,
+            let (cu, cd) = (cells(&u), cells(&d));
+            let (lo, hi) = (
                 u.duty_range.0.min(d.duty_range.0),
                 u.duty_range.1.max(d.duty_range.1),
             );
+            let duty = if lo <= hi {
+                format!("{lo:.3} – {hi:.3}")
+            } else {
+                "—".into()
+            };
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {size} | {} / {} | {} / {} | {} / {} | {duty} | {} / {} |",
+                run.mode,
+                run.profile.name(),
+                shaper_name(run.shaper),
+                cu[0],
+                cd[0],
+                cu[1],
+                cd[1],
+                cu[2],
+                cd[2],
+                u.faults,
+                d.faults,
+            );
         }
     }
-    let _ = writeln!(s);
-    let _ = writeln!(s, "{}", verdict(runs, resolution_um));
+    let _ = writeln!(
+        s,
+        "\nThe encoder floors the position to its count, so at rest the true position sits \
+         between 0 and 1 count (on average half a count) above the reading the servo holds at \
+         the target: a true overshoot of up to about one count on the steps up (and none on \
+         the steps down) is that offset, not motion past the target.\n"
+    );
+    for line in verdict(runs, resolution_um) {
+        let _ = writeln!(s, "- {line}");
+    }
     let _ = writeln!(
         s,
         "\n![Step responses]({figures_rel}/{FIGURE_FILE})\n![Step responses, error]({figures_rel}/{ERROR_FIGURE_FILE})\n"
@@ -384,56 +532,82 @@ pub fn markdown(runs: &[StepRun], resolution_um: f64, trained_s: f64, figures_re
 /// The figure's file name.
 pub const FIGURE_FILE: &str = "steps_x_10um.png";
 
-/// Whether the paper's Figs. 9–10 contrast (PI overshoots, PI + NN does not) appears, per
-/// shaping, judged by one count on the true position.
-fn verdict(runs: &[StepRun], resolution_um: f64) -> String {
-    let mut out = String::new();
-    for shaper in SHAPERS {
-        let worst = |mode| {
-            runs.iter()
-                .filter(|r| r.mode == mode && r.shaper == shaper)
-                .flat_map(|r| r.steps.iter())
-                .flat_map(|st| st.axis.iter().map(|a| a.overshoot_true_um))
-                .fold(0.0f64, f64::max)
-        };
-        let slowest = |mode| {
-            runs.iter()
-                .filter(|r| r.mode == mode && r.shaper == shaper)
-                .flat_map(|r| r.steps.iter())
-                .flat_map(|st| st.axis.iter().map(|a| a.settle_s.unwrap_or(f64::INFINITY)))
-                .fold(0.0f64, f64::max)
-        };
-        let (pi, nn) = (worst(Mode::Pi), worst(Mode::PiNn));
-        let contrast = pi > resolution_um && nn <= resolution_um;
-        let _ = write!(
-            out,
-            "Shaping {}: largest overshoot `pi` {pi:.3} µm, `pi-nn` {nn:.3} µm; longest settle \
-             `pi` {}, `pi-nn` {} ms. The paper's Figs. 9–10 contrast (PI overshoots by more \
-             than a count, PI + NN does not) {}. ",
-            shaper_name(shaper),
-            ms(Some(slowest(Mode::Pi)).filter(|v| v.is_finite())),
-            ms(Some(slowest(Mode::PiNn)).filter(|v| v.is_finite())),
-            if contrast {
+/// Per profile and shaping: whether the paper's Figs. 9–10 contrast (PI overshoots, PI + NN
+/// does not) appears, judged by one count on the true position, with the figures it rests
+/// on; and, per profile, whether shaping changed anything at all.
+fn verdict(runs: &[StepRun], resolution_um: f64) -> Vec<String> {
+    let mut out = Vec::new();
+    for profile in Profile::ALL {
+        for shaper in SHAPERS {
+            let of = |mode| {
+                runs.iter()
+                    .filter(move |r| r.mode == mode && r.shaper == shaper && r.profile == profile)
+                    .flat_map(|r| r.steps.iter())
+            };
+            if of(Mode::Pi).next().is_none() {
+                continue;
+            }
+            let worst = |mode| {
+                of(mode)
+                    .filter(|st| !st.faulted)
+                    .flat_map(|st| st.axis.iter().map(|a| a.overshoot_true_um))
+                    .fold(0.0f64, f64::max)
+            };
+            let slowest = |mode| {
+                of(mode)
+                    .filter(|st| !st.faulted)
+                    .flat_map(|st| st.axis.iter().map(|a| a.settle_s.unwrap_or(f64::INFINITY)))
+                    .fold(0.0f64, f64::max)
+            };
+            let faults = |mode| of(mode).filter(|st| st.faulted).count();
+            let total = of(Mode::Pi).count();
+            let (pi, nn) = (worst(Mode::Pi), worst(Mode::PiNn));
+            let contrast = if pi > resolution_um && nn <= resolution_um {
                 "appears"
+            } else if nn > resolution_um && pi <= resolution_um {
+                "does not appear; the opposite does: PI stays within a count, PI + NN overshoots"
             } else {
                 "does not appear"
-            },
-        );
-    }
-    let same = [Mode::Pi, Mode::PiLffc, Mode::PiNn].iter().all(|&mode| {
-        let of = |k| runs.iter().find(|r| r.mode == mode && r.shaper == k);
-        match (of(ShaperKind::Off), of(ShaperKind::Zvd)) {
-            (Some(a), Some(b)) => a.steps == b.steps,
-            _ => false,
+            };
+            let figures: Vec<String> = MODES
+                .iter()
+                .map(|&m| {
+                    format!(
+                        "`{m}` overshoot {:.3} µm, slowest {}, {} of {total} steps faulted",
+                        worst(m),
+                        ms_unit(Some(slowest(m)).filter(|v| v.is_finite())),
+                        faults(m)
+                    )
+                })
+                .collect();
+            out.push(format!(
+                "{} profile, shaping {}: {}. The paper's Figs. 9–10 contrast (PI overshoots by \
+                 more than a count, PI + NN does not) {}.",
+                profile.name(),
+                shaper_name(shaper),
+                figures.join("; "),
+                contrast,
+            ));
         }
-    });
-    if same {
-        out.push_str(
-            "Shaping off and `zvd` gave identical responses in every mode: the stage's moves \
-             did not pass through the input shaper in this build.",
-        );
+        let same = MODES.iter().all(|&mode| {
+            let of = |k| {
+                runs.iter()
+                    .find(|r| r.mode == mode && r.shaper == k && r.profile == profile)
+            };
+            match (of(ShaperKind::Off), of(ShaperKind::Zvd)) {
+                (Some(a), Some(b)) => a.steps == b.steps,
+                _ => false,
+            }
+        });
+        if same {
+            out.push(format!(
+                "{} profile: shaping off and `zvd` gave identical responses in every mode (the \
+                 moves did not pass through the input shaper in this build).",
+                profile.name()
+            ));
+        }
     }
-    out.trim_end().to_string()
+    out
 }
 
 /// The figure's second file: the error near the target.
@@ -450,7 +624,16 @@ pub fn figure(runs: &[StepRun], error: bool) -> Figure {
     let mut panels = Vec::new();
     for shaper in SHAPERS {
         for (dir, name) in [(0usize, "up"), (1, "down")] {
-            let mine: Vec<&StepRun> = runs.iter().filter(|r| r.shaper == shaper).collect();
+            // The fast profile when it was run (the gentle one's steps take a second).
+            let shown = if runs.iter().any(|r| r.profile == Profile::Fast) {
+                Profile::Fast
+            } else {
+                Profile::Gentle
+            };
+            let mine: Vec<&StepRun> = runs
+                .iter()
+                .filter(|r| r.shaper == shaper && r.profile == shown)
+                .collect();
             let horizon = mine
                 .iter()
                 .flat_map(|r| r.steps.iter())
@@ -476,7 +659,11 @@ pub fn figure(runs: &[StepRun], error: bool) -> Figure {
                     ));
                 }
                 panels.push(Panel {
-                    title: format!("10 µm {name}, shaping {}", shaper_name(shaper)),
+                    title: format!(
+                        "10 µm {name}, {} profile, shaping {}",
+                        shown.name(),
+                        shaper_name(shaper)
+                    ),
                     x_label: "t from the command [ms]".into(),
                     y_label: "beyond the target [µm]".into(),
                     series,
@@ -504,7 +691,11 @@ pub fn figure(runs: &[StepRun], error: bool) -> Figure {
                 ));
             }
             panels.push(Panel {
-                title: format!("10 µm {name}, shaping {}", shaper_name(shaper)),
+                title: format!(
+                    "10 µm {name}, {} profile, shaping {}",
+                    shown.name(),
+                    shaper_name(shaper)
+                ),
                 x_label: "t from the command [ms]".into(),
                 y_label: "x, true position [µm]".into(),
                 series,
@@ -546,7 +737,7 @@ mod tests {
         // an error otherwise), never earlier than the stage said, the duty stays in [0, 1].
         let cfg = StageConfig::default();
         let mut b = Bench::calibrated(&cfg, 1).unwrap();
-        let run = steps(&mut b, &cfg, Mode::PiLffc).unwrap();
+        let run = steps(&mut b, &cfg, Mode::PiLffc, Profile::Gentle).unwrap();
         assert_eq!(run.steps.len(), 2 * plan(&cfg).len());
         for st in &run.steps {
             for a in &st.axis {
