@@ -93,7 +93,13 @@ fn noisy_responses_are_fitted_within_their_uncertainty() {
 fn an_overdamped_plant_has_no_mode_to_apply() {
     let pts = synthetic([6.6, 1.25e-3, 600.0, 0.7], 0.02, 3);
     let id = analyse(0, &pts, None, Delay::Given(DELAY_S), 1e-4);
-    assert!(!id.problems.is_empty(), "{id:?}");
+    assert!(
+        id.problems
+            .iter()
+            .any(|p| matches!(p, Problem::NoLightMode { .. })),
+        "{:?}",
+        id.problems
+    );
     assert!(!id.plausible());
 }
 
