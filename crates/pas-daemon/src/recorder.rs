@@ -602,7 +602,17 @@ mod tests {
         let error = rshared.error.lock().unwrap().clone().unwrap();
         assert!(error.contains("No space left"), "{error}");
         // The clients are told, with the same words as `status`.
-        let line = announced.try_recv().expect("a recording_ended event");
+        // The recorder publishes the error a moment before it sends the event (bounded wait).
+        let line = loop {
+            match announced.try_recv() {
+                Ok(line) => break line,
+                Err(tokio::sync::broadcast::error::TryRecvError::Empty) => {
+                    assert!(Instant::now() < deadline, "no recording_ended event");
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(e) => panic!("no recording_ended event: {e:?}"),
+            }
+        };
         match pas_protocol::ServerLine::parse(&line).unwrap() {
             pas_protocol::ServerLine::Event(pas_protocol::Event::RecordingEnded(e)) => {
                 assert!(e.path.ends_with("full.mcap"), "{e:?}");
