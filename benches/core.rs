@@ -18,6 +18,24 @@
 //! products and iterators) cost +12 % on the output and 2× on the BPG step; the forward pass
 //! now sums over slices of the matrices' column storage.
 
+//!
+//! Shaped moves, the lag lead and the notch (issue 10), before / after on the same host under
+//! load (load average 5–6 on 2 cores, other engineers building), `--warm-up-time 1
+//! --measurement-time 3`, the two builds' binaries run alternately four times; the figure
+//! is the median of the four criterion estimates (the loaded host runs the `pi-nn` circle
+//! tick ~2.2× slower than the quiet-host figure above). Before, the moves bench ran the same
+//! gentle moves unshaped (its notch setting did not exist yet):
+//!
+//! | benchmark | before | after |
+//! | --- | --- | --- |
+//! | `stage_tick_2axis_pi_nn` (circle) | 798 ns | 775 ns |
+//! | `stage_tick_2axis_pi_lffc` (circle) | 196 ns | 202 ns |
+//! | `stage_tick_2axis_pi_nn_shaped_moves_notch` | 885 ns | 1068 ns |
+//! | `axis_controller_update_pi_nn` | 30 ns | 34 ns |
+//!
+//! A shaped move samples its plan three times per axis per tick (ZVD), each in the gentle
+//! profile's final approach with an `exp`: about +180 ns for both axes here, +20 %.
+
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 

@@ -11,6 +11,30 @@
 //! `PTP_TRAIN_S` (training time for pi-nn, default 60), `PTP_SEED`, `PTP_VERBOSE` (1: each
 //! move).
 
+//!
+//! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
+//! training; settle = first entry into ±2 counts held 10 ms; overshoot on a 1 ms encoder
+//! mean):
+//!
+//! | mode | profile | settle median / max | overshoot | peak true speed |
+//! | --- | --- | --- | --- | --- |
+//! | pi | gentle (default), zvd, lead | 884 / 980 ms | 1.08 counts | 930 µm/s |
+//! | pi | gentle, no shaper, no lead (as before) | 887 / 973 ms | 1.17 counts | 927 µm/s |
+//! | pi | derived (3050 µm/s), zvd | 179 / 294 ms | 1.45 counts | 1406 µm/s |
+//! | pi | 300 µm/s, zvd, notch, Kp 0.02, Ti 2 ms | 45 / 62 ms | 2.68 counts | 4517 µm/s |
+//! | pi-lffc | gentle (default) | 850 / 939 ms | 1.31 counts | 1005 µm/s |
+//! | pi-lffc | derived, zvd or off | encoder overspeed fault | | |
+//! | pi-lffc | 300 µm/s, zvd | 255 / 489 ms | 62 counts | 3584 µm/s |
+//! | pi-lffc | 300 µm/s, zvd, notch, Kp 0.02, Ti 2 ms | 68 / 140 ms | 17 counts | 5619 µm/s |
+//! | pi-nn | gentle (default) | 856 / 943 ms | 3.12 counts | 1039 µm/s |
+//! | pi-nn | gentle, no shaper, no lead | 862 / 940 ms | 3.42 counts | 954 µm/s |
+//! | pi-nn | derived, zvd or off | encoder overspeed fault | | |
+//! | pi-nn | 300 µm/s, zvd | 233 / 441 ms | 78 counts | 5111 µm/s |
+//!
+//! Without the notch the PI is unstable (an overspeed fault) at Kp 0.01; with it Kp 0.02 is
+//! stable. Fast moves are as good as the feedforward on their path: the LFFC and the 60 s NN
+//! leave µm of error that the PI removes in tens to hundreds of ms.
+
 use pas::core::rng::Rng;
 use pas::core::runner;
 use pas::core::shaper::ShaperKind;

@@ -693,6 +693,56 @@ impl TrajectoryRun {
     pub fn reference_um(&self, t_s: f64) -> Axes<f64> {
         self.traj.at_phase(self.phase(t_s))
     }
+
+    /// The phase's rate θ̇(t), rad/s (the derivative of [`TrajectoryRun::phase`]).
+    pub fn phase_rate(&self, t_s: f64) -> f64 {
+        let (w, tr, tm) = (self.omega_rad_per_s, self.ramp_s, self.measured_s);
+        let t = t_s.max(0.0);
+        if t < tr {
+            w / 2.0 * (1.0 - (PI * t / tr).cos())
+        } else if t < tr + tm {
+            w
+        } else if t < 2.0 * tr + tm {
+            w / 2.0 * (1.0 + (PI * (t - tr - tm) / tr).cos())
+        } else {
+            0.0
+        }
+    }
+
+    /// Reference (µm) and its velocity (µm/s) at `t_s` after the trajectory's start, from
+    /// one sine and cosine per axis.
+    #[inline]
+    pub fn reference_and_velocity(&self, t_s: f64) -> (Axes<f64>, Axes<f64>) {
+        let theta = self.phase(t_s);
+        let rate = self.phase_rate(t_s);
+        match self.traj {
+            Trajectory::Circle {
+                radius_um,
+                center_um,
+                ..
+            } => {
+                let (s, c) = theta.sin_cos();
+                (
+                    [center_um[0] + radius_um * c, center_um[1] + radius_um * s],
+                    [-radius_um * s * rate, radius_um * c * rate],
+                )
+            }
+            Trajectory::Sine {
+                amplitude_um,
+                center_um,
+                phase_rad,
+                ..
+            } => {
+                let (mut p, mut v) = ([0.0; AXES], [0.0; AXES]);
+                for a in 0..AXES {
+                    let (s, c) = (theta + phase_rad[a]).sin_cos();
+                    p[a] = center_um[a] + amplitude_um[a] * s;
+                    v[a] = amplitude_um[a] * c * rate;
+                }
+                (p, v)
+            }
+        }
+    }
 }
 
 /// Max and RMS of the tracking error per axis.
@@ -887,6 +937,41 @@ mod tests {
         // Radius is constant.
         let p = run.reference_um(0.9);
         assert!((((p[0] - 9.0).powi(2) + (p[1] - 9.0).powi(2)).sqrt() - 7.5).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_trajectory_gives_its_velocity() {
+        let circle = Trajectory::Circle {
+            radius_um: 7.5,
+            freq_hz: 2.0,
+            center_um: [9.0, 9.0],
+            cycles: 2.0,
+        };
+        let sine = Trajectory::Sine {
+            amplitude_um: [5.0, -3.0],
+            freq_hz: 3.0,
+            center_um: [9.0, 8.0],
+            phase_rad: [0.0, 1.0],
+            cycles: 1.0,
+        };
+        for traj in [circle, sine] {
+            let run = TrajectoryRun::new(traj, 1.0);
+            let h = 1e-6;
+            let mut t = 0.0;
+            while t < run.duration_s() + 0.1 {
+                let (p, v) = run.reference_and_velocity(t);
+                assert_eq!(p, run.reference_um(t));
+                let (ahead, behind) = (run.reference_um(t + h), run.reference_um(t - h));
+                for a in 0..AXES {
+                    let numeric = (ahead[a] - behind[a]) / (2.0 * h);
+                    assert!(
+                        (v[a] - numeric).abs() < 1e-3,
+                        "{traj:?} {t}: {v:?} vs {numeric}"
+                    );
+                }
+                t += 0.0137;
+            }
+        }
     }
 
     #[test]

@@ -12,10 +12,6 @@ use crate::shaper::Shaper;
 use crate::stage::StageEvent;
 use crate::types::{Axes, AXES};
 
-/// Half the interval of the central difference that gives a trajectory's velocity, s (far
-/// below the period of any trajectory the encoder can follow; far above rounding).
-const VELOCITY_STEP_S: f64 = 1e-6;
-
 /// A trajectory in progress.
 #[derive(Debug, Clone, Copy)]
 pub struct TrackActivity {
@@ -84,12 +80,7 @@ impl TrackActivity {
             step.velocity_um_per_s = velocity;
             return step;
         }
-        let r = self.run.reference_um(self.t_s);
-        let h = VELOCITY_STEP_S;
-        let (ahead, behind) = (
-            self.run.reference_um(self.t_s + h),
-            self.run.reference_um(self.t_s - h),
-        );
+        let (r, velocity) = self.run.reference_and_velocity(self.t_s);
         if self.run.measuring(self.t_s) {
             // The same pairing as a recorded Sample: this tick's reference and this tick's
             // measured position.
@@ -100,9 +91,7 @@ impl TrackActivity {
             self.stats.add(e);
         }
         let mut step = Step::follow(r, r);
-        for axis in 0..AXES {
-            step.velocity_um_per_s[axis] = (ahead[axis] - behind[axis]) / (2.0 * h);
-        }
+        step.velocity_um_per_s = velocity;
         if self.run.done(self.t_s) {
             step.end = Some(StageEvent::TrackDone {
                 max_error_um: self.stats.max_um(),
