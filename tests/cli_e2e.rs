@@ -29,6 +29,7 @@
 
 mod common;
 
+use common::cli::cli;
 use common::Daemon;
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -49,79 +50,6 @@ fn refused_addr() -> (tokio::net::TcpSocket, std::net::SocketAddr) {
         .expect("bind 127.0.0.1:0");
     let addr = sock.local_addr().unwrap();
     (sock, addr)
-}
-
-/// What one `pas-cli` run produced.
-struct Out {
-    code: i32,
-    stdout: String,
-    stderr: String,
-}
-
-impl Out {
-    fn json(&self) -> serde_json::Value {
-        let lines: Vec<&str> = self.stdout.lines().filter(|l| !l.is_empty()).collect();
-        assert_eq!(
-            lines.len(),
-            1,
-            "exactly one JSON object expected: {}",
-            self.stdout
-        );
-        serde_json::from_str(lines[0]).unwrap_or_else(|e| panic!("{e}: {}", self.stdout))
-    }
-
-    fn assert_one_line_error(&self, code: i32) {
-        assert_eq!(
-            self.code, code,
-            "stdout {} stderr {}",
-            self.stdout, self.stderr
-        );
-        assert_eq!(
-            self.stderr.trim_end().lines().count(),
-            1,
-            "one-line error expected: {:?}",
-            self.stderr
-        );
-        assert!(self.stderr.starts_with("pas-cli: "), "{:?}", self.stderr);
-    }
-}
-
-/// Runs `pas-cli` with `args` (plus `--addr` if given), killed after `timeout`.
-fn cli(addr: Option<&str>, args: &[&str], timeout: Duration) -> Out {
-    let dir = tempfile::tempdir().unwrap();
-    let (so, se) = (dir.path().join("out"), dir.path().join("err"));
-    let mut cmd = Command::new(cli_path());
-    if let Some(a) = addr {
-        cmd.arg("--addr").arg(a);
-    }
-    let mut child = cmd
-        .args(args)
-        .env_remove("PAS_ADDR")
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(&so).unwrap())
-        .stderr(std::fs::File::create(&se).unwrap())
-        .spawn()
-        .expect("spawning pas-cli");
-    let deadline = Instant::now() + timeout;
-    let status = loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!(
-                "pas-cli {args:?} did not finish within {timeout:?}; stderr: {}",
-                std::fs::read_to_string(&se).unwrap_or_default()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(10));
-    };
-    Out {
-        code: status.code().unwrap_or(-1),
-        stdout: std::fs::read_to_string(&so).unwrap(),
-        stderr: std::fs::read_to_string(&se).unwrap(),
-    }
 }
 
 const SHORT: Duration = Duration::from_secs(20);

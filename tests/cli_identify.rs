@@ -16,57 +16,13 @@
 
 mod common;
 
-use common::{cli_bin_path, Daemon, TEST_CONFIG};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
-
-struct Out {
-    code: i32,
-    stdout: String,
-    stderr: String,
-}
-
-impl Out {
-    fn json(&self) -> serde_json::Value {
-        let line = self.stdout.lines().find(|l| l.starts_with('{'));
-        serde_json::from_str(line.unwrap_or("")).unwrap_or_else(|e| panic!("{e}: {}", self.stdout))
-    }
-}
+use common::cli::CliOut;
+use common::{Daemon, TEST_CONFIG};
+use std::time::Duration;
 
 /// Runs `pas-cli --addr addr args`, killed after `timeout` (a hang guard).
-fn cli(addr: &str, args: &[&str], timeout: Duration) -> Out {
-    let dir = tempfile::tempdir().unwrap();
-    let (so, se) = (dir.path().join("out"), dir.path().join("err"));
-    let mut child = Command::new(cli_bin_path())
-        .arg("--addr")
-        .arg(addr)
-        .args(args)
-        .env_remove("PAS_ADDR")
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(&so).unwrap())
-        .stderr(std::fs::File::create(&se).unwrap())
-        .spawn()
-        .expect("spawning pas-cli");
-    let deadline = Instant::now() + timeout;
-    let status = loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        if Instant::now() > deadline {
-            let _ = child.kill();
-            let _ = child.wait();
-            panic!(
-                "pas-cli {args:?} did not finish within {timeout:?}; stderr: {}",
-                std::fs::read_to_string(&se).unwrap_or_default()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    Out {
-        code: status.code().unwrap_or(-1),
-        stdout: std::fs::read_to_string(&so).unwrap(),
-        stderr: std::fs::read_to_string(&se).unwrap(),
-    }
+fn cli(addr: &str, args: &[&str], timeout: Duration) -> CliOut {
+    common::cli::cli(Some(addr), args, timeout)
 }
 
 const SHORT: Duration = Duration::from_secs(30);
@@ -90,7 +46,7 @@ fn ready(addr: &str) {
 fn kp_in_use(addr: &str) -> f64 {
     let out = cli(addr, &["--json", "identify", "--axis", "x"], LONG);
     assert_eq!(out.code, 0, "{}", out.stderr);
-    let r = out.json();
+    let r = out.first_json();
     assert_eq!(r["applied"], false, "{r}");
     r["axes"][0]["relay"]["kp_in_loop"]
         .as_f64()
@@ -119,7 +75,7 @@ fn identify_apply_out_and_restart() {
             LONG,
         );
         assert_eq!(out.code, 0, "{}\n{}", out.stdout, out.stderr);
-        let r = out.json();
+        let r = out.first_json();
         assert_eq!(r["applied"], true, "{r}");
         assert_eq!(r["axes"].as_array().map(Vec::len), Some(1), "{r}");
         let x = &r["axes"][0];

@@ -7,6 +7,7 @@
 //! crate as a library does not build its binary.
 #![allow(dead_code)]
 
+pub mod cli;
 pub mod python;
 
 use serde_json::Value;
