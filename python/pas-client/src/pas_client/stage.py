@@ -1,0 +1,457 @@
+"""`Stage`: one connection to a pas daemon, one typed method per protocol command.
+
+The connection is blocking and handles one request at a time, like the protocol itself
+(docs/protocol.md, "Framing"): a request's answer is the response line with its ``id``;
+event lines read meanwhile are queued and handed out by :meth:`Stage.next_event` (the
+waiting methods — :meth:`Stage.train`, ``wait=True`` — consume the events they wait for).
+Every read is bounded in time: a request may take ``timeout_s`` plus the time it asks to
+wait (a move's ``timeout_s``, a trajectory's duration); past that :class:`ResponseTimeout`
+is raised and the connection is closed.
+
+Closing the connection (:meth:`Stage.close`, or leaving a ``with`` block) releases the
+control lease, and the daemon stops a move or trajectory that a request of this connection
+was still waiting on.
+"""
+
+import collections
+import json
+import math
+import os
+import socket
+import time
+
+from .errors import ConnectionLost, ProtocolError, ResponseTimeout, error_for
+from .results import (
+    CalibrateResult,
+    Event,
+    IdentifyResult,
+    MoveResult,
+    RecordResult,
+    Status,
+    TrackResult,
+    TrainProgress,
+    TrainResult,
+    _build,
+)
+
+#: The daemon's default address (pas-cli's default too).
+DEFAULT_ADDR = "127.0.0.1:7700"
+
+#: Longest line the protocol allows, bytes (newline included); the daemon answers a longer
+#: one with `too_large` (:class:`TooLarge`).
+MAX_LINE_BYTES = 65536
+
+#: The modes `mode` accepts.
+MODES = ("open", "lffc", "lffc-nn", "pi", "pi-lffc", "pi-nn")
+
+#: Every protocol command and the method of :class:`Stage` that sends it.
+COMMANDS = {
+    "auth": "auth",
+    "status": "status",
+    "move": "move",
+    "drive": "drive",
+    "mode": "mode",
+    "servo": "servo",
+    "stop": "stop",
+    "reset": "reset",
+    "track": "track",
+    "train": "train",
+    "train_stop": "train_stop",
+    "weights_get": "weights_get",
+    "weights_put": "weights_put",
+    "save": "save",
+    "record_start": "record_start",
+    "record_stop": "record_stop",
+    "calibrate": "calibrate",
+    "identify": "identify",
+    "subscribe": "subscribe",
+    "unsubscribe": "unsubscribe",
+}
+
+
+def parse_addr(addr):
+    """``(host, port)`` of ``HOST:PORT`` (``[v6]:PORT`` for IPv6); ValueError otherwise."""
+    host, sep, port = addr.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"address {addr!r} is not HOST:PORT (e.g. {DEFAULT_ADDR})")
+    return host.strip("[]"), int(port)
+
+
+def _drop_none(params):
+    return {k: v for k, v in params.items() if v is not None}
+
+
+class Stage:
+    """A connection to ``pas-daemon``.
+
+    ``addr`` is ``HOST:PORT`` (default :data:`DEFAULT_ADDR`, or ``$PAS_ADDR``); give the
+    daemon's token as ``token`` or ``token_file`` when it was started with one.
+    ``timeout_s`` bounds every answer beyond the time a request asks to wait.
+    """
+
+    def __init__(self, addr=None, token=None, token_file=None, timeout_s=10.0,
+                 connect_timeout_s=5.0):
+        addr = addr or os.environ.get("PAS_ADDR") or DEFAULT_ADDR
+        self.addr = addr
+        self.timeout_s = float(timeout_s)
+        self._events = collections.deque()
+        self._buf = bytearray()
+        self._next_id = 1
+        self._sock = None
+        host, port = parse_addr(addr)
+        self._sock = socket.create_connection((host, port), timeout=connect_timeout_s)
+        try:
+            hello = self._read_message(time.monotonic() + connect_timeout_s)
+            if hello.get("protocol") != "pas":
+                if hello.get("ok") is False:  # "busy": no room for another client
+                    err = hello.get("error") or {}
+                    raise error_for(err.get("code"), err.get("message"))
+                raise ProtocolError(f"{addr} is not a pas daemon: {hello}")
+            #: The hello line: protocol version, axes, workspace, rate, auth_required.
+            self.hello = hello
+            if token_file is not None and token is None:
+                with open(token_file, encoding="utf-8") as f:
+                    token = f.read().strip()
+            if hello.get("auth_required"):
+                if token is None:
+                    raise ProtocolError("the daemon requires a token (token= or token_file=)")
+                self.auth(token)
+        except BaseException:
+            self.close()
+            raise
+
+    # -- the connection ------------------------------------------------------------------
+
+    def close(self):
+        """Closes the connection (the daemon releases the lease). Safe to call twice."""
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            finally:
+                self._sock = None
+
+    @property
+    def closed(self):
+        """True once closed (by :meth:`close`, a timeout, or the daemon)."""
+        return self._sock is None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def __del__(self):
+        self.close()
+
+    @property
+    def workspace_um(self):
+        """``((x_min, y_min), (x_max, y_max))`` of the hello, µm."""
+        w = self.hello["workspace"]
+        return tuple(w["min_um"]), tuple(w["max_um"])
+
+    def _read_line(self, deadline):
+        while True:
+            nl = self._buf.find(b"\n")
+            if nl >= 0:
+                line = bytes(self._buf[:nl])
+                del self._buf[: nl + 1]
+                return line
+            left = deadline - time.monotonic()
+            if left <= 0:
+                self.close()
+                raise ResponseTimeout(f"no answer from {self.addr} in time")
+            self._sock.settimeout(left)
+            try:
+                chunk = self._sock.recv(65536)
+            except socket.timeout:
+                continue
+            except OSError as e:
+                self.close()
+                raise ConnectionLost(f"{self.addr}: {e}") from e
+            if not chunk:
+                self.close()
+                raise ConnectionLost(f"{self.addr} closed the connection")
+            self._buf += chunk
+
+    def _read_message(self, deadline):
+        if self._sock is None:
+            raise ConnectionLost("the connection is closed")
+        line = self._read_line(deadline)
+        try:
+            msg = json.loads(line)
+        except ValueError as e:
+            raise ProtocolError(f"not a JSON line: {line[:200]!r}") from e
+        if not isinstance(msg, dict):
+            raise ProtocolError(f"not a JSON object: {line[:200]!r}")
+        return msg
+
+    def request(self, cmd, wait_s=0.0, **params):
+        """Sends ``cmd`` with ``params`` (``None`` values left out) and returns its result
+        object; raises the :class:`DaemonError` subclass of the error code on refusal.
+        ``wait_s`` is how long the request may legitimately take, beyond ``timeout_s``."""
+        if self._sock is None:
+            raise ConnectionLost("the connection is closed")
+        req_id = self._next_id
+        self._next_id += 1
+        line = json.dumps({"id": req_id, "cmd": cmd, **_drop_none(params)},
+                          allow_nan=False).encode() + b"\n"
+        try:
+            self._sock.sendall(line)
+        except OSError as e:
+            self.close()
+            raise ConnectionLost(f"{self.addr}: {e}") from e
+        deadline = time.monotonic() + self.timeout_s + wait_s
+        while True:
+            msg = self._read_message(deadline)
+            if "event" in msg:
+                self._events.append(Event.from_wire(msg))
+                continue
+            if msg.get("id") != req_id:
+                if msg.get("id") is None and msg.get("ok") is False:
+                    err = msg.get("error") or {}
+                    raise error_for(err.get("code"), err.get("message"), cmd)
+                continue
+            if msg.get("ok"):
+                return msg.get("result")
+            err = msg.get("error") or {}
+            raise error_for(err.get("code"), err.get("message"), cmd)
+
+    def next_event(self, timeout_s=1.0, name=None):
+        """The next event (of ``name``, or any; others are dropped when ``name`` is
+        given), or ``None`` when none arrives within ``timeout_s``."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            while self._events:
+                ev = self._events.popleft()
+                if name is None or ev.name == name:
+                    return ev
+            if time.monotonic() >= deadline:
+                return None
+            try:
+                msg = self._read_message_or_none(deadline)
+            except ResponseTimeout:
+                return None
+            if msg is not None and "event" in msg:
+                self._events.append(Event.from_wire(msg))
+
+    def _read_message_or_none(self, deadline):
+        # A timeout here is not the connection's fault: keep it open.
+        if self._buf.find(b"\n") < 0:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return None
+            self._sock.settimeout(left)
+            try:
+                chunk = self._sock.recv(65536)
+            except socket.timeout:
+                return None
+            except OSError as e:
+                self.close()
+                raise ConnectionLost(f"{self.addr}: {e}") from e
+            if not chunk:
+                self.close()
+                raise ConnectionLost(f"{self.addr} closed the connection")
+            self._buf += chunk
+            if self._buf.find(b"\n") < 0:
+                return None
+        return self._read_message(deadline)
+
+    # -- commands ------------------------------------------------------------------------
+
+    def auth(self, token):
+        """Authenticates the connection (done by the constructor when given a token)."""
+        return self.request("auth", token=token)
+
+    def status(self):
+        """The :class:`Status` of stage, loop, real-time settings, recorder and lease."""
+        return _build(Status, self.request("status"))
+
+    def on_target(self):
+        """``(x, y)``: whether each axis is on target (the daemon's settle rule)."""
+        return self.status().on_target
+
+    def position_um(self):
+        """``(x, y)``, the measured position, µm."""
+        return self.status().position_um
+
+    def move(self, x_um=None, y_um=None, wait=True, tolerance_um=None, timeout_s=None):
+        """Moves to an absolute target (an axis given ``None`` keeps its target).
+
+        With ``wait`` (the default) it returns once every moved axis is on target, or after
+        ``timeout_s`` (daemon default 5 s) with ``settled`` False — check it. Without
+        ``wait`` it returns when the move is accepted (``tolerance_um`` and ``timeout_s``
+        need ``wait``). ``tolerance_um`` defaults to the daemon's settle window."""
+        if not wait:
+            return _build(MoveResult, self.request(
+                "move", x_um=x_um, y_um=y_um, tolerance_um=tolerance_um,
+                timeout_s=timeout_s))
+        wait_s = 5.0 if timeout_s is None else float(timeout_s)
+        return _build(MoveResult, self.request(
+            "move", wait_s=wait_s, x_um=x_um, y_um=y_um, wait=True,
+            tolerance_um=tolerance_um, timeout_s=timeout_s))
+
+    def wait_on_target(self, timeout_s=5.0, poll_s=0.01):
+        """Polls :meth:`status` until both axes are on target; True, or False at
+        ``timeout_s`` (like PIPython's ``waitontarget``)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if all(self.on_target()):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(poll_s)
+
+    def drive(self, duty_x, duty_y):
+        """Open-loop duties (0..1) on both axes; the servo goes off."""
+        return tuple(self.request("drive", duty=[duty_x, duty_y])["duty"])
+
+    def mode(self, mode):
+        """Selects the controller (one of :data:`MODES`); returns the mode in use."""
+        return self.request("mode", mode=mode)["mode"]
+
+    def servo(self, on=True):
+        """Servo on (bumpless; the only way it goes on) or off (holds the last duty)."""
+        return self.request("servo", on=bool(on))["servo"]
+
+    def stop(self):
+        """Ends whatever runs and holds the position (needs no lease); the position, µm."""
+        return tuple(self.request("stop")["position_um"])
+
+    def reset(self):
+        """Clears a latched fault; the servo stays off."""
+        return self.request("reset")
+
+    def track(self, shape, frequency_hz, radius_um=None, amplitude_um=None, axes=None,
+              center_um=None, cycles=None, wait=True):
+        """Runs a ``circle`` (``radius_um``) or ``sine`` (``amplitude_um``, ``axes``)
+        trajectory; with ``wait`` a :class:`TrackResult` at its end, else the daemon's
+        ``{started, duration_s}`` at once (a ``track_done`` event follows)."""
+        duration_s = (1.0 if cycles is None else float(cycles)) / float(frequency_hz)
+        result = self.request(
+            "track", wait_s=duration_s + 5.0 if wait else 0.0, shape=shape,
+            frequency_hz=frequency_hz, radius_um=radius_um, amplitude_um=amplitude_um,
+            axes=list(axes) if axes is not None else None,
+            center_um=list(center_um) if center_um is not None else None,
+            cycles=cycles, wait=wait)
+        return _build(TrackResult, result) if wait else result
+
+    def track_circle(self, radius_um, frequency_hz, cycles=None, center_um=None, wait=True):
+        """:meth:`track` of a circle."""
+        return self.track("circle", frequency_hz, radius_um=radius_um, cycles=cycles,
+                          center_um=center_um, wait=wait)
+
+    def track_sine(self, amplitude_um, frequency_hz, axes=None, cycles=None, center_um=None,
+                   wait=True):
+        """:meth:`track` of a sine on ``axes`` (default both)."""
+        return self.track("sine", frequency_hz, amplitude_um=amplitude_um, axes=axes,
+                          cycles=cycles, center_um=center_um, wait=wait)
+
+    def train(self, budget_s, axes=None, variant=None, progress=None, wait=True,
+              timeout_s=None):
+        """Trains the NN feedforward on the live loop for ``budget_s`` s of loop time.
+
+        ``progress``, if given, is called with each :class:`TrainProgress` (the SSE per
+        axis). With ``wait`` it returns the :class:`TrainResult` of the ``train_done``
+        event (within ``timeout_s``, default twice the budget plus 60 s); a Ctrl-C meanwhile
+        stops the training (the weights learnt so far stay) and is raised again. Without
+        ``wait``: the daemon's ``{started, budget_s, fresh_layout}``."""
+        started = self.request("train", budget_s=budget_s,
+                               axes=list(axes) if axes is not None else None,
+                               variant=variant)
+        if not wait:
+            return started
+        limit_s = 2.0 * float(budget_s) + 60.0 if timeout_s is None else float(timeout_s)
+        deadline = time.monotonic() + limit_s
+        try:
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise ResponseTimeout(f"training did not end within {limit_s:.0f} s")
+                ev = self.next_event(timeout_s=min(left, 1.0))
+                if ev is None:
+                    continue
+                if ev.name == "train_progress":
+                    if progress is not None:
+                        progress(_build(TrainProgress, ev.raw))
+                elif ev.name == "train_done":
+                    return _build(TrainResult, ev.raw)
+                elif ev.name == "fault":
+                    raise error_for("fault", f"fault during training: {ev.raw.get('fault')}",
+                                    "train")
+        except KeyboardInterrupt:
+            if not self.closed:
+                self.train_stop()
+            raise
+
+    def train_stop(self):
+        """Stops a training; the weights learnt so far stay."""
+        return self.request("train_stop")
+
+    def weights_get(self):
+        """The weights document in use (a dict)."""
+        return self.request("weights_get")
+
+    def weights_put(self, weights):
+        """Validates and loads a weights document; refused ones leave the weights in use."""
+        return self.request("weights_put", weights=weights)
+
+    def save(self):
+        """The daemon saves the weights in use into its state directory; returns the path."""
+        return self.request("save")["path"]
+
+    def save_weights(self, path):
+        """Fetches the weights document and writes it to ``path`` (atomically). Raises
+        :class:`NotTrained` when nothing is trained, as :meth:`save` does."""
+        status = self.status()
+        if not status.trained:
+            raise error_for("not_trained", "nothing trained to save: train or load first",
+                            "weights_get")
+        doc = self.weights_get()
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(doc, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        return path
+
+    def load_weights(self, path):
+        """Sends the weights document in ``path`` (the daemon validates it)."""
+        with open(path, encoding="utf-8") as f:
+            return self.weights_put(json.load(f))
+
+    def record_start(self, name, decimation=None):
+        """Starts an MCAP recording ``name`` in the daemon's record directory."""
+        return _build(RecordResult, self.request("record_start", name=name,
+                                                 decimation=decimation))
+
+    def record_stop(self):
+        """Finishes the recording: its path on the daemon's host and sample counts."""
+        return _build(RecordResult, self.request("record_stop"))
+
+    def calibrate(self, wait=True, timeout_s=None):
+        """Measures the LFFC's boundary pairs (paper eqs 1–2) and applies them."""
+        if not wait:
+            return self.request("calibrate", wait=False)
+        wait_s = 60.0 if timeout_s is None else float(timeout_s)
+        return _build(CalibrateResult, self.request("calibrate", wait_s=wait_s,
+                                                    timeout_s=timeout_s))
+
+    def identify(self, axes=None, apply=False, timeout_s=None):
+        """Identifies the axes' dynamics where the stage holds (10–20 s per axis)."""
+        wait_s = 180.0 if timeout_s is None else float(timeout_s)
+        return _build(IdentifyResult, self.request(
+            "identify", wait_s=wait_s, axes=list(axes) if axes is not None else None,
+            apply=apply or None, timeout_s=timeout_s))
+
+    def subscribe(self, rate_hz):
+        """``status`` events at ``rate_hz`` (0.1..1000) from now on; see :meth:`next_event`."""
+        if not (isinstance(rate_hz, (int, float)) and math.isfinite(rate_hz)):
+            raise ValueError("rate_hz must be a finite number")
+        return self.request("subscribe", rate_hz=rate_hz)["rate_hz"]
+
+    def unsubscribe(self):
+        """Stops the ``status`` events."""
+        return self.request("unsubscribe")
