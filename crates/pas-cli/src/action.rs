@@ -96,8 +96,10 @@ pub enum Action {
     Status,
     /// `move`: target per axis (`None` = leave that axis alone), optional wait.
     Move {
-        /// Target per axis, µm.
+        /// Target per axis, µm (with `relative`: displacement).
         target_um: Axes<Option<f64>>,
+        /// `target_um` is a displacement from the current target.
+        relative: bool,
         /// Wait for on-target.
         wait: Option<Wait>,
     },
@@ -246,7 +248,11 @@ fn validate_move(m: RawMove) -> Result<Action, CliError> {
     } else {
         None
     };
-    Ok(Action::Move { target_um, wait })
+    Ok(Action::Move {
+        target_um,
+        relative: m.relative,
+        wait,
+    })
 }
 
 fn validate_track(t: RawTrack) -> Result<Trajectory, CliError> {
@@ -397,6 +403,15 @@ mod tests {
             parse(&["move", "10", "12.5"]).unwrap(),
             Action::Move {
                 target_um: [Some(10.0), Some(12.5)],
+                relative: false,
+                wait: None
+            }
+        );
+        assert_eq!(
+            parse(&["move", "--relative", "-1.5", "2"]).unwrap(),
+            Action::Move {
+                target_um: [Some(-1.5), Some(2.0)],
+                relative: true,
                 wait: None
             }
         );
@@ -404,6 +419,7 @@ mod tests {
             parse(&["move", "--axis", "y", "3", "--wait"]).unwrap(),
             Action::Move {
                 target_um: [None, Some(3.0)],
+                relative: false,
                 wait: Some(Wait {
                     tolerance_um: None,
                     timeout_s: 5.0

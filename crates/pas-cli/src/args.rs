@@ -53,9 +53,11 @@ pub enum RawCommand {
     /// control loop's timing (rate, ticks, missed deadlines, lateness percentiles in µs).
     Status,
 
-    /// Move to an absolute position in µm (both axes `X Y`, or one axis with `--axis`).
+    /// Move to an absolute position in µm (both axes `X Y`, or one axis with `--axis`), or
+    /// with `--relative` by a displacement `DX DY` from the current target.
     ///
-    /// The daemon refuses targets outside its workspace (exit 1) and nothing moves. With
+    /// The daemon refuses targets outside its workspace (exit 1, naming the absolute target
+    /// of a relative move) and nothing moves. With
     /// `--wait` the command returns once the stage is on target within `--tolerance-um`, or
     /// fails after `--timeout-s`.
     #[command(allow_negative_numbers = true)]
@@ -181,6 +183,10 @@ pub struct RawMove {
     /// Move only this axis (then give exactly one value).
     #[arg(long, value_enum)]
     pub axis: Option<AxisArg>,
+    /// The values are displacements from the current target (the target of a move in
+    /// progress, else where the stage holds), µm.
+    #[arg(long)]
+    pub relative: bool,
     /// Wait until the stage is on target.
     #[arg(long)]
     pub wait: bool,

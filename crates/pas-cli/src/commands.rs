@@ -51,7 +51,11 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 print!("{}", output::status_human(&s));
             }
         }
-        Action::Move { target_um, wait } => run_move(&mut d, global, target_um, wait)?,
+        Action::Move {
+            target_um,
+            relative,
+            wait,
+        } => run_move(&mut d, global, target_um, relative, wait)?,
         Action::Drive { duty } => {
             let r = d.with(|c| c.drive(duty))?;
             report(global, &r, || {
@@ -214,9 +218,14 @@ fn run_move(
     d: &mut Daemon,
     global: &Global,
     target_um: Axes<Option<f64>>,
+    relative: bool,
     wait: Option<Wait>,
 ) -> Result<(), CliError> {
-    let mut params = MoveParams::to(target_um);
+    let mut params = if relative {
+        MoveParams::by(target_um)
+    } else {
+        MoveParams::to(target_um)
+    };
     if let Some(w) = wait {
         params = params.waiting(w.tolerance_um, w.timeout_s);
     }
@@ -226,7 +235,9 @@ fn run_move(
     let r: pas_protocol::MoveResult = d.call_timeout(CommandName::Move, &params, timeout)?;
     let Some(w) = wait else {
         report(global, &r, || {
-            format!("moving to {} µm", fmt_target(target_um))
+            // The daemon's targets: a relative move's resolved, absolute ones.
+            let moved = [0, 1].map(|a| target_um[a].map(|_| r.target_um[a]));
+            format!("moving to {} µm", fmt_target(moved))
         });
         return Ok(());
     };

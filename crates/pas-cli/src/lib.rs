@@ -31,7 +31,7 @@
 //! let cli = Cli::try_parse_from(["pas-cli", "--json", "move", "10", "5", "--wait"]).unwrap();
 //! let (global, action) = validate(cli).unwrap();
 //! assert!(global.json);
-//! assert!(matches!(action, Action::Move { target_um: [Some(_), Some(_)], wait: Some(_) }));
+//! assert!(matches!(action, Action::Move { target_um: [Some(_), Some(_)], wait: Some(_), .. }));
 //! // A duty outside [0, 1] is a usage error (exit 2) before any connection is made.
 //! let cli = Cli::try_parse_from(["pas-cli", "drive", "1.5", "0.5"]).unwrap();
 //! assert_eq!(validate(cli).unwrap_err().exit_code(), 2);

@@ -440,13 +440,26 @@ pub(crate) async fn run_command(
         Command::Status => ok(typed(&state.status(conn.id))),
         Command::Move(p) => {
             let start = Instant::now();
-            let target = p.target_um();
+            let mut target = p.target_um();
             let mut armed = waits.arm(&state.stops);
             let mut follow = state.follow();
-            let applied = state
-                .stage_as(StageCmd::Move { target_um: target }, record)
-                .await
-                .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?;
+            let applied = if p.relative {
+                // The stage resolves the displacement in the applying tick and names the
+                // absolute target if it refuses it.
+                let cmd = StageCmd::MoveBy { delta_um: target };
+                let applied = state.stage_as(cmd, record).await?;
+                // The snapshot of the applying tick is published before the reply.
+                let resolved = state.snapshot().status.target_um;
+                for a in 0..2 {
+                    target[a] = target[a].map(|_| resolved[a]);
+                }
+                applied
+            } else {
+                state
+                    .stage_as(StageCmd::Move { target_um: target }, record)
+                    .await
+                    .map_err(|e| explain_out_of_range(e, &target, &state.workspace))?
+            };
             armed.accepted(&applied);
             follow.applied(applied.t_s);
             let tol = |a: usize| p.tolerance_um.unwrap_or(state.on_target_window_um[a]);

@@ -150,7 +150,9 @@ impl<T: ToWire> ToWire for [T; 2] {
 /// The error code of a stage refusal.
 pub fn error_code(e: &CommandError) -> ErrorCode {
     match e {
-        CommandError::OutOfRange(_) => ErrorCode::OutOfRange,
+        CommandError::OutOfRange(_) | CommandError::RelativeOutOfRange { .. } => {
+            ErrorCode::OutOfRange
+        }
         CommandError::BadRequest(_) => ErrorCode::BadRequest,
         CommandError::Busy(_) => ErrorCode::Busy,
         CommandError::Fault(_) => ErrorCode::Fault,
@@ -291,6 +293,17 @@ mod tests {
                 ErrorCode::Fault,
             ),
             (CommandError::NotTrained("n"), ErrorCode::NotTrained),
+            (
+                CommandError::RelativeOutOfRange {
+                    axis: 0,
+                    from_um: 1.0,
+                    delta_um: -2.0,
+                    target_um: -1.0,
+                    min_um: 0.5,
+                    max_um: 18.0,
+                },
+                ErrorCode::OutOfRange,
+            ),
         ];
         for (e, code) in cases {
             let body = command_error(&e);

@@ -19,7 +19,8 @@ pub enum CommandName {
     Auth,
     /// `status {}` — the stage, loop, recorder and lease state.
     Status,
-    /// `move {x_um?, y_um?, wait?, tolerance_um?, timeout_s?}` — absolute point-to-point move.
+    /// `move {x_um?, y_um?, relative?, wait?, tolerance_um?, timeout_s?}` — point-to-point
+    /// move to an absolute target, or by a displacement from the current one.
     Move,
     /// `drive {duty: [x, y]}` — open-loop duties, servo off.
     Drive,

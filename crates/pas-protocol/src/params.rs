@@ -157,16 +157,24 @@ pub const DEFAULT_MOVE_TIMEOUT_S: f64 = 5.0;
 /// Longest time any waiting command may ask for, s (one hour).
 pub const MAX_WAIT_S: f64 = 3600.0;
 
-/// `move` parameters: absolute targets, one axis or both.
+/// `move` parameters: absolute targets (or, with `relative`, displacements), one axis or
+/// both.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct MoveParams {
-    /// Target of X in µm; absent = X keeps its reference.
+    /// Target of X in µm (with `relative`: its displacement); absent = X keeps its reference
+    /// (with `relative`: its target).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub x_um: Option<f64>,
-    /// Target of Y in µm; absent = Y keeps its reference.
+    /// Target of Y in µm (with `relative`: its displacement); absent = Y keeps its reference
+    /// (with `relative`: its target).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub y_um: Option<f64>,
+    /// `x_um` / `y_um` are displacements from the current target (the target of a move in
+    /// progress, else the held reference), resolved by the stage in the tick that applies
+    /// the move; a target outside the workspace is refused with the absolute target named.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub relative: bool,
     /// Answer only when the moved axes are within `tolerance_um` of their targets (or at
     /// `timeout_s`); otherwise answer as soon as the move is queued.
     #[serde(default)]
@@ -187,9 +195,19 @@ impl MoveParams {
         MoveParams {
             x_um: target_um[0],
             y_um: target_um[1],
+            relative: false,
             wait: false,
             tolerance_um: None,
             timeout_s: None,
+        }
+    }
+
+    /// A move by `delta_um` from the current target (an axis given `None` keeps its
+    /// target), answered at once.
+    pub fn by(delta_um: Axes<Option<f64>>) -> MoveParams {
+        MoveParams {
+            relative: true,
+            ..MoveParams::to(delta_um)
         }
     }
 
@@ -318,6 +336,10 @@ pub struct TrackParams {
     /// `track_done` event follows.
     #[serde(default = "default_true")]
     pub wait: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 fn default_true() -> bool {
@@ -579,6 +601,19 @@ mod tests {
         assert_eq!(m.target_um(), [Some(3.0), None]);
         assert_eq!((m.tolerance_um, m.timeout_s), (Some(0.2), Some(4.0)));
         assert!(MoveParams::to([None, None]).validate().is_err());
+        let r = MoveParams::by([None, Some(-2.0)]);
+        assert!(r.relative && !MoveParams::to([Some(1.0), None]).relative);
+        assert!(MoveParams::by([None, None]).validate().is_err());
+        let v = serde_json::to_value(r).unwrap();
+        assert_eq!(
+            v,
+            serde_json::json!({"y_um": -2.0, "relative": true, "wait": false})
+        );
+        assert!(!serde_json::to_value(MoveParams::to([Some(1.0), None]))
+            .unwrap()
+            .as_object()
+            .unwrap()
+            .contains_key("relative"));
     }
 
     #[test]

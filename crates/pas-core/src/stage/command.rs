@@ -33,6 +33,15 @@ pub enum Command {
         /// Target per axis, µm.
         target_um: Axes<Option<f64>>,
     },
+    /// Shaped move by a displacement from the current target (the target of the move in
+    /// progress, or the held reference); `None` keeps that axis's current target. Resolved
+    /// to an absolute target in the tick that applies it, so two relative moves in a row add
+    /// up. Refused with [`CommandError::RelativeOutOfRange`] when the target leaves the
+    /// workspace.
+    MoveBy {
+        /// Displacement per axis, µm.
+        delta_um: Axes<Option<f64>>,
+    },
     /// Open-loop duties (approached at `drive_ramp_duty_per_s`); ends any activity and
     /// switches the servo off.
     Drive {
@@ -136,7 +145,7 @@ impl Command {
     /// What the command is.
     pub const fn kind(&self) -> CommandKind {
         match self {
-            Command::Move { .. } => CommandKind::Move,
+            Command::Move { .. } | Command::MoveBy { .. } => CommandKind::Move,
             Command::Drive { .. } => CommandKind::Drive,
             Command::SetMode(_) => CommandKind::SetMode,
             Command::Servo(true) => CommandKind::ServoOn,
@@ -160,6 +169,27 @@ pub enum CommandError {
     /// A target outside the workspace (or a duty outside [0, 1]).
     #[error("{0}")]
     OutOfRange(&'static str),
+    /// A relative move whose absolute target leaves the workspace: the numbers are carried
+    /// (plain data, formatted only off the control thread) so the refusal names the target.
+    #[error(
+        "{} target {target_um} µm ({from_um} {delta_um:+} µm) is outside the workspace \
+         [{min_um}, {max_um}] µm; nothing moved",
+        AXIS_NAMES[*axis]
+    )]
+    RelativeOutOfRange {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+        /// The current target the move was relative to, µm.
+        from_um: f64,
+        /// The displacement asked for, µm.
+        delta_um: f64,
+        /// The absolute target it makes, µm.
+        target_um: f64,
+        /// The workspace's lower bound on that axis, µm.
+        min_um: f64,
+        /// The workspace's upper bound on that axis, µm.
+        max_um: f64,
+    },
     /// A malformed parameter (non-finite number, nothing to do, wrong mode, servo off...).
     #[error("{0}")]
     BadRequest(&'static str),
@@ -178,6 +208,8 @@ pub enum CommandError {
 pub const SERVO_OFF: CommandError = CommandError::BadRequest(
     "the servo is off; switch it on first (pas-cli servo on, or the servo command)",
 );
+
+const AXIS_NAMES: [&str; AXES] = ["x", "y"];
 
 const OUT_OF_RANGE: [&str; AXES] = [
     "x target is outside the workspace",
@@ -210,6 +242,41 @@ pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
 }
 
 impl Stage {
+    /// The absolute target of a relative move by `delta_um` from the current target, checked
+    /// against the workspace. An axis given `None` keeps its current target (a move in
+    /// progress on it goes on to the same target).
+    pub fn relative_target(
+        &self,
+        delta_um: &Axes<Option<f64>>,
+    ) -> Result<Axes<Option<f64>>, CommandError> {
+        if delta_um.iter().all(|d| d.is_none()) {
+            return Err(CommandError::BadRequest("move names no axis"));
+        }
+        if delta_um.iter().flatten().any(|d| !d.is_finite()) {
+            return Err(CommandError::BadRequest("move displacement is not finite"));
+        }
+        let ws = &self.cfg.workspace;
+        let mut target = self.target_um.map(Some);
+        for (axis, d) in delta_um.iter().enumerate() {
+            if let Some(d) = *d {
+                let from_um = self.target_um[axis];
+                let t = from_um + d;
+                if !ws.contains(axis, t) {
+                    return Err(CommandError::RelativeOutOfRange {
+                        axis,
+                        from_um,
+                        delta_um: d,
+                        target_um: t,
+                        min_um: ws.min_um[axis],
+                        max_um: ws.max_um[axis],
+                    });
+                }
+                target[axis] = Some(t);
+            }
+        }
+        Ok(target)
+    }
+
     /// Whether a command of this kind is admitted in the current state (rules 1–4 of the
     /// [module docs](self)); the parameters are not looked at.
     pub fn admit(&self, kind: CommandKind) -> Result<(), CommandError> {
@@ -246,6 +313,13 @@ impl Stage {
                         }
                     }
                 }
+                if self.mode == Mode::Open {
+                    return Err(MODE_OPEN);
+                }
+                Ok(())
+            }
+            Command::MoveBy { delta_um } => {
+                self.relative_target(delta_um)?;
                 if self.mode == Mode::Open {
                     return Err(MODE_OPEN);
                 }

@@ -277,6 +277,16 @@ impl Stage {
                 );
                 self.start(Activity::Move(m));
             }
+            Command::MoveBy { delta_um } => {
+                let target_um = self.relative_target(&delta_um)?;
+                let m = MoveActivity::new(
+                    self.reference_um,
+                    target_um,
+                    &self.move_limits,
+                    &self.shapers,
+                );
+                self.start(Activity::Move(m));
+            }
             Command::Drive { duty } => {
                 self.abort_activity();
                 self.servo = false;

@@ -113,6 +113,62 @@ fn out_of_range_and_nan_moves_are_refused_and_nothing_moves() {
 }
 
 #[test]
+fn relative_moves_add_to_the_target_and_are_refused_with_the_absolute_target() {
+    let (mut s, mut p) = servoed();
+    s.apply(Command::Move {
+        target_um: [Some(5.0), Some(6.0)],
+    })
+    .unwrap();
+    // Relative to the target of the move in progress, not to where the reference is yet:
+    // two relative moves in a row add up.
+    s.apply(Command::MoveBy {
+        delta_um: [Some(2.5), None],
+    })
+    .unwrap();
+    s.apply(Command::MoveBy {
+        delta_um: [Some(-1.0), Some(3.0)],
+    })
+    .unwrap();
+    assert_eq!(s.status().target_um, [6.5, 9.0]);
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 20_000, &mut ev);
+    let st = s.status();
+    assert!((st.position_um[0] - 6.5).abs() < 0.05, "{st:?}");
+    assert!((st.position_um[1] - 9.0).abs() < 0.05, "{st:?}");
+    assert!(ev
+        .iter()
+        .any(|e| matches!(e, StageEvent::MoveSettled { .. })));
+    // 9 + 10 = 19 leaves the default workspace [0.5, 18]: refused, naming the target.
+    let before = s.status();
+    let e = s
+        .apply(Command::MoveBy {
+            delta_um: [None, Some(10.0)],
+        })
+        .unwrap_err();
+    assert_eq!(
+        e,
+        CommandError::RelativeOutOfRange {
+            axis: 1,
+            from_um: 9.0,
+            delta_um: 10.0,
+            target_um: 19.0,
+            min_um: 0.5,
+            max_um: 18.0,
+        }
+    );
+    assert_eq!(
+        e.to_string(),
+        "y target 19 µm (9 +10 µm) is outside the workspace [0.5, 18] µm; nothing moved"
+    );
+    for bad in [[None, None], [Some(f64::NAN), None]] {
+        let e = s.apply(Command::MoveBy { delta_um: bad }).unwrap_err();
+        assert!(matches!(e, CommandError::BadRequest(_)), "{e:?}");
+    }
+    assert_eq!(s.status().target_um, before.target_um);
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+}
+
+#[test]
 fn start_ramps_gently_to_the_safe_duty() {
     let mut s = Stage::new(&cfg(), FACTS, 1);
     let mut p = TestPlant::new();
