@@ -56,6 +56,20 @@ pub struct RecorderConfig {
     pub ring_capacity: usize,
     /// Flush interval, s: a killed daemon leaves a file readable up to the last flush.
     pub flush_interval_s: f64,
+    /// Chunk compression of the MCAP files: `zstd` (default: the JSON samples shrink by an
+    /// order of magnitude, see docs/protocol.md) or `none`. Readers of the format (the `mcap`
+    /// Python package, `pas-cli plot`) read both.
+    pub compression: RecordCompression,
+}
+
+/// How the recorder compresses its MCAP chunks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RecordCompression {
+    /// Uncompressed chunks.
+    None,
+    /// Zstandard-compressed chunks (the MCAP default).
+    Zstd,
 }
 
 impl Default for RecorderConfig {
@@ -63,6 +77,7 @@ impl Default for RecorderConfig {
         RecorderConfig {
             ring_capacity: 65_536,
             flush_interval_s: 0.5,
+            compression: RecordCompression::Zstd,
         }
     }
 }
@@ -426,6 +441,15 @@ mod tests {
         assert_eq!(DaemonConfig::from_toml(&text).unwrap(), cfg);
         cfg.check().unwrap();
         assert_eq!(cfg.period_ns(), 100_000);
+    }
+
+    #[test]
+    fn recordings_are_compressed_unless_configured_plain() {
+        let cfg = DaemonConfig::from_toml("").unwrap();
+        assert_eq!(cfg.recorder.compression, RecordCompression::Zstd);
+        let cfg = DaemonConfig::from_toml("[recorder]\ncompression = \"none\"").unwrap();
+        assert_eq!(cfg.recorder.compression, RecordCompression::None);
+        assert!(DaemonConfig::from_toml("[recorder]\ncompression = \"gzip\"").is_err());
     }
 
     #[test]

@@ -164,6 +164,7 @@ pub fn run_until(
         cfg.recorder.flush_interval_s,
     );
     let recorder = recorder
+        .with_compression(cfg.recorder.compression)
         .spawn()
         .context("cannot start the recorder thread")?;
 

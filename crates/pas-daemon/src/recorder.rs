@@ -8,6 +8,10 @@
 //! - `/pas/event` — `{"event": ..., ...}`: accepted commands, mode changes, faults, training
 //!   progress, calibration results.
 //!
+//! Chunks are compressed with zstd unless `recorder.compression` is `none`
+//! ([`Recorder::with_compression`]); the compression runs on this thread (no extra
+//! compressor threads that would compete with the control thread for the CPUs).
+//!
 //! Log time is the loop's time (tick count × period) in ns, so samples are evenly spaced
 //! whatever the wall clock did. The writer is flushed every `flush_interval_s` (the mcap
 //! `Writer::flush` ends the current chunk); under it a [`ChunkFile`] puts each flush on disk
@@ -25,6 +29,7 @@
 //! control thread counts them and `status` reports them.
 
 use crate::chunk_file::{ChunkFile, Sink};
+use crate::config::RecordCompression;
 use crate::control::LoopShared;
 use crate::ring::Consumer;
 use pas_core::stage::Sample;
@@ -174,6 +179,7 @@ impl Open {
     fn create(
         path: &Path,
         dropped_at_start: u64,
+        compression: RecordCompression,
         new_sink: &mut SinkFactory,
     ) -> Result<Open, ErrorBody> {
         if let Some(dir) = path.parent() {
@@ -197,7 +203,12 @@ impl Open {
         // disk, so a full disk refuses the start (and the file is removed again).
         let started = (|| {
             let mut writer = mcap::WriteOptions::new()
-                .compression(None)
+                .compression(match compression {
+                    RecordCompression::None => None,
+                    RecordCompression::Zstd => Some(mcap::Compression::Zstd),
+                })
+                // Compress on this thread: the two cores belong to the control thread first.
+                .compression_threads(0)
                 .profile("")
                 .library(concat!("pas-daemon ", env!("CARGO_PKG_VERSION")))
                 .create(ChunkFile::new(sink))?;
@@ -253,6 +264,7 @@ pub struct Recorder {
     open: Option<Open>,
     buf: Vec<u8>,
     new_sink: SinkFactory,
+    compression: RecordCompression,
 }
 
 impl Recorder {
@@ -274,6 +286,7 @@ impl Recorder {
                 open: None,
                 buf: Vec::with_capacity(1024),
                 new_sink: Box::new(new_file),
+                compression: RecordCompression::Zstd,
             },
             shared,
         )
@@ -282,6 +295,12 @@ impl Recorder {
     /// Replaces how recordings open their file (tests inject a full disk with it).
     pub fn with_sink_factory(mut self, new_sink: SinkFactory) -> Recorder {
         self.new_sink = new_sink;
+        self
+    }
+
+    /// Sets how the chunks of the next recordings are compressed (default zstd).
+    pub fn with_compression(mut self, compression: RecordCompression) -> Recorder {
+        self.compression = compression;
         self
     }
 
@@ -408,7 +427,7 @@ impl Recorder {
         // Samples queued before this start belong to no recording.
         self.drain_samples();
         let dropped = self.loop_shared.dropped_samples.load(Ordering::Relaxed);
-        let open = Open::create(path, dropped, &mut self.new_sink)?;
+        let open = Open::create(path, dropped, self.compression, &mut self.new_sink)?;
         self.shared.samples_written.store(0, Ordering::Relaxed);
         *self.shared.error.lock().unwrap_or_else(|e| e.into_inner()) = None;
         *self.shared.path.lock().unwrap_or_else(|e| e.into_inner()) =
@@ -529,9 +548,66 @@ mod tests {
         // Existing files are never overwritten.
         let mut files: SinkFactory = Box::new(new_file);
         assert_eq!(
-            Open::create(&path, 0, &mut files).err().unwrap().code,
+            Open::create(&path, 0, RecordCompression::Zstd, &mut files)
+                .err()
+                .unwrap()
+                .code,
             ErrorCode::Io
         );
+    }
+
+    /// The compression of each chunk of an MCAP file, in file order.
+    fn chunk_compressions(bytes: &[u8]) -> Vec<String> {
+        mcap::read::LinearReader::new(bytes)
+            .unwrap()
+            .filter_map(|r| match r.unwrap() {
+                mcap::records::Record::Chunk { header, .. } => Some(header.compression),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Recordings are zstd-compressed by default and plain with `none`; both hold the same
+    /// samples, and the compressed file is several times smaller.
+    #[test]
+    fn chunks_are_compressed_unless_configured_off() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut sizes = Vec::new();
+        for (compression, expect) in [
+            (None, "zstd"),
+            (Some(RecordCompression::Zstd), "zstd"),
+            (Some(RecordCompression::None), ""),
+        ] {
+            let (mut lp, ends) = crate::control::sim_loop(100_000, 8192, 3);
+            let (tx, rx) = mpsc::channel();
+            let (rec, _rshared) = Recorder::new(ends.samples, rx, ends.shared.clone(), 0.05);
+            let rec = match compression {
+                Some(c) => rec.with_compression(c),
+                None => rec,
+            };
+            let h = rec.spawn().unwrap();
+            let path = dir.path().join(format!("c{}.mcap", sizes.len()));
+            ask(&tx, start_msg(path.clone())).unwrap();
+            lp.run_ticks(5000);
+            let r = ask(&tx, |reply| RecorderMsg::Stop { reply }).unwrap();
+            assert_eq!(r.samples_written, 5000);
+            tx.send(RecorderMsg::Shutdown).unwrap();
+            h.join().unwrap();
+            let bytes = std::fs::read(&path).unwrap();
+            let chunks = chunk_compressions(&bytes);
+            assert!(!chunks.is_empty());
+            assert!(
+                chunks.iter().all(|c| c == expect),
+                "{compression:?}: {chunks:?}"
+            );
+            let samples = mcap::MessageStream::new(&bytes)
+                .unwrap()
+                .filter(|m| m.as_ref().unwrap().channel.topic == SAMPLE_TOPIC)
+                .count();
+            assert_eq!(samples, 5000);
+            sizes.push(bytes.len());
+        }
+        assert!(sizes[0] * 2 < sizes[2], "compressed {sizes:?}");
     }
 
     fn ask(
