@@ -55,8 +55,12 @@ pub struct AxisController {
     pi: Pi,
     notch: Option<Notch>,
     limiter: Limiter,
-    /// Duty added before the limiter in closed-loop modes (identification's excitation).
+    /// Duty added before the limiter in closed-loop modes (identification's excitation,
+    /// a learned correction).
     excitation: f64,
+    /// The feedback (`p + i`, after the notch) of the last update, duty (0 in a mode
+    /// without PI and while holding).
+    last_feedback: f64,
 }
 
 impl AxisController {
@@ -73,6 +77,7 @@ impl AxisController {
             notch: None,
             limiter: Limiter::new(limiter, initial_duty),
             excitation: 0.0,
+            last_feedback: 0.0,
         }
     }
 
@@ -118,6 +123,12 @@ impl AxisController {
             }
             (Some(f), None) => Some(Notch::new(f, width_hz)),
         };
+    }
+
+    /// The feedback (`p + i`, after the notch) of the last update, duty: what the PI had to
+    /// add to the feedforward (0 in a mode without PI and while holding).
+    pub fn last_feedback(&self) -> f64 {
+        self.last_feedback
     }
 
     /// The last duty written.
@@ -183,6 +194,7 @@ impl AxisController {
         } else {
             (0.0, 0.0, 0.0)
         };
+        self.last_feedback = fb;
         let raw = if mode == Mode::Open {
             self.limiter.last_duty()
         } else {
@@ -204,6 +216,7 @@ impl AxisController {
     /// Open loop: writes `duty` (through the limiter); no feedforward, no feedback.
     #[inline]
     pub fn hold(&mut self, duty: f64, dt_s: f64) -> Update {
+        self.last_feedback = 0.0;
         let l = self.limiter.apply(duty, dt_s);
         Update {
             breakdown: Breakdown {

@@ -15,6 +15,8 @@
 //! - [`shaper`] — input shapers (ZV / ZVD / EI) of moves, the servo output's notch, and
 //!   their configuration [`shaper::ShapingConfig`].
 //! - [`controller`] — per-axis controller by mode.
+//! - [`ilc`] — iterative learning control: the per-phase duty correction of a repeated
+//!   trajectory, refined from the feedback after every period.
 //! - [`train`] — the training state machine.
 //! - [`weights`] — the weights file.
 //! - [`identify`] — what the `identify` activity measured turned into a model (gain, driver
@@ -30,6 +32,7 @@
 pub mod compensator;
 pub mod controller;
 pub mod identify;
+pub mod ilc;
 pub mod lffc;
 pub mod limiter;
 pub mod lsq;

@@ -667,6 +667,17 @@ impl TrajectoryRun {
         t_s >= self.ramp_s && t_s < self.ramp_s + self.measured_s
     }
 
+    /// The measured period `t_s` lies in (0 = the first), `None` outside the measured window.
+    pub fn period_at(&self, t_s: f64) -> Option<u64> {
+        self.measuring(t_s)
+            .then(|| ((t_s - self.ramp_s) / self.measured_s * self.traj.cycles()).floor() as u64)
+    }
+
+    /// The phase's full rate 2πf, rad/s.
+    pub fn full_rate_rad_per_s(&self) -> f64 {
+        self.omega_rad_per_s
+    }
+
     /// Whether the run is over.
     pub fn done(&self, t_s: f64) -> bool {
         t_s >= self.duration_s()

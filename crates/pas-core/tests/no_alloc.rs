@@ -2,14 +2,15 @@
 //! allocations made on this thread while a 2-axis `pi-nn` stage ticks through the closed-loop
 //! runner (`pas_core::runner::step`), while the stage
 //! trains (a training tick: trainer schedule + BPG + controllers), while it identifies (the
-//! identify activity's sweep), and through an encoder fault and its reset.
+//! identify activity's sweep), while it learns a trajectory's correction and applies it, and
+//! through an encoder fault and its reset.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
 use pas_core::runner::{self, LoopIo};
 use pas_core::stage::{
-    ActivityKind, Command, FaultKind, PlantFacts, Stage, StageConfig, StageEvent,
+    ActivityKind, Command, FaultKind, PlantFacts, Stage, StageConfig, StageEvent, Trajectory,
 };
 use pas_core::{Axes, Mode, AXES};
 #[global_allocator]
@@ -172,6 +173,39 @@ fn stage_and_training_ticks_do_not_allocate() {
     std::hint::black_box(ended);
     assert_eq!(n, 0, "identify ticks allocated {n} times");
     stage.apply(Command::Stop).unwrap();
+
+    // Learning ticks: starting a learning trajectory (its table is built in the stage), the
+    // periods it learns (each ends in an O(bins) update in one tick), its end (the stage
+    // keeps the table), then the same trajectory with the table applied unchanged.
+    let circle = Trajectory::Circle {
+        radius_um: 3.0,
+        freq_hz: 20.0,
+        center_um: [9.0, 9.0],
+        cycles: 6.0,
+    };
+    let mut periods = 0;
+    let n = count(|| {
+        for learn in [true, false] {
+            stage
+                .apply(Command::LearnTrack {
+                    traj: circle,
+                    learn,
+                })
+                .unwrap();
+            for _ in 0..30_000 {
+                let s = runner::step(&mut stage, &mut plant, DT);
+                if let Some(StageEvent::LearnCycle { .. }) = s.tick.event {
+                    periods += 1;
+                }
+            }
+        }
+    });
+    assert_eq!(
+        periods, 12,
+        "the learning trajectories did not run their periods"
+    );
+    assert_eq!(stage.learned().map(|l| l.periods), Some(6));
+    assert_eq!(n, 0, "learning ticks allocated {n} times");
     stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
 
     // Fault path: a non-finite reading latches a fault, the duty ramps to the safe duty,

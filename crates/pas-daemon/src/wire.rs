@@ -182,6 +182,18 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             max_error_um,
             rms_error_um,
         }),
+        StageEvent::LearnCycle {
+            cycle,
+            max_error_um,
+            rms_error_um,
+            peak_correction_duty,
+        } => Event::LearnCycle(pas_protocol::LearnCycle {
+            t_s,
+            cycle,
+            max_error_um,
+            rms_error_um,
+            peak_correction_duty,
+        }),
         StageEvent::TrainProgress(p) => Event::TrainProgress(TrainProgress {
             t_s,
             sse: p.sse,

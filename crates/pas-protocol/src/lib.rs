@@ -38,6 +38,7 @@
 //! - [`results`] — the typed result of each command, the status object.
 //! - [`event`] — [`Event`], every event line the daemon sends.
 //! - [`identify`] — `identify`'s parameters, result and event values.
+//! - [`learn`] — learning on repeated trajectories: the `learn_cycle` event.
 //! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
 //! - [`client`] — the blocking `std::net` client with typed calls.
 //!
@@ -60,6 +61,7 @@ pub mod command;
 pub mod error;
 pub mod event;
 pub mod identify;
+pub mod learn;
 pub mod line;
 pub mod params;
 pub mod results;
@@ -69,6 +71,7 @@ pub use command::{Command, CommandName, ParseFailure, Request};
 pub use error::{ErrorBody, ErrorCode};
 pub use event::Event;
 pub use identify::*;
+pub use learn::*;
 pub use line::{Hello, Response, ServerLine};
 pub use params::*;
 pub use results::*;

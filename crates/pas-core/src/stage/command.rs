@@ -59,6 +59,18 @@ pub enum Command {
     Reset,
     /// Run a trajectory; `TrackDone` reports its errors.
     Track(Trajectory),
+    /// Run a trajectory with a learned duty correction ([`crate::ilc`]). With `learn` the
+    /// correction is refined period by period, starting from the one the stage holds when
+    /// that one serves this trajectory and mode ([`super::LearnedCorrection::serves`]), else
+    /// from zero; without, the one held is applied unchanged (refused when it serves another
+    /// trajectory or mode, or there is none). `LearnCycle` per measured period, then
+    /// `TrackDone`. Admitted as a `Track`.
+    LearnTrack {
+        /// The trajectory.
+        traj: Trajectory,
+        /// Refine the correction (`false`: apply the one held).
+        learn: bool,
+    },
     /// Train the NN on the given axes for at most `budget_s` seconds of tick time.
     StartTraining {
         /// Axes to train.
@@ -152,7 +164,7 @@ impl Command {
             Command::Servo(false) => CommandKind::ServoOff,
             Command::Stop => CommandKind::Stop,
             Command::Reset => CommandKind::Reset,
-            Command::Track(_) => CommandKind::Track,
+            Command::Track(_) | Command::LearnTrack { .. } => CommandKind::Track,
             Command::StartTraining { .. } => CommandKind::StartTraining,
             Command::StopTraining => CommandKind::StopTraining,
             Command::Calibrate => CommandKind::Calibrate,
@@ -218,6 +230,23 @@ const OUT_OF_RANGE: [&str; AXES] = [
 
 const MODE_OPEN: CommandError =
     CommandError::BadRequest("mode open has no reference to follow; set another mode first");
+
+/// A learned correction is learned from the PI's effort.
+pub const LEARN_NEEDS_PI: CommandError = CommandError::BadRequest(
+    "learning a trajectory needs a mode with the PI (pi, pi-lffc or pi-nn); set one first",
+);
+
+/// Applying a learned correction with none held.
+pub const NO_LEARNED: CommandError = CommandError::BadRequest(
+    "no learned correction is held; run the trajectory with --learn first, or load weights \
+     that carry one",
+);
+
+/// Applying a learned correction to another trajectory or mode.
+pub const LEARNED_OTHER: CommandError = CommandError::BadRequest(
+    "the learned correction held was learned for another trajectory or mode (it needs the \
+     same shape, size, centre, frequency and mode); learn this one with --learn",
+);
 
 /// Whether `activity` keeps `cmd` from running now: the one place "busy" is decided. A new
 /// activity adds its arm here.
@@ -341,6 +370,19 @@ impl Stage {
                     ));
                 }
                 Ok(())
+            }
+            Command::LearnTrack { traj, learn } => {
+                if !self.mode.uses_pi() {
+                    return Err(LEARN_NEEDS_PI);
+                }
+                if !learn {
+                    match &self.learned {
+                        None => return Err(NO_LEARNED),
+                        Some(l) if !l.serves(traj, self.mode) => return Err(LEARNED_OTHER),
+                        Some(_) => {}
+                    }
+                }
+                self.validate(&Command::Track(*traj))
             }
             Command::Track(traj) => {
                 if self.mode == Mode::Open {

@@ -4,6 +4,7 @@
 use super::activity::{IdentifyConfig, IdentifyConfigError};
 use super::settle::SettleConfig;
 use crate::compensator::{NnConfig, NnConfigError};
+use crate::ilc::{IlcConfig, IlcConfigError};
 use crate::lffc::{LffcConfig, LffcError};
 use crate::limiter::{LimiterConfig, LimiterError};
 use crate::pi::{PiConfig, PiError};
@@ -96,6 +97,8 @@ pub struct StageConfig {
     /// position must stay inside it (`status.on_target`, `MoveSettled`, a move's settle
     /// time; see [`super::settle`]).
     pub settle: Axes<SettleConfig>,
+    /// Iterative learning on repeated trajectories (`track --learn`, [`crate::ilc`]).
+    pub learn: IlcConfig,
 }
 
 impl Default for StageConfig {
@@ -120,6 +123,7 @@ impl Default for StageConfig {
             drive_ramp_duty_per_s: 2.0,
             mode_blend_s: 0.02,
             settle: [SettleConfig::default(); AXES],
+            learn: IlcConfig::default(),
         }
     }
 }
@@ -170,6 +174,9 @@ pub enum ConfigError {
     /// The identification configuration is invalid.
     #[error("{0}")]
     Identify(IdentifyConfigError),
+    /// The learning configuration is invalid.
+    #[error("{0}")]
+    Learn(IlcConfigError),
     /// A number outside its domain.
     #[error("{field} must be {domain}, got {value}")]
     Range {
@@ -204,6 +211,7 @@ impl StageConfig {
         self.nn.validate().map_err(ConfigError::Nn)?;
         self.train.validate().map_err(ConfigError::Train)?;
         self.identify.validate().map_err(ConfigError::Identify)?;
+        self.learn.validate().map_err(ConfigError::Learn)?;
         let range = |field, domain, value| ConfigError::Range {
             field,
             domain,

@@ -82,7 +82,7 @@ use std::f64::consts::PI;
 pub use crate::setpoint::Trajectory;
 pub use activity::{
     Activity, ActivityKind, CalibrateActivity, IdentifyActivity, IdentifyConfig, IdentifyStop,
-    MoveActivity, TrackActivity, TrainActivity,
+    LearnActivity, LearnedCorrection, MoveActivity, TrackActivity, TrainActivity,
 };
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
@@ -149,6 +149,9 @@ pub struct Stage {
     blend: Axes<Option<(f64, f64)>>,
     t_s: f64,
     events: Events,
+    /// The correction of the last learning trajectory (kept when it ended or was stopped;
+    /// replaced by the next learning, or by [`Stage::load_learned`]).
+    learned: Option<LearnedCorrection>,
 }
 
 impl Stage {
@@ -224,6 +227,7 @@ impl Stage {
             blend: [None; AXES],
             t_s: 0.0,
             events: Events::new(),
+            learned: None,
         }
     }
 
@@ -260,6 +264,19 @@ impl Stage {
     pub fn load_weights(&mut self, comp: Compensator) -> Result<(), CommandError> {
         self.admit(CommandKind::LoadWeights)?;
         self.comp = comp;
+        Ok(())
+    }
+
+    /// The learned correction held (see [`Command::LearnTrack`]).
+    pub fn learned(&self) -> Option<&LearnedCorrection> {
+        self.learned.as_ref()
+    }
+
+    /// Holds `learned` from now on (admitted as [`CommandKind::LoadWeights`]; `None` drops
+    /// the one held). A plain copy: nothing is allocated.
+    pub fn load_learned(&mut self, learned: Option<LearnedCorrection>) -> Result<(), CommandError> {
+        self.admit(CommandKind::LoadWeights)?;
+        self.learned = learned;
         Ok(())
     }
 
@@ -332,6 +349,34 @@ impl Stage {
                 );
                 self.start(Activity::Track(t));
             }
+            Command::LearnTrack { traj, learn } => {
+                let start = match &self.learned {
+                    Some(l) if l.serves(&traj, self.mode) => *l,
+                    _ => LearnedCorrection {
+                        trajectory: LearnedCorrection::key(&traj),
+                        mode: self.mode,
+                        periods: 0,
+                        correction: crate::ilc::Correction::zero(crate::ilc::bins_for(
+                            1.0 / traj.freq_hz(),
+                            self.dt_s,
+                        )),
+                    },
+                };
+                let shaping = &self.cfg.shaping;
+                let l = LearnActivity::new(
+                    traj,
+                    self.reference_um,
+                    &self.move_limits,
+                    &self.shapers,
+                    self.cfg.profile.track_ramp_cycles,
+                    &self.cfg.learn,
+                    &start,
+                    learn,
+                    shaping.driver_lag_s,
+                    [shaping.mode[0].frequency_hz, shaping.mode[1].frequency_hz],
+                );
+                self.start(Activity::Learn(l));
+            }
             Command::StartTraining { axes, budget_s } => {
                 self.trainings += 1;
                 let seed = self
@@ -360,6 +405,7 @@ impl Stage {
         self.target_um = match &activity {
             Activity::Move(m) => m.target_um(),
             Activity::Track(t) => t.start_um(),
+            Activity::Learn(l) => l.start_um(),
             _ => self.reference_um,
         };
         self.activity = activity;
@@ -401,6 +447,7 @@ impl Stage {
 
     /// Ends the current activity now and holds (see [`Activity::abort`]).
     fn abort_activity(&mut self) {
+        self.keep_learned();
         let aborted = self.activity.abort();
         self.activity = Activity::Idle;
         if let Some(e) = aborted.event {
@@ -417,6 +464,15 @@ impl Stage {
             self.restart_settle();
         }
         self.target_um = self.reference_um;
+    }
+
+    /// A learning trajectory that ends leaves its correction with the stage.
+    fn keep_learned(&mut self) {
+        if let Activity::Learn(l) = &self.activity {
+            if l.learning() {
+                self.learned = Some(l.learned());
+            }
+        }
     }
 
     fn latch(&mut self, kind: FaultKind) {
@@ -472,6 +528,7 @@ impl Stage {
             target_um: self.target_um,
             turning_n,
             duty,
+            feedback_duty: [self.ctrl[0].last_feedback(), self.ctrl[1].last_feedback()],
             lffc,
             comp: &mut self.comp,
         };
@@ -492,6 +549,7 @@ impl Stage {
         }
         if let Some(e) = step.end {
             self.events.push(e);
+            self.keep_learned();
             self.activity = Activity::Idle;
         }
         step.modes.unwrap_or([self.mode; AXES])

@@ -67,6 +67,18 @@ pub enum StageEvent {
         /// RMS of ref − act per axis, µm.
         rms_error_um: Axes<f64>,
     },
+    /// A measured period of a learning trajectory ended (its errors; the correction it ran
+    /// with).
+    LearnCycle {
+        /// The period, from 1.
+        cycle: u64,
+        /// Max |ref − act| per axis over the period, µm.
+        max_error_um: Axes<f64>,
+        /// RMS of ref − act per axis over the period, µm.
+        rms_error_um: Axes<f64>,
+        /// Largest |correction| per axis during the period, duty.
+        peak_correction_duty: Axes<f64>,
+    },
     /// An SSE report of the training (eqs 18–19).
     TrainProgress(TrainProgress),
     /// Training ended.

@@ -6,6 +6,7 @@
 //! | idle | — | held | the user's | — |
 //! | move | [`moving`] | shaped move | the user's | `MoveSettled` |
 //! | track | [`tracking`] | approach, then the trajectory | the user's | `TrackDone` |
+//! | learn-track (reported as tracking) | [`learning`] | as track, a learned duty correction added | the user's (a PI mode) | `LearnCycle` per period, `TrackDone` |
 //! | train | [`training`] | the [`crate::train::Trainer`]'s | `pi` / `lffc-nn` | `TrainDone` |
 //! | calibrate | [`calibrating`] | three shaped legs | `pi` | `CalibrationDone` |
 //! | identify | [`identifying`] | held, a bounded excitation added to the duty | `pi` | `IdentifyDone` |
@@ -37,6 +38,7 @@
 
 pub mod calibrating;
 pub mod identifying;
+pub mod learning;
 pub mod moving;
 pub mod tracking;
 pub mod training;
@@ -53,6 +55,7 @@ use serde::{Deserialize, Serialize};
 
 pub use calibrating::CalibrateActivity;
 pub use identifying::{IdentifyActivity, IdentifyConfig, IdentifyConfigError, IdentifyStop};
+pub use learning::{LearnActivity, LearnedCorrection};
 pub use moving::MoveActivity;
 pub use tracking::TrackActivity;
 pub use training::TrainActivity;
@@ -117,6 +120,8 @@ pub struct Ctx<'a> {
     pub turning_n: Axes<f64>,
     /// The duty written on the previous tick.
     pub duty: Axes<f64>,
+    /// The feedback (PI output after the notch) of the previous tick, duty.
+    pub feedback_duty: Axes<f64>,
     /// The LFFC in use.
     pub lffc: Axes<LffcConfig>,
     /// The NN compensator (the training updates it).
@@ -184,6 +189,9 @@ pub enum Activity {
     Move(MoveActivity),
     /// A trajectory.
     Track(TrackActivity),
+    /// A trajectory with a learned correction (reported as tracking: it is busy and ends the
+    /// same way).
+    Learn(LearnActivity),
     /// NN training.
     Train(TrainActivity),
     /// LFFC calibration.
@@ -198,7 +206,7 @@ impl Activity {
         match self {
             Activity::Idle => ActivityKind::Idle,
             Activity::Move(_) => ActivityKind::Moving,
-            Activity::Track(_) => ActivityKind::Tracking,
+            Activity::Track(_) | Activity::Learn(_) => ActivityKind::Tracking,
             Activity::Train(_) => ActivityKind::Training,
             Activity::Calibrate(_) => ActivityKind::Calibrating,
             Activity::Identify(_) => ActivityKind::Identifying,
@@ -211,6 +219,7 @@ impl Activity {
             Activity::Idle => Step::follow(ctx.reference_um, ctx.target_um),
             Activity::Move(a) => a.advance(ctx),
             Activity::Track(a) => a.advance(ctx),
+            Activity::Learn(a) => a.advance(ctx),
             Activity::Train(a) => a.advance(ctx),
             Activity::Calibrate(a) => a.advance(ctx),
             Activity::Identify(a) => a.advance(ctx),
@@ -233,6 +242,7 @@ impl Activity {
             Activity::Idle
             | Activity::Move(_)
             | Activity::Track(_)
+            | Activity::Learn(_)
             | Activity::Calibrate(_)
             | Activity::Identify(_) => Aborted {
                 event: None,

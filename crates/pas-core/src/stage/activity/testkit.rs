@@ -70,6 +70,7 @@ impl TestPlant {
             target_um: self.target_um,
             turning_n: [0.5; AXES],
             duty: self.duty,
+            feedback_duty: [0.0; AXES],
             lffc: self.cfg.lffc,
             comp: &mut self.comp,
         };

@@ -55,6 +55,17 @@ impl TrackActivity {
         self.run.start_um()
     }
 
+    /// The trajectory's timing.
+    pub fn run(&self) -> &TrajectoryRun {
+        &self.run
+    }
+
+    /// Time since the trajectory itself started (after the approach), s; `None` while
+    /// approaching. After [`TrackActivity::advance`] it is that tick's time.
+    pub fn trajectory_time_s(&self) -> Option<f64> {
+        (!self.approaching).then_some(self.t_s)
+    }
+
     /// One tick.
     pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
         self.t_s += ctx.dt_s;

@@ -1,0 +1,407 @@
+//! Iterative learning control (ILC) for repeated trajectories: a per-phase feedforward
+//! correction of the duty, refined cycle by cycle.
+//!
+//! A trajectory that repeats (a circle, a sine) asks the plant for the same duty at the same
+//! phase every period, and whatever the feedforward (LFFC, NN) gets wrong there the PI has to
+//! supply late, from the error it causes. ILC moves that effort into the feedforward: it keeps
+//! a table of a duty correction `c(φ)` per phase bin, adds `c` to the controller's output, and
+//! after every period updates it with what the feedback still had to add:
+//!
+//! ```text
+//! c_{k+1}(φ) = Q[ c_k(φ) + γ · fb_k(φ) ]        fb = the PI's output (p + i, after the notch)
+//! duty(t)    = LFFC + NN + PI + s(t) · c(θ(t) + θ̇(t) · lead)
+//! ```
+//!
+//! # Why the feedback, not the error
+//! A correction learned from the position error needs a gain in duty per µm, and the local
+//! slope of this plant's hysteresis varies ~30× along a loop (6 to 200 µm per unit duty, see
+//! the simulator's calibration): one gain is either too slow on the flat part or unstable on
+//! the ridge. The PI's output already is in duty and already went through the loop: learning
+//! from it converges where `|1 − γ·T(jω)| < 1`, `T` the closed loop's reference-to-position
+//! response, which is bounded near 1 wherever the loop is stable, on any slope. Its fixed point
+//! is the duty the trajectory needs with the PI idle (`fb = 0`, hence no error).
+//!
+//! # The plant's delay
+//! The feedback acts late: a duty written at `t` shows in the position after the driver's lag
+//! and the flexure's response, and the PI answers the error after that. The table is indexed
+//! by the phase at which the feedback was observed and read `lead` ahead
+//! (`θ + θ̇·lead`, default the axis's driver lag, [`crate::shaper::ShapingConfig`]), so the
+//! correction arrives when the plant needs it.
+//!
+//! # Robustness filter
+//! `Q` is a zero-phase (centred, circular over the period) moving average, by default one
+//! period of the axis's lowest mode wide: its first null sits on the mode, so what the loop
+//! cannot follow (the resonance, encoder noise) does not accumulate from cycle to cycle, and
+//! being centred it delays nothing. The correction is clamped to ±`max_correction_duty`.
+//!
+//! # Fixed size, no allocation
+//! The table has [`MAX_BINS`] bins per axis (fewer when a period has fewer ticks: at most one
+//! bin per tick), inline. Observing is O(1) per tick; the update and the filter run once per
+//! period, O(bins), in the tick that ends it.
+
+// Per-axis index loops mirror the per-DOF equations.
+#![allow(clippy::needless_range_loop)]
+
+use crate::types::{Axes, AXES};
+use serde::{Deserialize, Serialize};
+use std::f64::consts::TAU;
+
+/// Most phase bins per axis (the table's fixed size).
+pub const MAX_BINS: usize = 1024;
+
+/// Settings of the learning (the `learn` table of the stage's configuration).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IlcConfig {
+    /// Learning gain γ: the share of the feedback's duty moved into the correction per
+    /// period, in (0, 1].
+    pub gain: f64,
+    /// Lead of the correction over the feedback it learned from, s (`None`: the axis's
+    /// driver lag).
+    pub lead_s: Option<f64>,
+    /// Width of the zero-phase moving average, s (`None`: one period of the axis's lowest
+    /// mode; 0: no filter).
+    pub filter_s: Option<f64>,
+    /// Largest |correction|, duty.
+    pub max_correction_duty: f64,
+}
+
+impl Default for IlcConfig {
+    fn default() -> Self {
+        IlcConfig {
+            gain: 0.5,
+            lead_s: None,
+            filter_s: None,
+            max_correction_duty: 0.5,
+        }
+    }
+}
+
+/// Why an [`IlcConfig`] was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IlcConfigError {
+    /// A field out of range.
+    #[error("learn.{field} is out of range (got {value})")]
+    Field {
+        /// The field.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+    },
+}
+
+impl IlcConfig {
+    /// Checks the settings.
+    pub fn validate(&self) -> Result<(), IlcConfigError> {
+        let bad = |field, value: f64| Err(IlcConfigError::Field { field, value });
+        if !(self.gain.is_finite() && self.gain > 0.0 && self.gain <= 1.0) {
+            return bad("gain", self.gain);
+        }
+        if let Some(l) = self.lead_s {
+            if !(l.is_finite() && (0.0..=0.1).contains(&l)) {
+                return bad("lead_s", l);
+            }
+        }
+        if let Some(f) = self.filter_s {
+            if !(f.is_finite() && (0.0..=0.1).contains(&f)) {
+                return bad("filter_s", f);
+            }
+        }
+        let m = self.max_correction_duty;
+        if !(m.is_finite() && m > 0.0 && m <= 1.0) {
+            return bad("max_correction_duty", m);
+        }
+        Ok(())
+    }
+}
+
+/// Number of bins for a period of `period_s` at ticks of `dt_s`: one per tick, at most
+/// [`MAX_BINS`], at least 8.
+pub fn bins_for(period_s: f64, dt_s: f64) -> usize {
+    let ticks = if dt_s > 0.0 && period_s.is_finite() {
+        (period_s / dt_s).floor()
+    } else {
+        MAX_BINS as f64
+    };
+    (ticks.max(8.0) as usize).min(MAX_BINS)
+}
+
+/// A per-phase duty correction of both axes: `bins` bins over one period (θ in [0, 2π)).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Correction {
+    bins: usize,
+    duty: [[f64; MAX_BINS]; AXES],
+}
+
+impl Correction {
+    /// No correction, `bins` bins (clamped to 1..=[`MAX_BINS`]).
+    pub fn zero(bins: usize) -> Correction {
+        Correction {
+            bins: bins.clamp(1, MAX_BINS),
+            duty: [[0.0; MAX_BINS]; AXES],
+        }
+    }
+
+    /// From per-axis values (each `bins` long, 1..=[`MAX_BINS`], finite); `None` otherwise.
+    pub fn from_values(values: [&[f64]; AXES]) -> Option<Correction> {
+        let bins = values[0].len();
+        if bins == 0 || bins > MAX_BINS || values.iter().any(|v| v.len() != bins) {
+            return None;
+        }
+        let mut c = Correction::zero(bins);
+        for a in 0..AXES {
+            if values[a].iter().any(|v| !v.is_finite()) {
+                return None;
+            }
+            c.duty[a][..bins].copy_from_slice(values[a]);
+        }
+        Some(c)
+    }
+
+    /// Number of bins.
+    pub fn bins(&self) -> usize {
+        self.bins
+    }
+
+    /// The values of `axis`, one per bin.
+    pub fn values(&self, axis: usize) -> &[f64] {
+        &self.duty[axis][..self.bins]
+    }
+
+    /// Largest |value| of `axis`, duty.
+    pub fn peak(&self, axis: usize) -> f64 {
+        self.values(axis).iter().fold(0.0f64, |m, v| m.max(v.abs()))
+    }
+
+    /// The correction of `axis` at phase `theta_rad` (any real; periodic), linearly
+    /// interpolated between bins.
+    #[inline]
+    pub fn at(&self, axis: usize, theta_rad: f64) -> f64 {
+        let n = self.bins;
+        let x = theta_rad.rem_euclid(TAU) / TAU * n as f64;
+        // rem_euclid can return TAU itself for tiny negative inputs: wrap the index.
+        let i = (x.floor() as usize) % n;
+        let f = x - x.floor();
+        let t = &self.duty[axis];
+        t[i] + f * (t[(i + 1) % n] - t[i])
+    }
+}
+
+/// The learning state of one trajectory: the correction in use and the feedback collected
+/// over the period in progress.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Learner {
+    gain: f64,
+    lead_s: Axes<f64>,
+    /// Half width of the moving average per axis, bins.
+    half_width: Axes<usize>,
+    max_duty: f64,
+    corr: Correction,
+    /// Feedback summed per bin over the period in progress (scratch of the update after).
+    sum: [[f64; MAX_BINS]; AXES],
+    count: [u32; MAX_BINS],
+}
+
+impl Learner {
+    /// Learning with `cfg` from `start` (its number of bins is kept). `period_s` is the
+    /// trajectory's period; `driver_lag_s` and `mode_hz` per axis supply the defaults of the
+    /// lead and the filter width.
+    pub fn new(
+        cfg: &IlcConfig,
+        start: Correction,
+        period_s: f64,
+        driver_lag_s: Axes<f64>,
+        mode_hz: Axes<f64>,
+    ) -> Learner {
+        let bin_s = period_s / start.bins as f64;
+        let mut lead_s = [0.0; AXES];
+        let mut half_width = [0; AXES];
+        for a in 0..AXES {
+            lead_s[a] = cfg.lead_s.unwrap_or(driver_lag_s[a]).max(0.0);
+            let width_s = cfg.filter_s.unwrap_or(if mode_hz[a] > 0.0 {
+                1.0 / mode_hz[a]
+            } else {
+                0.0
+            });
+            let width_bins = if bin_s > 0.0 { width_s / bin_s } else { 0.0 };
+            // An odd number of bins (2h + 1) closest to the width, at most half the period.
+            half_width[a] = ((width_bins - 1.0) / 2.0).round().max(0.0) as usize;
+            half_width[a] = half_width[a].min((start.bins - 1) / 2);
+        }
+        Learner {
+            gain: cfg.gain,
+            lead_s,
+            half_width,
+            max_duty: cfg.max_correction_duty,
+            corr: start,
+            sum: [[0.0; MAX_BINS]; AXES],
+            count: [0; MAX_BINS],
+        }
+    }
+
+    /// The correction in use.
+    pub fn correction(&self) -> &Correction {
+        &self.corr
+    }
+
+    /// The duty correction of `axis` to add now, at phase `theta_rad` with phase rate
+    /// `rate_rad_per_s`, scaled by `scale` (the trajectory's rate relative to its full rate:
+    /// the correction fades in and out with the ramps).
+    #[inline]
+    pub fn output(&self, axis: usize, theta_rad: f64, rate_rad_per_s: f64, scale: f64) -> f64 {
+        scale
+            * self
+                .corr
+                .at(axis, theta_rad + rate_rad_per_s * self.lead_s[axis])
+    }
+
+    /// Collects the feedback `feedback_duty` (both axes) the loop needed at phase `theta_rad`.
+    #[inline]
+    pub fn observe(&mut self, theta_rad: f64, feedback_duty: Axes<f64>) {
+        let n = self.corr.bins;
+        let x = theta_rad.rem_euclid(TAU) / TAU * n as f64;
+        let i = (x.floor() as usize) % n;
+        for a in 0..AXES {
+            if feedback_duty[a].is_finite() {
+                self.sum[a][i] += feedback_duty[a];
+            }
+        }
+        self.count[i] += 1;
+    }
+
+    /// Ends a period: `c ← Q[c + γ · mean feedback]` per bin (a bin that saw no feedback
+    /// keeps its value), clamped, then the collected feedback is cleared. O(bins).
+    pub fn end_period(&mut self) {
+        let n = self.corr.bins;
+        for a in 0..AXES {
+            // raw = c + γ·fb, into the scratch.
+            for i in 0..n {
+                let c = self.corr.duty[a][i];
+                self.sum[a][i] = if self.count[i] > 0 {
+                    c + self.gain * self.sum[a][i] / self.count[i] as f64
+                } else {
+                    c
+                };
+            }
+            // Centred circular moving average of 2h + 1 bins, by a running sum.
+            let h = self.half_width[a];
+            let w = (2 * h + 1) as f64;
+            let raw = &self.sum[a];
+            let mut acc = 0.0;
+            for k in 0..=2 * h {
+                acc += raw[(k + n - h) % n];
+            }
+            for i in 0..n {
+                self.corr.duty[a][i] = (acc / w).clamp(-self.max_duty, self.max_duty);
+                acc += raw[(i + h + 1) % n] - raw[(i + n - h) % n];
+            }
+        }
+        for a in 0..AXES {
+            self.sum[a][..n].fill(0.0);
+        }
+        self.count[..n].fill(0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn learner(bins: usize, filter_s: f64, gain: f64) -> Learner {
+        let cfg = IlcConfig {
+            gain,
+            lead_s: Some(0.0),
+            filter_s: Some(filter_s),
+            ..IlcConfig::default()
+        };
+        Learner::new(&cfg, Correction::zero(bins), 1.0, [0.0; 2], [600.0; 2])
+    }
+
+    #[test]
+    fn bins_follow_the_period_up_to_the_maximum() {
+        assert_eq!(bins_for(0.05, 1e-4), 500);
+        assert_eq!(bins_for(0.1, 1e-4), 1000);
+        assert_eq!(bins_for(0.5, 1e-4), MAX_BINS);
+        assert_eq!(bins_for(1e-4, 1e-4), 8);
+    }
+
+    #[test]
+    fn the_table_interpolates_and_wraps() {
+        let mut v = [0.0; 4];
+        v[1] = 1.0;
+        let c = Correction::from_values([&v, &v]).unwrap();
+        let bin = TAU / 4.0;
+        assert!((c.at(0, bin) - 1.0).abs() < 1e-12);
+        assert!((c.at(0, 1.5 * bin) - 0.5).abs() < 1e-12);
+        assert!((c.at(1, bin + TAU) - 1.0).abs() < 1e-12);
+        assert!((c.at(1, bin - TAU) - 1.0).abs() < 1e-12);
+        // Between the last bin and the first.
+        assert!(c.at(0, 3.5 * bin).abs() < 1e-12);
+        assert!(Correction::from_values([&v, &v[..3]]).is_none());
+        assert!(Correction::from_values([&[f64::NAN], &[0.0]]).is_none());
+    }
+
+    #[test]
+    fn a_period_moves_gain_times_the_mean_feedback_into_the_table() {
+        let mut l = learner(4, 0.0, 0.5);
+        let bin = TAU / 4.0;
+        // Two samples in bin 2, one in bin 0.
+        l.observe(2.1 * bin, [0.2, -0.2]);
+        l.observe(2.6 * bin, [0.4, -0.4]);
+        l.observe(0.5 * bin, [0.1, 0.0]);
+        l.end_period();
+        let c = l.correction();
+        assert!((c.values(0)[2] - 0.15).abs() < 1e-12, "{:?}", c.values(0));
+        assert!((c.values(1)[2] + 0.15).abs() < 1e-12);
+        assert!((c.values(0)[0] - 0.05).abs() < 1e-12);
+        assert_eq!(c.values(0)[1], 0.0);
+        // The next period starts from the table and fresh sums.
+        l.observe(2.5 * bin, [0.0, 0.0]);
+        l.end_period();
+        assert!((l.correction().values(0)[2] - 0.15).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_filter_is_centred_and_circular() {
+        // 100 bins over 1 s: 10 ms per bin; a 30 ms filter averages 3 bins.
+        let mut l = learner(100, 0.03, 1.0);
+        l.observe(0.0, [0.9, 0.0]);
+        l.end_period();
+        let v = l.correction().values(0);
+        for (i, expect) in [(99, 0.3), (0, 0.3), (1, 0.3), (2, 0.0), (98, 0.0)] {
+            assert!((v[i] - expect).abs() < 1e-12, "bin {i}: {}", v[i]);
+        }
+    }
+
+    #[test]
+    fn the_correction_is_clamped() {
+        let mut l = learner(8, 0.0, 1.0);
+        for _ in 0..10 {
+            l.observe(0.0, [1.0, -1.0]);
+            l.end_period();
+        }
+        assert_eq!(l.correction().values(0)[0], 0.5);
+        assert_eq!(l.correction().values(1)[0], -0.5);
+    }
+
+    #[test]
+    fn the_output_leads_and_scales() {
+        let mut v = [0.0; 8];
+        v[2] = 1.0;
+        let cfg = IlcConfig {
+            lead_s: Some(0.25),
+            ..IlcConfig::default()
+        };
+        let l = Learner::new(
+            &cfg,
+            Correction::from_values([&v, &v]).unwrap(),
+            1.0,
+            [0.0; 2],
+            [600.0; 2],
+        );
+        // At 1 rev/s, a 0.25 s lead reads a quarter period (two bins) ahead.
+        assert!((l.output(0, 0.0, TAU, 1.0) - 1.0).abs() < 1e-12);
+        assert!((l.output(0, 0.0, TAU, 0.5) - 0.5).abs() < 1e-12);
+        assert_eq!(l.output(0, 0.0, 0.0, 1.0), 0.0);
+    }
+}

@@ -1,0 +1,135 @@
+//! Iterative learning on a repeated trajectory on the simulated stage, in simulated time:
+//! the max and RMS error of every measured period (from the encoder, as `TrackDone` reports
+//! them) while the correction is learned.
+//!
+//! Run: `cargo run --release --example ilc_study -- [circle|sine] [freq_hz] [periods] [mode]`
+//! (defaults: circle, 2 Hz, 20 periods, pi-lffc; the circle is r = 7.5 µm, the sine 5 µm on
+//! both axes, both centred in the workspace). Settings by environment: `ILC_GAIN`,
+//! `ILC_LEAD_S`, `ILC_FILTER_S`, `ILC_TRAIN_S` (training time for pi-nn, default 60),
+//! `ILC_SEED`.
+
+use pas::core::runner;
+use pas::core::stage::{Command, Stage, StageConfig, StageEvent, Trajectory};
+use pas::core::{Mode, AXES};
+use pas::plant::sim::{SimConfig, SimPlant};
+use pas::plant::Plant;
+
+const DT: f64 = 1e-4;
+
+fn env<T: std::str::FromStr>(name: &str) -> Option<T> {
+    std::env::var(name).ok().and_then(|v| v.parse().ok())
+}
+
+fn tick(stage: &mut Stage, plant: &mut SimPlant) -> Option<StageEvent> {
+    let step = runner::step(stage, plant, DT);
+    if let Some(StageEvent::Fault(f)) = step.tick.event {
+        panic!("fault {f} at {:.4} s", plant.time_s());
+    }
+    step.tick.event
+}
+
+fn wait_for(stage: &mut Stage, plant: &mut SimPlant, max_s: f64, done: fn(&StageEvent) -> bool) {
+    for _ in 0..(max_s / DT) as usize {
+        if tick(stage, plant).is_some_and(|e| done(&e)) {
+            return;
+        }
+    }
+    panic!("not done in {max_s} s");
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let shape = args.first().map_or("circle", |s| s.as_str());
+    let freq_hz: f64 = args.get(1).and_then(|s| s.parse().ok()).unwrap_or(2.0);
+    let periods: f64 = args.get(2).and_then(|s| s.parse().ok()).unwrap_or(20.0);
+    let mode: Mode = args
+        .get(3)
+        .map(|s| s.parse().expect("a mode"))
+        .unwrap_or(Mode::PiLffc);
+    let mut cfg = StageConfig::default();
+    if let Some(g) = env("ILC_GAIN") {
+        cfg.learn.gain = g;
+    }
+    if let Some(l) = env("ILC_LEAD_S") {
+        cfg.learn.lead_s = Some(l);
+    }
+    if let Some(f) = env("ILC_FILTER_S") {
+        cfg.learn.filter_s = Some(f);
+    }
+    let seed = env("ILC_SEED").unwrap_or(1);
+    let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
+    let mut stage = Stage::new(&cfg, plant.facts(), seed);
+    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
+    for _ in 0..10_000 {
+        tick(&mut stage, &mut plant);
+    }
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
+    if mode.uses_lffc() {
+        stage.apply(Command::Calibrate).unwrap();
+        wait_for(&mut stage, &mut plant, 40.0, |e| {
+            matches!(e, StageEvent::CalibrationDone { applied: true, .. })
+        });
+    }
+    if mode.uses_nn() {
+        let budget_s = env("ILC_TRAIN_S").unwrap_or(60.0);
+        stage
+            .apply(Command::StartTraining {
+                axes: [true; AXES],
+                budget_s,
+            })
+            .unwrap();
+        wait_for(&mut stage, &mut plant, budget_s + 10.0, |e| {
+            matches!(e, StageEvent::TrainDone { .. })
+        });
+    }
+    stage.apply(Command::SetMode(mode)).unwrap();
+    let ws = cfg.workspace;
+    let c = [0, 1].map(|a| 0.5 * (ws.min_um[a] + ws.max_um[a]));
+    let traj = match shape {
+        "circle" => Trajectory::Circle {
+            radius_um: 7.5,
+            freq_hz,
+            center_um: c,
+            cycles: periods,
+        },
+        _ => Trajectory::Sine {
+            amplitude_um: [5.0; AXES],
+            freq_hz,
+            center_um: c,
+            phase_rad: [0.0; AXES],
+            cycles: periods,
+        },
+    };
+    let t0 = plant.time_s();
+    stage
+        .apply(Command::LearnTrack { traj, learn: true })
+        .unwrap();
+    let max_s = 10.0 + (periods + 4.0) / freq_hz;
+    for _ in 0..(max_s / DT) as usize {
+        match tick(&mut stage, &mut plant) {
+            Some(StageEvent::LearnCycle {
+                cycle,
+                max_error_um: m,
+                rms_error_um: r,
+                peak_correction_duty: p,
+            }) => println!(
+                "{shape} {freq_hz} Hz {mode} period {cycle:3}: max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm, peak correction {:.3} / {:.3} duty",
+                m[0], m[1], r[0], r[1], p[0], p[1]
+            ),
+            Some(StageEvent::TrackDone {
+                max_error_um: m,
+                rms_error_um: r,
+            }) => {
+                println!(
+                    "done after {:.1} s of simulated time: all periods max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm",
+                    plant.time_s() - t0,
+                    m[0], m[1], r[0], r[1]
+                );
+                return;
+            }
+            _ => {}
+        }
+    }
+    panic!("the trajectory did not end");
+}

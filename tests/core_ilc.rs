@@ -1,0 +1,178 @@
+//! Iterative learning on repeated trajectories ([`pas::core::ilc`], `track --learn`) on the
+//! default simulated stage, calibrated, in `pi-lffc`, in simulated time:
+//! - 100 periods of the paper's circle (r = 7.5 µm, 2 Hz): the
+//!   learning converges (the max error falls well below the first period's) and, once
+//!   converged, no period's max error grows beyond the converged level by more than the
+//!   encoder's noise (two counts), nor its RMS by more than one count;
+//! - the learned correction is kept by the stage, serves the same trajectory (applied
+//!   unchanged it tracks as well as the last learned periods) and is refused for another.
+
+use pas::core::runner;
+use pas::core::stage::{Command, CommandError, Stage, StageConfig, StageEvent, Trajectory};
+use pas::core::{Mode, AXES};
+use pas::plant::sim::{SimConfig, SimPlant};
+use pas::plant::Plant;
+
+const DT: f64 = 1e-4;
+/// One encoder count, µm.
+const COUNT_UM: f64 = 0.061;
+
+fn tick(stage: &mut Stage, plant: &mut SimPlant) -> Option<StageEvent> {
+    let step = runner::step(stage, plant, DT);
+    assert!(!step.write_failed);
+    if let Some(StageEvent::Fault(f)) = step.tick.event {
+        panic!("fault {f} at {:.4} s", plant.time_s());
+    }
+    step.tick.event
+}
+
+/// A calibrated stage at the workspace's centre, servo on, in `pi-lffc`.
+fn prepared(seed: u64) -> (Stage, SimPlant) {
+    let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
+    let mut stage = Stage::new(&StageConfig::default(), plant.facts(), seed);
+    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
+    for _ in 0..10_000 {
+        tick(&mut stage, &mut plant);
+    }
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
+    stage.apply(Command::Calibrate).unwrap();
+    let mut done = false;
+    for _ in 0..400_000 {
+        if let Some(StageEvent::CalibrationDone { applied, .. }) = tick(&mut stage, &mut plant) {
+            assert!(applied);
+            done = true;
+            break;
+        }
+    }
+    assert!(done, "calibration did not end");
+    stage.apply(Command::SetMode(Mode::PiLffc)).unwrap();
+    (stage, plant)
+}
+
+/// Per measured period: (max error per axis, RMS error per axis), µm.
+type Periods = Vec<([f64; AXES], [f64; AXES])>;
+
+/// Runs `traj` learning (or applying) to its end; returns its periods.
+fn run(stage: &mut Stage, plant: &mut SimPlant, traj: Trajectory, learn: bool) -> Periods {
+    stage.apply(Command::LearnTrack { traj, learn }).unwrap();
+    let mut periods = Vec::new();
+    let max_ticks = ((traj.cycles() + 6.0) / traj.freq_hz() / DT) as usize + 100_000;
+    for _ in 0..max_ticks {
+        match tick(stage, plant) {
+            Some(StageEvent::LearnCycle {
+                cycle,
+                max_error_um,
+                rms_error_um,
+                ..
+            }) => {
+                assert_eq!(cycle as usize, periods.len() + 1);
+                periods.push((max_error_um, rms_error_um));
+            }
+            Some(StageEvent::TrackDone { .. }) => return periods,
+            _ => {}
+        }
+    }
+    panic!("the trajectory did not end in {max_ticks} ticks");
+}
+
+fn worst(p: &([f64; AXES], [f64; AXES])) -> (f64, f64) {
+    (p.0[0].max(p.0[1]), p.1[0].max(p.1[1]))
+}
+
+/// Converged by period `converged_by`: from there on no period's max error exceeds the
+/// best max error seen from `converged_by` up to it by more than two counts, nor its RMS the
+/// best RMS by more than one count.
+fn assert_no_growth(name: &str, periods: &Periods, converged_by: usize) {
+    let (mut best_max, mut best_rms) = (f64::INFINITY, f64::INFINITY);
+    for (k, p) in periods.iter().enumerate().skip(converged_by - 1) {
+        let (m, r) = worst(p);
+        best_max = best_max.min(m);
+        best_rms = best_rms.min(r);
+        assert!(
+            m <= best_max + 2.0 * COUNT_UM && r <= best_rms + COUNT_UM,
+            "{name}: period {} grew to max {m:.3} / rms {r:.3} µm from {best_max:.3} / \
+             {best_rms:.3} µm",
+            k + 1
+        );
+    }
+}
+
+fn circle(cycles: f64) -> Trajectory {
+    Trajectory::Circle {
+        radius_um: 7.5,
+        freq_hz: 2.0,
+        center_um: [9.25; AXES],
+        cycles,
+    }
+}
+
+fn sine(freq_hz: f64, cycles: f64) -> Trajectory {
+    Trajectory::Sine {
+        amplitude_um: [5.0; AXES],
+        freq_hz,
+        center_um: [9.25; AXES],
+        phase_rad: [0.0; AXES],
+        cycles,
+    }
+}
+
+fn print(name: &str, periods: &Periods) {
+    for (k, p) in periods.iter().enumerate() {
+        let (m, r) = worst(p);
+        println!("{name} period {:3}: max {m:.3} µm, rms {r:.3} µm", k + 1);
+    }
+}
+
+#[test]
+fn a_hundred_circle_periods_converge_and_never_grow() {
+    let (mut stage, mut plant) = prepared(3);
+    let periods = run(&mut stage, &mut plant, circle(100.0), true);
+    print("circle 2 Hz", &periods);
+    assert_eq!(periods.len(), 100);
+    let (first, _) = worst(&periods[0]);
+    let (at_30, _) = worst(&periods[29]);
+    assert!(
+        at_30 < 0.3 * first,
+        "not converged: {first:.3} -> {at_30:.3} µm"
+    );
+    assert_no_growth("circle 2 Hz", &periods, 30);
+
+    // Kept by the stage; applied unchanged to the same circle (another number of cycles) it
+    // tracks about as well as the last learned periods.
+    let learned = *stage.learned().expect("the stage keeps the correction");
+    assert_eq!(learned.periods, 100);
+    let (last, _) = worst(&periods[99]);
+    let applied = run(&mut stage, &mut plant, circle(5.0), false);
+    for p in &applied {
+        let (m, _) = worst(p);
+        assert!(
+            m <= last + 2.0 * COUNT_UM,
+            "applied: {m:.3} µm vs learned {last:.3} µm"
+        );
+    }
+    assert_eq!(
+        stage.learned().map(|l| l.periods),
+        Some(100),
+        "applying learns nothing"
+    );
+
+    // Refused for another trajectory (another frequency, another radius) and another mode.
+    let mut other = circle(5.0);
+    if let Trajectory::Circle { freq_hz, .. } = &mut other {
+        *freq_hz = 2.5;
+    }
+    for traj in [other, sine(2.0, 5.0)] {
+        let e = stage
+            .apply(Command::LearnTrack { traj, learn: false })
+            .unwrap_err();
+        assert!(matches!(e, CommandError::BadRequest(m) if m.contains("another trajectory")));
+    }
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    assert!(stage
+        .apply(Command::LearnTrack {
+            traj: circle(5.0),
+            learn: false
+        })
+        .is_err());
+}
