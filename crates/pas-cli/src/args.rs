@@ -280,8 +280,9 @@ pub enum RawRecord {
 /// `experiment` arguments.
 #[derive(Debug, Args)]
 pub struct RawExperiment {
-    /// Output directory for the figures and results.md (created if missing).
-    #[arg(long, value_name = "DIR", default_value = "docs")]
+    /// Output directory for the figures and results.md (created if missing; `--out docs`
+    /// rewrites the repository's committed results).
+    #[arg(long, value_name = "DIR", default_value = "experiment")]
     pub out: PathBuf,
     /// Training budget per NN variant, s of simulated time.
     #[arg(long, default_value_t = 300.0, value_name = "S")]

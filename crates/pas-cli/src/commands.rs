@@ -95,7 +95,17 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             });
         }
         Action::Save(Some(path)) => {
-            let doc = d.with(|c| c.weights_get())?;
+            // Refused like the daemon's own `save`: untrained weights are not worth a file.
+            let doc = d.with(|c| {
+                if !c.status()?.trained {
+                    return Err(pas_protocol::client::ClientError::Refused {
+                        cmd: CommandName::Save.as_str().into(),
+                        code: ErrorCode::NotTrained,
+                        message: pas_protocol::error::NOTHING_TO_SAVE.into(),
+                    });
+                }
+                c.weights_get()
+            })?;
             let mut text = serde_json::to_string_pretty(&doc).map_err(anyhow::Error::from)?;
             text.push('\n');
             write_file_atomic(&path, text.as_bytes())

@@ -152,6 +152,7 @@ pub fn run_until(
     let (control, rt_status) = lp
         .spawn(cfg.rt.clone())
         .context("cannot start the control thread")?;
+    eprintln!("pas-daemon: real-time settings: {}", rt_summary(&rt_status));
     for note in &rt_status.notes {
         eprintln!("pas-daemon: real-time setting not obtained: {note}");
     }
@@ -356,6 +357,22 @@ async fn shutdown_signal() {
     }
 }
 
+/// One log line of the real-time settings the control thread obtained (what `status.rt`
+/// says), so that the journal shows them whether or not each was obtained.
+fn rt_summary(rt: &pas_protocol::results::RtStatus) -> String {
+    let or_none = |v: Option<String>| v.unwrap_or_else(|| "none".into());
+    format!(
+        "SCHED_FIFO priority {}, cpu {}, mlockall {}, timer slack {} ns, spin {} µs, \
+         cpu_dma_latency {} µs",
+        or_none(rt.sched_fifo_priority.map(|p| p.to_string())),
+        or_none(rt.cpu.map(|c| c.to_string())),
+        if rt.mlockall { "on" } else { "off" },
+        or_none(rt.timer_slack_ns.map(|t| t.to_string())),
+        rt.spin_us,
+        or_none(rt.cpu_dma_latency_us.map(|t| t.to_string())),
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -376,3 +393,4 @@ mod tests {
         assert!(watch.alive(stats.ticks()), "ticking again");
     }
 }
+

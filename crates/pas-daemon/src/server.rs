@@ -685,7 +685,7 @@ pub(crate) async fn run_command(
             if !comp.is_trained() {
                 return Err(ErrorBody::new(
                     ErrorCode::NotTrained,
-                    "nothing to save: the compensator is untrained (train or weights_put first)",
+                    pas_protocol::error::NOTHING_TO_SAVE,
                 ));
             }
             let doc = WeightsFile::from_compensator(&comp, &state.workspace);

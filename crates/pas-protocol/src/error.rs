@@ -82,6 +82,11 @@ impl fmt::Display for ErrorCode {
     }
 }
 
+/// The message of `not_trained` for a save of untrained weights (the daemon's `save`, and
+/// `pas-cli save FILE`, which refuses the same before fetching them).
+pub const NOTHING_TO_SAVE: &str =
+    "nothing to save: the compensator is untrained (train or weights_put first)";
+
 /// The `error` member of a failed response.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub struct ErrorBody {
