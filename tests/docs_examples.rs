@@ -168,54 +168,89 @@ fn read_until(raw: &mut Raw, event: Option<&str>, timeout: Duration) -> Value {
     }
 }
 
+/// The state a short exchange of protocol.md is shown in: (its first `>` line, the requests
+/// sent before it, each answered `ok`).
+const EXCHANGE_SETUP: &[(&str, &[&str])] = &[(
+    r#"> {"id":5,"cmd":"move","y_um":20.0,"relative":true}"#,
+    &[
+        r#"{"id":1,"cmd":"servo","on":true}"#,
+        r#"{"id":2,"cmd":"move","y_um":5.5,"wait":true}"#,
+    ],
+)];
+
 #[test]
 fn protocol_session_replays_as_documented() {
     let doc = read_doc("docs/protocol.md");
     let all = blocks(&doc);
-    let session = all
-        .iter()
-        .find(|b| b.lang == "text" && b.text.contains("\n> {"))
-        .expect("protocol.md has an example session");
-    let d = Daemon::start(&[]);
-    let mut raw = Raw::connect(d.addr);
     let mut errs = Vec::new();
     // Every error message the daemon really sent, by code.
     let mut messages: HashMap<String, Vec<String>> = HashMap::new();
     let mut hello = Value::Null;
-    let mut sent = String::from("(connect)");
-    for line in session.text.lines() {
-        if let Some(req) = line.strip_prefix("> ") {
-            raw.send_raw(format!("{req}\n").as_bytes());
-            sent = req.to_string();
-        } else if let Some(want) = line.strip_prefix("< ") {
-            let partial = want.ends_with(",...}");
-            let want_json = if partial {
-                format!("{}}}", want.trim_end_matches(",...}"))
-            } else {
-                want.to_string()
-            };
-            let want: Value = serde_json::from_str(&want_json)
-                .unwrap_or_else(|e| panic!("protocol.md line {want}: {e}"));
-            let event = want.get("event").and_then(Value::as_str);
-            let got = read_until(&mut raw, event, WAIT);
-            if got.get("protocol").is_some() {
-                hello = got.clone();
+    let mut replayed = 0;
+    // The example session (it opens with the hello) and the shorter exchanges beside a
+    // command's description, each on a fresh daemon in the state its prose describes.
+    let mut session_daemon = None;
+    for b in all.iter().filter(|b| b.lang == "text") {
+        let Some(first) = b.text.lines().next() else {
+            continue;
+        };
+        if !(first.starts_with("< {") || first.starts_with("> ")) {
+            continue;
+        }
+        let d = Daemon::start(&[]);
+        let mut raw = Raw::connect(d.addr);
+        if first.starts_with("> ") {
+            // No hello shown: read it, then bring the stage where the prose says.
+            raw.read_json();
+            let setup = EXCHANGE_SETUP
+                .iter()
+                .find(|(f, _)| *f == first)
+                .map_or(&[][..], |(_, s)| s);
+            for line in setup {
+                raw.send_raw(format!("{line}\n").as_bytes());
+                let r = read_until(&mut raw, None, WAIT);
+                assert_eq!(r["ok"], true, "setup {line} of {first}: {r}");
             }
-            if let Some(e) = got.get("error") {
-                messages
-                    .entry(e["code"].as_str().unwrap_or_default().to_string())
-                    .or_default()
-                    .push(e["message"].as_str().unwrap_or_default().to_string());
+        }
+        let mut sent = String::from("(connect)");
+        for line in b.text.lines() {
+            if let Some(req) = line.strip_prefix("> ") {
+                raw.send_raw(format!("{req}\n").as_bytes());
+                sent = req.to_string();
+            } else if let Some(want) = line.strip_prefix("< ") {
+                let partial = want.ends_with(",...}");
+                let want_json = if partial {
+                    format!("{}}}", want.trim_end_matches(",...}"))
+                } else {
+                    want.to_string()
+                };
+                let want: Value = serde_json::from_str(&want_json)
+                    .unwrap_or_else(|e| panic!("protocol.md line {want}: {e}"));
+                let event = want.get("event").and_then(Value::as_str);
+                let got = read_until(&mut raw, event, WAIT);
+                if got.get("protocol").is_some() {
+                    hello = got.clone();
+                }
+                if let Some(e) = got.get("error") {
+                    messages
+                        .entry(e["code"].as_str().unwrap_or_default().to_string())
+                        .or_default()
+                        .push(e["message"].as_str().unwrap_or_default().to_string());
+                }
+                let at = format!("block at line {}, answer to {sent}", b.line);
+                compare(&want, &got, &at, partial, &mut errs);
             }
-            compare(
-                &want,
-                &got,
-                &format!("answer to {sent}"),
-                partial,
-                &mut errs,
-            );
+        }
+        replayed += 1;
+        if first.starts_with("< {") {
+            session_daemon = Some((d, raw));
         }
     }
+    assert!(
+        replayed >= 2,
+        "only {replayed} exchanges found in protocol.md"
+    );
+    let (d, raw) = session_daemon.expect("protocol.md has an example session with the hello");
     assert!(hello.is_object(), "the session shows the hello");
     let status = {
         let mut c = d.connect();

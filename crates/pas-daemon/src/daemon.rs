@@ -393,4 +393,3 @@ mod tests {
         assert!(watch.alive(stats.ticks()), "ticking again");
     }
 }
-

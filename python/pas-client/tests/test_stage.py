@@ -54,6 +54,21 @@ def test_move_waits_until_on_target(daemon):
         assert abs(pos[0] - 9.0) <= WINDOW_UM and abs(pos[1] - 9.0) <= WINDOW_UM, pos
 
 
+def test_move_relative_adds_to_the_target(daemon):
+    with Stage(daemon.addr) as stage:
+        stage.servo(True)
+        stage.move(9.0, 9.0)
+        moved = stage.move_relative(0.5, -1.0)
+        assert moved.settled and moved.target_um == (9.5, 8.0), moved
+        # Two relative moves back to back add up; Y alone keeps X's target.
+        stage.move_relative(dy_um=1.0, wait=False)
+        moved = stage.move_relative(dy_um=1.0)
+        assert moved.target_um == (9.5, 10.0), moved
+        with pytest.raises(pas_client.OutOfRange, match="y target 30"):
+            stage.move_relative(dy_um=20.0)
+        assert stage.status().target_um == (9.5, 10.0)
+
+
 def test_mode_drive_stop_reset(daemon):
     with Stage(daemon.addr) as stage:
         assert stage.mode("pi") == "pi"

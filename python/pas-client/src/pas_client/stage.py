@@ -292,6 +292,21 @@ class Stage:
             "move", wait_s=wait_s, x_um=x_um, y_um=y_um, wait=True,
             tolerance_um=tolerance_um, timeout_s=timeout_s))
 
+    def move_relative(self, dx_um=None, dy_um=None, wait=True, tolerance_um=None,
+                      timeout_s=None):
+        """Moves by a displacement from the current target (the target of a move in
+        progress, else where the stage holds; an axis given ``None`` keeps its target), as
+        :meth:`move` otherwise; the result's ``target_um`` is the absolute target. A
+        displacement that leaves the workspace raises :class:`OutOfRange`."""
+        if not wait:
+            return _build(MoveResult, self.request(
+                "move", x_um=dx_um, y_um=dy_um, relative=True, tolerance_um=tolerance_um,
+                timeout_s=timeout_s))
+        wait_s = 5.0 if timeout_s is None else float(timeout_s)
+        return _build(MoveResult, self.request(
+            "move", wait_s=wait_s, x_um=dx_um, y_um=dy_um, relative=True, wait=True,
+            tolerance_um=tolerance_um, timeout_s=timeout_s))
+
     def wait_on_target(self, timeout_s=5.0, poll_s=0.01):
         """Polls :meth:`status` until both axes are on target; True, or False at
         ``timeout_s`` (like PIPython's ``waitontarget``)."""
