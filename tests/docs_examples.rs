@@ -21,6 +21,10 @@
 //! - `readme_journal_claims_hold` — the README's "journalctl shows the real-time settings
 //!   obtained, faults, shutdown": the daemon's log (stderr, the journal under systemd) says
 //!   each of them.
+//! - `one_default_tolerance_everywhere` — the on-target tolerance a waiting move uses by
+//!   default is stated once, as the daemon's settle window (two counts of the default
+//!   stage's encoder): protocol.md and `pas-cli move --help` give that number, and the Python
+//!   example leaves it to the daemon (pas-cli once defaulted to 0.1 against 0.122 there).
 //! - `cli_save_file_refuses_untrained_weights` — `pas-cli save FILE` on an untrained daemon
 //!   fails with `not_trained` like `pas-cli save`, and writes no file.
 
@@ -657,4 +661,40 @@ fn cli_save_file_refuses_untrained_weights() {
         WAIT,
     );
     assert_eq!(r.code, 1, "{}", r.output);
+}
+
+#[test]
+fn one_default_tolerance_everywhere() {
+    let window_um = 2.0 * pas_plant::sim::EncoderParams::default().resolution_um;
+    let stated = format!("{window_um:.3} on the default stage");
+    let protocol = read_doc("docs/protocol.md");
+    let row = protocol
+        .lines()
+        .find(|l| l.starts_with("| `move` |"))
+        .expect("protocol.md's move row");
+    assert!(row.contains(&stated), "protocol.md: {row}");
+    let dir = tempfile::tempdir().unwrap();
+    let help = run_line(
+        common::cli_bin_path(),
+        &cli_args("pas-cli move --help"),
+        "127.0.0.1:9",
+        dir.path(),
+        WAIT,
+    );
+    assert_eq!(help.code, 0, "{}", help.output);
+    let flat = help.output.split_whitespace().collect::<Vec<_>>().join(" ");
+    assert!(
+        flat.contains(&stated),
+        "pas-cli move --help: {}",
+        help.output
+    );
+    let example = std::fs::read_to_string(repo().join("examples/python/pas_client.py")).unwrap();
+    let line = example
+        .lines()
+        .find(|l| l.contains("\"--tolerance-um\""))
+        .expect("the example's --tolerance-um");
+    assert!(
+        line.contains("default=None"),
+        "the Python example sets its own default: {line}"
+    );
 }

@@ -71,7 +71,9 @@ def main():
     ap.add_argument("--token-file", help="file with the daemon's token")
     ap.add_argument("--x-um", type=float, default=10.0, help="X target, µm")
     ap.add_argument("--y-um", type=float, default=5.0, help="Y target, µm")
-    ap.add_argument("--tolerance-um", type=float, default=0.122, help="on-target band, µm")
+    ap.add_argument("--tolerance-um", type=float, default=None,
+                    help="on-target band, µm (default: the daemon's settle window, two "
+                         "encoder counts)")
     ap.add_argument("--timeout-s", type=float, default=5.0, help="give up waiting after, s")
     args = ap.parse_args()
 
