@@ -245,14 +245,18 @@ fn session_status_move_record_plot() {
             "6",
             "--wait",
             "--tolerance-um",
-            "0.0001",
+            "0.07",
             "--timeout-s",
-            "0.3",
+            "0.05",
         ],
         SHORT,
     );
     out.assert_one_line_error(1);
-    assert_eq!(out.json()["settled"], false, "{}", out.stdout);
+    // With --json the failure is one object on stdout: the error and the result so far.
+    let j = out.json();
+    assert_eq!(j["ok"], false, "{j}");
+    assert_eq!(j["error"]["code"], "not_settled", "{j}");
+    assert_eq!(j["result"]["settled"], false, "{j}");
 
     let out = cli(addr, &["--json", "record", "stop"], SHORT);
     assert_eq!(out.code, 0, "{}", out.stderr);

@@ -228,23 +228,17 @@ fn servo_on_and_leave(d: &Daemon, observer: &mut Raw) {
 
 #[test]
 fn a_killed_client_waiting_on_a_move_frees_the_lease() {
-    let d = Daemon::start(&[]);
+    // An hour's settle time: this wait never settles while the test runs.
+    let config = format!(
+        "{TEST_CONFIG}[[stage.settle]]\ntime_s = 3600.0\n[[stage.settle]]\ntime_s = 3600.0\n"
+    );
+    let d = Daemon::start_with_config(&config, &[]);
     let mut observer = d.connect();
     servo_on_and_leave(&d, &mut observer);
     let addr = d.addr.to_string();
-    // A tolerance finer than the encoder's count: this wait never settles.
     let mut child = spawn_cli(
         &addr,
-        &[
-            "move",
-            "12",
-            "12",
-            "--wait",
-            "--tolerance-um",
-            "0.000001",
-            "--timeout-s",
-            "3600",
-        ],
+        &["move", "12", "12", "--wait", "--timeout-s", "3600"],
     );
     wait_status(&mut observer, Duration::from_secs(10), "lease taken", |s| {
         s["lease_held"] == true && s["target_um"][0] == 12.0

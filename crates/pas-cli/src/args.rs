@@ -11,6 +11,24 @@ use std::path::PathBuf;
 /// Default daemon address: where the daemon listens by default.
 pub const DEFAULT_ADDR: &str = pas_protocol::DEFAULT_ADDR;
 
+/// Checks that `s` is `HOST:PORT` (a usage error otherwise, exit 2, before any connection is
+/// tried): a host without a port would otherwise fail later as "cannot connect".
+pub fn parse_addr(s: &str) -> Result<String, String> {
+    let example = format!("expected HOST:PORT, e.g. {DEFAULT_ADDR}");
+    let (host, port) = s
+        .rsplit_once(':')
+        .ok_or_else(|| format!("`{s}` has no port; {example}"))?;
+    if host.is_empty() || (host.contains(':') && !(host.starts_with('[') && host.ends_with(']'))) {
+        return Err(format!(
+            "`{s}` has no valid host; {example} (IPv6 in brackets: [::1]:PORT)"
+        ));
+    }
+    match port.parse::<u16>() {
+        Ok(p) if p > 0 => Ok(s.to_string()),
+        _ => Err(format!("`{port}` is not a port (1..65535); {example}")),
+    }
+}
+
 /// Host command line of the pas piezo stage controller.
 #[derive(Debug, Parser)]
 #[command(
@@ -30,8 +48,9 @@ pub const DEFAULT_ADDR: &str = pas_protocol::DEFAULT_ADDR;
         pas-cli track circle --radius-um 7.5 --freq-hz 2 --cycles 3"
 )]
 pub struct Cli {
-    /// Daemon address HOST:PORT.
-    #[arg(long, global = true, env = "PAS_ADDR", default_value = DEFAULT_ADDR)]
+    /// Daemon address HOST:PORT (an IPv6 host in brackets: [::1]:7878).
+    #[arg(long, global = true, env = "PAS_ADDR", default_value = DEFAULT_ADDR,
+          value_name = "HOST:PORT", value_parser = parse_addr)]
     pub addr: String,
 
     /// File holding the daemon's access token (needed when the daemon listens beyond loopback).

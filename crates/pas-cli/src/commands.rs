@@ -251,7 +251,7 @@ fn run_move(
         });
         return Ok(());
     };
-    report(global, &r, || {
+    let human = || {
         let settle = r
             .settle_s
             .map_or(String::new(), |s| format!(" (settle {:.1} ms)", s * 1e3));
@@ -261,18 +261,25 @@ fn run_move(
             fmt_pair(r.position_um, 3),
             r.elapsed_s
         )
-    });
+    };
     if r.settled {
-        Ok(())
-    } else {
-        let window = w
-            .tolerance_um
-            .map_or("the on-target window".to_string(), |t| format!("{t} µm"));
-        Err(CliError::Failed(anyhow!(
+        report(global, &r, human);
+        return Ok(());
+    }
+    if !global.json {
+        println!("{}", human());
+    }
+    let window = w
+        .tolerance_um
+        .map_or("the on-target window".to_string(), |t| format!("{t} µm"));
+    Err(CliError::Unmet {
+        code: "not_settled",
+        message: format!(
             "not on target within {window} after {} s (the move goes on)",
             w.timeout_s
-        )))
-    }
+        ),
+        result: serde_json::to_value(r).expect("results always serialize"),
+    })
 }
 
 fn fmt_target(t: Axes<Option<f64>>) -> String {
@@ -394,9 +401,15 @@ fn response_result(r: Response) -> Result<Value, CliError> {
         let e = r.error.unwrap_or_else(|| {
             ErrorBody::new(ErrorCode::Internal, "failed response without error")
         });
-        Err(CliError::Refused {
-            code: e.code.as_str().to_string(),
-            message: e.message,
+        Err(match e.during {
+            Some(during) if e.code == ErrorCode::Fault => CliError::Faulted {
+                during,
+                message: e.message,
+            },
+            _ => CliError::Refused {
+                code: e.code.as_str().to_string(),
+                message: e.message,
+            },
         })
     }
 }
@@ -499,10 +512,10 @@ fn run_train(
             }
             Event::TrainDone(done) => break done,
             Event::Fault(f) => {
-                return Err(CliError::Failed(anyhow!(
-                    "the stage faulted during training: {}",
-                    f.fault
-                )))
+                return Err(CliError::Faulted {
+                    during: "training".into(),
+                    message: f.fault.to_string(),
+                })
             }
             _ => {}
         }

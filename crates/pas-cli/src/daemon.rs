@@ -39,6 +39,18 @@ pub fn read_token(path: &Path) -> Result<String, CliError> {
 /// Maps a client error to the CLI's error (and so its exit code).
 pub fn map_err(e: ClientError) -> CliError {
     match e {
+        ClientError::Connect { addr, source }
+            if matches!(
+                source.kind(),
+                std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+            ) =>
+        {
+            CliError::Connect(format!(
+                "{addr}: timed out after {} s without an answer (is the host reachable, the \
+                 address right, and no firewall in the way?)",
+                CONNECT_TIMEOUT.as_secs()
+            ))
+        }
         ClientError::Connect { addr, source } => {
             CliError::Connect(format!("{addr}: {source} (is pas-daemon running?)"))
         }
@@ -48,6 +60,12 @@ pub fn map_err(e: ClientError) -> CliError {
             message,
             ..
         } => CliError::Connect(format!("unauthorized: {message}")),
+        ClientError::Refused {
+            code: ErrorCode::Fault,
+            message,
+            during: Some(during),
+            ..
+        } => CliError::Faulted { during, message },
         ClientError::Refused { code, message, .. } => CliError::Refused {
             code: code.as_str().to_string(),
             message,
@@ -72,9 +90,16 @@ impl Daemon {
         };
         let client = Client::connect(global.addr.as_str(), &opts).map_err(|e| match e {
             ClientError::Protocol(m) => CliError::Connect(format!("{}: {m}", global.addr)),
-            ClientError::Closed | ClientError::Timeout(_) => {
-                CliError::Connect(format!("{}: no hello from the daemon", global.addr))
-            }
+            ClientError::Timeout(_) => CliError::Connect(format!(
+                "{}: connected, but no hello within {} s: is a pas-daemon listening there \
+                 (or is it too busy to answer)?",
+                global.addr,
+                CONNECT_TIMEOUT.as_secs()
+            )),
+            ClientError::Closed => CliError::Connect(format!(
+                "{}: connected, but the peer closed the connection before the daemon's hello",
+                global.addr
+            )),
             other => map_err(other),
         })?;
         Ok(Daemon { client })

@@ -8,7 +8,11 @@
 //! | 3 | cannot connect to or authenticate with the daemon |
 //! | 130 | interrupted by Ctrl-C (`track`, `calibrate`: the daemon confirmed the stop) |
 //!
-//! Every error prints as one line on stderr: `pas-cli: <detail>`.
+//! Every error prints as one line on stderr: `pas-cli: <detail>`, in the CLI's words: a
+//! refusal names the `pas-cli` command that gets past it (`run \`pas-cli reset\``), a fault
+//! that ends an activity says so with the way back. With `--json` the same error is also
+//! printed on stdout as one object, `{"ok": false, "error": {"code", "message", "exit"}}`
+//! ([`CliError::json`]), so a script learns the code without parsing stderr.
 
 use std::fmt;
 
@@ -35,6 +39,24 @@ pub enum CliError {
         /// The daemon's human message.
         message: String,
     },
+    /// The stage faulted while the command's activity ran (exit 1): nothing was refused, the
+    /// servo is off and the fault latched.
+    Faulted {
+        /// What was running (`the trajectory`, `the training`, ...).
+        during: String,
+        /// The daemon's description of the fault.
+        message: String,
+    },
+    /// The command ran but did not reach its goal (exit 1): a waiting `move` not on target in
+    /// time. `--json` prints its result inside the error object (`"result"`).
+    Unmet {
+        /// The stable code (`not_settled`).
+        code: &'static str,
+        /// What was not reached.
+        message: String,
+        /// The command's result as far as it got.
+        result: serde_json::Value,
+    },
     /// A local failure or a protocol violation (exit 1).
     Failed(anyhow::Error),
     /// Cannot connect or authenticate (exit 3).
@@ -49,11 +71,53 @@ impl CliError {
         match self {
             CliError::Usage(_) => EXIT_USAGE,
             CliError::Refused { code, .. } if code == "unauthorized" => EXIT_CONNECT,
-            CliError::Refused { .. } | CliError::Failed(_) => EXIT_FAILED,
+            CliError::Refused { .. }
+            | CliError::Faulted { .. }
+            | CliError::Unmet { .. }
+            | CliError::Failed(_) => EXIT_FAILED,
             CliError::Connect(_) => EXIT_CONNECT,
             CliError::Interrupted(_) => EXIT_INTERRUPTED,
         }
     }
+
+    /// The stable code of this error: the daemon's protocol code for a refusal, else one of
+    /// `usage`, `fault`, `failed`, `connect`, `interrupted`.
+    pub fn code(&self) -> &str {
+        match self {
+            CliError::Usage(_) => "usage",
+            CliError::Refused { code, .. } => code,
+            CliError::Faulted { .. } => "fault",
+            CliError::Unmet { code, .. } => code,
+            CliError::Failed(_) => "failed",
+            CliError::Connect(_) => "connect",
+            CliError::Interrupted(_) => "interrupted",
+        }
+    }
+
+    /// The error as `--json` prints it on stdout: `{"ok": false, "error": {"code", "message",
+    /// "exit"}}`, the message the same line stderr gets; an [`CliError::Unmet`] adds the
+    /// command's `"result"`.
+    pub fn json(&self) -> serde_json::Value {
+        let mut v = serde_json::json!({
+            "ok": false,
+            "error": {"code": self.code(), "message": self.to_string(), "exit": self.exit_code()},
+        });
+        if let CliError::Unmet { result, .. } = self {
+            v["result"] = result.clone();
+        }
+        v
+    }
+}
+
+/// What gets past a refusal with `code`, in `pas-cli` commands (`None`: the message says it).
+pub fn recovery(code: &str) -> Option<&'static str> {
+    Some(match code {
+        "fault" => "run `pas-cli reset` to clear the fault, then `pas-cli servo on`",
+        "not_trained" => "run `pas-cli train` (or `pas-cli load FILE`) first",
+        "unauthorized" => "pass the daemon's token with `--token-file FILE`",
+        "shutting_down" => "the daemon is stopping; start it again",
+        _ => return None,
+    })
 }
 
 impl fmt::Display for CliError {
@@ -63,8 +127,25 @@ impl fmt::Display for CliError {
         match self {
             CliError::Usage(m) => write!(f, "usage: {}", one_line(m)),
             CliError::Refused { code, message } => {
-                write!(f, "daemon refused: {code}: {}", one_line(message))
+                write!(f, "refused ({code}): {}", one_line(message))?;
+                match recovery(code) {
+                    Some(r) => write!(f, "; {r}"),
+                    None => Ok(()),
+                }
             }
+            CliError::Faulted { during, message } => {
+                // The daemon's message may already say where (`fault latched during the
+                // trajectory: ...`); say it once.
+                let prefix = format!("fault latched during {during}: ");
+                let what = message.strip_prefix(&prefix).unwrap_or(message);
+                write!(
+                    f,
+                    "the stage faulted during {during}: {}; the servo is off; {}",
+                    one_line(what),
+                    recovery("fault").expect("fault has a recovery")
+                )
+            }
+            CliError::Unmet { message, .. } => write!(f, "{}", one_line(message)),
             CliError::Failed(e) => write!(f, "{}", one_line(&format!("{e:#}"))),
             CliError::Connect(m) => write!(f, "cannot connect: {}", one_line(m)),
             CliError::Interrupted(m) => write!(f, "interrupted: {}", one_line(m)),
@@ -103,5 +184,51 @@ mod tests {
             message: "bad token".into(),
         };
         assert_eq!(auth.exit_code(), EXIT_CONNECT);
+    }
+
+    #[test]
+    fn refusals_name_the_cli_command_that_gets_past_them() {
+        let fault = CliError::Refused {
+            code: "fault".into(),
+            message: "fault latched (encoder_overspeed); a reset clears it".into(),
+        };
+        let line = fault.to_string();
+        assert!(line.starts_with("refused (fault): fault latched"), "{line}");
+        assert!(line.contains("run `pas-cli reset`"), "{line}");
+        let untrained = CliError::Refused {
+            code: "not_trained".into(),
+            message: "nothing to save: the compensator is untrained".into(),
+        };
+        assert!(
+            untrained.to_string().contains("`pas-cli train`"),
+            "{untrained}"
+        );
+        let during = CliError::Faulted {
+            during: "the trajectory".into(),
+            message: "fault latched during the trajectory: encoder_overspeed".into(),
+        };
+        let line = during.to_string();
+        assert!(!line.contains("refused"), "{line}");
+        assert!(
+            line.starts_with("the stage faulted during the trajectory: encoder_overspeed;"),
+            "{line}"
+        );
+        assert!(line.contains("`pas-cli reset`"), "{line}");
+        assert_eq!(during.exit_code(), EXIT_FAILED);
+    }
+
+    #[test]
+    fn json_errors_carry_code_message_and_exit() {
+        let e = CliError::Refused {
+            code: "out_of_range".into(),
+            message: "x = 40 µm is outside 0.5..18".into(),
+        };
+        let v = e.json();
+        assert_eq!(v["ok"], false);
+        assert_eq!(v["error"]["code"], "out_of_range");
+        assert_eq!(v["error"]["exit"], 1);
+        assert_eq!(v["error"]["message"], e.to_string());
+        assert_eq!(CliError::Usage("x".into()).json()["error"]["code"], "usage");
+        assert_eq!(CliError::Connect("x".into()).json()["error"]["exit"], 3);
     }
 }

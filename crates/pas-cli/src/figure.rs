@@ -190,6 +190,10 @@ fn draw_on<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, fig: &Figure) -> Re
 /// Draws `fig` into `out` (`.png` or `.svg`) at `size` pixels.
 pub fn draw(fig: &Figure, out: &Path, size: (u32, u32)) -> Result<()> {
     register_font()?;
+    // Created here first so that a missing directory or a read-only place is reported as
+    // the OS says it, on the path the user gave (the drawing backends report it as a debug
+    // dump of their own error type).
+    std::fs::File::create(out).with_context(|| format!("cannot write {}", out.display()))?;
     let ext = out
         .extension()
         .and_then(|e| e.to_str())
@@ -253,5 +257,12 @@ mod tests {
             assert!(std::fs::metadata(&p).unwrap().len() > 1000);
         }
         assert!(draw(&fig, &dir.path().join("f.gif"), (600, 400)).is_err());
+        let missing = dir.path().join("no/such/dir/f.png");
+        let e = format!("{:#}", draw(&fig, &missing, (600, 400)).unwrap_err());
+        assert!(
+            e.starts_with("cannot write ") && e.contains("No such file"),
+            "{e}"
+        );
+        assert!(!e.contains("Os {") && !e.contains("kind:"), "{e}");
     }
 }

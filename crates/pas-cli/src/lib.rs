@@ -59,27 +59,56 @@ where
     I: IntoIterator<Item = T>,
     T: Into<OsString> + Clone,
 {
-    let cli = match args::Cli::try_parse_from(args) {
+    let args: Vec<OsString> = args.into_iter().map(Into::into).collect();
+    let cli = match args::Cli::try_parse_from(&args) {
         Ok(cli) => cli,
         Err(e) => {
             // Help and version go to stdout (exit 0); a usage error goes to stderr whole, as
             // clap renders it: the missing argument's name, the valid values, a suggestion
             // for a misspelt command, the usage line (exit 2).
-            if e.use_stderr() {
-                eprint!("{}", usage_text(&e));
-            } else {
+            if !e.use_stderr() {
                 let _ = e.print();
+                return e.exit_code();
+            }
+            let text = usage_text(&e);
+            eprint!("{text}");
+            if wants_json(&args) {
+                print_error_json(&CliError::Usage(clap_summary(&text)));
             }
             return e.exit_code();
         }
     };
+    let json = cli.json;
     match action::validate(cli).and_then(|(global, action)| execute(&global, action)) {
         Ok(()) => EXIT_OK,
         Err(e) => {
             eprintln!("pas-cli: {e}");
+            if json {
+                print_error_json(&e);
+            }
             e.exit_code()
         }
     }
+}
+
+/// Whether `--json` is among the arguments (before a `--`): clap refused the line, so its
+/// parse is not there to ask.
+fn wants_json(args: &[OsString]) -> bool {
+    args.iter()
+        .skip(1)
+        .take_while(|a| *a != "--")
+        .any(|a| a == "--json")
+}
+
+/// A failure as `--json` reports it on stdout (beside the line on stderr).
+fn print_error_json(e: &CliError) {
+    println!("{}", e.json());
+}
+
+/// clap's error line (`error: ...`) without its prefix, for the JSON object's message.
+fn clap_summary(text: &str) -> String {
+    let first = text.lines().next().unwrap_or_default();
+    first.strip_prefix("error: ").unwrap_or(first).to_string()
 }
 
 fn execute(global: &action::Global, action: action::Action) -> Result<(), CliError> {
@@ -155,6 +184,17 @@ mod tests {
         assert!(mode.contains("pi-lffc") && mode.contains("pi-nn"), "{mode}");
         let axis = usage_error(&["train", "--axis", "z"]);
         assert!(axis.contains("both"), "{axis}");
+        let addr = usage_error(&["--addr", "127.0.0.1", "status"]);
+        assert!(
+            addr.contains("has no port") && addr.contains("HOST:PORT"),
+            "{addr}"
+        );
+        let port = usage_error(&["--addr", "localhost:99999", "status"]);
+        assert!(port.contains("not a port"), "{port}");
+        for good in ["127.0.0.1:7700", "[::1]:7700", "stage.lab:7700"] {
+            assert_eq!(super::args::parse_addr(good).as_deref(), Ok(good));
+        }
+        assert!(super::args::parse_addr("::1:7700").is_err());
         let typo = usage_error(&["moev"]);
         assert!(typo.contains("'move'"), "{typo}");
         // A negative number is a value, which the CLI then checks (not an unknown option).

@@ -1,6 +1,6 @@
 //! Human-readable renderings of daemon results (the `--json` output prints them as is).
 
-use pas_protocol::{Axes, LffcPair, StatusResult, AXIS_NAMES};
+use pas_protocol::{Axes, LffcPair, RtStatus, StatusResult, AXIS_NAMES};
 
 fn yes_no(v: bool) -> &'static str {
     if v {
@@ -36,10 +36,52 @@ pub fn status_human(s: &StatusResult) -> String {
         "loop {:.0} Hz  ticks {}  missed {}  lateness µs p50 {:.1} p99 {:.1} p99.9 {:.1} max {:.1}\n",
         l.rate_hz, l.ticks, l.missed_deadlines, lat.p50, lat.p99, lat.p999, lat.max,
     ));
+    let lease = match (&s.lease_holder, s.lease_yours) {
+        (_, true) => "this connection".to_string(),
+        (Some(peer), false) => peer.clone(),
+        (None, false) if s.lease_held => "another connection".to_string(),
+        (None, false) => "free".to_string(),
+    };
+    out.push_str(&format!(
+        "activity {}  lease {lease}  clients {}  plant {}\n",
+        s.activity, s.clients, s.plant
+    ));
+    out.push_str(&format!("rt {}\n", rt_human(&s.rt)));
+    for note in &s.rt.notes {
+        out.push_str(&format!("rt note: {note}\n"));
+    }
     if let Some(p) = &s.recording.path {
         out.push_str(&format!("recording {p}\n"));
     }
+    if let Some(e) = &s.recording.error {
+        out.push_str(&format!("recording ended: {e}\n"));
+    }
     out
+}
+
+/// The real-time settings the control thread obtained, on one line.
+fn rt_human(rt: &RtStatus) -> String {
+    let sched = rt
+        .sched_fifo_priority
+        .map_or("normal scheduling".to_string(), |p| {
+            format!("SCHED_FIFO {p}")
+        });
+    let cpu = rt
+        .cpu
+        .map_or("not pinned".to_string(), |c| format!("pinned to CPU {c}"));
+    let slack = rt
+        .timer_slack_ns
+        .map_or("timer slack default".to_string(), |n| {
+            format!("timer slack {n} ns")
+        });
+    let dma = rt
+        .cpu_dma_latency_us
+        .map_or(String::new(), |us| format!("  cpu_dma_latency {us} µs"));
+    format!(
+        "{sched}  {cpu}  mlockall {}  {slack}  spin {} µs{dma}",
+        yes_no(rt.mlockall),
+        rt.spin_us
+    )
 }
 
 /// One line per status update for `watch`.
@@ -92,7 +134,24 @@ mod tests {
             "plant":"sim","lease_held":false,"lease_yours":false,"clients":1}))
         .unwrap();
         let h = status_human(&s);
-        assert_eq!(h.lines().count(), 4);
+        assert_eq!(h.lines().count(), 6, "{h}");
+        assert!(
+            h.contains("activity idle  lease free  clients 1  plant sim"),
+            "{h}"
+        );
+        assert!(
+            h.contains(
+                "rt normal scheduling  not pinned  mlockall no  timer slack 1 ns  spin 0 µs"
+            ),
+            "{h}"
+        );
+        let mut held = s.clone();
+        held.lease_held = true;
+        held.lease_holder = Some("127.0.0.1:40000".into());
+        held.rt.notes = vec!["SCHED_FIFO: not permitted".into()];
+        let h2 = status_human(&held);
+        assert!(h2.contains("lease 127.0.0.1:40000"), "{h2}");
+        assert!(h2.contains("rt note: SCHED_FIFO: not permitted"), "{h2}");
         assert!(
             h.contains("x    10.004 µm  ref   10.000 µm  duty 0.6100  on target"),
             "{h}"

@@ -208,6 +208,7 @@ pub fn run_until(
         snapshot,
         loop_shared: loop_shared.clone(),
         on_target_window_um,
+        resolution_um: facts.resolution_um,
         loop_window: loop_window.clone(),
         rt: rt_status,
         events: events_tx,

@@ -61,6 +61,9 @@ pub struct ServerState {
     pub loop_shared: Arc<LoopShared>,
     /// The stage's settle window per axis, µm: the default tolerance of a waiting `move`.
     pub on_target_window_um: [f64; 2],
+    /// The position sensor's resolution (one encoder count), µm: the smallest tolerance a
+    /// waiting `move` can be held to.
+    pub resolution_um: f64,
     /// The loop's timing since start and over the recent window, as `status` reports it.
     pub loop_window: Arc<crate::loop_window::LoopWindow>,
     /// Real-time settings obtained.
@@ -164,6 +167,7 @@ impl ServerState {
             plant: self.plant_name.to_string(),
             lease_held: lease.is_some(),
             lease_yours: lease.is_some_and(|(id, _)| id == conn_id),
+            lease_holder: lease.map(|(_, peer)| peer.to_string()),
             clients: self.clients.load(Ordering::Relaxed),
         }
     }
@@ -384,6 +388,7 @@ async fn wait_event<T>(
             ErrorCode::Fault,
             format!("fault latched during {what}: {k}"),
         )
+        .ended(what)
     };
     loop {
         tokio::select! {
@@ -440,6 +445,18 @@ pub(crate) async fn run_command(
         Command::Status => ok(typed(&state.status(conn.id))),
         Command::Move(p) => {
             let start = Instant::now();
+            if let Some(t) = p.tolerance_um.filter(|t| *t < state.resolution_um) {
+                // Positions are known to one count: a window narrower than that is met only
+                // by chance, so the wait could never be trusted (or never end).
+                return Err(ErrorBody::new(
+                    ErrorCode::OutOfRange,
+                    format!(
+                        "tolerance_um = {t} µm is below one encoder count ({} µm); use at \
+                         least {} µm (nothing moved)",
+                        state.resolution_um, state.resolution_um
+                    ),
+                ));
+            }
             let mut target = p.target_um();
             let mut armed = waits.arm(&state.stops);
             let mut follow = state.follow();
@@ -485,6 +502,7 @@ pub(crate) async fn run_command(
                     ErrorCode::Fault,
                     format!("fault latched during the move: {k}"),
                 )
+                .ended("the move")
             };
             while p.wait && !settled {
                 tokio::select! {

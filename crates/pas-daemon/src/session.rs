@@ -423,7 +423,11 @@ async fn serve(
 
 fn release_lease(state: &ServerState, conn_id: u64) {
     let mut lease = state.lease.lock().unwrap_or_else(|e| e.into_inner());
-    if lease.is_some_and(|(lid, _)| lid == conn_id) {
+    if let Some((lid, peer)) = *lease {
+        if lid != conn_id {
+            return;
+        }
+        eprintln!("pas-daemon: control lease released by {peer}");
         *lease = None;
     }
 }
@@ -760,7 +764,14 @@ async fn execute(
         }
         let mut lease = state.lease.lock().unwrap_or_else(|e| e.into_inner());
         match *lease {
-            None => *lease = Some((conn.id, conn.peer)),
+            None => {
+                eprintln!(
+                    "pas-daemon: control lease taken by {} (`{}`)",
+                    conn.peer,
+                    req.command.name()
+                );
+                *lease = Some((conn.id, conn.peer));
+            }
             Some((holder, _)) if holder == conn.id => {}
             Some((_, peer)) => {
                 return Err(ErrorBody::new(

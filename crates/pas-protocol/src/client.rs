@@ -65,6 +65,8 @@ pub enum ClientError {
         code: ErrorCode,
         /// Human explanation.
         message: String,
+        /// What was running when this error ended it (`None`: refused before it started).
+        during: Option<String>,
     },
     /// No response in time.
     #[error("no response from the daemon within {0:?}")]
@@ -238,6 +240,7 @@ impl Client {
                         cmd: "connect".into(),
                         code: e.code,
                         message: e.message,
+                        during: e.during,
                     });
                 }
                 ServerLine::Event(e) => client.push_event(e),
@@ -624,6 +627,7 @@ fn refusal(name: CommandName, error: Option<ErrorBody>) -> ClientError {
         cmd: name.as_str().to_string(),
         code: e.code,
         message: e.message,
+        during: e.during,
     }
 }
 

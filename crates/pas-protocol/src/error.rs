@@ -85,7 +85,7 @@ impl fmt::Display for ErrorCode {
 /// The message of `not_trained` for a save of untrained weights (the daemon's `save`, and
 /// `pas-cli save FILE`, which refuses the same before fetching them).
 pub const NOTHING_TO_SAVE: &str =
-    "nothing to save: the compensator is untrained (train or weights_put first)";
+    "nothing to save: the compensator is untrained (train it or load weights first)";
 
 /// The `error` member of a failed response.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -94,15 +94,27 @@ pub struct ErrorBody {
     pub code: ErrorCode,
     /// Human-readable explanation naming the offending field or value.
     pub message: String,
+    /// Set when the command had been accepted and was running, and this error ended it: what
+    /// was running (`"the move"`, `"the trajectory"`). Absent when the command was refused
+    /// before it started, so a client can tell "refused" from "ended by a fault".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub during: Option<String>,
 }
 
 impl ErrorBody {
-    /// A new error body.
+    /// A new error body (a refusal: `during` unset).
     pub fn new(code: ErrorCode, message: impl Into<String>) -> Self {
         ErrorBody {
             code,
             message: message.into(),
+            during: None,
         }
+    }
+
+    /// The same error, marked as having ended the running `what`.
+    pub fn ended(mut self, what: impl Into<String>) -> Self {
+        self.during = Some(what.into());
+        self
     }
 }
 
@@ -125,5 +137,22 @@ mod tests {
         }
         let c: ErrorCode = serde_json::from_value(json!("something_new")).unwrap();
         assert_eq!(c, ErrorCode::Unknown);
+    }
+
+    #[test]
+    fn during_is_sent_only_when_set() {
+        let refused = ErrorBody::new(ErrorCode::Fault, "fault latched");
+        assert_eq!(
+            serde_json::to_value(&refused).unwrap(),
+            json!({"code": "fault", "message": "fault latched"})
+        );
+        let ended = refused.clone().ended("the trajectory");
+        let v = serde_json::to_value(&ended).unwrap();
+        assert_eq!(v["during"], "the trajectory");
+        let back: ErrorBody = serde_json::from_value(v).unwrap();
+        assert_eq!(back, ended);
+        let old: ErrorBody =
+            serde_json::from_value(json!({"code": "fault", "message": "x"})).unwrap();
+        assert_eq!(old.during, None);
     }
 }

@@ -136,6 +136,9 @@ pub struct StatusResult {
     pub lease_held: bool,
     /// Whether the asking connection holds it.
     pub lease_yours: bool,
+    /// The peer address (`host:port`) of the connection holding the lease, `null` if none.
+    #[serde(default)]
+    pub lease_holder: Option<String>,
     /// Connected clients.
     pub clients: usize,
 }

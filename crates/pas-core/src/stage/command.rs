@@ -209,7 +209,7 @@ pub enum CommandError {
     #[error("{0}")]
     Busy(&'static str),
     /// A fault is latched; `Reset` first.
-    #[error("fault latched ({0}); send reset first")]
+    #[error("fault latched ({0}); a reset clears it")]
     Fault(FaultKind),
     /// The NN is untrained.
     #[error("{0}")]
