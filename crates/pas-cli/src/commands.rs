@@ -102,6 +102,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                         cmd: CommandName::Save.as_str().into(),
                         code: ErrorCode::NotTrained,
                         message: pas_protocol::error::NOTHING_TO_SAVE.into(),
+                        during: None,
                     });
                 }
                 c.weights_get()
