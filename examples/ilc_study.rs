@@ -56,6 +56,16 @@ fn main() {
     if let Some(f) = env("ILC_FILTER_S") {
         cfg.learn.filter_s = Some(f);
     }
+    if env::<u8>("ILC_NOTCH") == Some(1) {
+        for n in cfg.shaping.notch.iter_mut() {
+            n.enabled = true;
+        }
+    }
+    if let Some(k) = env::<f64>("ILC_KP_SCALE") {
+        for p in cfg.pi.iter_mut() {
+            p.kp_duty_per_um *= k;
+        }
+    }
     let seed = env("ILC_SEED").unwrap_or(1);
     let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
     let mut stage = Stage::new(&cfg, plant.facts(), seed);
@@ -106,8 +116,37 @@ fn main() {
         .apply(Command::LearnTrack { traj, learn: true })
         .unwrap();
     let max_s = 10.0 + (periods + 4.0) / freq_hz;
+    let dump = env::<u64>("ILC_DUMP");
+    let mut seen = 0u64;
+    let mut rows: Vec<(f64, f64, f64, f64, f64)> = Vec::new();
     for _ in 0..(max_s / DT) as usize {
-        match tick(&mut stage, &mut plant) {
+        let step = runner::step(&mut stage, &mut plant, DT);
+        let s = step.tick.sample;
+        if dump == Some(seen + 1) {
+            let tp = plant.true_position_um()[0];
+            rows.push((
+                s.t_s,
+                s.reference_um[0] - s.position_um[0],
+                s.reference_um[0] - tp,
+                s.p[0] + s.i[0],
+                s.duty[0],
+            ));
+        }
+        if let Some(StageEvent::LearnCycle { cycle, .. }) = step.tick.event {
+            seen = cycle;
+            if dump == Some(cycle) {
+                let n = rows.len();
+                for (k, r) in rows.iter().enumerate() {
+                    if k % 50 == 0 || r.1.abs() > 0.2 {
+                        println!(
+                            "dump {k}/{n}: t {:.4} e {:.3} e_true {:.3} fb {:.4} duty {:.4}",
+                            r.0, r.1, r.2, r.3, r.4
+                        );
+                    }
+                }
+            }
+        }
+        match step.tick.event {
             Some(StageEvent::LearnCycle {
                 cycle,
                 max_error_um: m,

@@ -118,6 +118,14 @@ pub enum Action {
     Reset,
     /// `track`.
     Track(Trajectory),
+    /// `track ... --learn N` (learn over N periods) or `--learned` (apply the correction
+    /// learned before, unchanged).
+    LearnTrack {
+        /// The trajectory (with `--learn N`: N periods).
+        traj: Trajectory,
+        /// Refine the correction (`false`: apply it).
+        learn: bool,
+    },
     /// `train`.
     Train {
         /// Budget, s (> 0).
@@ -262,6 +270,7 @@ fn validate_track(t: RawTrack) -> Result<Trajectory, CliError> {
             freq_hz,
             cycles,
             center,
+            ..
         } => {
             if cycles == 0 {
                 return Err(CliError::Usage("--cycles must be at least 1".into()));
@@ -279,6 +288,7 @@ fn validate_track(t: RawTrack) -> Result<Trajectory, CliError> {
             axis,
             cycles,
             center,
+            ..
         } => Trajectory::Sine {
             amplitude_um: positive("--amplitude-um", amplitude_um)?,
             freq_hz: positive("--freq-hz", freq_hz)?,
@@ -313,7 +323,12 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
         RawCommand::Servo { state } => Action::Servo(state == OnOff::On),
         RawCommand::Stop => Action::Stop,
         RawCommand::Reset => Action::Reset,
-        RawCommand::Track(t) => Action::Track(validate_track(t)?),
+        RawCommand::Track(t) => {
+            let learn = match &t {
+                RawTrack::Circle { learn, .. } | RawTrack::Sine { learn, .. } => *learn,
+            };
+            crate::learn::action(validate_track(t)?, learn)?
+        }
         RawCommand::Train(t) => Action::Train {
             seconds: positive("--seconds", t.seconds)?,
             axes: axis_mask(t.axis),

@@ -237,6 +237,8 @@ pub enum RawTrack {
         /// Centre X Y in µm (default: the centre of the workspace).
         #[arg(long, num_args = 2, value_names = ["X", "Y"])]
         center: Option<Vec<f64>>,
+        #[command(flatten)]
+        learn: crate::learn::LearnArgs,
     },
     /// Sine on one or both axes: p = c + A·sin(2π f t), the same amplitude and frequency on
     /// every selected axis (an unselected axis holds its centre). The protocol's sine carries
@@ -258,6 +260,8 @@ pub enum RawTrack {
         /// Centre X Y in µm (default: the centre of the workspace).
         #[arg(long, num_args = 2, value_names = ["X", "Y"])]
         center: Option<Vec<f64>>,
+        #[command(flatten)]
+        learn: crate::learn::LearnArgs,
     },
 }
 

@@ -23,7 +23,7 @@ use std::time::{Duration, Instant};
 
 /// Extra time granted beyond a command's own duration before the CLI gives up waiting for
 /// the response (the daemon answers at the end of a wait, a trajectory or a calibration).
-const RESPONSE_MARGIN: Duration = Duration::from_secs(10);
+pub(crate) const RESPONSE_MARGIN: Duration = Duration::from_secs(10);
 
 /// How long `train` waits for `train_done` after asking the daemon to stop.
 const TRAIN_STOP_GRACE: Duration = Duration::from_secs(10);
@@ -83,6 +83,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             report(global, &r, || "fault cleared (servo off)".into());
         }
         Action::Track(t) => run_track(&mut d, global, t)?,
+        Action::LearnTrack { traj, learn } => crate::learn::run(&mut d, global, traj, learn)?,
         Action::Train {
             seconds,
             axes,
@@ -213,7 +214,7 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 }
 
 /// Prints a result: the object itself with `--json`, else the human line.
-fn report<T: Serialize>(global: &Global, r: &T, human: impl FnOnce() -> String) {
+pub(crate) fn report<T: Serialize>(global: &Global, r: &T, human: impl FnOnce() -> String) {
     if global.json {
         print_json(r);
     } else {
@@ -289,39 +290,7 @@ fn fmt_target(t: Axes<Option<f64>>) -> String {
 }
 
 fn run_track(d: &mut Daemon, global: &Global, t: Trajectory) -> Result<(), CliError> {
-    let params = match t {
-        Trajectory::Circle {
-            radius_um,
-            freq_hz,
-            cycles,
-            center_um,
-        } => TrackParams {
-            shape: TrackShape::Circle,
-            center_um,
-            radius_um: Some(radius_um),
-            amplitude_um: None,
-            frequency_hz: freq_hz,
-            cycles: Some(f64::from(cycles)),
-            axes: None,
-            wait: true,
-        },
-        Trajectory::Sine {
-            amplitude_um,
-            freq_hz,
-            axes,
-            center_um,
-            cycles,
-        } => TrackParams {
-            shape: TrackShape::Sine,
-            center_um,
-            radius_um: None,
-            amplitude_um: Some(amplitude_um),
-            frequency_hz: freq_hz,
-            cycles: Some(cycles),
-            axes: axes_list(axes),
-            wait: true,
-        },
-    };
+    let params = track_params(t);
     let timeout = Duration::from_secs_f64(params.duration_s().min(3600.0)) + RESPONSE_MARGIN;
     let r: TrackReply =
         request_stoppable(d, CommandName::Track, &params, timeout, "the trajectory")?;
@@ -340,6 +309,47 @@ fn run_track(d: &mut Daemon, global: &Global, t: Trajectory) -> Result<(), CliEr
     Ok(())
 }
 
+/// The `track` parameters of a trajectory (waiting, no learning).
+pub(crate) fn track_params(t: Trajectory) -> TrackParams {
+    match t {
+        Trajectory::Circle {
+            radius_um,
+            freq_hz,
+            cycles,
+            center_um,
+        } => TrackParams {
+            shape: TrackShape::Circle,
+            center_um,
+            radius_um: Some(radius_um),
+            amplitude_um: None,
+            frequency_hz: freq_hz,
+            cycles: Some(f64::from(cycles)),
+            axes: None,
+            wait: true,
+            learn: false,
+            learned: false,
+        },
+        Trajectory::Sine {
+            amplitude_um,
+            freq_hz,
+            axes,
+            center_um,
+            cycles,
+        } => TrackParams {
+            shape: TrackShape::Sine,
+            center_um,
+            radius_um: None,
+            amplitude_um: Some(amplitude_um),
+            frequency_hz: freq_hz,
+            cycles: Some(cycles),
+            axes: axes_list(axes),
+            wait: true,
+            learn: false,
+            learned: false,
+        },
+    }
+}
+
 /// Sends a command that waits in the daemon (`track`, `calibrate`) and waits up to `timeout`
 /// for its result. Ctrl-C sends `stop` on the same connection (the daemon reads it while
 /// the command waits, and it ends the command); the run then ends with
@@ -350,6 +360,19 @@ fn request_stoppable<T: DeserializeOwned>(
     params: &impl Serialize,
     timeout: Duration,
     what: &str,
+) -> Result<T, CliError> {
+    request_stoppable_with(d, name, params, timeout, what, |_| {})
+}
+
+/// [`request_stoppable`], with `on_event` called on every event line that arrives while
+/// the command waits.
+pub(crate) fn request_stoppable_with<T: DeserializeOwned>(
+    d: &mut Daemon,
+    name: CommandName,
+    params: &impl Serialize,
+    timeout: Duration,
+    what: &str,
+    mut on_event: impl FnMut(&Event),
 ) -> Result<T, CliError> {
     sigint::install();
     let id = d.send(name, params)?;
@@ -380,8 +403,13 @@ fn request_stoppable<T: DeserializeOwned>(
         let Some(line) = d.next_line(POLL)? else {
             continue;
         };
-        let ServerLine::Response(r) = line else {
-            continue;
+        let r = match line {
+            ServerLine::Response(r) => r,
+            ServerLine::Event(e) => {
+                on_event(&e);
+                continue;
+            }
+            _ => continue,
         };
         if r.id == Some(id) {
             result = Some(response_result(r));

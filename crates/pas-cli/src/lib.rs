@@ -19,6 +19,7 @@
 //! - [`experiment`] — `experiment`: the paper's experiments on the simulated stage
 //!   ([`experiment::bench`], [`experiment::runs`], [`experiment::report`]).
 //! - [`identify`] — `identify`'s output: the result, its CSV and Bode figure.
+//! - [`learn`] — `track ... --learn N | --learned`: learning a trajectory's correction.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
 //!
@@ -45,6 +46,7 @@ pub mod error;
 pub mod experiment;
 pub mod figure;
 pub mod identify;
+pub mod learn;
 pub mod output;
 pub mod plot;
 pub mod sigint;

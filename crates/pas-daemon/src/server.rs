@@ -608,7 +608,15 @@ pub(crate) async fn run_command(
             // Follow before queueing so the end cannot be missed.
             let mut follow = state.follow();
             let mut armed = waits.arm(&state.stops);
-            let applied = state.stage_as(StageCmd::Track(traj), record).await?;
+            let cmd = if p.learn || p.learned {
+                StageCmd::LearnTrack {
+                    traj,
+                    learn: p.learn,
+                }
+            } else {
+                StageCmd::Track(traj)
+            };
+            let applied = state.stage_as(cmd, record).await?;
             armed.accepted(&applied);
             follow.applied(applied.t_s);
             let duration_s = p.duration_s();

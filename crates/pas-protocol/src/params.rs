@@ -76,6 +76,9 @@ pub enum ParamError {
     /// An empty `axes` list.
     #[error("`axes` must name at least one axis")]
     NoAxes,
+    /// `learn` and `learned` together.
+    #[error("learn (refine a correction) and learned (apply one unchanged) exclude each other")]
+    LearnAndLearned,
     /// A trajectory longer than [`MAX_TRACK_S`].
     #[error("the trajectory lasts {0} s; at most {MAX_TRACK_S} s (cycles / frequency_hz)")]
     TrackTooLong(f64),
@@ -336,6 +339,15 @@ pub struct TrackParams {
     /// `track_done` event follows.
     #[serde(default = "default_true")]
     pub wait: bool,
+    /// Learn a per-phase correction of this trajectory while it runs (iterative learning:
+    /// a `learn_cycle` event per period; the daemon keeps the correction). Needs a mode with
+    /// the PI.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub learn: bool,
+    /// Apply the correction learned before for this trajectory (same shape, size, centre,
+    /// frequency and mode) without changing it; refused if there is none for it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub learned: bool,
 }
 
 fn is_false(b: &bool) -> bool {
@@ -407,6 +419,9 @@ impl Validate for TrackParams {
         let d = self.duration_s();
         if !(d.is_finite() && d <= MAX_TRACK_S) {
             return Err(ParamError::TrackTooLong(d));
+        }
+        if self.learn && self.learned {
+            return Err(ParamError::LearnAndLearned);
         }
         Ok(())
     }
@@ -640,6 +655,8 @@ mod tests {
             cycles: None,
             axes: None,
             wait: true,
+            learn: false,
+            learned: false,
         };
         let e = sine.validate().unwrap_err();
         assert_eq!(

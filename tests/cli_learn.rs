@@ -1,0 +1,99 @@
+//! `pas-cli track ... --learn N` and `--learned` against the real `pas-daemon` (simulated
+//! stage, real time) on loopback:
+//! - `--learn 20` on a 20 Hz sine: twenty `learn_cycle` periods (as `--json` periods and as
+//!   one stderr line each without it), the last period's max error well below the first's;
+//! - `--learned` on the same sine applies the correction held: it tracks about as well as
+//!   the last learned period;
+//! - `--learned` on another trajectory is refused (exit 1, one line naming the cause), and
+//!   `--learn` in mode `lffc` (no PI to learn from) likewise.
+
+mod common;
+
+use common::cli::cli;
+use common::Daemon;
+use std::time::Duration;
+
+const SHORT: Duration = Duration::from_secs(20);
+const LONG: Duration = Duration::from_secs(120);
+
+fn worst(v: &serde_json::Value) -> f64 {
+    let a = v.as_array().expect("an [x, y] pair");
+    a[0].as_f64().unwrap().max(a[1].as_f64().unwrap())
+}
+
+#[test]
+fn learn_then_apply_then_refuse_another_trajectory() {
+    let d = Daemon::start(&[]);
+    let addr_s = d.addr.to_string();
+    let addr = Some(addr_s.as_str());
+    assert_eq!(cli(addr, &["servo", "on"], SHORT).code, 0);
+    let sine = |extra: &[&str]| {
+        let mut a = vec!["track", "sine", "--amplitude-um", "3", "--freq-hz", "20"];
+        a.extend_from_slice(extra);
+        a.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let run = |args: Vec<String>, json: bool| {
+        let mut all: Vec<&str> = Vec::new();
+        if json {
+            all.push("--json");
+        }
+        all.extend(args.iter().map(String::as_str));
+        cli(addr, &all, LONG)
+    };
+
+    let out = run(sine(&["--learn", "20"]), true);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let j = out.json();
+    let periods = j["periods"].as_array().expect("periods");
+    assert_eq!(periods.len(), 20, "{j}");
+    for (k, p) in periods.iter().enumerate() {
+        assert_eq!(p["cycle"].as_u64(), Some(k as u64 + 1), "{p}");
+    }
+    let first = worst(&periods[0]["max_error_um"]);
+    let last = worst(&periods[19]["max_error_um"]);
+    println!("learned: first period max {first:.3} µm, last {last:.3} µm");
+    assert!(
+        last < 0.6 * first,
+        "learning did not help: {first:.3} -> {last:.3} µm"
+    );
+
+    let out = run(sine(&["--learned", "--cycles", "3"]), false);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let lines: Vec<&str> = out
+        .stderr
+        .lines()
+        .filter(|l| l.contains("period"))
+        .collect();
+    assert_eq!(lines.len(), 3, "{}", out.stderr);
+    assert!(
+        out.stdout.contains("applied over 3 periods"),
+        "{}",
+        out.stdout
+    );
+    let out = run(sine(&["--learned", "--cycles", "3"]), true);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let j = out.json();
+    for p in j["periods"].as_array().unwrap() {
+        let m = worst(&p["max_error_um"]);
+        assert!(
+            m < 0.6 * first && m <= last + 0.3,
+            "applied: {m:.3} µm, learned {last:.3} µm"
+        );
+    }
+
+    // Another frequency: refused, and nothing ran.
+    let mut other = sine(&["--learned"]);
+    other[5] = "10".into();
+    let out = run(other, false);
+    out.assert_one_line_error(1);
+    assert!(out.stderr.contains("another trajectory"), "{}", out.stderr);
+
+    assert_eq!(cli(addr, &["mode", "lffc"], SHORT).code, 0);
+    let out = run(sine(&["--learn", "3"]), false);
+    out.assert_one_line_error(1);
+    assert!(
+        out.stderr.contains("needs a mode with the PI"),
+        "{}",
+        out.stderr
+    );
+}
