@@ -9,6 +9,7 @@ use crate::args::{
     AxisArg, AxisSel, Cli, ModeArg, OnOff, RawCommand, RawMove, RawRecord, RawTrack, VariantArg,
 };
 use crate::error::CliError;
+use crate::record::RecordAction;
 use pas_protocol::{Axes, Mode};
 use std::path::PathBuf;
 
@@ -143,6 +144,8 @@ pub enum Action {
     RecordStart(Option<String>),
     /// `record stop`.
     RecordStop,
+    /// `record list|fetch|delete`, `record stop --fetch`.
+    Record(crate::record::RecordAction),
     /// `calibrate`.
     Calibrate,
     /// `identify`.
@@ -218,6 +221,16 @@ fn duty(name: &str, v: f64) -> Result<f64, CliError> {
             "{name} must be a duty in [0, 1], got {v}"
         )))
     }
+}
+
+/// A recording name as the daemon takes it (a file name, never a path).
+fn recording_name(name: String) -> Result<String, CliError> {
+    pas_protocol::validate_file_name(&name).map_err(|e| {
+        CliError::Usage(format!(
+            "NAME must be a recording's file name (`record list` shows them): {e}"
+        ))
+    })?;
+    Ok(name)
 }
 
 fn axis_mask(a: AxisSel) -> Axes<bool> {
@@ -349,7 +362,21 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             }
             Action::RecordStart(name)
         }
-        RawCommand::Record(RawRecord::Stop) => Action::RecordStop,
+        RawCommand::Record(RawRecord::Stop { fetch: false, .. }) => Action::RecordStop,
+        RawCommand::Record(RawRecord::Stop { out, force, .. }) => {
+            Action::Record(RecordAction::StopAndFetch { out, force })
+        }
+        RawCommand::Record(RawRecord::List) => Action::Record(RecordAction::List),
+        RawCommand::Record(RawRecord::Fetch { name, out, force }) => {
+            Action::Record(RecordAction::Fetch {
+                name: recording_name(name)?,
+                out,
+                force,
+            })
+        }
+        RawCommand::Record(RawRecord::Delete { name }) => Action::Record(RecordAction::Delete {
+            name: recording_name(name)?,
+        }),
         RawCommand::Calibrate => Action::Calibrate,
         RawCommand::Identify { axis, apply, out } => Action::Identify {
             axes: axis_mask(axis),

@@ -137,7 +137,8 @@ pub enum RawCommand {
         path: PathBuf,
     },
 
-    /// Start or stop an MCAP recording in the daemon's record directory.
+    /// Start or stop an MCAP recording in the daemon's record directory; list, fetch or
+    /// delete the recordings there.
     #[command(subcommand)]
     Record(RawRecord),
 
@@ -296,8 +297,37 @@ pub enum RawRecord {
         #[arg(long)]
         name: Option<String>,
     },
-    /// Stop the recording and print the file's path on the daemon host.
-    Stop,
+    /// Stop the recording and print the file's path on the daemon host (with --fetch: and
+    /// bring the file here).
+    Stop {
+        /// Fetch the finished recording to this host (to -o FILE, default its name here).
+        #[arg(long)]
+        fetch: bool,
+        /// With --fetch: where to write it.
+        #[arg(short = 'o', long = "out", value_name = "FILE", requires = "fetch")]
+        out: Option<PathBuf>,
+        /// With --fetch: replace an existing FILE.
+        #[arg(long, requires = "fetch")]
+        force: bool,
+    },
+    /// List the recordings in the daemon's record directory (name, size).
+    List,
+    /// Fetch a recording from the daemon (in chunks, any size) into a local file.
+    Fetch {
+        /// The recording's name (as `record list` shows it; `.mcap` may be left out).
+        name: String,
+        /// Where to write it [default: its name in the current directory].
+        #[arg(short = 'o', long = "out", value_name = "FILE")]
+        out: Option<PathBuf>,
+        /// Replace an existing FILE.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Delete a recording in the daemon's record directory.
+    Delete {
+        /// The recording's name (`.mcap` may be left out).
+        name: String,
+    },
 }
 
 /// `experiment` arguments.

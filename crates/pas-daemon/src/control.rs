@@ -11,7 +11,8 @@
 //! 5. push the tick's event, if any, to the out ring;
 //! 6. publish the state snapshot (triple buffer), which counts the out-ring items pushed so
 //!    far ([`Snapshot::out_items`]);
-//! 7. push the sample to the recorder ring when recording (a full ring counts a drop).
+//! 7. push the sample to the recorder ring when recording, and to the stream ring when a
+//!    client streams ([`crate::stream`]); a full ring counts a drop, it never waits.
 //!
 //! Replies, events and snapshots so leave in tick order: every out-ring item counted by a
 //! snapshot is in the ring before the snapshot is visible, and the bridge republishes them
@@ -33,6 +34,7 @@
 use crate::histogram::{LoopStats, STALL_REPORT_NS};
 use crate::ring::{self, Consumer, Producer};
 use crate::rt::{self, RtConfig};
+use crate::stream::{StreamSample, STREAM_RING};
 use crate::triple::{self, triple_buffer};
 use pas_core::compensator::Compensator;
 use pas_core::stage::{Command, CommandError, FaultKind, Sample, Stage, StageEvent, StageStatus};
@@ -136,6 +138,10 @@ pub struct LoopShared {
     pub decimation: AtomicU32,
     /// Samples the recorder ring could not take.
     pub dropped_samples: AtomicU64,
+    /// Whether samples go to the stream ring (set by the streamer while a client streams).
+    pub streaming: AtomicBool,
+    /// Samples the stream ring could not take.
+    pub stream_dropped: AtomicU64,
     /// Out-ring items the bridge could not take (should stay 0).
     pub dropped_out: AtomicU64,
     /// Asks the real-time loop to stop.
@@ -149,6 +155,8 @@ impl Default for LoopShared {
             recording: AtomicBool::new(false),
             decimation: AtomicU32::new(1),
             dropped_samples: AtomicU64::new(0),
+            streaming: AtomicBool::new(false),
+            stream_dropped: AtomicU64::new(0),
             dropped_out: AtomicU64::new(0),
             stop: AtomicBool::new(false),
         }
@@ -167,6 +175,8 @@ pub struct ControlEnds {
     pub weights_out: Consumer<Compensator>,
     /// Samples out (for the recorder).
     pub samples: Consumer<Sample>,
+    /// Samples out with their tick (for the live stream).
+    pub stream: Consumer<StreamSample>,
     /// The state snapshot.
     pub snapshot: triple::Reader<Snapshot>,
     /// Shared counters and flags.
@@ -201,6 +211,7 @@ pub struct ControlLoop {
     out: Producer<Outgoing>,
     weights_out: Producer<Compensator>,
     samples: Producer<Sample>,
+    stream: Producer<StreamSample>,
     snapshot: triple::Writer<Snapshot>,
     shared: Arc<LoopShared>,
     stall_fault_ns: Option<u64>,
@@ -223,6 +234,7 @@ impl ControlLoop {
         let (win_tx, win_rx) = ring::channel(WEIGHTS_RING);
         let (wout_tx, wout_rx) = ring::channel(WEIGHTS_RING);
         let (sample_tx, sample_rx) = ring::channel(cfg.sample_ring);
+        let (stream_tx, stream_rx) = ring::channel(STREAM_RING);
         let (snap_w, snap_r) = triple_buffer(Snapshot {
             status: stage.status(),
             t_s: 0.0,
@@ -241,6 +253,7 @@ impl ControlLoop {
             out: out_tx,
             weights_out: wout_tx,
             samples: sample_tx,
+            stream: stream_tx,
             snapshot: snap_w,
             shared: shared.clone(),
             stall_fault_ns: cfg.stall_fault_ns,
@@ -257,6 +270,7 @@ impl ControlLoop {
             out: out_rx,
             weights_out: wout_rx,
             samples: sample_rx,
+            stream: stream_rx,
             snapshot: snap_r,
             shared,
         };
@@ -343,6 +357,15 @@ impl ControlLoop {
             }
         } else {
             self.decimation_count = 0;
+        }
+        if self.shared.streaming.load(Ordering::Relaxed) {
+            let s = StreamSample {
+                tick: self.ticks,
+                sample: tick.sample,
+            };
+            if self.stream.push(s).is_err() {
+                self.shared.stream_dropped.fetch_add(1, Ordering::Relaxed);
+            }
         }
     }
 

@@ -164,6 +164,11 @@ pub fn run_until(
         loop_shared.clone(),
         cfg.recorder.flush_interval_s,
     );
+    let (streamer, streams) =
+        crate::stream::Streamer::new(ends.stream, loop_shared.clone(), cfg.rate_hz);
+    streamer
+        .spawn()
+        .context("cannot start the sample stream thread")?;
     let recorder = recorder
         .with_compression(cfg.recorder.compression)
         .spawn()
@@ -212,6 +217,7 @@ pub fn run_until(
         loop_window: loop_window.clone(),
         rt: rt_status,
         events: events_tx,
+        streams,
         recorder: rec_tx.clone(),
         recorder_shared,
         lease: Mutex::new(None),

@@ -12,6 +12,8 @@
 //! - [`config`] — TOML configuration, command-line flags, start-up checks.
 //! - [`control`] — the control thread: absolute deadlines, the tick, lateness, skipping.
 //! - [`recorder`] — the recorder thread writing MCAP (samples and events).
+//! - [`recordings`] — `record_list`, `record_fetch` (chunks), `record_delete`.
+//! - [`stream`] — the live sample stream: its ring, the streamer thread, `samples` events.
 //! - [`chunk_file`] — the recorder's file: each flush on disk whole, with a provisional end.
 //! - [`ring`] — wait-free fixed-capacity SPSC ring over `rtrb` (commands in; replies,
 //!   events, samples out; compensators by value both ways).
@@ -48,11 +50,13 @@ pub mod identify;
 pub mod loop_window;
 pub mod notify;
 pub mod recorder;
+pub mod recordings;
 pub mod ring;
 pub mod rt;
 pub mod server;
 pub mod session;
 pub mod state;
+pub mod stream;
 pub mod triple;
 pub mod waits;
 pub mod wire;

@@ -70,6 +70,8 @@ pub struct ServerState {
     pub rt: RtStatus,
     /// Stage events.
     pub events: broadcast::Sender<StageEventMsg>,
+    /// The live sample stream.
+    pub streams: crate::stream::StreamHub,
     /// The recorder.
     pub recorder: std::sync::mpsc::Sender<RecorderMsg>,
     /// Recorder state.
@@ -844,6 +846,11 @@ pub(crate) async fn run_command(
             let _ = conn.subscribe_changed.send(());
             ok(typed(&Empty {}))
         }
+        Command::RecordList => ok(typed(&crate::recordings::list(state).await?)),
+        Command::RecordFetch(p) => ok(typed(&crate::recordings::fetch(state, p).await?)),
+        Command::RecordDelete(p) => ok(typed(&crate::recordings::delete(state, p).await?)),
+        Command::StreamStart(p) => ok(typed(&state.streams.start(&conn.stream, conn.id, p)?)),
+        Command::StreamStop => ok(typed(&state.streams.stop(&conn.stream, conn.id)?)),
     }
 }
 

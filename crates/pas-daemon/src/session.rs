@@ -79,6 +79,8 @@ pub struct Conn {
     pub subscribe_mhz: AtomicU64,
     /// Pinged when `subscribe_mhz` changes.
     pub subscribe_changed: watch::Sender<()>,
+    /// The connection's live sample stream (its own bounded queue, see [`crate::stream`]).
+    pub stream: crate::stream::ConnStream,
     /// True once the client's stream ended.
     closed: watch::Sender<bool>,
     /// Requests read and not yet answered.
@@ -290,9 +292,26 @@ async fn serve(
     state.clients.fetch_add(1, Ordering::Relaxed);
     let (rd, mut wr) = stream.into_split();
     let (out_tx, mut out_rx) = mpsc::channel::<String>(CONN_QUEUE);
+    let (stream, mut stream_rx) = crate::stream::ConnStream::new();
     let writer = tokio::spawn(async move {
         let mut buf = Vec::with_capacity(4096);
-        while let Some(line) = out_rx.recv().await {
+        let mut streaming = true;
+        loop {
+            // Responses and events first; `samples` lines from their own bounded queue.
+            let line = tokio::select! {
+                biased;
+                line = out_rx.recv() => match line {
+                    Some(line) => line,
+                    None => break,
+                },
+                line = stream_rx.recv(), if streaming => match line {
+                    Some(line) => line,
+                    None => {
+                        streaming = false;
+                        continue;
+                    }
+                },
+            };
             buf.clear();
             buf.extend_from_slice(line.as_bytes());
             buf.push(b'\n');
@@ -314,6 +333,7 @@ async fn serve(
         authed: AtomicBool::new(state.auth.is_none()),
         subscribe_mhz: AtomicU64::new(0),
         subscribe_changed: sub_tx,
+        stream,
         closed: closed_tx,
         pending: AtomicUsize::new(0),
     });
@@ -405,6 +425,7 @@ async fn serve(
     }
     drop(working);
     release_lease(&state, conn.id);
+    let _ = state.streams.stop(&conn.stream, conn.id);
     pump.abort();
     // The slot is free now; what is left is flushing the last lines.
     state.clients.fetch_sub(1, Ordering::Relaxed);
@@ -514,6 +535,7 @@ impl Reader {
                     let now = tokio::time::Instant::now();
                     let busy = conn.pending.load(Ordering::Relaxed) > 0
                         || conn.subscribe_mhz.load(Ordering::Relaxed) > 0
+                        || conn.stream.is_active()
                         || runs_an_activity(state, conn);
                     if busy {
                         self.last_read = now;

@@ -47,9 +47,14 @@ fn control_loop_body_does_not_allocate() {
     ends.shared
         .recording
         .store(true, std::sync::atomic::Ordering::Relaxed);
+    // A client streams samples too.
+    ends.shared
+        .streaming
+        .store(true, std::sync::atomic::Ordering::Relaxed);
     // Warm-up: first ticks may initialise lazily.
     lp.run_ticks(100);
     while ends.samples.pop().is_some() {}
+    while ends.stream.pop().is_some() {}
 
     let mut send = |seq, cmd: ControlCmd| {
         ends.commands
@@ -122,6 +127,11 @@ fn control_loop_body_does_not_allocate() {
         "the refused load took its weights"
     );
     assert_eq!(ends.samples.len(), 8000);
+    assert_eq!(
+        ends.stream.len(),
+        8000,
+        "every tick went to the stream ring too"
+    );
     assert!(lp.stage().status().servo);
 }
 
@@ -143,6 +153,9 @@ fn drain(ends: &mut ControlEnds) -> (Vec<StageEvent>, usize) {
 fn training_calibration_and_fault_ticks_do_not_allocate() {
     let (mut lp, mut ends) = control_loop(13, 1 << 16);
     ends.shared.recording.store(true, Ordering::Relaxed);
+    // Streaming with nobody draining the stream ring: it fills, and the drops are counted
+    // without allocating.
+    ends.shared.streaming.store(true, Ordering::Relaxed);
     lp.run_ticks(100);
     drain(&mut ends);
     let mut seq = 0;

@@ -511,6 +511,85 @@ impl Client {
         self.call(CommandName::RecordStop, &NoParams {})
     }
 
+    /// `record_list`: the recordings in the daemon's record directory.
+    pub fn record_list(&mut self) -> Result<crate::recordings::RecordListResult, ClientError> {
+        self.call(CommandName::RecordList, &NoParams {})
+    }
+
+    /// `record_fetch`: one chunk of a recording.
+    pub fn record_fetch(
+        &mut self,
+        params: &crate::recordings::RecordFetchParams,
+    ) -> Result<crate::recordings::RecordChunk, ClientError> {
+        self.call(CommandName::RecordFetch, params)
+    }
+
+    /// Fetches the whole recording `name` chunk by chunk into `out` (memory: one chunk);
+    /// returns its size. Fails with [`ClientError::Protocol`] if the file changes size
+    /// meanwhile (deleted and recorded again under the same name) or a chunk is malformed.
+    pub fn record_fetch_to(
+        &mut self,
+        name: &str,
+        out: &mut impl Write,
+    ) -> Result<u64, ClientError> {
+        let mut offset = 0u64;
+        let mut size = None;
+        loop {
+            let chunk = self.record_fetch(&crate::recordings::RecordFetchParams {
+                name: name.to_string(),
+                offset,
+                max_bytes: None,
+            })?;
+            if *size.get_or_insert(chunk.size_bytes) != chunk.size_bytes || chunk.offset != offset {
+                return Err(ClientError::Protocol(format!(
+                    "recording {name} changed while it was fetched (size {size:?} -> {}); \
+                     fetch it again",
+                    chunk.size_bytes
+                )));
+            }
+            let data = chunk
+                .data()
+                .map_err(|e| ClientError::Protocol(format!("chunk at {offset}: {e}")))?;
+            out.write_all(&data)?;
+            offset += data.len() as u64;
+            if chunk.eof {
+                out.flush()?;
+                return Ok(offset);
+            }
+            if data.is_empty() {
+                return Err(ClientError::Protocol(format!(
+                    "empty chunk at {offset} before the end of {name}"
+                )));
+            }
+        }
+    }
+
+    /// `record_delete`.
+    pub fn record_delete(
+        &mut self,
+        name: &str,
+    ) -> Result<crate::recordings::RecordDeleted, ClientError> {
+        self.call(
+            CommandName::RecordDelete,
+            &crate::recordings::RecordDeleteParams {
+                name: name.to_string(),
+            },
+        )
+    }
+
+    /// `stream_start`: `samples` events follow (read them with [`Client::next_event`]).
+    pub fn stream_start(
+        &mut self,
+        params: &crate::recordings::StreamStartParams,
+    ) -> Result<crate::recordings::StreamStarted, ClientError> {
+        self.call(CommandName::StreamStart, params)
+    }
+
+    /// `stream_stop`: the stream's delivered and dropped counts.
+    pub fn stream_stop(&mut self) -> Result<crate::recordings::StreamStopped, ClientError> {
+        self.call(CommandName::StreamStop, &NoParams {})
+    }
+
     /// `calibrate`.
     pub fn calibrate(&mut self, params: &CalibrateParams) -> Result<CalibrateReply, ClientError> {
         self.call(CommandName::Calibrate, params)

@@ -48,6 +48,12 @@ pub enum CommandName {
     RecordStart,
     /// `record_stop {}` — finish the recording, returns its path.
     RecordStop,
+    /// `record_list {}` — the recordings in the record directory.
+    RecordList,
+    /// `record_fetch {name, offset?, max_bytes?}` — one chunk of a recording (base64).
+    RecordFetch,
+    /// `record_delete {name}` — remove a recording.
+    RecordDelete,
     /// `calibrate {wait?, timeout_s?}` — measure the LFFC boundary pairs on the plant.
     Calibrate,
     /// `identify {axes?, apply?, timeout_s?}` — measure the axes' dynamics, tune the PI.
@@ -56,11 +62,15 @@ pub enum CommandName {
     Subscribe,
     /// `unsubscribe {}` — stop status events.
     Unsubscribe,
+    /// `stream_start {decimation?, fields?}` — `samples` events of the live loop data.
+    StreamStart,
+    /// `stream_stop {}` — end the sample stream, with its counts.
+    StreamStop,
 }
 
 impl CommandName {
     /// All commands, in documentation order.
-    pub const ALL: [CommandName; 20] = [
+    pub const ALL: [CommandName; 25] = [
         CommandName::Auth,
         CommandName::Status,
         CommandName::Move,
@@ -77,10 +87,15 @@ impl CommandName {
         CommandName::Save,
         CommandName::RecordStart,
         CommandName::RecordStop,
+        CommandName::RecordList,
+        CommandName::RecordFetch,
+        CommandName::RecordDelete,
         CommandName::Calibrate,
         CommandName::Identify,
         CommandName::Subscribe,
         CommandName::Unsubscribe,
+        CommandName::StreamStart,
+        CommandName::StreamStop,
     ];
 
     /// The wire name.
@@ -102,10 +117,15 @@ impl CommandName {
             CommandName::Save => "save",
             CommandName::RecordStart => "record_start",
             CommandName::RecordStop => "record_stop",
+            CommandName::RecordList => "record_list",
+            CommandName::RecordFetch => "record_fetch",
+            CommandName::RecordDelete => "record_delete",
             CommandName::Calibrate => "calibrate",
             CommandName::Identify => "identify",
             CommandName::Subscribe => "subscribe",
             CommandName::Unsubscribe => "unsubscribe",
+            CommandName::StreamStart => "stream_start",
+            CommandName::StreamStop => "stream_stop",
         }
     }
 
@@ -125,6 +145,10 @@ impl CommandName {
                 | CommandName::WeightsGet
                 | CommandName::Subscribe
                 | CommandName::Unsubscribe
+                | CommandName::RecordList
+                | CommandName::RecordFetch
+                | CommandName::StreamStart
+                | CommandName::StreamStop
         )
     }
 
@@ -176,6 +200,12 @@ pub enum Command {
     RecordStart(RecordStartParams),
     /// See [`CommandName::RecordStop`].
     RecordStop,
+    /// See [`CommandName::RecordList`].
+    RecordList,
+    /// See [`CommandName::RecordFetch`].
+    RecordFetch(crate::recordings::RecordFetchParams),
+    /// See [`CommandName::RecordDelete`].
+    RecordDelete(crate::recordings::RecordDeleteParams),
     /// See [`CommandName::Calibrate`].
     Calibrate(CalibrateParams),
     /// See [`CommandName::Identify`].
@@ -184,6 +214,10 @@ pub enum Command {
     Subscribe(SubscribeParams),
     /// See [`CommandName::Unsubscribe`].
     Unsubscribe,
+    /// See [`CommandName::StreamStart`].
+    StreamStart(crate::recordings::StreamStartParams),
+    /// See [`CommandName::StreamStop`].
+    StreamStop,
 }
 
 impl Command {
@@ -206,10 +240,15 @@ impl Command {
             Command::Save => CommandName::Save,
             Command::RecordStart(_) => CommandName::RecordStart,
             Command::RecordStop => CommandName::RecordStop,
+            Command::RecordList => CommandName::RecordList,
+            Command::RecordFetch(_) => CommandName::RecordFetch,
+            Command::RecordDelete(_) => CommandName::RecordDelete,
             Command::Calibrate(_) => CommandName::Calibrate,
             Command::Identify(_) => CommandName::Identify,
             Command::Subscribe(_) => CommandName::Subscribe,
             Command::Unsubscribe => CommandName::Unsubscribe,
+            Command::StreamStart(_) => CommandName::StreamStart,
+            Command::StreamStop => CommandName::StreamStop,
         }
     }
 
@@ -244,10 +283,15 @@ impl Command {
             CommandName::Save => none(map).map(|_| Command::Save)?,
             CommandName::RecordStart => Command::RecordStart(params(name, map)?),
             CommandName::RecordStop => none(map).map(|_| Command::RecordStop)?,
+            CommandName::RecordList => none(map).map(|_| Command::RecordList)?,
+            CommandName::RecordFetch => Command::RecordFetch(params(name, map)?),
+            CommandName::RecordDelete => Command::RecordDelete(params(name, map)?),
             CommandName::Calibrate => Command::Calibrate(params(name, map)?),
             CommandName::Identify => Command::Identify(params(name, map)?),
             CommandName::Subscribe => Command::Subscribe(params(name, map)?),
             CommandName::Unsubscribe => none(map).map(|_| Command::Unsubscribe)?,
+            CommandName::StreamStart => Command::StreamStart(params(name, map)?),
+            CommandName::StreamStop => none(map).map(|_| Command::StreamStop)?,
         })
     }
 
@@ -269,6 +313,9 @@ impl Command {
             Command::Calibrate(p) => v(p),
             Command::Identify(p) => v(p),
             Command::Subscribe(p) => v(p),
+            Command::RecordFetch(p) => v(p),
+            Command::RecordDelete(p) => v(p),
+            Command::StreamStart(p) => v(p),
             Command::Status
             | Command::Stop
             | Command::Reset
@@ -276,6 +323,8 @@ impl Command {
             | Command::WeightsGet
             | Command::Save
             | Command::RecordStop
+            | Command::RecordList
+            | Command::StreamStop
             | Command::Unsubscribe => Value::Object(Map::new()),
         }
     }
@@ -427,6 +476,7 @@ mod tests {
                 CommandName::WeightsPut => r#","weights":{}"#,
                 CommandName::RecordStart => r#","name":"a""#,
                 CommandName::Subscribe => r#","rate_hz":1"#,
+                CommandName::RecordFetch | CommandName::RecordDelete => r#","name":"a""#,
                 _ => "",
             };
             let line = format!(r#"{{"id":1,"cmd":"{c}"{params}}}"#);

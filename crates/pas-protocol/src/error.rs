@@ -23,6 +23,8 @@ pub enum ErrorCode {
     NotTrained,
     /// A file operation of the daemon failed (recording, saving weights).
     Io,
+    /// The named thing does not exist (a recording `record_fetch` or `record_delete` names).
+    NotFound,
     /// Authentication is required first, or the token is wrong.
     Unauthorized,
     /// The line is longer than [`MAX_LINE_BYTES`](crate::MAX_LINE_BYTES).
@@ -38,7 +40,7 @@ pub enum ErrorCode {
 
 impl ErrorCode {
     /// Every code the daemon can send.
-    pub const ALL: [ErrorCode; 11] = [
+    pub const ALL: [ErrorCode; 12] = [
         ErrorCode::BadRequest,
         ErrorCode::UnknownCommand,
         ErrorCode::OutOfRange,
@@ -46,6 +48,7 @@ impl ErrorCode {
         ErrorCode::Fault,
         ErrorCode::NotTrained,
         ErrorCode::Io,
+        ErrorCode::NotFound,
         ErrorCode::Unauthorized,
         ErrorCode::TooLarge,
         ErrorCode::ShuttingDown,
@@ -62,6 +65,7 @@ impl ErrorCode {
             ErrorCode::Fault => "fault",
             ErrorCode::NotTrained => "not_trained",
             ErrorCode::Io => "io",
+            ErrorCode::NotFound => "not_found",
             ErrorCode::Unauthorized => "unauthorized",
             ErrorCode::TooLarge => "too_large",
             ErrorCode::ShuttingDown => "shutting_down",

@@ -45,6 +45,8 @@ pub enum Event {
     /// The daemon closes this connection (not authenticated in time, idle, too many failed
     /// authentications); the connection closes next.
     Closing(Closing),
+    /// Samples of the live stream (`stream_start`).
+    Samples(Box<crate::recordings::SampleBatch>),
     /// An event this client version does not know (a newer daemon).
     #[serde(other)]
     Unknown,
@@ -70,6 +72,7 @@ impl Event {
             Event::Shutdown => "shutdown",
             Event::Closing(_) => "closing",
             Event::RecordingEnded(_) => "recording_ended",
+            Event::Samples(_) => "samples",
             Event::Unknown => "unknown",
         }
     }
@@ -91,6 +94,7 @@ impl Event {
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),
             Event::Command(e) => Some(e.t_s),
+            Event::Samples(b) => b.t_s.first().copied(),
             Event::Shutdown | Event::Closing(_) | Event::RecordingEnded(_) | Event::Unknown => None,
         }
     }

@@ -39,6 +39,8 @@
 //! - [`event`] — [`Event`], every event line the daemon sends.
 //! - [`identify`] — `identify`'s parameters, result and event values.
 //! - [`learn`] — learning on repeated trajectories: the `learn_cycle` event.
+//! - [`recordings`] — `record_list`/`record_fetch`/`record_delete` (chunked, base64) and the
+//!   live sample stream (`stream_start`, `samples`, `stream_stop`).
 //! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
 //! - [`client`] — the blocking `std::net` client with typed calls.
 //!
@@ -64,6 +66,7 @@ pub mod identify;
 pub mod learn;
 pub mod line;
 pub mod params;
+pub mod recordings;
 pub mod results;
 pub mod values;
 
