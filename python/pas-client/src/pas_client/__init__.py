@@ -24,6 +24,7 @@ from .errors import (
     Fault,
     Internal,
     IoError,
+    NotFound,
     NotTrained,
     OutOfRange,
     PasError,

@@ -72,6 +72,12 @@ class IoError(DaemonError):
     code_name = "io"
 
 
+class NotFound(DaemonError):
+    """The recording ``record_fetch`` or ``record_delete`` names is not on the daemon."""
+
+    code_name = "not_found"
+
+
 class Unauthorized(DaemonError):
     """The daemon needs a token and this connection has none or a wrong one."""
 
@@ -107,6 +113,7 @@ ERRORS = {
         Fault,
         NotTrained,
         IoError,
+        NotFound,
         Unauthorized,
         TooLarge,
         ShuttingDown,

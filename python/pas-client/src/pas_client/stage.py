@@ -62,10 +62,15 @@ COMMANDS = {
     "save": "save",
     "record_start": "record_start",
     "record_stop": "record_stop",
+    "record_list": "record_list",
+    "record_fetch": "record_fetch",
+    "record_delete": "record_delete",
     "calibrate": "calibrate",
     "identify": "identify",
     "subscribe": "subscribe",
     "unsubscribe": "unsubscribe",
+    "stream_start": "stream_start",
+    "stream_stop": "stream_stop",
 }
 
 
@@ -445,6 +450,38 @@ class Stage:
     def record_stop(self):
         """Finishes the recording: its path on the daemon's host and sample counts."""
         return _build(RecordResult, self.request("record_stop"))
+
+    def record_list(self):
+        """The recordings in the daemon's record directory (``{"recordings": [...]}``)."""
+        return self.request("record_list")
+
+    def record_fetch(self, name, path=None, offset=None, max_bytes=None):
+        """With ``path``: fetches the whole recording ``name`` chunk by chunk into the
+        local file ``path`` and returns its size. Without: one chunk (the raw result)."""
+        if path is None:
+            return self.request("record_fetch", name=name, offset=offset, max_bytes=max_bytes)
+        import base64
+        offset = 0
+        with open(path, "wb") as f:
+            while True:
+                chunk = self.request("record_fetch", name=name, offset=offset)
+                data = base64.b64decode(chunk["data_b64"])
+                f.write(data)
+                offset += len(data)
+                if chunk["eof"]:
+                    return offset
+
+    def record_delete(self, name):
+        """Deletes the recording ``name`` on the daemon."""
+        return self.request("record_delete", name=name)
+
+    def stream_start(self, decimation=None, fields=None):
+        """Starts the live sample stream: ``samples`` events follow."""
+        return self.request("stream_start", decimation=decimation, fields=fields)
+
+    def stream_stop(self):
+        """Ends the live sample stream: ``{"delivered", "dropped"}``."""
+        return self.request("stream_stop")
 
     def calibrate(self, wait=True, timeout_s=None):
         """Measures the LFFC's boundary pairs (paper eqs 1–2) and applies them."""
