@@ -18,6 +18,18 @@ const FONT: &str = "sans-serif";
 /// The embedded font (DejaVu Sans, assets/fonts).
 static DEJAVU_SANS: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
 
+/// Font sizes of the figures, px. All even: plotters' ab_glyph backend places each glyph at
+/// `trunc(size / 2 + top)` on its own, so at an odd size a small glyph (the decimal point, a
+/// comma) lands a pixel off its neighbours' baseline and reads as a raised "0·5"; at an even
+/// size every glyph gets the same baseline (the test `decimal_points_sit_on_the_baseline`).
+const TITLE_PX: u32 = 18;
+/// Panel captions.
+const CAPTION_PX: u32 = 14;
+/// Tick labels and legends.
+const LABEL_PX: u32 = 12;
+/// Axis descriptions.
+const DESC_PX: u32 = 12;
+
 /// Longest series drawn as is; longer ones are strided down to about this many points.
 pub const MAX_POINTS_PER_SERIES: usize = 4000;
 
@@ -120,6 +132,18 @@ fn range(values: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// A tick label for `v` on an axis spanning `span`: as many decimals as the ticks' spacing
+/// (about a tenth of the span) needs, and never "-0.0" (a value that rounds to zero is 0).
+fn tick_label(v: f64, span: f64) -> String {
+    let step = (span.abs() / 10.0).max(1e-12);
+    let decimals = (-step.log10().floor()).clamp(0.0, 6.0) as usize;
+    let s = format!("{v:.decimals$}");
+    match s.strip_prefix('-') {
+        Some(rest) if rest.chars().all(|c| c == '0' || c == '.') => rest.to_string(),
+        _ => s,
+    }
+}
+
 fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) -> Result<()> {
     let xs = panel
         .series
@@ -132,18 +156,22 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) 
     let (x0, x1) = range(xs);
     let (y0, y1) = range(ys);
     let mut chart = ChartBuilder::on(area)
-        .caption(&panel.title, (FONT, 15))
+        .caption(&panel.title, (FONT, CAPTION_PX))
         .margin(6)
         .x_label_area_size(34)
         .y_label_area_size(52)
         .build_cartesian_2d(x0..x1, y0..y1)
         .map_err(|e| anyhow!("chart: {e}"))?;
+    let x_tick = |v: &f64| tick_label(*v, x1 - x0);
+    let y_tick = |v: &f64| tick_label(*v, y1 - y0);
     chart
         .configure_mesh()
+        .x_label_formatter(&x_tick)
+        .y_label_formatter(&y_tick)
         .x_desc(&panel.x_label)
         .y_desc(&panel.y_label)
-        .label_style((FONT, 11))
-        .axis_desc_style((FONT, 12))
+        .label_style((FONT, LABEL_PX))
+        .axis_desc_style((FONT, DESC_PX))
         .light_line_style(RGBColor(235, 235, 235))
         .draw()
         .map_err(|e| anyhow!("mesh: {e}"))?;
@@ -162,7 +190,7 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) 
     if panel.series.iter().any(|s| !s.label.is_empty()) {
         chart
             .configure_series_labels()
-            .label_font((FONT, 11))
+            .label_font((FONT, LABEL_PX))
             .background_style(WHITE.mix(0.85))
             .border_style(RGBColor(180, 180, 180))
             .position(SeriesLabelPosition::UpperRight)
@@ -175,7 +203,7 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, panel: &Panel) 
 fn draw_on<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, fig: &Figure) -> Result<()> {
     root.fill(&WHITE).map_err(|e| anyhow!("fill: {e}"))?;
     let root = root
-        .titled(&fig.title, (FONT, 18))
+        .titled(&fig.title, (FONT, TITLE_PX))
         .map_err(|e| anyhow!("title: {e}"))?;
     let cols = fig.cols.max(1);
     let rows = fig.panels.len().div_ceil(cols).max(1);
@@ -228,6 +256,45 @@ mod tests {
         assert_eq!(range([f64::NAN].into_iter()), (0.0, 1.0));
         let (lo, hi) = range([2.0, 2.0].into_iter());
         assert!(lo < 2.0 && hi > 2.0);
+    }
+
+    /// The lowest row with ink of `text` drawn at `size` px at the same place.
+    fn bottom_row(text: &str, size: u32) -> usize {
+        let (w, h) = (40usize, 40usize);
+        let mut buf = vec![255u8; w * h * 3];
+        {
+            let root =
+                BitMapBackend::with_buffer(&mut buf, (w as u32, h as u32)).into_drawing_area();
+            root.draw(&Text::new(text, (4, 8), (FONT, size).into_font()))
+                .unwrap();
+            root.present().unwrap();
+        }
+        (0..h)
+            .rev()
+            .find(|y| (0..w).any(|x| buf[(y * w + x) * 3] < 128))
+            .expect("some ink")
+    }
+
+    #[test]
+    fn tick_labels_have_the_spacing_s_decimals_and_no_negative_zero() {
+        assert_eq!(tick_label(-0.0001, 8.0), "0.0");
+        assert_eq!(tick_label(-0.04, 8.0), "0.0");
+        assert_eq!(tick_label(-0.5, 8.0), "-0.5");
+        assert_eq!(tick_label(2.5, 8.0), "2.5");
+        assert_eq!(tick_label(1500.0, 4000.0), "1500");
+        assert_eq!(tick_label(0.125, 0.2), "0.12");
+    }
+
+    #[test]
+    fn decimal_points_sit_on_the_baseline() {
+        register_font().unwrap();
+        for size in [TITLE_PX, CAPTION_PX, LABEL_PX, DESC_PX] {
+            assert_eq!(
+                bottom_row(".", size),
+                bottom_row("0", size),
+                "at {size} px the decimal point is off the digits' baseline"
+            );
+        }
     }
 
     #[test]
