@@ -365,6 +365,10 @@ const GUIDE_REWRITES: &[(&str, &str, &str)] = &[
 const PARSE_ONLY: &[(&str, &str)] = &[
     ("pas-cli identify", "10-20 s of measuring per axis"),
     (
+        "pas-cli reference",
+        "about 32 s (30 s at the actuator's stop for creep); tests/daemon_reference.rs runs it",
+    ),
+    (
         "pas-cli experiment",
         "minutes of simulated experiments, and it writes results",
     ),

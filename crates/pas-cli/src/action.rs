@@ -157,6 +157,13 @@ pub enum Action {
         /// Directory for the CSV and the Bode figure.
         out: Option<PathBuf>,
     },
+    /// `reference`.
+    Reference {
+        /// Axes to reference.
+        axes: Axes<bool>,
+        /// Give-up time, s.
+        timeout_s: f64,
+    },
     /// `watch`.
     Watch {
         /// Updates per second (> 0, ≤ 1000).
@@ -382,6 +389,10 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             axes: axis_mask(axis),
             apply,
             out,
+        },
+        RawCommand::Reference { axis, timeout_s } => Action::Reference {
+            axes: axis_mask(axis),
+            timeout_s: positive("--timeout-s", timeout_s)?,
         },
         RawCommand::Watch { rate_hz, count } => {
             let rate_hz = positive("--rate-hz", rate_hz)?;

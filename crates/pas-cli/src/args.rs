@@ -162,6 +162,20 @@ pub enum RawCommand {
         out: Option<PathBuf>,
     },
 
+    /// Reference the axes: find the zero of their incremental encoders at the actuator's
+    /// negative stop (an open-loop ramp to duty 0, a wait for creep, the zero taken, a ramp
+    /// back to the safe duty). Until an axis that needs it is referenced, absolute moves,
+    /// trajectories, training and calibration are refused (status shows `referenced`).
+    /// Ctrl-C stops it.
+    Reference {
+        /// Axes to reference.
+        #[arg(long, value_enum, default_value_t = AxisSel::Both)]
+        axis: AxisSel,
+        /// Give up after this many seconds (exit 1).
+        #[arg(long, default_value_t = 120.0, value_name = "S")]
+        timeout_s: f64,
+    },
+
     /// Show the live status until Ctrl-C (JSON lines with --json).
     Watch {
         /// Status updates per second.

@@ -189,6 +189,30 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             )?;
             crate::identify::finish(global, &r, apply, out.as_deref())?;
         }
+        Action::Reference { axes, timeout_s } => {
+            let r: pas_protocol::ReferenceResult = request_stoppable(
+                &mut d,
+                CommandName::Reference,
+                &pas_protocol::ReferenceParams {
+                    axes: pas_protocol::axes_list(axes),
+                    timeout_s: Some(timeout_s),
+                },
+                Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN,
+                "the reference run",
+            )?;
+            report(global, &r, || {
+                let names = ["x", "y"];
+                let done: Vec<String> = (0..2)
+                    .filter(|&a| r.axes[a])
+                    .map(|a| format!("{} shifted by {:+.3} µm", names[a], r.shift_um[a]))
+                    .collect();
+                format!(
+                    "referenced: {}; now at {} µm",
+                    done.join(", "),
+                    fmt_pair(r.position_um, 3)
+                )
+            });
+        }
         Action::Watch { rate_hz, count } => run_watch(&mut d, global, rate_hz, count)?,
         Action::Plot { .. } | Action::Experiment { .. } => {
             unreachable!("offline actions do not connect")

@@ -2,8 +2,8 @@
 //! allocations made on this thread while a 2-axis `pi-nn` stage ticks through the closed-loop
 //! runner (`pas_core::runner::step`), while the stage
 //! trains (a training tick: trainer schedule + BPG + controllers), while it identifies (the
-//! identify activity's sweep), while it learns a trajectory's correction and applies it, and
-//! through an encoder fault and its reset.
+//! identify activity's sweep), while it learns a trajectory's correction and applies it,
+//! through a relative move and a reference run, and through an encoder fault and its reset.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
@@ -206,6 +206,34 @@ fn stage_and_training_ticks_do_not_allocate() {
     );
     assert_eq!(stage.learned().map(|l| l.periods), Some(6));
     assert_eq!(n, 0, "learning ticks allocated {n} times");
+    // A relative move (and one refused with its numbers), then a reference run to its end.
+    let mut referenced = false;
+    let n = count(|| {
+        stage
+            .apply(Command::MoveBy {
+                delta_um: [Some(-1.0), None],
+            })
+            .unwrap();
+        let refused = stage.apply(Command::MoveBy {
+            delta_um: [Some(100.0), None],
+        });
+        std::hint::black_box(refused.unwrap_err());
+        for _ in 0..5_000 {
+            tick(&mut stage, &mut plant);
+        }
+        stage
+            .apply(Command::Reference { axes: [true, true] })
+            .unwrap();
+        for _ in 0..340_000 {
+            let s = runner::step(&mut stage, &mut plant, DT);
+            referenced |= matches!(s.tick.event, Some(StageEvent::ReferenceDone { .. }));
+        }
+    });
+    assert!(referenced, "the reference run did not end");
+    assert_eq!(
+        n, 0,
+        "relative move and reference ticks allocated {n} times"
+    );
     stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
 
     // Fault path: a non-finite reading latches a fault, the duty ramps to the safe duty,

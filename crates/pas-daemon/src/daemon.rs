@@ -105,6 +105,7 @@ pub fn run_until(
     let plant_name = plant.name();
     let facts = plant.facts();
     let mut stage = Stage::new(&stage_config(&cfg, &facts), facts, cfg.seed);
+    stage.require_reference(plant.needs_reference());
     let on_target_window_um = stage.settle_rule().map(|r| r.window_um);
     if let Some(path) = &cfg.weights {
         let comp = load_weights_file(path, &stage).map_err(ConfigError)?;

@@ -138,6 +138,7 @@ impl ServerState {
             trained: st.trained,
             on_target: st.on_target,
             activity: st.activity.to_wire(),
+            referenced: st.referenced,
             t_s: snap.t_s,
             loop_: LoopStatus {
                 rate_hz: self.rate_hz,
@@ -834,6 +835,37 @@ pub(crate) async fn run_command(
             .await?;
             let result = crate::identify::finish(state, capture, p.apply).await?;
             ok(typed(&result))
+        }
+        Command::Reference(p) => {
+            let axes = axes_mask(&p.axes);
+            let mut follow = state.follow();
+            let mut armed = waits.arm(&state.stops);
+            let applied = state.stage_as(StageCmd::Reference { axes }, record).await?;
+            armed.accepted(&applied);
+            follow.applied(applied.t_s);
+            let timeout = Duration::from_secs_f64(
+                p.timeout_s.unwrap_or(protocol::DEFAULT_REFERENCE_TIMEOUT_S),
+            );
+            let (axes, shift_um) = wait_event(
+                state,
+                &mut follow,
+                &mut armed,
+                timeout,
+                "the reference run",
+                |e| match e {
+                    StageEvent::ReferenceDone { axes, shift_um } => Some((*axes, *shift_um)),
+                    _ => None,
+                },
+                |s| s.status.activity != ActivityKind::Referencing,
+            )
+            .await?;
+            let st = state.snapshot().status;
+            ok(typed(&protocol::ReferenceResult {
+                axes,
+                shift_um,
+                position_um: st.position_um,
+                referenced: st.referenced,
+            }))
         }
         Command::Subscribe(p) => {
             let mhz = (p.rate_hz * 1000.0).round().max(1.0) as u64;

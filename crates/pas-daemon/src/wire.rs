@@ -103,6 +103,7 @@ impl ToWire for ActivityKind {
             ActivityKind::Training => wire::Activity::Training,
             ActivityKind::Calibrating => wire::Activity::Calibrating,
             ActivityKind::Identifying => wire::Activity::Identifying,
+            ActivityKind::Referencing => wire::Activity::Referencing,
         }
     }
 }
@@ -234,6 +235,11 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             axes,
             operating_point_um,
             stopped: stopped.map(|s| s.to_wire()),
+        }),
+        StageEvent::ReferenceDone { axes, shift_um } => Event::ReferenceDone(wire::ReferenceDone {
+            t_s,
+            axes,
+            shift_um,
         }),
         StageEvent::Fault(kind) => Event::Fault(FaultEvent {
             t_s,

@@ -214,6 +214,26 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
         "calibration did not finish: {events:?}"
     );
 
+    // A relative move, then a reference run of both axes to its end (ramp down, 30 s at
+    // the stop, the zero taken, ramp back), its event through the ring.
+    send(
+        &mut ends,
+        Command::MoveBy {
+            delta_um: [Some(1.0), Some(-1.0)],
+        },
+    );
+    send(&mut ends, Command::Reference { axes: [true, true] });
+    let (_, allocs, frees) = measure(|| lp.run_ticks(340_000));
+    assert_eq!((allocs, frees), (0, 0), "referencing: allocations");
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 0);
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, StageEvent::ReferenceDone { .. })),
+        "the reference run did not finish: {events:?}"
+    );
+
     // Fault path: a latched fault, a command refused because of it, the ramp to the safe
     // duty, then reset and servo on again.
     send(&mut ends, Command::Fault(FaultKind::MissedDeadlines));

@@ -53,6 +53,11 @@ pub struct DeviceAxisConfig {
     pub sign: i32,
     /// Position at count 0, µm (so the reading is in the paper's coordinates).
     pub offset_um: f64,
+    /// The sensor reads absolute positions (its count 0 is always at `offset_um`). Default
+    /// false: an incremental encoder counts from wherever it was at power-up, so the axis
+    /// must be referenced (`pas-cli reference`) before absolute moves, trajectories,
+    /// training or calibration are accepted.
+    pub absolute: bool,
 }
 
 impl DeviceAxisConfig {
@@ -65,6 +70,7 @@ impl DeviceAxisConfig {
             scale_um_per_count: 0.061,
             sign: 1,
             offset_um: 0.0,
+            absolute: false,
         }
     }
 }
@@ -262,6 +268,8 @@ struct DeviceAxis {
     scale_um_per_count: f64,
     sign: f64,
     offset_um: f64,
+    /// The sensor is absolute (no referencing needed).
+    absolute: bool,
     messages: TickMessages,
 }
 
@@ -373,6 +381,7 @@ impl DevicePlant {
                 scale_um_per_count: a.scale_um_per_count,
                 sign: f64::from(a.sign),
                 offset_um: a.offset_um,
+                absolute: a.absolute,
             };
             axis.try_write_ns(safe_ns)
                 .map_err(|f| axis.setup_error(&f, i))?;
@@ -518,6 +527,10 @@ impl Plant for DevicePlant {
 
     fn name(&self) -> &'static str {
         "device"
+    }
+
+    fn needs_reference(&self) -> Axes<bool> {
+        [!self.axes[0].absolute, !self.axes[1].absolute]
     }
 }
 

@@ -110,6 +110,12 @@ pub trait Plant: Send {
 
     /// Short name of the backend for status (`"sim"`, `"device"`).
     fn name(&self) -> &'static str;
+
+    /// Per axis: whether the reading starts from an arbitrary zero (an incremental encoder)
+    /// and the axis must be referenced before absolute positions mean anything. Default: no.
+    fn needs_reference(&self) -> Axes<bool> {
+        [false; 2]
+    }
 }
 
 impl<P: Plant + ?Sized> Plant for Box<P> {
@@ -127,6 +133,9 @@ impl<P: Plant + ?Sized> Plant for Box<P> {
     }
     fn name(&self) -> &'static str {
         (**self).name()
+    }
+    fn needs_reference(&self) -> Axes<bool> {
+        (**self).needs_reference()
     }
 }
 

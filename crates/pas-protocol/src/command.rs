@@ -58,6 +58,9 @@ pub enum CommandName {
     Calibrate,
     /// `identify {axes?, apply?, timeout_s?}` — measure the axes' dynamics, tune the PI.
     Identify,
+    /// `reference {axes?, timeout_s?}` — find the zero of incremental encoders at the
+    /// negative stop.
+    Reference,
     /// `subscribe {rate_hz}` — status events at a rate (plus stage events).
     Subscribe,
     /// `unsubscribe {}` — stop status events.
@@ -70,7 +73,7 @@ pub enum CommandName {
 
 impl CommandName {
     /// All commands, in documentation order.
-    pub const ALL: [CommandName; 25] = [
+    pub const ALL: [CommandName; 26] = [
         CommandName::Auth,
         CommandName::Status,
         CommandName::Move,
@@ -92,6 +95,7 @@ impl CommandName {
         CommandName::RecordDelete,
         CommandName::Calibrate,
         CommandName::Identify,
+        CommandName::Reference,
         CommandName::Subscribe,
         CommandName::Unsubscribe,
         CommandName::StreamStart,
@@ -122,6 +126,7 @@ impl CommandName {
             CommandName::RecordDelete => "record_delete",
             CommandName::Calibrate => "calibrate",
             CommandName::Identify => "identify",
+            CommandName::Reference => "reference",
             CommandName::Subscribe => "subscribe",
             CommandName::Unsubscribe => "unsubscribe",
             CommandName::StreamStart => "stream_start",
@@ -210,6 +215,8 @@ pub enum Command {
     Calibrate(CalibrateParams),
     /// See [`CommandName::Identify`].
     Identify(crate::identify::IdentifyParams),
+    /// See [`CommandName::Reference`].
+    Reference(crate::reference::ReferenceParams),
     /// See [`CommandName::Subscribe`].
     Subscribe(SubscribeParams),
     /// See [`CommandName::Unsubscribe`].
@@ -245,6 +252,7 @@ impl Command {
             Command::RecordDelete(_) => CommandName::RecordDelete,
             Command::Calibrate(_) => CommandName::Calibrate,
             Command::Identify(_) => CommandName::Identify,
+            Command::Reference(_) => CommandName::Reference,
             Command::Subscribe(_) => CommandName::Subscribe,
             Command::Unsubscribe => CommandName::Unsubscribe,
             Command::StreamStart(_) => CommandName::StreamStart,
@@ -288,6 +296,7 @@ impl Command {
             CommandName::RecordDelete => Command::RecordDelete(params(name, map)?),
             CommandName::Calibrate => Command::Calibrate(params(name, map)?),
             CommandName::Identify => Command::Identify(params(name, map)?),
+            CommandName::Reference => Command::Reference(params(name, map)?),
             CommandName::Subscribe => Command::Subscribe(params(name, map)?),
             CommandName::Unsubscribe => none(map).map(|_| Command::Unsubscribe)?,
             CommandName::StreamStart => Command::StreamStart(params(name, map)?),
@@ -312,6 +321,7 @@ impl Command {
             Command::RecordStart(p) => v(p),
             Command::Calibrate(p) => v(p),
             Command::Identify(p) => v(p),
+            Command::Reference(p) => v(p),
             Command::Subscribe(p) => v(p),
             Command::RecordFetch(p) => v(p),
             Command::RecordDelete(p) => v(p),

@@ -32,6 +32,8 @@ pub enum Event {
     IdentifyRelay(IdentifyRelay),
     /// Identification ended.
     IdentifyDone(IdentifyDone),
+    /// A reference run ended.
+    ReferenceDone(crate::reference::ReferenceDone),
     /// A fault was latched.
     Fault(FaultEvent),
     /// The controller mode changed.
@@ -66,6 +68,7 @@ impl Event {
             Event::IdentifyPoint(_) => "identify_point",
             Event::IdentifyRelay(_) => "identify_relay",
             Event::IdentifyDone(_) => "identify_done",
+            Event::ReferenceDone(_) => "reference_done",
             Event::Fault(_) => "fault",
             Event::ModeChanged(_) => "mode_changed",
             Event::Command(_) => "command",
@@ -91,6 +94,7 @@ impl Event {
             Event::IdentifyPoint(e) => Some(e.t_s),
             Event::IdentifyRelay(e) => Some(e.t_s),
             Event::IdentifyDone(e) => Some(e.t_s),
+            Event::ReferenceDone(e) => Some(e.t_s),
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),
             Event::Command(e) => Some(e.t_s),

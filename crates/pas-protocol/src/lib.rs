@@ -41,6 +41,7 @@
 //! - [`learn`] — learning on repeated trajectories: the `learn_cycle` event.
 //! - [`recordings`] — `record_list`/`record_fetch`/`record_delete` (chunked, base64) and the
 //!   live sample stream (`stream_start`, `samples`, `stream_stop`).
+//! - [`reference`] — `reference`'s parameters, result and event.
 //! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
 //! - [`client`] — the blocking `std::net` client with typed calls.
 //!
@@ -67,6 +68,7 @@ pub mod learn;
 pub mod line;
 pub mod params;
 pub mod recordings;
+pub mod reference;
 pub mod results;
 pub mod values;
 
@@ -77,6 +79,7 @@ pub use identify::*;
 pub use learn::*;
 pub use line::{Hello, Response, ServerLine};
 pub use params::*;
+pub use reference::*;
 pub use results::*;
 pub use values::*;
 

@@ -121,6 +121,12 @@ pub struct StatusResult {
     pub on_target: Axes<bool>,
     /// What the stage is doing.
     pub activity: Activity,
+    /// Per axis, whether the position is absolute: referenced (`reference`), or read by a
+    /// sensor that needs no referencing (the simulator without an encoder offset, a device
+    /// axis configured `absolute`). Until then absolute moves, trajectories, training and
+    /// calibration are refused on it.
+    #[serde(default = "both_referenced")]
+    pub referenced: Axes<bool>,
     /// Loop time (ticks × period), s.
     pub t_s: f64,
     /// Control loop timing.
@@ -141,6 +147,10 @@ pub struct StatusResult {
     pub lease_holder: Option<String>,
     /// Connected clients.
     pub clients: usize,
+}
+
+fn both_referenced() -> Axes<bool> {
+    [true, true]
 }
 
 /// Result of `move`.

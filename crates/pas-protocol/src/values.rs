@@ -183,6 +183,8 @@ pub enum Activity {
     Calibrating,
     /// Identifying the axes' dynamics.
     Identifying,
+    /// Referencing axes (the zero of incremental encoders).
+    Referencing,
     /// An activity this client version does not know (a newer daemon). Never sent by this
     /// daemon.
     #[serde(other)]
@@ -196,6 +198,7 @@ wire_names!(Activity {
     Training => "training",
     Calibrating => "calibrating",
     Identifying => "identifying",
+    Referencing => "referencing",
     Unknown => "unknown",
 });
 

@@ -17,6 +17,10 @@
 //!    (`out_of_range`); `Move`/`Track` in mode `open` → `bad_request` (no reference to
 //!    follow); `SetMode(lffc-nn | pi-nn)` with an untrained NN → `not_trained` (an untrained
 //!    NN outputs 0, so such a mode would silently be `lffc` / `pi-lffc`).
+//! 6. **Referencing** ([`Stage::require_reference`]): on an axis not yet referenced, an
+//!    absolute `Move` naming it, `Track`, `StartTraining` of it and `Calibrate` are refused
+//!    ([`NOT_REFERENCED`], `bad_request`); a `MoveBy` is bounded by the workspace's length
+//!    instead of its place.
 
 use super::activity::ActivityKind;
 use super::report::FaultKind;
@@ -87,6 +91,12 @@ pub enum Command {
         /// Axes to identify.
         axes: Axes<bool>,
     },
+    /// Reference the given axes: find the zero of their encoders at the negative stop (see
+    /// [`super::activity::referencing`]).
+    Reference {
+        /// Axes to reference.
+        axes: Axes<bool>,
+    },
     /// Fault reported by the caller (e.g. missed deadlines).
     Fault(FaultKind),
 }
@@ -119,6 +129,8 @@ pub enum CommandKind {
     Calibrate,
     /// [`Command::Identify`].
     Identify,
+    /// [`Command::Reference`].
+    Reference,
     /// [`Stage::load_weights`].
     LoadWeights,
     /// [`Stage::apply_tuning`].
@@ -149,6 +161,7 @@ impl CommandKind {
                 | CommandKind::StartTraining
                 | CommandKind::Calibrate
                 | CommandKind::Identify
+                | CommandKind::Reference
         )
     }
 }
@@ -169,6 +182,7 @@ impl Command {
             Command::StopTraining => CommandKind::StopTraining,
             Command::Calibrate => CommandKind::Calibrate,
             Command::Identify { .. } => CommandKind::Identify,
+            Command::Reference { .. } => CommandKind::Reference,
             Command::Fault(_) => CommandKind::Fault,
         }
     }
@@ -228,6 +242,12 @@ const OUT_OF_RANGE: [&str; AXES] = [
     "y target is outside the workspace",
 ];
 
+/// The refusal of a command that needs absolute positions on an axis not yet referenced.
+pub const NOT_REFERENCED: CommandError = CommandError::BadRequest(
+    "the axis is not referenced: its encoder counts from an arbitrary zero; reference it \
+     first (pas-cli reference, or the reference command)",
+);
+
 const MODE_OPEN: CommandError =
     CommandError::BadRequest("mode open has no reference to follow; set another mode first");
 
@@ -267,6 +287,9 @@ pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
         ActivityKind::Identifying => Some(CommandError::Busy(
             "identification is running; stop it first",
         )),
+        ActivityKind::Referencing => {
+            Some(CommandError::Busy("referencing is running; stop it first"))
+        }
     }
 }
 
@@ -290,7 +313,14 @@ impl Stage {
             if let Some(d) = *d {
                 let from_um = self.target_um[axis];
                 let t = from_um + d;
-                if !ws.contains(axis, t) {
+                // Unreferenced, the workspace's place is unknown: only its length bounds a
+                // displacement.
+                let inside = if self.referenced[axis] {
+                    ws.contains(axis, t)
+                } else {
+                    d.abs() <= ws.max_um[axis] - ws.min_um[axis]
+                };
+                if !inside {
                     return Err(CommandError::RelativeOutOfRange {
                         axis,
                         from_um,
@@ -337,6 +367,9 @@ impl Stage {
                 }
                 for (axis, t) in target_um.iter().enumerate() {
                     if let Some(t) = t {
+                        if !self.referenced[axis] {
+                            return Err(NOT_REFERENCED);
+                        }
                         if !self.cfg.workspace.contains(axis, *t) {
                             return Err(CommandError::OutOfRange(OUT_OF_RANGE[axis]));
                         }
@@ -375,6 +408,9 @@ impl Stage {
                 if !self.mode.uses_pi() {
                     return Err(LEARN_NEEDS_PI);
                 }
+                if self.referenced.contains(&false) {
+                    return Err(NOT_REFERENCED);
+                }
                 if !learn {
                     match &self.learned {
                         None => return Err(NO_LEARNED),
@@ -387,6 +423,9 @@ impl Stage {
             Command::Track(traj) => {
                 if self.mode == Mode::Open {
                     return Err(MODE_OPEN);
+                }
+                if self.referenced.contains(&false) {
+                    return Err(NOT_REFERENCED);
                 }
                 traj.validate(&self.cfg.workspace, self.cfg.encoder_max_speed_um_per_s)
                     .map_err(|e| match e {
@@ -410,9 +449,15 @@ impl Stage {
                 if !axes.iter().any(|&a| a) {
                     return Err(CommandError::BadRequest("training names no axis"));
                 }
+                if (0..AXES).any(|a| axes[a] && !self.referenced[a]) {
+                    return Err(NOT_REFERENCED);
+                }
                 Ok(())
             }
             Command::Calibrate => {
+                if self.referenced.contains(&false) {
+                    return Err(NOT_REFERENCED);
+                }
                 let ws = &self.cfg.workspace;
                 for axis in 0..AXES {
                     let l = self.ctrl[axis].lffc();
@@ -438,6 +483,12 @@ impl Stage {
                              inside the workspace; move there first",
                         ));
                     }
+                }
+                Ok(())
+            }
+            Command::Reference { axes } => {
+                if !axes.iter().any(|&a| a) {
+                    return Err(CommandError::BadRequest("reference names no axis"));
                 }
                 Ok(())
             }

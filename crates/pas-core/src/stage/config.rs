@@ -1,7 +1,7 @@
 //! The stage's configuration ([`StageConfig`], [`CalibrateConfig`]) and its typed validation
 //! error ([`ConfigError`]).
 
-use super::activity::{IdentifyConfig, IdentifyConfigError};
+use super::activity::{IdentifyConfig, IdentifyConfigError, ReferenceConfig, ReferenceConfigError};
 use super::settle::SettleConfig;
 use crate::compensator::{NnConfig, NnConfigError};
 use crate::ilc::{IlcConfig, IlcConfigError};
@@ -72,6 +72,8 @@ pub struct StageConfig {
     pub calibrate: CalibrateConfig,
     /// Identification procedure.
     pub identify: IdentifyConfig,
+    /// Reference procedure (the zero of incremental encoders).
+    pub reference: ReferenceConfig,
     /// Mode at start. `lffc-nn` / `pi-nn` start as `lffc` / `pi-lffc` (the NN is untrained
     /// until weights are loaded).
     pub mode: Mode,
@@ -115,6 +117,7 @@ impl Default for StageConfig {
             train: TrainConfig::default(),
             calibrate: CalibrateConfig::default(),
             identify: IdentifyConfig::default(),
+            reference: ReferenceConfig::default(),
             mode: Mode::PiLffc,
             initial_duty: 0.0,
             start_in_safe_state: true,
@@ -177,6 +180,9 @@ pub enum ConfigError {
     /// The learning configuration is invalid.
     #[error("{0}")]
     Learn(IlcConfigError),
+    /// The reference configuration is invalid.
+    #[error("{0}")]
+    Reference(ReferenceConfigError),
     /// A number outside its domain.
     #[error("{field} must be {domain}, got {value}")]
     Range {
@@ -212,6 +218,7 @@ impl StageConfig {
         self.train.validate().map_err(ConfigError::Train)?;
         self.identify.validate().map_err(ConfigError::Identify)?;
         self.learn.validate().map_err(ConfigError::Learn)?;
+        self.reference.validate().map_err(ConfigError::Reference)?;
         let range = |field, domain, value| ConfigError::Range {
             field,
             domain,

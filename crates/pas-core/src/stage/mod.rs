@@ -82,7 +82,8 @@ use std::f64::consts::PI;
 pub use crate::setpoint::Trajectory;
 pub use activity::{
     Activity, ActivityKind, CalibrateActivity, IdentifyActivity, IdentifyConfig, IdentifyStop,
-    LearnActivity, LearnedCorrection, MoveActivity, TrackActivity, TrainActivity,
+    LearnActivity, LearnedCorrection, MoveActivity, ReferenceActivity, ReferenceConfig,
+    TrackActivity, TrainActivity,
 };
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
@@ -147,6 +148,14 @@ pub struct Stage {
     prev_mode: Axes<AxisMode>,
     /// Raised-cosine blend per axis: (from duty, elapsed s), active while elapsed < blend.
     blend: Axes<Option<(f64, f64)>>,
+    /// The duty the activity drives open loop this tick, per axis (referencing).
+    activity_duty: Axes<Option<f64>>,
+    /// Added to the plant's reading per axis (the zero a reference run took), µm.
+    position_offset_um: Axes<f64>,
+    /// Per axis: the plant's reading is relative to an arbitrary zero until referenced.
+    needs_reference: Axes<bool>,
+    /// Per axis: referenced (or not needing it).
+    referenced: Axes<bool>,
     t_s: f64,
     events: Events,
     /// The correction of the last learning trajectory (kept when it ended or was stopped;
@@ -225,6 +234,10 @@ impl Stage {
             open_rate_duty_per_s: cfg.safe_ramp_duty_per_s,
             prev_mode: [AxisMode::Hold; AXES],
             blend: [None; AXES],
+            activity_duty: [None; AXES],
+            position_offset_um: [0.0; AXES],
+            needs_reference: [false; AXES],
+            referenced: [true; AXES],
             t_s: 0.0,
             events: Events::new(),
             learned: None,
@@ -246,6 +259,19 @@ impl Stage {
     /// resolution, held for the settle time).
     pub fn settle_rule(&self) -> Axes<SettleRule> {
         [self.settle[0].rule(), self.settle[1].rule()]
+    }
+
+    /// Declares which axes read an arbitrary zero until referenced (a plant with incremental
+    /// encoders: [`Command::Reference`]); until then absolute moves, trajectories, training
+    /// and calibration are refused on them. Call before the first tick.
+    pub fn require_reference(&mut self, axes: Axes<bool>) {
+        self.needs_reference = axes;
+        self.referenced = axes.map(|n| !n);
+    }
+
+    /// Per axis: whether the position is absolute (referenced, or not needing it).
+    pub fn referenced(&self) -> Axes<bool> {
+        self.referenced
     }
 
     /// The compensator in use.
@@ -394,6 +420,10 @@ impl Stage {
                 let i = IdentifyActivity::new(axes, self.reference_um);
                 self.start(Activity::Identify(i));
             }
+            Command::Reference { axes } => {
+                let duty = [self.ctrl[0].last_duty(), self.ctrl[1].last_duty()];
+                self.start(Activity::Reference(ReferenceActivity::new(axes, duty)));
+            }
             Command::Fault(kind) => self.latch(kind),
         }
         Ok(())
@@ -476,6 +506,12 @@ impl Stage {
     }
 
     fn latch(&mut self, kind: FaultKind) {
+        if matches!(kind, FaultKind::EncoderRead | FaultKind::EncoderJump) {
+            // Counts may have been lost: the zero is no longer known.
+            for axis in 0..AXES {
+                self.referenced[axis] &= !self.needs_reference[axis];
+            }
+        }
         if self.fault.is_none() {
             self.fault = Some(kind);
             self.events.push(StageEvent::Fault(kind));
@@ -495,7 +531,10 @@ impl Stage {
         match measured_um {
             None => self.latch(FaultKind::EncoderRead),
             Some(p) if p.iter().any(|v| !v.is_finite()) => self.latch(FaultKind::EncoderNonFinite),
-            Some(p) => {
+            Some(mut p) => {
+                for axis in 0..AXES {
+                    p[axis] += self.position_offset_um[axis];
+                }
                 if self.have_position {
                     // Two counts of allowance for quantization and read noise.
                     let max_step =
@@ -530,11 +569,21 @@ impl Stage {
             duty,
             feedback_duty: [self.ctrl[0].last_feedback(), self.ctrl[1].last_feedback()],
             lffc,
+            safe_duty: self.facts.safe_duty,
             comp: &mut self.comp,
         };
         let step = self.activity.advance(&mut ctx);
         for axis in 0..AXES {
             self.ctrl[axis].set_excitation(step.excitation_duty[axis]);
+            self.activity_duty[axis] = step.duty[axis];
+            if let Some(shift) = step.reference_shift_um[axis] {
+                // The reading is shifted from now on; the position kept for the jump check
+                // and the turning values move with it.
+                self.position_offset_um[axis] += shift;
+                self.position_um[axis] += shift;
+                self.turning[axis].reset(self.position_um[axis]);
+                self.referenced[axis] = true;
+            }
         }
         self.reference_um = step.reference_um;
         self.velocity_um_per_s = step.velocity_um_per_s;
@@ -600,6 +649,7 @@ impl Stage {
         } else {
             for axis in 0..AXES {
                 self.ctrl[axis].set_excitation(0.0);
+                self.activity_duty[axis] = None;
             }
             self.velocity_um_per_s = [0.0; AXES];
             [self.mode; AXES]
@@ -637,7 +687,7 @@ impl Stage {
         };
         let mut non_finite = false;
         for axis in 0..AXES {
-            let am = if closed && modes[axis] != Mode::Open {
+            let am = if closed && modes[axis] != Mode::Open && self.activity_duty[axis].is_none() {
                 AxisMode::Run(modes[axis])
             } else {
                 AxisMode::Hold
@@ -703,6 +753,10 @@ impl Stage {
                 }
                 None => self.ctrl[axis].update(m, r, rf, p, nn, dt_s),
             },
+            AxisMode::Hold if self.activity_duty[axis].is_some() => {
+                let d = self.activity_duty[axis].unwrap_or_default();
+                self.ctrl[axis].hold(d, dt_s)
+            }
             AxisMode::Hold => {
                 let last = self.ctrl[axis].last_duty();
                 let step = self.open_rate_duty_per_s * dt_s;
@@ -742,6 +796,7 @@ impl Stage {
             activity: self.activity.kind(),
             turning_um: [self.turning[0].current_um(), self.turning[1].current_um()],
             lffc: self.lffc(),
+            referenced: self.referenced,
         }
     }
 }

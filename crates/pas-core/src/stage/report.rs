@@ -122,6 +122,14 @@ pub enum StageEvent {
         /// Why it ended early (`None`: complete).
         stopped: Option<IdentifyStop>,
     },
+    /// A reference run ended: the selected axes' zero was taken at the negative stop.
+    ReferenceDone {
+        /// The axes referenced.
+        axes: Axes<bool>,
+        /// The shift added to each referenced axis's measured position, µm (0 for the
+        /// others).
+        shift_um: Axes<f64>,
+    },
     /// A fault was latched.
     Fault(FaultKind),
     /// The mode changed.
@@ -198,6 +206,9 @@ pub struct StageStatus {
     pub turning_um: Axes<f64>,
     /// LFFC in use per axis.
     pub lffc: Axes<LffcConfig>,
+    /// Per axis: the position is absolute — referenced, or read by a sensor that needs no
+    /// referencing ([`super::Stage::require_reference`]).
+    pub referenced: Axes<bool>,
 }
 
 /// Small fixed-capacity event queue (no heap).

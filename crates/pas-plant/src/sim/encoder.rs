@@ -31,6 +31,11 @@ pub struct EncoderParams {
     /// decoder chips do with an error flag. The simulator then fails the next position read
     /// with a read error, once per event (the flag clears on read); the counts stay lost.
     pub overspeed_is_error: bool,
+    /// What the counter reads at the stage's true 0, µm: an incremental encoder starts
+    /// counting wherever it is at power-up, so its zero is arbitrary (default 0: the reading
+    /// is the true position, as with an absolute sensor). Any value other than 0 makes the
+    /// simulated plant ask to be referenced (`Plant::needs_reference`).
+    pub offset_um: f64,
 }
 
 impl Default for EncoderParams {
@@ -42,6 +47,7 @@ impl Default for EncoderParams {
             sample_rate_hz: 100_000.0,
             noise_counts_rms: 0.5,
             overspeed_is_error: true,
+            offset_um: 0.0,
         }
     }
 }
@@ -58,6 +64,8 @@ impl EncoderParams {
 pub struct Encoder {
     resolution_um: f64,
     inv_resolution: f64,
+    /// The reading at the true 0, µm (the scale is read shifted by it).
+    offset_um: f64,
     samples_per_tick: u32,
     noise_counts_rms: f64,
     /// Index of the scale's state under the sensor (the truth, floor(x / resolution)).
@@ -78,10 +86,12 @@ impl Encoder {
     /// An encoder at `position_um` with a counter that reads that position.
     pub fn new(p: &EncoderParams, period_s: f64, position_um: f64) -> Encoder {
         let inv = 1.0 / p.resolution_um;
+        let position_um = position_um + p.offset_um;
         let index = (position_um * inv).floor() as i64;
         Encoder {
             resolution_um: p.resolution_um,
             inv_resolution: inv,
+            offset_um: p.offset_um,
             samples_per_tick: ((p.sample_rate_hz * period_s).round() as u32).max(1),
             noise_counts_rms: p.noise_counts_rms,
             scale_index: index,
@@ -99,6 +109,7 @@ impl Encoder {
     /// draw for the read noise.
     #[inline]
     pub fn update(&mut self, position_um: f64, normal: f64) {
+        let position_um = position_um + self.offset_um;
         let index = (position_um * self.inv_resolution).floor() as i64;
         let delta = index - self.scale_index;
         if delta.unsigned_abs() < u64::from(self.samples_per_tick) {

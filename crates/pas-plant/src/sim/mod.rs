@@ -335,6 +335,9 @@ fn check_axis(p: &AxisParams, axis: &'static str) -> Result<Density, SimConfigEr
     if !(e.noise_counts_rms.is_finite() && e.noise_counts_rms >= 0.0) {
         return Err(err("encoder: noise_counts_rms must be >= 0".into()));
     }
+    if !e.offset_um.is_finite() {
+        return Err(err("encoder: offset_um must be finite".into()));
+    }
     if p.hysteresis.components.len() > MAX_COMPONENTS {
         return Err(err(format!(
             "hysteresis: at most {MAX_COMPONENTS} components"
@@ -424,6 +427,7 @@ const NOISE_SEED_MIX: u64 = 0x5DEE_CE66_D1CE_4E5B;
 pub struct SimPlant {
     axes: [AxisSim; 2],
     facts: PlantFacts,
+    needs_reference: Axes<bool>,
     period_s: f64,
     ticks: u64,
     /// The encoder read noise: one standard normal per axis per tick.
@@ -466,6 +470,10 @@ impl SimPlant {
                 AxisSim::new(&cfg.y, dy, period_s),
             ],
             facts,
+            needs_reference: [
+                cfg.x.encoder.offset_um != 0.0,
+                cfg.y.encoder.offset_um != 0.0,
+            ],
             period_s,
             ticks: 0,
             noise: Rng::new(seed ^ NOISE_SEED_MIX),
@@ -579,5 +587,11 @@ impl Plant for SimPlant {
 
     fn name(&self) -> &'static str {
         "sim"
+    }
+
+    /// An axis whose encoder starts at an offset (`encoder.offset_um` ≠ 0) must be
+    /// referenced.
+    fn needs_reference(&self) -> Axes<bool> {
+        self.needs_reference
     }
 }

@@ -10,6 +10,7 @@
 //! | train | [`training`] | the [`crate::train::Trainer`]'s | `pi` / `lffc-nn` | `TrainDone` |
 //! | calibrate | [`calibrating`] | three shaped legs | `pi` | `CalibrationDone` |
 //! | identify | [`identifying`] | held, a bounded excitation added to the duty | `pi` | `IdentifyDone` |
+//! | reference | [`referencing`] | the measured position; the selected axes open loop (`Step::duty`) | the user's | `ReferenceDone` |
 //!
 //! The stage advances its activity once per tick, only while the servo is on and no fault
 //! is latched (a fault or `Servo(false)` ends the activity first). It hands the activity a
@@ -40,6 +41,7 @@ pub mod calibrating;
 pub mod identifying;
 pub mod learning;
 pub mod moving;
+pub mod referencing;
 pub mod tracking;
 pub mod training;
 
@@ -57,6 +59,7 @@ pub use calibrating::CalibrateActivity;
 pub use identifying::{IdentifyActivity, IdentifyConfig, IdentifyConfigError, IdentifyStop};
 pub use learning::{LearnActivity, LearnedCorrection};
 pub use moving::MoveActivity;
+pub use referencing::{ReferenceActivity, ReferenceConfig, ReferenceConfigError};
 pub use tracking::TrackActivity;
 pub use training::TrainActivity;
 
@@ -76,6 +79,8 @@ pub enum ActivityKind {
     Calibrating,
     /// Identifying the axes' dynamics.
     Identifying,
+    /// Referencing axes (finding the zero of incremental encoders).
+    Referencing,
 }
 
 impl ActivityKind {
@@ -88,6 +93,7 @@ impl ActivityKind {
             ActivityKind::Training => "training",
             ActivityKind::Calibrating => "calibrating",
             ActivityKind::Identifying => "identifying",
+            ActivityKind::Referencing => "referencing",
         }
     }
 }
@@ -124,6 +130,8 @@ pub struct Ctx<'a> {
     pub feedback_duty: Axes<f64>,
     /// The LFFC in use.
     pub lffc: Axes<LffcConfig>,
+    /// The plant's safe duty per axis.
+    pub safe_duty: Axes<f64>,
     /// The NN compensator (the training updates it).
     pub comp: &'a mut Compensator,
 }
@@ -147,6 +155,13 @@ pub struct Step {
     /// Duty added to the controller's output before the limiter, per axis (identification's
     /// excitation; 0 otherwise).
     pub excitation_duty: Axes<f64>,
+    /// Per axis, a duty to write open loop this tick instead of the controller's output
+    /// (referencing; `None`: the controller runs). The duty still passes the limiter, and the
+    /// controller engages bumplessly when the axis goes back to closed loop.
+    pub duty: Axes<Option<f64>>,
+    /// Per axis, a shift added to the measured position from this tick on (referencing: the
+    /// encoder zeroed); the axis then counts as referenced.
+    pub reference_shift_um: Axes<Option<f64>>,
     /// The activity is over: its final event. The stage is idle from the next tick.
     pub end: Option<StageEvent>,
 }
@@ -162,6 +177,8 @@ impl Step {
             event: None,
             lffc: None,
             excitation_duty: [0.0; AXES],
+            duty: [None; AXES],
+            reference_shift_um: [None; AXES],
             end: None,
         }
     }
@@ -198,6 +215,8 @@ pub enum Activity {
     Calibrate(CalibrateActivity),
     /// Identification.
     Identify(IdentifyActivity),
+    /// Referencing.
+    Reference(ReferenceActivity),
 }
 
 impl Activity {
@@ -210,6 +229,7 @@ impl Activity {
             Activity::Train(_) => ActivityKind::Training,
             Activity::Calibrate(_) => ActivityKind::Calibrating,
             Activity::Identify(_) => ActivityKind::Identifying,
+            Activity::Reference(_) => ActivityKind::Referencing,
         }
     }
 
@@ -223,6 +243,7 @@ impl Activity {
             Activity::Train(a) => a.advance(ctx),
             Activity::Calibrate(a) => a.advance(ctx),
             Activity::Identify(a) => a.advance(ctx),
+            Activity::Reference(a) => a.advance(ctx),
         }
     }
 
@@ -239,6 +260,7 @@ impl Activity {
     pub fn abort(&self) -> Aborted {
         match self {
             Activity::Train(a) => a.abort(),
+            Activity::Reference(a) => a.abort(),
             Activity::Idle
             | Activity::Move(_)
             | Activity::Track(_)

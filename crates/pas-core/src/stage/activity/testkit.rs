@@ -72,6 +72,7 @@ impl TestPlant {
             duty: self.duty,
             feedback_duty: [0.0; AXES],
             lffc: self.cfg.lffc,
+            safe_duty: [0.5; AXES],
             comp: &mut self.comp,
         };
         let step = f(&mut ctx);
