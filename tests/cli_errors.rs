@@ -192,8 +192,9 @@ fn a_fault_during_a_track_is_a_fault_with_the_way_back() {
     use std::os::unix::fs::FileExt;
     let tree = fake_device_tree();
     let config = format!(
-        "{TEST_CONFIG}[plant]\nbackend = \"device\"\n[plant.device]\nroot = {:?}\n",
-        tree.path()
+        "{TEST_CONFIG}[plant]\nbackend = \"device\"\n[plant.device]\nroot = {:?}\n{}",
+        tree.path(),
+        common::ABSOLUTE_DEVICE_AXES
     );
     let d = Daemon::start_with_config(&config, &[]);
     let addr = d.addr.to_string();

@@ -495,8 +495,9 @@ fn cli_train_exits_1_when_the_stage_faults() {
     // once the daemon is training, by making a counter unreadable.
     let tree = common::fake_device_tree();
     let config = format!(
-        "{TEST_CONFIG}[plant]\nbackend = \"device\"\n[plant.device]\nroot = {:?}\n",
-        tree.path()
+        "{TEST_CONFIG}[plant]\nbackend = \"device\"\n[plant.device]\nroot = {:?}\n{}",
+        tree.path(),
+        common::ABSOLUTE_DEVICE_AXES
     );
     let d = Daemon::start_with_config(&config, &[]);
     let mut observer = d.connect();

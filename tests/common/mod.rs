@@ -403,6 +403,11 @@ pub fn wait_until<T, S: std::fmt::Debug>(what: &str, mut probe: impl FnMut() -> 
     }
 }
 
+/// Device-backend config lines that declare both axes' sensors absolute, for tests that
+/// track or train on a [`fake_device_tree`] without referencing it first.
+pub const ABSOLUTE_DEVICE_AXES: &str =
+    "[plant.device.x]\nabsolute = true\n[plant.device.y]\nabsolute = true\n";
+
 /// A fake sysfs tree for `--plant device`: PWM channels and counters as plain files (what
 /// the device backend opens); the counters read 100 and 200 counts.
 pub fn fake_device_tree() -> tempfile::TempDir {

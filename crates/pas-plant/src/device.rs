@@ -98,10 +98,50 @@ pub struct DeviceConfig {
     pub safe_duty: f64,
     /// How long to wait for an exported channel's files to appear, ms.
     pub export_timeout_ms: u64,
-    /// The X axis.
+    /// The X axis. A `[plant.device.x]` table names only what differs from X's defaults.
+    #[serde(deserialize_with = "x_axis")]
     pub x: DeviceAxisConfig,
-    /// The Y axis.
+    /// The Y axis. A `[plant.device.y]` table names only what differs from Y's defaults
+    /// (channel 1, count 1): `absolute = true` alone keeps Y on its own channels.
+    #[serde(deserialize_with = "y_axis")]
     pub y: DeviceAxisConfig,
+}
+
+/// An axis table as written: each key present overrides the axis's own default.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct DeviceAxisTable {
+    pwm_chip: Option<u32>,
+    pwm_channel: Option<u32>,
+    counter_device: Option<u32>,
+    counter_count: Option<u32>,
+    scale_um_per_count: Option<f64>,
+    sign: Option<i32>,
+    offset_um: Option<f64>,
+    absolute: Option<bool>,
+}
+
+impl DeviceAxisTable {
+    fn over(self, d: DeviceAxisConfig) -> DeviceAxisConfig {
+        DeviceAxisConfig {
+            pwm_chip: self.pwm_chip.unwrap_or(d.pwm_chip),
+            pwm_channel: self.pwm_channel.unwrap_or(d.pwm_channel),
+            counter_device: self.counter_device.unwrap_or(d.counter_device),
+            counter_count: self.counter_count.unwrap_or(d.counter_count),
+            scale_um_per_count: self.scale_um_per_count.unwrap_or(d.scale_um_per_count),
+            sign: self.sign.unwrap_or(d.sign),
+            offset_um: self.offset_um.unwrap_or(d.offset_um),
+            absolute: self.absolute.unwrap_or(d.absolute),
+        }
+    }
+}
+
+fn x_axis<'de, D: serde::Deserializer<'de>>(d: D) -> Result<DeviceAxisConfig, D::Error> {
+    Ok(DeviceAxisTable::deserialize(d)?.over(DeviceAxisConfig::default_for(0)))
+}
+
+fn y_axis<'de, D: serde::Deserializer<'de>>(d: D) -> Result<DeviceAxisConfig, D::Error> {
+    Ok(DeviceAxisTable::deserialize(d)?.over(DeviceAxisConfig::default_for(1)))
 }
 
 impl Default for DeviceConfig {
@@ -560,6 +600,29 @@ mod tests {
         assert_eq!(parse_count(b"12a"), None);
         assert_eq!(parse_count(b"-"), None);
         assert_eq!(parse_count(b"99999999999999999999999"), None);
+    }
+
+    #[test]
+    fn an_axis_table_overrides_only_what_it_names() {
+        let c: DeviceConfig = toml::from_str("[y]\nabsolute = true\n[x]\nsign = -1\n").unwrap();
+        let d = DeviceConfig::default();
+        assert_eq!(
+            c.y,
+            DeviceAxisConfig {
+                absolute: true,
+                ..d.y.clone()
+            }
+        );
+        assert_eq!(
+            c.x,
+            DeviceAxisConfig {
+                sign: -1,
+                ..d.x.clone()
+            }
+        );
+        assert_eq!((c.y.pwm_channel, c.y.counter_count), (1, 1));
+        let e = toml::from_str::<DeviceConfig>("[y]\nabsolut = true\n").unwrap_err();
+        assert!(e.to_string().contains("absolut"), "{e}");
     }
 
     #[test]
