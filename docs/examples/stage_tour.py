@@ -1,13 +1,12 @@
 #!/usr/bin/env python3
 """A tour of the stage from Python, cell by cell: move, track a circle while recording it,
-read the recording into numpy arrays and plot it with matplotlib.
+fetch the recording, read it into numpy arrays and plot it with matplotlib.
 
     pip install './python/pas-client[recording]' matplotlib
     python3 docs/examples/stage_tour.py --addr 127.0.0.1:7700 --out tour.png
 
-Needs a running daemon (`pas-daemon`, docs/guide.md) whose record directory this host can
-read (the daemon's own host); the recording is opened at the path `record_stop` returns.
-Every `# %%` starts a cell (Jupyter, VS Code and Spyder run them one by one).
+Needs a running daemon (`pas-daemon`, docs/guide.md), on this host or another: the recording
+is fetched over the protocol. Every `# %%` starts a cell (Jupyter, VS Code and Spyder run them one by one).
 """
 
 # %% Connect, switch the servo on, move and wait until on target
@@ -24,6 +23,7 @@ ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 ap.add_argument("--addr", default="127.0.0.1:7700", help="the daemon's HOST:PORT")
 ap.add_argument("--out", default="tour.png", help="the figure to write (.png or .svg)")
 ap.add_argument("--name", default="tour", help="the recording's name on the daemon")
+ap.add_argument("--mcap", default="tour.mcap", help="where to write the fetched recording")
 args = ap.parse_args()
 
 stage = Stage(args.addr)
@@ -40,11 +40,15 @@ stage.record_start(args.name)
 track = stage.track_circle(radius_um=5.0, frequency_hz=2.0, cycles=2, center_um=(9.0, 9.0))
 rec = stage.record_stop()
 print(f"circle: max error {max(track.max_error_um):.3f} µm, "
-      f"RMS {max(track.rms_error_um):.3f} µm; {rec.samples_written} samples in {rec.path}")
+      f"RMS {max(track.rms_error_um):.3f} µm; {rec.samples_written} samples")
+
+# %% Fetch the recording (in chunks, over the protocol) and delete it on the daemon
+local = stage.record_fetch(args.name, args.mcap)
+stage.record_delete(args.name)
 stage.close()
 
 # %% Read the recording into numpy arrays
-data = read_recording(rec.path)
+data = read_recording(local)
 t = data.t_s - data.t_s[0]
 print(f"{len(data)} samples over {t[-1]:.2f} s; "
       f"largest |error| {abs(data.error_um).max():.3f} µm")

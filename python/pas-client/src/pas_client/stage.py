@@ -13,6 +13,7 @@ control lease, and the daemon stops a move or trajectory that a request of this 
 was still waiting on.
 """
 
+import base64
 import collections
 import json
 import math
@@ -69,8 +70,12 @@ COMMANDS = {
     "identify": "identify",
     "subscribe": "subscribe",
     "unsubscribe": "unsubscribe",
+    "record_list": "record_list",
+    "record_fetch": "record_fetch",
+    "record_delete": "record_delete",
     "stream_start": "stream_start",
     "stream_stop": "stream_stop",
+    "reference": "reference",
 }
 
 
@@ -452,35 +457,64 @@ class Stage:
         return _build(RecordResult, self.request("record_stop"))
 
     def record_list(self):
-        """The recordings in the daemon's record directory (``{"recordings": [...]}``)."""
-        return self.request("record_list")
+        """The recordings in the daemon's record directory: dicts of ``name``,
+        ``size_bytes``, ``modified_unix_s`` and ``recording`` (the one being written)."""
+        return self.request("record_list")["recordings"]
 
-    def record_fetch(self, name, path=None, offset=None, max_bytes=None):
-        """With ``path``: fetches the whole recording ``name`` chunk by chunk into the
-        local file ``path`` and returns its size. Without: one chunk (the raw result)."""
-        if path is None:
-            return self.request("record_fetch", name=name, offset=offset, max_bytes=max_bytes)
-        import base64
-        offset = 0
-        with open(path, "wb") as f:
-            while True:
-                chunk = self.request("record_fetch", name=name, offset=offset)
-                data = base64.b64decode(chunk["data_b64"])
-                f.write(data)
-                offset += len(data)
-                if chunk["eof"]:
-                    return offset
+    def record_fetch(self, name, path=None, max_bytes=None):
+        """Fetches the recording ``name`` chunk by chunk (memory: one chunk) into ``path``
+        (default: ``name`` in the current directory; written to a temporary file and renamed
+        when complete). Returns the local path. Raises :class:`ProtocolError` if the file
+        changes size meanwhile (deleted and recorded again under the same name)."""
+        file_name = name if name.endswith(".mcap") else f"{name}.mcap"
+        path = os.fspath(path) if path is not None else file_name
+        tmp = f"{path}.part{os.getpid()}"
+        offset, size = 0, None
+        try:
+            with open(tmp, "wb") as out:
+                while True:
+                    chunk = self.request("record_fetch", name=name, offset=offset,
+                                         max_bytes=max_bytes)
+                    if size is None:
+                        size = chunk["size_bytes"]
+                    if chunk["size_bytes"] != size or chunk["offset"] != offset:
+                        raise ProtocolError(
+                            f"recording {name} changed while it was fetched "
+                            f"(size {size} -> {chunk['size_bytes']}); fetch it again")
+                    data = base64.b64decode(chunk["data_b64"], validate=True)
+                    out.write(data)
+                    offset += len(data)
+                    if chunk["eof"]:
+                        break
+                    if not data:
+                        raise ProtocolError(f"empty chunk at {offset} before the end of {name}")
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
 
     def record_delete(self, name):
-        """Deletes the recording ``name`` on the daemon."""
+        """Deletes the recording ``name`` on the daemon (not the one being written)."""
         return self.request("record_delete", name=name)
 
     def stream_start(self, decimation=None, fields=None):
-        """Starts the live sample stream: ``samples`` events follow."""
-        return self.request("stream_start", decimation=decimation, fields=fields)
+        """Live samples from now on, one tick in ``decimation``, of ``fields`` (default all;
+        e.g. ``["position_um", "duty"]``) besides ``t_s``: ``samples`` events, read with
+        :meth:`next_samples`. A reader too slow loses batches (counted in their
+        ``dropped``), never the control loop's time."""
+        return self.request("stream_start", decimation=decimation,
+                            fields=list(fields) if fields is not None else None)
+
+    def next_samples(self, timeout_s=1.0):
+        """The next ``samples`` batch (a dict: ``first_tick``, ``decimation``, ``dropped``,
+        ``t_s`` and one list per field), or ``None`` within ``timeout_s``."""
+        ev = self.next_event(timeout_s=timeout_s, name="samples")
+        return None if ev is None else ev.raw
 
     def stream_stop(self):
-        """Ends the live sample stream: ``{"delivered", "dropped"}``."""
+        """Ends the stream: ``{delivered, dropped}`` samples of it."""
         return self.request("stream_stop")
 
     def calibrate(self, wait=True, timeout_s=None):
@@ -490,6 +524,16 @@ class Stage:
         wait_s = 60.0 if timeout_s is None else float(timeout_s)
         return _build(CalibrateResult, self.request("calibrate", wait_s=wait_s,
                                                     timeout_s=timeout_s))
+
+    def reference(self, axes=None, timeout_s=None):
+        """Finds the zero of incremental encoders (an open-loop ramp to the actuator's stop,
+        a wait for creep, the position there read as ``stop_um``); waits for the end and
+        returns ``{axes, shift_um, position_um, referenced}``. Until an axis is referenced,
+        absolute moves, tracks, training and calibration are refused for it."""
+        wait_s = 120.0 if timeout_s is None else float(timeout_s)
+        return self.request("reference", wait_s=wait_s,
+                            axes=list(axes) if axes is not None else None,
+                            timeout_s=timeout_s)
 
     def identify(self, axes=None, apply=False, timeout_s=None):
         """Identifies the axes' dynamics where the stage holds (10–20 s per axis)."""
