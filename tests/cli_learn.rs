@@ -4,6 +4,9 @@
 //!   one stderr line each without it), the last period's max error well below the first's;
 //! - `--learned` on the same sine applies the correction held: it tracks about as well as
 //!   the last learned period;
+//! - saved with `pas-cli save FILE`, the correction is in the file's `learned` section; a
+//!   fresh daemon refuses `--learned` until `pas-cli load FILE`, then tracks with it about as
+//!   well once its hysteresis memory has settled into the repetition (after five periods);
 //! - `--learned` on another trajectory is refused (exit 1, one line naming the cause), and
 //!   `--learn` in mode `lffc` (no PI to learn from) likewise.
 
@@ -80,6 +83,53 @@ fn learn_then_apply_then_refuse_another_trajectory() {
             "applied: {m:.3} µm, learned {last:.3} µm"
         );
     }
+
+    // Saved with the weights, the correction serves another daemon of the same stage: a
+    // fresh one refuses `--learned` (none held) until the file is loaded.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("learned.json");
+    let file_s = file.to_str().unwrap();
+    let out = cli(addr, &["save", file_s], SHORT);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    assert_eq!(
+        doc["learned"]["trajectory"]["freq_hz"], 20.0,
+        "{}",
+        doc["learned"]
+    );
+    assert!(doc["learned"]["periods"].as_u64().unwrap() >= 20);
+    let d2 = Daemon::start(&[]);
+    let addr2_s = d2.addr.to_string();
+    let addr2 = Some(addr2_s.as_str());
+    assert_eq!(cli(addr2, &["servo", "on"], SHORT).code, 0);
+    let on_d2 = |extra: &[&str]| {
+        let args = sine(extra);
+        let mut all = vec!["--json"];
+        all.extend(args.iter().map(String::as_str));
+        cli(addr2, &all, LONG)
+    };
+    let out = on_d2(&["--learned", "--cycles", "3"]);
+    assert_eq!(out.code, 1, "{}", out.stderr);
+    assert!(
+        out.stdout.contains("no learned correction"),
+        "{}",
+        out.stdout
+    );
+    assert_eq!(cli(addr2, &["load", file_s], SHORT).code, 0);
+    // A fresh stage's hysteresis memory is not yet the one the trajectory's repetition
+    // leaves (measured: 4.5, 1.5, 1.0, 0.8 µm in the first periods, then 0.7–0.75 µm, where
+    // the stage it was learned on gives 0.6–0.7 µm): judge the periods after five.
+    let out = on_d2(&["--learned", "--cycles", "8"]);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    for p in &out.json()["periods"].as_array().unwrap()[5..] {
+        let m = worst(&p["max_error_um"]);
+        assert!(
+            m < 0.6 * first && m <= last + 0.3,
+            "loaded and applied: {m:.3} µm, learned {last:.3} µm"
+        );
+    }
+    drop(d2);
 
     // Another frequency: refused, and nothing ran.
     let mut other = sine(&["--learned"]);

@@ -98,7 +98,9 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
         Action::Save(Some(path)) => {
             // Refused like the daemon's own `save`: untrained weights are not worth a file.
             let doc = d.with(|c| {
-                if !c.status()?.trained {
+                let doc = c.weights_get()?;
+                // Worth a file: trained networks, or a learned correction (saved with them).
+                if doc["trained"] != serde_json::Value::Bool(true) && doc.get("learned").is_none() {
                     return Err(pas_protocol::client::ClientError::Refused {
                         cmd: CommandName::Save.as_str().into(),
                         code: ErrorCode::NotTrained,
@@ -106,7 +108,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                         during: None,
                     });
                 }
-                c.weights_get()
+                Ok(doc)
             })?;
             let mut text = serde_json::to_string_pretty(&doc).map_err(anyhow::Error::from)?;
             text.push('\n');

@@ -32,7 +32,7 @@ use crate::control::{ControlCmd, ControlMsg, Outgoing, COMMAND_RING, WEIGHTS_RIN
 use crate::recorder::RecorderMsg;
 use crate::ring::{Consumer, Producer};
 use crate::triple;
-use pas_core::compensator::Compensator;
+use pas_core::stage::Weights;
 use pas_core::stage::{Command, CommandError, StageEvent};
 use pas_protocol::event::CommandEvent;
 use pas_protocol::{CommandName, Event};
@@ -54,8 +54,8 @@ pub const BUSY_WAKE: Duration = Duration::from_micros(50);
 pub enum Accepted {
     /// Done.
     Done,
-    /// The compensator snapshot asked for by `SnapshotWeights`.
-    Weights(Box<Compensator>),
+    /// The weights snapshot asked for by `SnapshotWeights`.
+    Weights(Box<Weights>),
 }
 
 /// What a client task asks of the control thread.
@@ -65,7 +65,7 @@ pub enum BridgeCmd {
     Stage(Command),
     /// Use these weights (boxed only on this side; they cross to the control thread by
     /// value).
-    LoadWeights(Box<Compensator>),
+    LoadWeights(Box<Weights>),
     /// A copy of the weights in use.
     SnapshotWeights,
     /// Replace an axis's tuning (an applied identification).
@@ -146,9 +146,9 @@ struct Pending {
 /// The bridge's state; run it with [`Bridge::spawn`].
 pub struct Bridge {
     commands: Producer<ControlMsg>,
-    weights_in: Producer<Compensator>,
+    weights_in: Producer<Weights>,
     out: Consumer<Outgoing>,
-    weights_out: Consumer<Compensator>,
+    weights_out: Consumer<Weights>,
     rx: Receiver<BridgeReq>,
     events: broadcast::Sender<StageEventMsg>,
     recorder: Sender<RecorderMsg>,
@@ -173,9 +173,9 @@ impl Bridge {
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         commands: Producer<ControlMsg>,
-        weights_in: Producer<Compensator>,
+        weights_in: Producer<Weights>,
         out: Consumer<Outgoing>,
-        weights_out: Consumer<Compensator>,
+        weights_out: Consumer<Weights>,
         rx: Receiver<BridgeReq>,
         events: broadcast::Sender<StageEventMsg>,
         recorder: Sender<RecorderMsg>,
@@ -459,7 +459,7 @@ mod tests {
         let mut answers = Vec::new();
         for seed in 0..5u64 {
             let comp = pas_core::compensator::Compensator::new(&Default::default(), 100 + seed);
-            answers.push((seed, send(BridgeCmd::LoadWeights(Box::new(comp)))));
+            answers.push((seed, send(BridgeCmd::LoadWeights(Box::new(comp.into())))));
             answers.push((seed, send(BridgeCmd::SnapshotWeights)));
         }
         for (k, (seed, rx)) in answers.into_iter().enumerate() {
@@ -469,7 +469,7 @@ mod tests {
                     assert_eq!(k % 2, 1);
                     let expected =
                         pas_core::compensator::Compensator::new(&Default::default(), 100 + seed);
-                    assert_eq!(c.nets(), expected.nets(), "snapshot {seed}");
+                    assert_eq!(c.compensator.nets(), expected.nets(), "snapshot {seed}");
                 }
                 Err(e) => panic!("{k}: {e}"),
             }

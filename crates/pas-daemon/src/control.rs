@@ -36,7 +36,7 @@ use crate::ring::{self, Consumer, Producer};
 use crate::rt::{self, RtConfig};
 use crate::stream::{StreamSample, STREAM_RING};
 use crate::triple::{self, triple_buffer};
-use pas_core::compensator::Compensator;
+use pas_core::stage::Weights;
 use pas_core::stage::{Command, CommandError, FaultKind, Sample, Stage, StageEvent, StageStatus};
 use pas_plant::Plant;
 use pas_protocol::RtStatus;
@@ -167,12 +167,13 @@ impl Default for LoopShared {
 pub struct ControlEnds {
     /// Commands in.
     pub commands: Producer<ControlMsg>,
-    /// Compensators in, each taken by one `LoadWeights` command (push it first).
-    pub weights_in: Producer<Compensator>,
+    /// Weights (compensator and learned correction) in, each taken by one `LoadWeights`
+    /// command (push it first).
+    pub weights_in: Producer<Weights>,
     /// Replies and events out.
     pub out: Consumer<Outgoing>,
     /// Weights snapshots out, one per accepted `SnapshotWeights`.
-    pub weights_out: Consumer<Compensator>,
+    pub weights_out: Consumer<Weights>,
     /// Samples out (for the recorder).
     pub samples: Consumer<Sample>,
     /// Samples out with their tick (for the live stream).
@@ -207,9 +208,9 @@ pub struct ControlLoop {
     period_ns: u64,
     dt_s: f64,
     commands: Consumer<ControlMsg>,
-    weights_in: Consumer<Compensator>,
+    weights_in: Consumer<Weights>,
     out: Producer<Outgoing>,
-    weights_out: Producer<Compensator>,
+    weights_out: Producer<Weights>,
     samples: Producer<Sample>,
     stream: Producer<StreamSample>,
     snapshot: triple::Writer<Snapshot>,
@@ -296,17 +297,16 @@ impl ControlLoop {
         match cmd {
             ControlCmd::Stage(cmd) => self.stage.apply(cmd),
             ControlCmd::LoadWeights => match self.weights_in.pop() {
-                Some(comp) => self.stage.load_weights(comp),
+                Some(w) => self.stage.load_all_weights(w),
                 None => Err(CommandError::BadRequest(
                     "load_weights without a compensator in the weights ring",
                 )),
             },
-            ControlCmd::SnapshotWeights => self
-                .weights_out
-                .push(self.stage.compensator().clone())
-                .map_err(|_| {
+            ControlCmd::SnapshotWeights => {
+                self.weights_out.push(self.stage.weights()).map_err(|_| {
                     CommandError::Busy("the weights ring is full; collect the snapshots first")
-                }),
+                })
+            }
             ControlCmd::ApplyTuning { axis, tuning } => self.stage.apply_tuning(axis, tuning),
         }
     }

@@ -32,12 +32,10 @@ pub const SHUTDOWN_DRAIN: Duration = Duration::from_secs(3);
 #[error("{0:#}")]
 pub struct ConfigError(pub anyhow::Error);
 
-/// Loads and validates a weights file for `stage`; refuses a file that does not validate or
-/// was made for another workspace.
-pub fn load_weights_file(
-    path: &Path,
-    stage: &Stage,
-) -> anyhow::Result<pas_core::compensator::Compensator> {
+/// Loads and validates a weights file for `stage` (the compensator and the learned
+/// correction it holds); refuses a file that does not validate or was made for another
+/// workspace.
+pub fn load_weights_file(path: &Path, stage: &Stage) -> anyhow::Result<pas_core::stage::Weights> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("cannot read weights file {}", path.display()))?;
     let doc = WeightsFile::parse(&text)
@@ -51,7 +49,7 @@ pub fn load_weights_file(
             ws
         );
     }
-    doc.into_compensator()
+    doc.into_weights()
         .map_err(|e| anyhow!("invalid weights file {}: {e}", path.display()))
 }
 
@@ -108,9 +106,9 @@ pub fn run_until(
     stage.require_reference(plant.needs_reference());
     let on_target_window_um = stage.settle_rule().map(|r| r.window_um);
     if let Some(path) = &cfg.weights {
-        let comp = load_weights_file(path, &stage).map_err(ConfigError)?;
+        let weights = load_weights_file(path, &stage).map_err(ConfigError)?;
         stage
-            .load_weights(comp)
+            .load_all_weights(weights)
             .map_err(|e| ConfigError(anyhow!("cannot load weights {}: {e}", path.display())))?;
         eprintln!("pas-daemon: loaded weights from {}", path.display());
     }

@@ -655,12 +655,14 @@ pub(crate) async fn run_command(
             let mut fresh_layout = false;
             if let Some(variant) = p.variant.map(NnVariant::from_wire) {
                 let current = snapshot_weights(state).await?;
-                if current.config().variant != variant {
+                if current.compensator.config().variant != variant {
                     // Another layout cannot inherit the weights in use: it starts untrained.
-                    let mut nn = *current.config();
+                    let mut nn = *current.compensator.config();
                     nn.variant = variant;
                     let fresh = Compensator::new(&nn, state.nn_seed);
-                    state.stage(BridgeCmd::LoadWeights(Box::new(fresh))).await?;
+                    state
+                        .stage(BridgeCmd::LoadWeights(Box::new(fresh.into())))
+                        .await?;
                     fresh_layout = true;
                 }
             }
@@ -684,8 +686,8 @@ pub(crate) async fn run_command(
             ok(typed(&TrainStopped { stopped: true }))
         }
         Command::WeightsGet => {
-            let comp = snapshot_weights(state).await?;
-            let doc = WeightsFile::from_compensator(&comp, &state.workspace);
+            let weights = snapshot_weights(state).await?;
+            let doc = WeightsFile::from_weights(&weights, &state.workspace);
             serde_json::to_value(&doc)
                 .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))
         }
@@ -700,24 +702,24 @@ pub(crate) async fn run_command(
                     state.workspace
                 )));
             }
-            let comp = doc
-                .into_compensator()
+            let weights = doc
+                .into_weights()
                 .map_err(|e| bad(format!("invalid weights document: {e}")))?;
-            let trained = comp.is_trained();
+            let trained = weights.compensator.is_trained();
             state
-                .stage_as(BridgeCmd::LoadWeights(Box::new(comp)), record)
+                .stage_as(BridgeCmd::LoadWeights(Box::new(weights)), record)
                 .await?;
             ok(typed(&WeightsPutResult { trained }))
         }
         Command::Save => {
-            let comp = snapshot_weights(state).await?;
-            if !comp.is_trained() {
+            let weights = snapshot_weights(state).await?;
+            if !weights.compensator.is_trained() && weights.learned.is_none() {
                 return Err(ErrorBody::new(
                     ErrorCode::NotTrained,
                     pas_protocol::error::NOTHING_TO_SAVE,
                 ));
             }
-            let doc = WeightsFile::from_compensator(&comp, &state.workspace);
+            let doc = WeightsFile::from_weights(&weights, &state.workspace);
             let text = doc.to_json_string();
             let dir = state.state_dir.clone();
             let path = tokio::task::spawn_blocking(move || {
@@ -886,9 +888,7 @@ pub(crate) async fn run_command(
     }
 }
 
-async fn snapshot_weights(
-    state: &ServerState,
-) -> Result<Box<pas_core::compensator::Compensator>, ErrorBody> {
+async fn snapshot_weights(state: &ServerState) -> Result<Box<pas_core::stage::Weights>, ErrorBody> {
     match state.stage(BridgeCmd::SnapshotWeights).await?.accepted {
         Accepted::Weights(c) => Ok(c),
         Accepted::Done => Err(ErrorBody::new(

@@ -98,7 +98,7 @@ fn control_loop_body_does_not_allocate() {
     // the weights-out ring) and a load that is refused (busy tracking; the compensator it
     // took from the weights-in ring is dropped, which frees nothing).
     ends.weights_in
-        .push(lp.stage().compensator().clone())
+        .push(lp.stage().weights())
         .expect("weights ring has room");
     send(5, ControlCmd::SnapshotWeights);
     send(6, ControlCmd::LoadWeights);
@@ -266,8 +266,27 @@ fn repeated_weight_loads_and_snapshots_do_not_allocate() {
     lp.run_ticks(100);
     drain(&mut ends);
     for round in 0..3u64 {
+        // A compensator and a learned correction, as a weights file with one carries them.
         let comp = pas_core::compensator::Compensator::new(&Default::default(), 40 + round);
-        ends.weights_in.push(comp).expect("weights ring has room");
+        let bins = vec![0.001 * round as f64; 300];
+        let learned = pas_core::stage::LearnedCorrection {
+            trajectory: pas_core::stage::Trajectory::Circle {
+                radius_um: 5.0,
+                freq_hz: 2.0,
+                center_um: [9.25, 9.25],
+                cycles: 1.0,
+            },
+            mode: pas_core::Mode::PiLffc,
+            periods: round,
+            correction: pas_core::ilc::Correction::from_values([&bins, &bins]).unwrap(),
+        };
+        let weights = pas_core::stage::Weights {
+            compensator: comp,
+            learned: Some(learned),
+        };
+        ends.weights_in
+            .push(weights.clone())
+            .expect("weights ring has room");
         for (k, cmd) in [ControlCmd::LoadWeights, ControlCmd::SnapshotWeights]
             .into_iter()
             .enumerate()
@@ -284,11 +303,6 @@ fn repeated_weight_loads_and_snapshots_do_not_allocate() {
         let (_, refused) = drain(&mut ends);
         assert_eq!(refused, 0);
         let snapshot = ends.weights_out.pop().expect("the snapshot came out");
-        let expected = pas_core::compensator::Compensator::new(&Default::default(), 40 + round);
-        assert_eq!(
-            snapshot.nets(),
-            expected.nets(),
-            "the snapshot is the loaded one"
-        );
+        assert_eq!(snapshot, weights, "the snapshot is the loaded one");
     }
 }

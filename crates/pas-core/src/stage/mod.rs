@@ -86,6 +86,28 @@ pub use activity::{
     TrackActivity, TrainActivity,
 };
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
+
+/// What a weights file holds, as the stage uses it: the compensator (the NN) and the learned
+/// correction of a repeated trajectory, which was learned on top of that compensator's
+/// feedforward and is loaded and saved with it ([`crate::weights`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Weights {
+    /// The NN compensator.
+    pub compensator: Compensator,
+    /// The learned correction, if one is held.
+    pub learned: Option<LearnedCorrection>,
+}
+
+impl From<Compensator> for Weights {
+    /// A compensator with no learned correction.
+    fn from(compensator: Compensator) -> Weights {
+        Weights {
+            compensator,
+            learned: None,
+        }
+    }
+}
+
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
 pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick};
 pub use settle::{SettleClock, SettleConfig, SettleRule, Settled};
@@ -291,6 +313,24 @@ impl Stage {
         self.admit(CommandKind::LoadWeights)?;
         self.comp = comp;
         Ok(())
+    }
+
+    /// Uses `weights` (the compensator and the learned correction, which a weights file
+    /// carries together) from now on; admitted as [`Stage::load_weights`]. By value: nothing
+    /// is allocated or freed.
+    pub fn load_all_weights(&mut self, weights: Weights) -> Result<(), CommandError> {
+        self.admit(CommandKind::LoadWeights)?;
+        self.comp = weights.compensator;
+        self.learned = weights.learned;
+        Ok(())
+    }
+
+    /// A copy of what a weights file holds: the compensator and the learned correction.
+    pub fn weights(&self) -> Weights {
+        Weights {
+            compensator: self.comp.clone(),
+            learned: self.learned,
+        }
     }
 
     /// The learned correction held (see [`Command::LearnTrack`]).

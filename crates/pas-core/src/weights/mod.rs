@@ -4,7 +4,8 @@
 //! A file names its format ([`FORMAT`]) and version ([`VERSION`]), the variant, the axes each
 //! network serves, the shape (inputs, hidden size, bias), the output gain of eq (10), the
 //! normalization ranges (the workspace the inputs were normalized over), the learning rate and
-//! the statistics of the training, the weights themselves and a checksum.
+//! the statistics of the training, the weights themselves, optionally a learned correction of
+//! a repeated trajectory ([`learned`]) and a checksum.
 //!
 //! # Checksum
 //! The checksum is FNV-1a 64 over a canonical binary encoding of the document. Since version 2
@@ -18,7 +19,9 @@
 //! Version 1 files (written before version 2) still load: their checksum is verified as
 //! version 1 computed it, over everything that changes what the networks compute (variant,
 //! shape, bias, turning-value source, reversal blend, output gain, normalization, weights) —
-//! `learning_rate`, `trained` and `training` were outside it. This build writes version 2.
+//! `learning_rate`, `trained` and `training` were outside it. Version 2 files load as they
+//! are. This build writes version 3: version 2's fields, then an optional `learned` section (a
+//! learned correction of a repeated trajectory, see [`learned`]) that the checksum covers too.
 //!
 //! # Physical bounds
 //! A file that verifies can still be absurd (±1e308 weights with a correct checksum would
@@ -64,13 +67,15 @@ use crate::compensator::{
     Compensator, NnConfig, NnConfigError, NnVariant, TrainStats, TurningSource, MAX_OUTPUT_DUTY,
 };
 use crate::nn::{Net, NetShape, MAX_HIDDEN, OUTPUT_GAIN};
+use crate::stage::LearnedCorrection;
 use crate::types::{Workspace, AXES};
 use serde::{Deserialize, Serialize};
 
 /// The `format` field of every weights file.
 pub const FORMAT: &str = "pas-nn-weights";
-/// The version this build writes (its checksum covers every field).
-pub const VERSION: u32 = 2;
+/// The version this build writes (its checksum covers every field; version 3 adds the
+/// optional `learned` section, [`learned`]).
+pub const VERSION: u32 = 3;
 /// The oldest version this build reads (version 1: the checksum left out `learning_rate`,
 /// `trained` and `training`).
 pub const OLDEST_VERSION: u32 = 1;
@@ -165,6 +170,10 @@ pub struct WeightsFile {
     pub training: TrainStats,
     /// The networks (2 for `two`: X then Y; 1 for `one`).
     pub nets: Vec<NetWeights>,
+    /// A learned correction of a repeated trajectory (version 3 and later; absent when none
+    /// is held), see [`learned`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learned: Option<LearnedDoc>,
     /// `fnv1a64:` and 16 hex digits, see the module docs.
     pub checksum: String,
 }
@@ -271,10 +280,26 @@ impl WeightsFile {
             trained: comp.is_trained(),
             training: *comp.stats(),
             nets,
+            learned: None,
             checksum: String::new(),
         };
         file.checksum = file.compute_checksum();
         file
+    }
+
+    /// The file with `learned` as its learned correction (`None`: none), checksum updated.
+    pub fn with_learned(mut self, learned: Option<&LearnedCorrection>) -> WeightsFile {
+        self.learned = learned.map(LearnedDoc::from_learned);
+        self.checksum = self.compute_checksum();
+        self
+    }
+
+    /// The learned correction the file holds, if any (validates the section).
+    pub fn learned(&self) -> Result<Option<LearnedCorrection>, WeightsError> {
+        self.learned
+            .as_ref()
+            .map(LearnedDoc::to_learned)
+            .transpose()
     }
 
     /// Pretty-printed JSON text of the file.
@@ -438,6 +463,15 @@ impl WeightsFile {
                 }
             }
         }
+        if let Some(l) = &self.learned {
+            if self.version < 3 {
+                return Err(WeightsError::Shape(format!(
+                    "a version {} file cannot hold a learned correction (version 3 and later)",
+                    self.version
+                )));
+            }
+            l.validate()?;
+        }
         let computed = self.compute_checksum();
         if computed != self.checksum {
             return Err(WeightsError::Checksum {
@@ -487,15 +521,20 @@ impl WeightsFile {
     /// The checksum of the content as its version computes it (see the module docs for what
     /// it covers).
     pub fn compute_checksum(&self) -> String {
-        if self.version == 1 {
-            self.checksum_v1()
-        } else {
-            self.checksum_v2()
+        match self.version {
+            1 => self.checksum_v1(),
+            2 => format!("fnv1a64:{:016x}", self.hash_v2().0),
+            _ => {
+                let mut h = self.hash_v2();
+                LearnedDoc::hash_into(self.learned.as_ref(), &mut h);
+                format!("fnv1a64:{:016x}", h.0)
+            }
         }
     }
 
-    /// Version 2 and later: every field, in file order.
-    fn checksum_v2(&self) -> String {
+    /// Version 2 and later: every field of version 2, in file order (version 3 goes on with
+    /// the `learned` section).
+    fn hash_v2(&self) -> Fnv1a64 {
         let mut h = Fnv1a64::new();
         h.str(&self.format);
         h.u64(u64::from(self.version));
@@ -536,7 +575,7 @@ impl WeightsFile {
                 }
             }
         }
-        format!("fnv1a64:{:016x}", h.0)
+        h
     }
 
     /// Version 1: what changes what the networks compute (kept to verify version 1 files).
@@ -569,6 +608,21 @@ impl WeightsFile {
         format!("fnv1a64:{:016x}", h.0)
     }
 
+    /// The file describing `weights` (the compensator and the learned correction).
+    pub fn from_weights(weights: &crate::stage::Weights, workspace: &Workspace) -> WeightsFile {
+        WeightsFile::from_compensator(&weights.compensator, workspace)
+            .with_learned(weights.learned.as_ref())
+    }
+
+    /// The compensator and the learned correction the file describes (validates first).
+    pub fn into_weights(self) -> Result<crate::stage::Weights, WeightsError> {
+        let learned = self.learned()?;
+        Ok(crate::stage::Weights {
+            compensator: self.into_compensator()?,
+            learned,
+        })
+    }
+
     /// The compensator the file describes (validates first).
     pub fn into_compensator(self) -> Result<Compensator, WeightsError> {
         self.validate()?;
@@ -585,6 +639,9 @@ impl WeightsFile {
             .ok_or_else(|| WeightsError::Shape("networks do not match the variant".into()))
     }
 }
+
+pub mod learned;
+pub use learned::LearnedDoc;
 
 #[cfg(test)]
 mod tests;

@@ -224,7 +224,9 @@ fn resigned(v: &serde_json::Value, edit: impl FnOnce(&mut WeightsFile)) -> serde
 fn this_build_writes_the_current_version() {
     let v: serde_json::Value = serde_json::from_str(&text()).unwrap();
     assert_eq!(v["version"], serde_json::json!(VERSION));
-    assert_eq!(VERSION, 2);
+    assert_eq!(VERSION, 3);
+    // No learned correction: no `learned` key at all.
+    assert!(v.get("learned").is_none());
 }
 
 /// `learning_rate`, `trained` and the training statistics are inside the checksum.
@@ -278,7 +280,7 @@ fn version_1_files_still_load_and_verify() {
         assert!(comp.is_trained());
         assert_eq!(comp.stats().elapsed_s, 12.5);
         assert_eq!(comp.stats().updates, [20, 20]);
-        // Written again, it is a version 2 file describing the same compensator.
+        // Written again, it is a file of this build's version describing the same compensator.
         let again = WeightsFile::from_compensator(&comp, file.workspace());
         assert_eq!(again.version, VERSION);
         assert_eq!(again.nets, file.nets);
@@ -352,4 +354,143 @@ fn weights_beyond_the_physical_bounds_are_refused() {
         let ok = resigned(base, |f| f.nets[0].hidden[0][0] = -MAX_HIDDEN_WEIGHT);
         assert!(WeightsFile::from_value(ok).is_ok());
     }
+}
+
+/// A file written by the version 2 build (a short training on the default daemon, saved
+/// with `pas-cli save`) still loads and verifies, and relabelled as version 3 it does not.
+#[test]
+fn version_2_files_still_load_and_verify() {
+    let text = include_str!("../../tests/data/weights-v2-two.json");
+    let file = WeightsFile::parse(text).unwrap();
+    assert_eq!(file.version, 2);
+    assert_eq!(file.learned().unwrap(), None);
+    let comp = file.clone().into_compensator().unwrap();
+    assert!(comp.is_trained());
+    assert_eq!(comp.stats().updates, [606, 606]);
+    let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+    v["version"] = serde_json::json!(3);
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Checksum { .. }
+    ));
+}
+
+/// An edit of a weights document as JSON.
+type Edit = fn(&mut serde_json::Value);
+
+fn learned_circle() -> LearnedCorrection {
+    let x: Vec<f64> = (0..200).map(|i| 0.01 * (i as f64 * 0.1).sin()).collect();
+    let y: Vec<f64> = (0..200).map(|i| -0.02 * (i as f64 * 0.07).cos()).collect();
+    LearnedCorrection {
+        trajectory: crate::setpoint::Trajectory::Circle {
+            radius_um: 7.5,
+            freq_hz: 2.0,
+            center_um: [9.25, 9.25],
+            cycles: 1.0,
+        },
+        mode: crate::types::Mode::PiNn,
+        periods: 20,
+        correction: crate::ilc::Correction::from_values([&x, &y]).unwrap(),
+    }
+}
+
+fn learned_value() -> serde_json::Value {
+    let l = learned_circle();
+    let f = WeightsFile::from_compensator(&trained(NnVariant::Two, true), &Workspace::default())
+        .with_learned(Some(&l));
+    serde_json::from_str(&f.to_json_string()).unwrap()
+}
+
+/// A learned correction goes into the file and comes back bit for bit.
+#[test]
+fn a_learned_correction_round_trips() {
+    let l = learned_circle();
+    let v = learned_value();
+    assert_eq!(v["learned"]["mode"], "pi-nn");
+    assert_eq!(v["learned"]["x"].as_array().unwrap().len(), 200);
+    let file = WeightsFile::from_value(v).unwrap();
+    assert_eq!(file.learned().unwrap(), Some(l));
+    // Dropping it again leaves a file without one.
+    let none = file.with_learned(None);
+    assert!(WeightsFile::parse(&none.to_json_string())
+        .unwrap()
+        .learned()
+        .unwrap()
+        .is_none());
+}
+
+/// The checksum covers the learned section: one changed value, the mode, the trajectory or
+/// the periods is a mismatch.
+#[test]
+fn the_checksum_covers_the_learned_correction() {
+    let edits: [(&str, Edit); 5] = [
+        ("a value", |v| {
+            v["learned"]["y"][17] = serde_json::json!(0.001)
+        }),
+        ("the mode", |v| {
+            v["learned"]["mode"] = serde_json::json!("pi-lffc")
+        }),
+        ("the radius", |v| {
+            v["learned"]["trajectory"]["radius_um"] = serde_json::json!(7.0)
+        }),
+        ("the periods", |v| {
+            v["learned"]["periods"] = serde_json::json!(21)
+        }),
+        ("its removal", |v| {
+            v.as_object_mut().unwrap().remove("learned");
+        }),
+    ];
+    for (what, edit) in edits {
+        let mut v = learned_value();
+        edit(&mut v);
+        match WeightsFile::from_value(v).unwrap_err() {
+            WeightsError::Checksum { .. } => {}
+            e => panic!("{what}: expected a checksum mismatch, got {e}"),
+        }
+    }
+}
+
+/// Learned sections that no learning could have written are refused, whatever the checksum.
+#[test]
+fn impossible_learned_corrections_are_refused() {
+    let edits: [(&str, Edit); 5] = [
+        ("bins differ", |v| {
+            v["learned"]["y"].as_array_mut().unwrap().pop();
+        }),
+        ("no bins", |v| {
+            v["learned"]["x"] = serde_json::json!([]);
+            v["learned"]["y"] = serde_json::json!([]);
+        }),
+        ("beyond the duty range", |v| {
+            v["learned"]["x"][3] = serde_json::json!(1.5)
+        }),
+        ("cycles not 1", |v| {
+            v["learned"]["trajectory"]["cycles"] = serde_json::json!(5.0)
+        }),
+        ("in a version 2 file", |v| {
+            v["version"] = serde_json::json!(2)
+        }),
+    ];
+    for (what, edit) in edits {
+        let mut v = learned_value();
+        edit(&mut v);
+        let mut f: WeightsFile = serde_json::from_value(v).unwrap();
+        f.checksum = f.compute_checksum();
+        let e = WeightsFile::from_value(serde_json::to_value(&f).unwrap()).unwrap_err();
+        assert!(
+            matches!(e, WeightsError::Shape(_) | WeightsError::OutOfBounds(_)),
+            "{what}: {e}"
+        );
+    }
+    // More bins than a table holds.
+    let mut v = learned_value();
+    let many = vec![serde_json::json!(0.0); crate::ilc::MAX_BINS + 1];
+    v["learned"]["x"] = serde_json::Value::Array(many.clone());
+    v["learned"]["y"] = serde_json::Value::Array(many);
+    let mut f: WeightsFile = serde_json::from_value(v).unwrap();
+    f.checksum = f.compute_checksum();
+    assert!(matches!(
+        WeightsFile::from_value(serde_json::to_value(&f).unwrap()).unwrap_err(),
+        WeightsError::Shape(_)
+    ));
 }
