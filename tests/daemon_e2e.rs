@@ -139,6 +139,22 @@ fn refusals_change_nothing() {
     c.err("mode", json!({"mode": "fast"}), "bad_request");
     c.err("record_start", json!({"name": "../etc/x"}), "bad_request");
     c.err("fly", json!({}), "unknown_command");
+    // Tracks beyond the encoder's speed or the workspace: refused with the numbers.
+    let msg = c.err(
+        "track",
+        json!({"shape": "circle", "radius_um": 7.5, "frequency_hz": 100.0}),
+        "out_of_range",
+    );
+    assert!(
+        msg.contains("peaks at 4712 µm/s") && msg.contains("at most 64.7 Hz"),
+        "{msg}"
+    );
+    let msg = c.err(
+        "track",
+        json!({"shape": "sine", "amplitude_um": 9.5, "frequency_hz": 1.0}),
+        "out_of_range",
+    );
+    assert!(msg.contains("outside the workspace"), "{msg}");
     // A number too large for f64 is a parse error of the whole line: id null.
     c.send_raw(b"{\"id\":5,\"cmd\":\"move\",\"x_um\":1e999}\n");
     let r = c.read_response();

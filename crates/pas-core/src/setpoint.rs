@@ -540,7 +540,7 @@ impl Trajectory {
     }
 
     /// Bounding box per axis (min, max), µm.
-    fn bounds(&self) -> Axes<(f64, f64)> {
+    pub fn bounds(&self) -> Axes<(f64, f64)> {
         match *self {
             Trajectory::Circle {
                 radius_um,
@@ -564,6 +564,51 @@ impl Trajectory {
                     center_um[1] + amplitude_um[1].abs(),
                 ),
             ],
+        }
+    }
+
+    /// Why [`Trajectory::validate`] refused this trajectory, with its numbers and what would
+    /// pass (for people: the daemon's error message; allocates, never call it in a tick).
+    pub fn explain(
+        &self,
+        e: &TrajectoryError,
+        workspace: &Workspace,
+        encoder_max_speed_um_per_s: f64,
+    ) -> String {
+        const AXIS: [&str; AXES] = ["x", "y"];
+        let what = match *self {
+            Trajectory::Circle {
+                radius_um, freq_hz, ..
+            } => format!("a circle of radius {radius_um} µm at {freq_hz} Hz"),
+            Trajectory::Sine {
+                amplitude_um,
+                freq_hz,
+                ..
+            } => format!(
+                "a sine of amplitude {} µm at {freq_hz} Hz",
+                amplitude_um[0].abs().max(amplitude_um[1].abs())
+            ),
+        };
+        match *e {
+            TrajectoryError::TooFast(peak) => {
+                let limit = 0.5 * encoder_max_speed_um_per_s;
+                let f_max = self.freq_hz() * limit / peak;
+                format!(
+                    "{what} peaks at {peak:.0} µm/s; trajectories are limited to {limit:.0} µm/s \
+                     (half the encoder's maximum speed, {encoder_max_speed_um_per_s:.0} µm/s): \
+                     at most {f_max:.1} Hz at this size"
+                )
+            }
+            TrajectoryError::OutOfRange { axis } => {
+                let (lo, hi) = self.bounds()[axis];
+                format!(
+                    "{what} spans {} [{lo:.3}, {hi:.3}] µm, outside the workspace [{}, {}] µm",
+                    AXIS[axis], workspace.min_um[axis], workspace.max_um[axis]
+                )
+            }
+            TrajectoryError::Bad(field) => {
+                format!("trajectory parameter `{field}` must be finite and in range")
+            }
         }
     }
 
@@ -797,6 +842,48 @@ impl ErrorStats {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn refused_trajectories_are_explained_with_their_numbers() {
+        let ws = Workspace::default();
+        let centre = [
+            0.5 * (ws.min_um[0] + ws.max_um[0]),
+            0.5 * (ws.min_um[1] + ws.max_um[1]),
+        ];
+        let fast = Trajectory::Circle {
+            radius_um: 7.5,
+            freq_hz: 100.0,
+            center_um: centre,
+            cycles: 1.0,
+        };
+        let e = fast.validate(&ws, 6100.0).unwrap_err();
+        assert_eq!(
+            fast.explain(&e, &ws, 6100.0),
+            "a circle of radius 7.5 µm at 100 Hz peaks at 4712 µm/s; trajectories are limited \
+             to 3050 µm/s (half the encoder's maximum speed, 6100 µm/s): at most 64.7 Hz at \
+             this size"
+        );
+        let wide = Trajectory::Sine {
+            amplitude_um: [0.0, 9.0],
+            freq_hz: 2.0,
+            center_um: centre,
+            phase_rad: [0.0; AXES],
+            cycles: 1.0,
+        };
+        let e = wide.validate(&ws, 6100.0).unwrap_err();
+        let m = wide.explain(&e, &ws, 6100.0);
+        assert!(
+            m.starts_with("a sine of amplitude 9 µm at 2 Hz spans y ["),
+            "{m}"
+        );
+        assert!(
+            m.ends_with(&format!(
+                "outside the workspace [{}, {}] µm",
+                ws.min_um[1], ws.max_um[1]
+            )),
+            "{m}"
+        );
+    }
 
     fn check_profile(start: f64, target: f64, cfg: &MoveLimits) {
         let p = Profile::plan(start, target, cfg);

@@ -105,6 +105,7 @@ pub fn run_until(
     let mut stage = Stage::new(&stage_config(&cfg, &facts), facts, cfg.seed);
     stage.require_reference(plant.needs_reference());
     let on_target_window_um = stage.settle_rule().map(|r| r.window_um);
+    let encoder_max_speed_um_per_s = stage.config().encoder_max_speed_um_per_s;
     if let Some(path) = &cfg.weights {
         let weights = load_weights_file(path, &stage).map_err(ConfigError)?;
         stage
@@ -213,6 +214,7 @@ pub fn run_until(
         loop_shared: loop_shared.clone(),
         on_target_window_um,
         resolution_um: facts.resolution_um,
+        encoder_max_speed_um_per_s,
         loop_window: loop_window.clone(),
         rt: rt_status,
         events: events_tx,

@@ -22,6 +22,7 @@ use crate::waits::{Armed, Interrupt};
 use crate::wire::{command_error, FromWire, ToWire};
 use pas_core::compensator::{Compensator, NnVariant};
 use pas_core::identify::Capture;
+use pas_core::setpoint::TrajectoryError;
 use pas_core::stage::{ActivityKind, Command as StageCmd, StageEvent, Trajectory};
 use pas_core::weights::WeightsFile;
 use pas_core::{Mode, Workspace};
@@ -64,6 +65,8 @@ pub struct ServerState {
     /// The position sensor's resolution (one encoder count), µm: the smallest tolerance a
     /// waiting `move` can be held to.
     pub resolution_um: f64,
+    /// The encoder's maximum speed, µm/s: trajectories may peak at half of it.
+    pub encoder_max_speed_um_per_s: f64,
     /// The loop's timing since start and over the recent window, as `status` reports it.
     pub loop_window: Arc<crate::loop_window::LoopWindow>,
     /// Real-time settings obtained.
@@ -608,6 +611,16 @@ pub(crate) async fn run_command(
                     }
                 }
             };
+            // Refused here with the numbers (the stage would refuse it too, in fewer words).
+            let enc_max = state.encoder_max_speed_um_per_s;
+            if let Err(e) = traj.validate(&state.workspace, enc_max) {
+                let code = match e {
+                    TrajectoryError::Bad(_) => ErrorCode::BadRequest,
+                    _ => ErrorCode::OutOfRange,
+                };
+                let why = traj.explain(&e, &state.workspace, enc_max);
+                return Err(ErrorBody::new(code, format!("{why}; nothing moved")));
+            }
             // Follow before queueing so the end cannot be missed.
             let mut follow = state.follow();
             let mut armed = waits.arm(&state.stops);
