@@ -179,8 +179,8 @@ pub enum Action {
         out: PathBuf,
         /// Width, px.
         width: u32,
-        /// Height, px.
-        height: u32,
+        /// Height, px (`None`: by the number of rows).
+        height: Option<u32>,
     },
     /// `experiment`.
     Experiment {
@@ -417,7 +417,8 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
                     out.display()
                 )));
             }
-            if !(200..=8000).contains(&width) || !(200..=8000).contains(&height) {
+            if !(200..=8000).contains(&width) || height.is_some_and(|h| !(200..=8000).contains(&h))
+            {
                 return Err(CliError::Usage(
                     "--width and --height must be within 200..8000 px".into(),
                 ));

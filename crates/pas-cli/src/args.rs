@@ -186,9 +186,12 @@ pub enum RawCommand {
         count: Option<u64>,
     },
 
-    /// Plot a recording (MCAP, channel /pas/sample): per axis reference and position vs time
-    /// (µm, s), tracking error vs time (µm), and duty vs position (the hysteresis loops of the
-    /// paper's Fig. 4). No daemon needed.
+    /// Plot a recording (MCAP, channels /pas/sample and /pas/event): per axis reference and
+    /// position vs time (µm, s), tracking error vs time (µm) with its max and RMS over the
+    /// whole recording, and duty vs position (the hysteresis loops of the paper's Fig. 4);
+    /// when both axes move, the reference and measured XY paths; mode changes, activity
+    /// starts and ends and faults as labelled markers. Prints the panels and markers drawn
+    /// (with --json: an object). No daemon needed.
     Plot {
         /// The MCAP recording.
         file: PathBuf,
@@ -198,9 +201,10 @@ pub enum RawCommand {
         /// Image width in pixels.
         #[arg(long, default_value_t = 1000)]
         width: u32,
-        /// Image height in pixels.
-        #[arg(long, default_value_t = 900)]
-        height: u32,
+        /// Image height in pixels [default: 300 per row of panels: 900, or 1200 with the
+        /// XY panel].
+        #[arg(long)]
+        height: Option<u32>,
     },
 
     /// Run the paper's experiments in process on the simulated stage at 10 kHz in simulated

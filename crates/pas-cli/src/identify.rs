@@ -280,12 +280,14 @@ pub fn bode(r: &IdentifyResult) -> Figure {
             x_label: "log10(frequency / Hz)".into(),
             y_label: "dB (µm per duty)".into(),
             series: m,
+            ..Panel::default()
         });
         phase.push(Panel {
             title: format!("axis {name}: phase"),
             x_label: "log10(frequency / Hz)".into(),
             y_label: "degrees".into(),
             series: ph,
+            ..Panel::default()
         });
     }
     let cols = r.axes.len().max(1);

@@ -124,14 +124,11 @@ fn execute(global: &action::Global, action: action::Action) -> Result<(), CliErr
             width,
             height,
         } => {
-            let n = plot::plot_file(&file, &out, (width, height))?;
+            let drawn = plot::plot_file(&file, &out, (width, height))?;
             if global.json {
-                println!(
-                    "{}",
-                    serde_json::json!({"path": out.display().to_string(), "samples": n})
-                );
+                println!("{}", drawn.json(&out));
             } else {
-                println!("wrote {} ({n} samples)", out.display());
+                println!("{}", drawn.line(&out));
             }
             Ok(())
         }

@@ -208,6 +208,22 @@ mod tests {
                 lffc.rms_error_um
             );
         }
+        // The circle's measured window (the XY figure's revolutions) is the one the stage
+        // measured: the errors of the kept trace within it have the stage's RMS.
+        for c in &r.circle {
+            let (from, to) = c.measured_s;
+            assert!(
+                ((to - from) - CIRCLE_CYCLES / CIRCLE_FREQ_HZ).abs() < 1e-9,
+                "{from} {to}"
+            );
+            let inside: Vec<_> = c.error.iter().filter(|e| e.0 >= from && e.0 < to).collect();
+            for axis in 0..2 {
+                let ms = inside.iter().map(|e| [e.1, e.2][axis].powi(2)).sum::<f64>()
+                    / inside.len() as f64;
+                let ratio = ms.sqrt() / c.rms_error_um[axis];
+                assert!((ratio - 1.0).abs() < 0.05, "{}: {ratio}", c.mode);
+            }
+        }
         // The step responses: every mode with shaping off and on, every step in the table.
         assert_eq!(r.steps.len(), 2 * 2 * 3, "{:?}", r.steps.len());
         for run in &r.steps {
@@ -254,6 +270,7 @@ mod tests {
             "fig12_circle_y.png",
             steps::FIGURE_FILE,
             steps::ERROR_FIGURE_FILE,
+            report::CIRCLE_XY_FILE,
         ] {
             assert!(md.contains(f), "{f} not linked");
             assert!(dir.path().join("figures").join(f).is_file(), "{f}");

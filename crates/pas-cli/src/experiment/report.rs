@@ -3,6 +3,7 @@
 
 use super::*;
 use crate::figure::{self, Figure, Panel, Series};
+use pas_core::Axes;
 use std::fmt::Write as _;
 
 fn single(title: &str, x_label: &str, y_label: &str, series: Vec<Series>) -> Figure {
@@ -14,6 +15,7 @@ fn single(title: &str, x_label: &str, y_label: &str, series: Vec<Series>) -> Fig
             x_label: x_label.into(),
             y_label: y_label.into(),
             series,
+            ..Panel::default()
         }],
     }
 }
@@ -146,35 +148,190 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
         .iter()
         .enumerate()
     {
-        let series = r
-            .circle
-            .iter()
-            .map(|c| {
-                Series::new(
-                    circle_label(c),
-                    c.error
-                        .iter()
-                        .map(|&(t, ex, ey)| (t, [ex, ey][axis]))
-                        .collect(),
-                )
-            })
-            .collect();
-        draw(
-            fig,
-            single(
-                &format!(
-                    "Fig. {}: circle r = 7.5 µm at 2 Hz, tracking error {name}",
-                    11 + axis
-                ),
-                "t [s]",
-                "reference − position [µm]",
-                series,
-            ),
-        )?;
+        draw(fig, circle_error_figure(r, axis, name))?;
     }
     draw(steps::FIGURE_FILE, steps::figure(&r.steps, false))?;
     draw(steps::ERROR_FIGURE_FILE, steps::figure(&r.steps, true))?;
+    let (xy, size) = circle_xy_figure(r);
+    figure::draw(&xy, &dir.join(CIRCLE_XY_FILE), size)?;
+    names.push(CIRCLE_XY_FILE.to_string());
     Ok(names)
+}
+
+/// The XY figure of the circle runs (beside Figs. 11–12).
+pub const CIRCLE_XY_FILE: &str = "circle_xy.png";
+
+/// The size of one of its panels, px (they stand side by side).
+const CIRCLE_XY_PANEL_PX: (u32, u32) = (620, 600);
+
+/// Magnifications the XY error panel chooses from.
+const MAGNIFICATIONS: [f64; 9] = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0];
+
+/// Largest magnified error in the XY error panel, as a fraction of the radius: the shapes
+/// stay recognisably circles.
+const MAGNIFIED_ERROR_OF_RADIUS: f64 = 0.4;
+
+/// What the error figures of the circle say their numbers are taken over.
+fn circle_stats_note() -> String {
+    format!(
+        "max |error| and RMS over the {CIRCLE_CYCLES} measured revolutions (the stage's \
+         track_done, as in results.md)"
+    )
+}
+
+/// Fig. 11 (`axis` 0) or 12: the tracking error of every circle run vs time, each run's
+/// max and RMS in its legend entry.
+fn circle_error_figure(r: &Results, axis: usize, name: &str) -> Figure {
+    let series = r
+        .circle
+        .iter()
+        .map(|c| {
+            Series::new(
+                format!(
+                    "{}: max {:.3}, RMS {:.3} µm",
+                    circle_label(c),
+                    c.max_error_um[axis],
+                    c.rms_error_um[axis]
+                ),
+                c.error
+                    .iter()
+                    .map(|&(t, ex, ey)| (t, [ex, ey][axis]))
+                    .collect(),
+            )
+        })
+        .collect();
+    let mut fig = single(
+        &format!(
+            "Fig. {}: circle r = {CIRCLE_RADIUS_UM} µm at {CIRCLE_FREQ_HZ} Hz, tracking error {name}",
+            11 + axis
+        ),
+        "t from the track command [s]",
+        "reference − position [µm]",
+        series,
+    );
+    fig.panels[0].note = circle_stats_note();
+    fig
+}
+
+/// The runs the XY figure compares: `pi` and the longest-trained `pi-nn`.
+fn circle_xy_runs(r: &Results) -> Vec<&CircleRun> {
+    let pi = r.circle.iter().find(|c| c.mode == Mode::Pi);
+    let nn = r
+        .circle
+        .iter()
+        .filter(|c| c.mode == Mode::PiNn)
+        .max_by(|a, b| {
+            a.trained_s
+                .unwrap_or(0.0)
+                .total_cmp(&b.trained_s.unwrap_or(0.0))
+        });
+    pi.into_iter().chain(nn).collect()
+}
+
+/// The measured revolutions of a run's path (reference, position).
+fn measured_path(c: &CircleRun) -> Vec<(Axes<f64>, Axes<f64>)> {
+    let (from, to) = c.measured_s;
+    c.error
+        .iter()
+        .zip(&c.path_um)
+        .filter(|(e, _)| e.0 >= from && e.0 < to)
+        .map(|(_, &p)| p)
+        .collect()
+}
+
+/// The largest of `MAGNIFICATIONS` that keeps `max_error_um` within
+/// `MAGNIFIED_ERROR_OF_RADIUS` of the radius.
+pub(super) fn magnification(max_error_um: f64) -> f64 {
+    let limit = MAGNIFIED_ERROR_OF_RADIUS * CIRCLE_RADIUS_UM;
+    MAGNIFICATIONS
+        .into_iter()
+        .filter(|k| k * max_error_um <= limit)
+        .fold(1.0, f64::max)
+}
+
+/// The circle in the XY plane, `pi` vs `pi-nn`, over the measured revolutions: the paths at
+/// true scale, and when the errors are small enough to magnify, beside them the errors
+/// magnified (reference + k·(position − reference)) so that their shapes read at a glance.
+/// Each run's max and RMS per axis are in its legend entry. Returns the figure and its size.
+pub fn circle_xy_figure(r: &Results) -> (Figure, (u32, u32)) {
+    let runs = circle_xy_runs(r);
+    let paths: Vec<_> = runs.iter().map(|c| measured_path(c)).collect();
+    let largest = paths
+        .iter()
+        .flatten()
+        .map(|(rf, p)| (p[0] - rf[0]).hypot(p[1] - rf[1]))
+        .fold(0.0, f64::max);
+    let k = magnification(largest);
+    let reference: Vec<(f64, f64)> = paths
+        .first()
+        .map(|p| p.iter().map(|(rf, _)| (rf[0], rf[1])).collect())
+        .unwrap_or_default();
+    let stats_label = |c: &CircleRun| {
+        format!(
+            "{}: max {:.3} / {:.3}, RMS {:.3} / {:.3} µm",
+            circle_label(c),
+            c.max_error_um[0],
+            c.max_error_um[1],
+            c.rms_error_um[0],
+            c.rms_error_um[1]
+        )
+    };
+    let note = format!(
+        "legend: max |error| and RMS, x / y, over the {CIRCLE_CYCLES} measured revolutions"
+    );
+    let mut true_scale = vec![Series::new("reference", reference.clone())];
+    let mut magnified = vec![Series::new("reference", reference)];
+    for (c, path) in runs.iter().zip(&paths) {
+        let label = if k > 1.0 {
+            circle_label(c)
+        } else {
+            stats_label(c)
+        };
+        true_scale.push(Series::new(
+            label,
+            path.iter().map(|(_, p)| (p[0], p[1])).collect(),
+        ));
+        magnified.push(Series::new(
+            stats_label(c),
+            path.iter()
+                .map(|(rf, p)| (rf[0] + k * (p[0] - rf[0]), rf[1] + k * (p[1] - rf[1])))
+                .collect(),
+        ));
+    }
+    let mut panels = vec![Panel {
+        title: "true scale".into(),
+        x_label: "x [µm]".into(),
+        y_label: "y [µm]".into(),
+        series: true_scale,
+        equal_aspect: true,
+        ..Panel::default()
+    }];
+    if k > 1.0 {
+        panels.push(Panel {
+            title: format!("error ×{k:.0}: reference + {k:.0}·(position − reference)"),
+            note,
+            x_label: "x [µm]".into(),
+            y_label: "y [µm]".into(),
+            series: magnified,
+            equal_aspect: true,
+            ..Panel::default()
+        });
+    } else {
+        panels[0].note = note;
+    }
+    let size = (
+        CIRCLE_XY_PANEL_PX.0 * panels.len() as u32,
+        CIRCLE_XY_PANEL_PX.1,
+    );
+    let fig = Figure {
+        title: format!(
+            "Circle r = {CIRCLE_RADIUS_UM} µm at {CIRCLE_FREQ_HZ} Hz in the XY plane, pi vs \
+             pi-nn, {CIRCLE_CYCLES} measured revolutions"
+        ),
+        cols: panels.len(),
+        panels,
+    };
+    (fig, size)
 }
 
 fn circle_label(c: &CircleRun) -> String {
@@ -416,6 +573,12 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
         s,
         "\n![Fig. 11]({figures_rel}/fig11_circle_x.png)\n![Fig. 12]({figures_rel}/fig12_circle_y.png)\n"
     );
+    let _ = writeln!(
+        s,
+        "The measured revolutions in the XY plane, `pi` against the longest-trained `pi-nn` \
+         (with the errors magnified beside them when they are small enough to magnify):\n\n\
+         ![Circle, XY]({figures_rel}/{CIRCLE_XY_FILE})\n"
+    );
     s.push_str(&steps::markdown(
         &r.steps,
         r.resolution_um,
@@ -423,4 +586,20 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
         figures_rel,
     ));
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_xy_error_magnification_keeps_the_circle_a_circle() {
+        // 0.4 of the 7.5 µm radius is 3 µm of magnified error.
+        assert_eq!(magnification(0.1), 20.0);
+        assert_eq!(magnification(0.06), 50.0);
+        assert_eq!(magnification(1.5), 2.0);
+        // Errors too large to magnify, and none at all.
+        assert_eq!(magnification(4.0), 1.0);
+        assert_eq!(magnification(0.0), 500.0);
+    }
 }

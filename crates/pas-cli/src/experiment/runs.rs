@@ -311,6 +311,11 @@ pub struct CircleRun {
     pub rms_error_um: Axes<f64>,
     /// (t s, error x, error y), decimated, from the start of the track command.
     pub error: Vec<(f64, f64, f64)>,
+    /// (reference, position) in the XY plane, µm, at the times of `error`.
+    pub path_um: Vec<(Axes<f64>, Axes<f64>)>,
+    /// The measured revolutions (the window of `max_error_um`, between the trajectory's
+    /// rate ramps), s on the clock of `error`.
+    pub measured_s: (f64, f64),
 }
 
 /// The paper's circle in `mode` on `b`.
@@ -325,6 +330,7 @@ pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun>
         cycles: CIRCLE_CYCLES,
     }))?;
     let mut error = Vec::new();
+    let mut path_um = Vec::new();
     let mut done = None;
     let mut k = 0u64;
     let max_s = 2.0 * CIRCLE_CYCLES / CIRCLE_FREQ_HZ + 10.0;
@@ -336,6 +342,7 @@ pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun>
                 t.sample.reference_um[1] - t.sample.position_um[1],
             ];
             error.push((k as f64 / RATE_HZ, e[0], e[1]));
+            path_um.push((t.sample.reference_um, t.sample.position_um));
         }
         if let Some(StageEvent::TrackDone {
             max_error_um,
@@ -350,12 +357,18 @@ pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun>
     });
     let (max_error_um, rms_error_um) =
         done.with_context(|| format!("circle in {mode} did not finish within {max_s} s"))?;
+    // The track ends with its rate's ramp-down, one `track_ramp_cycles` after the measured
+    // revolutions.
+    let end_s = k as f64 / RATE_HZ - cfg.profile.track_ramp_cycles / CIRCLE_FREQ_HZ;
+    let measured_s = (end_s - CIRCLE_CYCLES / CIRCLE_FREQ_HZ, end_s);
     Ok(CircleRun {
         mode,
         trained_s: None,
         max_error_um,
         rms_error_um,
         error,
+        path_um,
+        measured_s,
     })
 }
 

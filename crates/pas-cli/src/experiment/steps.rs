@@ -667,6 +667,7 @@ pub fn figure(runs: &[StepRun], error: bool) -> Figure {
                     x_label: "t from the command [ms]".into(),
                     y_label: "beyond the target [µm]".into(),
                     series,
+                    ..Panel::default()
                 });
                 continue;
             }
@@ -699,6 +700,7 @@ pub fn figure(runs: &[StepRun], error: bool) -> Figure {
                 x_label: "t from the command [ms]".into(),
                 y_label: "x, true position [µm]".into(),
                 series,
+                ..Panel::default()
             });
         }
     }
