@@ -6,7 +6,8 @@
 //! itself (exit 1), so the CLI never disagrees with the stage it talks to.
 
 use crate::args::{
-    AxisArg, AxisSel, Cli, ModeArg, OnOff, RawCommand, RawMove, RawRecord, RawTrack, VariantArg,
+    AxisArg, AxisSel, Cli, ModeArg, OnOff, RawCommand, RawMove, RawParam, RawRecord, RawTrack,
+    VariantArg,
 };
 use crate::error::CliError;
 use crate::record::RecordAction;
@@ -146,6 +147,8 @@ pub enum Action {
     RecordStop,
     /// `record list|fetch|delete`, `record stop --fetch`.
     Record(crate::record::RecordAction),
+    /// `param list|get|set|save`.
+    Param(crate::param::ParamAction),
     /// `calibrate`.
     Calibrate,
     /// `identify`.
@@ -383,6 +386,12 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
         }
         RawCommand::Record(RawRecord::Delete { name }) => Action::Record(RecordAction::Delete {
             name: recording_name(name)?,
+        }),
+        RawCommand::Param(p) => Action::Param(match p {
+            RawParam::List => crate::param::ParamAction::List,
+            RawParam::Get { name } => crate::param::ParamAction::Get { name },
+            RawParam::Set { name, value } => crate::param::ParamAction::Set { name, value },
+            RawParam::Save => crate::param::ParamAction::Save,
         }),
         RawCommand::Calibrate => Action::Calibrate,
         RawCommand::Identify { axis, apply, out } => Action::Identify {

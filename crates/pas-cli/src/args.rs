@@ -142,6 +142,12 @@ pub enum RawCommand {
     #[command(subcommand)]
     Record(RawRecord),
 
+    /// Runtime parameters: list them (name, value, unit, range, doc), get or set one (needs
+    /// the control lease; refused while an activity that depends on it runs), or save the
+    /// current values in the daemon's state directory so that a restart keeps them.
+    #[command(subcommand)]
+    Param(RawParam),
+
     /// Measure the LFFC boundary pairs (duty at the workspace bounds, eqs 1–2) on the plant.
     Calibrate,
 
@@ -303,6 +309,29 @@ pub struct RawTrain {
     /// fresh, untrained weights.
     #[arg(long, value_enum)]
     pub variant: Option<VariantArg>,
+}
+
+/// `param` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum RawParam {
+    /// Print every parameter as a table (name, value, unit, range, doc).
+    List,
+    /// Print one parameter (value, range, doc, the activities that refuse a set).
+    Get {
+        /// Dotted name, e.g. x.pi.kp.
+        name: String,
+    },
+    /// Set a parameter (at a tick boundary, bumplessly); prints old -> new.
+    Set {
+        /// Dotted name, e.g. move.speed_um_s.
+        name: String,
+        /// The value: a number, true/false, or a choice (shaper.kind: off|zv|zvd|ei).
+        #[arg(allow_hyphen_values = true)]
+        value: String,
+    },
+    /// Keep the current values in the daemon's state directory (loaded at its next start,
+    /// over the config file).
+    Save,
 }
 
 /// `record` subcommands.

@@ -157,6 +157,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             });
         }
         Action::Record(a) => crate::record::run(&mut d, global, a)?,
+        Action::Param(a) => crate::param::run(&mut d, global, a)?,
         Action::Calibrate => {
             let timeout_s = DEFAULT_CALIBRATE_TIMEOUT_S;
             let r: CalibrateReply = request_stoppable(

@@ -22,6 +22,7 @@
 //! - [`learn`] — `track ... --learn N | --learned`: learning a trajectory's correction.
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
+//! - [`param`] — `param list|get|set|save`: the daemon's runtime parameters.
 //! - [`record`] — `record list|fetch|delete` and `record stop --fetch`: recordings to this host.
 //!
 //! # Example
@@ -49,6 +50,7 @@ pub mod figure;
 pub mod identify;
 pub mod learn;
 pub mod output;
+pub mod param;
 pub mod plot;
 pub mod record;
 pub mod sigint;

@@ -378,6 +378,12 @@ impl Compensator {
         &self.cfg
     }
 
+    /// Uses learning rate `lr` (ε) from the next update on (the runtime parameter
+    /// `nn.learning_rate`; checked by the caller).
+    pub fn set_learning_rate(&mut self, lr: f64) {
+        self.cfg.learning_rate = lr;
+    }
+
     /// The networks in use (2 for `Two`: X then Y; 1 for `One`).
     pub fn nets(&self) -> &[Net] {
         &self.nets[..self.cfg.net_count()]

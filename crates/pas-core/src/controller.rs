@@ -101,6 +101,20 @@ impl AxisController {
         self.pi.set_config(pi);
     }
 
+    /// Replaces the PI gains without a step of the feedback at `error_um`, the error of the
+    /// last update ([`Pi::set_config_bumpless`]).
+    pub fn set_pi_bumpless(&mut self, pi: PiConfig, error_um: f64) {
+        self.pi.set_config_bumpless(pi, error_um);
+    }
+
+    /// Settles the notch (if any) at the last feedback: a notch just switched on starts at
+    /// rest at what it filters, so the duty does not step.
+    pub fn settle_notch(&mut self) {
+        if let Some(n) = &mut self.notch {
+            n.settle_at(self.last_feedback);
+        }
+    }
+
     /// Sets the duty added to the output before the limiter in the closed-loop modes from
     /// the next update (identification's excitation; 0 otherwise).
     pub fn set_excitation(&mut self, duty: f64) {

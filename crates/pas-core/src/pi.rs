@@ -135,6 +135,18 @@ impl Pi {
         self.cfg = cfg;
     }
 
+    /// Replaces the gains without a step of the output: the integral takes up the change of
+    /// the proportional term at `error_um` (the error of the last update), so `p + i` is the
+    /// same for that error before and after. A change of `Ti` alone changes nothing now (the
+    /// integral is kept as duty).
+    pub fn set_config_bumpless(&mut self, cfg: PiConfig, error_um: f64) {
+        let shift = (self.cfg.kp_duty_per_um - cfg.kp_duty_per_um) * error_um;
+        if shift.is_finite() {
+            self.integral += shift;
+        }
+        self.cfg = cfg;
+    }
+
     /// The integral term, duty.
     pub fn integral(&self) -> f64 {
         self.integral

@@ -9,8 +9,10 @@
 #![allow(clippy::needless_range_loop)]
 
 use pas_core::runner::{self, LoopIo};
+use pas_core::shaper::ShaperKind;
 use pas_core::stage::{
-    ActivityKind, Command, FaultKind, PlantFacts, Stage, StageConfig, StageEvent, Trajectory,
+    ActivityKind, Command, FaultKind, Param, ParamValue, PlantFacts, Stage, StageConfig,
+    StageEvent, Trajectory,
 };
 use pas_core::{Axes, Mode, AXES};
 #[global_allocator]
@@ -234,6 +236,41 @@ fn stage_and_training_ticks_do_not_allocate() {
         n, 0,
         "relative move and reference ticks allocated {n} times"
     );
+    // Runtime parameters while holding: a gain set bumplessly, the speed, the shaper, a
+    // notch switched on, a refused value (its error built without allocating).
+    let n = count(|| {
+        for (param, value) in [
+            (Param::Kp(0), ParamValue::Number(6e-3)),
+            (Param::Ti(1), ParamValue::Number(3e-3)),
+            (Param::MoveSpeed, ParamValue::Number(200.0)),
+            (Param::ShaperKind, ParamValue::Shaper(ShaperKind::Ei)),
+            (Param::NotchEnabled(0), ParamValue::Bool(true)),
+        ] {
+            stage.apply(Command::SetParam { param, value }).unwrap();
+            tick(&mut stage, &mut plant);
+        }
+        let refused = stage.apply(Command::SetParam {
+            param: Param::Kp(1),
+            value: ParamValue::Number(f64::NAN),
+        });
+        std::hint::black_box(refused.unwrap_err());
+        std::hint::black_box(stage.params());
+        for _ in 0..1_000 {
+            tick(&mut stage, &mut plant);
+        }
+        assert_eq!(stage.param(Param::Kp(0)), ParamValue::Number(6e-3));
+        // Back to the defaults for what follows.
+        for (param, value) in [
+            (Param::Kp(0), ParamValue::Number(4e-3)),
+            (Param::Ti(1), ParamValue::Number(3.8e-3)),
+            (Param::ShaperKind, ParamValue::Shaper(ShaperKind::Zvd)),
+            (Param::NotchEnabled(0), ParamValue::Bool(false)),
+        ] {
+            stage.apply(Command::SetParam { param, value }).unwrap();
+            tick(&mut stage, &mut plant);
+        }
+    });
+    assert_eq!(n, 0, "parameter sets allocated {n} times");
     stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
 
     // Fault path: a non-finite reading latches a fault, the duty ramps to the safe duty,

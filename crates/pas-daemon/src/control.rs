@@ -126,6 +126,9 @@ pub struct Snapshot {
     /// Out-ring items pushed up to and including this tick: all of them are in the ring
     /// before this snapshot is published.
     pub out_items: u64,
+    /// Every runtime parameter's value in this tick ([`pas_core::stage::Param::ALL`]'s
+    /// order).
+    pub params: pas_core::stage::ParamValues,
 }
 
 /// Counters and flags shared between the control thread and the rest of the daemon.
@@ -242,6 +245,7 @@ impl ControlLoop {
             ticks: 0,
             read_failed: false,
             out_items: 0,
+            params: stage.params(),
         });
         let shared = Arc::new(LoopShared::default());
         let lp = ControlLoop {
@@ -346,6 +350,7 @@ impl ControlLoop {
             ticks: self.ticks,
             read_failed: measured.is_none(),
             out_items: self.out_items,
+            params: self.stage.params(),
         });
         if self.shared.recording.load(Ordering::Relaxed) {
             self.decimation_count += 1;

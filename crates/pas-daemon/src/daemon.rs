@@ -104,7 +104,6 @@ pub fn run_until(
     let facts = plant.facts();
     let mut stage = Stage::new(&stage_config(&cfg, &facts), facts, cfg.seed);
     stage.require_reference(plant.needs_reference());
-    let on_target_window_um = stage.settle_rule().map(|r| r.window_um);
     let encoder_max_speed_um_per_s = stage.config().encoder_max_speed_um_per_s;
     if let Some(path) = &cfg.weights {
         let weights = load_weights_file(path, &stage).map_err(ConfigError)?;
@@ -117,16 +116,18 @@ pub fn run_until(
         .with_context(|| format!("record dir {}", cfg.record_dir.display()))?;
     let state_dir = std::path::absolute(&cfg.state_dir)
         .with_context(|| format!("state dir {}", cfg.state_dir.display()))?;
-    match crate::state::remove_stale_temporaries(&state_dir, crate::state::WEIGHTS_FILE) {
-        Ok(0) => {}
-        Ok(n) => eprintln!(
-            "pas-daemon: removed {n} temporary file(s) of interrupted saves from {}",
-            state_dir.display()
-        ),
-        Err(e) => eprintln!(
-            "pas-daemon: cannot clear temporaries of interrupted saves in {}: {e}",
-            state_dir.display()
-        ),
+    for name in [crate::state::WEIGHTS_FILE, pas_protocol::PARAMS_FILE] {
+        match crate::state::remove_stale_temporaries(&state_dir, name) {
+            Ok(0) => {}
+            Ok(n) => eprintln!(
+                "pas-daemon: removed {n} temporary file(s) of interrupted saves from {}",
+                state_dir.display()
+            ),
+            Err(e) => eprintln!(
+                "pas-daemon: cannot clear temporaries of interrupted saves in {}: {e}",
+                state_dir.display()
+            ),
+        }
     }
     match crate::identify::reapply(&state_dir, &mut stage) {
         Ok(axes) if axes.is_empty() => {}
@@ -136,6 +137,16 @@ pub fn run_until(
         ),
         Err(e) => return Err(ConfigError(e).into()),
     }
+    // Saved runtime parameters last: they override the config and the identification.
+    match crate::params::reapply(&state_dir, &mut stage) {
+        Ok(0) => {}
+        Ok(n) => eprintln!(
+            "pas-daemon: applied {n} saved parameter(s) from {}",
+            state_dir.join(pas_protocol::PARAMS_FILE).display()
+        ),
+        Err(e) => return Err(ConfigError(e).into()),
+    }
+    let param_facts = stage.range_facts();
     let workspace = cfg.stage.workspace;
 
     let (lp, ends) = ControlLoop::new(
@@ -212,7 +223,7 @@ pub fn run_until(
         bridge: bridge_tx,
         snapshot,
         loop_shared: loop_shared.clone(),
-        on_target_window_um,
+        param_facts,
         resolution_um: facts.resolution_um,
         encoder_max_speed_um_per_s,
         loop_window: loop_window.clone(),

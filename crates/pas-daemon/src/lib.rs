@@ -21,6 +21,8 @@
 //! - [`daemon`] — assembly and life cycle: threads, server, signals, shutdown order.
 //! - [`notify`] — systemd `sd_notify` (READY, WATCHDOG) over `$NOTIFY_SOCKET`.
 //! - [`identify`] — `identify`'s wire forms and its applied result in the state directory.
+//! - [`params`] — `param_list`/`param_get`/`param_set`/`param_save` and the saved
+//!   parameters in the state directory, applied at start.
 //! - [`histogram`] — lock-free lateness histogram and loop counters.
 //! - [`loop_window`] — the loop timing `status` reports, since start and over the last 10 s.
 //! - [`server`] — the server's shared state and its commands (what each request does, how
@@ -49,6 +51,7 @@ pub mod histogram;
 pub mod identify;
 pub mod loop_window;
 pub mod notify;
+pub mod params;
 pub mod recorder;
 pub mod recordings;
 pub mod ring;

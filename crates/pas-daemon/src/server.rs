@@ -60,8 +60,8 @@ pub struct ServerState {
     pub snapshot: watch::Receiver<Snapshot>,
     /// Loop counters.
     pub loop_shared: Arc<LoopShared>,
-    /// The stage's settle window per axis, µm: the default tolerance of a waiting `move`.
-    pub on_target_window_um: [f64; 2],
+    /// What the runtime parameters' ranges depend on besides the soft limits.
+    pub param_facts: pas_core::stage::params::RangeFacts,
     /// The position sensor's resolution (one encoder count), µm: the smallest tolerance a
     /// waiting `move` can be held to.
     pub resolution_um: f64,
@@ -109,7 +109,7 @@ pub struct ServerState {
 }
 
 impl ServerState {
-    fn snapshot(&self) -> Snapshot {
+    pub(crate) fn snapshot(&self) -> Snapshot {
         *self.snapshot.borrow()
     }
 
@@ -256,8 +256,9 @@ pub(crate) struct Follow {
 enum Seen {
     /// A stage event of the applying tick or later.
     Event(StageEventMsg),
-    /// A snapshot published after the command's reply.
-    Snapshot(Snapshot),
+    /// A snapshot published after the command's reply (boxed: it carries every runtime
+    /// parameter's value, far larger than an event).
+    Snapshot(Box<Snapshot>),
 }
 
 impl Follow {
@@ -285,7 +286,7 @@ impl Follow {
                 },
                 changed = self.snapshots.changed() => {
                     changed.map_err(|_| stopped())?;
-                    return Ok(Seen::Snapshot(*self.snapshots.borrow_and_update()));
+                    return Ok(Seen::Snapshot(Box::new(*self.snapshots.borrow_and_update())));
                 }
             }
         }
@@ -485,7 +486,9 @@ pub(crate) async fn run_command(
             };
             armed.accepted(&applied);
             follow.applied(applied.t_s);
-            let tol = |a: usize| p.tolerance_um.unwrap_or(state.on_target_window_um[a]);
+            // The stage's settle window (a runtime parameter) is the default tolerance.
+            let window_um = crate::params::settle_windows_um(&state.snapshot().params);
+            let tol = |a: usize| p.tolerance_um.unwrap_or(window_um[a]);
             let within = |pos: &[f64; 2]| {
                 (0..2).all(|a| match target[a] {
                     Some(t) => (pos[a] - t).abs() <= tol(a),
@@ -524,7 +527,7 @@ pub(crate) async fn run_command(
                             _ => {}
                         },
                         Seen::Snapshot(s) => {
-                            snap = s;
+                            snap = *s;
                             position_um = s.status.position_um;
                             if let Some(k) = s.status.fault {
                                 return Err(fault(k));
@@ -882,6 +885,10 @@ pub(crate) async fn run_command(
                 referenced: st.referenced,
             }))
         }
+        Command::ParamList => ok(crate::params::list(state)),
+        Command::ParamGet(p) => crate::params::get(state, &p),
+        Command::ParamSet(p) => crate::params::set(state, &p, record).await,
+        Command::ParamSave => crate::params::save(state).await,
         Command::Subscribe(p) => {
             let mhz = (p.rate_hz * 1000.0).round().max(1.0) as u64;
             conn.subscribe_mhz.store(mhz, Ordering::Relaxed);

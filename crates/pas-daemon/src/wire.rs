@@ -7,7 +7,7 @@
 
 use pas_core::compensator::NnVariant;
 use pas_core::lffc::LffcConfig;
-use pas_core::stage::{ActivityKind, CommandError, FaultKind, StageEvent};
+use pas_core::stage::{ActivityKind, CommandError, FaultKind, ParamError, StageEvent};
 use pas_core::train::TrainStopReason;
 use pas_core::{Mode, Workspace};
 use pas_protocol as wire;
@@ -151,9 +151,12 @@ impl<T: ToWire> ToWire for [T; 2] {
 /// The error code of a stage refusal.
 pub fn error_code(e: &CommandError) -> ErrorCode {
     match e {
-        CommandError::OutOfRange(_) | CommandError::RelativeOutOfRange { .. } => {
-            ErrorCode::OutOfRange
-        }
+        CommandError::OutOfRange(_)
+        | CommandError::RelativeOutOfRange { .. }
+        | CommandError::SoftLimit { .. }
+        | CommandError::TrackSoftLimit { .. } => ErrorCode::OutOfRange,
+        CommandError::Param(ParamError::Refused { .. }) => ErrorCode::BadRequest,
+        CommandError::Param(ParamError::Busy { .. }) => ErrorCode::Busy,
         CommandError::BadRequest(_) => ErrorCode::BadRequest,
         CommandError::Busy(_) => ErrorCode::Busy,
         CommandError::Fault(_) => ErrorCode::Fault,
@@ -241,6 +244,14 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             axes,
             shift_um,
         }),
+        StageEvent::ParamChanged { param, old, new } => {
+            Event::ParamChanged(pas_protocol::ParamChanged {
+                t_s,
+                name: param.name().to_string(),
+                old: old.to_wire(),
+                new: new.to_wire(),
+            })
+        }
         StageEvent::Fault(kind) => Event::Fault(FaultEvent {
             t_s,
             fault: kind.to_wire(),
@@ -319,8 +330,41 @@ mod tests {
                     target_um: -1.0,
                     min_um: 0.5,
                     max_um: 18.0,
+                    soft: false,
                 },
                 ErrorCode::OutOfRange,
+            ),
+            (
+                CommandError::SoftLimit {
+                    axis: 1,
+                    target_um: 13.0,
+                    min_um: 5.0,
+                    max_um: 12.0,
+                },
+                ErrorCode::OutOfRange,
+            ),
+            (
+                CommandError::TrackSoftLimit {
+                    axis: 0,
+                    min_um: 5.0,
+                    max_um: 12.0,
+                },
+                ErrorCode::OutOfRange,
+            ),
+            (
+                CommandError::Param(ParamError::Refused {
+                    param: pas_core::stage::Param::Kp(0),
+                    value: pas_core::stage::ParamValue::Number(1.0),
+                    range: pas_core::stage::ParamRange::Bool,
+                }),
+                ErrorCode::BadRequest,
+            ),
+            (
+                CommandError::Param(ParamError::Busy {
+                    param: pas_core::stage::Param::Kp(0),
+                    activity: ActivityKind::Training,
+                }),
+                ErrorCode::Busy,
             ),
         ];
         for (e, code) in cases {

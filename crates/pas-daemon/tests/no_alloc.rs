@@ -6,7 +6,7 @@
 //! counters), so the other tests of this file, running in parallel, cannot disturb the count.
 
 use pas_core::stage::{
-    ActivityKind, Command, FaultKind, Stage, StageConfig, StageEvent, Trajectory,
+    ActivityKind, Command, FaultKind, Param, ParamValue, Stage, StageConfig, StageEvent, Trajectory,
 };
 use pas_daemon::control::{ControlCmd, ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
@@ -233,6 +233,31 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
             .any(|e| matches!(e, StageEvent::ReferenceDone { .. })),
         "the reference run did not finish: {events:?}"
     );
+
+    // Runtime parameters through the ring while holding: a gain (bumpless), the speed, a
+    // notch switched on, a soft limit; one refused for its range; their events out.
+    for (param, value) in [
+        (Param::Kp(0), ParamValue::Number(6e-3)),
+        (Param::MoveSpeed, ParamValue::Number(200.0)),
+        (Param::NotchEnabled(1), ParamValue::Bool(true)),
+        (Param::SoftMax(0), ParamValue::Number(15.0)),
+        (Param::Kp(1), ParamValue::Number(f64::NAN)),
+    ] {
+        send(&mut ends, Command::SetParam { param, value });
+    }
+    let (_, allocs, frees) = measure(|| lp.run_ticks(1_000));
+    assert_eq!((allocs, frees), (0, 0), "param sets: allocations");
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 1, "the NaN gain is refused");
+    assert_eq!(
+        events
+            .iter()
+            .filter(|e| matches!(e, StageEvent::ParamChanged { .. }))
+            .count(),
+        4,
+        "{events:?}"
+    );
+    assert_eq!(lp.stage().param(Param::Kp(0)), ParamValue::Number(6e-3));
 
     // Fault path: a latched fault, a command refused because of it, the ramp to the safe
     // duty, then reset and servo on again.

@@ -61,6 +61,14 @@ pub enum CommandName {
     /// `reference {axes?, timeout_s?}` — find the zero of incremental encoders at the
     /// negative stop.
     Reference,
+    /// `param_list {}` — every runtime parameter: value, unit, range, doc.
+    ParamList,
+    /// `param_get {name}` — one runtime parameter.
+    ParamGet,
+    /// `param_set {name, value}` — change a runtime parameter at a tick boundary.
+    ParamSet,
+    /// `param_save {}` — keep the current parameters in the state directory.
+    ParamSave,
     /// `subscribe {rate_hz}` — status events at a rate (plus stage events).
     Subscribe,
     /// `unsubscribe {}` — stop status events.
@@ -73,7 +81,7 @@ pub enum CommandName {
 
 impl CommandName {
     /// All commands, in documentation order.
-    pub const ALL: [CommandName; 26] = [
+    pub const ALL: [CommandName; 30] = [
         CommandName::Auth,
         CommandName::Status,
         CommandName::Move,
@@ -96,6 +104,10 @@ impl CommandName {
         CommandName::Calibrate,
         CommandName::Identify,
         CommandName::Reference,
+        CommandName::ParamList,
+        CommandName::ParamGet,
+        CommandName::ParamSet,
+        CommandName::ParamSave,
         CommandName::Subscribe,
         CommandName::Unsubscribe,
         CommandName::StreamStart,
@@ -127,6 +139,10 @@ impl CommandName {
             CommandName::Calibrate => "calibrate",
             CommandName::Identify => "identify",
             CommandName::Reference => "reference",
+            CommandName::ParamList => "param_list",
+            CommandName::ParamGet => "param_get",
+            CommandName::ParamSet => "param_set",
+            CommandName::ParamSave => "param_save",
             CommandName::Subscribe => "subscribe",
             CommandName::Unsubscribe => "unsubscribe",
             CommandName::StreamStart => "stream_start",
@@ -154,6 +170,8 @@ impl CommandName {
                 | CommandName::RecordFetch
                 | CommandName::StreamStart
                 | CommandName::StreamStop
+                | CommandName::ParamList
+                | CommandName::ParamGet
         )
     }
 
@@ -217,6 +235,14 @@ pub enum Command {
     Identify(crate::identify::IdentifyParams),
     /// See [`CommandName::Reference`].
     Reference(crate::reference::ReferenceParams),
+    /// See [`CommandName::ParamList`].
+    ParamList,
+    /// See [`CommandName::ParamGet`].
+    ParamGet(crate::runtime_params::ParamGetParams),
+    /// See [`CommandName::ParamSet`].
+    ParamSet(crate::runtime_params::ParamSetParams),
+    /// See [`CommandName::ParamSave`].
+    ParamSave,
     /// See [`CommandName::Subscribe`].
     Subscribe(SubscribeParams),
     /// See [`CommandName::Unsubscribe`].
@@ -253,6 +279,10 @@ impl Command {
             Command::Calibrate(_) => CommandName::Calibrate,
             Command::Identify(_) => CommandName::Identify,
             Command::Reference(_) => CommandName::Reference,
+            Command::ParamList => CommandName::ParamList,
+            Command::ParamGet(_) => CommandName::ParamGet,
+            Command::ParamSet(_) => CommandName::ParamSet,
+            Command::ParamSave => CommandName::ParamSave,
             Command::Subscribe(_) => CommandName::Subscribe,
             Command::Unsubscribe => CommandName::Unsubscribe,
             Command::StreamStart(_) => CommandName::StreamStart,
@@ -297,6 +327,10 @@ impl Command {
             CommandName::Calibrate => Command::Calibrate(params(name, map)?),
             CommandName::Identify => Command::Identify(params(name, map)?),
             CommandName::Reference => Command::Reference(params(name, map)?),
+            CommandName::ParamList => none(map).map(|_| Command::ParamList)?,
+            CommandName::ParamGet => Command::ParamGet(params(name, map)?),
+            CommandName::ParamSet => Command::ParamSet(params(name, map)?),
+            CommandName::ParamSave => none(map).map(|_| Command::ParamSave)?,
             CommandName::Subscribe => Command::Subscribe(params(name, map)?),
             CommandName::Unsubscribe => none(map).map(|_| Command::Unsubscribe)?,
             CommandName::StreamStart => Command::StreamStart(params(name, map)?),
@@ -322,6 +356,8 @@ impl Command {
             Command::Calibrate(p) => v(p),
             Command::Identify(p) => v(p),
             Command::Reference(p) => v(p),
+            Command::ParamGet(p) => v(p),
+            Command::ParamSet(p) => v(p),
             Command::Subscribe(p) => v(p),
             Command::RecordFetch(p) => v(p),
             Command::RecordDelete(p) => v(p),
@@ -335,6 +371,8 @@ impl Command {
             | Command::RecordStop
             | Command::RecordList
             | Command::StreamStop
+            | Command::ParamList
+            | Command::ParamSave
             | Command::Unsubscribe => Value::Object(Map::new()),
         }
     }
@@ -487,6 +525,8 @@ mod tests {
                 CommandName::RecordStart => r#","name":"a""#,
                 CommandName::Subscribe => r#","rate_hz":1"#,
                 CommandName::RecordFetch | CommandName::RecordDelete => r#","name":"a""#,
+                CommandName::ParamGet => r#","name":"x.pi.kp""#,
+                CommandName::ParamSet => r#","name":"x.pi.kp","value":0.004"#,
                 _ => "",
             };
             let line = format!(r#"{{"id":1,"cmd":"{c}"{params}}}"#);

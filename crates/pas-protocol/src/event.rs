@@ -34,6 +34,8 @@ pub enum Event {
     IdentifyDone(IdentifyDone),
     /// A reference run ended.
     ReferenceDone(crate::reference::ReferenceDone),
+    /// A runtime parameter was set.
+    ParamChanged(crate::runtime_params::ParamChanged),
     /// A fault was latched.
     Fault(FaultEvent),
     /// The controller mode changed.
@@ -69,6 +71,7 @@ impl Event {
             Event::IdentifyRelay(_) => "identify_relay",
             Event::IdentifyDone(_) => "identify_done",
             Event::ReferenceDone(_) => "reference_done",
+            Event::ParamChanged(_) => "param_changed",
             Event::Fault(_) => "fault",
             Event::ModeChanged(_) => "mode_changed",
             Event::Command(_) => "command",
@@ -95,6 +98,7 @@ impl Event {
             Event::IdentifyRelay(e) => Some(e.t_s),
             Event::IdentifyDone(e) => Some(e.t_s),
             Event::ReferenceDone(e) => Some(e.t_s),
+            Event::ParamChanged(e) => Some(e.t_s),
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),
             Event::Command(e) => Some(e.t_s),

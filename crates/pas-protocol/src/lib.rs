@@ -42,6 +42,8 @@
 //! - [`recordings`] — `record_list`/`record_fetch`/`record_delete` (chunked, base64) and the
 //!   live sample stream (`stream_start`, `samples`, `stream_stop`).
 //! - [`reference`] — `reference`'s parameters, result and event.
+//! - [`runtime_params`] — the runtime parameters: `param_list`/`param_get`/`param_set`/
+//!   `param_save`, the `param_changed` event, the saved-parameters file.
 //! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
 //! - [`client`] — the blocking `std::net` client with typed calls.
 //!
@@ -70,6 +72,7 @@ pub mod params;
 pub mod recordings;
 pub mod reference;
 pub mod results;
+pub mod runtime_params;
 pub mod values;
 
 pub use command::{Command, CommandName, ParseFailure, Request};
@@ -81,6 +84,10 @@ pub use line::{Hello, Response, ServerLine};
 pub use params::*;
 pub use reference::*;
 pub use results::*;
+pub use runtime_params::{
+    ParamChanged, ParamGetParams, ParamInfo, ParamListResult, ParamSaveResult, ParamSetParams,
+    ParamSetResult, ParamValue, SavedParams, PARAMS_FILE, SAVED_PARAMS_VERSION,
+};
 pub use values::*;
 
 /// Protocol name in the hello line.

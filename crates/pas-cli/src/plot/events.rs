@@ -3,8 +3,9 @@
 //!
 //! Marked: mode changes (`mode_changed`: "mode pi-nn"), the commands that start or change an
 //! activity (`command` events: "move", "track circle", "train", "servo on", "stop", "reset",
-//! "reference", and any command this version does not know, such as a parameter change: its
-//! name), the ends of activities ("settled", "track done", "train done", "calibrated",
+//! "reference", and any command this version does not know: its name), runtime parameter
+//! changes (`param_changed`: "x.pi.kp = 0.006"; their `param_set` command is not marked
+//! besides), the ends of activities ("settled", "track done", "train done", "calibrated",
 //! "identified", "referenced", and any unknown `*_done` event) and faults ("fault
 //! encoder_jump"). An unknown event with a loop time is marked by its name, so a newer
 //! daemon's events still show.
@@ -31,8 +32,10 @@ pub struct EventMarker {
 }
 
 /// Commands whose `command` events are not marked (see the module docs).
-const UNMARKED_COMMANDS: [&str; 14] = [
+const UNMARKED_COMMANDS: [&str; 16] = [
     "mode",
+    "param_set",
+    "param_save",
     "auth",
     "status",
     "save",
@@ -74,6 +77,7 @@ pub fn marker_of(json: &[u8]) -> Option<EventMarker> {
     let event = serde_json::from_value(v).unwrap_or(Event::Unknown);
     let (label, kind) = match event {
         Event::ModeChanged(m) => (format!("mode {}", m.mode), MarkerKind::Mode),
+        Event::ParamChanged(p) => (format!("{} = {}", p.name, p.new), MarkerKind::Other),
         Event::Command(c) => (command_label(&c.cmd, &c.params)?, MarkerKind::Start),
         Event::MoveSettled(_) => ("settled".into(), MarkerKind::End),
         Event::TrackDone(_) => ("track done".into(), MarkerKind::End),
@@ -161,10 +165,19 @@ mod tests {
             m(r#"{"event":"command","t_s":1.0,"cmd":"train_stop","params":{}}"#),
             some("train stop", Start)
         );
-        // A command this version does not know (a parameter change) is marked by its name.
+        // A command this version does not know is marked by its name; a parameter's set is
+        // marked by its `param_changed` only.
         assert_eq!(
-            m(r#"{"event":"command","t_s":1.0,"cmd":"param_set","params":{"name":"kp"}}"#),
-            some("param set", Start)
+            m(r#"{"event":"command","t_s":1.0,"cmd":"wave_start","params":{"name":"a"}}"#),
+            some("wave start", Start)
+        );
+        assert_eq!(
+            m(r#"{"event":"command","t_s":1.0,"cmd":"param_set","params":{"name":"x.pi.kp"}}"#),
+            None
+        );
+        assert_eq!(
+            m(r#"{"event":"param_changed","t_s":3.0,"name":"x.pi.kp","old":0.004,"new":0.006}"#),
+            some("x.pi.kp = 0.006", Other)
         );
         assert_eq!(
             m(r#"{"event":"move_settled","t_s":2.0,"position_um":[1,2],"settle_s":[0.1,0]}"#),
@@ -188,8 +201,8 @@ mod tests {
             some("homing done", End)
         );
         assert_eq!(
-            m(r#"{"event":"param_changed","t_s":3.0,"name":"kp"}"#),
-            some("param changed", Other)
+            m(r#"{"event":"scan_line","t_s":3.0,"line":2}"#),
+            some("scan line", Other)
         );
     }
 

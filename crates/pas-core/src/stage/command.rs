@@ -21,8 +21,13 @@
 //!    absolute `Move` naming it, `Track`, `StartTraining` of it and `Calibrate` are refused
 //!    ([`NOT_REFERENCED`], `bad_request`); a `MoveBy` is bounded by the workspace's length
 //!    instead of its place.
+//! 7. **Soft limits** ([`super::params`]): a `Move`, `MoveBy` or `Track` inside the workspace
+//!    but outside the soft limits → `out_of_range` naming them. A `SetParam` is busy only
+//!    while an activity that depends on its parameter runs ([`super::params::ParamClass`]),
+//!    and its value is checked against the parameter's range (`bad_request`).
 
 use super::activity::ActivityKind;
+use super::params::{Param, ParamError, ParamValue};
 use super::report::FaultKind;
 use super::Stage;
 use crate::setpoint::{Trajectory, TrajectoryError};
@@ -97,6 +102,13 @@ pub enum Command {
         /// Axes to reference.
         axes: Axes<bool>,
     },
+    /// Set a runtime parameter ([`super::params`]); reported as `ParamChanged`.
+    SetParam {
+        /// The parameter.
+        param: Param,
+        /// Its new value.
+        value: ParamValue,
+    },
     /// Fault reported by the caller (e.g. missed deadlines).
     Fault(FaultKind),
 }
@@ -131,6 +143,8 @@ pub enum CommandKind {
     Identify,
     /// [`Command::Reference`].
     Reference,
+    /// [`Command::SetParam`] of that parameter.
+    SetParam(Param),
     /// [`Stage::load_weights`].
     LoadWeights,
     /// [`Stage::apply_tuning`].
@@ -183,6 +197,7 @@ impl Command {
             Command::Calibrate => CommandKind::Calibrate,
             Command::Identify { .. } => CommandKind::Identify,
             Command::Reference { .. } => CommandKind::Reference,
+            Command::SetParam { param, .. } => CommandKind::SetParam(*param),
             Command::Fault(_) => CommandKind::Fault,
         }
     }
@@ -198,9 +213,10 @@ pub enum CommandError {
     /// A relative move whose absolute target leaves the workspace: the numbers are carried
     /// (plain data, formatted only off the control thread) so the refusal names the target.
     #[error(
-        "{} target {target_um} µm ({from_um} {delta_um:+} µm) is outside the workspace \
+        "{} target {target_um} µm ({from_um} {delta_um:+} µm) is outside the {} \
          [{min_um}, {max_um}] µm; nothing moved",
-        AXIS_NAMES[*axis]
+        AXIS_NAMES[*axis],
+        if *soft { "soft limits" } else { "workspace" }
     )]
     RelativeOutOfRange {
         /// 0 = X, 1 = Y.
@@ -215,7 +231,47 @@ pub enum CommandError {
         min_um: f64,
         /// The workspace's upper bound on that axis, µm.
         max_um: f64,
+        /// The bounds are the soft limits, narrower than the workspace.
+        soft: bool,
     },
+    /// A move's target inside the workspace but outside the soft limits
+    /// ([`super::params`]).
+    #[error(
+        "{} target {target_um} µm is outside the soft limits [{min_um}, {max_um}] µm \
+         ({}.soft.min_um, {}.soft.max_um); nothing moved",
+        AXIS_NAMES[*axis],
+        AXIS_NAMES[*axis],
+        AXIS_NAMES[*axis]
+    )]
+    SoftLimit {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+        /// The target, µm.
+        target_um: f64,
+        /// The lower soft limit, µm.
+        min_um: f64,
+        /// The upper soft limit, µm.
+        max_um: f64,
+    },
+    /// A trajectory inside the workspace that leaves the soft limits.
+    #[error(
+        "the trajectory leaves the soft limits of {} [{min_um}, {max_um}] µm \
+         ({}.soft.min_um, {}.soft.max_um)",
+        AXIS_NAMES[*axis],
+        AXIS_NAMES[*axis],
+        AXIS_NAMES[*axis]
+    )]
+    TrackSoftLimit {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+        /// The lower soft limit, µm.
+        min_um: f64,
+        /// The upper soft limit, µm.
+        max_um: f64,
+    },
+    /// A runtime parameter's set refused: a bad value (`bad_request`) or busy.
+    #[error("{0}")]
+    Param(ParamError),
     /// A malformed parameter (non-finite number, nothing to do, wrong mode, servo off...).
     #[error("{0}")]
     BadRequest(&'static str),
@@ -274,6 +330,14 @@ pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
     if cmd.always_accepted() {
         return None;
     }
+    if let CommandKind::SetParam(param) = cmd {
+        // Busy only while an activity that depends on the parameter runs.
+        return param
+            .spec()
+            .class
+            .blocks(activity)
+            .then_some(CommandError::Param(ParamError::Busy { param, activity }));
+    }
     match activity {
         ActivityKind::Idle | ActivityKind::Moving => None,
         ActivityKind::Tracking if cmd == CommandKind::ServoOn => None,
@@ -328,6 +392,18 @@ impl Stage {
                         target_um: t,
                         min_um: ws.min_um[axis],
                         max_um: ws.max_um[axis],
+                        soft: false,
+                    });
+                }
+                if self.referenced[axis] && !self.soft.contains(axis, t) {
+                    return Err(CommandError::RelativeOutOfRange {
+                        axis,
+                        from_um,
+                        delta_um: d,
+                        target_um: t,
+                        min_um: self.soft.min_um[axis],
+                        max_um: self.soft.max_um[axis],
+                        soft: true,
                     });
                 }
                 target[axis] = Some(t);
@@ -373,6 +449,7 @@ impl Stage {
                         if !self.cfg.workspace.contains(axis, *t) {
                             return Err(CommandError::OutOfRange(OUT_OF_RANGE[axis]));
                         }
+                        self.check_soft_limit(axis, *t)?;
                     }
                 }
                 if self.mode == Mode::Open {
@@ -438,7 +515,18 @@ impl Stage {
                         TrajectoryError::Bad(_) => CommandError::BadRequest(
                             "trajectory parameters must be finite, frequency and cycles > 0",
                         ),
-                    })
+                    })?;
+                let soft = self.soft;
+                match traj.validate(&soft, self.cfg.encoder_max_speed_um_per_s) {
+                    Err(TrajectoryError::OutOfRange { axis }) => {
+                        Err(CommandError::TrackSoftLimit {
+                            axis,
+                            min_um: soft.min_um[axis],
+                            max_um: soft.max_um[axis],
+                        })
+                    }
+                    _ => Ok(()),
+                }
             }
             Command::StartTraining { axes, budget_s } => {
                 if !(budget_s.is_finite() && *budget_s > 0.0) {
@@ -492,6 +580,7 @@ impl Stage {
                 }
                 Ok(())
             }
+            Command::SetParam { param, value } => self.check_param(*param, *value),
             Command::Servo(_)
             | Command::Stop
             | Command::Reset

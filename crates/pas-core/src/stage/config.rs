@@ -51,6 +51,10 @@ impl Default for CalibrateConfig {
 pub struct StageConfig {
     /// Positions `Move` and `Track` accept.
     pub workspace: Workspace,
+    /// Soft limits of `Move`, relative moves and `Track`, inside the workspace (default: the
+    /// workspace itself); the runtime parameters `x.soft.min_um` etc. change them
+    /// ([`super::params`]).
+    pub soft_limits: Option<Workspace>,
     /// LFFC boundary pairs per axis (eqs 1–2).
     pub lffc: Axes<LffcConfig>,
     /// PI gains per axis (the same gains serve `pi`, `pi-lffc` and `pi-nn`).
@@ -107,6 +111,7 @@ impl Default for StageConfig {
     fn default() -> Self {
         StageConfig {
             workspace: Workspace::default(),
+            soft_limits: None,
             lffc: crate::lffc::DEFAULT_AXES,
             pi: [PiConfig::default(); AXES],
             limiter: LimiterConfig::default(),
@@ -137,6 +142,14 @@ pub enum ConfigError {
     /// A workspace axis is not a finite, non-empty interval.
     #[error("workspace axis {axis}: need finite min_um < max_um")]
     Workspace {
+        /// 0 = X, 1 = Y.
+        axis: usize,
+    },
+    /// Soft limits that are not a non-empty interval inside the workspace.
+    #[error(
+        "soft_limits axis {axis}: need workspace.min_um <= min_um < max_um <= workspace.max_um"
+    )]
+    SoftLimits {
         /// 0 = X, 1 = Y.
         axis: usize,
     },
@@ -202,6 +215,12 @@ impl StageConfig {
             let (lo, hi) = (self.workspace.min_um[axis], self.workspace.max_um[axis]);
             if !(lo.is_finite() && hi.is_finite() && lo < hi) {
                 return Err(ConfigError::Workspace { axis });
+            }
+            if let Some(s) = &self.soft_limits {
+                let (slo, shi) = (s.min_um[axis], s.max_um[axis]);
+                if !(slo.is_finite() && shi.is_finite() && lo <= slo && slo < shi && shi <= hi) {
+                    return Err(ConfigError::SoftLimits { axis });
+                }
             }
             self.lffc[axis]
                 .validate()

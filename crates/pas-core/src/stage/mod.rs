@@ -11,6 +11,8 @@
 //! - [`report`] — faults, events, the per-tick [`Sample`] and the [`StageStatus`];
 //! - [`tuning`] — [`Stage::apply_tuning`]: an axis's PI gains, shaping mode and driver lag
 //!   replaced at run time;
+//! - [`params`] — runtime parameters ([`Param`]): names, units, ranges, docs, and what a
+//!   [`Command::SetParam`] changes (bumplessly, at a tick boundary); the soft limits;
 //! - [`settle`] — the on-target rule (a window held for a settle time, per axis) and the
 //!   clock that measures a move's settle time;
 //! - this module — the tick, the fault latch, the encoder check and the axis control.
@@ -63,6 +65,7 @@
 pub mod activity;
 pub mod command;
 pub mod config;
+pub mod params;
 pub mod report;
 pub mod settle;
 pub mod tuning;
@@ -109,6 +112,7 @@ impl From<Compensator> for Weights {
 }
 
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
+pub use params::{Param, ParamError, ParamRange, ParamValue, ParamValues, PARAM_COUNT};
 pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick};
 pub use settle::{SettleClock, SettleConfig, SettleRule, Settled};
 pub use tuning::AxisTuning;
@@ -178,6 +182,8 @@ pub struct Stage {
     needs_reference: Axes<bool>,
     /// Per axis: referenced (or not needing it).
     referenced: Axes<bool>,
+    /// The soft limits of motion commands, inside the workspace ([`params`]).
+    soft: crate::types::Workspace,
     t_s: f64,
     events: Events,
     /// The correction of the last learning trajectory (kept when it ended or was stopped;
@@ -260,6 +266,7 @@ impl Stage {
             position_offset_um: [0.0; AXES],
             needs_reference: [false; AXES],
             referenced: [true; AXES],
+            soft: params::initial_soft_limits(cfg),
             t_s: 0.0,
             events: Events::new(),
             learned: None,
@@ -464,6 +471,7 @@ impl Stage {
                 let duty = [self.ctrl[0].last_duty(), self.ctrl[1].last_duty()];
                 self.start(Activity::Reference(ReferenceActivity::new(axes, duty)));
             }
+            Command::SetParam { param, value } => self.set_param(param, value),
             Command::Fault(kind) => self.latch(kind),
         }
         Ok(())

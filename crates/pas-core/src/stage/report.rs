@@ -134,6 +134,15 @@ pub enum StageEvent {
     Fault(FaultKind),
     /// The mode changed.
     ModeChanged(Mode),
+    /// A runtime parameter was set ([`super::params`]).
+    ParamChanged {
+        /// The parameter.
+        param: super::params::Param,
+        /// Its value before.
+        old: super::params::ParamValue,
+        /// Its value now.
+        new: super::params::ParamValue,
+    },
 }
 
 /// The per-tick recording record. Field names are a contract with the recorder and the plot.

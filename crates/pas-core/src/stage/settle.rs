@@ -99,6 +99,12 @@ impl SettleClock {
         self.rule
     }
 
+    /// Applies `rule` from the next update on, keeping the clock's state (a runtime change
+    /// of the window or the settle time: the next tick judges with the new rule).
+    pub fn set_rule(&mut self, rule: SettleRule) {
+        self.rule = rule;
+    }
+
     /// Starts over: the next update is the applying tick of a new move, and the axis is not
     /// on target until it has been inside the window for the settle time again.
     pub fn restart(&mut self) {

@@ -154,6 +154,7 @@ fn relative_moves_add_to_the_target_and_are_refused_with_the_absolute_target() {
             target_um: 19.0,
             min_um: 0.5,
             max_um: 18.0,
+            soft: false,
         }
     );
     assert_eq!(

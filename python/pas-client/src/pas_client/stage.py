@@ -68,6 +68,10 @@ COMMANDS = {
     "record_delete": "record_delete",
     "calibrate": "calibrate",
     "identify": "identify",
+    "param_list": "param_list",
+    "param_get": "param_get",
+    "param_set": "param_set",
+    "param_save": "param_save",
     "subscribe": "subscribe",
     "unsubscribe": "unsubscribe",
     "record_list": "record_list",
@@ -541,6 +545,33 @@ class Stage:
         return _build(IdentifyResult, self.request(
             "identify", wait_s=wait_s, axes=list(axes) if axes is not None else None,
             apply=apply or None, timeout_s=timeout_s))
+
+    def param_list(self):
+        """Every runtime parameter: a list of dicts with ``name``, ``value``, ``unit``,
+        ``type``, ``range`` (text: ``[0, 0.1]``, ``(0, 3050]``), ``min``/``max`` (numbers),
+        ``choices`` (switches and choices), ``doc`` and ``blocked_by`` (the activities that
+        refuse a set)."""
+        return self.request("param_list")["params"]
+
+    def param_get(self, name):
+        """The runtime parameter ``name`` (dotted, e.g. ``"x.pi.kp"``), as in
+        :meth:`param_list`; :class:`NotFound` for an unknown name."""
+        return self.request("param_get", name=name)
+
+    def param_set(self, name, value):
+        """Sets the runtime parameter ``name`` to ``value`` (a number, a bool, or a choice's
+        name) at a tick boundary, bumplessly; returns ``{"name", "old", "new", "t_s"}``.
+        Needs the control lease; :class:`BadRequest` naming the range for a bad value
+        (nothing changes), :class:`Busy` while an activity that depends on it runs."""
+        if isinstance(value, float) and not math.isfinite(value):
+            # JSON has no NaN: sent as text, the daemon refuses it with the range.
+            value = str(value)
+        return self.request("param_set", name=name, value=value)
+
+    def param_save(self):
+        """Keeps every parameter's current value in the daemon's state directory (loaded at
+        its next start, over its config file): ``{"path", "params"}``."""
+        return self.request("param_save")
 
     def subscribe(self, rate_hz):
         """``status`` events at ``rate_hz`` (0.1..1000) from now on; see :meth:`next_event`."""
