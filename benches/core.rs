@@ -36,11 +36,28 @@
 //! A shaped move samples its plan three times per axis per tick (ZVD), each in the gentle
 //! profile's final approach with an `exp`: about +180 ns for both axes here, +20 %.
 
+//!
+//! Iterative learning (issue 11), same loaded host (load 2.4–3.8), `--warm-up-time 1
+//! --measurement-time 3`, criterion medians:
+//!
+//! | benchmark | figure |
+//! | --- | --- |
+//! | `stage_tick_2axis_pi_nn` (circle, this run) | 615 ns |
+//! | `stage_tick_2axis_pi_nn_learning` (the same circle, learning) | 551 ns |
+//! | `ilc_end_period_1024_bins` (the tick that ends a period, extra) | 11.7 µs → 8.0 µs |
+//!
+//! Learning adds nothing measurable to the average tick (observing is O(1); the two figures
+//! differ by the host's noise). The tick that ends a period runs the table's update and
+//! zero-phase filter, O(bins): 8.0 µs extra for a full 1024-bin table (a 2 Hz circle; a
+//! 20 Hz sine has 500 bins), 8 % of a 10 kHz period, once per period — after replacing the
+//! filter's two divisions per bin by wrapping indices (11.7 µs before).
+
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
-use criterion::{black_box, criterion_group, criterion_main, Criterion};
+use criterion::{black_box, criterion_group, criterion_main, BatchSize, Criterion};
 use pas::core::controller::AxisController;
+use pas::core::ilc::{Correction, IlcConfig, Learner, MAX_BINS};
 use pas::core::lffc::LffcConfig;
 use pas::core::limiter::LimiterConfig;
 use pas::core::pi::PiConfig;
@@ -166,6 +183,49 @@ fn bench_stage_moves_shaped_notch(c: &mut Criterion) {
     });
 }
 
+fn bench_stage_learning(c: &mut Criterion) {
+    // `pi-nn` on the circle with iterative learning on: the per-tick observation and the
+    // correction read every tick, and once per period (5000 ticks at 2 Hz) the table's
+    // update and filter.
+    let mut stage = trained_stage();
+    stage.apply(Command::Stop).unwrap();
+    stage
+        .apply(Command::LearnTrack {
+            traj: circle(),
+            learn: true,
+        })
+        .unwrap();
+    bench_tick(c, "stage_tick_2axis_pi_nn_learning", stage);
+}
+
+fn bench_ilc_period_end(c: &mut Criterion) {
+    // The period-end update alone (a full table of MAX_BINS bins, the filter one period of
+    // the 600 Hz mode wide), on a learner that observed a period: the extra cost of the one
+    // tick in a period that runs it.
+    let start = Correction::zero(MAX_BINS);
+    let mut observed = Learner::new(
+        &IlcConfig::default(),
+        start,
+        0.5,
+        [1.25e-3; AXES],
+        [600.0; AXES],
+    );
+    for i in 0..5000u64 {
+        let theta = i as f64 / 5000.0 * std::f64::consts::TAU;
+        observed.observe(theta, [1e-4 * (i % 7) as f64, -1e-4 * (i % 5) as f64]);
+    }
+    c.bench_function("ilc_end_period_1024_bins", |b| {
+        b.iter_batched_ref(
+            || observed,
+            |learner| {
+                learner.end_period();
+                black_box(learner.correction().peak(0))
+            },
+            BatchSize::SmallInput,
+        )
+    });
+}
+
 fn bench_controller(c: &mut Criterion) {
     let mut ctrl = AxisController::new(
         LffcConfig::default(),
@@ -195,6 +255,8 @@ criterion_group!(
     bench_stage,
     bench_stage_pi_lffc,
     bench_stage_moves_shaped_notch,
+    bench_stage_learning,
+    bench_ilc_period_end,
     bench_controller
 );
 criterion_main!(benches);

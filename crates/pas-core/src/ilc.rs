@@ -291,9 +291,20 @@ impl Learner {
             for k in 0..=2 * h {
                 acc += raw[(k + n - h) % n];
             }
+            // The bins entering and leaving the window, advanced with a wrap instead of a
+            // division per bin (this runs in the tick that ends a period).
+            let (mut enter, mut leave) = ((h + 1) % n, (n - h) % n);
             for i in 0..n {
                 self.corr.duty[a][i] = (acc / w).clamp(-self.max_duty, self.max_duty);
-                acc += raw[(i + h + 1) % n] - raw[(i + n - h) % n];
+                acc += raw[enter] - raw[leave];
+                enter += 1;
+                if enter == n {
+                    enter = 0;
+                }
+                leave += 1;
+                if leave == n {
+                    leave = 0;
+                }
             }
         }
         for a in 0..AXES {
