@@ -1,9 +1,9 @@
 //! # pas-cli — the host command line
 //!
 //! One subcommand per user action on a running `pas-daemon` (status, move, drive, mode, servo,
-//! stop, reset, track, train, save, load, record, calibrate, identify, watch), plus two offline ones:
-//! `plot` (draws an MCAP recording) and `experiment` (runs the paper's experiments on the
-//! simulated stage in simulated time and writes figures and `results.md`).
+//! stop, reset, track, train, save, load, record, calibrate, identify, reference, param, watch),
+//! plus two offline ones: `plot` (draws an MCAP recording) and `experiment` (runs the paper's
+//! experiments on the simulated stage in simulated time and writes figures and `results.md`).
 //!
 //! Raw arguments ([`args`]) are validated into [`action::Action`] before anything else
 //! happens; errors map to the exit codes documented in [`error`].

@@ -1011,6 +1011,56 @@ mod tests {
         set(&mut s, Param::SettleTime(X), ParamValue::Number(0.02)).unwrap();
     }
 
+    /// Runs the stage on a plant that follows the reference exactly until the activity
+    /// ends (bounded); calls `at(tick, stage)` each tick; the fastest reference, µm/s.
+    fn run_move(s: &mut Stage, mut at: impl FnMut(usize, &mut Stage)) -> f64 {
+        let mut fastest: f64 = 0.0;
+        let mut last = s.status().reference_um;
+        for k in 0..50_000 {
+            at(k, s);
+            let r = s.tick(Some(last), DT).sample.reference_um;
+            fastest = fastest.max((r[0] - last[0]).abs() / DT);
+            last = r;
+            if s.activity().kind() == ActivityKind::Idle {
+                break;
+            }
+        }
+        assert_eq!(s.activity().kind(), ActivityKind::Idle, "the move ended");
+        fastest
+    }
+
+    #[test]
+    fn a_speed_change_applies_to_the_next_move_not_the_one_in_progress() {
+        let mut s = holding();
+        for (p, v) in [(Param::MoveAccel, 1e5), (Param::MoveJerk, 1e8)] {
+            set(&mut s, p, ParamValue::Number(v)).unwrap();
+        }
+        s.apply(Command::Move {
+            target_um: [Some(15.0), None],
+        })
+        .unwrap();
+        // 10 ms into the move (cruising at 50 µm/s), the speed goes to 400 µm/s.
+        let first = run_move(&mut s, |k, s| {
+            if k == 100 {
+                set(s, Param::MoveSpeed, ParamValue::Number(400.0)).unwrap();
+            }
+        });
+        assert!(
+            first <= 50.0 * 1.001,
+            "the move in progress kept its plan: {first} µm/s"
+        );
+        assert!(first >= 45.0, "{first}");
+        s.apply(Command::Move {
+            target_um: [Some(9.0), None],
+        })
+        .unwrap();
+        let second = run_move(&mut s, |_, _| {});
+        assert!(
+            (300.0..=400.0 * 1.001).contains(&second),
+            "the next move: {second} µm/s"
+        );
+    }
+
     #[test]
     fn soft_limits_refuse_moves_relative_moves_and_tracks_outside_them() {
         let mut s = holding();
