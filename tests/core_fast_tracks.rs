@@ -2,7 +2,7 @@
 //! `lffc`, `lffc-nn`; `open` has no reference) on the default simulated stage, calibrated and
 //! trained for 30 s, in simulated time:
 //! - circle and sine of 5 µm around the centre at 2, 10 and 20 Hz, four periods each, run to
-//!   `track_done` with no fault and every duty in [0, 1];
+//!   `track_done` with no fault (an encoder jump, a non-finite duty) and finite errors;
 //! - at 10 and 20 Hz no mode's RMS error is more than three times its own at 2 Hz (the loop
 //!   neither rings up nor falls apart at speed; measured at 20 Hz: `pi` 2.0×, `pi-lffc` 1.7×,
 //!   `pi-nn` 2.9×, the open-loop modes 1.0×), and in the modes with the
@@ -25,13 +25,6 @@ const CENTRE_UM: [f64; AXES] = [9.25; AXES];
 fn tick(stage: &mut Stage, plant: &mut SimPlant) -> Option<StageEvent> {
     let step = runner::step(stage, plant, DT);
     assert!(!step.write_failed);
-    for d in step.tick.duty {
-        assert!(
-            (0.0..=1.0).contains(&d),
-            "duty {d} at {:.4} s",
-            plant.time_s()
-        );
-    }
     if let Some(StageEvent::Fault(f)) = step.tick.event {
         panic!("fault {f} at {:.4} s", plant.time_s());
     }

@@ -513,6 +513,19 @@ fn train_variant_switches_the_nn_layout() {
         "bad_request",
     );
     assert_eq!(layout(&mut c), "two", "a refused train changes nothing");
+    // Refused by the stage (the servo is off) after the daemon prepared the other layout:
+    // the weights in use stay.
+    let before = c.ok("weights_get", json!({}));
+    c.err(
+        "train",
+        json!({"budget_s": 1.0, "variant": "one"}),
+        "bad_request",
+    );
+    assert_eq!(
+        c.ok("weights_get", json!({})),
+        before,
+        "a train the stage refused changed the weights"
+    );
     c.ok("servo", json!({"on": true}));
     let r = c.ok("train", json!({"budget_s": 0.2, "variant": "one"}));
     assert_eq!(r["fresh_layout"], true, "{r}");

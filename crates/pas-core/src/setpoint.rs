@@ -592,7 +592,8 @@ impl Trajectory {
         match *e {
             TrajectoryError::TooFast(peak) => {
                 let limit = 0.5 * encoder_max_speed_um_per_s;
-                let f_max = self.freq_hz() * limit / peak;
+                // Rounded down to the 0.1 Hz printed, so that the figure named passes.
+                let f_max = (self.freq_hz() * limit / peak * 10.0).floor() / 10.0;
                 format!(
                     "{what} peaks at {peak:.0} µm/s; trajectories are limited to {limit:.0} µm/s \
                      (half the encoder's maximum speed, {encoder_max_speed_um_per_s:.0} µm/s): \

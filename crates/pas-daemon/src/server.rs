@@ -668,21 +668,26 @@ pub(crate) async fn run_command(
             ok(typed(&r?))
         }
         Command::Train(p) => {
-            let mut fresh_layout = false;
+            // The weights in use before another layout replaced them (to put back if the
+            // stage refuses the training).
+            let mut replaced = None;
             if let Some(variant) = p.variant.map(NnVariant::from_wire) {
                 let current = snapshot_weights(state).await?;
                 if current.compensator.config().variant != variant {
                     // Another layout cannot inherit the weights in use: it starts untrained.
+                    // A learned correction stays unless it corrects the NN's feedforward.
                     let mut nn = *current.compensator.config();
                     nn.variant = variant;
-                    let fresh = Compensator::new(&nn, state.nn_seed);
-                    state
-                        .stage(BridgeCmd::LoadWeights(Box::new(fresh.into())))
-                        .await?;
-                    fresh_layout = true;
+                    let fresh = pas_core::stage::Weights {
+                        compensator: Compensator::new(&nn, state.nn_seed),
+                        learned: current.learned.filter(|l| !l.mode.uses_nn()),
+                    };
+                    state.stage(BridgeCmd::LoadWeights(Box::new(fresh))).await?;
+                    replaced = Some(current);
                 }
             }
-            state
+            let fresh_layout = replaced.is_some();
+            let started = state
                 .stage_as(
                     StageCmd::StartTraining {
                         axes: axes_mask(&p.axes),
@@ -690,7 +695,20 @@ pub(crate) async fn run_command(
                     },
                     record,
                 )
-                .await?;
+                .await;
+            if let (Err(e), Some(previous)) = (&started, replaced) {
+                // Refused: nothing changes, the weights in use included.
+                if let Err(back) = state.stage(BridgeCmd::LoadWeights(previous)).await {
+                    return Err(ErrorBody::new(
+                        e.code,
+                        format!(
+                            "{}; the weights in use could not be put back ({})",
+                            e.message, back.message
+                        ),
+                    ));
+                }
+            }
+            started?;
             ok(typed(&TrainStarted {
                 started: true,
                 budget_s: p.budget_s,

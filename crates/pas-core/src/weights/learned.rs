@@ -25,9 +25,10 @@
 //! networks: loading a weights file replaces both (a file without `learned` leaves no
 //! correction held).
 //!
-//! The checksum (version 3) covers the section after every version 2 field: a presence byte,
-//! then the trajectory's JSON text, the mode's name, `periods`, the bin count and every
-//! value (IEEE-754 bits), so that one changed digit is refused like anywhere else.
+//! The checksum (version 3) covers the section after every version 2 field: a presence word,
+//! then the trajectory's kind and each of its numbers in declaration order (IEEE-754 bits),
+//! the mode's name, `periods`, the bin count and every value, so that one changed digit is
+//! refused like anywhere else.
 
 use super::{Fnv1a64, WeightsError};
 use crate::ilc::{Correction, MAX_BINS};
@@ -128,9 +129,40 @@ impl LearnedDoc {
             return;
         };
         h.u64(1);
-        // Serializing a plain enum of numbers cannot fail; serde_json's text round-trips the
-        // numbers exactly, so the text is canonical for the values.
-        h.str(&serde_json::to_string(&l.trajectory).expect("trajectory serializes"));
+        match l.trajectory {
+            Trajectory::Circle {
+                radius_um,
+                freq_hz,
+                center_um,
+                cycles,
+            } => {
+                h.str("circle");
+                for v in [radius_um, freq_hz, center_um[0], center_um[1], cycles] {
+                    h.f64(v);
+                }
+            }
+            Trajectory::Sine {
+                amplitude_um,
+                freq_hz,
+                center_um,
+                phase_rad,
+                cycles,
+            } => {
+                h.str("sine");
+                for v in [
+                    amplitude_um[0],
+                    amplitude_um[1],
+                    freq_hz,
+                    center_um[0],
+                    center_um[1],
+                    phase_rad[0],
+                    phase_rad[1],
+                    cycles,
+                ] {
+                    h.f64(v);
+                }
+            }
+        }
         h.str(l.mode.as_str());
         h.u64(l.periods);
         for values in [&l.x, &l.y] {
