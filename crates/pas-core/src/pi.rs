@@ -138,7 +138,9 @@ impl Pi {
     /// Replaces the gains without a step of the output: the integral takes up the change of
     /// the proportional term at `error_um` (the error of the last update), so `p + i` is the
     /// same for that error before and after. A change of `Ti` alone changes nothing now (the
-    /// integral is kept as duty).
+    /// integral is kept as duty). When the integral cannot take the change up (it would leave
+    /// the duty range the next [`Pi::update`] clamps it to: a large error near saturation),
+    /// the duty steps by the part it cannot — within the range, as always.
     pub fn set_config_bumpless(&mut self, cfg: PiConfig, error_um: f64) {
         let shift = (self.cfg.kp_duty_per_um - cfg.kp_duty_per_um) * error_um;
         if shift.is_finite() {

@@ -40,5 +40,11 @@ def test_stream_sends_the_selected_fields(daemon):
         assert "duty" not in batch
         if len(batch["t_s"]) > 1:
             assert batch["t_s"][1] - batch["t_s"][0] == pytest.approx(10 * 1e-4)
+        # Other events that arrive meanwhile wait for their reader.
+        stage.mode("pi")
+        for _ in range(3):
+            assert stage.next_samples(timeout_s=5.0) is not None
+        changed = stage.next_event(timeout_s=5.0, name="mode_changed")
+        assert changed is not None and changed.raw["mode"] == "pi"
         stopped = stage.stream_stop()
         assert stopped["delivered"] >= len(batch["t_s"])

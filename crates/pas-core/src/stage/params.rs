@@ -233,8 +233,12 @@ impl std::fmt::Display for ParamRange {
 pub enum ParamClass {
     /// Planned into moves and trajectories when they start: nothing running depends on it.
     Planning,
-    /// In the feedback path or the feedforward's lead every tick (PI, notch, lag, the mode).
+    /// The PI gains, in the feedback path every tick; set bumplessly, so a move may run.
     Feedback,
+    /// The plant model the move's shaper, the notch and the feedforward's lead are built from
+    /// (the mode, the driver lag, the notch): a change during a motion would step the
+    /// reference's lead or the filtered duty, so moves refuse it too.
+    Dynamics,
     /// The on-target rule.
     Settle,
     /// The soft limits a motion was checked against when it started.
@@ -248,6 +252,14 @@ impl ParamClass {
     pub const fn blocked_by(self) -> &'static [ActivityKind] {
         match self {
             ParamClass::Planning | ParamClass::Settle => &[],
+            ParamClass::Dynamics => &[
+                ActivityKind::Moving,
+                ActivityKind::Tracking,
+                ActivityKind::Training,
+                ActivityKind::Calibrating,
+                ActivityKind::Identifying,
+                ActivityKind::Referencing,
+            ],
             ParamClass::Feedback => &[
                 ActivityKind::Tracking,
                 ActivityKind::Training,
@@ -528,35 +540,35 @@ impl Param {
                 "Hz",
                 Number,
                 "frequency of the lightly damped mode the shaper (and a following notch) cancels",
-                Feedback,
+                Dynamics,
             ),
             Param::ModeDamping(a) => s(
                 pair("x.shaper.damping", "y.shaper.damping", a),
                 "",
                 Number,
                 "damping ratio of that mode",
-                Feedback,
+                Dynamics,
             ),
             Param::DriverLag(a) => s(
                 pair("x.driver_lag_s", "y.driver_lag_s", a),
                 "s",
                 Number,
                 "driver lag the feedforward leads by (0: no lead)",
-                Feedback,
+                Dynamics,
             ),
             Param::NotchEnabled(a) => s(
                 pair("x.notch.enabled", "y.notch.enabled", a),
                 "",
                 Bool,
                 "notch filter on the servo output",
-                Feedback,
+                Dynamics,
             ),
             Param::NotchWidth(a) => s(
                 pair("x.notch.width_hz", "y.notch.width_hz", a),
                 "Hz",
                 Number,
                 "width of the notch between its -3 dB points",
-                Feedback,
+                Dynamics,
             ),
         }
     }
@@ -976,8 +988,21 @@ mod tests {
             target_um: [Some(10.0), None],
         })
         .unwrap();
-        // Moving: the soft limits are busy, the gains are not.
+        // Moving: the soft limits and the plant model are busy, the gains are not.
         assert_eq!(s.activity().kind(), ActivityKind::Moving);
+        for p in [Param::DriverLag(X), Param::NotchWidth(Y)] {
+            let e = set(&mut s, p, ParamValue::Number(1e-3)).unwrap_err();
+            assert!(
+                matches!(
+                    e,
+                    CommandError::Param(ParamError::Busy {
+                        activity: ActivityKind::Moving,
+                        ..
+                    })
+                ),
+                "{p:?}: {e:?}"
+            );
+        }
         let e = set(&mut s, Param::SoftMax(X), ParamValue::Number(15.0)).unwrap_err();
         assert_eq!(
             e,

@@ -232,15 +232,22 @@ class Stage:
             err = msg.get("error") or {}
             raise error_for(err.get("code"), err.get("message"), cmd)
 
-    def next_event(self, timeout_s=1.0, name=None):
-        """The next event (of ``name``, or any; others are dropped when ``name`` is
-        given), or ``None`` when none arrives within ``timeout_s``."""
+    def next_event(self, timeout_s=1.0, name=None, keep_others=False):
+        """The next event (of ``name``, or any), or ``None`` when none arrives within
+        ``timeout_s``. When ``name`` is given the others before it are dropped, unless
+        ``keep_others``: then they stay queued, in order, for the next call."""
         deadline = time.monotonic() + timeout_s
         while True:
-            while self._events:
-                ev = self._events.popleft()
-                if name is None or ev.name == name:
-                    return ev
+            if keep_others and name is not None:
+                for i, ev in enumerate(self._events):
+                    if ev.name == name:
+                        del self._events[i]
+                        return ev
+            else:
+                while self._events:
+                    ev = self._events.popleft()
+                    if name is None or ev.name == name:
+                        return ev
             if time.monotonic() >= deadline:
                 return None
             try:
@@ -513,8 +520,9 @@ class Stage:
 
     def next_samples(self, timeout_s=1.0):
         """The next ``samples`` batch (a dict: ``first_tick``, ``decimation``, ``dropped``,
-        ``t_s`` and one list per field), or ``None`` within ``timeout_s``."""
-        ev = self.next_event(timeout_s=timeout_s, name="samples")
+        ``t_s`` and one list per field), or ``None`` within ``timeout_s``. Other events that
+        arrive meanwhile stay queued for :meth:`next_event`."""
+        ev = self.next_event(timeout_s=timeout_s, name="samples", keep_others=True)
         return None if ev is None else ev.raw
 
     def stream_stop(self):
