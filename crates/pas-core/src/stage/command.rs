@@ -18,7 +18,7 @@
 //!    follow); `SetMode(lffc-nn | pi-nn)` with an untrained NN → `not_trained` (an untrained
 //!    NN outputs 0, so such a mode would silently be `lffc` / `pi-lffc`).
 //! 6. **Referencing** ([`Stage::require_reference`]): on an axis not yet referenced, an
-//!    absolute `Move` naming it, `Track`, `StartTraining` of it and `Calibrate` are refused
+//!    absolute `Move` naming it, `Track`, `StartTraining` and `Identify` of it and `Calibrate` are refused
 //!    ([`NOT_REFERENCED`], `bad_request`); a `MoveBy` is bounded by the workspace's length
 //!    instead of its place.
 //! 7. **Soft limits** ([`super::params`]): a `Move`, `MoveBy` or `Track` inside the workspace
@@ -298,11 +298,18 @@ const OUT_OF_RANGE: [&str; AXES] = [
     "y target is outside the workspace",
 ];
 
-/// The refusal of a command that needs absolute positions on an axis not yet referenced.
-pub const NOT_REFERENCED: CommandError = CommandError::BadRequest(
-    "the axis is not referenced: its encoder counts from an arbitrary zero; reference it \
-     first (pas-cli reference, or the reference command)",
-);
+/// The refusal of a command that needs absolute positions on an axis not yet referenced, per
+/// axis.
+pub const NOT_REFERENCED: [CommandError; AXES] = [
+    CommandError::BadRequest(
+        "x is not referenced: its encoder counts from an arbitrary zero; reference it first \
+         (pas-cli reference --axis x, or the reference command)",
+    ),
+    CommandError::BadRequest(
+        "y is not referenced: its encoder counts from an arbitrary zero; reference it first \
+         (pas-cli reference --axis y, or the reference command)",
+    ),
+];
 
 const MODE_OPEN: CommandError =
     CommandError::BadRequest("mode open has no reference to follow; set another mode first");
@@ -444,7 +451,7 @@ impl Stage {
                 for (axis, t) in target_um.iter().enumerate() {
                     if let Some(t) = t {
                         if !self.referenced[axis] {
-                            return Err(NOT_REFERENCED);
+                            return Err(NOT_REFERENCED[axis]);
                         }
                         if !self.cfg.workspace.contains(axis, *t) {
                             return Err(CommandError::OutOfRange(OUT_OF_RANGE[axis]));
@@ -485,8 +492,8 @@ impl Stage {
                 if !self.mode.uses_pi() {
                     return Err(LEARN_NEEDS_PI);
                 }
-                if self.referenced.contains(&false) {
-                    return Err(NOT_REFERENCED);
+                if let Some(axis) = self.referenced.iter().position(|r| !r) {
+                    return Err(NOT_REFERENCED[axis]);
                 }
                 if !learn {
                     match &self.learned {
@@ -501,8 +508,8 @@ impl Stage {
                 if self.mode == Mode::Open {
                     return Err(MODE_OPEN);
                 }
-                if self.referenced.contains(&false) {
-                    return Err(NOT_REFERENCED);
+                if let Some(axis) = self.referenced.iter().position(|r| !r) {
+                    return Err(NOT_REFERENCED[axis]);
                 }
                 traj.validate(&self.cfg.workspace, self.cfg.encoder_max_speed_um_per_s)
                     .map_err(|e| match e {
@@ -537,14 +544,14 @@ impl Stage {
                 if !axes.iter().any(|&a| a) {
                     return Err(CommandError::BadRequest("training names no axis"));
                 }
-                if (0..AXES).any(|a| axes[a] && !self.referenced[a]) {
-                    return Err(NOT_REFERENCED);
+                if let Some(axis) = (0..AXES).find(|&a| axes[a] && !self.referenced[a]) {
+                    return Err(NOT_REFERENCED[axis]);
                 }
                 Ok(())
             }
             Command::Calibrate => {
-                if self.referenced.contains(&false) {
-                    return Err(NOT_REFERENCED);
+                if let Some(axis) = self.referenced.iter().position(|r| !r) {
+                    return Err(NOT_REFERENCED[axis]);
                 }
                 let ws = &self.cfg.workspace;
                 for axis in 0..AXES {
@@ -560,6 +567,9 @@ impl Stage {
             Command::Identify { axes } => {
                 if !axes.iter().any(|&a| a) {
                     return Err(CommandError::BadRequest("identify names no axis"));
+                }
+                if let Some(axis) = (0..AXES).find(|&a| axes[a] && !self.referenced[a]) {
+                    return Err(NOT_REFERENCED[axis]);
                 }
                 let ws = &self.cfg.workspace;
                 let room = self.cfg.identify.max_excursion_um;
