@@ -105,7 +105,10 @@ fn referencing_recovers_the_true_zero_from_any_history() {
             let e = stage.apply(cmd).unwrap_err();
             assert!(is_not_referenced(e), "{cmd:?}: {e:?}");
             // The refusal names the axis to reference (x here: every command names it).
-            assert!(format!("{e}").starts_with("x is not referenced"), "{cmd:?}: {e}");
+            assert!(
+                format!("{e}").starts_with("x is not referenced"),
+                "{cmd:?}: {e}"
+            );
         }
 
         // A history of its own: drives and relative moves, in random modes.

@@ -164,8 +164,8 @@ pub enum Action {
     Reference {
         /// Axes to reference.
         axes: Axes<bool>,
-        /// Give-up time, s.
-        timeout_s: f64,
+        /// Give-up time, s (`None`: the daemon's default).
+        timeout_s: Option<f64>,
     },
     /// `watch`.
     Watch {
@@ -401,7 +401,7 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
         },
         RawCommand::Reference { axis, timeout_s } => Action::Reference {
             axes: axis_mask(axis),
-            timeout_s: positive("--timeout-s", timeout_s)?,
+            timeout_s: timeout_s.map(|t| positive("--timeout-s", t)).transpose()?,
         },
         RawCommand::Watch { rate_hz, count } => {
             let rate_hz = positive("--rate-hz", rate_hz)?;

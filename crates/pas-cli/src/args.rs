@@ -177,9 +177,10 @@ pub enum RawCommand {
         /// Axes to reference.
         #[arg(long, value_enum, default_value_t = AxisSel::Both)]
         axis: AxisSel,
-        /// Give up after this many seconds (exit 1).
-        #[arg(long, default_value_t = 120.0, value_name = "S")]
-        timeout_s: f64,
+        /// Give up after this many seconds (exit 1). Default: the daemon's, from its
+        /// `[stage.reference]` (at least 120 s, twice the longest run plus 30 s).
+        #[arg(long, value_name = "S")]
+        timeout_s: Option<f64>,
     },
 
     /// Show the live status until Ctrl-C (JSON lines with --json).

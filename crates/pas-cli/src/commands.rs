@@ -198,9 +198,12 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 CommandName::Reference,
                 &pas_protocol::ReferenceParams {
                     axes: pas_protocol::axes_list(axes),
-                    timeout_s: Some(timeout_s),
+                    timeout_s,
                 },
-                Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN,
+                // The daemon answers when its own limit passes; without one given, it is the
+                // daemon's default, at most the longest wait the protocol allows.
+                Duration::from_secs_f64(timeout_s.unwrap_or(pas_protocol::params::MAX_WAIT_S))
+                    + RESPONSE_MARGIN,
                 "the reference run",
             )?;
             report(global, &r, || {

@@ -105,6 +105,9 @@ pub fn run_until(
     let mut stage = Stage::new(&stage_config(&cfg, &facts), facts, cfg.seed);
     stage.require_reference(plant.needs_reference());
     let encoder_max_speed_um_per_s = stage.config().encoder_max_speed_um_per_s;
+    let reference_default_timeout_s = pas_protocol::reference::default_reference_timeout_s(
+        stage.config().reference.longest_run_s(),
+    );
     if let Some(path) = &cfg.weights {
         let weights = load_weights_file(path, &stage).map_err(ConfigError)?;
         stage
@@ -226,6 +229,7 @@ pub fn run_until(
         param_facts,
         resolution_um: facts.resolution_um,
         encoder_max_speed_um_per_s,
+        reference_default_timeout_s,
         loop_window: loop_window.clone(),
         rt: rt_status,
         events: events_tx,

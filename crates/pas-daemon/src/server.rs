@@ -65,6 +65,8 @@ pub struct ServerState {
     /// The position sensor's resolution (one encoder count), µm: the smallest tolerance a
     /// waiting `move` can be held to.
     pub resolution_um: f64,
+    /// The time limit of a `reference` without `timeout_s`, s (from `[stage.reference]`).
+    pub reference_default_timeout_s: f64,
     /// The encoder's maximum speed, µm/s: trajectories may peak at half of it.
     pub encoder_max_speed_um_per_s: f64,
     /// The loop's timing since start and over the recent window, as `status` reports it.
@@ -879,9 +881,8 @@ pub(crate) async fn run_command(
             let applied = state.stage_as(StageCmd::Reference { axes }, record).await?;
             armed.accepted(&applied);
             follow.applied(applied.t_s);
-            let timeout = Duration::from_secs_f64(
-                p.timeout_s.unwrap_or(protocol::DEFAULT_REFERENCE_TIMEOUT_S),
-            );
+            let timeout =
+                Duration::from_secs_f64(p.timeout_s.unwrap_or(state.reference_default_timeout_s));
             let (axes, shift_um) = wait_event(
                 state,
                 &mut follow,

@@ -542,7 +542,9 @@ class Stage:
         a wait for creep, the position there read as ``stop_um``); waits for the end and
         returns ``{axes, shift_um, position_um, referenced}``. Until an axis is referenced,
         absolute moves, tracks, training and calibration are refused for it."""
-        wait_s = 120.0 if timeout_s is None else float(timeout_s)
+        # Without timeout_s the daemon applies its own (from its [stage.reference]) and
+        # answers when it passes; wait up to the longest the protocol allows.
+        wait_s = 3600.0 if timeout_s is None else float(timeout_s)
         return self.request("reference", wait_s=wait_s,
                             axes=list(axes) if axes is not None else None,
                             timeout_s=timeout_s)

@@ -26,6 +26,14 @@ use crate::stage::StageEvent;
 use crate::types::{Axes, AXES};
 use serde::{Deserialize, Serialize};
 
+impl ReferenceConfig {
+    /// The longest a reference run takes, s: a ramp over the whole duty range down, the
+    /// wait, the average and a ramp back (the axes run at the same time).
+    pub fn longest_run_s(&self) -> f64 {
+        2.0 / self.ramp_duty_per_s + self.creep_wait_s + self.average_s
+    }
+}
+
 /// Settings of the reference procedure (`[stage.reference]`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -230,6 +238,18 @@ impl ReferenceActivity {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_longest_run_is_both_ramps_the_wait_and_the_average() {
+        let c = ReferenceConfig::default();
+        let expected = 2.0 / c.ramp_duty_per_s + c.creep_wait_s + c.average_s;
+        assert_eq!(c.longest_run_s(), expected);
+        assert!(
+            (c.longest_run_s() - 34.2).abs() < 1e-9,
+            "{}",
+            c.longest_run_s()
+        );
+    }
+
     use super::*;
     use crate::stage::activity::testkit::{TestPlant, DT};
 
