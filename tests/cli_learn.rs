@@ -116,7 +116,9 @@ fn learn_then_apply_then_refuse_another_trajectory() {
         "{}",
         out.stdout
     );
-    assert_eq!(cli(addr2, &["load", file_s], SHORT).code, 0);
+    let out = cli(addr2, &["--json", "load", file_s], SHORT);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    assert_eq!(out.json()["learned"], true, "{}", out.stdout);
     // A fresh stage's hysteresis memory is not yet the one the trajectory's repetition
     // leaves (measured: 4.5, 1.5, 1.0, 0.8 µm in the first periods, then 0.7–0.75 µm, where
     // the stage it was learned on gives 0.6–0.7 µm): judge the periods after five.

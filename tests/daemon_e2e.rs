@@ -337,6 +337,7 @@ fn weights_round_trip_and_subscribe() {
     assert!(doc.get("checksum").is_some(), "{doc}");
     let r = c.ok("weights_put", json!({ "weights": doc.clone() }));
     assert_eq!(r["trained"], false);
+    assert_eq!(r["learned"], false);
     // A tampered document is refused and the weights in use stay.
     let mut bad = doc.clone();
     bad["checksum"] = json!("fnv1a64:0000000000000000");

@@ -134,7 +134,12 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 .with_context(|| format!("{} is not a JSON weights document", path.display()))?;
             let r = d.with(|c| c.weights_put(weights))?;
             report(global, &r, || {
-                format!("weights loaded from {}", path.display())
+                let with = if r.learned {
+                    " (with a learned correction: `track ... --learned`)"
+                } else {
+                    ""
+                };
+                format!("weights loaded from {}{with}", path.display())
             });
         }
         Action::RecordStart(name) => {

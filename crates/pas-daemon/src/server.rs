@@ -742,10 +742,11 @@ pub(crate) async fn run_command(
                 .into_weights()
                 .map_err(|e| bad(format!("invalid weights document: {e}")))?;
             let trained = weights.compensator.is_trained();
+            let learned = weights.learned.is_some();
             state
                 .stage_as(BridgeCmd::LoadWeights(Box::new(weights)), record)
                 .await?;
-            ok(typed(&WeightsPutResult { trained }))
+            ok(typed(&WeightsPutResult { trained, learned }))
         }
         Command::Save => {
             let weights = snapshot_weights(state).await?;

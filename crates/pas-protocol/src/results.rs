@@ -277,6 +277,10 @@ pub struct TrainStopped {
 pub struct WeightsPutResult {
     /// Whether the loaded weights are trained.
     pub trained: bool,
+    /// Whether the document carried a learned correction, now held (`false`: none is held
+    /// any more). Absent in answers of daemons before it.
+    #[serde(default)]
+    pub learned: bool,
 }
 
 /// Result of `save`.
