@@ -20,12 +20,11 @@
 
 mod common;
 
-use common::cli::{cli, CliOut};
+use common::cli::{cli, spawn_logged, CliOut};
 use common::{fake_device_tree, Daemon, TEST_CONFIG};
 use serde_json::{json, Value};
 use std::io::Read;
 use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
-use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const SHORT: Duration = Duration::from_secs(20);
@@ -168,19 +167,6 @@ fn connect_timeouts_and_silent_peers_say_what_happened() {
         out.stderr
     );
     holder.join().unwrap();
-}
-
-fn spawn_logged(addr: &str, args: &[&str], dir: &std::path::Path) -> Child {
-    Command::new(common::cli_bin_path())
-        .arg("--addr")
-        .arg(addr)
-        .args(args)
-        .env_remove("PAS_ADDR")
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(dir.join("out")).unwrap())
-        .stderr(std::fs::File::create(dir.join("err")).unwrap())
-        .spawn()
-        .expect("spawning pas-cli")
 }
 
 fn status(d: &Daemon) -> Value {

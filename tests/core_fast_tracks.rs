@@ -12,24 +12,15 @@
 //!
 //! The errors of every run are printed (`--nocapture`).
 
-use pas::core::runner;
-use pas::core::stage::{Command, CommandError, Stage, StageConfig, StageEvent, Trajectory};
-use pas::core::{Mode, AXES};
-use pas::plant::sim::{SimConfig, SimPlant};
-use pas::plant::Plant;
+mod common;
 
-const DT: f64 = 1e-4;
+use common::sim::{calibrated, tick, DT};
+use pas::core::stage::{Command, CommandError, Stage, StageEvent, Trajectory};
+use pas::core::{Mode, AXES};
+use pas::plant::sim::SimPlant;
+
 const AMPLITUDE_UM: f64 = 5.0;
 const CENTRE_UM: [f64; AXES] = [9.25; AXES];
-
-fn tick(stage: &mut Stage, plant: &mut SimPlant) -> Option<StageEvent> {
-    let step = runner::step(stage, plant, DT);
-    assert!(!step.write_failed);
-    if let Some(StageEvent::Fault(f)) = step.tick.event {
-        panic!("fault {f} at {:.4} s", plant.time_s());
-    }
-    step.tick.event
-}
 
 /// Ticks until `done` says an event ended it, at most `max_ticks`.
 fn until(
@@ -51,19 +42,7 @@ fn until(
 
 /// The default stage, calibrated, its NN trained for 30 s on the paper's circle.
 fn prepared() -> (Stage, SimPlant) {
-    let mut plant = SimPlant::new(&SimConfig::default(), DT, 5);
-    let mut stage = Stage::new(&StageConfig::default(), plant.facts(), 5);
-    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
-    for _ in 0..10_000 {
-        tick(&mut stage, &mut plant);
-    }
-    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
-    stage.apply(Command::Servo(true)).unwrap();
-    stage.apply(Command::Calibrate).unwrap();
-    until(&mut stage, &mut plant, 400_000, "calibration", |e| {
-        matches!(e, StageEvent::CalibrationDone { applied: true, .. })
-    });
-    stage.apply(Command::SetMode(Mode::PiLffc)).unwrap();
+    let (mut stage, mut plant) = calibrated(5);
     stage
         .apply(Command::StartTraining {
             axes: [true; AXES],

@@ -7,48 +7,15 @@
 //! - the learned correction is kept by the stage, serves the same trajectory (applied
 //!   unchanged it tracks as well as the last learned periods) and is refused for another.
 
-use pas::core::runner;
-use pas::core::stage::{Command, CommandError, Stage, StageConfig, StageEvent, Trajectory};
-use pas::core::{Mode, AXES};
-use pas::plant::sim::{SimConfig, SimPlant};
-use pas::plant::Plant;
+mod common;
 
-const DT: f64 = 1e-4;
+use common::sim::{calibrated, tick, DT};
+use pas::core::stage::{Command, CommandError, Stage, StageEvent, Trajectory};
+use pas::core::{Mode, AXES};
+use pas::plant::sim::SimPlant;
+
 /// One encoder count, µm.
 const COUNT_UM: f64 = 0.061;
-
-fn tick(stage: &mut Stage, plant: &mut SimPlant) -> Option<StageEvent> {
-    let step = runner::step(stage, plant, DT);
-    assert!(!step.write_failed);
-    if let Some(StageEvent::Fault(f)) = step.tick.event {
-        panic!("fault {f} at {:.4} s", plant.time_s());
-    }
-    step.tick.event
-}
-
-/// A calibrated stage at the workspace's centre, servo on, in `pi-lffc`.
-fn prepared(seed: u64) -> (Stage, SimPlant) {
-    let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
-    let mut stage = Stage::new(&StageConfig::default(), plant.facts(), seed);
-    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
-    for _ in 0..10_000 {
-        tick(&mut stage, &mut plant);
-    }
-    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
-    stage.apply(Command::Servo(true)).unwrap();
-    stage.apply(Command::Calibrate).unwrap();
-    let mut done = false;
-    for _ in 0..400_000 {
-        if let Some(StageEvent::CalibrationDone { applied, .. }) = tick(&mut stage, &mut plant) {
-            assert!(applied);
-            done = true;
-            break;
-        }
-    }
-    assert!(done, "calibration did not end");
-    stage.apply(Command::SetMode(Mode::PiLffc)).unwrap();
-    (stage, plant)
-}
 
 /// Per measured period: (max error per axis, RMS error per axis), µm.
 type Periods = Vec<([f64; AXES], [f64; AXES])>;
@@ -126,7 +93,7 @@ fn print(name: &str, periods: &Periods) {
 
 #[test]
 fn a_hundred_circle_periods_converge_and_never_grow() {
-    let (mut stage, mut plant) = prepared(3);
+    let (mut stage, mut plant) = calibrated(3);
     let periods = run(&mut stage, &mut plant, circle(100.0), true);
     print("circle 2 Hz", &periods);
     assert_eq!(periods.len(), 100);

@@ -425,20 +425,6 @@ fn requests_read_before_a_shutdown_are_answered_shutting_down() {
     assert_eq!(d.stop_with(libc::SIGTERM).code(), Some(0));
 }
 
-/// `pas-cli` with stdout and stderr into `out` and `err` in `dir`.
-fn spawn_cli_logged(addr: &str, args: &[&str], dir: &Path) -> Child {
-    Command::new(cli_bin_path())
-        .arg("--addr")
-        .arg(addr)
-        .args(args)
-        .env_remove("PAS_ADDR")
-        .stdin(Stdio::null())
-        .stdout(std::fs::File::create(dir.join("out")).unwrap())
-        .stderr(std::fs::File::create(dir.join("err")).unwrap())
-        .spawn()
-        .expect("spawning pas-cli")
-}
-
 fn read(dir: &Path, name: &str) -> String {
     std::fs::read_to_string(dir.join(name)).unwrap_or_default()
 }
@@ -464,7 +450,7 @@ fn ctrl_c_on_cli_train_stops_the_training() {
     let mut observer = d.connect();
     servo_on_and_leave(&d, &mut observer);
     let dir = tempfile::tempdir().unwrap();
-    let mut child = spawn_cli_logged(
+    let mut child = common::cli::spawn_logged(
         &d.addr.to_string(),
         &["--json", "train", "--seconds", "3600"],
         dir.path(),
@@ -504,7 +490,7 @@ fn cli_train_exits_1_when_the_stage_faults() {
     servo_on_and_leave(&d, &mut observer);
     assert_eq!(observer.ok("status", json!({}))["fault"], Value::Null);
     let dir = tempfile::tempdir().unwrap();
-    let mut child = spawn_cli_logged(
+    let mut child = common::cli::spawn_logged(
         &d.addr.to_string(),
         &["train", "--seconds", "3600"],
         dir.path(),
@@ -595,7 +581,7 @@ fn ctrl_c_on_cli_train_waits_the_grace_period_for_the_end() {
     const GRACE: Duration = Duration::from_secs(10);
     let (addr, commands) = fake_daemon_without_train_done();
     let dir = tempfile::tempdir().unwrap();
-    let mut child = spawn_cli_logged(
+    let mut child = common::cli::spawn_logged(
         &addr.to_string(),
         &["train", "--seconds", "3600"],
         dir.path(),

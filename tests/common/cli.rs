@@ -1,7 +1,8 @@
 //! Runs the real `pas-cli` binary: with a hang guard, stdout and stderr captured to files
 //! (no pipe to fill), never reading `PAS_ADDR` from the environment.
 
-use std::process::{Command, Stdio};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// What one `pas-cli` run produced.
@@ -86,4 +87,20 @@ pub fn cli(addr: Option<&str>, args: &[&str], timeout: Duration) -> CliOut {
         stdout: std::fs::read_to_string(&so).unwrap(),
         stderr: std::fs::read_to_string(&se).unwrap(),
     }
+}
+
+/// Starts `pas-cli --addr ADDR ARGS` in the background with stdout and stderr into the files
+/// `out` and `err` in `dir` (for tests that act on the process while it runs: a signal, a
+/// fault injected meanwhile).
+pub fn spawn_logged(addr: &str, args: &[&str], dir: &Path) -> Child {
+    Command::new(super::cli_bin_path())
+        .arg("--addr")
+        .arg(addr)
+        .args(args)
+        .env_remove("PAS_ADDR")
+        .stdin(Stdio::null())
+        .stdout(std::fs::File::create(dir.join("out")).unwrap())
+        .stderr(std::fs::File::create(dir.join("err")).unwrap())
+        .spawn()
+        .expect("spawning pas-cli")
 }

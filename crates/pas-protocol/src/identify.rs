@@ -3,7 +3,7 @@
 //! ([`ResponsePoint`], [`RelayCycle`], [`IdentifyStop`]). The daemon also keeps an applied
 //! result in its state directory in this form ([`AppliedIdentification`]).
 
-use crate::params::{at_most, positive, ParamError, Validate, MAX_WAIT_S};
+use crate::params::{some_axes, wait_limit, ParamError, Validate};
 use crate::values::{Axes, AxisName};
 use serde::{Deserialize, Serialize};
 
@@ -28,13 +28,8 @@ pub struct IdentifyParams {
 
 impl Validate for IdentifyParams {
     fn validate(&self) -> Result<(), ParamError> {
-        if self.axes.as_ref().is_some_and(|list| list.is_empty()) {
-            return Err(ParamError::NoAxes);
-        }
-        if let Some(t) = self.timeout_s {
-            positive("timeout_s", t)?;
-            at_most("timeout_s", t, MAX_WAIT_S)?;
-        }
+        some_axes(&self.axes)?;
+        wait_limit(self.timeout_s)?;
         Ok(())
     }
 }

@@ -129,6 +129,23 @@ pub(crate) fn at_most(field: &'static str, v: f64, max: f64) -> Result<(), Param
     }
 }
 
+/// A waiting command's optional `timeout_s`: positive, at most [`MAX_WAIT_S`].
+pub(crate) fn wait_limit(timeout_s: Option<f64>) -> Result<(), ParamError> {
+    if let Some(t) = timeout_s {
+        positive("timeout_s", t)?;
+        at_most("timeout_s", t, MAX_WAIT_S)?;
+    }
+    Ok(())
+}
+
+/// An optional axis list: absent (both axes) or naming at least one.
+pub(crate) fn some_axes(axes: &Option<Vec<AxisName>>) -> Result<(), ParamError> {
+    if axes.as_ref().is_some_and(|list| list.is_empty()) {
+        return Err(ParamError::NoAxes);
+    }
+    Ok(())
+}
+
 /// Parameters of commands that take none: any member besides `id` and `cmd` is refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -245,10 +262,7 @@ impl Validate for MoveParams {
         if let Some(t) = self.tolerance_um {
             positive("tolerance_um", t)?;
         }
-        if let Some(t) = self.timeout_s {
-            positive("timeout_s", t)?;
-            at_most("timeout_s", t, MAX_WAIT_S)?;
-        }
+        wait_limit(self.timeout_s)?;
         if !self.wait && (self.tolerance_um.is_some() || self.timeout_s.is_some()) {
             return Err(ParamError::NeedsWait);
         }
@@ -450,9 +464,7 @@ impl Validate for TrainParams {
     fn validate(&self) -> Result<(), ParamError> {
         positive("budget_s", self.budget_s)?;
         at_most("budget_s", self.budget_s, MAX_TRAIN_BUDGET_S)?;
-        if self.axes.as_ref().is_some_and(|list| list.is_empty()) {
-            return Err(ParamError::NoAxes);
-        }
+        some_axes(&self.axes)?;
         Ok(())
     }
 }
@@ -561,10 +573,7 @@ impl Default for CalibrateParams {
 
 impl Validate for CalibrateParams {
     fn validate(&self) -> Result<(), ParamError> {
-        if let Some(t) = self.timeout_s {
-            positive("timeout_s", t)?;
-            at_most("timeout_s", t, MAX_WAIT_S)?;
-        }
+        wait_limit(self.timeout_s)?;
         Ok(())
     }
 }

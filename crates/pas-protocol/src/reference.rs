@@ -1,7 +1,7 @@
 //! The wire types of `reference`: its parameters ([`ReferenceParams`]), its result
 //! ([`ReferenceResult`]) and its event ([`ReferenceDone`]).
 
-use crate::params::{at_most, positive, ParamError, Validate, MAX_WAIT_S};
+use crate::params::{some_axes, wait_limit, ParamError, Validate, MAX_WAIT_S};
 use crate::values::{Axes, AxisName};
 use serde::{Deserialize, Serialize};
 
@@ -33,13 +33,8 @@ pub struct ReferenceParams {
 
 impl Validate for ReferenceParams {
     fn validate(&self) -> Result<(), ParamError> {
-        if self.axes.as_ref().is_some_and(|list| list.is_empty()) {
-            return Err(ParamError::NoAxes);
-        }
-        if let Some(t) = self.timeout_s {
-            positive("timeout_s", t)?;
-            at_most("timeout_s", t, MAX_WAIT_S)?;
-        }
+        some_axes(&self.axes)?;
+        wait_limit(self.timeout_s)?;
         Ok(())
     }
 }
