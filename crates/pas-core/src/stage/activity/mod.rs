@@ -36,7 +36,11 @@
 //!    [`super::command::busy`] and its parameter check in [`super::Stage::validate`], and
 //!    the line in [`super::Stage::apply`] that starts it.
 //! 4. Its events in [`super::StageEvent`].
+//!
+//! An activity that starts from a point approaches it with an [`approach::Approach`] (the
+//! shaped move track uses) before running.
 
+pub mod approach;
 pub mod calibrating;
 pub mod identifying;
 pub mod learning;
@@ -55,6 +59,7 @@ use crate::lffc::LffcConfig;
 use crate::types::{Axes, Mode, AXES};
 use serde::{Deserialize, Serialize};
 
+pub use approach::Approach;
 pub use calibrating::CalibrateActivity;
 pub use identifying::{IdentifyActivity, IdentifyConfig, IdentifyConfigError, IdentifyStop};
 pub use learning::{LearnActivity, LearnedCorrection};

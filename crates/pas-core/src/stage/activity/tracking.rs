@@ -1,13 +1,14 @@
 //! The track activity: a shaped move to the trajectory's start point, then the trajectory
 //! itself; the errors over its measured window (after the ramp-in) end it in `TrackDone`.
 //!
-//! The approach is planned and shaped like a move ([`super::moving`]). The trajectory itself
+//! The approach is planned and shaped like a move ([`super::approach`]). The trajectory itself
 //! is not shaped (it is smooth, with nothing near the mode, and a shaper's delay would show
 //! as tracking error); its velocity goes with the reference so that the stage leads the
 //! feedforward by the driver lag, which removes the lag's share of the tracking error.
 
+use super::approach::Approach;
 use super::{Ctx, Step};
-use crate::setpoint::{ErrorStats, MoveLimits, MovePlan, Trajectory, TrajectoryRun};
+use crate::setpoint::{ErrorStats, MoveLimits, Trajectory, TrajectoryRun};
 use crate::shaper::Shaper;
 use crate::stage::StageEvent;
 use crate::types::{Axes, AXES};
@@ -18,8 +19,7 @@ pub struct TrackActivity {
     run: TrajectoryRun,
     /// The shaped move to the start point is still running.
     approaching: bool,
-    profiles: Axes<MovePlan>,
-    shapers: Axes<Shaper>,
+    approach: Approach,
     t_s: f64,
     stats: ErrorStats,
 }
@@ -35,16 +35,10 @@ impl TrackActivity {
         ramp_cycles: f64,
     ) -> TrackActivity {
         let run = TrajectoryRun::new(traj, ramp_cycles);
-        let start = run.start_um();
-        let mut profiles = [MovePlan::hold(0.0); AXES];
-        for axis in 0..AXES {
-            profiles[axis] = MovePlan::plan(from_um[axis], start[axis], &limits[axis]);
-        }
         TrackActivity {
             run,
             approaching: true,
-            profiles,
-            shapers: *shapers,
+            approach: Approach::new(from_um, run.start_um(), limits, shapers),
             t_s: 0.0,
             stats: ErrorStats::default(),
         }
@@ -70,23 +64,14 @@ impl TrackActivity {
     pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
         self.t_s += ctx.dt_s;
         if self.approaching {
-            let mut reference = [0.0; AXES];
-            let mut velocity = [0.0; AXES];
-            let mut done = true;
-            for axis in 0..AXES {
-                let plan = &self.profiles[axis];
-                let shaper = &self.shapers[axis];
-                if self.t_s >= plan.duration_s() + shaper.duration_s() {
-                    reference[axis] = plan.target_um();
-                } else {
-                    (reference[axis], velocity[axis]) = shaper.shape(self.t_s, |t| plan.sample(t));
-                    done = false;
+            let (reference, velocity) = match self.approach.sample(self.t_s) {
+                Some(rv) => rv,
+                None => {
+                    self.approaching = false;
+                    self.t_s = 0.0;
+                    (self.approach.to_um(), [0.0; AXES])
                 }
-            }
-            if done {
-                self.approaching = false;
-                self.t_s = 0.0;
-            }
+            };
             let mut step = Step::follow(reference, self.run.start_um());
             step.velocity_um_per_s = velocity;
             return step;
