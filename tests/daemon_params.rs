@@ -19,8 +19,10 @@
 //! - `a_set_is_busy_while_an_activity_depends_on_it` — during a training, the PI gains and
 //!   the learning rate are `busy` (naming training), the move speed is not.
 //! - `saved_parameters_survive_a_restart_and_a_corrupt_file_stops_the_start` — set, save
-//!   (`params.json` in the state directory, no temporary left), restart on the same state
-//!   directory: the values are back; a corrupt file makes the daemon exit 2 naming it.
+//!   (`params.json` in the state directory, no temporary left, only the values set), restart
+//!   on the same state directory with an edited config: the values set are back, the others
+//!   follow the edited config, a second save keeps the file's values and adds the new set; a
+//!   corrupt file makes the daemon exit 2 naming it.
 //! - `cli_param_list_get_set_save` — the table (header, one row per parameter with value,
 //!   unit, range and doc), `--json`, `get`, `set` printing old → new, a refused set exiting
 //!   1 with one line, `save`.
@@ -382,7 +384,11 @@ fn saved_parameters_survive_a_restart_and_a_corrupt_file_stops_the_start() {
         let r = c.ok("param_save", json!({}));
         let path = r["path"].as_str().unwrap();
         assert_eq!(Path::new(path), state.path().join("params.json"), "{r}");
-        assert_eq!(r["params"], 31, "{r}");
+        assert_eq!(
+            r["params"],
+            sets.len(),
+            "only the values set are saved: {r}"
+        );
         let names: Vec<String> = std::fs::read_dir(state.path())
             .unwrap()
             .map(|e| e.unwrap().file_name().into_string().unwrap())
@@ -391,7 +397,10 @@ fn saved_parameters_survive_a_restart_and_a_corrupt_file_stops_the_start() {
         // A set after the save is not kept.
         c.ok("param_set", json!({"name": "y.pi.kp", "value": 0.007}));
     }
-    let d = Daemon::start_with_state(TEST_CONFIG, &[], state.path());
+    // The config edited since the save: the values saved win, the others follow the config.
+    let edited =
+        format!("{TEST_CONFIG}[stage.soft_limits]\nmin_um = [1.0, 1.5]\nmax_um = [17.0, 16.5]\n");
+    let d = Daemon::start_with_state(&edited, &[], state.path());
     let mut c = d.connect();
     for (name, value) in &sets {
         let got = c.ok("param_get", json!({"name": name}));
@@ -399,6 +408,17 @@ fn saved_parameters_survive_a_restart_and_a_corrupt_file_stops_the_start() {
     }
     let got = c.ok("param_get", json!({"name": "y.pi.kp"}));
     assert_eq!(got["value"], 0.004, "{got}");
+    for (name, value) in [("y.soft.min_um", 1.5), ("x.soft.max_um", 17.0)] {
+        let got = c.ok("param_get", json!({"name": name}));
+        assert_eq!(
+            got["value"], value,
+            "a value not set is the config's: {got}"
+        );
+    }
+    // A save after this start keeps the file's values and adds the new set.
+    c.ok("param_set", json!({"name": "y.pi.ti_s", "value": 0.01}));
+    let r = c.ok("param_save", json!({}));
+    assert_eq!(r["params"], sets.len() + 1, "{r}");
     drop(c);
     drop(d);
 
@@ -519,7 +539,7 @@ fn cli_param_list_get_set_save() {
     let out = run(&["param", "save"]);
     assert_eq!(out.code, 0, "{}", out.stderr);
     assert!(
-        out.stdout.starts_with("saved 31 parameters to "),
+        out.stdout.starts_with("saved 3 parameters to "),
         "{}",
         out.stdout
     );
@@ -527,6 +547,12 @@ fn cli_param_list_get_set_save() {
         &std::fs::read_to_string(d.dir.path().join("state/params.json")).unwrap(),
     )
     .unwrap();
+    let names: Vec<&String> = saved["params"].as_object().unwrap().keys().collect();
+    assert_eq!(
+        names,
+        ["shaper.kind", "x.notch.enabled", "x.pi.kp"],
+        "the values set"
+    );
     assert_eq!(saved["params"]["x.pi.kp"], 0.005, "{saved}");
     assert_eq!(saved["params"]["shaper.kind"], "zv", "{saved}");
 }

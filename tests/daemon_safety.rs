@@ -5,6 +5,7 @@
 //!   `stop` from an observer (no lease) is accepted and ends it: in the recording the
 //!   reference freezes within 10 ms of loop time after the observer's last status before the
 //!   request; the track's own response ends with "stopped".
+//! - `stop_from_a_second_connection_ends_a_learning_track` — the same with a `learn` track.
 //! - `servo_off_from_an_observer_ends_a_track` — the same with `servo off`.
 //! - `the_holders_own_stop_is_read_while_its_track_waits` — `stop` on the connection whose
 //!   `track` waits is read and acted on at once; both responses come, in request order.
@@ -56,11 +57,12 @@ fn wait_status(c: &mut Raw, timeout: Duration, what: &str, pred: impl Fn(&Value)
     }
 }
 
-/// A 30 s circle on `c`, with `wait`, sent without reading its response.
-fn send_long_track(c: &mut Raw, id: i64) {
+/// A 30 s circle on `c`, with `wait`, sent without reading its response; `learn`: with
+/// iterative learning.
+fn send_long_track(c: &mut Raw, id: i64, learn: bool) {
     c.send(&json!({
         "id": id, "cmd": "track", "shape": "circle", "radius_um": 5.0,
-        "frequency_hz": 0.5, "cycles": 15, "wait": true
+        "frequency_hz": 0.5, "cycles": 15, "wait": true, "learn": learn
     }));
 }
 
@@ -102,15 +104,15 @@ fn last_reference_change(path: &Path) -> (f64, f64) {
     (changed_at, last_t)
 }
 
-/// Starts a track on a holder, then `cmd` from an observer; checks the trajectory ended
-/// within 10 ms of loop time of the request.
-fn emergency_from_observer_ends_track(cmd: &str, params: Value) {
+/// Starts a track (a learning one if `learn`) on a holder, then `cmd` from an observer;
+/// checks the trajectory ended within 10 ms of loop time of the request.
+fn emergency_from_observer_ends_track(cmd: &str, params: Value, learn: bool) {
     let d = Daemon::start(&[]);
     let mut holder = d.connect();
     let mut observer = d.connect();
     holder.ok("servo", json!({"on": true}));
     let rec = holder.ok("record_start", json!({"name": "stop"}));
-    send_long_track(&mut holder, 7);
+    send_long_track(&mut holder, 7, learn);
     let st = wait_status(&mut observer, Duration::from_secs(10), "tracking", |s| {
         is_tracking(s) && s["t_s"].as_f64().unwrap() > 0.3
     });
@@ -151,12 +153,17 @@ fn emergency_from_observer_ends_track(cmd: &str, params: Value) {
 
 #[test]
 fn stop_from_a_second_connection_ends_a_track() {
-    emergency_from_observer_ends_track("stop", json!({}));
+    emergency_from_observer_ends_track("stop", json!({}), false);
+}
+
+#[test]
+fn stop_from_a_second_connection_ends_a_learning_track() {
+    emergency_from_observer_ends_track("stop", json!({}), true);
 }
 
 #[test]
 fn servo_off_from_an_observer_ends_a_track() {
-    emergency_from_observer_ends_track("servo", json!({"on": false}));
+    emergency_from_observer_ends_track("servo", json!({"on": false}), false);
 }
 
 #[test]
@@ -165,7 +172,7 @@ fn the_holders_own_stop_is_read_while_its_track_waits() {
     let mut holder = d.connect();
     let mut observer = d.connect();
     holder.ok("servo", json!({"on": true}));
-    send_long_track(&mut holder, 7);
+    send_long_track(&mut holder, 7, false);
     wait_status(
         &mut observer,
         Duration::from_secs(10),
@@ -268,7 +275,7 @@ fn dropped_holder(config: &str) -> Value {
     let mut holder = d.connect();
     let mut observer = d.connect();
     holder.ok("servo", json!({"on": true}));
-    send_long_track(&mut holder, 7);
+    send_long_track(&mut holder, 7, false);
     wait_status(
         &mut observer,
         Duration::from_secs(10),

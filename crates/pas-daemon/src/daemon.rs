@@ -141,14 +141,23 @@ pub fn run_until(
         Err(e) => return Err(ConfigError(e).into()),
     }
     // Saved runtime parameters last: they override the config and the identification.
-    match crate::params::reapply(&state_dir, &mut stage) {
-        Ok(0) => {}
-        Ok(n) => eprintln!(
-            "pas-daemon: applied {n} saved parameter(s) from {}",
-            state_dir.join(pas_protocol::PARAMS_FILE).display()
-        ),
+    let chosen_params = match crate::params::reapply(&state_dir, &mut stage) {
+        Ok(r) => {
+            if r.applied > 0 {
+                eprintln!(
+                    "pas-daemon: applied {} saved parameter(s) from {}",
+                    r.applied,
+                    state_dir.join(pas_protocol::PARAMS_FILE).display()
+                );
+            }
+            crate::params::Chosen::new(r.named)
+        }
         Err(e) => return Err(ConfigError(e).into()),
-    }
+    };
+    // The start-up settings' events (saved parameters, an applied identification) have no
+    // listener yet, and more of them than the stage's event queue holds would push out the
+    // oldest at the first ticks: they are dropped here, their effect is in the first snapshot.
+    stage.discard_events();
     let param_facts = stage.range_facts();
     let workspace = cfg.stage.workspace;
 
@@ -227,6 +236,7 @@ pub fn run_until(
         snapshot,
         loop_shared: loop_shared.clone(),
         param_facts,
+        chosen_params,
         resolution_um: facts.resolution_um,
         encoder_max_speed_um_per_s,
         reference_default_timeout_s,

@@ -8,8 +8,13 @@
 //! - A set goes to the stage as `Command::SetParam` like every stage command: the stage
 //!   checks it (range, busy) and applies it between two ticks; its `param_changed` event is
 //!   broadcast and recorded like the others.
-//! - `param_save` writes every current value into `state_dir/params.json` atomically
-//!   ([`crate::state::write_atomic`]: temporary, fsync, rename, fsync of the directory).
+//! - `param_save` writes the parameters the user chose — those set with `param_set` since
+//!   the start, and those the saved file held at the start — with their current values into
+//!   `state_dir/params.json` atomically ([`crate::state::write_atomic`]: temporary, fsync,
+//!   rename, fsync of the directory). The others are not written, so that the config file and
+//!   a later identification keep deciding them: a saved file of every value would pin the
+//!   config's values of the day of the save and silently override every later edit.
+//!   [`Chosen`] keeps the list.
 //! - At start [`reapply`] applies that file after the TOML config, the `--weights` file and
 //!   the applied identification (`identify.json`): saved parameters win. A file that cannot
 //!   be read, parsed or applied (an unknown name, a value out of its range) is a start-up
@@ -152,6 +157,31 @@ pub(crate) fn get(state: &ServerState, p: &ParamGetParams) -> Result<Value, Erro
     )))
 }
 
+/// The parameters the user chose (see the [module docs](self)): what `param_save` writes.
+#[derive(Debug, Default)]
+pub struct Chosen(std::sync::Mutex<Vec<Param>>);
+
+impl Chosen {
+    /// Chosen at start: the ones the saved file held.
+    pub fn new(from_file: Vec<Param>) -> Chosen {
+        Chosen(std::sync::Mutex::new(from_file))
+    }
+
+    /// `param` was set.
+    pub fn add(&self, param: Param) {
+        let mut v = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if !v.contains(&param) {
+            v.push(param);
+        }
+    }
+
+    /// The chosen parameters, in the order of [`Param::ALL`].
+    pub fn list(&self) -> Vec<Param> {
+        let v = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        Param::ALL.into_iter().filter(|p| v.contains(p)).collect()
+    }
+}
+
 /// `param_set`: checked and applied by the stage at a tick boundary.
 pub(crate) async fn set(
     state: &ServerState,
@@ -165,6 +195,7 @@ pub(crate) async fn set(
     let applied = state
         .stage_as(StageCmd::SetParam { param, value }, record)
         .await?;
+    state.chosen_params.add(param);
     // The snapshot of the applying tick is published before the reply.
     let after = state.snapshot().params;
     Ok(typed(&ParamSetResult {
@@ -175,10 +206,10 @@ pub(crate) async fn set(
     }))
 }
 
-/// The saved form of `values`.
-pub fn saved(values: &ParamValues) -> SavedParams {
+/// The saved form of the values of `chosen`.
+pub fn saved(values: &ParamValues, chosen: &[Param]) -> SavedParams {
     let mut params = serde_json::Map::new();
-    for p in Param::ALL {
+    for p in chosen {
         params.insert(p.name().to_string(), typed(&values[p.index()].to_wire()));
     }
     SavedParams {
@@ -189,7 +220,7 @@ pub fn saved(values: &ParamValues) -> SavedParams {
 
 /// `param_save`.
 pub(crate) async fn save(state: &ServerState) -> Result<Value, ErrorBody> {
-    let doc = saved(&state.snapshot().params);
+    let doc = saved(&state.snapshot().params, &state.chosen_params.list());
     let count = doc.params.len();
     let text = serde_json::to_string_pretty(&doc)
         .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))?;
@@ -214,14 +245,22 @@ pub(crate) async fn save(state: &ServerState) -> Result<Value, ErrorBody> {
     }))
 }
 
-/// Applies the parameters saved in `state_dir` to `stage` (before the control loop starts);
-/// returns how many differed from what the stage had. See the [module docs](self) for the
-/// order and for why a bad file stops the start.
-pub fn reapply(state_dir: &Path, stage: &mut Stage) -> anyhow::Result<usize> {
+/// What [`reapply`] did.
+#[derive(Debug, Default, PartialEq)]
+pub struct Reapplied {
+    /// The parameters the file held (they stay chosen: the next `param_save` keeps them).
+    pub named: Vec<Param>,
+    /// How many of them differed from what the stage had.
+    pub applied: usize,
+}
+
+/// Applies the parameters saved in `state_dir` to `stage` (before the control loop starts).
+/// See the [module docs](self) for the order and for why a bad file stops the start.
+pub fn reapply(state_dir: &Path, stage: &mut Stage) -> anyhow::Result<Reapplied> {
     let path = state_dir.join(PARAMS_FILE);
     let text = match std::fs::read_to_string(&path) {
         Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Reapplied::default()),
         Err(e) => anyhow::bail!("cannot read {}: {e}", path.display()),
     };
     let doc: SavedParams = serde_json::from_str(&text).map_err(|e| {
@@ -239,6 +278,7 @@ pub fn reapply(state_dir: &Path, stage: &mut Stage) -> anyhow::Result<usize> {
     }
     let facts = stage.range_facts();
     let mut pending = Vec::new();
+    let mut named = Vec::new();
     for (name, v) in &doc.params {
         let bad = |why: String| anyhow::anyhow!("{}: {name}: {why}", path.display());
         let param = Param::from_name(name).ok_or_else(|| bad("no such parameter".into()))?;
@@ -246,6 +286,7 @@ pub fn reapply(state_dir: &Path, stage: &mut Stage) -> anyhow::Result<usize> {
             serde_json::from_value(v.clone()).map_err(|e| bad(e.to_string()))?;
         let value = value_from_wire(param, &wv, &facts, &stage.params())
             .map_err(|m| anyhow::anyhow!("{}: {m}", path.display()))?;
+        named.push(param);
         if stage.param(param) != value {
             pending.push((param, value));
         }
@@ -269,7 +310,7 @@ pub fn reapply(state_dir: &Path, stage: &mut Stage) -> anyhow::Result<usize> {
             break;
         }
     }
-    Ok(applied)
+    Ok(Reapplied { named, applied })
 }
 
 #[cfg(test)]
@@ -291,18 +332,30 @@ mod tests {
     #[test]
     fn saved_parameters_are_applied_in_any_order_and_bad_files_are_refused() {
         let dir = tempfile::tempdir().unwrap();
-        assert_eq!(reapply(dir.path(), &mut stage()).unwrap(), 0, "no file");
+        assert_eq!(
+            reapply(dir.path(), &mut stage()).unwrap(),
+            Reapplied::default(),
+            "no file"
+        );
         // Every parameter saved, the stage's own values but four.
         let mut values = stage().params();
         values[Param::SoftMin(0).index()] = ParamValue::Number(2.0);
         values[Param::SoftMax(0).index()] = ParamValue::Number(3.0);
         values[Param::Kp(1).index()] = ParamValue::Number(5e-3);
         values[Param::ShaperKind.index()] = ParamValue::Shaper(ShaperKind::Ei);
-        let text = serde_json::to_string(&saved(&values)).unwrap();
+        let text = serde_json::to_string(&saved(&values, &Param::ALL)).unwrap();
         std::fs::write(dir.path().join(PARAMS_FILE), &text).unwrap();
         let mut s = stage();
-        assert_eq!(reapply(dir.path(), &mut s).unwrap(), 4);
+        let r = reapply(dir.path(), &mut s).unwrap();
+        assert_eq!((r.named.len(), r.applied), (Param::ALL.len(), 4));
         assert_eq!(s.params(), values);
+        // Each applied value queued its param_changed; the daemon drops them before the loop.
+        assert_eq!(s.discard_events(), 4);
+        assert_eq!(s.discard_events(), 0);
+        // Only the chosen ones are written.
+        let doc = saved(&values, &[Param::Kp(1), Param::ShaperKind]);
+        let names: Vec<&str> = doc.params.keys().map(|k| k.as_str()).collect();
+        assert_eq!(names, ["shaper.kind", "y.pi.kp"]);
         // From soft limits [10, 12] to [2, 3] with the maximum first: 3 is refused while the
         // minimum is still 10, and taken in the second pass.
         let text = r#"{"version":1,"params":{"x.soft.max_um":3,"x.soft.min_um":2}}"#;
@@ -315,7 +368,9 @@ mod tests {
             })
             .unwrap();
         }
-        assert_eq!(reapply(dir.path(), &mut s).unwrap(), 2);
+        let r = reapply(dir.path(), &mut s).unwrap();
+        assert_eq!(r.applied, 2);
+        assert_eq!(r.named, [Param::SoftMax(0), Param::SoftMin(0)]);
         assert_eq!(s.soft_limits().min_um[0], 2.0);
         assert_eq!(s.soft_limits().max_um[0], 3.0);
         for (text, says) in [

@@ -62,6 +62,8 @@ pub struct ServerState {
     pub loop_shared: Arc<LoopShared>,
     /// What the runtime parameters' ranges depend on besides the soft limits.
     pub param_facts: pas_core::stage::params::RangeFacts,
+    /// The runtime parameters `param_save` writes.
+    pub chosen_params: crate::params::Chosen,
     /// The position sensor's resolution (one encoder count), µm: the smallest tolerance a
     /// waiting `move` can be held to.
     pub resolution_um: f64,

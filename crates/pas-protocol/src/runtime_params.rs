@@ -144,7 +144,8 @@ pub struct ParamChanged {
     pub new: ParamValue,
 }
 
-/// The saved parameters ([`PARAMS_FILE`]): every parameter's value when `param_save` ran.
+/// The saved parameters ([`PARAMS_FILE`]): the values, when `param_save` ran, of the parameters
+/// set since the start and of those the file held at the start.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SavedParams {

@@ -298,6 +298,16 @@ impl Stage {
         self.referenced = axes.map(|n| !n);
     }
 
+    /// Drops the events queued so far (those of the start-up settings, applied before the
+    /// first tick, when no one listens yet); returns how many there were.
+    pub fn discard_events(&mut self) -> usize {
+        let mut n = 0;
+        while self.events.pop().is_some() {
+            n += 1;
+        }
+        n
+    }
+
     /// Per axis: whether the position is absolute (referenced, or not needing it).
     pub fn referenced(&self) -> Axes<bool> {
         self.referenced

@@ -579,8 +579,9 @@ class Stage:
         return self.request("param_set", name=name, value=value)
 
     def param_save(self):
-        """Keeps every parameter's current value in the daemon's state directory (loaded at
-        its next start, over its config file): ``{"path", "params"}``."""
+        """Keeps the current values of the parameters set since the daemon's start (and of
+        those saved before) in its state directory, loaded at its next start over its config
+        file; the others stay the config's: ``{"path", "params"}``."""
         return self.request("param_save")
 
     def subscribe(self, rate_hz):
