@@ -29,8 +29,9 @@ def test_list_get_set_and_save(daemon):
         assert stage.param_get("x.pi.kp")["value"] == 0.006
 
         saved = stage.param_save()
-        assert saved["params"] == len(params)
+        assert saved["params"] == 3, "the values set, not every parameter"
         on_disk = json.loads((daemon.state_dir / "params.json").read_text())
+        assert sorted(on_disk["params"]) == ["shaper.kind", "x.notch.enabled", "x.pi.kp"]
         assert on_disk["params"]["x.pi.kp"] == 0.006
         assert on_disk["params"]["shaper.kind"] == "ei"
 
