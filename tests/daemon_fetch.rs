@@ -13,6 +13,15 @@
 //! - `the_recording_being_written_cannot_be_fetched_or_deleted` — listed as `recording`,
 //!   `busy` for fetch and delete until `record_stop`; delete needs the lease, fetch and list
 //!   do not; names that are paths are refused.
+//! - `a_fetch_stalled_then_killed_leaves_nothing_under_the_name_and_the_daemon_serves_on` —
+//!   `pas-cli record fetch` whose temporary is a FIFO the test stops reading: the fetch
+//!   stalls mid-file with its connection open; meanwhile another client fetches the whole
+//!   file and moves the stage; SIGKILL leaves nothing under the output name; a later fetch
+//!   replaces a leftover temporary and brings the whole file.
+//! - `a_fetch_into_a_full_disk_fails_naming_the_file_and_leaves_nothing` — `pas-cli record
+//!   fetch` with its file size limited (`RLIMIT_FSIZE`, a full disk for that process): exit
+//!   1 with one line naming the temporary and "File too large" (not a connection error),
+//!   nothing left in the directory; with room the same fetch works.
 //! - `record_stop_fetch_brings_plain_and_compressed_recordings` — `pas-cli record stop
 //!   --fetch` on a daemon writing zstd chunks (the default) and on one configured plain:
 //!   both fetched files are the daemon's, their chunks compressed as configured, and `pas-cli
@@ -20,7 +29,7 @@
 
 mod common;
 
-use common::cli::cli;
+use common::cli::{cli, cli_limited, spawn_logged};
 use common::Daemon;
 use pas_protocol::client::{Client, ClientOptions};
 use pas_protocol::recordings::RecordFetchParams;
@@ -314,4 +323,128 @@ fn record_stop_fetch_brings_plain_and_compressed_recordings() {
         rows.push(read.len());
     }
     assert!(rows.iter().all(|&n| n > 0), "{rows:?}");
+}
+
+/// The daemon's copy of recording `file`.
+fn on_daemon(d: &Daemon, file: &str) -> Vec<u8> {
+    std::fs::read(d.dir.path().join("rec").join(file)).unwrap()
+}
+
+#[test]
+fn a_fetch_stalled_then_killed_leaves_nothing_under_the_name_and_the_daemon_serves_on() {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    let d = Daemon::start(&[]);
+    let addr = d.addr.to_string();
+    let mut c = client(&d);
+    let name = record(&mut c, "big", 20_000);
+    let size = std::fs::metadata(d.dir.path().join("rec").join(&name))
+        .unwrap()
+        .len();
+    // More than the test reads, plus what the pipe holds (64 KiB), plus a chunk (32 KiB).
+    const READ: usize = 64 * 1024;
+    assert!(size > (READ + 3 * 64 * 1024) as u64, "{size} bytes");
+
+    // The fetch's temporary is a FIFO the test reads: once the test stops reading, the
+    // fetch stalls mid-file with its connection open, like a client frozen or on a stuck
+    // disk, until it is killed.
+    let out_dir = tempfile::tempdir().unwrap();
+    let out = out_dir.path().join("big.mcap");
+    let part = out_dir.path().join(".big.mcap.part");
+    let c_part = std::ffi::CString::new(part.to_str().unwrap()).unwrap();
+    // SAFETY: a valid NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c_part.as_ptr(), 0o600) }, 0);
+    let mut fifo = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NONBLOCK)
+        .open(&part)
+        .unwrap();
+    let logs = tempfile::tempdir().unwrap();
+    let mut child = spawn_logged(
+        &addr,
+        &["record", "fetch", "big", "-o", out.to_str().unwrap()],
+        logs.path(),
+    );
+    let mut got = Vec::new();
+    let mut buf = vec![0u8; 8192];
+    common::wait_until("the first chunks of the fetch", || {
+        match fifo.read(&mut buf) {
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(e) => panic!("{e}"),
+        }
+        if got.len() >= READ {
+            Ok(())
+        } else {
+            Err(got.len())
+        }
+    });
+    let daemons = on_daemon(&d, &name);
+    assert_eq!(got[..], daemons[..got.len()], "what arrived so far");
+    // Stalled, not finished: the pipe is full and the rest has not come.
+    assert!(child.try_wait().unwrap().is_none(), "the fetch stalls");
+
+    // Meanwhile another client fetches the whole file and the stage answers.
+    let mut whole = Vec::new();
+    c.record_fetch_to("big", &mut whole).unwrap();
+    assert_eq!(whole, daemons, "a stalled client holds nobody up");
+    c.move_to(&MoveParams::to([Some(5.0), Some(5.0)])).unwrap();
+
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        !out.exists(),
+        "a killed fetch leaves nothing under the real name"
+    );
+    c.status().unwrap();
+
+    // A killed fetch leaves its temporary (a regular file in real life): the next fetch
+    // replaces it and brings the whole file.
+    drop(fifo);
+    std::fs::remove_file(&part).unwrap();
+    std::fs::write(&part, b"the half of an earlier fetch").unwrap();
+    let r = cli(
+        Some(&addr),
+        &["record", "fetch", "big", "-o", out.to_str().unwrap()],
+        CLI_TIMEOUT,
+    );
+    assert_eq!(r.code, 0, "{} {}", r.stdout, r.stderr);
+    assert_eq!(std::fs::read(&out).unwrap(), daemons);
+    assert!(!part.exists(), "no temporary left");
+}
+
+#[test]
+fn a_fetch_into_a_full_disk_fails_naming_the_file_and_leaves_nothing() {
+    let d = Daemon::start(&[]);
+    let addr = d.addr.to_string();
+    let mut c = client(&d);
+    let name = record(&mut c, "r", 5000);
+    let daemons = on_daemon(&d, &name);
+    let limit = 40_000u64;
+    assert!(daemons.len() as u64 > 2 * limit, "{} bytes", daemons.len());
+    let out_dir = tempfile::tempdir().unwrap();
+    let out = out_dir.path().join("r.mcap");
+    let args = ["record", "fetch", "r", "-o", out.to_str().unwrap()];
+
+    // This host's disk fills after `limit` bytes.
+    let r = cli_limited(Some(&addr), &args, CLI_TIMEOUT, Some(limit));
+    r.assert_one_line_error(1);
+    assert!(
+        r.stderr.contains(".r.mcap.part") && r.stderr.contains("File too large"),
+        "names the file and the cause: {}",
+        r.stderr
+    );
+    assert!(
+        !r.stderr.contains("connection"),
+        "not the connection's fault: {}",
+        r.stderr
+    );
+    let left: Vec<_> = std::fs::read_dir(out_dir.path()).unwrap().collect();
+    assert!(left.is_empty(), "nothing left: {left:?}");
+
+    // The daemon is unaffected: with room, the same fetch brings the whole file.
+    c.status().unwrap();
+    let r = cli(Some(&addr), &args, CLI_TIMEOUT);
+    assert_eq!(r.code, 0, "{} {}", r.stdout, r.stderr);
+    assert_eq!(std::fs::read(&out).unwrap(), daemons);
 }

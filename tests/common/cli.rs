@@ -53,9 +53,23 @@ impl CliOut {
 
 /// Runs `pas-cli` with `args` (plus `--addr` if given), killed after `timeout`.
 pub fn cli(addr: Option<&str>, args: &[&str], timeout: Duration) -> CliOut {
+    cli_limited(addr, args, timeout, None)
+}
+
+/// [`cli`] with the size of the files it writes limited to `file_size_limit` bytes, if given
+/// ([`super::limit_file_size`]: a full disk, for this process only).
+pub fn cli_limited(
+    addr: Option<&str>,
+    args: &[&str],
+    timeout: Duration,
+    file_size_limit: Option<u64>,
+) -> CliOut {
     let dir = tempfile::tempdir().unwrap();
     let (so, se) = (dir.path().join("out"), dir.path().join("err"));
     let mut cmd = Command::new(super::cli_bin_path());
+    if let Some(bytes) = file_size_limit {
+        super::limit_file_size(&mut cmd, bytes);
+    }
     if let Some(a) = addr {
         cmd.arg("--addr").arg(a);
     }

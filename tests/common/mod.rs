@@ -132,7 +132,6 @@ impl Daemon {
         file_size_limit: Option<u64>,
         state: Option<&Path>,
     ) -> Daemon {
-        use std::os::unix::process::CommandExt;
         let dir = tempfile::tempdir().expect("temp dir");
         let state = state.map_or_else(|| dir.path().join("state"), Path::to_path_buf);
         let cfg_path = dir.path().join("pas.toml");
@@ -140,21 +139,7 @@ impl Daemon {
         let stderr = std::fs::File::create(dir.path().join("stderr.log")).unwrap();
         let mut cmd = Command::new(daemon_path());
         if let Some(bytes) = file_size_limit {
-            // SAFETY: between fork and exec only async-signal-safe calls (setrlimit, signal).
-            unsafe {
-                cmd.pre_exec(move || {
-                    let lim = libc::rlimit {
-                        rlim_cur: bytes as libc::rlim_t,
-                        rlim_max: bytes as libc::rlim_t,
-                    };
-                    if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
-                        return Err(std::io::Error::last_os_error());
-                    }
-                    // Ignored dispositions survive exec: the write fails instead of killing.
-                    libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
-                    Ok(())
-                });
-            }
+            limit_file_size(&mut cmd, bytes);
         }
         let mut child = cmd
             .arg("--listen")
@@ -386,6 +371,28 @@ pub fn xy(v: &Value) -> [f64; 2] {
         v[0].as_f64().expect("number"),
         v[1].as_f64().expect("number"),
     ]
+}
+
+/// Limits the size of every file `cmd`'s process writes to `bytes` (`RLIMIT_FSIZE`, SIGXFSZ
+/// ignored): a write past it fails with `EFBIG`, the way a full disk fails it, without
+/// needing a small filesystem.
+pub fn limit_file_size(cmd: &mut Command, bytes: u64) {
+    use std::os::unix::process::CommandExt;
+    // SAFETY: between fork and exec only async-signal-safe calls (setrlimit, signal).
+    unsafe {
+        cmd.pre_exec(move || {
+            let lim = libc::rlimit {
+                rlim_cur: bytes as libc::rlim_t,
+                rlim_max: bytes as libc::rlim_t,
+            };
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &lim) != 0 {
+                return Err(std::io::Error::last_os_error());
+            }
+            // Ignored dispositions survive exec: the write fails instead of killing.
+            libc::signal(libc::SIGXFSZ, libc::SIG_IGN);
+            Ok(())
+        });
+    }
 }
 
 /// Polls `probe` (every 10 ms, for at most [`WAIT`]) until it returns `Some`; panics naming

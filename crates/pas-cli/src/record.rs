@@ -5,7 +5,8 @@
 //! the daemon sends them (so memory stays at one chunk whatever the recording's size), and
 //! renames it into place only once the whole file arrived: an interrupted fetch never leaves
 //! a truncated recording under the real name. An existing output file is not overwritten
-//! unless `--force` is given.
+//! unless `--force` is given. A write that fails here (a full disk) is reported as this
+//! host's, naming the file ([`PartFile`]), not as a connection error.
 
 use crate::action::Global;
 use crate::daemon::Daemon;
@@ -121,6 +122,27 @@ fn print_fetched(global: &Global, f: &Fetched) {
     }
 }
 
+/// The temporary file of a fetch, remembering its own write error: the client reports every
+/// I/O error as the connection's, and a full disk on this host is not the daemon's.
+struct PartFile {
+    file: std::fs::File,
+    error: Option<std::io::Error>,
+}
+
+impl std::io::Write for PartFile {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        std::io::Write::write(&mut self.file, buf).inspect_err(|e| {
+            self.error = Some(std::io::Error::new(e.kind(), e.to_string()));
+        })
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        std::io::Write::flush(&mut self.file).inspect_err(|e| {
+            self.error = Some(std::io::Error::new(e.kind(), e.to_string()));
+        })
+    }
+}
+
 /// Fetches `name` into `out` (default: the file name in the current directory).
 fn fetch(
     d: &mut Daemon,
@@ -144,12 +166,25 @@ fn fetch(
         .file_name()
         .ok_or_else(|| CliError::Usage(format!("-o {} names no file", out.display())))?;
     let part = dir.join(format!(".{}.part", base.to_string_lossy()));
-    let mut w = std::fs::File::create(&part)
-        .with_context(|| format!("cannot write {}", part.display()))
-        .map_err(CliError::Failed)?;
-    let fetched = d.with(|c| c.record_fetch_to(&file, &mut w));
+    let mut w = PartFile {
+        file: std::fs::File::create(&part)
+            .with_context(|| format!("cannot write {}", part.display()))
+            .map_err(CliError::Failed)?,
+        error: None,
+    };
+    let fetched = d
+        .with(|c| c.record_fetch_to(&file, &mut w))
+        .map_err(|e| match w.error.take() {
+            Some(local) => CliError::Failed(anyhow!(
+                "cannot write {}: {local}; {} was not written",
+                part.display(),
+                out.display()
+            )),
+            None => e,
+        });
     let done = fetched.and_then(|size| {
-        w.sync_all()
+        w.file
+            .sync_all()
             .with_context(|| format!("cannot write {}", part.display()))
             .map_err(CliError::Failed)?;
         std::fs::rename(&part, &out)
