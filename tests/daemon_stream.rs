@@ -9,6 +9,10 @@
 //!   connection's `status` shows thousands of ticks more), another connection's stream at
 //!   100 Hz loses nothing meanwhile, and when the stalled reader reads again every gap in
 //!   its ticks is exactly the growth of its `dropped` count.
+//! - `a_stream_runs_on_across_a_frozen_daemon` — the daemon frozen (SIGSTOP) for 200 ms
+//!   mid-stream and thawed: the stream goes on past the freeze, batches never overlap, every
+//!   gap is exactly the growth of `dropped`, each sample's time is its tick's, and the loop
+//!   did not fault.
 
 mod common;
 
@@ -181,4 +185,52 @@ fn a_reader_that_stops_reading_loses_batches_counted_and_nobody_waits() {
         assert!(batches[0].get(f).is_some(), "no {f} in {}", batches[0]);
     }
     fast.ok("stream_stop", json!({}));
+}
+
+#[test]
+fn a_stream_runs_on_across_a_frozen_daemon() {
+    let d = Daemon::start(&[]);
+    let mut raw = d.connect();
+    let mut observer = d.connect();
+    let period_s = 1.0 / raw.hello["rate_hz"].as_f64().unwrap();
+    raw.ok(
+        "stream_start",
+        json!({"decimation": 10, "fields": ["position_um"]}),
+    );
+    let count =
+        |b: &[Value]| -> usize { b.iter().map(|b| b["t_s"].as_array().unwrap().len()).sum() };
+    let mut batches = read_batches(&mut raw, |b| count(b) >= 100);
+    let pid = d.pid() as i32;
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(200));
+    // SAFETY: as above.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+    let thawed = observer.ok("status", json!({}));
+    let thawed_tick = thawed["loop"]["ticks"].as_u64().unwrap();
+    let more = read_batches(&mut raw, |b| {
+        b.last().is_some_and(|last| {
+            let (first, d, n) = ticks_of(last);
+            first + (n as u64) * d > thawed_tick + 1000
+        })
+    });
+    batches.extend(more);
+    check_accounting(&batches);
+    for b in &batches {
+        let (first, d, _) = ticks_of(b);
+        for (j, t) in b["t_s"].as_array().unwrap().iter().enumerate() {
+            let tick = first + j as u64 * d;
+            assert!(
+                (t.as_f64().unwrap() - tick as f64 * period_s).abs() < 1e-6,
+                "{b}"
+            );
+        }
+    }
+    let st = observer.ok("status", json!({}));
+    assert_eq!(st["fault"], Value::Null, "{st}");
+    assert!(
+        st["loop"]["stalls"].as_u64().unwrap() >= 1,
+        "the freeze was seen: {st}"
+    );
+    raw.ok("stream_stop", json!({}));
 }
