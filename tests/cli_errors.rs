@@ -12,6 +12,10 @@
 //!   sysfs tree, a counter made unreadable while `track` runs: the CLI says the stage faulted
 //!   during the trajectory (not "refused"), exits 1, names `pas-cli reset`; a move after it is
 //!   refused with the same recovery; the daemon logged the fault and the lease changes.
+//! - `saves_into_a_broken_state_dir_fail_naming_the_file_and_change_nothing` — `pas-cli save`
+//!   and `param save` when the state directory has become a file: exit 1, one line, `io`,
+//!   naming what was not saved and the file; the weights and the parameter stay in use; with
+//!   the directory back both saves work.
 //! - `untrained_weights_are_not_saved_to_a_file` — `save FILE` on an untrained daemon exits 1
 //!   with `not_trained`, as `save` does, and writes nothing.
 //! - `a_tolerance_below_one_count_is_refused_and_nothing_moves`.
@@ -259,6 +263,53 @@ fn a_fault_during_a_track_is_a_fault_with_the_way_back() {
         log.contains("control lease released by 127.0.0.1:"),
         "{log}"
     );
+}
+
+#[test]
+fn saves_into_a_broken_state_dir_fail_naming_the_file_and_change_nothing() {
+    let d = Daemon::start(&[]);
+    let addr = d.addr.to_string();
+    let weights = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/crates/pas-core/tests/data/weights-v2-two.json"
+    );
+    let out = at(&addr, &["--json", "load", weights]);
+    assert_eq!(out.code, 0, "{}", out.stderr);
+    assert_eq!(out.json()["trained"], true, "{}", out.stdout);
+    assert_eq!(at(&addr, &["param", "set", "x.pi.kp", "0.005"]).code, 0);
+    // The state directory is a file now (a disk remounted, a path clobbered): nothing can be
+    // written into it.
+    let state = d.dir.path().join("state");
+    let _ = std::fs::remove_dir_all(&state);
+    std::fs::write(&state, b"not a directory").unwrap();
+    for (args, what, file) in [
+        (&["save"][..], "weights not saved", "weights.json"),
+        (
+            &["param", "save"][..],
+            "parameters not saved",
+            "params.json",
+        ),
+    ] {
+        let out = at(&addr, args);
+        out.assert_one_line_error(1);
+        assert!(
+            out.stderr.contains("refused (io)")
+                && out.stderr.contains(what)
+                && out.stderr.contains(&format!("state/{file}")),
+            "{args:?}: {}",
+            out.stderr
+        );
+    }
+    // Nothing else changed: the weights and the parameter are in use, the stage serves.
+    let st = status(&d);
+    assert_eq!(st["trained"], true, "{st}");
+    let out = at(&addr, &["param", "get", "x.pi.kp"]);
+    assert!(out.stdout.starts_with("x.pi.kp = 0.005 "), "{}", out.stdout);
+    // With the directory back, both saves work.
+    std::fs::remove_file(&state).unwrap();
+    assert_eq!(at(&addr, &["save"]).code, 0);
+    assert_eq!(at(&addr, &["param", "save"]).code, 0);
+    assert!(state.join("weights.json").exists() && state.join("params.json").exists());
 }
 
 #[test]

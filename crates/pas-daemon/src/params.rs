@@ -224,21 +224,9 @@ pub(crate) async fn save(state: &ServerState) -> Result<Value, ErrorBody> {
     let count = doc.params.len();
     let text = serde_json::to_string_pretty(&doc)
         .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))?;
-    let dir = state.state_dir.clone();
-    let path = tokio::task::spawn_blocking(move || {
-        crate::state::write_atomic(&dir, PARAMS_FILE, text.as_bytes())
-    })
-    .await
-    .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))?
-    .map_err(|e| {
-        ErrorBody::new(
-            ErrorCode::Io,
-            format!(
-                "cannot write {}: {e}",
-                state.state_dir.join(PARAMS_FILE).display()
-            ),
-        )
-    })?;
+    let path = state
+        .keep_in_state_dir(PARAMS_FILE, text, "parameters")
+        .await?;
     Ok(typed(&ParamSaveResult {
         path: path.display().to_string(),
         params: count,

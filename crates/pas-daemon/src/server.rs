@@ -113,6 +113,30 @@ pub struct ServerState {
 }
 
 impl ServerState {
+    /// Writes `text` into the file `name` of the state directory atomically
+    /// ([`state::write_atomic`], off the async workers); returns its path. An error is `io`
+    /// and says `what` was not kept and where.
+    pub(crate) async fn keep_in_state_dir(
+        &self,
+        name: &'static str,
+        text: String,
+        what: &str,
+    ) -> Result<std::path::PathBuf, ErrorBody> {
+        let dir = self.state_dir.clone();
+        tokio::task::spawn_blocking(move || state::write_atomic(&dir, name, text.as_bytes()))
+            .await
+            .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))?
+            .map_err(|e| {
+                ErrorBody::new(
+                    ErrorCode::Io,
+                    format!(
+                        "{what} not saved: cannot write {}: {e}",
+                        self.state_dir.join(name).display()
+                    ),
+                )
+            })
+    }
+
     pub(crate) fn snapshot(&self) -> Snapshot {
         *self.snapshot.borrow()
     }
@@ -759,22 +783,9 @@ pub(crate) async fn run_command(
                 ));
             }
             let doc = WeightsFile::from_weights(&weights, &state.workspace);
-            let text = doc.to_json_string();
-            let dir = state.state_dir.clone();
-            let path = tokio::task::spawn_blocking(move || {
-                state::write_atomic(&dir, state::WEIGHTS_FILE, text.as_bytes())
-            })
-            .await
-            .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))?
-            .map_err(|e| {
-                ErrorBody::new(
-                    ErrorCode::Io,
-                    format!(
-                        "cannot save weights into {}: {e}",
-                        state.state_dir.display()
-                    ),
-                )
-            })?;
+            let path = state
+                .keep_in_state_dir(state::WEIGHTS_FILE, doc.to_json_string(), "weights")
+                .await?;
             ok(typed(&SaveResult {
                 path: path.display().to_string(),
             }))
