@@ -128,6 +128,8 @@ pub enum Action {
         /// Refine the correction (`false`: apply it).
         learn: bool,
     },
+    /// `wave`: its parameters (a table file already read).
+    Wave(Box<pas_protocol::WaveParams>),
     /// `train`.
     Train {
         /// Budget, s (> 0).
@@ -352,6 +354,7 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             };
             crate::learn::action(validate_track(t)?, learn)?
         }
+        RawCommand::Wave(w) => Action::Wave(Box::new(crate::wave::params(w)?)),
         RawCommand::Train(t) => Action::Train {
             seconds: positive("--seconds", t.seconds)?,
             axes: axis_mask(t.axis),

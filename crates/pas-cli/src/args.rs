@@ -118,6 +118,26 @@ pub enum RawCommand {
     #[command(subcommand)]
     Track(RawTrack),
 
+    /// Run the wave generator: a waveform per axis (sine, triangle, square with smooth
+    /// edges, or a table of points from a CSV/JSON file at a point rate), each with its
+    /// amplitude, offset, frequency and phase; both axes start on the same tick (different
+    /// frequencies or phases draw Lissajous figures). The stage first moves to the wave's
+    /// first point, ramps the wave in over one period, runs --cycles periods (of the slowest
+    /// axis) and ramps out; prints the max and RMS error per axis over those periods.
+    /// `--continuous` runs until Ctrl-C here or `pas-cli stop`, then prints the errors so
+    /// far. The daemon refuses a wave outside the soft limits or faster than half the
+    /// encoder's maximum speed (exit 1, naming the numbers and what would pass); nothing
+    /// moves then.
+    #[command(after_help = "Examples:\n  \
+        pas-cli wave --x sine --x-amplitude-um 3 --x-freq-hz 5 \\\n      \
+        --y sine --y-amplitude-um 3 --y-freq-hz 10 --y-phase-deg 90 --cycles 4\n  \
+        pas-cli wave --x square --x-amplitude-um 2 --x-freq-hz 10 --x-rise-s 0.005 --continuous\n  \
+        pas-cli wave --y table --table points.csv --rate 1000 --cycles 3\n\n\
+        Table files: CSV, one column per table axis (x first), one point per line in µm, \
+        `#` comments and a header line allowed; or JSON: [p, ...], [[x, y], ...] or \
+        {\"x_um\": [...], \"y_um\": [...]}. At most 1024 points per axis.")]
+    Wave(crate::wave::RawWave),
+
     /// Train the NN feedforward online on the stage (the paper's section 3), showing the SSE
     /// per axis (µm², eqs 18–19) on stderr. Ctrl-C stops the training cleanly and keeps the
     /// weights learned so far in the daemon.

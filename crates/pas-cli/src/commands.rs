@@ -83,6 +83,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             report(global, &r, || "fault cleared (servo off)".into());
         }
         Action::Track(t) => run_track(&mut d, global, t)?,
+        Action::Wave(p) => crate::wave::run(&mut d, global, *p)?,
         Action::LearnTrack { traj, learn } => crate::learn::run(&mut d, global, traj, learn)?,
         Action::Train {
             seconds,

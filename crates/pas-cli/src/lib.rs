@@ -54,6 +54,7 @@ pub mod param;
 pub mod plot;
 pub mod record;
 pub mod sigint;
+pub mod wave;
 
 use clap::Parser;
 use error::{CliError, EXIT_OK};

@@ -12,6 +12,8 @@
 //! - [`pi`] — PI feedback with anti-windup.
 //! - [`limiter`] — output limiter.
 //! - [`setpoint`] — move profiles and trajectories.
+//! - [`wave`] — the wave generator's waveforms (sine, triangle, square with shaped edges, a
+//!   table of points), their limits check and timing.
 //! - [`shaper`] — input shapers (ZV / ZVD / EI) of moves, the servo output's notch, and
 //!   their configuration [`shaper::ShapingConfig`].
 //! - [`controller`] — per-axis controller by mode.
@@ -46,6 +48,7 @@ pub mod stage;
 pub mod train;
 pub mod turning;
 pub mod types;
+pub mod wave;
 pub mod weights;
 
 pub use types::{Axes, Breakdown, Mode, Workspace, AXES};

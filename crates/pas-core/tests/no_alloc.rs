@@ -3,7 +3,8 @@
 //! runner (`pas_core::runner::step`), while the stage
 //! trains (a training tick: trainer schedule + BPG + controllers), while it identifies (the
 //! identify activity's sweep), while it learns a trajectory's correction and applies it,
-//! through a relative move and a reference run, and through an encoder fault and its reset.
+//! through a relative move and a reference run, a wave (a sine and a full table) and a
+//! refused one, and through an encoder fault and its reset.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
@@ -14,6 +15,7 @@ use pas_core::stage::{
     ActivityKind, Command, FaultKind, Param, ParamValue, PlantFacts, Stage, StageConfig,
     StageEvent, Trajectory,
 };
+use pas_core::wave::{AxisWave, Shape, Table, Wave};
 use pas_core::{Axes, Mode, AXES};
 #[global_allocator]
 static GLOBAL: pas_testkit::CountingAlloc = pas_testkit::CountingAlloc;
@@ -271,6 +273,55 @@ fn stage_and_training_ticks_do_not_allocate() {
         }
     });
     assert_eq!(n, 0, "parameter sets allocated {n} times");
+    // A wave (a sine on x, a full table of 1024 points on y) run to its end, and one refused
+    // with its numbers: the wave is built before, the stage copies it.
+    let mut points = [0.0; pas_core::wave::MAX_TABLE_POINTS];
+    for (k, p) in points.iter_mut().enumerate() {
+        *p = 9.0 + 2.0 * (2.0 * std::f64::consts::PI * k as f64 / 1024.0).sin();
+    }
+    let wave = Wave {
+        axes: [
+            Some(AxisWave {
+                shape: Shape::Sine {
+                    amplitude_um: 2.0,
+                    freq_hz: 20.0,
+                },
+                offset_um: 9.0,
+                phase_rad: 0.0,
+            }),
+            Some(AxisWave {
+                shape: Shape::Table(Table::new(1, &points, 20_480.0).unwrap()),
+                offset_um: 0.0,
+                phase_rad: 1.0,
+            }),
+        ],
+        cycles: Some(3.0),
+    };
+    let mut fast = wave;
+    fast.axes[0] = Some(AxisWave {
+        shape: Shape::Square {
+            amplitude_um: 2.0,
+            freq_hz: 20.0,
+            rise_s: Some(1e-4),
+        },
+        offset_um: 9.0,
+        phase_rad: 0.0,
+    });
+    let mut waved = false;
+    let n = count(|| {
+        let refused = stage.start_wave(&fast);
+        std::hint::black_box(refused.unwrap_err());
+        stage.start_wave(&wave).unwrap();
+        for _ in 0..40_000 {
+            let s = runner::step(&mut stage, &mut plant, DT);
+            waved |= matches!(
+                s.tick.event,
+                Some(StageEvent::WaveDone { stopped: false, .. })
+            );
+        }
+    });
+    assert!(waved, "the wave did not end");
+    assert_eq!(n, 0, "wave ticks allocated {n} times");
     stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
 
     // Fault path: a non-finite reading latches a fault, the duty ramps to the safe duty,

@@ -9,6 +9,8 @@
 //!   compensator into the weights-in ring just before the command; a `SnapshotWeights` is
 //!   answered with the copy the control thread put in the weights-out ring before its reply.
 //!   At most [`WEIGHTS_RING`] weights commands are outstanding, so the rings never overflow.
+//!   A wave goes the same way: moved into the wave ring just before its `Wave` command, and
+//!   only while the ring has room (the control thread takes one per command).
 //! - Stage events become protocol event lines, broadcast to the client tasks and sent to the
 //!   recorder.
 //!
@@ -34,6 +36,7 @@ use crate::ring::{Consumer, Producer};
 use crate::triple;
 use pas_core::stage::Weights;
 use pas_core::stage::{Command, CommandError, StageEvent};
+use pas_core::wave::Wave;
 use pas_protocol::event::CommandEvent;
 use pas_protocol::{CommandName, Event};
 use serde_json::Value;
@@ -68,6 +71,9 @@ pub enum BridgeCmd {
     LoadWeights(Box<Weights>),
     /// A copy of the weights in use.
     SnapshotWeights,
+    /// Start this wave (boxed only on this side; it crosses to the control thread by value
+    /// in the wave ring).
+    Wave(Box<Wave>),
     /// Replace an axis's tuning (an applied identification).
     ApplyTuning {
         /// 0 = X, 1 = Y.
@@ -147,6 +153,7 @@ struct Pending {
 pub struct Bridge {
     commands: Producer<ControlMsg>,
     weights_in: Producer<Weights>,
+    waves_in: Producer<Wave>,
     out: Consumer<Outgoing>,
     weights_out: Consumer<Weights>,
     rx: Receiver<BridgeReq>,
@@ -174,6 +181,7 @@ impl Bridge {
     pub fn new(
         commands: Producer<ControlMsg>,
         weights_in: Producer<Weights>,
+        waves_in: Producer<Wave>,
         out: Consumer<Outgoing>,
         weights_out: Consumer<Weights>,
         rx: Receiver<BridgeReq>,
@@ -186,6 +194,7 @@ impl Bridge {
         Bridge {
             commands,
             weights_in,
+            waves_in,
             out,
             weights_out,
             rx,
@@ -274,8 +283,12 @@ impl Bridge {
             if weights && self.weights_pending >= WEIGHTS_RING {
                 return;
             }
+            // The control thread takes one wave per wave command: room in the ring now is
+            // room for this one.
+            let wave = matches!(req.cmd, BridgeCmd::Wave(_));
             if self.commands.len() >= self.commands.capacity()
                 || (weights && self.weights_in.len() >= self.weights_in.capacity())
+                || (wave && self.waves_in.len() >= self.waves_in.capacity())
             {
                 return;
             }
@@ -290,6 +303,11 @@ impl Bridge {
                     (ControlCmd::LoadWeights, false)
                 }
                 BridgeCmd::SnapshotWeights => (ControlCmd::SnapshotWeights, true),
+                BridgeCmd::Wave(w) => {
+                    // Room was checked above and this is the ring's only producer.
+                    let _ = self.waves_in.push(*w);
+                    (ControlCmd::Wave, false)
+                }
                 BridgeCmd::ApplyTuning { axis, tuning } => {
                     (ControlCmd::ApplyTuning { axis, tuning }, false)
                 }
@@ -422,6 +440,7 @@ mod tests {
         let b = Bridge::new(
             ends.commands,
             ends.weights_in,
+            ends.waves_in,
             ends.out,
             ends.weights_out,
             rx,

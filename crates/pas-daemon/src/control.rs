@@ -5,7 +5,7 @@
 //! 1. read the plant (encoder → µm; a read error becomes `None`, an encoder fault);
 //! 2. apply the commands waiting in the command ring (each answered in the out ring; a
 //!    weights load takes its compensator from the weights-in ring, a snapshot puts a copy
-//!    into the weights-out ring);
+//!    into the weights-out ring, a wave takes its waveforms from the wave ring);
 //! 3. `Stage::tick` (setpoints, controllers, limiter, fault detection);
 //! 4. write the duties to the plant (the simulator advances one period here);
 //! 5. push the tick's event, if any, to the out ring;
@@ -29,7 +29,9 @@
 //! plant's: `tests/no_alloc.rs` runs it under a counting allocator. Nothing that crosses the
 //! rings owns heap: the compensator is fixed-size data and travels by value in its own
 //! small rings ([`WEIGHTS_RING`] slots each way, so the command and out rings keep small
-//! slots); what the control thread drops frees nothing.
+//! slots); a wave (its tables inline, [`pas_core::wave::MAX_TABLE_POINTS`] points per axis,
+//! some 16 KiB) travels the same way in the wave ring ([`WAVE_RING`] slots), is copied into
+//! the stage's activity and dropped; what the control thread drops frees nothing.
 
 use crate::histogram::{LoopStats, STALL_REPORT_NS};
 use crate::ring::{self, Consumer, Producer};
@@ -38,6 +40,7 @@ use crate::stream::{StreamSample, STREAM_RING};
 use crate::triple::{self, triple_buffer};
 use pas_core::stage::Weights;
 use pas_core::stage::{Command, CommandError, FaultKind, Sample, Stage, StageEvent, StageStatus};
+use pas_core::wave::Wave;
 use pas_plant::Plant;
 use pas_protocol::RtStatus;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
@@ -55,6 +58,11 @@ pub const OUT_RING: usize = 8192;
 /// commands outstanding.
 pub const WEIGHTS_RING: usize = 2;
 
+/// Capacity of the wave ring: waves (plain data of some 16 KiB, their tables inline) on their
+/// way to the control thread, each taken by one [`ControlCmd::Wave`]. The bridge pushes one
+/// only while the ring has room, so it never overflows.
+pub const WAVE_RING: usize = 2;
+
 /// What the control thread is asked to do.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum ControlCmd {
@@ -64,6 +72,9 @@ pub enum ControlCmd {
     LoadWeights,
     /// Put a copy of the compensator in use into the weights-out ring.
     SnapshotWeights,
+    /// Start the next wave of the wave ring (pushed there before this command):
+    /// [`Stage::start_wave`].
+    Wave,
     /// Replace an axis's tuning (an applied identification): [`Stage::apply_tuning`].
     ApplyTuning {
         /// 0 = X, 1 = Y.
@@ -173,6 +184,8 @@ pub struct ControlEnds {
     /// Weights (compensator and learned correction) in, each taken by one `LoadWeights`
     /// command (push it first).
     pub weights_in: Producer<Weights>,
+    /// Waves in, each taken by one [`ControlCmd::Wave`] (push it first).
+    pub waves_in: Producer<Wave>,
     /// Replies and events out.
     pub out: Consumer<Outgoing>,
     /// Weights snapshots out, one per accepted `SnapshotWeights`.
@@ -212,6 +225,7 @@ pub struct ControlLoop {
     dt_s: f64,
     commands: Consumer<ControlMsg>,
     weights_in: Consumer<Weights>,
+    waves_in: Consumer<Wave>,
     out: Producer<Outgoing>,
     weights_out: Producer<Weights>,
     samples: Producer<Sample>,
@@ -237,6 +251,7 @@ impl ControlLoop {
         let (out_tx, out_rx) = ring::channel(OUT_RING);
         let (win_tx, win_rx) = ring::channel(WEIGHTS_RING);
         let (wout_tx, wout_rx) = ring::channel(WEIGHTS_RING);
+        let (wave_tx, wave_rx) = ring::channel(WAVE_RING);
         let (sample_tx, sample_rx) = ring::channel(cfg.sample_ring);
         let (stream_tx, stream_rx) = ring::channel(STREAM_RING);
         let (snap_w, snap_r) = triple_buffer(Snapshot {
@@ -255,6 +270,7 @@ impl ControlLoop {
             dt_s: cfg.period_ns as f64 * 1e-9,
             commands: cmd_rx,
             weights_in: win_rx,
+            waves_in: wave_rx,
             out: out_tx,
             weights_out: wout_tx,
             samples: sample_tx,
@@ -272,6 +288,7 @@ impl ControlLoop {
         let ends = ControlEnds {
             commands: cmd_tx,
             weights_in: win_tx,
+            waves_in: wave_tx,
             out: out_rx,
             weights_out: wout_rx,
             samples: sample_rx,
@@ -304,6 +321,13 @@ impl ControlLoop {
                 Some(w) => self.stage.load_all_weights(w),
                 None => Err(CommandError::BadRequest(
                     "load_weights without a compensator in the weights ring",
+                )),
+            },
+            // By value out of the ring, checked and copied into the activity: no heap.
+            ControlCmd::Wave => match self.waves_in.pop() {
+                Some(w) => self.stage.start_wave(&w),
+                None => Err(CommandError::BadRequest(
+                    "wave without a wave in the wave ring",
                 )),
             },
             ControlCmd::SnapshotWeights => {

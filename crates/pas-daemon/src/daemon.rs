@@ -207,6 +207,7 @@ pub fn run_until(
     let bridge = Bridge::new(
         ends.commands,
         ends.weights_in,
+        ends.waves_in,
         ends.out,
         ends.weights_out,
         bridge_rx,

@@ -44,6 +44,8 @@ use tokio::sync::{broadcast, oneshot, watch};
 
 pub use crate::session::run;
 
+mod wave;
+
 /// Time the control thread has to answer a command before the daemon calls it broken.
 const CONTROL_REPLY_TIMEOUT: Duration = Duration::from_secs(2);
 
@@ -618,6 +620,7 @@ pub(crate) async fn run_command(
             state.stage_as(StageCmd::Reset, record).await?;
             ok(typed(&ResetResult { fault: None }))
         }
+        Command::Wave(p) => wave::run(state, p, waits, record).await,
         Command::Track(p) => {
             let center = p.center_um.unwrap_or(state.workspace.to_wire().center_um());
             let traj = match p.shape {

@@ -104,6 +104,7 @@ impl ToWire for ActivityKind {
             ActivityKind::Calibrating => wire::Activity::Calibrating,
             ActivityKind::Identifying => wire::Activity::Identifying,
             ActivityKind::Referencing => wire::Activity::Referencing,
+            ActivityKind::Waving => wire::Activity::Waving,
         }
     }
 }
@@ -155,6 +156,8 @@ pub fn error_code(e: &CommandError) -> ErrorCode {
         | CommandError::RelativeOutOfRange { .. }
         | CommandError::SoftLimit { .. }
         | CommandError::TrackSoftLimit { .. } => ErrorCode::OutOfRange,
+        CommandError::Wave(w) if w.is_limit() => ErrorCode::OutOfRange,
+        CommandError::Wave(_) => ErrorCode::BadRequest,
         CommandError::Param(ParamError::Refused { .. }) => ErrorCode::BadRequest,
         CommandError::Param(ParamError::Busy { .. }) => ErrorCode::Busy,
         CommandError::BadRequest(_) => ErrorCode::BadRequest,
@@ -185,6 +188,18 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             t_s,
             max_error_um,
             rms_error_um,
+        }),
+        StageEvent::WaveDone {
+            max_error_um,
+            rms_error_um,
+            cycles,
+            stopped,
+        } => Event::WaveDone(pas_protocol::WaveDone {
+            t_s,
+            max_error_um,
+            rms_error_um,
+            cycles,
+            stopped,
         }),
         StageEvent::LearnCycle {
             cycle,
@@ -303,6 +318,8 @@ mod tests {
             ActivityKind::Training,
             ActivityKind::Calibrating,
             ActivityKind::Identifying,
+            ActivityKind::Referencing,
+            ActivityKind::Waving,
         ] {
             assert_eq!(
                 serde_json::to_value(a.to_wire()).unwrap(),

@@ -34,6 +34,9 @@ pub enum CommandName {
     Reset,
     /// `track {shape, ...}` — run a circle or sine trajectory.
     Track,
+    /// `wave {x?, y?, cycles?, continuous?, wait?, timeout_s?}` — a waveform per axis (sine,
+    /// triangle, square, table) on one clock.
+    Wave,
     /// `train {budget_s, axes?, variant?}` — start NN training.
     Train,
     /// `train_stop {}` — stop training, keep what was learnt.
@@ -81,7 +84,7 @@ pub enum CommandName {
 
 impl CommandName {
     /// All commands, in documentation order.
-    pub const ALL: [CommandName; 30] = [
+    pub const ALL: [CommandName; 31] = [
         CommandName::Auth,
         CommandName::Status,
         CommandName::Move,
@@ -91,6 +94,7 @@ impl CommandName {
         CommandName::Stop,
         CommandName::Reset,
         CommandName::Track,
+        CommandName::Wave,
         CommandName::Train,
         CommandName::TrainStop,
         CommandName::WeightsGet,
@@ -126,6 +130,7 @@ impl CommandName {
             CommandName::Stop => "stop",
             CommandName::Reset => "reset",
             CommandName::Track => "track",
+            CommandName::Wave => "wave",
             CommandName::Train => "train",
             CommandName::TrainStop => "train_stop",
             CommandName::WeightsGet => "weights_get",
@@ -209,6 +214,8 @@ pub enum Command {
     Reset,
     /// See [`CommandName::Track`].
     Track(TrackParams),
+    /// See [`CommandName::Wave`].
+    Wave(crate::wave::WaveParams),
     /// See [`CommandName::Train`].
     Train(TrainParams),
     /// See [`CommandName::TrainStop`].
@@ -266,6 +273,7 @@ impl Command {
             Command::Stop => CommandName::Stop,
             Command::Reset => CommandName::Reset,
             Command::Track(_) => CommandName::Track,
+            Command::Wave(_) => CommandName::Wave,
             Command::Train(_) => CommandName::Train,
             Command::TrainStop => CommandName::TrainStop,
             Command::WeightsGet => CommandName::WeightsGet,
@@ -314,6 +322,7 @@ impl Command {
             CommandName::Stop => none(map).map(|_| Command::Stop)?,
             CommandName::Reset => none(map).map(|_| Command::Reset)?,
             CommandName::Track => Command::Track(params(name, map)?),
+            CommandName::Wave => Command::Wave(params(name, map)?),
             CommandName::Train => Command::Train(params(name, map)?),
             CommandName::TrainStop => none(map).map(|_| Command::TrainStop)?,
             CommandName::WeightsGet => none(map).map(|_| Command::WeightsGet)?,
@@ -350,6 +359,7 @@ impl Command {
             Command::Mode(p) => v(p),
             Command::Servo(p) => v(p),
             Command::Track(p) => v(p),
+            Command::Wave(p) => v(p),
             Command::Train(p) => v(p),
             Command::WeightsPut(p) => v(p),
             Command::RecordStart(p) => v(p),
@@ -520,6 +530,7 @@ mod tests {
                 CommandName::Mode => r#","mode":"pi""#,
                 CommandName::Servo => r#","on":true"#,
                 CommandName::Track => r#","shape":"circle","radius_um":2,"frequency_hz":1"#,
+                CommandName::Wave => r#","x":{"shape":"sine","amplitude_um":1,"frequency_hz":2}"#,
                 CommandName::Train => r#","budget_s":1"#,
                 CommandName::WeightsPut => r#","weights":{}"#,
                 CommandName::RecordStart => r#","name":"a""#,

@@ -18,6 +18,8 @@ pub enum Event {
     MoveSettled(MoveSettled),
     /// A trajectory finished.
     TrackDone(TrackDone),
+    /// A wave ended (its cycles done, or stopped).
+    WaveDone(crate::wave::WaveDone),
     /// A measured period of a learning trajectory ended.
     LearnCycle(crate::learn::LearnCycle),
     /// An SSE report of the training (eqs 18–19).
@@ -63,6 +65,7 @@ impl Event {
             Event::Status(_) => "status",
             Event::MoveSettled(_) => "move_settled",
             Event::TrackDone(_) => "track_done",
+            Event::WaveDone(_) => "wave_done",
             Event::LearnCycle(_) => "learn_cycle",
             Event::TrainProgress(_) => "train_progress",
             Event::TrainDone(_) => "train_done",
@@ -90,6 +93,7 @@ impl Event {
             Event::Status(s) => Some(s.t_s),
             Event::MoveSettled(e) => Some(e.t_s),
             Event::TrackDone(e) => Some(e.t_s),
+            Event::WaveDone(e) => Some(e.t_s),
             Event::LearnCycle(e) => Some(e.t_s),
             Event::TrainProgress(e) => Some(e.t_s),
             Event::TrainDone(e) => Some(e.t_s),

@@ -42,6 +42,7 @@
 //! - [`recordings`] — `record_list`/`record_fetch`/`record_delete` (chunked, base64) and the
 //!   live sample stream (`stream_start`, `samples`, `stream_stop`).
 //! - [`reference`] — `reference`'s parameters, result and event.
+//! - [`wave`] — `wave`'s parameters (a waveform per axis), results and event.
 //! - [`runtime_params`] — the runtime parameters: `param_list`/`param_get`/`param_set`/
 //!   `param_save`, the `param_changed` event, the saved-parameters file.
 //! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
@@ -74,6 +75,7 @@ pub mod reference;
 pub mod results;
 pub mod runtime_params;
 pub mod values;
+pub mod wave;
 
 pub use command::{Command, CommandName, ParseFailure, Request};
 pub use error::{ErrorBody, ErrorCode};
@@ -89,6 +91,7 @@ pub use runtime_params::{
     ParamSetResult, ParamValue, SavedParams, PARAMS_FILE, SAVED_PARAMS_VERSION,
 };
 pub use values::*;
+pub use wave::*;
 
 /// Protocol name in the hello line.
 pub const PROTOCOL_NAME: &str = "pas";

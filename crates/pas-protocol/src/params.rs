@@ -102,9 +102,13 @@ pub enum ParamError {
         "`name` may only contain ASCII letters, digits, `-`, `_` and `.`; found {0:?} (it is a file name in the daemon's record directory, not a path)"
     )]
     NameCharacter(char),
+    /// A `wave`'s waveform without a field its shape needs, or with one it does not take
+    /// ([`crate::wave`]); the message names the axis and the field.
+    #[error("{0}")]
+    Wave(String),
 }
 
-fn finite(field: &'static str, v: f64) -> Result<(), ParamError> {
+pub(crate) fn finite(field: &'static str, v: f64) -> Result<(), ParamError> {
     if v.is_finite() {
         Ok(())
     } else {

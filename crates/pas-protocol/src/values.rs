@@ -185,6 +185,8 @@ pub enum Activity {
     Identifying,
     /// Referencing axes (the zero of incremental encoders).
     Referencing,
+    /// Running a wave.
+    Waving,
     /// An activity this client version does not know (a newer daemon). Never sent by this
     /// daemon.
     #[serde(other)]
@@ -199,6 +201,7 @@ wire_names!(Activity {
     Calibrating => "calibrating",
     Identifying => "identifying",
     Referencing => "referencing",
+    Waving => "waving",
     Unknown => "unknown",
 });
 

@@ -81,6 +81,14 @@ pub fn marker_of(json: &[u8]) -> Option<EventMarker> {
         Event::Command(c) => (command_label(&c.cmd, &c.params)?, MarkerKind::Start),
         Event::MoveSettled(_) => ("settled".into(), MarkerKind::End),
         Event::TrackDone(_) => ("track done".into(), MarkerKind::End),
+        Event::WaveDone(w) => (
+            if w.stopped {
+                "wave stopped".into()
+            } else {
+                "wave done".into()
+            },
+            MarkerKind::End,
+        ),
         Event::TrainDone(_) => ("train done".into(), MarkerKind::End),
         Event::CalibrationDone(_) => ("calibrated".into(), MarkerKind::End),
         Event::IdentifyDone(_) => ("identified".into(), MarkerKind::End),

@@ -149,6 +149,8 @@ pub enum CommandKind {
     LoadWeights,
     /// [`Stage::apply_tuning`].
     ApplyTuning,
+    /// [`Stage::start_wave`].
+    Wave,
     /// [`Command::Fault`].
     Fault,
 }
@@ -176,6 +178,7 @@ impl CommandKind {
                 | CommandKind::Calibrate
                 | CommandKind::Identify
                 | CommandKind::Reference
+                | CommandKind::Wave
         )
     }
 }
@@ -269,6 +272,9 @@ pub enum CommandError {
         /// The upper soft limit, µm.
         max_um: f64,
     },
+    /// A wave refused ([`crate::wave::WaveError`]: its numbers and what would pass).
+    #[error("{0}; nothing moved")]
+    Wave(crate::wave::WaveError),
     /// A runtime parameter's set refused: a bad value (`bad_request`) or busy.
     #[error("{0}")]
     Param(ParamError),
@@ -361,10 +367,34 @@ pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
         ActivityKind::Referencing => {
             Some(CommandError::Busy("referencing is running; stop it first"))
         }
+        ActivityKind::Waving if cmd == CommandKind::ServoOn => None,
+        ActivityKind::Waving => Some(CommandError::Busy(
+            "a wave is running; stop it first (pas-cli stop)",
+        )),
     }
 }
 
 impl Stage {
+    /// Checks a wave without changing anything: admitted as [`CommandKind::Wave`] (the servo
+    /// on, not busy, no fault), a mode that follows a reference, every axis with a waveform
+    /// referenced, and [`crate::wave::Wave::validate`] against the workspace, the soft limits
+    /// and the encoder's speed. Allocation-free.
+    pub fn validate_wave(&self, wave: &crate::wave::Wave) -> Result<(), CommandError> {
+        self.admit(CommandKind::Wave)?;
+        if self.mode == Mode::Open {
+            return Err(MODE_OPEN);
+        }
+        if let Some(axis) = (0..AXES).find(|&a| wave.axes[a].is_some() && !self.referenced[a]) {
+            return Err(NOT_REFERENCED[axis]);
+        }
+        wave.validate(
+            &self.cfg.workspace,
+            &self.soft,
+            self.cfg.encoder_max_speed_um_per_s,
+        )
+        .map_err(CommandError::Wave)
+    }
+
     /// The absolute target of a relative move by `delta_um` from the current target, checked
     /// against the workspace. An axis given `None` keeps its current target (a move in
     /// progress on it goes on to the same target).

@@ -86,7 +86,7 @@ pub use crate::setpoint::Trajectory;
 pub use activity::{
     Activity, ActivityKind, CalibrateActivity, IdentifyActivity, IdentifyConfig, IdentifyStop,
     LearnActivity, LearnedCorrection, MoveActivity, ReferenceActivity, ReferenceConfig,
-    TrackActivity, TrainActivity,
+    TrackActivity, TrainActivity, WaveActivity,
 };
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 
@@ -487,6 +487,23 @@ impl Stage {
         Ok(())
     }
 
+    /// Starts `wave` from the reference now (checked first with [`Stage::validate_wave`]; a
+    /// refused wave changes nothing): a shaped approach to its first point, then the wave
+    /// ([`activity::waving`]). Not a [`Command`] because it carries its tables (up to
+    /// [`crate::wave::MAX_TABLE_POINTS`] points per axis, inline); a copy, nothing allocated.
+    pub fn start_wave(&mut self, wave: &crate::wave::Wave) -> Result<(), CommandError> {
+        self.validate_wave(wave)?;
+        let w = WaveActivity::new(
+            wave,
+            self.reference_um,
+            &self.move_limits,
+            &self.shapers,
+            self.cfg.profile.track_ramp_cycles,
+        );
+        self.start(Activity::Wave(w));
+        Ok(())
+    }
+
     /// Replaces the activity in progress (a move being replaced reports nothing).
     fn start(&mut self, activity: Activity) {
         self.abort_activity();
@@ -494,6 +511,7 @@ impl Stage {
             Activity::Move(m) => m.target_um(),
             Activity::Track(t) => t.start_um(),
             Activity::Learn(l) => l.start_um(),
+            Activity::Wave(w) => w.start_um(),
             _ => self.reference_um,
         };
         self.activity = activity;

@@ -67,6 +67,18 @@ pub enum StageEvent {
         /// RMS of ref − act per axis, µm.
         rms_error_um: Axes<f64>,
     },
+    /// A wave ended ([`super::activity::waving`]): at the end of its cycles, or ended early
+    /// (`stopped`: a `stop`, `servo off` or fault; how a continuous wave ends).
+    WaveDone {
+        /// Max |ref − act| per axis over the measured cycles, µm.
+        max_error_um: Axes<f64>,
+        /// RMS of ref − act per axis over the measured cycles, µm.
+        rms_error_um: Axes<f64>,
+        /// Periods of the wave measured.
+        cycles: f64,
+        /// Ended early.
+        stopped: bool,
+    },
     /// A measured period of a learning trajectory ended (its errors; the correction it ran
     /// with).
     LearnCycle {

@@ -921,3 +921,101 @@ fn on_target_is_the_window_held_for_the_settle_time() {
     let back = ticks_until_on_target(&mut s, &mut p, 20_000).expect("on target again");
     assert!(back >= hold_ticks, "{back} < {hold_ticks}");
 }
+
+#[test]
+fn a_wave_is_checked_runs_and_stop_reports_it_stopped() {
+    use crate::wave::{AxisWave, Shape, Wave, WaveError};
+    let sine = |amplitude_um: f64, freq_hz: f64| AxisWave {
+        shape: Shape::Sine {
+            amplitude_um,
+            freq_hz,
+        },
+        offset_um: 9.0,
+        phase_rad: 0.0,
+    };
+    let wave = Wave {
+        axes: [Some(sine(3.0, 5.0)), None],
+        cycles: None,
+    };
+    // Servo off: refused, nothing changes.
+    let (mut s, mut p) = started();
+    assert_eq!(s.start_wave(&wave), Err(SERVO_OFF));
+    let (mut s2, _) = servoed();
+    s2.require_reference([true, false]);
+    assert_eq!(
+        s2.start_wave(&wave),
+        Err(command::NOT_REFERENCED[0]),
+        "an unreferenced axis with a waveform"
+    );
+    s.apply(Command::Servo(true)).unwrap();
+    run(&mut s, &mut p, 1, &mut Vec::new());
+    let before = s.status();
+    // Too fast and outside the soft limits: refused with the numbers, nothing changes.
+    let fast = Wave {
+        axes: [Some(sine(3.0, 500.0)), None],
+        cycles: Some(1.0),
+    };
+    assert!(matches!(
+        s.start_wave(&fast),
+        Err(CommandError::Wave(WaveError::TooFast { axis: 0, .. }))
+    ));
+    s.apply(Command::SetParam {
+        param: Param::SoftMax(0),
+        value: ParamValue::Number(11.0),
+    })
+    .unwrap();
+    let e = s.start_wave(&wave).unwrap_err();
+    assert!(
+        matches!(
+            e,
+            CommandError::Wave(WaveError::OutOfRange { soft: true, .. })
+        ),
+        "{e}"
+    );
+    assert!(e.to_string().ends_with("; nothing moved"), "{e}");
+    assert_eq!(s.status().activity, before.activity);
+    assert_eq!(s.status().target_um, before.target_um);
+    s.apply(Command::SetParam {
+        param: Param::SoftMax(0),
+        value: ParamValue::Number(18.0),
+    })
+    .unwrap();
+    // Accepted: waving, busy, the soft limits busy; stop ends it with its errors.
+    s.start_wave(&wave).unwrap();
+    assert_eq!(s.status().activity, ActivityKind::Waving);
+    assert!(matches!(
+        s.apply(Command::Move {
+            target_um: [Some(5.0), None]
+        }),
+        Err(CommandError::Busy(_))
+    ));
+    assert!(matches!(
+        s.apply(Command::SetParam {
+            param: Param::SoftMax(0),
+            value: ParamValue::Number(17.0),
+        }),
+        Err(CommandError::Param(ParamError::Busy { .. }))
+    ));
+    assert!(matches!(s.start_wave(&wave), Err(CommandError::Busy(_))));
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 30_000, &mut ev);
+    assert!(ev.iter().all(|e| !matches!(e, StageEvent::WaveDone { .. })));
+    s.apply(Command::Stop).unwrap();
+    run(&mut s, &mut p, 1, &mut ev);
+    let done = ev
+        .iter()
+        .find_map(|e| match *e {
+            StageEvent::WaveDone {
+                rms_error_um,
+                cycles,
+                stopped,
+                ..
+            } => Some((rms_error_um, cycles, stopped)),
+            _ => None,
+        })
+        .expect("WaveDone");
+    assert!(done.2, "stopped");
+    assert!(done.1 > 1.0, "{done:?}");
+    assert!(done.0[0] > 0.0 && done.0[0] < 1.0, "{done:?}");
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+}

@@ -10,6 +10,7 @@
 //! | train | [`training`] | the [`crate::train::Trainer`]'s | `pi` / `lffc-nn` | `TrainDone` |
 //! | calibrate | [`calibrating`] | three shaped legs | `pi` | `CalibrationDone` |
 //! | identify | [`identifying`] | held, a bounded excitation added to the duty | `pi` | `IdentifyDone` |
+//! | wave | [`waving`] | approach, then a waveform per axis on one clock | the user's | `WaveDone` (also when stopped) |
 //! | reference | [`referencing`] | the measured position; the selected axes open loop (`Step::duty`) | the user's | `ReferenceDone` |
 //!
 //! The stage advances its activity once per tick, only while the servo is on and no fault
@@ -48,6 +49,7 @@ pub mod moving;
 pub mod referencing;
 pub mod tracking;
 pub mod training;
+pub mod waving;
 
 #[cfg(test)]
 pub(crate) mod testkit;
@@ -67,6 +69,7 @@ pub use moving::MoveActivity;
 pub use referencing::{ReferenceActivity, ReferenceConfig, ReferenceConfigError};
 pub use tracking::TrackActivity;
 pub use training::TrainActivity;
+pub use waving::WaveActivity;
 
 /// What the stage is doing, as reported in the status and on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -86,6 +89,8 @@ pub enum ActivityKind {
     Identifying,
     /// Referencing axes (finding the zero of incremental encoders).
     Referencing,
+    /// Running a wave.
+    Waving,
 }
 
 impl ActivityKind {
@@ -99,6 +104,7 @@ impl ActivityKind {
             ActivityKind::Calibrating => "calibrating",
             ActivityKind::Identifying => "identifying",
             ActivityKind::Referencing => "referencing",
+            ActivityKind::Waving => "waving",
         }
     }
 }
@@ -222,6 +228,8 @@ pub enum Activity {
     Identify(IdentifyActivity),
     /// Referencing.
     Reference(ReferenceActivity),
+    /// A wave (its tables inline).
+    Wave(WaveActivity),
 }
 
 impl Activity {
@@ -235,6 +243,7 @@ impl Activity {
             Activity::Calibrate(_) => ActivityKind::Calibrating,
             Activity::Identify(_) => ActivityKind::Identifying,
             Activity::Reference(_) => ActivityKind::Referencing,
+            Activity::Wave(_) => ActivityKind::Waving,
         }
     }
 
@@ -249,6 +258,7 @@ impl Activity {
             Activity::Calibrate(a) => a.advance(ctx),
             Activity::Identify(a) => a.advance(ctx),
             Activity::Reference(a) => a.advance(ctx),
+            Activity::Wave(a) => a.advance(ctx),
         }
     }
 
@@ -266,6 +276,7 @@ impl Activity {
         match self {
             Activity::Train(a) => a.abort(),
             Activity::Reference(a) => a.abort(),
+            Activity::Wave(a) => a.abort(),
             Activity::Idle
             | Activity::Move(_)
             | Activity::Track(_)
