@@ -162,6 +162,8 @@ pub enum Action {
         /// Directory for the CSV and the Bode figure.
         out: Option<PathBuf>,
     },
+    /// `scan`.
+    Scan(pas_protocol::ScanParams),
     /// `reference`.
     Reference {
         /// Axes to reference.
@@ -402,6 +404,7 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             apply,
             out,
         },
+        RawCommand::Scan(a) => Action::Scan(crate::scan::params(&a)?),
         RawCommand::Reference { axis, timeout_s } => Action::Reference {
             axes: axis_mask(axis),
             timeout_s: timeout_s.map(|t| positive("--timeout-s", t)).transpose()?,

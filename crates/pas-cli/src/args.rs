@@ -137,6 +137,14 @@ pub enum RawCommand {
         `#` comments and a header line allowed; or JSON: [p, ...], [[x, y], ...] or \
         {\"x_um\": [...], \"y_um\": [...]}. At most 1024 points per axis.")]
     Wave(crate::wave::RawWave),
+    /// Raster scan: the fast axis x traces N lines between A and B while y steps from C to
+    /// D, with shaped turnarounds beyond the lines' ends; reports the position error along
+    /// the useful (constant-velocity) part of each line, max and RMS per axis (µm), and over
+    /// all lines. The daemon refuses a scan whose path (turnarounds included) leaves the soft
+    /// limits or that moves faster than half the encoder's speed, and nothing moves. Ctrl-C
+    /// stops it.
+    #[command(allow_negative_numbers = true)]
+    Scan(crate::scan::ScanArgs),
 
     /// Train the NN feedforward online on the stage (the paper's section 3), showing the SSE
     /// per axis (µm², eqs 18–19) on stderr. Ctrl-C stops the training cleanly and keeps the

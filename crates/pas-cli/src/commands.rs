@@ -84,6 +84,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
         }
         Action::Track(t) => run_track(&mut d, global, t)?,
         Action::Wave(p) => crate::wave::run(&mut d, global, *p)?,
+        Action::Scan(p) => crate::scan::run(&mut d, global, &p)?,
         Action::LearnTrack { traj, learn } => crate::learn::run(&mut d, global, traj, learn)?,
         Action::Train {
             seconds,
@@ -391,7 +392,7 @@ pub(crate) fn track_params(t: Trajectory) -> TrackParams {
 /// for its result. Ctrl-C sends `stop` on the same connection (the daemon reads it while
 /// the command waits, and it ends the command); the run then ends with
 /// [`CliError::Interrupted`] (exit 130) once the daemon has confirmed the stop.
-fn request_stoppable<T: DeserializeOwned>(
+pub(crate) fn request_stoppable<T: DeserializeOwned>(
     d: &mut Daemon,
     name: CommandName,
     params: &impl Serialize,

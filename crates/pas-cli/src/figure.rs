@@ -82,6 +82,8 @@ pub enum MarkerKind {
     Fault,
     /// Anything else the recording marks (an event this version does not know).
     Other,
+    /// A scan line starts: drawn, never labelled (a scan has many lines).
+    Line,
 }
 
 impl MarkerKind {
@@ -93,6 +95,7 @@ impl MarkerKind {
             MarkerKind::End => "end",
             MarkerKind::Fault => "fault",
             MarkerKind::Other => "other",
+            MarkerKind::Line => "line",
         }
     }
 }
@@ -214,6 +217,7 @@ fn marker_color(kind: MarkerKind) -> RGBColor {
         MarkerKind::End => RGBColor(110, 110, 110),
         MarkerKind::Fault => RGBColor(214, 39, 40),
         MarkerKind::Other => RGBColor(220, 110, 0),
+        MarkerKind::Line => RGBColor(150, 180, 210),
     }
 }
 
@@ -402,7 +406,7 @@ fn draw_marker_labels<DB: DrawingBackend>(
     let mut sorted = markers.to_vec();
     sorted.sort_by(|a, b| a.x.total_cmp(&b.x));
     for m in sorted {
-        if m.label.is_empty() {
+        if m.label.is_empty() || m.kind == MarkerKind::Line {
             continue;
         }
         let color = marker_color(m.kind);

@@ -1,7 +1,7 @@
 //! # pas-cli — the host command line
 //!
 //! One subcommand per user action on a running `pas-daemon` (status, move, drive, mode, servo,
-//! stop, reset, track, train, save, load, record, calibrate, identify, reference, param, watch),
+//! stop, reset, track, scan, train, save, load, record, calibrate, identify, reference, param, watch),
 //! plus two offline ones: `plot` (draws an MCAP recording) and `experiment` (runs the paper's
 //! experiments on the simulated stage in simulated time and writes figures and `results.md`).
 //!
@@ -23,6 +23,7 @@
 //! - [`figure`] — line-chart figures (PNG/SVG) with an embedded font.
 //! - [`plot`] — `plot`: draws an MCAP recording.
 //! - [`param`] — `param list|get|set|save`: the daemon's runtime parameters.
+//! - [`scan`] — `scan`: a raster scan and its per-line error table.
 //! - [`record`] — `record list|fetch|delete` and `record stop --fetch`: recordings to this host.
 //!
 //! # Example
@@ -53,6 +54,7 @@ pub mod output;
 pub mod param;
 pub mod plot;
 pub mod record;
+pub mod scan;
 pub mod sigint;
 pub mod wave;
 

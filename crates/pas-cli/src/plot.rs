@@ -329,27 +329,38 @@ impl PlotSummary {
     /// The one line `plot` prints: what was drawn into `out`.
     pub fn line(&self, out: &Path) -> String {
         const SHOWN: usize = 8;
+        // A scan's line starts are counted apart: listed, they would hide the rest.
+        let (lines, markers): (Vec<&EventMarker>, Vec<&EventMarker>) = self
+            .markers
+            .iter()
+            .partition(|m| m.kind == figure::MarkerKind::Line);
         let mut s = format!(
             "wrote {} ({} samples): {} panels{}, {} marker{}",
             out.display(),
             self.samples,
             self.panels.len(),
             if self.xy { " with the XY path" } else { "" },
-            self.markers.len(),
-            if self.markers.len() == 1 { "" } else { "s" }
+            markers.len(),
+            if markers.len() == 1 { "" } else { "s" }
         );
-        if !self.markers.is_empty() {
-            let listed: Vec<String> = self
-                .markers
+        if !markers.is_empty() {
+            let listed: Vec<String> = markers
                 .iter()
                 .take(SHOWN)
                 .map(|m| format!("{} @ {:.2} s", m.label, m.t_s))
                 .collect();
             s.push_str(&format!(" ({}", listed.join(", ")));
-            if self.markers.len() > SHOWN {
-                s.push_str(&format!(", {} more", self.markers.len() - SHOWN));
+            if markers.len() > SHOWN {
+                s.push_str(&format!(", {} more", markers.len() - SHOWN));
             }
             s.push(')');
+        }
+        if !lines.is_empty() {
+            s.push_str(&format!(
+                ", {} scan line start{}",
+                lines.len(),
+                if lines.len() == 1 { "" } else { "s" }
+            ));
         }
         s
     }

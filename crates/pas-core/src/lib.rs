@@ -14,6 +14,7 @@
 //! - [`setpoint`] — move profiles and trajectories.
 //! - [`wave`] — the wave generator's waveforms (sine, triangle, square with shaped edges, a
 //!   table of points), their limits check and timing.
+//! - [`raster`] — raster scans: the path, its timing, lines and validation.
 //! - [`shaper`] — input shapers (ZV / ZVD / EI) of moves, the servo output's notch, and
 //!   their configuration [`shaper::ShapingConfig`].
 //! - [`controller`] — per-axis controller by mode.
@@ -40,6 +41,7 @@ pub mod limiter;
 pub mod lsq;
 pub mod nn;
 pub mod pi;
+pub mod raster;
 pub mod rng;
 pub mod runner;
 pub mod setpoint;

@@ -4,11 +4,12 @@
 //! trains (a training tick: trainer schedule + BPG + controllers), while it identifies (the
 //! identify activity's sweep), while it learns a trajectory's correction and applies it,
 //! through a relative move and a reference run, a wave (a sine and a full table) and a
-//! refused one, and through an encoder fault and its reset.
+//! refused one, a raster scan to its end, and through an encoder fault and its reset.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
+use pas_core::raster::Raster;
 use pas_core::runner::{self, LoopIo};
 use pas_core::shaper::ShaperKind;
 use pas_core::stage::{
@@ -238,6 +239,44 @@ fn stage_and_training_ticks_do_not_allocate() {
         n, 0,
         "relative move and reference ticks allocated {n} times"
     );
+    // A raster scan to its end: its line events and the overall figures, and one refused
+    // with its numbers (the message is formatted only off the control thread).
+    stage
+        .apply(Command::Move {
+            target_um: [Some(9.0), Some(9.0)],
+        })
+        .unwrap();
+    for _ in 0..20_000 {
+        tick(&mut stage, &mut plant);
+    }
+    let raster = Raster {
+        x_um: [3.0, 15.0],
+        y_um: [4.0, 14.0],
+        lines: 8,
+        line_rate_hz: 50.0,
+        serpentine: true,
+        turnaround_fraction: 0.15,
+    };
+    let (mut starts, mut lines, mut done) = (0, 0, false);
+    let n = count(|| {
+        let refused = stage.apply(Command::Scan(Raster {
+            line_rate_hz: 200.0,
+            ..raster
+        }));
+        std::hint::black_box(refused.unwrap_err());
+        stage.apply(Command::Scan(raster)).unwrap();
+        for _ in 0..60_000 {
+            let s = runner::step(&mut stage, &mut plant, DT);
+            match s.tick.event {
+                Some(StageEvent::ScanLineStart { .. }) => starts += 1,
+                Some(StageEvent::ScanLine { .. }) => lines += 1,
+                Some(StageEvent::ScanDone { .. }) => done = true,
+                _ => {}
+            }
+        }
+    });
+    assert!(done && starts == 8 && lines == 8, "{starts} {lines} {done}");
+    assert_eq!(n, 0, "scan ticks allocated {n} times");
     // Runtime parameters while holding: a gain set bumplessly, the speed, the shaper, a
     // notch switched on, a refused value (its error built without allocating).
     let n = count(|| {

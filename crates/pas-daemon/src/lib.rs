@@ -25,6 +25,8 @@
 //!   parameters in the state directory, applied at start.
 //! - [`histogram`] — lock-free lateness histogram and loop counters.
 //! - [`loop_window`] — the loop timing `status` reports, since start and over the last 10 s.
+//! - [`scan`] — `scan`: the raster to the stage, its per-line events collected into the
+//!   answer.
 //! - [`server`] — the server's shared state and its commands (what each request does, how
 //!   waits end).
 //! - [`session`] — the TCP connections: accept, framing, auth, lease, ordered answers, events.
@@ -56,6 +58,7 @@ pub mod recorder;
 pub mod recordings;
 pub mod ring;
 pub mod rt;
+pub mod scan;
 pub mod server;
 pub mod session;
 pub mod state;

@@ -145,7 +145,7 @@ impl ServerState {
 
     /// What the control thread publishes from now on, in tick order: subscribe before
     /// sending the command whose consequences are awaited.
-    fn follow(&self) -> Follow {
+    pub(crate) fn follow(&self) -> Follow {
         Follow {
             events: self.events.subscribe(),
             snapshots: self.snapshot.clone(),
@@ -293,7 +293,7 @@ enum Seen {
 
 impl Follow {
     /// The command was applied in the tick at loop time `t_s`.
-    fn applied(&mut self, t_s: f64) {
+    pub(crate) fn applied(&mut self, t_s: f64) {
         self.since_t_s = t_s;
         // Every snapshot from now on was republished after the reply, so after the tick
         // that applied the command.
@@ -410,7 +410,7 @@ async fn interrupted(state: &ServerState, what: &str, why: Interrupt) -> ErrorBo
 /// among what `follow` sees after the command was applied. A snapshot on which `ended`
 /// holds means the activity ended without that event: every event of its tick and before
 /// came first (one ordered path), so it was stopped.
-async fn wait_event<T>(
+pub(crate) async fn wait_event<T>(
     state: &ServerState,
     follow: &mut Follow,
     armed: &mut Armed,
@@ -698,6 +698,7 @@ pub(crate) async fn run_command(
             .await;
             ok(typed(&r?))
         }
+        Command::Scan(p) => crate::scan::run(state, waits, record, p).await,
         Command::Train(p) => {
             // The weights in use before another layout replaced them (to put back if the
             // stage refuses the training).

@@ -7,6 +7,7 @@
 
 use pas_core::compensator::NnVariant;
 use pas_core::lffc::LffcConfig;
+use pas_core::raster::RasterError;
 use pas_core::stage::{ActivityKind, CommandError, FaultKind, ParamError, StageEvent};
 use pas_core::train::TrainStopReason;
 use pas_core::{Mode, Workspace};
@@ -105,6 +106,7 @@ impl ToWire for ActivityKind {
             ActivityKind::Identifying => wire::Activity::Identifying,
             ActivityKind::Referencing => wire::Activity::Referencing,
             ActivityKind::Waving => wire::Activity::Waving,
+            ActivityKind::Scanning => wire::Activity::Scanning,
         }
     }
 }
@@ -158,6 +160,10 @@ pub fn error_code(e: &CommandError) -> ErrorCode {
         | CommandError::TrackSoftLimit { .. } => ErrorCode::OutOfRange,
         CommandError::Wave(w) if w.is_limit() => ErrorCode::OutOfRange,
         CommandError::Wave(_) => ErrorCode::BadRequest,
+        CommandError::Scan(RasterError::Bad(_)) => ErrorCode::BadRequest,
+        CommandError::Scan(RasterError::OutOfRange { .. } | RasterError::TooFast { .. }) => {
+            ErrorCode::OutOfRange
+        }
         CommandError::Param(ParamError::Refused { .. }) => ErrorCode::BadRequest,
         CommandError::Param(ParamError::Busy { .. }) => ErrorCode::Busy,
         CommandError::BadRequest(_) => ErrorCode::BadRequest,
@@ -258,6 +264,29 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             t_s,
             axes,
             shift_um,
+        }),
+        StageEvent::ScanLineStart { line } => {
+            Event::ScanLineStart(pas_protocol::ScanLineStart { t_s, line })
+        }
+        StageEvent::ScanLine {
+            line,
+            max_error_um,
+            rms_error_um,
+        } => Event::ScanLine(pas_protocol::ScanLineEnd {
+            t_s,
+            line,
+            max_error_um,
+            rms_error_um,
+        }),
+        StageEvent::ScanDone {
+            lines,
+            max_error_um,
+            rms_error_um,
+        } => Event::ScanDone(pas_protocol::ScanDone {
+            t_s,
+            lines,
+            max_error_um,
+            rms_error_um,
         }),
         StageEvent::ParamChanged { param, old, new } => {
             Event::ParamChanged(pas_protocol::ParamChanged {

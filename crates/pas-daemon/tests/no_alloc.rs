@@ -234,6 +234,53 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
         "the reference run did not finish: {events:?}"
     );
 
+    // A raster scan to its end at 50 lines/s (one refused first, for its speed): every line's
+    // start and end events leave through the out ring, none lost, in order. Short lines keep
+    // the stage well below the encoder's speed in the uncorrected pi-lffc.
+    let raster = pas_core::raster::Raster {
+        x_um: [8.0, 11.0],
+        y_um: [6.0, 12.0],
+        lines: 16,
+        line_rate_hz: 50.0,
+        serpentine: true,
+        turnaround_fraction: 0.15,
+    };
+    send(
+        &mut ends,
+        Command::Scan(pas_core::raster::Raster {
+            x_um: [2.0, 17.0],
+            line_rate_hz: 200.0,
+            ..raster
+        }),
+    );
+    send(&mut ends, Command::Scan(raster));
+    let (_, allocs, frees) = measure(|| lp.run_ticks(100_000));
+    assert_eq!((allocs, frees), (0, 0), "scan: allocations");
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 1, "the scan at 200 lines/s is refused");
+    let starts: Vec<u32> = events
+        .iter()
+        .filter_map(|e| match e {
+            StageEvent::ScanLineStart { line } => Some(*line),
+            _ => None,
+        })
+        .collect();
+    let ends_seen: Vec<u32> = events
+        .iter()
+        .filter_map(|e| match e {
+            StageEvent::ScanLine { line, .. } => Some(*line),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(starts, (0..16).collect::<Vec<_>>(), "{events:?}");
+    assert_eq!(ends_seen, starts);
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, StageEvent::ScanDone { lines: 16, .. })),
+        "the scan did not finish: {events:?}"
+    );
+
     // Runtime parameters through the ring while holding: a gain (bumpless), the speed, a
     // notch switched on, a soft limit; one refused for its range; their events out.
     for (param, value) in [

@@ -473,6 +473,14 @@ impl Client {
         self.call(CommandName::Track, params)
     }
 
+    /// `scan`: a raster scan (with `wait`, answered at its end with the errors per line).
+    pub fn scan(
+        &mut self,
+        params: &crate::scan::ScanParams,
+    ) -> Result<crate::scan::ScanReply, ClientError> {
+        self.call(CommandName::Scan, params)
+    }
+
     /// `train`: start training; `train_progress` and `train_done` events follow.
     pub fn train(&mut self, params: &TrainParams) -> Result<TrainStarted, ClientError> {
         self.call(CommandName::Train, params)

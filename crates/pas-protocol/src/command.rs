@@ -37,6 +37,9 @@ pub enum CommandName {
     /// `wave {x?, y?, cycles?, continuous?, wait?, timeout_s?}` — a waveform per axis (sine,
     /// triangle, square, table) on one clock.
     Wave,
+    /// `scan {x_um, y_um, lines, line_rate_hz, serpentine?, turnaround_fraction?, wait?}` —
+    /// a raster scan, the errors reported per line.
+    Scan,
     /// `train {budget_s, axes?, variant?}` — start NN training.
     Train,
     /// `train_stop {}` — stop training, keep what was learnt.
@@ -84,7 +87,7 @@ pub enum CommandName {
 
 impl CommandName {
     /// All commands, in documentation order.
-    pub const ALL: [CommandName; 31] = [
+    pub const ALL: [CommandName; 32] = [
         CommandName::Auth,
         CommandName::Status,
         CommandName::Move,
@@ -95,6 +98,7 @@ impl CommandName {
         CommandName::Reset,
         CommandName::Track,
         CommandName::Wave,
+        CommandName::Scan,
         CommandName::Train,
         CommandName::TrainStop,
         CommandName::WeightsGet,
@@ -131,6 +135,7 @@ impl CommandName {
             CommandName::Reset => "reset",
             CommandName::Track => "track",
             CommandName::Wave => "wave",
+            CommandName::Scan => "scan",
             CommandName::Train => "train",
             CommandName::TrainStop => "train_stop",
             CommandName::WeightsGet => "weights_get",
@@ -216,6 +221,8 @@ pub enum Command {
     Track(TrackParams),
     /// See [`CommandName::Wave`].
     Wave(crate::wave::WaveParams),
+    /// See [`CommandName::Scan`].
+    Scan(crate::scan::ScanParams),
     /// See [`CommandName::Train`].
     Train(TrainParams),
     /// See [`CommandName::TrainStop`].
@@ -274,6 +281,7 @@ impl Command {
             Command::Reset => CommandName::Reset,
             Command::Track(_) => CommandName::Track,
             Command::Wave(_) => CommandName::Wave,
+            Command::Scan(_) => CommandName::Scan,
             Command::Train(_) => CommandName::Train,
             Command::TrainStop => CommandName::TrainStop,
             Command::WeightsGet => CommandName::WeightsGet,
@@ -323,6 +331,7 @@ impl Command {
             CommandName::Reset => none(map).map(|_| Command::Reset)?,
             CommandName::Track => Command::Track(params(name, map)?),
             CommandName::Wave => Command::Wave(params(name, map)?),
+            CommandName::Scan => Command::Scan(params(name, map)?),
             CommandName::Train => Command::Train(params(name, map)?),
             CommandName::TrainStop => none(map).map(|_| Command::TrainStop)?,
             CommandName::WeightsGet => none(map).map(|_| Command::WeightsGet)?,
@@ -360,6 +369,7 @@ impl Command {
             Command::Servo(p) => v(p),
             Command::Track(p) => v(p),
             Command::Wave(p) => v(p),
+            Command::Scan(p) => v(p),
             Command::Train(p) => v(p),
             Command::WeightsPut(p) => v(p),
             Command::RecordStart(p) => v(p),
@@ -531,6 +541,7 @@ mod tests {
                 CommandName::Servo => r#","on":true"#,
                 CommandName::Track => r#","shape":"circle","radius_um":2,"frequency_hz":1"#,
                 CommandName::Wave => r#","x":{"shape":"sine","amplitude_um":1,"frequency_hz":2}"#,
+                CommandName::Scan => r#","x_um":[2,16],"y_um":[2,16],"lines":4,"line_rate_hz":10"#,
                 CommandName::Train => r#","budget_s":1"#,
                 CommandName::WeightsPut => r#","weights":{}"#,
                 CommandName::RecordStart => r#","name":"a""#,

@@ -36,6 +36,12 @@ pub enum Event {
     IdentifyDone(IdentifyDone),
     /// A reference run ended.
     ReferenceDone(crate::reference::ReferenceDone),
+    /// A line of a scan starts.
+    ScanLineStart(crate::scan::ScanLineStart),
+    /// A line of a scan ended (its errors).
+    ScanLine(crate::scan::ScanLineEnd),
+    /// A scan finished.
+    ScanDone(crate::scan::ScanDone),
     /// A runtime parameter was set.
     ParamChanged(crate::runtime_params::ParamChanged),
     /// A fault was latched.
@@ -74,6 +80,9 @@ impl Event {
             Event::IdentifyRelay(_) => "identify_relay",
             Event::IdentifyDone(_) => "identify_done",
             Event::ReferenceDone(_) => "reference_done",
+            Event::ScanLineStart(_) => "scan_line_start",
+            Event::ScanLine(_) => "scan_line",
+            Event::ScanDone(_) => "scan_done",
             Event::ParamChanged(_) => "param_changed",
             Event::Fault(_) => "fault",
             Event::ModeChanged(_) => "mode_changed",
@@ -102,6 +111,9 @@ impl Event {
             Event::IdentifyRelay(e) => Some(e.t_s),
             Event::IdentifyDone(e) => Some(e.t_s),
             Event::ReferenceDone(e) => Some(e.t_s),
+            Event::ScanLineStart(e) => Some(e.t_s),
+            Event::ScanLine(e) => Some(e.t_s),
+            Event::ScanDone(e) => Some(e.t_s),
             Event::ParamChanged(e) => Some(e.t_s),
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),

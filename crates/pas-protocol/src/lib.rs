@@ -43,6 +43,7 @@
 //!   live sample stream (`stream_start`, `samples`, `stream_stop`).
 //! - [`reference`] — `reference`'s parameters, result and event.
 //! - [`wave`] — `wave`'s parameters (a waveform per axis), results and event.
+//! - [`scan`] — `scan`'s parameters, result and events (a raster scan, line by line).
 //! - [`runtime_params`] — the runtime parameters: `param_list`/`param_get`/`param_set`/
 //!   `param_save`, the `param_changed` event, the saved-parameters file.
 //! - [`line`](mod@line) — [`Hello`], [`Response`], [`ServerLine`] (anything the daemon sends).
@@ -74,6 +75,7 @@ pub mod recordings;
 pub mod reference;
 pub mod results;
 pub mod runtime_params;
+pub mod scan;
 pub mod values;
 pub mod wave;
 
@@ -90,6 +92,7 @@ pub use runtime_params::{
     ParamChanged, ParamGetParams, ParamInfo, ParamListResult, ParamSaveResult, ParamSetParams,
     ParamSetResult, ParamValue, SavedParams, PARAMS_FILE, SAVED_PARAMS_VERSION,
 };
+pub use scan::*;
 pub use values::*;
 pub use wave::*;
 

@@ -187,6 +187,8 @@ pub enum Activity {
     Referencing,
     /// Running a wave.
     Waving,
+    /// A raster scan.
+    Scanning,
     /// An activity this client version does not know (a newer daemon). Never sent by this
     /// daemon.
     #[serde(other)]
@@ -202,6 +204,7 @@ wire_names!(Activity {
     Identifying => "identifying",
     Referencing => "referencing",
     Waving => "waving",
+    Scanning => "scanning",
     Unknown => "unknown",
 });
 
@@ -295,7 +298,7 @@ mod tests {
 
     #[test]
     fn values_from_a_newer_daemon_are_unknown() {
-        let a: Activity = serde_json::from_value(json!("scanning")).unwrap();
+        let a: Activity = serde_json::from_value(json!("levitating")).unwrap();
         assert_eq!(a, Activity::Unknown);
         let f: Fault = serde_json::from_value(json!("overheat")).unwrap();
         assert_eq!(f, Fault::Unknown);

@@ -26,6 +26,7 @@
 pub mod bench;
 pub mod report;
 pub mod runs;
+pub mod scans;
 pub mod steps;
 
 pub use bench::Bench;

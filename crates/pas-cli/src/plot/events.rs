@@ -6,12 +6,15 @@
 //! "reference", and any command this version does not know: its name), runtime parameter
 //! changes (`param_changed`: "x.pi.kp = 0.006"; their `param_set` command is not marked
 //! besides), the ends of activities ("settled", "track done", "train done", "calibrated",
-//! "identified", "referenced", and any unknown `*_done` event) and faults ("fault
-//! encoder_jump"). An unknown event with a loop time is marked by its name, so a newer
+//! "identified", "referenced", "scan done", and any unknown `*_done` event) and faults ("fault
+//! encoder_jump"). Each line of a scan (`scan_line_start`) is a [`MarkerKind::Line`] marker:
+//! a light line, never labelled in the figure (a scan has many), counted apart in the
+//! summary. An unknown event with a loop time is marked by its name, so a newer
 //! daemon's events still show.
 //!
 //! Not marked: per-period and per-report events (`learn_cycle`, `train_progress`,
-//! `identify_point`, `identify_relay`: tens of them would hide the rest), the `mode`
+//! `identify_point`, `identify_relay`, a scan line's errors `scan_line`: tens of them would
+//! hide the rest), the `mode`
 //! command (its `mode_changed` marks it, and only when the mode did change), and commands
 //! about the recording, the weights' storage or the session (`record_*`, `save`, `auth`,
 //! ...), which do not change what the stage does.
@@ -53,8 +56,9 @@ const UNMARKED_COMMANDS: [&str; 16] = [
 
 /// Events that are not marked (see the module docs), by name: checked before parsing, so
 /// that one this version cannot parse is still not marked.
-const UNMARKED_EVENTS: [&str; 9] = [
+const UNMARKED_EVENTS: [&str; 10] = [
     "learn_cycle",
+    "scan_line",
     "train_progress",
     "identify_point",
     "identify_relay",
@@ -93,6 +97,8 @@ pub fn marker_of(json: &[u8]) -> Option<EventMarker> {
         Event::CalibrationDone(_) => ("calibrated".into(), MarkerKind::End),
         Event::IdentifyDone(_) => ("identified".into(), MarkerKind::End),
         Event::ReferenceDone(_) => ("referenced".into(), MarkerKind::End),
+        Event::ScanLineStart(l) => (format!("line {}", l.line), MarkerKind::Line),
+        Event::ScanDone(_) => ("scan done".into(), MarkerKind::End),
         Event::Fault(f) => (format!("fault {}", f.fault), MarkerKind::Fault),
         Event::Unknown => {
             let kind = if name.ends_with("_done") {
@@ -103,6 +109,7 @@ pub fn marker_of(json: &[u8]) -> Option<EventMarker> {
             (name.replace('_', " "), kind)
         }
         Event::LearnCycle(_)
+        | Event::ScanLine(_)
         | Event::TrainProgress(_)
         | Event::IdentifyPoint(_)
         | Event::IdentifyRelay(_)
@@ -209,8 +216,25 @@ mod tests {
             some("homing done", End)
         );
         assert_eq!(
-            m(r#"{"event":"scan_line","t_s":3.0,"line":2}"#),
-            some("scan line", Other)
+            m(r#"{"event":"orbit_step","t_s":3.0,"step":2}"#),
+            some("orbit step", Other)
+        );
+        // A scan: each line's start a line marker, its end unmarked, the scan's end.
+        assert_eq!(
+            m(r#"{"event":"scan_line_start","t_s":3.0,"line":2}"#),
+            some("line 2", Line)
+        );
+        assert_eq!(
+            m(
+                r#"{"event":"scan_line","t_s":3.1,"line":2,"max_error_um":[1,1],"rms_error_um":[1,1]}"#
+            ),
+            None
+        );
+        assert_eq!(
+            m(
+                r#"{"event":"scan_done","t_s":4.0,"lines":3,"max_error_um":[1,1],"rms_error_um":[1,1]}"#
+            ),
+            some("scan done", End)
         );
     }
 

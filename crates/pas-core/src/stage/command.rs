@@ -7,9 +7,10 @@
 //!    only make things safer.
 //! 2. A latched fault refuses everything else (`fault`).
 //! 3. **Busy** ([`busy`], the only place it is decided): while training or calibrating every
-//!    other command is `busy`; while a trajectory runs everything but `Servo(true)` is.
+//!    other command is `busy`; while a trajectory or a scan runs everything but `Servo(true)`
+//!    is.
 //!    A move is never busy: a `Move` re-plans it, a `Drive` or an activity replaces it.
-//! 4. **No implicit servo**: `Move`, `Track`, `StartTraining` and `Calibrate` need the servo
+//! 4. **No implicit servo**: `Move`, `Track`, `Scan`, `StartTraining` and `Calibrate` need the servo
 //!    on; with it off they are refused (`bad_request`) with a message that says to switch it
 //!    on (`pas-cli servo on`). Nothing switches the servo on but `Servo(true)`.
 //! 5. The parameters: `Move`/`Track` outside the workspace → `out_of_range`; non-finite
@@ -18,11 +19,12 @@
 //!    follow); `SetMode(lffc-nn | pi-nn)` with an untrained NN → `not_trained` (an untrained
 //!    NN outputs 0, so such a mode would silently be `lffc` / `pi-lffc`).
 //! 6. **Referencing** ([`Stage::require_reference`]): on an axis not yet referenced, an
-//!    absolute `Move` naming it, `Track`, `StartTraining` and `Identify` of it and `Calibrate` are refused
+//!    absolute `Move` naming it, `Track`, `Scan`, `StartTraining` and `Identify` of it and `Calibrate` are refused
 //!    ([`NOT_REFERENCED`], `bad_request`); a `MoveBy` is bounded by the workspace's length
 //!    instead of its place.
-//! 7. **Soft limits** ([`super::params`]): a `Move`, `MoveBy` or `Track` inside the workspace
-//!    but outside the soft limits → `out_of_range` naming them. A `SetParam` is busy only
+//! 7. **Soft limits** ([`super::params`]): a `Move`, `MoveBy`, `Track` or `Scan` inside the
+//!    workspace but outside the soft limits → `out_of_range` naming them (a scan's path
+//!    includes its turnarounds' overscan; [`crate::raster`]). A `SetParam` is busy only
 //!    while an activity that depends on its parameter runs ([`super::params::ParamClass`]),
 //!    and its value is checked against the parameter's range (`bad_request`).
 
@@ -30,6 +32,7 @@ use super::activity::ActivityKind;
 use super::params::{Param, ParamError, ParamValue};
 use super::report::FaultKind;
 use super::Stage;
+use crate::raster::{Raster, RasterError};
 use crate::setpoint::{Trajectory, TrajectoryError};
 use crate::types::{Axes, Mode, AXES};
 
@@ -80,6 +83,9 @@ pub enum Command {
         /// Refine the correction (`false`: apply the one held).
         learn: bool,
     },
+    /// Run a raster scan ([`crate::raster`]); `ScanLineStart` and `ScanLine` per line, then
+    /// `ScanDone`.
+    Scan(Raster),
     /// Train the NN on the given axes for at most `budget_s` seconds of tick time.
     StartTraining {
         /// Axes to train.
@@ -133,6 +139,8 @@ pub enum CommandKind {
     Reset,
     /// [`Command::Track`].
     Track,
+    /// [`Command::Scan`].
+    Scan,
     /// [`Command::StartTraining`].
     StartTraining,
     /// [`Command::StopTraining`].
@@ -174,6 +182,7 @@ impl CommandKind {
             self,
             CommandKind::Move
                 | CommandKind::Track
+                | CommandKind::Scan
                 | CommandKind::StartTraining
                 | CommandKind::Calibrate
                 | CommandKind::Identify
@@ -195,6 +204,7 @@ impl Command {
             Command::Stop => CommandKind::Stop,
             Command::Reset => CommandKind::Reset,
             Command::Track(_) | Command::LearnTrack { .. } => CommandKind::Track,
+            Command::Scan(_) => CommandKind::Scan,
             Command::StartTraining { .. } => CommandKind::StartTraining,
             Command::StopTraining => CommandKind::StopTraining,
             Command::Calibrate => CommandKind::Calibrate,
@@ -275,6 +285,10 @@ pub enum CommandError {
     /// A wave refused ([`crate::wave::WaveError`]: its numbers and what would pass).
     #[error("{0}; nothing moved")]
     Wave(crate::wave::WaveError),
+    /// A scan refused: bad numbers (`bad_request`), a path outside the workspace or the soft
+    /// limits, or too fast (`out_of_range`); the message names the numbers.
+    #[error("{0}; nothing moved")]
+    Scan(RasterError),
     /// A runtime parameter's set refused: a bad value (`bad_request`) or busy.
     #[error("{0}")]
     Param(ParamError),
@@ -357,6 +371,8 @@ pub fn busy(activity: ActivityKind, cmd: CommandKind) -> Option<CommandError> {
         ActivityKind::Tracking => {
             Some(CommandError::Busy("a trajectory is running; stop it first"))
         }
+        ActivityKind::Scanning if cmd == CommandKind::ServoOn => None,
+        ActivityKind::Scanning => Some(CommandError::Busy("a scan is running; stop it first")),
         ActivityKind::Training => Some(CommandError::Busy("training is running; stop it first")),
         ActivityKind::Calibrating => {
             Some(CommandError::Busy("calibration is running; stop it first"))
@@ -564,6 +580,21 @@ impl Stage {
                     }
                     _ => Ok(()),
                 }
+            }
+            Command::Scan(raster) => {
+                if self.mode == Mode::Open {
+                    return Err(MODE_OPEN);
+                }
+                if let Some(axis) = self.referenced.iter().position(|r| !r) {
+                    return Err(NOT_REFERENCED[axis]);
+                }
+                let enc = self.cfg.encoder_max_speed_um_per_s;
+                raster
+                    .validate(&self.cfg.workspace, enc)
+                    .map_err(CommandError::Scan)?;
+                raster
+                    .validate_within(&self.soft, true, enc)
+                    .map_err(CommandError::Scan)
             }
             Command::StartTraining { axes, budget_s } => {
                 if !(budget_s.is_finite() && *budget_s > 0.0) {

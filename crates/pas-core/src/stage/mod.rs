@@ -7,7 +7,8 @@
 //! - [`command`] — [`Command`], [`CommandError`] and the admission rules (busy is decided
 //!   there, in one place; nothing switches the servo on implicitly);
 //! - [`activity`] — what the stage is doing: exactly one [`Activity`] (idle, move, track,
-//!   train, calibrate, identify), each a self-contained state machine in its own module;
+//!   train, calibrate, identify, reference, scan), each a self-contained state machine in
+//!   its own module;
 //! - [`report`] — faults, events, the per-tick [`Sample`] and the [`StageStatus`];
 //! - [`tuning`] — [`Stage::apply_tuning`]: an axis's PI gains, shaping mode and driver lag
 //!   replaced at run time;
@@ -86,7 +87,7 @@ pub use crate::setpoint::Trajectory;
 pub use activity::{
     Activity, ActivityKind, CalibrateActivity, IdentifyActivity, IdentifyConfig, IdentifyStop,
     LearnActivity, LearnedCorrection, MoveActivity, ReferenceActivity, ReferenceConfig,
-    TrackActivity, TrainActivity, WaveActivity,
+    ScanActivity, TrackActivity, TrainActivity, WaveActivity,
 };
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 
@@ -432,6 +433,11 @@ impl Stage {
                 );
                 self.start(Activity::Track(t));
             }
+            Command::Scan(raster) => {
+                let s =
+                    ScanActivity::new(raster, self.reference_um, &self.move_limits, &self.shapers);
+                self.start(Activity::Scan(s));
+            }
             Command::LearnTrack { traj, learn } => {
                 let start = match &self.learned {
                     Some(l) if l.serves(&traj, self.mode) => *l,
@@ -512,6 +518,7 @@ impl Stage {
             Activity::Track(t) => t.start_um(),
             Activity::Learn(l) => l.start_um(),
             Activity::Wave(w) => w.start_um(),
+            Activity::Scan(s) => s.start_um(),
             _ => self.reference_um,
         };
         self.activity = activity;

@@ -11,11 +11,11 @@
 //! # What a set does, and when
 //! | parameters | takes effect | refused (`busy`) while |
 //! | --- | --- | --- |
-//! | `move.*`, `track.ramp_cycles`, `shaper.kind` | moves, trajectories and waves started from now on (a move in progress keeps its plan: a speed change never re-plans it) | — |
-//! | `x.pi.kp`, `x.pi.ti_s` | the next tick, bumplessly (below) | tracking, waving, training, calibrating, identifying, referencing |
+//! | `move.*`, `track.ramp_cycles`, `shaper.kind` | moves, trajectories, waves and scans started from now on (a move in progress keeps its plan: a speed change never re-plans it) | — |
+//! | `x.pi.kp`, `x.pi.ti_s` | the next tick, bumplessly (below) | tracking, waving, scanning, training, calibrating, identifying, referencing |
 //! | `x.shaper.frequency_hz`, `x.shaper.damping`, `x.notch.*`, `x.driver_lag_s` | the next tick (notch, lead) and moves planned from now on (shaper) | as the PI gains |
 //! | `x.settle.*` | the next tick's on-target judgement (a move in progress is judged by the new rule from then on) | — |
-//! | `x.soft.*` | moves, relative moves, trajectories and waves from now on | moving, tracking, waving |
+//! | `x.soft.*` | moves, relative moves, trajectories, waves and scans from now on | moving, tracking, waving, scanning |
 //! | `nn.learning_rate` | the next BPG update | training |
 //!
 //! Bumpless gain changes: the PI keeps its integral as its duty contribution, so a change of
@@ -26,7 +26,7 @@
 //!
 //! # Soft limits
 //! `x.soft.min_um`/`x.soft.max_um` narrow the workspace for motion commands: a `Move`, a
-//! `MoveBy`, a `Track` and a wave that leave them are refused ([`super::CommandError::SoftLimit`],
+//! `MoveBy`, a `Track`, a wave and a `Scan` that leave them are refused ([`super::CommandError::SoftLimit`],
 //! [`super::CommandError::TrackSoftLimit`]: `out_of_range`, the limits named). They never
 //! exceed the workspace (their ranges end at it) and `min < max`. They start at the
 //! configured `soft_limits` (default: the workspace). Training, calibration and
@@ -256,6 +256,7 @@ impl ParamClass {
                 ActivityKind::Moving,
                 ActivityKind::Tracking,
                 ActivityKind::Waving,
+                ActivityKind::Scanning,
                 ActivityKind::Training,
                 ActivityKind::Calibrating,
                 ActivityKind::Identifying,
@@ -264,6 +265,7 @@ impl ParamClass {
             ParamClass::Feedback => &[
                 ActivityKind::Tracking,
                 ActivityKind::Waving,
+                ActivityKind::Scanning,
                 ActivityKind::Training,
                 ActivityKind::Calibrating,
                 ActivityKind::Identifying,
@@ -273,6 +275,7 @@ impl ParamClass {
                 ActivityKind::Moving,
                 ActivityKind::Tracking,
                 ActivityKind::Waving,
+                ActivityKind::Scanning,
             ],
             ParamClass::Learning => &[ActivityKind::Training],
         }

@@ -142,6 +142,30 @@ pub enum StageEvent {
         /// others).
         shift_um: Axes<f64>,
     },
+    /// A line of a raster scan starts: the first tick of its useful part
+    /// ([`super::activity::scanning`]).
+    ScanLineStart {
+        /// The line, from 0.
+        line: u32,
+    },
+    /// A line of a raster scan ended: the errors over its useful part.
+    ScanLine {
+        /// The line, from 0.
+        line: u32,
+        /// Max |ref − act| per axis, µm.
+        max_error_um: Axes<f64>,
+        /// RMS of ref − act per axis, µm.
+        rms_error_um: Axes<f64>,
+    },
+    /// A raster scan finished: the errors over the useful parts of all its lines.
+    ScanDone {
+        /// Lines measured.
+        lines: u32,
+        /// Max |ref − act| per axis, µm.
+        max_error_um: Axes<f64>,
+        /// RMS of ref − act per axis, µm.
+        rms_error_um: Axes<f64>,
+    },
     /// A fault was latched.
     Fault(FaultKind),
     /// The mode changed.

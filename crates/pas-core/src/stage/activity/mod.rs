@@ -12,6 +12,7 @@
 //! | identify | [`identifying`] | held, a bounded excitation added to the duty | `pi` | `IdentifyDone` |
 //! | wave | [`waving`] | approach, then a waveform per axis on one clock | the user's | `WaveDone` (also when stopped) |
 //! | reference | [`referencing`] | the measured position; the selected axes open loop (`Step::duty`) | the user's | `ReferenceDone` |
+//! | scan | [`scanning`] | approach, then the raster | the user's | `ScanLineStart` and `ScanLine` per line, `ScanDone` |
 //!
 //! The stage advances its activity once per tick, only while the servo is on and no fault
 //! is latched (a fault or `Servo(false)` ends the activity first). It hands the activity a
@@ -47,6 +48,7 @@ pub mod identifying;
 pub mod learning;
 pub mod moving;
 pub mod referencing;
+pub mod scanning;
 pub mod tracking;
 pub mod training;
 pub mod waving;
@@ -67,6 +69,7 @@ pub use identifying::{IdentifyActivity, IdentifyConfig, IdentifyConfigError, Ide
 pub use learning::{LearnActivity, LearnedCorrection};
 pub use moving::MoveActivity;
 pub use referencing::{ReferenceActivity, ReferenceConfig, ReferenceConfigError};
+pub use scanning::ScanActivity;
 pub use tracking::TrackActivity;
 pub use training::TrainActivity;
 pub use waving::WaveActivity;
@@ -91,6 +94,8 @@ pub enum ActivityKind {
     Referencing,
     /// Running a wave.
     Waving,
+    /// A raster scan.
+    Scanning,
 }
 
 impl ActivityKind {
@@ -105,6 +110,7 @@ impl ActivityKind {
             ActivityKind::Identifying => "identifying",
             ActivityKind::Referencing => "referencing",
             ActivityKind::Waving => "waving",
+            ActivityKind::Scanning => "scanning",
         }
     }
 }
@@ -230,6 +236,8 @@ pub enum Activity {
     Reference(ReferenceActivity),
     /// A wave (its tables inline).
     Wave(WaveActivity),
+    /// A raster scan.
+    Scan(ScanActivity),
 }
 
 impl Activity {
@@ -244,6 +252,7 @@ impl Activity {
             Activity::Identify(_) => ActivityKind::Identifying,
             Activity::Reference(_) => ActivityKind::Referencing,
             Activity::Wave(_) => ActivityKind::Waving,
+            Activity::Scan(_) => ActivityKind::Scanning,
         }
     }
 
@@ -259,6 +268,7 @@ impl Activity {
             Activity::Identify(a) => a.advance(ctx),
             Activity::Reference(a) => a.advance(ctx),
             Activity::Wave(a) => a.advance(ctx),
+            Activity::Scan(a) => a.advance(ctx),
         }
     }
 
@@ -282,7 +292,8 @@ impl Activity {
             | Activity::Track(_)
             | Activity::Learn(_)
             | Activity::Calibrate(_)
-            | Activity::Identify(_) => Aborted {
+            | Activity::Identify(_)
+            | Activity::Scan(_) => Aborted {
                 event: None,
                 hold_position: false,
             },

@@ -1,0 +1,99 @@
+//! `scan`: a raster scan ([`pas_core::raster`]) sent to the stage, and — off the control
+//! thread — its `scan_line` events collected, in order, into the answer's per-line table.
+//!
+//! The stage refuses a raster that leaves the workspace or the soft limits, moves faster
+//! than half the encoder's speed, or has nonsense numbers, with a message naming the
+//! numbers ([`pas_core::raster::RasterError`]); nothing moves then. While it runs, `stop`
+//! (from any connection) or `servo off` ends it; the waiting `scan` then answers `busy`
+//! ("the scan was stopped").
+
+use crate::bridge::Recorded;
+use crate::server::{typed, wait_event, ServerState};
+use crate::waits::Waits;
+use pas_core::raster::{Raster, RasterRun, DEFAULT_TURNAROUND_FRACTION};
+use pas_core::stage::{ActivityKind, Command as StageCmd, StageEvent};
+use pas_protocol::{ErrorBody, ScanLineResult, ScanParams, ScanResult, ScanStarted};
+use serde_json::Value;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The figures on the wire are rounded to 0.1 nm (far below a count), which keeps a table of
+/// the most lines under the protocol's line limit.
+fn round(v: [f64; 2]) -> [f64; 2] {
+    v.map(|e| (e * 1e4).round() / 1e4)
+}
+
+/// The raster `p` asks for.
+pub fn raster(p: &ScanParams) -> Raster {
+    Raster {
+        x_um: p.x_um,
+        y_um: p.y_um,
+        lines: p.lines,
+        line_rate_hz: p.line_rate_hz,
+        serpentine: p.serpentine,
+        turnaround_fraction: p.turnaround_fraction.unwrap_or(DEFAULT_TURNAROUND_FRACTION),
+    }
+}
+
+/// Runs `scan`.
+pub(crate) async fn run(
+    state: &Arc<ServerState>,
+    waits: &Waits,
+    record: &mut Option<Recorded>,
+    p: ScanParams,
+) -> Result<Value, ErrorBody> {
+    let raster = raster(&p);
+    // Follow before queueing so that no line's event can be missed.
+    let mut follow = state.follow();
+    let mut armed = waits.arm(&state.stops);
+    let applied = state.stage_as(StageCmd::Scan(raster), record).await?;
+    armed.accepted(&applied);
+    follow.applied(applied.t_s);
+    let run = RasterRun::new(raster);
+    let duration_s = run.duration_s();
+    if !p.wait {
+        return Ok(typed(&ScanStarted {
+            started: true,
+            duration_s,
+        }));
+    }
+    // The raster plus a generous allowance for the approach to its start.
+    let timeout = Duration::from_secs_f64(2.0 * duration_s + 60.0);
+    let mut lines = Vec::with_capacity(p.lines as usize);
+    let (max_error_um, rms_error_um) = wait_event(
+        state,
+        &mut follow,
+        &mut armed,
+        timeout,
+        "the scan",
+        |e| match *e {
+            StageEvent::ScanLine {
+                line,
+                max_error_um,
+                rms_error_um,
+            } => {
+                lines.push(ScanLineResult {
+                    line,
+                    max_error_um: round(max_error_um),
+                    rms_error_um: round(rms_error_um),
+                });
+                None
+            }
+            StageEvent::ScanDone {
+                max_error_um,
+                rms_error_um,
+                ..
+            } => Some((max_error_um, rms_error_um)),
+            _ => None,
+        },
+        |s| s.status.activity != ActivityKind::Scanning,
+    )
+    .await?;
+    Ok(typed(&ScanResult {
+        lines,
+        max_error_um: round(max_error_um),
+        rms_error_um: round(rms_error_um),
+        line_speed_um_per_s: run.line_speed_um_per_s(),
+        duration_s,
+    }))
+}

@@ -1,0 +1,186 @@
+//! The wire types of `scan` (a raster scan): its parameters ([`ScanParams`]), its result
+//! ([`ScanResult`], with a row per line, [`ScanLineResult`]; or [`ScanStarted`]) and its
+//! events ([`ScanLineStart`], [`ScanLineEnd`] — the `scan_line` event — and [`ScanDone`]).
+
+use crate::params::{ParamError, Validate};
+use crate::values::Axes;
+use serde::{Deserialize, Serialize};
+
+/// Most lines one scan may have (the daemon's limit: the per-line table must fit in one
+/// protocol line).
+pub const MAX_SCAN_LINES: u32 = 512;
+
+/// `scan` parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScanParams {
+    /// The fast axis's line `[A, B]`: every line (the first at least) starts at A, µm.
+    pub x_um: [f64; 2],
+    /// The slow axis `[C, D]`: the first line at C, the last at D, µm.
+    pub y_um: [f64; 2],
+    /// Number of lines (1 to [`MAX_SCAN_LINES`]; one line needs C = D).
+    pub lines: u32,
+    /// Lines traced per second.
+    pub line_rate_hz: f64,
+    /// Trace every other line backwards (B → A) instead of retracing (default false).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub serpentine: bool,
+    /// Share of each pass spent in its turnaround (default 0.15; 0.05 to 0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub turnaround_fraction: Option<f64>,
+    /// `true` (default): answer at the end with the errors; `false`: answer at once,
+    /// `scan_line_start`, `scan_line` and `scan_done` events follow.
+    #[serde(default = "default_true")]
+    pub wait: bool,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+impl Validate for ScanParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        for (field, v) in [
+            ("x_um", self.x_um[0]),
+            ("x_um", self.x_um[1]),
+            ("y_um", self.y_um[0]),
+            ("y_um", self.y_um[1]),
+            ("line_rate_hz", self.line_rate_hz),
+        ] {
+            if !v.is_finite() {
+                return Err(ParamError::NotFinite(field));
+            }
+        }
+        if self.lines == 0 {
+            return Err(ParamError::NotPositive {
+                field: "lines",
+                value: 0.0,
+            });
+        }
+        if self.lines > MAX_SCAN_LINES {
+            return Err(ParamError::AboveMax {
+                field: "lines",
+                max: f64::from(MAX_SCAN_LINES),
+            });
+        }
+        if self.line_rate_hz <= 0.0 {
+            return Err(ParamError::NotPositive {
+                field: "line_rate_hz",
+                value: self.line_rate_hz,
+            });
+        }
+        if let Some(f) = self.turnaround_fraction {
+            if !f.is_finite() {
+                return Err(ParamError::NotFinite("turnaround_fraction"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The errors over one line's useful part.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanLineResult {
+    /// The line, from 0.
+    pub line: u32,
+    /// Largest |reference − position| per axis along the line, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis along the line, µm.
+    pub rms_error_um: Axes<f64>,
+}
+
+/// Result of a waiting `scan`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ScanResult {
+    /// One row per line, in order (errors rounded to 0.1 nm).
+    pub lines: Vec<ScanLineResult>,
+    /// Largest |reference − position| per axis over the useful parts of all lines, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis over the useful parts of all lines, µm.
+    pub rms_error_um: Axes<f64>,
+    /// Speed along a line, µm/s.
+    pub line_speed_um_per_s: f64,
+    /// How long the raster took (after the approach to its start), s.
+    pub duration_s: f64,
+}
+
+/// Result of `scan` with `wait: false`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanStarted {
+    /// Always `true`.
+    pub started: bool,
+    /// How long the raster lasts after the approach to its start, s.
+    pub duration_s: f64,
+}
+
+/// Result of `scan`: the errors at the end (`wait: true`, the default) or the start.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum ScanReply {
+    /// The scan is done.
+    Done(ScanResult),
+    /// The scan started.
+    Started(ScanStarted),
+}
+
+/// `scan_line_start`: a line's useful part starts (the recording's mark of each line).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanLineStart {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The line, from 0.
+    pub line: u32,
+}
+
+/// `scan_line`: a line ended; the errors along its useful part.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanLineEnd {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The line, from 0.
+    pub line: u32,
+    /// Largest |reference − position| per axis along the line, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis along the line, µm.
+    pub rms_error_um: Axes<f64>,
+}
+
+/// `scan_done`: the scan finished.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanDone {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// Lines measured.
+    pub lines: u32,
+    /// Largest |reference − position| per axis over all lines, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis over all lines, µm.
+    pub rms_error_um: Axes<f64>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn params_parse_with_defaults_and_refuse_nonsense() {
+        let p: ScanParams =
+            serde_json::from_str(r#"{"x_um":[2,16],"y_um":[2,16],"lines":16,"line_rate_hz":10}"#)
+                .unwrap();
+        assert!(!p.serpentine && p.wait && p.turnaround_fraction.is_none());
+        assert!(p.validate().is_ok());
+        let zero = ScanParams { lines: 0, ..p };
+        assert!(zero.validate().unwrap_err().to_string().contains("lines"));
+        let many = ScanParams { lines: 513, ..p };
+        assert!(many.validate().is_err());
+        let nan = ScanParams {
+            line_rate_hz: f64::NAN,
+            ..p
+        };
+        assert!(nan.validate().is_err());
+        assert!(serde_json::from_str::<ScanParams>(
+            r#"{"x_um":[2,16],"y_um":[2,16],"lines":16,"line_rate_hz":10,"speed":3}"#
+        )
+        .is_err());
+    }
+}

@@ -1,0 +1,334 @@
+//! Raster scans against the real daemon (simulated stage), over the protocol and from
+//! `pas-cli`.
+//!
+//! - `a_scan_is_recorded_with_one_line_start_per_line` — a serpentine scan of 6 lines,
+//!   recorded: the answer has one row per line, in order, each max ≥ RMS, the overall max the
+//!   lines' max; the recording's `/pas/event` has exactly one `scan_line_start` per line, in
+//!   order, a line period apart, each at a tick where the reference is at that line's start
+//!   (A for even lines, B for odd ones) and on its y; a `scan_line` per line with the
+//!   answer's figures; one `scan_done`; and the `scan` command itself.
+//! - `refusals_change_nothing` — a path outside the soft limits (the limits and what would
+//!   fit named), outside the workspace with its overscan, too fast (the highest line rate
+//!   named), 0 lines, a missing (`null`, what a NaN becomes in JSON) line rate: each refused
+//!   with its code, and the stage stays idle where it was.
+//! - `a_stop_from_a_second_connection_ends_a_scan` — an observer's `stop` (no lease) ends a
+//!   scan waiting on the lease holder's connection: it answers `busy` ("the scan was
+//!   stopped"),
+//!   the stage is idle and holds.
+//! - `cli_scan_prints_the_table_and_json` — `pas-cli scan` prints a row per line and the
+//!   overall row; `--json` the daemon's answer; a refused scan exits 1 with one line naming
+//!   the limit; `--line-rate NaN` exits 2 before connecting.
+
+mod common;
+
+use common::cli::cli;
+use common::{xy, Daemon, WAIT};
+use serde_json::{json, Value};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+/// Tick period of the daemon's default 10 kHz loop, s.
+const TICK_S: f64 = 1e-4;
+
+/// Every `/pas/event` message and every sample's (t_s, reference) of a recording.
+fn read_recording(path: &Path) -> (Vec<Value>, Vec<(f64, [f64; 2])>) {
+    let bytes = std::fs::read(path).expect("recording exists");
+    let (mut events, mut samples) = (Vec::new(), Vec::new());
+    for m in mcap::MessageStream::new(&bytes).expect("MCAP magic") {
+        let m = m.expect("a whole recording");
+        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
+        match m.channel.topic.as_str() {
+            "/pas/event" => events.push(v),
+            "/pas/sample" => samples.push((v["t_s"].as_f64().unwrap(), xy(&v["reference_um"]))),
+            _ => {}
+        }
+    }
+    (events, samples)
+}
+
+fn scan_params() -> Value {
+    json!({"x_um": [3.0, 15.0], "y_um": [4.0, 14.0], "lines": 6, "line_rate_hz": 10.0,
+           "serpentine": true})
+}
+
+#[test]
+fn a_scan_is_recorded_with_one_line_start_per_line() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    // In pi: the uncalibrated LFFC of a fresh daemon may drive the stage past the encoder's
+    // speed on the steep part of the hysteresis.
+    c.ok("mode", json!({"mode": "pi"}));
+    c.ok("record_start", json!({"name": "scan.mcap"}));
+    let r = c.ok("scan", scan_params());
+    let rec = c.ok("record_stop", json!({}));
+
+    let lines = r["lines"].as_array().expect("lines");
+    assert_eq!(lines.len(), 6, "{r}");
+    let mut max = [0.0f64; 2];
+    for (k, l) in lines.iter().enumerate() {
+        assert_eq!(l["line"], k, "{r}");
+        let (m, rms) = (xy(&l["max_error_um"]), xy(&l["rms_error_um"]));
+        for a in 0..2 {
+            assert!(rms[a] >= 0.0 && rms[a] <= m[a], "line {k}: {l}");
+            max[a] = max[a].max(m[a]);
+        }
+    }
+    assert_eq!(xy(&r["max_error_um"]), max, "{r}");
+    // 12 µm in 85 ms (a 0.1 s pass less its 15 % turnaround).
+    let speed = r["line_speed_um_per_s"].as_f64().unwrap();
+    assert!((speed - 12.0 / 0.085).abs() < 1e-6, "{r}");
+
+    let (events, samples) = read_recording(Path::new(rec["path"].as_str().unwrap()));
+    let named =
+        |name: &str| -> Vec<&Value> { events.iter().filter(|e| e["event"] == name).collect() };
+    let starts = named("scan_line_start");
+    assert_eq!(starts.len(), 6, "{events:?}");
+    let reference_at = |t: f64| {
+        samples
+            .iter()
+            .find(|(ts, _)| (ts - t).abs() < TICK_S / 2.0)
+            .map(|s| s.1)
+            .unwrap_or_else(|| panic!("no sample at {t}"))
+    };
+    for (k, e) in starts.iter().enumerate() {
+        assert_eq!(e["line"], k, "{e}");
+        let t = e["t_s"].as_f64().unwrap();
+        if k > 0 {
+            let dt = t - starts[k - 1]["t_s"].as_f64().unwrap();
+            assert!(
+                (dt - 0.1).abs() <= 1.5 * TICK_S,
+                "line {k} {dt} s after the last"
+            );
+        }
+        // The mark is where the line starts: at A or B (one tick's travel), on its y.
+        let r = reference_at(t);
+        let a = if k % 2 == 0 { 3.0 } else { 15.0 };
+        assert!((r[0] - a).abs() <= speed * TICK_S + 1e-9, "line {k}: {r:?}");
+        assert!(
+            (r[1] - (4.0 + 2.0 * k as f64)).abs() < 1e-9,
+            "line {k}: {r:?}"
+        );
+    }
+    let ends = named("scan_line");
+    assert_eq!(ends.len(), 6);
+    for (k, e) in ends.iter().enumerate() {
+        assert_eq!(e["line"], k);
+        let t = e["t_s"].as_f64().unwrap();
+        assert!(t > starts[k]["t_s"].as_f64().unwrap());
+        // The answer's rows are these events' figures (rounded to 0.1 nm).
+        for a in 0..2 {
+            let got = xy(&lines[k]["rms_error_um"])[a];
+            assert!(
+                (xy(&e["rms_error_um"])[a] - got).abs() <= 0.5e-4,
+                "{e} vs {}",
+                lines[k]
+            );
+        }
+    }
+    assert_eq!(named("scan_done").len(), 1);
+    assert_eq!(named("scan_done")[0]["lines"], 6);
+    assert!(events
+        .iter()
+        .any(|e| e["event"] == "command" && e["cmd"] == "scan"));
+    assert_eq!(c.ok("status", json!({}))["activity"], "idle");
+}
+
+#[test]
+fn refusals_change_nothing() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    let m = c.ok(
+        "move",
+        json!({"x_um": 8.0, "y_um": 9.0, "wait": true, "timeout_s": 10}),
+    );
+    assert_eq!(m["settled"], true, "{m}");
+    let held = |c: &mut common::Raw| {
+        let st = c.ok("status", json!({}));
+        assert_eq!(st["activity"], "idle", "{st}");
+        (xy(&st["target_um"]), xy(&st["reference_um"]))
+    };
+    let before = held(&mut c);
+
+    c.ok("param_set", json!({"name": "x.soft.min_um", "value": 3.5}));
+    let msg = c.err("scan", scan_params(), "out_of_range");
+    assert!(msg.starts_with("the scan's path spans x ["), "{msg}");
+    assert!(
+        msg.contains("outside the soft limits [3.5, 18] µm (x.soft.min_um, x.soft.max_um)"),
+        "{msg}"
+    );
+    // What it names fits: lines of 12 µm within [4.228, 17.272] µm.
+    assert!(
+        msg.ends_with("lines within [4.228, 17.272] µm fit with this overscan; nothing moved"),
+        "{msg}"
+    );
+    assert_eq!(held(&mut c), before);
+    c.ok("param_set", json!({"name": "x.soft.min_um", "value": 0.5}));
+
+    // The lines fit the workspace, their overscan does not.
+    let mut wide = scan_params();
+    wide["x_um"] = json!([0.6, 17.9]);
+    let msg = c.err("scan", wide, "out_of_range");
+    assert!(msg.contains("outside the workspace [0.5, 18] µm"), "{msg}");
+    assert!(msg.contains("of overscan at each end"), "{msg}");
+    assert_eq!(held(&mut c), before);
+
+    // 12 µm at 200 lines/s without serpentine: 12 / (0.85 · 2.5 ms) = 5647 µm/s.
+    let mut fast = scan_params();
+    fast["line_rate_hz"] = json!(200.0);
+    fast["serpentine"] = json!(false);
+    let msg = c.err("scan", fast, "out_of_range");
+    assert!(
+        msg.contains("x at up to 5647 µm/s along its lines"),
+        "{msg}"
+    );
+    assert!(msg.contains("at most 108.0 lines/s at this size"), "{msg}");
+    assert_eq!(held(&mut c), before);
+
+    let mut none = scan_params();
+    none["lines"] = json!(0);
+    let msg = c.err("scan", none, "bad_request");
+    assert!(msg.contains("lines"), "{msg}");
+    let mut nan = scan_params();
+    nan["line_rate_hz"] = Value::Null;
+    c.err("scan", nan, "bad_request");
+    assert_eq!(held(&mut c), before);
+}
+
+#[test]
+fn a_stop_from_a_second_connection_ends_a_scan() {
+    let d = Daemon::start(&[]);
+    let mut holder = d.connect();
+    holder.ok("servo", json!({"on": true}));
+    // Six lines at 1 line/s: it runs for seconds unless stopped.
+    holder.send(
+        &json!({"id": 77, "cmd": "scan", "x_um": [3.0, 15.0], "y_um": [4.0, 14.0],
+                        "lines": 6, "line_rate_hz": 1.0}),
+    );
+    let mut observer = d.connect();
+    common::wait_until("the scan running", || {
+        let st = observer.ok("status", json!({}));
+        if st["activity"] == "scanning" {
+            Ok(())
+        } else {
+            Err(st["activity"].clone())
+        }
+    });
+    let stopped_at = Instant::now();
+    observer.ok("stop", json!({}));
+    let r = holder.read_response();
+    assert_eq!(r["id"], 77);
+    assert_eq!(r["ok"], false, "{r}");
+    assert_eq!(r["error"]["code"], "busy", "{r}");
+    // Whichever the daemon sees first, the stop or the stage idle again, says so.
+    let msg = r["error"]["message"].as_str().unwrap_or_default();
+    assert!(msg.starts_with("the scan was stopped"), "{r}");
+    assert!(stopped_at.elapsed() < WAIT);
+    let st = observer.ok("status", json!({}));
+    assert_eq!(st["activity"], "idle", "{st}");
+    assert_eq!(st["target_um"], st["reference_um"], "it holds: {st}");
+}
+
+#[test]
+fn cli_scan_prints_the_table_and_json() {
+    let d = Daemon::start(&[]);
+    let addr = d.addr.to_string();
+    let t = Duration::from_secs(30);
+    assert_eq!(cli(Some(&addr), &["servo", "on"], t).code, 0);
+    assert_eq!(cli(Some(&addr), &["mode", "pi"], t).code, 0);
+    let args = [
+        "scan",
+        "--x",
+        "3",
+        "15",
+        "--y",
+        "4",
+        "14",
+        "--lines",
+        "4",
+        "--line-rate",
+        "10",
+        "--serpentine",
+    ];
+    let out = cli(Some(&addr), &args, t);
+    assert_eq!(out.code, 0, "{} {}", out.stdout, out.stderr);
+    let text: Vec<&str> = out.stdout.lines().collect();
+    assert!(
+        text[0].starts_with("scan: 4 lines of 12.000 µm at 10 lines/s (serpentine), 141.2 µm/s"),
+        "{}",
+        out.stdout
+    );
+    let header = text
+        .iter()
+        .position(|l| l.trim_start().starts_with("line"))
+        .unwrap();
+    for k in 0..4 {
+        let row: Vec<&str> = text[header + 1 + k].split_whitespace().collect();
+        assert_eq!(row.len(), 5, "{}", out.stdout);
+        assert_eq!(row[0], k.to_string());
+        let max_x: f64 = row[1].parse().unwrap();
+        let rms_x: f64 = row[3].parse().unwrap();
+        assert!(rms_x <= max_x, "{}", out.stdout);
+    }
+    assert!(
+        text[header + 5].trim_start().starts_with("all"),
+        "{}",
+        out.stdout
+    );
+
+    let mut json_args = vec!["--json"];
+    json_args.extend_from_slice(&args);
+    let j = cli(Some(&addr), &json_args, t).json();
+    assert_eq!(j["lines"].as_array().map(Vec::len), Some(4), "{j}");
+
+    let refused = cli(
+        Some(&addr),
+        &[
+            "scan",
+            "--x",
+            "0.6",
+            "17.9",
+            "--y",
+            "4",
+            "14",
+            "--lines",
+            "4",
+            "--line-rate",
+            "20",
+        ],
+        t,
+    );
+    refused.assert_one_line_error(1);
+    assert!(
+        refused
+            .stderr
+            .contains("outside the workspace [0.5, 18] µm"),
+        "{}",
+        refused.stderr
+    );
+
+    let nan = cli(
+        Some(&addr),
+        &[
+            "scan",
+            "--x",
+            "3",
+            "15",
+            "--y",
+            "4",
+            "14",
+            "--lines",
+            "4",
+            "--line-rate",
+            "NaN",
+        ],
+        t,
+    );
+    nan.assert_one_line_error(2);
+    assert!(
+        nan.stderr.contains("--line-rate must be a finite number"),
+        "{}",
+        nan.stderr
+    );
+}
