@@ -467,7 +467,13 @@ fn transcripts(text: &str) -> Vec<(String, Vec<String>, Option<i32>)> {
 
 /// What the daemon's state must be for a `text` example that the guide shows out of its
 /// sequence: (the command, the `pas-cli` commands run first on a fresh daemon).
-const TEXT_SETUP: &[(&str, &[&str])] = &[("pas-cli move 40 5", &["servo on"])];
+const TEXT_SETUP: &[(&str, &[&str])] = &[
+    ("pas-cli move 40 5", &["servo on"]),
+    (
+        "pas-cli wave --x sine --x-amplitude-um 5 --x-freq-hz 200",
+        &["servo on"],
+    ),
+];
 
 #[test]
 fn guide_runs_as_written() {

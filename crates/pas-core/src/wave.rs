@@ -820,7 +820,11 @@ impl WaveRun {
 
     /// Periods of the measured window run by `t_s`.
     pub fn cycles_at(&self, t_s: f64) -> f64 {
-        ((t_s - self.ramp_s).clamp(0.0, self.measured_s)) / self.period_s
+        match self.wave.cycles {
+            // Exactly the count once the window is over (not its period's rounding).
+            Some(c) if t_s - self.ramp_s >= self.measured_s => c,
+            _ => (t_s - self.ramp_s).max(0.0) / self.period_s,
+        }
     }
 
     /// Whether the run is over (never when continuous).
@@ -1219,6 +1223,16 @@ mod tests {
         }
         assert!(run.measuring(0.5) && !run.measuring(0.49) && !run.measuring(1.5));
         assert!((run.cycles_at(1.0) - 1.0).abs() < 1e-12 && run.cycles_at(9.0) == 2.0);
+        // Exactly the count at the end, whatever the period's rounding (5 points at 100/s).
+        let table = Wave {
+            axes: [
+                Some(axis(table(&[8.0, 9.0, 10.0, 9.5, 8.5], 100.0), 0.0, 0.0)),
+                None,
+            ],
+            cycles: Some(3.0),
+        };
+        let t = WaveRun::new(&table, 1.0);
+        assert_eq!(t.cycles_at(t.duration_s()), 3.0);
         assert!(run.done(2.0) && !run.done(1.99));
         // The velocity is the derivative through the ramps too.
         let h = 1e-7;

@@ -1,6 +1,8 @@
 //! Proof that the control loop body does not allocate: a counting global allocator, the real
 //! `ControlLoop` with the simulated plant, commands arriving through the ring, recording on,
-//! a move and a trajectory in progress — and zero allocations (or frees) after warm-up.
+//! a move and a trajectory in progress, training, calibration, referencing, parameter sets, a
+//! wave (with a full table) through the wave ring — and zero allocations (or frees) after
+//! warm-up.
 //!
 //! Only allocations made on the thread under test are counted (`pas_testkit`'s per-thread
 //! counters), so the other tests of this file, running in parallel, cannot disturb the count.
@@ -8,6 +10,7 @@
 use pas_core::stage::{
     ActivityKind, Command, FaultKind, Param, ParamValue, Stage, StageConfig, StageEvent, Trajectory,
 };
+use pas_core::wave::{AxisWave, Shape, Table, Wave, MAX_TABLE_POINTS};
 use pas_daemon::control::{ControlCmd, ControlEnds, ControlLoop, ControlMsg, LoopConfig, Outgoing};
 use pas_plant::sim::{SimConfig, SimPlant};
 use pas_plant::Plant;
@@ -305,6 +308,60 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
         "{events:?}"
     );
     assert_eq!(lp.stage().param(Param::Kp(0)), ParamValue::Number(6e-3));
+
+    // A wave through the wave ring (a sine on x, a full 1024-point table on y) run to its
+    // end, and one refused (too fast): taken from the ring by value, no heap.
+    let mut points = [0.0; MAX_TABLE_POINTS];
+    for (k, p) in points.iter_mut().enumerate() {
+        *p = 9.0 + 1.5 * (2.0 * std::f64::consts::PI * k as f64 / 1024.0).cos();
+    }
+    let wave = Wave {
+        axes: [
+            Some(AxisWave {
+                shape: Shape::Sine {
+                    amplitude_um: 2.0,
+                    freq_hz: 10.0,
+                },
+                offset_um: 9.0,
+                phase_rad: 0.0,
+            }),
+            Some(AxisWave {
+                shape: Shape::Table(Table::new(1, &points, 10_240.0).unwrap()),
+                offset_um: 0.0,
+                phase_rad: 0.0,
+            }),
+        ],
+        cycles: Some(2.0),
+    };
+    let mut fast = wave;
+    fast.axes[0] = Some(AxisWave {
+        shape: Shape::Sine {
+            amplitude_um: 2.0,
+            freq_hz: 1000.0,
+        },
+        offset_um: 9.0,
+        phase_rad: 0.0,
+    });
+    for (w, seq) in [(fast, 1000), (wave, 1001)] {
+        assert!(ends.waves_in.push(w).is_ok(), "the wave ring has room");
+        ends.commands
+            .push(ControlMsg {
+                seq,
+                cmd: ControlCmd::Wave,
+            })
+            .expect("command ring has room");
+    }
+    let (_, allocs, frees) = measure(|| lp.run_ticks(20_000));
+    assert_eq!((allocs, frees), (0, 0), "wave: allocations");
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 1, "the fast wave is refused");
+    assert!(
+        events
+            .iter()
+            .any(|e| matches!(e, StageEvent::WaveDone { stopped: false, .. })),
+        "the wave did not finish: {events:?}"
+    );
+    assert!(ends.waves_in.is_empty());
 
     // Fault path: a latched fault, a command refused because of it, the ramp to the safe
     // duty, then reset and servo on again.

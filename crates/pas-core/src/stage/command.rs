@@ -24,7 +24,12 @@
 //!    instead of its place.
 //! 7. **Soft limits** ([`super::params`]): a `Move`, `MoveBy`, `Track` or `Scan` inside the
 //!    workspace but outside the soft limits → `out_of_range` naming them (a scan's path
-//!    includes its turnarounds' overscan; [`crate::raster`]). A `SetParam` is busy only
+//!    includes its turnarounds' overscan; [`crate::raster`]).
+//! 8. **Waves** ([`Stage::validate_wave`], not a [`Command`]: they carry their tables):
+//!    admitted as a track is (servo on, not busy, mode not `open`, the axes they move
+//!    referenced), then checked against the workspace, the soft limits and half the
+//!    encoder's speed ([`CommandError::Wave`], with the numbers and what would pass).
+//! 9. A `SetParam` is busy only
 //!    while an activity that depends on its parameter runs ([`super::params::ParamClass`]),
 //!    and its value is checked against the parameter's range (`bad_request`).
 

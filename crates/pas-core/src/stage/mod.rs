@@ -7,8 +7,8 @@
 //! - [`command`] — [`Command`], [`CommandError`] and the admission rules (busy is decided
 //!   there, in one place; nothing switches the servo on implicitly);
 //! - [`activity`] — what the stage is doing: exactly one [`Activity`] (idle, move, track,
-//!   train, calibrate, identify, reference, scan), each a self-contained state machine in
-//!   its own module;
+//!   train, calibrate, identify, reference, scan, wave), each a self-contained state machine
+//!   in its own module;
 //! - [`report`] — faults, events, the per-tick [`Sample`] and the [`StageStatus`];
 //! - [`tuning`] — [`Stage::apply_tuning`]: an axis's PI gains, shaping mode and driver lag
 //!   replaced at run time;

@@ -46,7 +46,18 @@ from .results import (
     TrackResult,
     TrainProgress,
     TrainResult,
+    WaveResult,
 )
-from .stage import COMMANDS, DEFAULT_ADDR, MODES, Stage, parse_addr
+from .stage import (
+    COMMANDS,
+    DEFAULT_ADDR,
+    MODES,
+    Stage,
+    parse_addr,
+    sine,
+    square,
+    table,
+    triangle,
+)
 
 __version__ = "0.1.0"

@@ -71,6 +71,17 @@ class TrackResult:
 
 
 @dataclass(frozen=True)
+class WaveResult:
+    """A finished (or stopped) wave: the error per axis over its measured cycles."""
+
+    max_error_um: XY
+    rms_error_um: XY
+    cycles: float
+    stopped: bool
+    raw: Dict[str, Any] = field(repr=False, compare=False)
+
+
+@dataclass(frozen=True)
 class TrainResult:
     """A finished training: why it ended (``budget``, ``requested``, ...) and the last SSE."""
 

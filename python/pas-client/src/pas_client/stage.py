@@ -30,6 +30,7 @@ from .results import (
     RecordResult,
     Status,
     TrackResult,
+    WaveResult,
     TrainProgress,
     TrainResult,
     _build,
@@ -56,6 +57,7 @@ COMMANDS = {
     "stop": "stop",
     "reset": "reset",
     "track": "track",
+    "wave": "wave",
     "train": "train",
     "train_stop": "train_stop",
     "weights_get": "weights_get",
@@ -384,6 +386,32 @@ class Stage:
         return self.track("sine", frequency_hz, amplitude_um=amplitude_um, axes=axes,
                           cycles=cycles, center_um=center_um, wait=wait)
 
+    def wave(self, x=None, y=None, cycles=None, continuous=False, wait=True, timeout_s=None):
+        """Runs the wave generator: ``x`` and/or ``y`` a waveform dict (see :func:`sine`,
+        :func:`triangle`, :func:`square`, :func:`table`; the other axis holds), both axes
+        on one clock, for ``cycles`` periods of the longest axis (default 1) or
+        ``continuous``-ly until :meth:`stop`. With ``wait`` a :class:`WaveResult` at its
+        end (a continuous wave: when a stop from any connection ends it, ``stopped``); a
+        Ctrl-C meanwhile stops the wave and is raised again. Without ``wait``: the daemon's
+        ``{started, period_s, duration_s}`` at once (a ``wave_done`` event follows).
+
+        Refused with :class:`OutOfRange` (naming the numbers and what would pass) outside
+        the soft limits or beyond half the encoder's maximum speed; nothing moves then."""
+        if continuous and cycles is not None:
+            raise ValueError("cycles and continuous exclude each other")
+        if wait and timeout_s is None:
+            wait_s = 3600.0 if continuous else 600.0
+        else:
+            wait_s = float(timeout_s or 0.0)
+        try:
+            result = self.request("wave", wait_s=wait_s if wait else 0.0, x=x, y=y,
+                                  cycles=cycles, continuous=continuous or None,
+                                  wait=wait, timeout_s=timeout_s)
+        except KeyboardInterrupt:
+            self.stop()
+            raise
+        return _build(WaveResult, result) if wait else result
+
     def train(self, budget_s, axes=None, variant=None, progress=None, wait=True,
               timeout_s=None):
         """Trains the NN feedforward on the live loop for ``budget_s`` s of loop time.
@@ -593,3 +621,36 @@ class Stage:
     def unsubscribe(self):
         """Stops the ``status`` events."""
         return self.request("unsubscribe")
+
+
+def _waveform(shape, offset_um, phase_deg, **fields):
+    return _drop_none({"shape": shape, "offset_um": offset_um, "phase_deg": phase_deg,
+                       **fields})
+
+
+def sine(amplitude_um, frequency_hz, offset_um=None, phase_deg=None):
+    """A :meth:`Stage.wave` waveform: ``offset + A·sin(2πft + phase)`` (offset default: the
+    workspace's centre)."""
+    return _waveform("sine", offset_um, phase_deg, amplitude_um=amplitude_um,
+                     frequency_hz=frequency_hz)
+
+
+def triangle(amplitude_um, frequency_hz, offset_um=None, phase_deg=None):
+    """A :meth:`Stage.wave` waveform: a triangle between ``offset ± A``."""
+    return _waveform("triangle", offset_um, phase_deg, amplitude_um=amplitude_um,
+                     frequency_hz=frequency_hz)
+
+
+def square(amplitude_um, frequency_hz, rise_s=None, offset_um=None, phase_deg=None):
+    """A :meth:`Stage.wave` waveform: ``offset ± A`` with minimum-jerk edges of ``rise_s``
+    (default a tenth of the period, at most half of it)."""
+    return _waveform("square", offset_um, phase_deg, amplitude_um=amplitude_um,
+                     frequency_hz=frequency_hz, rise_s=rise_s)
+
+
+def table(points_um, rate_hz, offset_um=None, phase_deg=None):
+    """A :meth:`Stage.wave` waveform: ``points_um`` (2 to 1024 positions, any sequence of
+    numbers, a numpy array too) played at ``rate_hz`` points per second and repeated,
+    joined by a monotone cubic through every point."""
+    return _waveform("table", offset_um, phase_deg, points_um=[float(p) for p in points_um],
+                     rate_hz=rate_hz)
