@@ -294,7 +294,11 @@ fn refused_sets_change_nothing_and_sets_need_the_lease() {
     let got = other.ok("param_get", json!({"name": "x.soft.max_um"}));
     assert_eq!(got["value"], 12.0, "{got}");
     assert_eq!(got["range"], "(0.5, 18]", "{got}");
-    assert_eq!(got["blocked_by"], json!(["moving", "tracking"]), "{got}");
+    assert_eq!(
+        got["blocked_by"],
+        json!(["moving", "tracking", "waving"]),
+        "{got}"
+    );
     other.ok("param_list", json!({}));
     for (cmd, params) in [
         ("param_set", json!({"name": "x.pi.kp", "value": 0.005})),
@@ -529,7 +533,8 @@ fn cli_param_list_get_set_save() {
         out.stdout
     );
     assert!(
-        out.stdout.contains("refused while tracking, training"),
+        out.stdout
+            .contains("refused while tracking, waving, training"),
         "{}",
         out.stdout
     );
