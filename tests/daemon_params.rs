@@ -296,7 +296,7 @@ fn refused_sets_change_nothing_and_sets_need_the_lease() {
     assert_eq!(got["range"], "(0.5, 18]", "{got}");
     assert_eq!(
         got["blocked_by"],
-        json!(["moving", "tracking", "waving"]),
+        json!(["moving", "tracking", "waving", "scanning"]),
         "{got}"
     );
     other.ok("param_list", json!({}));
@@ -534,7 +534,7 @@ fn cli_param_list_get_set_save() {
     );
     assert!(
         out.stdout
-            .contains("refused while tracking, waving, training"),
+            .contains("refused while tracking, waving, scanning, training"),
         "{}",
         out.stdout
     );
