@@ -11,6 +11,7 @@
 //! | [`train`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
 //! | [`ptp`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
 //! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc` and `pi-nn` |
+//! | [`scans`] | — | raster scans of 15 × 15 µm at 1, 10 and 50 lines/s in `pi`, `pi-lffc` and `pi-nn`: max and RMS error along the lines |
 //! | [`steps`](mod@steps) | — | steps of 1, 5, 10 and 15 µm up and down across the workspace in `pi`, `pi-lffc` and `pi-nn`, gentle and fast move profile, shaping off and on: settle time, overshoot, duty, faults |
 //!
 //! Choices where the paper is vague: the open-loop "PTP moves" of Figs. 4–5 ramp the duty at
@@ -78,6 +79,10 @@ pub struct Results {
     pub circle: Vec<CircleRun>,
     /// The step responses.
     pub steps: Vec<steps::StepRun>,
+    /// The raster scans.
+    pub scans: Vec<scans::ScanRun>,
+    /// Training time of the NN the scans use in `pi-nn`, s.
+    pub scans_trained_s: f64,
     /// Training time of the NN the step responses use in `pi-nn`, s.
     pub steps_trained_s: f64,
     /// Length of one encoder count of the bench's plant, µm (its
@@ -139,6 +144,9 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
     }
     progress("Figs. 9–10: PTP responses done");
     let step_runs = steps::run(&cfg, seed, &steps_nn.0, &mut progress).context("steps")?;
+    // The raster scans: pi-nn with the longest-trained NN (the one of Figs. 9–12).
+    let scan_nn = bench.stage().compensator().clone();
+    let scan_runs = scans::run(&cfg, seed, &scan_nn, &mut progress).context("scans")?;
     Ok(Results {
         fig4,
         fig5,
@@ -146,6 +154,8 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
         ptp: ptp_runs,
         circle: circles,
         steps: step_runs,
+        scans: scan_runs,
+        scans_trained_s: two.elapsed_s,
         steps_trained_s: steps_nn.1,
         resolution_um: bench.resolution_um(),
         train_s,
@@ -241,6 +251,14 @@ mod tests {
             );
         }
         assert_eq!(r.steps_trained_s.round(), 10.0);
+        // The raster scans: 3 modes × 3 rates, each finished with a row per line or faulted.
+        assert_eq!(r.scans.len(), 9);
+        for s in &r.scans {
+            if s.fault.is_none() {
+                assert_eq!(s.lines.len(), scans::SCAN_LINES as usize, "{s:?}");
+                assert!(s.rms_error_um[0] <= s.max_error_um[0]);
+            }
+        }
         let md = std::fs::read_to_string(dir.path().join("results.md")).unwrap();
         // The encoder count is the plant's: the report quotes it and judges by it.
         let count_um = pas_plant::sim::SimConfig::default().x.encoder.resolution_um;
@@ -258,6 +276,7 @@ mod tests {
             "Figs. 9–10",
             "Figs. 11–12",
             "Step responses",
+            "Raster scans",
         ] {
             assert!(md.contains(&format!("## {section}")), "{section}");
         }

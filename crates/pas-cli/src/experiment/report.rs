@@ -585,6 +585,8 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
         r.steps_trained_s,
         figures_rel,
     ));
+    s.push('\n');
+    s.push_str(&scans::markdown(&r.scans, r.scans_trained_s));
     s
 }
 

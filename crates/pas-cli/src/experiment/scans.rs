@@ -170,6 +170,78 @@ pub fn run(
     Ok(out)
 }
 
+/// The section of `results.md`.
+pub fn markdown(runs: &[ScanRun], trained_s: f64) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "## Raster scans — {SCAN_SPAN_UM} × {SCAN_SPAN_UM} µm\n");
+    let _ = writeln!(
+        s,
+        "The stage's own `scan` (`pas_core::raster`): {SCAN_LINES} serpentine lines of {SCAN_SPAN_UM} µm, 1 µm \
+         apart, centred in the workspace, turnarounds beyond the lines' ends (15 % of each \
+         pass); each mode on a freshly calibrated stage, `pi-nn` with the two NNs trained \
+         {trained_s:.0} s (as for Figs. 11–12), the three rates in turn. Errors = reference − \
+         encoder position along the useful (constant-velocity) part of each line, per axis; \
+         max and RMS over all lines, and the worst line's RMS. The issue's goal: RMS below \
+         {SCAN_GOAL_RMS_UM} µm along the lines at 10 lines/s in `pi-nn`.\n"
+    );
+    let _ = writeln!(
+        s,
+        "| mode | lines/s | speed along a line [µm/s] | max x / y [µm] | RMS x / y [µm] | worst line's RMS x / y [µm] | fault |"
+    );
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
+    for r in runs {
+        let worst = r
+            .lines
+            .iter()
+            .fold([0.0f64; 2], |w, l| [w[0].max(l.1[0]), w[1].max(l.1[1])]);
+        let pair = |v: [f64; 2]| {
+            if v[0].is_finite() {
+                format!("{:.3} / {:.3}", v[0], v[1])
+            } else {
+                "—".to_string()
+            }
+        };
+        let _ = writeln!(
+            s,
+            "| {} | {} | {:.0} | {} | {} | {} | {} |",
+            r.mode,
+            r.line_rate_hz,
+            r.line_speed_um_per_s,
+            pair(r.max_error_um),
+            pair(r.rms_error_um),
+            if r.fault.is_some() || r.lines.is_empty() {
+                "—".to_string()
+            } else {
+                pair(worst)
+            },
+            r.fault.as_deref().unwrap_or("—")
+        );
+    }
+    if let Some(goal) = runs
+        .iter()
+        .find(|r| r.mode == Mode::PiNn && r.line_rate_hz == 10.0)
+    {
+        let rms = goal.rms_error_um[0].max(goal.rms_error_um[1]);
+        let _ =
+            writeln!(
+            s,
+            "\nAt 10 lines/s in `pi-nn` the RMS error along the lines is {rms:.3} µm: the goal \
+             of {SCAN_GOAL_RMS_UM} µm is {}.",
+            if rms < SCAN_GOAL_RMS_UM { "met" } else { "not met" }
+        );
+        let _ = writeln!(
+            s,
+            "The error grows with the speed along the lines in every mode (the feedforward's \
+             residual on the hysteresis, which the PI — its gain held low by the ridge of the \
+             upward branches — removes slowly, and the branch change at every turnaround); a \
+             fault is the encoder's overspeed (the sensor lost counts: the stage moved faster \
+             than 6.1 mm/s), the scan then ends and the stage is reset for the next one."
+        );
+    }
+    s
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

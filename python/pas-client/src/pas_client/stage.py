@@ -82,6 +82,7 @@ COMMANDS = {
     "stream_start": "stream_start",
     "stream_stop": "stream_stop",
     "reference": "reference",
+    "scan": "scan",
 }
 
 
@@ -411,6 +412,23 @@ class Stage:
             self.stop()
             raise
         return _build(WaveResult, result) if wait else result
+    def scan(self, x_um, y_um, lines, line_rate_hz, serpentine=False,
+             turnaround_fraction=None, wait=True):
+        """A raster scan: x traces ``lines`` lines from ``x_um[0]`` to ``x_um[1]`` (with
+        ``serpentine`` every other one back) while y steps from ``y_um[0]`` to ``y_um[1]``,
+        at ``line_rate_hz`` lines per second. With ``wait`` the daemon's answer at the end:
+        ``{lines: [{line, max_error_um, rms_error_um}], max_error_um, rms_error_um,
+        line_speed_um_per_s, duration_s}`` (errors along each line's useful part, per axis,
+        µm); else ``{started, duration_s}`` at once (``scan_line_start``, ``scan_line`` and
+        ``scan_done`` events follow). A path outside the soft limits or a scan too fast for
+        the encoder raises :class:`OutOfRange` naming the numbers; nothing moves then."""
+        duration_s = float(lines) / float(line_rate_hz)
+        return self.request(
+            "scan", wait_s=2.0 * duration_s + 60.0 if wait else 0.0,
+            x_um=[float(x_um[0]), float(x_um[1])], y_um=[float(y_um[0]), float(y_um[1])],
+            lines=int(lines), line_rate_hz=line_rate_hz,
+            serpentine=True if serpentine else None,
+            turnaround_fraction=turnaround_fraction, wait=wait)
 
     def train(self, budget_s, axes=None, variant=None, progress=None, wait=True,
               timeout_s=None):
