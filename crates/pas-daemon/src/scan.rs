@@ -12,7 +12,7 @@ use crate::server::{typed, wait_event, ServerState};
 use crate::waits::Waits;
 use pas_core::raster::{Raster, RasterRun, DEFAULT_TURNAROUND_FRACTION};
 use pas_core::stage::{ActivityKind, Command as StageCmd, StageEvent};
-use pas_protocol::{ErrorBody, ScanLineResult, ScanParams, ScanResult, ScanStarted};
+use pas_protocol::{ErrorBody, ScanLineResult, ScanParams, ScanResult, ScanStarted, MAX_WAIT_S};
 use serde_json::Value;
 use std::sync::Arc;
 use std::time::Duration;
@@ -58,7 +58,7 @@ pub(crate) async fn run(
         }));
     }
     // The raster plus a generous allowance for the approach to its start.
-    let timeout = Duration::from_secs_f64(2.0 * duration_s + 60.0);
+    let timeout = Duration::from_secs_f64((2.0 * duration_s + 60.0).min(MAX_WAIT_S));
     let mut lines = Vec::with_capacity(p.lines as usize);
     let (max_error_um, rms_error_um) = wait_event(
         state,

@@ -82,6 +82,18 @@ pub enum ParamError {
     /// A trajectory longer than [`MAX_TRACK_S`].
     #[error("the trajectory lasts {0} s; at most {MAX_TRACK_S} s (cycles / frequency_hz)")]
     TrackTooLong(f64),
+    /// A scan whose lines last longer than [`MAX_TRACK_S`].
+    #[error(
+        "the scan's {lines} lines at {line_rate_hz} lines/s last {}; at most {MAX_TRACK_S} s: at least {} lines/s for {lines} lines",
+        format_duration_s(f64::from(*lines) / line_rate_hz),
+        f64::from(*lines) / MAX_TRACK_S
+    )]
+    ScanTooLong {
+        /// Number of lines.
+        lines: u32,
+        /// Lines per second.
+        line_rate_hz: f64,
+    },
     /// `weights` is not a JSON object.
     #[error("`weights` must be a JSON object (a weights document)")]
     WeightsNotObject,
@@ -106,6 +118,15 @@ pub enum ParamError {
     /// ([`crate::wave`]); the message names the axis and the field.
     #[error("{0}")]
     Wave(String),
+}
+
+/// `d` seconds for a message: "12.5 s", or in scientific notation when huge.
+fn format_duration_s(d: f64) -> String {
+    if d < 1e9 {
+        format!("{d} s")
+    } else {
+        format!("{d:.3e} s")
+    }
 }
 
 pub(crate) fn finite(field: &'static str, v: f64) -> Result<(), ParamError> {

@@ -69,6 +69,13 @@ impl Validate for ScanParams {
                 value: self.line_rate_hz,
             });
         }
+        // As a trajectory's: a scan is bounded in time (and its wait with it).
+        if f64::from(self.lines) / self.line_rate_hz > crate::params::MAX_TRACK_S {
+            return Err(ParamError::ScanTooLong {
+                lines: self.lines,
+                line_rate_hz: self.line_rate_hz,
+            });
+        }
         if let Some(f) = self.turnaround_fraction {
             if !f.is_finite() {
                 return Err(ParamError::NotFinite("turnaround_fraction"));
@@ -178,6 +185,23 @@ mod tests {
             ..p
         };
         assert!(nan.validate().is_err());
+        // Bounded in time like a trajectory: 600 s of lines at most, whatever the rate.
+        for rate in [1e-300, 0.01] {
+            let slow = ScanParams {
+                line_rate_hz: rate,
+                ..p
+            };
+            let e = slow.validate().unwrap_err().to_string();
+            assert!(
+                e.contains("at most 600 s") && e.contains("at least 0.02666"),
+                "{e}"
+            );
+        }
+        let just = ScanParams {
+            line_rate_hz: 16.0 / 600.0,
+            ..p
+        };
+        assert!(just.validate().is_ok());
         assert!(serde_json::from_str::<ScanParams>(
             r#"{"x_um":[2,16],"y_um":[2,16],"lines":16,"line_rate_hz":10,"speed":3}"#
         )
