@@ -151,8 +151,13 @@ pub enum Action {
     Record(crate::record::RecordAction),
     /// `param list|get|set|save`.
     Param(crate::param::ParamAction),
-    /// `calibrate`.
-    Calibrate,
+    /// `calibrate` (the LFFC), or with `hysteresis` the sweep and fit of `pi-pim`'s model.
+    Calibrate {
+        /// Sweep and fit the hysteresis model instead.
+        hysteresis: bool,
+        /// Axes to sweep (hysteresis only).
+        axes: Axes<bool>,
+    },
     /// `identify`.
     Identify {
         /// Axes to identify.
@@ -346,6 +351,7 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             ModeArg::Pi => Mode::Pi,
             ModeArg::PiLffc => Mode::PiLffc,
             ModeArg::PiNn => Mode::PiNn,
+            ModeArg::PiPim => Mode::PiPim,
         }),
         RawCommand::Servo { state } => Action::Servo(state == OnOff::On),
         RawCommand::Stop => Action::Stop,
@@ -398,7 +404,10 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             RawParam::Set { name, value } => crate::param::ParamAction::Set { name, value },
             RawParam::Save => crate::param::ParamAction::Save,
         }),
-        RawCommand::Calibrate => Action::Calibrate,
+        RawCommand::Calibrate { hysteresis, axis } => Action::Calibrate {
+            hysteresis,
+            axes: axis_mask(axis),
+        },
         RawCommand::Identify { axis, apply, out } => Action::Identify {
             axes: axis_mask(axis),
             apply,

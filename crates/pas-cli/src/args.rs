@@ -176,8 +176,17 @@ pub enum RawCommand {
     #[command(subcommand)]
     Param(RawParam),
 
-    /// Measure the LFFC boundary pairs (duty at the workspace bounds, eqs 1–2) on the plant.
-    Calibrate,
+    /// Measure the LFFC boundary pairs (duty at the workspace bounds, eqs 1–2) on the plant;
+    /// with --hysteresis, sweep the axes through nested loops instead and fit the hysteresis
+    /// model whose inverse is the feedforward of mode pi-pim (prints the fit's residual).
+    Calibrate {
+        /// Sweep and fit the hysteresis model (mode pi-pim) instead of the LFFC.
+        #[arg(long)]
+        hysteresis: bool,
+        /// With --hysteresis: the axes to sweep and fit (the other keeps its model).
+        #[arg(long, value_enum, default_value_t = AxisSel::Both, requires = "hysteresis")]
+        axis: AxisSel,
+    },
 
     /// Identify the axes where the stage holds: small-signal gain, driver lag, lowest
     /// lightly damped mode (a stepped sine) and the PI from a relay test. Prints what was
@@ -436,6 +445,8 @@ pub enum ModeArg {
     PiLffc,
     /// PI + LFFC + NN.
     PiNn,
+    /// PI + the inverse of the identified hysteresis model (`calibrate --hysteresis`).
+    PiPim,
 }
 
 /// on / off.

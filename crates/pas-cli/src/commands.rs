@@ -141,7 +141,12 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 } else {
                     ""
                 };
-                format!("weights loaded from {}{with}", path.display())
+                let model = if r.hysteresis {
+                    " (with a hysteresis model: `mode pi-pim`)"
+                } else {
+                    ""
+                };
+                format!("weights loaded from {}{with}{model}", path.display())
             });
         }
         Action::RecordStart(name) => {
@@ -165,7 +170,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
         }
         Action::Record(a) => crate::record::run(&mut d, global, a)?,
         Action::Param(a) => crate::param::run(&mut d, global, a)?,
-        Action::Calibrate => {
+        Action::Calibrate { hysteresis, axes } => {
             let timeout_s = DEFAULT_CALIBRATE_TIMEOUT_S;
             let r: CalibrateReply = request_stoppable(
                 &mut d,
@@ -173,16 +178,27 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 &CalibrateParams {
                     wait: true,
                     timeout_s: Some(timeout_s),
+                    hysteresis,
+                    axes: if hysteresis { axes_list(axes) } else { None },
                 },
                 Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN,
-                "the calibration",
+                if hysteresis {
+                    "the hysteresis sweep"
+                } else {
+                    "the calibration"
+                },
             )?;
-            let CalibrateReply::Done(r) = r else {
-                return Err(CliError::Failed(anyhow!(
-                    "the daemon answered a waiting calibrate with a start"
-                )));
-            };
-            report(global, &r, || output::lffc_human(&r.lffc));
+            match r {
+                CalibrateReply::Done(r) => report(global, &r, || output::lffc_human(&r.lffc)),
+                CalibrateReply::Hysteresis(r) => {
+                    report(global, &r, || output::hysteresis_human(&r))
+                }
+                CalibrateReply::Started(_) => {
+                    return Err(CliError::Failed(anyhow!(
+                        "the daemon answered a waiting calibrate with a start"
+                    )))
+                }
+            }
         }
         Action::Identify { axes, apply, out } => {
             let timeout_s = pas_protocol::DEFAULT_IDENTIFY_TIMEOUT_S;

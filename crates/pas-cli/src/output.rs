@@ -30,6 +30,17 @@ pub fn status_human(s: &StatusResult) -> String {
         yes_no(s.trained),
         yes_no(s.training),
     ));
+    if s.hysteresis_model.iter().any(|&h| h) {
+        let held: Vec<&str> = AXIS_NAMES
+            .iter()
+            .zip(s.hysteresis_model)
+            .filter_map(|(n, h)| h.then_some(*n))
+            .collect();
+        out.push_str(&format!(
+            "hysteresis model held: {} (mode pi-pim needs both)\n",
+            held.join(" ")
+        ));
+    }
     let l = &s.loop_;
     let lat = &l.lateness_us;
     out.push_str(&format!(
@@ -111,6 +122,26 @@ pub fn lffc_human(lffc: &Axes<LffcPair>) -> String {
             "  {name}: duty {:.4} at {:.2} µm, duty {:.4} at {:.2} µm",
             a.dv_min, a.b_min_um, a.dv_max, a.b_max_um,
         ));
+    }
+    lines.join("\n")
+}
+
+/// The human form of a `calibrate --hysteresis` result: the fit's residual per axis.
+pub fn hysteresis_human(r: &pas_protocol::HysteresisResult) -> String {
+    let mut lines = vec![format!(
+        "hysteresis model fitted ({} sweep samples; mode pi-pim uses its inverse):",
+        r.sweep_samples
+    )];
+    for (fit, name) in r.hysteresis.iter().zip(AXIS_NAMES) {
+        if let Some(f) = fit {
+            lines.push(format!(
+                "  {name}: residual RMS {:.3} µm, max {:.3} µm ({} samples, grid {})",
+                f.rms_um, f.max_um, f.samples, f.grid
+            ));
+        }
+    }
+    if r.held != [true, true] {
+        lines.push("  (pi-pim needs a model of both axes)".to_string());
     }
     lines.join("\n")
 }

@@ -15,7 +15,14 @@
 //! pi       duty = PI(ref − act)
 //! pi-lffc  duty = LFFC(ref) + PI(ref − act)              the NN's baseline
 //! pi-nn    duty = LFFC(ref) + NN(ref_n, TV_n) + PI(ref − act)   Fig. 8
+//! pi-pim   duty = PIM⁻¹(ref) + PI(ref − act)             the identified inverse model
 //! ```
+//!
+//! In `pi-pim` the inverse hysteresis model ([`crate::hysteresis`]) replaces the LFFC: it
+//! is a model of the whole duty → position map, the straight line included. Its duty is
+//! computed by the caller (the stage holds the model's state) and passed in the `nn` slot,
+//! the model-based feedforward term; the breakdown (and so status and recordings) reports it
+//! as `nn`, with `lffc` 0.
 //!
 //! The PI sees the duty range left by the feedforward, `[0 − ff, 1 − ff]`, so its
 //! anti-windup acts on the real actuator limits; the sum passes the output [`Limiter`].
@@ -158,7 +165,11 @@ impl AxisController {
         } else {
             0.0
         };
-        let nn = if mode.uses_nn() { nn } else { 0.0 };
+        let nn = if mode.uses_nn() || mode.uses_pim() {
+            nn
+        } else {
+            0.0
+        };
         (lffc, nn)
     }
 
@@ -265,7 +276,7 @@ mod tests {
             let mut c = ctrl();
             let u = c.update(mode, 10.0, 10.0, 9.0, 0.02, 1e-4).breakdown;
             assert_eq!(u.lffc != 0.0, mode.uses_lffc(), "{mode}");
-            assert_eq!(u.nn != 0.0, mode.uses_nn(), "{mode}");
+            assert_eq!(u.nn != 0.0, mode.uses_nn() || mode.uses_pim(), "{mode}");
             assert_eq!(u.p != 0.0, mode.uses_pi(), "{mode}");
             if mode.uses_lffc() {
                 assert!((u.lffc - lffc.output(10.0)).abs() < 1e-12);
@@ -283,7 +294,7 @@ mod tests {
     fn engage_is_bumpless_across_modes() {
         let mut c = ctrl();
         c.hold(0.63, 1e-4);
-        for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
+        for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn, Mode::PiPim] {
             c.engage(mode, 10.0, 10.0, 9.5, 0.03);
             let u = c.update(mode, 10.0, 10.0, 9.5, 0.03, 0.0);
             assert!((u.breakdown.total - 0.63).abs() < 1e-9, "{mode}");

@@ -22,6 +22,8 @@
 //!   trajectory, refined from the feedback after every period.
 //! - [`train`] — the training state machine.
 //! - [`weights`] — the weights file.
+//! - [`hysteresis`] — the identified inverse hysteresis model of `pi-pim` (a modified
+//!   Prandtl–Ishlinskii model per axis), its sweep record and its constrained fit.
 //! - [`identify`] — what the `identify` activity measured turned into a model (gain, driver
 //!   lag, lowest mode), PI gains and a plausibility verdict.
 //! - [`lsq`] — linear least squares (SVD; with box bounds) for offline identification fits.
@@ -34,6 +36,7 @@
 
 pub mod compensator;
 pub mod controller;
+pub mod hysteresis;
 pub mod identify;
 pub mod ilc;
 pub mod lffc;

@@ -166,6 +166,106 @@ pub fn solve_bounded(
     Err(LsqError::NoConvergence)
 }
 
+/// Most passive-set changes of [`solve_lower_bounded`] (per coordinate).
+pub const MAX_ACTIVE_SET_STEPS: usize = 20;
+
+/// `min ‖A·x − b‖₂` subject to `x ≥ lo` (`lo_j = −∞`: free), by the active-set method of
+/// Lawson and Hanson (non-negative least squares, shifted to the bounds): it terminates in
+/// finitely many steps however ill-conditioned `A` is, where the coordinate descent of
+/// [`solve_bounded`] can crawl. Each step solves the unconstrained problem on the passive
+/// (free or off-bound) columns by [`solve`].
+pub fn solve_lower_bounded(
+    a: &DMatrix<f64>,
+    b: &DVector<f64>,
+    lo: &DVector<f64>,
+) -> Result<LsqFit, LsqError> {
+    check(a, b)?;
+    let n = a.ncols();
+    if lo.len() != n {
+        return Err(LsqError::Dimensions(format!(
+            "A has {n} columns but the bounds have {} entries",
+            lo.len()
+        )));
+    }
+    if lo.iter().any(|l| l.is_nan() || *l == f64::INFINITY) {
+        return Err(LsqError::NonFinite("lo"));
+    }
+    let bounded: Vec<bool> = lo.iter().map(|l| l.is_finite()).collect();
+    // Shift the bounded coordinates to 0: x = y + lo, y ≥ 0.
+    let shift = DVector::from_fn(n, |j, _| if bounded[j] { lo[j] } else { 0.0 });
+    let b1 = b - a * &shift;
+    let mut passive: Vec<bool> = bounded.iter().map(|&bd| !bd).collect();
+    let mut y = DVector::<f64>::zeros(n);
+    let sub_solve = |passive: &[bool]| -> Result<DVector<f64>, LsqError> {
+        let cols: Vec<usize> = (0..n).filter(|&j| passive[j]).collect();
+        let mut full = DVector::<f64>::zeros(n);
+        if cols.is_empty() {
+            return Ok(full);
+        }
+        let sub = a.select_columns(&cols);
+        let s = solve(&sub, &b1)?;
+        for (k, &j) in cols.iter().enumerate() {
+            full[j] = s.x[k];
+        }
+        Ok(full)
+    };
+    if passive.iter().any(|&p| p) {
+        y = sub_solve(&passive)?;
+    }
+    let scale = a.norm().max(f64::MIN_POSITIVE) * b1.norm().max(1.0);
+    let tol = 1e-10 * scale;
+    let mut steps = 0;
+    loop {
+        let w = a.transpose() * (&b1 - a * &y);
+        let candidate = (0..n)
+            .filter(|&j| bounded[j] && !passive[j] && w[j] > tol)
+            .max_by(|&i, &j| w[i].total_cmp(&w[j]));
+        let Some(j) = candidate else { break };
+        passive[j] = true;
+        loop {
+            steps += 1;
+            if steps > MAX_ACTIVE_SET_STEPS * n.max(1) {
+                return Err(LsqError::NoConvergence);
+            }
+            let s = sub_solve(&passive)?;
+            let blocking: Vec<usize> = (0..n)
+                .filter(|&k| bounded[k] && passive[k] && s[k] <= 0.0)
+                .collect();
+            if blocking.is_empty() {
+                y = s;
+                break;
+            }
+            let alpha = blocking
+                .iter()
+                .map(|&k| {
+                    let d = y[k] - s[k];
+                    if d > 0.0 {
+                        y[k] / d
+                    } else {
+                        0.0
+                    }
+                })
+                .fold(1.0_f64, f64::min)
+                .clamp(0.0, 1.0);
+            y += (&s - &y) * alpha;
+            for k in 0..n {
+                if bounded[k] && passive[k] && y[k] <= 1e-15 * (1.0 + y.amax()) {
+                    y[k] = 0.0;
+                    passive[k] = false;
+                }
+            }
+        }
+    }
+    let x = &y + &shift;
+    let residual_norm = (a * &x - b).norm();
+    let rank = solve(a, b)?.rank;
+    Ok(LsqFit {
+        x,
+        residual_norm,
+        rank,
+    })
+}
+
 /// The optimality conditions of the bounded problem at `x` (residual `r = A·x − b`): with
 /// `g = Aᵀ r`, `g_j ≈ 0` where `x_j` is strictly inside its bounds, `g_j ≥ 0` at a lower bound,
 /// `g_j ≤ 0` at an upper bound (within `tol`).
@@ -273,6 +373,25 @@ mod tests {
             }
             assert!(cost(&p) >= best - 1e-12);
         }
+    }
+
+    #[test]
+    fn lower_bounds_give_the_same_optimum_as_the_box_solver() {
+        let a = random(40, 5, 7);
+        let truth = DVector::from_vec(vec![2.0, -1.0, 0.5, -0.3, 1.0]);
+        let b = &a * &truth;
+        // x1 ≥ 0 and x3 ≥ 0 bind, x0 ≥ 1 does not, x2 and x4 are free.
+        let lo = DVector::from_vec(vec![1.0, 0.0, f64::NEG_INFINITY, 0.0, f64::NEG_INFINITY]);
+        let hi = DVector::from_element(5, f64::INFINITY);
+        let ls = solve_lower_bounded(&a, &b, &lo).unwrap();
+        let cd = solve_bounded(&a, &b, &lo, &hi).unwrap();
+        assert!((&ls.x - &cd.x).amax() < 1e-8, "{} vs {}", ls.x, cd.x);
+        assert_eq!(ls.x[1], 0.0);
+        assert_eq!(ls.x[3], 0.0);
+        // Unbinding bounds give the free solution.
+        let loose = DVector::from_element(5, -100.0);
+        let ls = solve_lower_bounded(&a, &b, &loose).unwrap();
+        assert!((ls.x - truth).amax() < 1e-10);
     }
 
     #[test]

@@ -28,17 +28,21 @@ pub enum Mode {
     /// PI feedback + LFFC + NN feedforward (the paper's Fig. 8).
     #[default]
     PiNn,
+    /// PI feedback + the inverse of the identified hysteresis model as the whole feedforward
+    /// (no LFFC; [`crate::hysteresis`]).
+    PiPim,
 }
 
 impl Mode {
     /// All modes, in the order of the documentation.
-    pub const ALL: [Mode; 6] = [
+    pub const ALL: [Mode; 7] = [
         Mode::Open,
         Mode::Lffc,
         Mode::LffcNn,
         Mode::Pi,
         Mode::PiLffc,
         Mode::PiNn,
+        Mode::PiPim,
     ];
 
     /// The wire / config name of the mode.
@@ -50,12 +54,13 @@ impl Mode {
             Mode::Pi => "pi",
             Mode::PiLffc => "pi-lffc",
             Mode::PiNn => "pi-nn",
+            Mode::PiPim => "pi-pim",
         }
     }
 
     /// Whether the PI feedback is active in this mode.
     pub const fn uses_pi(self) -> bool {
-        matches!(self, Mode::Pi | Mode::PiLffc | Mode::PiNn)
+        matches!(self, Mode::Pi | Mode::PiLffc | Mode::PiNn | Mode::PiPim)
     }
 
     /// Whether the LFFC feedforward is active in this mode.
@@ -67,6 +72,11 @@ impl Mode {
     pub const fn uses_nn(self) -> bool {
         matches!(self, Mode::LffcNn | Mode::PiNn)
     }
+
+    /// Whether the inverse hysteresis model is the feedforward in this mode.
+    pub const fn uses_pim(self) -> bool {
+        matches!(self, Mode::PiPim)
+    }
 }
 
 impl fmt::Display for Mode {
@@ -77,7 +87,7 @@ impl fmt::Display for Mode {
 
 /// Error of [`Mode::from_str`].
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown mode `{0}`; expected one of open, lffc, lffc-nn, pi, pi-lffc, pi-nn")]
+#[error("unknown mode `{0}`; expected one of open, lffc, lffc-nn, pi, pi-lffc, pi-nn, pi-pim")]
 pub struct UnknownMode(pub String);
 
 impl FromStr for Mode {

@@ -5,6 +5,8 @@
 //!   and pushes them into the single-producer command ring (keeping a backlog if the ring is
 //!   momentarily full), then answers each client when the control thread's reply comes back
 //!   through the out ring.
+//! - A hysteresis sweep's record (`SnapshotSweep`) leaves the same way, by value in its own
+//!   ring, counted with the weights commands.
 //! - Weights travel by value in their own rings: for a `LoadWeights` the bridge moves the
 //!   compensator into the weights-in ring just before the command; a `SnapshotWeights` is
 //!   answered with the copy the control thread put in the weights-out ring before its reply.
@@ -34,6 +36,7 @@ use crate::control::{ControlCmd, ControlMsg, Outgoing, COMMAND_RING, WEIGHTS_RIN
 use crate::recorder::RecorderMsg;
 use crate::ring::{Consumer, Producer};
 use crate::triple;
+use pas_core::hysteresis::SweepRecord;
 use pas_core::stage::Weights;
 use pas_core::stage::{Command, CommandError, StageEvent};
 use pas_core::wave::Wave;
@@ -59,6 +62,8 @@ pub enum Accepted {
     Done,
     /// The weights snapshot asked for by `SnapshotWeights`.
     Weights(Box<Weights>),
+    /// The sweep record asked for by `SnapshotSweep`.
+    Sweep(Box<SweepRecord>),
 }
 
 /// What a client task asks of the control thread.
@@ -74,6 +79,8 @@ pub enum BridgeCmd {
     /// Start this wave (boxed only on this side; it crosses to the control thread by value
     /// in the wave ring).
     Wave(Box<Wave>),
+    /// A copy of the last hysteresis sweep's record.
+    SnapshotSweep,
     /// Replace an axis's tuning (an applied identification).
     ApplyTuning {
         /// 0 = X, 1 = Y.
@@ -147,6 +154,8 @@ struct Pending {
     weights: bool,
     /// A snapshot: the answer is the copy in the weights-out ring.
     wants_weights: bool,
+    /// A sweep snapshot: the answer is the copy in the sweep-out ring.
+    wants_sweep: bool,
 }
 
 /// The bridge's state; run it with [`Bridge::spawn`].
@@ -156,6 +165,7 @@ pub struct Bridge {
     waves_in: Producer<Wave>,
     out: Consumer<Outgoing>,
     weights_out: Consumer<Weights>,
+    sweep_out: Consumer<SweepRecord>,
     rx: Receiver<BridgeReq>,
     events: broadcast::Sender<StageEventMsg>,
     recorder: Sender<RecorderMsg>,
@@ -184,6 +194,7 @@ impl Bridge {
         waves_in: Producer<Wave>,
         out: Consumer<Outgoing>,
         weights_out: Consumer<Weights>,
+        sweep_out: Consumer<SweepRecord>,
         rx: Receiver<BridgeReq>,
         events: broadcast::Sender<StageEventMsg>,
         recorder: Sender<RecorderMsg>,
@@ -197,6 +208,7 @@ impl Bridge {
             waves_in,
             out,
             weights_out,
+            sweep_out,
             rx,
             events,
             recorder,
@@ -278,7 +290,10 @@ impl Bridge {
             };
             let weights = matches!(
                 req.cmd,
-                BridgeCmd::LoadWeights(_) | BridgeCmd::SnapshotWeights | BridgeCmd::RecordOnly
+                BridgeCmd::LoadWeights(_)
+                    | BridgeCmd::SnapshotWeights
+                    | BridgeCmd::SnapshotSweep
+                    | BridgeCmd::RecordOnly
             );
             if weights && self.weights_pending >= WEIGHTS_RING {
                 return;
@@ -295,6 +310,7 @@ impl Bridge {
             let Some((seq, req)) = self.backlog.pop_front() else {
                 return;
             };
+            let wants_sweep = matches!(req.cmd, BridgeCmd::SnapshotSweep);
             let (cmd, wants_weights) = match req.cmd {
                 BridgeCmd::Stage(c) => (ControlCmd::Stage(c), false),
                 BridgeCmd::LoadWeights(comp) => {
@@ -308,6 +324,7 @@ impl Bridge {
                     let _ = self.waves_in.push(*w);
                     (ControlCmd::Wave, false)
                 }
+                BridgeCmd::SnapshotSweep => (ControlCmd::SnapshotSweep, false),
                 BridgeCmd::ApplyTuning { axis, tuning } => {
                     (ControlCmd::ApplyTuning { axis, tuning }, false)
                 }
@@ -323,6 +340,7 @@ impl Bridge {
                     record: req.record,
                     weights,
                     wants_weights,
+                    wants_sweep,
                 },
             );
         }
@@ -384,6 +402,12 @@ impl Bridge {
                             "the control loop returned no weights snapshot",
                         )),
                     },
+                    Ok(()) if p.wants_sweep => match self.sweep_out.pop() {
+                        Some(rec) => Ok(Accepted::Sweep(Box::new(rec))),
+                        None => Err(CommandError::BadRequest(
+                            "the control loop returned no sweep record",
+                        )),
+                    },
                     Ok(()) => Ok(Accepted::Done),
                 };
                 let answer = answer.map(|accepted| Applied { t_s, seq, accepted });
@@ -443,6 +467,7 @@ mod tests {
             ends.waves_in,
             ends.out,
             ends.weights_out,
+            ends.sweep_out,
             rx,
             ev_tx,
             rec_tx,
@@ -490,8 +515,14 @@ mod tests {
                         pas_core::compensator::Compensator::new(&Default::default(), 100 + seed);
                     assert_eq!(c.compensator.nets(), expected.nets(), "snapshot {seed}");
                 }
+                Ok(Accepted::Sweep(_)) => panic!("{k}: a sweep record nobody asked for"),
                 Err(e) => panic!("{k}: {e}"),
             }
+        }
+        // A sweep record comes back through its own ring (empty: nothing was swept).
+        match ask(BridgeCmd::SnapshotSweep) {
+            Ok(Accepted::Sweep(r)) => assert!(r.is_empty()),
+            other => panic!("expected a sweep record, got {other:?}"),
         }
         assert!(matches!(
             ask(Command::SetMode(pas_core::Mode::Pi).into()),

@@ -38,6 +38,7 @@ use crate::ring::{self, Consumer, Producer};
 use crate::rt::{self, RtConfig};
 use crate::stream::{StreamSample, STREAM_RING};
 use crate::triple::{self, triple_buffer};
+use pas_core::hysteresis::SweepRecord;
 use pas_core::stage::Weights;
 use pas_core::stage::{Command, CommandError, FaultKind, Sample, Stage, StageEvent, StageStatus};
 use pas_core::wave::Wave;
@@ -75,6 +76,8 @@ pub enum ControlCmd {
     /// Start the next wave of the wave ring (pushed there before this command):
     /// [`Stage::start_wave`].
     Wave,
+    /// Put a copy of the last hysteresis sweep's record into the sweep-out ring.
+    SnapshotSweep,
     /// Replace an axis's tuning (an applied identification): [`Stage::apply_tuning`].
     ApplyTuning {
         /// 0 = X, 1 = Y.
@@ -190,6 +193,9 @@ pub struct ControlEnds {
     pub out: Consumer<Outgoing>,
     /// Weights snapshots out, one per accepted `SnapshotWeights`.
     pub weights_out: Consumer<Weights>,
+    /// Hysteresis sweep records out, one per accepted `SnapshotSweep` (the bridge counts
+    /// them with the weights commands, so at most [`WEIGHTS_RING`] are outstanding).
+    pub sweep_out: Consumer<SweepRecord>,
     /// Samples out (for the recorder).
     pub samples: Consumer<Sample>,
     /// Samples out with their tick (for the live stream).
@@ -228,6 +234,7 @@ pub struct ControlLoop {
     waves_in: Consumer<Wave>,
     out: Producer<Outgoing>,
     weights_out: Producer<Weights>,
+    sweep_out: Producer<SweepRecord>,
     samples: Producer<Sample>,
     stream: Producer<StreamSample>,
     snapshot: triple::Writer<Snapshot>,
@@ -252,6 +259,7 @@ impl ControlLoop {
         let (win_tx, win_rx) = ring::channel(WEIGHTS_RING);
         let (wout_tx, wout_rx) = ring::channel(WEIGHTS_RING);
         let (wave_tx, wave_rx) = ring::channel(WAVE_RING);
+        let (sweep_tx, sweep_rx) = ring::channel(WEIGHTS_RING);
         let (sample_tx, sample_rx) = ring::channel(cfg.sample_ring);
         let (stream_tx, stream_rx) = ring::channel(STREAM_RING);
         let (snap_w, snap_r) = triple_buffer(Snapshot {
@@ -273,6 +281,7 @@ impl ControlLoop {
             waves_in: wave_rx,
             out: out_tx,
             weights_out: wout_tx,
+            sweep_out: sweep_tx,
             samples: sample_tx,
             stream: stream_tx,
             snapshot: snap_w,
@@ -291,6 +300,7 @@ impl ControlLoop {
             waves_in: wave_tx,
             out: out_rx,
             weights_out: wout_rx,
+            sweep_out: sweep_rx,
             samples: sample_rx,
             stream: stream_rx,
             snapshot: snap_r,
@@ -334,6 +344,14 @@ impl ControlLoop {
                 self.weights_out.push(self.stage.weights()).map_err(|_| {
                     CommandError::Busy("the weights ring is full; collect the snapshots first")
                 })
+            }
+            ControlCmd::SnapshotSweep => {
+                // A copy of fixed-size arrays: no heap.
+                self.sweep_out
+                    .push(self.stage.sweep().clone())
+                    .map_err(|_| {
+                        CommandError::Busy("the sweep ring is full; collect the records first")
+                    })
             }
             ControlCmd::ApplyTuning { axis, tuning } => self.stage.apply_tuning(axis, tuning),
         }

@@ -210,6 +210,7 @@ pub fn run_until(
         ends.waves_in,
         ends.out,
         ends.weights_out,
+        ends.sweep_out,
         bridge_rx,
         events_tx.clone(),
         rec_tx.clone(),

@@ -50,6 +50,7 @@ pub mod config;
 pub mod control;
 pub mod daemon;
 pub mod histogram;
+pub mod hysteresis;
 pub mod identify;
 pub mod loop_window;
 pub mod notify;

@@ -172,6 +172,7 @@ impl ServerState {
             on_target: st.on_target,
             activity: st.activity.to_wire(),
             referenced: st.referenced,
+            hysteresis_model: st.hysteresis_model,
             t_s: snap.t_s,
             loop_: LoopStatus {
                 rate_hz: self.rate_hz,
@@ -713,6 +714,7 @@ pub(crate) async fn run_command(
                     let fresh = pas_core::stage::Weights {
                         compensator: Compensator::new(&nn, state.nn_seed),
                         learned: current.learned.filter(|l| !l.mode.uses_nn()),
+                        hysteresis: current.hysteresis,
                     };
                     state.stage(BridgeCmd::LoadWeights(Box::new(fresh))).await?;
                     replaced = Some(current);
@@ -773,14 +775,22 @@ pub(crate) async fn run_command(
                 .map_err(|e| bad(format!("invalid weights document: {e}")))?;
             let trained = weights.compensator.is_trained();
             let learned = weights.learned.is_some();
+            let hysteresis = weights.hysteresis.is_some();
             state
                 .stage_as(BridgeCmd::LoadWeights(Box::new(weights)), record)
                 .await?;
-            ok(typed(&WeightsPutResult { trained, learned }))
+            ok(typed(&WeightsPutResult {
+                trained,
+                learned,
+                hysteresis,
+            }))
         }
         Command::Save => {
             let weights = snapshot_weights(state).await?;
-            if !weights.compensator.is_trained() && weights.learned.is_none() {
+            if !weights.compensator.is_trained()
+                && weights.learned.is_none()
+                && weights.hysteresis.is_none()
+            {
                 return Err(ErrorBody::new(
                     ErrorCode::NotTrained,
                     pas_protocol::error::NOTHING_TO_SAVE,
@@ -820,6 +830,35 @@ pub(crate) async fn run_command(
                 ErrorBody::new(ErrorCode::ShuttingDown, "the recorder has stopped")
             })??;
             ok(typed(&r))
+        }
+        Command::Calibrate(p) if p.hysteresis => {
+            let axes = axes_mask(&p.axes);
+            let mut follow = state.follow();
+            let mut armed = waits.arm(&state.stops);
+            let applied = state
+                .stage_as(StageCmd::CalibrateHysteresis { axes }, record)
+                .await?;
+            armed.accepted(&applied);
+            follow.applied(applied.t_s);
+            let timeout = Duration::from_secs_f64(
+                p.timeout_s.unwrap_or(protocol::DEFAULT_CALIBRATE_TIMEOUT_S),
+            );
+            let samples = wait_event(
+                state,
+                &mut follow,
+                &mut armed,
+                timeout,
+                "the hysteresis sweep",
+                |e| match e {
+                    StageEvent::HysteresisSwept { samples, .. } => Some(*samples),
+                    _ => None,
+                },
+                |s| s.status.activity != ActivityKind::Calibrating,
+            )
+            .await?;
+            ok(typed(
+                &crate::hysteresis::finish(state, axes, samples).await?,
+            ))
         }
         Command::Calibrate(p) => {
             let mut follow = state.follow();
@@ -948,7 +987,7 @@ pub(crate) async fn run_command(
 async fn snapshot_weights(state: &ServerState) -> Result<Box<pas_core::stage::Weights>, ErrorBody> {
     match state.stage(BridgeCmd::SnapshotWeights).await?.accepted {
         Accepted::Weights(c) => Ok(c),
-        Accepted::Done => Err(ErrorBody::new(
+        Accepted::Done | Accepted::Sweep(_) => Err(ErrorBody::new(
             ErrorCode::Internal,
             "the control loop returned no weights snapshot",
         )),

@@ -44,6 +44,7 @@ impl ToWire for Mode {
             Mode::Pi => wire::Mode::Pi,
             Mode::PiLffc => wire::Mode::PiLffc,
             Mode::PiNn => wire::Mode::PiNn,
+            Mode::PiPim => wire::Mode::PiPim,
         }
     }
 }
@@ -57,6 +58,7 @@ impl FromWire<wire::Mode> for Mode {
             wire::Mode::Pi => Mode::Pi,
             wire::Mode::PiLffc => Mode::PiLffc,
             wire::Mode::PiNn => Mode::PiNn,
+            wire::Mode::PiPim => Mode::PiPim,
         }
     }
 }
@@ -260,6 +262,9 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             operating_point_um,
             stopped: stopped.map(|s| s.to_wire()),
         }),
+        StageEvent::HysteresisSwept { axes, samples } => {
+            Event::HysteresisSwept(wire::HysteresisSwept { t_s, axes, samples })
+        }
         StageEvent::ReferenceDone { axes, shift_um } => Event::ReferenceDone(wire::ReferenceDone {
             t_s,
             axes,

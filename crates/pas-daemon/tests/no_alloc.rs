@@ -412,6 +412,7 @@ fn repeated_weight_loads_and_snapshots_do_not_allocate() {
         let weights = pas_core::stage::Weights {
             compensator: comp,
             learned: Some(learned),
+            hysteresis: None,
         };
         ends.weights_in
             .push(weights.clone())
@@ -434,4 +435,88 @@ fn repeated_weight_loads_and_snapshots_do_not_allocate() {
         let snapshot = ends.weights_out.pop().expect("the snapshot came out");
         assert_eq!(snapshot, weights, "the snapshot is the loaded one");
     }
+}
+
+/// The hysteresis sweep of `calibrate --hysteresis` (its samples go into the stage's
+/// fixed-capacity record), the record's copy out through its ring, the model's load with the
+/// weights, and a circle in `pi-pim` (the inverse model per tick): none allocates or frees
+/// on the control thread. The fit itself runs here, outside the measured ticks, as the
+/// daemon runs it off the control thread.
+#[test]
+fn the_hysteresis_sweep_and_pi_pim_do_not_allocate() {
+    let (mut lp, mut ends) = control_loop(19, 1 << 16);
+    ends.shared.recording.store(true, Ordering::Relaxed);
+    lp.run_ticks(100);
+    drain(&mut ends);
+    let mut seq = 0;
+    let mut send = |ends: &mut ControlEnds, cmd: ControlCmd| {
+        seq += 1;
+        ends.commands
+            .push(ControlMsg { seq, cmd })
+            .expect("command ring has room");
+    };
+    send(&mut ends, Command::Servo(true).into());
+    send(
+        &mut ends,
+        Command::CalibrateHysteresis { axes: [true; 2] }.into(),
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(1_000));
+    assert_eq!((allocs, frees), (0, 0), "sweep start: allocations");
+    assert_eq!(lp.stage().status().activity, ActivityKind::Calibrating);
+    // The sweep (about 6.3 s of loop time on the default stage), drained as it goes.
+    let mut swept = None;
+    for _ in 0..100 {
+        let (_, allocs, frees) = measure(|| lp.run_ticks(1_000));
+        assert_eq!((allocs, frees), (0, 0), "sweep: allocations");
+        let (events, refused) = drain(&mut ends);
+        assert_eq!(refused, 0);
+        swept = swept.or(events.iter().find_map(|e| match e {
+            StageEvent::HysteresisSwept { samples, .. } => Some(*samples),
+            _ => None,
+        }));
+        if swept.is_some() {
+            break;
+        }
+    }
+    let samples = swept.expect("the sweep ended");
+    send(&mut ends, ControlCmd::SnapshotSweep);
+    let (_, allocs, frees) = measure(|| lp.run_ticks(10));
+    assert_eq!((allocs, frees), (0, 0), "sweep snapshot: allocations");
+    let record = ends.sweep_out.pop().expect("the record came out");
+    assert_eq!(record.len(), samples as usize);
+    // The fit, off the control thread.
+    let cfg = pas_core::hysteresis::FitConfig::default();
+    let mut model = pas_core::hysteresis::HysteresisModel::default();
+    for axis in 0..2 {
+        let f = pas_core::hysteresis::fit_record(&record, axis, &cfg).unwrap();
+        model.axes[axis] = Some(f.model);
+    }
+    let weights = pas_core::stage::Weights {
+        compensator: lp.stage().compensator().clone(),
+        learned: None,
+        hysteresis: Some(model),
+    };
+    ends.weights_in
+        .push(weights)
+        .expect("weights ring has room");
+    send(&mut ends, ControlCmd::LoadWeights);
+    send(&mut ends, Command::SetMode(pas_core::Mode::PiPim).into());
+    send(
+        &mut ends,
+        Command::Track(Trajectory::Circle {
+            radius_um: 7.5,
+            freq_hz: 2.0,
+            center_um: [9.25, 9.25],
+            cycles: 1.0,
+        })
+        .into(),
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(40_000));
+    assert_eq!((allocs, frees), (0, 0), "pi-pim circle: allocations");
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 0, "{events:?}");
+    assert_eq!(lp.stage().status().mode, pas_core::Mode::PiPim);
+    assert!(events
+        .iter()
+        .any(|e| matches!(e, StageEvent::TrackDone { .. })));
 }

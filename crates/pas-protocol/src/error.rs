@@ -89,8 +89,9 @@ impl fmt::Display for ErrorCode {
 /// The message of `not_trained` for a save of untrained weights (the daemon's `save`, and
 /// `pas-cli save FILE`, which refuses the same fetched document).
 pub const NOTHING_TO_SAVE: &str =
-    "nothing to save: the compensator is untrained and no learned correction is held (train \
-     it, learn a trajectory with `track ... --learn`, or load weights first)";
+    "nothing to save: the compensator is untrained and no learned correction or hysteresis \
+     model is held (train it, learn a trajectory with `track ... --learn`, run `calibrate \
+     --hysteresis`, or load weights first)";
 
 /// The `error` member of a failed response.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

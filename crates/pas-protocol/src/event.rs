@@ -42,6 +42,8 @@ pub enum Event {
     ScanLine(crate::scan::ScanLineEnd),
     /// A scan finished.
     ScanDone(crate::scan::ScanDone),
+    /// The hysteresis sweep of `calibrate --hysteresis` ended.
+    HysteresisSwept(crate::hysteresis::HysteresisSwept),
     /// A runtime parameter was set.
     ParamChanged(crate::runtime_params::ParamChanged),
     /// A fault was latched.
@@ -83,6 +85,7 @@ impl Event {
             Event::ScanLineStart(_) => "scan_line_start",
             Event::ScanLine(_) => "scan_line",
             Event::ScanDone(_) => "scan_done",
+            Event::HysteresisSwept(_) => "hysteresis_swept",
             Event::ParamChanged(_) => "param_changed",
             Event::Fault(_) => "fault",
             Event::ModeChanged(_) => "mode_changed",
@@ -114,6 +117,7 @@ impl Event {
             Event::ScanLineStart(e) => Some(e.t_s),
             Event::ScanLine(e) => Some(e.t_s),
             Event::ScanDone(e) => Some(e.t_s),
+            Event::HysteresisSwept(e) => Some(e.t_s),
             Event::ParamChanged(e) => Some(e.t_s),
             Event::Fault(e) => Some(e.t_s),
             Event::ModeChanged(e) => Some(e.t_s),

@@ -76,6 +76,12 @@ pub enum ParamError {
     /// An empty `axes` list.
     #[error("`axes` must name at least one axis")]
     NoAxes,
+    /// `calibrate` with `hysteresis` but not `wait`.
+    #[error("`hysteresis` needs `\"wait\": true` (the daemon fits the model when the sweep ends)")]
+    HysteresisNeedsWait,
+    /// `calibrate` with `axes` but not `hysteresis`.
+    #[error("`axes` is for `\"hysteresis\": true`; the LFFC calibration measures both axes")]
+    AxesNeedHysteresis,
     /// `learn` and `learned` together.
     #[error("learn (refine a correction) and learned (apply one unchanged) exclude each other")]
     LearnAndLearned,
@@ -575,7 +581,7 @@ pub fn validate_file_name(name: &str) -> Result<(), ParamError> {
 pub const DEFAULT_CALIBRATE_TIMEOUT_S: f64 = 60.0;
 
 /// `calibrate` parameters.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CalibrateParams {
     /// `true` (default): answer when calibration is done, with the measured pairs; `false`:
@@ -585,6 +591,14 @@ pub struct CalibrateParams {
     /// Time limit for `wait`, s (default [`DEFAULT_CALIBRATE_TIMEOUT_S`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub timeout_s: Option<f64>,
+    /// `true`: sweep the hysteresis and fit the inverse model of mode `pi-pim` instead of
+    /// measuring the LFFC ([`crate::HysteresisResult`]; needs `wait`).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub hysteresis: bool,
+    /// With `hysteresis`: the axes to sweep and fit (default both; the other keeps its
+    /// model).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub axes: Option<Vec<AxisName>>,
 }
 
 impl Default for CalibrateParams {
@@ -592,6 +606,8 @@ impl Default for CalibrateParams {
         CalibrateParams {
             wait: true,
             timeout_s: None,
+            hysteresis: false,
+            axes: None,
         }
     }
 }
@@ -599,6 +615,13 @@ impl Default for CalibrateParams {
 impl Validate for CalibrateParams {
     fn validate(&self) -> Result<(), ParamError> {
         wait_limit(self.timeout_s)?;
+        some_axes(&self.axes)?;
+        if self.hysteresis && !self.wait {
+            return Err(ParamError::HysteresisNeedsWait);
+        }
+        if self.axes.is_some() && !self.hysteresis {
+            return Err(ParamError::AxesNeedHysteresis);
+        }
         Ok(())
     }
 }

@@ -127,6 +127,10 @@ pub struct StatusResult {
     /// calibration are refused on it.
     #[serde(default = "both_referenced")]
     pub referenced: Axes<bool>,
+    /// Per axis, whether a hysteresis model for `pi-pim` is held (`calibrate --hysteresis`
+    /// or weights that carry one). Absent in answers of daemons before it.
+    #[serde(default)]
+    pub hysteresis_model: Axes<bool>,
     /// Loop time (ticks × period), s.
     pub t_s: f64,
     /// Control loop timing.
@@ -281,6 +285,10 @@ pub struct WeightsPutResult {
     /// any more). Absent in answers of daemons before it.
     #[serde(default)]
     pub learned: bool,
+    /// Whether the document carried a hysteresis model, now held (`false`: the model held,
+    /// if any, stays). Absent in answers of daemons before it.
+    #[serde(default)]
+    pub hysteresis: bool,
 }
 
 /// Result of `save`.
@@ -313,6 +321,8 @@ pub struct Started {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum CalibrateReply {
+    /// The hysteresis sweep and fit are done (`hysteresis: true`).
+    Hysteresis(crate::hysteresis::HysteresisResult),
     /// Calibration is done and applied.
     Done(CalibrateResult),
     /// Calibration started.

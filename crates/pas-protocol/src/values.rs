@@ -110,6 +110,8 @@ pub enum Mode {
     PiLffc,
     /// PI feedback + LFFC + NN feedforward (the paper's Fig. 8).
     PiNn,
+    /// PI feedback + the inverse of the identified hysteresis model (no LFFC).
+    PiPim,
 }
 
 wire_names!(Mode {
@@ -119,6 +121,7 @@ wire_names!(Mode {
     Pi => "pi",
     PiLffc => "pi-lffc",
     PiNn => "pi-nn",
+    PiPim => "pi-pim",
 });
 
 /// NN layout: one 2-input net per axis (eqs 6–7) or a single 4-input net (eq 5).

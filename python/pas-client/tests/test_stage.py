@@ -153,7 +153,7 @@ def test_train_reports_progress_and_weights_round_trip(start_daemon, tmp_path):
         path = stage.save_weights(tmp_path / "w.json")
         doc = json.loads(path.read_text())
         assert doc == stage.weights_get()
-        assert stage.load_weights(path) == {"trained": True, "learned": False}
+        assert stage.load_weights(path) == {"trained": True, "learned": False, "hysteresis": False}
         saved = stage.save()
         assert saved.endswith("weights.json") and str(daemon.state_dir) in saved
         assert stage.mode("pi-nn") == "pi-nn"

@@ -103,6 +103,14 @@ impl Bench {
             .map_err(|e| anyhow!("stage refused the weights: {e:?}"))
     }
 
+    /// Uses `model` as the stage's hysteresis model (the axes it has).
+    pub fn load_hysteresis(&mut self, model: pas_core::hysteresis::HysteresisModel) -> Result<()> {
+        self.lp
+            .stage_mut()
+            .load_hysteresis(model)
+            .map_err(|e| anyhow!("stage refused the hysteresis model: {e:?}"))
+    }
+
     /// Switches the servo on (in the current mode), moves and waits for `MoveSettled` (at
     /// most `max_s`).
     pub fn move_to(&mut self, target_um: Axes<f64>, max_s: f64) -> Result<()> {

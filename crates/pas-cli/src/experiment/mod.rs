@@ -25,6 +25,7 @@
 //! and figure), [`report`] (figures and `results.md`).
 
 pub mod bench;
+pub mod pim;
 pub mod report;
 pub mod runs;
 pub mod scans;

@@ -99,6 +99,7 @@ pub fn marker_of(json: &[u8]) -> Option<EventMarker> {
         Event::ReferenceDone(_) => ("referenced".into(), MarkerKind::End),
         Event::ScanLineStart(l) => (format!("line {}", l.line), MarkerKind::Line),
         Event::ScanDone(_) => ("scan done".into(), MarkerKind::End),
+        Event::HysteresisSwept(_) => ("hysteresis swept".into(), MarkerKind::End),
         Event::Fault(f) => (format!("fault {}", f.fault), MarkerKind::Fault),
         Event::Unknown => {
             let kind = if name.ends_with("_done") {

@@ -17,7 +17,8 @@
 //!    numbers → `bad_request`; `Drive` duties finite (`bad_request`) and in [0, 1]
 //!    (`out_of_range`); `Move`/`Track` in mode `open` → `bad_request` (no reference to
 //!    follow); `SetMode(lffc-nn | pi-nn)` with an untrained NN → `not_trained` (an untrained
-//!    NN outputs 0, so such a mode would silently be `lffc` / `pi-lffc`).
+//!    NN outputs 0, so such a mode would silently be `lffc` / `pi-lffc`); `SetMode(pi-pim)`
+//!    without a hysteresis model of both axes → `not_trained` ([`NO_HYSTERESIS_MODEL`]).
 //! 6. **Referencing** ([`Stage::require_reference`]): on an axis not yet referenced, an
 //!    absolute `Move` naming it, `Track`, `Scan`, `StartTraining` and `Identify` of it and `Calibrate` are refused
 //!    ([`NOT_REFERENCED`], `bad_request`); a `MoveBy` is bounded by the workspace's length
@@ -102,6 +103,12 @@ pub enum Command {
     StopTraining,
     /// Measure the LFFC boundary pairs on the plant.
     Calibrate,
+    /// Sweep the given axes through nested loops for the inverse hysteresis model of
+    /// `pi-pim` ([`super::activity::sweeping`]); admitted as a calibration.
+    CalibrateHysteresis {
+        /// Axes to sweep.
+        axes: Axes<bool>,
+    },
     /// Identify the dynamics of the given axes (gain, driver lag, lowest mode, relay).
     Identify {
         /// Axes to identify.
@@ -212,7 +219,7 @@ impl Command {
             Command::Scan(_) => CommandKind::Scan,
             Command::StartTraining { .. } => CommandKind::StartTraining,
             Command::StopTraining => CommandKind::StopTraining,
-            Command::Calibrate => CommandKind::Calibrate,
+            Command::Calibrate | Command::CalibrateHysteresis { .. } => CommandKind::Calibrate,
             Command::Identify { .. } => CommandKind::Identify,
             Command::Reference { .. } => CommandKind::Reference,
             Command::SetParam { param, .. } => CommandKind::SetParam(*param),
@@ -345,6 +352,12 @@ pub const LEARN_NEEDS_PI: CommandError = CommandError::BadRequest(
 );
 
 /// Applying a learned correction with none held.
+/// `SetMode(pi-pim)` without a hysteresis model of every axis.
+pub const NO_HYSTERESIS_MODEL: CommandError = CommandError::NotTrained(
+    "mode pi-pim needs a hysteresis model of both axes; make one with `pas-cli calibrate \
+     --hysteresis` (the calibrate command with hysteresis: true), or load weights that hold one",
+);
+
 pub const NO_LEARNED: CommandError = CommandError::BadRequest(
     "no learned correction is held; run the trajectory with --learn first, or load weights \
      that carry one",
@@ -537,6 +550,9 @@ impl Stage {
                         "the NN is untrained; train or load weights first",
                     ));
                 }
+                if m.uses_pim() && !self.hysteresis.complete() {
+                    return Err(NO_HYSTERESIS_MODEL);
+                }
                 Ok(())
             }
             Command::LearnTrack { traj, learn } => {
@@ -627,6 +643,17 @@ impl Stage {
                             "LFFC boundaries leave the workspace",
                         ));
                     }
+                }
+                Ok(())
+            }
+            Command::CalibrateHysteresis { axes } => {
+                if !axes.iter().any(|&a| a) {
+                    return Err(CommandError::BadRequest(
+                        "calibrate --hysteresis names no axis",
+                    ));
+                }
+                if let Some(axis) = (0..AXES).find(|&a| axes[a] && !self.referenced[a]) {
+                    return Err(NOT_REFERENCED[axis]);
                 }
                 Ok(())
             }

@@ -76,6 +76,7 @@ mod tests;
 
 use crate::compensator::Compensator;
 use crate::controller::AxisController;
+use crate::hysteresis::{HysteresisModel, ModelState, SweepRecord};
 use crate::lffc::LffcConfig;
 use crate::setpoint::MoveLimits;
 use crate::shaper::Shaper;
@@ -100,6 +101,9 @@ pub struct Weights {
     pub compensator: Compensator,
     /// The learned correction, if one is held.
     pub learned: Option<LearnedCorrection>,
+    /// The identified hysteresis model of `pi-pim`, if one is held (loading weights without
+    /// one keeps the model held).
+    pub hysteresis: Option<HysteresisModel>,
 }
 
 impl From<Compensator> for Weights {
@@ -108,6 +112,7 @@ impl From<Compensator> for Weights {
         Weights {
             compensator,
             learned: None,
+            hysteresis: None,
         }
     }
 }
@@ -190,6 +195,13 @@ pub struct Stage {
     /// The correction of the last learning trajectory (kept when it ended or was stopped;
     /// replaced by the next learning, or by [`Stage::load_learned`]).
     learned: Option<LearnedCorrection>,
+    /// The identified hysteresis model of `pi-pim` ([`Stage::load_hysteresis`]).
+    hysteresis: HysteresisModel,
+    /// Per axis, the model's state: advanced with the duty written every tick while a model
+    /// is held, so that `pi-pim` engages with the input history the plant remembers.
+    pim_state: Axes<ModelState>,
+    /// What the last hysteresis sweep recorded (allocated once, at construction).
+    sweep: Box<SweepRecord>,
 }
 
 impl Stage {
@@ -200,7 +212,8 @@ impl Stage {
         let comp = Compensator::new(&cfg.nn, seed);
         let mode = match cfg.mode {
             Mode::LffcNn => Mode::Lffc,
-            Mode::PiNn => Mode::PiLffc,
+            // Neither the NN nor a hysteresis model is held yet.
+            Mode::PiNn | Mode::PiPim => Mode::PiLffc,
             m => m,
         };
         let mut safe = facts.safe_duty;
@@ -271,6 +284,9 @@ impl Stage {
             t_s: 0.0,
             events: Events::new(),
             learned: None,
+            hysteresis: HysteresisModel::default(),
+            pim_state: [ModelState::default(); AXES],
+            sweep: Box::default(),
         }
     }
 
@@ -340,15 +356,53 @@ impl Stage {
         self.admit(CommandKind::LoadWeights)?;
         self.comp = weights.compensator;
         self.learned = weights.learned;
+        if let Some(h) = weights.hysteresis {
+            self.set_hysteresis(h);
+        }
         Ok(())
     }
 
-    /// A copy of what a weights file holds: the compensator and the learned correction.
+    /// A copy of what a weights file holds: the compensator, the learned correction and the
+    /// hysteresis model.
     pub fn weights(&self) -> Weights {
         Weights {
             compensator: self.comp.clone(),
             learned: self.learned,
+            hysteresis: self.hysteresis().copied(),
         }
+    }
+
+    /// The hysteresis model held, if any axis has one.
+    pub fn hysteresis(&self) -> Option<&HysteresisModel> {
+        self.hysteresis
+            .axes
+            .iter()
+            .any(|a| a.is_some())
+            .then_some(&self.hysteresis)
+    }
+
+    /// Holds `model` from now on: the axes it has replace those held, the others stay
+    /// (admitted as [`CommandKind::LoadWeights`]: refused while faulted, tracking, training or
+    /// calibrating). A plain copy: nothing is allocated.
+    pub fn load_hysteresis(&mut self, model: HysteresisModel) -> Result<(), CommandError> {
+        self.admit(CommandKind::LoadWeights)?;
+        self.set_hysteresis(self.hysteresis.merged(&model));
+        Ok(())
+    }
+
+    fn set_hysteresis(&mut self, model: HysteresisModel) {
+        for axis in 0..AXES {
+            if model.axes[axis] != self.hysteresis.axes[axis] {
+                // A new model's state starts at the duty held.
+                self.pim_state[axis] = ModelState::default();
+            }
+        }
+        self.hysteresis = model;
+    }
+
+    /// What the last hysteresis sweep recorded ([`Command::CalibrateHysteresis`]).
+    pub fn sweep(&self) -> &SweepRecord {
+        &self.sweep
     }
 
     /// The learned correction held (see [`Command::LearnTrack`]).
@@ -478,6 +532,15 @@ impl Stage {
             Command::Calibrate => {
                 let c = CalibrateActivity::new(self.lffc(), self.reference_um, &MoveLimits::GENTLE);
                 self.start(Activity::Calibrate(c));
+            }
+            Command::CalibrateHysteresis { axes } => {
+                let s = activity::SweepActivity::new(
+                    axes,
+                    self.reference_um,
+                    &self.cfg.workspace,
+                    &activity::SweepConfig::default(),
+                );
+                self.start(Activity::Sweep(s));
             }
             Command::Identify { axes } => {
                 let i = IdentifyActivity::new(axes, self.reference_um);
@@ -654,6 +717,7 @@ impl Stage {
             lffc,
             safe_duty: self.facts.safe_duty,
             comp: &mut self.comp,
+            sweep: &mut self.sweep,
         };
         let step = self.activity.advance(&mut ctx);
         for axis in 0..AXES {
@@ -752,6 +816,21 @@ impl Stage {
             }
             nn = self.comp.output(ref_n, turning_n);
         }
+        // pi-pim: the inverse hysteresis model's duty for the led reference, in the NN's slot.
+        for axis in 0..AXES {
+            if let (true, Some(m)) = (
+                closed && modes[axis].uses_pim(),
+                &self.hysteresis.axes[axis],
+            ) {
+                let last = self.ctrl[axis].last_duty();
+                if !self.pim_state[axis].started() {
+                    self.pim_state[axis] = m.state_at(last);
+                }
+                let prev = self.pim_state[axis].last_input().unwrap_or(last);
+                nn[axis] = m.inverse(&self.pim_state[axis], ff_reference_um[axis], prev);
+                m.observe(&mut self.pim_state[axis], nn[axis]);
+            }
+        }
 
         let mut sample = Sample {
             t_s: self.t_s,
@@ -783,6 +862,12 @@ impl Stage {
             sample.nn[axis] = b.nn;
             sample.p[axis] = b.p;
             sample.i[axis] = b.i;
+            if let (false, Some(m)) = (
+                closed && modes[axis].uses_pim(),
+                &self.hysteresis.axes[axis],
+            ) {
+                m.observe(&mut self.pim_state[axis], b.total);
+            }
         }
         if non_finite {
             self.latch(FaultKind::OutputNonFinite);
@@ -880,6 +965,7 @@ impl Stage {
             turning_um: [self.turning[0].current_um(), self.turning[1].current_um()],
             lffc: self.lffc(),
             referenced: self.referenced,
+            hysteresis_model: self.hysteresis.axes.map(|a| a.is_some()),
         }
     }
 }

@@ -134,6 +134,14 @@ pub enum StageEvent {
         /// Why it ended early (`None`: complete).
         stopped: Option<IdentifyStop>,
     },
+    /// The hysteresis sweep ended; its samples are in the stage's record
+    /// ([`super::Stage::sweep`]), to be fitted off the control thread.
+    HysteresisSwept {
+        /// The axes swept.
+        axes: Axes<bool>,
+        /// Samples recorded.
+        samples: u32,
+    },
     /// A reference run ended: the selected axes' zero was taken at the negative stop.
     ReferenceDone {
         /// The axes referenced.
@@ -254,6 +262,8 @@ pub struct StageStatus {
     /// Per axis: the position is absolute — referenced, or read by a sensor that needs no
     /// referencing ([`super::Stage::require_reference`]).
     pub referenced: Axes<bool>,
+    /// Per axis: a hysteresis model for `pi-pim` is held.
+    pub hysteresis_model: Axes<bool>,
 }
 
 /// Small fixed-capacity event queue (no heap).

@@ -1019,3 +1019,96 @@ fn a_wave_is_checked_runs_and_stop_reports_it_stopped() {
     assert!(done.0[0] > 0.0 && done.0[0] < 1.0, "{done:?}");
     assert_eq!(s.status().activity, ActivityKind::Idle);
 }
+
+/// Max error per axis of a 2 Hz circle in the stage's mode.
+fn circle_max_error(s: &mut Stage, p: &mut TestPlant) -> Axes<f64> {
+    s.apply(Command::Track(Trajectory::Circle {
+        radius_um: 7.0,
+        freq_hz: 2.0,
+        center_um: [9.25, 9.25],
+        cycles: 2.0,
+    }))
+    .unwrap();
+    let mut ev = Vec::new();
+    run(s, p, 60_000, &mut ev);
+    ev.iter()
+        .find_map(|e| match e {
+            StageEvent::TrackDone { max_error_um, .. } => Some(*max_error_um),
+            _ => None,
+        })
+        .expect("TrackDone")
+}
+
+/// `pi-pim` is refused until a hysteresis model of both axes is held; the stage's own sweep,
+/// fitted off the tick, gives one, and its inverse as the feedforward cuts the PI's error.
+#[test]
+fn pi_pim_needs_a_model_and_its_inverse_feeds_forward() {
+    let (mut s, mut p) = servoed();
+    let e = s.apply(Command::SetMode(Mode::PiPim)).unwrap_err();
+    assert_eq!(e, command::NO_HYSTERESIS_MODEL);
+    assert!(
+        e.to_string().contains("pas-cli calibrate --hysteresis"),
+        "{e}"
+    );
+    assert_eq!(s.status().hysteresis_model, [false; AXES]);
+    assert!(s.hysteresis().is_none());
+
+    s.apply(Command::SetMode(Mode::Pi)).unwrap();
+    let pi = circle_max_error(&mut s, &mut p);
+
+    s.apply(Command::CalibrateHysteresis { axes: [true; AXES] })
+        .unwrap();
+    assert_eq!(s.status().activity, ActivityKind::Calibrating);
+    let mut ev = Vec::new();
+    run(&mut s, &mut p, 100_000, &mut ev);
+    let samples = ev
+        .iter()
+        .find_map(|e| match e {
+            StageEvent::HysteresisSwept { axes, samples } => Some((*axes, *samples)),
+            _ => None,
+        })
+        .expect("HysteresisSwept");
+    assert_eq!(samples.0, [true; AXES]);
+    assert_eq!(samples.1 as usize, s.sweep().len());
+    let cfg = crate::hysteresis::FitConfig::default();
+    let fit_x = crate::hysteresis::fit_record(s.sweep(), 0, &cfg).unwrap();
+    let fit_y = crate::hysteresis::fit_record(s.sweep(), 1, &cfg).unwrap();
+    // The test plant has no hysteresis: a close fit.
+    assert!(
+        fit_x.rms_um < 0.1 && fit_y.rms_um < 0.1,
+        "{fit_x:?} {fit_y:?}"
+    );
+
+    // One axis is not enough for the mode.
+    let only_x = crate::hysteresis::HysteresisModel {
+        axes: [Some(fit_x.model), None],
+        residual_um: [Some((fit_x.rms_um, fit_x.max_um)), None],
+    };
+    s.load_hysteresis(only_x).unwrap();
+    assert_eq!(s.status().hysteresis_model, [true, false]);
+    assert_eq!(
+        s.apply(Command::SetMode(Mode::PiPim)).unwrap_err(),
+        command::NO_HYSTERESIS_MODEL
+    );
+    // Y added: both held, the mode is accepted.
+    let only_y = crate::hysteresis::HysteresisModel {
+        axes: [None, Some(fit_y.model)],
+        residual_um: [None, Some((fit_y.rms_um, fit_y.max_um))],
+    };
+    s.load_hysteresis(only_y).unwrap();
+    assert_eq!(
+        s.hysteresis().unwrap().axes,
+        [Some(fit_x.model), Some(fit_y.model)]
+    );
+    s.apply(Command::SetMode(Mode::PiPim)).unwrap();
+    let pim = circle_max_error(&mut s, &mut p);
+    for a in 0..AXES {
+        assert!(
+            pim[a] < 0.5 * pi[a],
+            "axis {a}: pi-pim {pim:?} vs pi {pi:?}"
+        );
+    }
+    // The model travels with the weights.
+    let w = s.weights();
+    assert_eq!(w.hysteresis, s.hysteresis().copied());
+}

@@ -20,8 +20,12 @@
 //! version 1 computed it, over everything that changes what the networks compute (variant,
 //! shape, bias, turning-value source, reversal blend, output gain, normalization, weights) —
 //! `learning_rate`, `trained` and `training` were outside it. Version 2 files load as they
-//! are. This build writes version 3: version 2's fields, then an optional `learned` section (a
-//! learned correction of a repeated trajectory, see [`learned`]) that the checksum covers too.
+//! are. Version 3 added an optional `learned` section (a learned correction of a repeated
+//! trajectory, see [`learned`]) that the checksum covers too. This build writes version 4:
+//! version 3's fields, then an optional `hysteresis` section (the identified hysteresis model
+//! of mode `pi-pim`, see [`hysteresis`]), covered by the checksum after `learned`. Version 2
+//! and 3 files load as they are; a `hysteresis` section in a file older than version 4 is
+//! refused.
 //!
 //! # Physical bounds
 //! A file that verifies can still be absurd (±1e308 weights with a correct checksum would
@@ -66,6 +70,7 @@
 use crate::compensator::{
     Compensator, NnConfig, NnConfigError, NnVariant, TrainStats, TurningSource, MAX_OUTPUT_DUTY,
 };
+use crate::hysteresis::HysteresisModel;
 use crate::nn::{Net, NetShape, MAX_HIDDEN, OUTPUT_GAIN};
 use crate::stage::LearnedCorrection;
 use crate::types::{Workspace, AXES};
@@ -74,8 +79,9 @@ use serde::{Deserialize, Serialize};
 /// The `format` field of every weights file.
 pub const FORMAT: &str = "pas-nn-weights";
 /// The version this build writes (its checksum covers every field; version 3 adds the
-/// optional `learned` section, [`learned`]).
-pub const VERSION: u32 = 3;
+/// optional `learned` section, [`learned`], version 4 the optional `hysteresis` section,
+/// [`hysteresis`]).
+pub const VERSION: u32 = 4;
 /// The oldest version this build reads (version 1: the checksum left out `learning_rate`,
 /// `trained` and `training`).
 pub const OLDEST_VERSION: u32 = 1;
@@ -174,6 +180,10 @@ pub struct WeightsFile {
     /// is held), see [`learned`].
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub learned: Option<LearnedDoc>,
+    /// The identified hysteresis model of `pi-pim` (version 4 and later; absent when none is
+    /// held), see [`hysteresis`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hysteresis: Option<HysteresisDoc>,
     /// `fnv1a64:` and 16 hex digits, see the module docs.
     pub checksum: String,
 }
@@ -281,6 +291,7 @@ impl WeightsFile {
             training: *comp.stats(),
             nets,
             learned: None,
+            hysteresis: None,
             checksum: String::new(),
         };
         file.checksum = file.compute_checksum();
@@ -292,6 +303,21 @@ impl WeightsFile {
         self.learned = learned.map(LearnedDoc::from_learned);
         self.checksum = self.compute_checksum();
         self
+    }
+
+    /// The file with `model` as its hysteresis model (`None`: none), checksum updated.
+    pub fn with_hysteresis(mut self, model: Option<&HysteresisModel>) -> WeightsFile {
+        self.hysteresis = model.map(HysteresisDoc::from_model);
+        self.checksum = self.compute_checksum();
+        self
+    }
+
+    /// The hysteresis model the file holds, if any (validates the section).
+    pub fn hysteresis(&self) -> Result<Option<HysteresisModel>, WeightsError> {
+        self.hysteresis
+            .as_ref()
+            .map(HysteresisDoc::to_model)
+            .transpose()
     }
 
     /// The learned correction the file holds, if any (validates the section).
@@ -472,6 +498,15 @@ impl WeightsFile {
             }
             l.validate()?;
         }
+        if let Some(h) = &self.hysteresis {
+            if self.version < 4 {
+                return Err(WeightsError::Shape(format!(
+                    "a version {} file cannot hold a hysteresis model (version 4 and later)",
+                    self.version
+                )));
+            }
+            h.validate()?;
+        }
         let computed = self.compute_checksum();
         if computed != self.checksum {
             return Err(WeightsError::Checksum {
@@ -524,9 +559,15 @@ impl WeightsFile {
         match self.version {
             1 => self.checksum_v1(),
             2 => format!("fnv1a64:{:016x}", self.hash_v2().0),
+            3 => {
+                let mut h = self.hash_v2();
+                LearnedDoc::hash_into(self.learned.as_ref(), &mut h);
+                format!("fnv1a64:{:016x}", h.0)
+            }
             _ => {
                 let mut h = self.hash_v2();
                 LearnedDoc::hash_into(self.learned.as_ref(), &mut h);
+                HysteresisDoc::hash_into(self.hysteresis.as_ref(), &mut h);
                 format!("fnv1a64:{:016x}", h.0)
             }
         }
@@ -612,14 +653,18 @@ impl WeightsFile {
     pub fn from_weights(weights: &crate::stage::Weights, workspace: &Workspace) -> WeightsFile {
         WeightsFile::from_compensator(&weights.compensator, workspace)
             .with_learned(weights.learned.as_ref())
+            .with_hysteresis(weights.hysteresis.as_ref())
     }
 
-    /// The compensator and the learned correction the file describes (validates first).
+    /// The compensator, the learned correction and the hysteresis model the file describes
+    /// (validates first).
     pub fn into_weights(self) -> Result<crate::stage::Weights, WeightsError> {
         let learned = self.learned()?;
+        let hysteresis = self.hysteresis()?;
         Ok(crate::stage::Weights {
             compensator: self.into_compensator()?,
             learned,
+            hysteresis,
         })
     }
 
@@ -640,7 +685,9 @@ impl WeightsFile {
     }
 }
 
+pub mod hysteresis;
 pub mod learned;
+pub use hysteresis::HysteresisDoc;
 pub use learned::LearnedDoc;
 
 #[cfg(test)]

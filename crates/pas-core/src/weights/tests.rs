@@ -224,9 +224,10 @@ fn resigned(v: &serde_json::Value, edit: impl FnOnce(&mut WeightsFile)) -> serde
 fn this_build_writes_the_current_version() {
     let v: serde_json::Value = serde_json::from_str(&text()).unwrap();
     assert_eq!(v["version"], serde_json::json!(VERSION));
-    assert_eq!(VERSION, 3);
-    // No learned correction: no `learned` key at all.
+    assert_eq!(VERSION, 4);
+    // No learned correction and no hysteresis model: no such keys at all.
     assert!(v.get("learned").is_none());
+    assert!(v.get("hysteresis").is_none());
 }
 
 /// `learning_rate`, `trained` and the training statistics are inside the checksum.
@@ -493,4 +494,184 @@ fn impossible_learned_corrections_are_refused() {
         WeightsFile::from_value(serde_json::to_value(&f).unwrap()).unwrap_err(),
         WeightsError::Shape(_)
     ));
+}
+
+/// A hysteresis model of X only (as `calibrate --hysteresis --axis x` leaves it).
+fn hysteresis_model() -> crate::hysteresis::HysteresisModel {
+    let cells = crate::hysteresis::cell_count(5);
+    let w: Vec<f64> = (0..cells)
+        .map(|c| if c % 4 == 0 { 0.0 } else { 3.0 + c as f64 })
+        .collect();
+    let m = crate::hysteresis::AxisModel::new(0.2, 0.15, 5, -1.25, 2.5, &w).unwrap();
+    crate::hysteresis::HysteresisModel {
+        axes: [Some(m), None],
+        residual_um: [Some((0.125, 0.5)), None],
+    }
+}
+
+fn hysteresis_value() -> serde_json::Value {
+    let f = WeightsFile::from_compensator(&trained(NnVariant::Two, true), &Workspace::default())
+        .with_learned(Some(&learned_circle()))
+        .with_hysteresis(Some(&hysteresis_model()));
+    serde_json::from_str(&f.to_json_string()).unwrap()
+}
+
+/// A hysteresis model goes into a version 4 file and comes back bit for bit, beside the
+/// networks and the learned correction.
+#[test]
+fn a_hysteresis_model_round_trips() {
+    let v = hysteresis_value();
+    assert_eq!(v["version"], 4);
+    assert_eq!(v["hysteresis"]["model"], "pi-ramp-cells");
+    assert!(v["hysteresis"]["y"].is_null());
+    let file = WeightsFile::from_value(v).unwrap();
+    let w = file.clone().into_weights().unwrap();
+    assert_eq!(w.hysteresis, Some(hysteresis_model()));
+    assert_eq!(w.learned, Some(learned_circle()));
+    assert_eq!(w.compensator, trained(NnVariant::Two, true));
+    assert!(
+        WeightsFile::parse(&file.with_hysteresis(None).to_json_string())
+            .unwrap()
+            .hysteresis()
+            .unwrap()
+            .is_none()
+    );
+}
+
+/// A file of the version 3 build (networks and a learned correction, its checksum as that
+/// build computed it) still loads, with no hysteresis model.
+#[test]
+fn version_3_files_still_load_and_verify() {
+    let text = include_str!("../../tests/data/weights-v3-learned.json");
+    let file = WeightsFile::parse(text).unwrap();
+    assert_eq!(file.version, 3);
+    assert!(file.learned().unwrap().is_some());
+    let w = file.into_weights().unwrap();
+    assert!(w.hysteresis.is_none());
+    assert!(w.compensator.is_trained());
+    // Relabelled as version 4 its checksum no longer matches.
+    let mut v: serde_json::Value = serde_json::from_str(text).unwrap();
+    v["version"] = serde_json::json!(4);
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Checksum { .. }
+    ));
+}
+
+/// The checksum covers the hysteresis section: one changed number anywhere in it, or its
+/// removal, is a mismatch.
+#[test]
+fn the_checksum_covers_the_hysteresis_model() {
+    let edits: [(&str, Edit); 6] = [
+        ("a weight", |v| {
+            v["hysteresis"]["x"]["weights"][3] = serde_json::json!(6.5)
+        }),
+        ("the offset", |v| {
+            v["hysteresis"]["x"]["offset_um"] = serde_json::json!(-1.0)
+        }),
+        ("the grid's start", |v| {
+            v["hysteresis"]["x"]["u_min"] = serde_json::json!(0.25)
+        }),
+        ("the linear weight", |v| {
+            v["hysteresis"]["x"]["linear_um_per_duty"] = serde_json::json!(2.0)
+        }),
+        ("the residual", |v| {
+            v["hysteresis"]["x"]["residual_rms_um"] = serde_json::json!(0.1)
+        }),
+        ("its removal", |v| {
+            v.as_object_mut().unwrap().remove("hysteresis");
+        }),
+    ];
+    for (what, edit) in edits {
+        let mut v = hysteresis_value();
+        edit(&mut v);
+        match WeightsFile::from_value(v).unwrap_err() {
+            WeightsError::Checksum { .. } => {}
+            e => panic!("{what}: expected a checksum mismatch, got {e}"),
+        }
+    }
+}
+
+/// Corrupt or inconsistent hysteresis sections are refused (whatever the checksum), and
+/// the error says what is wrong.
+#[test]
+fn impossible_hysteresis_models_are_refused() {
+    let edits: [(&str, Edit, &str); 8] = [
+        (
+            "a negative weight",
+            |v| v["hysteresis"]["x"]["weights"][2] = serde_json::json!(-0.5),
+            "not invertible",
+        ),
+        (
+            "no least slope",
+            |v| v["hysteresis"]["x"]["linear_um_per_duty"] = serde_json::json!(0.0),
+            "not invertible",
+        ),
+        (
+            "a weight missing",
+            |v| {
+                v["hysteresis"]["x"]["weights"]
+                    .as_array_mut()
+                    .unwrap()
+                    .pop();
+            },
+            "needs 15 weights",
+        ),
+        (
+            "a grid too large",
+            |v| v["hysteresis"]["x"]["grid"] = serde_json::json!(40),
+            "grid",
+        ),
+        (
+            "another model",
+            |v| v["hysteresis"]["model"] = serde_json::json!("preisach"),
+            "unknown",
+        ),
+        (
+            "no axis",
+            |v| v["hysteresis"]["x"] = serde_json::Value::Null,
+            "no axis",
+        ),
+        (
+            "an absurd weight",
+            |v| v["hysteresis"]["x"]["weights"][1] = serde_json::json!(1e9),
+            "exceeds",
+        ),
+        (
+            "in a version 3 file",
+            |v| v["version"] = serde_json::json!(3),
+            "version 4",
+        ),
+    ];
+    for (what, edit, says) in edits {
+        let mut v = hysteresis_value();
+        edit(&mut v);
+        let mut f: WeightsFile = serde_json::from_value(v).unwrap();
+        f.checksum = f.compute_checksum();
+        let e = WeightsFile::from_value(serde_json::to_value(&f).unwrap()).unwrap_err();
+        assert!(
+            matches!(e, WeightsError::Shape(_) | WeightsError::OutOfBounds(_)),
+            "{what}: {e}"
+        );
+        assert!(e.to_string().contains(says), "{what}: {e}");
+    }
+    let mut v = hysteresis_value();
+    v["hysteresis"]["x"]["offset_um"] = serde_json::json!("a string");
+    assert!(matches!(
+        WeightsFile::from_value(v).unwrap_err(),
+        WeightsError::Json(_)
+    ));
+}
+
+/// Writes the version 3 fixture (run once by hand: `cargo test -p pas-core --lib
+/// write_v3_fixture -- --ignored`).
+#[test]
+#[ignore]
+fn write_v3_fixture() {
+    let mut f =
+        WeightsFile::from_compensator(&trained(NnVariant::Two, true), &Workspace::default())
+            .with_learned(Some(&learned_circle()));
+    f.version = 3;
+    f.checksum = f.compute_checksum();
+    std::fs::write("tests/data/weights-v3-learned.json", f.to_json_string()).unwrap();
 }

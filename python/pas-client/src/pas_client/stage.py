@@ -44,7 +44,7 @@ DEFAULT_ADDR = "127.0.0.1:7700"
 MAX_LINE_BYTES = 65536
 
 #: The modes `mode` accepts.
-MODES = ("open", "lffc", "lffc-nn", "pi", "pi-lffc", "pi-nn")
+MODES = ("open", "lffc", "lffc-nn", "pi", "pi-lffc", "pi-nn", "pi-pim")
 
 #: Every protocol command and the method of :class:`Stage` that sends it.
 COMMANDS = {

@@ -11,6 +11,7 @@
 //! | calibrate | [`calibrating`] | three shaped legs | `pi` | `CalibrationDone` |
 //! | identify | [`identifying`] | held, a bounded excitation added to the duty | `pi` | `IdentifyDone` |
 //! | wave | [`waving`] | approach, then a waveform per axis on one clock | the user's | `WaveDone` (also when stopped) |
+//! | calibrate --hysteresis (reported as calibrating) | [`sweeping`] | ramps through nested loops | `pi` | `HysteresisSwept` |
 //! | reference | [`referencing`] | the measured position; the selected axes open loop (`Step::duty`) | the user's | `ReferenceDone` |
 //! | scan | [`scanning`] | approach, then the raster | the user's | `ScanLineStart` and `ScanLine` per line, `ScanDone` |
 //!
@@ -49,6 +50,7 @@ pub mod learning;
 pub mod moving;
 pub mod referencing;
 pub mod scanning;
+pub mod sweeping;
 pub mod tracking;
 pub mod training;
 pub mod waving;
@@ -70,6 +72,7 @@ pub use learning::{LearnActivity, LearnedCorrection};
 pub use moving::MoveActivity;
 pub use referencing::{ReferenceActivity, ReferenceConfig, ReferenceConfigError};
 pub use scanning::ScanActivity;
+pub use sweeping::{SweepActivity, SweepConfig};
 pub use tracking::TrackActivity;
 pub use training::TrainActivity;
 pub use waving::WaveActivity;
@@ -151,6 +154,8 @@ pub struct Ctx<'a> {
     pub safe_duty: Axes<f64>,
     /// The NN compensator (the training updates it).
     pub comp: &'a mut Compensator,
+    /// The hysteresis sweep's record (the sweep fills it).
+    pub sweep: &'a mut crate::hysteresis::SweepRecord,
 }
 
 /// What an activity asks of the stage this tick.
@@ -238,6 +243,8 @@ pub enum Activity {
     Wave(WaveActivity),
     /// A raster scan.
     Scan(ScanActivity),
+    /// The hysteresis sweep (reported as calibrating).
+    Sweep(SweepActivity),
 }
 
 impl Activity {
@@ -248,7 +255,7 @@ impl Activity {
             Activity::Move(_) => ActivityKind::Moving,
             Activity::Track(_) | Activity::Learn(_) => ActivityKind::Tracking,
             Activity::Train(_) => ActivityKind::Training,
-            Activity::Calibrate(_) => ActivityKind::Calibrating,
+            Activity::Calibrate(_) | Activity::Sweep(_) => ActivityKind::Calibrating,
             Activity::Identify(_) => ActivityKind::Identifying,
             Activity::Reference(_) => ActivityKind::Referencing,
             Activity::Wave(_) => ActivityKind::Waving,
@@ -269,6 +276,7 @@ impl Activity {
             Activity::Reference(a) => a.advance(ctx),
             Activity::Wave(a) => a.advance(ctx),
             Activity::Scan(a) => a.advance(ctx),
+            Activity::Sweep(a) => a.advance(ctx),
         }
     }
 
@@ -293,7 +301,8 @@ impl Activity {
             | Activity::Learn(_)
             | Activity::Calibrate(_)
             | Activity::Identify(_)
-            | Activity::Scan(_) => Aborted {
+            | Activity::Scan(_)
+            | Activity::Sweep(_) => Aborted {
                 event: None,
                 hold_position: false,
             },

@@ -26,6 +26,8 @@ pub struct TestPlant {
     /// The settle clocks, updated as the stage does (before the activity, against the
     /// previous tick's target).
     pub settle: Axes<SettleClock>,
+    /// The hysteresis sweep's record.
+    pub sweep: Box<crate::hysteresis::SweepRecord>,
 }
 
 impl TestPlant {
@@ -43,6 +45,7 @@ impl TestPlant {
             comp,
             limit_um: [f64::INFINITY; AXES],
             settle,
+            sweep: Box::default(),
         };
         p.update_duty();
         p
@@ -74,6 +77,7 @@ impl TestPlant {
             lffc: self.cfg.lffc,
             safe_duty: [0.5; AXES],
             comp: &mut self.comp,
+            sweep: &mut self.sweep,
         };
         let step = f(&mut ctx);
         self.reference_um = step.reference_um;

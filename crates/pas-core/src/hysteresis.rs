@@ -1,0 +1,708 @@
+//! The identified hysteresis model of mode `pi-pim`: a modified Prandtl–Ishlinskii model per
+//! axis (duty → position), its inverse as the feedforward, the fixed-capacity record of the
+//! sweep that measures it ([`SweepRecord`], filled on the control thread by
+//! [`crate::stage::activity::sweeping`]) and the constrained least-squares fit ([`fit_axis`],
+//! off the control thread: it allocates).
+//!
+//! # The model
+//! A classical Prandtl–Ishlinskii (PI) model sums play operators `F_r` of the input with
+//! non-negative weights. Its loops are point-symmetric by construction, and this stage's are
+//! not: every upward branch climbs steeply at about the same duty (0.75–0.79 on the default
+//! stage) wherever it started, while the downward branches fall gradually
+//! (`../shared/FINDINGS.md`: a symmetric PI fits such a plant with 3.3 µm RMS). So here each
+//! play's output passes through one-sided ramps (saturated dead zones) before it is weighted:
+//!
+//! ```text
+//! y = b + w_lin·u + Σ_cells w_c · h · clamp((F_{r_c}[u] − c_c)/h + ½, 0, 1)
+//! F_r[u](t) = max(u(t) − r, min(u(t) + r, F_r[u](t−1)))        (the play operator)
+//! ```
+//!
+//! `u` the duty, `y` the position in µm, `h` the grid step in duty. A cell's term rises by
+//! `w_c·h` while its play's output crosses `[c − h/2, c + h/2]`: upwards when the input
+//! passes `c + r`, downwards when it falls through `c − r`. That is a ramp-smoothed relay with
+//! switching thresholds `α = c + r`, `β = c − r`, so the model is a Preisach model discretized
+//! on the grid `α_p = u_min + p·h`, `β_q = u_min + q·h`, `q ≤ p`, of the measured duty range
+//! (`r = 0`, the diagonal, is the reversible part: a static monotone map of the duty), written
+//! with play operators so that its state is a handful of numbers. Asymmetric loops are
+//! represented because the weights of the cells are independent.
+//!
+//! # Invertibility (the constraints of the fit)
+//! Every play output is non-decreasing in the input and every ramp non-decreasing in its play,
+//! so with `w_c ≥ 0` and `w_lin ≥` [`FitConfig::min_slope_um_per_duty`] `> 0` the output is,
+//! at any state, a strictly increasing piecewise-linear function of the next duty. The inverse
+//! ([`AxisModel::inverse`]) is therefore unique: the duty `u` with `G(u) = y_ref`, found by a
+//! safeguarded Newton iteration (exact on each linear piece, bisection as the fallback),
+//! starting from the last duty, where it is usually found in one or two steps.
+//!
+//! # State
+//! The model's state ([`ModelState`]) is its play outputs. The stage advances it with the duty
+//! actually written every tick while a model is held — in every closed-loop mode, and with the
+//! PI's share included in `pi-pim` — so when `pi-pim` engages, the model already carries the
+//! input history the plant's own hysteresis remembers.
+//!
+//! # Fit ([`fit_axis`])
+//! The output is linear in `(b, w_lin, w_c)`: the plays are run over the recorded duty (from
+//! the first sample, the state centred there), the rows from [`SweepRecord::fit_from`] on (after
+//! a full-range excursion has wiped out the unknown history before the sweep) are stacked, and
+//! `min ‖A·x − y‖` subject to `w_lin ≥ min_slope`, `w_c ≥ 0` is solved by
+//! [`crate::lsq::solve_lower_bounded`] (Lawson–Hanson) on the QR-reduced system (the same minimizer, a
+//! `cells × cells` problem instead of `samples × cells`). A small ridge keeps cells the sweep
+//! barely visits near zero. The residual (RMS and max, µm) is the fitted model's own output
+//! against the recorded positions.
+
+// Index loops over plays and cells mirror the model's subscripts.
+#![allow(clippy::needless_range_loop)]
+
+use crate::lsq;
+use crate::types::{Axes, AXES};
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+/// Most distinct play radii of a model (the grid's size `M`).
+pub const MAX_GRID: usize = 16;
+/// Most cells of a model (`M·(M+1)/2` for the largest grid).
+pub const MAX_CELLS: usize = MAX_GRID * (MAX_GRID + 1) / 2;
+/// Samples per axis the sweep record holds.
+pub const SWEEP_CAPACITY: usize = 4096;
+/// Iterations of the inverse's Newton / bisection search (bisection alone halves `[0, 1]`
+/// below 1e-12 in 40).
+pub const INVERSE_ITERATIONS: usize = 48;
+/// The inverse stops when the model's output is this close to the reference, µm.
+pub const INVERSE_TOLERANCE_UM: f64 = 1e-6;
+
+/// The play operator `F_r`: the new output for input `u` from the previous output `z`.
+#[inline]
+pub fn play(z: f64, u: f64, r: f64) -> f64 {
+    (u - r).max((u + r).min(z))
+}
+
+/// Settings of the fit.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FitConfig {
+    /// Grid size `M`: the duty range is cut into `M` steps; `M` play radii `0, h/2, …`.
+    pub grid: usize,
+    /// Lower bound of the linear weight `w_lin`, µm per duty: the model's smallest slope, so
+    /// its inverse's largest gain is `1 / min_slope` duty per µm.
+    pub min_slope_um_per_duty: f64,
+    /// Ridge (Tikhonov) weight on the cell weights, relative to the data's scale.
+    pub ridge: f64,
+    /// Fewest samples a fit needs.
+    pub min_samples: usize,
+}
+
+impl Default for FitConfig {
+    /// A 12-step grid (78 cells); a slope of at least 2 µm per duty (the plant's flattest
+    /// parts, just after a reversal, are near 0, but an inverse gain above 0.5 duty/µm would
+    /// make the feedforward jump on every encoder count); a ridge of 1e-4.
+    fn default() -> Self {
+        FitConfig {
+            grid: 12,
+            min_slope_um_per_duty: 2.0,
+            ridge: 1e-4,
+            min_samples: 200,
+        }
+    }
+}
+
+/// Why a fit was refused.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FitError {
+    /// Too few samples after the warm-up.
+    #[error("hysteresis fit: {0} samples after the warm-up, at least {1} needed")]
+    TooFewSamples(usize, usize),
+    /// The duty hardly moved.
+    #[error("hysteresis fit: the duty spans only {0:.4}; the sweep did not move the axis")]
+    NoRange(f64),
+    /// A sample is not finite.
+    #[error("hysteresis fit: a recorded sample is not finite")]
+    NonFinite,
+    /// The grid size is outside `2..=MAX_GRID`, or a bound is not finite and positive.
+    #[error("hysteresis fit: bad settings ({0})")]
+    Config(&'static str),
+    /// The least-squares solver failed.
+    #[error("hysteresis fit: {0}")]
+    Lsq(#[from] lsq::LsqError),
+}
+
+/// One cell of the grid: its play (index into the radii) and its ramp's centre.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+struct Cell {
+    play: usize,
+    centre: f64,
+}
+
+/// The fitted model of one axis (see the [module docs](self)). Fixed-size, `Copy`: the stage
+/// holds it without heap.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisModel {
+    /// Lowest duty of the grid.
+    u_min: f64,
+    /// Grid step `h`, duty.
+    step: f64,
+    /// Grid size `M` (plays `0..M`, radius `k·h/2`).
+    grid: usize,
+    /// Offset `b`, µm.
+    offset_um: f64,
+    /// Linear weight `w_lin`, µm per duty.
+    linear: f64,
+    /// Cell weights `w_c ≥ 0`, µm per duty, in the order of [`AxisModel::cells`].
+    weights: [f64; MAX_CELLS],
+}
+
+/// The cells of a grid of size `m`, in a fixed order: for each play radius `k = p − q`
+/// (`0..m`), the centres `u_min + (p + q)·h/2` for `q = 0..m−k`... with `p = q + k`.
+fn cell_of(grid: usize, u_min: f64, step: f64, index: usize) -> Cell {
+    let mut i = index;
+    for k in 0..grid {
+        let n = grid - k;
+        if i < n {
+            let q = i;
+            let p = q + k;
+            return Cell {
+                play: k,
+                centre: u_min + (p + q) as f64 * step / 2.0 + step / 2.0,
+            };
+        }
+        i -= n;
+    }
+    Cell::default()
+}
+
+/// Number of cells of a grid of size `m`.
+pub const fn cell_count(grid: usize) -> usize {
+    grid * (grid + 1) / 2
+}
+
+/// Why a model's parameters were refused (a weights file's `hysteresis` section).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ModelError {
+    /// A parameter is NaN or infinite.
+    #[error("non-finite {0}")]
+    NonFinite(&'static str),
+    /// The grid or the weights have the wrong size.
+    #[error("{0}")]
+    Shape(String),
+    /// A constraint of invertibility is violated.
+    #[error("{0}")]
+    NotInvertible(String),
+}
+
+/// The play outputs of one axis's model.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelState {
+    z: [f64; MAX_GRID],
+    started: bool,
+    /// The last input observed.
+    last: f64,
+}
+
+impl Default for ModelState {
+    fn default() -> Self {
+        ModelState {
+            z: [0.0; MAX_GRID],
+            started: false,
+            last: 0.0,
+        }
+    }
+}
+
+impl ModelState {
+    /// Whether the state has seen an input.
+    pub fn started(&self) -> bool {
+        self.started
+    }
+
+    /// The last input observed, if any.
+    pub fn last_input(&self) -> Option<f64> {
+        self.started.then_some(self.last)
+    }
+}
+
+impl AxisModel {
+    /// A model from its parameters, checked: `grid` in `2..=MAX_GRID`, `weights` of
+    /// [`cell_count`]`(grid)` entries, each finite and `≥ 0`, `linear > 0`, `step > 0`.
+    pub fn new(
+        u_min: f64,
+        step: f64,
+        grid: usize,
+        offset_um: f64,
+        linear: f64,
+        weights: &[f64],
+    ) -> Result<AxisModel, ModelError> {
+        if !(2..=MAX_GRID).contains(&grid) {
+            return Err(ModelError::Shape(format!(
+                "grid = {grid} is outside 2..={MAX_GRID}"
+            )));
+        }
+        if weights.len() != cell_count(grid) {
+            return Err(ModelError::Shape(format!(
+                "a grid of {grid} has {} cells, the model has {} weights",
+                cell_count(grid),
+                weights.len()
+            )));
+        }
+        for (what, v) in [
+            ("u_min", u_min),
+            ("step", step),
+            ("offset_um", offset_um),
+            ("linear", linear),
+        ] {
+            if !v.is_finite() {
+                return Err(ModelError::NonFinite(what));
+            }
+        }
+        if weights.iter().any(|w| !w.is_finite()) {
+            return Err(ModelError::NonFinite("weights"));
+        }
+        if step <= 0.0 || step * grid as f64 > 2.0 {
+            return Err(ModelError::Shape(format!(
+                "step = {step} duty must be > 0 and the grid within two duty ranges"
+            )));
+        }
+        if linear <= 0.0 {
+            return Err(ModelError::NotInvertible(format!(
+                "the linear weight {linear} µm/duty must be > 0 (the model's least slope)"
+            )));
+        }
+        if let Some(i) = weights.iter().position(|w| *w < 0.0) {
+            return Err(ModelError::NotInvertible(format!(
+                "cell weight {i} = {} is negative",
+                weights[i]
+            )));
+        }
+        let mut w = [0.0; MAX_CELLS];
+        w[..weights.len()].copy_from_slice(weights);
+        Ok(AxisModel {
+            u_min,
+            step,
+            grid,
+            offset_um,
+            linear,
+            weights: w,
+        })
+    }
+
+    /// Lowest duty of the grid.
+    pub fn u_min(&self) -> f64 {
+        self.u_min
+    }
+    /// Grid step, duty.
+    pub fn step(&self) -> f64 {
+        self.step
+    }
+    /// Grid size.
+    pub fn grid(&self) -> usize {
+        self.grid
+    }
+    /// Offset, µm.
+    pub fn offset_um(&self) -> f64 {
+        self.offset_um
+    }
+    /// Linear weight, µm per duty.
+    pub fn linear(&self) -> f64 {
+        self.linear
+    }
+    /// The cell weights, µm per duty.
+    pub fn weights(&self) -> &[f64] {
+        &self.weights[..cell_count(self.grid)]
+    }
+
+    #[inline]
+    fn radius(&self, k: usize) -> f64 {
+        k as f64 * self.step / 2.0
+    }
+
+    /// A state at rest at duty `u` (every play centred there).
+    pub fn state_at(&self, u: f64) -> ModelState {
+        let mut s = ModelState {
+            z: [0.0; MAX_GRID],
+            started: true,
+            last: u,
+        };
+        for k in 0..self.grid {
+            s.z[k] = u;
+        }
+        s
+    }
+
+    /// The plays of `state` moved to duty `u` (not stored).
+    #[inline]
+    fn plays_at(&self, state: &ModelState, u: f64) -> [f64; MAX_GRID] {
+        let mut z = [0.0; MAX_GRID];
+        for k in 0..self.grid {
+            z[k] = play(state.z[k], u, self.radius(k));
+        }
+        z
+    }
+
+    /// The output for play outputs `z` (the plays of `prev` moved to `u`) and input `u`, µm,
+    /// and its slopes with respect to `u` upwards and downwards, µm per duty.
+    #[inline]
+    fn output_and_slopes(&self, z: &[f64; MAX_GRID], prev: &ModelState, u: f64) -> (f64, f64, f64) {
+        let h = self.step;
+        let mut y = self.offset_um + self.linear * u;
+        let (mut up, mut down) = (self.linear, self.linear);
+        let mut index = 0;
+        for k in 0..self.grid {
+            let r = self.radius(k);
+            // A play follows the input when the input pushes it.
+            let moves_up = u - r >= prev.z[k];
+            let moves_down = u + r <= prev.z[k];
+            let zk = z[k];
+            for q in 0..self.grid - k {
+                let w = self.weights[index];
+                index += 1;
+                if w == 0.0 {
+                    continue;
+                }
+                let c = self.u_min + (2 * q + k) as f64 * h / 2.0 + h / 2.0;
+                let x = (zk - c) / h + 0.5;
+                if x >= 1.0 {
+                    y += w * h;
+                    if x == 1.0 && moves_down {
+                        down += w;
+                    }
+                } else if x > 0.0 {
+                    y += w * h * x;
+                    if moves_up {
+                        up += w;
+                    }
+                    if moves_down {
+                        down += w;
+                    }
+                } else if x == 0.0 && moves_up {
+                    up += w;
+                }
+            }
+        }
+        (y, up, down)
+    }
+
+    /// The output at duty `u` from `state` (the state is not advanced), µm.
+    pub fn output(&self, state: &ModelState, u: f64) -> f64 {
+        let z = self.plays_at(state, u);
+        self.output_and_slopes(&z, state, u).0
+    }
+
+    /// Advances `state` to duty `u` and returns the output there, µm (the forward model).
+    pub fn step_forward(&self, state: &mut ModelState, u: f64) -> f64 {
+        if !state.started {
+            *state = self.state_at(u);
+        }
+        let y = self.output(state, u);
+        self.observe(state, u);
+        y
+    }
+
+    /// Advances `state` to duty `u` (the duty written), without computing the output.
+    #[inline]
+    pub fn observe(&self, state: &mut ModelState, u: f64) {
+        if !u.is_finite() {
+            return;
+        }
+        if !state.started {
+            *state = self.state_at(u);
+            return;
+        }
+        for k in 0..self.grid {
+            state.z[k] = play(state.z[k], u, self.radius(k));
+        }
+        state.last = u;
+    }
+
+    /// The inverse: the duty in `[0, 1]` at which the model, from `state`, outputs
+    /// `reference_um` (the end of the range if it cannot), starting the search at `guess`.
+    /// The state is not advanced (the caller advances it with the duty it writes,
+    /// [`AxisModel::observe`]). A non-finite reference returns `guess`.
+    pub fn inverse(&self, state: &ModelState, reference_um: f64, guess: f64) -> f64 {
+        let guess = if guess.is_finite() {
+            guess.clamp(0.0, 1.0)
+        } else {
+            0.5
+        };
+        if !reference_um.is_finite() || !state.started {
+            return guess;
+        }
+        let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
+        let mut u = guess;
+        for _ in 0..INVERSE_ITERATIONS {
+            let z = self.plays_at(state, u);
+            let (y, up, down) = self.output_and_slopes(&z, state, u);
+            let g = y - reference_um;
+            // The slope on the side the root lies.
+            let slope = if g < 0.0 { up } else { down };
+            if g.abs() <= INVERSE_TOLERANCE_UM {
+                return u;
+            }
+            if g < 0.0 {
+                lo = u;
+            } else {
+                hi = u;
+            }
+            if hi - lo <= 1e-12 {
+                break;
+            }
+            let newton = u - g / slope;
+            u = if slope > 0.0 && newton > lo && newton < hi {
+                newton
+            } else {
+                0.5 * (lo + hi)
+            };
+        }
+        // Beyond the model's reach the search closes on an end of the range.
+        if u >= 1.0 - 1e-9 {
+            1.0
+        } else if u <= 1e-9 {
+            0.0
+        } else {
+            u
+        }
+    }
+
+    /// Runs the forward model over `duty` from a state centred at its first sample.
+    pub fn simulate(&self, duty: &[f64]) -> Vec<f64> {
+        let mut s = ModelState::default();
+        duty.iter().map(|&u| self.step_forward(&mut s, u)).collect()
+    }
+}
+
+/// The models of both axes (an axis without one is `None`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct HysteresisModel {
+    /// Per axis.
+    pub axes: Axes<Option<AxisModel>>,
+    /// The fit's residual per axis, µm (RMS, max), as reported when it was made.
+    pub residual_um: Axes<Option<(f64, f64)>>,
+}
+
+impl HysteresisModel {
+    /// Whether every axis has a model (what `pi-pim` needs).
+    pub fn complete(&self) -> bool {
+        self.axes.iter().all(|a| a.is_some())
+    }
+
+    /// `self` with the axes `other` has replaced.
+    pub fn merged(&self, other: &HysteresisModel) -> HysteresisModel {
+        let mut m = *self;
+        for axis in 0..AXES {
+            if other.axes[axis].is_some() {
+                m.axes[axis] = other.axes[axis];
+                m.residual_um[axis] = other.residual_um[axis];
+            }
+        }
+        m
+    }
+}
+
+/// What a sweep recorded: per axis, the duty written and the position measured the tick
+/// after, decimated; filled on the control thread (fixed capacity, no heap).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepRecord {
+    len: usize,
+    fit_from: Axes<usize>,
+    duty: [[f32; SWEEP_CAPACITY]; AXES],
+    position_um: [[f32; SWEEP_CAPACITY]; AXES],
+}
+
+impl Default for SweepRecord {
+    fn default() -> Self {
+        SweepRecord {
+            len: 0,
+            fit_from: [0; AXES],
+            duty: [[0.0; SWEEP_CAPACITY]; AXES],
+            position_um: [[0.0; SWEEP_CAPACITY]; AXES],
+        }
+    }
+}
+
+impl SweepRecord {
+    /// Empties the record (keeps its storage).
+    pub fn clear(&mut self) {
+        self.len = 0;
+        self.fit_from = [0; AXES];
+    }
+
+    /// Samples recorded.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether nothing is recorded.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Whether the record is full.
+    pub fn is_full(&self) -> bool {
+        self.len >= SWEEP_CAPACITY
+    }
+
+    /// Appends a sample of both axes; returns false (and drops it) when full.
+    pub fn push(&mut self, duty: Axes<f64>, position_um: Axes<f64>) -> bool {
+        if self.is_full() {
+            return false;
+        }
+        for axis in 0..AXES {
+            self.duty[axis][self.len] = duty[axis] as f32;
+            self.position_um[axis][self.len] = position_um[axis] as f32;
+        }
+        self.len += 1;
+        true
+    }
+
+    /// Marks the current length as where the fit of `axis` starts (after the warm-up).
+    pub fn mark_fit_from(&mut self, axis: usize) {
+        self.fit_from[axis] = self.len;
+    }
+
+    /// The first sample the fit of `axis` uses.
+    pub fn fit_from(&self, axis: usize) -> usize {
+        self.fit_from[axis]
+    }
+
+    /// The recorded duty of `axis`.
+    pub fn duty(&self, axis: usize) -> &[f32] {
+        &self.duty[axis][..self.len]
+    }
+
+    /// The recorded position of `axis`, µm.
+    pub fn position_um(&self, axis: usize) -> &[f32] {
+        &self.position_um[axis][..self.len]
+    }
+}
+
+/// A fitted model and how well it fits.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AxisFit {
+    /// The model.
+    pub model: AxisModel,
+    /// RMS of recorded − model position over the fitted samples, µm.
+    pub rms_um: f64,
+    /// Largest |recorded − model position| over the fitted samples, µm.
+    pub max_um: f64,
+    /// Samples fitted.
+    pub samples: usize,
+}
+
+/// Fits the model to `duty` → `position_um` (see the [module docs](self)), the rows from
+/// `fit_from` on; the plays run from the first sample.
+pub fn fit_axis(
+    duty: &[f64],
+    position_um: &[f64],
+    fit_from: usize,
+    cfg: &FitConfig,
+) -> Result<AxisFit, FitError> {
+    let m = cfg.grid;
+    if !(2..=MAX_GRID).contains(&m) {
+        return Err(FitError::Config("grid must be in 2..=16"));
+    }
+    if !(cfg.min_slope_um_per_duty.is_finite() && cfg.min_slope_um_per_duty > 0.0) {
+        return Err(FitError::Config(
+            "min_slope_um_per_duty must be finite and > 0",
+        ));
+    }
+    if !(cfg.ridge.is_finite() && cfg.ridge >= 0.0) {
+        return Err(FitError::Config("ridge must be finite and ≥ 0"));
+    }
+    let n = duty.len().min(position_um.len());
+    let rows = n.saturating_sub(fit_from);
+    if rows < cfg.min_samples.max(1) {
+        return Err(FitError::TooFewSamples(rows, cfg.min_samples.max(1)));
+    }
+    if duty[..n]
+        .iter()
+        .chain(&position_um[..n])
+        .any(|v| !v.is_finite())
+    {
+        return Err(FitError::NonFinite);
+    }
+    let (u_lo, u_hi) = duty[..n]
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &u| {
+            (a.min(u), b.max(u))
+        });
+    let span = u_hi - u_lo;
+    if span < 1e-3 {
+        return Err(FitError::NoRange(span));
+    }
+    // The grid covers the measured range with half a step to spare at each end.
+    let step = span / (m as f64 - 1.0);
+    let u_min = u_lo - step / 2.0;
+    let cells = cell_count(m);
+    let cols = 2 + cells;
+    // A model with unit weights gives the basis functions: column j is cell j's ramp.
+    let mut a = DMatrix::<f64>::zeros(rows + cells, cols);
+    let mut b = DVector::<f64>::zeros(rows + cells);
+    let probe = AxisModel::new(u_min, step, m, 0.0, 1.0, &vec![0.0; cells])
+        .map_err(|_| FitError::Config("grid"))?;
+    let mut z = probe.state_at(duty[0]);
+    for i in 0..n {
+        probe.observe(&mut z, duty[i]);
+        if i < fit_from {
+            continue;
+        }
+        let row = i - fit_from;
+        a[(row, 0)] = 1.0;
+        a[(row, 1)] = duty[i];
+        for c in 0..cells {
+            let cell = cell_of(m, u_min, step, c);
+            let x = ((z.z[cell.play] - cell.centre) / step + 0.5).clamp(0.0, 1.0);
+            a[(row, 2 + c)] = step * x;
+        }
+        b[row] = position_um[i];
+    }
+    // Ridge rows on the cell weights, scaled to the data: sqrt(rows) · ridge · step.
+    let lambda = cfg.ridge * (rows as f64).sqrt() * step;
+    for c in 0..cells {
+        a[(rows + c, 2 + c)] = lambda;
+    }
+    // Reduce by QR: ‖A·x − b‖² = ‖R·x − Qᵀb‖² + const.
+    let qr = a.clone().qr();
+    let r = qr.r();
+    let qtb = qr.q().transpose() * &b;
+    let mut lo = DVector::from_element(cols, 0.0);
+    lo[0] = f64::NEG_INFINITY;
+    lo[1] = cfg.min_slope_um_per_duty;
+    let sol = lsq::solve_lower_bounded(&r, &qtb, &lo)?;
+    let x = sol.x;
+    let weights: Vec<f64> = (0..cells).map(|c| x[2 + c].max(0.0)).collect();
+    let model = AxisModel::new(
+        u_min,
+        step,
+        m,
+        x[0],
+        x[1].max(cfg.min_slope_um_per_duty),
+        &weights,
+    )
+    .map_err(|_| FitError::Config("fitted parameters"))?;
+    // The residual of the model itself, run from the first sample.
+    let sim = model.simulate(&duty[..n]);
+    let mut sum2 = 0.0;
+    let mut max = 0.0_f64;
+    for i in fit_from..n {
+        let e = position_um[i] - sim[i];
+        sum2 += e * e;
+        max = max.max(e.abs());
+    }
+    Ok(AxisFit {
+        model,
+        rms_um: (sum2 / rows as f64).sqrt(),
+        max_um: max,
+        samples: rows,
+    })
+}
+
+/// Fits `axis` of `record` (see [`fit_axis`]).
+pub fn fit_record(record: &SweepRecord, axis: usize, cfg: &FitConfig) -> Result<AxisFit, FitError> {
+    let duty: Vec<f64> = record.duty(axis).iter().map(|&v| f64::from(v)).collect();
+    let pos: Vec<f64> = record
+        .position_um(axis)
+        .iter()
+        .map(|&v| f64::from(v))
+        .collect();
+    fit_axis(&duty, &pos, record.fit_from(axis), cfg)
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,194 @@
+use super::*;
+use crate::rng::Rng;
+
+/// A duty sequence of ramps between random turning points in `[lo, hi]`, `per` samples per
+/// unit duty, after one full-range excursion (lo → hi → lo).
+fn random_sweep(rng: &mut Rng, lo: f64, hi: f64, turns: usize) -> Vec<f64> {
+    let mut points = vec![0.5 * (lo + hi), lo, hi, lo];
+    for _ in 0..turns {
+        points.push(lo + (hi - lo) * rng.uniform());
+    }
+    let mut u = Vec::new();
+    for w in points.windows(2) {
+        let n = ((w[1] - w[0]).abs() * 400.0).ceil().max(1.0) as usize;
+        for i in 1..=n {
+            u.push(w[0] + (w[1] - w[0]) * i as f64 / n as f64);
+        }
+    }
+    u
+}
+
+/// A model of grid `m` over the range of `duty` (as the fit lays its grid), random weights.
+fn random_model(rng: &mut Rng, duty: &[f64], m: usize) -> AxisModel {
+    let lo = duty.iter().cloned().fold(f64::INFINITY, f64::min);
+    let hi = duty.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+    let step = (hi - lo) / (m as f64 - 1.0);
+    let weights: Vec<f64> = (0..cell_count(m))
+        .map(|_| {
+            if rng.uniform() < 0.3 {
+                0.0
+            } else {
+                40.0 * rng.uniform()
+            }
+        })
+        .collect();
+    AxisModel::new(lo - step / 2.0, step, m, 1.5, 3.0, &weights).unwrap()
+}
+
+#[test]
+fn the_play_operator_follows_only_beyond_its_radius() {
+    // Up from 0 with r = 0.1: stays until the input passes 0.1, then lags it by 0.1.
+    let mut z = 0.0;
+    for (u, expect) in [
+        (0.05, 0.0),
+        (0.3, 0.2),
+        (0.25, 0.2),
+        (0.05, 0.15),
+        (0.2, 0.15),
+    ] {
+        z = play(z, u, 0.1);
+        assert!((z - expect).abs() < 1e-12, "u {u}: {z} vs {expect}");
+    }
+}
+
+#[test]
+fn the_inverse_undoes_the_model_on_random_sweeps() {
+    let mut rng = Rng::new(11);
+    for trial in 0..20 {
+        let duty = random_sweep(&mut rng, 0.15, 0.85, 30);
+        let model = random_model(&mut rng, &duty, 4 + trial % 9);
+        let y = model.simulate(&duty);
+        // The inverse, fed the model's output, with its own state advanced by its answers.
+        let mut s = model.state_at(duty[0]);
+        let mut guess = duty[0];
+        let mut worst = 0.0_f64;
+        for (i, &target) in y.iter().enumerate() {
+            let u = model.inverse(&s, target, guess);
+            model.observe(&mut s, u);
+            guess = u;
+            worst = worst.max((u - duty[i]).abs());
+        }
+        assert!(worst < 1e-6, "trial {trial}: P⁻¹(P(u)) off by {worst} duty");
+    }
+}
+
+#[test]
+fn the_inverse_saturates_at_the_ends_of_the_duty_range() {
+    let mut rng = Rng::new(12);
+    let duty = random_sweep(&mut rng, 0.2, 0.8, 5);
+    let model = random_model(&mut rng, &duty, 6);
+    let s = model.state_at(0.5);
+    assert_eq!(model.inverse(&s, 1e6, 0.5), 1.0);
+    assert_eq!(model.inverse(&s, -1e6, 0.5), 0.0);
+    assert_eq!(model.inverse(&s, f64::NAN, 0.4), 0.4);
+}
+
+#[test]
+fn the_fit_recovers_a_known_model_from_its_own_data() {
+    let mut rng = Rng::new(13);
+    let duty = random_sweep(&mut rng, 0.2, 0.8, 60);
+    let truth = random_model(&mut rng, &duty, 6);
+    let y = truth.simulate(&duty);
+    let cfg = FitConfig {
+        grid: 6,
+        ridge: 0.0,
+        min_slope_um_per_duty: 1.0,
+        ..FitConfig::default()
+    };
+    let fit = fit_axis(&duty, &y, 0, &cfg).unwrap();
+    let m = fit.model;
+    assert!((m.u_min() - truth.u_min()).abs() < 1e-12);
+    assert!((m.step() - truth.step()).abs() < 1e-12);
+    assert!(
+        (m.linear() - truth.linear()).abs() < 1e-6,
+        "{} vs {}",
+        m.linear(),
+        truth.linear()
+    );
+    assert!((m.offset_um() - truth.offset_um()).abs() < 1e-6);
+    for (c, (a, b)) in m.weights().iter().zip(truth.weights()).enumerate() {
+        assert!((a - b).abs() < 1e-5, "cell {c}: {a} vs {b}");
+    }
+    assert!(fit.rms_um < 1e-6 && fit.max_um < 1e-5, "{fit:?}");
+}
+
+#[test]
+fn the_fit_keeps_the_model_invertible() {
+    // A relation no increasing model can follow (the position falls as the duty rises,
+    // plus noise): the constraints hold, so the fitted model is still invertible.
+    let mut rng = Rng::new(14);
+    let duty = random_sweep(&mut rng, 0.1, 0.9, 20);
+    let y: Vec<f64> = duty
+        .iter()
+        .map(|u| 20.0 - 15.0 * u + 0.2 * rng.normal())
+        .collect();
+    let cfg = FitConfig::default();
+    let fit = fit_axis(&duty, &y, 0, &cfg).unwrap();
+    assert!(
+        fit.model.linear() >= cfg.min_slope_um_per_duty - 1e-12,
+        "{}",
+        fit.model.linear()
+    );
+    assert!(fit.model.weights().iter().all(|w| *w >= 0.0));
+    // Strictly increasing in the next duty at any state.
+    let s = fit.model.state_at(0.5);
+    let mut last = f64::NEG_INFINITY;
+    for k in 0..=100 {
+        let y = fit.model.output(&s, k as f64 / 100.0);
+        assert!(y > last);
+        last = y;
+    }
+}
+
+#[test]
+fn bad_fits_and_models_are_refused() {
+    let flat = vec![0.5; 1000];
+    let y = vec![3.0; 1000];
+    assert!(matches!(
+        fit_axis(&flat, &y, 0, &FitConfig::default()),
+        Err(FitError::NoRange(_))
+    ));
+    assert!(matches!(
+        fit_axis(&flat[..10], &y[..10], 0, &FitConfig::default()),
+        Err(FitError::TooFewSamples(10, _))
+    ));
+    let mut nan = flat.clone();
+    nan[3] = f64::NAN;
+    assert_eq!(
+        fit_axis(&nan, &y, 0, &FitConfig::default()),
+        Err(FitError::NonFinite)
+    );
+    let w = vec![1.0; cell_count(4)];
+    assert!(AxisModel::new(0.1, 0.2, 4, 0.0, 1.0, &w).is_ok());
+    assert!(matches!(
+        AxisModel::new(0.1, 0.2, 4, 0.0, 0.0, &w),
+        Err(ModelError::NotInvertible(_))
+    ));
+    let mut neg = w.clone();
+    neg[2] = -0.1;
+    assert!(matches!(
+        AxisModel::new(0.1, 0.2, 4, 0.0, 1.0, &neg),
+        Err(ModelError::NotInvertible(_))
+    ));
+    assert!(matches!(
+        AxisModel::new(0.1, 0.2, 4, 0.0, 1.0, &w[1..]),
+        Err(ModelError::Shape(_))
+    ));
+    assert!(matches!(
+        AxisModel::new(0.1, 0.2, 1, 0.0, 1.0, &w[..1]),
+        Err(ModelError::Shape(_))
+    ));
+}
+
+#[test]
+fn the_record_is_bounded() {
+    let mut r = SweepRecord::default();
+    for k in 0..SWEEP_CAPACITY {
+        assert!(r.push([k as f64; 2], [1.0; 2]));
+    }
+    assert!(r.is_full());
+    assert!(!r.push([0.0; 2], [0.0; 2]));
+    assert_eq!(r.len(), SWEEP_CAPACITY);
+    r.clear();
+    assert!(r.is_empty());
+}
