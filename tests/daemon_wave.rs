@@ -15,6 +15,9 @@
 //! - `a_continuous_wave_runs_until_a_stop_from_another_connection` — a waiting continuous
 //!   wave; a second connection sees `waving` and sends `stop`: the first gets its result
 //!   with `stopped: true` and its measured cycles, the stage is idle and holds.
+//! - `a_waited_wave_is_stopped_when_its_wait_ends` — a continuous wave with `timeout_s` 0.5:
+//!   at the end of the wait the daemon stops it and answers its errors with `stopped: true`;
+//!   the stage is idle after (before, the answer was `internal` and the wave ran on).
 //! - `refused_waves_change_nothing` — outside the soft limits (named), too fast (the peak,
 //!   the limit and the frequency that passes), a table of 1025 points, a table with a string
 //!   in it, a `NaN` in the request line, a malformed CSV from the CLI (the line named, exit
@@ -293,6 +296,27 @@ fn a_continuous_wave_runs_until_a_stop_from_another_connection() {
     assert_eq!(
         st["target_um"], st["reference_um"],
         "holds where it stopped"
+    );
+}
+
+#[test]
+fn a_waited_wave_is_stopped_when_its_wait_ends() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    let r = c.ok(
+        "wave",
+        json!({
+            "x": {"shape": "sine", "amplitude_um": 2.0, "frequency_hz": 20.0},
+            "continuous": true,
+            "timeout_s": 0.5,
+        }),
+    );
+    assert_eq!(r["stopped"], true, "{r}");
+    let st = c.ok("status", json!({}));
+    assert_eq!(
+        st["activity"], "idle",
+        "the wave does not outlive its wait: {st}"
     );
 }
 

@@ -122,8 +122,9 @@ pub enum RawCommand {
     /// edges, or a table of points from a CSV/JSON file at a point rate), each with its
     /// amplitude, offset, frequency and phase; both axes start on the same tick (different
     /// frequencies or phases draw Lissajous figures). The stage first moves to the wave's
-    /// first point, ramps the wave in over one period, runs --cycles periods (of the slowest
-    /// axis) and ramps out; prints the max and RMS error per axis over those periods.
+    /// first point, ramps the wave in over `track.ramp_cycles` periods (a runtime
+    /// parameter), runs --cycles periods (of the slowest axis) and ramps out; prints the max
+    /// and RMS error per axis over those periods.
     /// `--continuous` runs until Ctrl-C here or `pas-cli stop`, then prints the errors so
     /// far. The daemon refuses a wave outside the soft limits or faster than half the
     /// encoder's maximum speed (exit 1, naming the numbers and what would pass); nothing

@@ -258,7 +258,7 @@ pub(crate) async fn finish(
             wire::ErrorCode::Io,
             format!(
                 "identification not applied: cannot keep it in {}: {e}",
-                state.state_dir.display()
+                state.state_dir.join(IDENTIFY_FILE).display()
             ),
         )
     })?;

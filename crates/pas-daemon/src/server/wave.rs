@@ -8,7 +8,10 @@
 //! `stopped` — when a `stop` or `servo off` ends it (how a continuous wave ends): the stage
 //! reports `wave_done` in the tick that stopped it, before the stop's reply, so the wait
 //! takes the event rather than ending as interrupted. Its own connection closing stops it
-//! (`server.stop_on_disconnect`), as for a trajectory.
+//! (`server.stop_on_disconnect`), as for a trajectory. The end of the wait (`timeout_s`,
+//! default twice the wave's time plus a minute, [`protocol::MAX_WAIT_S`] for a continuous
+//! one) stops it too, and the answer is its errors so far with `stopped`: a wave someone
+//! waits for never outlives the wait.
 
 use super::{interrupted, typed, Follow, Recorded, Seen, ServerState, Waits};
 use crate::bridge::BridgeCmd;
@@ -117,6 +120,7 @@ pub(crate) async fn run(
     // A stop ends the wave with its `wave_done`, which comes before the stop is known here:
     // the events are looked at first, and once a stop is known only they are.
     let mut stop_seen = false;
+    let mut timed_out = false;
     loop {
         tokio::select! {
             biased;
@@ -139,11 +143,15 @@ pub(crate) async fn run(
                     }
                 }
             },
-            _ = tokio::time::sleep_until(deadline) => {
-                return Err(ErrorBody::new(
-                    ErrorCode::Internal,
-                    format!("the wave did not finish within {timeout:?}"),
-                ));
+            _ = tokio::time::sleep_until(deadline), if !timed_out => {
+                // The wait is over: the wave is stopped, and its wave_done (stopped) answers.
+                timed_out = true;
+                stop_seen = true;
+                let mut record = Some(Recorded {
+                    name: protocol::CommandName::Stop,
+                    params: serde_json::json!({"reason": "the wave's wait ended (timeout_s)"}),
+                });
+                state.stop_all(pas_core::stage::Command::Stop, &mut record).await?;
             }
             why = armed.interrupted(), if !stop_seen => {
                 if why == Interrupt::Stopped {
