@@ -35,10 +35,12 @@
 //! starting from the last duty, where it is usually found in one or two steps.
 //!
 //! # State
-//! The model's state ([`ModelState`]) is its play outputs. The stage advances it with the duty
-//! actually written every tick while a model is held — in every closed-loop mode, and with the
-//! PI's share included in `pi-pim` — so when `pi-pim` engages, the model already carries the
-//! input history the plant's own hysteresis remembers.
+//! The model's state ([`ModelState`]) is its play outputs. While a model is held the stage
+//! advances it every tick: in the other closed-loop modes with the duty actually written, so
+//! that when `pi-pim` engages the model already carries the input history the plant's own
+//! hysteresis remembers; in `pi-pim` with the inverse's own output, the feedforward without
+//! the PI's share (fed the total duty, the feedforward flipped between branches on the steep
+//! part of the loop: circle max error 3.4 µm instead of 0.6 µm).
 //!
 //! # Fit ([`fit_axis`])
 //! The output is linear in `(b, w_lin, w_c)`: the plays are run over the recorded duty (from
