@@ -4,8 +4,12 @@
 //! ([`super::moving`]), sampled from tick time. It is over once every axis's plan is done
 //! and its shaper's last impulse has passed; the reference is then exactly the start point.
 //!
+//! [`Approach::step`] is the approach as an activity runs it, tick by tick, keeping its own
+//! clock; the activity runs its own course once it answers `None`.
+//!
 //! Plain data (no heap), so an activity holding it can live inside the stage.
 
+use super::Step;
 use crate::setpoint::{MoveLimits, MovePlan};
 use crate::shaper::Shaper;
 use crate::types::{Axes, AXES};
@@ -16,6 +20,10 @@ pub struct Approach {
     plans: Axes<MovePlan>,
     shapers: Axes<Shaper>,
     to_um: Axes<f64>,
+    /// Time since the approach started, s ([`Approach::step`]'s clock).
+    t_s: f64,
+    /// [`Approach::step`] has reached the point.
+    over: bool,
 }
 
 impl Approach {
@@ -35,12 +43,42 @@ impl Approach {
             plans,
             shapers: *shapers,
             to_um,
+            t_s: 0.0,
+            over: false,
         }
     }
 
     /// Where it ends, µm.
     pub fn to_um(&self) -> Axes<f64> {
         self.to_um
+    }
+
+    /// Whether [`Approach::step`] is still running: false from the tick that reached the
+    /// point on.
+    pub fn running(&self) -> bool {
+        !self.over
+    }
+
+    /// One tick of `dt_s` of the approach: the step following it (towards the end point,
+    /// the reference's velocity with it), or `None` once it is over. The tick in which
+    /// [`Approach::sample`] first answers `None` is still the approach's: it holds the end
+    /// point, at rest; the tick after it is the activity's own.
+    #[inline]
+    pub fn step(&mut self, dt_s: f64) -> Option<Step> {
+        if self.over {
+            return None;
+        }
+        self.t_s += dt_s;
+        let (reference, velocity) = match self.sample(self.t_s) {
+            Some(rv) => rv,
+            None => {
+                self.over = true;
+                (self.to_um, [0.0; AXES])
+            }
+        };
+        let mut step = Step::follow(reference, self.to_um);
+        step.velocity_um_per_s = velocity;
+        Some(step)
     }
 
     /// Duration of the shaped approach of `axis`, s.
@@ -106,5 +144,34 @@ mod tests {
         let gentle = [MoveLimits::GENTLE; AXES];
         let still = Approach::new([5.0, 5.0], [5.0, 5.0], &gentle, &[Shaper::identity(); AXES]);
         assert!(still.sample(0.0).is_none());
+    }
+
+    #[test]
+    fn step_follows_the_samples_then_holds_the_point_for_one_tick_then_is_over() {
+        let limits = [MoveLimits::GENTLE; AXES];
+        let shapers = [Shaper::identity(); AXES];
+        let mut a = Approach::new([3.0, 4.0], [6.0, 2.0], &limits, &shapers);
+        let sampled = a;
+        let dt = 1e-4;
+        let mut t = 0.0;
+        for tick in 0..100_000u32 {
+            assert!(a.running());
+            t += dt;
+            let step = a.step(dt).expect("running");
+            assert_eq!(step.target_um, [6.0, 2.0]);
+            match sampled.sample(t) {
+                Some((r, v)) => {
+                    assert_eq!((step.reference_um, step.velocity_um_per_s), (r, v));
+                }
+                None => {
+                    assert_eq!(step.reference_um, [6.0, 2.0], "at the point");
+                    assert_eq!(step.velocity_um_per_s, [0.0; AXES], "at rest");
+                    assert!(!a.running() && a.step(dt).is_none() && a.step(dt).is_none());
+                    assert!(tick > 10, "it took {tick} ticks");
+                    return;
+                }
+            }
+        }
+        panic!("the approach never ended");
     }
 }

@@ -34,9 +34,7 @@ use crate::types::{Axes, AXES};
 pub struct ScanActivity {
     run: RasterRun,
     approach: Approach,
-    /// The shaped move to the start point is still running.
-    approaching: bool,
-    /// Time since the approach started, then since the raster started, s.
+    /// Time since the raster started (after the approach), s.
     t_s: f64,
     /// The line whose useful part the last tick was in.
     in_line: Option<u32>,
@@ -60,7 +58,6 @@ impl ScanActivity {
         ScanActivity {
             run,
             approach: Approach::new(from_um, run.start_um(), limits, shapers),
-            approaching: true,
             t_s: 0.0,
             in_line: None,
             pending_start: None,
@@ -87,20 +84,10 @@ impl ScanActivity {
 
     /// One tick.
     pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
-        self.t_s += ctx.dt_s;
-        if self.approaching {
-            let (reference, velocity) = match self.approach.sample(self.t_s) {
-                Some(rv) => rv,
-                None => {
-                    self.approaching = false;
-                    self.t_s = 0.0;
-                    (self.approach.to_um(), [0.0; AXES])
-                }
-            };
-            let mut step = Step::follow(reference, self.run.start_um());
-            step.velocity_um_per_s = velocity;
+        if let Some(step) = self.approach.step(ctx.dt_s) {
             return step;
         }
+        self.t_s += ctx.dt_s;
         let p = self.run.sample(self.t_s);
         let r = p.position_um;
         let mut step = Step::follow(r, r);
@@ -186,7 +173,7 @@ mod tests {
         let mut first_raster_tick = None;
         for tick in 0..200_000u64 {
             let step = plant.advance(|ctx| s.advance(ctx));
-            if s.approaching {
+            if s.approach.running() {
                 assert_eq!(step.target_um, start, "the target is the start point");
             } else if first_raster_tick.is_none() {
                 first_raster_tick = Some(tick);

@@ -17,9 +17,8 @@ use crate::types::{Axes, AXES};
 #[derive(Debug, Clone, Copy)]
 pub struct TrackActivity {
     run: TrajectoryRun,
-    /// The shaped move to the start point is still running.
-    approaching: bool,
     approach: Approach,
+    /// Time since the trajectory started (after the approach), s.
     t_s: f64,
     stats: ErrorStats,
 }
@@ -37,7 +36,6 @@ impl TrackActivity {
         let run = TrajectoryRun::new(traj, ramp_cycles);
         TrackActivity {
             run,
-            approaching: true,
             approach: Approach::new(from_um, run.start_um(), limits, shapers),
             t_s: 0.0,
             stats: ErrorStats::default(),
@@ -57,25 +55,15 @@ impl TrackActivity {
     /// Time since the trajectory itself started (after the approach), s; `None` while
     /// approaching. After [`TrackActivity::advance`] it is that tick's time.
     pub fn trajectory_time_s(&self) -> Option<f64> {
-        (!self.approaching).then_some(self.t_s)
+        (!self.approach.running()).then_some(self.t_s)
     }
 
     /// One tick.
     pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
-        self.t_s += ctx.dt_s;
-        if self.approaching {
-            let (reference, velocity) = match self.approach.sample(self.t_s) {
-                Some(rv) => rv,
-                None => {
-                    self.approaching = false;
-                    self.t_s = 0.0;
-                    (self.approach.to_um(), [0.0; AXES])
-                }
-            };
-            let mut step = Step::follow(reference, self.run.start_um());
-            step.velocity_um_per_s = velocity;
+        if let Some(step) = self.approach.step(ctx.dt_s) {
             return step;
         }
+        self.t_s += ctx.dt_s;
         let (r, velocity) = self.run.reference_and_velocity(self.t_s);
         if self.run.measuring(self.t_s) {
             // The same pairing as a recorded Sample: this tick's reference and this tick's
@@ -121,7 +109,7 @@ mod tests {
         while end.is_none() && ticks < 100_000 {
             let step = plant.advance(|ctx| t.advance(ctx));
             ticks += 1;
-            if t.approaching {
+            if t.approach.running() {
                 assert_eq!(step.target_um, start);
             } else {
                 at_start = true;

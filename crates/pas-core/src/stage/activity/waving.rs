@@ -26,11 +26,11 @@ use crate::wave::{Wave, WaveRun};
 pub struct WaveActivity {
     run: WaveRun,
     approach: Approach,
-    approaching: bool,
     /// Per axis the shaper its waveform passes through (the identity for a sine).
     shapers: Axes<Shaper>,
     /// Where an axis without a waveform holds, µm.
     hold_um: Axes<f64>,
+    /// Time since the wave started (after the approach), s.
     t_s: f64,
     stats: ErrorStats,
 }
@@ -60,7 +60,6 @@ impl WaveActivity {
         WaveActivity {
             run,
             approach: Approach::new(from_um, start, limits, shapers),
-            approaching: true,
             shapers: wave_shapers,
             hold_um: from_um,
             t_s: 0.0,
@@ -80,7 +79,7 @@ impl WaveActivity {
 
     /// Time since the wave itself started (after the approach), s; `None` while approaching.
     pub fn wave_time_s(&self) -> Option<f64> {
-        (!self.approaching).then_some(self.t_s)
+        (!self.approach.running()).then_some(self.t_s)
     }
 
     /// The reference (µm) and velocity (µm/s) of the wave at `t_s` after its start: what
@@ -103,7 +102,7 @@ impl WaveActivity {
         StageEvent::WaveDone {
             max_error_um: self.stats.max_um(),
             rms_error_um: self.stats.rms_um(),
-            cycles: if self.approaching {
+            cycles: if self.approach.running() {
                 0.0
             } else {
                 self.run.cycles_at(self.t_s)
@@ -114,20 +113,10 @@ impl WaveActivity {
 
     /// One tick.
     pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
-        self.t_s += ctx.dt_s;
-        if self.approaching {
-            let (reference, velocity) = match self.approach.sample(self.t_s) {
-                Some(rv) => rv,
-                None => {
-                    self.approaching = false;
-                    self.t_s = 0.0;
-                    (self.approach.to_um(), [0.0; AXES])
-                }
-            };
-            let mut step = Step::follow(reference, self.approach.to_um());
-            step.velocity_um_per_s = velocity;
+        if let Some(step) = self.approach.step(ctx.dt_s) {
             return step;
         }
+        self.t_s += ctx.dt_s;
         let (r, velocity) = self.reference(self.t_s);
         if self.run.measuring(self.t_s) {
             // This tick's reference against this tick's measured position (as a Sample).
