@@ -101,8 +101,12 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
             // Refused like the daemon's own `save`: untrained weights are not worth a file.
             let doc = d.with(|c| {
                 let doc = c.weights_get()?;
-                // Worth a file: trained networks, or a learned correction (saved with them).
-                if doc["trained"] != serde_json::Value::Bool(true) && doc.get("learned").is_none() {
+                // Worth a file: trained networks, a learned correction or a hysteresis model
+                // (saved with them), as the daemon's own `save` has it.
+                if doc["trained"] != serde_json::Value::Bool(true)
+                    && doc.get("learned").is_none()
+                    && doc.get("hysteresis").is_none()
+                {
                     return Err(pas_protocol::client::ClientError::Refused {
                         cmd: CommandName::Save.as_str().into(),
                         code: ErrorCode::NotTrained,

@@ -476,6 +476,13 @@ pub struct HysteresisModel {
     pub axes: Axes<Option<AxisModel>>,
     /// The fit's residual per axis, µm (RMS, max), as reported when it was made.
     pub residual_um: Axes<Option<(f64, f64)>>,
+    /// Per axis, the state at the end of the sweep the model was just fitted to
+    /// ([`AxisFit::end_state`]; `None` for a model from a file). The stage starts the new
+    /// model's state there: a state at rest at the duty held forgets the sweep's history,
+    /// which the plant remembers, and the first `pi-pim` circle after a sweep then overshot
+    /// (3.2–4.0 µm max error on y instead of 0.6 µm) until a large excursion brought the two
+    /// back in step.
+    pub swept_state: Axes<Option<ModelState>>,
 }
 
 impl HysteresisModel {
@@ -491,6 +498,7 @@ impl HysteresisModel {
             if other.axes[axis].is_some() {
                 m.axes[axis] = other.axes[axis];
                 m.residual_um[axis] = other.residual_um[axis];
+                m.swept_state[axis] = other.swept_state[axis];
             }
         }
         m
@@ -585,6 +593,9 @@ pub struct AxisFit {
     pub max_um: f64,
     /// Samples fitted.
     pub samples: usize,
+    /// The model's state after the record's last sample (the plays run over the whole
+    /// record): the input history the plant's hysteresis remembers when the sweep ends.
+    pub end_state: ModelState,
 }
 
 /// Fits the model to `duty` → `position_um` (see the [module docs](self)), the rows from
@@ -692,6 +703,7 @@ pub fn fit_axis(
         rms_um: (sum2 / rows as f64).sqrt(),
         max_um: max,
         samples: rows,
+        end_state: z,
     })
 }
 

@@ -53,6 +53,7 @@ pub(crate) async fn finish(
             Some(Ok(f)) => {
                 fitted.axes[axis] = Some(f.model);
                 fitted.residual_um[axis] = Some((f.rms_um, f.max_um));
+                fitted.swept_state[axis] = Some(f.end_state);
                 wire[axis] = Some(HysteresisFit {
                     rms_um: f.rms_um,
                     max_um: f.max_um,

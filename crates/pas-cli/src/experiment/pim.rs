@@ -45,6 +45,7 @@ pub fn sweep_and_fit(b: &mut Bench) -> Result<PimFit> {
             .with_context(|| format!("hysteresis fit of axis {axis}"))?;
         model.axes[axis] = Some(fit.model);
         model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
+        model.swept_state[axis] = Some(fit.end_state);
         *residual = (fit.rms_um, fit.max_um);
     }
     b.load_hysteresis(model)?;

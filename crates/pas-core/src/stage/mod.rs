@@ -393,8 +393,9 @@ impl Stage {
     fn set_hysteresis(&mut self, model: HysteresisModel) {
         for axis in 0..AXES {
             if model.axes[axis] != self.hysteresis.axes[axis] {
-                // A new model's state starts at the duty held.
-                self.pim_state[axis] = ModelState::default();
+                // A new model's state starts where its sweep left it, or (a model from a
+                // file) at rest at the duty held.
+                self.pim_state[axis] = model.swept_state[axis].unwrap_or_default();
             }
         }
         self.hysteresis = model;

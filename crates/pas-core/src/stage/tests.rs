@@ -1083,6 +1083,7 @@ fn pi_pim_needs_a_model_and_its_inverse_feeds_forward() {
     let only_x = crate::hysteresis::HysteresisModel {
         axes: [Some(fit_x.model), None],
         residual_um: [Some((fit_x.rms_um, fit_x.max_um)), None],
+        swept_state: [Some(fit_x.end_state), None],
     };
     s.load_hysteresis(only_x).unwrap();
     assert_eq!(s.status().hysteresis_model, [true, false]);
@@ -1094,6 +1095,7 @@ fn pi_pim_needs_a_model_and_its_inverse_feeds_forward() {
     let only_y = crate::hysteresis::HysteresisModel {
         axes: [None, Some(fit_y.model)],
         residual_um: [None, Some((fit_y.rms_um, fit_y.max_um))],
+        swept_state: [None, Some(fit_y.end_state)],
     };
     s.load_hysteresis(only_y).unwrap();
     assert_eq!(

@@ -506,6 +506,7 @@ fn hysteresis_model() -> crate::hysteresis::HysteresisModel {
     crate::hysteresis::HysteresisModel {
         axes: [Some(m), None],
         residual_um: [Some((0.125, 0.5)), None],
+        swept_state: [None, None],
     }
 }
 
