@@ -138,6 +138,7 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                 .with_context(|| format!("reading {}", path.display()))?;
             let weights: Value = serde_json::from_str(&text)
                 .with_context(|| format!("{} is not a JSON weights document", path.display()))?;
+            let residual = output::hysteresis_residual_human(&weights);
             let r = d.with(|c| c.weights_put(weights))?;
             report(global, &r, || {
                 let with = if r.learned {
@@ -146,9 +147,9 @@ pub fn run(global: &Global, action: Action) -> Result<(), CliError> {
                     ""
                 };
                 let model = if r.hysteresis {
-                    " (with a hysteresis model: `mode pi-pim`)"
+                    format!(" (with a hysteresis model: `mode pi-pim`; {residual})")
                 } else {
-                    ""
+                    String::new()
                 };
                 format!("weights loaded from {}{with}{model}", path.display())
             });

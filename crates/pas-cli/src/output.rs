@@ -146,10 +146,41 @@ pub fn hysteresis_human(r: &pas_protocol::HysteresisResult) -> String {
     lines.join("\n")
 }
 
+/// The fit's residual per axis of the hysteresis model a weights document holds (`x residual
+/// RMS 0.166 µm, max 0.955 µm; y residual unknown`): "unknown" when the document's residual
+/// is `null`, the model not made by a fit that reported one.
+pub fn hysteresis_residual_human(doc: &serde_json::Value) -> String {
+    let axes: Vec<String> = AXIS_NAMES
+        .iter()
+        .filter_map(|&name| {
+            let m = doc["hysteresis"].get(name).filter(|m| m.is_object())?;
+            let fit = match (m["residual_rms_um"].as_f64(), m["residual_max_um"].as_f64()) {
+                (Some(rms), Some(max)) => format!("residual RMS {rms:.3} µm, max {max:.3} µm"),
+                _ => "residual unknown".to_string(),
+            };
+            Some(format!("{name} {fit}"))
+        })
+        .collect();
+    axes.join("; ")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use serde_json::json;
+
+    #[test]
+    fn a_hysteresis_residual_not_known_is_said_so() {
+        let doc = json!({"hysteresis": {"model": "pi-ramp-cells",
+            "x": {"residual_rms_um": 0.1664, "residual_max_um": 0.955},
+            "y": {"residual_rms_um": null, "residual_max_um": null}}});
+        assert_eq!(
+            hysteresis_residual_human(&doc),
+            "x residual RMS 0.166 µm, max 0.955 µm; y residual unknown"
+        );
+        let only_y = json!({"hysteresis": {"x": null, "y": {"residual_rms_um": null}}});
+        assert_eq!(hysteresis_residual_human(&only_y), "y residual unknown");
+    }
 
     #[test]
     fn renders_the_status_object() {

@@ -16,15 +16,18 @@
 //!   [`crate::hysteresis`]); another name is refused.
 //! - per axis (`null`: no model of that axis): the grid (`u_min`, `step` in duty, `grid`
 //!   steps), the offset and the linear weight, the [`cell_count`]`(grid)` cell weights in
-//!   µm per duty and the fit's residual. The model must be invertible: `linear_um_per_duty >
-//!   0`, every weight `≥ 0`; and physical: every number finite, `u_min` in [−1, 1], `step ·
-//!   grid ≤ 2`, |offset| ≤ [`MAX_OFFSET_UM`], weights and the linear weight ≤
-//!   [`MAX_WEIGHT_UM_PER_DUTY`], residuals ≥ 0. Anything else is refused and the model held
-//!   stays.
+//!   µm per duty and the fit's residual (both `null` when it is not known — a model not made
+//!   by a fit that reported one; never `0`, which would read back as a perfect fit). The
+//!   model must be invertible: `linear_um_per_duty > 0`, every weight `≥ 0`; and physical:
+//!   every number finite, `u_min` in [−1, 1], `step · grid ≤ 2`, |offset| ≤
+//!   [`MAX_OFFSET_UM`], weights and the linear weight ≤ [`MAX_WEIGHT_UM_PER_DUTY`],
+//!   residuals ≥ 0 and given together or not at all. Anything else is refused and the model
+//!   held stays.
 //!
 //! The checksum (version 4) covers the section after version 3's `learned`: a presence word,
 //! the model's name, then per axis a presence word and every number in the order above
-//! (IEEE-754 bits; `grid` and the weight count as integers).
+//! (IEEE-754 bits; `grid` and the weight count as integers; a residual that is `null` as the
+//! bits of `f64::NAN`, which no file can hold, so files with numbers verify as before).
 
 use super::{Fnv1a64, WeightsError};
 use crate::hysteresis::{cell_count, AxisModel, HysteresisModel, ModelError};
@@ -55,10 +58,10 @@ pub struct AxisModelDoc {
     pub linear_um_per_duty: f64,
     /// Cell weights, µm per duty.
     pub weights: Vec<f64>,
-    /// The fit's RMS residual, µm.
-    pub residual_rms_um: f64,
-    /// The fit's largest residual, µm.
-    pub residual_max_um: f64,
+    /// The fit's RMS residual, µm (`None`, `null` in the file: not known).
+    pub residual_rms_um: Option<f64>,
+    /// The fit's largest residual, µm (`None`, `null` in the file: not known).
+    pub residual_max_um: Option<f64>,
 }
 
 /// The section.
@@ -87,7 +90,6 @@ fn model_error(axis: &str, e: ModelError) -> WeightsError {
 
 impl AxisModelDoc {
     fn from_model(m: &AxisModel, residual: Option<(f64, f64)>) -> AxisModelDoc {
-        let (rms, max) = residual.unwrap_or((0.0, 0.0));
         AxisModelDoc {
             u_min: m.u_min(),
             step: m.step(),
@@ -95,16 +97,23 @@ impl AxisModelDoc {
             offset_um: m.offset_um(),
             linear_um_per_duty: m.linear(),
             weights: m.weights().to_vec(),
-            residual_rms_um: rms,
-            residual_max_um: max,
+            residual_rms_um: residual.map(|r| r.0),
+            residual_max_um: residual.map(|r| r.1),
         }
     }
 
     fn to_model(&self, axis: &str) -> Result<AxisModel, WeightsError> {
+        if self.residual_rms_um.is_some() != self.residual_max_um.is_some() {
+            return Err(WeightsError::Shape(format!(
+                "hysteresis model {axis}: residual_rms_um and residual_max_um are both numbers \
+                 or both null (not known)"
+            )));
+        }
         for (what, v) in [
             ("residual_rms_um", self.residual_rms_um),
             ("residual_max_um", self.residual_max_um),
         ] {
+            let Some(v) = v else { continue };
             if !v.is_finite() {
                 return Err(WeightsError::NonFinite(format!(
                     "hysteresis model {axis}: {what}"
@@ -192,7 +201,7 @@ impl HysteresisDoc {
         for (axis, (name, doc)) in [("x", &self.x), ("y", &self.y)].into_iter().enumerate() {
             if let Some(d) = doc {
                 h.axes[axis] = Some(d.to_model(name)?);
-                h.residual_um[axis] = Some((d.residual_rms_um, d.residual_max_um));
+                h.residual_um[axis] = d.residual_rms_um.zip(d.residual_max_um);
             }
         }
         if h.axes.iter().all(|a| a.is_none()) {
@@ -227,8 +236,8 @@ impl HysteresisDoc {
             for &w in &d.weights {
                 h.f64(w);
             }
-            h.f64(d.residual_rms_um);
-            h.f64(d.residual_max_um);
+            h.f64(d.residual_rms_um.unwrap_or(f64::NAN));
+            h.f64(d.residual_max_um.unwrap_or(f64::NAN));
         }
     }
 }

@@ -539,6 +539,34 @@ fn a_hysteresis_model_round_trips() {
     );
 }
 
+/// A model whose fit reported no residual is saved with `null` residuals and reads back
+/// without one (it was written as 0 and read back as a perfect fit); one residual without
+/// the other is refused.
+#[test]
+fn a_model_without_a_residual_reads_back_without_one() {
+    let mut model = hysteresis_model();
+    model.residual_um = [None, None];
+    let f = WeightsFile::from_compensator(&trained(NnVariant::Two, true), &Workspace::default())
+        .with_hysteresis(Some(&model));
+    let v: serde_json::Value = serde_json::from_str(&f.to_json_string()).unwrap();
+    let x = &v["hysteresis"]["x"];
+    assert!(
+        x["residual_rms_um"].is_null() && x["residual_max_um"].is_null(),
+        "{x}"
+    );
+    let back = WeightsFile::from_value(v.clone()).unwrap();
+    assert_eq!(back.into_weights().unwrap().hysteresis, Some(model));
+    // A residual known for one of the two figures only.
+    let mut v = v;
+    v["hysteresis"]["x"]["residual_rms_um"] = serde_json::json!(0.1);
+    let mut f: WeightsFile = serde_json::from_value(v).unwrap();
+    f.checksum = f.compute_checksum();
+    match WeightsFile::from_value(serde_json::to_value(&f).unwrap()).unwrap_err() {
+        WeightsError::Shape(m) => assert!(m.contains("both null"), "{m}"),
+        e => panic!("expected a shape error, got {e}"),
+    }
+}
+
 /// A file of the version 3 build (networks and a learned correction, its checksum as that
 /// build computed it) still loads, with no hysteresis model.
 #[test]
