@@ -90,7 +90,7 @@ pub enum Command {
         learn: bool,
     },
     /// Run a raster scan ([`crate::raster`]); `ScanLineStart` and `ScanLine` per line, then
-    /// `ScanDone`.
+    /// `ScanDone` (with `stopped` when it is ended early).
     Scan(Raster),
     /// Train the NN on the given axes for at most `budget_s` seconds of tick time.
     StartTraining {
