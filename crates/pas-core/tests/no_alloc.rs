@@ -277,6 +277,29 @@ fn stage_and_training_ticks_do_not_allocate() {
     });
     assert!(done && starts == 8 && lines == 8, "{starts} {lines} {done}");
     assert_eq!(n, 0, "scan ticks allocated {n} times");
+    // A learning scan of three frames: the correction's update at each frame's end and the
+    // approach back to the start between frames, in the tick.
+    let (mut frames, mut lines, mut done) = (0, 0, false);
+    let n = count(|| {
+        stage
+            .apply(Command::LearnScan { raster, frames: 3 })
+            .unwrap();
+        for _ in 0..60_000 {
+            let s = runner::step(&mut stage, &mut plant, DT);
+            match s.tick.event {
+                Some(StageEvent::ScanFrame { .. }) => frames += 1,
+                Some(StageEvent::ScanLine { .. }) => lines += 1,
+                Some(StageEvent::ScanDone { .. }) => done = true,
+                _ => {}
+            }
+        }
+    });
+    assert!(
+        done && frames == 3 && lines == 24,
+        "{frames} {lines} {done}"
+    );
+    assert_eq!(stage.learned_scan().map(|l| l.frames), Some(3));
+    assert_eq!(n, 0, "learning scan ticks allocated {n} times");
     // Runtime parameters while holding: a gain set bumplessly, the speed, the shaper, a
     // notch switched on, a refused value (its error built without allocating).
     let n = count(|| {

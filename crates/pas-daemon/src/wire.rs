@@ -283,17 +283,27 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             max_error_um,
             rms_error_um,
         }),
+        StageEvent::ScanFrame {
+            frame,
+            max_error_um,
+            rms_error_um,
+            peak_correction_duty,
+        } => Event::ScanFrame(pas_protocol::ScanFrame {
+            t_s,
+            frame,
+            max_error_um,
+            rms_error_um,
+            peak_correction_duty,
+        }),
         StageEvent::ScanDone {
             lines,
             max_error_um,
             rms_error_um,
-            stopped,
         } => Event::ScanDone(pas_protocol::ScanDone {
             t_s,
             lines,
             max_error_um,
             rms_error_um,
-            stopped,
         }),
         StageEvent::ParamChanged { param, old, new } => {
             Event::ParamChanged(pas_protocol::ParamChanged {

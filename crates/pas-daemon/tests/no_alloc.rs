@@ -283,6 +283,27 @@ fn training_calibration_and_fault_ticks_do_not_allocate() {
             .any(|e| matches!(e, StageEvent::ScanDone { lines: 16, .. })),
         "the scan did not finish: {events:?}"
     );
+    // The same raster learned over two frames: each frame's lines and its frame event out
+    // through the ring, in order.
+    send(&mut ends, Command::LearnScan { raster, frames: 2 });
+    let (_, allocs, frees) = measure(|| lp.run_ticks(100_000));
+    assert_eq!((allocs, frees), (0, 0), "learning scan: allocations");
+    let (events, refused) = drain(&mut ends);
+    assert_eq!(refused, 0);
+    let order: Vec<String> = events
+        .iter()
+        .filter_map(|e| match e {
+            StageEvent::ScanLine { line: 15, .. } => Some("last line".to_string()),
+            StageEvent::ScanFrame { frame, .. } => Some(format!("frame {frame}")),
+            StageEvent::ScanDone { lines: 16, .. } => Some("done".to_string()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(
+        order,
+        ["last line", "frame 1", "last line", "frame 2", "done"],
+        "{events:?}"
+    );
 
     // Runtime parameters through the ring while holding: a gain (bumpless), the speed, a
     // notch switched on, a soft limit; one refused for its range; their events out.

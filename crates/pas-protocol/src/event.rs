@@ -40,6 +40,8 @@ pub enum Event {
     ScanLineStart(crate::scan::ScanLineStart),
     /// A line of a scan ended (its errors).
     ScanLine(crate::scan::ScanLineEnd),
+    /// A frame of a learning scan ended (its errors).
+    ScanFrame(crate::scan::ScanFrame),
     /// A scan finished.
     ScanDone(crate::scan::ScanDone),
     /// The hysteresis sweep of `calibrate --hysteresis` ended.
@@ -84,6 +86,7 @@ impl Event {
             Event::ReferenceDone(_) => "reference_done",
             Event::ScanLineStart(_) => "scan_line_start",
             Event::ScanLine(_) => "scan_line",
+            Event::ScanFrame(_) => "scan_frame",
             Event::ScanDone(_) => "scan_done",
             Event::HysteresisSwept(_) => "hysteresis_swept",
             Event::ParamChanged(_) => "param_changed",
@@ -116,6 +119,7 @@ impl Event {
             Event::ReferenceDone(e) => Some(e.t_s),
             Event::ScanLineStart(e) => Some(e.t_s),
             Event::ScanLine(e) => Some(e.t_s),
+            Event::ScanFrame(e) => Some(e.t_s),
             Event::ScanDone(e) => Some(e.t_s),
             Event::HysteresisSwept(e) => Some(e.t_s),
             Event::ParamChanged(e) => Some(e.t_s),

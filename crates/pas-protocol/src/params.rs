@@ -100,6 +100,20 @@ pub enum ParamError {
         /// Lines per second.
         line_rate_hz: f64,
     },
+    /// A learning scan whose frames together last longer than [`MAX_TRACK_S`].
+    #[error(
+        "the scan's {frames} frames of {lines} lines at {line_rate_hz} lines/s last {}; at most {MAX_TRACK_S} s: at most {} frames at this rate",
+        format_duration_s(f64::from(*frames) * f64::from(*lines) / line_rate_hz),
+        (MAX_TRACK_S * line_rate_hz / f64::from(*lines)).floor()
+    )]
+    ScanFramesTooLong {
+        /// Frames asked for.
+        frames: u32,
+        /// Lines per frame.
+        lines: u32,
+        /// Lines per second.
+        line_rate_hz: f64,
+    },
     /// `weights` is not a JSON object.
     #[error("`weights` must be a JSON object (a weights document)")]
     WeightsNotObject,

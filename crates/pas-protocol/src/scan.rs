@@ -1,6 +1,7 @@
 //! The wire types of `scan` (a raster scan): its parameters ([`ScanParams`]), its result
 //! ([`ScanResult`], with a row per line, [`ScanLineResult`]; or [`ScanStarted`]) and its
-//! events ([`ScanLineStart`], [`ScanLineEnd`] — the `scan_line` event — and [`ScanDone`]).
+//! events ([`ScanLineStart`], [`ScanLineEnd`] — the `scan_line` event — [`ScanFrame`] of a
+//! learning scan, and [`ScanDone`]).
 
 use crate::params::{ParamError, Validate};
 use crate::values::Axes;
@@ -9,6 +10,9 @@ use serde::{Deserialize, Serialize};
 /// Most lines one scan may have (the daemon's limit: the per-line table must fit in one
 /// protocol line).
 pub const MAX_SCAN_LINES: u32 = 512;
+
+/// Most frames of one learning scan (`learn`).
+pub const MAX_SCAN_FRAMES: u32 = 100;
 
 /// `scan` parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -28,6 +32,12 @@ pub struct ScanParams {
     /// Share of each pass spent in its turnaround (default 0.15; 0.05 to 0.5).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub turnaround_fraction: Option<f64>,
+    /// Run the raster this many times (frames, 1 to [`MAX_SCAN_FRAMES`]) with a duty
+    /// correction learned frame by frame, continuing from the one the daemon holds for this
+    /// raster and mode (iterative learning; needs a mode with the PI). The answer is the last
+    /// frame's, with a row per frame in `frames`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub learn: Option<u32>,
     /// `true` (default): answer at the end with the errors; `false`: answer at once,
     /// `scan_line_start`, `scan_line` and `scan_done` events follow.
     #[serde(default = "default_true")]
@@ -81,6 +91,29 @@ impl Validate for ScanParams {
                 return Err(ParamError::NotFinite("turnaround_fraction"));
             }
         }
+        if let Some(frames) = self.learn {
+            if frames == 0 {
+                return Err(ParamError::NotPositive {
+                    field: "learn",
+                    value: 0.0,
+                });
+            }
+            if frames > MAX_SCAN_FRAMES {
+                return Err(ParamError::AboveMax {
+                    field: "learn",
+                    max: f64::from(MAX_SCAN_FRAMES),
+                });
+            }
+            // All the frames together are bounded in time as one scan is.
+            let lines = f64::from(self.lines) * f64::from(frames);
+            if lines / self.line_rate_hz > crate::params::MAX_TRACK_S {
+                return Err(ParamError::ScanFramesTooLong {
+                    frames,
+                    lines: self.lines,
+                    line_rate_hz: self.line_rate_hz,
+                });
+            }
+        }
         Ok(())
     }
 }
@@ -96,29 +129,36 @@ pub struct ScanLineResult {
     pub rms_error_um: Axes<f64>,
 }
 
-/// Result of a waiting `scan`: at its end, or — `stopped` — when a `stop` or `servo off`
-/// ended it, with the lines measured to their end by then.
+/// The errors over one frame of a learning scan.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanFrameResult {
+    /// The frame, from 1.
+    pub frame: u32,
+    /// Largest |reference − position| per axis over the frame's lines, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis over the frame's lines, µm.
+    pub rms_error_um: Axes<f64>,
+    /// Largest |correction| per axis after learning from the frame, duty.
+    pub peak_correction_duty: Axes<f64>,
+}
+
+/// Result of a waiting `scan`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScanResult {
-    /// One row per line measured, in order (errors rounded to 0.1 nm).
+    /// One row per line, in order (errors rounded to 0.1 nm); of the last frame when
+    /// learning.
     pub lines: Vec<ScanLineResult>,
-    /// Largest |reference − position| per axis over the useful parts of the lines
-    /// measured, µm.
-    pub max_error_um: Axes<f64>,
-    /// RMS error per axis over the useful parts of the lines measured, µm.
-    pub rms_error_um: Axes<f64>,
-    /// Ended early by `stop` (or `servo off`): `lines` holds the lines measured to their end
-    /// before it (a line cut short is in no figure).
-    pub stopped: bool,
-    /// Lines the scan measured whose row is missing because their `scan_line` event did not
-    /// reach this wait (the daemon's event path overflowed); the overall figures still cover
-    /// them. Absent when every row is there.
+    /// A learning scan's frames, in order (empty without `learn`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub missing_lines: Vec<u32>,
+    pub frames: Vec<ScanFrameResult>,
+    /// Largest |reference − position| per axis over the useful parts of all lines, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis over the useful parts of all lines, µm.
+    pub rms_error_um: Axes<f64>,
     /// Speed along a line, µm/s.
     pub line_speed_um_per_s: f64,
-    /// How long the raster takes (after the approach to its start), s; a stopped scan ran
-    /// for less.
+    /// How long the raster took (after the approach to its start), s; a learning scan's
+    /// frames together (without the approaches between them).
     pub duration_s: f64,
 }
 
@@ -163,21 +203,32 @@ pub struct ScanLineEnd {
     pub rms_error_um: Axes<f64>,
 }
 
-/// `scan_done`: the scan finished, or was ended early (`stopped`).
+/// `scan_frame`: a frame of a learning scan ended.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ScanFrame {
+    /// Loop time, s.
+    pub t_s: f64,
+    /// The frame, from 1.
+    pub frame: u32,
+    /// Largest |reference − position| per axis over the frame's lines, µm.
+    pub max_error_um: Axes<f64>,
+    /// RMS error per axis over the frame's lines, µm.
+    pub rms_error_um: Axes<f64>,
+    /// Largest |correction| per axis after learning from the frame, duty.
+    pub peak_correction_duty: Axes<f64>,
+}
+
+/// `scan_done`: the scan finished.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ScanDone {
     /// Loop time, s.
     pub t_s: f64,
-    /// Lines measured to their end.
+    /// Lines measured.
     pub lines: u32,
-    /// Largest |reference − position| per axis over those lines, µm.
+    /// Largest |reference − position| per axis over all lines, µm.
     pub max_error_um: Axes<f64>,
-    /// RMS error per axis over those lines, µm.
+    /// RMS error per axis over all lines, µm.
     pub rms_error_um: Axes<f64>,
-    /// Ended early by `stop`, `servo off` or a fault (absent in recordings made before it
-    /// was reported: false).
-    #[serde(default)]
-    pub stopped: bool,
 }
 
 #[cfg(test)]
@@ -217,6 +268,29 @@ mod tests {
             ..p
         };
         assert!(just.validate().is_ok());
+        // Learning: 1 to 100 frames, all of them within 600 s.
+        let learn = |frames, line_rate_hz| ScanParams {
+            learn: Some(frames),
+            line_rate_hz,
+            ..p
+        };
+        assert!(learn(100, 10.0).validate().is_ok());
+        assert!(learn(0, 10.0)
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("learn"));
+        assert!(learn(101, 10.0)
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("100"));
+        let e = learn(40, 1.0).validate().unwrap_err().to_string();
+        assert!(
+            e.contains("40 frames") && e.contains("at most 600 s") && e.contains("at most 37"),
+            "{e}"
+        );
+        assert!(learn(37, 1.0).validate().is_ok());
         assert!(serde_json::from_str::<ScanParams>(
             r#"{"x_um":[2,16],"y_um":[2,16],"lines":16,"line_rate_hz":10,"speed":3}"#
         )

@@ -98,6 +98,7 @@ pub fn marker_of(json: &[u8]) -> Option<EventMarker> {
         Event::IdentifyDone(_) => ("identified".into(), MarkerKind::End),
         Event::ReferenceDone(_) => ("referenced".into(), MarkerKind::End),
         Event::ScanLineStart(l) => (format!("line {}", l.line), MarkerKind::Line),
+        Event::ScanFrame(f) => (format!("frame {}", f.frame), MarkerKind::Other),
         Event::ScanDone(_) => ("scan done".into(), MarkerKind::End),
         Event::HysteresisSwept(_) => ("hysteresis swept".into(), MarkerKind::End),
         Event::Fault(f) => (format!("fault {}", f.fault), MarkerKind::Fault),

@@ -90,8 +90,20 @@ pub enum Command {
         learn: bool,
     },
     /// Run a raster scan ([`crate::raster`]); `ScanLineStart` and `ScanLine` per line, then
-    /// `ScanDone` (with `stopped` when it is ended early).
+    /// `ScanDone`.
     Scan(Raster),
+    /// Run a raster scan `frames` times with a learned duty correction
+    /// ([`super::activity::scan_learning`]), refined after every frame, starting from the one
+    /// the stage holds when that one serves this raster and mode
+    /// ([`super::LearnedScan::serves`]), else from zero. The scan's events per line of every
+    /// frame, `ScanFrame` per frame, then `ScanDone` with the last frame's errors. Admitted as
+    /// a `Scan`; needs a mode with the PI.
+    LearnScan {
+        /// The raster.
+        raster: Raster,
+        /// Frames to run, 1 to [`super::activity::MAX_SCAN_FRAMES`].
+        frames: u32,
+    },
     /// Train the NN on the given axes for at most `budget_s` seconds of tick time.
     StartTraining {
         /// Axes to train.
@@ -216,7 +228,7 @@ impl Command {
             Command::Stop => CommandKind::Stop,
             Command::Reset => CommandKind::Reset,
             Command::Track(_) | Command::LearnTrack { .. } => CommandKind::Track,
-            Command::Scan(_) => CommandKind::Scan,
+            Command::Scan(_) | Command::LearnScan { .. } => CommandKind::Scan,
             Command::StartTraining { .. } => CommandKind::StartTraining,
             Command::StopTraining => CommandKind::StopTraining,
             Command::Calibrate | Command::CalibrateHysteresis { .. } => CommandKind::Calibrate,
@@ -349,6 +361,11 @@ const MODE_OPEN: CommandError =
 /// A learned correction is learned from the PI's effort.
 pub const LEARN_NEEDS_PI: CommandError = CommandError::BadRequest(
     "learning a trajectory needs a mode with the PI (pi, pi-lffc or pi-nn); set one first",
+);
+
+/// A scan's correction is learned from the PI's effort.
+pub const LEARN_SCAN_NEEDS_PI: CommandError = CommandError::BadRequest(
+    "learning a scan needs a mode with the PI (pi, pi-lffc, pi-nn or pi-pim); set one first",
 );
 
 /// Applying a learned correction with none held.
@@ -601,6 +618,17 @@ impl Stage {
                     }
                     _ => Ok(()),
                 }
+            }
+            Command::LearnScan { raster, frames } => {
+                if !self.mode.uses_pi() {
+                    return Err(LEARN_SCAN_NEEDS_PI);
+                }
+                if !(1..=super::activity::MAX_SCAN_FRAMES).contains(frames) {
+                    return Err(CommandError::BadRequest(
+                        "a learning scan runs 1 to 100 frames (learn)",
+                    ));
+                }
+                self.validate(&Command::Scan(*raster))
             }
             Command::Scan(raster) => {
                 if self.mode == Mode::Open {

@@ -87,8 +87,8 @@ use std::f64::consts::PI;
 pub use crate::setpoint::Trajectory;
 pub use activity::{
     Activity, ActivityKind, CalibrateActivity, IdentifyActivity, IdentifyConfig, IdentifyStop,
-    LearnActivity, LearnedCorrection, MoveActivity, ReferenceActivity, ReferenceConfig,
-    ScanActivity, TrackActivity, TrainActivity, WaveActivity,
+    LearnActivity, LearnedCorrection, LearnedScan, MoveActivity, ReferenceActivity,
+    ReferenceConfig, ScanActivity, ScanLearnActivity, TrackActivity, TrainActivity, WaveActivity,
 };
 pub use command::{Command, CommandError, CommandKind, SERVO_OFF};
 
@@ -119,7 +119,7 @@ impl From<Compensator> for Weights {
 
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
 pub use params::{Param, ParamError, ParamRange, ParamValue, ParamValues, PARAM_COUNT};
-pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick, MAX_TICK_EVENTS};
+pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick};
 pub use settle::{SettleClock, SettleConfig, SettleRule, Settled};
 pub use tuning::AxisTuning;
 
@@ -195,6 +195,9 @@ pub struct Stage {
     /// The correction of the last learning trajectory (kept when it ended or was stopped;
     /// replaced by the next learning, or by [`Stage::load_learned`]).
     learned: Option<LearnedCorrection>,
+    /// The correction of the last learning scan (kept when it ended or was stopped; replaced
+    /// by the next learning scan).
+    learned_scan: Option<LearnedScan>,
     /// The identified hysteresis model of `pi-pim` ([`Stage::load_hysteresis`]).
     hysteresis: HysteresisModel,
     /// Per axis, the model's state: advanced with the duty written every tick while a model
@@ -284,6 +287,7 @@ impl Stage {
             t_s: 0.0,
             events: Events::new(),
             learned: None,
+            learned_scan: None,
             hysteresis: HysteresisModel::default(),
             pim_state: [ModelState::default(); AXES],
             sweep: Box::default(),
@@ -323,14 +327,6 @@ impl Stage {
             n += 1;
         }
         n
-    }
-
-    /// The next event still queued after [`Stage::tick`] handed out its first
-    /// ([`Tick::event`]), in the order they happened; `None` when every one has been taken.
-    /// Allocation-free.
-    #[inline]
-    pub fn pop_event(&mut self) -> Option<StageEvent> {
-        self.events.pop()
     }
 
     /// Per axis: whether the position is absolute (referenced, or not needing it).
@@ -412,6 +408,11 @@ impl Stage {
     /// What the last hysteresis sweep recorded ([`Command::CalibrateHysteresis`]).
     pub fn sweep(&self) -> &SweepRecord {
         &self.sweep
+    }
+
+    /// The learned scan correction held (see [`Command::LearnScan`]).
+    pub fn learned_scan(&self) -> Option<&LearnedScan> {
+        self.learned_scan.as_ref()
     }
 
     /// The learned correction held (see [`Command::LearnTrack`]).
@@ -500,6 +501,25 @@ impl Stage {
                 let s =
                     ScanActivity::new(raster, self.reference_um, &self.move_limits, &self.shapers);
                 self.start(Activity::Scan(s));
+            }
+            Command::LearnScan { raster, frames } => {
+                let start = match &self.learned_scan {
+                    Some(l) if l.serves(&raster, self.mode) => *l,
+                    _ => LearnedScan::zero(raster, self.mode, self.dt_s),
+                };
+                let shaping = &self.cfg.shaping;
+                let s = ScanLearnActivity::new(
+                    raster,
+                    frames,
+                    self.reference_um,
+                    &self.move_limits,
+                    &self.shapers,
+                    &self.cfg.learn,
+                    &start,
+                    shaping.driver_lag_s,
+                    [shaping.mode[0].frequency_hz, shaping.mode[1].frequency_hz],
+                );
+                self.start(Activity::LearnScan(s));
             }
             Command::LearnTrack { traj, learn } => {
                 let start = match &self.learned {
@@ -591,6 +611,7 @@ impl Stage {
             Activity::Learn(l) => l.start_um(),
             Activity::Wave(w) => w.start_um(),
             Activity::Scan(s) => s.start_um(),
+            Activity::LearnScan(s) => s.start_um(),
             _ => self.reference_um,
         };
         self.activity = activity;
@@ -653,10 +674,10 @@ impl Stage {
 
     /// A learning trajectory that ends leaves its correction with the stage.
     fn keep_learned(&mut self) {
-        if let Activity::Learn(l) = &self.activity {
-            if l.learning() {
-                self.learned = Some(l.learned());
-            }
+        match &self.activity {
+            Activity::Learn(l) if l.learning() => self.learned = Some(l.learned()),
+            Activity::LearnScan(s) => self.learned_scan = Some(s.learned()),
+            _ => {}
         }
     }
 

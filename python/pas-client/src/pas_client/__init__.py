@@ -39,7 +39,6 @@ from .recording import read_recording
 from .results import (
     CalibrateResult,
     Event,
-    HysteresisResult,
     IdentifyResult,
     MoveResult,
     RecordResult,

@@ -25,7 +25,6 @@ from .errors import ConnectionLost, ProtocolError, ResponseTimeout, error_for
 from .results import (
     CalibrateResult,
     Event,
-    HysteresisResult,
     IdentifyResult,
     MoveResult,
     RecordResult,
@@ -414,7 +413,7 @@ class Stage:
             raise
         return _build(WaveResult, result) if wait else result
     def scan(self, x_um, y_um, lines, line_rate_hz, serpentine=False,
-             turnaround_fraction=None, wait=True):
+             turnaround_fraction=None, learn=None, wait=True):
         """A raster scan: x traces ``lines`` lines from ``x_um[0]`` to ``x_um[1]`` (with
         ``serpentine`` every other one back) while y steps from ``y_um[0]`` to ``y_um[1]``,
         at ``line_rate_hz`` lines per second. With ``wait`` the daemon's answer at the end:
@@ -422,14 +421,22 @@ class Stage:
         line_speed_um_per_s, duration_s}`` (errors along each line's useful part, per axis,
         µm); else ``{started, duration_s}`` at once (``scan_line_start``, ``scan_line`` and
         ``scan_done`` events follow). A path outside the soft limits or a scan too fast for
-        the encoder raises :class:`OutOfRange` naming the numbers; nothing moves then."""
-        duration_s = float(lines) / float(line_rate_hz)
+        the encoder raises :class:`OutOfRange` naming the numbers; nothing moves then.
+
+        ``learn=N`` runs the raster N times (1 to 100 frames) with a duty correction learned
+        frame by frame (continuing from the one the daemon holds for this raster and mode;
+        needs a mode with the PI): the answer's ``lines`` and errors are the last frame's,
+        and ``frames`` has a row per frame ``{frame, max_error_um, rms_error_um,
+        peak_correction_duty}`` (a ``scan_frame`` event each)."""
+        frames = 1 if learn is None else max(int(learn), 1)
+        duration_s = float(lines) / float(line_rate_hz) * frames
         return self.request(
-            "scan", wait_s=2.0 * duration_s + 60.0 if wait else 0.0,
+            "scan", wait_s=2.0 * duration_s + 60.0 * frames if wait else 0.0,
             x_um=[float(x_um[0]), float(x_um[1])], y_um=[float(y_um[0]), float(y_um[1])],
             lines=int(lines), line_rate_hz=line_rate_hz,
             serpentine=True if serpentine else None,
-            turnaround_fraction=turnaround_fraction, wait=wait)
+            turnaround_fraction=turnaround_fraction,
+            learn=None if learn is None else int(learn), wait=wait)
 
     def train(self, budget_s, axes=None, variant=None, progress=None, wait=True,
               timeout_s=None):
@@ -486,14 +493,12 @@ class Stage:
 
     def save_weights(self, path):
         """Fetches the weights document and writes it to ``path`` (atomically). Raises
-        :class:`NotTrained` when it holds nothing worth a file — no trained networks, no
-        learned correction and no hysteresis model — as :meth:`save` does."""
+        :class:`NotTrained` when nothing is trained, as :meth:`save` does."""
+        status = self.status()
+        if not status.trained:
+            raise error_for("not_trained", "nothing trained to save: train or load first",
+                            "weights_get")
         doc = self.weights_get()
-        if not (doc.get("trained") or doc.get("learned") or doc.get("hysteresis")):
-            raise error_for("not_trained", "nothing to save: the compensator is untrained and "
-                            "no learned correction or hysteresis model is held (train it, "
-                            "learn a trajectory, run calibrate(hysteresis=True), or load "
-                            "weights first)", "weights_get")
         tmp = f"{path}.tmp{os.getpid()}"
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(doc, f)
@@ -578,33 +583,11 @@ class Stage:
         """Ends the stream: ``{delivered, dropped}`` samples of it."""
         return self.request("stream_stop")
 
-    def calibrate(self, wait=True, timeout_s=None, hysteresis=False, axis=None):
-        """Measures the LFFC's boundary pairs (paper eqs 1–2) and applies them; a
-        :class:`CalibrateResult`.
-
-        With ``hysteresis``: instead, sweeps the axes through nested closed-loop ramps over
-        the workspace (about 6 s) and fits the hysteresis model whose inverse is the
-        feedforward of mode ``pi-pim``; a :class:`HysteresisResult` with the fit's residual
-        per axis. ``axis`` (``"x"``, ``"y"`` or a list of them; default both) sweeps and
-        refits only those, the other keeps its model. Needs ``wait``."""
-        axes = None
-        if axis is not None:
-            axes = [axis] if isinstance(axis, str) else list(axis)
-            if not axes or any(a not in ("x", "y") for a in axes):
-                raise ValueError(f"axis must be 'x', 'y' or a list of them, not {axis!r}")
-            if not hysteresis:
-                raise ValueError("axis is for hysteresis=True; the LFFC calibration "
-                                 "measures both axes")
-        if hysteresis and not wait:
-            raise ValueError("hysteresis=True needs wait=True (the daemon fits the model "
-                             "when the sweep ends)")
+    def calibrate(self, wait=True, timeout_s=None):
+        """Measures the LFFC's boundary pairs (paper eqs 1–2) and applies them."""
         if not wait:
             return self.request("calibrate", wait=False)
         wait_s = 60.0 if timeout_s is None else float(timeout_s)
-        if hysteresis:
-            return _build(HysteresisResult, self.request(
-                "calibrate", wait_s=wait_s, timeout_s=timeout_s, hysteresis=True,
-                axes=axes))
         return _build(CalibrateResult, self.request("calibrate", wait_s=wait_s,
                                                     timeout_s=timeout_s))
 

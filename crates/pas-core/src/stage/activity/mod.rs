@@ -13,7 +13,8 @@
 //! | wave | [`waving`] | approach, then a waveform per axis on one clock | the user's | `WaveDone` (also when stopped) |
 //! | calibrate --hysteresis (reported as calibrating) | [`sweeping`] | ramps through nested loops | `pi` | `HysteresisSwept` |
 //! | reference | [`referencing`] | the measured position; the selected axes open loop (`Step::duty`) | the user's | `ReferenceDone` |
-//! | scan | [`scanning`] | approach, then the raster | the user's | `ScanLineStart` and `ScanLine` per line, `ScanDone` (also when stopped) |
+//! | scan | [`scanning`] | approach, then the raster | the user's | `ScanLineStart` and `ScanLine` per line, `ScanDone` |
+//! | learn-scan (reported as scanning) | [`scan_learning`] | as scan, frame after frame, a learned duty correction added | the user's (a PI mode) | the scan's per line, `ScanFrame` per frame, `ScanDone` |
 //!
 //! The stage advances its activity once per tick, only while the servo is on and no fault
 //! is latched (a fault or `Servo(false)` ends the activity first). It hands the activity a
@@ -49,6 +50,7 @@ pub mod identifying;
 pub mod learning;
 pub mod moving;
 pub mod referencing;
+pub mod scan_learning;
 pub mod scanning;
 pub mod sweeping;
 pub mod tracking;
@@ -71,6 +73,7 @@ pub use identifying::{IdentifyActivity, IdentifyConfig, IdentifyConfigError, Ide
 pub use learning::{LearnActivity, LearnedCorrection};
 pub use moving::MoveActivity;
 pub use referencing::{ReferenceActivity, ReferenceConfig, ReferenceConfigError};
+pub use scan_learning::{LearnedScan, ScanLearnActivity, MAX_SCAN_FRAMES};
 pub use scanning::ScanActivity;
 pub use sweeping::{SweepActivity, SweepConfig};
 pub use tracking::TrackActivity;
@@ -243,6 +246,8 @@ pub enum Activity {
     Wave(WaveActivity),
     /// A raster scan.
     Scan(ScanActivity),
+    /// A learning scan.
+    LearnScan(ScanLearnActivity),
     /// The hysteresis sweep (reported as calibrating).
     Sweep(SweepActivity),
 }
@@ -259,7 +264,7 @@ impl Activity {
             Activity::Identify(_) => ActivityKind::Identifying,
             Activity::Reference(_) => ActivityKind::Referencing,
             Activity::Wave(_) => ActivityKind::Waving,
-            Activity::Scan(_) => ActivityKind::Scanning,
+            Activity::Scan(_) | Activity::LearnScan(_) => ActivityKind::Scanning,
         }
     }
 
@@ -276,6 +281,7 @@ impl Activity {
             Activity::Reference(a) => a.advance(ctx),
             Activity::Wave(a) => a.advance(ctx),
             Activity::Scan(a) => a.advance(ctx),
+            Activity::LearnScan(a) => a.advance(ctx),
             Activity::Sweep(a) => a.advance(ctx),
         }
     }
@@ -295,13 +301,14 @@ impl Activity {
             Activity::Train(a) => a.abort(),
             Activity::Reference(a) => a.abort(),
             Activity::Wave(a) => a.abort(),
-            Activity::Scan(a) => a.abort(),
             Activity::Idle
             | Activity::Move(_)
             | Activity::Track(_)
             | Activity::Learn(_)
             | Activity::Calibrate(_)
             | Activity::Identify(_)
+            | Activity::Scan(_)
+            | Activity::LearnScan(_)
             | Activity::Sweep(_) => Aborted {
                 event: None,
                 hold_position: false,

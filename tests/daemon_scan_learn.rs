@@ -1,0 +1,222 @@
+//! Learning scans (`scan` with `learn: N`) against the real daemon (simulated stage), over
+//! the protocol and from `pas-cli`.
+//!
+//! - `a_learning_scan_learns_frame_by_frame_and_continues_from_what_it_kept` — six frames
+//!   of a serpentine raster in `pi`, recorded: the answer has a row per frame in order, its
+//!   lines and errors are the last frame's, the correction's peak grows and the RMS error
+//!   along x falls by more than 30 % from the first frame to the last; the recording has
+//!   a `scan_frame` per frame with the answer's figures, each after its frame's six
+//!   `scan_line`s; a second learning scan of one frame continues from the kept correction
+//!   (its error stays near the last frame's, 20 % or more below the first's), while a plain scan of
+//!   the same raster, which applies none, is back at the first frame's error.
+//! - `learning_refusals_change_nothing` — 0 and 101 frames, frames that together last more
+//!   than 600 s (the most that fit named), a mode without the PI: each refused with its code
+//!   and the stage stays idle where it was.
+//! - `cli_scan_learn_prints_the_frames_then_the_last_frames_lines` — `pas-cli scan --learn 3`
+//!   prints a row per frame, then the last frame's lines; `--learn 0` exits 2 before
+//!   connecting.
+
+mod common;
+
+use common::cli::cli;
+use common::{xy, Daemon};
+use serde_json::{json, Value};
+use std::path::Path;
+use std::time::Duration;
+
+/// Every `/pas/event` message of a recording.
+fn recorded_events(path: &Path) -> Vec<Value> {
+    let bytes = std::fs::read(path).expect("recording exists");
+    let mut events = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).expect("MCAP magic") {
+        let m = m.expect("a whole recording");
+        if m.channel.topic == "/pas/event" {
+            events.push(serde_json::from_slice(&m.data).expect("JSON message"));
+        }
+    }
+    events
+}
+
+fn raster(learn: Option<u32>) -> Value {
+    let mut p = json!({"x_um": [3.0, 15.0], "y_um": [4.0, 14.0], "lines": 6,
+                       "line_rate_hz": 10.0, "serpentine": true});
+    if let Some(n) = learn {
+        p["learn"] = json!(n);
+    }
+    p
+}
+
+#[test]
+fn a_learning_scan_learns_frame_by_frame_and_continues_from_what_it_kept() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    // In pi: the uncalibrated LFFC of a fresh daemon may drive the stage past the encoder's
+    // speed on the steep part of the hysteresis.
+    c.ok("mode", json!({"mode": "pi"}));
+    c.ok("record_start", json!({"name": "learn.mcap"}));
+    let r = c.ok("scan", raster(Some(6)));
+    let rec = c.ok("record_stop", json!({}));
+
+    let frames = r["frames"].as_array().expect("frames");
+    let numbers: Vec<u64> = frames
+        .iter()
+        .map(|f| f["frame"].as_u64().unwrap())
+        .collect();
+    assert_eq!(numbers, [1, 2, 3, 4, 5, 6], "{r}");
+    let rms_x = |f: &Value| xy(&f["rms_error_um"])[0];
+    let peak_x = |f: &Value| xy(&f["peak_correction_duty"])[0];
+    let (first, last) = (&frames[0], &frames[5]);
+    assert!(rms_x(last) < 0.7 * rms_x(first), "x learned: {r}");
+    assert!(0.0 < peak_x(first) && peak_x(first) < peak_x(last), "{r}");
+    let lines = r["lines"].as_array().expect("lines");
+    let numbers: Vec<u64> = lines.iter().map(|l| l["line"].as_u64().unwrap()).collect();
+    assert_eq!(numbers, [0, 1, 2, 3, 4, 5], "the last frame's lines: {r}");
+    assert_eq!(r["rms_error_um"], last["rms_error_um"], "{r}");
+    assert_eq!(r["max_error_um"], last["max_error_um"], "{r}");
+
+    // The recording: per frame its six lines, then its scan_frame with the answer's row.
+    let events = recorded_events(Path::new(rec["path"].as_str().unwrap()));
+    let mut seen = Vec::new();
+    let mut lines_in_frame = 0;
+    for e in &events {
+        match e["event"].as_str() {
+            Some("scan_line") => lines_in_frame += 1,
+            Some("scan_frame") => {
+                assert_eq!(lines_in_frame, 6, "{e}");
+                lines_in_frame = 0;
+                let row = &frames[seen.len()];
+                for key in ["frame", "max_error_um", "rms_error_um"] {
+                    let (a, b) = (&e[key], &row[key]);
+                    let close = match (a.as_array(), b.as_array()) {
+                        (Some(a), Some(b)) => a
+                            .iter()
+                            .zip(b)
+                            .all(|(a, b)| (a.as_f64().unwrap() - b.as_f64().unwrap()).abs() < 1e-4),
+                        _ => a == b,
+                    };
+                    assert!(close, "{key}: recorded {e}, answered {row}");
+                }
+                seen.push(e["frame"].as_u64().unwrap());
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(seen, [1, 2, 3, 4, 5, 6], "{events:?}");
+
+    // One more learning frame continues from the correction kept.
+    let again = c.ok("scan", raster(Some(1)));
+    let cont = &again["frames"][0];
+    assert_eq!(cont["frame"], 1, "{again}");
+    assert!(rms_x(cont) < 1.3 * rms_x(last), "continued: {again}");
+    assert!(rms_x(cont) < 0.8 * rms_x(first), "continued: {again}");
+    // A plain scan applies no correction: back at the first frame's error.
+    let plain = c.ok("scan", raster(None));
+    assert!(plain.get("frames").is_none(), "{plain}");
+    let plain_x = xy(&plain["rms_error_um"])[0];
+    assert!(plain_x > 0.85 * rms_x(first), "{plain} vs {first}");
+    let st = c.ok("status", json!({}));
+    assert_eq!(st["activity"], "idle", "{st}");
+}
+
+#[test]
+fn learning_refusals_change_nothing() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    let m = c.ok(
+        "move",
+        json!({"x_um": 8.0, "y_um": 9.0, "wait": true, "timeout_s": 10}),
+    );
+    assert_eq!(m["settled"], true, "{m}");
+    let held = |c: &mut common::Raw| {
+        let st = c.ok("status", json!({}));
+        assert_eq!(st["activity"], "idle", "{st}");
+        (xy(&st["target_um"]), xy(&st["reference_um"]))
+    };
+    let before = held(&mut c);
+    for n in [0, 101] {
+        let msg = c.err("scan", raster(Some(n)), "bad_request");
+        assert!(msg.contains("learn"), "{msg}");
+        assert_eq!(held(&mut c), before);
+    }
+    // 6 lines at 0.5 lines/s: 12 s a frame, so 50 frames fit in 600 s and 51 do not.
+    let mut slow = raster(Some(51));
+    slow["line_rate_hz"] = json!(0.5);
+    let msg = c.err("scan", slow, "bad_request");
+    assert!(
+        msg.contains("51 frames")
+            && msg.contains("at most 600 s")
+            && msg.contains("at most 50 frames"),
+        "{msg}"
+    );
+    assert_eq!(held(&mut c), before);
+    // The correction is learned from the PI's effort.
+    c.ok("mode", json!({"mode": "lffc"}));
+    let msg = c.err("scan", raster(Some(2)), "bad_request");
+    assert!(msg.contains("needs a mode with the PI"), "{msg}");
+    assert_eq!(held(&mut c), before);
+}
+
+#[test]
+fn cli_scan_learn_prints_the_frames_then_the_last_frames_lines() {
+    let d = Daemon::start(&[]);
+    let addr = d.addr.to_string();
+    let t = Duration::from_secs(60);
+    assert_eq!(cli(Some(&addr), &["servo", "on"], t).code, 0);
+    assert_eq!(cli(Some(&addr), &["mode", "pi"], t).code, 0);
+    let base = [
+        "scan",
+        "--x",
+        "3",
+        "15",
+        "--y",
+        "4",
+        "14",
+        "--lines",
+        "4",
+        "--line-rate",
+        "10",
+        "--serpentine",
+        "--learn",
+    ];
+    let mut args = base.to_vec();
+    args.push("3");
+    let out = cli(Some(&addr), &args, t);
+    assert_eq!(out.code, 0, "{} {}", out.stdout, out.stderr);
+    let text: Vec<&str> = out.stdout.lines().collect();
+    let header = text
+        .iter()
+        .position(|l| l.trim_start().starts_with("frame"))
+        .unwrap_or_else(|| panic!("{}", out.stdout));
+    for k in 0..3 {
+        let row: Vec<&str> = text[header + 1 + k].split_whitespace().collect();
+        assert_eq!(row.len(), 7, "{}", out.stdout);
+        assert_eq!(row[0], (k + 1).to_string(), "{}", out.stdout);
+    }
+    assert_eq!(text[header + 4], "the last frame:", "{}", out.stdout);
+    let lines = text
+        .iter()
+        .position(|l| l.trim_start().starts_with("line"))
+        .unwrap();
+    assert!(lines > header + 4, "{}", out.stdout);
+    for k in 0..4 {
+        let row: Vec<&str> = text[lines + 1 + k].split_whitespace().collect();
+        assert_eq!(row[0], k.to_string(), "{}", out.stdout);
+    }
+    assert!(
+        text[lines + 5].trim_start().starts_with("all"),
+        "{}",
+        out.stdout
+    );
+
+    let mut zero = base.to_vec();
+    zero.push("0");
+    let out = cli(Some(&addr), &zero, t);
+    assert_eq!(out.code, 2, "{} {}", out.stdout, out.stderr);
+    assert!(
+        out.stderr.contains("--learn takes 1 to 100 frames"),
+        "{}",
+        out.stderr
+    );
+}
