@@ -15,6 +15,9 @@
 //!   --paper                   train with the paper's procedure (TrainConfig::paper, no bias)
 //!   --set key.path=JSON       override a StageConfig field, e.g. --set nn.learning_rate=4
 //!   --trace                   print the worst `pi-nn` sample per axis
+//!   --prefit                  before each training: the hysteresis sweep and fit
+//!                             (`calibrate --hysteresis`), then the `state` variant's first
+//!                             fit to the model's inverse (use with nn.variant="state")
 //! ```
 //!
 //! The functions here ([`Sim`], [`Sim::calibrate`], [`Sim::track_circle`], [`Sim::train`])
@@ -109,6 +112,53 @@ impl Sim {
     /// Applies a command, with its error as a string.
     pub fn command(&mut self, cmd: Command) -> Result<(), String> {
         self.lp.stage_mut().apply(cmd).map_err(|e| format!("{e:?}"))
+    }
+
+    /// The hysteresis sweep and fit (`calibrate --hysteresis`), then the `state` variant's
+    /// first fit to the model's inverse ([`pas_core::state_nn::prefit`]); prints what each
+    /// took.
+    pub fn sweep_and_prefit(&mut self, seed: u64) -> Result<(), String> {
+        use pas_core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+        let t0 = self.lp.plant().time_s();
+        self.command(Command::CalibrateHysteresis { axes: [true; AXES] })?;
+        self.run_until(
+            120.0,
+            |_| {},
+            |ev| matches!(ev, StageEvent::HysteresisSwept { .. }).then_some(()),
+        )
+        .ok_or("the hysteresis sweep did not finish")?;
+        let sweep_s = self.lp.plant().time_s() - t0;
+        let record = self.lp.stage().sweep().clone();
+        let mut model = HysteresisModel::default();
+        for axis in 0..AXES {
+            let fit =
+                fit_record(&record, axis, &FitConfig::default()).map_err(|e| e.to_string())?;
+            model.axes[axis] = Some(fit.model);
+            model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
+            model.swept_state[axis] = Some(fit.end_state);
+        }
+        self.lp
+            .stage_mut()
+            .load_hysteresis(model)
+            .map_err(|e| format!("{e:?}"))?;
+        let mut comp = self.lp.stage().compensator().clone();
+        let lffc = self.lp.stage().status().lffc;
+        let ws = self.lp.stage().config().workspace;
+        let wall = std::time::Instant::now();
+        let report =
+            pas_core::state_nn::prefit(&mut comp, &model, &lffc, &ws, &prefit_config(), seed)
+                .ok_or("prefit needs nn.variant = state")?;
+        println!(
+            "sweep {sweep_s:.1} s of plant time; prefit {} steps in {:.2} s wall, RMS {:.4?} duty",
+            report.steps,
+            wall.elapsed().as_secs_f64(),
+            report.rms_duty
+        );
+        self.lp
+            .stage_mut()
+            .load_weights(comp)
+            .map_err(|e| format!("{e:?}"))?;
+        Ok(())
     }
 
     /// Measures the LFFC boundary pairs (paper section 2).
@@ -211,6 +261,7 @@ struct Args {
     cycles: f64,
     seed: u64,
     trace: bool,
+    prefit: bool,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -219,6 +270,7 @@ fn parse_args() -> Result<Args, String> {
     let mut cycles = 3.0;
     let mut seed = 1;
     let mut trace = false;
+    let mut prefit = false;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = || args.next().ok_or_else(|| format!("{a} needs a value"));
@@ -235,6 +287,7 @@ fn parse_args() -> Result<Args, String> {
             }
             "--cycles" => cycles = value()?.parse().map_err(|e| format!("--cycles: {e}"))?,
             "--trace" => trace = true,
+            "--prefit" => prefit = true,
             "--seed" => seed = value()?.parse().map_err(|e| format!("--seed: {e}"))?,
             "--paper" => {
                 cfg["train"] = serde_json::to_value(TrainConfig::paper()).unwrap();
@@ -264,7 +317,28 @@ fn parse_args() -> Result<Args, String> {
         cycles,
         seed,
         trace,
+        prefit,
     })
+}
+
+/// The prefit's settings: the defaults, `PREFIT_STEPS`, `PREFIT_LR`, `PREFIT_SWING` and
+/// `PREFIT_SWINGS` from the environment if set.
+fn prefit_config() -> pas_core::state_nn::PrefitConfig {
+    let mut c = pas_core::state_nn::PrefitConfig::default();
+    let env = |k: &str| std::env::var(k).ok();
+    if let Some(v) = env("PREFIT_STEPS").and_then(|v| v.parse().ok()) {
+        c.steps = v;
+    }
+    if let Some(v) = env("PREFIT_LR").and_then(|v| v.parse().ok()) {
+        c.learning_rate = v;
+    }
+    if let Some(v) = env("PREFIT_SWING").and_then(|v| v.parse().ok()) {
+        c.samples_per_swing = v;
+    }
+    if let Some(v) = env("PREFIT_SWINGS").and_then(|v| v.parse().ok()) {
+        c.swings = v;
+    }
+    c
 }
 
 fn pct(v: f64, base: f64) -> String {
@@ -278,6 +352,7 @@ fn run() -> Result<(), String> {
         cycles,
         seed,
         trace,
+        prefit,
     } = parse_args()?;
     let sim_cfg = SimConfig::default();
     println!(
@@ -301,6 +376,9 @@ fn run() -> Result<(), String> {
     }
     for &budget in &budgets {
         let mut sim = fresh()?;
+        if prefit {
+            sim.sweep_and_prefit(seed)?;
+        }
         let out = sim.train(budget)?;
         println!(
             "trained {:.1} s ({}): {} SSE reports, SSE {:.4} -> {:.4}",

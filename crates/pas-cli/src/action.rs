@@ -71,6 +71,8 @@ pub enum Variant {
     Two,
     /// One 4-input 2-output network.
     One,
+    /// Two networks that see the hysteresis state.
+    State,
 }
 
 impl Variant {
@@ -79,6 +81,7 @@ impl Variant {
         match self {
             Variant::Two => "two",
             Variant::One => "one",
+            Variant::State => "state",
         }
     }
 
@@ -87,6 +90,7 @@ impl Variant {
         match self {
             Variant::Two => pas_protocol::NnVariant::Two,
             Variant::One => pas_protocol::NnVariant::One,
+            Variant::State => pas_protocol::NnVariant::State,
         }
     }
 }
@@ -369,6 +373,7 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             variant: t.variant.map(|v| match v {
                 VariantArg::Two => Variant::Two,
                 VariantArg::One => Variant::One,
+                VariantArg::State => Variant::State,
             }),
         },
         RawCommand::Save { path } => Action::Save(path),

@@ -486,4 +486,7 @@ pub enum VariantArg {
     Two,
     /// One 4-input, 2-output network (eq 5).
     One,
+    /// Two networks whose inputs carry the hysteresis state (the reference and play offsets
+    /// of it; a fresh one is first fitted to the identified model's inverse when one is held).
+    State,
 }

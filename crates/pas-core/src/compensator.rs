@@ -8,6 +8,10 @@
 //!   `{X_REF^n, X_T^n}` and `{Y_REF^n, Y_T^n}`, one output each.
 //! - [`NnVariant::One`] — eq (5): one net with inputs `{X_REF^n, Y_REF^n, X_T^n, Y_T^n}` and
 //!   two outputs (`NN^X`, `NN^Y`), kept so that the comparison of Fig. 7 can be run.
+//! - [`NnVariant::State`] — beyond the paper: one net per axis whose inputs carry the
+//!   hysteresis state, `{X_REF^n, d_1, d_2, d_3}` with `d_k` the normalized offsets of play
+//!   operators of the reference (turning values are not used); see [`crate::state_nn`] for
+//!   the inputs, its learning rule and its first fit against an identified model.
 //!
 //! Inputs are the reference and turning value normalized to [0, 1] over the workspace
 //! ([`crate::Workspace::normalize`]). Inputs are clamped to [[`INPUT_MIN`], [`INPUT_MAX`]]
@@ -19,6 +23,7 @@
 
 use crate::nn::{Activations, Net, NetShape, MAX_HIDDEN};
 use crate::rng::Rng;
+use crate::state_nn::{StatePlays, STATE_PLAYS};
 use crate::types::{Axes, AXES};
 use serde::{Deserialize, Serialize};
 
@@ -144,6 +149,8 @@ pub struct NnInputs {
     /// Weight of `turning_n` in the output per axis, 0..1 (1 = no blending; see
     /// [`NnConfig::reversal_blend_n`]).
     pub blend: Axes<f64>,
+    /// [`NnVariant::State`]: the play offsets of the reference per axis (0 otherwise).
+    pub plays: Axes<[f64; STATE_PLAYS]>,
 }
 
 /// Which network structure compensates the two axes.
@@ -155,6 +162,9 @@ pub enum NnVariant {
     Two,
     /// One 4-input, 2-output network (eq 5).
     One,
+    /// Two networks, one per axis, whose inputs carry the hysteresis state (the reference
+    /// and play offsets of it, [`crate::state_nn`]) — not the paper's.
+    State,
 }
 
 impl NnVariant {
@@ -163,6 +173,7 @@ impl NnVariant {
         match self {
             NnVariant::Two => "two",
             NnVariant::One => "one",
+            NnVariant::State => "state",
         }
     }
 }
@@ -274,6 +285,7 @@ impl NnConfig {
         let (inputs, outputs) = match self.variant {
             NnVariant::Two => (2, 1),
             NnVariant::One => (2 * AXES, AXES),
+            NnVariant::State => (1 + STATE_PLAYS, 1),
         };
         NetShape {
             inputs,
@@ -286,7 +298,7 @@ impl NnConfig {
     /// How many networks this configuration uses (2 for `Two`, 1 for `One`).
     pub fn net_count(&self) -> usize {
         match self.variant {
-            NnVariant::Two => AXES,
+            NnVariant::Two | NnVariant::State => AXES,
             NnVariant::One => 1,
         }
     }
@@ -320,6 +332,8 @@ pub struct Compensator {
     turning_memory: [TurningMemory; AXES],
     /// Reference turning-value trackers ([`TurningSource::Reference`]).
     reference_turning: [ReferenceTurning; AXES],
+    /// Play operators of the reference ([`NnVariant::State`]).
+    plays: [StatePlays; AXES],
 }
 
 fn clamp_input(v: f64) -> Option<f64> {
@@ -345,6 +359,7 @@ impl Compensator {
             last_inputs: NnInputs::default(),
             turning_memory: [TurningMemory::default(); AXES],
             reference_turning: [ReferenceTurning::default(); AXES],
+            plays: [StatePlays::default(); AXES],
         }
     }
 
@@ -370,6 +385,7 @@ impl Compensator {
             last_inputs: NnInputs::default(),
             turning_memory: [TurningMemory::default(); AXES],
             reference_turning: [ReferenceTurning::default(); AXES],
+            plays: [StatePlays::default(); AXES],
         })
     }
 
@@ -448,10 +464,32 @@ impl Compensator {
         Self::axis_inputs(reference_n, turning_n).map(|x| self.nets[axis].forward(&x))
     }
 
+    /// Forgets the runtime state (turning values, plays, last inputs and output), keeping the
+    /// weights: the next reference starts every tracker afresh.
+    pub fn reset_runtime(&mut self) {
+        self.last_output = [0.0; AXES];
+        self.last_inputs = NnInputs::default();
+        self.turning_memory = [TurningMemory::default(); AXES];
+        self.reference_turning = [ReferenceTurning::default(); AXES];
+        self.plays = [StatePlays::default(); AXES];
+    }
+
+    /// Advances the plays of [`NnVariant::State`] with the reference; the offsets per axis
+    /// (`None` for a non-finite reference).
+    fn observe_plays(&mut self, reference_n: Axes<f64>) -> Axes<Option<[f64; STATE_PLAYS]>> {
+        [
+            self.plays[0].update(reference_n[0]),
+            self.plays[1].update(reference_n[1]),
+        ]
+    }
+
     /// Feeds the reference to the reference turning-value trackers without evaluating the
     /// networks (the trainer calls it while the stage servos with PI, so the trackers see the
     /// whole reference history). Returns the turning values the networks would use.
     pub fn observe_reference(&mut self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Axes<f64> {
+        if self.cfg.variant == NnVariant::State {
+            self.observe_plays(reference_n);
+        }
         let t = match self.cfg.turning {
             TurningSource::Measured => turning_n,
             TurningSource::Reference => {
@@ -488,12 +526,16 @@ impl Compensator {
     /// passed are ignored and the reference's own are used. Non-finite inputs give 0 on the
     /// axes they concern.
     pub fn output(&mut self, reference_n: Axes<f64>, turning_n: Axes<f64>) -> Axes<f64> {
+        if self.cfg.variant == NnVariant::State {
+            return self.state_output(reference_n);
+        }
         let turning_n = self.observe_reference(reference_n, turning_n);
         let mut inputs = NnInputs {
             reference_n,
             turning_n,
             previous_turning_n: turning_n,
             blend: [1.0; AXES],
+            plays: [[0.0; STATE_PLAYS]; AXES],
         };
         if self.cfg.reversal_blend_n > 0.0 {
             for axis in 0..AXES {
@@ -527,6 +569,7 @@ impl Compensator {
                     }
                 }
             }
+            NnVariant::State => {}
             NnVariant::One => {
                 for (weight, tv) in Self::one_blend_terms(&inputs) {
                     if weight > 0.0 {
@@ -540,6 +583,10 @@ impl Compensator {
                 }
             }
         }
+        self.finish_output(out)
+    }
+
+    fn finish_output(&mut self, mut out: Axes<f64>) -> Axes<f64> {
         for o in out.iter_mut() {
             *o = if o.is_finite() {
                 o.clamp(-MAX_OUTPUT_DUTY, MAX_OUTPUT_DUTY)
@@ -549,6 +596,39 @@ impl Compensator {
         }
         self.last_output = out;
         out
+    }
+
+    /// The input vector of a [`NnVariant::State`] net: the clamped reference, then the play
+    /// offsets (`None` for a non-finite reference).
+    fn state_axis_inputs(reference_n: f64, plays: &[f64; STATE_PLAYS]) -> Option<[f64; 4]> {
+        let r = clamp_input(reference_n)?;
+        let mut x = [r, 0.0, 0.0, 0.0];
+        x[1..].copy_from_slice(plays);
+        Some(x)
+    }
+
+    /// [`Compensator::output`] of [`NnVariant::State`]: the plays advance with the reference,
+    /// no turning value and no reversal blend (the plays are continuous in the reference).
+    fn state_output(&mut self, reference_n: Axes<f64>) -> Axes<f64> {
+        let offsets = self.observe_plays(reference_n);
+        let mut inputs = NnInputs {
+            reference_n,
+            turning_n: reference_n,
+            previous_turning_n: reference_n,
+            blend: [1.0; AXES],
+            plays: [[0.0; STATE_PLAYS]; AXES],
+        };
+        let mut out = [0.0; AXES];
+        for axis in 0..AXES {
+            if let Some(d) = offsets[axis] {
+                inputs.plays[axis] = d;
+                if let Some(x) = Self::state_axis_inputs(reference_n[axis], &d) {
+                    out[axis] = self.nets[axis].forward(&x).output[0];
+                }
+            }
+        }
+        self.last_inputs = inputs;
+        self.finish_output(out)
     }
 
     /// One BPG step (eqs 12–17) on the axes selected by `axes_mask`, with `error_n` the
@@ -581,6 +661,7 @@ impl Compensator {
             turning_n,
             previous_turning_n: turning_n,
             blend: [1.0; AXES],
+            plays: [[0.0; STATE_PLAYS]; AXES],
         };
         self.learn_inputs(&inputs, error_n, axes_mask, lr)
     }
@@ -629,6 +710,25 @@ impl Compensator {
                         if let Some(p) = prev {
                             self.nets[axis].learn(&p, &[(1.0 - w) * e[axis]], lr);
                         }
+                        if self.nets[axis].is_finite() {
+                            self.stats.updates[axis] += 1;
+                            updated += 1;
+                        } else {
+                            self.nets[axis] = before;
+                        }
+                    }
+                }
+            }
+            NnVariant::State => {
+                for axis in 0..AXES {
+                    if !use_axis[axis] {
+                        continue;
+                    }
+                    let x = Self::state_axis_inputs(reference_n[axis], &inputs.plays[axis]);
+                    if let Some(x) = x {
+                        let before = self.nets[axis].clone();
+                        let a = self.nets[axis].forward(&x);
+                        self.nets[axis].learn(&a, &[e[axis]], lr);
                         if self.nets[axis].is_finite() {
                             self.stats.updates[axis] += 1;
                             updated += 1;
@@ -828,6 +928,7 @@ mod tests {
             turning_n: [0.6, 0.3],
             previous_turning_n: [0.2, 0.3],
             blend: [0.4, 1.0],
+            plays: Default::default(),
         };
         let eval = |c: &Compensator| {
             let f = |tv: f64| c.nets[0].forward(&[0.61, tv]).output[0];

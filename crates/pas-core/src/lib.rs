@@ -50,6 +50,7 @@ pub mod runner;
 pub mod setpoint;
 pub mod shaper;
 pub mod stage;
+pub mod state_nn;
 pub mod train;
 pub mod turning;
 pub mod types;

@@ -69,6 +69,7 @@ impl ToWire for NnVariant {
         match self {
             NnVariant::Two => wire::NnVariant::Two,
             NnVariant::One => wire::NnVariant::One,
+            NnVariant::State => wire::NnVariant::State,
         }
     }
 }
@@ -78,6 +79,7 @@ impl FromWire<wire::NnVariant> for NnVariant {
         match v {
             wire::NnVariant::Two => NnVariant::Two,
             wire::NnVariant::One => NnVariant::One,
+            wire::NnVariant::State => NnVariant::State,
         }
     }
 }
@@ -336,7 +338,7 @@ mod tests {
             assert_eq!(m.to_wire().as_str(), m.as_str());
             assert_eq!(Mode::from_wire(m.to_wire()), m);
         }
-        for v in [NnVariant::Two, NnVariant::One] {
+        for v in [NnVariant::Two, NnVariant::One, NnVariant::State] {
             assert_eq!(v.to_wire().as_str(), v.as_str());
             assert_eq!(NnVariant::from_wire(v.to_wire()), v);
         }

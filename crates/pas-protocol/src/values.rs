@@ -132,11 +132,15 @@ pub enum NnVariant {
     Two,
     /// One 4-input, 2-output network.
     One,
+    /// Two networks whose inputs carry the hysteresis state (the reference and play
+    /// offsets of it), not the paper's.
+    State,
 }
 
 wire_names!(NnVariant {
     Two => "two",
     One => "one",
+    State => "state",
 });
 
 /// A latched fault (`status.fault`, the `fault` event).

@@ -89,6 +89,7 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
         let name = match t.variant {
             NnVariant::Two => "two NNs",
             NnVariant::One => "one NN",
+            NnVariant::State => "state NN",
         };
         for (axis, label) in ["x", "y"].iter().enumerate() {
             let values: Vec<f64> = sse.iter().map(|&(_, sx, sy)| [sx, sy][axis]).collect();

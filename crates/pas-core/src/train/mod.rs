@@ -96,8 +96,10 @@ pub use config::{
     TrainStopReason, MAX_SET_SIZE, PAPER_REPETITIONS, PAPER_SSE_WINDOW, PLATEAU_EMA_WEIGHT,
 };
 
-use crate::compensator::Compensator;
+use crate::compensator::{Compensator, NnVariant};
+use crate::lffc::LffcConfig;
 use crate::rng::Rng;
+use crate::state_nn::{error_scale, SlopeEstimate};
 use crate::types::{Axes, Workspace, AXES};
 /// One training pair, per axis, µm.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -153,6 +155,10 @@ pub struct Trainer {
     reports_without_improvement: u32,
     approach_timeouts: u64,
     stop_requested: bool,
+    /// The plant's local slope per axis ([`NnVariant::State`]'s rule, [`crate::state_nn`]).
+    slope: Axes<SlopeEstimate>,
+    /// The LFFC line's slope per axis, µm per unit duty (the slope estimate's prior).
+    lffc_slope_um_per_duty: Axes<f64>,
 }
 
 fn half_cosine(s: f64) -> f64 {
@@ -208,12 +214,40 @@ impl Trainer {
             reports_without_improvement: 0,
             approach_timeouts: 0,
             stop_requested: false,
+            slope: [SlopeEstimate::default(); AXES],
+            lffc_slope_um_per_duty: [f64::NAN; AXES],
         };
         for k in 0..t.cfg.set_size {
             t.set[k] = t.draw_pair();
         }
         t.set_len = t.cfg.set_size;
         t
+    }
+
+    /// What the loop did before this tick: `position_um` measured now, `duty` written on the
+    /// previous tick, `lffc` the line in use. Feeds the local-slope estimate of the `state`
+    /// variant's learning rule (along a ramp, in its direction); call before
+    /// [`Trainer::tick`]. No allocation.
+    pub fn observe_loop(
+        &mut self,
+        position_um: Axes<f64>,
+        duty: Axes<f64>,
+        lffc: &Axes<LffcConfig>,
+        dt_s: f64,
+    ) {
+        for axis in 0..AXES {
+            let direction = match self.state {
+                State::Ramp => self.seg_to_um[axis] - self.seg_from_um[axis],
+                _ => 0.0,
+            };
+            self.slope[axis].update(position_um[axis], duty[axis], direction, dt_s);
+            self.lffc_slope_um_per_duty[axis] = 1.0 / lffc[axis].slope_duty_per_um();
+        }
+    }
+
+    /// The local slope per axis the `state` rule uses now, µm per unit duty.
+    pub fn slope_um_per_duty(&self) -> Axes<f64> {
+        [0, 1].map(|a| self.slope[a].slope(self.lffc_slope_um_per_duty[a]))
     }
 
     /// Asks the trainer to stop; the next tick reports [`TrainStopReason::Requested`].
@@ -417,7 +451,16 @@ impl Trainer {
         let _ = turning_n;
         if self.cfg.learn {
             let lr = comp.config().learning_rate;
-            comp.learn_inputs(&inputs, e, ok, lr);
+            let mut e_learn = e;
+            if comp.config().variant == NnVariant::State {
+                // The duty the output lacks: the error over the local slope (crate::state_nn).
+                let slope = self.slope_um_per_duty();
+                for axis in 0..AXES {
+                    let span = self.workspace.max_um[axis] - self.workspace.min_um[axis];
+                    e_learn[axis] *= error_scale(span, slope[axis]);
+                }
+            }
+            comp.learn_inputs(&inputs, e_learn, ok, lr);
         }
         for axis in 0..AXES {
             if ok[axis] {

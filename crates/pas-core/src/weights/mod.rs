@@ -25,7 +25,11 @@
 //! version 3's fields, then an optional `hysteresis` section (the identified hysteresis model
 //! of mode `pi-pim`, see [`hysteresis`]), covered by the checksum after `learned`. Version 2
 //! and 3 files load as they are; a `hysteresis` section in a file older than version 4 is
-//! refused.
+//! refused. Version 5 adds the variant `state` ([`crate::state_nn`]): its nets' inputs are
+//! named `x_ref_n`, `x_play_0.05_d`, … with the play radii in the names (checked like every
+//! input name, so a build with other radii refuses the file); nothing else changed, so this
+//! build writes version 5 and versions 1–4 load as they are; a `state` file older than
+//! version 5 is refused.
 //!
 //! # Physical bounds
 //! A file that verifies can still be absurd (±1e308 weights with a correct checksum would
@@ -80,8 +84,8 @@ use serde::{Deserialize, Serialize};
 pub const FORMAT: &str = "pas-nn-weights";
 /// The version this build writes (its checksum covers every field; version 3 adds the
 /// optional `learned` section, [`learned`], version 4 the optional `hysteresis` section,
-/// [`hysteresis`]).
-pub const VERSION: u32 = 4;
+/// [`hysteresis`], version 5 the variant `state`).
+pub const VERSION: u32 = 5;
 /// The oldest version this build reads (version 1: the checksum left out `learning_rate`,
 /// `trained` and `training`).
 pub const OLDEST_VERSION: u32 = 1;
@@ -202,6 +206,13 @@ fn input_names(variant: NnVariant, axis: usize, bias: bool) -> Vec<String> {
             "x_turning_n".into(),
             "y_turning_n".into(),
         ],
+        NnVariant::State => std::iter::once(format!("{}_ref_n", AXIS_NAMES[axis]))
+            .chain(
+                crate::state_nn::PLAY_RADII_N
+                    .iter()
+                    .map(|r| format!("{}_play_{r}_d", AXIS_NAMES[axis])),
+            )
+            .collect(),
     };
     if bias {
         v.push("bias".into());
@@ -211,7 +222,7 @@ fn input_names(variant: NnVariant, axis: usize, bias: bool) -> Vec<String> {
 
 fn net_axes(variant: NnVariant, index: usize) -> Vec<String> {
     match variant {
-        NnVariant::Two => vec![AXIS_NAMES[index].to_string()],
+        NnVariant::Two | NnVariant::State => vec![AXIS_NAMES[index].to_string()],
         NnVariant::One => AXIS_NAMES.iter().map(|s| s.to_string()).collect(),
     }
 }
@@ -488,6 +499,12 @@ impl WeightsFile {
                     }
                 }
             }
+        }
+        if self.variant == NnVariant::State && self.version < 5 {
+            return Err(WeightsError::Shape(format!(
+                "a version {} file cannot hold the variant `state` (version 5 and later)",
+                self.version
+            )));
         }
         if let Some(l) = &self.learned {
             if self.version < 3 {

@@ -224,7 +224,7 @@ fn resigned(v: &serde_json::Value, edit: impl FnOnce(&mut WeightsFile)) -> serde
 fn this_build_writes_the_current_version() {
     let v: serde_json::Value = serde_json::from_str(&text()).unwrap();
     assert_eq!(v["version"], serde_json::json!(VERSION));
-    assert_eq!(VERSION, 4);
+    assert_eq!(VERSION, 5);
     // No learned correction and no hysteresis model: no such keys at all.
     assert!(v.get("learned").is_none());
     assert!(v.get("hysteresis").is_none());
@@ -517,12 +517,12 @@ fn hysteresis_value() -> serde_json::Value {
     serde_json::from_str(&f.to_json_string()).unwrap()
 }
 
-/// A hysteresis model goes into a version 4 file and comes back bit for bit, beside the
-/// networks and the learned correction.
+/// A hysteresis model goes into a version 4 (and later) file and comes back bit for bit,
+/// beside the networks and the learned correction.
 #[test]
 fn a_hysteresis_model_round_trips() {
     let v = hysteresis_value();
-    assert_eq!(v["version"], 4);
+    assert_eq!(v["version"], VERSION);
     assert_eq!(v["hysteresis"]["model"], "pi-ramp-cells");
     assert!(v["hysteresis"]["y"].is_null());
     let file = WeightsFile::from_value(v).unwrap();
@@ -703,4 +703,33 @@ fn write_v3_fixture() {
     f.version = 3;
     f.checksum = f.compute_checksum();
     std::fs::write("tests/data/weights-v3-learned.json", f.to_json_string()).unwrap();
+}
+
+/// A `state` compensator goes into a version 5 file (its inputs named with the play radii)
+/// and comes back equal; relabelled version 4 (checksum recomputed) it is refused, as is the
+/// file with one weight changed.
+#[test]
+fn a_state_compensator_round_trips_in_version_5_and_is_refused_older_or_corrupt() {
+    let cfg = NnConfig {
+        variant: NnVariant::State,
+        ..NnConfig::default()
+    };
+    let mut comp = Compensator::new(&cfg, 11);
+    comp.learn([0.4, 0.6], [0.0; AXES], [0.1, -0.1], [true; AXES]);
+    let text = WeightsFile::from_compensator(&comp, &Workspace::default()).to_json_string();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["version"], 5);
+    assert_eq!(v["variant"], "state");
+    assert_eq!(v["nets"][1]["inputs"][1], "y_play_0.05_d");
+    let back = WeightsFile::parse(&text)
+        .unwrap()
+        .into_compensator()
+        .unwrap();
+    assert_eq!(back.nets(), comp.nets());
+    assert_eq!(back.config().variant, NnVariant::State);
+    let old = resigned(&v, |f| f.version = 4);
+    let err = WeightsFile::parse(&old.to_string()).unwrap_err();
+    assert!(err.to_string().contains("version 5"), "{err}");
+    let corrupt = text.replacen("\"x_ref_n\"", "\"x_ref\"", 1);
+    assert!(WeightsFile::parse(&corrupt).is_err());
 }

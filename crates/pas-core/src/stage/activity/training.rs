@@ -39,6 +39,8 @@ impl TrainActivity {
 
     /// One tick.
     pub fn advance(&mut self, ctx: &mut Ctx) -> Step {
+        self.trainer
+            .observe_loop(ctx.position_um, ctx.duty, &ctx.lffc, ctx.dt_s);
         let t = self
             .trainer
             .tick(ctx.position_um, ctx.turning_n, ctx.comp, ctx.dt_s);

@@ -1,0 +1,398 @@
+//! The state-aware NN variant ([`crate::compensator::NnVariant::State`], `--variant state`):
+//! its hysteresis-state inputs ([`StatePlays`]), the local-slope estimate its online learning
+//! rule divides by ([`SlopeEstimate`]) and its first fit against an identified hysteresis
+//! model's inverse ([`prefit`], off the control thread). The paper's variants (`two`, `one`)
+//! do not use anything here.
+//!
+//! # Why (see `../shared/FINDINGS.md`)
+//! The paper's inputs (reference, turning value) do not determine a Preisach state: two
+//! histories with the same last reversal can need different duties. And error-at-the-plant
+//! BPG learns at the plant's local slope, which varies ~30× (6–200 µm per unit duty) along
+//! the loop: it crawls on the flat parts and is noisy on the steep one.
+//!
+//! # The inputs
+//! One net per axis (as `two`), inputs `{ref_n, d_1, d_2, d_3}` (plus the bias input), where
+//! `ref_n` is the normalized reference and `d_k = (ref_n − F_{r_k}[ref_n]) / r_k ∈ [−1, 1]`
+//! the normalized offset of the play operator `F_r` of the reference at the radii
+//! [`PLAY_RADII_N`] (normalized units). The inverse of a Prandtl–Ishlinskii model is itself
+//! `a·ref + Σ w_k F_{r_k}[ref]`, and `F_r = ref − r·d_r`, so the inverse is linear in these
+//! inputs; the sigmoids add what a weighted sum of plays cannot (the asymmetric loop). The
+//! offsets are fed instead of the play outputs themselves because the outputs are nearly
+//! collinear with `ref_n` (BPG on collinear inputs is slow); the offsets are the part of the
+//! state the reference alone does not carry. The radii span what a trajectory does: 0.05
+//! (≈ 0.9 µm on the default 17.5 µm workspace, just after a reversal), 0.15 and 0.4 (a
+//! circle of r = 7.5 µm travels 0.86 between its reversals). Three plays and the reference
+//! fill the nets' [`crate::nn::MAX_INPUTS`] = 4, so the paper's nets' capacity is unchanged.
+//! The plays are advanced with the reference every tick (also while the stage servos with PI:
+//! [`crate::compensator::Compensator::observe_reference`]), in place, without allocation; they
+//! start at rest at the first reference seen.
+//!
+//! # The online learning rule
+//! The plant error `e = ref − act` (µm) is turned into the duty the output lacks,
+//! `e / s` with `s` the plant's local slope (µm per unit duty): a Gauss–Newton step through the
+//! plant instead of the paper's unit-gain "specialized learning", so the step in duty is the
+//! same on the flat and the steep parts. The BPG then runs with `e_n' = e·… / s` expressed
+//! like the paper's normalized error: `e_n · span / s` (`span` the workspace, µm; the paper's
+//! rule is the special case `s = span`). `s` is estimated online from what the loop does
+//! ([`SlopeEstimate`]): the ratio of the position's and the duty's moves along the training
+//! ramp, each an exponential average of the signed change in the ramp's direction (so encoder
+//! jitter cancels), regularized towards the LFFC line's slope where the duty hardly moves
+//! (at reversals), clamped to [[`MIN_SLOPE_UM_PER_DUTY`], [`MAX_SLOPE_UM_PER_DUTY`]].
+//! The identified model's slope would be an alternative, but the trainer runs without one too.
+//!
+//! # The first fit ([`prefit`])
+//! When an identified model of both axes is held (`pas-cli calibrate --hysteresis`, the sweep
+//! is time on the live loop), training a fresh `state` compensator starts with a supervised
+//! fit of the nets to the model's inverse minus the LFFC line along virtual trajectory-shaped
+//! references (random centre and amplitude, a few half-cosine swings each, so nested minor
+//! loops occur), then refines it online on the live loop as above. The fit is computation
+//! only: the daemon runs it off the control thread (as it fits the hysteresis model) and loads
+//! the result before the training starts.
+
+// Index loops over axes and plays mirror the subscripts above.
+#![allow(clippy::needless_range_loop)]
+
+use crate::compensator::Compensator;
+use crate::hysteresis::{HysteresisModel, ModelState};
+use crate::lffc::LffcConfig;
+use crate::rng::Rng;
+use crate::types::{Axes, Workspace, AXES};
+
+/// Number of play operators per axis the `state` nets see.
+pub const STATE_PLAYS: usize = 3;
+/// Radii of the plays, normalized units (see the module docs).
+pub const PLAY_RADII_N: [f64; STATE_PLAYS] = [0.05, 0.15, 0.4];
+/// Smallest slope the online estimate reports, µm per unit duty.
+pub const MIN_SLOPE_UM_PER_DUTY: f64 = 3.0;
+/// Largest slope the online estimate reports, µm per unit duty.
+pub const MAX_SLOPE_UM_PER_DUTY: f64 = 300.0;
+/// Time constant of the slope estimate's averages, s.
+pub const SLOPE_TAU_S: f64 = 0.01;
+/// Regularization of the slope estimate, duty per second of average duty speed: where the
+/// duty moves slower than this the estimate leans to the LFFC line's slope.
+pub const SLOPE_PRIOR_DUTY_PER_S: f64 = 0.2;
+
+/// The play operators of one axis's normalized reference.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StatePlays {
+    started: bool,
+    z: [f64; STATE_PLAYS],
+}
+
+impl StatePlays {
+    /// Advances the plays with reference `r` (normalized) and returns the offsets
+    /// `d_k = (r − F_k) / r_k`; a non-finite reference leaves the state and returns `None`.
+    pub fn update(&mut self, r: f64) -> Option<[f64; STATE_PLAYS]> {
+        if !r.is_finite() {
+            return None;
+        }
+        if !self.started {
+            self.started = true;
+            self.z = [r; STATE_PLAYS];
+        }
+        let mut d = [0.0; STATE_PLAYS];
+        for k in 0..STATE_PLAYS {
+            self.z[k] = crate::hysteresis::play(self.z[k], r, PLAY_RADII_N[k]);
+            d[k] = ((r - self.z[k]) / PLAY_RADII_N[k]).clamp(-1.0, 1.0);
+        }
+        Some(d)
+    }
+}
+
+/// Online estimate of one axis's local slope (µm per unit duty); see the module docs.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SlopeEstimate {
+    started: bool,
+    last_position_um: f64,
+    last_duty: f64,
+    /// Averages of the signed moves in the ramp's direction, µm/s and duty/s.
+    position_rate: f64,
+    duty_rate: f64,
+}
+
+impl SlopeEstimate {
+    /// One tick: `position_um` measured now, `duty` written on the previous tick, `direction`
+    /// the sign of the reference's motion (0: not moving, the averages only decay).
+    pub fn update(&mut self, position_um: f64, duty: f64, direction: f64, dt_s: f64) {
+        if !(position_um.is_finite() && duty.is_finite() && dt_s > 0.0) {
+            return;
+        }
+        if !self.started {
+            *self = SlopeEstimate {
+                started: true,
+                last_position_um: position_um,
+                last_duty: duty,
+                position_rate: 0.0,
+                duty_rate: 0.0,
+            };
+            return;
+        }
+        let sign = direction.signum();
+        let dp = sign * (position_um - self.last_position_um) / dt_s;
+        let du = sign * (duty - self.last_duty) / dt_s;
+        let a = (dt_s / SLOPE_TAU_S).min(1.0);
+        self.position_rate += a * (dp - self.position_rate);
+        self.duty_rate += a * (du - self.duty_rate);
+        self.last_position_um = position_um;
+        self.last_duty = duty;
+    }
+
+    /// The slope, µm per unit duty, leaning to `prior` (the LFFC line's) where the duty
+    /// hardly moves.
+    pub fn slope(&self, prior_um_per_duty: f64) -> f64 {
+        let prior = if prior_um_per_duty.is_finite() && prior_um_per_duty > 0.0 {
+            prior_um_per_duty
+        } else {
+            MIN_SLOPE_UM_PER_DUTY
+        };
+        let k = SLOPE_PRIOR_DUTY_PER_S;
+        let s = (self.position_rate.max(0.0) + prior * k) / (self.duty_rate.max(0.0) + k);
+        s.clamp(MIN_SLOPE_UM_PER_DUTY, MAX_SLOPE_UM_PER_DUTY)
+    }
+}
+
+/// The factor the `state` rule multiplies the normalized plant error by: `span / s`.
+pub fn error_scale(span_um: f64, slope_um_per_duty: f64) -> f64 {
+    let s = slope_um_per_duty.clamp(MIN_SLOPE_UM_PER_DUTY, MAX_SLOPE_UM_PER_DUTY);
+    if span_um.is_finite() && span_um > 0.0 {
+        span_um / s
+    } else {
+        1.0
+    }
+}
+
+/// Settings of [`prefit`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PrefitConfig {
+    /// Supervised BPG steps (samples of the virtual references, both axes at once).
+    pub steps: usize,
+    /// Learning rate at the start (decays linearly to a tenth of it).
+    pub learning_rate: f64,
+    /// Samples per half-cosine swing of the virtual reference.
+    pub samples_per_swing: usize,
+    /// Swings per virtual centre and amplitude.
+    pub swings: usize,
+    /// Smallest and largest half-amplitude of the virtual references, normalized.
+    pub amplitude_n: (f64, f64),
+}
+
+impl Default for PrefitConfig {
+    fn default() -> Self {
+        PrefitConfig {
+            steps: 150_000,
+            learning_rate: 2.0,
+            samples_per_swing: 250,
+            swings: 4,
+            amplitude_n: (0.05, 0.45),
+        }
+    }
+}
+
+/// What [`prefit`] reached: the RMS of the fit's error over its last tenth, duty, per axis.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PrefitReport {
+    /// RMS error of the nets against the model's inverse minus the LFFC, duty.
+    pub rms_duty: Axes<f64>,
+    /// Steps made.
+    pub steps: usize,
+}
+
+/// Fits the nets of `comp` (a `state` compensator) to `model`'s inverse minus `lffc` along
+/// virtual references over `workspace` (see the module docs). `comp`'s runtime state (plays,
+/// last inputs) is left as it was; only its weights, trained flag and update counts change.
+/// Returns `None` (nothing changed) if `comp` is not a `state` compensator or the model
+/// lacks an axis.
+pub fn prefit(
+    comp: &mut Compensator,
+    model: &HysteresisModel,
+    lffc: &Axes<LffcConfig>,
+    workspace: &Workspace,
+    cfg: &PrefitConfig,
+    seed: u64,
+) -> Option<PrefitReport> {
+    if comp.config().variant != crate::compensator::NnVariant::State || !model.complete() {
+        return None;
+    }
+    let models = [model.axes[0]?, model.axes[1]?];
+    let mut work = comp.clone();
+    work.reset_runtime();
+    let mut rng = Rng::new(seed);
+    let mut state = [ModelState::default(); AXES];
+    // Per axis: centre, amplitude, swing in progress, from/to, sample in the swing.
+    let mut centre = [0.5; AXES];
+    let mut amp = [0.0; AXES];
+    let mut swings_left = [0usize; AXES];
+    let mut from = [0.5; AXES];
+    let mut to = [0.5; AXES];
+    let mut k_in = [0usize; AXES];
+    let (a_lo, a_hi) = cfg.amplitude_n;
+    let n = cfg.samples_per_swing.max(2);
+    let tail_start = cfg.steps - cfg.steps / 10;
+    let mut tail = ([0.0; AXES], 0usize);
+    for step in 0..cfg.steps {
+        let mut r_n = [0.0; AXES];
+        for axis in 0..AXES {
+            if k_in[axis] >= n {
+                k_in[axis] = 0;
+                from[axis] = to[axis];
+                if swings_left[axis] == 0 {
+                    amp[axis] = rng.uniform_in(a_lo, a_hi);
+                    centre[axis] = rng.uniform_in(amp[axis], 1.0 - amp[axis]);
+                    swings_left[axis] = cfg.swings.max(1);
+                    to[axis] = centre[axis] + amp[axis];
+                    if rng.uniform() < 0.5 {
+                        to[axis] = centre[axis] - amp[axis];
+                    }
+                } else {
+                    to[axis] = 2.0 * centre[axis] - from[axis];
+                    swings_left[axis] -= 1;
+                }
+            }
+            let s = k_in[axis] as f64 / n as f64;
+            let c = 0.5 * (1.0 - (core::f64::consts::PI * s).cos());
+            r_n[axis] = from[axis] + c * (to[axis] - from[axis]);
+            k_in[axis] += 1;
+        }
+        let y = work.output(r_n, [0.0; AXES]);
+        let mut e = [0.0; AXES];
+        for axis in 0..AXES {
+            let r_um = workspace.denormalize(axis, r_n[axis]);
+            let m = &models[axis];
+            if !state[axis].started() {
+                state[axis] = m.state_at(lffc[axis].output(r_um).clamp(0.0, 1.0));
+            }
+            let prev = state[axis].last_input().unwrap_or(0.5);
+            let u = m.inverse(&state[axis], r_um, prev);
+            m.observe(&mut state[axis], u);
+            e[axis] = (u - lffc[axis].output(r_um)) - y[axis];
+        }
+        if step >= tail_start {
+            for axis in 0..AXES {
+                tail.0[axis] += e[axis] * e[axis];
+            }
+            tail.1 += 1;
+        }
+        let lr = cfg.learning_rate * (1.0 - 0.9 * step as f64 / cfg.steps as f64);
+        let inputs = work.last_inputs();
+        work.learn_inputs(&inputs, e, [true; AXES], lr);
+    }
+    comp.copy_weights_from(&work);
+    let count = tail.1.max(1) as f64;
+    Some(PrefitReport {
+        rms_duty: tail.0.map(|s| (s / count).sqrt()),
+        steps: cfg.steps,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn play_offsets_carry_the_history_the_reference_does_not() {
+        // Two histories end at the same reference 0.5: one rising from 0.2, one falling from
+        // 0.8. The turning-value-free offsets differ in sign on every play.
+        let mut up = StatePlays::default();
+        let mut down = StatePlays::default();
+        let mut du = None;
+        let mut dd = None;
+        for k in 0..=30 {
+            du = up.update(0.2 + 0.01 * k as f64);
+            dd = down.update(0.8 - 0.01 * k as f64);
+        }
+        let (du, dd) = (du.unwrap(), dd.unwrap());
+        // Rising 0.3, past the radius of the two smaller plays: d = +1; the largest play
+        // (radius 0.4) has not moved: d = 0.3 / 0.4. Falling: the mirror image.
+        let expect = [1.0, 1.0, 0.75];
+        for k in 0..STATE_PLAYS {
+            assert!((du[k] - expect[k]).abs() < 1e-9, "{du:?}");
+            assert!((dd[k] + expect[k]).abs() < 1e-9, "{dd:?}");
+        }
+        // Going back down 0.1: the smallest play (radius 0.05) follows, the middle one is
+        // inside its band: offset (r − z)/0.15 = (0.4 − 0.35)/0.15.
+        let mut d = [0.0; STATE_PLAYS];
+        for k in 1..=10 {
+            d = up.update(0.5 - 0.01 * k as f64).unwrap();
+        }
+        assert!((d[0] + 1.0).abs() < 1e-9, "{d:?}");
+        assert!((d[1] - (0.4 - 0.35) / 0.15).abs() < 1e-9, "{d:?}");
+        assert!(up.update(f64::NAN).is_none());
+        // Nothing moved by the NaN.
+        assert!((up.update(0.4).unwrap()[1] - d[1]).abs() < 1e-9);
+    }
+
+    /// The same reference on a rising and a falling branch needs different duties; the
+    /// `state` nets tell them apart through the plays (with the plays zeroed they cannot:
+    /// both branches would get the mean).
+    #[test]
+    fn state_nets_learn_a_branch_dependent_correction_and_keep_the_paper_variants() {
+        use crate::compensator::{NnConfig, NnVariant};
+        let cfg = NnConfig {
+            variant: NnVariant::State,
+            ..NnConfig::default()
+        };
+        let mut c = Compensator::new(&cfg, 3);
+        assert_eq!(c.nets().len(), 2);
+        assert_eq!(c.nets()[0].shape().inputs, 1 + STATE_PLAYS);
+        // A triangle 0.2 ↔ 0.8 on X: the target is +0.05 duty rising, −0.05 falling.
+        let target = |rising: bool| if rising { 0.05 } else { -0.05 };
+        let mut r = 0.2;
+        let mut rising = true;
+        for _ in 0..60_000 {
+            r += if rising { 0.004 } else { -0.004 };
+            if r >= 0.8 {
+                rising = false;
+            } else if r <= 0.2 {
+                rising = true;
+            }
+            let y = c.output([r, 0.5], [0.0; AXES]);
+            let e = [target(rising) - y[0], 0.0];
+            let inputs = c.last_inputs();
+            c.learn_inputs(&inputs, e, [true, false], 1.0);
+        }
+        let mut at_half = [0.0; 2];
+        for _ in 0..2 {
+            for k in 0..300 {
+                let r = 0.5 + 0.3 * (k as f64 * core::f64::consts::PI / 150.0).sin();
+                let y = c.output([r, 0.5], [0.0; AXES])[0];
+                // Through 0.5 rising (k = 0) and falling (k = 150).
+                if k == 0 {
+                    at_half[0] = y;
+                } else if k == 150 {
+                    at_half[1] = y;
+                }
+            }
+        }
+        assert!(at_half[0] > 0.03 && at_half[1] < -0.03, "{at_half:?}");
+        assert_eq!(c.stats().updates, [60_000, 0]);
+        // The paper's variants are as they were: two 2-input nets, one 4-input net.
+        assert_eq!(NnConfig::default().net_shape().inputs, 2);
+        let one = NnConfig {
+            variant: NnVariant::One,
+            ..NnConfig::default()
+        };
+        assert_eq!((one.net_shape().inputs, one.net_count()), (4, 1));
+    }
+
+    #[test]
+    fn slope_follows_the_ratio_of_moves_and_leans_to_the_prior_at_rest() {
+        let mut s = SlopeEstimate::default();
+        let dt = 1e-4;
+        // 100 µm per unit duty: duty 0.5 duty/s, position 50 µm/s, for 50 ms.
+        for k in 0..500 {
+            let t = k as f64 * dt;
+            s.update(50.0 * t, 0.5 * t, 1.0, dt);
+        }
+        let est = s.slope(20.0);
+        // The prior pulls by k / (0.5 + k) of the way to 20: (50 + 20·0.2)/(0.5 + 0.2).
+        assert!((est - (50.0 + 4.0) / 0.7).abs() < 1.0, "{est}");
+        // At rest (and moving against the ramp's direction): the prior.
+        let mut j = SlopeEstimate::default();
+        for k in 0..2000 {
+            j.update(9.0 - 1e-3 * k as f64, 0.3, 1.0, dt);
+        }
+        assert!((j.slope(20.0) - 20.0).abs() < 1e-9, "{}", j.slope(20.0));
+        assert_eq!(error_scale(17.5, 35.0), 0.5);
+        assert_eq!(error_scale(17.5, 1e9), 17.5 / MAX_SLOPE_UM_PER_DUTY);
+    }
+}
