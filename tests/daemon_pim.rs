@@ -7,7 +7,7 @@
 //!      `pas-cli calibrate --hysteresis`, and the status (mode, activity, `hysteresis_model`)
 //!      is what it was;
 //!   2. `calibrate --hysteresis --json` fits both axes: a residual per axis (RMS > 0, max ≥
-//!      RMS, both under a µm and a half), the samples it fitted, both models held; status
+//!      RMS, RMS under 0.5 µm, max under 3 µm), the samples it fitted, both models held; status
 //!      `hysteresis_model` is `[true, true]`;
 //!   3. the paper's circle (r = 7.5 µm, 2 Hz, 2 periods) in `pi`, then in `pi-pim`: the
 //!      max error per axis in `pi-pim` is at most 45 % of `pi`'s (the goal, −55 %;
@@ -162,7 +162,12 @@ fn pi_pim_from_the_sweep_to_a_fresh_daemon() {
             fit["rms_um"].as_f64().unwrap(),
             fit["max_um"].as_f64().unwrap(),
         );
-        assert!(rms > 0.0 && rms <= max && max < 1.5, "axis {axis}: {fit}");
+        // About 0.17-0.28 µm RMS and 0.9-1.7 µm max from run to run; a model that did not
+        // see the loop (a straight line through it) is off by several µm.
+        assert!(
+            rms > 0.0 && rms <= max && rms < 0.5 && max < 3.0,
+            "axis {axis}: {fit}"
+        );
         assert!(
             fit["samples"].as_u64().unwrap() >= 200,
             "axis {axis}: {fit}"

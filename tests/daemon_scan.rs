@@ -11,10 +11,12 @@
 //!   fit named), outside the workspace with its overscan, too fast (the highest line rate
 //!   named), 0 lines, a missing (`null`, what a NaN becomes in JSON) line rate: each refused
 //!   with its code, and the stage stays idle where it was.
-//! - `a_stop_from_a_second_connection_ends_a_scan` — an observer's `stop` (no lease) ends a
-//!   scan waiting on the lease holder's connection: it answers `busy` ("the scan was
-//!   stopped"),
-//!   the stage is idle and holds.
+//! - `a_stop_from_a_second_connection_ends_a_scan_with_its_lines` — an observer's `stop` (no
+//!   lease) after two lines of a six-line scan waiting on the lease holder's connection: the
+//!   scan answers with `stopped: true` and exactly the rows of the `scan_line` events that
+//!   came before the answer (their figures), the overall max theirs; `scan_done` (stopped,
+//!   their count) came before the answer, early in loop time; the stage is idle and holds.
+//!   (The scan answered `busy` without its lines.)
 //! - `cli_scan_prints_the_table_and_json` — `pas-cli scan` prints a row per line and the
 //!   overall row; `--json` the daemon's answer; a refused scan exits 1 with one line naming
 //!   the limit; `--line-rate NaN` exits 2 before connecting.
@@ -22,10 +24,10 @@
 mod common;
 
 use common::cli::cli;
-use common::{xy, Daemon, WAIT};
+use common::{xy, Daemon};
 use serde_json::{json, Value};
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Tick period of the daemon's default 10 kHz loop, s.
 const TICK_S: f64 = 1e-4;
@@ -197,34 +199,78 @@ fn refusals_change_nothing() {
 }
 
 #[test]
-fn a_stop_from_a_second_connection_ends_a_scan() {
+fn a_stop_from_a_second_connection_ends_a_scan_with_its_lines() {
     let d = Daemon::start(&[]);
     let mut holder = d.connect();
     holder.ok("servo", json!({"on": true}));
-    // Six lines at 1 line/s: it runs for seconds unless stopped.
+    // Six lines at 2 lines/s: it runs for seconds unless stopped.
     holder.send(
         &json!({"id": 77, "cmd": "scan", "x_um": [3.0, 15.0], "y_um": [4.0, 14.0],
-                        "lines": 6, "line_rate_hz": 1.0}),
+                        "lines": 6, "line_rate_hz": 2.0}),
     );
-    let mut observer = d.connect();
-    common::wait_until("the scan running", || {
-        let st = observer.ok("status", json!({}));
-        if st["activity"] == "scanning" {
+    // The lease holder sees the events: two lines measured, then the stop.
+    let mut seen = Vec::new();
+    let mut first_start = None;
+    common::wait_until("two lines measured", || {
+        while let Some(e) = holder.try_read_json(Duration::from_millis(10)) {
+            assert!(e.get("ok").is_none(), "the scan answered early: {e}");
+            if e["event"] == "scan_line_start" && first_start.is_none() {
+                first_start = e["t_s"].as_f64();
+            }
+            if e["event"] == "scan_line" {
+                seen.push(e);
+            }
+        }
+        if seen.len() >= 2 {
             Ok(())
         } else {
-            Err(st["activity"].clone())
+            Err(seen.len())
         }
     });
-    let stopped_at = Instant::now();
+    let mut observer = d.connect();
     observer.ok("stop", json!({}));
+    // Bounded by the read's own limit: a wait that outlived the stop fails here.
     let r = holder.read_response();
     assert_eq!(r["id"], 77);
-    assert_eq!(r["ok"], false, "{r}");
-    assert_eq!(r["error"]["code"], "busy", "{r}");
-    // Whichever the daemon sees first, the stop or the stage idle again, says so.
-    let msg = r["error"]["message"].as_str().unwrap_or_default();
-    assert!(msg.starts_with("the scan was stopped"), "{r}");
-    assert!(stopped_at.elapsed() < WAIT);
+    assert_eq!(r["ok"], true, "a stopped scan answers with its lines: {r}");
+    let res = &r["result"];
+    assert_eq!(res["stopped"], true, "{r}");
+    assert!(res.get("missing_lines").is_none(), "{r}");
+    let mut done = Vec::new();
+    while let Some(e) = holder.events.pop_front() {
+        match e["event"].as_str() {
+            Some("scan_line") => seen.push(e),
+            Some("scan_done") => done.push(e),
+            _ => {}
+        }
+    }
+    let rows = res["lines"].as_array().unwrap();
+    assert!(
+        (2..6).contains(&rows.len()),
+        "the lines measured before the stop: {r}"
+    );
+    assert_eq!(rows.len(), seen.len(), "a row per scan_line event: {r}");
+    let mut max = [0.0f64; 2];
+    for (k, (row, e)) in rows.iter().zip(&seen).enumerate() {
+        assert_eq!(row["line"], k, "{r}");
+        assert_eq!(e["line"], k);
+        let (m, want) = (xy(&row["max_error_um"]), xy(&e["max_error_um"]));
+        for (a, top) in max.iter_mut().enumerate() {
+            assert!((m[a] - want[a]).abs() <= 1e-4, "row {k}: {row} against {e}");
+            *top = top.max(want[a]);
+        }
+    }
+    let overall = xy(&res["max_error_um"]);
+    assert!((0..2).all(|a| (overall[a] - max[a]).abs() <= 1e-4), "{r}");
+    assert_eq!(done.len(), 1, "one scan_done before the answer: {done:?}");
+    assert_eq!(done[0]["stopped"], true);
+    assert_eq!(done[0]["lines"], rows.len());
+    // Ended early in loop time: the six lines last 3 s.
+    let ran_s = done[0]["t_s"].as_f64().unwrap() - first_start.unwrap();
+    assert!(
+        ran_s < 0.9 * res["duration_s"].as_f64().unwrap(),
+        "{ran_s} s: {r}"
+    );
     let st = observer.ok("status", json!({}));
     assert_eq!(st["activity"], "idle", "{st}");
     assert_eq!(st["target_um"], st["reference_um"], "it holds: {st}");

@@ -1,6 +1,8 @@
 //! `pas-cli scan`: a raster scan — its arguments ([`ScanArgs`]), their checks, the request,
 //! and the report: a table of the errors along each line's useful part (max and RMS per
-//! axis, µm) and the same over all lines, or the daemon's answer as it is with `--json`.
+//! axis, µm) and the same over all lines — of the lines measured when the scan was stopped,
+//! said so, and any line whose row the daemon lost named — or the daemon's answer as it is
+//! with `--json`.
 //! With `--learn N` the raster runs N frames with a learned correction: a row per frame
 //! first, then the last frame's lines.
 
@@ -147,6 +149,26 @@ pub fn table(p: &ScanParams, r: &ScanResult) -> String {
         "  all {:>8.3} {:>8.3} {:>8.3} {:>8.3}",
         r.max_error_um[0], r.max_error_um[1], r.rms_error_um[0], r.rms_error_um[1]
     ));
+    if !r.missing_lines.is_empty() {
+        let names: Vec<String> = r.missing_lines.iter().map(|l| l.to_string()).collect();
+        let (lines, whose, them) = if names.len() == 1 {
+            ("line", "its event", "it")
+        } else {
+            ("lines", "their events", "them")
+        };
+        s.push_str(&format!(
+            "\nno row for {lines} {}: the daemon lost {whose} (the overall row covers {them})",
+            names.join(", ")
+        ));
+    }
+    if r.stopped {
+        let measured = r.lines.len() + r.missing_lines.len();
+        s.push_str(&format!(
+            "\nstopped: {measured} of {} line{} measured to their end",
+            p.lines,
+            if p.lines == 1 { "" } else { "s" }
+        ));
+    }
     s
 }
 
@@ -164,6 +186,43 @@ mod tests {
             turnaround: None,
             learn: None,
         }
+    }
+
+    #[test]
+    fn a_stopped_scan_and_a_lost_row_are_said_under_the_table() {
+        let p = params(&args([2.0, 16.0], 8, 10.0)).unwrap();
+        let line = |line| pas_protocol::ScanLineResult {
+            line,
+            max_error_um: [0.2, 0.1],
+            rms_error_um: [0.1, 0.05],
+        };
+        let mut r = ScanResult {
+            lines: vec![line(0), line(2)],
+            frames: vec![],
+            max_error_um: [0.2, 0.1],
+            rms_error_um: [0.1, 0.05],
+            stopped: false,
+            missing_lines: vec![],
+            line_speed_um_per_s: 140.0,
+            duration_s: 0.9,
+        };
+        let t = table(&p, &r);
+        assert!(
+            t.ends_with("  all    0.200    0.100    0.100    0.050"),
+            "{t}"
+        );
+        r.stopped = true;
+        r.missing_lines = vec![1];
+        let t = table(&p, &r);
+        let tail: Vec<&str> = t.lines().rev().take(2).collect();
+        assert_eq!(
+            tail[0], "stopped: 3 of 8 lines measured to their end",
+            "{t}"
+        );
+        assert_eq!(
+            tail[1],
+            "no row for line 1: the daemon lost its event (the overall row covers it)"
+        );
     }
 
     #[test]

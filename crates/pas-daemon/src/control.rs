@@ -8,7 +8,8 @@
 //!    into the weights-out ring, a wave takes its waveforms from the wave ring);
 //! 3. `Stage::tick` (setpoints, controllers, limiter, fault detection);
 //! 4. write the duties to the plant (the simulator advances one period here);
-//! 5. push the tick's event, if any, to the out ring;
+//! 5. push the tick's events to the out ring, every one the stage queued in it
+//!    ([`Stage::pop_event`] after the first), in the order they happened;
 //! 6. publish the state snapshot (triple buffer), which counts the out-ring items pushed so
 //!    far ([`Snapshot::out_items`]);
 //! 7. push the sample to the recorder ring when recording, and to the stream ring when a
@@ -16,7 +17,10 @@
 //!
 //! Replies, events and snapshots so leave in tick order: every out-ring item counted by a
 //! snapshot is in the ring before the snapshot is visible, and the bridge republishes them
-//! in that order (see [`crate::bridge`]). A reply carries the loop time of the tick that
+//! in that order (see [`crate::bridge`]). No event of a tick waits for a later one, so the
+//! snapshot that shows an activity over comes after the event that ended it (a scan's last
+//! `scan_line` and its `scan_done`, a stopped wave's `wave_done`), however many events the
+//! tick made. A reply carries the loop time of the tick that
 //! applied its command; an event carries its tick's loop time and measured position.
 //!
 //! The loop's time is its tick count × the period (`dt_s` is constant), so a late tick delays
@@ -50,8 +54,9 @@ use std::sync::Arc;
 /// Capacity of the command ring. The bridge keeps fewer commands than this outstanding.
 pub const COMMAND_RING: usize = 256;
 
-/// Capacity of the out ring (replies and events): ≥ the command ring plus one event per
-/// tick for the bridge's longest wake-up interval.
+/// Capacity of the out ring (replies and events): ≥ the command ring plus, for every tick
+/// of the bridge's longest wake-up interval, the most events a tick hands out
+/// ([`pas_core::stage::MAX_TICK_EVENTS`]).
 pub const OUT_RING: usize = 8192;
 
 /// Capacity of each weights ring (in and out). A compensator is a few KiB, so these rings
@@ -379,12 +384,15 @@ impl ControlLoop {
         self.t_s = tick.sample.t_s;
         self.shared.stats.count_tick();
         let status = self.stage.status();
-        if let Some(event) = tick.event {
+        // Every event of the tick leaves before its snapshot.
+        let mut event = tick.event;
+        while let Some(e) = event {
             self.send_out(Outgoing::Event {
                 t_s: tick.sample.t_s,
-                event,
+                event: e,
                 position_um: status.position_um,
             });
+            event = self.stage.pop_event();
         }
         self.snapshot.publish(Snapshot {
             status,
@@ -592,6 +600,112 @@ mod tests {
         assert_eq!(snap.ticks, 11);
         assert!((snap.t_s - 11.0 * 1e-4).abs() < 1e-12);
         assert!(snap.status.servo);
+    }
+
+    #[test]
+    fn the_out_ring_holds_every_event_of_the_ticks_between_two_bridge_wakes() {
+        // The fastest loop the config allows, the bridge's longest sleep; ten times over.
+        let ticks = (crate::config::RATE_HZ_RANGE.1 * crate::bridge::IDLE_WAKE.as_secs_f64()).ceil()
+            as usize;
+        assert!(OUT_RING >= COMMAND_RING + 10 * ticks * pas_core::stage::MAX_TICK_EVENTS);
+    }
+
+    /// Out-ring items up to the snapshot's count (`taken` so far before): (events in order,
+    /// replies).
+    fn drain(ends: &mut ControlEnds, taken: &mut u64) -> (Vec<StageEvent>, usize) {
+        let n = ends.snapshot.read().out_items;
+        let (mut events, mut replies) = (Vec::new(), 0);
+        while *taken < n {
+            match ends.out.pop() {
+                Some(Outgoing::Event { event, .. }) => events.push(event),
+                Some(Outgoing::Reply { result, .. }) => {
+                    result.unwrap();
+                    replies += 1;
+                }
+                None => panic!("the snapshot counts {n} items, the ring held {taken}"),
+            }
+            *taken += 1;
+        }
+        (events, replies)
+    }
+
+    #[test]
+    fn every_event_of_a_tick_leaves_before_its_snapshot() {
+        use pas_core::raster::{Raster, DEFAULT_TURNAROUND_FRACTION};
+        use pas_core::stage::{ActivityKind, Param, ParamValue};
+        let (mut lp, mut ends) = make(100_000);
+        lp.run_ticks(15_000); // start-up ramp done
+        let mut seq = 0;
+        let mut send = |ends: &mut ControlEnds, cmd: Command| {
+            seq += 1;
+            ends.commands
+                .push(ControlMsg {
+                    seq,
+                    cmd: cmd.into(),
+                })
+                .unwrap();
+        };
+        send(&mut ends, Command::Servo(true));
+        send(
+            &mut ends,
+            Command::Scan(Raster {
+                x_um: [6.0, 12.0],
+                y_um: [8.0, 10.0],
+                lines: 3,
+                line_rate_hz: 5.0,
+                serpentine: true,
+                turnaround_fraction: DEFAULT_TURNAROUND_FRACTION,
+            }),
+        );
+        lp.run_ticks(1);
+        let mut taken = 0;
+        drain(&mut ends, &mut taken);
+        assert_eq!(ends.snapshot.read().status.activity, ActivityKind::Scanning);
+        // Into the first line, then three events in one tick: two parameter sets the scan
+        // allows, then the stop that ends it with its scan_done.
+        let mut ticks = 0;
+        while !drain(&mut ends, &mut taken)
+            .0
+            .contains(&StageEvent::ScanLineStart { line: 0 })
+        {
+            lp.run_ticks(1);
+            ticks += 1;
+            assert!(ticks < 200_000, "no line started");
+        }
+        for rate in [0.01, 0.02] {
+            send(
+                &mut ends,
+                Command::SetParam {
+                    param: Param::NnLearningRate,
+                    value: ParamValue::Number(rate),
+                },
+            );
+        }
+        send(&mut ends, Command::Stop);
+        lp.run_ticks(1);
+        let snap = ends.snapshot.read();
+        assert_eq!(snap.status.activity, ActivityKind::Idle);
+        let (events, replies) = drain(&mut ends, &mut taken);
+        assert_eq!(replies, 3);
+        assert_eq!(events.len(), 3, "{events:?}");
+        assert!(matches!(events[0], StageEvent::ParamChanged { .. }));
+        assert!(matches!(events[1], StageEvent::ParamChanged { .. }));
+        assert!(
+            matches!(
+                events[2],
+                StageEvent::ScanDone {
+                    lines: 0,
+                    stopped: true,
+                    ..
+                }
+            ),
+            "the scan's end leaves with the snapshot that shows it idle: {events:?}"
+        );
+        lp.run_ticks(1);
+        assert!(
+            drain(&mut ends, &mut taken).0.is_empty(),
+            "nothing left for a later tick"
+        );
     }
 
     #[test]

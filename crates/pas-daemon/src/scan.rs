@@ -4,13 +4,19 @@
 //! The stage refuses a raster that leaves the workspace or the soft limits, moves faster
 //! than half the encoder's speed, or has nonsense numbers, with a message naming the
 //! numbers ([`pas_core::raster::RasterError`]); nothing moves then. While it runs, `stop`
-//! (from any connection) or `servo off` ends it; the waiting `scan` then answers `busy`
-//! ("the scan was stopped").
+//! (from any connection) or `servo off` ends it; the stage then reports `scan_done` with
+//! `stopped` in that tick, and the waiting `scan` answers with the lines measured to their
+//! end and `stopped: true`, as a stopped wave does.
+//!
+//! Every line the stage measured has its row: a row whose `scan_line` did not reach the
+//! wait (only if the daemon's event path overflowed) is named in the answer's
+//! `missing_lines`, so a table with a gap says so; the overall figures, from `scan_done`,
+//! cover every line measured.
 //!
 //! With `learn: N` the stage runs the raster N times with a correction learned frame by
 //! frame ([`pas_core::stage::activity::scan_learning`]); each `scan_frame` event adds a row
 //! to the answer's `frames` and starts the per-line table afresh, so that the answer's lines
-//! are the last frame's.
+//! are the last frame's (of the frame in progress when stopped).
 
 use crate::bridge::Recorded;
 use crate::server::{typed, wait_event, ServerState};
@@ -74,7 +80,7 @@ pub(crate) async fn run(
         Duration::from_secs_f64((2.0 * duration_s + 60.0 * f64::from(frames)).min(MAX_WAIT_S));
     let mut lines = Vec::with_capacity(p.lines as usize);
     let mut frame_rows = Vec::new();
-    let (max_error_um, rms_error_um) = wait_event(
+    let (measured, max_error_um, rms_error_um, stopped) = wait_event(
         state,
         &mut follow,
         &mut armed,
@@ -111,21 +117,59 @@ pub(crate) async fn run(
                 None
             }
             StageEvent::ScanDone {
+                lines,
                 max_error_um,
                 rms_error_um,
-                ..
-            } => Some((max_error_um, rms_error_um)),
+                stopped,
+            } => Some((lines, max_error_um, rms_error_um, stopped)),
             _ => None,
         },
         |s| s.status.activity != ActivityKind::Scanning,
     )
     .await?;
+    let missing_lines = missing(&lines, measured);
     Ok(typed(&ScanResult {
         lines,
         frames: frame_rows,
         max_error_um: round(max_error_um),
         rms_error_um: round(rms_error_um),
+        stopped,
+        missing_lines,
         line_speed_um_per_s: run.line_speed_um_per_s(),
         duration_s,
     }))
+}
+
+/// The lines among the first `measured` (the stage's count) that have no row in `rows`.
+fn missing(rows: &[ScanLineResult], measured: u32) -> Vec<u32> {
+    let mut have = vec![false; measured as usize];
+    for r in rows {
+        if let Some(h) = have.get_mut(r.line as usize) {
+            *h = true;
+        }
+    }
+    (0..measured).filter(|&l| !have[l as usize]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(line: u32) -> ScanLineResult {
+        ScanLineResult {
+            line,
+            max_error_um: [0.1, 0.1],
+            rms_error_um: [0.05, 0.05],
+        }
+    }
+
+    #[test]
+    fn the_lines_without_a_row_are_named() {
+        let rows: Vec<_> = [0, 1, 3, 5].into_iter().map(row).collect();
+        assert_eq!(missing(&rows, 6), [2, 4]);
+        assert_eq!(missing(&rows, 4), [2], "only lines the stage measured");
+        assert!(missing(&rows[..2], 2).is_empty());
+        assert_eq!(missing(&[], 3), [0, 1, 2], "every row lost");
+        assert!(missing(&[], 0).is_empty(), "stopped before its first line");
+    }
 }

@@ -150,6 +150,8 @@ impl ServerState {
             events: self.events.subscribe(),
             snapshots: self.snapshot.clone(),
             since_t_s: f64::INFINITY,
+            pending: None,
+            missed: 0,
         }
     }
 
@@ -281,6 +283,10 @@ pub(crate) struct Follow {
     snapshots: watch::Receiver<Snapshot>,
     /// Loop time of the tick that applied the command: older events are not its doing.
     since_t_s: f64,
+    /// A snapshot taken but not yet handed out: the events sent before it go first.
+    pending: Option<Box<Snapshot>>,
+    /// Events this follower lost (it fell behind the broadcast).
+    missed: u64,
 }
 
 /// What [`Follow::next`] saw.
@@ -301,27 +307,58 @@ impl Follow {
         self.snapshots.borrow_and_update();
     }
 
-    /// The next event (first, in order) or, when none is waiting, the next snapshot.
+    /// Events lost so far because this follower fell behind (0 on any healthy daemon: the
+    /// broadcast holds far more than a wait takes between two looks).
+    pub(crate) fn missed(&self) -> u64 {
+        self.missed
+    }
+
+    /// The next event (first, in order) or, when none is waiting, the next snapshot. A
+    /// snapshot is handed out only once every event the bridge sent before it has been: the
+    /// bridge broadcasts a tick's events before it publishes the tick's snapshot, so once the
+    /// snapshot is seen those events are in the channel, and they are taken first.
     async fn next(&mut self) -> Result<Seen, ErrorBody> {
-        let stopped = || ErrorBody::new(ErrorCode::ShuttingDown, "the control loop has stopped");
         loop {
+            if let Some(snap) = self.pending.take() {
+                if let Some(m) = self.try_event()? {
+                    self.pending = Some(snap);
+                    return Ok(Seen::Event(m));
+                }
+                return Ok(Seen::Snapshot(snap));
+            }
             tokio::select! {
                 biased;
                 ev = self.events.recv() => match ev {
                     Ok(m) if m.t_s >= self.since_t_s => return Ok(Seen::Event(m)),
                     Ok(_) => {}
-                    Err(broadcast::error::RecvError::Lagged(n)) => {
-                        eprintln!("pas-daemon: a waiting command missed {n} stage events");
-                    }
-                    Err(broadcast::error::RecvError::Closed) => return Err(stopped()),
+                    Err(broadcast::error::RecvError::Lagged(n)) => self.missed += n,
+                    Err(broadcast::error::RecvError::Closed) => return Err(loop_stopped()),
                 },
                 changed = self.snapshots.changed() => {
-                    changed.map_err(|_| stopped())?;
-                    return Ok(Seen::Snapshot(Box::new(*self.snapshots.borrow_and_update())));
+                    changed.map_err(|_| loop_stopped())?;
+                    self.pending = Some(Box::new(*self.snapshots.borrow_and_update()));
                 }
             }
         }
     }
+
+    /// An event of the applying tick or later already in the channel, without waiting.
+    fn try_event(&mut self) -> Result<Option<StageEventMsg>, ErrorBody> {
+        use broadcast::error::TryRecvError;
+        loop {
+            match self.events.try_recv() {
+                Ok(m) if m.t_s >= self.since_t_s => return Ok(Some(m)),
+                Ok(_) => {}
+                Err(TryRecvError::Lagged(n)) => self.missed += n,
+                Err(TryRecvError::Empty) => return Ok(None),
+                Err(TryRecvError::Closed) => return Err(loop_stopped()),
+            }
+        }
+    }
+}
+
+fn loop_stopped() -> ErrorBody {
+    ErrorBody::new(ErrorCode::ShuttingDown, "the control loop has stopped")
 }
 
 /// A result in its JSON form.
@@ -408,18 +445,83 @@ async fn interrupted(state: &ServerState, what: &str, why: Interrupt) -> ErrorBo
 }
 
 /// Waits for the stage event `pick` accepts (or a fault, or an interrupt, or the timeout)
-/// among what `follow` sees after the command was applied. A snapshot on which `ended`
-/// holds means the activity ended without that event: every event of its tick and before
-/// came first (one ordered path), so it was stopped.
+/// among what `follow` sees after the command was applied; `Err(busy "... was stopped")`
+/// when the activity ended without it ([`wait_end`] says how that is known).
 pub(crate) async fn wait_event<T>(
     state: &ServerState,
     follow: &mut Follow,
     armed: &mut Armed,
     timeout: Duration,
     what: &str,
+    pick: impl FnMut(&StageEvent) -> Option<T>,
+    ended: impl FnMut(&Snapshot) -> bool,
+) -> Result<T, ErrorBody> {
+    let at_timeout = AtTimeout::Fail;
+    match wait_end(
+        state,
+        follow,
+        armed,
+        (timeout, at_timeout),
+        what,
+        pick,
+        ended,
+    )
+    .await?
+    {
+        Waited::Event(t) => Ok(t),
+        Waited::Ended { by_stop: true } => Err(interrupted(state, what, Interrupt::Stopped).await),
+        Waited::Ended { by_stop: false } => Err(ErrorBody::new(
+            ErrorCode::Busy,
+            format!("{what} was stopped"),
+        )),
+    }
+}
+
+/// What the end of a wait's time does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum AtTimeout {
+    /// Answer `internal` ("did not finish within ..."); the activity runs on.
+    Fail,
+    /// Stop the activity (recorded as a `stop` with this reason); the wait goes on to its
+    /// end as for any stop, so an activity that reports when stopped answers with that.
+    Stop(&'static str),
+}
+
+/// How [`wait_end`] ended without an error.
+#[derive(Debug)]
+pub(crate) enum Waited<T> {
+    /// `pick` accepted an event (a stopped activity's own report among them).
+    Event(T),
+    /// The activity ended without such an event; `by_stop`: a `stop` or `servo off`
+    /// applied after the command (or the wait's own, [`AtTimeout::Stop`]) ended it.
+    Ended {
+        /// A stop ended it.
+        by_stop: bool,
+    },
+}
+
+/// Waits for the end of what a command started: the event `pick` accepts, or a snapshot
+/// showing the activity over. The one ordered path makes the second conclusive: every event
+/// of a tick leaves the control thread before that tick's snapshot ([`crate::control`]),
+/// and [`Follow::next`] hands out a snapshot only after the events sent before it. So when a
+/// snapshot on which `ended` holds arrives, the activity's own end event (a stopped wave's
+/// `wave_done`, a stopped scan's `scan_done`) would already have come.
+///
+/// A `stop` or `servo off` applied after the command does not end the wait at once: the
+/// wait reads on to the first snapshot after it (already published when the stop is known
+/// here), taking the activity's report of its end if it makes one. A fault answers `fault`,
+/// the daemon's shutdown and the connection's end answer as [`interrupted`] says. If the
+/// follower lost events on the way (it fell behind) and the end is not among those it saw,
+/// the answer is `internal`, naming how many, rather than a `busy` the stage never said.
+pub(crate) async fn wait_end<T>(
+    state: &ServerState,
+    follow: &mut Follow,
+    armed: &mut Armed,
+    (timeout, at_timeout): (Duration, AtTimeout),
+    what: &str,
     mut pick: impl FnMut(&StageEvent) -> Option<T>,
     mut ended: impl FnMut(&Snapshot) -> bool,
-) -> Result<T, ErrorBody> {
+) -> Result<Waited<T>, ErrorBody> {
     let deadline = tokio::time::Instant::now() + timeout;
     let fault = |k| {
         ErrorBody::new(
@@ -428,12 +530,15 @@ pub(crate) async fn wait_event<T>(
         )
         .ended(what)
     };
+    let mut stop_seen = false;
+    let mut timed_out = false;
     loop {
         tokio::select! {
+            biased;
             seen = follow.next() => match seen? {
                 Seen::Event(m) => {
                     if let Some(t) = pick(&m.event) {
-                        return Ok(t);
+                        return Ok(Waited::Event(t));
                     }
                     if let StageEvent::Fault(k) = m.event {
                         return Err(fault(k));
@@ -443,16 +548,44 @@ pub(crate) async fn wait_event<T>(
                     if let Some(k) = snap.status.fault {
                         return Err(fault(k));
                     }
-                    if ended(&snap) {
-                        return Err(ErrorBody::new(ErrorCode::Busy, format!("{what} was stopped")));
+                    if stop_seen || ended(&snap) {
+                        if follow.missed() > 0 {
+                            return Err(ErrorBody::new(
+                                ErrorCode::Internal,
+                                format!(
+                                    "{what} ended, but {} of the daemon's events did not reach \
+                                     this wait (its report may be among them)",
+                                    follow.missed()
+                                ),
+                            ));
+                        }
+                        return Ok(Waited::Ended { by_stop: stop_seen });
                     }
                 }
             },
-            _ = tokio::time::sleep_until(deadline) => {
-                return Err(ErrorBody::new(ErrorCode::Internal, format!("{what} did not finish within {timeout:?}")));
-            }
-            why = armed.interrupted() => {
-                return Err(interrupted(state, what, why).await);
+            _ = tokio::time::sleep_until(deadline), if !timed_out => match at_timeout {
+                AtTimeout::Fail => {
+                    return Err(ErrorBody::new(
+                        ErrorCode::Internal,
+                        format!("{what} did not finish within {timeout:?}"),
+                    ));
+                }
+                AtTimeout::Stop(reason) => {
+                    // Interrupted by its own stop (applied after the command) from here on.
+                    timed_out = true;
+                    let mut record = Some(Recorded {
+                        name: CommandName::Stop,
+                        params: serde_json::json!({ "reason": reason }),
+                    });
+                    state.stop_all(StageCmd::Stop, &mut record).await?;
+                }
+            },
+            why = armed.interrupted(), if !stop_seen => {
+                if why == Interrupt::Stopped {
+                    stop_seen = true;
+                } else {
+                    return Err(interrupted(state, what, why).await);
+                }
             }
         }
     }

@@ -301,11 +301,13 @@ pub fn stage_event(t_s: f64, event: &StageEvent, position_um: [f64; 2]) -> Event
             lines,
             max_error_um,
             rms_error_um,
+            stopped,
         } => Event::ScanDone(pas_protocol::ScanDone {
             t_s,
             lines,
             max_error_um,
             rms_error_um,
+            stopped,
         }),
         StageEvent::ParamChanged { param, old, new } => {
             Event::ParamChanged(pas_protocol::ParamChanged {

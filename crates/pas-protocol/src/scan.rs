@@ -142,23 +142,33 @@ pub struct ScanFrameResult {
     pub peak_correction_duty: Axes<f64>,
 }
 
-/// Result of a waiting `scan`.
+/// Result of a waiting `scan`: at its end, or — `stopped` — when a `stop` or `servo off`
+/// ended it, with the lines measured to their end by then.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct ScanResult {
-    /// One row per line, in order (errors rounded to 0.1 nm); of the last frame when
-    /// learning.
+    /// One row per line measured, in order (errors rounded to 0.1 nm); of the last frame
+    /// when learning (the frame in progress when stopped).
     pub lines: Vec<ScanLineResult>,
     /// A learning scan's frames, in order (empty without `learn`).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub frames: Vec<ScanFrameResult>,
-    /// Largest |reference − position| per axis over the useful parts of all lines, µm.
+    /// Largest |reference − position| per axis over the useful parts of the lines
+    /// measured, µm.
     pub max_error_um: Axes<f64>,
-    /// RMS error per axis over the useful parts of all lines, µm.
+    /// RMS error per axis over the useful parts of the lines measured, µm.
     pub rms_error_um: Axes<f64>,
+    /// Ended early by `stop` (or `servo off`): `lines` holds the lines measured to their end
+    /// before it (a line cut short is in no figure).
+    pub stopped: bool,
+    /// Lines the scan measured whose row is missing because their `scan_line` event did not
+    /// reach this wait (the daemon's event path overflowed); the overall figures still cover
+    /// them. Absent when every row is there.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub missing_lines: Vec<u32>,
     /// Speed along a line, µm/s.
     pub line_speed_um_per_s: f64,
-    /// How long the raster took (after the approach to its start), s; a learning scan's
-    /// frames together (without the approaches between them).
+    /// How long the raster takes (after the approach to its start), s; a learning scan's
+    /// frames together (without the approaches between them); a stopped scan ran for less.
     pub duration_s: f64,
 }
 
@@ -218,17 +228,21 @@ pub struct ScanFrame {
     pub peak_correction_duty: Axes<f64>,
 }
 
-/// `scan_done`: the scan finished.
+/// `scan_done`: the scan finished, or was ended early (`stopped`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct ScanDone {
     /// Loop time, s.
     pub t_s: f64,
-    /// Lines measured.
+    /// Lines measured to their end.
     pub lines: u32,
-    /// Largest |reference − position| per axis over all lines, µm.
+    /// Largest |reference − position| per axis over those lines, µm.
     pub max_error_um: Axes<f64>,
-    /// RMS error per axis over all lines, µm.
+    /// RMS error per axis over those lines, µm.
     pub rms_error_um: Axes<f64>,
+    /// Ended early by `stop`, `servo off` or a fault (absent in recordings made before it
+    /// was reported: false).
+    #[serde(default)]
+    pub stopped: bool,
 }
 
 #[cfg(test)]

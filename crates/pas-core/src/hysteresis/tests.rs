@@ -138,6 +138,47 @@ fn the_fit_keeps_the_model_invertible() {
         assert!(y > last);
         last = y;
     }
+    // And it is the constrained optimum, not an unconstrained fit clamped into the bounds
+    // afterwards (which is invertible too): without the ridge the squared residual is the
+    // objective, a convex quadratic, so no feasible step of one parameter lowers it.
+    let cfg = FitConfig { ridge: 0.0, ..cfg };
+    let m = fit_axis(&duty, &y, 0, &cfg).unwrap().model;
+    let sse = |m: &AxisModel| -> f64 {
+        m.simulate(&duty)
+            .iter()
+            .zip(&y)
+            .map(|(a, b)| (a - b) * (a - b))
+            .sum()
+    };
+    let best = sse(&m);
+    let with = |offset: f64, linear: f64, w: &[f64]| {
+        AxisModel::new(m.u_min(), m.step(), m.grid(), offset, linear, w).unwrap()
+    };
+    let d = 1e-3;
+    let mut steps = vec![
+        with(m.offset_um() + d, m.linear(), m.weights()),
+        with(m.offset_um() - d, m.linear(), m.weights()),
+        with(m.offset_um(), m.linear() + d, m.weights()),
+    ];
+    if m.linear() - d >= cfg.min_slope_um_per_duty {
+        steps.push(with(m.offset_um(), m.linear() - d, m.weights()));
+    }
+    for c in 0..m.weights().len() {
+        for sign in [1.0, -1.0] {
+            let mut w = m.weights().to_vec();
+            w[c] += sign * d;
+            if w[c] >= 0.0 {
+                steps.push(with(m.offset_um(), m.linear(), &w));
+            }
+        }
+    }
+    for (k, stepped) in steps.iter().enumerate() {
+        let e = sse(stepped);
+        assert!(
+            e >= best * (1.0 - 1e-9),
+            "step {k} lowers the residual: {e} < {best}"
+        );
+    }
 }
 
 #[test]

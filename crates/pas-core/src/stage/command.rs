@@ -90,7 +90,7 @@ pub enum Command {
         learn: bool,
     },
     /// Run a raster scan ([`crate::raster`]); `ScanLineStart` and `ScanLine` per line, then
-    /// `ScanDone`.
+    /// `ScanDone` (with `stopped` when it is ended early).
     Scan(Raster),
     /// Run a raster scan `frames` times with a learned duty correction
     /// ([`super::activity::scan_learning`]), refined after every frame, starting from the one

@@ -119,7 +119,7 @@ impl From<Compensator> for Weights {
 
 pub use config::{CalibrateConfig, ConfigError, StageConfig};
 pub use params::{Param, ParamError, ParamRange, ParamValue, ParamValues, PARAM_COUNT};
-pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick};
+pub use report::{FaultKind, Sample, StageEvent, StageStatus, Tick, MAX_TICK_EVENTS};
 pub use settle::{SettleClock, SettleConfig, SettleRule, Settled};
 pub use tuning::AxisTuning;
 
@@ -327,6 +327,14 @@ impl Stage {
             n += 1;
         }
         n
+    }
+
+    /// The next event still queued after [`Stage::tick`] handed out its first
+    /// ([`Tick::event`]), in the order they happened; `None` when every one has been taken.
+    /// Allocation-free.
+    #[inline]
+    pub fn pop_event(&mut self) -> Option<StageEvent> {
+        self.events.pop()
     }
 
     /// Per axis: whether the position is absolute (referenced, or not needing it).

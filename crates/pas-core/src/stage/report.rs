@@ -177,14 +177,17 @@ pub enum StageEvent {
         /// Largest |correction| per axis after the frame's update, duty.
         peak_correction_duty: Axes<f64>,
     },
-    /// A raster scan finished: the errors over the useful parts of all its lines.
+    /// A raster scan finished, or — `stopped` — was ended early (`stop`, `servo off`, a
+    /// fault): the errors over the useful parts of the lines measured to their end.
     ScanDone {
-        /// Lines measured.
+        /// Lines measured to their end.
         lines: u32,
         /// Max |ref − act| per axis, µm.
         max_error_um: Axes<f64>,
         /// RMS of ref − act per axis, µm.
         rms_error_um: Axes<f64>,
+        /// Ended early (a line cut short is not counted).
+        stopped: bool,
     },
     /// A fault was latched.
     Fault(FaultKind),
@@ -239,7 +242,10 @@ pub struct Tick {
     pub duty: Axes<f64>,
     /// The recording record.
     pub sample: Sample,
-    /// An event, if one happened (several in one tick come out on consecutive ticks).
+    /// The tick's first event, if one happened. The others of the same tick (at most
+    /// [`MAX_TICK_EVENTS`] in all) stay queued: [`super::Stage::pop_event`] takes them
+    /// before the next tick (the daemon's control thread does, so that every event leaves
+    /// with its tick), or they come out one per tick on the following ticks.
     pub event: Option<StageEvent>,
 }
 
@@ -278,10 +284,14 @@ pub struct StageStatus {
     pub hysteresis_model: Axes<bool>,
 }
 
+/// The most events the stage holds between two takes: a tick's events beyond it push out
+/// the oldest. A tick makes a few at most (its commands' and its activity's, a fault).
+pub const MAX_TICK_EVENTS: usize = 8;
+
 /// Small fixed-capacity event queue (no heap).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Events {
-    buf: [Option<StageEvent>; 8],
+    buf: [Option<StageEvent>; MAX_TICK_EVENTS],
     head: usize,
     len: usize,
 }
@@ -289,7 +299,7 @@ pub(crate) struct Events {
 impl Events {
     pub(crate) fn new() -> Events {
         Events {
-            buf: [None; 8],
+            buf: [None; MAX_TICK_EVENTS],
             head: 0,
             len: 0,
         }

@@ -6,16 +6,15 @@
 //! and refuses it with its numbers ([`pas_core::wave::WaveError`], formatted here); a
 //! refusal changes nothing. A wait ends with the wave's errors at its end, or — with
 //! `stopped` — when a `stop` or `servo off` ends it (how a continuous wave ends): the stage
-//! reports `wave_done` in the tick that stopped it, before the stop's reply, so the wait
-//! takes the event rather than ending as interrupted. Its own connection closing stops it
+//! reports `wave_done` in the tick that stopped it, and every event of a tick comes before
+//! its snapshot, so the wait takes it ([`super::wait_end`], the wait of every activity). Its own connection closing stops it
 //! (`server.stop_on_disconnect`), as for a trajectory. The end of the wait (`timeout_s`,
 //! default twice the wave's time plus a minute, [`protocol::MAX_WAIT_S`] for a continuous
 //! one) stops it too, and the answer is its errors so far with `stopped`: a wave someone
 //! waits for never outlives the wait.
 
-use super::{interrupted, typed, Follow, Recorded, Seen, ServerState, Waits};
+use super::{typed, wait_end, AtTimeout, Follow, Recorded, ServerState, Waited, Waits};
 use crate::bridge::BridgeCmd;
-use crate::waits::Interrupt;
 use crate::wire::ToWire;
 use pas_core::stage::{ActivityKind, Param, ParamValue, StageEvent};
 use pas_core::wave::{AxisWave, Shape, Table, Wave};
@@ -109,57 +108,36 @@ pub(crate) async fn run(
         None => protocol::MAX_WAIT_S,
     });
     let timeout = Duration::from_secs_f64(timeout_s);
-    let deadline = tokio::time::Instant::now() + timeout;
-    let fault = |k| {
-        ErrorBody::new(
-            ErrorCode::Fault,
-            format!("fault latched during the wave: {k}"),
-        )
-        .ended("the wave")
-    };
-    // A stop ends the wave with its `wave_done`, which comes before the stop is known here:
-    // the events are looked at first, and once a stop is known only they are.
-    let mut stop_seen = false;
-    let mut timed_out = false;
-    loop {
-        tokio::select! {
-            biased;
-            seen = follow.next() => match seen? {
-                Seen::Event(m) => match m.event {
-                    StageEvent::WaveDone { max_error_um, rms_error_um, cycles, stopped } => {
-                        return Ok(typed(&WaveResult { max_error_um, rms_error_um, cycles, stopped }));
-                    }
-                    StageEvent::Fault(k) => return Err(fault(k)),
-                    _ => {}
-                },
-                Seen::Snapshot(s) => {
-                    if let Some(k) = s.status.fault {
-                        return Err(fault(k));
-                    }
-                    if s.status.activity != ActivityKind::Waving {
-                        // Every event of the tick that ended it came first: none was a
-                        // wave_done.
-                        return Err(ErrorBody::new(ErrorCode::Busy, "the wave was stopped"));
-                    }
-                }
-            },
-            _ = tokio::time::sleep_until(deadline), if !timed_out => {
-                // The wait is over: the wave is stopped, and its wave_done (stopped) answers.
-                timed_out = true;
-                stop_seen = true;
-                let mut record = Some(Recorded {
-                    name: protocol::CommandName::Stop,
-                    params: serde_json::json!({"reason": "the wave's wait ended (timeout_s)"}),
-                });
-                state.stop_all(pas_core::stage::Command::Stop, &mut record).await?;
-            }
-            why = armed.interrupted(), if !stop_seen => {
-                if why == Interrupt::Stopped {
-                    stop_seen = true;
-                } else {
-                    return Err(interrupted(state, "the wave", why).await);
-                }
-            }
-        }
+    let at_timeout = AtTimeout::Stop("the wave's wait ended (timeout_s)");
+    let waited = wait_end(
+        state,
+        &mut follow,
+        &mut armed,
+        (timeout, at_timeout),
+        "the wave",
+        |e| match *e {
+            StageEvent::WaveDone {
+                max_error_um,
+                rms_error_um,
+                cycles,
+                stopped,
+            } => Some(WaveResult {
+                max_error_um,
+                rms_error_um,
+                cycles,
+                stopped,
+            }),
+            _ => None,
+        },
+        |s| s.status.activity != ActivityKind::Waving,
+    )
+    .await?;
+    match waited {
+        Waited::Event(r) => Ok(typed(&r)),
+        // The stage reports every end of a wave: this is not one.
+        Waited::Ended { .. } => Err(ErrorBody::new(
+            ErrorCode::Internal,
+            "the wave ended without its wave_done",
+        )),
     }
 }

@@ -39,6 +39,7 @@ from .recording import read_recording
 from .results import (
     CalibrateResult,
     Event,
+    HysteresisResult,
     IdentifyResult,
     MoveResult,
     RecordResult,

@@ -122,6 +122,20 @@ class CalibrateResult:
 
 
 @dataclass(frozen=True)
+class HysteresisResult:
+    """The hysteresis sweep and fit of mode ``pi-pim`` (``calibrate`` with ``hysteresis``):
+    per axis the fit (``{rms_um, max_um, samples, grid}``, the residual in µm) or ``None``
+    for an axis not swept, the samples the sweep recorded, and per axis whether a model is
+    held now (``pi-pim`` needs both)."""
+
+    hysteresis: List[Optional[Dict[str, Any]]]
+    sweep_samples: int
+    applied: bool
+    held: Tuple[bool, bool]
+    raw: Dict[str, Any] = field(repr=False, compare=False)
+
+
+@dataclass(frozen=True)
 class IdentifyResult:
     """The identification of each axis (see docs/protocol.md, ``identify``)."""
 

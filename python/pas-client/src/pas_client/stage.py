@@ -25,6 +25,7 @@ from .errors import ConnectionLost, ProtocolError, ResponseTimeout, error_for
 from .results import (
     CalibrateResult,
     Event,
+    HysteresisResult,
     IdentifyResult,
     MoveResult,
     RecordResult,
@@ -493,12 +494,14 @@ class Stage:
 
     def save_weights(self, path):
         """Fetches the weights document and writes it to ``path`` (atomically). Raises
-        :class:`NotTrained` when nothing is trained, as :meth:`save` does."""
-        status = self.status()
-        if not status.trained:
-            raise error_for("not_trained", "nothing trained to save: train or load first",
-                            "weights_get")
+        :class:`NotTrained` when it holds nothing worth a file — no trained networks, no
+        learned correction and no hysteresis model — as :meth:`save` does."""
         doc = self.weights_get()
+        if not (doc.get("trained") or doc.get("learned") or doc.get("hysteresis")):
+            raise error_for("not_trained", "nothing to save: the compensator is untrained and "
+                            "no learned correction or hysteresis model is held (train it, "
+                            "learn a trajectory, run calibrate(hysteresis=True), or load "
+                            "weights first)", "weights_get")
         tmp = f"{path}.tmp{os.getpid()}"
         with open(tmp, "w", encoding="utf-8") as f:
             json.dump(doc, f)
@@ -583,11 +586,33 @@ class Stage:
         """Ends the stream: ``{delivered, dropped}`` samples of it."""
         return self.request("stream_stop")
 
-    def calibrate(self, wait=True, timeout_s=None):
-        """Measures the LFFC's boundary pairs (paper eqs 1–2) and applies them."""
+    def calibrate(self, wait=True, timeout_s=None, hysteresis=False, axis=None):
+        """Measures the LFFC's boundary pairs (paper eqs 1–2) and applies them; a
+        :class:`CalibrateResult`.
+
+        With ``hysteresis``: instead, sweeps the axes through nested closed-loop ramps over
+        the workspace (about 6 s) and fits the hysteresis model whose inverse is the
+        feedforward of mode ``pi-pim``; a :class:`HysteresisResult` with the fit's residual
+        per axis. ``axis`` (``"x"``, ``"y"`` or a list of them; default both) sweeps and
+        refits only those, the other keeps its model. Needs ``wait``."""
+        axes = None
+        if axis is not None:
+            axes = [axis] if isinstance(axis, str) else list(axis)
+            if not axes or any(a not in ("x", "y") for a in axes):
+                raise ValueError(f"axis must be 'x', 'y' or a list of them, not {axis!r}")
+            if not hysteresis:
+                raise ValueError("axis is for hysteresis=True; the LFFC calibration "
+                                 "measures both axes")
+        if hysteresis and not wait:
+            raise ValueError("hysteresis=True needs wait=True (the daemon fits the model "
+                             "when the sweep ends)")
         if not wait:
             return self.request("calibrate", wait=False)
         wait_s = 60.0 if timeout_s is None else float(timeout_s)
+        if hysteresis:
+            return _build(HysteresisResult, self.request(
+                "calibrate", wait_s=wait_s, timeout_s=timeout_s, hysteresis=True,
+                axes=axes))
         return _build(CalibrateResult, self.request("calibrate", wait_s=wait_s,
                                                     timeout_s=timeout_s))
 

@@ -13,8 +13,8 @@
 //! | wave | [`waving`] | approach, then a waveform per axis on one clock | the user's | `WaveDone` (also when stopped) |
 //! | calibrate --hysteresis (reported as calibrating) | [`sweeping`] | ramps through nested loops | `pi` | `HysteresisSwept` |
 //! | reference | [`referencing`] | the measured position; the selected axes open loop (`Step::duty`) | the user's | `ReferenceDone` |
-//! | scan | [`scanning`] | approach, then the raster | the user's | `ScanLineStart` and `ScanLine` per line, `ScanDone` |
-//! | learn-scan (reported as scanning) | [`scan_learning`] | as scan, frame after frame, a learned duty correction added | the user's (a PI mode) | the scan's per line, `ScanFrame` per frame, `ScanDone` |
+//! | scan | [`scanning`] | approach, then the raster | the user's | `ScanLineStart` and `ScanLine` per line, `ScanDone` (also when stopped) |
+//! | learn-scan (reported as scanning) | [`scan_learning`] | as scan, frame after frame, a learned duty correction added | the user's (a PI mode) | the scan's per line, `ScanFrame` per frame, `ScanDone` (also when stopped) |
 //!
 //! The stage advances its activity once per tick, only while the servo is on and no fault
 //! is latched (a fault or `Servo(false)` ends the activity first). It hands the activity a
@@ -301,14 +301,14 @@ impl Activity {
             Activity::Train(a) => a.abort(),
             Activity::Reference(a) => a.abort(),
             Activity::Wave(a) => a.abort(),
+            Activity::Scan(a) => a.abort(),
+            Activity::LearnScan(a) => a.abort(),
             Activity::Idle
             | Activity::Move(_)
             | Activity::Track(_)
             | Activity::Learn(_)
             | Activity::Calibrate(_)
             | Activity::Identify(_)
-            | Activity::Scan(_)
-            | Activity::LearnScan(_)
             | Activity::Sweep(_) => Aborted {
                 event: None,
                 hold_position: false,

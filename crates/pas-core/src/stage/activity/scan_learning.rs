@@ -243,6 +243,12 @@ impl ScanLearnActivity {
         step
     }
 
+    /// Ended early: the frame in progress's `ScanDone` with `stopped` ([`ScanActivity::abort`]);
+    /// the correction learned so far is kept by the stage.
+    pub fn abort(&self) -> super::Aborted {
+        self.scan.abort()
+    }
+
     /// Starts the next frame: the approach from `from_um` (the end of this one) to the start.
     fn next_frame(&mut self, from_um: Axes<f64>) {
         self.frame += 1;

@@ -7,8 +7,10 @@
 //! - `ScanLine { line, max_error_um, rms_error_um }` in the first tick after it: the errors
 //!   (reference − measured position, per axis, the same pairing as a recorded sample) over
 //!   that useful part;
-//! - `ScanDone { lines, max_error_um, rms_error_um }` ends the activity: the same over every
-//!   useful part of the scan.
+//! - `ScanDone { lines, max_error_um, rms_error_um, stopped }` ends the activity: the same
+//!   over every useful part of the scan; also when the scan is ended early (`stop`,
+//!   `servo off`, a fault), with `stopped` and over the lines measured to their end (a line
+//!   cut short is neither reported nor counted).
 //!
 //! Tables over the lines are built off the control thread (the daemon and the CLI collect
 //! the `ScanLine` events). A line's end and the next line's start are a turnaround apart,
@@ -22,7 +24,7 @@
 //! the driver lag.
 
 use super::approach::Approach;
-use super::{Ctx, Step};
+use super::{Aborted, Ctx, Step};
 use crate::raster::{Raster, RasterRun};
 use crate::setpoint::{ErrorStats, MoveLimits};
 use crate::shaper::Shaper;
@@ -42,6 +44,8 @@ pub struct ScanActivity {
     pending_start: Option<u32>,
     line_stats: ErrorStats,
     all_stats: ErrorStats,
+    /// `all_stats` as the last line measured to its end left it (what a stop reports).
+    done_stats: ErrorStats,
     lines_done: u32,
 }
 
@@ -63,6 +67,7 @@ impl ScanActivity {
             pending_start: None,
             line_stats: ErrorStats::default(),
             all_stats: ErrorStats::default(),
+            done_stats: ErrorStats::default(),
             lines_done: 0,
         }
     }
@@ -107,6 +112,7 @@ impl ScanActivity {
                 rms_error_um: self.line_stats.rms_um(),
             });
             self.lines_done += 1;
+            self.done_stats = self.all_stats;
         }
         if let Some(line) = now {
             if self.in_line != Some(line) {
@@ -137,9 +143,24 @@ impl ScanActivity {
                 lines: self.lines_done,
                 max_error_um: self.all_stats.max_um(),
                 rms_error_um: self.all_stats.rms_um(),
+                stopped: false,
             });
         }
         step
+    }
+
+    /// Ended early: `ScanDone` with `stopped`, over the lines measured to their end; the
+    /// reference holds where it is.
+    pub fn abort(&self) -> Aborted {
+        Aborted {
+            event: Some(StageEvent::ScanDone {
+                lines: self.lines_done,
+                max_error_um: self.done_stats.max_um(),
+                rms_error_um: self.done_stats.rms_um(),
+                stopped: true,
+            }),
+            hold_position: false,
+        }
     }
 }
 
@@ -256,5 +277,64 @@ mod tests {
             );
             assert_eq!(s.lines_done(), 5);
         }
+    }
+
+    #[test]
+    fn aborted_it_reports_the_lines_measured_to_their_end_stopped() {
+        let (events, end, _, _) = run(true);
+        let StageEvent::ScanDone { stopped: false, .. } = end else {
+            panic!("{end:?}");
+        };
+        // The same scan ended in the middle of its fourth line (after three line events).
+        let mut plant = TestPlant::at([2.0, 2.0]);
+        let mut s = ScanActivity::new(
+            raster(true),
+            [2.0, 2.0],
+            &[MoveLimits::GENTLE; AXES],
+            &[
+                Shaper::new(ShaperKind::Zvd, DEFAULT_MODES[0]),
+                Shaper::new(ShaperKind::Zvd, DEFAULT_MODES[1]),
+            ],
+        );
+        let mut lines = Vec::new();
+        let mut ticks = 0u32;
+        loop {
+            let step = plant.advance(|ctx| s.advance(ctx));
+            assert!(step.end.is_none());
+            match step.event {
+                Some(StageEvent::ScanLine { max_error_um, .. }) => lines.push(max_error_um),
+                Some(StageEvent::ScanLineStart { line: 3 }) => break,
+                _ => {}
+            }
+            ticks += 1;
+            assert!(ticks < 200_000);
+        }
+        // Some of line 3 is measured, far off on y (the stroke ends 5 µm short), then the
+        // stop: that part is in no figure.
+        plant.limit_um[1] = plant.position_um[1] - 5.0;
+        for _ in 0..20 {
+            plant.advance(|ctx| s.advance(ctx));
+        }
+        let Some(StageEvent::ScanDone {
+            lines: n,
+            max_error_um,
+            rms_error_um,
+            stopped: true,
+        }) = s.abort().event
+        else {
+            panic!("{:?}", s.abort());
+        };
+        assert_eq!(n, 3);
+        let mut max = [0.0f64; AXES];
+        for m in &lines {
+            for a in 0..AXES {
+                max[a] = max[a].max(m[a]);
+            }
+        }
+        assert_eq!(max_error_um, max, "the max of the three lines measured");
+        assert!(max_error_um[1] < 0.05, "{max_error_um:?}");
+        assert!(rms_error_um[0] > 0.0 && rms_error_um[0] <= max_error_um[0]);
+        assert!(!s.abort().hold_position);
+        assert!(events.len() > 6);
     }
 }
