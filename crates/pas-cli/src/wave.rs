@@ -20,8 +20,8 @@ use crate::sigint;
 use anyhow::anyhow;
 use clap::{Args, ValueEnum};
 use pas_protocol::{
-    AxisWaveParams, CommandName, ErrorBody, ErrorCode, NoParams, ServerLine, WaveParams,
-    WaveResult, WaveShape, WaveStarted,
+    AxisWaveParams, CommandName, ErrorBody, ErrorCode, NoParams, ParamValue, ServerLine,
+    WaveParams, WaveResult, WaveShape, WaveStarted,
 };
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -112,8 +112,8 @@ pub struct RawWave {
     /// Return once the wave has started (a `wave_done` event reports its end).
     #[arg(long)]
     pub no_wait: bool,
-    /// Give up waiting after this many seconds [default: twice the run time plus 60 s; one
-    /// hour when continuous].
+    /// Give up waiting after this many seconds [default: the daemon's, twice the run time
+    /// with its ramps (track.ramp_cycles) plus 60 s; one hour when continuous].
     #[arg(long, value_name = "S")]
     pub timeout_s: Option<f64>,
 }
@@ -341,10 +341,25 @@ pub fn run(d: &mut Daemon, global: &Global, p: WaveParams) -> Result<(), CliErro
         });
         return Ok(());
     }
-    let timeout = Duration::from_secs_f64(p.timeout_s.unwrap_or(match p.cycles() {
-        Some(c) => 2.0 * 3.0 * c * p.period_s() + 60.0,
-        None => pas_protocol::MAX_WAIT_S,
-    })) + RESPONSE_MARGIN;
+    let timeout_s = match p.timeout_s {
+        Some(t) => t,
+        None => {
+            // The daemon's own default: it ramps the wave over its track.ramp_cycles.
+            let ramp_cycles = match p.cycles() {
+                Some(_) => match d.with(|c| c.param_get("track.ramp_cycles"))?.value {
+                    ParamValue::Number(v) => v,
+                    other => {
+                        return Err(CliError::Failed(anyhow!(
+                            "the daemon's track.ramp_cycles is {other}, not a number"
+                        )))
+                    }
+                },
+                None => 0.0,
+            };
+            pas_protocol::default_wave_timeout_s(p.cycles(), p.period_s(), ramp_cycles)
+        }
+    };
+    let timeout = Duration::from_secs_f64(timeout_s) + RESPONSE_MARGIN;
     sigint::install();
     let id = d.send(CommandName::Wave, &p)?;
     let give_up = Instant::now() + timeout;

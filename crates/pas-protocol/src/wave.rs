@@ -191,8 +191,8 @@ pub struct WaveParams {
     /// stopped); `false`: answer at once, a `wave_done` event follows.
     #[serde(default = "default_true")]
     pub wait: bool,
-    /// Time limit of the wait, s (default: twice the wave's run time plus 60 s; a continuous
-    /// wave: the longest wait, one hour).
+    /// Time limit of the wait, s (default [`default_wave_timeout_s`]: twice the wave's run
+    /// time with its ramps plus 60 s; a continuous wave: the longest wait, one hour).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub timeout_s: Option<f64>,
 }
@@ -294,9 +294,50 @@ pub struct WaveDone {
     pub stopped: bool,
 }
 
+/// The default `timeout_s` of a waiting wave, s — the daemon's, and what `pas-cli wave`
+/// and the Python package (`pas_client.default_wave_timeout_s`, the same formula) wait for
+/// when none is given: `cycles` periods of `period_s` with the time ramped in and out over
+/// `ramp_cycles` periods each (the daemon's `track.ramp_cycles`), twice that plus a minute
+/// for the approach, at most [`crate::MAX_WAIT_S`]; a continuous wave (`cycles` `None`)
+/// [`crate::MAX_WAIT_S`].
+pub fn default_wave_timeout_s(cycles: Option<f64>, period_s: f64, ramp_cycles: f64) -> f64 {
+    let max = crate::MAX_WAIT_S;
+    match cycles {
+        None => max,
+        Some(c) => {
+            let t = 2.0 * (c + 2.0 * ramp_cycles) * period_s + 60.0;
+            if t.is_finite() {
+                t.min(max)
+            } else {
+                max
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    use super::default_wave_timeout_s;
     use crate::command::{Command, Request};
+
+    #[test]
+    fn the_default_timeout_is_the_python_packages() {
+        // The cases python/pas-client/tests/test_wave.py checks its own function against.
+        let doc: serde_json::Value =
+            serde_json::from_str(include_str!("wave_timeouts.json")).unwrap();
+        let cases = doc["cases"].as_array().unwrap();
+        assert!(cases.len() >= 5);
+        for c in cases {
+            let got = default_wave_timeout_s(
+                c["cycles"].as_f64(),
+                c["period_s"].as_f64().unwrap(),
+                c["ramp_cycles"].as_f64().unwrap(),
+            );
+            let want = c["timeout_s"].as_f64().unwrap();
+            assert!((got - want).abs() <= 1e-12 * want, "{c}: {got}");
+        }
+        assert_eq!(default_wave_timeout_s(Some(f64::NAN), 1.0, 1.0), 3600.0);
+    }
 
     fn parse(line: &str) -> Result<Command, String> {
         Request::parse(line.as_bytes())

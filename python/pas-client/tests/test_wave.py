@@ -52,3 +52,18 @@ def test_refused_waves_change_nothing(daemon):
             stage.wave(x=sine(1.0, 1.0), cycles=2, continuous=True)
         st = stage.status().raw
         assert st["activity"] == "idle" and st["target_um"] == before
+
+
+def test_the_default_wave_timeout_is_the_daemons():
+    # The cases pas_protocol's unit test checks its own function against.
+    import json
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[3] / "crates/pas-protocol/src/wave_timeouts.json"
+    cases = json.loads(path.read_text())["cases"]
+    assert len(cases) >= 5
+    for c in cases:
+        got = pas_client.default_wave_timeout_s(c["cycles"], c["period_s"], c["ramp_cycles"])
+        assert got == pytest.approx(c["timeout_s"], rel=1e-12), c
+    assert pas_client.wave_period_s(table([1.0, 2.0, 3.0, 2.0, 1.5], 50.0)) == pytest.approx(0.1)
+    assert pas_client.wave_period_s(sine(1.0, 20.0)) == pytest.approx(0.05)

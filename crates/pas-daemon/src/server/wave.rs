@@ -7,10 +7,11 @@
 //! refusal changes nothing. A wait ends with the wave's errors at its end, or — with
 //! `stopped` — when a `stop` or `servo off` ends it (how a continuous wave ends): the stage
 //! reports `wave_done` in the tick that stopped it, and every event of a tick comes before
-//! its snapshot, so the wait takes it ([`super::wait_end`], the wait of every activity). Its own connection closing stops it
-//! (`server.stop_on_disconnect`), as for a trajectory. The end of the wait (`timeout_s`,
-//! default twice the wave's time plus a minute, [`protocol::MAX_WAIT_S`] for a continuous
-//! one) stops it too, and the answer is its errors so far with `stopped`: a wave someone
+//! its snapshot, so the wait takes it ([`super::wait_end`], the wait of every activity).
+//! Its own connection closing stops it (`server.stop_on_disconnect`), as for a trajectory.
+//! The end of the wait (`timeout_s`, default [`protocol::default_wave_timeout_s`], which
+//! `pas-cli wave` and the Python package wait for too) stops it as well, and the answer is
+//! its errors so far with `stopped`: a wave someone
 //! waits for never outlives the wait.
 
 use super::{typed, wait_end, AtTimeout, Follow, Recorded, ServerState, Waited, Waits};
@@ -103,10 +104,9 @@ pub(crate) async fn run(
             duration_s,
         }));
     }
-    let timeout_s = p.timeout_s.unwrap_or(match duration_s {
-        Some(d) => (2.0 * (d + 2.0 * ramp_cycles * period_s) + 60.0).min(protocol::MAX_WAIT_S),
-        None => protocol::MAX_WAIT_S,
-    });
+    let timeout_s = p
+        .timeout_s
+        .unwrap_or_else(|| protocol::default_wave_timeout_s(wave.cycles, period_s, ramp_cycles));
     let timeout = Duration::from_secs_f64(timeout_s);
     let at_timeout = AtTimeout::Stop("the wave's wait ended (timeout_s)");
     let waited = wait_end(

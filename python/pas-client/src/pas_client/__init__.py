@@ -52,13 +52,16 @@ from .results import (
 from .stage import (
     COMMANDS,
     DEFAULT_ADDR,
+    MAX_WAIT_S,
     MODES,
     Stage,
+    default_wave_timeout_s,
     parse_addr,
     sine,
     square,
     table,
     triangle,
+    wave_period_s,
 )
 
 __version__ = "0.1.0"

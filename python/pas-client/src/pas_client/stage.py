@@ -44,6 +44,9 @@ DEFAULT_ADDR = "127.0.0.1:7700"
 #: one with `too_large` (:class:`TooLarge`).
 MAX_LINE_BYTES = 65536
 
+#: Longest time any waiting command may ask for, s (the protocol's ``MAX_WAIT_S``).
+MAX_WAIT_S = 3600.0
+
 #: The modes `mode` accepts.
 MODES = ("open", "lffc", "lffc-nn", "pi", "pi-lffc", "pi-nn", "pi-pim")
 
@@ -402,7 +405,11 @@ class Stage:
         if continuous and cycles is not None:
             raise ValueError("cycles and continuous exclude each other")
         if wait and timeout_s is None:
-            wait_s = 3600.0 if continuous else 600.0
+            # The daemon's own default (it ramps over its track.ramp_cycles).
+            n = None if continuous else (1.0 if cycles is None else float(cycles))
+            ramp = 0.0 if n is None else float(self.param_get("track.ramp_cycles")["value"])
+            period_s = max(wave_period_s(w) for w in (x, y) if w is not None) if (x or y) else 0.0
+            wait_s = default_wave_timeout_s(n, period_s, ramp)
         else:
             wait_s = float(timeout_s or 0.0)
         try:
@@ -418,9 +425,11 @@ class Stage:
         """A raster scan: x traces ``lines`` lines from ``x_um[0]`` to ``x_um[1]`` (with
         ``serpentine`` every other one back) while y steps from ``y_um[0]`` to ``y_um[1]``,
         at ``line_rate_hz`` lines per second. With ``wait`` the daemon's answer at the end:
-        ``{lines: [{line, max_error_um, rms_error_um}], max_error_um, rms_error_um,
+        ``{lines: [{line, max_error_um, rms_error_um}], max_error_um, rms_error_um, stopped,
         line_speed_um_per_s, duration_s}`` (errors along each line's useful part, per axis,
-        µm); else ``{started, duration_s}`` at once (``scan_line_start``, ``scan_line`` and
+        µm; when a stop from any connection ends the scan, ``stopped`` and the lines
+        measured to their end; ``missing_lines`` names any line whose row the daemon lost);
+        else ``{started, duration_s}`` at once (``scan_line_start``, ``scan_line`` and
         ``scan_done`` events follow). A path outside the soft limits or a scan too fast for
         the encoder raises :class:`OutOfRange` naming the numbers; nothing moves then.
 
@@ -677,6 +686,25 @@ class Stage:
 def _waveform(shape, offset_um, phase_deg, **fields):
     return _drop_none({"shape": shape, "offset_um": offset_um, "phase_deg": phase_deg,
                        **fields})
+
+
+def wave_period_s(waveform):
+    """The period of a :meth:`Stage.wave` waveform, s: a table's points over its rate, else
+    one over the frequency."""
+    if waveform.get("shape") == "table":
+        return len(waveform.get("points_um") or ()) / float(waveform["rate_hz"])
+    return 1.0 / float(waveform["frequency_hz"])
+
+
+def default_wave_timeout_s(cycles, period_s, ramp_cycles):
+    """The daemon's default ``timeout_s`` of a waiting wave, s — the same formula as
+    ``pas_protocol::default_wave_timeout_s``: ``cycles`` periods of ``period_s`` ramped in
+    and out over ``ramp_cycles`` periods each, twice that plus a minute (the approach), at
+    most :data:`MAX_WAIT_S`; a continuous wave (``cycles`` None) :data:`MAX_WAIT_S`."""
+    if cycles is None:
+        return MAX_WAIT_S
+    t = 2.0 * (cycles + 2.0 * ramp_cycles) * period_s + 60.0
+    return min(t, MAX_WAIT_S) if math.isfinite(t) else MAX_WAIT_S
 
 
 def sine(amplitude_um, frequency_hz, offset_um=None, phase_deg=None):
