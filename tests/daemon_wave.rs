@@ -21,7 +21,9 @@
 //! - `refused_waves_change_nothing` — outside the soft limits (named), too fast (the peak,
 //!   the limit and the frequency that passes), a table of 1025 points, a table with a string
 //!   in it, a `NaN` in the request line, a malformed CSV from the CLI (the line named, exit
-//!   2 before anything is sent): each refused with its code, and the status (activity,
+//!   2 before anything is sent), a table faster than the loop's 10 kHz (the limit named, by
+//!   the daemon and by the CLI, exit 2 before anything is sent; such a table ran with points
+//!   skipped): each refused with its code, and the status (activity,
 //!   target, reference) the same after, no `wave_done`.
 
 mod common;
@@ -387,6 +389,34 @@ fn refused_waves_change_nothing() {
     );
     out.assert_one_line_error(2);
     assert!(out.stderr.contains("line 3"), "{}", out.stderr);
+    // A table faster than the 10 kHz loop: the daemon and the CLI name the limit.
+    let fast = json!({"y": {"shape": "table", "points_um": [8.0, 9.0, 10.0], "rate_hz": 10001}});
+    let m = c.err("wave", fast, "out_of_range");
+    assert_eq!(
+        m,
+        "y: a table at 10001 points/s is faster than the control loop (10000 ticks/s), which \
+         takes one point per tick at most (the others would be skipped): at most 10000 \
+         points/s; nothing moved"
+    );
+    std::fs::write(&csv, "8.0\n9.0\n10.0\n").unwrap();
+    let args = [
+        "wave",
+        "--x",
+        "table",
+        "--table",
+        csv.to_str().unwrap(),
+        "--rate",
+        "20000",
+    ];
+    let out = cli(Some(&d.addr.to_string()), &args, Duration::from_secs(20));
+    out.assert_one_line_error(2);
+    assert!(
+        out.stderr.contains(
+            "--rate: x: a table at 20000 points/s is faster than the control loop (10000 ticks/s)"
+        ) && out.stderr.contains("at most 10000 points/s"),
+        "{}",
+        out.stderr
+    );
     assert_eq!(motion(&mut c), before, "nothing changed");
     let events: Vec<Value> = std::iter::from_fn(|| c.next_event(Duration::from_millis(50)))
         .take(1000)

@@ -105,6 +105,11 @@ impl Daemon {
         Ok(Daemon { client })
     }
 
+    /// The daemon's control loop rate from its hello, Hz.
+    pub fn rate_hz(&self) -> f64 {
+        self.client.hello().rate_hz
+    }
+
     /// The daemon's workspace from its hello.
     pub fn workspace(&self) -> Workspace {
         self.client.hello().workspace

@@ -333,6 +333,9 @@ pub fn params(w: RawWave) -> Result<WaveParams, CliError> {
 
 /// Runs the wave: waits for its end (Ctrl-C stops it) and prints its errors.
 pub fn run(d: &mut Daemon, global: &Global, p: WaveParams) -> Result<(), CliError> {
+    // A table faster than the daemon's loop: refused before anything is sent.
+    p.check_loop_rate(d.rate_hz())
+        .map_err(|e| usage(format!("--rate: {e}")))?;
     if !p.wait {
         let r: WaveStarted = d.call_timeout(CommandName::Wave, &p, RESPONSE_MARGIN)?;
         report(global, &r, || match r.duration_s {

@@ -255,6 +255,29 @@ impl Validate for WaveParams {
     }
 }
 
+impl WaveParams {
+    /// Checks every table's point rate against the control loop's, `loop_rate_hz` (the
+    /// daemon's `rate_hz`, in its hello): the stage takes its reference once a tick, so a
+    /// table faster than a point per tick would have points passed over between two ticks.
+    /// The refusal names the axis, both rates and the highest rate that passes.
+    pub fn check_loop_rate(&self, loop_rate_hz: f64) -> Result<(), ParamError> {
+        for (name, a) in ["x", "y"].iter().zip(self.axes()) {
+            let Some(a) = a.filter(|a| a.shape == WaveShape::Table) else {
+                continue;
+            };
+            let rate_hz = a.rate_hz.unwrap_or_default();
+            if rate_hz > loop_rate_hz {
+                return Err(ParamError::Wave(format!(
+                    "{name}: a table at {rate_hz} points/s is faster than the control loop \
+                     ({loop_rate_hz} ticks/s), which takes one point per tick at most (the \
+                     others would be skipped): at most {loop_rate_hz} points/s"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// Result of a `wave` that waited for its end.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct WaveResult {
@@ -319,6 +342,37 @@ pub fn default_wave_timeout_s(cycles: Option<f64>, period_s: f64, ramp_cycles: f
 mod tests {
     use super::default_wave_timeout_s;
     use crate::command::{Command, Request};
+
+    #[test]
+    fn a_table_faster_than_the_loop_is_refused_naming_the_limit() {
+        let mut p: super::WaveParams = serde_json::from_str(
+            r#"{"x": {"shape": "sine", "amplitude_um": 1, "frequency_hz": 20000}}"#,
+        )
+        .unwrap();
+        assert!(
+            p.check_loop_rate(10_000.0).is_ok(),
+            "only tables have points"
+        );
+        let table = |rate_hz: f64| {
+            serde_json::from_value(serde_json::json!(
+                {"shape": "table", "points_um": [1.0, 2.0, 3.0], "rate_hz": rate_hz}
+            ))
+            .unwrap()
+        };
+        p.y = Some(table(10_000.0));
+        assert!(
+            p.check_loop_rate(10_000.0).is_ok(),
+            "a point per tick passes"
+        );
+        p.y = Some(table(10_000.5));
+        let e = p.check_loop_rate(10_000.0).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "y: a table at 10000.5 points/s is faster than the control loop (10000 ticks/s), \
+             which takes one point per tick at most (the others would be skipped): at most \
+             10000 points/s"
+        );
+    }
 
     #[test]
     fn the_default_timeout_is_the_python_packages() {

@@ -21,8 +21,11 @@ def test_a_lissajous_wave_reports_its_errors(daemon):
         assert r.cycles == pytest.approx(2.0) and not r.stopped
         # Two full tables of 1024 points at full precision fit in one request line.
         pts = [9.0 + 1.5 * math.sin(2 * math.pi * k / 1024) + 1e-9 * k for k in range(1024)]
-        r = stage.wave(x=table(pts, 10240.0), y=table(pts[::-1], 10240.0), cycles=1)
+        r = stage.wave(x=table(pts, 10000.0), y=table(pts[::-1], 10000.0), cycles=1)
         assert r.cycles == pytest.approx(1.0)
+        # A table faster than the 10 kHz loop (a point per tick at most) is refused.
+        with pytest.raises(pas_client.OutOfRange, match="at most 10000 points/s"):
+            stage.wave(x=table(pts, 10240.0), cycles=1)
 
 
 def test_a_continuous_wave_ends_with_a_stop_from_another_connection(daemon):

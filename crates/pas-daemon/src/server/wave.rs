@@ -3,8 +3,9 @@
 //! through the wave ring, and the wait for its `wave_done`.
 //!
 //! The stage checks the wave (soft limits, speed, numbers) in the tick that would start it
-//! and refuses it with its numbers ([`pas_core::wave::WaveError`], formatted here); a
-//! refusal changes nothing. A wait ends with the wave's errors at its end, or — with
+//! and refuses it with its numbers ([`pas_core::wave::WaveError`], formatted here); a table
+//! faster than the control loop (more than a point per tick) is refused here
+//! ([`WaveParams::check_loop_rate`]); a refusal changes nothing. A wait ends with the wave's errors at its end, or — with
 //! `stopped` — when a `stop` or `servo off` ends it (how a continuous wave ends): the stage
 //! reports `wave_done` in the tick that stopped it, and every event of a tick comes before
 //! its snapshot, so the wait takes it ([`super::wait_end`], the wait of every activity).
@@ -82,6 +83,8 @@ pub(crate) async fn run(
     waits: &Waits,
     record: &mut Option<Recorded>,
 ) -> Result<Value, ErrorBody> {
+    p.check_loop_rate(state.rate_hz)
+        .map_err(|e| ErrorBody::new(ErrorCode::OutOfRange, format!("{e}; nothing moved")))?;
     let wave = to_stage(&p, state.workspace.to_wire().center_um())?;
     let period_s = wave.period_s();
     let ramp_cycles = match state.snapshot().params[Param::TrackRampCycles.index()] {
