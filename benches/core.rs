@@ -1,5 +1,6 @@
-//! Benchmarks of the control math: the whole 2-axis `pi-nn` stage tick (goal ≤ 1 µs, ~1 % of
-//! a 10 kHz period) and one per-axis controller update.
+//! Benchmarks of the control math: the whole 2-axis stage tick in each mode and during each
+//! activity (`pi-nn` goal ≤ 1 µs, ~1 % of a 10 kHz period; each compensator ≤ 1 µs more than
+//! `pi`) and one per-axis controller update.
 //!
 //! NN layers on nalgebra (`SMatrix` weights, issue 8 item 7), before / after on the shared
 //! 2-core host (load ≈ 7–12 from parallel builds), `--warm-up-time 1 --measurement-time 3`,
@@ -52,17 +53,47 @@
 //! 20 Hz sine has 500 bins), 8 % of a 10 kHz period, once per period — after replacing the
 //! filter's two divisions per bin by wrapping indices (11.7 µs before).
 
+//!
+//! Mode `pi-pim`, waves and scans (issue 11), the loaded shared host (load average 7, other
+//! engineers building), `cargo bench --bench core -- stage_tick --warm-up-time 1
+//! --measurement-time 3`, criterion medians of one run; every figure the whole 2-axis tick:
+//!
+//! | benchmark | figure |
+//! | --- | --- |
+//! | `stage_tick_2axis_pi` (circle, no feedforward) | 214 ns |
+//! | `stage_tick_2axis_pi_lffc` | 216 ns |
+//! | `stage_tick_2axis_pi_nn` | 846 ns |
+//! | `stage_tick_2axis_pi_pim` (the model of the simulated plant's sweep) | 2149 ns |
+//! | `stage_tick_2axis_pi_nn_learning` (ILC) | 1028 ns |
+//! | `stage_tick_2axis_pi_nn_wave` (a continuous Lissajous) | 956 ns |
+//! | `stage_tick_2axis_pi_nn_scan` (200-line serpentine raster) | 924 ns |
+//! | `stage_tick_2axis_pi_nn_shaped_moves_notch` | 1177 ns |
+//!
+//! So the compensators add to `pi`'s tick: LFFC ~0, NN 632 ns, ILC on the NN 182 ns, the
+//! inverse hysteresis model 1935 ns — beyond the issue's 1 µs per compensator. Per axis and
+//! tick the inverse evaluates the model at least twice (the guess, then the Newton step that
+//! lands on the root), each a pass over all 78 cells of the 12-step grid with a division per
+//! cell, and advances the plays once more.
+
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
 use criterion::{black_box, criterion_group, criterion_main, BatchSize, Criterion};
 use pas::core::controller::AxisController;
+use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
 use pas::core::ilc::{Correction, IlcConfig, Learner, MAX_BINS};
 use pas::core::lffc::LffcConfig;
 use pas::core::limiter::LimiterConfig;
 use pas::core::pi::PiConfig;
-use pas::core::stage::{ActivityKind, Command, PlantFacts, Stage, StageConfig, Trajectory};
+use pas::core::raster::Raster;
+use pas::core::runner;
+use pas::core::stage::{
+    ActivityKind, Command, PlantFacts, Stage, StageConfig, StageEvent, Trajectory,
+};
+use pas::core::wave::{AxisWave, Shape, Wave};
 use pas::core::{Mode, AXES};
+use pas::plant::sim::{SimConfig, SimPlant};
+use pas::plant::Plant;
 
 const DT: f64 = 1e-4;
 
@@ -125,6 +156,109 @@ fn bench_tick(c: &mut Criterion, name: &str, mut stage: Stage) {
     let mut pos = stage.status().position_um;
     c.bench_function(name, |b| {
         b.iter(|| {
+            let t = stage.tick(Some(black_box(pos)), DT);
+            for a in 0..AXES {
+                pos[a] += (t.sample.reference_um[a] - pos[a]) * 0.2;
+            }
+            black_box(t.duty)
+        })
+    });
+}
+
+/// A stage on the default simulated plant (real hysteresis) whose model was swept and fitted
+/// as `calibrate --hysteresis` does it, tracking the circle in `pi-pim`.
+fn pim_stage() -> Stage {
+    let mut plant = SimPlant::new(&SimConfig::default(), DT, 1);
+    let mut stage = Stage::new(&StageConfig::default(), plant.facts(), 1);
+    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
+    for _ in 0..10_000 {
+        runner::step(&mut stage, &mut plant, DT);
+    }
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
+    stage
+        .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
+        .unwrap();
+    let swept = (0..200_000).any(|_| {
+        matches!(
+            runner::step(&mut stage, &mut plant, DT).tick.event,
+            Some(StageEvent::HysteresisSwept { .. })
+        )
+    });
+    assert!(swept, "the hysteresis sweep did not end");
+    let mut model = HysteresisModel::default();
+    for axis in 0..AXES {
+        let fit = fit_record(stage.sweep(), axis, &FitConfig::default()).unwrap();
+        model.axes[axis] = Some(fit.model);
+        model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
+        model.swept_state[axis] = Some(fit.end_state);
+    }
+    stage.load_hysteresis(model).unwrap();
+    stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
+    stage.apply(Command::Track(circle())).unwrap();
+    for _ in 0..20_000 {
+        runner::step(&mut stage, &mut plant, DT);
+    }
+    stage
+}
+
+fn bench_stage_pi(c: &mut Criterion) {
+    // The PI alone (no feedforward at all): the base the compensators add to.
+    let mut stage = trained_stage();
+    stage.apply(Command::Stop).unwrap();
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Track(circle())).unwrap();
+    bench_tick(c, "stage_tick_2axis_pi", stage);
+}
+
+fn bench_stage_pi_pim(c: &mut Criterion) {
+    // PI + the inverse hysteresis model: per axis a Newton inverse of the model and the
+    // model's state advanced with its output, every tick.
+    bench_tick(c, "stage_tick_2axis_pi_pim", pim_stage());
+}
+
+fn bench_stage_wave(c: &mut Criterion) {
+    // `pi-nn` during a continuous Lissajous wave (a sine per axis, one clock): the wave's
+    // sampling every tick instead of the trajectory's.
+    let mut stage = trained_stage();
+    stage.apply(Command::Stop).unwrap();
+    let sine = |amplitude_um: f64, freq_hz: f64| AxisWave {
+        shape: Shape::Sine {
+            amplitude_um,
+            freq_hz,
+        },
+        offset_um: 9.25,
+        phase_rad: 0.0,
+    };
+    let wave = Wave {
+        axes: [Some(sine(5.0, 2.0)), Some(sine(4.0, 3.0))],
+        cycles: None,
+    };
+    stage.start_wave(&wave).unwrap();
+    bench_tick(c, "stage_tick_2axis_pi_nn_wave", stage);
+}
+
+fn bench_stage_scan(c: &mut Criterion) {
+    // `pi-nn` during a serpentine raster scan (200 lines of 12 µm at 20 lines/s, 10 s of
+    // loop time), started again when it ends: the raster's sampling and its per-line errors;
+    // a restart's approach is a few hundred of the 100 000 ticks of a scan.
+    let mut stage = trained_stage();
+    stage.apply(Command::Stop).unwrap();
+    let raster = Raster {
+        x_um: [3.0, 15.0],
+        y_um: [4.0, 14.0],
+        lines: 200,
+        line_rate_hz: 20.0,
+        serpentine: true,
+        turnaround_fraction: 0.15,
+    };
+    stage.apply(Command::Scan(raster)).unwrap();
+    let mut pos = stage.status().position_um;
+    c.bench_function("stage_tick_2axis_pi_nn_scan", |b| {
+        b.iter(|| {
+            if stage.activity().kind() == ActivityKind::Idle {
+                stage.apply(Command::Scan(raster)).unwrap();
+            }
             let t = stage.tick(Some(black_box(pos)), DT);
             for a in 0..AXES {
                 pos[a] += (t.sample.reference_um[a] - pos[a]) * 0.2;
@@ -253,7 +387,11 @@ fn bench_controller(c: &mut Criterion) {
 criterion_group!(
     benches,
     bench_stage,
+    bench_stage_pi,
     bench_stage_pi_lffc,
+    bench_stage_pi_pim,
+    bench_stage_wave,
+    bench_stage_scan,
     bench_stage_moves_shaped_notch,
     bench_stage_learning,
     bench_ilc_period_end,
