@@ -10,7 +10,7 @@
 //! | [`fig5`] | Fig. 5 | calibrated LFFC (eqs 1–2) against the plant: open-loop branches 2→16 µm (trajectory 1) and 16→2 µm (trajectory 2); the LFFC duty for 10 µm applied from 2 µm and from 16 µm |
 //! | [`train`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
 //! | [`ptp`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
-//! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc` and `pi-nn` |
+//! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc`, `pi-pim` (after the stage's own hysteresis sweep and fit, [`pim`]) and `pi-nn` |
 //! | [`scans`] | — | raster scans of 15 × 15 µm at 1, 10 and 50 lines/s in `pi`, `pi-lffc` and `pi-nn`: max and RMS error along the lines |
 //! | [`steps`](mod@steps) | — | steps of 1, 5, 10 and 15 µm up and down across the workspace in `pi`, `pi-lffc` and `pi-nn`, gentle and fast move profile, shaping off and on: settle time, overshoot, duty, faults |
 //!
@@ -78,6 +78,8 @@ pub struct Results {
     pub ptp: Vec<PtpRun>,
     /// Figs. 11–12.
     pub circle: Vec<CircleRun>,
+    /// The sweep and fit of the `pi-pim` circle's hysteresis model.
+    pub pim_fit: pim::PimFit,
     /// The step responses.
     pub steps: Vec<steps::StepRun>,
     /// The raster scans.
@@ -123,6 +125,9 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
         let mut b = Bench::calibrated(&cfg, seed)?;
         circles.push(circle(&mut b, &cfg, mode).with_context(|| format!("Figs. 11–12, {mode}"))?);
     }
+    // pi-pim: its own calibrated stage, swept and fitted as `calibrate --hysteresis` does.
+    let (c, pim_fit) = pim::circle_pim(&cfg, seed).context("Figs. 11–12, pi-pim")?;
+    circles.push(c);
     if train_s > PAPER_TRAIN_S {
         let mut short =
             train(&cfg, NnVariant::Two, PAPER_TRAIN_S, seed).context("60 s training")?;
@@ -154,6 +159,7 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
         train: summaries,
         ptp: ptp_runs,
         circle: circles,
+        pim_fit,
         steps: step_runs,
         scans: scan_runs,
         scans_trained_s: two.elapsed_s,

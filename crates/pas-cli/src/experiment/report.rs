@@ -570,6 +570,21 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
             c.rms_error_um[1]
         );
     }
+    let f = &r.pim_fit;
+    let _ = writeln!(
+        s,
+        "\n`pi-pim` is PI plus the inverse of a hysteresis model of each axis (a modified \
+         Prandtl–Ishlinskii model, `pas_core::hysteresis`) identified on its own calibrated \
+         stage by the sweep of `pas-cli calibrate --hysteresis` — {:.1} s of loop time, {} \
+         samples — and fitted off the tick; no training. The fit's residual: RMS {:.3} / {:.3} \
+         µm, max {:.3} / {:.3} µm (x / y).",
+        f.sweep_s,
+        f.samples,
+        f.residual_um[0].0,
+        f.residual_um[1].0,
+        f.residual_um[0].1,
+        f.residual_um[1].1
+    );
     let _ = writeln!(
         s,
         "\n![Fig. 11]({figures_rel}/fig11_circle_x.png)\n![Fig. 12]({figures_rel}/fig12_circle_y.png)\n"
