@@ -30,6 +30,7 @@
 mod common;
 
 use common::cli::cli;
+use common::recording::read_recording;
 use common::{xy, Daemon, TEST_CONFIG};
 use serde_json::{json, Value};
 use std::path::Path;
@@ -55,41 +56,6 @@ const MIN_ERROR_UM: f64 = 0.02;
 /// The largest duty step allowed at an applying tick: one tick of the integral, Ki·e·dt,
 /// with the largest Ki used (0.012 / 0.002 = 6 duty/(µm·s)) and a count of error: 3.7e-5.
 const MAX_SET_STEP: f64 = 5e-5;
-
-/// Samples (t_s, duty, position, reference) and events of an MCAP recording.
-struct Recording {
-    t_s: Vec<f64>,
-    duty: Vec<[f64; 2]>,
-    position_um: Vec<[f64; 2]>,
-    reference_um: Vec<[f64; 2]>,
-    events: Vec<Value>,
-}
-
-fn read_recording(path: &Path) -> Recording {
-    let bytes = std::fs::read(path).expect("recording exists");
-    let mut r = Recording {
-        t_s: Vec::new(),
-        duty: Vec::new(),
-        position_um: Vec::new(),
-        reference_um: Vec::new(),
-        events: Vec::new(),
-    };
-    for m in mcap::MessageStream::new(&bytes).expect("MCAP magic") {
-        let m = m.expect("a whole recording");
-        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
-        match m.channel.topic.as_str() {
-            "/pas/sample" => {
-                r.t_s.push(v["t_s"].as_f64().unwrap());
-                r.duty.push(xy(&v["duty"]));
-                r.position_um.push(xy(&v["position_um"]));
-                r.reference_um.push(xy(&v["reference_um"]));
-            }
-            "/pas/event" => r.events.push(v),
-            t => panic!("unexpected topic {t}"),
-        }
-    }
-    r
-}
 
 /// Waits (bounded) until the loop time has advanced by `dt_s` from `status`'s.
 fn let_ticks_pass(c: &mut common::Raw, dt_s: f64) {

@@ -24,6 +24,7 @@
 mod common;
 
 use common::cli::cli;
+use common::recording::read_recording;
 use common::{xy, Daemon};
 use serde_json::{json, Value};
 use std::path::Path;
@@ -31,22 +32,6 @@ use std::time::Duration;
 
 /// Tick period of the daemon's default 10 kHz loop, s.
 const TICK_S: f64 = 1e-4;
-
-/// Every `/pas/event` message and every sample's (t_s, reference) of a recording.
-fn read_recording(path: &Path) -> (Vec<Value>, Vec<(f64, [f64; 2])>) {
-    let bytes = std::fs::read(path).expect("recording exists");
-    let (mut events, mut samples) = (Vec::new(), Vec::new());
-    for m in mcap::MessageStream::new(&bytes).expect("MCAP magic") {
-        let m = m.expect("a whole recording");
-        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
-        match m.channel.topic.as_str() {
-            "/pas/event" => events.push(v),
-            "/pas/sample" => samples.push((v["t_s"].as_f64().unwrap(), xy(&v["reference_um"]))),
-            _ => {}
-        }
-    }
-    (events, samples)
-}
 
 fn scan_params() -> Value {
     json!({"x_um": [3.0, 15.0], "y_um": [4.0, 14.0], "lines": 6, "line_rate_hz": 10.0,
@@ -81,7 +66,14 @@ fn a_scan_is_recorded_with_one_line_start_per_line() {
     let speed = r["line_speed_um_per_s"].as_f64().unwrap();
     assert!((speed - 12.0 / 0.085).abs() < 1e-6, "{r}");
 
-    let (events, samples) = read_recording(Path::new(rec["path"].as_str().unwrap()));
+    let rec = read_recording(Path::new(rec["path"].as_str().unwrap()));
+    let events = &rec.events;
+    let samples: Vec<(f64, [f64; 2])> = rec
+        .t_s
+        .iter()
+        .copied()
+        .zip(rec.reference_um.iter().copied())
+        .collect();
     let named =
         |name: &str| -> Vec<&Value> { events.iter().filter(|e| e["event"] == name).collect() };
     let starts = named("scan_line_start");

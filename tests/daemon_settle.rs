@@ -9,39 +9,13 @@
 
 mod common;
 
+use common::recording::{read_recording, Recording};
 use common::{xy, Daemon, TEST_CONFIG};
 use serde_json::{json, Value};
 use std::path::Path;
 
 /// One tick of the default 10 kHz loop, s.
 const TICK_S: f64 = 1e-4;
-
-struct Recording {
-    /// (t_s, position_um) of every tick.
-    samples: Vec<(f64, [f64; 2])>,
-    /// Every event JSON, in order.
-    events: Vec<Value>,
-}
-
-fn read(path: &Path) -> Recording {
-    let bytes = std::fs::read(path).expect("recording exists");
-    let mut rec = Recording {
-        samples: Vec::new(),
-        events: Vec::new(),
-    };
-    for m in mcap::MessageStream::new(&bytes).expect("MCAP magic") {
-        let m = m.expect("a well-formed recording");
-        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
-        match m.channel.topic.as_str() {
-            "/pas/sample" => rec
-                .samples
-                .push((v["t_s"].as_f64().expect("t_s"), xy(&v["position_um"]))),
-            "/pas/event" => rec.events.push(v),
-            _ => {}
-        }
-    }
-    rec
-}
 
 /// Per axis, the settle time the recording shows for a move applied in the tick at
 /// `applied_s` to `target_um` and settled at `settled_s`: the entry, after the last sample
@@ -54,12 +28,13 @@ fn recorded_settle_s(
     window_um: f64,
 ) -> [f64; 2] {
     let span: Vec<_> = rec
-        .samples
+        .t_s
         .iter()
-        .filter(|(t, _)| *t >= applied_s - TICK_S / 2.0 && *t <= settled_s + TICK_S / 2.0)
+        .zip(&rec.position_um)
+        .filter(|(t, _)| **t >= applied_s - TICK_S / 2.0 && **t <= settled_s + TICK_S / 2.0)
         .collect();
     assert!(
-        (span[0].0 - applied_s).abs() < TICK_S / 2.0,
+        (*span[0].0 - applied_s).abs() < TICK_S / 2.0,
         "the applying tick is recorded"
     );
     [0, 1].map(|a| {
@@ -68,7 +43,7 @@ fn recorded_settle_s(
             .rposition(|(_, p)| (p[a] - target_um[a]).abs() > window_um);
         match last_outside {
             None => 0.0,
-            Some(i) => span[i + 1].0 - applied_s,
+            Some(i) => *span[i + 1].0 - applied_s,
         }
     })
 }
@@ -83,7 +58,7 @@ fn recorded_move(d: &Daemon, name: &str, target_um: [f64; 2]) -> (Value, Recordi
         json!({"x_um": target_um[0], "y_um": target_um[1], "wait": true, "timeout_s": 10}),
     );
     let stop = c.ok("record_stop", json!({}));
-    let rec = read(Path::new(stop["path"].as_str().expect("path")));
+    let rec = read_recording(Path::new(stop["path"].as_str().expect("path")));
     (r, rec)
 }
 

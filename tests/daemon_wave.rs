@@ -8,6 +8,12 @@
 //!   formula at one common wave time (t − t₀ − ramp/2) within 1e-9 µm; the errors the wave
 //!   reports are those of the recording over that window (max within 2 %, RMS within 5 %,
 //!   both nonzero); `wave_done` is recorded.
+//! - `a_square_and_a_triangle_are_recorded_as_their_formulas` — x a 5 Hz square of 2 µm with
+//!   10 ms edges (not the default 20 ms), y a 5 Hz triangle of 1.5 µm, shaper off: over the measured window each
+//!   axis's recorded reference is its formula (written here from the protocol's description:
+//!   minimum-jerk edges centred on the period's start and middle, the triangle's peaks at ¼
+//!   and ¾) within 1e-9 µm; a tenth of the ticks are on the square's edges, and the steepest
+//!   recorded speed is a minimum-jerk edge's peak, 15/8 · 2A / rise_s, within 1 %.
 //! - `a_table_uploaded_from_a_csv_file_runs_through_its_points` — `pas-cli wave --y table
 //!   --table FILE.csv --rate 200 --cycles 2` (shaper off, so the recorded reference passes
 //!   exactly through the points): at every point's tick the recorded y reference is the
@@ -29,43 +35,12 @@
 mod common;
 
 use common::cli::cli;
+use common::recording::{read_recording, Recording};
 use common::{xy, Daemon};
 use serde_json::{json, Value};
 use std::f64::consts::PI;
 use std::path::Path;
 use std::time::Duration;
-
-/// Samples (t_s, position, reference) and events of an MCAP recording.
-struct Recording {
-    t_s: Vec<f64>,
-    position_um: Vec<[f64; 2]>,
-    reference_um: Vec<[f64; 2]>,
-    events: Vec<Value>,
-}
-
-fn read_recording(path: &Path) -> Recording {
-    let bytes = std::fs::read(path).expect("recording exists");
-    let mut r = Recording {
-        t_s: Vec::new(),
-        position_um: Vec::new(),
-        reference_um: Vec::new(),
-        events: Vec::new(),
-    };
-    for m in mcap::MessageStream::new(&bytes).expect("MCAP magic") {
-        let m = m.expect("a whole recording");
-        let v: Value = serde_json::from_slice(&m.data).expect("JSON message");
-        match m.channel.topic.as_str() {
-            "/pas/sample" => {
-                r.t_s.push(v["t_s"].as_f64().unwrap());
-                r.position_um.push(xy(&v["position_um"]));
-                r.reference_um.push(xy(&v["reference_um"]));
-            }
-            "/pas/event" => r.events.push(v),
-            t => panic!("unexpected topic {t}"),
-        }
-    }
-    r
-}
 
 /// The first sample whose reference is exactly `start` on both axes: the approach's last
 /// tick (its shaped plan reaches the point only as it ends), the wave's t = 0.
@@ -425,4 +400,101 @@ fn refused_waves_change_nothing() {
         events.iter().all(|e| e["event"] != "wave_done"),
         "{events:?}"
     );
+}
+
+/// The minimum-jerk transition from 0 to 1 (the square's edges): `10s³ − 15s⁴ + 6s⁵`.
+fn min_jerk(s: f64) -> f64 {
+    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+}
+
+/// `offset ± a`, edges of `rise_s` centred on u = 0 (rising) and u = ½ (falling).
+fn square(tau: f64, a: f64, f: f64, rise_s: f64, offset: f64) -> f64 {
+    let u = (f * tau).rem_euclid(1.0);
+    let h = 0.5 * rise_s * f;
+    let edge = |from: f64, to: f64, s: f64| offset + a * (from + (to - from) * min_jerk(s));
+    if u < h {
+        edge(-1.0, 1.0, (u + h) / (2.0 * h))
+    } else if u < 0.5 - h {
+        offset + a
+    } else if u < 0.5 + h {
+        edge(1.0, -1.0, (u - 0.5 + h) / (2.0 * h))
+    } else if u < 1.0 - h {
+        offset - a
+    } else {
+        edge(-1.0, 1.0, (u - 1.0 + h) / (2.0 * h))
+    }
+}
+
+/// `offset + a·tri(u)`: up from the offset, the peak at u = ¼, the trough at ¾.
+fn triangle(tau: f64, a: f64, f: f64, offset: f64) -> f64 {
+    let u = (f * tau).rem_euclid(1.0);
+    offset + a * (1.0 - (4.0 * u - 1.0).abs()).max(4.0 * u - 4.0)
+}
+
+#[test]
+fn a_square_and_a_triangle_are_recorded_as_their_formulas() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    // Unshaped, the reference is the waveform itself.
+    c.ok("param_set", json!({"name": "shaper.kind", "value": "off"}));
+    let rec = c.ok("record_start", json!({"name": "shaped.mcap"}));
+    let path = rec["path"].as_str().unwrap().to_string();
+    // Edges of 10 ms, not the default tenth of the period.
+    let (a, f, rise) = (2.0, 5.0, 0.01);
+    let r = c.ok(
+        "wave",
+        json!({
+            "x": {"shape": "square", "amplitude_um": a, "frequency_hz": f, "rise_s": rise,
+                  "offset_um": 9.0},
+            "y": {"shape": "triangle", "amplitude_um": 1.5, "frequency_hz": f, "offset_um": 8.0},
+            "cycles": 2,
+        }),
+    );
+    assert_eq!(r["stopped"], false, "{r}");
+    c.ok("record_stop", json!({}));
+    let rec = read_recording(Path::new(&path));
+    // Both start at their offsets (a square's rising edge is centred on its start).
+    let k0 = wave_start(&rec, [9.0, 8.0]);
+    let t0 = rec.t_s[k0];
+    // One period (0.2 s) of ramp, then the two measured periods at wave time t − t0 − ramp/2.
+    let (ramp, window) = (0.2, 0.4);
+    let (mut n, mut on_edges, mut highs) = (0usize, 0usize, 0usize);
+    for k in k0..rec.t_s.len() {
+        let t = rec.t_s[k] - t0;
+        if !(t >= ramp + 1e-7 && t < ramp + window - 1e-7) {
+            continue;
+        }
+        let tau = t - ramp / 2.0;
+        let want = [square(tau, a, f, rise, 9.0), triangle(tau, 1.5, f, 8.0)];
+        for (ax, (got, want)) in rec.reference_um[k].iter().zip(want).enumerate() {
+            assert!(
+                (got - want).abs() < 1e-9,
+                "axis {ax} at t = {t}: {got} vs {want}"
+            );
+        }
+        let x = want[0] - 9.0;
+        if x.abs() < a - 1e-6 {
+            on_edges += 1;
+        } else if x > 0.0 {
+            highs += 1;
+        }
+        n += 1;
+    }
+    // 10 kHz over 0.4 s: 4000 ticks; 2 periods × 2 edges of 10 ms on the edges (400), the
+    // high level 2 × (100 − 10) ms (1800).
+    assert!(n > 3900, "{n} samples in the window");
+    assert!(
+        (380..=420).contains(&on_edges),
+        "{on_edges} ticks on the edges"
+    );
+    assert!((1780..=1820).contains(&highs), "{highs} ticks high");
+    // The edges' steepest speed is a minimum-jerk edge's, 15/8 · 2A / rise_s.
+    let dt = rec.t_s[k0 + 1] - rec.t_s[k0];
+    let peak = (k0 + 1..rec.t_s.len() - 1)
+        .filter(|&k| rec.t_s[k] - t0 >= ramp && rec.t_s[k] - t0 < ramp + window)
+        .map(|k| (rec.reference_um[k + 1][0] - rec.reference_um[k - 1][0]).abs() / (2.0 * dt))
+        .fold(0.0f64, f64::max);
+    let want = 1.875 * 2.0 * a / rise;
+    assert!((peak - want).abs() < 0.01 * want, "{peak} µm/s, not {want}");
 }

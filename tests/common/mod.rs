@@ -9,6 +9,7 @@
 
 pub mod cli;
 pub mod python;
+pub mod recording;
 pub mod sim;
 
 use serde_json::Value;
