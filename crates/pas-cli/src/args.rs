@@ -343,8 +343,10 @@ pub struct RawTrain {
     /// Axes to train.
     #[arg(long, value_enum, default_value_t = AxisSel::Both)]
     pub axis: AxisSel,
-    /// Network layout: two 2-input nets (one per axis, eqs 6–7) or one 4-input 2-output net
-    /// (eq 5). Default: the layout in use. Another layout than the one in use starts from
+    /// Network layout: two 2-input nets (one per axis, eqs 6–7), one 4-input 2-output net
+    /// (eq 5), or `state` (nets that see the hysteresis state; with a model from
+    /// `calibrate --hysteresis` held, a fresh one is first fitted to its inverse). Default:
+    /// the layout in use. Another layout than the one in use starts from
     /// fresh, untrained weights.
     #[arg(long, value_enum)]
     pub variant: Option<VariantArg>,

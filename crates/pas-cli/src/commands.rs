@@ -558,6 +558,12 @@ fn run_train(
             variant.map_or("?", Variant::as_str)
         );
     }
+    if let Some(rms) = started.prefit_rms_duty {
+        eprintln!(
+            "pas-cli: the `state` NN was first fitted to the hysteresis model's inverse (RMS x {:.4}, y {:.4} duty); the training refines it",
+            rms[0], rms[1]
+        );
+    }
     let tty = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut measurements = 0u64;
     let mut stop_sent: Option<Instant> = None;

@@ -607,6 +607,36 @@ impl Compensator {
         Some(x)
     }
 
+    /// One supervised BPG step of the [`NnVariant::State`] net of `axis` at the inputs
+    /// (`reference_n`, play offsets `plays`) towards `target` (duty); returns the net's output
+    /// before the step (`None`: not a `state` compensator or a non-finite input, nothing
+    /// changed). For [`crate::state_nn::prefit`], which runs its own plays.
+    pub(crate) fn state_fit_step(
+        &mut self,
+        axis: usize,
+        reference_n: f64,
+        plays: &[f64; STATE_PLAYS],
+        target: f64,
+        lr: f64,
+    ) -> Option<f64> {
+        if self.cfg.variant != NnVariant::State || axis >= AXES || !target.is_finite() {
+            return None;
+        }
+        let x = Self::state_axis_inputs(reference_n, plays)?;
+        let a = self.nets[axis].forward(&x);
+        let y = a.output[0];
+        let e = (target - y).clamp(-MAX_ERROR_N, MAX_ERROR_N);
+        let before = self.nets[axis].clone();
+        self.nets[axis].learn(&a, &[e], lr);
+        if self.nets[axis].is_finite() {
+            self.stats.updates[axis] += 1;
+            self.trained = true;
+        } else {
+            self.nets[axis] = before;
+        }
+        Some(y)
+    }
+
     /// [`Compensator::output`] of [`NnVariant::State`]: the plays advance with the reference,
     /// no turning value and no reversal blend (the plays are continuous in the reference).
     fn state_output(&mut self, reference_n: Axes<f64>) -> Axes<f64> {

@@ -19,9 +19,12 @@
 //! inputs; the sigmoids add what a weighted sum of plays cannot (the asymmetric loop). The
 //! offsets are fed instead of the play outputs themselves because the outputs are nearly
 //! collinear with `ref_n` (BPG on collinear inputs is slow); the offsets are the part of the
-//! state the reference alone does not carry. The radii span what a trajectory does: 0.05
-//! (≈ 0.9 µm on the default 17.5 µm workspace, just after a reversal), 0.15 and 0.4 (a
-//! circle of r = 7.5 µm travels 0.86 between its reversals). Three plays and the reference
+//! state the reference alone does not carry. The radii span what a trajectory does: 0.03
+//! (≈ 0.5 µm on the default 17.5 µm workspace, just after a reversal, where the inverse is
+//! steepest), 0.1 and 0.3 (a circle of r = 7.5 µm travels 0.86 between its reversals).
+//! Measured with `examples/train_study.rs --prefit` (seed 1, the first fit alone): radii
+//! 0.05/0.15/0.4 left the circle's max error at 1.0/1.2 µm, 0.03/0.1/0.3 at 0.52/0.59 µm.
+//! Three plays and the reference
 //! fill the nets' [`crate::nn::MAX_INPUTS`] = 4, so the paper's nets' capacity is unchanged.
 //! The plays are advanced with the reference every tick (also while the stage servos with PI:
 //! [`crate::compensator::Compensator::observe_reference`]), in place, without allocation; they
@@ -47,7 +50,15 @@
 //! references (random centre and amplitude, a few half-cosine swings each, so nested minor
 //! loops occur), then refines it online on the live loop as above. The fit is computation
 //! only: the daemon runs it off the control thread (as it fits the hysteresis model) and loads
-//! the result before the training starts.
+//! the result before the training starts. The fit sets the compensator's learning rate to
+//! [`PREFIT_ONLINE_LEARNING_RATE`] (saved with the weights): the online steps then refine the
+//! fit instead of undoing it. Without a model the training is online only, at the configured
+//! rate.
+//!
+//! # What "training time" includes
+//! The sweep of `calibrate --hysteresis` runs on the live loop (6.2 s of loop time on the
+//! default simulated stage) and counts as training time; the fit is computation (about 1.5 s
+//! on one core, release build) and not loop time; then the online budget.
 
 // Index loops over axes and plays mirror the subscripts above.
 #![allow(clippy::needless_range_loop)]
@@ -61,7 +72,12 @@ use crate::types::{Axes, Workspace, AXES};
 /// Number of play operators per axis the `state` nets see.
 pub const STATE_PLAYS: usize = 3;
 /// Radii of the plays, normalized units (see the module docs).
-pub const PLAY_RADII_N: [f64; STATE_PLAYS] = [0.05, 0.15, 0.4];
+pub const PLAY_RADII_N: [f64; STATE_PLAYS] = [0.03, 0.1, 0.3];
+/// The learning rate ε a compensator gets from [`prefit`] for the online refinement that
+/// follows: at the default 0.6 the live loop's errors undid the first fit (circle max error
+/// 0.52/0.59 µm after the fit, 0.51/0.93 µm after 50 s more at 0.1), at 0.01 they refine it
+/// (0.44/0.67 µm; seed 1, `examples/train_study.rs --prefit`).
+pub const PREFIT_ONLINE_LEARNING_RATE: f64 = 0.01;
 /// Smallest slope the online estimate reports, µm per unit duty.
 pub const MIN_SLOPE_UM_PER_DUTY: f64 = 3.0;
 /// Largest slope the online estimate reports, µm per unit duty.
@@ -164,11 +180,11 @@ pub fn error_scale(span_um: f64, slope_um_per_duty: f64) -> f64 {
 /// Settings of [`prefit`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PrefitConfig {
-    /// Supervised BPG steps (samples of the virtual references, both axes at once).
+    /// Supervised BPG steps per axis (one sample of one virtual reference each).
     pub steps: usize,
     /// Learning rate at the start (decays linearly to a tenth of it).
     pub learning_rate: f64,
-    /// Samples per half-cosine swing of the virtual reference.
+    /// Samples per half-cosine swing of a virtual reference.
     pub samples_per_swing: usize,
     /// Swings per virtual centre and amplitude.
     pub swings: usize,
@@ -177,10 +193,15 @@ pub struct PrefitConfig {
 }
 
 impl Default for PrefitConfig {
+    /// 600 000 steps per axis (about 1.5 s on one core in a release build), ε 6 decaying
+    /// to 0.6, 250 samples per swing, 4 swings per centre and amplitude, half-amplitudes
+    /// 0.05–0.45 of the workspace. Measured with `examples/train_study.rs --prefit` (circle
+    /// r = 7.5 µm at 2 Hz, the earlier radii 0.05/0.15/0.4): 150 000 steps left −71 %, ε 0.5
+    /// −72 %, ε 2 −77 %; 32 hidden nodes and 1 200 000 steps were no better.
     fn default() -> Self {
         PrefitConfig {
-            steps: 150_000,
-            learning_rate: 2.0,
+            steps: 600_000,
+            learning_rate: 6.0,
             samples_per_swing: 250,
             swings: 4,
             amplitude_n: (0.05, 0.45),
@@ -193,15 +214,63 @@ impl Default for PrefitConfig {
 pub struct PrefitReport {
     /// RMS error of the nets against the model's inverse minus the LFFC, duty.
     pub rms_duty: Axes<f64>,
-    /// Steps made.
+    /// Steps made per axis.
     pub steps: usize,
 }
 
+/// Virtual references the fit interleaves: consecutive samples of one slow reference are
+/// nearly the same, and BPG on them forgets the rest of the loop; a step from each in turn
+/// decorrelates them.
+const PREFIT_STREAMS: usize = 16;
+
+/// One virtual reference of one axis and the model's state along it.
+#[derive(Debug, Clone, Copy, Default)]
+struct Stream {
+    centre: f64,
+    amplitude: f64,
+    swings_left: usize,
+    from: f64,
+    to: f64,
+    k: usize,
+    plays: StatePlays,
+    model: ModelState,
+}
+
+impl Stream {
+    /// The next sample of the reference, normalized.
+    fn next(&mut self, rng: &mut Rng, cfg: &PrefitConfig) -> f64 {
+        let n = cfg.samples_per_swing.max(2);
+        if self.k >= n || self.amplitude == 0.0 {
+            self.k = 0;
+            self.from = if self.amplitude == 0.0 {
+                rng.uniform()
+            } else {
+                self.to
+            };
+            if self.swings_left == 0 {
+                let (lo, hi) = cfg.amplitude_n;
+                self.amplitude = rng.uniform_in(lo, hi);
+                self.centre = rng.uniform_in(self.amplitude, 1.0 - self.amplitude);
+                self.swings_left = cfg.swings.max(1);
+                let up = rng.uniform() < 0.5;
+                self.to = self.centre + if up { self.amplitude } else { -self.amplitude };
+            } else {
+                self.to = 2.0 * self.centre - self.from;
+                self.swings_left -= 1;
+            }
+        }
+        let s = self.k as f64 / n as f64;
+        self.k += 1;
+        let c = 0.5 * (1.0 - (core::f64::consts::PI * s).cos());
+        self.from + c * (self.to - self.from)
+    }
+}
+
 /// Fits the nets of `comp` (a `state` compensator) to `model`'s inverse minus `lffc` along
-/// virtual references over `workspace` (see the module docs). `comp`'s runtime state (plays,
-/// last inputs) is left as it was; only its weights, trained flag and update counts change.
+/// virtual references over `workspace` (see the module docs). `comp`'s runtime state (its
+/// own plays, last inputs) is not touched; its weights, trained flag and update counts are.
 /// Returns `None` (nothing changed) if `comp` is not a `state` compensator or the model
-/// lacks an axis.
+/// lacks an axis. Allocation-free, but seconds of computation: run it off the control thread.
 pub fn prefit(
     comp: &mut Compensator,
     model: &HysteresisModel,
@@ -214,69 +283,44 @@ pub fn prefit(
         return None;
     }
     let models = [model.axes[0]?, model.axes[1]?];
-    let mut work = comp.clone();
-    work.reset_runtime();
     let mut rng = Rng::new(seed);
-    let mut state = [ModelState::default(); AXES];
-    // Per axis: centre, amplitude, swing in progress, from/to, sample in the swing.
-    let mut centre = [0.5; AXES];
-    let mut amp = [0.0; AXES];
-    let mut swings_left = [0usize; AXES];
-    let mut from = [0.5; AXES];
-    let mut to = [0.5; AXES];
-    let mut k_in = [0usize; AXES];
-    let (a_lo, a_hi) = cfg.amplitude_n;
-    let n = cfg.samples_per_swing.max(2);
+    let mut streams = [[Stream::default(); PREFIT_STREAMS]; AXES];
     let tail_start = cfg.steps - cfg.steps / 10;
     let mut tail = ([0.0; AXES], 0usize);
     for step in 0..cfg.steps {
-        let mut r_n = [0.0; AXES];
+        let lr = cfg.learning_rate * (1.0 - 0.9 * step as f64 / cfg.steps as f64);
+        let j = step % PREFIT_STREAMS;
         for axis in 0..AXES {
-            if k_in[axis] >= n {
-                k_in[axis] = 0;
-                from[axis] = to[axis];
-                if swings_left[axis] == 0 {
-                    amp[axis] = rng.uniform_in(a_lo, a_hi);
-                    centre[axis] = rng.uniform_in(amp[axis], 1.0 - amp[axis]);
-                    swings_left[axis] = cfg.swings.max(1);
-                    to[axis] = centre[axis] + amp[axis];
-                    if rng.uniform() < 0.5 {
-                        to[axis] = centre[axis] - amp[axis];
-                    }
-                } else {
-                    to[axis] = 2.0 * centre[axis] - from[axis];
-                    swings_left[axis] -= 1;
+            let st = &mut streams[axis][j];
+            let r_n = st.next(&mut rng, cfg);
+            let Some(d) = st.plays.update(r_n) else {
+                continue;
+            };
+            let r_um = workspace.denormalize(axis, r_n);
+            let m = &models[axis];
+            let line = lffc[axis].output(r_um);
+            if !st.model.started() {
+                st.model = m.state_at(line.clamp(0.0, 1.0));
+            }
+            let prev = st.model.last_input().unwrap_or(0.5);
+            let u = m.inverse(&st.model, r_um, prev);
+            m.observe(&mut st.model, u);
+            // The first swings of a stream start from a state at rest, and a reference the
+            // model cannot reach saturates the duty: neither is a sample of the inverse.
+            if step < 4 * PREFIT_STREAMS * cfg.samples_per_swing || u <= 0.0 || u >= 1.0 {
+                continue;
+            }
+            if let Some(y) = comp.state_fit_step(axis, r_n, &d, u - line, lr) {
+                if step >= tail_start {
+                    tail.0[axis] += (u - line - y).powi(2);
                 }
             }
-            let s = k_in[axis] as f64 / n as f64;
-            let c = 0.5 * (1.0 - (core::f64::consts::PI * s).cos());
-            r_n[axis] = from[axis] + c * (to[axis] - from[axis]);
-            k_in[axis] += 1;
-        }
-        let y = work.output(r_n, [0.0; AXES]);
-        let mut e = [0.0; AXES];
-        for axis in 0..AXES {
-            let r_um = workspace.denormalize(axis, r_n[axis]);
-            let m = &models[axis];
-            if !state[axis].started() {
-                state[axis] = m.state_at(lffc[axis].output(r_um).clamp(0.0, 1.0));
-            }
-            let prev = state[axis].last_input().unwrap_or(0.5);
-            let u = m.inverse(&state[axis], r_um, prev);
-            m.observe(&mut state[axis], u);
-            e[axis] = (u - lffc[axis].output(r_um)) - y[axis];
         }
         if step >= tail_start {
-            for axis in 0..AXES {
-                tail.0[axis] += e[axis] * e[axis];
-            }
             tail.1 += 1;
         }
-        let lr = cfg.learning_rate * (1.0 - 0.9 * step as f64 / cfg.steps as f64);
-        let inputs = work.last_inputs();
-        work.learn_inputs(&inputs, e, [true; AXES], lr);
     }
-    comp.copy_weights_from(&work);
+    comp.set_learning_rate(PREFIT_ONLINE_LEARNING_RATE);
     let count = tail.1.max(1) as f64;
     Some(PrefitReport {
         rms_duty: tail.0.map(|s| (s / count).sqrt()),
@@ -302,23 +346,25 @@ mod tests {
         }
         let (du, dd) = (du.unwrap(), dd.unwrap());
         // Rising 0.3, past the radius of the two smaller plays: d = +1; the largest play
-        // (radius 0.4) has not moved: d = 0.3 / 0.4. Falling: the mirror image.
-        let expect = [1.0, 1.0, 0.75];
+        // (radius 0.3) has just moved: d = 1. Falling: the mirror image.
+        let expect = [1.0, 1.0, 1.0];
         for k in 0..STATE_PLAYS {
             assert!((du[k] - expect[k]).abs() < 1e-9, "{du:?}");
             assert!((dd[k] + expect[k]).abs() < 1e-9, "{dd:?}");
         }
-        // Going back down 0.1: the smallest play (radius 0.05) follows, the middle one is
-        // inside its band: offset (r − z)/0.15 = (0.4 − 0.35)/0.15.
+        // Going back down 0.1: the smallest play (radius 0.03) follows, the middle one
+        // (radius 0.1, at 0.4 after the rise) has not moved: (0.4 − 0.4)/0.1 = 0; the largest
+        // (at 0.2) neither: (0.4 − 0.2)/0.3.
         let mut d = [0.0; STATE_PLAYS];
         for k in 1..=10 {
             d = up.update(0.5 - 0.01 * k as f64).unwrap();
         }
         assert!((d[0] + 1.0).abs() < 1e-9, "{d:?}");
-        assert!((d[1] - (0.4 - 0.35) / 0.15).abs() < 1e-9, "{d:?}");
+        assert!(d[1].abs() < 1e-9, "{d:?}");
+        assert!((d[2] - 0.2 / 0.3).abs() < 1e-9, "{d:?}");
         assert!(up.update(f64::NAN).is_none());
         // Nothing moved by the NaN.
-        assert!((up.update(0.4).unwrap()[1] - d[1]).abs() < 1e-9);
+        assert!((up.update(0.4).unwrap()[2] - d[2]).abs() < 1e-9);
     }
 
     /// The same reference on a rising and a falling branch needs different duties; the

@@ -414,3 +414,85 @@ fn stage_and_training_ticks_do_not_allocate() {
     // The counter does count: one Box is one allocation and one free.
     pas_testkit::assert_counts();
 }
+
+/// The `state` NN variant (issue 11): its training ticks (plays, the local-slope estimate,
+/// the slope-scaled BPG), its first fit to a hysteresis model's inverse, and a `pi-nn` circle
+/// with it allocate nothing.
+#[test]
+fn state_variant_training_prefit_and_tracking_do_not_allocate() {
+    use pas_core::compensator::NnVariant;
+    use pas_core::hysteresis::{cell_count, AxisModel, HysteresisModel};
+    use pas_core::state_nn::{prefit, PrefitConfig};
+    let mut cfg = StageConfig::default();
+    cfg.nn.variant = NnVariant::State;
+    let facts = PlantFacts {
+        safe_duty: [0.5; AXES],
+        resolution_um: 0.061,
+    };
+    let mut stage = Stage::new(&cfg, facts, 5);
+    let mut plant = Plant {
+        play_um: [0.0; AXES],
+        position_um: [0.0; AXES],
+    };
+    for _ in 0..100 {
+        tick(&mut stage, &mut plant);
+    }
+    stage.apply(Command::Servo(true)).unwrap();
+    let n = count(|| {
+        stage
+            .apply(Command::StartTraining {
+                axes: [true, true],
+                budget_s: 1e6,
+            })
+            .unwrap();
+        for _ in 0..32_000 {
+            tick(&mut stage, &mut plant);
+        }
+    });
+    assert_eq!(stage.status().activity, ActivityKind::Training);
+    assert!(stage.compensator().stats().updates[0] > 0, "no BPG update");
+    assert_eq!(n, 0, "state training ticks allocated {n} times");
+    stage.apply(Command::StopTraining).unwrap();
+    for _ in 0..10 {
+        tick(&mut stage, &mut plant);
+    }
+
+    // The first fit (a small model: 30 µm per unit duty and a few cells).
+    let w: Vec<f64> = (0..cell_count(4)).map(|c| 0.5 + c as f64).collect();
+    let m = AxisModel::new(0.1, 0.2, 4, 0.0, 10.0, &w).unwrap();
+    let model = HysteresisModel {
+        axes: [Some(m), Some(m)],
+        ..HysteresisModel::default()
+    };
+    let mut comp = pas_core::compensator::Compensator::new(&cfg.nn, 3);
+    let lffc = stage.status().lffc;
+    let small = PrefitConfig {
+        steps: 20_000,
+        ..PrefitConfig::default()
+    };
+    let mut report = None;
+    let n = count(|| {
+        report = prefit(&mut comp, &model, &lffc, &cfg.workspace, &small, 1);
+    });
+    assert!(report.is_some() && comp.is_trained(), "{report:?}");
+    assert_eq!(n, 0, "the first fit allocated {n} times");
+
+    stage.apply(Command::SetMode(Mode::PiNn)).unwrap();
+    stage
+        .apply(Command::Track(Trajectory::Circle {
+            radius_um: 3.0,
+            freq_hz: 2.0,
+            center_um: [9.0, 9.0],
+            cycles: 2.0,
+        }))
+        .unwrap();
+    let n = count(|| {
+        for _ in 0..20_000 {
+            tick(&mut stage, &mut plant);
+        }
+    });
+    assert_eq!(stage.status().mode, Mode::PiNn);
+    assert_eq!(stage.compensator().config().variant, NnVariant::State);
+    assert!(stage.compensator().last_output().iter().any(|&y| y != 0.0));
+    assert_eq!(n, 0, "state pi-nn ticks allocated {n} times");
+}

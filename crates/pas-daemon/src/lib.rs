@@ -63,6 +63,7 @@ pub mod scan;
 pub mod server;
 pub mod session;
 pub mod state;
+pub mod state_nn;
 pub mod stream;
 pub mod triple;
 pub mod waits;

@@ -854,6 +854,19 @@ pub(crate) async fn run_command(
                 }
             }
             let fresh_layout = replaced.is_some();
+            // A fresh `state` compensator with a model held: first fitted to its inverse.
+            let before = match &replaced {
+                Some(_) => None,
+                None => Some(snapshot_weights(state).await?),
+            };
+            let current = match &before {
+                Some(w) => w.clone(),
+                None => snapshot_weights(state).await?,
+            };
+            let prefit_rms_duty = crate::state_nn::prefit_if_fresh(state, &current).await?;
+            if prefit_rms_duty.is_some() && replaced.is_none() {
+                replaced = before;
+            }
             let started = state
                 .stage_as(
                     StageCmd::StartTraining {
@@ -880,6 +893,7 @@ pub(crate) async fn run_command(
                 started: true,
                 budget_s: p.budget_s,
                 fresh_layout,
+                prefit_rms_duty,
             }))
         }
         Command::TrainStop => {

@@ -541,3 +541,67 @@ fn the_hysteresis_sweep_and_pi_pim_do_not_allocate() {
         .iter()
         .any(|e| matches!(e, StageEvent::TrackDone { .. })));
 }
+
+/// The `state` NN variant (issue 11): training it through the ring and a `pi-nn` circle with
+/// it allocate nothing in the tick.
+#[test]
+fn the_state_variant_trains_and_tracks_without_allocating() {
+    let period_ns = 100_000;
+    let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, 17);
+    let mut cfg = StageConfig::default();
+    cfg.nn.variant = pas_core::compensator::NnVariant::State;
+    let stage = Stage::new(&cfg, plant.facts(), 17);
+    let (mut lp, mut ends) = ControlLoop::new(
+        Box::new(plant),
+        stage,
+        LoopConfig {
+            period_ns,
+            stall_fault_ns: None,
+            sample_ring: 1 << 16,
+        },
+    );
+    ends.shared.recording.store(true, Ordering::Relaxed);
+    lp.run_ticks(100);
+    drain(&mut ends);
+    let mut seq = 0;
+    let mut send = |ends: &mut ControlEnds, cmd: Command| {
+        seq += 1;
+        ends.commands
+            .push(ControlMsg {
+                seq,
+                cmd: cmd.into(),
+            })
+            .expect("command ring has room");
+    };
+    send(&mut ends, Command::Servo(true));
+    send(
+        &mut ends,
+        Command::StartTraining {
+            axes: [true, true],
+            budget_s: 1e6,
+        },
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(30_000));
+    assert_eq!((allocs, frees), (0, 0), "state training: allocations");
+    assert_eq!(lp.stage().status().activity, ActivityKind::Training);
+    assert!(lp.stage().compensator().stats().updates[0] > 0, "no BPG");
+    drain(&mut ends);
+    send(&mut ends, Command::StopTraining);
+    lp.run_ticks(100);
+    send(&mut ends, Command::SetMode(pas_core::Mode::PiNn));
+    send(
+        &mut ends,
+        Command::Track(Trajectory::Circle {
+            radius_um: 3.0,
+            freq_hz: 2.0,
+            center_um: [9.0, 9.0],
+            cycles: 2.0,
+        }),
+    );
+    let (_, allocs, frees) = measure(|| lp.run_ticks(20_000));
+    assert_eq!((allocs, frees), (0, 0), "state pi-nn circle: allocations");
+    let (_, refused) = drain(&mut ends);
+    assert_eq!(refused, 0);
+    assert_eq!(lp.stage().status().mode, pas_core::Mode::PiNn);
+    assert_eq!(lp.stage().status().activity, ActivityKind::Tracking);
+}

@@ -267,6 +267,10 @@ pub struct TrainStarted {
     pub budget_s: f64,
     /// Whether the daemon switched the NN layout, so training starts from untrained weights.
     pub fresh_layout: bool,
+    /// Variant `state`, fresh, with a hysteresis model held: the first fit to the model's
+    /// inverse was made before the training; its RMS error per axis, duty (absent otherwise).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prefit_rms_duty: Option<[f64; 2]>,
 }
 
 /// Result of `train_stop`.

@@ -720,7 +720,7 @@ fn a_state_compensator_round_trips_in_version_5_and_is_refused_older_or_corrupt(
     let v: serde_json::Value = serde_json::from_str(&text).unwrap();
     assert_eq!(v["version"], 5);
     assert_eq!(v["variant"], "state");
-    assert_eq!(v["nets"][1]["inputs"][1], "y_play_0.05_d");
+    assert_eq!(v["nets"][1]["inputs"][1], "y_play_0.03_d");
     let back = WeightsFile::parse(&text)
         .unwrap()
         .into_compensator()
