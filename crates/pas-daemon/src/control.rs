@@ -54,9 +54,10 @@ use std::sync::Arc;
 /// Capacity of the command ring. The bridge keeps fewer commands than this outstanding.
 pub const COMMAND_RING: usize = 256;
 
-/// Capacity of the out ring (replies and events): ≥ the command ring plus, for every tick
-/// of the bridge's longest wake-up interval, the most events a tick hands out
-/// ([`pas_core::stage::MAX_TICK_EVENTS`]).
+/// Capacity of the out ring (replies and events): ≥ the command ring's replies and their
+/// events (a command queues at most a few: a parameter set or a mode change one, a stop the
+/// activity's end) plus, for every tick of the bridge's longest wake-up interval, the most
+/// events a tick hands out ([`pas_core::stage::MAX_TICK_EVENTS`]).
 pub const OUT_RING: usize = 8192;
 
 /// Capacity of each weights ring (in and out). A compensator is a few KiB, so these rings
@@ -374,6 +375,17 @@ impl ControlLoop {
                 result,
                 t_s: tick_t_s,
             });
+            // The command's own events (a parameter set, a mode change, an activity's end)
+            // leave after its reply: the stage's queue holds a tick's worth only, and any
+            // number of commands may arrive in one tick.
+            while let Some(e) = self.stage.pop_event() {
+                let position_um = self.stage.status().position_um;
+                self.send_out(Outgoing::Event {
+                    t_s: tick_t_s,
+                    event: e,
+                    position_um,
+                });
+            }
         }
         let tick = self.stage.tick(measured, self.dt_s);
         if self.plant.write_duties(tick.duty).is_err() {
@@ -706,6 +718,37 @@ mod tests {
             drain(&mut ends, &mut taken).0.is_empty(),
             "nothing left for a later tick"
         );
+    }
+
+    #[test]
+    fn more_commands_in_a_tick_than_the_stage_queues_events_lose_none() {
+        use pas_core::stage::{Param, ParamValue};
+        let (mut lp, mut ends) = make(100_000);
+        lp.run_ticks(15_000); // start-up ramp done
+        let mut taken = 0;
+        drain(&mut ends, &mut taken);
+        // Three times the stage's own queue of parameter sets, all in one tick.
+        let n = 3 * pas_core::stage::MAX_TICK_EVENTS;
+        for k in 0..n {
+            ends.commands
+                .push(ControlMsg {
+                    seq: k as u64 + 1,
+                    cmd: Command::SetParam {
+                        param: Param::NnLearningRate,
+                        value: ParamValue::Number(0.001 * (k + 1) as f64),
+                    }
+                    .into(),
+                })
+                .unwrap();
+        }
+        lp.run_ticks(1);
+        let (events, replies) = drain(&mut ends, &mut taken);
+        assert_eq!(replies, n);
+        let changed: Vec<_> = events
+            .iter()
+            .filter(|e| matches!(e, StageEvent::ParamChanged { .. }))
+            .collect();
+        assert_eq!(changed.len(), n, "every set's event leaves: {events:?}");
     }
 
     #[test]
