@@ -1,5 +1,5 @@
-//! Learning scans (`scan` with `learn: N`) against the real daemon (simulated stage), over
-//! the protocol and from `pas-cli`.
+//! Learning scans (`scan` with `learn: N`) and the feedforward modes' bound on a scan's speed,
+//! against the real daemon (simulated stage), over the protocol and from `pas-cli`.
 //!
 //! - `a_learning_scan_learns_frame_by_frame_and_continues_from_what_it_kept` — six frames
 //!   of a serpentine raster in `pi`, recorded: the answer has a row per frame in order, its
@@ -12,6 +12,10 @@
 //! - `learning_refusals_change_nothing` — 0 and 101 frames, frames that together last more
 //!   than 600 s (the most that fit named), a mode without the PI: each refused with its code
 //!   and the stage stays idle where it was.
+//! - `a_mode_with_a_feedforward_refuses_a_scan_too_fast_for_it` — the experiment's 15 µm
+//!   raster at 50 lines/s is refused in `pi-lffc` (`out_of_range`, the mode's limit and the
+//!   highest line rate that passes in it named), the stage idle where it was; the rate named
+//!   is accepted (and stopped at once); in `pi` the 50 lines/s scan is accepted.
 //! - `cli_scan_learn_prints_the_frames_then_the_last_frames_lines` — `pas-cli scan --learn 3`
 //!   prints a row per frame, then the last frame's lines; `--learn 0` exits 2 before
 //!   connecting.
@@ -156,6 +160,38 @@ fn learning_refusals_change_nothing() {
     let msg = c.err("scan", raster(Some(2)), "bad_request");
     assert!(msg.contains("needs a mode with the PI"), "{msg}");
     assert_eq!(held(&mut c), before);
+}
+
+#[test]
+fn a_mode_with_a_feedforward_refuses_a_scan_too_fast_for_it() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    c.ok("mode", json!({"mode": "pi-lffc"}));
+    let fast = |rate: f64, wait: bool| {
+        json!({"x_um": [1.75, 16.75], "y_um": [1.75, 16.75], "lines": 16,
+               "line_rate_hz": rate, "serpentine": true, "wait": wait})
+    };
+    let before = c.ok("status", json!({}));
+    let msg = c.err("scan", fast(50.0, true), "out_of_range");
+    assert!(
+        msg.contains("x at 882 µm/s along its lines")
+            && msg.contains("in mode pi-lffc scans are limited to 610 µm/s")
+            && msg.contains("at most 34.5 lines/s at this size in pi-lffc"),
+        "{msg}"
+    );
+    let st = c.ok("status", json!({}));
+    assert_eq!(st["activity"], "idle", "{st}");
+    assert_eq!(st["target_um"], before["target_um"], "{st}");
+    // What it names passes.
+    let started = c.ok("scan", fast(34.5, false));
+    assert_eq!(started["started"], true, "{started}");
+    c.ok("stop", json!({}));
+    // The bound is the feedforward's: pi alone takes the fast scan.
+    c.ok("mode", json!({"mode": "pi"}));
+    let started = c.ok("scan", fast(50.0, false));
+    assert_eq!(started["started"], true, "{started}");
+    c.ok("stop", json!({}));
 }
 
 #[test]

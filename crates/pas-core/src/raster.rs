@@ -181,7 +181,35 @@ pub enum RasterError {
         /// The highest line rate that passes (rounded down to 0.1 lines/s), lines/s.
         max_line_rate_hz: f64,
     },
+    /// Faster along the lines than a mode with a feedforward allows
+    /// ([`FEEDFORWARD_SPEED_FRACTION`] of the encoder's speed).
+    #[error(
+        "the scan moves x at {speed_um_per_s:.0} µm/s along its lines; in mode {mode} scans \
+         are limited to {limit_um_per_s:.0} µm/s along the lines (faster, its feedforward \
+         drives the stage past the encoder's speed on the steep part of the hysteresis): at \
+         most {max_line_rate_hz:.1} lines/s at this size in {mode}, or scan in mode pi"
+    )]
+    TooFastForFeedforward {
+        /// The mode.
+        mode: crate::types::Mode,
+        /// Speed along the lines, µm/s.
+        speed_um_per_s: f64,
+        /// The limit, µm/s.
+        limit_um_per_s: f64,
+        /// The highest line rate that passes in this mode (rounded down to 0.1 lines/s).
+        max_line_rate_hz: f64,
+    },
 }
+
+/// Fraction of the encoder's maximum speed a scan may reach along its lines in a mode with a
+/// feedforward (`lffc`, `lffc-nn`, `pi-lffc`, `pi-nn`, `pi-pim`). Measured on the simulated
+/// stage (`pas-cli experiment`, the 15 × 15 µm raster): at 705 µm/s along the lines (40
+/// lines/s) `pi-lffc` and `pi-pim` drive the stage past the encoder's speed (an
+/// `encoder_read` fault mid-scan), `pi-nn` at 882 µm/s (50 lines/s); at 617 µm/s (35 lines/s)
+/// all three pass, and `pi` passes at every rate the encoder allows. The feedforward drives
+/// the duty at the reference's pace on the steep part of the hysteresis, where the PI's
+/// correction of its residual then overshoots; the feedback alone is too slow to do so.
+pub const FEEDFORWARD_SPEED_FRACTION: f64 = 0.1;
 
 const AXIS: [&str; AXES] = ["x", "y"];
 
@@ -268,6 +296,31 @@ impl Raster {
             return Err(RasterError::TooFast {
                 axis,
                 peak_um_per_s: peak[axis],
+                limit_um_per_s: limit,
+                max_line_rate_hz: max_rate,
+            });
+        }
+        Ok(())
+    }
+
+    /// In `mode`: a mode with a feedforward bounds the speed along the lines to
+    /// [`FEEDFORWARD_SPEED_FRACTION`] of `encoder_max_speed_um_per_s` (the raster otherwise
+    /// validated).
+    pub fn validate_for_mode(
+        &self,
+        mode: crate::types::Mode,
+        encoder_max_speed_um_per_s: f64,
+    ) -> Result<(), RasterError> {
+        if !(mode.uses_lffc() || mode.uses_nn() || mode.uses_pim()) {
+            return Ok(());
+        }
+        let limit = FEEDFORWARD_SPEED_FRACTION * encoder_max_speed_um_per_s;
+        let speed = RasterRun::new(*self).line_speed_um_per_s();
+        if speed > limit {
+            let max_rate = (self.line_rate_hz * limit / speed * 10.0).floor() / 10.0;
+            return Err(RasterError::TooFastForFeedforward {
+                mode,
+                speed_um_per_s: speed,
                 limit_um_per_s: limit,
                 max_line_rate_hz: max_rate,
             });
@@ -528,6 +581,56 @@ impl RasterRun {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_mode_with_a_feedforward_bounds_the_line_speed_and_names_the_rate_that_passes() {
+        use crate::types::Mode;
+        // The experiment's raster: 15 µm lines at 50 lines/s, 882 µm/s along them.
+        let r = Raster {
+            x_um: [1.75, 16.75],
+            y_um: [1.75, 16.75],
+            lines: 16,
+            line_rate_hz: 50.0,
+            serpentine: true,
+            turnaround_fraction: DEFAULT_TURNAROUND_FRACTION,
+        };
+        let enc = 6100.0;
+        assert!(r.validate(&Workspace::default(), enc).is_ok());
+        assert!(r.validate_for_mode(Mode::Pi, enc).is_ok());
+        for mode in [
+            Mode::PiLffc,
+            Mode::PiNn,
+            Mode::PiPim,
+            Mode::Lffc,
+            Mode::LffcNn,
+        ] {
+            let e = r.validate_for_mode(mode, enc).unwrap_err();
+            let RasterError::TooFastForFeedforward {
+                max_line_rate_hz, ..
+            } = e
+            else {
+                panic!("{e:?}");
+            };
+            let msg = e.to_string();
+            assert!(
+                msg.contains("x at 882 µm/s along its lines")
+                    && msg.contains(&format!("in mode {mode} scans are limited to 610 µm/s"))
+                    && msg.contains(&format!("at most 34.5 lines/s at this size in {mode}")),
+                "{msg}"
+            );
+            // What it names passes; a little faster does not.
+            let named = Raster {
+                line_rate_hz: max_line_rate_hz,
+                ..r
+            };
+            assert!(named.validate_for_mode(mode, enc).is_ok());
+            let above = Raster {
+                line_rate_hz: max_line_rate_hz + 0.2,
+                ..r
+            };
+            assert!(above.validate_for_mode(mode, enc).is_err());
+        }
+    }
 
     const ENC: f64 = 6100.0;
 

@@ -165,9 +165,11 @@ pub fn error_code(e: &CommandError) -> ErrorCode {
         CommandError::Wave(w) if w.is_limit() => ErrorCode::OutOfRange,
         CommandError::Wave(_) => ErrorCode::BadRequest,
         CommandError::Scan(RasterError::Bad(_)) => ErrorCode::BadRequest,
-        CommandError::Scan(RasterError::OutOfRange { .. } | RasterError::TooFast { .. }) => {
-            ErrorCode::OutOfRange
-        }
+        CommandError::Scan(
+            RasterError::OutOfRange { .. }
+            | RasterError::TooFast { .. }
+            | RasterError::TooFastForFeedforward { .. },
+        ) => ErrorCode::OutOfRange,
         CommandError::Param(ParamError::Refused { .. }) => ErrorCode::BadRequest,
         CommandError::Param(ParamError::Busy { .. }) => ErrorCode::Busy,
         CommandError::BadRequest(_) => ErrorCode::BadRequest,

@@ -5,7 +5,7 @@
 use super::{FIGURE_DECIMATION, OPEN_LOOP_RAMP_DUTY_PER_S, RATE_HZ};
 use anyhow::{anyhow, bail, Context, Result};
 use pas_core::runner::ClosedLoop;
-use pas_core::stage::{Command, Stage, StageConfig, StageEvent, Tick};
+use pas_core::stage::{Command, CommandError, Stage, StageConfig, StageEvent, Tick};
 use pas_core::Axes;
 use pas_plant::sim::{SimConfig, SimPlant};
 use pas_plant::Plant;
@@ -58,6 +58,11 @@ impl Bench {
             .stage_mut()
             .apply(cmd)
             .map_err(|e| anyhow!("stage refused {name}: {e:?}"))
+    }
+
+    /// Applies a command; a refusal is the stage's own error (its message says why).
+    pub fn try_apply(&mut self, cmd: Command) -> std::result::Result<(), CommandError> {
+        self.lp.stage_mut().apply(cmd)
     }
 
     /// One control period: read the plant, tick the stage, write the plant.

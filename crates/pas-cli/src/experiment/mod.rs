@@ -11,7 +11,7 @@
 //! | [`train`] | Fig. 7 | online training (the trainer of `pas_core::train`, as the daemon runs it) with two 2-input NNs and with one 4-input NN, SSE (eqs 18–19) over time |
 //! | [`ptp`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
 //! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc`, `pi-pim` (after the stage's own hysteresis sweep and fit, [`pim`]) and `pi-nn` |
-//! | [`scans`] | — | raster scans of 15 × 15 µm at 1, 10 and 50 lines/s in `pi`, `pi-lffc` and `pi-nn`: max and RMS error along the lines |
+//! | [`scans`] | — | raster scans of 15 × 15 µm at 1, 10 and 50 lines/s in `pi`, `pi-lffc`, `pi-nn` and `pi-pim`, and learning scans (`scan --learn`) in `pi-nn` and `pi-pim`: max and RMS error along the lines |
 //! | [`steps`](mod@steps) | — | steps of 1, 5, 10 and 15 µm up and down across the workspace in `pi`, `pi-lffc` and `pi-nn`, gentle and fast move profile, shaping off and on: settle time, overshoot, duty, faults |
 //!
 //! Choices where the paper is vague: the open-loop "PTP moves" of Figs. 4–5 ramp the duty at
@@ -258,10 +258,11 @@ mod tests {
             );
         }
         assert_eq!(r.steps_trained_s.round(), 10.0);
-        // The raster scans: 3 modes × 3 rates, each finished with a row per line or faulted.
-        assert_eq!(r.scans.len(), 9);
+        // The raster scans: 4 modes × 3 rates and 2 × 2 learning scans, each finished with a
+        // row per line, faulted or refused.
+        assert_eq!(r.scans.len(), 16);
         for s in &r.scans {
-            if s.fault.is_none() {
+            if s.fault.is_none() && s.refused.is_none() {
                 assert_eq!(s.lines.len(), scans::SCAN_LINES as usize, "{s:?}");
                 assert!(s.rms_error_um[0] <= s.max_error_um[0]);
             }

@@ -1,10 +1,13 @@
 //! The raster-scan experiment: a 15 × 15 µm raster centred in the workspace
 //! ([`SCAN_SPAN_UM`], [`SCAN_LINES`] lines, serpentine) at 1, 10 and 50 lines/s
-//! ([`SCAN_RATES_HZ`]) in `pi`, `pi-lffc` and `pi-nn`, each run from a calibrated stage
-//! (`pi-nn` with the NN trained as for Figs. 11–12), measured by the stage's own scan
-//! activity: the error (reference − encoder position, per axis) along the useful part of
-//! each line, max and RMS per line and over all lines. A run that latches a fault is kept
-//! and said so (the stage recovers: reset, servo on).
+//! ([`SCAN_RATES_HZ`]) in `pi`, `pi-lffc`, `pi-nn` and `pi-pim`, each run from a calibrated
+//! stage (`pi-nn` with the NN trained as for Figs. 11–12, `pi-pim` after its hysteresis sweep
+//! and fit), measured by the stage's own scan activity: the error (reference − encoder
+//! position, per axis) along the useful part of each line, max and RMS per line and over all
+//! lines. Then `pi-nn` and `pi-pim` at 1 and 10 lines/s with a learned correction
+//! (`scan --learn`, [`LEARN_FRAMES`] frames; the last frame's figures). A run that latches a
+//! fault is kept and said so (the stage recovers: reset, servo on); a scan the stage refuses
+//! (too fast for the mode) is kept with its message.
 
 use super::*;
 use pas_core::raster::{Raster, RasterRun, DEFAULT_TURNAROUND_FRACTION};
@@ -19,6 +22,10 @@ pub const SCAN_LINES: u32 = 16;
 pub const SCAN_RATES_HZ: [f64; 3] = [1.0, 10.0, 50.0];
 /// The issue's goal: RMS error along the lines at 10 lines/s in `pi-nn`, µm.
 pub const SCAN_GOAL_RMS_UM: f64 = 0.2;
+/// Frames of the learning scans.
+pub const LEARN_FRAMES: u32 = 10;
+/// Line rates of the learning scans, lines/s.
+pub const LEARN_RATES_HZ: [f64; 2] = [1.0, 10.0];
 
 /// One scan of the experiment.
 #[derive(Debug, Clone)]
@@ -37,6 +44,11 @@ pub struct ScanRun {
     pub rms_error_um: Axes<f64>,
     /// The fault latched, if the scan did not finish.
     pub fault: Option<String>,
+    /// Why the stage refused the scan, if it did.
+    pub refused: Option<String>,
+    /// Frames learned (`scan --learn`), with each frame's RMS per axis; empty for a plain
+    /// scan.
+    pub frames: Vec<Axes<f64>>,
     /// (t s from the scan's first line, e_x, e_y) every [`FIGURE_DECIMATION`] ticks over the
     /// lines, the useful parts only (`None` elsewhere, a gap in the figure).
     pub error: Vec<(f64, Option<Axes<f64>>)>,
@@ -60,22 +72,58 @@ pub fn raster(cfg: &StageConfig, line_rate_hz: f64) -> Raster {
 
 /// One scan in `mode` at `line_rate_hz` on `b` (servo on, in the mode).
 pub fn scan(b: &mut Bench, cfg: &StageConfig, mode: Mode, line_rate_hz: f64) -> Result<ScanRun> {
+    scan_frames(b, cfg, mode, line_rate_hz, None)
+}
+
+/// One scan in `mode` at `line_rate_hz` on `b`; with `learn` that many frames with a learned
+/// correction (the last frame's figures).
+pub fn scan_frames(
+    b: &mut Bench,
+    cfg: &StageConfig,
+    mode: Mode,
+    line_rate_hz: f64,
+    learn: Option<u32>,
+) -> Result<ScanRun> {
     b.apply(Command::Servo(true))?;
     b.apply(Command::SetMode(mode))?;
     let r = raster(cfg, line_rate_hz);
     let run = RasterRun::new(r);
-    b.apply(Command::Scan(r))?;
+    let cmd = match learn {
+        Some(frames) => Command::LearnScan { raster: r, frames },
+        None => Command::Scan(r),
+    };
+    let mut out = ScanRun {
+        mode,
+        line_rate_hz,
+        line_speed_um_per_s: run.line_speed_um_per_s(),
+        lines: Vec::new(),
+        max_error_um: [f64::NAN; 2],
+        rms_error_um: [f64::NAN; 2],
+        fault: None,
+        refused: None,
+        frames: Vec::new(),
+        error: Vec::new(),
+        duration_s: run.duration_s(),
+    };
+    if let Err(e) = b.try_apply(cmd) {
+        out.refused = Some(e.to_string());
+        return Ok(out);
+    }
     let (mut lines, mut done, mut fault) = (Vec::new(), None, None);
+    let mut frames = Vec::new();
     let mut error = Vec::new();
     let (mut k, mut first_line_t) = (0u64, None);
     let mut useful = false;
-    let max_s = 2.0 * run.duration_s() + 10.0;
+    let last_frame = learn.unwrap_or(1);
+    let max_s = f64::from(last_frame) * (2.0 * run.duration_s() + 10.0);
     b.run_until(max_s, |t| {
         k += 1;
         match t.event {
             Some(StageEvent::ScanLineStart { .. }) => {
                 useful = true;
-                first_line_t.get_or_insert(k);
+                if frames.len() + 1 == last_frame as usize {
+                    first_line_t.get_or_insert(k);
+                }
             }
             Some(StageEvent::ScanLine {
                 max_error_um,
@@ -84,6 +132,16 @@ pub fn scan(b: &mut Bench, cfg: &StageConfig, mode: Mode, line_rate_hz: f64) -> 
             }) => {
                 useful = false;
                 lines.push((max_error_um, rms_error_um));
+            }
+            Some(StageEvent::ScanFrame {
+                frame,
+                rms_error_um,
+                ..
+            }) => {
+                frames.push(rms_error_um);
+                if frame < last_frame {
+                    lines.clear();
+                }
             }
             _ => {}
         }
@@ -123,51 +181,87 @@ pub fn scan(b: &mut Bench, cfg: &StageConfig, mode: Mode, line_rate_hz: f64) -> 
         }
         (None, None) => anyhow::bail!("scan in {mode} at {line_rate_hz} lines/s did not finish"),
     };
-    Ok(ScanRun {
-        mode,
-        line_rate_hz,
-        line_speed_um_per_s: run.line_speed_um_per_s(),
-        lines,
-        max_error_um,
-        rms_error_um,
-        fault,
-        error,
-        duration_s: run.duration_s(),
-    })
+    out.lines = lines;
+    out.max_error_um = max_error_um;
+    out.rms_error_um = rms_error_um;
+    out.fault = fault;
+    out.frames = if learn.is_some() { frames } else { Vec::new() };
+    out.error = error;
+    Ok(out)
 }
 
-/// Every scan of the table: per mode a calibrated stage (`pi-nn` loads `nn`), each rate in
-/// turn.
+/// Every scan of the table: per mode a calibrated stage (`pi-nn` loads `nn`, `pi-pim` sweeps
+/// and fits its model), each rate in turn; then the learning scans of `pi-nn` and `pi-pim`,
+/// each rate from a fresh stage.
 pub fn run(
     cfg: &StageConfig,
     seed: u64,
     nn: &pas_core::compensator::Compensator,
     progress: &mut impl FnMut(&str),
 ) -> Result<Vec<ScanRun>> {
-    let mut out = Vec::new();
-    for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
+    let prepared = |mode: Mode| -> Result<Bench> {
         let mut b = Bench::calibrated(cfg, seed)?;
-        if mode == Mode::PiNn {
-            b.load_weights(nn.clone())?;
+        match mode {
+            Mode::PiNn => b.load_weights(nn.clone())?,
+            Mode::PiPim => {
+                super::pim::sweep_and_fit(&mut b)?;
+            }
+            _ => {}
         }
+        Ok(b)
+    };
+    let mut out = Vec::new();
+    let mut report = |s: &ScanRun, out: &mut Vec<ScanRun>| {
+        progress(&format!(
+            "scan {}{} at {} lines/s: max {:.3} / {:.3} µm, RMS {:.3} / {:.3} µm{}{}",
+            s.mode,
+            if s.frames.is_empty() {
+                String::new()
+            } else {
+                format!(" + learning ({} frames)", s.frames.len())
+            },
+            s.line_rate_hz,
+            s.max_error_um[0],
+            s.max_error_um[1],
+            s.rms_error_um[0],
+            s.rms_error_um[1],
+            s.fault
+                .as_deref()
+                .map(|f| format!(" (fault {f})"))
+                .unwrap_or_default(),
+            s.refused
+                .as_deref()
+                .map(|f| format!(" (refused: {f})"))
+                .unwrap_or_default()
+        ));
+        out.push(s.clone());
+    };
+    for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn, Mode::PiPim] {
+        let mut b = prepared(mode)?;
         for rate in SCAN_RATES_HZ {
             let s = scan(&mut b, cfg, mode, rate)
                 .with_context(|| format!("scan in {mode} at {rate} lines/s"))?;
-            progress(&format!(
-                "scan {mode} at {rate} lines/s: max {:.3} / {:.3} µm, RMS {:.3} / {:.3} µm{}",
-                s.max_error_um[0],
-                s.max_error_um[1],
-                s.rms_error_um[0],
-                s.rms_error_um[1],
-                s.fault
-                    .as_deref()
-                    .map(|f| format!(" (fault {f})"))
-                    .unwrap_or_default()
-            ));
-            out.push(s);
+            report(&s, &mut out);
+        }
+    }
+    for mode in [Mode::PiNn, Mode::PiPim] {
+        for rate in LEARN_RATES_HZ {
+            let mut b = prepared(mode)?;
+            let s = scan_frames(&mut b, cfg, mode, rate, Some(LEARN_FRAMES))
+                .with_context(|| format!("learning scan in {mode} at {rate} lines/s"))?;
+            report(&s, &mut out);
         }
     }
     Ok(out)
+}
+
+/// The mode column of a row.
+fn label(r: &ScanRun) -> String {
+    if r.frames.is_empty() {
+        r.mode.to_string()
+    } else {
+        format!("{} + learning, frame {}", r.mode, r.frames.len())
+    }
 }
 
 /// The section of `results.md`.
@@ -180,14 +274,17 @@ pub fn markdown(runs: &[ScanRun], trained_s: f64) -> String {
         "The stage's own `scan` (`pas_core::raster`): {SCAN_LINES} serpentine lines of {SCAN_SPAN_UM} µm, 1 µm \
          apart, centred in the workspace, turnarounds beyond the lines' ends (15 % of each \
          pass); each mode on a freshly calibrated stage, `pi-nn` with the two NNs trained \
-         {trained_s:.0} s (as for Figs. 11–12), the three rates in turn. Errors = reference − \
-         encoder position along the useful (constant-velocity) part of each line, per axis; \
-         max and RMS over all lines, and the worst line's RMS. The issue's goal: RMS below \
-         {SCAN_GOAL_RMS_UM} µm along the lines at 10 lines/s in `pi-nn`.\n"
+         {trained_s:.0} s (as for Figs. 11–12), `pi-pim` after its hysteresis sweep and fit \
+         (`calibrate --hysteresis`), the three rates in turn. The learning rows are `scan \
+         --learn {LEARN_FRAMES}` (a duty correction over the frame, learned frame after frame \
+         from the PI's effort), each from a fresh stage, with the last frame's figures. Errors \
+         = reference − encoder position along the useful (constant-velocity) part of each \
+         line, per axis; max and RMS over all lines, and the worst line's RMS. The issue's \
+         goal: RMS below {SCAN_GOAL_RMS_UM} µm along the lines at 10 lines/s in `pi-nn`.\n"
     );
     let _ = writeln!(
         s,
-        "| mode | lines/s | speed along a line [µm/s] | max x / y [µm] | RMS x / y [µm] | worst line's RMS x / y [µm] | fault |"
+        "| mode | lines/s | speed along a line [µm/s] | max x / y [µm] | RMS x / y [µm] | worst line's RMS x / y [µm] | fault or refusal |"
     );
     let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- | --- |");
     for r in runs {
@@ -202,10 +299,15 @@ pub fn markdown(runs: &[ScanRun], trained_s: f64) -> String {
                 "—".to_string()
             }
         };
+        let why = match (&r.fault, &r.refused) {
+            (Some(f), _) => format!("fault {f}"),
+            (None, Some(m)) => format!("refused: {m}"),
+            (None, None) => "—".to_string(),
+        };
         let _ = writeln!(
             s,
             "| {} | {} | {:.0} | {} | {} | {} | {} |",
-            r.mode,
+            label(r),
             r.line_rate_hz,
             r.line_speed_um_per_s,
             pair(r.max_error_um),
@@ -215,30 +317,79 @@ pub fn markdown(runs: &[ScanRun], trained_s: f64) -> String {
             } else {
                 pair(worst)
             },
-            r.fault.as_deref().unwrap_or("—")
+            why
         );
     }
-    if let Some(goal) = runs
-        .iter()
-        .find(|r| r.mode == Mode::PiNn && r.line_rate_hz == 10.0)
-    {
-        let rms = goal.rms_error_um[0].max(goal.rms_error_um[1]);
-        let _ =
-            writeln!(
+    let learning: Vec<&ScanRun> = runs.iter().filter(|r| !r.frames.is_empty()).collect();
+    if !learning.is_empty() {
+        let _ = writeln!(
             s,
-            "\nAt 10 lines/s in `pi-nn` the RMS error along the lines is {rms:.3} µm: the goal \
-             of {SCAN_GOAL_RMS_UM} µm is {}.",
-            if rms < SCAN_GOAL_RMS_UM { "met" } else { "not met" }
+            "\nRMS x / y [µm] frame by frame in the learning scans:\n"
         );
         let _ = writeln!(
             s,
-            "The error grows with the speed along the lines in every mode (the feedforward's \
-             residual on the hysteresis, which the PI — its gain held low by the ridge of the \
-             upward branches — removes slowly, and the branch change at every turnaround); a \
-             fault is the encoder's overspeed (the sensor lost counts: the stage moved faster \
-             than 6.1 mm/s), the scan then ends and the stage is reset for the next one."
+            "| mode | lines/s | {} |",
+            (1..=LEARN_FRAMES)
+                .map(|f| format!("frame {f}"))
+                .collect::<Vec<_>>()
+                .join(" | ")
         );
+        let _ = writeln!(s, "| --- | --- |{}", " --- |".repeat(LEARN_FRAMES as usize));
+        for r in learning {
+            let cells: Vec<String> = r
+                .frames
+                .iter()
+                .map(|f| format!("{:.3} / {:.3}", f[0], f[1]))
+                .collect();
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} |",
+                r.mode,
+                r.line_rate_hz,
+                cells.join(" | ")
+            );
+        }
     }
+    let goal = |r: Option<&ScanRun>, what: &str, s: &mut String| {
+        if let Some(g) = r {
+            let rms = g.rms_error_um[0].max(g.rms_error_um[1]);
+            let _ = writeln!(
+                s,
+                "\nAt 10 lines/s in {what} the RMS error along the lines is {:.3} / {:.3} µm (x / y): the goal \
+                 of {SCAN_GOAL_RMS_UM} µm is {}.",
+                g.rms_error_um[0],
+                g.rms_error_um[1],
+                if rms < SCAN_GOAL_RMS_UM { "met" } else { "not met" }
+            );
+        }
+    };
+    goal(
+        runs.iter()
+            .find(|r| r.mode == Mode::PiNn && r.line_rate_hz == 10.0 && r.frames.is_empty()),
+        "`pi-nn`",
+        &mut s,
+    );
+    goal(
+        runs.iter()
+            .find(|r| r.mode == Mode::PiNn && r.line_rate_hz == 10.0 && !r.frames.is_empty()),
+        &format!("`pi-nn` with learning (frame {LEARN_FRAMES})"),
+        &mut s,
+    );
+    let _ = writeln!(
+        s,
+        "\nWhere the error comes from (measured along the lines at 10 lines/s): in `pi-nn` x \
+         errs by up to ±1.5 µm as a function of the position and the direction along the line \
+         (the feedforward's residual on the hysteresis, the same in every frame, which the PI \
+         — its gain held low by the ridge of the upward branches — removes slowly; the PI's \
+         proportional term is small, the lag is not the cause), and y by a different offset on \
+         every line after its 1 µm step, largest on the steep part of the upward branch (10–15 \
+         µm), where it also varies from frame to frame. Learning over the frame removes most of \
+         x's repeatable part; y's part on the ridge does not repeat and stays. In a mode with a \
+         feedforward the stage refuses a scan faster along its lines than a tenth of the \
+         encoder's speed (`pas_core::raster::FEEDFORWARD_SPEED_FRACTION`): on this stage \
+         `pi-lffc` and `pi-pim` faulted with an encoder overspeed from 40 lines/s, `pi-nn` at \
+         50 lines/s, all passed at 35 lines/s; `pi` runs at every rate the encoder allows."
+    );
     s
 }
 

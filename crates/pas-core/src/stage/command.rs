@@ -643,6 +643,9 @@ impl Stage {
                     .map_err(CommandError::Scan)?;
                 raster
                     .validate_within(&self.soft, true, enc)
+                    .map_err(CommandError::Scan)?;
+                raster
+                    .validate_for_mode(self.mode, enc)
                     .map_err(CommandError::Scan)
             }
             Command::StartTraining { axes, budget_s } => {
