@@ -74,7 +74,7 @@ pub mod tuning;
 #[cfg(test)]
 mod tests;
 
-use crate::compensator::Compensator;
+use crate::compensator::{Compensator, NnVariant};
 use crate::controller::AxisController;
 use crate::hysteresis::{HysteresisModel, ModelState, SweepRecord};
 use crate::lffc::LffcConfig;
@@ -358,6 +358,8 @@ impl Stage {
     pub fn load_weights(&mut self, comp: Compensator) -> Result<(), CommandError> {
         self.admit(CommandKind::LoadWeights)?;
         self.comp = comp;
+        // A scan's correction was learned on top of the feedforward it replaces.
+        self.learned_scan = None;
         Ok(())
     }
 
@@ -368,6 +370,7 @@ impl Stage {
         self.admit(CommandKind::LoadWeights)?;
         self.comp = weights.compensator;
         self.learned = weights.learned;
+        self.learned_scan = None;
         if let Some(h) = weights.hysteresis {
             self.set_hysteresis(h);
         }
@@ -408,6 +411,8 @@ impl Stage {
                 // A new model's state starts where its sweep left it, or (a model from a
                 // file) at rest at the duty held.
                 self.pim_state[axis] = model.swept_state[axis].unwrap_or_default();
+                // pi-pim's feedforward changes: a scan learned on it no longer fits.
+                self.learned_scan = None;
             }
         }
         self.hysteresis = model;
@@ -780,6 +785,8 @@ impl Stage {
             for axis in 0..AXES {
                 self.ctrl[axis].set_lffc(l[axis]);
             }
+            // A scan's correction was learned on top of the old line.
+            self.learned_scan = None;
         }
         if let Some(e) = step.end {
             self.events.push(e);
@@ -853,6 +860,15 @@ impl Stage {
                 ref_n[axis] = ws.normalize(axis, ff_reference_um[axis]);
             }
             nn = self.comp.output(ref_n, turning_n);
+        } else if closed && self.comp.config().variant == NnVariant::State {
+            // The state variant's plays follow the reference in every closed-loop mode, so
+            // that a switch to pi-nn finds them in the state the plant's history left (the
+            // paper's variants are fed only where they are used, as the paper does).
+            let mut ref_n = [0.0; AXES];
+            for axis in 0..AXES {
+                ref_n[axis] = ws.normalize(axis, ff_reference_um[axis]);
+            }
+            self.comp.observe_reference(ref_n, turning_n);
         }
         // pi-pim: the inverse hysteresis model's duty for the led reference, in the NN's slot.
         for axis in 0..AXES {

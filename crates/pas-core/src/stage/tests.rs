@@ -1114,3 +1114,77 @@ fn pi_pim_needs_a_model_and_its_inverse_feeds_forward() {
     let w = s.weights();
     assert_eq!(w.hysteresis, s.hysteresis().copied());
 }
+
+#[test]
+fn the_state_variants_plays_follow_the_reference_outside_the_nn_modes() {
+    // A state compensator held while the stage servos in pi: the plays see the reference
+    // fall from 15 to 8 µm, so on the switch to pi-nn the nets see the falling branch.
+    let (mut s, mut p) = servoed();
+    let nn = NnConfig {
+        variant: NnVariant::State,
+        ..NnConfig::default()
+    };
+    let fresh = Compensator::new(&nn, 3);
+    let comp = Compensator::from_parts(nn, fresh.nets(), true, *fresh.stats()).unwrap();
+    s.load_weights(comp).unwrap();
+    s.apply(Command::SetMode(Mode::Pi)).unwrap();
+    for target in [15.0, 8.0] {
+        s.apply(Command::Move {
+            target_um: [Some(target), Some(target)],
+        })
+        .unwrap();
+        run(&mut s, &mut p, 20_000, &mut Vec::new());
+    }
+    s.apply(Command::SetMode(Mode::PiNn)).unwrap();
+    run(&mut s, &mut p, 1, &mut Vec::new());
+    let plays = s.compensator().last_inputs().plays;
+    for axis in 0..AXES {
+        // The 0.1 play is on its falling edge (offset -1); the widest (0.3 of the
+        // workspace, wider than the 0.4 fall) still remembers the 15 µm peak: its edge
+        // lies 0.3 below it, 0.1 above the reference (offset -1/3). Fed only from the
+        // switch on, every play would be at rest (0).
+        let [_, middle, widest] = plays[axis];
+        assert!(
+            (middle + 1.0).abs() < 1e-6,
+            "axis {axis}: {:?}",
+            plays[axis]
+        );
+        assert!(
+            (widest + 1.0 / 3.0).abs() < 0.02,
+            "axis {axis}: {:?}",
+            plays[axis]
+        );
+    }
+}
+
+#[test]
+fn a_learned_scan_is_dropped_when_the_feedforward_it_corrects_changes() {
+    use crate::raster::{Raster, DEFAULT_TURNAROUND_FRACTION};
+    let raster = Raster {
+        x_um: [6.0, 12.0],
+        y_um: [8.0, 10.0],
+        lines: 2,
+        line_rate_hz: 20.0,
+        serpentine: true,
+        turnaround_fraction: DEFAULT_TURNAROUND_FRACTION,
+    };
+    let learn = |s: &mut Stage, p: &mut TestPlant| {
+        s.apply(Command::LearnScan { raster, frames: 1 }).unwrap();
+        run(s, p, 40_000, &mut Vec::new());
+        assert_eq!(s.status().activity, ActivityKind::Idle);
+        assert!(s.learned_scan().is_some(), "one frame learned");
+    };
+    let (mut s, mut p) = servoed();
+    learn(&mut s, &mut p);
+    s.load_weights(Compensator::new(&NnConfig::default(), 4))
+        .unwrap();
+    assert!(s.learned_scan().is_none(), "other NN weights");
+    learn(&mut s, &mut p);
+    s.load_all_weights(s.weights()).unwrap();
+    assert!(s.learned_scan().is_none(), "a weights document");
+    learn(&mut s, &mut p);
+    s.apply(Command::Calibrate).unwrap();
+    run(&mut s, &mut p, 400_000, &mut Vec::new());
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+    assert!(s.learned_scan().is_none(), "a new LFFC line");
+}
