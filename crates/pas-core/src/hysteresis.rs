@@ -9,7 +9,7 @@
 //! non-negative weights. Its loops are point-symmetric by construction, and this stage's are
 //! not: every upward branch climbs steeply at about the same duty (0.75–0.79 on the default
 //! stage) wherever it started, while the downward branches fall gradually
-//! (`../shared/FINDINGS.md`: a symmetric PI fits such a plant with 3.3 µm RMS). So here each
+//! (a symmetric PI fits such a plant with about 3.3 µm RMS on a reference model of the stage). So here each
 //! play's output passes through one-sided ramps (saturated dead zones) before it is weighted:
 //!
 //! ```text

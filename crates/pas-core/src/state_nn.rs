@@ -4,7 +4,7 @@
 //! model's inverse ([`prefit`], off the control thread). The paper's variants (`two`, `one`)
 //! do not use anything here.
 //!
-//! # Why (see `../shared/FINDINGS.md`)
+//! # Why
 //! The paper's inputs (reference, turning value) do not determine a Preisach state: two
 //! histories with the same last reversal can need different duties. And error-at-the-plant
 //! BPG learns at the plant's local slope, which varies ~30× (6–200 µm per unit duty) along

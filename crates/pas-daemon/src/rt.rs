@@ -12,7 +12,7 @@
 //! - `/dev/cpu_dma_latency`: a PM QoS request that keeps the CPUs out of idle states whose
 //!   exit latency exceeds the value (0 = no deep idle). Without it a sleeping CPU's wake-up
 //!   costs tens of µs and the loop misses several times more deadlines than the machine
-//!   allows (cyclictest holds this request too; see FINDINGS). The request lasts as long as the
+//!   allows (cyclictest holds this request too). The request lasts as long as the
 //!   file stays open, so the control thread holds it for its life ([`hold_cpu_dma_latency`]).
 //!   Needs root (or the device's permission); skipped with a note otherwise.
 //! - Spinning: the last `spin_us` before a deadline are busy-waited to hide the wake-up
