@@ -3,13 +3,13 @@
 //! ±2 counts of the encoder reading that is held 10 ms), overshoot (1 ms mean of the encoder, and the true
 //! position), duty range, peak true speed, faults.
 //!
-//! Run: `cargo run --release --example ptp_fast -- [pi|pi-lffc|pi-nn] [moves]`. Settings by
+//! Run: `cargo run --release --example ptp_fast -- [pi|pi-lffc|pi-nn|pi-pim] [moves]`. Settings by
 //! environment (unset: the stage's defaults with the derived profile,
 //! `ProfileConfig::derived`): `PTP_GENTLE` (1: the default gentle profile), `PTP_SHAPER` (off|zv|zvd|ei), `PTP_V` (µm/s), `PTP_A`, `PTP_J`, `PTP_FA` / `PTP_FT` (final approach µm / s),
 //! `PTP_WATCH_MS` (how long each move is watched, default 50),
 //! `PTP_LAG` (driver lag the feedforward leads, s), `PTP_NOTCH` (1: on), `PTP_KP`, `PTP_TI`,
 //! `PTP_TRAIN_S` (training time for pi-nn, default 60), `PTP_SEED`, `PTP_VERBOSE` (1: each
-//! move).
+//! move), `PTP_TRACE` (1: the last 40 ms before a fault, tick by tick).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -35,6 +35,7 @@
 //! stable. Fast moves are as good as the feedforward on their path: the LFFC and the 60 s NN
 //! leave µm of error that the PI removes in tens to hundreds of ms.
 
+use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
 use pas::core::rng::Rng;
 use pas::core::runner;
 use pas::core::shaper::ShaperKind;
@@ -48,6 +49,8 @@ const DT: f64 = 1e-4;
 const HOLD_TICKS: usize = 100;
 /// Ticks of the encoder mean the overshoot is judged on (1 ms).
 const MEAN_TICKS: usize = 10;
+/// Ticks of history `PTP_TRACE=1` prints at a fault.
+const TRACE_TICKS: usize = 400;
 
 fn env<T: std::str::FromStr>(name: &str) -> Option<T> {
     std::env::var(name).ok().and_then(|v| v.parse().ok())
@@ -125,9 +128,28 @@ fn main() {
     let mut stage = Stage::new(&cfg, plant.facts(), seed);
     let count_um = plant.facts().resolution_um;
     let window_um = 2.0 * count_um;
-    let tick = |stage: &mut Stage, plant: &mut SimPlant| {
+    // PTP_TRACE=1: the last TRACE_TICKS ticks are printed when a fault ends the run.
+    let trace = env::<u32>("PTP_TRACE") == Some(1);
+    let mut ring: Vec<String> = Vec::with_capacity(TRACE_TICKS);
+    let mut tick = |stage: &mut Stage, plant: &mut SimPlant| {
         let t = runner::step(stage, plant, DT).tick;
+        if trace {
+            if ring.len() == TRACE_TICKS {
+                ring.remove(0);
+            }
+            let s = &t.sample;
+            let tp = plant.true_position_um();
+            ring.push(format!(
+                "{:.4} ref {:7.3} {:7.3} enc {:7.3} {:7.3} true {:7.3} {:7.3} duty {:.4} {:.4} ff {:.4} {:.4} p {:+.4} {:+.4} i {:+.4} {:+.4}",
+                s.t_s, s.reference_um[0], s.reference_um[1], s.position_um[0], s.position_um[1],
+                tp[0], tp[1], s.duty[0], s.duty[1], s.lffc[0] + s.nn[0], s.lffc[1] + s.nn[1],
+                s.p[0], s.p[1], s.i[0], s.i[1]
+            ));
+        }
         if let Some(StageEvent::Fault(f)) = t.event {
+            for line in &ring {
+                println!("{line}");
+            }
             println!("FAULT {f} at t = {:.4} s", plant.time_s());
             std::process::exit(1);
         }
@@ -160,6 +182,30 @@ fn main() {
                 break;
             }
         }
+    }
+    if mode.uses_pim() {
+        // The hysteresis sweep and fit, as `calibrate --hysteresis` does (the fit off the tick).
+        stage
+            .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
+            .unwrap();
+        for _ in 0..600_000 {
+            if let Some(StageEvent::HysteresisSwept { .. }) = tick(&mut stage, &mut plant).event {
+                break;
+            }
+        }
+        let record = stage.sweep().clone();
+        let mut model = HysteresisModel::default();
+        for axis in 0..AXES {
+            let fit = fit_record(&record, axis, &FitConfig::default()).expect("hysteresis fit");
+            println!(
+                "hysteresis fit axis {axis}: residual RMS {:.3} µm, max {:.3} µm",
+                fit.rms_um, fit.max_um
+            );
+            model.axes[axis] = Some(fit.model);
+            model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
+            model.swept_state[axis] = Some(fit.end_state);
+        }
+        stage.load_hysteresis(model).expect("model accepted");
     }
     stage.apply(Command::SetMode(mode)).unwrap();
     stage
