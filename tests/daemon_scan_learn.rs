@@ -19,6 +19,16 @@
 //! - `cli_scan_learn_prints_the_frames_then_the_last_frames_lines` — `pas-cli scan --learn 3`
 //!   prints a row per frame, then the last frame's lines; `--learn 0` exits 2 before
 //!   connecting.
+//! - `a_stop_from_a_second_connection_ends_a_learning_scan_with_its_frames_so_far` — an
+//!   observer's `stop` (no lease) in the third frame of a twenty-frame learning scan waiting
+//!   on the lease holder's connection: the scan answers `stopped: true` with a row per frame
+//!   over (the `scan_frame` events' figures, in order) and the frame in progress's lines (a
+//!   row per `scan_line` after the last frame, fewer than six); the stage is idle, holds its
+//!   reference and settles there; the next command (a move with `wait`) runs.
+//! - `the_mode_cannot_change_while_a_scan_runs` — a 50 lines/s scan accepted in `pi` (no
+//!   feedforward to bound it), plain and learning: a `mode pi-lffc` during it is refused
+//!   `busy` and the mode stays `pi` (a switch would bypass the feedforward modes' speed
+//!   bound, which is checked when a scan starts).
 
 mod common;
 
@@ -255,4 +265,118 @@ fn cli_scan_learn_prints_the_frames_then_the_last_frames_lines() {
         "{}",
         out.stderr
     );
+}
+
+#[test]
+fn a_stop_from_a_second_connection_ends_a_learning_scan_with_its_frames_so_far() {
+    let d = Daemon::start(&[]);
+    let mut holder = d.connect();
+    holder.ok("servo", json!({"on": true}));
+    holder.ok("mode", json!({"mode": "pi"}));
+    // Twenty frames of six lines at 10 lines/s: it runs for about 14 s unless stopped.
+    let mut scan = raster(Some(20));
+    scan["id"] = json!(91);
+    scan["cmd"] = json!("scan");
+    holder.send(&scan);
+    // The lease holder sees the events: two frames, then a line of the third.
+    let (mut frames_seen, mut lines_after) = (Vec::new(), Vec::new());
+    common::wait_until("two frames and a line of the third", || {
+        while let Some(e) = holder.try_read_json(Duration::from_millis(10)) {
+            assert!(e.get("ok").is_none(), "the scan answered early: {e}");
+            match e["event"].as_str() {
+                Some("scan_frame") => {
+                    frames_seen.push(e);
+                    lines_after.clear();
+                }
+                Some("scan_line") => lines_after.push(e),
+                _ => {}
+            }
+        }
+        if frames_seen.len() >= 2 && !lines_after.is_empty() {
+            Ok(())
+        } else {
+            Err((frames_seen.len(), lines_after.len()))
+        }
+    });
+    let mut observer = d.connect();
+    observer.ok("stop", json!({}));
+    // Bounded by the read's own limit: a wait that outlived the stop fails here.
+    let r = holder.read_response();
+    assert_eq!(r["id"], 91);
+    assert_eq!(r["ok"], true, "a stopped learning scan answers: {r}");
+    let res = &r["result"];
+    assert_eq!(res["stopped"], true, "{r}");
+    while let Some(e) = holder.events.pop_front() {
+        match e["event"].as_str() {
+            Some("scan_frame") => {
+                frames_seen.push(e);
+                lines_after.clear();
+            }
+            Some("scan_line") => lines_after.push(e),
+            _ => {}
+        }
+    }
+    // A row per frame over, in order, with the frame events' figures; the frame in progress
+    // is the answer's lines, a row per scan_line after the last frame's.
+    let rows = res["frames"].as_array().expect("frames");
+    assert!((2..20).contains(&rows.len()), "{r}");
+    assert_eq!(rows.len(), frames_seen.len(), "{r}");
+    for (k, (row, e)) in rows.iter().zip(&frames_seen).enumerate() {
+        assert_eq!(row["frame"], k + 1, "{r}");
+        assert_eq!(e["frame"], k + 1);
+        let (a, b) = (xy(&row["rms_error_um"]), xy(&e["rms_error_um"]));
+        assert!(
+            (0..2).all(|i| (a[i] - b[i]).abs() <= 1e-4),
+            "{row} against {e}"
+        );
+    }
+    let lines = res["lines"].as_array().expect("lines");
+    assert_eq!(lines.len(), lines_after.len(), "{r}");
+    assert!(lines.len() < 6, "stopped mid-frame: {r}");
+    // Idle, holding where it stopped; the next command runs and moves the stage.
+    let st = observer.ok("status", json!({}));
+    assert_eq!(st["activity"], "idle", "{st}");
+    assert_eq!(st["target_um"], st["reference_um"], "it holds: {st}");
+    let held = xy(&st["reference_um"]);
+    common::wait_until("the stage at its held reference", || {
+        let st = observer.ok("status", json!({}));
+        let (p, r) = (xy(&st["position_um"]), xy(&st["reference_um"]));
+        if r == held && (0..2).all(|a| (p[a] - r[a]).abs() < 0.2) {
+            Ok(())
+        } else {
+            Err(st)
+        }
+    });
+    let m = holder.ok(
+        "move",
+        json!({"x_um": 9.0, "y_um": 9.0, "wait": true, "timeout_s": 10}),
+    );
+    assert_eq!(m["settled"], true, "{m}");
+    let st = holder.ok("status", json!({}));
+    assert_eq!(xy(&st["target_um"]), [9.0, 9.0], "{st}");
+}
+
+#[test]
+fn the_mode_cannot_change_while_a_scan_runs() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    c.ok("mode", json!({"mode": "pi"}));
+    // 50 lines/s is accepted in pi, which has no feedforward to bound it; a switch to a mode
+    // with one in the middle of the scan would bypass that bound.
+    for learn in [None, Some(3)] {
+        let mut p = json!({"x_um": [1.75, 16.75], "y_um": [1.75, 16.75], "lines": 16,
+                           "line_rate_hz": 50.0, "serpentine": true, "wait": false});
+        if let Some(n) = learn {
+            p["learn"] = json!(n);
+        }
+        let started = c.ok("scan", p);
+        assert_eq!(started["started"], true, "{started}");
+        let msg = c.err("mode", json!({"mode": "pi-lffc"}), "busy");
+        assert!(msg.contains("a scan is running"), "{msg}");
+        let st = c.ok("status", json!({}));
+        assert_eq!(st["mode"], "pi", "{st}");
+        assert_eq!(st["activity"], "scanning", "{st}");
+        c.ok("stop", json!({}));
+    }
 }

@@ -152,6 +152,11 @@ impl AxisController {
         self.last_feedback
     }
 
+    /// The PI's integral term, duty.
+    pub fn integral(&self) -> f64 {
+        self.pi.integral()
+    }
+
     /// The last duty written.
     pub fn last_duty(&self) -> f64 {
         self.limiter.last_duty()

@@ -503,6 +503,25 @@ impl RasterRun {
         k.clamp(0.0, f64::from(self.raster.lines - 1)) as u32
     }
 
+    /// Where the slow axis is at `t_s` between two lines: the line `t_s` belongs to and how
+    /// far y's step from it to the next line has gone, σ in [0, 1] (0 along the line, in the
+    /// lead-in and after the last line): y is `line_y_um(line) + σ · pitch`.
+    #[inline]
+    pub fn slow_step(&self, t_s: f64) -> (u32, f64) {
+        let t = t_s.clamp(0.0, self.duration_s());
+        let line = self.line_at(t);
+        let s = self.step_progress(line, t - self.line_start_s(line));
+        (line, s.map_or(0.0, sigma))
+    }
+
+    /// The step's progress s in [0, 1] at `in_line` s after `line`'s useful part started,
+    /// `None` along the line or after the last one.
+    #[inline]
+    fn step_progress(&self, line: u32, in_line: f64) -> Option<f64> {
+        (line + 1 < self.raster.lines && in_line >= self.useful_s)
+            .then(|| (in_line - self.useful_s) / (self.line_spacing_s - self.useful_s))
+    }
+
     /// Position, velocity, line and whether useful at `t_s` after the scan's start (at rest
     /// at the start point before 0, at the end point after [`RasterRun::duration_s`]).
     #[inline]
@@ -516,9 +535,8 @@ impl RasterRun {
             t_s >= 0.0 && in_line >= 0.0 && in_line < self.useful_s && t_s < self.duration_s();
         // The slow axis: at the line's y along its useful part, then the step to the next.
         let (mut y, mut vy) = (self.line_y_um(line), 0.0);
-        if line + 1 < self.raster.lines && in_line >= self.useful_s {
+        if let Some(s) = self.step_progress(line, in_line) {
             let gap_s = self.line_spacing_s - self.useful_s;
-            let s = (in_line - self.useful_s) / gap_s;
             y += self.pitch_um * sigma(s);
             vy = self.pitch_um * sigma_slope(s) / gap_s;
         }

@@ -667,6 +667,12 @@ impl Stage {
     /// Ends the current activity now and holds (see [`Activity::abort`]).
     fn abort_activity(&mut self) {
         self.keep_learned();
+        if let Activity::LearnScan(s) = &self.activity {
+            // A frame over but not yet reported: its row comes first (its correction is kept).
+            if let Some(frame) = s.pending_frame() {
+                self.events.push(frame);
+            }
+        }
         let aborted = self.activity.abort();
         self.activity = Activity::Idle;
         if let Some(e) = aborted.event {
@@ -757,6 +763,7 @@ impl Stage {
             turning_n,
             duty,
             feedback_duty: [self.ctrl[0].last_feedback(), self.ctrl[1].last_feedback()],
+            integral_duty: [self.ctrl[0].integral(), self.ctrl[1].integral()],
             lffc,
             safe_duty: self.facts.safe_duty,
             comp: &mut self.comp,

@@ -1188,3 +1188,93 @@ fn a_learned_scan_is_dropped_when_the_feedforward_it_corrects_changes() {
     assert_eq!(s.status().activity, ActivityKind::Idle);
     assert!(s.learned_scan().is_none(), "a new LFFC line");
 }
+
+#[test]
+fn a_stop_in_the_hold_after_a_learning_scans_frame_reports_that_frames_row_first() {
+    use crate::raster::Raster;
+    // At a 1 kHz loop a 12.5 µs lead-out is shorter than a tick: a frame's last line and its
+    // end fall in one tick, and the frame's row is reported in the tick that holds after it.
+    let raster = Raster {
+        x_um: [6.0, 7.0],
+        y_um: [8.0, 8.2],
+        lines: 2,
+        line_rate_hz: 200.0,
+        serpentine: true,
+        turnaround_fraction: 0.05,
+    };
+    let dt = 1e-3;
+    let (mut s, mut p) = servoed();
+    s.apply(Command::LearnScan { raster, frames: 5 }).unwrap();
+    let mut held = false;
+    for _ in 0..20_000 {
+        let t = s.tick(Some(p.position_um), dt);
+        for _ in 0..10 {
+            p.step(t.duty);
+        }
+        while s.pop_event().is_some() {}
+        if let Activity::LearnScan(a) = &s.activity {
+            if a.pending_frame().is_some() {
+                held = true;
+                break;
+            }
+        }
+    }
+    assert!(held, "no hold after a frame");
+    let Some(StageEvent::ScanFrame { frame, .. }) = (match &s.activity {
+        Activity::LearnScan(a) => a.pending_frame(),
+        _ => None,
+    }) else {
+        unreachable!()
+    };
+    s.apply(Command::Stop).unwrap();
+    let t = s.tick(Some(p.position_um), dt);
+    let mut events: Vec<StageEvent> = t.event.into_iter().collect();
+    while let Some(e) = s.pop_event() {
+        events.push(e);
+    }
+    let scan: Vec<&StageEvent> = events
+        .iter()
+        .filter(|e| {
+            matches!(
+                e,
+                StageEvent::ScanFrame { .. } | StageEvent::ScanDone { .. }
+            )
+        })
+        .collect();
+    assert!(
+        matches!(scan[..], [StageEvent::ScanFrame { frame: f, .. }, StageEvent::ScanDone { lines: 0, stopped: true, .. }] if *f == frame),
+        "{events:?}"
+    );
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+    assert_eq!(s.learned_scan().map(|l| l.frames), Some(u64::from(frame)));
+}
+
+#[test]
+fn the_mode_cannot_change_while_a_scan_runs() {
+    use crate::raster::{Raster, DEFAULT_TURNAROUND_FRACTION};
+    // In pi a scan is not bound by a feedforward's speed limit: a switch to a mode with a
+    // feedforward in the middle of it would bypass that check (Raster::validate_for_mode).
+    let raster = Raster {
+        x_um: [6.0, 12.0],
+        y_um: [8.0, 10.0],
+        lines: 2,
+        line_rate_hz: 20.0,
+        serpentine: true,
+        turnaround_fraction: DEFAULT_TURNAROUND_FRACTION,
+    };
+    for learn in [false, true] {
+        let (mut s, mut p) = servoed();
+        s.apply(Command::SetMode(Mode::Pi)).unwrap();
+        s.apply(if learn {
+            Command::LearnScan { raster, frames: 2 }
+        } else {
+            Command::Scan(raster)
+        })
+        .unwrap();
+        run(&mut s, &mut p, 2_000, &mut Vec::new());
+        assert_eq!(s.status().activity, ActivityKind::Scanning);
+        let e = s.apply(Command::SetMode(Mode::PiLffc)).unwrap_err();
+        assert!(matches!(e, CommandError::Busy(_)), "{e:?}");
+        assert_eq!(s.status().mode, Mode::Pi);
+    }
+}

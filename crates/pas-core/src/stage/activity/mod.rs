@@ -151,6 +151,8 @@ pub struct Ctx<'a> {
     pub duty: Axes<f64>,
     /// The feedback (PI output after the notch) of the previous tick, duty.
     pub feedback_duty: Axes<f64>,
+    /// The PI's integral term after the previous tick, duty (what it holds at rest).
+    pub integral_duty: Axes<f64>,
     /// The LFFC in use.
     pub lffc: Axes<LffcConfig>,
     /// The plant's safe duty per axis.

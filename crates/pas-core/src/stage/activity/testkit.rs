@@ -74,6 +74,7 @@ impl TestPlant {
             turning_n: [0.5; AXES],
             duty: self.duty,
             feedback_duty: [0.0; AXES],
+            integral_duty: [0.0; AXES],
             lffc: self.cfg.lffc,
             safe_duty: [0.5; AXES],
             comp: &mut self.comp,
