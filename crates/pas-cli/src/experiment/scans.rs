@@ -382,9 +382,13 @@ pub fn markdown(runs: &[ScanRun], trained_s: f64) -> String {
          (the feedforward's residual on the hysteresis, the same in every frame, which the PI \
          — its gain held low by the ridge of the upward branches — removes slowly; the PI's \
          proportional term is small, the lag is not the cause), and y by a different offset on \
-         every line after its 1 µm step, largest on the steep part of the upward branch (10–15 \
-         µm), where it also varies from frame to frame. Learning over the frame removes most of \
-         x's repeatable part; y's part on the ridge does not repeat and stays. In a mode with a \
+         every line after its 1 µm step, held along the whole line and alternating in sign from \
+         line to line on the steep part of the upward branch (10–15 µm): the step overshoots \
+         there, and coming back runs down a descending branch some 30× flatter, on which the \
+         integrator moves the duty but hardly the position. Learning removes most of x's \
+         repeatable part over the frame, and y's offsets per line (one duty per line, learned \
+         from the PI's mean effort along it and stepped with y between lines; learned in time \
+         bins over the frame, as x is, they oscillated from frame to frame). In a mode with a \
          feedforward the stage refuses a scan faster along its lines than a tenth of the \
          encoder's speed (`pas_core::raster::FEEDFORWARD_SPEED_FRACTION`): on this stage \
          `pi-lffc` and `pi-pim` faulted with an encoder overspeed from 40 lines/s, `pi-nn` at \
