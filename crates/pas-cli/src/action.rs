@@ -206,6 +206,8 @@ pub enum Action {
         train_s: f64,
         /// Seed.
         seed: u64,
+        /// The comparison's plants.
+        compare: crate::experiment::compare::Scope,
     },
 }
 
@@ -463,6 +465,7 @@ pub fn validate(cli: Cli) -> Result<(Global, Action), CliError> {
             out: e.out,
             train_s: positive("--train-s", e.train_s)?,
             seed: e.seed,
+            compare: e.compare,
         },
     };
     Ok((global, action))

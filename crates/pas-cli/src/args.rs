@@ -431,6 +431,10 @@ pub struct RawExperiment {
     /// Seed of the simulated plant and of the NN initialisation.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// The comparison of the compensators: on the default stage and two other simulated
+    /// plants (`all`), the default stage only, or `off`.
+    #[arg(long, value_enum, default_value = "all")]
+    pub compare: crate::experiment::compare::Scope,
 }
 
 /// Controller mode names (the wire names of `pas_protocol::Mode`).

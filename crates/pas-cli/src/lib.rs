@@ -137,8 +137,13 @@ fn execute(global: &action::Global, action: action::Action) -> Result<(), CliErr
             }
             Ok(())
         }
-        Action::Experiment { out, train_s, seed } => {
-            let r = experiment::run(&out, train_s, seed, global.json)?;
+        Action::Experiment {
+            out,
+            train_s,
+            seed,
+            compare,
+        } => {
+            let r = experiment::run(&out, train_s, seed, compare, global.json)?;
             let results = out.join("results.md");
             if global.json {
                 let circle: Vec<_> = r

@@ -18,8 +18,13 @@ pub struct Bench {
 impl Bench {
     /// A bench with the default (calibrated) simulator and `cfg`.
     pub fn new(cfg: &StageConfig, seed: u64) -> Bench {
+        Bench::on(cfg, &SimConfig::default(), seed)
+    }
+
+    /// A bench with the simulator configured by `sim` and `cfg`.
+    pub fn on(cfg: &StageConfig, sim: &SimConfig, seed: u64) -> Bench {
         let dt_s = 1.0 / RATE_HZ;
-        let plant = SimPlant::new(&SimConfig::default(), dt_s, seed);
+        let plant = SimPlant::new(sim, dt_s, seed);
         Bench {
             lp: ClosedLoop::new(Stage::new(cfg, plant.facts(), seed), plant, dt_s),
         }
@@ -95,7 +100,12 @@ impl Bench {
     /// A fresh bench with the LFFC calibrated: the starting point of every closed-loop
     /// experiment (as in `examples/train_study.rs`).
     pub fn calibrated(cfg: &StageConfig, seed: u64) -> Result<Bench> {
-        let mut b = Bench::new(cfg, seed);
+        Bench::calibrated_on(cfg, &SimConfig::default(), seed)
+    }
+
+    /// A fresh bench on the simulator configured by `sim`, with the LFFC calibrated.
+    pub fn calibrated_on(cfg: &StageConfig, sim: &SimConfig, seed: u64) -> Result<Bench> {
+        let mut b = Bench::on(cfg, sim, seed);
         b.calibrate()?;
         Ok(b)
     }

@@ -12,6 +12,7 @@
 //! | [`ptp`] | Figs. 9–10 | PTP moves over the workspace on both axes with `pi` and `pi-nn`, same gains |
 //! | [`circle`] | Figs. 11–12 | circle r = 7.5 µm at 2 Hz around the workspace centre with `pi`, `pi-lffc`, `pi-pim` (after the stage's own hysteresis sweep and fit, [`pim`]) and `pi-nn` |
 //! | [`scans`] | — | raster scans of 15 × 15 µm at 1, 10 and 50 lines/s in `pi`, `pi-lffc`, `pi-nn` and `pi-pim`, and learning scans (`scan --learn`) in `pi-nn` and `pi-pim`: max and RMS error along the lines |
+//! | [`compare`] | — | `pi`, `pi-lffc`, `pi-nn`, the state NN, `pi-pim` and a learned correction on a circle at 2 Hz and sines at 2, 10 and 20 Hz (5 µm), on the default stage and on two other simulated plants |
 //! | [`steps`](mod@steps) | — | steps of 1, 5, 10 and 15 µm up and down across the workspace in `pi`, `pi-lffc` and `pi-nn`, gentle and fast move profile, shaping off and on: settle time, overshoot, duty, faults |
 //!
 //! Choices where the paper is vague: the open-loop "PTP moves" of Figs. 4–5 ramp the duty at
@@ -25,6 +26,7 @@
 //! and figure), [`report`] (figures and `results.md`).
 
 pub mod bench;
+pub mod compare;
 pub mod pim;
 pub mod report;
 pub mod runs;
@@ -84,6 +86,8 @@ pub struct Results {
     pub steps: Vec<steps::StepRun>,
     /// The raster scans.
     pub scans: Vec<scans::ScanRun>,
+    /// The comparison of the compensators, one table per plant (none when skipped).
+    pub compare: Vec<compare::Table>,
     /// Training time of the NN the scans use in `pi-nn`, s.
     pub scans_trained_s: f64,
     /// Training time of the NN the step responses use in `pi-nn`, s.
@@ -97,8 +101,14 @@ pub struct Results {
     pub seed: u64,
 }
 
-/// Runs every experiment. `progress` gets one line per finished step.
-pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Result<Results> {
+/// Runs every experiment (the comparison on the plants of `compare`). `progress` gets one
+/// line per finished step.
+pub fn run_all(
+    train_s: f64,
+    seed: u64,
+    compare: compare::Scope,
+    mut progress: impl FnMut(&str),
+) -> Result<Results> {
     let cfg = StageConfig::default();
     let fig4 = fig4(&cfg, seed).context("Fig. 4")?;
     progress("Fig. 4: open-loop PTP moves done");
@@ -153,6 +163,8 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
     // The raster scans: pi-nn with the longest-trained NN (the one of Figs. 9–12).
     let scan_nn = bench.stage().compensator().clone();
     let scan_runs = scans::run(&cfg, seed, &scan_nn, &mut progress).context("scans")?;
+    let plan = compare::Plan::new(compare, train_s);
+    let compare = compare::run(&cfg, &plan, seed, &mut progress).context("comparison")?;
     Ok(Results {
         fig4,
         fig5,
@@ -162,6 +174,7 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
         pim_fit,
         steps: step_runs,
         scans: scan_runs,
+        compare,
         scans_trained_s: two.elapsed_s,
         steps_trained_s: steps_nn.1,
         resolution_um: bench.resolution_um(),
@@ -171,9 +184,15 @@ pub fn run_all(train_s: f64, seed: u64, mut progress: impl FnMut(&str)) -> Resul
 }
 
 /// `experiment --out DIR`: runs everything, writes `DIR/figures/*.png` and `DIR/results.md`.
-pub fn run(out: &Path, train_s: f64, seed: u64, quiet: bool) -> Result<Results> {
+pub fn run(
+    out: &Path,
+    train_s: f64,
+    seed: u64,
+    compare: compare::Scope,
+    quiet: bool,
+) -> Result<Results> {
     let started = std::time::Instant::now();
-    let r = run_all(train_s, seed, |line| {
+    let r = run_all(train_s, seed, compare, |line| {
         if !quiet {
             eprintln!("[{:6.1} s] {line}", started.elapsed().as_secs_f64());
         }
@@ -194,7 +213,8 @@ mod tests {
     #[test]
     fn experiment_runs_end_to_end_and_writes_its_report() {
         let dir = tempfile::tempdir().unwrap();
-        let r = run(dir.path(), 10.0, 2, true).unwrap();
+        // The comparison has its own tests (compare.rs).
+        let r = run(dir.path(), 10.0, 2, compare::Scope::Off, true).unwrap();
         // Fig. 4: the hysteresis — 15 µm from the top takes a lower duty than from below.
         let m = &r.fig4.moves;
         assert!(m[2].1 < m[0].1 - 0.1, "{m:?}");

@@ -156,6 +156,10 @@ pub fn write_figures(r: &Results, dir: &Path) -> Result<Vec<String>> {
     let (xy, size) = circle_xy_figure(r);
     figure::draw(&xy, &dir.join(CIRCLE_XY_FILE), size)?;
     names.push(CIRCLE_XY_FILE.to_string());
+    for (name, fig, size) in compare::figures(&r.compare) {
+        figure::draw(&fig, &dir.join(&name), size)?;
+        names.push(name);
+    }
     Ok(names)
 }
 
@@ -603,6 +607,8 @@ pub fn results_markdown(r: &Results, figures_rel: &str) -> String {
     ));
     s.push('\n');
     s.push_str(&scans::markdown(&r.scans, r.scans_trained_s));
+    s.push('\n');
+    s.push_str(&compare::markdown(&r.compare, figures_rel));
     s
 }
 

@@ -152,7 +152,12 @@ pub struct TrainRun {
 pub fn train(cfg: &StageConfig, variant: NnVariant, budget_s: f64, seed: u64) -> Result<TrainRun> {
     let mut cfg = cfg.clone();
     cfg.nn.variant = variant;
-    let mut b = Bench::calibrated(&cfg, seed)?;
+    train_bench(Bench::calibrated(&cfg, seed)?, variant, budget_s)
+}
+
+/// Trains the NN of `b` (calibrated, its configuration's NN layout `variant`, its weights as
+/// they are) for `budget_s` of simulated time.
+pub fn train_bench(mut b: Bench, variant: NnVariant, budget_s: f64) -> Result<TrainRun> {
     b.apply(Command::StartTraining {
         axes: [true, true],
         budget_s,
@@ -298,7 +303,7 @@ pub fn ptp(b: &mut Bench, mode: Mode) -> Result<PtpRun> {
     })
 }
 
-/// Circle tracking in one mode.
+/// A tracked trajectory in one mode (the paper's circle of Figs. 11–12, or another: [`track`]).
 #[derive(Debug, Clone)]
 pub struct CircleRun {
     /// Mode.
@@ -320,20 +325,34 @@ pub struct CircleRun {
 
 /// The paper's circle in `mode` on `b`.
 pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun> {
-    b.apply(Command::SetMode(mode))?;
-    b.apply(Command::Servo(true))?;
     let c = centre(cfg);
-    b.apply(Command::Track(Trajectory::Circle {
+    let traj = Trajectory::Circle {
         radius_um: CIRCLE_RADIUS_UM,
         freq_hz: CIRCLE_FREQ_HZ,
         center_um: c,
         cycles: CIRCLE_CYCLES,
-    }))?;
+    };
+    track(b, cfg, mode, Command::Track(traj))
+}
+
+/// A trajectory in `mode` on `b`: `cmd` is a `Track` or a `LearnTrack`. Ends at its
+/// `TrackDone` (the errors over its measured periods, every tick's reference − encoder
+/// position); a fault ends it with an error naming the fault.
+pub fn track(b: &mut Bench, cfg: &StageConfig, mode: Mode, cmd: Command) -> Result<CircleRun> {
+    let traj = match cmd {
+        Command::Track(t) | Command::LearnTrack { traj: t, .. } => t,
+        _ => anyhow::bail!("not a trajectory: {cmd:?}"),
+    };
+    let (freq_hz, cycles) = (traj.freq_hz(), traj.cycles());
+    b.apply(Command::SetMode(mode))?;
+    b.apply(Command::Servo(true))?;
+    b.apply(cmd)?;
     let mut error = Vec::new();
     let mut path_um = Vec::new();
     let mut done = None;
+    let mut fault = None;
     let mut k = 0u64;
-    let max_s = 2.0 * CIRCLE_CYCLES / CIRCLE_FREQ_HZ + 10.0;
+    let max_s = (2.0 * cycles + 2.0 * cfg.profile.track_ramp_cycles) / freq_hz + 10.0;
     b.run_until(max_s, |t| {
         k += 1;
         if k.is_multiple_of(FIGURE_DECIMATION) {
@@ -344,23 +363,30 @@ pub fn circle(b: &mut Bench, cfg: &StageConfig, mode: Mode) -> Result<CircleRun>
             error.push((k as f64 / RATE_HZ, e[0], e[1]));
             path_um.push((t.sample.reference_um, t.sample.position_um));
         }
-        if let Some(StageEvent::TrackDone {
-            max_error_um,
-            rms_error_um,
-        }) = t.event
-        {
-            done = Some((max_error_um, rms_error_um));
-            true
-        } else {
-            false
+        match t.event {
+            Some(StageEvent::TrackDone {
+                max_error_um,
+                rms_error_um,
+            }) => {
+                done = Some((max_error_um, rms_error_um));
+                true
+            }
+            Some(StageEvent::Fault(f)) => {
+                fault = Some(f);
+                true
+            }
+            _ => false,
         }
     });
+    if let Some(f) = fault {
+        anyhow::bail!("fault {f} in {mode} at {:.3} s", k as f64 / RATE_HZ);
+    }
     let (max_error_um, rms_error_um) =
-        done.with_context(|| format!("circle in {mode} did not finish within {max_s} s"))?;
+        done.with_context(|| format!("track in {mode} did not finish within {max_s} s"))?;
     // The track ends with its rate's ramp-down, one `track_ramp_cycles` after the measured
-    // revolutions.
-    let end_s = k as f64 / RATE_HZ - cfg.profile.track_ramp_cycles / CIRCLE_FREQ_HZ;
-    let measured_s = (end_s - CIRCLE_CYCLES / CIRCLE_FREQ_HZ, end_s);
+    // periods.
+    let end_s = k as f64 / RATE_HZ - cfg.profile.track_ramp_cycles / freq_hz;
+    let measured_s = (end_s - cycles / freq_hz, end_s);
     Ok(CircleRun {
         mode,
         trained_s: None,
