@@ -75,10 +75,30 @@
 //! lands on the root), each a pass over all 78 cells of the 12-step grid with a division per
 //! cell, and advances the plays once more.
 
+//!
+//! The inverse hysteresis model per play instead of per cell (issue 11): the evaluation one
+//! step per play (running sums of each play's cell weights, 12 steps instead of 78 clamps and
+//! divisions), and a Newton step that stays on the linear piece it started on returned
+//! without a second evaluation (1 evaluation per axis and tick instead of 2, counted with a
+//! uprobe on the evaluation in this bench). The two builds' binaries alternately three
+//! times, back to back, on the shared host at load average 9.6–10.8 (other engineers
+//! building; the same binaries' `pi` ran 1.3–1.7× slower than in the table above),
+//! `core --bench 'stage_tick_2axis_pi$|stage_tick_2axis_pi_pim' --warm-up-time 1
+//! --measurement-time 3`, criterion medians (median of the three runs):
+//!
+//! | benchmark | before | after |
+//! | --- | --- | --- |
+//! | `stage_tick_2axis_pi` | 277 / 364 / 355 ns (355) | 349 / 319 / 423 ns (349) |
+//! | `stage_tick_2axis_pi_pim` | 3198 / 3673 / 3339 ns (3339) | 1399 / 1455 / 1337 ns (1399) |
+//!
+//! The inverse model's share of the tick fell from +2.98 µs to +1.05 µs above `pi` on this
+//! loaded host (2.8× less).
+
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 
 use criterion::{black_box, criterion_group, criterion_main, BatchSize, Criterion};
+use pas::core::compensator::NnVariant;
 use pas::core::controller::AxisController;
 use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
 use pas::core::ilc::{Correction, IlcConfig, Learner, MAX_BINS};
@@ -273,6 +293,16 @@ fn bench_stage(c: &mut Criterion) {
     bench_tick(c, "stage_tick_2axis_pi_nn", stage);
 }
 
+fn bench_stage_state_nn(c: &mut Criterion) {
+    // `pi-nn` with the state-aware variant (`train --variant state`): one 4-input net per
+    // axis on the reference and three play offsets of it, the plays advanced every tick.
+    let mut cfg = StageConfig::default();
+    cfg.nn.variant = NnVariant::State;
+    let stage = trained_stage_with(&cfg);
+    assert_eq!(stage.compensator().config().variant, NnVariant::State);
+    bench_tick(c, "stage_tick_2axis_pi_nn_state", stage);
+}
+
 fn bench_stage_pi_lffc(c: &mut Criterion) {
     // The same tick without the NN, to show what the compensator costs.
     let mut stage = trained_stage();
@@ -387,6 +417,7 @@ fn bench_controller(c: &mut Criterion) {
 criterion_group!(
     benches,
     bench_stage,
+    bench_stage_state_nn,
     bench_stage_pi,
     bench_stage_pi_lffc,
     bench_stage_pi_pim,

@@ -32,7 +32,20 @@
 //! at any state, a strictly increasing piecewise-linear function of the next duty. The inverse
 //! ([`AxisModel::inverse`]) is therefore unique: the duty `u` with `G(u) = y_ref`, found by a
 //! safeguarded Newton iteration (exact on each linear piece, bisection as the fallback),
-//! starting from the last duty, where it is usually found in one or two steps.
+//! starting from the last duty. Each evaluation also says how far the duty can move either
+//! way before any play changes cell or starts or stops following (the extent of the linear
+//! piece); a Newton step that stays within it lands on the root, which is then returned
+//! without evaluating there again. On a slow reference (the 2 Hz circle moves the duty by
+//! ~3e-4 per tick, a cell is ~0.06 wide) a tick therefore costs one evaluation: 1.02 on
+//! average on the unit test's fine random sweeps, 2.02 when every step was evaluated.
+//!
+//! # Evaluation
+//! Play `k`'s cells cover `[u_min + r_k + q·h, u_min + r_k + (q+1)·h]`, `q = 0..M−k`, edge to
+//! edge, so its output lies in one of them, every cell below it full and every one above it
+//! empty. With the running sums of each play's weights (computed once, in
+//! [`AxisModel::new`]) a play's term is one sum plus the part of one cell: `M` steps per
+//! evaluation instead of a clamp for each of the `M·(M+1)/2` cells (12 instead of 78 on the
+//! default grid). The unit tests keep the cell-by-cell sum as the reference.
 //!
 //! # State
 //! The model's state ([`ModelState`]) is its play outputs. While a model is held the stage
@@ -150,6 +163,31 @@ pub struct AxisModel {
     linear: f64,
     /// Cell weights `w_c ≥ 0`, µm per duty, in the order of [`AxisModel::cells`].
     weights: [f64; MAX_CELLS],
+    /// `1 / h`.
+    inv_step: f64,
+    /// Per play `k`, the running sums `h·Σ_{q<j} w_{k,q}` of its cells' weights for
+    /// `j = 0..=M−k`, µm (play `k`'s `M−k+1` entries start at the index of its first cell
+    /// plus `k`): a play's ramps tile its range edge to edge, so its whole term is one of
+    /// these plus the part of the one cell it is in.
+    ramp_sums_um: [f64; MAX_CELLS + MAX_GRID],
+}
+
+/// What [`AxisModel::evaluate`] finds at one duty: the output, its one-sided slopes as the
+/// inverse uses them, and how far the duty can move each way before any play changes cell or
+/// starts or stops following (the output is linear with that slope up to there).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Evaluation {
+    /// Output, µm.
+    y: f64,
+    /// Slope upwards, µm per duty: the linear weight and the cells of the plays the input
+    /// pushes up (`u − r ≥ z`).
+    up: f64,
+    /// Slope downwards, µm per duty: the plays the input pushes down (`u + r ≤ z`).
+    down: f64,
+    /// Duty the input can rise by on which `y + up·Δu` is the output.
+    room_up: f64,
+    /// Duty the input can fall by on which `y − down·Δu` is the output.
+    room_down: f64,
 }
 
 /// The cells of a grid of size `m`, in a fixed order: for each play radius `k = p − q`
@@ -275,6 +313,16 @@ impl AxisModel {
         }
         let mut w = [0.0; MAX_CELLS];
         w[..weights.len()].copy_from_slice(weights);
+        let mut sums = [0.0; MAX_CELLS + MAX_GRID];
+        let mut cell = 0;
+        for k in 0..grid {
+            let n = grid - k;
+            let base = cell + k;
+            for q in 0..n {
+                sums[base + q + 1] = sums[base + q] + w[cell + q] * step;
+            }
+            cell += n;
+        }
         Ok(AxisModel {
             u_min,
             step,
@@ -282,6 +330,8 @@ impl AxisModel {
             offset_um,
             linear,
             weights: w,
+            inv_step: 1.0 / step,
+            ramp_sums_um: sums,
         })
     }
 
@@ -328,63 +378,94 @@ impl AxisModel {
         s
     }
 
-    /// The plays of `state` moved to duty `u` (not stored).
+    /// The output at duty `u` from `prev` (the plays of `prev` moved to `u`, not stored),
+    /// with the slopes and the room of [`Evaluation`]. One step per play: play `k`'s cells
+    /// span `[u_min + r + q·h, u_min + r + (q+1)·h]`, `q = 0..M−k`, edge to edge, so its
+    /// output `z` lies in one cell `j` (every cell below it full, every one above it empty)
+    /// and its term is `h·Σ_{q<j} w_q + w_j·h·x`, `x` the fraction of cell `j` it covers.
     #[inline]
-    fn plays_at(&self, state: &ModelState, u: f64) -> [f64; MAX_GRID] {
-        let mut z = [0.0; MAX_GRID];
-        for k in 0..self.grid {
-            z[k] = play(state.z[k], u, self.radius(k));
-        }
-        z
-    }
-
-    /// The output for play outputs `z` (the plays of `prev` moved to `u`) and input `u`, µm,
-    /// and its slopes with respect to `u` upwards and downwards, µm per duty.
-    #[inline]
-    fn output_and_slopes(&self, z: &[f64; MAX_GRID], prev: &ModelState, u: f64) -> (f64, f64, f64) {
+    fn evaluate(&self, prev: &ModelState, u: f64) -> Evaluation {
         let h = self.step;
-        let mut y = self.offset_um + self.linear * u;
-        let (mut up, mut down) = (self.linear, self.linear);
-        let mut index = 0;
+        let mut e = Evaluation {
+            y: self.offset_um + self.linear * u,
+            up: self.linear,
+            down: self.linear,
+            room_up: f64::INFINITY,
+            room_down: f64::INFINITY,
+        };
+        let mut cell = 0;
         for k in 0..self.grid {
+            let n = self.grid - k;
+            let nf = n as f64;
             let r = self.radius(k);
+            let p = prev.z[k];
             // A play follows the input when the input pushes it.
-            let moves_up = u - r >= prev.z[k];
-            let moves_down = u + r <= prev.z[k];
-            let zk = z[k];
-            for q in 0..self.grid - k {
-                let w = self.weights[index];
-                index += 1;
-                if w == 0.0 {
-                    continue;
-                }
-                let c = self.u_min + (2 * q + k) as f64 * h / 2.0 + h / 2.0;
-                let x = (zk - c) / h + 0.5;
-                if x >= 1.0 {
-                    y += w * h;
-                    if x == 1.0 && moves_down {
-                        down += w;
-                    }
-                } else if x > 0.0 {
-                    y += w * h * x;
-                    if moves_up {
-                        up += w;
-                    }
-                    if moves_down {
-                        down += w;
-                    }
-                } else if x == 0.0 && moves_up {
-                    up += w;
-                }
+            let moves_up = u - r >= p;
+            let moves_down = u + r <= p;
+            let z = play(p, u, r);
+            // Where `z` lies on the play's ramps, in cells from the lower edge of the first:
+            // cell `j` holds it with the fraction `frac` covered (below the first edge: cell
+            // 0, nothing covered; above the last: cell `n − 1`, all covered).
+            let x = (z - (self.u_min + r)) * self.inv_step;
+            let xc = x.max(0.0).min(nf);
+            let j = (xc as usize).min(n - 1);
+            let frac = xc - j as f64;
+            let w = &self.weights[cell..cell + n];
+            let sums = &self.ramp_sums_um[cell + k..cell + k + n + 1];
+            e.y += sums[j] + w[j] * h * frac;
+            // Upwards the cell `z` is in counts (`x` in `[j, j+1)`); downwards the one below
+            // `z` (cell `j − 1` when `z` is on the edge `j`).
+            if moves_up && x >= 0.0 && x < nf {
+                e.up += w[j];
             }
+            if moves_down && x > 0.0 && x <= nf {
+                e.down += w[if frac == 0.0 { j - 1 } else { j }];
+            }
+            // Upwards: a pushed play moves with the input to its next edge; a play held
+            // above `u − r` starts to follow where `u − r` reaches it; a play the input pulls
+            // down (`u + r < p`) rises again at once, which `up` does not count: no room.
+            let room_up = if moves_up {
+                h * if x < 0.0 {
+                    -x
+                } else if x < nf {
+                    1.0 - frac
+                } else {
+                    f64::INFINITY
+                }
+            } else if u + r < p {
+                0.0
+            } else {
+                p + r - u
+            };
+            let room_down = if moves_down {
+                h * if x <= 0.0 {
+                    f64::INFINITY
+                } else if x > nf {
+                    x - nf
+                } else if frac == 0.0 {
+                    1.0
+                } else {
+                    frac
+                }
+            } else if u - r > p {
+                0.0
+            } else {
+                u + r - p
+            };
+            if room_up < e.room_up {
+                e.room_up = room_up;
+            }
+            if room_down < e.room_down {
+                e.room_down = room_down;
+            }
+            cell += n;
         }
-        (y, up, down)
+        e
     }
 
     /// The output at duty `u` from `state` (the state is not advanced), µm.
     pub fn output(&self, state: &ModelState, u: f64) -> f64 {
-        let z = self.plays_at(state, u);
-        self.output_and_slopes(&z, state, u).0
+        self.evaluate(state, u).y
     }
 
     /// Advances `state` to duty `u` and returns the output there, µm (the forward model).
@@ -429,11 +510,16 @@ impl AxisModel {
         let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
         let mut u = guess;
         for _ in 0..INVERSE_ITERATIONS {
-            let z = self.plays_at(state, u);
-            let (y, up, down) = self.output_and_slopes(&z, state, u);
-            let g = y - reference_um;
-            // The slope on the side the root lies.
-            let slope = if g < 0.0 { up } else { down };
+            #[cfg(test)]
+            tests::count_evaluation();
+            let e = self.evaluate(state, u);
+            let g = e.y - reference_um;
+            // The slope on the side the root lies, and how far it holds.
+            let (slope, room) = if g < 0.0 {
+                (e.up, e.room_up)
+            } else {
+                (e.down, e.room_down)
+            };
             if g.abs() <= INVERSE_TOLERANCE_UM {
                 return u;
             }
@@ -446,11 +532,16 @@ impl AxisModel {
                 break;
             }
             let newton = u - g / slope;
-            u = if slope > 0.0 && newton > lo && newton < hi {
-                newton
+            if slope > 0.0 && newton > lo && newton < hi {
+                // Within the room the output is linear with this slope: the Newton step
+                // lands on the root itself, and evaluating there would only confirm it.
+                if (newton - u).abs() < room {
+                    return newton;
+                }
+                u = newton;
             } else {
-                0.5 * (lo + hi)
-            };
+                u = 0.5 * (lo + hi);
+            }
         }
         // Beyond the model's reach the search closes on an end of the range.
         if u >= 1.0 - 1e-9 {

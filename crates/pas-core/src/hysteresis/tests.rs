@@ -233,3 +233,205 @@ fn the_record_is_bounded() {
     r.clear();
     assert!(r.is_empty());
 }
+
+thread_local! {
+    /// Evaluations of the model made by [`AxisModel::inverse`] on this thread.
+    static EVALUATIONS: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// Counts one evaluation of the model in [`AxisModel::inverse`].
+pub(super) fn count_evaluation() {
+    EVALUATIONS.with(|c| c.set(c.get() + 1));
+}
+
+fn evaluations() -> usize {
+    EVALUATIONS.with(|c| c.get())
+}
+
+/// The model's output and one-sided slopes at `u` from `prev` summed cell by cell, as the
+/// module docs write it (one clamp per cell): the reference the one-step-per-play
+/// [`AxisModel::evaluate`] is checked against.
+fn direct_output_and_slopes(m: &AxisModel, prev: &ModelState, u: f64) -> (f64, f64, f64) {
+    let h = m.step;
+    let mut y = m.offset_um + m.linear * u;
+    let (mut up, mut down) = (m.linear, m.linear);
+    let mut index = 0;
+    for k in 0..m.grid {
+        let r = m.radius(k);
+        let moves_up = u - r >= prev.z[k];
+        let moves_down = u + r <= prev.z[k];
+        let zk = play(prev.z[k], u, r);
+        for q in 0..m.grid - k {
+            let w = m.weights[index];
+            index += 1;
+            let c = m.u_min + (2 * q + k) as f64 * h / 2.0 + h / 2.0;
+            let x = (zk - c) / h + 0.5;
+            if x >= 1.0 {
+                y += w * h;
+                if x == 1.0 && moves_down {
+                    down += w;
+                }
+            } else if x > 0.0 {
+                y += w * h * x;
+                if moves_up {
+                    up += w;
+                }
+                if moves_down {
+                    down += w;
+                }
+            } else if x == 0.0 && moves_up {
+                up += w;
+            }
+        }
+    }
+    (y, up, down)
+}
+
+/// A state after a random history: random duties in `[0, 1]`, then a slow ramp to `end`
+/// (so that some plays are pushed by the last input and some are held).
+fn random_state(rng: &mut Rng, m: &AxisModel, end: f64) -> ModelState {
+    let mut s = m.state_at(rng.uniform());
+    for _ in 0..rng.below(12) {
+        m.observe(&mut s, rng.uniform());
+    }
+    let from = s.last;
+    for i in 1..=50 {
+        m.observe(&mut s, from + (end - from) * i as f64 / 50.0);
+    }
+    s
+}
+
+#[test]
+fn one_step_per_play_gives_the_direct_sum_over_the_cells() {
+    let mut rng = Rng::new(21);
+    let mut checked = 0;
+    for trial in 0..300 {
+        let grid = 2 + trial % (MAX_GRID - 1);
+        let duty = random_sweep(&mut rng, 0.1, 0.9, 3);
+        let m = random_model(&mut rng, &duty, grid);
+        let end = rng.uniform();
+        let s = random_state(&mut rng, &m, end);
+        // The last input (where the inverse starts), next to it, anywhere, beyond the grid.
+        let last = s.last;
+        for u in [
+            last,
+            last + 1e-4,
+            last - 1e-4,
+            rng.uniform(),
+            rng.uniform(),
+            -0.2,
+            1.3,
+        ] {
+            let e = m.evaluate(&s, u);
+            let (y, up, down) = direct_output_and_slopes(&m, &s, u);
+            assert!(
+                (e.y - y).abs() < 1e-12,
+                "trial {trial} u {u}: {} vs {y}",
+                e.y
+            );
+            assert!(
+                (e.up - up).abs() < 1e-12,
+                "trial {trial} u {u}: up {} vs {up}",
+                e.up
+            );
+            assert!(
+                (e.down - down).abs() < 1e-12,
+                "trial {trial} u {u}: down {} vs {down}",
+                e.down
+            );
+            // Within its room the output is linear with the slope on that side.
+            for (slope, room, sign) in [(e.up, e.room_up, 1.0), (e.down, e.room_down, -1.0)] {
+                assert!(room >= 0.0, "trial {trial} u {u}: room {room}");
+                for f in [0.5, 0.999] {
+                    let du = sign * f * room.min(0.05);
+                    let (y2, _, _) = direct_output_and_slopes(&m, &s, u + du);
+                    let linear = e.y + sign * slope * du.abs();
+                    assert!(
+                        (y2 - linear).abs() < 1e-9,
+                        "trial {trial} u {u} du {du}: {y2} vs {linear} (room {room})"
+                    );
+                }
+            }
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 300 * 7);
+}
+
+/// The inverse as it was before the evaluation took one step per play: Newton / bisection on
+/// the direct sum, each step evaluated (the count of evaluations the change saves).
+fn direct_inverse(m: &AxisModel, state: &ModelState, reference_um: f64, guess: f64) -> f64 {
+    let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
+    let mut u = guess;
+    for _ in 0..INVERSE_ITERATIONS {
+        count_evaluation();
+        let (y, up, down) = direct_output_and_slopes(m, state, u);
+        let g = y - reference_um;
+        let slope = if g < 0.0 { up } else { down };
+        if g.abs() <= INVERSE_TOLERANCE_UM {
+            return u;
+        }
+        if g < 0.0 {
+            lo = u;
+        } else {
+            hi = u;
+        }
+        if hi - lo <= 1e-12 {
+            break;
+        }
+        let newton = u - g / slope;
+        u = if slope > 0.0 && newton > lo && newton < hi {
+            newton
+        } else {
+            0.5 * (lo + hi)
+        };
+    }
+    u
+}
+
+#[test]
+fn the_inverse_meets_its_tolerance_and_usually_needs_one_evaluation() {
+    // A slow reference as the stage's loop sees it (the circle moves the duty by ~3e-4 per
+    // tick): the model's output along a fine random sweep, inverted tick by tick from the
+    // last answer, the state advanced with it. Every answer inside the duty range meets the
+    // tolerance; most ticks take one evaluation (the Newton step from the last duty stays
+    // within the linear piece it starts on), the direct search took two.
+    let mut rng = Rng::new(22);
+    let (mut calls, mut fast, mut direct) = (0usize, 0usize, 0usize);
+    for trial in 0..12 {
+        let coarse = random_sweep(&mut rng, 0.15, 0.85, 20);
+        let m = random_model(&mut rng, &coarse, 12);
+        // 3e-4 duty per sample.
+        let duty: Vec<f64> = coarse
+            .windows(2)
+            .flat_map(|w| (0..8).map(move |i| w[0] + (w[1] - w[0]) * i as f64 / 8.0))
+            .collect();
+        let y = m.simulate(&duty);
+        let mut s = m.state_at(duty[0]);
+        let mut worst = 0.0_f64;
+        for &target in &y {
+            let guess = s.last;
+            let before = evaluations();
+            let u = m.inverse(&s, target, guess);
+            fast += evaluations() - before;
+            let before = evaluations();
+            direct_inverse(&m, &s, target, guess);
+            direct += evaluations() - before;
+            calls += 1;
+            if u > 0.0 && u < 1.0 {
+                worst = worst.max((direct_output_and_slopes(&m, &s, u).0 - target).abs());
+            }
+            m.observe(&mut s, u);
+        }
+        assert!(
+            worst <= INVERSE_TOLERANCE_UM,
+            "trial {trial}: the inverse misses the reference by {worst} µm"
+        );
+    }
+    let (fast, direct) = (fast as f64 / calls as f64, direct as f64 / calls as f64);
+    eprintln!("evaluations per inverse: {fast:.3} (direct search {direct:.3}), {calls} calls");
+    assert!(
+        fast < 1.2,
+        "{fast} evaluations per inverse (direct search {direct})"
+    );
+}
