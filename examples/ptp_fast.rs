@@ -9,7 +9,11 @@
 //! `PTP_WATCH_MS` (how long each move is watched, default 50),
 //! `PTP_LAG` (driver lag the feedforward leads, s), `PTP_NOTCH` (1: on), `PTP_KP`, `PTP_TI`,
 //! `PTP_TRAIN_S` (training time for pi-nn, default 60), `PTP_SEED`, `PTP_VERBOSE` (1: each
-//! move), `PTP_TRACE` (1: the last 40 ms before a fault, tick by tick).
+//! move), `PTP_TRACE` (1: the last 40 ms before a fault, tick by tick), `PTP_GS` (1: the gain
+//! schedule on, 0: off, [`pas::core::gain_schedule`]), `PTP_GS_MAX` (its max_scale), `PTP_GS_FILTER`
+//! (its filter_s), `PTP_GS_REF` (its reference slope, µm/duty), `PTP_GS_DEADBAND` (µm), `PTP_MODEL` (0: no hysteresis sweep outside pi-pim; by default every
+//! closed-loop mode sweeps and fits the model after its calibration, before training, so that
+//! the gain schedule has a model).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -123,6 +127,22 @@ fn main() {
             pi.ti_s = ti;
         }
     }
+    if let Some(on) = env::<u32>("PTP_GS") {
+        cfg.gain_schedule.enabled = on == 1;
+    }
+    if let Some(v) = env("PTP_GS_MAX") {
+        cfg.gain_schedule.max_scale = v;
+    }
+    if let Some(v) = env("PTP_GS_REF") {
+        cfg.gain_schedule.reference_slope_um_per_duty = Some(v);
+    }
+    if let Some(v) = env("PTP_GS_DEADBAND") {
+        cfg.gain_schedule.deadband_um = Some(v);
+    }
+    if let Some(v) = env("PTP_GS_FILTER") {
+        cfg.gain_schedule.filter_s = v;
+    }
+    let sweep = mode.uses_pim() || (mode.uses_pi() && env::<u32>("PTP_MODEL") != Some(0));
     let sim = SimConfig::default();
     let mut plant = SimPlant::new(&sim, DT, seed);
     let mut stage = Stage::new(&cfg, plant.facts(), seed);
@@ -134,16 +154,17 @@ fn main() {
     let mut tick = |stage: &mut Stage, plant: &mut SimPlant| {
         let t = runner::step(stage, plant, DT).tick;
         if trace {
+            let k = stage.gain_scale();
             if ring.len() == TRACE_TICKS {
                 ring.remove(0);
             }
             let s = &t.sample;
             let tp = plant.true_position_um();
             ring.push(format!(
-                "{:.4} ref {:7.3} {:7.3} enc {:7.3} {:7.3} true {:7.3} {:7.3} duty {:.4} {:.4} ff {:.4} {:.4} p {:+.4} {:+.4} i {:+.4} {:+.4}",
+                "{:.4} ref {:7.3} {:7.3} enc {:7.3} {:7.3} true {:7.3} {:7.3} duty {:.4} {:.4} ff {:.4} {:.4} p {:+.4} {:+.4} i {:+.4} {:+.4} k {:5.2} {:5.2}",
                 s.t_s, s.reference_um[0], s.reference_um[1], s.position_um[0], s.position_um[1],
                 tp[0], tp[1], s.duty[0], s.duty[1], s.lffc[0] + s.nn[0], s.lffc[1] + s.nn[1],
-                s.p[0], s.p[1], s.i[0], s.i[1]
+                s.p[0], s.p[1], s.i[0], s.i[1], k[0], k[1]
             ));
         }
         if let Some(StageEvent::Fault(f)) = t.event {
@@ -169,21 +190,7 @@ fn main() {
             }
         }
     }
-    if mode.uses_nn() {
-        let train_s: f64 = env("PTP_TRAIN_S").unwrap_or(60.0);
-        stage
-            .apply(Command::StartTraining {
-                axes: [true; AXES],
-                budget_s: train_s,
-            })
-            .unwrap();
-        for _ in 0..((train_s / DT) as usize + 100_000) {
-            if let Some(StageEvent::TrainDone { .. }) = tick(&mut stage, &mut plant).event {
-                break;
-            }
-        }
-    }
-    if mode.uses_pim() {
+    if sweep {
         // The hysteresis sweep and fit, as `calibrate --hysteresis` does (the fit off the tick).
         stage
             .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
@@ -198,14 +205,47 @@ fn main() {
         for axis in 0..AXES {
             let fit = fit_record(&record, axis, &FitConfig::default()).expect("hysteresis fit");
             println!(
-                "hysteresis fit axis {axis}: residual RMS {:.3} µm, max {:.3} µm",
-                fit.rms_um, fit.max_um
+                "hysteresis fit axis {axis}: residual RMS {:.3} µm, max {:.3} µm; steepest \
+                 ascending slope {:.1} µm/duty, least slope {:.1}",
+                fit.rms_um,
+                fit.max_um,
+                fit.model.steepest_ascending_slope().unwrap_or(f64::NAN),
+                fit.model.linear()
             );
+            if env::<u32>("PTP_DUMP") == Some(1) {
+                let m = fit.model;
+                let top = m.u_min() + m.grid() as f64 * m.step();
+                let mut st = m.state_at(top);
+                m.observe(&mut st, m.u_min());
+                for j in 0..=4 * m.grid() {
+                    let u = m.u_min() + j as f64 * m.step() / 4.0;
+                    m.observe(&mut st, u);
+                    let (up, down) = m.secant_slopes(&st, u);
+                    println!(
+                        "  u {u:.4} y {:8.3} up {up:8.1} down {down:8.1}",
+                        m.output(&st, u)
+                    );
+                }
+            }
             model.axes[axis] = Some(fit.model);
             model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
             model.swept_state[axis] = Some(fit.end_state);
         }
         stage.load_hysteresis(model).expect("model accepted");
+    }
+    if mode.uses_nn() {
+        let train_s: f64 = env("PTP_TRAIN_S").unwrap_or(60.0);
+        stage
+            .apply(Command::StartTraining {
+                axes: [true; AXES],
+                budget_s: train_s,
+            })
+            .unwrap();
+        for _ in 0..((train_s / DT) as usize + 100_000) {
+            if let Some(StageEvent::TrainDone { .. }) = tick(&mut stage, &mut plant).event {
+                break;
+            }
+        }
     }
     stage.apply(Command::SetMode(mode)).unwrap();
     stage
@@ -316,13 +356,18 @@ fn main() {
             .map_or(f64::NAN, |s| s * 1e3)
     };
     println!(
-        "{mode} shaper {} v {:.0}: {n_moves} moves, {unsettled} unsettled; settle \
+        "{mode} shaper {} v {:.0} gain schedule {}: {n_moves} moves, {unsettled} unsettled; settle \
          median {:.2} ms, p90 {:.2}, max {:.2}; overshoot (1 ms mean) {:.3} µm = {:.2} counts, \
          true {:.3} µm; duty {:.3}..{:.3}; peak true speed {:.0} µm/s",
         cfg.shaping.shaper,
         cfg.profile
             .limits(cfg.encoder_max_speed_um_per_s, cfg.shaping.driver_lag_s[0])
             .max_velocity_um_per_s,
+        if sweep && cfg.gain_schedule.enabled {
+            "on"
+        } else {
+            "off"
+        },
         pct(0.5),
         pct(0.9),
         pct(1.0),

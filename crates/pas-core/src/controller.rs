@@ -122,6 +122,18 @@ impl AxisController {
         }
     }
 
+    /// Multiplies the PI's gains by `scale` from the next update on ([`Pi::set_gain_scale`]:
+    /// the gain schedule, [`crate::gain_schedule`]).
+    #[inline]
+    pub fn set_gain_scale(&mut self, scale: f64) {
+        self.pi.set_gain_scale(scale);
+    }
+
+    /// The PI's gain scale in use.
+    pub fn gain_scale(&self) -> f64 {
+        self.pi.gain_scale()
+    }
+
     /// Sets the duty added to the output before the limiter in the closed-loop modes from
     /// the next update (identification's excitation; 0 otherwise).
     pub fn set_excitation(&mut self, duty: f64) {

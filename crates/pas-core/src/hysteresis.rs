@@ -85,6 +85,9 @@ pub const INVERSE_ITERATIONS: usize = 48;
 /// The inverse stops when the model's output is this close to the reference, µm.
 pub const INVERSE_TOLERANCE_UM: f64 = 1e-6;
 
+/// The span of the slopes the gain schedule uses ([`AxisModel::secant_slopes`]), grid steps.
+pub const SLOPE_SPAN_STEPS: f64 = 0.5;
+
 /// The play operator `F_r`: the new output for input `u` from the previous output `z`.
 #[inline]
 pub fn play(z: f64, u: f64, r: f64) -> f64 {
@@ -148,8 +151,9 @@ struct Cell {
 }
 
 /// The fitted model of one axis (see the [module docs](self)). Fixed-size, `Copy`: the stage
-/// holds it without heap.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// holds it without heap. Two models are equal when their parameters are (the steepest slope
+/// the fit found is not a parameter: a model read back from a file has none).
+#[derive(Debug, Clone, Copy)]
 pub struct AxisModel {
     /// Lowest duty of the grid.
     u_min: f64,
@@ -170,6 +174,20 @@ pub struct AxisModel {
     /// plus `k`): a play's ramps tile its range edge to edge, so its whole term is one of
     /// these plus the part of the one cell it is in.
     ramp_sums_um: [f64; MAX_CELLS + MAX_GRID],
+    /// The steepest upward slope on the paths the model was fitted on, µm per duty (0: not
+    /// known; [`AxisModel::steepest_ascending_slope`]).
+    steepest_up: f64,
+}
+
+impl PartialEq for AxisModel {
+    fn eq(&self, other: &AxisModel) -> bool {
+        self.u_min == other.u_min
+            && self.step == other.step
+            && self.grid == other.grid
+            && self.offset_um == other.offset_um
+            && self.linear == other.linear
+            && self.weights == other.weights
+    }
 }
 
 /// What [`AxisModel::evaluate`] finds at one duty: the output, its one-sided slopes as the
@@ -332,7 +350,48 @@ impl AxisModel {
             weights: w,
             inv_step: 1.0 / step,
             ramp_sums_um: sums,
+            steepest_up: 0.0,
         })
+    }
+
+    /// The steepest upward slope ([`AxisModel::secant_slopes`]) the model has on the paths it
+    /// was fitted on (every recorded sample's state, [`fit_axis`]), µm per duty: the slope of
+    /// the plant's ridge, where its loop gain is highest. The gain schedule
+    /// ([`crate::gain_schedule`]) scales the PI's gains by this over the local slope. `None`
+    /// for a model made from its parameters (a file). Off the recorded paths the model
+    /// extrapolates: on the default stage its major ascending branch from the bottom of the
+    /// grid climbs 42 µm. On them, its steepest secants (586 / 786 µm/duty on x / y) are
+    /// several times the plant's ridge, which is why the schedule's default reference is a
+    /// configured slope ([`crate::gain_schedule::GainScheduleConfig::default`]).
+    pub fn steepest_ascending_slope(&self) -> Option<f64> {
+        (self.steepest_up > 0.0).then_some(self.steepest_up)
+    }
+
+    /// The model's slopes from `state` at duty `u` (the state is not advanced), µm per duty:
+    /// `(up, down)`, the secants over [`SLOPE_SPAN_STEPS`] grid steps of duty above and below
+    /// `u` (within `[0, 1]`), `(y(u + δ) − y(u))/δ` and `(y(u) − y(u − δ))/δ`, the plays of
+    /// `state` moved there. A secant and not the local derivative: the model is piecewise
+    /// linear with pieces a fraction of a step long, and its steepest pieces (where several
+    /// ramps overlap) are several times steeper than the plant's ridge, which the secant
+    /// over half a step (the ridge's width on the default stage) measures. After a reversal
+    /// the secant back starts on the small elastic slope of the plays that follow at once.
+    #[inline]
+    pub fn secant_slopes(&self, state: &ModelState, u: f64) -> (f64, f64) {
+        let delta = SLOPE_SPAN_STEPS * self.step;
+        let y = self.output(state, u);
+        let hi = (u + delta).min(1.0);
+        let lo = (u - delta).max(0.0);
+        let up = if hi - u > 1e-9 {
+            (self.output(state, hi) - y) / (hi - u)
+        } else {
+            self.linear
+        };
+        let down = if u - lo > 1e-9 {
+            (y - self.output(state, lo)) / (u - lo)
+        } else {
+            self.linear
+        };
+        (up, down)
     }
 
     /// Lowest duty of the grid.
@@ -780,6 +839,17 @@ pub fn fit_axis(
         &weights,
     )
     .map_err(|_| FitError::Config("fitted parameters"))?;
+    // The steepest upward slope along the recorded paths.
+    let mut model = model;
+    let mut state = model.state_at(duty[0]);
+    let mut steepest = model.linear;
+    for i in 0..n {
+        model.observe(&mut state, duty[i]);
+        if i >= fit_from {
+            steepest = steepest.max(model.secant_slopes(&state, duty[i]).0);
+        }
+    }
+    model.steepest_up = steepest;
     // The residual of the model itself, run from the first sample.
     let sim = model.simulate(&duty[..n]);
     let mut sum2 = 0.0;

@@ -10,6 +10,8 @@
 //! - [`compensator`] — NN feedforward for both axes (two networks or one).
 //! - [`turning`] — turning-value tracker.
 //! - [`pi`] — PI feedback with anti-windup.
+//! - [`gain_schedule`] — the PI's gains scaled by the plant's local slope (from the
+//!   hysteresis model), so that the loop gain is that of the steep ridge everywhere.
 //! - [`limiter`] — output limiter.
 //! - [`setpoint`] — move profiles and trajectories.
 //! - [`wave`] — the wave generator's waveforms (sine, triangle, square with shaped edges, a
@@ -36,6 +38,7 @@
 
 pub mod compensator;
 pub mod controller;
+pub mod gain_schedule;
 pub mod hysteresis;
 pub mod identify;
 pub mod ilc;

@@ -23,6 +23,14 @@
 //! current error; the stage calls it when the servo is switched on or the mode changes, so the
 //! total duty is continuous. Switching off needs nothing: the caller holds the last duty.
 //!
+//! # Gain scale
+//! [`Pi::set_gain_scale`] multiplies both gains by `k ≥ 0` from the next update on
+//! (`Kp·k`, `Ki·k`): the gain schedule ([`crate::gain_schedule`]) sets it every tick so that
+//! the loop gain `Kp·k·s` follows the plant's local slope `s`. Since the integral is held as
+//! duty, a change of `k` scales only its increments; the proportional term changes by
+//! `Kp·Δk·e`, which the schedule keeps small by smoothing `k`. The configured gains
+//! ([`Pi::config`]) are not changed by the scale.
+//!
 //! # Default gains
 //! See [`PiConfig::default`] for the tuned gains and how they were found.
 
@@ -116,12 +124,18 @@ pub struct PiOutput {
 pub struct Pi {
     cfg: PiConfig,
     integral: f64,
+    /// The gain scale `k` (1: the configured gains).
+    scale: f64,
 }
 
 impl Pi {
     /// A PI with zero integral.
     pub fn new(cfg: PiConfig) -> Pi {
-        Pi { cfg, integral: 0.0 }
+        Pi {
+            cfg,
+            integral: 0.0,
+            scale: 1.0,
+        }
     }
 
     /// The gains in use.
@@ -142,11 +156,27 @@ impl Pi {
     /// the duty range the next [`Pi::update`] clamps it to: a large error near saturation),
     /// the duty steps by the part it cannot — within the range, as always.
     pub fn set_config_bumpless(&mut self, cfg: PiConfig, error_um: f64) {
-        let shift = (self.cfg.kp_duty_per_um - cfg.kp_duty_per_um) * error_um;
+        let shift = (self.cfg.kp_duty_per_um - cfg.kp_duty_per_um) * self.scale * error_um;
         if shift.is_finite() {
             self.integral += shift;
         }
         self.cfg = cfg;
+    }
+
+    /// Multiplies `Kp` and `Ki` by `scale` from the next update on (see the
+    /// [module docs](self)); a scale that is not finite and ≥ 0 is taken as 1.
+    #[inline]
+    pub fn set_gain_scale(&mut self, scale: f64) {
+        self.scale = if scale.is_finite() && scale >= 0.0 {
+            scale
+        } else {
+            1.0
+        };
+    }
+
+    /// The gain scale in use (1: the configured gains).
+    pub fn gain_scale(&self) -> f64 {
+        self.scale
     }
 
     /// The integral term, duty.
@@ -162,7 +192,7 @@ impl Pi {
     /// Bumpless engage: sets the integral so that the output for `error_um` is `output`
     /// (clamped to `[lo, hi]`).
     pub fn engage(&mut self, error_um: f64, output: f64, lo: f64, hi: f64) {
-        let i = output - self.cfg.kp_duty_per_um * error_um;
+        let i = output - self.cfg.kp_duty_per_um * self.scale * error_um;
         self.integral = if i.is_finite() { i.clamp(lo, hi) } else { 0.0 };
     }
 
@@ -170,13 +200,13 @@ impl Pi {
     /// `[lo, hi]` (the duty range left after the feedforward).
     #[inline]
     pub fn update(&mut self, error_um: f64, dt_s: f64, lo: f64, hi: f64) -> PiOutput {
-        let p = self.cfg.kp_duty_per_um * error_um;
+        let p = self.cfg.kp_duty_per_um * self.scale * error_um;
         let unclamped = p + self.integral;
         // Conditional integration: freeze while saturated and the error pushes further out.
         let pushing_out =
             (unclamped >= hi && error_um > 0.0) || (unclamped <= lo && error_um < 0.0);
         if !pushing_out {
-            self.integral += self.cfg.ki_duty_per_um_s() * error_um * dt_s;
+            self.integral += self.cfg.ki_duty_per_um_s() * self.scale * error_um * dt_s;
         }
         // Integral clamp: never wind beyond the limits.
         if lo <= hi {
@@ -284,6 +314,30 @@ mod tests {
         let out = pi.update(0.3, 0.0, 0.0, 1.0);
         assert!((out.output - 0.42).abs() < 1e-12);
         assert!((out.p + out.i - 0.42).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_gain_scale_scales_both_terms_and_keeps_the_integral() {
+        let cfg = PiConfig::default();
+        let mut pi = Pi::new(cfg);
+        pi.engage(0.0, 0.3, 0.0, 1.0);
+        pi.set_gain_scale(10.0);
+        assert_eq!(pi.gain_scale(), 10.0);
+        // The integral is not touched by the scale; p and the increment are 10×.
+        assert_eq!(pi.integral(), 0.3);
+        let out = pi.update(0.5, 1e-4, 0.0, 1.0);
+        assert!((out.p - 10.0 * cfg.kp_duty_per_um * 0.5).abs() < 1e-15);
+        let step = 10.0 * cfg.ki_duty_per_um_s() * 0.5 * 1e-4;
+        assert!((out.i - (0.3 + step)).abs() < 1e-15);
+        // Engaging under a scale is bumpless: the output is the duty asked for.
+        pi.engage(0.5, 0.42, 0.0, 1.0);
+        let out = pi.update(0.5, 0.0, 0.0, 1.0);
+        assert!((out.output - 0.42).abs() < 1e-12);
+        // A scale that is not finite and >= 0 is 1.
+        pi.set_gain_scale(f64::NAN);
+        assert_eq!(pi.gain_scale(), 1.0);
+        pi.set_gain_scale(-2.0);
+        assert_eq!(pi.gain_scale(), 1.0);
     }
 
     #[test]

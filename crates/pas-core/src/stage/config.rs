@@ -4,6 +4,7 @@
 use super::activity::{IdentifyConfig, IdentifyConfigError, ReferenceConfig, ReferenceConfigError};
 use super::settle::SettleConfig;
 use crate::compensator::{NnConfig, NnConfigError};
+use crate::gain_schedule::{GainScheduleConfig, GainScheduleError};
 use crate::ilc::{IlcConfig, IlcConfigError};
 use crate::lffc::{LffcConfig, LffcError};
 use crate::limiter::{LimiterConfig, LimiterError};
@@ -59,6 +60,9 @@ pub struct StageConfig {
     pub lffc: Axes<LffcConfig>,
     /// PI gains per axis (the same gains serve `pi`, `pi-lffc` and `pi-nn`).
     pub pi: Axes<PiConfig>,
+    /// The PI's gains scaled by the plant's local slope while a hysteresis model is held
+    /// (`[stage.gain_schedule]`, [`crate::gain_schedule`]).
+    pub gain_schedule: GainScheduleConfig,
     /// Output limiter.
     pub limiter: LimiterConfig,
     /// Shaping of moves and trajectories.
@@ -114,6 +118,7 @@ impl Default for StageConfig {
             soft_limits: None,
             lffc: crate::lffc::DEFAULT_AXES,
             pi: [PiConfig::default(); AXES],
+            gain_schedule: GainScheduleConfig::default(),
             limiter: LimiterConfig::default(),
             profile: ProfileConfig::default(),
             shaping: ShapingConfig::default(),
@@ -169,6 +174,9 @@ pub enum ConfigError {
         /// What is wrong with them.
         error: PiError,
     },
+    /// The gain schedule is invalid.
+    #[error("{0}")]
+    GainSchedule(GainScheduleError),
     /// The limiter is invalid.
     #[error("limiter: {0}")]
     Limiter(LimiterError),
@@ -229,6 +237,9 @@ impl StageConfig {
                 .validate()
                 .map_err(|error| ConfigError::Pi { axis, error })?;
         }
+        self.gain_schedule
+            .validate()
+            .map_err(ConfigError::GainSchedule)?;
         self.limiter.validate().map_err(ConfigError::Limiter)?;
         self.profile.validate().map_err(ConfigError::Profile)?;
         self.shaping.validate().map_err(ConfigError::Shaping)?;

@@ -76,6 +76,7 @@ mod tests;
 
 use crate::compensator::{Compensator, NnVariant};
 use crate::controller::AxisController;
+use crate::gain_schedule::{GainSchedule, DEFAULT_REFERENCE_SLOPE_UM_PER_DUTY};
 use crate::hysteresis::{HysteresisModel, ModelState, SweepRecord};
 use crate::lffc::LffcConfig;
 use crate::setpoint::MoveLimits;
@@ -205,6 +206,8 @@ pub struct Stage {
     pim_state: Axes<ModelState>,
     /// What the last hysteresis sweep recorded (allocated once, at construction).
     sweep: Box<SweepRecord>,
+    /// Per axis, the smoothed scale of the PI's gains ([`crate::gain_schedule`]).
+    gains: Axes<GainSchedule>,
 }
 
 impl Stage {
@@ -291,6 +294,7 @@ impl Stage {
             hysteresis: HysteresisModel::default(),
             pim_state: [ModelState::default(); AXES],
             sweep: Box::default(),
+            gains: [GainSchedule::default(); AXES],
         }
     }
 
@@ -416,6 +420,12 @@ impl Stage {
             }
         }
         self.hysteresis = model;
+    }
+
+    /// Per axis, the scale of the PI's gains in use ([`crate::gain_schedule`]; 1 without a
+    /// model, or with the schedule off).
+    pub fn gain_scale(&self) -> Axes<f64> {
+        [self.ctrl[0].gain_scale(), self.ctrl[1].gain_scale()]
     }
 
     /// What the last hysteresis sweep recorded ([`Command::CalibrateHysteresis`]).
@@ -893,6 +903,8 @@ impl Stage {
             }
         }
 
+        self.schedule_gains(closed, &modes, dt_s);
+
         let mut sample = Sample {
             t_s: self.t_s,
             reference_um: self.reference_um,
@@ -939,6 +951,42 @@ impl Stage {
             duty: sample.duty,
             sample,
             event: self.events.pop(),
+        }
+    }
+
+    /// The gain schedule ([`crate::gain_schedule`]): per axis in a mode with PI, while a
+    /// hysteresis model is held and the schedule is enabled (and not while identifying), the
+    /// PI's gains are scaled by the reference slope over the model's local one at the state
+    /// it tracks (the duty written, or in `pi-pim` the feedforward's), in the direction of
+    /// the error; otherwise by 1.
+    fn schedule_gains(&mut self, closed: bool, modes: &Axes<Mode>, dt_s: f64) {
+        let cfg = self.cfg.gain_schedule;
+        let deadband_um = cfg.deadband_um.unwrap_or(2.0 * self.facts.resolution_um);
+        for axis in 0..AXES {
+            let state = &self.pim_state[axis];
+            let scale = match (&self.hysteresis.axes[axis], state.last_input()) {
+                // Not while identifying: it measures the plant around the configured PI.
+                (Some(m), Some(u))
+                    if cfg.enabled
+                        && closed
+                        && modes[axis].uses_pi()
+                        && self.activity.kind() != ActivityKind::Identifying =>
+                {
+                    let reference = cfg
+                        .reference_slope_um_per_duty
+                        .or(m.steepest_ascending_slope())
+                        .unwrap_or(DEFAULT_REFERENCE_SLOPE_UM_PER_DUTY);
+                    let error_um = self.reference_um[axis] - self.position_um[axis];
+                    let target =
+                        cfg.target(reference, m.secant_slopes(state, u), error_um, deadband_um);
+                    self.gains[axis].update(&cfg, target, dt_s)
+                }
+                _ => {
+                    self.gains[axis].reset();
+                    1.0
+                }
+            };
+            self.ctrl[axis].set_gain_scale(scale);
         }
     }
 
