@@ -48,7 +48,9 @@
 //! is time on the live loop), training a fresh `state` compensator starts with a supervised
 //! fit of the nets to the model's inverse minus the LFFC line along virtual trajectory-shaped
 //! references (random centre and amplitude, a few half-cosine swings each, so nested minor
-//! loops occur), then refines it online on the live loop as above. The fit is computation
+//! loops occur), each sample weighted by the model's local slope there (the fit's error is
+//! in duty, but what the stage shows is that error times the slope: see
+//! [`PrefitConfig::slope_weight`]), then refines it online on the live loop as above. The fit is computation
 //! only: the daemon runs it off the control thread (as it fits the hysteresis model) and loads
 //! the result before the training starts. The fit sets the compensator's learning rate to
 //! [`PREFIT_ONLINE_LEARNING_RATE`] (saved with the weights): the online steps then refine the
@@ -190,6 +192,12 @@ pub struct PrefitConfig {
     pub swings: usize,
     /// Smallest and largest half-amplitude of the virtual references, normalized.
     pub amplitude_n: (f64, f64),
+    /// Exponent of the slope weighting: each sample's step is scaled by
+    /// `(s / s_line)^p`, `s` the model's local slope along the virtual reference (µm per
+    /// duty), `s_line` the LFFC line's, clamped to `slope_weight_range`. 0: every sample alike.
+    pub slope_weight_power: f64,
+    /// Smallest and largest slope weight.
+    pub slope_weight_range: (f64, f64),
 }
 
 impl Default for PrefitConfig {
@@ -198,6 +206,16 @@ impl Default for PrefitConfig {
     /// 0.05–0.45 of the workspace. Measured with `examples/train_study.rs --prefit` (circle
     /// r = 7.5 µm at 2 Hz, the earlier radii 0.05/0.15/0.4): 150 000 steps left −71 %, ε 0.5
     /// −72 %, ε 2 −77 %; 32 hidden nodes and 1 200 000 steps were no better.
+    ///
+    /// Slope weighting `p = 1`, clamped to 0.25–4: a duty error costs position in proportion
+    /// to the local slope, which on this stage is ~30× larger on the steep ridge of the
+    /// ascending branches than on the flat part, so an unweighted fit spends its capacity
+    /// where a duty error hardly shows. Measured with `examples/train_study.rs --prefit
+    /// --budgets 50 --set nn.variant="state"` (circle r = 7.5 µm at 2 Hz, max error x / y, µm),
+    /// seeds 1 / 2 / 3: `p = 0` 0.42 / 0.73, 0.56 / 1.02, 0.70 / 0.86; `p = 1` 0.49 / 0.63,
+    /// 0.48 / 0.98, 0.54 / 0.77; `p = 2` (seeds 2 / 3) 0.52 / 1.09, 0.47 / 0.65. The worse axis
+    /// improves on every seed with `p = 1`; y of seed 2 stays near 1 µm (its worst point is on
+    /// the ridge, where 0.007 duty is 1.3 µm).
     fn default() -> Self {
         PrefitConfig {
             steps: 600_000,
@@ -205,7 +223,25 @@ impl Default for PrefitConfig {
             samples_per_swing: 250,
             swings: 4,
             amplitude_n: (0.05, 0.45),
+            slope_weight_power: 1.0,
+            slope_weight_range: (0.25, 4.0),
         }
+    }
+}
+
+impl PrefitConfig {
+    /// The weight of a sample at the model's local slope `slope_um_per_duty` (0: not known
+    /// yet, weight 1): `(slope / s_line)^p` clamped to [`PrefitConfig::slope_weight_range`],
+    /// `s_line` the LFFC line's slope in µm per duty.
+    pub fn slope_weight(&self, slope_um_per_duty: f64, line: &LffcConfig) -> f64 {
+        let line_slope = 1.0 / line.slope_duty_per_um().abs().max(1e-9);
+        if self.slope_weight_power == 0.0 || slope_um_per_duty.is_nan() || slope_um_per_duty <= 0.0
+        {
+            return 1.0;
+        }
+        (slope_um_per_duty / line_slope)
+            .powf(self.slope_weight_power)
+            .clamp(self.slope_weight_range.0, self.slope_weight_range.1)
     }
 }
 
@@ -234,6 +270,10 @@ struct Stream {
     k: usize,
     plays: StatePlays,
     model: ModelState,
+    /// The previous sample (reference µm, duty), for the local slope.
+    last: Option<(f64, f64)>,
+    /// The last local slope measured along this stream, µm per duty.
+    slope: f64,
 }
 
 impl Stream {
@@ -305,12 +345,19 @@ pub fn prefit(
             let prev = st.model.last_input().unwrap_or(0.5);
             let u = m.inverse(&st.model, r_um, prev);
             m.observe(&mut st.model, u);
+            if let Some((r0, u0)) = st.last {
+                if (u - u0).abs() > 1e-7 {
+                    st.slope = ((r_um - r0) / (u - u0)).abs();
+                }
+            }
+            st.last = Some((r_um, u));
+            let w = cfg.slope_weight(st.slope, &lffc[axis]);
             // The first swings of a stream start from a state at rest, and a reference the
             // model cannot reach saturates the duty: neither is a sample of the inverse.
             if step < 4 * PREFIT_STREAMS * cfg.samples_per_swing || u <= 0.0 || u >= 1.0 {
                 continue;
             }
-            if let Some(y) = comp.state_fit_step(axis, r_n, &d, u - line, lr) {
+            if let Some(y) = comp.state_fit_step(axis, r_n, &d, u - line, lr * w) {
                 if step >= tail_start {
                     tail.0[axis] += (u - line - y).powi(2);
                 }
@@ -418,6 +465,87 @@ mod tests {
             ..NnConfig::default()
         };
         assert_eq!((one.net_shape().inputs, one.net_count()), (4, 1));
+    }
+
+    /// Max |model position − reference| of the fitted feedforward (LFFC line + nets) over a
+    /// triangle 0.1 ↔ 0.9 of the normalized workspace, run twice, on axis x.
+    fn feedforward_position_error(
+        comp: &mut Compensator,
+        m: &crate::hysteresis::AxisModel,
+        line: &LffcConfig,
+        ws: &Workspace,
+    ) -> f64 {
+        let mut state = m.state_at(line.output(ws.denormalize(0, 0.1)).clamp(0.0, 1.0));
+        let mut worst = 0.0f64;
+        for k in 0..4 * 400 {
+            let phase = (k % 800) as f64 / 400.0;
+            let r_n = 0.1 + 0.8 * if phase < 1.0 { phase } else { 2.0 - phase };
+            let r_um = ws.denormalize(0, r_n);
+            let nn = comp.output([r_n, 0.5], [0.0; AXES])[0];
+            let u = (line.output(r_um) + nn).clamp(0.0, 1.0);
+            let y = m.step_forward(&mut state, u);
+            if k >= 800 {
+                worst = worst.max((y - r_um).abs());
+            }
+        }
+        worst
+    }
+
+    #[test]
+    fn slope_weighting_fits_the_steep_part_closer_in_position() {
+        use crate::compensator::{NnConfig, NnVariant};
+        use crate::hysteresis::{cell_count, AxisModel};
+        // A flat loop (≈ 15 µm per unit duty) with a steep reversible part of 12 µm over
+        // 0.1 duty (≈ 135 µm per unit duty) at duty 0.5–0.6: the shape of this stage's ridge.
+        let mut w = vec![0.5; cell_count(8)];
+        w[4] = 120.0;
+        let m = AxisModel::new(0.1, 0.1, 8, -1.0, 10.0, &w).unwrap();
+        let model = HysteresisModel {
+            axes: [Some(m), Some(m)],
+            ..HysteresisModel::default()
+        };
+        let ws = Workspace::default();
+        let line = LffcConfig {
+            b_min_um: ws.min_um[0],
+            dv_min: m.inverse(&m.state_at(0.2), ws.min_um[0], 0.2),
+            b_max_um: ws.max_um[0],
+            dv_max: m.inverse(&m.state_at(0.7), ws.max_um[0], 0.7),
+        };
+        let nn = NnConfig {
+            variant: NnVariant::State,
+            ..NnConfig::default()
+        };
+        let mut errors = [0.0; 2];
+        for (i, power) in [0.0, 1.0].into_iter().enumerate() {
+            let cfg = PrefitConfig {
+                steps: 60_000,
+                slope_weight_power: power,
+                ..PrefitConfig::default()
+            };
+            let mut comp = Compensator::new(&nn, 3);
+            prefit(&mut comp, &model, &[line; AXES], &ws, &cfg, 1).unwrap();
+            errors[i] = feedforward_position_error(&mut comp, &m, &line, &ws);
+        }
+        assert!(
+            errors[1] < 0.8 * errors[0],
+            "unweighted, weighted: {errors:?}"
+        );
+        // The weight itself: 1 unweighted or before a slope is known, the ratio to the
+        // line's slope, clamped.
+        let cfg = PrefitConfig::default();
+        let s_line = 1.0 / line.slope_duty_per_um();
+        assert_eq!(
+            PrefitConfig {
+                slope_weight_power: 0.0,
+                ..cfg
+            }
+            .slope_weight(3.0 * s_line, &line),
+            1.0
+        );
+        assert_eq!(cfg.slope_weight(0.0, &line), 1.0);
+        assert!((cfg.slope_weight(2.0 * s_line, &line) - 2.0).abs() < 1e-9);
+        assert_eq!(cfg.slope_weight(100.0 * s_line, &line), 4.0);
+        assert_eq!(cfg.slope_weight(0.01 * s_line, &line), 0.25);
     }
 
     #[test]
