@@ -4,10 +4,15 @@
 //!
 //! Run: `cargo run --release --example ilc_study -- [circle|sine] [freq_hz] [periods] [mode]`
 //! (defaults: circle, 2 Hz, 20 periods, pi-lffc; the circle is r = 7.5 µm, the sine 5 µm on
-//! both axes, both centred in the workspace). Settings by environment: `ILC_GAIN`,
+//! both axes, both centred in the workspace; `pi-pim` runs the stage's hysteresis sweep and
+//! the fit first, as `calibrate --hysteresis` does). Settings by environment: `ILC_GAIN`,
 //! `ILC_LEAD_S`, `ILC_FILTER_S`, `ILC_TRAIN_S` (training time for pi-nn, default 60),
-//! `ILC_SEED`.
+//! `ILC_SEED`, `ILC_QUIET=1` (no line per period). The last line is a summary: the first
+//! period whose max error (worst axis) is within `ILC_GOAL_UM` (default 0.25 µm on the
+//! circle, 0.5 µm on the sine), the first period from which every later one is within it,
+//! the first, best and last period's max (and RMS), worst axis.
 
+use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
 use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent, Trajectory};
 use pas::core::{Mode, AXES};
@@ -48,10 +53,22 @@ fn main() {
         .unwrap_or(Mode::PiLffc);
     let mut cfg = StageConfig::default();
     if let Some(g) = env("ILC_GAIN") {
-        cfg.learn.gain = g;
+        cfg.learn.track_gain = g;
+    }
+    if let Some(z) = env::<u8>("ILC_ZERO_MEAN") {
+        cfg.learn.zero_mean = z == 1;
+    }
+    if let Some(n) = env::<u8>("ILC_LEARN_NOTCH") {
+        cfg.learn.notch = n == 1;
+    }
+    if let Some(s) = env("ILC_MAX_STEP") {
+        cfg.learn.max_step_duty = s;
+    }
+    if let Some(g) = env::<u8>("ILC_GUARD") {
+        cfg.learn.guard = g == 1;
     }
     if let Some(l) = env("ILC_LEAD_S") {
-        cfg.learn.lead_s = Some(l);
+        cfg.learn.track_lead_s = Some(l);
     }
     if let Some(f) = env("ILC_FILTER_S") {
         cfg.learn.filter_s = Some(f);
@@ -93,6 +110,23 @@ fn main() {
             matches!(e, StageEvent::TrainDone { .. })
         });
     }
+    if mode.uses_pim() {
+        stage
+            .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
+            .unwrap();
+        wait_for(&mut stage, &mut plant, 60.0, |e| {
+            matches!(e, StageEvent::HysteresisSwept { .. })
+        });
+        let record = stage.sweep().clone();
+        let mut model = HysteresisModel::default();
+        for axis in 0..AXES {
+            let fit = fit_record(&record, axis, &FitConfig::default()).expect("a fit");
+            model.axes[axis] = Some(fit.model);
+            model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
+            model.swept_state[axis] = Some(fit.end_state);
+        }
+        stage.load_hysteresis(model).unwrap();
+    }
     stage.apply(Command::SetMode(mode)).unwrap();
     let ws = cfg.workspace;
     let c = [0, 1].map(|a| 0.5 * (ws.min_um[a] + ws.max_um[a]));
@@ -115,21 +149,42 @@ fn main() {
     stage
         .apply(Command::LearnTrack { traj, learn: true })
         .unwrap();
-    let max_s = 10.0 + (periods + 4.0) / freq_hz;
+    let max_s = 60.0 + (periods + 4.0) / freq_hz;
     let dump = env::<u64>("ILC_DUMP");
+    let dump_axis = env::<usize>("ILC_DUMP_AXIS").unwrap_or(0).min(AXES - 1);
+    let quiet = env::<u8>("ILC_QUIET") == Some(1);
+    let goal_um = env("ILC_GOAL_UM").unwrap_or(if shape == "circle" { 0.25 } else { 0.5 });
+    let mut reached: Option<u64> = None;
+    // The first period from which every later one is within the goal.
+    let mut held: Option<u64> = None;
+    let mut last = (0.0f64, 0.0f64);
+    let mut first: Option<(f64, f64)> = None;
+    let mut best = f64::INFINITY;
     let mut seen = 0u64;
     let mut rows: Vec<(f64, f64, f64, f64, f64)> = Vec::new();
     for _ in 0..(max_s / DT) as usize {
         let step = runner::step(&mut stage, &mut plant, DT);
+        if let Some(StageEvent::Fault(f)) = step.tick.event {
+            let n = rows.len();
+            for (k, r) in rows.iter().enumerate().skip(n.saturating_sub(300)) {
+                println!(
+                    "fault dump {k}/{n}: t {:.4} e {:.3} e_true {:.3} fb {:.4} duty {:.4}",
+                    r.0, r.1, r.2, r.3, r.4
+                );
+            }
+            println!("summary {shape} {freq_hz} Hz {mode}: fault {f} after period {seen}");
+            return;
+        }
         let s = step.tick.sample;
         if dump == Some(seen + 1) {
-            let tp = plant.true_position_um()[0];
+            let a = dump_axis;
+            let tp = plant.true_position_um()[a];
             rows.push((
                 s.t_s,
-                s.reference_um[0] - s.position_um[0],
-                s.reference_um[0] - tp,
-                s.p[0] + s.i[0],
-                s.duty[0],
+                s.reference_um[a] - s.position_um[a],
+                s.reference_um[a] - tp,
+                s.p[a] + s.i[a],
+                s.duty[a],
             ));
         }
         if let Some(StageEvent::LearnCycle { cycle, .. }) = step.tick.event {
@@ -152,10 +207,25 @@ fn main() {
                 max_error_um: m,
                 rms_error_um: r,
                 peak_correction_duty: p,
-            }) => println!(
-                "{shape} {freq_hz} Hz {mode} period {cycle:3}: max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm, peak correction {:.3} / {:.3} duty",
-                m[0], m[1], r[0], r[1], p[0], p[1]
-            ),
+            }) => {
+                last = (m[0].max(m[1]), r[0].max(r[1]));
+                first.get_or_insert(last);
+                best = best.min(last.0);
+                if reached.is_none() && last.0 <= goal_um {
+                    reached = Some(cycle);
+                }
+                if last.0 > goal_um {
+                    held = None;
+                } else if held.is_none() {
+                    held = Some(cycle);
+                }
+                if !quiet {
+                    println!(
+                        "{shape} {freq_hz} Hz {mode} period {cycle:3}: max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm, peak correction {:.3} / {:.3} duty",
+                        m[0], m[1], r[0], r[1], p[0], p[1]
+                    );
+                }
+            }
             Some(StageEvent::TrackDone {
                 max_error_um: m,
                 rms_error_um: r,
@@ -164,6 +234,15 @@ fn main() {
                     "done after {:.1} s of simulated time: all periods max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm",
                     plant.time_s() - t0,
                     m[0], m[1], r[0], r[1]
+                );
+                println!(
+                    "summary {shape} {freq_hz} Hz {mode}: goal {goal_um} µm reached at period {}, held from {}, first max {:.3} µm rms {:.3} µm, best max {best:.3} µm, last max {:.3} µm rms {:.3} µm",
+                    reached.map_or("-".to_string(), |k| k.to_string()),
+                    held.map_or("-".to_string(), |k| k.to_string()),
+                    first.map_or(f64::NAN, |f| f.0),
+                    first.map_or(f64::NAN, |f| f.1),
+                    last.0,
+                    last.1
                 );
                 return;
             }

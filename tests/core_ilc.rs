@@ -1,15 +1,21 @@
 //! Iterative learning on repeated trajectories ([`pas::core::ilc`], `track --learn`) on the
-//! default simulated stage, calibrated, in `pi-lffc`, in simulated time:
-//! - 100 periods of the paper's circle (r = 7.5 µm, 2 Hz): the
-//!   learning converges (the max error falls well below the first period's) and, once
-//!   converged, no period's max error grows beyond the converged level by more than the
-//!   encoder's noise (two counts), nor its RMS by more than one count;
+//! default simulated stage, calibrated, with the default `[stage.learn]`, in simulated time:
+//! - in `pi-lffc`, 100 periods of the paper's circle (r = 7.5 µm, 2 Hz) and 100 periods of
+//!   a 20 Hz sine (5 µm around the centre on both axes): the learning converges (the max
+//!   error falls well below the first period's) and, once converged, no period's max error
+//!   grows beyond the converged level by more than the encoder's noise (two counts), nor its
+//!   RMS by more than one count;
 //! - the learned correction is kept by the stage, serves the same trajectory (applied
-//!   unchanged it tracks as well as the last learned periods) and is refused for another.
+//!   unchanged it tracks as well as the last learned periods) and is refused for another;
+//! - issue 11's goals, in `pi-pim` (after the stage's hysteresis sweep and fit): the circle
+//!   within 0.25 µm max error within 20 periods (and within 0.30 µm in each of periods
+//!   16–20), the 20 Hz sine within 0.5 µm in each of periods 41–50, its RMS error below 0.7
+//!   of the first period's.
 
 mod common;
 
 use common::sim::{calibrated, tick, DT};
+use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
 use pas::core::stage::{Command, CommandError, Stage, StageEvent, Trajectory};
 use pas::core::{Mode, AXES};
 use pas::plant::sim::SimPlant;
@@ -142,4 +148,86 @@ fn a_hundred_circle_periods_converge_and_never_grow() {
             learn: false
         })
         .is_err());
+}
+
+/// [`calibrated`], then the stage's hysteresis sweep and the fit of both axes (as
+/// `calibrate --hysteresis` does), in `pi-pim`.
+fn pim(seed: u64) -> (Stage, SimPlant) {
+    let (mut stage, mut plant) = calibrated(seed);
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage
+        .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
+        .unwrap();
+    let mut swept = false;
+    for _ in 0..600_000 {
+        if let Some(StageEvent::HysteresisSwept { .. }) = tick(&mut stage, &mut plant) {
+            swept = true;
+            break;
+        }
+    }
+    assert!(swept, "the hysteresis sweep did not end in 60 s");
+    let record = stage.sweep().clone();
+    let mut model = HysteresisModel::default();
+    for axis in 0..AXES {
+        let fit = fit_record(&record, axis, &FitConfig::default()).unwrap();
+        model.axes[axis] = Some(fit.model);
+        model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
+        model.swept_state[axis] = Some(fit.end_state);
+    }
+    stage.load_hysteresis(model).unwrap();
+    stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
+    (stage, plant)
+}
+
+#[test]
+fn a_hundred_20_hz_sine_periods_converge_and_never_grow() {
+    let (mut stage, mut plant) = calibrated(3);
+    let periods = run(&mut stage, &mut plant, sine(20.0, 100.0), true);
+    print("sine 20 Hz", &periods);
+    assert_eq!(periods.len(), 100);
+    let (first, _) = worst(&periods[0]);
+    let (at_60, _) = worst(&periods[59]);
+    assert!(
+        at_60 < 0.2 * first,
+        "not converged: {first:.3} -> {at_60:.3} µm"
+    );
+    assert_no_growth("sine 20 Hz", &periods, 60);
+}
+
+/// Issue 11's goal for the circle: max error ≤ 0.25 µm within 20 periods.
+#[test]
+fn in_pi_pim_the_circle_is_learned_to_a_quarter_micron_within_20_periods() {
+    let (mut stage, mut plant) = pim(3);
+    let periods = run(&mut stage, &mut plant, circle(20.0), true);
+    print("circle 2 Hz pi-pim", &periods);
+    assert_eq!(periods.len(), 20);
+    let best = periods
+        .iter()
+        .map(|p| worst(p).0)
+        .fold(f64::INFINITY, f64::min);
+    assert!(best <= 0.25, "best period {best:.3} µm");
+    for (k, p) in periods.iter().enumerate().skip(15) {
+        let (m, _) = worst(p);
+        assert!(m <= 0.30, "period {}: {m:.3} µm", k + 1);
+    }
+}
+
+/// Issue 11's goal for the 20 Hz sine: max error ≤ 0.5 µm within 50 periods. The inverse
+/// model alone starts near it; the learning halves the RMS error and holds the max.
+#[test]
+fn in_pi_pim_the_20_hz_sine_is_learned_to_half_a_micron_within_50_periods() {
+    let (mut stage, mut plant) = pim(3);
+    let periods = run(&mut stage, &mut plant, sine(20.0, 50.0), true);
+    print("sine 20 Hz pi-pim", &periods);
+    assert_eq!(periods.len(), 50);
+    for (k, p) in periods.iter().enumerate().skip(40) {
+        let (m, _) = worst(p);
+        assert!(m <= 0.5, "period {}: {m:.3} µm", k + 1);
+    }
+    let (_, rms_first) = worst(&periods[0]);
+    let (_, rms_last) = worst(&periods[49]);
+    assert!(
+        rms_last < 0.7 * rms_first,
+        "rms {rms_first:.3} -> {rms_last:.3} µm"
+    );
 }

@@ -24,8 +24,9 @@
 //! the model-based feedforward term; the breakdown (and so status and recordings) reports it
 //! as `nn`, with `lffc` 0.
 //!
-//! The PI sees the duty range left by the feedforward, `[0 − ff, 1 − ff]`, so its
-//! anti-windup acts on the real actuator limits; the sum passes the output [`Limiter`].
+//! The PI sees the duty range left by the feedforward and the added duty (identification's
+//! excitation, a learned correction), `[0 − ff, 1 − ff]`, so its anti-windup acts on the
+//! real actuator limits; the sum passes the output [`Limiter`].
 //! The NN term is computed by the caller (one [`crate::compensator::Compensator`] call
 //! for both axes) and passed in.
 //!
@@ -140,6 +141,12 @@ impl AxisController {
         self.excitation = duty;
     }
 
+    /// Adds `duty` to the PI's integral ([`Pi::shift_integral`]): a learned correction that
+    /// takes over what the integral held, without a step of the duty.
+    pub fn shift_integral(&mut self, duty: f64) {
+        self.pi.shift_integral(duty);
+    }
+
     /// The notch on the feedback (`None`: none).
     pub fn notch(&self) -> Option<&Notch> {
         self.notch.as_ref()
@@ -201,7 +208,7 @@ impl AxisController {
         nn: f64,
     ) {
         let (lffc, nn) = self.feedforward(mode, ff_reference_um, nn);
-        let ff = lffc + nn;
+        let ff = lffc + nn + self.excitation;
         let last = self.limiter.last_duty();
         self.pi
             .engage(reference_um - position_um, last - ff, -ff, 1.0 - ff);
@@ -223,7 +230,8 @@ impl AxisController {
         dt_s: f64,
     ) -> Update {
         let (lffc, nn) = self.feedforward(mode, ff_reference_um, nn);
-        let ff = lffc + nn;
+        // The range the PI may use is what the feedforward and the added duty leave.
+        let ff = lffc + nn + self.excitation;
         let (p, i, fb) = if mode.uses_pi() {
             let out = self
                 .pi
@@ -240,7 +248,7 @@ impl AxisController {
         let raw = if mode == Mode::Open {
             self.limiter.last_duty()
         } else {
-            ff + fb + self.excitation
+            ff + fb
         };
         let l = self.limiter.apply(raw, dt_s);
         Update {

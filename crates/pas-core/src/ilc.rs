@@ -25,14 +25,49 @@
 //! The feedback acts late: a duty written at `t` shows in the position after the driver's lag
 //! and the flexure's response, and the PI answers the error after that. The table is indexed
 //! by the phase at which the feedback was observed and read `lead` ahead
-//! (`θ + θ̇·lead`, default the axis's driver lag, [`crate::shaper::ShapingConfig`]), so the
-//! correction arrives when the plant needs it.
+//! (`θ + θ̇·lead`), so the correction arrives when the plant needs it. Scans lead by the
+//! axis's driver lag ([`crate::shaper::ShapingConfig`]); tracks by the driver lag plus
+//! [`TRACK_LOOP_LEAD_S`], the closed loop's own delay (measured, see there).
+//!
+//! # Track learning: what limits it and what each setting answers
+//! Measured on the default simulated stage with `examples/ilc_study.rs` (numbers there and
+//! in the guide). With the first version (gain 0.5, lead = driver lag, no notch) the circle
+//! (2 Hz) in `pi-lffc` plateaued at ~0.37 µm after 30 periods and the 20 Hz sine at 0.83 µm;
+//! `pi` faulted. In that order:
+//! - **The ridge rings.** On the steep upward branch (duty ≈ 0.78, ~30× the flat part's
+//!   slope) the loop rings at the flexure's mode (±0.3 µm, a 1.7 ms period, sustained by
+//!   the encoder's quantization): not repetitive, so the filter keeps it out of the table and
+//!   no correction removes it; it was the circle's floor. Track learning therefore runs with
+//!   the notch on the servo output ([`IlcConfig::notch`]): `pi-pim`'s floor 0.36 → 0.22 µm.
+//! - **The gain sets the floor and the speed.** With the filter, the fixed point keeps a
+//!   residual feedback ∝ 1/γ, and on the flat part the closed loop at 2 Hz passes only about
+//!   half of the correction per period (|T| ≈ 0.45): γ = 1 ([`IlcConfig::track_gain`]) is
+//!   what reaches 0.25 µm within 20 periods. Too much at 20 Hz in `pi-lffc`, where a large
+//!   correction moves the hysteresis' path (the plant is not linear): the growth guard
+//!   ([`IlcConfig::guard`]) halves γ when a period's RMS error grows, and each bin may move
+//!   at most [`IlcConfig::max_step_duty`] per period (without the limit `pi` drove the
+//!   ridge's corner past the encoder's speed at 10 Hz).
+//! - **A new table must not step the duty.** Its change at the phase where it takes over was
+//!   held by the PI's integral until then: the learn-track activity moves it out of the
+//!   integral in the same tick (`integral_shift_duty`), and the PI's range accounts for the
+//!   correction. Without that, `pi-lffc` at γ = 1 faulted on the first new table (a 0.1-duty
+//!   step on y, overspeed).
+//! - **The constant part stays with the integral** ([`IlcConfig::zero_mean`]): in `pi` the
+//!   correction would otherwise have to carry the whole duty (~0.5) and hit its clamp.
+//! - **The lead.** 2 ms (driver lag + 0.75 ms) beat the driver lag alone in `pi-lffc` and
+//!   `pi-nn` and equalled it in `pi-pim`; 3–4 ms helped the circle in `pi-lffc` but not the
+//!   sine at 20 Hz.
+//!
+//! What is left: the 20 Hz sine in `pi-lffc` and `pi-nn` ends at 0.45–0.65 µm (the steep
+//! branch again, now at the top of the sine), and the max error of a converged period varies
+//! by about a count from period to period (quantization).
 //!
 //! # Robustness filter
 //! `Q` is a zero-phase (centred, circular over the period) moving average, by default one
 //! period of the axis's lowest mode wide: its first null sits on the mode, so what the loop
 //! cannot follow (the resonance, encoder noise) does not accumulate from cycle to cycle, and
 //! being centred it delays nothing. The correction is clamped to ±`max_correction_duty`.
+//! (A wider filter at 20 Hz, 3 ms, did worse than the mode's period in every mode tried.)
 //!
 //! # Fixed size, no allocation
 //! The table has [`MAX_BINS`] bins per axis (fewer when a period has fewer ticks: at most one
@@ -53,26 +88,69 @@ pub const MAX_BINS: usize = 1024;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct IlcConfig {
-    /// Learning gain γ: the share of the feedback's duty moved into the correction per
-    /// period, in (0, 1].
+    /// Learning gain γ of scan learning: the share of the feedback's duty moved into the
+    /// correction per frame, in (0, 1].
     pub gain: f64,
-    /// Lead of the correction over the feedback it learned from, s (`None`: the axis's
-    /// driver lag).
+    /// Learning gain γ of track learning (`track --learn`), in (0, 1]: its starting value,
+    /// lowered by the growth guard ([`IlcConfig::guard`]).
+    pub track_gain: f64,
+    /// Lead of scan learning's correction over the feedback it learned from, s (`None`: the
+    /// axis's driver lag).
     pub lead_s: Option<f64>,
+    /// Lead of track learning's correction, s (`None`: the axis's driver lag plus
+    /// [`TRACK_LOOP_LEAD_S`]).
+    pub track_lead_s: Option<f64>,
     /// Width of the zero-phase moving average, s (`None`: one period of the axis's lowest
     /// mode; 0: no filter).
     pub filter_s: Option<f64>,
     /// Largest |correction|, duty.
     pub max_correction_duty: f64,
+    /// Track learning: keep the correction's mean over a period at zero, so the constant
+    /// part of the feedback stays with the PI's integral, which holds it anyway (`pi` needs
+    /// a large constant duty the correction's clamp would cut).
+    pub zero_mean: bool,
+    /// Track learning runs with the notch on the servo output ([`crate::shaper::Notch`], at
+    /// the axis's mode, the configured width) on both axes, whether `x.notch.enabled` is set
+    /// or not; the notch is switched back off when the learning ends. On the steep part of
+    /// the hysteresis the loop rings at the mode, which no learned correction removes.
+    pub notch: bool,
+    /// Track learning's growth guard: a period whose RMS error (on either axis) exceeds the
+    /// previous period's by more than [`GUARD_SHARE`] plus [`GUARD_MARGIN_UM`] halves the
+    /// gain, down to a quarter of `track_gain`.
+    pub guard: bool,
+    /// Track learning: the largest change of the correction in one period, duty per bin.
+    /// The plant is not linear (the steep part of the hysteresis moves with the duty's
+    /// history), so a period's feedback predicts only a small change well.
+    pub max_step_duty: f64,
 }
+
+/// What track learning's default lead adds to the driver lag, s: the closed loop answers
+/// later than the driver alone. On the default simulated stage (`examples/ilc_study.rs`,
+/// gain 1) leads of 1.25, 2, 3 and 4 ms gave the circle (2 Hz) after 20 periods 0.31,
+/// 0.25, 0.30 and 0.32 µm in `pi-lffc`, 0.22, 0.22, 0.25 and 0.32 µm in `pi-pim`.
+pub const TRACK_LOOP_LEAD_S: f64 = 0.75e-3;
+
+/// Relative growth of a period's RMS error the guard tolerates.
+pub const GUARD_SHARE: f64 = 0.1;
+/// Absolute growth of a period's RMS error the guard tolerates, µm (about half an encoder
+/// count of the default stage: the converged periods' RMS varies by less).
+pub const GUARD_MARGIN_UM: f64 = 0.03;
+/// The guard lowers the gain to at most this share of `track_gain`.
+pub const GUARD_MIN_GAIN_SHARE: f64 = 0.25;
 
 impl Default for IlcConfig {
     fn default() -> Self {
         IlcConfig {
             gain: 0.5,
+            track_gain: 1.0,
             lead_s: None,
+            track_lead_s: None,
             filter_s: None,
             max_correction_duty: 0.5,
+            zero_mean: true,
+            notch: true,
+            guard: true,
+            max_step_duty: 0.05,
         }
     }
 }
@@ -97,15 +175,28 @@ impl IlcConfig {
         if !(self.gain.is_finite() && self.gain > 0.0 && self.gain <= 1.0) {
             return bad("gain", self.gain);
         }
+        let g = self.track_gain;
+        if !(g.is_finite() && g > 0.0 && g <= 1.0) {
+            return bad("track_gain", g);
+        }
         if let Some(l) = self.lead_s {
             if !(l.is_finite() && (0.0..=0.1).contains(&l)) {
                 return bad("lead_s", l);
+            }
+        }
+        if let Some(l) = self.track_lead_s {
+            if !(l.is_finite() && (0.0..=0.1).contains(&l)) {
+                return bad("track_lead_s", l);
             }
         }
         if let Some(f) = self.filter_s {
             if !(f.is_finite() && (0.0..=0.1).contains(&f)) {
                 return bad("filter_s", f);
             }
+        }
+        let s = self.max_step_duty;
+        if !(s.is_finite() && s > 0.0 && s <= 1.0) {
+            return bad("max_step_duty", s);
         }
         let m = self.max_correction_duty;
         if !(m.is_finite() && m > 0.0 && m <= 1.0) {
@@ -196,6 +287,9 @@ pub struct Learner {
     /// Half width of the moving average per axis, bins.
     half_width: Axes<usize>,
     max_duty: f64,
+    zero_mean: bool,
+    /// Largest change of a bin per period, duty.
+    max_step: f64,
     corr: Correction,
     /// Feedback summed per bin over the period in progress (scratch of the update after).
     sum: [[f64; MAX_BINS]; AXES],
@@ -233,10 +327,33 @@ impl Learner {
             lead_s,
             half_width,
             max_duty: cfg.max_correction_duty,
+            zero_mean: false,
+            max_step: f64::INFINITY,
             corr: start,
             sum: [[0.0; MAX_BINS]; AXES],
             count: [0; MAX_BINS],
         }
+    }
+
+    /// This learning with gain `gain` (in (0, 1]), with `zero_mean` the correction's mean
+    /// over a period kept at zero (see [`IlcConfig::zero_mean`]), and each bin changed by
+    /// at most `max_step_duty` per period. [`Learner::new`] uses `cfg.gain`, keeps the mean
+    /// and does not limit the change.
+    pub fn tuned(mut self, gain: f64, zero_mean: bool, max_step_duty: f64) -> Learner {
+        self.gain = gain;
+        self.zero_mean = zero_mean;
+        self.max_step = max_step_duty;
+        self
+    }
+
+    /// The learning gain in use.
+    pub fn gain(&self) -> f64 {
+        self.gain
+    }
+
+    /// Sets the learning gain (from the next period).
+    pub fn set_gain(&mut self, gain: f64) {
+        self.gain = gain;
     }
 
     /// The correction in use.
@@ -283,6 +400,12 @@ impl Learner {
                     c
                 };
             }
+            if self.zero_mean {
+                let mean = self.sum[a][..n].iter().sum::<f64>() / n as f64;
+                for v in &mut self.sum[a][..n] {
+                    *v -= mean;
+                }
+            }
             // Centred circular moving average of 2h + 1 bins, by a running sum.
             let h = self.half_width[a];
             let w = (2 * h + 1) as f64;
@@ -295,7 +418,9 @@ impl Learner {
             // division per bin (this runs in the tick that ends a period).
             let (mut enter, mut leave) = ((h + 1) % n, (n - h) % n);
             for i in 0..n {
-                self.corr.duty[a][i] = (acc / w).clamp(-self.max_duty, self.max_duty);
+                let old = self.corr.duty[a][i];
+                let new = old + (acc / w - old).clamp(-self.max_step, self.max_step);
+                self.corr.duty[a][i] = new.clamp(-self.max_duty, self.max_duty);
                 acc += raw[enter] - raw[leave];
                 enter += 1;
                 if enter == n {
@@ -414,5 +539,43 @@ mod tests {
         assert!((l.output(0, 0.0, TAU, 1.0) - 1.0).abs() < 1e-12);
         assert!((l.output(0, 0.0, TAU, 0.5) - 0.5).abs() < 1e-12);
         assert_eq!(l.output(0, 0.0, 0.0, 1.0), 0.0);
+    }
+
+    #[test]
+    fn tuned_keeps_the_mean_at_zero_and_limits_the_step() {
+        let cfg = IlcConfig {
+            lead_s: Some(0.0),
+            filter_s: Some(0.0),
+            ..IlcConfig::default()
+        };
+        let mut l = Learner::new(&cfg, Correction::zero(4), 1.0, [0.0; 2], [600.0; 2])
+            .tuned(1.0, true, 0.05);
+        assert_eq!(l.gain(), 1.0);
+        let bin = TAU / 4.0;
+        // x: 0.04 in bin 0, 0 elsewhere (mean 0.01); y: 0.2 in every bin.
+        for k in 0..4 {
+            l.observe(
+                (k as f64 + 0.5) * bin,
+                [if k == 0 { 0.04 } else { 0.0 }, 0.2],
+            );
+        }
+        l.end_period();
+        let c = l.correction();
+        assert!((c.values(0)[0] - 0.03).abs() < 1e-12, "{:?}", c.values(0));
+        assert!((c.values(0)[1] + 0.01).abs() < 1e-12);
+        assert_eq!(c.values(1), [0.0; 4]);
+        // A large feedback moves each bin by at most the step.
+        for k in 0..4 {
+            l.observe(
+                (k as f64 + 0.5) * bin,
+                [if k == 0 { 0.8 } else { 0.0 }, 0.0],
+            );
+        }
+        l.end_period();
+        let c = l.correction();
+        assert!((c.values(0)[0] - 0.08).abs() < 1e-12, "{:?}", c.values(0));
+        assert!((c.values(0)[1] + 0.06).abs() < 1e-12, "{:?}", c.values(0));
+        l.set_gain(0.25);
+        assert_eq!(l.gain(), 0.25);
     }
 }

@@ -184,6 +184,15 @@ impl Pi {
         self.integral
     }
 
+    /// Adds `delta` to the integral (duty): a feedforward that takes over part of what the
+    /// integral held moves it out of the integral in the same tick, so the output does not
+    /// step. The next [`Pi::update`] clamps it to its limits as always.
+    pub fn shift_integral(&mut self, delta: f64) {
+        if delta.is_finite() {
+            self.integral += delta;
+        }
+    }
+
     /// Clears the integral.
     pub fn reset(&mut self) {
         self.integral = 0.0;

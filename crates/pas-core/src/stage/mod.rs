@@ -199,6 +199,9 @@ pub struct Stage {
     /// The correction of the last learning scan (kept when it ended or was stopped; replaced
     /// by the next learning scan).
     learned_scan: Option<LearnedScan>,
+    /// Per axis, the notch was switched on for a learning trajectory (`learn.notch`) and is
+    /// switched off again when it ends.
+    learn_notch: Axes<bool>,
     /// The identified hysteresis model of `pi-pim` ([`Stage::load_hysteresis`]).
     hysteresis: HysteresisModel,
     /// Per axis, the model's state: advanced with the duty written every tick while a model
@@ -291,6 +294,7 @@ impl Stage {
             events: Events::new(),
             learned: None,
             learned_scan: None,
+            learn_notch: [false; AXES],
             hysteresis: HysteresisModel::default(),
             pim_state: [ModelState::default(); AXES],
             sweep: Box::default(),
@@ -571,6 +575,18 @@ impl Stage {
                     [shaping.mode[0].frequency_hz, shaping.mode[1].frequency_hz],
                 );
                 self.start(Activity::Learn(l));
+                if self.cfg.learn.notch {
+                    for axis in 0..AXES {
+                        if self.ctrl[axis].notch().is_none() {
+                            let f = self.cfg.shaping.notch_frequency_hz(axis);
+                            let w = self.cfg.shaping.notch[axis].width_hz;
+                            self.ctrl[axis].set_notch(Some(f), w);
+                            // It starts at rest at the feedback it now filters: no bump.
+                            self.ctrl[axis].settle_notch();
+                            self.learn_notch[axis] = true;
+                        }
+                    }
+                }
             }
             Command::StartTraining { axes, budget_s } => {
                 self.trainings += 1;
@@ -708,6 +724,15 @@ impl Stage {
             Activity::LearnScan(s) => self.learned_scan = Some(s.learned()),
             _ => {}
         }
+        // A notch switched on for a learning trajectory goes off with it (unless the
+        // configuration has since switched it on).
+        for axis in 0..AXES {
+            if std::mem::take(&mut self.learn_notch[axis]) && !self.cfg.shaping.notch[axis].enabled
+            {
+                let w = self.cfg.shaping.notch[axis].width_hz;
+                self.ctrl[axis].set_notch(None, w);
+            }
+        }
     }
 
     fn latch(&mut self, kind: FaultKind) {
@@ -782,6 +807,9 @@ impl Stage {
         let step = self.activity.advance(&mut ctx);
         for axis in 0..AXES {
             self.ctrl[axis].set_excitation(step.excitation_duty[axis]);
+            if step.integral_shift_duty[axis] != 0.0 {
+                self.ctrl[axis].shift_integral(step.integral_shift_duty[axis]);
+            }
             self.activity_duty[axis] = step.duty[axis];
             if let Some(shift) = step.reference_shift_um[axis] {
                 // The reading is shifted from now on; the position kept for the jump check

@@ -9,13 +9,23 @@
 //! full-rate periods are learned from. The feedback learned from is the previous tick's, at
 //! the previous tick's phase: the output it judges.
 //!
+//! Track learning's own settings ([`IlcConfig`]: `track_gain`, `track_lead_s`, `zero_mean`,
+//! `max_step_duty`, `guard`; why each, measured, in [`crate::ilc`]): the activity lowers the
+//! gain when a period's RMS error grows (the guard), and in the tick a period ends it moves
+//! the new table's change at that phase out of the PI's integral (`integral_shift_duty`),
+//! so the duty does not step. The stage runs it with the notch on the servo output when
+//! `learn.notch` is set, and switches the notch back off when it ends.
+//!
 //! [`LearnedCorrection`] is what the stage keeps when a learning ends (or is stopped): the
 //! table and what it is valid for — the trajectory (shape, size, centre and frequency; not
 //! the number of cycles) and the mode it was learned in.
 
 use super::tracking::TrackActivity;
 use super::{Ctx, Step};
-use crate::ilc::{Correction, IlcConfig, Learner};
+use crate::ilc::{
+    Correction, IlcConfig, Learner, GUARD_MARGIN_UM, GUARD_MIN_GAIN_SHARE, GUARD_SHARE,
+    TRACK_LOOP_LEAD_S,
+};
 use crate::setpoint::{ErrorStats, MoveLimits, Trajectory};
 use crate::shaper::Shaper;
 use crate::stage::StageEvent;
@@ -67,6 +77,11 @@ pub struct LearnActivity {
     stats: ErrorStats,
     /// Phase of the previous tick when it lay in a measured period: its feedback is learned.
     observe_at: Option<f64>,
+    /// The growth guard is on ([`IlcConfig::guard`]); the lowest gain it may set.
+    guard: bool,
+    min_gain: f64,
+    /// RMS error per axis of the last measured period (the guard's reference).
+    last_rms_um: Option<Axes<f64>>,
 }
 
 impl LearnActivity {
@@ -89,9 +104,22 @@ impl LearnActivity {
     ) -> LearnActivity {
         let track = TrackActivity::new(traj, from_um, limits, shapers, ramp_cycles);
         let period_s = 1.0 / traj.freq_hz();
+        // Track learning's lead: its own setting, else the driver lag plus the loop's delay.
+        let lead_cfg = IlcConfig {
+            lead_s: cfg.track_lead_s,
+            ..*cfg
+        };
+        let default_lead_s = driver_lag_s.map(|l| l + TRACK_LOOP_LEAD_S);
         LearnActivity {
             track,
-            learner: Learner::new(cfg, start.correction, period_s, driver_lag_s, mode_hz),
+            learner: Learner::new(
+                &lead_cfg,
+                start.correction,
+                period_s,
+                default_lead_s,
+                mode_hz,
+            )
+            .tuned(cfg.track_gain, cfg.zero_mean, cfg.max_step_duty),
             learning,
             mode: start.mode,
             periods_before: start.periods,
@@ -99,7 +127,15 @@ impl LearnActivity {
             period: None,
             stats: ErrorStats::default(),
             observe_at: None,
+            guard: cfg.guard,
+            min_gain: cfg.track_gain * GUARD_MIN_GAIN_SHARE,
+            last_rms_um: None,
         }
+    }
+
+    /// The learning gain in use (lowered by the growth guard).
+    pub fn gain(&self) -> f64 {
+        self.learner.gain()
     }
 
     /// Where the trajectory starts, µm.
@@ -153,8 +189,25 @@ impl LearnActivity {
                     ],
                 });
                 if self.learning {
+                    let rms = self.stats.rms_um();
+                    if let (true, Some(prev)) = (self.guard, self.last_rms_um) {
+                        let grew = (0..AXES)
+                            .any(|a| rms[a] > prev[a] * (1.0 + GUARD_SHARE) + GUARD_MARGIN_UM);
+                        if grew {
+                            let g = (0.5 * self.learner.gain()).max(self.min_gain);
+                            self.learner.set_gain(g);
+                        }
+                    }
+                    self.last_rms_um = Some(rms);
                     self.learner.end_period();
                     self.periods_learned += 1;
+                    // The new table takes over from this tick: what it adds at this phase
+                    // the PI's integral held until now, so it leaves the integral.
+                    for axis in 0..AXES {
+                        let new = self.learner.output(axis, theta, rate, scale);
+                        step.integral_shift_duty[axis] = step.excitation_duty[axis] - new;
+                        step.excitation_duty[axis] = new;
+                    }
                 }
             }
             self.stats = ErrorStats::default();
@@ -209,13 +262,17 @@ mod tests {
     }
 
     /// The test plant does not use the duty: a constant feedback of 0.01 duty is learned as
-    /// `gain · 0.01` per period, reported once per measured period, and the correction is
-    /// added to the duty (scaled by the ramps).
+    /// `gain · 0.01` per period (the mean kept), reported once per measured period, and the
+    /// correction is added to the duty (scaled by the ramps).
     #[test]
     fn each_period_reports_and_learns_the_feedback() {
         let traj = circle(4.0);
         let mut plant = TestPlant::at([5.0, 9.0]);
-        let cfg = IlcConfig::default();
+        let cfg = IlcConfig {
+            track_gain: 0.5,
+            zero_mean: false,
+            ..IlcConfig::default()
+        };
         let mut a = LearnActivity::new(
             traj,
             [5.0, 9.0],
@@ -263,6 +320,64 @@ mod tests {
         assert_eq!(learned.periods, 4);
         assert!((learned.correction.peak(0) - 0.02).abs() < 1e-9);
         assert!((max_excitation - 0.02).abs() < 1e-6, "{max_excitation}");
+    }
+
+    /// A feedback that varies with the phase (here x: `0.01 · cos θ` of the reference's
+    /// angle about the centre, y: a constant 0.02) is learned with the default settings: y's constant part is
+    /// left to the PI's integral (zero mean), and at every period end the duty does not step:
+    /// what the new table adds at that phase leaves the integral in the same tick.
+    #[test]
+    fn the_mean_stays_with_the_integral_and_a_period_end_does_not_step_the_duty() {
+        let traj = circle(4.0);
+        let mut plant = TestPlant::at([5.0, 9.0]);
+        let cfg = IlcConfig::default();
+        let mut a = LearnActivity::new(
+            traj,
+            [5.0, 9.0],
+            &[MoveLimits::GENTLE; AXES],
+            &[Shaper::identity(); AXES],
+            1.0,
+            &cfg,
+            &zero(&traj),
+            true,
+            [0.0; AXES],
+            [600.0; AXES],
+        );
+        let (mut ends, mut shifted) = (0, 0);
+        let mut prev = [0.0; AXES];
+        let mut max_y: f64 = 0.0;
+        for _ in 0..200_000 {
+            let step = plant.advance(|ctx| {
+                let theta = (ctx.reference_um[1] - 9.0).atan2(ctx.reference_um[0] - 9.0);
+                ctx.feedback_duty = [0.01 * theta.cos(), 0.02];
+                a.advance(ctx)
+            });
+            max_y = max_y.max(step.excitation_duty[1].abs());
+            if matches!(step.event, Some(StageEvent::LearnCycle { .. })) {
+                ends += 1;
+                for axis in 0..AXES {
+                    // The correction's step is taken out of the integral (what is left is
+                    // the old table's change over one tick).
+                    let jump = step.excitation_duty[axis] - prev[axis];
+                    assert!(
+                        (jump + step.integral_shift_duty[axis]).abs() < 1e-4,
+                        "axis {axis}: {jump} vs {:?}",
+                        step.integral_shift_duty
+                    );
+                }
+                shifted += usize::from(step.integral_shift_duty[0].abs() > 5e-3);
+            } else {
+                assert_eq!(step.integral_shift_duty, [0.0; AXES]);
+            }
+            prev = step.excitation_duty;
+            if step.end.is_some() {
+                break;
+            }
+        }
+        assert_eq!(ends, 4);
+        assert!(shifted >= 3, "{shifted}");
+        assert!(max_y < 1e-9, "the constant was learned: {max_y}");
+        assert!(a.learned().correction.peak(0) > 0.005);
     }
 
     #[test]

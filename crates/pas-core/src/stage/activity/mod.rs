@@ -182,6 +182,10 @@ pub struct Step {
     /// Duty added to the controller's output before the limiter, per axis (identification's
     /// excitation; 0 otherwise).
     pub excitation_duty: Axes<f64>,
+    /// Duty added to the PI's integral this tick, per axis (0: none): a learned correction
+    /// that just took over part of what the integral held moves it out, so the duty does not
+    /// step.
+    pub integral_shift_duty: Axes<f64>,
     /// Per axis, a duty to write open loop this tick instead of the controller's output
     /// (referencing; `None`: the controller runs). The duty still passes the limiter, and the
     /// controller engages bumplessly when the axis goes back to closed loop.
@@ -204,6 +208,7 @@ impl Step {
             event: None,
             lffc: None,
             excitation_duty: [0.0; AXES],
+            integral_shift_duty: [0.0; AXES],
             duty: [None; AXES],
             reference_shift_um: [None; AXES],
             end: None,
