@@ -20,6 +20,9 @@
 //! - `cli_scan_prints_the_table_and_json` — `pas-cli scan` prints a row per line and the
 //!   overall row; `--json` the daemon's answer; a refused scan exits 1 with one line naming
 //!   the limit; `--line-rate NaN` exits 2 before connecting.
+//! - `every_scan_done_reaches_the_client_before_the_scans_answer_beside_a_busy_host` — 10
+//!   short scans in a row while four threads keep the host's cores busy: each answer comes
+//!   after its `scan_done`. (Under load the answer overtook the event pump's last events.)
 
 mod common;
 
@@ -369,4 +372,71 @@ fn cli_scan_prints_the_table_and_json() {
         "{}",
         nan.stderr
     );
+}
+
+/// Threads that keep every core busy until dropped (bounded by the test that holds them):
+/// the host of a CPU-bound build, beside which the daemon's tasks run late.
+struct Hogs {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl Hogs {
+    fn start(n: usize) -> Hogs {
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let threads = (0..n)
+            .map(|_| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let until = std::time::Instant::now() + Duration::from_secs(60);
+                    let mut x = 1u64;
+                    while !stop.load(std::sync::atomic::Ordering::Relaxed)
+                        && std::time::Instant::now() < until
+                    {
+                        for _ in 0..10_000 {
+                            x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+                        }
+                        std::hint::black_box(x);
+                    }
+                })
+            })
+            .collect();
+        Hogs { stop, threads }
+    }
+}
+
+impl Drop for Hogs {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
+#[test]
+fn every_scan_done_reaches_the_client_before_the_scans_answer_beside_a_busy_host() {
+    let d = Daemon::start(&[]);
+    let mut c = d.connect();
+    c.ok("servo", json!({"on": true}));
+    let _hogs = Hogs::start(4);
+    // Short scans, one after the other: the answer follows the scan's end event on the
+    // daemon's side; the client must see the two in that order every time.
+    for k in 0..10 {
+        let res = c.ok(
+            "scan",
+            json!({"x_um": [5.0, 8.0], "y_um": [5.0, 5.5], "lines": 2, "line_rate_hz": 20.0}),
+        );
+        assert_eq!(res["lines"].as_array().map(|l| l.len()), Some(2), "{res}");
+        let done: Vec<Value> = c
+            .events
+            .drain(..)
+            .filter(|e| e["event"] == "scan_done")
+            .collect();
+        assert_eq!(
+            done.len(),
+            1,
+            "scan {k}: its scan_done came before its answer, once: {done:?}"
+        );
+    }
 }

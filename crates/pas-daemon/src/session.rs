@@ -85,11 +85,31 @@ pub struct Conn {
     closed: watch::Sender<bool>,
     /// Requests read and not yet answered.
     pending: AtomicUsize,
+    /// Asks the event pump to forward every event published so far, then to answer.
+    pump_barrier: mpsc::Sender<oneshot::Sender<()>>,
 }
+
+/// How long a response waits for the event pump to forward the events before it
+/// ([`Conn::events_forwarded`]); a pump that takes longer (a host stalled for that long) lets
+/// the response go rather than hold it.
+const PUMP_BARRIER_WAIT: Duration = Duration::from_millis(500);
 
 impl Conn {
     fn is_closed(&self) -> bool {
         *self.closed.borrow()
+    }
+
+    /// Resolves once the event pump has forwarded (queued for the writer) every stage and
+    /// daemon event published before the call. A command's response waits for it, so that
+    /// the events its command caused and its wait saw (a scan's `scan_line`s and
+    /// `scan_done`, a move's `move_settled`) reach the client before the response: the pump
+    /// and the worker are separate tasks, and under load the worker's answer overtook the
+    /// pump's last events.
+    async fn events_forwarded(&self) {
+        let (tx, rx) = oneshot::channel();
+        if self.pump_barrier.send(tx).await.is_ok() {
+            let _ = tokio::time::timeout(PUMP_BARRIER_WAIT, rx).await;
+        }
     }
 }
 
@@ -327,6 +347,7 @@ async fn serve(
     });
     let (sub_tx, sub_rx) = watch::channel(());
     let (closed_tx, closed_rx) = watch::channel(false);
+    let (barrier_tx, barrier_rx) = mpsc::channel(MAX_PIPELINED + 4);
     let conn = Arc::new(Conn {
         id,
         peer,
@@ -336,6 +357,7 @@ async fn serve(
         stream,
         closed: closed_tx,
         pending: AtomicUsize::new(0),
+        pump_barrier: barrier_tx,
     });
     let _ = out_tx.send(state.hello_line.clone()).await;
     let pump = tokio::spawn(event_pump(
@@ -343,6 +365,7 @@ async fn serve(
         conn.clone(),
         out_tx.clone(),
         sub_rx,
+        barrier_rx,
     ));
     let waits = Waits {
         shutdown: shutdown.clone(),
@@ -681,10 +704,15 @@ async fn event_pump(
     conn: Arc<Conn>,
     out: mpsc::Sender<String>,
     mut sub_rx: watch::Receiver<()>,
+    mut barrier_rx: mpsc::Receiver<oneshot::Sender<()>>,
 ) {
     let mut events = state.events.subscribe();
     let mut daemon_events = state.recorder_shared.events.subscribe();
     let mut ticker: Option<tokio::time::Interval> = None;
+    let wanted = |state: &ServerState, conn: &Conn| {
+        (holds_lease(state, conn) || conn.subscribe_mhz.load(Ordering::Relaxed) > 0)
+            && conn.authed.load(Ordering::Relaxed)
+    };
     loop {
         let status_due = async {
             match ticker.as_mut() {
@@ -701,9 +729,7 @@ async fn event_pump(
                     Err(broadcast::error::RecvError::Lagged(_)) => continue,
                     Err(broadcast::error::RecvError::Closed) => return,
                 };
-                let holds_lease = holds_lease(&state, &conn);
-                let subscribed = conn.subscribe_mhz.load(Ordering::Relaxed) > 0;
-                if (holds_lease || subscribed) && conn.authed.load(Ordering::Relaxed) {
+                if wanted(&state, &conn) {
                     let _ = out.try_send(msg.line.to_string());
                 }
             }
@@ -713,9 +739,7 @@ async fn event_pump(
                     Err(broadcast::error::RecvError::Lagged(_)) => continue,
                     Err(broadcast::error::RecvError::Closed) => return,
                 };
-                if (holds_lease(&state, &conn) || conn.subscribe_mhz.load(Ordering::Relaxed) > 0)
-                    && conn.authed.load(Ordering::Relaxed)
-                {
+                if wanted(&state, &conn) {
                     let _ = out.try_send(line.to_string());
                 }
             }
@@ -725,6 +749,35 @@ async fn event_pump(
                 if conn.subscribe_mhz.load(Ordering::Relaxed) > 0 {
                     let _ = out.try_send(Event::Status(Box::new(st)).to_line());
                 }
+            }
+            ack = barrier_rx.recv() => {
+                let Some(ack) = ack else {
+                    return;
+                };
+                // Everything already published goes to the writer before the answer.
+                loop {
+                    match events.try_recv() {
+                        Ok(m) => {
+                            if wanted(&state, &conn) {
+                                let _ = out.try_send(m.line.to_string());
+                            }
+                        }
+                        Err(broadcast::error::TryRecvError::Lagged(_)) => continue,
+                        Err(_) => break,
+                    }
+                }
+                loop {
+                    match daemon_events.try_recv() {
+                        Ok(line) => {
+                            if wanted(&state, &conn) {
+                                let _ = out.try_send(line.to_string());
+                            }
+                        }
+                        Err(broadcast::error::TryRecvError::Lagged(_)) => continue,
+                        Err(_) => break,
+                    }
+                }
+                let _ = ack.send(());
             }
             changed = sub_rx.changed() => {
                 if changed.is_err() {
@@ -751,10 +804,12 @@ async fn answer(
     waits: &Waits,
 ) -> Response {
     let id = req.id;
-    match execute(state, conn, req, waits).await {
+    let r = match execute(state, conn, req, waits).await {
         Ok(v) => Response::ok_value(id, v),
         Err(e) => Response::err(Some(id), e),
-    }
+    };
+    conn.events_forwarded().await;
+    r
 }
 
 async fn execute(
