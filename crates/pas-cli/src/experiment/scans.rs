@@ -276,8 +276,8 @@ pub fn markdown(runs: &[ScanRun], trained_s: f64) -> String {
          pass); each mode on a freshly calibrated stage, `pi-nn` with the two NNs trained \
          {trained_s:.0} s (as for Figs. 11–12), `pi-pim` after its hysteresis sweep and fit \
          (`calibrate --hysteresis`), the three rates in turn. The learning rows are `scan \
-         --learn {LEARN_FRAMES}` (a duty correction over the frame, learned frame after frame \
-         from the PI's effort), each from a fresh stage, with the last frame's figures. Errors \
+         --learn {LEARN_FRAMES}` (a duty correction learned frame after frame from the PI's \
+         effort: x's over the frame's time, y's one value per line), each from a fresh stage, with the last frame's figures. Errors \
          = reference − encoder position along the useful (constant-velocity) part of each \
          line, per axis; max and RMS over all lines, and the worst line's RMS. The issue's \
          goal: RMS below {SCAN_GOAL_RMS_UM} µm along the lines at 10 lines/s in `pi-nn`.\n"
