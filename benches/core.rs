@@ -93,6 +93,25 @@
 //!
 //! The inverse model's share of the tick fell from +2.98 µs to +1.05 µs above `pi` on this
 //! loaded host (2.8× less).
+//!
+//! The state NN variant and shaped moves with the notch, the same binary (the one with the
+//! inverse above), run twice back to back at load average 10.1–10.2, `core --bench
+//! 'stage_tick_2axis_pi$|stage_tick_2axis_pi_nn$|stage_tick_2axis_pi_nn_state|stage_tick_2axis_pi_nn_shaped_moves_notch'
+//! --warm-up-time 1 --measurement-time 3`, criterion medians:
+//!
+//! | benchmark | run 1 | run 2 |
+//! | --- | --- | --- |
+//! | `stage_tick_2axis_pi` | 264 ns | 261 ns |
+//! | `stage_tick_2axis_pi_nn` (circle) | 1076 ns | 1081 ns |
+//! | `stage_tick_2axis_pi_nn_state` (circle, `--variant state`) | 1082 ns | 1097 ns |
+//! | `stage_tick_2axis_pi_nn_shaped_moves_notch` | 1193 ns | 1201 ns |
+//!
+//! The state variant adds 0.82–0.84 µs to `pi` (one 4-input net per axis and three plays,
+//! where the paper's `two` evaluates its net twice near a reversal): within the 1 µs. The
+//! shaped moves' tick is the `pi-nn` tick plus 110–120 ns for the shaper's three samples of
+//! the plan per axis and the notch; it is over 1 µs here because the NN's own tick is
+//! (1.08 µs on this host; the first table's fastest sample was 356 ns, where the same
+//! difference would give ~0.47 µs, not measured). No quiet moment came to measure it on.
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
