@@ -698,6 +698,7 @@ pub fn markdown(tables: &[Table], figures_rel: &str) -> String {
                 "; whether the order of the compensators ranked on both is the first table's"
             }
         );
+        let mut kept = 0;
         for (i, spec) in t.specs.iter().enumerate() {
             let order = ranking(t, i);
             let text: Vec<String> = order
@@ -711,6 +712,7 @@ pub fn markdown(tables: &[Table], figures_rel: &str) -> String {
                 let there: Vec<Entry> = ranking(first, i).iter().map(|x| x.0).collect();
                 let swapped = swaps(&there, &here);
                 if swapped.is_empty() {
+                    kept += 1;
                     format!(" (same as the {})", first.plant)
                 } else {
                     let pairs: Vec<String> = swapped
@@ -721,6 +723,15 @@ pub fn markdown(tables: &[Table], figures_rel: &str) -> String {
                 }
             };
             let _ = writeln!(s, "- {}: {}{same}", spec.label(), text.join(" < "));
+        }
+        if k > 0 {
+            let _ = writeln!(
+                s,
+                "\nOn the {} the ranking is the {}'s on {kept} of {} trajectories.",
+                t.plant,
+                first.plant,
+                t.specs.len()
+            );
         }
         s.push('\n');
     }
@@ -904,6 +915,11 @@ mod tests {
             md.contains("- sine 20 Hz: pi-pim 1.050 < pi 2.050 (same as the plant A)\n"),
             "{md}"
         );
+        assert!(
+            md.contains("\nOn the plant B the ranking is the plant A's on 1 of 2 trajectories.\n"),
+            "{md}"
+        );
+        assert_eq!(md.matches("the ranking is the").count(), 1, "{md}");
         // The first plant's figures are linked, one per trajectory.
         assert!(
             md.contains("![circle 2 Hz](figs/compare_circle_2_hz.png)"),
