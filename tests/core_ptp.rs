@@ -450,3 +450,133 @@ fn the_lead_keeps_the_circle_no_worse() {
         assert!(led_rms[a] <= rms[a], "axis {a}: {led_rms:?} vs {rms:?}");
     }
 }
+
+// ---------------------------------------------------------------------------------------
+// The gain schedule (pas_core::gain_schedule): the PI's gains follow the plant's local slope.
+
+use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+
+/// `cfg` with moves at 300 µm/s (the derived profile's acceleration and jerk), ZVD-shaped, and
+/// the gain schedule `on` or off.
+fn scheduled(on: bool) -> StageConfig {
+    let mut cfg = StageConfig {
+        profile: ProfileConfig::derived(),
+        ..StageConfig::default()
+    };
+    let l = cfg
+        .profile
+        .limits(cfg.encoder_max_speed_um_per_s, cfg.shaping.driver_lag_s[0]);
+    cfg.profile.derive_from_stage = false;
+    cfg.profile.max_velocity_um_per_s = 300.0;
+    cfg.profile.max_accel_um_per_s2 = l.max_accel_um_per_s2;
+    cfg.profile.max_jerk_um_per_s3 = l.max_jerk_um_per_s3;
+    cfg.shaping.shaper = ShaperKind::Zvd;
+    cfg.gain_schedule.enabled = on;
+    cfg
+}
+
+/// A stage on `sim` prepared as [`prepared`] does, then swept and fitted as `calibrate
+/// --hysteresis` does (the fit off the tick), the model held.
+fn with_model(cfg: &StageConfig, sim: &SimConfig) -> (Stage, SimPlant) {
+    let (mut stage, mut plant) = prepared(cfg, sim, false, None);
+    stage
+        .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
+        .unwrap();
+    let mut swept = false;
+    for _ in 0..600_000 {
+        if let Some(StageEvent::HysteresisSwept { .. }) = tick(&mut stage, &mut plant) {
+            swept = true;
+            break;
+        }
+    }
+    assert!(swept, "the sweep ends");
+    let record = stage.sweep().clone();
+    let mut model = HysteresisModel::default();
+    for axis in 0..AXES {
+        let fit = fit_record(&record, axis, &FitConfig::default()).expect("hysteresis fit");
+        model.axes[axis] = Some(fit.model);
+        model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
+        model.swept_state[axis] = Some(fit.end_state);
+    }
+    stage.load_hysteresis(model).unwrap();
+    (stage, plant)
+}
+
+/// Random moves (1–15 µm, both axes, 300 µm/s, ZVD) in `pi` with the gain schedule settle
+/// faster than without, every tick checked for a fault and the duty in [0, 1]; without a
+/// model, or off, the scale is 1, and with one it leaves 1. (Not `pi-pim`: there the
+/// schedule faulted, an encoder overspeed in the first moves, where without it two of six
+/// moves did not settle in 300 ms and one overshot 1.9 µm: see `pas_core::gain_schedule`.)
+#[test]
+fn the_gain_schedule_settles_moves_faster_without_a_fault() {
+    let sim = SimConfig::default();
+    // Without a model the schedule changes nothing.
+    let (mut stage, mut plant) = prepared(&scheduled(true), &sim, false, None);
+    for _ in 0..1_000 {
+        tick(&mut stage, &mut plant);
+        assert_eq!(stage.gain_scale(), [1.0; AXES]);
+    }
+    for (mode, n, seed) in [(Mode::Pi, 12, 3)] {
+        let mut figures = Vec::new();
+        for on in [false, true] {
+            let (mut stage, mut plant) = with_model(&scheduled(on), &sim);
+            let f = random_moves(&mut stage, &mut plant, mode, n, 3_000, seed);
+            report(&format!("{mode} gain schedule {on}"), &f);
+            let k = stage.gain_scale();
+            if on {
+                assert!(
+                    k.iter().all(|k| *k > 1.0),
+                    "the scale follows the slope: {k:?}"
+                );
+            } else {
+                assert_eq!(k, [1.0; AXES]);
+            }
+            figures.push(f);
+        }
+        let (off, on) = (&figures[0], &figures[1]);
+        // Measured: off median 173 ms, max 234 ms, one move unsettled after 300 ms; on
+        // median 84 ms, max 123 ms, all settled; overshoot 1.47 counts both.
+        assert_eq!(on.unsettled, 0, "{mode}: {on:?}");
+        assert!(
+            on.median_settle_s() < 0.67 * off.median_settle_s(),
+            "{mode}: median {} vs {} s",
+            on.median_settle_s(),
+            off.median_settle_s()
+        );
+        assert!(
+            on.max_settle_s() < 0.67 * off.max_settle_s(),
+            "{mode}: max {} vs {} s",
+            on.max_settle_s(),
+            off.max_settle_s()
+        );
+        assert!(
+            on.overshoot_um <= off.overshoot_um + COUNT_UM,
+            "{on:?} vs {off:?}"
+        );
+    }
+}
+
+/// On variants of the simulator (other flexure modes and damping) the schedule's loop stays
+/// stable: random moves in `pi` with the gain schedule never fault, keep the duty in [0, 1]
+/// and settle. Not on every variant: with a 400 Hz, ζ 0.02 flexure it faulted (encoder
+/// overspeed), the resonance's peak lowering the ultimate gain below `max_scale` times `Kp`
+/// (which is why the schedule is off by default).
+#[test]
+fn the_gain_schedule_is_stable_on_variants() {
+    for (f_hz, zeta) in [(300.0, 0.05), (900.0, 0.05), (1200.0, 0.1)] {
+        let mut sim = SimConfig::default();
+        for ax in [&mut sim.x, &mut sim.y] {
+            ax.mechanics.natural_frequency_hz = f_hz;
+            ax.mechanics.damping_ratio = zeta;
+        }
+        let mut cfg = scheduled(true);
+        cfg.shaping.mode = [ModeParams {
+            frequency_hz: f_hz,
+            damping_ratio: zeta,
+        }; AXES];
+        let (mut stage, mut plant) = with_model(&cfg, &sim);
+        let f = random_moves(&mut stage, &mut plant, Mode::Pi, 8, 3_000, 5);
+        report(&format!("{f_hz} Hz, ζ {zeta}: pi gain schedule"), &f);
+        assert_eq!(f.unsettled, 0, "{f_hz} Hz, ζ {zeta}: {f:?}");
+    }
+}

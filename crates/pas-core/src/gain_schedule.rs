@@ -106,7 +106,11 @@ impl Default for GainScheduleConfig {
     ///   (33–120 ms instead of 100–210 ms) but raises `pi-pim`'s overshoot (1 ms mean) from
     ///   0.08 to 0.29 µm, and `pi-lffc` and `pi-nn` then fault (encoder overspeed) where
     ///   they did not: their feedforward leaves µm of error on the ridge, and `Kp·k·e` with
-    ///   the flat part's `k` is then tens of µm there before the scale has fallen.
+    ///   the flat part's `k` is then tens of µm there before the scale has fallen. In
+    ///   `tests/core_ptp.rs` (seed 3) `pi` goes from a median of 173 ms (max 234, one move
+    ///   unsettled in 300 ms) to 84 ms (max 123), and stays stable with 300, 900 and 1200 Hz
+    ///   flexures, but with a 400 Hz, ζ 0.02 one it faulted: the higher resonance peak
+    ///   lowers the ultimate gain below `max_scale·Kp`.
     /// - **`max_scale` 8**: the resonance bounds the small-signal loop gain wherever the
     ///   stage is. The relay test of [`crate::pi::PiConfig::default`] found the ultimate gain
     ///   at 9 µm to be 8.9e-2 duty/µm, 22× the default `Kp`: at 20 the loop oscillated at
