@@ -26,7 +26,7 @@
 //! slower than the configured PI.
 //!
 //! - `s_local` is the model's slope at its current state and duty
-//!   ([`crate::hysteresis::AxisModel::slopes`]) in the direction the PI pushes: the up slope
+//!   ([`crate::hysteresis::AxisModel::secant_slopes`]) in the direction the PI pushes: the up slope
 //!   when the error asks for more duty, the down slope when it asks for less. Just after a
 //!   reversal that is the small elastic slope of the plays that follow at once, which the
 //!   model knows. Inside a deadband around the target (the error within `deadband_um`) the
