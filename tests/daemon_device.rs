@@ -1,6 +1,7 @@
 //! End-to-end test of `pas-daemon --plant device` against a fake sysfs tree (PWM class
 //! directory and counter devices as plain files in a temp dir): positions come from the
-//! counter files, duties land in the PWM `duty_cycle` files, an unreadable encoder latches
+//! counter files, duties land in the PWM `duty_cycle` files, the incremental axes start
+//! unreferenced and an absolute move is refused until they are, an unreadable encoder latches
 //! an `encoder_read` fault and the output ramps to the safe duty, SIGTERM exits 0; and, with a
 //! device safe duty other than 0.5, SIGTERM ramps every written duty to the device's safe duty
 //! without a step.
@@ -84,6 +85,12 @@ fn device_backend_end_to_end() {
         (p[0] - 6.1).abs() < 1e-9 && (p[1] - 12.2).abs() < 1e-9,
         "{st}"
     );
+    // Incremental encoders: nothing absolute is accepted until the axes are referenced.
+    assert_eq!(st["referenced"], json!([false, false]), "{st}");
+    c.ok("servo", json!({"on": true}));
+    let msg = c.err("move", json!({"x_um": 5.0}), "bad_request");
+    assert!(msg.contains("not referenced"), "{msg}");
+    c.ok("servo", json!({"on": false}));
     // The period was written.
     let period =
         std::fs::read_to_string(tree.root.path().join("sys/class/pwm/pwmchip0/pwm0/period"))

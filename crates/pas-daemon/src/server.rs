@@ -500,8 +500,9 @@ pub(crate) enum Waited<T> {
     },
 }
 
-/// Waits for the end of what a command started: the event `pick` accepts, or a snapshot
-/// showing the activity over. The one ordered path makes the second conclusive: every event
+/// Waits for the end of what a command started: the event `pick` accepts (answered with
+/// the first snapshot of its tick or later, so the status a client asks for next shows the
+/// end), or a snapshot showing the activity over. The one ordered path makes the second conclusive: every event
 /// of a tick leaves the control thread before that tick's snapshot ([`crate::control`]),
 /// and [`Follow::next`] hands out a snapshot only after the events sent before it. So when a
 /// snapshot on which `ended` holds arrives, the activity's own end event (a stopped wave's
@@ -532,19 +533,37 @@ pub(crate) async fn wait_end<T>(
     };
     let mut stop_seen = false;
     let mut timed_out = false;
+    // The event `pick` took and its tick's time: answered once a snapshot of that tick (or a
+    // later one) is out, so that whatever the client asks next (`status`) already shows
+    // what the event ended (a `reference` answered on its `reference_done` was followed by a
+    // `status` still `referencing`). A tick's snapshot follows its events; a snapshot handed
+    // out after the event may still be an earlier tick's. (1 ns: the two times are the same
+    // tick's, computed apart.)
+    let mut picked: Option<(T, f64)> = None;
     loop {
         tokio::select! {
             biased;
             seen = follow.next() => match seen? {
                 Seen::Event(m) => {
+                    if picked.is_some() {
+                        continue;
+                    }
                     if let Some(t) = pick(&m.event) {
-                        return Ok(Waited::Event(t));
+                        picked = Some((t, m.t_s));
+                        continue;
                     }
                     if let StageEvent::Fault(k) = m.event {
                         return Err(fault(k));
                     }
                 }
                 Seen::Snapshot(snap) => {
+                    if let Some((t, t_s)) = picked.take() {
+                        if snap.t_s + 1e-9 >= t_s {
+                            return Ok(Waited::Event(t));
+                        }
+                        picked = Some((t, t_s));
+                        continue;
+                    }
                     if let Some(k) = snap.status.fault {
                         return Err(fault(k));
                     }
@@ -563,7 +582,7 @@ pub(crate) async fn wait_end<T>(
                     }
                 }
             },
-            _ = tokio::time::sleep_until(deadline), if !timed_out => match at_timeout {
+            _ = tokio::time::sleep_until(deadline), if !timed_out && picked.is_none() => match at_timeout {
                 AtTimeout::Fail => {
                     return Err(ErrorBody::new(
                         ErrorCode::Internal,
@@ -580,7 +599,7 @@ pub(crate) async fn wait_end<T>(
                     state.stop_all(StageCmd::Stop, &mut record).await?;
                 }
             },
-            why = armed.interrupted(), if !stop_seen => {
+            why = armed.interrupted(), if !stop_seen && picked.is_none() => {
                 if why == Interrupt::Stopped {
                     stop_seen = true;
                 } else {
