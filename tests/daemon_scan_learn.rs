@@ -29,6 +29,11 @@
 //!   feedforward to bound it), plain and learning: a `mode pi-lffc` during it is refused
 //!   `busy` and the mode stays `pi` (a switch would bypass the feedforward modes' speed
 //!   bound, which is checked when a scan starts).
+//! - `a_vanished_holder_ends_its_learning_scan_and_the_correction_learned_stays` — the lease
+//!   holder of a twenty-frame learning scan closes its connection in the fourth frame: the
+//!   scan stops (`server.stop_on_disconnect`), the lease is free, the servo on, no fault, the
+//!   stage holds; the next client's one-frame learning scan continues from the three frames'
+//!   correction (its x error under 90 % of the first frame's and of a plain scan's).
 
 mod common;
 
@@ -379,4 +384,60 @@ fn the_mode_cannot_change_while_a_scan_runs() {
         assert_eq!(st["activity"], "scanning", "{st}");
         c.ok("stop", json!({}));
     }
+}
+
+#[test]
+fn a_vanished_holder_ends_its_learning_scan_and_the_correction_learned_stays() {
+    let d = Daemon::start(&[]);
+    let mut holder = d.connect();
+    holder.ok("servo", json!({"on": true}));
+    holder.ok("mode", json!({"mode": "pi"}));
+    let mut scan = raster(Some(20));
+    scan["id"] = json!(17);
+    scan["cmd"] = json!("scan");
+    holder.send(&scan);
+    // Three frames learned, then the holder goes away in the fourth.
+    let mut frames = Vec::new();
+    common::wait_until("three frames", || {
+        while let Some(e) = holder.try_read_json(Duration::from_millis(10)) {
+            assert!(e.get("ok").is_none(), "the scan answered early: {e}");
+            if e["event"] == "scan_frame" {
+                frames.push(e);
+            }
+        }
+        if frames.len() >= 3 {
+            Ok(())
+        } else {
+            Err(frames.len())
+        }
+    });
+    let first_x = xy(&frames[0]["rms_error_um"])[0];
+    drop(holder);
+
+    // Stopped (server.stop_on_disconnect, the default), the lease free, nothing latched.
+    let mut next = d.connect();
+    let st = common::wait_until("the scan ended and the lease free", || {
+        let st = next.ok("status", json!({}));
+        if st["activity"] == "idle" && st["lease_held"] == false {
+            Ok(st)
+        } else {
+            Err(st)
+        }
+    });
+    assert_eq!(st["servo"], true, "{st}");
+    assert!(st["fault"].is_null(), "{st}");
+    assert_eq!(st["target_um"], st["reference_um"], "it holds: {st}");
+
+    // The next client takes the lease and continues from the correction the three frames
+    // learned: its first frame is already well below the first frame's error, where a plain
+    // scan (no correction applied) is back at it.
+    let again = next.ok("scan", raster(Some(1)));
+    let cont_x = xy(&again["frames"][0]["rms_error_um"])[0];
+    let plain = next.ok("scan", raster(None));
+    let plain_x = xy(&plain["rms_error_um"])[0];
+    eprintln!("x RMS: first frame {first_x} µm, continued {cont_x} µm, plain {plain_x} µm");
+    assert!(
+        cont_x < 0.9 * first_x && cont_x < 0.9 * plain_x,
+        "continued {cont_x} µm, first frame {first_x} µm, plain {plain_x} µm: {again}"
+    );
 }
