@@ -32,6 +32,10 @@
 //! - `a_frozen_simulated_daemon_reports_the_stall_and_does_not_fault` — SIGSTOP for ~50 ms,
 //!   SIGCONT: no fault (the simulator advances with the ticks), `status` reports the stall
 //!   (count, longest ≥ 40 ms), and the daemon logs it.
+//! - `a_daemon_frozen_mid_sweep_fits_its_model_and_does_not_fault` — SIGSTOP for ~50 ms about
+//!   2 s into the hysteresis sweep of `calibrate` with `hysteresis`, SIGCONT: the sweep and
+//!   the fit go on and answer with residuals within an undisturbed sweep's bounds, both
+//!   models held, no fault, the freeze seen in `status`, and `pi-pim` engages.
 
 mod common;
 
@@ -620,4 +624,51 @@ fn ctrl_c_on_cli_train_waits_the_grace_period_for_the_end() {
         waited >= GRACE,
         "gave up after {waited:?}, before the grace period"
     );
+}
+
+#[test]
+fn a_daemon_frozen_mid_sweep_fits_its_model_and_does_not_fault() {
+    // The default stall policy, not the tests' tolerant one.
+    let d = Daemon::start_with_config("[rt]\nmlockall = false\n", &[]);
+    let mut holder = d.connect();
+    let mut observer = d.connect();
+    holder.ok("servo", json!({"on": true}));
+    holder.send(&json!({"id": 5, "cmd": "calibrate", "hysteresis": true}));
+    // About 2 s of loop time into the ~6 s sweep.
+    let start = wait_status(&mut observer, Duration::from_secs(10), "sweeping", |s| {
+        s["activity"] == "calibrating"
+    });
+    let t0 = start["t_s"].as_f64().unwrap();
+    wait_status(&mut observer, Duration::from_secs(10), "mid-sweep", |s| {
+        s["activity"] == "calibrating" && s["t_s"].as_f64().unwrap() > t0 + 2.0
+    });
+    let pid = d.pid() as i32;
+    // SAFETY: kill(2) on our own child's pid.
+    unsafe { libc::kill(pid, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_millis(50));
+    // SAFETY: as above.
+    unsafe { libc::kill(pid, libc::SIGCONT) };
+
+    let r = response_to(&mut holder, 5);
+    assert_eq!(r["ok"], true, "the sweep and fit went on: {r}");
+    let res = &r["result"];
+    assert_eq!(res["held"], json!([true, true]), "{r}");
+    for axis in 0..2 {
+        // The same bounds as an undisturbed sweep's (tests/daemon_pim.rs).
+        let fit = &res["hysteresis"][axis];
+        let (rms, max) = (
+            fit["rms_um"].as_f64().unwrap(),
+            fit["max_um"].as_f64().unwrap(),
+        );
+        assert!(rms > 0.0 && rms < 0.5 && max < 3.0, "axis {axis}: {fit}");
+    }
+    let st = observer.ok("status", json!({}));
+    assert_eq!(st["fault"], Value::Null, "{st}");
+    assert_eq!(st["hysteresis_model"], json!([true, true]), "{st}");
+    assert!(
+        st["loop"]["longest_stall_ms"].as_f64().unwrap() >= 40.0,
+        "the freeze was seen: {st}"
+    );
+    // The model serves: pi-pim engages.
+    holder.ok("mode", json!({"mode": "pi-pim"}));
 }
