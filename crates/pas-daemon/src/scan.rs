@@ -172,4 +172,15 @@ mod tests {
         assert_eq!(missing(&[], 3), [0, 1, 2], "every row lost");
         assert!(missing(&[], 0).is_empty(), "stopped before its first line");
     }
+
+    #[test]
+    fn the_wire_and_the_stage_bound_the_frames_alike() {
+        // Two crates that do not depend on each other name the bound; the wire's check and
+        // the stage's must agree, or a request the wire accepts is refused by the stage
+        // with a different message (or the other way round).
+        assert_eq!(
+            pas_protocol::MAX_SCAN_FRAMES,
+            pas_core::stage::activity::MAX_SCAN_FRAMES
+        );
+    }
 }
