@@ -119,16 +119,14 @@
 use criterion::{black_box, criterion_group, criterion_main, BatchSize, Criterion};
 use pas::core::compensator::NnVariant;
 use pas::core::controller::AxisController;
-use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::ilc::{Correction, IlcConfig, Learner, MAX_BINS};
 use pas::core::lffc::LffcConfig;
 use pas::core::limiter::LimiterConfig;
 use pas::core::pi::PiConfig;
 use pas::core::raster::Raster;
 use pas::core::runner;
-use pas::core::stage::{
-    ActivityKind, Command, PlantFacts, Stage, StageConfig, StageEvent, Trajectory,
-};
+use pas::core::stage::{ActivityKind, Command, PlantFacts, Stage, StageConfig, Trajectory};
 use pas::core::wave::{AxisWave, Shape, Wave};
 use pas::core::{Mode, AXES};
 use pas::plant::sim::{SimConfig, SimPlant};
@@ -215,24 +213,10 @@ fn pim_stage() -> Stage {
     }
     stage.apply(Command::SetMode(Mode::Pi)).unwrap();
     stage.apply(Command::Servo(true)).unwrap();
-    stage
-        .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
-        .unwrap();
-    let swept = (0..200_000).any(|_| {
-        matches!(
-            runner::step(&mut stage, &mut plant, DT).tick.event,
-            Some(StageEvent::HysteresisSwept { .. })
-        )
-    });
-    assert!(swept, "the hysteresis sweep did not end");
-    let mut model = HysteresisModel::default();
-    for axis in 0..AXES {
-        let fit = fit_record(stage.sweep(), axis, &FitConfig::default()).unwrap();
-        model.axes[axis] = Some(fit.model);
-        model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
-        model.swept_state[axis] = Some(fit.end_state);
-    }
-    stage.load_hysteresis(model).unwrap();
+    sweep_and_fit(&mut stage, 200_000, &FitConfig::default(), |s| {
+        runner::step(s, &mut plant, DT).tick.event
+    })
+    .expect("the hysteresis sweep ends and fits");
     stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
     stage.apply(Command::Track(circle())).unwrap();
     for _ in 0..20_000 {

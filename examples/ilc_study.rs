@@ -12,7 +12,7 @@
 //! circle, 0.5 µm on the sine), the first period from which every later one is within it,
 //! the first, best and last period's max (and RMS), worst axis.
 
-use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::runner;
 use pas::core::stage::{Command, Stage, StageConfig, StageEvent, Trajectory};
 use pas::core::{Mode, AXES};
@@ -111,21 +111,11 @@ fn main() {
         });
     }
     if mode.uses_pim() {
-        stage
-            .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
-            .unwrap();
-        wait_for(&mut stage, &mut plant, 60.0, |e| {
-            matches!(e, StageEvent::HysteresisSwept { .. })
-        });
-        let record = stage.sweep().clone();
-        let mut model = HysteresisModel::default();
-        for axis in 0..AXES {
-            let fit = fit_record(&record, axis, &FitConfig::default()).expect("a fit");
-            model.axes[axis] = Some(fit.model);
-            model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
-            model.swept_state[axis] = Some(fit.end_state);
-        }
-        stage.load_hysteresis(model).unwrap();
+        let max_ticks = (60.0 / DT) as u64;
+        sweep_and_fit(&mut stage, max_ticks, &FitConfig::default(), |s| {
+            tick(s, &mut plant)
+        })
+        .expect("the sweep ends in 60 s and fits");
     }
     stage.apply(Command::SetMode(mode)).unwrap();
     let ws = cfg.workspace;

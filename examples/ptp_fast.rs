@@ -39,7 +39,7 @@
 //! stable. Fast moves are as good as the feedforward on their path: the LFFC and the 60 s NN
 //! leave µm of error that the PI removes in tens to hundreds of ms.
 
-use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::rng::Rng;
 use pas::core::runner;
 use pas::core::shaper::ShaperKind;
@@ -192,18 +192,12 @@ fn main() {
     }
     if sweep {
         // The hysteresis sweep and fit, as `calibrate --hysteresis` does (the fit off the tick).
-        stage
-            .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
-            .unwrap();
-        for _ in 0..600_000 {
-            if let Some(StageEvent::HysteresisSwept { .. }) = tick(&mut stage, &mut plant).event {
-                break;
-            }
-        }
-        let record = stage.sweep().clone();
-        let mut model = HysteresisModel::default();
-        for axis in 0..AXES {
-            let fit = fit_record(&record, axis, &FitConfig::default()).expect("hysteresis fit");
+        let swept = sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
+            tick(s, &mut plant).event
+        })
+        .expect("hysteresis sweep and fit");
+        for (axis, fit) in swept.fit.fits.iter().enumerate() {
+            let fit = fit.expect("both axes fitted");
             println!(
                 "hysteresis fit axis {axis}: residual RMS {:.3} µm, max {:.3} µm; steepest \
                  ascending slope {:.1} µm/duty, least slope {:.1}",
@@ -227,11 +221,7 @@ fn main() {
                     );
                 }
             }
-            model.axes[axis] = Some(fit.model);
-            model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
-            model.swept_state[axis] = Some(fit.end_state);
         }
-        stage.load_hysteresis(model).expect("model accepted");
     }
     if mode.uses_nn() {
         let train_s: f64 = env("PTP_TRAIN_S").unwrap_or(60.0);

@@ -118,29 +118,14 @@ impl Sim {
     /// first fit to the model's inverse ([`pas_core::state_nn::prefit`]); prints what each
     /// took.
     pub fn sweep_and_prefit(&mut self, seed: u64) -> Result<(), String> {
-        use pas_core::hysteresis::{fit_record, FitConfig, HysteresisModel};
         let t0 = self.lp.plant().time_s();
-        self.command(Command::CalibrateHysteresis { axes: [true; AXES] })?;
-        self.run_until(
-            120.0,
-            |_| {},
-            |ev| matches!(ev, StageEvent::HysteresisSwept { .. }).then_some(()),
-        )
-        .ok_or("the hysteresis sweep did not finish")?;
+        let model = self
+            .lp
+            .sweep_and_fit(120.0, &pas_core::hysteresis::FitConfig::default())
+            .map_err(|e| e.to_string())?
+            .fit
+            .model;
         let sweep_s = self.lp.plant().time_s() - t0;
-        let record = self.lp.stage().sweep().clone();
-        let mut model = HysteresisModel::default();
-        for axis in 0..AXES {
-            let fit =
-                fit_record(&record, axis, &FitConfig::default()).map_err(|e| e.to_string())?;
-            model.axes[axis] = Some(fit.model);
-            model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
-            model.swept_state[axis] = Some(fit.end_state);
-        }
-        self.lp
-            .stage_mut()
-            .load_hysteresis(model)
-            .map_err(|e| format!("{e:?}"))?;
         let mut comp = self.lp.stage().compensator().clone();
         let lffc = self.lp.stage().status().lffc;
         let ws = self.lp.stage().config().workspace;

@@ -15,7 +15,7 @@
 mod common;
 
 use common::sim::{calibrated, tick, DT};
-use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::stage::{Command, CommandError, Stage, StageEvent, Trajectory};
 use pas::core::{Mode, AXES};
 use pas::plant::sim::SimPlant;
@@ -155,26 +155,10 @@ fn a_hundred_circle_periods_converge_and_never_grow() {
 fn pim(seed: u64) -> (Stage, SimPlant) {
     let (mut stage, mut plant) = calibrated(seed);
     stage.apply(Command::SetMode(Mode::Pi)).unwrap();
-    stage
-        .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
-        .unwrap();
-    let mut swept = false;
-    for _ in 0..600_000 {
-        if let Some(StageEvent::HysteresisSwept { .. }) = tick(&mut stage, &mut plant) {
-            swept = true;
-            break;
-        }
-    }
-    assert!(swept, "the hysteresis sweep did not end in 60 s");
-    let record = stage.sweep().clone();
-    let mut model = HysteresisModel::default();
-    for axis in 0..AXES {
-        let fit = fit_record(&record, axis, &FitConfig::default()).unwrap();
-        model.axes[axis] = Some(fit.model);
-        model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
-        model.swept_state[axis] = Some(fit.end_state);
-    }
-    stage.load_hysteresis(model).unwrap();
+    sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
+        tick(s, &mut plant)
+    })
+    .expect("the hysteresis sweep ends in 60 s and fits");
     stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
     (stage, plant)
 }

@@ -454,7 +454,7 @@ fn the_lead_keeps_the_circle_no_worse() {
 // ---------------------------------------------------------------------------------------
 // The gain schedule (pas_core::gain_schedule): the PI's gains follow the plant's local slope.
 
-use pas::core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 
 /// `cfg` with moves at 300 µm/s (the derived profile's acceleration and jerk), ZVD-shaped, and
 /// the gain schedule `on` or off.
@@ -479,26 +479,10 @@ fn scheduled(on: bool) -> StageConfig {
 /// --hysteresis` does (the fit off the tick), the model held.
 fn with_model(cfg: &StageConfig, sim: &SimConfig) -> (Stage, SimPlant) {
     let (mut stage, mut plant) = prepared(cfg, sim, false, None);
-    stage
-        .apply(Command::CalibrateHysteresis { axes: [true; AXES] })
-        .unwrap();
-    let mut swept = false;
-    for _ in 0..600_000 {
-        if let Some(StageEvent::HysteresisSwept { .. }) = tick(&mut stage, &mut plant) {
-            swept = true;
-            break;
-        }
-    }
-    assert!(swept, "the sweep ends");
-    let record = stage.sweep().clone();
-    let mut model = HysteresisModel::default();
-    for axis in 0..AXES {
-        let fit = fit_record(&record, axis, &FitConfig::default()).expect("hysteresis fit");
-        model.axes[axis] = Some(fit.model);
-        model.residual_um[axis] = Some((fit.rms_um, fit.max_um));
-        model.swept_state[axis] = Some(fit.end_state);
-    }
-    stage.load_hysteresis(model).unwrap();
+    sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
+        tick(s, &mut plant)
+    })
+    .expect("the sweep ends and fits");
     (stage, plant)
 }
 

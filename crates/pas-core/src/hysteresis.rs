@@ -2,7 +2,8 @@
 //! axis (duty → position), its inverse as the feedforward, the fixed-capacity record of the
 //! sweep that measures it ([`SweepRecord`], filled on the control thread by
 //! [`crate::stage::activity::sweeping`]) and the constrained least-squares fit ([`fit_axis`],
-//! off the control thread: it allocates).
+//! off the control thread: it allocates). [`sweep`] is the one "sweep → fitted model"
+//! procedure everything that runs a stage in-process shares ([`sweep_and_fit`], [`fit_sweep`]).
 //!
 //! # The model
 //! A classical Prandtl–Ishlinskii (PI) model sums play operators `F_r` of the input with
@@ -70,8 +71,11 @@
 
 use crate::lsq;
 use crate::types::{Axes, AXES};
+
+pub mod sweep;
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
+pub use sweep::{fit_sweep, sweep_and_fit, SweepError, SweepFit, SweepFitError, Swept};
 
 /// Most distinct play radii of a model (the grid's size `M`).
 pub const MAX_GRID: usize = 16;

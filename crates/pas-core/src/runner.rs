@@ -82,6 +82,23 @@ pub struct ClosedLoop<P> {
     last_measured_um: Axes<f64>,
 }
 
+/// [`step`], counted in `ticks`, the measurement kept in `last_um`: [`ClosedLoop::tick`] on
+/// the loop's fields (borrowed apart where the stage is lent to a procedure).
+fn counted_step<P: LoopIo>(
+    stage: &mut Stage,
+    plant: &mut P,
+    dt_s: f64,
+    ticks: &mut u64,
+    last_um: &mut Axes<f64>,
+) -> Tick {
+    let s = step(stage, plant, dt_s);
+    if let Some(m) = s.measured_um {
+        *last_um = m;
+    }
+    *ticks += 1;
+    s.tick
+}
+
 impl<P: LoopIo> ClosedLoop<P> {
     /// `stage` driving `plant`, one tick every `dt_s` seconds.
     pub fn new(stage: Stage, plant: P, dt_s: f64) -> ClosedLoop<P> {
@@ -96,12 +113,23 @@ impl<P: LoopIo> ClosedLoop<P> {
 
     /// One period (see [`step`]).
     pub fn tick(&mut self) -> Tick {
-        let s = step(&mut self.stage, &mut self.plant, self.dt_s);
-        if let Some(m) = s.measured_um {
-            self.last_measured_um = m;
-        }
-        self.ticks += 1;
-        s.tick
+        let (ticks, last) = (&mut self.ticks, &mut self.last_measured_um);
+        counted_step(&mut self.stage, &mut self.plant, self.dt_s, ticks, last)
+    }
+
+    /// The stage's hysteresis sweep and fit on this loop, at most `max_s` of loop time
+    /// ([`crate::hysteresis::sweep_and_fit`]: the model is loaded into the stage).
+    pub fn sweep_and_fit(
+        &mut self,
+        max_s: f64,
+        cfg: &crate::hysteresis::FitConfig,
+    ) -> Result<crate::hysteresis::Swept, crate::hysteresis::SweepError> {
+        let max_ticks = self.ticks_in(max_s);
+        let (plant, dt_s) = (&mut self.plant, self.dt_s);
+        let (ticks, last) = (&mut self.ticks, &mut self.last_measured_um);
+        crate::hysteresis::sweep_and_fit(&mut self.stage, max_ticks, cfg, |stage| {
+            counted_step(stage, plant, dt_s, ticks, last).event
+        })
     }
 
     /// Runs `seconds` of ticks (rounded to whole ticks), calling `f` on each.

@@ -1,14 +1,14 @@
 //! The daemon's side of `calibrate` with `hysteresis: true`: after the stage's sweep ended
 //! (`hysteresis_swept`), a copy of its record is taken from the control thread (by value, in
 //! its own ring: [`crate::bridge::BridgeCmd::SnapshotSweep`]), each swept axis is fitted here
-//! in a blocking task ([`pas_core::hysteresis::fit_record`] allocates and takes
+//! in a blocking task ([`pas_core::hysteresis::fit_sweep`] allocates and takes
 //! milliseconds), and the models go back to the stage with the weights in use
 //! ([`crate::bridge::BridgeCmd::LoadWeights`]: the model is part of the weights document). A
 //! fit that fails changes nothing.
 
 use crate::bridge::{Accepted, BridgeCmd};
 use crate::server::ServerState;
-use pas_core::hysteresis::{fit_record, FitConfig, HysteresisModel};
+use pas_core::hysteresis::{fit_sweep, FitConfig};
 use pas_core::Axes;
 use pas_protocol::{ErrorBody, ErrorCode, HysteresisFit, HysteresisResult};
 
@@ -30,39 +30,27 @@ pub(crate) async fn finish(
             ))
         }
     };
-    let fits = tokio::task::spawn_blocking(move || {
-        let cfg = FitConfig::default();
-        [0, 1].map(|a| axes[a].then(|| fit_record(&record, a, &cfg)))
-    })
-    .await
-    .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))?;
-    let mut fitted = HysteresisModel::default();
-    let mut wire: Axes<Option<HysteresisFit>> = [None, None];
-    for (axis, fit) in fits.into_iter().enumerate() {
-        match fit {
-            None => {}
-            Some(Err(e)) => {
-                return Err(ErrorBody::new(
-                    ErrorCode::OutOfRange,
-                    format!(
-                        "{} not fitted: {e}; the hysteresis model held is unchanged",
-                        AXIS_NAMES[axis]
-                    ),
-                ))
-            }
-            Some(Ok(f)) => {
-                fitted.axes[axis] = Some(f.model);
-                fitted.residual_um[axis] = Some((f.rms_um, f.max_um));
-                fitted.swept_state[axis] = Some(f.end_state);
-                wire[axis] = Some(HysteresisFit {
-                    rms_um: f.rms_um,
-                    max_um: f.max_um,
-                    samples: f.samples as u32,
-                    grid: f.model.grid() as u32,
-                });
-            }
-        }
-    }
+    let fit = tokio::task::spawn_blocking(move || fit_sweep(&record, axes, &FitConfig::default()))
+        .await
+        .map_err(|e| ErrorBody::new(ErrorCode::Internal, e.to_string()))?
+        .map_err(|e| {
+            ErrorBody::new(
+                ErrorCode::OutOfRange,
+                format!(
+                    "{} not fitted: {}; the hysteresis model held is unchanged",
+                    AXIS_NAMES[e.axis], e.error
+                ),
+            )
+        })?;
+    let fitted = fit.model;
+    let wire: Axes<Option<HysteresisFit>> = fit.fits.map(|f| {
+        f.map(|f| HysteresisFit {
+            rms_um: f.rms_um,
+            max_um: f.max_um,
+            samples: f.samples as u32,
+            grid: f.model.grid() as u32,
+        })
+    });
     // The model travels with the weights in use: the axes fitted now replace those held.
     let mut weights = match state.stage(BridgeCmd::SnapshotWeights).await?.accepted {
         Accepted::Weights(w) => w,

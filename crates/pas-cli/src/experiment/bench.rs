@@ -126,6 +126,14 @@ impl Bench {
             .map_err(|e| anyhow!("stage refused the hysteresis model: {e:?}"))
     }
 
+    /// The stage's hysteresis sweep of both axes and the fit, the model loaded, at most
+    /// `max_s` of simulated time ([`ClosedLoop::sweep_and_fit`], the default fit settings).
+    pub fn sweep_and_fit(&mut self, max_s: f64) -> Result<pas_core::hysteresis::Swept> {
+        self.lp
+            .sweep_and_fit(max_s, &pas_core::hysteresis::FitConfig::default())
+            .map_err(|e| anyhow!("{e} (within {max_s} s)"))
+    }
+
     /// Switches the servo on (in the current mode), moves and waits for `MoveSettled` (at
     /// most `max_s`).
     pub fn move_to(&mut self, target_um: Axes<f64>, max_s: f64) -> Result<()> {

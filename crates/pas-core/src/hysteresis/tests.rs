@@ -435,3 +435,29 @@ fn the_inverse_meets_its_tolerance_and_usually_needs_one_evaluation() {
         "{fast} evaluations per inverse (direct search {direct})"
     );
 }
+
+/// [`fit_sweep`] (the one "sweep → model" of `sweep::sweep_and_fit` and the daemon's
+/// `calibrate`): the chosen axes only, each as [`fit_record`] fits it with its residual and end
+/// state in the model, and a failing axis named.
+#[test]
+fn fit_sweep_fits_the_chosen_axes_and_names_the_one_that_fails() {
+    let mut rng = Rng::new(5);
+    let duty = random_sweep(&mut rng, 0.2, 0.8, 20);
+    let truth = random_model(&mut rng, &duty, 6);
+    let y = truth.simulate(&duty);
+    let mut record = SweepRecord::default();
+    for (u, y) in duty.iter().zip(&y) {
+        // y's duty never moves: its fit is refused.
+        assert!(record.push([*u, 0.5], [*y, 3.0]));
+    }
+    let cfg = FitConfig::default();
+    let only_x = fit_sweep(&record, [true, false], &cfg).unwrap();
+    let x = fit_record(&record, 0, &cfg).unwrap();
+    assert_eq!(only_x.fits, [Some(x), None]);
+    assert_eq!(only_x.model.axes, [Some(x.model), None]);
+    assert_eq!(only_x.model.residual_um, [Some((x.rms_um, x.max_um)), None]);
+    assert_eq!(only_x.model.swept_state, [Some(x.end_state), None]);
+    let e = fit_sweep(&record, [true, true], &cfg).unwrap_err();
+    assert_eq!(e.axis, 1);
+    assert!(matches!(e.error, FitError::NoRange(_)), "{e}");
+}
