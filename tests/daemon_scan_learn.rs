@@ -56,6 +56,36 @@ fn recorded_events(path: &Path) -> Vec<Value> {
     events
 }
 
+/// The `scan_frame` events of a learning scan seen so far, and the `scan_line`s after the
+/// last of them (the frame in progress).
+#[derive(Default)]
+struct FrameEvents {
+    frames: Vec<Value>,
+    lines_after: Vec<Value>,
+}
+
+impl FrameEvents {
+    fn take(&mut self, e: Value) {
+        match e["event"].as_str() {
+            Some("scan_frame") => {
+                self.frames.push(e);
+                self.lines_after.clear();
+            }
+            Some("scan_line") => self.lines_after.push(e),
+            _ => {}
+        }
+    }
+
+    /// Takes every line `c` has ready (each read bounded by 10 ms); the scan still runs, so
+    /// none of them is its answer.
+    fn read_while_running(&mut self, c: &mut common::Raw) {
+        while let Some(e) = c.try_read_json(Duration::from_millis(10)) {
+            assert!(e.get("ok").is_none(), "the scan answered early: {e}");
+            self.take(e);
+        }
+    }
+}
+
 fn raster(learn: Option<u32>) -> Value {
     let mut p = json!({"x_um": [3.0, 15.0], "y_um": [4.0, 14.0], "lines": 6,
                        "line_rate_hz": 10.0, "serpentine": true});
@@ -284,23 +314,13 @@ fn a_stop_from_a_second_connection_ends_a_learning_scan_with_its_frames_so_far()
     scan["cmd"] = json!("scan");
     holder.send(&scan);
     // The lease holder sees the events: two frames, then a line of the third.
-    let (mut frames_seen, mut lines_after) = (Vec::new(), Vec::new());
+    let mut seen = FrameEvents::default();
     common::wait_until("two frames and a line of the third", || {
-        while let Some(e) = holder.try_read_json(Duration::from_millis(10)) {
-            assert!(e.get("ok").is_none(), "the scan answered early: {e}");
-            match e["event"].as_str() {
-                Some("scan_frame") => {
-                    frames_seen.push(e);
-                    lines_after.clear();
-                }
-                Some("scan_line") => lines_after.push(e),
-                _ => {}
-            }
-        }
-        if frames_seen.len() >= 2 && !lines_after.is_empty() {
+        seen.read_while_running(&mut holder);
+        if seen.frames.len() >= 2 && !seen.lines_after.is_empty() {
             Ok(())
         } else {
-            Err((frames_seen.len(), lines_after.len()))
+            Err((seen.frames.len(), seen.lines_after.len()))
         }
     });
     let mut observer = d.connect();
@@ -312,15 +332,12 @@ fn a_stop_from_a_second_connection_ends_a_learning_scan_with_its_frames_so_far()
     let res = &r["result"];
     assert_eq!(res["stopped"], true, "{r}");
     while let Some(e) = holder.events.pop_front() {
-        match e["event"].as_str() {
-            Some("scan_frame") => {
-                frames_seen.push(e);
-                lines_after.clear();
-            }
-            Some("scan_line") => lines_after.push(e),
-            _ => {}
-        }
+        seen.take(e);
     }
+    let FrameEvents {
+        frames: frames_seen,
+        lines_after,
+    } = seen;
     // A row per frame over, in order, with the frame events' figures; the frame in progress
     // is the answer's lines, a row per scan_line after the last frame's.
     let rows = res["frames"].as_array().expect("frames");
@@ -397,21 +414,16 @@ fn a_vanished_holder_ends_its_learning_scan_and_the_correction_learned_stays() {
     scan["cmd"] = json!("scan");
     holder.send(&scan);
     // Three frames learned, then the holder goes away in the fourth.
-    let mut frames = Vec::new();
+    let mut seen = FrameEvents::default();
     common::wait_until("three frames", || {
-        while let Some(e) = holder.try_read_json(Duration::from_millis(10)) {
-            assert!(e.get("ok").is_none(), "the scan answered early: {e}");
-            if e["event"] == "scan_frame" {
-                frames.push(e);
-            }
-        }
-        if frames.len() >= 3 {
+        seen.read_while_running(&mut holder);
+        if seen.frames.len() >= 3 {
             Ok(())
         } else {
-            Err(frames.len())
+            Err(seen.frames.len())
         }
     });
-    let first_x = xy(&frames[0]["rms_error_um"])[0];
+    let first_x = xy(&seen.frames[0]["rms_error_um"])[0];
     drop(holder);
 
     // Stopped (server.stop_on_disconnect, the default), the lease free, nothing latched.
