@@ -7,10 +7,27 @@
 //! both axes, both centred in the workspace; `pi-pim` runs the stage's hysteresis sweep and
 //! the fit first, as `calibrate --hysteresis` does). Settings by environment: `ILC_GAIN`,
 //! `ILC_LEAD_S`, `ILC_FILTER_S`, `ILC_TRAIN_S` (training time for pi-nn, default 60),
-//! `ILC_SEED`, `ILC_QUIET=1` (no line per period). The last line is a summary: the first
+//! `ILC_SEED`, `ILC_QUIET=1` (no line per period), `ILC_RAMP_CYCLES` (the trajectory's
+//! rate ramps, periods). The learning's last line is a summary: the first
 //! period whose max error (worst axis) is within `ILC_GOAL_UM` (default 0.25 µm on the
 //! circle, 0.5 µm on the sine), the first period from which every later one is within it,
 //! the first, best and last period's max (and RMS), worst axis.
+//!
+//! `ILC_APPLY=N` then runs the trajectory again for N periods with the learned correction
+//! applied unchanged (`track --learned`), a line per period and an "applied summary"
+//! (`ILC_APPLY_DUMP=1`: every 10th tick of its ramp-in and first periods: y's reference,
+//! the error, the PI's output and the duty per axis). With it (seed 1, `pi-pim`, sine
+//! 20 Hz, 50 periods learned, last learned periods 0.43–0.49 µm max), the first applied
+//! period had 0.63 / 0.75 µm max (x / y), the rest ≤ 0.49: the PI's integral started at its
+//! rest value (−0.016 / −0.018 duty) and the motion needs +0.002, which the PI does not
+//! reach within the one-period (50 ms) ramp-in (with `ILC_RAMP_CYCLES=4` the first period
+//! was 0.43 / 0.50 µm). The correction now keeps the integral of its last learned period
+//! and the ramp-in carries the integral there ([`pas::core::stage::LearnedCorrection`]):
+//! the first applied period 0.49 / 0.44 µm, all 30 within 0.49 / 0.50 µm.
+//! `ILC_FRESH=1` applies it on another stage instead, started as the daemon starts (servo on
+//! where the plant rests, no calibration: compare modes without one), the correction loaded
+//! with its integral (`ILC_NO_HOLD=1`: without, as a weights file loads it);
+//! `ILC_AMPLITUDE_UM` sets the sine's amplitude.
 
 use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::runner;
@@ -83,6 +100,9 @@ fn main() {
             p.kp_duty_per_um *= k;
         }
     }
+    if let Some(r) = env("ILC_RAMP_CYCLES") {
+        cfg.profile.track_ramp_cycles = r;
+    }
     let seed = env("ILC_SEED").unwrap_or(1);
     let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
     let mut stage = Stage::new(&cfg, plant.facts(), seed);
@@ -128,7 +148,7 @@ fn main() {
             cycles: periods,
         },
         _ => Trajectory::Sine {
-            amplitude_um: [5.0; AXES],
+            amplitude_um: [env("ILC_AMPLITUDE_UM").unwrap_or(5.0); AXES],
             freq_hz,
             center_um: c,
             phase_rad: [0.0; AXES],
@@ -234,10 +254,98 @@ fn main() {
                     last.0,
                     last.1
                 );
+                if let Some(n) = env::<f64>("ILC_APPLY") {
+                    if env::<u8>("ILC_FRESH") == Some(1) {
+                        // Another stage, started as the daemon starts (servo on where it
+                        // is), with the correction loaded.
+                        let mut learned = *stage.learned().expect("a correction");
+                        if env::<u8>("ILC_NO_HOLD") == Some(1) {
+                            learned.integral_duty = None;
+                        }
+                        let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
+                        let mut stage = Stage::new(&cfg, plant.facts(), seed);
+                        stage.apply(Command::Servo(true)).unwrap();
+                        for _ in 0..10_000 {
+                            tick(&mut stage, &mut plant);
+                        }
+                        stage.load_learned(Some(learned)).unwrap();
+                        stage.apply(Command::SetMode(mode)).unwrap();
+                        apply(&mut stage, &mut plant, traj, n, quiet);
+                        return;
+                    }
+                    apply(&mut stage, &mut plant, traj, n, quiet);
+                }
                 return;
             }
             _ => {}
         }
     }
     panic!("the trajectory did not end");
+}
+
+/// Runs `traj` again for `periods` with the learned correction applied unchanged (as
+/// `track --learned` does), printing each period and the run's errors.
+fn apply(stage: &mut Stage, plant: &mut SimPlant, traj: Trajectory, periods: f64, quiet: bool) {
+    let mut traj = traj;
+    match &mut traj {
+        Trajectory::Circle { cycles, .. } | Trajectory::Sine { cycles, .. } => *cycles = periods,
+    }
+    stage
+        .apply(Command::LearnTrack { traj, learn: false })
+        .unwrap();
+    let max_s = 10.0 + (periods + 4.0) / traj.freq_hz();
+    let mut worst = 0.0f64;
+    let dump = env::<u8>("ILC_APPLY_DUMP") == Some(1);
+    let mut seen = 0;
+    for k in 0..(max_s / DT) as usize {
+        let step = runner::step(stage, plant, DT);
+        if let Some(StageEvent::Fault(f)) = step.tick.event {
+            panic!("fault {f} at {:.4} s", plant.time_s());
+        }
+        let s = step.tick.sample;
+        if dump && seen < 3 && k % 10 == 0 {
+            println!(
+                "apply dump t {:.4} ref {:.3} e {:.3} / {:.3} fb {:.4} / {:.4} duty {:.4} / {:.4}",
+                s.t_s,
+                s.reference_um[1],
+                s.reference_um[0] - s.position_um[0],
+                s.reference_um[1] - s.position_um[1],
+                s.p[0] + s.i[0],
+                s.p[1] + s.i[1],
+                s.duty[0],
+                s.duty[1]
+            );
+        }
+        if let Some(StageEvent::LearnCycle { cycle, .. }) = step.tick.event {
+            seen = cycle;
+        }
+        match step.tick.event {
+            Some(StageEvent::LearnCycle {
+                cycle,
+                max_error_um: m,
+                rms_error_um: r,
+                ..
+            }) => {
+                worst = worst.max(m[0].max(m[1]));
+                if !quiet {
+                    println!(
+                        "applied period {cycle:3}: max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm",
+                        m[0], m[1], r[0], r[1]
+                    );
+                }
+            }
+            Some(StageEvent::TrackDone {
+                max_error_um: m,
+                rms_error_um: r,
+            }) => {
+                println!(
+                    "applied summary: {periods} periods, max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm, worst period {worst:.3} µm",
+                    m[0], m[1], r[0], r[1]
+                );
+                return;
+            }
+            _ => {}
+        }
+    }
+    panic!("the applied trajectory did not end");
 }

@@ -10,7 +10,9 @@
 //! - issue 11's goals, in `pi-pim` (after the stage's hysteresis sweep and fit): the circle
 //!   within 0.25 µm max error within 20 periods (and within 0.30 µm in each of periods
 //!   16–20), the 20 Hz sine within 0.5 µm in each of periods 41–50, its RMS error below 0.7
-//!   of the first period's.
+//!   of the first period's; that sine's correction applied unchanged for 30 periods (as
+//!   `experiment`'s comparison measures it) is within a count of the last learned periods in
+//!   every period, the first included.
 
 mod common;
 
@@ -214,4 +216,35 @@ fn in_pi_pim_the_20_hz_sine_is_learned_to_half_a_micron_within_50_periods() {
         rms_last < 0.7 * rms_first,
         "rms {rms_first:.3} -> {rms_last:.3} µm"
     );
+}
+
+/// A correction learned over 50 periods of the 20 Hz sine and then applied unchanged (30
+/// periods, as the comparison in `docs/results.md` measures it) tracks as well as the last
+/// learned periods from its first period on: the ramp-in carries the PI's integral to where
+/// the learned periods held it. Without that the integral started from its value at rest
+/// and the first applied period reached 0.75 µm (the learned ones 0.49 µm at most).
+#[test]
+fn in_pi_pim_a_learned_20_hz_sine_applied_unchanged_tracks_as_the_last_learned_periods() {
+    let (mut stage, mut plant) = pim(3);
+    let learned = run(&mut stage, &mut plant, sine(20.0, 50.0), true);
+    print("sine 20 Hz pi-pim learning", &learned);
+    let last = learned[40..]
+        .iter()
+        .map(|p| worst(p).0)
+        .fold(0.0f64, f64::max);
+    assert!(
+        stage.learned().and_then(|l| l.integral_duty).is_some(),
+        "the learned integral is kept"
+    );
+    let applied = run(&mut stage, &mut plant, sine(20.0, 30.0), false);
+    print("sine 20 Hz pi-pim applied", &applied);
+    assert_eq!(applied.len(), 30);
+    for (k, p) in applied.iter().enumerate() {
+        let (m, _) = worst(p);
+        assert!(
+            m <= last + COUNT_UM,
+            "applied period {}: {m:.3} µm, the last learned periods {last:.3} µm",
+            k + 1
+        );
+    }
 }

@@ -429,6 +429,7 @@ fn repeated_weight_loads_and_snapshots_do_not_allocate() {
             mode: pas_core::Mode::PiLffc,
             periods: round,
             correction: pas_core::ilc::Correction::from_values([&bins, &bins]).unwrap(),
+            integral_duty: Some([0.01, -0.01]),
         };
         let weights = pas_core::stage::Weights {
             compensator: comp,

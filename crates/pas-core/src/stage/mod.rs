@@ -559,6 +559,7 @@ impl Stage {
                             1.0 / traj.freq_hz(),
                             self.dt_s,
                         )),
+                        integral_duty: None,
                     },
                 };
                 let shaping = &self.cfg.shaping;

@@ -119,6 +119,9 @@ impl LearnedDoc {
             mode: self.mode,
             periods: self.periods,
             correction,
+            // Not saved: it fits the stage's hysteresis memory of the session it was learned
+            // in (see `LearnedCorrection::integral_duty`).
+            integral_duty: None,
         })
     }
 

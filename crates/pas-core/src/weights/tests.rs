@@ -392,6 +392,7 @@ fn learned_circle() -> LearnedCorrection {
         mode: crate::types::Mode::PiNn,
         periods: 20,
         correction: crate::ilc::Correction::from_values([&x, &y]).unwrap(),
+        integral_duty: None,
     }
 }
 
@@ -418,6 +419,25 @@ fn a_learned_correction_round_trips() {
         .learned()
         .unwrap()
         .is_none());
+}
+
+/// The learned integral is not saved (it fits the session it was learned in): a correction
+/// with one comes back without.
+#[test]
+fn a_learned_correction_comes_back_without_its_integral() {
+    let mut l = learned_circle();
+    l.integral_duty = Some([0.002, -0.01]);
+    let f = WeightsFile::from_compensator(&trained(NnVariant::Two, true), &Workspace::default())
+        .with_learned(Some(&l));
+    let text = f.to_json_string();
+    assert!(!text.contains("integral"), "{text}");
+    let back = WeightsFile::parse(&text)
+        .unwrap()
+        .learned()
+        .unwrap()
+        .unwrap();
+    assert_eq!(back.integral_duty, None);
+    assert_eq!(back.correction, l.correction);
 }
 
 /// The checksum covers the learned section: one changed value, the mode, the trajectory or

@@ -16,6 +16,22 @@
 //! so the duty does not step. The stage runs it with the notch on the servo output when
 //! `learn.notch` is set, and switches the notch back off when it ends.
 //!
+//! # The integral's hand-over
+//! The correction's mean stays with the PI's integral (`zero_mean`), and the integral the
+//! motion settles at is not the one the stage held at rest before it: in `pi-pim` on the
+//! default simulated stage, at the centre after a 20 Hz sine's ramp-out the integral held
+//! −0.016 duty, over the learned periods +0.002. The PI needs tens of milliseconds on the flat
+//! part of the hysteresis to move that far, and at 20 Hz the ramp-in (one period) lasts 50 ms:
+//! applied unchanged, a correction learned over 50 periods (last periods 0.43–0.49 µm max)
+//! gave 0.75 µm in its first measured period (`examples/ilc_study.rs` with `ILC_APPLY`).
+//! So the learned correction keeps the integral's mean over its last learned period
+//! ([`LearnedCorrection::integral_duty`]), and a run that starts from one moves the integral
+//! from its value at the trajectory's start to it along the ramp-in, in step with the rate's
+//! share (as the correction fades in), adding nothing once the rate is full: the duty changes
+//! smoothly, and the first measured period starts where the learned ones did (0.49 µm).
+//! The integral is kept with the stage's correction only, not saved with the weights: a
+//! correction loaded on another stage starts with the integral as it is.
+//!
 //! [`LearnedCorrection`] is what the stage keeps when a learning ends (or is stopped): the
 //! table and what it is valid for — the trajectory (shape, size, centre and frequency; not
 //! the number of cycles) and the mode it was learned in.
@@ -42,6 +58,14 @@ pub struct LearnedCorrection {
     pub periods: u64,
     /// The table.
     pub correction: Correction,
+    /// The PI's integral per axis over the last learned period (its mean), duty: where the
+    /// ramp-in of a run with this correction carries the integral (`None`: not known —
+    /// nothing learned yet, or loaded from a weights file). It is not saved with the weights:
+    /// it fits the hysteresis memory the session's repetitions left, and on a freshly
+    /// started daemon (`tests/cli_learn.rs`, `pi-lffc`, 3 µm at 20 Hz) a loaded correction
+    /// carried there kept y at 0.85–0.9 µm over 8 periods where without it the error
+    /// settled within five.
+    pub integral_duty: Option<Axes<f64>>,
 }
 
 impl LearnedCorrection {
@@ -82,6 +106,40 @@ pub struct LearnActivity {
     min_gain: f64,
     /// RMS error per axis of the last measured period (the guard's reference).
     last_rms_um: Option<Axes<f64>>,
+    /// The PI's integral summed over the measured period in progress, and its ticks.
+    integral_sum: Axes<f64>,
+    integral_ticks: u32,
+    /// The integral over the last learned period (the start's until one is learned).
+    integral_duty: Option<Axes<f64>>,
+    /// The ramp-in's hand-over of the integral (`None`: none to do, or done).
+    hand_over: Option<HandOver>,
+}
+
+/// The integral carried from its value at the trajectory's start (`from`, taken in its
+/// first tick) to the learned motion's (`to`), in proportion to the rate's share.
+#[derive(Debug, Clone, Copy)]
+struct HandOver {
+    to: Axes<f64>,
+    from: Option<Axes<f64>>,
+    /// The share moved so far, 0..=1.
+    share: f64,
+}
+
+impl HandOver {
+    /// This tick's shift of the integral per axis, moving the share to `share` (clamped
+    /// to 0..=1; it never moves back); `integral` is the integral now (the start's, on the
+    /// first call).
+    fn shift(&mut self, share: f64, integral: Axes<f64>) -> Axes<f64> {
+        let from = *self.from.get_or_insert(integral);
+        let share = share.clamp(self.share, 1.0);
+        let d = share - self.share;
+        self.share = share;
+        [0, 1].map(|a| (self.to[a] - from[a]) * d)
+    }
+
+    fn done(&self) -> bool {
+        self.share >= 1.0
+    }
 }
 
 impl LearnActivity {
@@ -130,6 +188,14 @@ impl LearnActivity {
             guard: cfg.guard,
             min_gain: cfg.track_gain * GUARD_MIN_GAIN_SHARE,
             last_rms_um: None,
+            integral_sum: [0.0; AXES],
+            integral_ticks: 0,
+            integral_duty: start.integral_duty,
+            hand_over: start.integral_duty.map(|to| HandOver {
+                to,
+                from: None,
+                share: 0.0,
+            }),
         }
     }
 
@@ -155,6 +221,7 @@ impl LearnActivity {
             mode: self.mode,
             periods: self.periods_before + self.periods_learned,
             correction: *self.learner.correction(),
+            integral_duty: self.integral_duty,
         }
     }
 
@@ -177,6 +244,17 @@ impl LearnActivity {
             step.excitation_duty[axis] = self.learner.output(axis, theta, rate, scale);
         }
         let period = run.period_at(t);
+        if let Some(h) = &mut self.hand_over {
+            // Full from the first measured period on (the ramp's last tick may fall short).
+            let share = if period.is_some() { 1.0 } else { scale };
+            let shift = h.shift(share, ctx.integral_duty);
+            for axis in 0..AXES {
+                step.integral_shift_duty[axis] += shift[axis];
+            }
+            if h.done() {
+                self.hand_over = None;
+            }
+        }
         if period != self.period {
             if let Some(k) = self.period {
                 step.event = Some(StageEvent::LearnCycle {
@@ -199,18 +277,24 @@ impl LearnActivity {
                         }
                     }
                     self.last_rms_um = Some(rms);
+                    if self.integral_ticks > 0 {
+                        let n = f64::from(self.integral_ticks);
+                        self.integral_duty = Some(self.integral_sum.map(|v| v / n));
+                    }
                     self.learner.end_period();
                     self.periods_learned += 1;
                     // The new table takes over from this tick: what it adds at this phase
                     // the PI's integral held until now, so it leaves the integral.
                     for axis in 0..AXES {
                         let new = self.learner.output(axis, theta, rate, scale);
-                        step.integral_shift_duty[axis] = step.excitation_duty[axis] - new;
+                        step.integral_shift_duty[axis] += step.excitation_duty[axis] - new;
                         step.excitation_duty[axis] = new;
                     }
                 }
             }
             self.stats = ErrorStats::default();
+            self.integral_sum = [0.0; AXES];
+            self.integral_ticks = 0;
             self.period = period;
         }
         if period.is_some() {
@@ -219,6 +303,10 @@ impl LearnActivity {
                 e[axis] = step.reference_um[axis] - ctx.position_um[axis];
             }
             self.stats.add(e);
+            for axis in 0..AXES {
+                self.integral_sum[axis] += ctx.integral_duty[axis];
+            }
+            self.integral_ticks += 1;
             self.observe_at = Some(theta);
         }
         step
@@ -246,6 +334,7 @@ mod tests {
             mode: Mode::PiLffc,
             periods: 0,
             correction: Correction::zero(bins_for(1.0 / traj.freq_hz(), DT)),
+            integral_duty: None,
         }
     }
 
@@ -378,6 +467,110 @@ mod tests {
         assert!(shifted >= 3, "{shifted}");
         assert!(max_y < 1e-9, "the constant was learned: {max_y}");
         assert!(a.learned().correction.peak(0) > 0.005);
+    }
+
+    /// A correction with a learned integral: along the ramp-in the integral is carried from
+    /// its value at the trajectory's start to the learned one, in small steps (the rate's
+    /// share per tick), and is there at the first measured tick; nothing is shifted during
+    /// the approach or after the ramp-in.
+    #[test]
+    fn the_ramp_in_carries_the_integral_to_the_learned_one() {
+        let traj = circle(3.0);
+        let mut start = zero(&traj);
+        start.integral_duty = Some([0.002, -0.03]);
+        // The approach starts away from the trajectory's start point.
+        let mut plant = TestPlant::at([6.0, 9.0]);
+        let mut a = LearnActivity::new(
+            traj,
+            [6.0, 9.0],
+            &[MoveLimits::GENTLE; AXES],
+            &[Shaper::identity(); AXES],
+            1.0,
+            &IlcConfig::default(),
+            &start,
+            false,
+            [0.0; AXES],
+            [600.0; AXES],
+        );
+        // The PI's integral as the stage keeps it: only the activity's shifts move it here.
+        let mut integral = [-0.016, 0.01];
+        let (mut approach_ticks, mut ramp_ticks, mut measured) = (0, 0, 0);
+        let mut largest_shift = 0.0f64;
+        for _ in 0..200_000 {
+            let step = plant.advance(|ctx| {
+                ctx.integral_duty = integral;
+                a.advance(ctx)
+            });
+            for axis in 0..AXES {
+                integral[axis] += step.integral_shift_duty[axis];
+                largest_shift = largest_shift.max(step.integral_shift_duty[axis].abs());
+            }
+            match a.track.trajectory_time_s() {
+                None => {
+                    approach_ticks += 1;
+                    assert_eq!(step.integral_shift_duty, [0.0; AXES], "in the approach");
+                }
+                Some(t) if a.track.run().period_at(t).is_none() && measured == 0 => ramp_ticks += 1,
+                Some(_) => {
+                    measured += 1;
+                    for axis in 0..AXES {
+                        assert!(
+                            (integral[axis] - start.integral_duty.unwrap()[axis]).abs() < 1e-12,
+                            "tick {measured} of the measured periods: {integral:?}"
+                        );
+                    }
+                }
+            }
+            if step.end.is_some() {
+                break;
+            }
+        }
+        assert!(approach_ticks > 100 && ramp_ticks > 1000 && measured > 1000);
+        // 0.04 duty over a 0.2 s ramp: no step.
+        assert!(largest_shift < 1e-4, "{largest_shift}");
+        assert_eq!(a.learned().integral_duty, start.integral_duty);
+    }
+
+    /// Learning keeps the integral's mean over the last learned period.
+    #[test]
+    fn learning_keeps_the_integral_over_the_last_period() {
+        let traj = circle(2.0);
+        let mut plant = TestPlant::at([5.0, 9.0]);
+        let mut a = LearnActivity::new(
+            traj,
+            [5.0, 9.0],
+            &[MoveLimits::GENTLE; AXES],
+            &[Shaper::identity(); AXES],
+            1.0,
+            &IlcConfig::default(),
+            &zero(&traj),
+            true,
+            [0.0; AXES],
+            [600.0; AXES],
+        );
+        let mut cycles = 0;
+        for _ in 0..200_000 {
+            let step = plant.advance(|ctx| {
+                // 0.01 in the first period, then 0.004 ± 0.002 on x; y -0.02 throughout.
+                let x = if cycles == 0 {
+                    0.01
+                } else {
+                    0.004 + 0.002 * (ctx.reference_um[0] - 9.0) / 4.0
+                };
+                ctx.integral_duty = [x, -0.02];
+                a.advance(ctx)
+            });
+            if matches!(step.event, Some(StageEvent::LearnCycle { .. })) {
+                cycles += 1;
+            }
+            if step.end.is_some() {
+                break;
+            }
+        }
+        assert_eq!(cycles, 2);
+        let i = a.learned().integral_duty.expect("an integral learned");
+        assert!((i[0] - 0.004).abs() < 1e-4, "{i:?}");
+        assert!((i[1] + 0.02).abs() < 1e-12, "{i:?}");
     }
 
     #[test]
