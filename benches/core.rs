@@ -113,6 +113,29 @@
 //! (1.08 µs on this host; the first table's fastest sample was 356 ns, where the same
 //! difference would give ~0.47 µs, not measured). No quiet moment came to measure it on.
 
+//!
+//! The inverse model's evaluation tabled (issue 11's "each compensator ≤ 1 µs"): each play's
+//! radius and lower edge computed once ([`AxisModel::new`], they cost a conversion and two
+//! products per play and tick), its running sums and weights side by side in one table, the
+//! cell index through `u32` (one instruction each way where `usize` ↔ `f64` was a sequence on
+//! the critical path) and the play operator and clamps without `f64::max`/`min`'s NaN
+//! fix-ups (the inputs are finite); outputs equal to the bit (unit test
+//! `the_tabled_evaluation_equals_the_one_before`). A profile of the old tick (`perf record`
+//! on this bench): the evaluation 51 % of the samples, `Stage::tick` 16 %, `observe` 3.6 %;
+//! the gain schedule's `secant_slopes` does not run when the schedule is off (the default).
+//! The two builds' binaries alternately, twice, back to back at load average 6.0–6.6, `core
+//! --bench 'stage_tick_2axis_pi$|stage_tick_2axis_pi_pim' --warm-up-time 1
+//! --measurement-time 3`, criterion medians:
+//!
+//! | benchmark | before | after |
+//! | --- | --- | --- |
+//! | `stage_tick_2axis_pi` | 164 / 159 ns | 181 / 177 ns |
+//! | `stage_tick_2axis_pi_pim` | 680 / 674 ns | 509 / 510 ns |
+//!
+//! The inverse model's share above `pi`: +516 / +515 ns before, +327 / +332 ns after (−36 %).
+//!
+//! [`AxisModel::new`]: pas::core::hysteresis::AxisModel::new
+
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
 

@@ -46,7 +46,12 @@
 //! empty. With the running sums of each play's weights (computed once, in
 //! [`AxisModel::new`]) a play's term is one sum plus the part of one cell: `M` steps per
 //! evaluation instead of a clamp for each of the `M·(M+1)/2` cells (12 instead of 78 on the
-//! default grid). The unit tests keep the cell-by-cell sum as the reference.
+//! default grid). The unit tests keep the cell-by-cell sum as the reference. What does not
+//! change per tick is tabled in [`AxisModel::new`] (each play's radius and lower edge, its
+//! sums beside its weights), and the evaluation takes its inputs as finite (plain comparisons
+//! for the play operator and the clamps, the cell index through `u32`): it costs about a
+//! third less than before, to the same bits (the unit tests keep that version as a reference
+//! too; figures in `benches/core.rs`).
 //!
 //! # State
 //! The model's state ([`ModelState`]) is its play outputs. While a model is held the stage
@@ -96,6 +101,21 @@ pub const SLOPE_SPAN_STEPS: f64 = 0.5;
 #[inline]
 pub fn play(z: f64, u: f64, r: f64) -> f64 {
     (u - r).max((u + r).min(z))
+}
+
+/// [`play`] for a finite input `u` (and radius), as the evaluation and
+/// [`AxisModel::observe`] use it: the same value, with plain comparisons where `f64::max` and
+/// `f64::min` add a NaN fix-up each (four instructions a play on the tick's path). A NaN
+/// output `z` gives `u + r`, as [`play`] does.
+#[inline(always)]
+fn play_finite(z: f64, u: f64, r: f64) -> f64 {
+    let (lo, hi) = (u - r, u + r);
+    let m = if z < hi { z } else { hi };
+    if m > lo {
+        m
+    } else {
+        lo
+    }
 }
 
 /// Settings of the fit.
@@ -173,11 +193,14 @@ pub struct AxisModel {
     weights: [f64; MAX_CELLS],
     /// `1 / h`.
     inv_step: f64,
-    /// Per play `k`, the running sums `h·Σ_{q<j} w_{k,q}` of its cells' weights for
-    /// `j = 0..=M−k`, µm (play `k`'s `M−k+1` entries start at the index of its first cell
-    /// plus `k`): a play's ramps tile its range edge to edge, so its whole term is one of
-    /// these plus the part of the one cell it is in.
-    ramp_sums_um: [f64; MAX_CELLS + MAX_GRID],
+    /// Per play `k`, what its evaluation needs that does not change ([`Play`]).
+    plays: [Play; MAX_GRID],
+    /// Per play `k`, for `j = 0..=M−k`: the running sum `h·Σ_{q<j} w_{k,q}` of its cells'
+    /// weights, µm, beside the weight `w_{k,j}` of cell `j` (0 past the last), µm per duty,
+    /// side by side because the evaluation reads both ([`Play::first`] is where play `k`'s
+    /// `M−k+1` entries start): a play's ramps tile its range edge to edge, so its whole term
+    /// is one of these sums plus the part of the one cell it is in.
+    ramps: [[f64; 2]; MAX_CELLS + MAX_GRID],
     /// The steepest upward slope on the paths the model was fitted on, µm per duty (0: not
     /// known; [`AxisModel::steepest_ascending_slope`]).
     steepest_up: f64,
@@ -192,6 +215,22 @@ impl PartialEq for AxisModel {
             && self.linear == other.linear
             && self.weights == other.weights
     }
+}
+
+/// One play of a model as [`AxisModel::evaluate`] reads it, computed once in
+/// [`AxisModel::new`] (per tick it cost a conversion and two products per play).
+#[derive(Debug, Clone, Copy, Default)]
+struct Play {
+    /// Radius `r = k·h/2`, duty.
+    radius: f64,
+    /// Lower edge of the play's first cell, `u_min + r`, duty.
+    lo: f64,
+    /// Cells of the play, `M − k`, the same as a float, and the index of its last cell.
+    n: usize,
+    n_f: f64,
+    last: u32,
+    /// Index of the play's first entry in [`AxisModel::ramps`].
+    first: usize,
 }
 
 /// What [`AxisModel::evaluate`] finds at one duty: the output, its one-sided slopes as the
@@ -335,13 +374,24 @@ impl AxisModel {
         }
         let mut w = [0.0; MAX_CELLS];
         w[..weights.len()].copy_from_slice(weights);
-        let mut sums = [0.0; MAX_CELLS + MAX_GRID];
+        let mut plays = [Play::default(); MAX_GRID];
+        let mut ramps = [[0.0; 2]; MAX_CELLS + MAX_GRID];
         let mut cell = 0;
         for k in 0..grid {
             let n = grid - k;
-            let base = cell + k;
+            let first = cell + k;
+            let radius = k as f64 * step / 2.0;
+            plays[k] = Play {
+                radius,
+                lo: u_min + radius,
+                n,
+                n_f: n as f64,
+                last: n as u32 - 1,
+                first,
+            };
             for q in 0..n {
-                sums[base + q + 1] = sums[base + q] + w[cell + q] * step;
+                ramps[first + q][1] = w[cell + q];
+                ramps[first + q + 1][0] = ramps[first + q][0] + w[cell + q] * step;
             }
             cell += n;
         }
@@ -353,7 +403,8 @@ impl AxisModel {
             linear,
             weights: w,
             inv_step: 1.0 / step,
-            ramp_sums_um: sums,
+            plays,
+            ramps,
             steepest_up: 0.0,
         })
     }
@@ -423,7 +474,9 @@ impl AxisModel {
         &self.weights[..cell_count(self.grid)]
     }
 
-    #[inline]
+    /// Radius of play `k` (the evaluation reads it from [`Play::radius`]; the unit tests'
+    /// references compute it).
+    #[cfg(test)]
     fn radius(&self, k: usize) -> f64 {
         k as f64 * self.step / 2.0
     }
@@ -446,6 +499,9 @@ impl AxisModel {
     /// span `[u_min + r + q·h, u_min + r + (q+1)·h]`, `q = 0..M−k`, edge to edge, so its
     /// output `z` lies in one cell `j` (every cell below it full, every one above it empty)
     /// and its term is `h·Σ_{q<j} w_q + w_j·h·x`, `x` the fraction of cell `j` it covers.
+    /// The plays' constants come from [`Play`] and the sums and weights from one table
+    /// ([`AxisModel::ramps`]); `u` is finite (the inverse's iterates and the duties observed
+    /// are), which lets [`play_finite`] and the clamps drop the NaN fix-ups.
     #[inline]
     fn evaluate(&self, prev: &ModelState, u: f64) -> Evaluation {
         let h = self.step;
@@ -456,33 +512,35 @@ impl AxisModel {
             room_up: f64::INFINITY,
             room_down: f64::INFINITY,
         };
-        let mut cell = 0;
-        for k in 0..self.grid {
-            let n = self.grid - k;
-            let nf = n as f64;
-            let r = self.radius(k);
-            let p = prev.z[k];
+        let g = self.grid;
+        for (pl, &p) in self.plays[..g].iter().zip(&prev.z[..g]) {
+            let (r, n, nf) = (pl.radius, pl.n, pl.n_f);
             // A play follows the input when the input pushes it.
             let moves_up = u - r >= p;
             let moves_down = u + r <= p;
-            let z = play(p, u, r);
+            let z = play_finite(p, u, r);
             // Where `z` lies on the play's ramps, in cells from the lower edge of the first:
             // cell `j` holds it with the fraction `frac` covered (below the first edge: cell
-            // 0, nothing covered; above the last: cell `n − 1`, all covered).
-            let x = (z - (self.u_min + r)) * self.inv_step;
-            let xc = x.max(0.0).min(nf);
-            let j = (xc as usize).min(n - 1);
-            let frac = xc - j as f64;
-            let w = &self.weights[cell..cell + n];
-            let sums = &self.ramp_sums_um[cell + k..cell + k + n + 1];
-            e.y += sums[j] + w[j] * h * frac;
+            // 0, nothing covered; above the last: cell `n − 1`, all covered). `xc` is in
+            // `[0, n]` (or NaN, which the conversion takes to 0, as `as usize` did): through
+            // `u32` both conversions are single instructions, where `usize` ↔ `f64` took a
+            // sequence each on the tick's critical path.
+            let x = (z - pl.lo) * self.inv_step;
+            let xc = if x > 0.0 { x } else { 0.0 };
+            let xc = if xc < nf { xc } else { nf };
+            let j32 = (xc as u32).min(pl.last);
+            let frac = xc - f64::from(j32);
+            let j = j32 as usize;
+            let ramps = &self.ramps[pl.first..pl.first + n + 1];
+            let [sum, w] = ramps[j];
+            e.y += sum + w * h * frac;
             // Upwards the cell `z` is in counts (`x` in `[j, j+1)`); downwards the one below
             // `z` (cell `j − 1` when `z` is on the edge `j`).
             if moves_up && x >= 0.0 && x < nf {
-                e.up += w[j];
+                e.up += w;
             }
             if moves_down && x > 0.0 && x <= nf {
-                e.down += w[if frac == 0.0 { j - 1 } else { j }];
+                e.down += if frac == 0.0 { ramps[j - 1][1] } else { w };
             }
             // Upwards: a pushed play moves with the input to its next edge; a play held
             // above `u − r` starts to follow where `u − r` reaches it; a play the input pulls
@@ -521,7 +579,6 @@ impl AxisModel {
             if room_down < e.room_down {
                 e.room_down = room_down;
             }
-            cell += n;
         }
         e
     }
@@ -551,8 +608,9 @@ impl AxisModel {
             *state = self.state_at(u);
             return;
         }
-        for k in 0..self.grid {
-            state.z[k] = play(state.z[k], u, self.radius(k));
+        let g = self.grid;
+        for (z, pl) in state.z[..g].iter_mut().zip(&self.plays[..g]) {
+            *z = play_finite(*z, u, pl.radius);
         }
         state.last = u;
     }

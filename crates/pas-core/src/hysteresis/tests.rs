@@ -461,3 +461,151 @@ fn fit_sweep_fits_the_chosen_axes_and_names_the_one_that_fails() {
     assert_eq!(e.axis, 1);
     assert!(matches!(e.error, FitError::NoRange(_)), "{e}");
 }
+
+/// The running sums of each play's cell weights as [`AxisModel::new`] computed them before
+/// they moved into its per-play table (for [`old_evaluate`]).
+fn old_ramp_sums(m: &AxisModel) -> [f64; MAX_CELLS + MAX_GRID] {
+    let (grid, step, w) = (m.grid, m.step, &m.weights);
+    let mut sums = [0.0; MAX_CELLS + MAX_GRID];
+    let mut cell = 0;
+    for k in 0..grid {
+        let n = grid - k;
+        let base = cell + k;
+        for q in 0..n {
+            sums[base + q + 1] = sums[base + q] + w[cell + q] * step;
+        }
+        cell += n;
+    }
+    sums
+}
+
+/// The evaluation as it was before its per-play table ([`AxisModel::evaluate`] was checked
+/// against the direct sum in this form): the reference the table's evaluation must equal.
+fn old_evaluate(m: &AxisModel, prev: &ModelState, u: f64) -> Evaluation {
+    let ramp_sums_um = old_ramp_sums(m);
+    let h = m.step;
+    let mut e = Evaluation {
+        y: m.offset_um + m.linear * u,
+        up: m.linear,
+        down: m.linear,
+        room_up: f64::INFINITY,
+        room_down: f64::INFINITY,
+    };
+    let mut cell = 0;
+    for k in 0..m.grid {
+        let n = m.grid - k;
+        let nf = n as f64;
+        let r = m.radius(k);
+        let p = prev.z[k];
+        // A play follows the input when the input pushes it.
+        let moves_up = u - r >= p;
+        let moves_down = u + r <= p;
+        let z = play(p, u, r);
+        // Where `z` lies on the play's ramps, in cells from the lower edge of the first:
+        // cell `j` holds it with the fraction `frac` covered (below the first edge: cell
+        // 0, nothing covered; above the last: cell `n − 1`, all covered).
+        let x = (z - (m.u_min + r)) * m.inv_step;
+        let xc = x.max(0.0).min(nf);
+        let j = (xc as usize).min(n - 1);
+        let frac = xc - j as f64;
+        let w = &m.weights[cell..cell + n];
+        let sums = &ramp_sums_um[cell + k..cell + k + n + 1];
+        e.y += sums[j] + w[j] * h * frac;
+        // Upwards the cell `z` is in counts (`x` in `[j, j+1)`); downwards the one below
+        // `z` (cell `j − 1` when `z` is on the edge `j`).
+        if moves_up && x >= 0.0 && x < nf {
+            e.up += w[j];
+        }
+        if moves_down && x > 0.0 && x <= nf {
+            e.down += w[if frac == 0.0 { j - 1 } else { j }];
+        }
+        // Upwards: a pushed play moves with the input to its next edge; a play held
+        // above `u − r` starts to follow where `u − r` reaches it; a play the input pulls
+        // down (`u + r < p`) rises again at once, which `up` does not count: no room.
+        let room_up = if moves_up {
+            h * if x < 0.0 {
+                -x
+            } else if x < nf {
+                1.0 - frac
+            } else {
+                f64::INFINITY
+            }
+        } else if u + r < p {
+            0.0
+        } else {
+            p + r - u
+        };
+        let room_down = if moves_down {
+            h * if x <= 0.0 {
+                f64::INFINITY
+            } else if x > nf {
+                x - nf
+            } else if frac == 0.0 {
+                1.0
+            } else {
+                frac
+            }
+        } else if u - r > p {
+            0.0
+        } else {
+            u + r - p
+        };
+        if room_up < e.room_up {
+            e.room_up = room_up;
+        }
+        if room_down < e.room_down {
+            e.room_down = room_down;
+        }
+        cell += n;
+    }
+    e
+}
+
+/// The evaluation with its per-play table ([`Play`], [`AxisModel::ramps`]) gives what it gave
+/// before, to the bit: output, both slopes and both rooms, on random models of every grid
+/// size, random states and duties at the last input, next to it, anywhere and beyond the
+/// grid (and the inverse and observe, which read it, with it).
+#[test]
+fn the_tabled_evaluation_equals_the_one_before() {
+    let mut rng = Rng::new(31);
+    let mut checked = 0;
+    for trial in 0..400 {
+        let grid = 2 + trial % (MAX_GRID - 1);
+        let duty = random_sweep(&mut rng, 0.1, 0.9, 3);
+        let m = random_model(&mut rng, &duty, grid);
+        let end = rng.uniform();
+        let s = random_state(&mut rng, &m, end);
+        let last = s.last;
+        // A play's edge exactly (frac = 0 on the way down) and the ends of its range.
+        let edge = m.plays[1].lo + m.step;
+        for u in [
+            last,
+            last + 1e-4,
+            last - 1e-4,
+            rng.uniform(),
+            rng.uniform(),
+            edge,
+            m.u_min,
+            -0.2,
+            1.3,
+        ] {
+            let new = m.evaluate(&s, u);
+            let old = old_evaluate(&m, &s, u);
+            assert_eq!(
+                (new.y, new.up, new.down, new.room_up, new.room_down),
+                (old.y, old.up, old.down, old.room_up, old.room_down),
+                "trial {trial} u {u}"
+            );
+            let mut a = s;
+            m.observe(&mut a, u);
+            let mut b = s;
+            for k in 0..m.grid {
+                b.z[k] = play(b.z[k], u, m.radius(k));
+            }
+            b.last = u;
+            assert_eq!(a, b, "trial {trial} u {u}: observe");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 400 * 9);
+}
