@@ -228,8 +228,13 @@ fn bench_tick(c: &mut Criterion, name: &str, mut stage: Stage) {
 /// A stage on the default simulated plant (real hysteresis) whose model was swept and fitted
 /// as `calibrate --hysteresis` does it, tracking the circle in `pi-pim`.
 fn pim_stage() -> Stage {
+    pim_stage_with(&StageConfig::default())
+}
+
+/// [`pim_stage`] with `cfg`.
+fn pim_stage_with(cfg: &StageConfig) -> Stage {
     let mut plant = SimPlant::new(&SimConfig::default(), DT, 1);
-    let mut stage = Stage::new(&StageConfig::default(), plant.facts(), 1);
+    let mut stage = Stage::new(cfg, plant.facts(), 1);
     stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
     for _ in 0..10_000 {
         runner::step(&mut stage, &mut plant, DT);
@@ -261,6 +266,41 @@ fn bench_stage_pi_pim(c: &mut Criterion) {
     // PI + the inverse hysteresis model: per axis a Newton inverse of the model and the
     // model's state advanced with its output, every tick.
     bench_tick(c, "stage_tick_2axis_pi_pim", pim_stage());
+}
+
+/// `pi-pim` moves (the targets of [`bench_stage_moves_shaped_notch`]), a new one applied
+/// when the last has settled; with `model_feedback`, the PI in µm through the model's
+/// inverse (`[stage.model_feedback]`): a second inverse per axis and tick.
+fn bench_pim_moves(c: &mut Criterion, name: &str, model_feedback: bool) {
+    let mut cfg = StageConfig::default();
+    cfg.model_feedback.enabled = model_feedback;
+    let mut stage = pim_stage_with(&cfg);
+    stage.apply(Command::Stop).unwrap();
+    let mut pos = stage.status().position_um;
+    let mut k = 0;
+    c.bench_function(name, |b| {
+        b.iter(|| {
+            if stage.activity().kind() == ActivityKind::Idle {
+                k = (k + 1) % MOVE_TARGETS_UM.len();
+                let target = MOVE_TARGETS_UM[k];
+                stage
+                    .apply(Command::Move {
+                        target_um: [Some(target), Some(target + 1.0)],
+                    })
+                    .unwrap();
+            }
+            let t = stage.tick(Some(black_box(pos)), DT);
+            for a in 0..AXES {
+                pos[a] += (t.sample.reference_um[a] - pos[a]) * 0.2;
+            }
+            black_box(t.duty)
+        })
+    });
+}
+
+fn bench_stage_pi_pim_moves(c: &mut Criterion) {
+    bench_pim_moves(c, "stage_tick_2axis_pi_pim_moves", false);
+    bench_pim_moves(c, "stage_tick_2axis_pi_pim_moves_model_feedback", true);
 }
 
 fn bench_stage_wave(c: &mut Criterion) {
@@ -447,6 +487,7 @@ criterion_group!(
     bench_stage_pi,
     bench_stage_pi_lffc,
     bench_stage_pi_pim,
+    bench_stage_pi_pim_moves,
     bench_stage_wave,
     bench_stage_scan,
     bench_stage_moves_shaped_notch,

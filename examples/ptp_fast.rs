@@ -13,7 +13,9 @@
 //! schedule on, 0: off, [`pas::core::gain_schedule`]), `PTP_GS_MAX` (its max_scale), `PTP_GS_FILTER`
 //! (its filter_s), `PTP_GS_REF` (its reference slope, µm/duty), `PTP_GS_DEADBAND` (µm), `PTP_MODEL` (0: no hysteresis sweep outside pi-pim; by default every
 //! closed-loop mode sweeps and fits the model after its calibration, before training, so that
-//! the gain schedule has a model).
+//! the gain schedule has a model), `PTP_MFB` (1: the model-linearized feedback on, 0: off,
+//! [`pas::core::model_feedback`]), `PTP_MFB_ALL` (1: also in pi / pi-lffc / pi-nn),
+//! `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -38,6 +40,32 @@
 //! Without the notch the PI is unstable (an overspeed fault) at Kp 0.01; with it Kp 0.02 is
 //! stable. Fast moves are as good as the feedforward on their path: the LFFC and the 60 s NN
 //! leave µm of error that the PI removes in tens to hundreds of ms.
+//!
+//! ## The model-linearized feedback in `pi-pim` (`PTP_MFB=1`, [`pas::core::model_feedback`])
+//! 20 moves (the sweep ends at ~7.5 s, the moves start at ~8 s), each watched 300 ms (`PTP_WATCH_MS=300`), ZVD, after the hysteresis sweep and fit;
+//! `PTP_V` sets the profile's speed (the derived profile's acceleration and jerk); defaults
+//! Kp 0.3 µm/µm, Ti 1 ms, slope floor 20 µm/duty, the state advanced with the duty written.
+//! `cargo run --release --example ptp_fast -- pi-pim 20` with `PTP_SEED`, `PTP_V`, `PTP_MFB`:
+//!
+//! | seed | speed | duty PI (`PTP_MFB=0`) | model feedback: settle median / p90 / max | overshoot | peak true speed |
+//! | --- | --- | --- | --- | --- | --- |
+//! | 7 | 300 µm/s | encoder overspeed fault at 9.69 s | 57 / 68 / 218 ms, all settled | 2.3 counts | 2355 µm/s |
+//! | 7 | 1000 µm/s | the same fault at 9.69 s | 29 / 41 / 192 ms, all settled | 11.8 counts | 5338 µm/s |
+//! | 7 | derived (3050 µm/s) | the same fault at 9.69 s | fault in the first move (up across the ridge) | | |
+//! | 1 | 300 µm/s | fault at 7.89 s | 44 / 76 / 91 ms, all settled | 4.8 counts | 3647 µm/s |
+//! | 1 | 1000 µm/s | fault at 7.89 s | 31 / 41 / 54 ms, all settled | 8.1 counts | 4857 µm/s |
+//! | 2 | 300 µm/s | fault at 12.39 s | 40 / 65 / 144 ms, 1 unsettled | 8.7 counts | 1952 µm/s |
+//! | 2 | 1000 µm/s | fault at 8.80 s | 30 / 55 / 120 ms, 1 unsettled | 11.5 counts | 5469 µm/s |
+//!
+//! At 300 µm/s a 15 µm move takes 50 ms of reference alone: the settle times there are the
+//! profile's. What is left: moves up across the ridge overshoot (2–12 counts) because the
+//! model's ridge sits a little off the plant's: fed the duty written, the model crosses its
+//! ridge before the plant does, its feedforward for the next µm falls back onto a descending
+//! branch and the integral has to make up for it (with the state fed the feedforward's duty
+//! instead, `PTP_MFB_STATE=feedforward`, overshoot 5.0 / 23.0 counts at 300 / 1000 µm/s). The
+//! slope floor is what keeps the loop stable after a reversal, where the model's own slope is
+//! its least one (2 µm/duty) and the plant's is several times more: without it (Kp 0.3,
+//! Ti 1 ms) the axes held a 100 Hz limit cycle of ±0.8 µm and 11 of 20 moves did not settle.
 
 use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::rng::Rng;
@@ -141,6 +169,24 @@ fn main() {
     }
     if let Some(v) = env("PTP_GS_FILTER") {
         cfg.gain_schedule.filter_s = v;
+    }
+    if let Some(on) = env::<u32>("PTP_MFB") {
+        cfg.model_feedback.enabled = on == 1;
+    }
+    if let Some(on) = env::<u32>("PTP_MFB_ALL") {
+        cfg.model_feedback.other_modes = on == 1;
+    }
+    if let Some(v) = env("PTP_MFB_KP") {
+        cfg.model_feedback.kp = v;
+    }
+    if std::env::var("PTP_MFB_STATE").as_deref() == Ok("feedforward") {
+        cfg.model_feedback.state_input = pas::core::model_feedback::StateInput::Feedforward;
+    }
+    if let Some(v) = env("PTP_MFB_FLOOR") {
+        cfg.model_feedback.slope_floor_um_per_duty = v;
+    }
+    if let Some(v) = env("PTP_MFB_TI") {
+        cfg.model_feedback.ti_s = v;
     }
     let sweep = mode.uses_pim() || (mode.uses_pi() && env::<u32>("PTP_MODEL") != Some(0));
     let sim = SimConfig::default();
@@ -253,7 +299,8 @@ fn main() {
     let (mut worst_over, mut worst_over_true, mut dmin, mut dmax, mut vmax) =
         (0.0f64, 0.0f64, 1.0f64, 0.0f64, 0.0f64);
     let mut unsettled = 0;
-    for _ in 0..n_moves {
+    let show_move: Option<usize> = env("PTP_SHOW_MOVE");
+    for move_index in 0..n_moves {
         let mut target = [0.0; AXES];
         for a in 0..AXES {
             // 1–15 µm away, inside the workspace.
@@ -280,6 +327,16 @@ fn main() {
             let t = tick(&mut stage, &mut plant);
             let p = t.sample.position_um;
             enc.push(p);
+            if show_move == Some(move_index) && k % 5 == 0 {
+                let s = &t.sample;
+                let tp = plant.true_position_um();
+                println!(
+                    "{:6.1} ms ref {:7.3} {:7.3} enc {:7.3} {:7.3} true {:7.3} {:7.3} duty {:.4} {:.4} ff {:.4} {:.4} p {:+.4} {:+.4} i {:+.4} {:+.4}",
+                    k as f64 * DT * 1e3, s.reference_um[0], s.reference_um[1], p[0], p[1],
+                    tp[0], tp[1], s.duty[0], s.duty[1], s.lffc[0] + s.nn[0], s.lffc[1] + s.nn[1],
+                    s.p[0], s.p[1], s.i[0], s.i[1]
+                );
+            }
             let tp = plant.true_position_um();
             for a in 0..AXES {
                 let dir = (target[a] - here[a]).signum();
@@ -346,7 +403,7 @@ fn main() {
             .map_or(f64::NAN, |s| s * 1e3)
     };
     println!(
-        "{mode} shaper {} v {:.0} gain schedule {}: {n_moves} moves, {unsettled} unsettled; settle \
+        "{mode} shaper {} v {:.0} gain schedule {} model feedback {}: {n_moves} moves, {unsettled} unsettled; settle \
          median {:.2} ms, p90 {:.2}, max {:.2}; overshoot (1 ms mean) {:.3} µm = {:.2} counts, \
          true {:.3} µm; duty {:.3}..{:.3}; peak true speed {:.0} µm/s",
         cfg.shaping.shaper,
@@ -354,6 +411,14 @@ fn main() {
             .limits(cfg.encoder_max_speed_um_per_s, cfg.shaping.driver_lag_s[0])
             .max_velocity_um_per_s,
         if sweep && cfg.gain_schedule.enabled {
+            "on"
+        } else {
+            "off"
+        },
+        if sweep
+            && cfg.model_feedback.enabled
+            && (mode.uses_pim() || cfg.model_feedback.other_modes)
+        {
             "on"
         } else {
             "off"

@@ -123,6 +123,8 @@ struct Figures {
     overshoot_um: f64,
     /// Duty range written.
     duty: (f64, f64),
+    /// The fault that ended the run ([`random_moves_to_fault`]; [`random_moves`] panics).
+    fault: Option<String>,
 }
 
 impl Figures {
@@ -189,21 +191,43 @@ fn prepared(
 
 /// One tick; panics on a fault (an encoder overspeed reads as `encoder_read`).
 fn tick(stage: &mut Stage, plant: &mut SimPlant) -> Option<StageEvent> {
+    try_tick(stage, plant).unwrap_or_else(|f| panic!("{f}"))
+}
+
+/// One tick; a fault is returned as `Err` (its kind and time); the duty is checked.
+fn try_tick(stage: &mut Stage, plant: &mut SimPlant) -> Result<Option<StageEvent>, String> {
     let step = runner::step(stage, plant, DT);
     assert!(!step.write_failed);
     let t = step.tick;
     if let Some(StageEvent::Fault(f)) = t.event {
-        panic!("fault {f} at {:.4} s", plant.time_s());
+        return Err(format!("fault {f} at {:.4} s", plant.time_s()));
     }
     for d in t.duty {
         assert!((0.0..=1.0).contains(&d), "duty {d}");
     }
-    t.event
+    Ok(t.event)
 }
 
 /// `n` random moves of both axes, each 1–15 µm long, in `mode` (the stage prepared by
 /// [`prepared`]); every tick is checked by [`tick`].
 fn random_moves(
+    stage: &mut Stage,
+    plant: &mut SimPlant,
+    mode: Mode,
+    n: usize,
+    watch_ticks: usize,
+    seed: u64,
+) -> Figures {
+    let f = random_moves_to_fault(stage, plant, mode, n, watch_ticks, seed);
+    if let Some(fault) = &f.fault {
+        panic!("{mode}: {fault}");
+    }
+    f
+}
+
+/// [`random_moves`], ended by a fault instead of panicking ([`Figures::fault`]; the move it
+/// ended counts as unsettled).
+fn random_moves_to_fault(
     stage: &mut Stage,
     plant: &mut SimPlant,
     mode: Mode,
@@ -242,7 +266,11 @@ fn random_moves(
         let mut settled: [Option<usize>; AXES] = [None; AXES];
         let mut recent = [[0.0f64; MEAN_TICKS]; AXES];
         for k in 0..watch_ticks {
-            tick(stage, plant);
+            if let Err(fault) = try_tick(stage, plant) {
+                f.fault = Some(fault);
+                f.unsettled += 1;
+                return f;
+            }
             let s = stage.status();
             for a in 0..AXES {
                 let p = s.position_um[a];
@@ -276,7 +304,7 @@ fn random_moves(
 fn report(name: &str, f: &Figures) {
     println!(
         "{name}: {} moves settled (median {:.1} ms, max {:.1} ms), {} unsettled; overshoot \
-         {:.3} µm ({:.2} counts, 1 ms mean); duty {:.3}..{:.3}",
+         {:.3} µm ({:.2} counts, 1 ms mean); duty {:.3}..{:.3}; {}",
         f.settle_s.len(),
         f.median_settle_s() * 1e3,
         f.max_settle_s() * 1e3,
@@ -284,7 +312,8 @@ fn report(name: &str, f: &Figures) {
         f.overshoot_um,
         f.overshoot_um / COUNT_UM,
         f.duty.0,
-        f.duty.1
+        f.duty.1,
+        f.fault.as_deref().unwrap_or("no fault")
     );
 }
 
@@ -562,5 +591,91 @@ fn the_gain_schedule_is_stable_on_variants() {
         let f = random_moves(&mut stage, &mut plant, Mode::Pi, 8, 3_000, 5);
         report(&format!("{f_hz} Hz, ζ {zeta}: pi gain schedule"), &f);
         assert_eq!(f.unsettled, 0, "{f_hz} Hz, ζ {zeta}: {f:?}");
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// The model-linearized feedback (pas_core::model_feedback): the PI in µm through the model's
+// inverse, as fast on the flat part of the curve as on the ridge.
+
+/// [`scheduled`]`(false)` (300 µm/s, ZVD) with the model-linearized feedback `on` or off.
+fn linearized(on: bool) -> StageConfig {
+    let mut cfg = scheduled(false);
+    cfg.model_feedback.enabled = on;
+    cfg
+}
+
+/// Random moves (1–15 µm, both axes, 300 µm/s, ZVD) in `pi-pim` with the model-linearized
+/// feedback settle faster than with the duty PI, every tick checked for a fault (an encoder
+/// overspeed among them) and the duty in [0, 1], in simulated time.
+#[test]
+fn the_model_feedback_settles_pi_pim_moves_faster_without_a_fault() {
+    let sim = SimConfig::default();
+    let mut figures = Vec::new();
+    for on in [false, true] {
+        let (mut stage, mut plant) = with_model(&linearized(on), &sim);
+        let f = random_moves_to_fault(&mut stage, &mut plant, Mode::PiPim, 24, 3_000, 3);
+        report(&format!("pi-pim model feedback {on}"), &f);
+        figures.push(f);
+    }
+    let (off, on) = (&figures[0], &figures[1]);
+    assert_eq!(on.fault, None);
+    assert_eq!(on.unsettled, 0, "{on:?}");
+    assert!(
+        on.median_settle_s() < 0.5 * off.median_settle_s(),
+        "median {} vs {} s",
+        on.median_settle_s(),
+        off.median_settle_s()
+    );
+    assert!(
+        on.max_settle_s() < off.max_settle_s(),
+        "max {} vs {} s",
+        on.max_settle_s(),
+        off.max_settle_s()
+    );
+    // Measured: without, median 178 ms, max 286 ms, 5 of 24 unsettled in 300 ms, overshoot
+    // 56.5 counts; with, median 43 ms, max 110 ms, all settled, overshoot 6.7 counts (the
+    // issue's one count is not reached).
+    assert!(
+        on.overshoot_um < 0.25 * off.overshoot_um,
+        "overshoot {} vs {} µm",
+        on.overshoot_um,
+        off.overshoot_um
+    );
+}
+
+/// On variants of the simulator (flexure modes of 300, 600 and 1200 Hz, another driver lag)
+/// the model-linearized loop stays stable: random moves in `pi-pim` with it never fault, keep
+/// the duty in [0, 1] and settle.
+#[test]
+fn the_model_feedback_is_stable_on_variants() {
+    for (f_hz, zeta, lag_s) in [
+        (300.0, 0.05, None),
+        (600.0, 0.05, Some(2.5e-3)),
+        (1200.0, 0.05, None),
+    ] {
+        let mut sim = SimConfig::default();
+        for ax in [&mut sim.x, &mut sim.y] {
+            ax.mechanics.natural_frequency_hz = f_hz;
+            ax.mechanics.damping_ratio = zeta;
+            if let Some(l) = lag_s {
+                ax.driver.filter_time_constant_s = l;
+            }
+        }
+        let mut cfg = linearized(true);
+        cfg.shaping.mode = [ModeParams {
+            frequency_hz: f_hz,
+            damping_ratio: zeta,
+        }; AXES];
+        if let Some(l) = lag_s {
+            cfg.shaping.driver_lag_s = [l; AXES];
+        }
+        let (mut stage, mut plant) = with_model(&cfg, &sim);
+        let f = random_moves(&mut stage, &mut plant, Mode::PiPim, 8, 3_000, 5);
+        report(
+            &format!("{f_hz} Hz, lag {lag_s:?}: pi-pim model feedback"),
+            &f,
+        );
+        assert_eq!(f.unsettled, 0, "{f_hz} Hz, lag {lag_s:?}: {f:?}");
     }
 }

@@ -40,9 +40,17 @@
 //! before it is added to the feedforward: `duty = limit(ff + notch(p + i))`. The breakdown's
 //! `p` and `i` are the PI's terms before the notch. Engaging settles the notch at the
 //! feedback it engages with, so the switch stays bumpless.
+//!
+//! # Model-linearized feedback
+//! [`AxisController::update_linearized`] replaces the duty PI by the position-unit PI of
+//! [`crate::model_feedback`] whose output passes through the hysteresis model's inverse:
+//! `duty = limit(Γ⁻¹(y_ff + notch(Kp·e + I)) + added)`; the notch then filters the position
+//! correction. The stage decides where it is used and advances the model's state.
 
+use crate::hysteresis::{AxisModel, ModelState};
 use crate::lffc::LffcConfig;
 use crate::limiter::{Limiter, LimiterConfig};
+use crate::model_feedback::{ModelFeedback, ModelFeedbackConfig, Saturation};
 use crate::pi::{Pi, PiConfig};
 use crate::shaper::Notch;
 use crate::types::{Breakdown, Mode};
@@ -69,6 +77,8 @@ pub struct AxisController {
     /// The feedback (`p + i`, after the notch) of the last update, duty (0 in a mode
     /// without PI and while holding).
     last_feedback: f64,
+    /// The model-linearized PI ([`crate::model_feedback`]).
+    lin: ModelFeedback,
 }
 
 impl AxisController {
@@ -86,6 +96,7 @@ impl AxisController {
             limiter: Limiter::new(limiter, initial_duty),
             excitation: 0.0,
             last_feedback: 0.0,
+            lin: ModelFeedback::default(),
         }
     }
 
@@ -251,6 +262,121 @@ impl AxisController {
             ff + fb
         };
         let l = self.limiter.apply(raw, dt_s);
+        Update {
+            breakdown: Breakdown {
+                lffc,
+                nn,
+                p,
+                i,
+                total: l.duty,
+            },
+            non_finite: l.non_finite,
+        }
+    }
+
+    /// The position the model-linearized feedback corrects around: `r_ff` in `pi-pim`,
+    /// the model's output at the feedforward's duty otherwise.
+    #[inline]
+    fn linearized_base(
+        mode: Mode,
+        model: &AxisModel,
+        state: &ModelState,
+        ff_reference_um: f64,
+        ff_duty: f64,
+    ) -> f64 {
+        if mode.uses_pim() {
+            ff_reference_um
+        } else {
+            model.output(state, ff_duty.clamp(0.0, 1.0))
+        }
+    }
+
+    /// Bumpless engage of the model-linearized feedback in `mode` ([`crate::model_feedback`]):
+    /// the next [`AxisController::update_linearized`] with the same inputs writes the last
+    /// duty.
+    #[allow(clippy::too_many_arguments)]
+    pub fn engage_linearized(
+        &mut self,
+        cfg: &ModelFeedbackConfig,
+        model: &AxisModel,
+        state: &ModelState,
+        mode: Mode,
+        reference_um: f64,
+        ff_reference_um: f64,
+        position_um: f64,
+        nn: f64,
+    ) {
+        let (lffc, nn) = self.feedforward(mode, ff_reference_um, nn);
+        let ff = lffc + nn;
+        let base = Self::linearized_base(mode, model, state, ff_reference_um, ff);
+        let last = self.limiter.last_duty() - self.excitation;
+        let v = self.lin.engage(
+            cfg,
+            model,
+            state,
+            base,
+            ff.clamp(0.0, 1.0),
+            reference_um - position_um,
+            last,
+        );
+        if let Some(n) = &mut self.notch {
+            n.settle_at(v);
+        }
+    }
+
+    /// The model-linearized feedback's integral, µm.
+    pub fn linearized_integral_um(&self) -> f64 {
+        self.lin.integral_um()
+    }
+
+    /// One update in `mode` (with PI) with the model-linearized feedback
+    /// ([`crate::model_feedback`]): the feedforward at `ff_reference_um` (in `pi-pim`, `nn`
+    /// is the model's duty for it), the position PI on `reference_um − position_um`, its
+    /// correction through the inverse of `model` from `state` (not advanced: the caller
+    /// observes the duty written).
+    #[allow(clippy::too_many_arguments)]
+    #[inline]
+    pub fn update_linearized(
+        &mut self,
+        cfg: &ModelFeedbackConfig,
+        model: &AxisModel,
+        state: &ModelState,
+        mode: Mode,
+        reference_um: f64,
+        ff_reference_um: f64,
+        position_um: f64,
+        nn: f64,
+        dt_s: f64,
+    ) -> Update {
+        let (lffc, nn) = self.feedforward(mode, ff_reference_um, nn);
+        let ff = lffc + nn;
+        let base = Self::linearized_base(mode, model, state, ff_reference_um, ff);
+        let error_um = reference_um - position_um;
+        let c = self.lin.correction(cfg, error_um);
+        let v = match &mut self.notch {
+            Some(n) => n.update(c.total_um(), dt_s),
+            None => c.total_um(),
+        };
+        let origin = ff.clamp(0.0, 1.0);
+        let guess = self.limiter.last_duty() - self.excitation;
+        let u = self.lin.inverse(cfg, model, state, base + v, origin, guess);
+        let raw = u + self.excitation;
+        let l = self.limiter.apply(raw, dt_s);
+        // Anti-windup: in a saturated tick, the correction the duty written achieves.
+        let written = (l.duty - self.excitation).clamp(0.0, 1.0);
+        let achieved = || {
+            model.output(state, written) + cfg.slope_floor_um_per_duty * (written - origin) - base
+        };
+        let saturation = if u >= 1.0 || written < u - 1e-12 {
+            Saturation::High(achieved())
+        } else if u <= 0.0 || written > u + 1e-12 {
+            Saturation::Low(achieved())
+        } else {
+            Saturation::None
+        };
+        self.lin.integrate(cfg, error_um, dt_s, saturation);
+        let (p, i) = self.lin.split(c, v, u - ff);
+        self.last_feedback = l.duty - ff - self.excitation;
         Update {
             breakdown: Breakdown {
                 lffc,

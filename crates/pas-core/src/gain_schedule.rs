@@ -50,6 +50,14 @@
 //! - Without a model, or disabled, `k = 1`: today's PI. The filter restarts at 1 whenever the
 //!   schedule was not in use, so switching it on never steps the gain.
 //!
+//! # The model-linearized feedback
+//! [`crate::model_feedback`] (`[stage.model_feedback]`) does exactly what this approximates:
+//! its PI acts in µm and its correction passes through the model's inverse, so the loop gain
+//! follows the local slope without a bound and the integral holds a position correction
+//! instead of a duty. Where it is in use (`pi-pim` holding and moving), the duty PI and so
+//! this scale are not used; elsewhere (trajectories, the other modes) the schedule still
+//! applies when enabled. Both are off by default and independent.
+//!
 //! # Limits of the argument
 //! - The loop gain that matters for stability is the small-signal one, and the resonance
 //!   bounds it everywhere, not only on the ridge: `max_scale` must stay below the ultimate

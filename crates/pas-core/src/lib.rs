@@ -12,6 +12,8 @@
 //! - [`pi`] — PI feedback with anti-windup.
 //! - [`gain_schedule`] — the PI's gains scaled by the plant's local slope (from the
 //!   hysteresis model), so that the loop gain is that of the steep ridge everywhere.
+//! - [`model_feedback`] — the PI in position units through the hysteresis model's inverse
+//!   (feedback linearized by the model), as fast on the flat part of the curve as on the ridge.
 //! - [`limiter`] — output limiter.
 //! - [`setpoint`] — move profiles and trajectories.
 //! - [`wave`] — the wave generator's waveforms (sine, triangle, square with shaped edges, a
@@ -45,6 +47,7 @@ pub mod ilc;
 pub mod lffc;
 pub mod limiter;
 pub mod lsq;
+pub mod model_feedback;
 pub mod nn;
 pub mod pi;
 pub mod raster;

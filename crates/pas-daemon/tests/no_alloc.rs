@@ -27,9 +27,18 @@ fn measure<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
 
 /// The real control loop at 10 kHz on the default simulator and stage.
 fn control_loop(seed: u64, sample_ring: usize) -> (ControlLoop, ControlEnds) {
+    control_loop_with(&StageConfig::default(), seed, sample_ring)
+}
+
+/// [`control_loop`] with the stage configured by `cfg`.
+fn control_loop_with(
+    cfg: &StageConfig,
+    seed: u64,
+    sample_ring: usize,
+) -> (ControlLoop, ControlEnds) {
     let period_ns = 100_000;
     let plant = SimPlant::new(&SimConfig::default(), period_ns as f64 * 1e-9, seed);
-    let stage = Stage::new(&StageConfig::default(), plant.facts(), seed);
+    let stage = Stage::new(cfg, plant.facts(), seed);
     ControlLoop::new(
         Box::new(plant),
         stage,
@@ -461,12 +470,15 @@ fn repeated_weight_loads_and_snapshots_do_not_allocate() {
 
 /// The hysteresis sweep of `calibrate --hysteresis` (its samples go into the stage's
 /// fixed-capacity record), the record's copy out through its ring, the model's load with the
-/// weights, and a circle in `pi-pim` (the inverse model per tick): none allocates or frees
-/// on the control thread. The fit itself runs here, outside the measured ticks, as the
-/// daemon runs it off the control thread.
+/// weights, a circle in `pi-pim` (the inverse model per tick) and moves in `pi-pim` with the
+/// model-linearized feedback (`[stage.model_feedback]`: its regularized inverse per tick):
+/// none allocates or frees on the control thread. The fit itself runs here, outside the
+/// measured ticks, as the daemon runs it off the control thread.
 #[test]
 fn the_hysteresis_sweep_and_pi_pim_do_not_allocate() {
-    let (mut lp, mut ends) = control_loop(19, 1 << 16);
+    let mut cfg = StageConfig::default();
+    cfg.model_feedback.enabled = true;
+    let (mut lp, mut ends) = control_loop_with(&cfg, 19, 1 << 16);
     ends.shared.recording.store(true, Ordering::Relaxed);
     lp.run_ticks(100);
     drain(&mut ends);
@@ -541,6 +553,27 @@ fn the_hysteresis_sweep_and_pi_pim_do_not_allocate() {
     assert!(events
         .iter()
         .any(|e| matches!(e, StageEvent::TrackDone { .. })));
+    // Moves with the model-linearized feedback.
+    for target in [4.0, 15.0, 8.0] {
+        send(
+            &mut ends,
+            Command::Move {
+                target_um: [Some(target); 2],
+            }
+            .into(),
+        );
+        let (_, allocs, frees) = measure(|| lp.run_ticks(12_000));
+        assert_eq!((allocs, frees), (0, 0), "pi-pim moves: allocations");
+        let (events, refused) = drain(&mut ends);
+        assert_eq!(refused, 0, "{events:?}");
+        assert!(
+            events
+                .iter()
+                .any(|e| matches!(e, StageEvent::MoveSettled { .. })),
+            "{events:?}"
+        );
+    }
+    assert_eq!(lp.stage().status().fault, None);
 }
 
 /// The `state` NN variant (issue 11): training it through the ring and a `pi-nn` circle with

@@ -8,6 +8,7 @@ use crate::gain_schedule::{GainScheduleConfig, GainScheduleError};
 use crate::ilc::{IlcConfig, IlcConfigError};
 use crate::lffc::{LffcConfig, LffcError};
 use crate::limiter::{LimiterConfig, LimiterError};
+use crate::model_feedback::{ModelFeedbackConfig, ModelFeedbackError};
 use crate::pi::{PiConfig, PiError};
 use crate::setpoint::{ProfileConfig, ProfileError};
 use crate::shaper::{ShapingConfig, ShapingError};
@@ -63,6 +64,9 @@ pub struct StageConfig {
     /// The PI's gains scaled by the plant's local slope while a hysteresis model is held
     /// (`[stage.gain_schedule]`, [`crate::gain_schedule`]).
     pub gain_schedule: GainScheduleConfig,
+    /// The PI in position units through the hysteresis model's inverse while a model is held
+    /// (`[stage.model_feedback]`, [`crate::model_feedback`]).
+    pub model_feedback: ModelFeedbackConfig,
     /// Output limiter.
     pub limiter: LimiterConfig,
     /// Shaping of moves and trajectories.
@@ -119,6 +123,7 @@ impl Default for StageConfig {
             lffc: crate::lffc::DEFAULT_AXES,
             pi: [PiConfig::default(); AXES],
             gain_schedule: GainScheduleConfig::default(),
+            model_feedback: ModelFeedbackConfig::default(),
             limiter: LimiterConfig::default(),
             profile: ProfileConfig::default(),
             shaping: ShapingConfig::default(),
@@ -177,6 +182,9 @@ pub enum ConfigError {
     /// The gain schedule is invalid.
     #[error("{0}")]
     GainSchedule(GainScheduleError),
+    /// The model-linearized feedback is invalid.
+    #[error("{0}")]
+    ModelFeedback(ModelFeedbackError),
     /// The limiter is invalid.
     #[error("limiter: {0}")]
     Limiter(LimiterError),
@@ -240,6 +248,9 @@ impl StageConfig {
         self.gain_schedule
             .validate()
             .map_err(ConfigError::GainSchedule)?;
+        self.model_feedback
+            .validate()
+            .map_err(ConfigError::ModelFeedback)?;
         self.limiter.validate().map_err(ConfigError::Limiter)?;
         self.profile.validate().map_err(ConfigError::Profile)?;
         self.shaping.validate().map_err(ConfigError::Shaping)?;

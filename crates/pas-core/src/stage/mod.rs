@@ -34,7 +34,10 @@
 //! 4. NN feedforward (both axes, one call) when a mode uses it.
 //! 5. Per axis [`AxisController`]: LFFC + NN + PI, limiter. A mode switch engages the PI
 //!    bumplessly; a switch from closed loop to an open-loop feedforward mode blends the
-//!    duty over `mode_blend_s` (a raised cosine) instead of stepping it.
+//!    duty over `mode_blend_s` (a raised cosine) instead of stepping it. With
+//!    `[stage.model_feedback]` on and a model held, `pi-pim` (and optionally the other PI
+//!    modes) holds and moves with the PI in position units through the model's inverse
+//!    ([`crate::model_feedback`]); the model's state then advances with the duty written.
 //!
 //! # Stop
 //! `Stop` ends any activity in the tick it is applied — a training too — and holds: the
@@ -79,6 +82,7 @@ use crate::controller::AxisController;
 use crate::gain_schedule::{GainSchedule, DEFAULT_REFERENCE_SLOPE_UM_PER_DUTY};
 use crate::hysteresis::{HysteresisModel, ModelState, SweepRecord};
 use crate::lffc::LffcConfig;
+use crate::model_feedback::StateInput;
 use crate::setpoint::MoveLimits;
 use crate::shaper::Shaper;
 use crate::turning::TurningTracker;
@@ -143,6 +147,9 @@ enum AxisMode {
     Hold,
     /// Servo on in a mode.
     Run(Mode),
+    /// Servo on in a mode with PI, the feedback linearized by the hysteresis model
+    /// ([`crate::model_feedback`]).
+    Linear(Mode),
 }
 
 /// The two-axis stage controller. See the [module docs](self).
@@ -916,6 +923,11 @@ impl Stage {
             }
             self.comp.observe_reference(ref_n, turning_n);
         }
+        // Where the feedback is linearized by the model this tick.
+        let mut linear = [false; AXES];
+        for axis in 0..AXES {
+            linear[axis] = self.linearized(axis, closed, modes[axis]);
+        }
         // pi-pim: the inverse hysteresis model's duty for the led reference, in the NN's slot.
         for axis in 0..AXES {
             if let (true, Some(m)) = (
@@ -928,7 +940,13 @@ impl Stage {
                 }
                 let prev = self.pim_state[axis].last_input().unwrap_or(last);
                 nn[axis] = m.inverse(&self.pim_state[axis], ff_reference_um[axis], prev);
-                m.observe(&mut self.pim_state[axis], nn[axis]);
+                if !linear[axis] || self.cfg.model_feedback.state_input == StateInput::Feedforward {
+                    m.observe(&mut self.pim_state[axis], nn[axis]);
+                }
+            } else if let (true, Some(m)) = (linear[axis], &self.hysteresis.axes[axis]) {
+                if !self.pim_state[axis].started() {
+                    self.pim_state[axis] = m.state_at(self.ctrl[axis].last_duty());
+                }
             }
         }
 
@@ -951,7 +969,9 @@ impl Stage {
         };
         let mut non_finite = false;
         for axis in 0..AXES {
-            let am = if closed && modes[axis] != Mode::Open && self.activity_duty[axis].is_none() {
+            let am = if linear[axis] {
+                AxisMode::Linear(modes[axis])
+            } else if closed && modes[axis] != Mode::Open && self.activity_duty[axis].is_none() {
                 AxisMode::Run(modes[axis])
             } else {
                 AxisMode::Hold
@@ -964,8 +984,10 @@ impl Stage {
             sample.nn[axis] = b.nn;
             sample.p[axis] = b.p;
             sample.i[axis] = b.i;
+            let ff_observed =
+                !linear[axis] || self.cfg.model_feedback.state_input == StateInput::Feedforward;
             if let (false, Some(m)) = (
-                closed && modes[axis].uses_pim(),
+                closed && modes[axis].uses_pim() && ff_observed,
                 &self.hysteresis.axes[axis],
             ) {
                 m.observe(&mut self.pim_state[axis], b.total);
@@ -981,6 +1003,23 @@ impl Stage {
             sample,
             event: self.events.pop(),
         }
+    }
+
+    /// Whether `axis` runs the model-linearized feedback this tick
+    /// ([`crate::model_feedback`]): enabled, closed loop in `pi-pim` (or, with
+    /// `other_modes`, another mode with PI), a model held, no open-loop duty of the activity,
+    /// and holding or moving (idle or a move).
+    fn linearized(&self, axis: usize, closed: bool, mode: Mode) -> bool {
+        let cfg = &self.cfg.model_feedback;
+        cfg.enabled
+            && closed
+            && (mode.uses_pim() || (cfg.other_modes && mode.uses_pi()))
+            && self.hysteresis.axes[axis].is_some()
+            && self.activity_duty[axis].is_none()
+            && matches!(
+                self.activity.kind(),
+                ActivityKind::Idle | ActivityKind::Moving
+            )
     }
 
     /// The gain schedule ([`crate::gain_schedule`]): per axis in a mode with PI, while a
@@ -1031,7 +1070,19 @@ impl Stage {
     ) -> crate::controller::Update {
         let (r, p) = (self.reference_um[axis], self.position_um[axis]);
         if am != self.prev_mode[axis] {
-            if let AxisMode::Run(m) = am {
+            if let (AxisMode::Linear(m), Some(model)) = (am, &self.hysteresis.axes[axis]) {
+                self.ctrl[axis].engage_linearized(
+                    &self.cfg.model_feedback,
+                    model,
+                    &self.pim_state[axis],
+                    m,
+                    r,
+                    rf,
+                    p,
+                    nn,
+                );
+                self.blend[axis] = None;
+            } else if let AxisMode::Run(m) = am {
                 if m.uses_pi() {
                     self.ctrl[axis].engage(m, r, rf, p, nn);
                     self.blend[axis] = None;
@@ -1044,6 +1095,21 @@ impl Stage {
             self.prev_mode[axis] = am;
         }
         match am {
+            AxisMode::Linear(m) => match &self.hysteresis.axes[axis] {
+                Some(model) => self.ctrl[axis].update_linearized(
+                    &self.cfg.model_feedback,
+                    model,
+                    &self.pim_state[axis],
+                    m,
+                    r,
+                    rf,
+                    p,
+                    nn,
+                    dt_s,
+                ),
+                // Not reached: `linearized` asks for a model.
+                None => self.ctrl[axis].update(m, r, rf, p, nn, dt_s),
+            },
             AxisMode::Run(m) => match self.blend[axis] {
                 // Open-loop modes only (engaging a PI mode clears the blend): blend from the
                 // duty held before to the feedforward.
