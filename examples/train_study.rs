@@ -18,7 +18,28 @@
 //!   --prefit                  before each training: the hysteresis sweep and fit
 //!                             (`calibrate --hysteresis`), then the `state` variant's first
 //!                             fit to the model's inverse (use with nn.variant="state")
+//!   --resonance HZ,ZETA       both axes' flexure mode (and the stage's shaping modes) at HZ
+//!                             with damping ZETA (the comparison's other resonance: 400,0.02)
+//!   --pim                     also a `pi-pim` row (after its own sweep and fit)
+//!   --diag                    with --prefit: the first fit's feedforward along the circle
+//!                             through the fitted model, open loop (max position error per
+//!                             axis, where, and the duty error there)
 //! ```
+//!
+//! # The state NN within 60 s (issue 11's goal: ≤ −80 % vs `pi`, ≤ 0.82 µm, on both axes)
+//! `--prefit --budgets 50 --set nn.variant="state" --seed N`: the sweep (6.2 s of loop time),
+//! the first fit (computation) and 50 s online, 56.2 s of loop time in all. Max error x / y,
+//! µm (`pi` 4.08–4.14, `pi-lffc` 2.39–2.59 on every seed):
+//!
+//! | seed | before the output solve | with it (`PrefitConfig::solve_steps`) |
+//! | --- | --- | --- |
+//! | 1 | 0.490 / 0.625 | 0.556 / 0.645 |
+//! | 2 | 0.480 / 0.982 | 0.630 / 0.775 |
+//! | 3 | 0.540 / 0.766 | 0.821 / 0.645 |
+//! | 4 | 0.724 / 1.101 | 0.563 / 0.541 |
+//! | 5 | 0.774 / 0.664 | 0.651 / 0.558 |
+//!
+//! `TRAIN_STUDY_FAULT_TRACE=1` prints the last 20 ms before a fault, every 4th tick.
 //!
 //! The functions here ([`Sim`], [`Sim::calibrate`], [`Sim::track_circle`], [`Sim::train`])
 //! are the procedure the experiments of `pas-cli experiment` repeat.
@@ -69,7 +90,12 @@ pub struct TrainOutcome {
 pub struct Sim {
     /// The controller and the simulated stage.
     pub lp: ClosedLoop<SimPlant>,
+    /// Print the last [`FAULT_TRACE_TICKS`] ticks before a fault.
+    pub fault_trace: bool,
 }
+
+/// Ticks [`Sim::run_until`] prints before a fault when asked to.
+pub const FAULT_TRACE_TICKS: usize = 200;
 
 impl Sim {
     /// A fresh stage and plant.
@@ -77,6 +103,7 @@ impl Sim {
         let plant = SimPlant::new(sim_cfg, PERIOD_S, seed);
         Sim {
             lp: ClosedLoop::new(Stage::new(stage_cfg, plant.facts(), seed), plant, PERIOD_S),
+            fault_trace: std::env::var_os("TRAIN_STUDY_FAULT_TRACE").is_some(),
         }
     }
 
@@ -94,15 +121,38 @@ impl Sim {
         mut until: impl FnMut(&StageEvent) -> Option<T>,
     ) -> Option<T> {
         let ticks = (max_s / PERIOD_S).ceil() as u64;
+        let mut last = std::collections::VecDeque::with_capacity(FAULT_TRACE_TICKS);
         for _ in 0..ticks {
             let tick = self.tick();
             each(&tick);
+            if self.fault_trace {
+                if last.len() == FAULT_TRACE_TICKS {
+                    last.pop_front();
+                }
+                last.push_back((tick.sample, self.lp.plant().true_position_um()));
+            }
             if let Some(ev) = &tick.event {
                 if let Some(t) = until(ev) {
                     return Some(t);
                 }
                 if let StageEvent::Fault(kind) = ev {
                     eprintln!("fault at t = {:.3} s: {kind:?}", self.lp.plant().time_s());
+                    for (s, p) in last.iter().step_by(4) {
+                        eprintln!(
+                            "  t {:.4} training {} ref {:.3?} enc {:.3?} true {:.3?} duty {:.4?} \
+                             lffc {:.4?} nn {:.4?} p {:.4?} i {:.4?}",
+                            s.t_s,
+                            s.training,
+                            s.reference_um,
+                            s.position_um,
+                            p,
+                            s.duty,
+                            s.lffc,
+                            s.nn,
+                            s.p,
+                            s.i
+                        );
+                    }
                 }
             }
         }
@@ -117,15 +167,8 @@ impl Sim {
     /// The hysteresis sweep and fit (`calibrate --hysteresis`), then the `state` variant's
     /// first fit to the model's inverse ([`pas_core::state_nn::prefit`]); prints what each
     /// took.
-    pub fn sweep_and_prefit(&mut self, seed: u64) -> Result<(), String> {
-        let t0 = self.lp.plant().time_s();
-        let model = self
-            .lp
-            .sweep_and_fit(120.0, &pas_core::hysteresis::FitConfig::default())
-            .map_err(|e| e.to_string())?
-            .fit
-            .model;
-        let sweep_s = self.lp.plant().time_s() - t0;
+    pub fn sweep_and_prefit(&mut self, seed: u64, diag: bool) -> Result<(), String> {
+        let model = self.sweep_and_fit()?;
         let mut comp = self.lp.stage().compensator().clone();
         let lffc = self.lp.stage().status().lffc;
         let ws = self.lp.stage().config().workspace;
@@ -134,16 +177,51 @@ impl Sim {
             pas_core::state_nn::prefit(&mut comp, &model, &lffc, &ws, &prefit_config(), seed)
                 .ok_or("prefit needs nn.variant = state")?;
         println!(
-            "sweep {sweep_s:.1} s of plant time; prefit {} steps in {:.2} s wall, RMS {:.4?} duty",
+            "prefit {} steps in {:.2} s wall, RMS {:.4?} duty",
             report.steps,
             wall.elapsed().as_secs_f64(),
             report.rms_duty
         );
+        if diag {
+            for (axis, c) in feedforward_check(&comp, &model, &lffc, &ws)
+                .iter()
+                .enumerate()
+            {
+                println!(
+                    "  first fit through the model, circle, axis {axis}: max {:.3} µm at \
+                     reference {:.3} µm ({}), duty error there {:+.4}, RMS duty error {:.4}",
+                    c.max_um,
+                    c.at_reference_um,
+                    if c.rising { "rising" } else { "falling" },
+                    c.duty_error,
+                    c.rms_duty
+                );
+            }
+        }
         self.lp
             .stage_mut()
             .load_weights(comp)
             .map_err(|e| format!("{e:?}"))?;
         Ok(())
+    }
+
+    /// The hysteresis sweep and fit (`calibrate --hysteresis`,
+    /// [`pas_core::hysteresis::sweep_and_fit`]); the model is loaded into the stage and
+    /// returned.
+    pub fn sweep_and_fit(&mut self) -> Result<pas_core::hysteresis::HysteresisModel, String> {
+        let t0 = self.lp.plant().time_s();
+        let model = self
+            .lp
+            .sweep_and_fit(120.0, &pas_core::hysteresis::FitConfig::default())
+            .map_err(|e| e.to_string())?
+            .fit
+            .model;
+        let sweep_s = self.lp.plant().time_s() - t0;
+        println!(
+            "sweep {sweep_s:.1} s of plant time; fit residual RMS / max {:.3?} µm",
+            model.residual_um
+        );
+        Ok(model)
     }
 
     /// Measures the LFFC boundary pairs (paper section 2).
@@ -223,6 +301,9 @@ impl Sim {
                 },
             )
             .ok_or_else(|| "training did not finish".to_string())?;
+        if std::env::var_os("TRAIN_STUDY_SSE").is_some() {
+            println!("SSE reports: {sse:.3?}");
+        }
         Ok(TrainOutcome {
             elapsed_s: self.lp.plant().time_s() - t0,
             reason,
@@ -231,6 +312,82 @@ impl Sim {
             reports: sse.len(),
         })
     }
+}
+
+/// What [`feedforward_check`] found on one axis.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FeedforwardCheck {
+    /// Max |model position − reference| over the last two revolutions, µm.
+    pub max_um: f64,
+    /// The reference there, µm, and whether it rose.
+    pub at_reference_um: f64,
+    pub rising: bool,
+    /// NN term − (model inverse − LFFC line) there, duty.
+    pub duty_error: f64,
+    /// RMS of that duty error over the last two revolutions.
+    pub rms_duty: f64,
+}
+
+/// The `state` compensator's feedforward (LFFC line + NN) along the circle run open loop
+/// through the fitted model (no dynamics): how far the first fit leaves the model's position
+/// from the reference, and its duty error against the model's exact inverse.
+pub fn feedforward_check(
+    comp: &pas_core::compensator::Compensator,
+    model: &pas_core::hysteresis::HysteresisModel,
+    lffc: &Axes<pas_core::lffc::LffcConfig>,
+    ws: &pas_core::Workspace,
+) -> Axes<FeedforwardCheck> {
+    let mut comp = comp.clone();
+    comp.reset_runtime();
+    let centre = [
+        0.5 * (ws.min_um[0] + ws.max_um[0]),
+        0.5 * (ws.min_um[1] + ws.max_um[1]),
+    ];
+    let n = (1.0 / (CIRCLE_FREQ_HZ * PERIOD_S)).round() as usize;
+    let mut out = [FeedforwardCheck::default(); AXES];
+    let mut states = [None; AXES];
+    let mut exact = [None; AXES];
+    let mut sq = [0.0; AXES];
+    let mut count = 0usize;
+    for k in 0..4 * n {
+        let th = 2.0 * std::f64::consts::PI * k as f64 / n as f64;
+        let r = [
+            centre[0] + CIRCLE_RADIUS_UM * th.cos(),
+            centre[1] + CIRCLE_RADIUS_UM * th.sin(),
+        ];
+        let dr = [-th.sin(), th.cos()];
+        let r_n = [ws.normalize(0, r[0]), ws.normalize(1, r[1])];
+        let nn = comp.output(r_n, r_n);
+        for a in 0..AXES {
+            let Some(m) = model.axes[a] else { continue };
+            let line = lffc[a].output(r[a]);
+            let st = states[a].get_or_insert_with(|| m.state_at(line.clamp(0.0, 1.0)));
+            let ex: &mut pas_core::hysteresis::ModelState =
+                exact[a].get_or_insert_with(|| m.state_at(line.clamp(0.0, 1.0)));
+            let u_star = m.inverse(ex, r[a], ex.last_input().unwrap_or(line));
+            m.observe(ex, u_star);
+            let u = (line + nn[a]).clamp(0.0, 1.0);
+            let y = m.step_forward(st, u);
+            if k >= 2 * n {
+                let de = nn[a] - (u_star - line);
+                sq[a] += de * de;
+                let e = (y - r[a]).abs();
+                if e > out[a].max_um {
+                    out[a].max_um = e;
+                    out[a].at_reference_um = r[a];
+                    out[a].rising = dr[a] > 0.0;
+                    out[a].duty_error = de;
+                }
+            }
+        }
+        if k >= 2 * n {
+            count += 1;
+        }
+    }
+    for a in 0..AXES {
+        out[a].rms_duty = (sq[a] / count.max(1) as f64).sqrt();
+    }
+    out
 }
 
 /// One row of the table.
@@ -247,6 +404,9 @@ struct Args {
     seed: u64,
     trace: bool,
     prefit: bool,
+    pim: bool,
+    diag: bool,
+    resonance: Option<(f64, f64)>,
 }
 
 fn parse_args() -> Result<Args, String> {
@@ -256,6 +416,9 @@ fn parse_args() -> Result<Args, String> {
     let mut seed = 1;
     let mut trace = false;
     let mut prefit = false;
+    let mut pim = false;
+    let mut diag = false;
+    let mut resonance = None;
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
         let mut value = || args.next().ok_or_else(|| format!("{a} needs a value"));
@@ -273,6 +436,15 @@ fn parse_args() -> Result<Args, String> {
             "--cycles" => cycles = value()?.parse().map_err(|e| format!("--cycles: {e}"))?,
             "--trace" => trace = true,
             "--prefit" => prefit = true,
+            "--pim" => pim = true,
+            "--diag" => diag = true,
+            "--resonance" => {
+                let v = value()?;
+                let (f, z) = v.split_once(',').ok_or("--resonance wants HZ,ZETA")?;
+                let f: f64 = f.parse().map_err(|e| format!("--resonance: {e}"))?;
+                let z: f64 = z.parse().map_err(|e| format!("--resonance: {e}"))?;
+                resonance = Some((f, z));
+            }
             "--seed" => seed = value()?.parse().map_err(|e| format!("--seed: {e}"))?,
             "--paper" => {
                 cfg["train"] = serde_json::to_value(TrainConfig::paper()).unwrap();
@@ -303,11 +475,15 @@ fn parse_args() -> Result<Args, String> {
         seed,
         trace,
         prefit,
+        pim,
+        diag,
+        resonance,
     })
 }
 
-/// The prefit's settings: the defaults, `PREFIT_STEPS`, `PREFIT_LR`, `PREFIT_SWING` and
-/// `PREFIT_SWINGS` from the environment if set.
+/// The prefit's settings: the defaults, `PREFIT_STEPS`, `PREFIT_LR`, `PREFIT_SWING`,
+/// `PREFIT_SWINGS`, `PREFIT_AMP_MIN`, `PREFIT_AMP_MAX`, `PREFIT_POWER` and `PREFIT_WMAX` from
+/// the environment if set.
 fn prefit_config() -> pas_core::state_nn::PrefitConfig {
     let mut c = pas_core::state_nn::PrefitConfig::default();
     let env = |k: &str| std::env::var(k).ok();
@@ -322,6 +498,27 @@ fn prefit_config() -> pas_core::state_nn::PrefitConfig {
     }
     if let Some(v) = env("PREFIT_SWINGS").and_then(|v| v.parse().ok()) {
         c.swings = v;
+    }
+    if let Some(v) = env("PREFIT_AMP_MAX").and_then(|v| v.parse().ok()) {
+        c.amplitude_n.1 = v;
+    }
+    if let Some(v) = env("PREFIT_AMP_MIN").and_then(|v| v.parse().ok()) {
+        c.amplitude_n.0 = v;
+    }
+    if let Some(v) = env("PREFIT_POWER").and_then(|v| v.parse().ok()) {
+        c.slope_weight_power = v;
+    }
+    if let Some(v) = env("PREFIT_WMAX").and_then(|v| v.parse().ok()) {
+        c.slope_weight_range.1 = v;
+    }
+    if let Some(v) = env("PREFIT_SOLVE").and_then(|v| v.parse().ok()) {
+        c.solve_steps = v;
+    }
+    if let Some(v) = env("PREFIT_SOLVE_POWER").and_then(|v| v.parse().ok()) {
+        c.solve_weight_power = v;
+    }
+    if let Some(v) = env("PREFIT_SOLVE_WMAX").and_then(|v| v.parse().ok()) {
+        c.solve_weight_range.1 = v;
     }
     c
 }
@@ -338,8 +535,22 @@ fn run() -> Result<(), String> {
         seed,
         trace,
         prefit,
+        pim,
+        diag,
+        resonance,
     } = parse_args()?;
-    let sim_cfg = SimConfig::default();
+    let mut sim_cfg = SimConfig::default();
+    let mut cfg = cfg;
+    if let Some((f, z)) = resonance {
+        for (axis, p) in [&mut sim_cfg.x, &mut sim_cfg.y].into_iter().enumerate() {
+            p.mechanics.natural_frequency_hz = f;
+            p.mechanics.damping_ratio = z;
+            cfg.shaping.mode[axis] = pas_core::shaper::ModeParams {
+                frequency_hz: f,
+                damping_ratio: z,
+            };
+        }
+    }
     println!(
         "nn: {}\ntrain: {}",
         serde_json::to_string(&cfg.nn).unwrap(),
@@ -359,10 +570,20 @@ fn run() -> Result<(), String> {
             errors,
         });
     }
+    if pim {
+        let mut sim = fresh()?;
+        sim.sweep_and_fit()?;
+        let errors = sim.track_circle(Mode::PiPim, cycles)?;
+        rows.push(Row {
+            label: Mode::PiPim.as_str().to_string(),
+            train_s: None,
+            errors,
+        });
+    }
     for &budget in &budgets {
         let mut sim = fresh()?;
         if prefit {
-            sim.sweep_and_prefit(seed)?;
+            sim.sweep_and_prefit(seed, diag)?;
         }
         let out = sim.train(budget)?;
         println!(

@@ -637,6 +637,44 @@ impl Compensator {
         Some(y)
     }
 
+    /// The activations of the [`NnVariant::State`] net of `axis` at (`reference_n`, `plays`)
+    /// (`None`: not a `state` compensator or a non-finite input). For
+    /// [`crate::state_nn::prefit`].
+    pub(crate) fn state_activations(
+        &self,
+        axis: usize,
+        reference_n: f64,
+        plays: &[f64; STATE_PLAYS],
+    ) -> Option<Activations> {
+        if self.cfg.variant != NnVariant::State || axis >= AXES {
+            return None;
+        }
+        let x = Self::state_axis_inputs(reference_n, plays)?;
+        Some(self.nets[axis].forward(&x))
+    }
+
+    /// Sets the output weights of the [`NnVariant::State`] net of `axis` so that its output
+    /// is `Σ_j v_j·h_j` (`v = OUTPUT_GAIN·wL`, the hidden nodes in use); false (nothing
+    /// changed) for another variant or a non-finite weight.
+    pub(crate) fn set_state_output_weights(
+        &mut self,
+        axis: usize,
+        v: &nalgebra::SVector<f64, MAX_HIDDEN>,
+    ) -> bool {
+        if self.cfg.variant != NnVariant::State || axis >= AXES {
+            return false;
+        }
+        let hidden = self.nets[axis].shape().hidden;
+        if !v.iter().take(hidden).all(|x| x.is_finite()) {
+            return false;
+        }
+        for j in 0..hidden {
+            *self.nets[axis].output_weight_mut(j, 0) = v[j] / crate::nn::OUTPUT_GAIN;
+        }
+        self.trained = true;
+        true
+    }
+
     /// [`Compensator::output`] of [`NnVariant::State`]: the plays advance with the reference,
     /// no turning value and no reversal blend (the plays are continuous in the reference).
     fn state_output(&mut self, reference_n: Axes<f64>) -> Axes<f64> {

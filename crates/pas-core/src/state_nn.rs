@@ -50,7 +50,11 @@
 //! references (random centre and amplitude, a few half-cosine swings each, so nested minor
 //! loops occur), each sample weighted by the model's local slope there (the fit's error is
 //! in duty, but what the stage shows is that error times the slope: see
-//! [`PrefitConfig::slope_weight`]), then refines it online on the live loop as above. The fit is computation
+//! [`PrefitConfig::slope_weight`]); then, with the hidden layer the BPG steps left, the output
+//! layer is solved by weighted least squares (the net's output is linear in it) with each
+//! sample weighted by the square of that slope ratio, so the solve minimises the position
+//! error the model predicts rather than the duty error ([`PrefitConfig::solve_steps`]); then
+//! the trainer refines it online on the live loop as above. The fit is computation
 //! only: the daemon runs it off the control thread (as it fits the hysteresis model) and loads
 //! the result before the training starts. The fit sets the compensator's learning rate to
 //! [`PREFIT_ONLINE_LEARNING_RATE`] (saved with the weights): the online steps then refine the
@@ -66,10 +70,12 @@
 #![allow(clippy::needless_range_loop)]
 
 use crate::compensator::Compensator;
-use crate::hysteresis::{HysteresisModel, ModelState};
+use crate::hysteresis::{AxisModel, HysteresisModel, ModelState};
 use crate::lffc::LffcConfig;
+use crate::nn::MAX_HIDDEN;
 use crate::rng::Rng;
 use crate::types::{Axes, Workspace, AXES};
+use nalgebra::{SMatrix, SVector};
 
 /// Number of play operators per axis the `state` nets see.
 pub const STATE_PLAYS: usize = 3;
@@ -198,6 +204,16 @@ pub struct PrefitConfig {
     pub slope_weight_power: f64,
     /// Smallest and largest slope weight.
     pub slope_weight_range: (f64, f64),
+    /// Samples of the output layer's least-squares solve after the BPG steps (0: none):
+    /// the BPG steps end noisy (their last tenth's RMS stays at ~0.016 duty however many
+    /// steps), and a duty error shows in position times the local slope; the solve finds
+    /// the output weights that minimise the slope-weighted squared error over these
+    /// samples exactly (normal equations of the hidden nodes in use, Cholesky, no heap).
+    pub solve_steps: usize,
+    /// Exponent of the solve's weight `(s / s_line)^q`, clamped to `solve_weight_range`.
+    pub solve_weight_power: f64,
+    /// Smallest and largest weight of the solve.
+    pub solve_weight_range: (f64, f64),
 }
 
 impl Default for PrefitConfig {
@@ -216,6 +232,22 @@ impl Default for PrefitConfig {
     /// 0.48 / 0.98, 0.54 / 0.77; `p = 2` (seeds 2 / 3) 0.52 / 1.09, 0.47 / 0.65. The worse axis
     /// improves on every seed with `p = 1`; y of seed 2 stays near 1 µm (its worst point is on
     /// the ridge, where 0.007 duty is 1.3 µm).
+    ///
+    /// The output layer's solve: 200 000 samples (about 0.3 s), weight `(s / s_line)²`
+    /// clamped to 0.01–100 (the position error squared; no step size to keep stable, so
+    /// unlike the BPG weight it needs no tight clamp). Why: seed 2's y misses because the
+    /// first fit misses the model there: its feedforward run open loop through the fitted
+    /// model along the circle leaves 1.66 µm at 10.9 µm rising (0.022 duty low; RMS duty
+    /// error 0.012 along the circle), while `pi-pim` (the model's own inverse) tracks within
+    /// 0.58 / 0.60 µm and the 50 s online afterwards change the circle by < 0.01 µm
+    /// (`train_study --diag --pim`); 4× the BPG steps or wider plays (0.03/0.1/0.45,
+    /// 0.03/0.15/0.45, 0.05/0.2/0.45) did not lower it, the solve did (1.66 → 0.62 µm through
+    /// the model, RMS 0.012 → 0.010 duty). Measured with `examples/train_study.rs --prefit
+    /// --budgets 50 --set nn.variant="state"` (the sweep's 6.2 s + 50 s online), max x / y µm,
+    /// seeds 1–5: without the solve 0.49 / 0.63, 0.48 / 0.98, 0.54 / 0.77, 0.72 / 1.10,
+    /// 0.77 / 0.66; with it 0.56 / 0.65, 0.63 / 0.78, 0.82 / 0.65, 0.56 / 0.54, 0.65 / 0.56
+    /// (worst axis over the seeds 1.10 → 0.82 µm; `p = 1` in the solve: 0.86; 600 000
+    /// samples: no better).
     fn default() -> Self {
         PrefitConfig {
             steps: 600_000,
@@ -225,6 +257,9 @@ impl Default for PrefitConfig {
             amplitude_n: (0.05, 0.45),
             slope_weight_power: 1.0,
             slope_weight_range: (0.25, 4.0),
+            solve_steps: 200_000,
+            solve_weight_power: 2.0,
+            solve_weight_range: (0.01, 100.0),
         }
     }
 }
@@ -242,6 +277,20 @@ impl PrefitConfig {
         (slope_um_per_duty / line_slope)
             .powf(self.slope_weight_power)
             .clamp(self.slope_weight_range.0, self.slope_weight_range.1)
+    }
+}
+
+impl PrefitConfig {
+    /// The weight of a sample in the output layer's solve at slope `slope_um_per_duty`.
+    pub fn solve_weight(&self, slope_um_per_duty: f64, line: &LffcConfig) -> f64 {
+        let line_slope = 1.0 / line.slope_duty_per_um().abs().max(1e-9);
+        if self.solve_weight_power == 0.0 || slope_um_per_duty.is_nan() || slope_um_per_duty <= 0.0
+        {
+            return 1.0;
+        }
+        (slope_um_per_duty / line_slope)
+            .powf(self.solve_weight_power)
+            .clamp(self.solve_weight_range.0, self.solve_weight_range.1)
     }
 }
 
@@ -276,7 +325,59 @@ struct Stream {
     slope: f64,
 }
 
+/// One sample of a virtual reference: the net's inputs, its target and weight.
+#[derive(Debug, Clone, Copy)]
+struct FitSample {
+    r_n: f64,
+    d: [f64; STATE_PLAYS],
+    /// The model's inverse minus the LFFC line, duty.
+    target: f64,
+    /// The slope weight of the BPG step.
+    weight: f64,
+    /// The model's local slope there, µm per duty (0: not known yet).
+    slope: f64,
+    /// The inverse is at an end of the duty range: not a sample of the inverse.
+    saturated: bool,
+}
+
 impl Stream {
+    /// Advances the stream by one sample: the reference, its plays, the model's inverse and
+    /// its local slope. `None` for a non-finite reference.
+    fn sample(
+        &mut self,
+        rng: &mut Rng,
+        cfg: &PrefitConfig,
+        m: &AxisModel,
+        lffc: &LffcConfig,
+        workspace: &Workspace,
+        axis: usize,
+    ) -> Option<FitSample> {
+        let r_n = self.next(rng, cfg);
+        let d = self.plays.update(r_n)?;
+        let r_um = workspace.denormalize(axis, r_n);
+        let line = lffc.output(r_um);
+        if !self.model.started() {
+            self.model = m.state_at(line.clamp(0.0, 1.0));
+        }
+        let prev = self.model.last_input().unwrap_or(0.5);
+        let u = m.inverse(&self.model, r_um, prev);
+        m.observe(&mut self.model, u);
+        if let Some((r0, u0)) = self.last {
+            if (u - u0).abs() > 1e-7 {
+                self.slope = ((r_um - r0) / (u - u0)).abs();
+            }
+        }
+        self.last = Some((r_um, u));
+        Some(FitSample {
+            r_n,
+            d,
+            target: u - line,
+            weight: cfg.slope_weight(self.slope, lffc),
+            slope: self.slope,
+            saturated: u <= 0.0 || u >= 1.0,
+        })
+    }
+
     /// The next sample of the reference, normalized.
     fn next(&mut self, rng: &mut Rng, cfg: &PrefitConfig) -> f64 {
         let n = cfg.samples_per_swing.max(2);
@@ -327,39 +428,25 @@ pub fn prefit(
     let mut streams = [[Stream::default(); PREFIT_STREAMS]; AXES];
     let tail_start = cfg.steps - cfg.steps / 10;
     let mut tail = ([0.0; AXES], 0usize);
+    let warmup = 4 * PREFIT_STREAMS * cfg.samples_per_swing;
     for step in 0..cfg.steps {
         let lr = cfg.learning_rate * (1.0 - 0.9 * step as f64 / cfg.steps as f64);
         let j = step % PREFIT_STREAMS;
         for axis in 0..AXES {
             let st = &mut streams[axis][j];
-            let r_n = st.next(&mut rng, cfg);
-            let Some(d) = st.plays.update(r_n) else {
+            let Some(smp) = st.sample(&mut rng, cfg, &models[axis], &lffc[axis], workspace, axis)
+            else {
                 continue;
             };
-            let r_um = workspace.denormalize(axis, r_n);
-            let m = &models[axis];
-            let line = lffc[axis].output(r_um);
-            if !st.model.started() {
-                st.model = m.state_at(line.clamp(0.0, 1.0));
-            }
-            let prev = st.model.last_input().unwrap_or(0.5);
-            let u = m.inverse(&st.model, r_um, prev);
-            m.observe(&mut st.model, u);
-            if let Some((r0, u0)) = st.last {
-                if (u - u0).abs() > 1e-7 {
-                    st.slope = ((r_um - r0) / (u - u0)).abs();
-                }
-            }
-            st.last = Some((r_um, u));
-            let w = cfg.slope_weight(st.slope, &lffc[axis]);
             // The first swings of a stream start from a state at rest, and a reference the
             // model cannot reach saturates the duty: neither is a sample of the inverse.
-            if step < 4 * PREFIT_STREAMS * cfg.samples_per_swing || u <= 0.0 || u >= 1.0 {
+            if step < warmup || smp.saturated {
                 continue;
             }
-            if let Some(y) = comp.state_fit_step(axis, r_n, &d, u - line, lr * w) {
+            if let Some(y) = comp.state_fit_step(axis, smp.r_n, &smp.d, smp.target, lr * smp.weight)
+            {
                 if step >= tail_start {
-                    tail.0[axis] += (u - line - y).powi(2);
+                    tail.0[axis] += (smp.target - y).powi(2);
                 }
             }
         }
@@ -367,12 +454,78 @@ pub fn prefit(
             tail.1 += 1;
         }
     }
+    let mut rms_duty = tail.0.map(|s| (s / tail.1.max(1) as f64).sqrt());
+    if cfg.solve_steps > 0 {
+        rms_duty = solve_output_layer(comp, &mut streams, &mut rng, cfg, &models, lffc, workspace);
+    }
     comp.set_learning_rate(PREFIT_ONLINE_LEARNING_RATE);
-    let count = tail.1.max(1) as f64;
     Some(PrefitReport {
-        rms_duty: tail.0.map(|s| (s / count).sqrt()),
+        rms_duty,
         steps: cfg.steps,
     })
+}
+
+/// The output layer's weighted least squares (see [`PrefitConfig::solve_steps`]): with the
+/// hidden layer the BPG steps left, the net's output is linear in its output weights, so the
+/// weights that minimise `Σ w·(target − y)²` over samples of the virtual references are the
+/// solution of the normal equations. Returns the RMS duty error over the samples with the
+/// solved weights, per axis (an axis whose system cannot be solved keeps its weights).
+fn solve_output_layer(
+    comp: &mut Compensator,
+    streams: &mut [[Stream; PREFIT_STREAMS]; AXES],
+    rng: &mut Rng,
+    cfg: &PrefitConfig,
+    models: &[AxisModel; AXES],
+    lffc: &Axes<LffcConfig>,
+    workspace: &Workspace,
+) -> Axes<f64> {
+    let hidden = comp.config().net_shape().hidden;
+    let mut ata = [SMatrix::<f64, MAX_HIDDEN, MAX_HIDDEN>::zeros(); AXES];
+    let mut atb = [SVector::<f64, MAX_HIDDEN>::zeros(); AXES];
+    // Σ w·t² and Σ w, for the residual.
+    let mut sums = [(0.0, 0.0); AXES];
+    for step in 0..cfg.solve_steps {
+        let j = step % PREFIT_STREAMS;
+        for axis in 0..AXES {
+            let st = &mut streams[axis][j];
+            let Some(smp) = st.sample(rng, cfg, &models[axis], &lffc[axis], workspace, axis) else {
+                continue;
+            };
+            if smp.saturated {
+                continue;
+            }
+            if let Some(a) = comp.state_activations(axis, smp.r_n, &smp.d) {
+                let w = cfg.solve_weight(smp.slope, &lffc[axis]);
+                let h = a.hidden;
+                ata[axis].ger(w, &h, &h, 1.0);
+                atb[axis].axpy(w * smp.target, &h, 1.0);
+                sums[axis].0 += w * smp.target * smp.target;
+                sums[axis].1 += w;
+            }
+        }
+    }
+    let mut rms = [f64::NAN; AXES];
+    for axis in 0..AXES {
+        // A small ridge keeps unused or collinear nodes' weights bounded.
+        let scale = ata[axis].trace() / hidden.max(1) as f64;
+        for k in 0..MAX_HIDDEN {
+            ata[axis][(k, k)] += if k < hidden {
+                1e-9 * scale.max(1e-12)
+            } else {
+                1.0
+            };
+        }
+        let Some(chol) = ata[axis].cholesky() else {
+            continue;
+        };
+        let x = chol.solve(&atb[axis]);
+        if x.iter().all(|v| v.is_finite()) && comp.set_state_output_weights(axis, &x) {
+            // Weighted residual Σw(t − y)² = Σw t² − 2xᵀb + xᵀAx = Σw t² − xᵀb at the solution.
+            let sse = (sums[axis].0 - x.dot(&atb[axis])).max(0.0);
+            rms[axis] = (sse / sums[axis].1.max(1e-12)).sqrt();
+        }
+    }
+    rms
 }
 
 #[cfg(test)]
@@ -491,6 +644,64 @@ mod tests {
         worst
     }
 
+    /// The steep test model of [`slope_weighting_fits_the_steep_part_closer_in_position`]
+    /// and an LFFC line through its ends.
+    fn steep_model() -> (crate::hysteresis::AxisModel, LffcConfig, Workspace) {
+        use crate::hysteresis::{cell_count, AxisModel};
+        let mut w = vec![0.5; cell_count(8)];
+        w[4] = 120.0;
+        let m = AxisModel::new(0.1, 0.1, 8, -1.0, 10.0, &w).unwrap();
+        let ws = Workspace::default();
+        let line = LffcConfig {
+            b_min_um: ws.min_um[0],
+            dv_min: m.inverse(&m.state_at(0.2), ws.min_um[0], 0.2),
+            b_max_um: ws.max_um[0],
+            dv_max: m.inverse(&m.state_at(0.7), ws.max_um[0], 0.7),
+        };
+        (m, line, ws)
+    }
+
+    #[test]
+    fn the_output_solve_fits_the_steep_part_closer_than_the_steps_alone() {
+        use crate::compensator::{NnConfig, NnVariant};
+        let (m, line, ws) = steep_model();
+        let model = HysteresisModel {
+            axes: [Some(m), Some(m)],
+            ..HysteresisModel::default()
+        };
+        let nn = NnConfig {
+            variant: NnVariant::State,
+            ..NnConfig::default()
+        };
+        let mut errors = [0.0; 2];
+        let mut rms = [[0.0; AXES]; 2];
+        for (i, solve_steps) in [0, 50_000].into_iter().enumerate() {
+            let cfg = PrefitConfig {
+                steps: 60_000,
+                solve_steps,
+                ..PrefitConfig::default()
+            };
+            let mut comp = Compensator::new(&nn, 3);
+            rms[i] = prefit(&mut comp, &model, &[line; AXES], &ws, &cfg, 1)
+                .unwrap()
+                .rms_duty;
+            errors[i] = feedforward_position_error(&mut comp, &m, &line, &ws);
+        }
+        assert!(
+            errors[1] < 0.7 * errors[0],
+            "steps alone, with the solve: {errors:?} µm"
+        );
+        // The report is then the solve's weighted residual.
+        assert!(rms[1].iter().all(|r| r.is_finite()), "{rms:?}");
+        // The weight: the squared slope ratio, clamped; 1 before a slope is known.
+        let cfg = PrefitConfig::default();
+        let s_line = 1.0 / line.slope_duty_per_um();
+        assert!((cfg.solve_weight(3.0 * s_line, &line) - 9.0).abs() < 1e-9);
+        assert_eq!(cfg.solve_weight(0.0, &line), 1.0);
+        assert_eq!(cfg.solve_weight(1e3 * s_line, &line), 100.0);
+        assert_eq!(cfg.solve_weight(1e-3 * s_line, &line), 0.01);
+    }
+
     #[test]
     fn slope_weighting_fits_the_steep_part_closer_in_position() {
         use crate::compensator::{NnConfig, NnVariant};
@@ -520,6 +731,7 @@ mod tests {
             let cfg = PrefitConfig {
                 steps: 60_000,
                 slope_weight_power: power,
+                solve_steps: 0,
                 ..PrefitConfig::default()
             };
             let mut comp = Compensator::new(&nn, 3);

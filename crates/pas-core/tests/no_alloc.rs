@@ -468,6 +468,7 @@ fn state_variant_training_prefit_and_tracking_do_not_allocate() {
     let lffc = stage.status().lffc;
     let small = PrefitConfig {
         steps: 20_000,
+        solve_steps: 20_000,
         ..PrefitConfig::default()
     };
     let mut report = None;
