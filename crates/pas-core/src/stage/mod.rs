@@ -373,8 +373,7 @@ impl Stage {
     pub fn load_weights(&mut self, comp: Compensator) -> Result<(), CommandError> {
         self.admit(CommandKind::LoadWeights)?;
         self.comp = comp;
-        // A scan's correction was learned on top of the feedforward it replaces.
-        self.learned_scan = None;
+        self.feedforward_changed();
         Ok(())
     }
 
@@ -426,8 +425,7 @@ impl Stage {
                 // A new model's state starts where its sweep left it, or (a model from a
                 // file) at rest at the duty held.
                 self.pim_state[axis] = model.swept_state[axis].unwrap_or_default();
-                // pi-pim's feedforward changes: a scan learned on it no longer fits.
-                self.learned_scan = None;
+                self.feedforward_changed();
             }
         }
         self.hysteresis = model;
@@ -725,6 +723,18 @@ impl Stage {
         self.target_um = self.reference_um;
     }
 
+    /// A feedforward changed (other NN weights, a new hysteresis model, a new LFFC line): a
+    /// scan's correction was learned on top of the old one and no longer fits, so it is
+    /// dropped; a track's learned correction stays (the guide: learn it again), but the PI
+    /// integral it hands a run over to ([`LearnedCorrection::integral_duty`]) held the old
+    /// feedforward's residual, so it is forgotten and a run starts from the integral as it is.
+    fn feedforward_changed(&mut self) {
+        self.learned_scan = None;
+        if let Some(l) = &mut self.learned {
+            l.integral_duty = None;
+        }
+    }
+
     /// A learning trajectory that ends leaves its correction with the stage.
     fn keep_learned(&mut self) {
         match &self.activity {
@@ -838,8 +848,7 @@ impl Stage {
             for axis in 0..AXES {
                 self.ctrl[axis].set_lffc(l[axis]);
             }
-            // A scan's correction was learned on top of the old line.
-            self.learned_scan = None;
+            self.feedforward_changed();
         }
         if let Some(e) = step.end {
             self.events.push(e);

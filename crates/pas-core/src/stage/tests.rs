@@ -1190,6 +1190,40 @@ fn a_learned_scan_is_dropped_when_the_feedforward_it_corrects_changes() {
 }
 
 #[test]
+fn a_changed_feedforward_forgets_a_learned_tracks_integral_but_keeps_the_correction() {
+    use crate::ilc::Correction;
+    use crate::stage::activity::LearnedCorrection;
+    let learned = LearnedCorrection {
+        trajectory: Trajectory::Circle {
+            radius_um: 5.0,
+            freq_hz: 2.0,
+            center_um: [9.0, 9.0],
+            cycles: 1.0,
+        },
+        mode: Mode::PiLffc,
+        periods: 20,
+        correction: Correction::zero(64),
+        integral_duty: Some([0.01, -0.02]),
+    };
+    let (mut s, mut p) = servoed();
+    let forgotten = |s: &Stage| {
+        let l = s.learned().expect("the correction stays");
+        assert_eq!((l.periods, l.correction), (20, learned.correction));
+        l.integral_duty.is_none()
+    };
+    s.load_learned(Some(learned)).unwrap();
+    assert!(!forgotten(&s), "held as loaded");
+    s.load_weights(Compensator::new(&NnConfig::default(), 4))
+        .unwrap();
+    assert!(forgotten(&s), "other NN weights");
+    s.load_learned(Some(learned)).unwrap();
+    s.apply(Command::Calibrate).unwrap();
+    run(&mut s, &mut p, 400_000, &mut Vec::new());
+    assert_eq!(s.status().activity, ActivityKind::Idle);
+    assert!(forgotten(&s), "a new LFFC line");
+}
+
+#[test]
 fn a_stop_in_the_hold_after_a_learning_scans_frame_reports_that_frames_row_first() {
     use crate::raster::Raster;
     // At a 1 kHz loop a 12.5 µs lead-out is shorter than a tick: a frame's last line and its
