@@ -265,39 +265,57 @@ impl Default for PrefitConfig {
 }
 
 impl PrefitConfig {
-    /// The weight of a sample at the model's local slope `slope_um_per_duty` (0: not known
-    /// yet, weight 1): `(slope / s_line)^p` clamped to [`PrefitConfig::slope_weight_range`],
-    /// `s_line` the LFFC line's slope in µm per duty.
+    /// The weight of a BPG step at the model's local slope `slope_um_per_duty`: `slope_ratio_weight`
+    /// with [`PrefitConfig::slope_weight_power`] and [`PrefitConfig::slope_weight_range`].
     pub fn slope_weight(&self, slope_um_per_duty: f64, line: &LffcConfig) -> f64 {
-        let line_slope = 1.0 / line.slope_duty_per_um().abs().max(1e-9);
-        if self.slope_weight_power == 0.0 || slope_um_per_duty.is_nan() || slope_um_per_duty <= 0.0
-        {
-            return 1.0;
-        }
-        (slope_um_per_duty / line_slope)
-            .powf(self.slope_weight_power)
-            .clamp(self.slope_weight_range.0, self.slope_weight_range.1)
+        slope_ratio_weight(
+            slope_um_per_duty,
+            line,
+            self.slope_weight_power,
+            self.slope_weight_range,
+        )
     }
-}
 
-impl PrefitConfig {
-    /// The weight of a sample in the output layer's solve at slope `slope_um_per_duty`.
+    /// The weight of a sample in the output layer's solve at slope `slope_um_per_duty`:
+    /// `slope_ratio_weight` with [`PrefitConfig::solve_weight_power`] and
+    /// [`PrefitConfig::solve_weight_range`].
     pub fn solve_weight(&self, slope_um_per_duty: f64, line: &LffcConfig) -> f64 {
-        let line_slope = 1.0 / line.slope_duty_per_um().abs().max(1e-9);
-        if self.solve_weight_power == 0.0 || slope_um_per_duty.is_nan() || slope_um_per_duty <= 0.0
-        {
-            return 1.0;
-        }
-        (slope_um_per_duty / line_slope)
-            .powf(self.solve_weight_power)
-            .clamp(self.solve_weight_range.0, self.solve_weight_range.1)
+        slope_ratio_weight(
+            slope_um_per_duty,
+            line,
+            self.solve_weight_power,
+            self.solve_weight_range,
+        )
     }
 }
 
-/// What [`prefit`] reached: the RMS of the fit's error over its last tenth, duty, per axis.
+/// `(slope / s_line)^power` clamped to `range`, `s_line` the LFFC line's slope in µm per
+/// duty; 1 for power 0 or before a slope is known (`slope_um_per_duty` 0 or not a number).
+fn slope_ratio_weight(
+    slope_um_per_duty: f64,
+    line: &LffcConfig,
+    power: f64,
+    range: (f64, f64),
+) -> f64 {
+    let line_slope = 1.0 / line.slope_duty_per_um().abs().max(1e-9);
+    if power == 0.0 || slope_um_per_duty.is_nan() || slope_um_per_duty <= 0.0 {
+        return 1.0;
+    }
+    (slope_um_per_duty / line_slope)
+        .powf(power)
+        .clamp(range.0, range.1)
+}
+
+/// What [`prefit`] reached: the fit's RMS error per axis, duty.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PrefitReport {
-    /// RMS error of the nets against the model's inverse minus the LFFC, duty.
+    /// RMS error of the nets against the model's inverse minus the LFFC, duty, per axis.
+    /// With the output layer's solve ([`PrefitConfig::solve_steps`] > 0) it is the solve's
+    /// residual: `√(Σ w·(target − y)² / Σ w)` over the solve's unsaturated samples, each
+    /// weighted by [`PrefitConfig::solve_weight`] (the squared slope ratio, so the steep part
+    /// counts most). Without the solve, or on an axis the solve left alone (no unsaturated
+    /// sample, or a system it could not solve), it is the unweighted RMS of the BPG steps
+    /// over their last tenth.
     pub rms_duty: Axes<f64>,
     /// Steps made per axis.
     pub steps: usize,
@@ -456,7 +474,16 @@ pub fn prefit(
     }
     let mut rms_duty = tail.0.map(|s| (s / tail.1.max(1) as f64).sqrt());
     if cfg.solve_steps > 0 {
-        rms_duty = solve_output_layer(comp, &mut streams, &mut rng, cfg, &models, lffc, workspace);
+        rms_duty = solve_output_layer(
+            comp,
+            &mut streams,
+            &mut rng,
+            cfg,
+            &models,
+            lffc,
+            workspace,
+            rms_duty,
+        );
     }
     comp.set_learning_rate(PREFIT_ONLINE_LEARNING_RATE);
     Some(PrefitReport {
@@ -468,8 +495,10 @@ pub fn prefit(
 /// The output layer's weighted least squares (see [`PrefitConfig::solve_steps`]): with the
 /// hidden layer the BPG steps left, the net's output is linear in its output weights, so the
 /// weights that minimise `Σ w·(target − y)²` over samples of the virtual references are the
-/// solution of the normal equations. Returns the RMS duty error over the samples with the
-/// solved weights, per axis (an axis whose system cannot be solved keeps its weights).
+/// solution of the normal equations. Returns the weighted RMS duty error over the samples
+/// with the solved weights, per axis; an axis with no unsaturated sample or whose system
+/// cannot be solved keeps its weights and `fallback`'s figure (the BPG steps' RMS).
+#[allow(clippy::too_many_arguments)]
 fn solve_output_layer(
     comp: &mut Compensator,
     streams: &mut [[Stream; PREFIT_STREAMS]; AXES],
@@ -478,6 +507,7 @@ fn solve_output_layer(
     models: &[AxisModel; AXES],
     lffc: &Axes<LffcConfig>,
     workspace: &Workspace,
+    fallback: Axes<f64>,
 ) -> Axes<f64> {
     let hidden = comp.config().net_shape().hidden;
     let mut ata = [SMatrix::<f64, MAX_HIDDEN, MAX_HIDDEN>::zeros(); AXES];
@@ -504,8 +534,12 @@ fn solve_output_layer(
             }
         }
     }
-    let mut rms = [f64::NAN; AXES];
+    let mut rms = fallback;
     for axis in 0..AXES {
+        // No sample: the ridge alone would zero the axis's output weights.
+        if sums[axis].1 <= 0.0 {
+            continue;
+        }
         // A small ridge keeps unused or collinear nodes' weights bounded.
         let scale = ata[axis].trace() / hidden.max(1) as f64;
         for k in 0..MAX_HIDDEN {
@@ -659,6 +693,44 @@ mod tests {
             dv_max: m.inverse(&m.state_at(0.7), ws.max_um[0], 0.7),
         };
         (m, line, ws)
+    }
+
+    #[test]
+    fn an_axis_with_no_unsaturated_sample_keeps_its_weights_through_the_solve() {
+        use crate::compensator::{NnConfig, NnVariant};
+        use crate::hysteresis::{cell_count, AxisModel};
+        let (m, line, ws) = steep_model();
+        // y's model starts at 100 µm, above the workspace: every inverse is at duty 0.
+        let far = AxisModel::new(0.1, 0.1, 8, 100.0, 10.0, &vec![0.5; cell_count(8)]).unwrap();
+        let model = HysteresisModel {
+            axes: [Some(m), Some(far)],
+            ..HysteresisModel::default()
+        };
+        let nn = NnConfig {
+            variant: NnVariant::State,
+            ..NnConfig::default()
+        };
+        let cfg = PrefitConfig {
+            steps: 20_000,
+            solve_steps: 20_000,
+            ..PrefitConfig::default()
+        };
+        let mut comp = Compensator::new(&nn, 3);
+        let hidden = comp.config().net_shape().hidden;
+        // Weights from an earlier fit (a fresh net's output weights are 0).
+        let earlier = nalgebra::SVector::<f64, MAX_HIDDEN>::from_fn(|j, _| 0.01 * (j as f64 + 1.0));
+        assert!(comp.set_state_output_weights(1, &earlier));
+        let weights = |c: &Compensator, axis: usize| -> Vec<f64> {
+            (0..hidden)
+                .map(|j| c.nets()[axis].output_weight(j, 0))
+                .collect()
+        };
+        let before = [weights(&comp, 0), weights(&comp, 1)];
+        let report = prefit(&mut comp, &model, &[line; AXES], &ws, &cfg, 1).unwrap();
+        assert_ne!(weights(&comp, 0), before[0], "x is fitted");
+        assert_eq!(weights(&comp, 1), before[1], "y has nothing to fit");
+        // y reports the BPG steps' figure (no sample: 0), a number the wire can carry.
+        assert!(report.rms_duty.iter().all(|r| r.is_finite()), "{report:?}");
     }
 
     #[test]
