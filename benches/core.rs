@@ -270,7 +270,9 @@ fn bench_stage_pi_pim(c: &mut Criterion) {
 
 /// `pi-pim` moves (the targets of [`bench_stage_moves_shaped_notch`]), a new one applied
 /// when the last has settled; with `model_feedback`, the PI in µm through the model's
-/// inverse (`[stage.model_feedback]`): a second inverse per axis and tick.
+/// inverse (`[stage.model_feedback]`): per axis and tick the regularized inverse besides the
+/// feedforward's (one or two model evaluations when warm-started on slow motion, see
+/// `pas_core::model_feedback`'s cost).
 fn bench_pim_moves(c: &mut Criterion, name: &str, model_feedback: bool) {
     let mut cfg = StageConfig::default();
     cfg.model_feedback.enabled = model_feedback;

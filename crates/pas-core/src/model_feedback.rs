@@ -22,17 +22,25 @@
 //! v   = notch(Kp·e + I)                         µm, a position correction
 //! y_ff = r_ff                  in pi-pim        the feedforward's position
 //! y_ff = Γ(state, u_ff)        otherwise        (u_ff = LFFC + NN, the mode's feedforward)
-//! u   = Γ⁻¹(state, y_ff + v)                    duty, in [0, 1]
+//! u   : Γ(state, u) + floor·(u − u_ff) = y_ff + v     duty, in [0, 1]
 //! I  += Kp/Ti · e · dt                          µm (guarded, below)
 //! ```
+//!
+//! `floor` is [`ModelFeedbackConfig::slope_floor_um_per_duty`], `u_ff` the feedforward's
+//! duty (in `pi-pim` the model's duty for `r_ff`, `Γ⁻¹(r_ff)`): the regularized inverse
+//! ([`regularized_inverse`]) of a model whose slope is never below the floor, so a µm of
+//! correction moves the duty by at most `1 / floor`.
 //!
 //! The loop the PI sees is `Γ_plant ∘ Γ⁻¹ ≈ 1 µm/µm` times the driver's lag and the flexure's
 //! mode wherever the stage is on the curve, so one tuning ([`ModelFeedbackConfig::default`])
 //! has the same bandwidth on the ridge and on the flat part; and the integrator holds a
 //! *position* correction (the model's error, ~0.1–1 µm), which stays right when the next move
-//! crosses the curve, instead of a duty that is wrong by 30× on the ridge. In `pi-pim` this is
-//! exactly `u = Γ⁻¹(r_ff + v)`; in the other modes it is `u = Γ⁻¹(Γ(u_ff) + v)`, the
-//! feedback's duty `Γ⁻¹(Γ(u_ff) + v) − u_ff` around the feedforward's.
+//! crosses the curve, instead of a duty that is wrong by 30× on the ridge. With `v = 0` the
+//! duty is the feedforward's, `u = u_ff`, in every mode. Otherwise `u` is `Γ⁻¹(y_ff + v)`
+//! (in `pi-pim` `Γ⁻¹(r_ff + v)`, in the other modes `Γ⁻¹(Γ(u_ff) + v)`) only where the
+//! model's slope between `u_ff` and `u` is well above the floor (the ridge, 200 µm/duty
+//! against the default floor's 20); on the flat part (~6 µm/duty) the floor dominates and
+//! the duty moves by about `v / (slope + floor)`, less than the exact inverse would.
 //!
 //! # State of the model
 //! Where this feedback is in use, the stage advances the model's state with the duty
@@ -61,7 +69,8 @@
 //! # Bumpless engage and switch
 //! On engage (servo on, a mode switch, or this feedback switched on for the axis), the
 //! integral is set so that the first output is the duty last written:
-//! `I = Γ(state, d_last) − y_ff − Kp·e`, and the notch settles at `v`. Switching back to the
+//! `I = Γ(state, d_last) + floor·(d_last − u_ff) − y_ff − Kp·e`, and the notch settles at
+//! `v`. Switching back to the
 //! duty PI uses its own bumpless engage ([`crate::pi::Pi::engage`]).
 //!
 //! # Where it is used, and without a model
@@ -75,8 +84,11 @@
 //! separate options: the schedule approximates by a bounded scale what this does exactly.
 //!
 //! # Cost
-//! One inverse per tick more than plain `pi-pim` (warm-started at the last duty, so on slow
-//! motion one evaluation); in the other modes one forward evaluation and one inverse.
+//! One regularized inverse per axis and tick more than plain `pi-pim`, warm-started at the
+//! last duty and the last secant slope: one evaluation of the model when the warm start is
+//! already within [`INVERSE_TOLERANCE_UM`] (holding), two when its first Newton step lands
+//! there (slow motion), at most [`INVERSE_EVALUATIONS`]. In the other modes one forward
+//! evaluation `Γ(u_ff)` more; in a saturated tick one more for the correction achieved.
 
 use serde::{Deserialize, Serialize};
 
@@ -192,9 +204,10 @@ impl Correction {
     }
 }
 
-/// Below this correction, µm, the breakdown's duty per µm is not recomputed (the difference
-/// of two inverses, each within [`crate::hysteresis::INVERSE_TOLERANCE_UM`], is noise).
-const MIN_SPLIT_UM: f64 = 1e-4;
+/// Below this correction, µm, the breakdown's duty per µm is not recomputed: the inverse
+/// lands within [`INVERSE_TOLERANCE_UM`] of its target, so for a correction near that the
+/// ratio of feedback duty to correction is the inverse's error, not its slope.
+const MIN_SPLIT_UM: f64 = 10.0 * INVERSE_TOLERANCE_UM;
 
 /// The duty `u` in `[0, 1]` at which `Γ(state, u) + floor·(u − origin)` is `target_um`
 /// (an end of the range if it is beyond reach), `Γ` the model's output from `state` (not
@@ -203,7 +216,9 @@ const MIN_SPLIT_UM: f64 = 1e-4;
 ///
 /// The function is strictly increasing (the model's slope is ≥ 0, the floor's > 0), so a
 /// bracket and regula falsi (the Illinois variant) converge; the first step is Newton's with
-/// the slope guess, which on slow motion lands within the tolerance at once: two evaluations.
+/// the slope guess. Evaluations of the model: one when `guess` is already within
+/// [`INVERSE_TOLERANCE_UM`] (holding), two when the Newton step lands there (slow motion), at
+/// most [`INVERSE_EVALUATIONS`].
 pub fn regularized_inverse(
     model: &AxisModel,
     state: &ModelState,
@@ -536,5 +551,13 @@ mod tests {
         };
         let (p, i) = fb.split(c, 1e-5, 3e-6);
         assert!((p - 2e-6).abs() < 1e-15 && (p + i - 3e-6).abs() < 1e-15);
+        // So does one a few times the inverse's tolerance, whose ratio is the inverse's
+        // error (0.005 µm realized by 0.01 duty: 2 duty/µm, not the 0.2 measured above).
+        let c = Correction {
+            p_um: 5.0 * INVERSE_TOLERANCE_UM,
+            i_um: 0.0,
+        };
+        let (p, _) = fb.split(c, 5.0 * INVERSE_TOLERANCE_UM, 1e-2);
+        assert!((p - 0.2 * 5.0 * INVERSE_TOLERANCE_UM).abs() < 1e-15, "{p}");
     }
 }
