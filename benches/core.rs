@@ -134,6 +134,30 @@
 //!
 //! The inverse model's share above `pi`: +516 / +515 ns before, +327 / +332 ns after (−36 %).
 //!
+//! The whole `stage_tick` group, the same two binaries alternately twice (before, after,
+//! before, after) at load average 5.5–6.4, `cargo bench --bench core -- stage_tick
+//! --warm-up-time 1 --measurement-time 3` (the binary run directly with those arguments),
+//! criterion medians; the host's noise moved the figures the change cannot touch (the NN
+//! ticks) by up to ±40 % between runs:
+//!
+//! | benchmark | before, run 1 / 2 | after, run 1 / 2 |
+//! | --- | --- | --- |
+//! | `stage_tick_2axis_pi` | 215 / 215 ns | 208 / 178 ns |
+//! | `stage_tick_2axis_pi_lffc` | 241 / 224 ns | 185 / 207 ns |
+//! | `stage_tick_2axis_pi_pim` | 922 / 893 ns | 511 / 678 ns |
+//! | `stage_tick_2axis_pi_nn` | 855 / 868 ns | 648 / 929 ns |
+//! | `stage_tick_2axis_pi_nn_state` | 453 / 881 ns | 668 / 929 ns |
+//! | `stage_tick_2axis_pi_nn_shaped_moves_notch` | 731 / 959 ns | 925 / 1030 ns |
+//!
+//! `pi-pim` above `pi`: +707 / +678 ns before, +303 / +500 ns after. The shaped moves with
+//! the notch are the `pi-nn` tick plus the shaper and the notch; the change does not reach
+//! them (no model is held there), and their figure follows the `pi-nn` one with the noise.
+//! A profile of that tick (`perf record` on this bench): `Net::forward` 23 % of the samples
+//! and `exp` 24 % (the NN's 16 sigmoids per net and tick, and the gentle profile's final
+//! approach, one `exp` per plan sample, three per axis with ZVD), `Stage::tick` 12 %,
+//! `MoveActivity::advance` 5 %: under 1 µs it needs a cheaper sigmoid, which changes the
+//! NN's outputs (not done here).
+//!
 //! [`AxisModel::new`]: pas::core::hysteresis::AxisModel::new
 
 // Per-axis index loops mirror the per-DOF equations.
