@@ -679,3 +679,60 @@ fn the_model_feedback_is_stable_on_variants() {
         assert_eq!(f.unsettled, 0, "{f_hz} Hz, lag {lag_s:?}: {f:?}");
     }
 }
+
+/// The largest change of the duty on either axis over the next `ticks` ticks from `last`
+/// (the duty of the tick before), and the duty of the last of them.
+fn duty_change(
+    stage: &mut Stage,
+    plant: &mut SimPlant,
+    last: [f64; AXES],
+    ticks: usize,
+) -> (f64, [f64; AXES]) {
+    let (mut worst, mut last) = (0.0f64, last);
+    for _ in 0..ticks {
+        tick(stage, plant);
+        let d = stage.status().duty;
+        for a in 0..AXES {
+            worst = worst.max((d[a] - last[a]).abs());
+        }
+        last = d;
+    }
+    (worst, last)
+}
+
+/// The largest duty change at a transition's tick that counts as bumpless (a bumpless
+/// engage writes the last duty again; holding changes it by up to ~2e-3 per tick, a move by
+/// ~1e-2).
+const BUMPLESS_DUTY: f64 = 1e-4;
+
+/// A notch switched on while `pi-pim` holds with the model-linearized feedback starts at
+/// rest at the position correction it then filters (µm, not the duty it filters in the duty
+/// PI): at the tick it goes on the duty stays where a twin stage without the notch (the same
+/// plant, the same noise) puts it.
+#[test]
+fn a_notch_switched_on_under_the_model_feedback_is_bumpless() {
+    use pas::core::stage::{Param, ParamValue};
+    let (mut stage, mut plant) = with_model(&linearized(true), &SimConfig::default());
+    stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
+    for _ in 0..5_000 {
+        tick(&mut stage, &mut plant);
+    }
+    let (mut twin, mut twin_plant) = (stage.clone(), plant.clone());
+    for a in 0..AXES {
+        stage
+            .apply(Command::SetParam {
+                param: Param::NotchEnabled(a),
+                value: ParamValue::Bool(true),
+            })
+            .unwrap();
+    }
+    tick(&mut stage, &mut plant);
+    tick(&mut twin, &mut twin_plant);
+    let (d, t) = (stage.status().duty, twin.status().duty);
+    let first = (0..AXES).map(|a| (d[a] - t[a]).abs()).fold(0.0, f64::max);
+    // Measured: 5.4e-5 duty; settled at the duty feedback instead of the µm correction,
+    // 1.2e-4 (the notch's later effect on the loop, ~1.1e-3 over 200 ticks, is the same
+    // both ways).
+    println!("notch on: duty from the twin's at the first tick {first:.2e}");
+    assert!(first <= 8e-5, "first tick {first}");
+}

@@ -77,6 +77,10 @@ pub struct AxisController {
     /// The feedback (`p + i`, after the notch) of the last update, duty (0 in a mode
     /// without PI and while holding).
     last_feedback: f64,
+    /// The position correction before the notch of the last update, µm, if that update was
+    /// the model-linearized feedback's (where a notch switched on settles: it filters µm
+    /// there, not duty).
+    last_correction_um: Option<f64>,
     /// The model-linearized PI ([`crate::model_feedback`]).
     lin: ModelFeedback,
 }
@@ -96,6 +100,7 @@ impl AxisController {
             limiter: Limiter::new(limiter, initial_duty),
             excitation: 0.0,
             last_feedback: 0.0,
+            last_correction_um: None,
             lin: ModelFeedback::default(),
         }
     }
@@ -126,11 +131,13 @@ impl AxisController {
         self.pi.set_config_bumpless(pi, error_um);
     }
 
-    /// Settles the notch (if any) at the last feedback: a notch just switched on starts at
-    /// rest at what it filters, so the duty does not step.
+    /// Settles the notch (if any) at what it filtered in the last update: a notch just
+    /// switched on starts at rest there, so the duty does not step. That is the feedback's
+    /// duty after the duty PI, and the position correction, µm, after the model-linearized
+    /// feedback ([`AxisController::update_linearized`]).
     pub fn settle_notch(&mut self) {
         if let Some(n) = &mut self.notch {
-            n.settle_at(self.last_feedback);
+            n.settle_at(self.last_correction_um.unwrap_or(self.last_feedback));
         }
     }
 
@@ -256,6 +263,7 @@ impl AxisController {
             (0.0, 0.0, 0.0)
         };
         self.last_feedback = fb;
+        self.last_correction_um = None;
         let raw = if mode == Mode::Open {
             self.limiter.last_duty()
         } else {
@@ -377,6 +385,7 @@ impl AxisController {
         self.lin.integrate(cfg, error_um, dt_s, saturation);
         let (p, i) = self.lin.split(c, v, u - ff);
         self.last_feedback = l.duty - ff - self.excitation;
+        self.last_correction_um = Some(c.total_um());
         Update {
             breakdown: Breakdown {
                 lffc,
@@ -393,6 +402,7 @@ impl AxisController {
     #[inline]
     pub fn hold(&mut self, duty: f64, dt_s: f64) -> Update {
         self.last_feedback = 0.0;
+        self.last_correction_um = None;
         let l = self.limiter.apply(duty, dt_s);
         Update {
             breakdown: Breakdown {
