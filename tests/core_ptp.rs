@@ -736,3 +736,80 @@ fn a_notch_switched_on_under_the_model_feedback_is_bumpless() {
     println!("notch on: duty from the twin's at the first tick {first:.2e}");
     assert!(first <= 8e-5, "first tick {first}");
 }
+
+/// The model-linearized feedback's transitions in `pi-pim` are bumpless (servo on): holding
+/// → a track (the duty PI takes over), the track's end → holding (the model feedback engages
+/// again), a move and, in the middle of a move, `pi-pim` → `pi`; and servo off → on.
+#[test]
+fn the_model_feedback_engages_and_hands_over_bumplessly() {
+    let (mut stage, mut plant) = with_model(&linearized(true), &SimConfig::default());
+    stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
+    let d0 = stage.status().duty;
+    let (_, mut last) = duty_change(&mut stage, &mut plant, d0, 5_000);
+    let mut steps = Vec::new();
+    // Holding → track: a sine about where the stage holds, starting there.
+    let here = stage.status().reference_um;
+    stage
+        .apply(Command::Track(Trajectory::Sine {
+            amplitude_um: [2.0; AXES],
+            freq_hz: 10.0,
+            center_um: here,
+            phase_rad: [0.0; AXES],
+            cycles: 2.0,
+        }))
+        .unwrap();
+    let (step, l) = duty_change(&mut stage, &mut plant, last, 1);
+    steps.push(("hold -> track", step));
+    last = l;
+    // The track's end → holding.
+    let mut ended = false;
+    for _ in 0..20_000 {
+        if let Some(StageEvent::TrackDone { .. }) = tick(&mut stage, &mut plant) {
+            ended = true;
+            break;
+        }
+        last = stage.status().duty;
+    }
+    assert!(ended, "the track ends");
+    // `tick` ran the first idle tick: the change from the track's last tick.
+    let d = stage.status().duty;
+    steps.push((
+        "track -> hold",
+        (0..AXES)
+            .map(|a| (d[a] - last[a]).abs())
+            .fold(0.0, f64::max),
+    ));
+    let (_, l) = duty_change(&mut stage, &mut plant, d, 3_000);
+    last = l;
+    // A move; in its middle pi-pim → pi.
+    let here = stage.status().reference_um;
+    stage
+        .apply(Command::Move {
+            target_um: [Some(here[0] - 6.0), Some(here[1] - 6.0)],
+        })
+        .unwrap();
+    let (_, l) = duty_change(&mut stage, &mut plant, last, 100);
+    assert_eq!(
+        stage.activity().kind(),
+        pas::core::stage::ActivityKind::Moving
+    );
+    let (moving, l) = duty_change(&mut stage, &mut plant, l, 20);
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    let (step, l) = duty_change(&mut stage, &mut plant, l, 1);
+    steps.push(("pi-pim -> pi moving", step));
+    // Back to pi-pim, then servo off and on while holding.
+    let (_, l) = duty_change(&mut stage, &mut plant, l, 5_000);
+    stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
+    let (step, l) = duty_change(&mut stage, &mut plant, l, 1);
+    steps.push(("pi -> pi-pim", step));
+    let (_, l) = duty_change(&mut stage, &mut plant, l, 3_000);
+    stage.apply(Command::Servo(false)).unwrap();
+    let (_, l) = duty_change(&mut stage, &mut plant, l, 100);
+    stage.apply(Command::Servo(true)).unwrap();
+    let (step, _) = duty_change(&mut stage, &mut plant, l, 1);
+    steps.push(("servo on", step));
+    println!("moving {moving:.2e} per tick; transitions {steps:?}");
+    for (what, step) in steps {
+        assert!(step <= BUMPLESS_DUTY, "{what}: {step} (moving {moving})");
+    }
+}
