@@ -813,3 +813,33 @@ fn the_model_feedback_engages_and_hands_over_bumplessly() {
         assert!(step <= BUMPLESS_DUTY, "{what}: {step} (moving {moving})");
     }
 }
+
+/// `[stage.model_feedback] other_modes`: random moves (1–15 µm, both axes, 300 µm/s, ZVD) in
+/// `pi` and `pi-lffc` (the default LFFC line) with the model-linearized feedback around
+/// their feedforward settle faster than with the duty PI, all settled, no fault and the duty
+/// in [0, 1] every tick, in simulated time.
+#[test]
+fn the_model_feedback_in_other_modes_settles_moves_faster_without_a_fault() {
+    let sim = SimConfig::default();
+    for mode in [Mode::Pi, Mode::PiLffc] {
+        let mut figures = Vec::new();
+        for on in [false, true] {
+            let mut cfg = linearized(on);
+            cfg.model_feedback.other_modes = on;
+            let (mut stage, mut plant) = with_model(&cfg, &sim);
+            let f = random_moves(&mut stage, &mut plant, mode, 12, 3_000, 3);
+            report(&format!("{mode} model feedback other_modes {on}"), &f);
+            figures.push(f);
+        }
+        let (off, on) = (&figures[0], &figures[1]);
+        // Measured: pi median 173 → 52 ms, max 234 → 75 ms, 1 → 0 unsettled; pi-lffc 209 →
+        // 64 ms, max 242 → 74 ms, 6 → 0 unsettled, overshoot 3.93 → 1.23 µm.
+        assert_eq!(on.unsettled, 0, "{mode}: {on:?}");
+        assert!(
+            on.median_settle_s() < 0.5 * off.median_settle_s(),
+            "{mode}: median {} vs {} s",
+            on.median_settle_s(),
+            off.median_settle_s()
+        );
+    }
+}

@@ -100,7 +100,11 @@ use crate::hysteresis::{AxisModel, ModelState};
 pub struct ModelFeedbackConfig {
     /// Use the model-linearized PI in `pi-pim` while holding and moving (with a model held).
     pub enabled: bool,
-    /// Also in `pi`, `pi-lffc` and `pi-nn`, around their feedforward's duty.
+    /// Also in `pi`, `pi-lffc` and `pi-nn`, around their feedforward's duty. Measured
+    /// (tests/core_ptp.rs, 12 random 1–15 µm moves at 300 µm/s with ZVD and a swept and fitted
+    /// model, simulated time): `pi` median settle 173 → 52 ms, max 234 → 75 ms, one unsettled
+    /// → none; `pi-lffc` (the default LFFC line) 209 → 64 ms, 6 unsettled → none, overshoot
+    /// 3.9 → 1.2 µm; no fault, the duty in [0, 1]. Not measured in `pi-nn`.
     pub other_modes: bool,
     /// Proportional gain, µm of correction per µm of error.
     pub kp: f64,
