@@ -49,13 +49,20 @@
 //!
 //! | seed | speed | duty PI (`PTP_MFB=0`) | model feedback: settle median / p90 / max | overshoot | peak true speed |
 //! | --- | --- | --- | --- | --- | --- |
-//! | 7 | 300 µm/s | encoder overspeed fault at 9.69 s | 57 / 68 / 218 ms, all settled | 2.3 counts | 2355 µm/s |
-//! | 7 | 1000 µm/s | the same fault at 9.69 s | 29 / 41 / 192 ms, all settled | 11.8 counts | 5338 µm/s |
+//! | 7 | 300 µm/s | encoder overspeed fault at 9.69 s | 53 / 67 / 224 ms, all settled | 2.0 counts | 2321 µm/s |
+//! | 7 | 1000 µm/s | the same fault at 9.69 s | 30 / 41 / 192 ms, all settled | 11.8 counts | 5338 µm/s |
 //! | 7 | derived (3050 µm/s) | the same fault at 9.69 s | fault in the first move (up across the ridge) | | |
-//! | 1 | 300 µm/s | fault at 7.89 s | 44 / 76 / 91 ms, all settled | 4.8 counts | 3647 µm/s |
-//! | 1 | 1000 µm/s | fault at 7.89 s | 31 / 41 / 54 ms, all settled | 8.1 counts | 4857 µm/s |
-//! | 2 | 300 µm/s | fault at 12.39 s | 40 / 65 / 144 ms, 1 unsettled | 8.7 counts | 1952 µm/s |
-//! | 2 | 1000 µm/s | fault at 8.80 s | 30 / 55 / 120 ms, 1 unsettled | 11.5 counts | 5469 µm/s |
+//! | 1 | 300 µm/s | fault at 7.89 s | 44 / 80 / 120 ms, all settled | 5.5 counts | 3785 µm/s |
+//! | 1 | 1000 µm/s | fault at 7.89 s | 30 / 38 / 57 ms, all settled | 8.1 counts | 4924 µm/s |
+//! | 2 | 300 µm/s | fault at 12.39 s | 40 / 65 / 146 ms, 1 unsettled | 8.6 counts | 1955 µm/s |
+//! | 2 | 1000 µm/s | fault at 8.80 s | 30 / 55 / 120 ms, 1 unsettled | 11.5 counts | 5471 µm/s |
+//!
+//! The other modes with `PTP_MFB_ALL=1` (seed 7; `pi-nn` after 60 s of training), duty PI →
+//! model feedback: `pi` 300 µm/s 176 / 213 / 266 ms (2 unsettled), 1.45 counts → 52 / 66 /
+//! 159 ms (all settled), 1.18 counts; `pi` 1000 µm/s 165 / 213 / 281 ms (1 unsettled), 1.35
+//! counts → 34 / 44 / 132 ms, 2.38 counts; `pi-lffc` 300 µm/s 209 / 264 / 267 ms (6
+//! unsettled), 59.7 counts → 59 / 76 / 81 ms (all settled), 25.6 counts; `pi-nn` 300 µm/s 192
+//! / 267 / 282 ms (5 unsettled), 67.3 counts → an encoder overspeed fault in the moves.
 //!
 //! At 300 µm/s a 15 µm move takes 50 ms of reference alone: the settle times there are the
 //! profile's. What is left: moves up across the ridge overshoot (2–12 counts) because the

@@ -634,7 +634,7 @@ fn the_model_feedback_settles_pi_pim_moves_faster_without_a_fault() {
         off.max_settle_s()
     );
     // Measured: without, median 178 ms, max 286 ms, 5 of 24 unsettled in 300 ms, overshoot
-    // 56.5 counts; with, median 43 ms, max 110 ms, all settled, overshoot 6.7 counts (the
+    // 56.5 counts; with, median 44 ms, max 110 ms, all settled, overshoot 6.6 counts (the
     // issue's one count is not reached).
     assert!(
         on.overshoot_um < 0.25 * off.overshoot_um,

@@ -85,10 +85,15 @@
 //!
 //! # Cost
 //! One regularized inverse per axis and tick more than plain `pi-pim`, warm-started at the
-//! last duty and the last secant slope: one evaluation of the model when the warm start is
-//! already within [`INVERSE_TOLERANCE_UM`] (holding), two when its first Newton step lands
-//! there (slow motion), at most [`INVERSE_EVALUATIONS`]. In the other modes one forward
-//! evaluation `Γ(u_ff)` more; in a saturated tick one more for the correction achieved.
+//! last tick's solution and secant slope; when the state was last advanced with that duty
+//! (not clipped, the state fed the duty written) its output is known and not evaluated again,
+//! so holding and slow motion cost one evaluation of the model, and a start that is not known
+//! one more; at most [`INVERSE_EVALUATIONS`]. In the other modes one forward evaluation
+//! `Γ(u_ff)` more; in a saturated tick one more for the correction achieved. Measured
+//! (`cargo bench --bench core -- 'stage_tick_2axis_pi$|stage_tick_2axis_pi_pim'
+//! --warm-up-time 1 --measurement-time 3`, load average 6.8–8.5, criterion medians, two axes):
+//! `pi-pim` moves 784 ns, with this feedback 2769 ns before the known start, 2026 ns with it
+//! (at a 5e-3 µm tolerance; the 1e-3 µm kept was not measured again); `pi` 302–318 ns.
 
 use serde::{Deserialize, Serialize};
 
@@ -137,7 +142,7 @@ pub const DEFAULT_TI_S: f64 = 1.0e-3;
 pub const DEFAULT_SLOPE_FLOOR_UM_PER_DUTY: f64 = 20.0;
 /// Most evaluations of the model per regularized inverse ([`regularized_inverse`]).
 pub const INVERSE_EVALUATIONS: usize = 16;
-/// Tolerance of the regularized inverse, µm (a fiftieth of an encoder count).
+/// Tolerance of the regularized inverse, µm (a sixtieth of an encoder count).
 pub const INVERSE_TOLERANCE_UM: f64 = 1e-3;
 
 impl Default for ModelFeedbackConfig {
@@ -215,14 +220,20 @@ const MIN_SPLIT_UM: f64 = 10.0 * INVERSE_TOLERANCE_UM;
 
 /// The duty `u` in `[0, 1]` at which `Γ(state, u) + floor·(u − origin)` is `target_um`
 /// (an end of the range if it is beyond reach), `Γ` the model's output from `state` (not
-/// advanced); the search starts at `guess` with the slope `slope_guess` (µm per duty).
-/// Returns the duty and the secant slope of the last step (the next tick's `slope_guess`).
+/// advanced); the search starts at `guess` with the slope `slope_guess` (µm per duty), and
+/// `guess_output_um`, if given, is `Γ(state, guess)` (not evaluated again).
+/// Returns the duty, the secant slope of the last step (the next tick's `slope_guess`) and
+/// `Γ(state, u)` at the duty returned (NaN if not evaluated).
 ///
 /// The function is strictly increasing (the model's slope is ≥ 0, the floor's > 0), so a
 /// bracket and regula falsi (the Illinois variant) converge; the first step is Newton's with
-/// the slope guess. Evaluations of the model: one when `guess` is already within
-/// [`INVERSE_TOLERANCE_UM`] (holding), two when the Newton step lands there (slow motion), at
-/// most [`INVERSE_EVALUATIONS`].
+/// the slope guess. Evaluations of the model: none for the start when its output is given
+/// (the caller passes the last tick's solution and its output: a state advanced with a duty
+/// `u` has the same output at `u` as before, the plays are where `u` put them), so one when
+/// holding (the target moved by the encoder's noise) or on slow motion (the Newton step lands
+/// within [`INVERSE_TOLERANCE_UM`]); one more without the known output; at most
+/// [`INVERSE_EVALUATIONS`].
+#[allow(clippy::too_many_arguments)]
 pub fn regularized_inverse(
     model: &AxisModel,
     state: &ModelState,
@@ -230,8 +241,9 @@ pub fn regularized_inverse(
     origin: f64,
     floor: f64,
     guess: f64,
+    guess_output_um: Option<f64>,
     slope_guess: f64,
-) -> (f64, f64) {
+) -> (f64, f64, f64) {
     let f = |u: f64| model.output(state, u) + floor * (u - origin) - target_um;
     let mut u = if guess.is_finite() {
         guess.clamp(0.0, 1.0)
@@ -244,15 +256,22 @@ pub fn regularized_inverse(
         floor
     };
     if !target_um.is_finite() || !state.started() {
-        return (u, slope);
+        return (u, slope, f64::NAN);
     }
-    let mut fu = f(u);
+    // Γ(state, u) from the residual at u.
+    let output = |u: f64, fu: f64| fu + target_um - floor * (u - origin);
+    let mut fu = match guess_output_um {
+        Some(y) if y.is_finite() && guess.is_finite() && guess == u => {
+            y + floor * (u - origin) - target_um
+        }
+        _ => f(u),
+    };
     // Bracket [lo, hi] with f(lo) < 0 < f(hi), found by Newton steps from the guess.
     let (mut lo, mut flo, mut hi, mut fhi) = (0.0, f64::NAN, 1.0, f64::NAN);
     let mut evaluations = 1;
     loop {
         if fu.abs() <= INVERSE_TOLERANCE_UM {
-            return (u, slope);
+            return (u, slope, output(u, fu));
         }
         if fu < 0.0 {
             (lo, flo) = (u, fu);
@@ -263,11 +282,11 @@ pub fn regularized_inverse(
             break;
         }
         if evaluations >= INVERSE_EVALUATIONS {
-            return (u, slope);
+            return (u, slope, output(u, fu));
         }
         // Beyond the range's end: saturated there.
         if (fu < 0.0 && u >= 1.0) || (fu > 0.0 && u <= 0.0) {
-            return (u, slope);
+            return (u, slope, output(u, fu));
         }
         let next = (u - fu / slope).clamp(0.0, 1.0);
         let fnext = f(next);
@@ -307,7 +326,7 @@ pub fn regularized_inverse(
             side = 1;
         }
     }
-    (u, slope)
+    (u, slope, output(u, fu))
 }
 
 /// The model-linearized PI of one axis. See the [module docs](self).
@@ -319,6 +338,8 @@ pub struct ModelFeedback {
     duty_per_um: f64,
     /// The secant slope of the last regularized inverse, µm per duty (its next guess).
     slope_um_per_duty: f64,
+    /// The last regularized inverse's duty and the model's output there, µm.
+    solved: Option<(f64, f64)>,
 }
 
 impl Default for ModelFeedback {
@@ -327,6 +348,7 @@ impl Default for ModelFeedback {
             integral_um: 0.0,
             duty_per_um: 0.0,
             slope_um_per_duty: 0.0,
+            solved: None,
         }
     }
 }
@@ -377,6 +399,7 @@ impl ModelFeedback {
         self.integral_um = if i.is_finite() { i } else { 0.0 };
         self.duty_per_um = 0.0;
         self.slope_um_per_duty = 0.0;
+        self.solved = None;
         cfg.kp * error_um + self.integral_um
     }
 
@@ -392,16 +415,23 @@ impl ModelFeedback {
         ff_duty: f64,
         guess: f64,
     ) -> f64 {
-        let (u, slope) = regularized_inverse(
+        // The last solution, if the state was last advanced with it: its output is known.
+        let (guess, known) = match self.solved {
+            Some((u, y)) if state.last_input() == Some(u) => (u, Some(y)),
+            _ => (guess, None),
+        };
+        let (u, slope, y) = regularized_inverse(
             model,
             state,
             target_um,
             ff_duty,
             cfg.slope_floor_um_per_duty,
             guess,
+            known,
             self.slope_um_per_duty,
         );
         self.slope_um_per_duty = slope;
+        self.solved = y.is_finite().then_some((u, y));
         u
     }
 
@@ -537,6 +567,36 @@ mod tests {
         fb.integral_um = f64::NAN;
         fb.integrate(&cfg, 0.0, 1e-4, Saturation::None);
         assert_eq!(fb.integral_um(), 0.0);
+    }
+
+    #[test]
+    fn the_regularized_inverse_solves_within_tolerance_and_saturates_at_the_ends() {
+        let m = model();
+        let mut s = m.state_at(0.5);
+        m.observe(&mut s, 0.6);
+        let (origin, floor) = (0.6, 20.0);
+        let g = |u: f64| m.output(&s, u) + floor * (u - origin);
+        let mut last = 0.0;
+        for k in 0..=40 {
+            // Across the flat part and the steep cell.
+            let target = g(0.0) + (g(1.0) - g(0.0)) * k as f64 / 40.0;
+            let (u, _, y) = regularized_inverse(&m, &s, target, origin, floor, 0.6, None, 0.0);
+            assert!((g(u) - target).abs() <= INVERSE_TOLERANCE_UM, "{k}: {u}");
+            assert!((y - m.output(&s, u)).abs() < 1e-9);
+            assert!(u >= last - 1e-9, "monotone");
+            last = u;
+            // Started at the answer with its output known: the same answer.
+            let (u2, _, _) = regularized_inverse(&m, &s, target, origin, floor, u, Some(y), 30.0);
+            assert!((u2 - u).abs() < 1e-6, "{u2} vs {u}");
+        }
+        let (u, _, _) = regularized_inverse(&m, &s, g(1.0) + 5.0, origin, floor, 0.5, None, 0.0);
+        assert_eq!(u, 1.0);
+        let (u, _, _) = regularized_inverse(&m, &s, g(0.0) - 5.0, origin, floor, 0.5, None, 0.0);
+        assert_eq!(u, 0.0);
+        // A correction of 1 µm moves the duty by at most 1 / floor.
+        let y0 = g(origin);
+        let (u, _, _) = regularized_inverse(&m, &s, y0 + 1.0, origin, floor, 0.6, None, 0.0);
+        assert!(u - origin <= 1.0 / floor + 1e-9, "{u}");
     }
 
     #[test]
