@@ -564,6 +564,8 @@ fn the_hysteresis_sweep_and_pi_pim_do_not_allocate() {
         );
         let (_, allocs, frees) = measure(|| lp.run_ticks(12_000));
         assert_eq!((allocs, frees), (0, 0), "pi-pim moves: allocations");
+        // The ticks measured ran the model-linearized feedback.
+        assert_eq!(lp.stage().model_feedback_in_use(), [true; 2]);
         let (events, refused) = drain(&mut ends);
         assert_eq!(refused, 0, "{events:?}");
         assert!(

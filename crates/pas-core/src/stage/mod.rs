@@ -401,6 +401,12 @@ impl Stage {
         }
     }
 
+    /// Per axis, whether its last update was the model-linearized feedback's
+    /// ([`crate::model_feedback`]).
+    pub fn model_feedback_in_use(&self) -> Axes<bool> {
+        self.prev_mode.map(|m| matches!(m, AxisMode::Linear(_)))
+    }
+
     /// The hysteresis model held, if any axis has one.
     pub fn hysteresis(&self) -> Option<&HysteresisModel> {
         self.hysteresis
