@@ -27,7 +27,9 @@
 //! `ILC_FRESH=1` applies it on another stage instead, started as the daemon starts (servo on
 //! where the plant rests, no calibration: compare modes without one), the correction loaded
 //! with its integral (`ILC_NO_HOLD=1`: without, as a weights file loads it);
-//! `ILC_AMPLITUDE_UM` sets the sine's amplitude.
+//! `ILC_AMPLITUDE_UM` sets the sine's amplitude; `ILC_MODE_HZ` and `ILC_ZETA` the flexure's
+//! mode on both axes (the stage's shaping modes follow, as `experiment`'s comparison sets
+//! them).
 
 use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::runner;
@@ -103,8 +105,23 @@ fn main() {
     if let Some(r) = env("ILC_RAMP_CYCLES") {
         cfg.profile.track_ramp_cycles = r;
     }
+    // Another flexure (as the comparison's "other resonance" plant), the stage's shaping
+    // modes set to match.
+    let mut sim = SimConfig::default();
+    for (axis, m) in [&mut sim.x, &mut sim.y].into_iter().enumerate() {
+        if let Some(f) = env("ILC_MODE_HZ") {
+            m.mechanics.natural_frequency_hz = f;
+        }
+        if let Some(z) = env("ILC_ZETA") {
+            m.mechanics.damping_ratio = z;
+        }
+        if env::<f64>("ILC_MODE_HZ").is_some() || env::<f64>("ILC_ZETA").is_some() {
+            cfg.shaping.mode[axis].frequency_hz = m.mechanics.natural_frequency_hz;
+            cfg.shaping.mode[axis].damping_ratio = m.mechanics.damping_ratio;
+        }
+    }
     let seed = env("ILC_SEED").unwrap_or(1);
-    let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
+    let mut plant = SimPlant::new(&sim, DT, seed);
     let mut stage = Stage::new(&cfg, plant.facts(), seed);
     stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
     for _ in 0..10_000 {
@@ -262,7 +279,7 @@ fn main() {
                         if env::<u8>("ILC_NO_HOLD") == Some(1) {
                             learned.integral_duty = None;
                         }
-                        let mut plant = SimPlant::new(&SimConfig::default(), DT, seed);
+                        let mut plant = SimPlant::new(&sim, DT, seed);
                         let mut stage = Stage::new(&cfg, plant.facts(), seed);
                         stage.apply(Command::Servo(true)).unwrap();
                         for _ in 0..10_000 {

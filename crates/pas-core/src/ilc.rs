@@ -44,7 +44,8 @@
 //!   half of the correction per period (|T| ≈ 0.45): γ = 1 ([`IlcConfig::track_gain`]) is
 //!   what reaches 0.25 µm within 20 periods. Too much at 20 Hz in `pi-lffc`, where a large
 //!   correction moves the hysteresis' path (the plant is not linear): the growth guard
-//!   ([`IlcConfig::guard`]) halves γ when a period's RMS error grows, and each bin may move
+//!   ([`IlcConfig::guard`]) halves γ when a period's RMS error grows (over the last period's,
+//!   or slowly, over the run's lowest: [`GUARD_DRIFT_SHARE`]), and each bin may move
 //!   at most [`IlcConfig::max_step_duty`] per period (without the limit `pi` drove the
 //!   ridge's corner past the encoder's speed at 10 Hz).
 //! - **A new table must not step the duty.** Its change at the phase where it takes over was
@@ -115,8 +116,10 @@ pub struct IlcConfig {
     /// the hysteresis the loop rings at the mode, which no learned correction removes.
     pub notch: bool,
     /// Track learning's growth guard: a period whose RMS error (on either axis) exceeds the
-    /// previous period's by more than [`GUARD_SHARE`] plus [`GUARD_MARGIN_UM`] halves the
-    /// gain, down to a quarter of `track_gain`.
+    /// previous period's by more than [`GUARD_SHARE`] plus [`GUARD_MARGIN_UM`], or the
+    /// lowest of the run's learned periods (since the guard last acted) by more than
+    /// [`GUARD_DRIFT_SHARE`] plus [`GUARD_MARGIN_UM`], halves the gain, down to a quarter of
+    /// `track_gain`.
     pub guard: bool,
     /// Track learning: the largest change of the correction in one period, duty per bin.
     /// The plant is not linear (the steep part of the hysteresis moves with the duty's
@@ -132,6 +135,13 @@ pub const TRACK_LOOP_LEAD_S: f64 = 0.75e-3;
 
 /// Relative growth of a period's RMS error the guard tolerates.
 pub const GUARD_SHARE: f64 = 0.1;
+/// Growth of a period's RMS error over the lowest of the run's learned periods the guard
+/// tolerates (plus [`GUARD_MARGIN_UM`]): a learning that drifts away by a few per cent per
+/// period passes the period-to-period test ([`GUARD_SHARE`]) every time. Measured with
+/// `examples/ilc_study.rs` on a 400 Hz, ζ 0.02 flexure (`ILC_MODE_HZ=400 ILC_ZETA=0.02`,
+/// `pi-pim`, sine 20 Hz): y's RMS error went from 0.12 µm (period 25) to 0.73 µm (period
+/// 125), 3–8 % per period, without the guard halving the gain once.
+pub const GUARD_DRIFT_SHARE: f64 = 0.25;
 /// Absolute growth of a period's RMS error the guard tolerates, µm (about half an encoder
 /// count of the default stage: the converged periods' RMS varies by less).
 pub const GUARD_MARGIN_UM: f64 = 0.03;

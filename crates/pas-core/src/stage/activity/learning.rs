@@ -39,8 +39,8 @@
 use super::tracking::TrackActivity;
 use super::{Ctx, Step};
 use crate::ilc::{
-    Correction, IlcConfig, Learner, GUARD_MARGIN_UM, GUARD_MIN_GAIN_SHARE, GUARD_SHARE,
-    TRACK_LOOP_LEAD_S,
+    Correction, IlcConfig, Learner, GUARD_DRIFT_SHARE, GUARD_MARGIN_UM, GUARD_MIN_GAIN_SHARE,
+    GUARD_SHARE, TRACK_LOOP_LEAD_S,
 };
 use crate::setpoint::{ErrorStats, MoveLimits, Trajectory};
 use crate::shaper::Shaper;
@@ -106,6 +106,9 @@ pub struct LearnActivity {
     min_gain: f64,
     /// RMS error per axis of the last measured period (the guard's reference).
     last_rms_um: Option<Axes<f64>>,
+    /// Lowest RMS error per axis of the measured periods learned so far (the guard's
+    /// reference for a slow drift).
+    best_rms_um: Option<Axes<f64>>,
     /// The PI's integral summed over the measured period in progress, and its ticks.
     integral_sum: Axes<f64>,
     integral_ticks: u32,
@@ -188,6 +191,7 @@ impl LearnActivity {
             guard: cfg.guard,
             min_gain: cfg.track_gain * GUARD_MIN_GAIN_SHARE,
             last_rms_um: None,
+            best_rms_um: None,
             integral_sum: [0.0; AXES],
             integral_ticks: 0,
             integral_duty: start.integral_duty,
@@ -268,15 +272,25 @@ impl LearnActivity {
                 });
                 if self.learning {
                     let rms = self.stats.rms_um();
-                    if let (true, Some(prev)) = (self.guard, self.last_rms_um) {
-                        let grew = (0..AXES)
-                            .any(|a| rms[a] > prev[a] * (1.0 + GUARD_SHARE) + GUARD_MARGIN_UM);
+                    if let (true, Some(prev), Some(best)) =
+                        (self.guard, self.last_rms_um, self.best_rms_um)
+                    {
+                        let grew = (0..AXES).any(|a| {
+                            rms[a] > prev[a] * (1.0 + GUARD_SHARE) + GUARD_MARGIN_UM
+                                || rms[a] > best[a] * (1.0 + GUARD_DRIFT_SHARE) + GUARD_MARGIN_UM
+                        });
                         if grew {
                             let g = (0.5 * self.learner.gain()).max(self.min_gain);
                             self.learner.set_gain(g);
+                            // A drift counts from here on (the lowered gain gets its chance).
+                            self.best_rms_um = Some(rms);
                         }
                     }
                     self.last_rms_um = Some(rms);
+                    let best = self.best_rms_um.get_or_insert(rms);
+                    for a in 0..AXES {
+                        best[a] = best[a].min(rms[a]);
+                    }
                     if self.integral_ticks > 0 {
                         let n = f64::from(self.integral_ticks);
                         self.integral_duty = Some(self.integral_sum.map(|v| v / n));
@@ -571,6 +585,55 @@ mod tests {
         let i = a.learned().integral_duty.expect("an integral learned");
         assert!((i[0] - 0.004).abs() < 1e-4, "{i:?}");
         assert!((i[1] + 0.02).abs() < 1e-12, "{i:?}");
+    }
+
+    /// The growth guard catches a slow drift: an error growing 5 % per period (never the
+    /// 10 % + 0.03 µm of one period over the last) halves the gain once it is 25 % + 0.03 µm
+    /// above the run's lowest; a steady error leaves the gain alone.
+    #[test]
+    fn the_guard_halves_the_gain_on_a_slow_drift() {
+        let run = |growth: f64| {
+            let traj = circle(12.0);
+            let mut plant = TestPlant::at([5.0, 9.0]);
+            let mut a = LearnActivity::new(
+                traj,
+                [5.0, 9.0],
+                &[MoveLimits::GENTLE; AXES],
+                &[Shaper::identity(); AXES],
+                1.0,
+                &IlcConfig::default(),
+                &zero(&traj),
+                true,
+                [0.0; AXES],
+                [600.0; AXES],
+            );
+            let mut cycles = 0;
+            let mut gains = Vec::new();
+            for _ in 0..400_000 {
+                let step = plant.advance(|ctx| {
+                    // The position behind the reference by 0.2 µm, growing per period.
+                    let off = 0.2 * growth.powi(cycles);
+                    ctx.position_um = [0, 1].map(|k| ctx.reference_um[k] - off);
+                    a.advance(ctx)
+                });
+                if matches!(step.event, Some(StageEvent::LearnCycle { .. })) {
+                    cycles += 1;
+                    gains.push(a.gain());
+                }
+                if step.end.is_some() {
+                    break;
+                }
+            }
+            assert_eq!(cycles, 12);
+            gains
+        };
+        let steady = run(1.0);
+        assert!(steady.iter().all(|&g| g == 1.0), "{steady:?}");
+        let drift = run(1.05);
+        // 0.2 · 1.05^k exceeds 0.2 · 1.25 + 0.03 from the period k = 7 on; then counted
+        // afresh from there.
+        assert_eq!(drift[..7], [1.0; 7], "{drift:?}");
+        assert!(drift[11] < 1.0, "{drift:?}");
     }
 
     #[test]
