@@ -195,11 +195,16 @@ impl LearnActivity {
             integral_sum: [0.0; AXES],
             integral_ticks: 0,
             integral_duty: start.integral_duty,
-            hand_over: start.integral_duty.map(|to| HandOver {
-                to,
-                from: None,
-                share: 0.0,
-            }),
+            // Without a ramp-in there is nothing to carry the integral along: the run starts
+            // from the integral as it is (a hand-over in one tick would step the duty).
+            hand_over: start
+                .integral_duty
+                .filter(|_| ramp_cycles > 0.0)
+                .map(|to| HandOver {
+                    to,
+                    from: None,
+                    share: 0.0,
+                }),
         }
     }
 
@@ -543,6 +548,44 @@ mod tests {
         // 0.04 duty over a 0.2 s ramp: no step.
         assert!(largest_shift < 1e-4, "{largest_shift}");
         assert_eq!(a.learned().integral_duty, start.integral_duty);
+    }
+
+    /// Without a ramp-in (`track_ramp_cycles` 0) the integral is not handed over: it would
+    /// step in one tick.
+    #[test]
+    fn without_a_ramp_in_the_integral_is_not_handed_over() {
+        let traj = circle(3.0);
+        let mut start = zero(&traj);
+        start.integral_duty = Some([0.002, -0.03]);
+        let mut plant = TestPlant::at([6.0, 9.0]);
+        let mut a = LearnActivity::new(
+            traj,
+            [6.0, 9.0],
+            &[MoveLimits::GENTLE; AXES],
+            &[Shaper::identity(); AXES],
+            0.0,
+            &IlcConfig::default(),
+            &start,
+            false,
+            [0.0; AXES],
+            [600.0; AXES],
+        );
+        let integral = [-0.016, 0.01];
+        let mut trajectory_ticks = 0;
+        for _ in 0..200_000 {
+            let step = plant.advance(|ctx| {
+                ctx.integral_duty = integral;
+                a.advance(ctx)
+            });
+            assert_eq!(step.integral_shift_duty, [0.0; AXES]);
+            if a.track.trajectory_time_s().is_some() {
+                trajectory_ticks += 1;
+            }
+            if step.end.is_some() {
+                break;
+            }
+        }
+        assert!(trajectory_ticks > 1000, "{trajectory_ticks}");
     }
 
     /// Learning keeps the integral's mean over the last learned period.
