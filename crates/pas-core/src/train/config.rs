@@ -109,8 +109,15 @@ pub struct TrainConfig {
     pub approach_tolerance_um: f64,
     /// How long the axis must stay within tolerance to count as arrived, s.
     pub approach_hold_s: f64,
-    /// After this long an approach is given up and the trainer proceeds, s.
+    /// After this long an approach is given up and the trainer proceeds, s (counted from the
+    /// end of its ramp).
     pub approach_timeout_s: f64,
+    /// Duration of the half-cosine ramp of an approach's (and a pre-approach's) reference
+    /// from where the last phase left it to its target, s (0 = a step, as the paper and the
+    /// defaults). A step leaves the PI's proportional term to kick the plant: on the steep
+    /// part of the hysteresis that is µm per tick, and on a lightly damped flexure (400 Hz,
+    /// ζ 0.02) it rang the mode past the encoder's speed.
+    pub approach_ramp_s: f64,
     /// Duration of the half-cosine ramp from `TV` to `ref`, s (0 = the paper's pure step).
     pub step_ramp_s: f64,
     /// Interval of BPG updates along the ramp, s (0 = none, only the settled one).
@@ -148,6 +155,7 @@ impl Default for TrainConfig {
             approach_tolerance_um: 0.1,
             approach_hold_s: 0.005,
             approach_timeout_s: 1.0,
+            approach_ramp_s: 0.0,
             step_ramp_s: 0.25,
             ramp_learn_interval_s: 0.002,
             settle_s: 0.05,
@@ -190,6 +198,7 @@ impl TrainConfig {
             ("approach_tolerance_um", self.approach_tolerance_um),
             ("approach_hold_s", self.approach_hold_s),
             ("approach_timeout_s", self.approach_timeout_s),
+            ("approach_ramp_s", self.approach_ramp_s),
             ("step_ramp_s", self.step_ramp_s),
             ("ramp_learn_interval_s", self.ramp_learn_interval_s),
             ("settle_s", self.settle_s),

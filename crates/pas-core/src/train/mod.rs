@@ -16,7 +16,17 @@
 //!    approaching it from the wrong side would make it none).
 //! 2. **Approach**: servo to `TV` with PI. Arrival = every training axis within
 //!    [`TrainConfig::approach_tolerance_um`] for [`TrainConfig::approach_hold_s`]; after
-//!    [`TrainConfig::approach_timeout_s`] the trainer proceeds anyway (and counts it).
+//!    [`TrainConfig::approach_timeout_s`] the trainer proceeds anyway (and counts it). The
+//!    reference steps to `TV` (and to the pre-approach point), or with
+//!    [`TrainConfig::approach_ramp_s`] > 0 moves there along a half-cosine of that length
+//!    (arrival counts from its end): on the comparison's 400 Hz, ζ 0.02 flexure a step from
+//!    the steep part of the hysteresis (y at 10.5 µm, duty 0.77, to 17.7 µm) gave the PI a
+//!    0.03 duty proportional kick that rang the mode to an encoder fault within 4 ms (both
+//!    NN variants' trainings faulted so after 140–150 s; measured with
+//!    `examples/train_study.rs --resonance 400,0.02 --prefit --budgets 150 --set
+//!    nn.variant="state"`, fault at 141 s of training; with `--set train.approach_ramp_s=0.1`
+//!    the 150 s ran without a fault). Off by default: the paper's figures are trained with
+//!    steps.
 //! 3. **Step**: LFFC + NN open loop towards `ref`. With [`TrainConfig::step_ramp_s`] = 0 it is
 //!    the paper's pure step; with a ramp the reference moves from `TV` to `ref` along a
 //!    half-cosine (the shape of a sine trajectory between two extremes), which does not ring
@@ -139,6 +149,9 @@ pub struct Trainer {
     /// Time since the last ramp update, s.
     since_learn_s: f64,
     repetition: u32,
+    /// Where the current approach's reference ramps from, µm per axis
+    /// ([`TrainConfig::approach_ramp_s`]).
+    approach_from_um: Axes<f64>,
     /// Current ramp: from, to (µm per axis) and ramps left after it.
     seg_from_um: Axes<f64>,
     seg_to_um: Axes<f64>,
@@ -196,6 +209,7 @@ impl Trainer {
             within_s: 0.0,
             since_learn_s: 0.0,
             repetition: 0,
+            approach_from_um: [0.0; AXES],
             seg_from_um: [0.0; AXES],
             seg_to_um: [0.0; AXES],
             segments_left: 0,
@@ -349,6 +363,9 @@ impl Trainer {
     }
 
     fn enter(&mut self, state: State) {
+        if matches!(state, State::PreApproach | State::Approach) {
+            self.approach_from_um = self.last_reference_um;
+        }
         self.state = state;
         self.state_s = 0.0;
         self.within_s = 0.0;
@@ -403,9 +420,18 @@ impl Trainer {
                 continue;
             }
             let p = &self.pair;
+            let approach = |target: f64| {
+                let ramp_s = self.cfg.approach_ramp_s;
+                if ramp_s > 0.0 {
+                    let from = self.approach_from_um[axis];
+                    from + half_cosine(self.state_s / ramp_s) * (target - from)
+                } else {
+                    target
+                }
+            };
             r[axis] = match self.state {
-                State::PreApproach => p.pre_um[axis],
-                State::Approach => p.turning_um[axis],
+                State::PreApproach => approach(p.pre_um[axis]),
+                State::Approach => approach(p.turning_um[axis]),
                 State::Ramp => {
                     ph[axis] = TrainPhase::Step;
                     let s = if self.cfg.step_ramp_s > 0.0 {
@@ -541,13 +567,15 @@ impl Trainer {
         let (applied, _) = self.command();
         match self.state {
             State::PreApproach | State::Approach => {
-                if self.within(position_um, applied) {
+                // Arrival counts once the reference has reached the target.
+                let ramp_s = self.cfg.approach_ramp_s;
+                if self.state_s >= ramp_s && self.within(position_um, applied) {
                     self.within_s += dt_s;
                 } else {
                     self.within_s = 0.0;
                 }
                 let arrived = self.within_s >= self.cfg.approach_hold_s;
-                let timed_out = self.state_s >= self.cfg.approach_timeout_s;
+                let timed_out = self.state_s >= ramp_s + self.cfg.approach_timeout_s;
                 if arrived || timed_out {
                     if timed_out && !arrived {
                         self.approach_timeouts += 1;

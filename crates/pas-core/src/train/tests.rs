@@ -128,3 +128,60 @@ fn a_repetition_is_approach_then_step_and_budget_stops_it() {
     assert_eq!(s.done, Some(TrainStopReason::Budget));
     assert_eq!(s.phase, [TrainPhase::Approach; AXES]);
 }
+
+/// With `approach_ramp_s` the approaches' reference moves along a half-cosine (no tick moves
+/// it more than the ramp's peak rate allows) and every approach still arrives at its target;
+/// with 0 (the default, the paper's) it steps.
+#[test]
+fn approach_ramps_move_the_reference_smoothly_and_still_arrive() {
+    let ws = Workspace::default();
+    let dt = 1e-4;
+    let span = ws.max_um[0] - ws.min_um[0];
+    let mut largest = [0.0f64; 2];
+    for (i, ramp_s) in [0.0, 0.05].into_iter().enumerate() {
+        let cfg = TrainConfig {
+            plateau_stop: false,
+            approach_ramp_s: ramp_s,
+            ..TrainConfig::default()
+        };
+        let mut comp = Compensator::new(&NnConfig::default(), 1);
+        let mut t = Trainer::new(&cfg, &ws, [true, true], 5.0, 4);
+        let mut pos = [5.0, 7.0];
+        let mut last: Option<Axes<f64>> = None;
+        for _ in 0..60_000 {
+            let s = t.tick(pos, [0.5, 0.5], &mut comp, dt);
+            if s.done.is_some() {
+                break;
+            }
+            if let Some(l) = last {
+                for a in 0..AXES {
+                    if s.phase[a] == TrainPhase::Approach {
+                        largest[i] = largest[i].max((s.reference_um[a] - l[a]).abs());
+                    }
+                }
+            }
+            last = Some(s.reference_um);
+            pos = s.reference_um;
+        }
+        assert_eq!(
+            t.approach_timeouts(),
+            0,
+            "ramp {ramp_s} s: every approach arrived"
+        );
+        assert!(t.measurements() > 100, "ramp {ramp_s} s");
+    }
+    // A half-cosine over T moves at most π/2 · Δ / T, Δ ≤ the span.
+    let bound = core::f64::consts::FRAC_PI_2 * span * dt / 0.05;
+    assert!(
+        largest[1] <= bound + 1e-9,
+        "ramped: {} µm per tick",
+        largest[1]
+    );
+    assert!(largest[0] > 1.0, "stepped: {} µm per tick", largest[0]);
+    assert!(TrainConfig {
+        approach_ramp_s: -1.0,
+        ..TrainConfig::default()
+    }
+    .validate()
+    .is_err());
+}
