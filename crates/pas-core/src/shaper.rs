@@ -115,12 +115,33 @@ pub const DEFAULT_DRIVER_LAG_S: f64 = 1.25e-3;
 /// Tolerated residual vibration of the EI shaper at its design mode (5 %).
 pub const EI_VIBRATION: f64 = 0.05;
 
+/// Default [`NotchConfig::below_damping`]: a mode damped less than this (ζ < 0.03) gets the
+/// notch without `enabled`.
+///
+/// Why: the default PI gains ([`crate::pi::PiConfig::default`]) were tuned on the default
+/// stage (ζ 0.05 / 0.045), where the duty feedback on the steep ridge of the hysteresis rings
+/// the mode a little and the ringing dies out. On the comparison's other resonance (both axes
+/// 400 Hz, ζ 0.02; `pas-cli experiment`, `examples/plant_study.rs`) the same feedback rings
+/// the mode up to the encoder's speed: with the notch off, 300 s trainings (plateau stop off)
+/// peaked at 5.0–6.7 mm/s true speed (the encoder's limit is 6.1 mm/s) and faulted on 2 of 4
+/// seeds, the state NN's sine at 20 Hz faulted on 3 of 3 seeds (just fitted, or trained 300 s),
+/// `pi-pim`'s was 2.71 / 2.22 µm max error; with the notch at the mode: training peaks 2.0–3.8
+/// mm/s and no fault (4 seeds, both NN layouts), the state NN's 20 Hz sine 0.86 / 0.93 µm,
+/// `pi-pim`'s 0.89 / 0.88 µm. 0.03 lies between the two: an identified 0.045 (within the 30 %
+/// the identification is held to, `tests/core_identify.rs`) stays above it, an identified
+/// 0.02 below, so the default stage and the paper's figures run without the notch as before.
+pub const DEFAULT_NOTCH_BELOW_DAMPING: f64 = 0.03;
+
 /// The notch on one axis's servo output.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct NotchConfig {
-    /// Whether the notch runs. Default off.
+    /// Whether the notch runs whatever the mode's damping. Default off.
     pub enabled: bool,
+    /// The notch also runs while the axis's mode (`mode`, as configured or as an applied
+    /// identification set it) has a damping ratio below this; 0 = only when `enabled`.
+    /// Default [`DEFAULT_NOTCH_BELOW_DAMPING`] (see there why).
+    pub below_damping: f64,
     /// Centre frequency, Hz; `None` (the default): the axis's mode frequency (so a tuning
     /// that moves the mode moves the notch).
     pub frequency_hz: Option<f64>,
@@ -129,11 +150,13 @@ pub struct NotchConfig {
 }
 
 impl Default for NotchConfig {
-    /// Off; at the mode; 300 Hz wide (Q = 2 at 600 Hz: deep enough at a mode known to
-    /// ±15 %, and only ~20° of phase at a tenth of the mode).
+    /// Off unless the mode is damped less than [`DEFAULT_NOTCH_BELOW_DAMPING`]; at the mode;
+    /// 300 Hz wide (Q = 2 at 600 Hz: deep enough at a mode known to ±15 %, and only ~20° of
+    /// phase at a tenth of the mode).
     fn default() -> Self {
         NotchConfig {
             enabled: false,
+            below_damping: DEFAULT_NOTCH_BELOW_DAMPING,
             frequency_hz: None,
             width_hz: 300.0,
         }
@@ -156,7 +179,8 @@ pub struct ShapingConfig {
     /// reference instead of trailing it by the lag. 0 = no lead. Default
     /// [`DEFAULT_DRIVER_LAG_S`].
     pub driver_lag_s: Axes<f64>,
-    /// The notch on the servo output per axis. Default off.
+    /// The notch on the servo output per axis. Default off, on for a mode damped less than
+    /// [`DEFAULT_NOTCH_BELOW_DAMPING`] ([`ShapingConfig::notch_on`]).
     pub notch: Axes<NotchConfig>,
 }
 
@@ -205,6 +229,14 @@ pub enum ShapingError {
         axis: usize,
         /// `frequency_hz` or `width_hz`.
         field: &'static str,
+        /// The value found.
+        value: f64,
+    },
+    /// A notch's `below_damping` is not finite and in [0, 1].
+    #[error("shaping axis {axis}: notch below_damping must be in [0, 1] (got {value})")]
+    NotchDamping {
+        /// 0 = X, 1 = Y.
+        axis: usize,
         /// The value found.
         value: f64,
     },
@@ -261,8 +293,21 @@ impl ShapingConfig {
                     value: n.width_hz,
                 });
             }
+            if !(n.below_damping.is_finite() && (0.0..=1.0).contains(&n.below_damping)) {
+                return Err(ShapingError::NotchDamping {
+                    axis,
+                    value: n.below_damping,
+                });
+            }
         }
         Ok(())
+    }
+
+    /// Whether the notch runs on `axis`: enabled, or the axis's mode damped less than its
+    /// [`NotchConfig::below_damping`].
+    pub fn notch_on(&self, axis: usize) -> bool {
+        let n = &self.notch[axis];
+        n.enabled || self.mode[axis].damping_ratio < n.below_damping
     }
 
     /// The notch's centre frequency on `axis`, Hz (its own, or the mode's).
@@ -563,6 +608,31 @@ mod tests {
         assert_eq!(c.shaper, ShaperKind::Ei);
         assert_eq!(c.mode[1].frequency_hz, 700.0);
         assert_eq!(c.notch_frequency_hz(0), 500.0);
+    }
+
+    #[test]
+    fn a_mode_damped_below_the_threshold_gets_the_notch() {
+        let c = ShapingConfig::default();
+        assert!(!c.notch_on(0) && !c.notch_on(1), "the default stage: off");
+        let mut c = ShapingConfig::default();
+        c.mode[1].damping_ratio = 0.02;
+        assert!(!c.notch_on(0) && c.notch_on(1), "ζ 0.02 < 0.03: on");
+        c.notch[1].below_damping = 0.0;
+        assert!(!c.notch_on(1), "0: only when enabled");
+        c.notch[1].enabled = true;
+        assert!(c.notch_on(1));
+        for bad in [-0.1, 1.5, f64::NAN] {
+            let mut c = ShapingConfig::default();
+            c.notch[0].below_damping = bad;
+            assert!(matches!(
+                c.validate(),
+                Err(ShapingError::NotchDamping { axis: 0, .. })
+            ));
+        }
+        let json = r#"{"notch": [{"enabled": true}, {"below_damping": 0.0}]}"#;
+        let c: ShapingConfig = serde_json::from_str(json).unwrap();
+        assert_eq!(c.notch[0].below_damping, DEFAULT_NOTCH_BELOW_DAMPING);
+        assert_eq!(c.notch[1].below_damping, 0.0);
     }
 
     /// Gain of the notch at `f_hz`, measured by running a sine through it.

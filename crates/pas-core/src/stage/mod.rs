@@ -252,7 +252,7 @@ impl Stage {
         let mk = |a: usize| {
             let mut c = AxisController::new(cfg.lffc[a], cfg.pi[a], cfg.limiter, d0);
             let n = cfg.shaping.notch[a];
-            if n.enabled {
+            if cfg.shaping.notch_on(a) {
                 c.set_notch(Some(cfg.shaping.notch_frequency_hz(a)), n.width_hz);
             }
             c
@@ -751,8 +751,7 @@ impl Stage {
         // A notch switched on for a learning trajectory goes off with it (unless the
         // configuration has since switched it on).
         for axis in 0..AXES {
-            if std::mem::take(&mut self.learn_notch[axis]) && !self.cfg.shaping.notch[axis].enabled
-            {
+            if std::mem::take(&mut self.learn_notch[axis]) && !self.cfg.shaping.notch_on(axis) {
                 let w = self.cfg.shaping.notch[axis].width_hz;
                 self.ctrl[axis].set_notch(None, w);
             }

@@ -569,7 +569,7 @@ impl Param {
                 pair("x.notch.enabled", "y.notch.enabled", a),
                 "",
                 Bool,
-                "notch filter on the servo output",
+                "notch filter on the servo output (also on while the mode's damping is below notch.below_damping, 0.03)",
                 Dynamics,
             ),
             Param::NotchWidth(a) => s(
@@ -757,10 +757,14 @@ impl Stage {
             }
             _ => {}
         }
-        if let Param::ModeFrequency(a) | Param::NotchEnabled(a) | Param::NotchWidth(a) = param {
+        if let Param::ModeFrequency(a)
+        | Param::ModeDamping(a)
+        | Param::NotchEnabled(a)
+        | Param::NotchWidth(a) = param
+        {
             let n = self.cfg.shaping.notch[a];
             let was_on = self.ctrl[a].notch().is_some();
-            if n.enabled {
+            if self.cfg.shaping.notch_on(a) {
                 let f = self.cfg.shaping.notch_frequency_hz(a);
                 self.ctrl[a].set_notch(Some(f), n.width_hz);
                 if !was_on {

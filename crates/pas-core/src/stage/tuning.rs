@@ -74,10 +74,19 @@ impl Stage {
             .cfg
             .profile
             .limits(self.cfg.encoder_max_speed_um_per_s, tuning.driver_lag_s);
+        // The notch follows the mode, and goes on or off with its damping
+        // (`NotchConfig::below_damping`).
         let notch = self.cfg.shaping.notch[axis];
-        if notch.enabled {
+        if self.cfg.shaping.notch_on(axis) {
+            let was_on = self.ctrl[axis].notch().is_some();
             let f = self.cfg.shaping.notch_frequency_hz(axis);
             self.ctrl[axis].set_notch(Some(f), notch.width_hz);
+            if !was_on {
+                // A new notch starts at rest at the feedback it now filters.
+                self.ctrl[axis].settle_notch();
+            }
+        } else {
+            self.ctrl[axis].set_notch(None, notch.width_hz);
         }
         Ok(())
     }
@@ -164,6 +173,24 @@ mod tests {
         assert_eq!(f(&s, 0), Some(450.0), "follows the mode");
         assert_eq!(f(&s, 1), Some(700.0), "its own frequency");
         assert!(holding().ctrl[0].notch().is_none(), "off by default");
+    }
+
+    #[test]
+    fn a_lightly_damped_mode_switches_the_notch_on_bumplessly_and_a_damped_one_off() {
+        let mut s = holding();
+        assert!(s.ctrl[0].notch().is_none());
+        s.tick(Some([8.9, 8.9]), DT);
+        let d0 = s.tick(Some([8.9, 8.9]), DT).duty[0];
+        s.apply_tuning(0, tuning()).unwrap(); // ζ 0.02
+        assert_eq!(s.ctrl[0].notch().map(|n| n.frequency_hz()), Some(450.0));
+        assert!(s.ctrl[1].notch().is_none(), "the other axis keeps its mode");
+        // New gains change the duty by the change of Kp·e: 0.004 → 0.008 at 0.1 µm.
+        let d1 = s.tick(Some([8.9, 8.9]), DT).duty[0];
+        assert!((d1 - d0 - 4.0e-4).abs() < 1e-4, "{d0} -> {d1}");
+        let mut damped = tuning();
+        damped.mode.damping_ratio = 0.05;
+        s.apply_tuning(0, damped).unwrap();
+        assert!(s.ctrl[0].notch().is_none(), "ζ 0.05: off again");
     }
 
     #[test]
