@@ -253,7 +253,8 @@ pub fn plants() -> Vec<Plant> {
         Plant {
             name: "other resonance",
             about: "both axes' flexure mode at 400 Hz, ζ 0.02 (default 600 / 640 Hz, ζ 0.05 / \
-                    0.045); the stage's shaping modes set to match",
+                    0.045); the stage's shaping modes set to match, which puts the notch on the \
+                    servo output (a mode damped below ζ 0.03)",
             sim: soft,
         },
     ]

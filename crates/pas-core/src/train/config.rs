@@ -116,7 +116,8 @@ pub struct TrainConfig {
     /// from where the last phase left it to its target, s (0 = a step, as the paper and the
     /// defaults). A step leaves the PI's proportional term to kick the plant: on the steep
     /// part of the hysteresis that is µm per tick, and on a lightly damped flexure (400 Hz,
-    /// ζ 0.02) it rang the mode past the encoder's speed.
+    /// ζ 0.02) without the notch such a mode now gets it rang the mode past the encoder's
+    /// speed (see the module docs of [`super`]).
     pub approach_ramp_s: f64,
     /// Duration of the half-cosine ramp from `TV` to `ref`, s (0 = the paper's pure step).
     pub step_ramp_s: f64,

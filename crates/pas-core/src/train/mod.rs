@@ -26,7 +26,14 @@
 //!    `examples/train_study.rs --resonance 400,0.02 --prefit --budgets 150 --set
 //!    nn.variant="state"`, fault at 141 s of training; with `--set train.approach_ramp_s=0.1`
 //!    the 150 s ran without a fault). Off by default: the paper's figures are trained with
-//!    steps.
+//!    steps. What rang the mode was the PI's feedback on the ridge more than the step: the
+//!    notch such a lightly damped mode now gets ([`crate::shaper::NotchConfig::below_damping`])
+//!    is on during the approaches too, and with it 300 s trainings with steps (plateau stop
+//!    off, seeds 1–4, both NN layouts, `examples/plant_study.rs`) peaked at 2.0–3.8 mm/s true
+//!    speed without a fault, where ramps of 0.01–0.1 s without the notch still peaked at
+//!    4.0–5.6 mm/s (the encoder's limit is 6.1 mm/s; the default stage's trainings peak at
+//!    4.1–4.7 mm/s). So the ramp stays off by default there too; with the notch a 0.025 s ramp
+//!    lowers the peaks to 1.3–2.1 mm/s.
 //! 3. **Step**: LFFC + NN open loop towards `ref`. With [`TrainConfig::step_ramp_s`] = 0 it is
 //!    the paper's pure step; with a ramp the reference moves from `TV` to `ref` along a
 //!    half-cosine (the shape of a sine trajectory between two extremes), which does not ring
