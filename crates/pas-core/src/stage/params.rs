@@ -1172,4 +1172,15 @@ mod tests {
         set(&mut s, Param::DriverLag(Y), ParamValue::Number(0.0)).unwrap();
         assert_eq!(s.config().shaping.driver_lag_s[1], 0.0);
     }
+
+    #[test]
+    fn a_damping_set_below_the_notch_threshold_switches_the_notch_on_and_back_off() {
+        let mut s = holding();
+        assert!(s.ctrl[1].notch().is_none());
+        set(&mut s, Param::ModeDamping(Y), ParamValue::Number(0.02)).unwrap();
+        assert_eq!(s.ctrl[1].notch().map(|n| n.frequency_hz()), Some(640.0));
+        assert!(s.ctrl[0].notch().is_none(), "x keeps its mode");
+        set(&mut s, Param::ModeDamping(Y), ParamValue::Number(0.05)).unwrap();
+        assert!(s.ctrl[1].notch().is_none());
+    }
 }
