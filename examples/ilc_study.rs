@@ -24,6 +24,8 @@
 //! was 0.43 / 0.50 µm). The correction now keeps the integral of its last learned period
 //! and the ramp-in carries the integral there ([`pas::core::stage::LearnedCorrection`]):
 //! the first applied period 0.49 / 0.44 µm, all 30 within 0.49 / 0.50 µm.
+//! `ILC_TABLE=1` prints the learned table (every 50th of its bins, its peak and its largest
+//! step between neighbouring bins).
 //! `ILC_FRESH=1` applies it on another stage instead, started as the daemon starts (servo on
 //! where the plant rests, no calibration: compare modes without one), the correction loaded
 //! with its integral (`ILC_NO_HOLD=1`: without, as a weights file loads it);
@@ -271,6 +273,24 @@ fn main() {
                     last.0,
                     last.1
                 );
+                if env::<u8>("ILC_TABLE") == Some(1) {
+                    let c = stage.learned().expect("a correction").correction;
+                    for a in 0..AXES {
+                        let v = c.values(a);
+                        let n = v.len();
+                        let (k, jump) =
+                            (0..n)
+                                .map(|i| (i, v[(i + 1) % n] - v[i]))
+                                .fold(
+                                    (0, 0.0f64),
+                                    |b, x| if x.1.abs() > b.1.abs() { x } else { b },
+                                );
+                        println!("table axis {a}: {n} bins, peak {:.4}, largest step between bins {jump:+.5} at bin {k}", c.peak(a));
+                        for i in (0..n).step_by(n / 50) {
+                            println!("table axis {a} bin {i:4}: {:+.5}", v[i]);
+                        }
+                    }
+                }
                 if let Some(n) = env::<f64>("ILC_APPLY") {
                     if env::<u8>("ILC_FRESH") == Some(1) {
                         // Another stage, started as the daemon starts (servo on where it
