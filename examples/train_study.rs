@@ -31,13 +31,35 @@
 //! the first fit (computation) and 50 s online, 56.2 s of loop time in all. Max error x / y,
 //! µm (`pi` 4.08–4.14, `pi-lffc` 2.39–2.59 on every seed):
 //!
-//! | seed | before the output solve | with it (`PrefitConfig::solve_steps`) |
+//! | seed | one attempt of the first fit (`PREFIT_RESTARTS=1`) | three, the best kept per axis (default) |
 //! | --- | --- | --- |
-//! | 1 | 0.490 / 0.625 | 0.556 / 0.645 |
-//! | 2 | 0.480 / 0.982 | 0.630 / 0.775 |
-//! | 3 | 0.540 / 0.766 | 0.821 / 0.645 |
-//! | 4 | 0.724 / 1.101 | 0.563 / 0.541 |
-//! | 5 | 0.774 / 0.664 | 0.651 / 0.558 |
+//! | 1 | 0.556 / 0.645 | 0.642 / 0.534 |
+//! | 2 | 0.630 / 0.775 | 0.496 / 0.639 |
+//! | 3 | 0.821 / 0.645 | 0.672 / 0.559 |
+//! | 4 | 0.563 / 0.541 | 0.613 / 0.605 |
+//! | 5 | 0.651 / 0.558 | 0.748 / 0.725 |
+//! | 6 | 0.605 / 0.648 | 0.577 / 0.662 |
+//! | 7 | 1.054 / 0.510 | 0.614 / 0.556 |
+//! | 8 | 0.839 / 0.679 | 0.732 / 0.691 |
+//! | 9 | 0.596 / 0.576 | 0.760 / 0.709 |
+//! | 10 | 0.571 / 0.494 | 0.571 / 0.601 |
+//! | 11 | 0.613 / 0.497 | 0.534 / 0.630 |
+//! | 12 | 0.600 / 0.554 | 0.600 / 0.554 |
+//! | 13 | 0.493 / 0.664 | 0.530 / 0.562 |
+//! | 14 | 0.580 / 0.651 | 0.577 / 0.629 |
+//! | 15 | 0.655 / 0.568 | 0.655 / 0.568 |
+//! | 16 | 0.600 / 0.572 | 0.605 / 0.527 |
+//! | 17 | 0.602 / 0.588 | 0.626 / 0.548 |
+//! | 18 | 0.638 / 0.559 | 0.561 / 0.756 |
+//! | 19 | 0.588 / 0.793 | 0.585 / 0.495 |
+//! | 20 | 0.790 / 0.757 | 0.620 / 0.620 |
+//!
+//! One attempt: 17 of 20 seeds within 0.82 µm, worst 1.054 (seed 7, whose x fit ended at
+//! 0.0198 duty RMS along the circle through the model, twice the others). Three attempts
+//! ([`pas_core::state_nn::PrefitConfig::restarts`]): 20 of 20, worst 0.760 µm, median of
+//! the worse axis 0.63 µm; `pi-pim` on the same seeds 0.57–0.64 µm.
+//! Before the output layer's solve (seeds 1–5): 0.490 / 0.625, 0.480 / 0.982,
+//! 0.540 / 0.766, 0.724 / 1.101, 0.774 / 0.664.
 //!
 //! `TRAIN_STUDY_FAULT_TRACE=1` prints the last 20 ms before a fault, every 4th tick.
 //!
@@ -482,8 +504,9 @@ fn parse_args() -> Result<Args, String> {
 }
 
 /// The prefit's settings: the defaults, `PREFIT_STEPS`, `PREFIT_LR`, `PREFIT_SWING`,
-/// `PREFIT_SWINGS`, `PREFIT_AMP_MIN`, `PREFIT_AMP_MAX`, `PREFIT_POWER` and `PREFIT_WMAX` from
-/// the environment if set.
+/// `PREFIT_SWINGS`, `PREFIT_AMP_MIN`, `PREFIT_AMP_MAX`, `PREFIT_POWER`, `PREFIT_WMAX`,
+/// `PREFIT_SOLVE`, `PREFIT_SOLVE_POWER`, `PREFIT_SOLVE_WMAX` and `PREFIT_RESTARTS` from the
+/// environment if set.
 fn prefit_config() -> pas_core::state_nn::PrefitConfig {
     let mut c = pas_core::state_nn::PrefitConfig::default();
     let env = |k: &str| std::env::var(k).ok();
@@ -519,6 +542,9 @@ fn prefit_config() -> pas_core::state_nn::PrefitConfig {
     }
     if let Some(v) = env("PREFIT_SOLVE_WMAX").and_then(|v| v.parse().ok()) {
         c.solve_weight_range.1 = v;
+    }
+    if let Some(v) = env("PREFIT_RESTARTS").and_then(|v| v.parse().ok()) {
+        c.restarts = v;
     }
     c
 }

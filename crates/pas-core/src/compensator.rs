@@ -675,6 +675,34 @@ impl Compensator {
         true
     }
 
+    /// The [`NnVariant::State`] net of `axis` (`None`: another variant). For
+    /// [`crate::state_nn::prefit`], which keeps the best of several attempts.
+    pub(crate) fn state_net(&self, axis: usize) -> Option<&Net> {
+        (self.cfg.variant == NnVariant::State && axis < AXES).then(|| &self.nets[axis])
+    }
+
+    /// Replaces the [`NnVariant::State`] net of `axis` by `net` of the same shape; false
+    /// (nothing changed) for another variant, another shape or a non-finite weight.
+    pub(crate) fn set_state_net(&mut self, axis: usize, net: Net) -> bool {
+        if self.cfg.variant != NnVariant::State
+            || axis >= AXES
+            || net.shape() != self.nets[axis].shape()
+            || !net.is_finite()
+        {
+            return false;
+        }
+        self.nets[axis] = net;
+        self.trained = true;
+        true
+    }
+
+    /// Takes `other`'s update counts and trained flag (the fit's attempts were made on
+    /// copies). For [`crate::state_nn::prefit`].
+    pub(crate) fn absorb_fit_stats(&mut self, other: &Compensator) {
+        self.stats.updates = other.stats.updates;
+        self.trained |= other.trained;
+    }
+
     /// [`Compensator::output`] of [`NnVariant::State`]: the plays advance with the reference,
     /// no turning value and no reversal blend (the plays are continuous in the reference).
     fn state_output(&mut self, reference_n: Axes<f64>) -> Axes<f64> {

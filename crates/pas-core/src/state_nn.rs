@@ -54,7 +54,10 @@
 //! layer is solved by weighted least squares (the net's output is linear in it) with each
 //! sample weighted by the square of that slope ratio, so the solve minimises the position
 //! error the model predicts rather than the duty error ([`PrefitConfig::solve_steps`]); then
-//! the trainer refines it online on the live loop as above. The fit is computation
+//! the trainer refines it online on the live loop as above. The steps and the solve are
+//! made [`PrefitConfig::restarts`] times from different initial weights and virtual
+//! references, and per axis the attempt with the lowest residual is kept: one attempt now and
+//! then ends in a poor fit that the online learning does not repair. The fit is computation
 //! only: the daemon runs it off the control thread (as it fits the hysteresis model) and loads
 //! the result before the training starts. The fit sets the compensator's learning rate to
 //! [`PREFIT_ONLINE_LEARNING_RATE`] (saved with the weights): the online steps then refine the
@@ -63,7 +66,7 @@
 //!
 //! # What "training time" includes
 //! The sweep of `calibrate --hysteresis` runs on the live loop (6.2 s of loop time on the
-//! default simulated stage) and counts as training time; the fit is computation (about 1.5 s
+//! default simulated stage) and counts as training time; the fit is computation (about 1.5 s per attempt
 //! on one core, release build) and not loop time; then the online budget.
 
 // Index loops over axes and plays mirror the subscripts above.
@@ -214,10 +217,15 @@ pub struct PrefitConfig {
     pub solve_weight_power: f64,
     /// Smallest and largest weight of the solve.
     pub solve_weight_range: (f64, f64),
+    /// Attempts of the whole fit (the steps and the solve), each from its own initial
+    /// weights and virtual references; per axis the net with the lowest residual
+    /// ([`PrefitReport::rms_duty`]: the fit's own figure, not the stage's) is kept. 1: the
+    /// compensator's own weights only.
+    pub restarts: usize,
 }
 
 impl Default for PrefitConfig {
-    /// 600 000 steps per axis (about 1.5 s on one core in a release build), ε 6 decaying
+    /// 600 000 steps per axis per attempt (about 1.5 s on one core in a release build), ε 6 decaying
     /// to 0.6, 250 samples per swing, 4 swings per centre and amplitude, half-amplitudes
     /// 0.05–0.45 of the workspace. Measured with `examples/train_study.rs --prefit` (circle
     /// r = 7.5 µm at 2 Hz, the earlier radii 0.05/0.15/0.4): 150 000 steps left −71 %, ε 0.5
@@ -248,6 +256,19 @@ impl Default for PrefitConfig {
     /// 0.77 / 0.66; with it 0.56 / 0.65, 0.63 / 0.78, 0.82 / 0.65, 0.56 / 0.54, 0.65 / 0.56
     /// (worst axis over the seeds 1.10 → 0.82 µm; `p = 1` in the solve: 0.86; 600 000
     /// samples: no better).
+    ///
+    /// Three attempts ([`PrefitConfig::restarts`]), the same measurement over seeds 1–20
+    /// (table in `examples/train_study.rs`): one attempt left 17 of 20 seeds within 0.82 µm,
+    /// worst 1.054 µm (seed 7: its x fit ended at twice the others' residual, 0.0129 against
+    /// ~0.010 duty, and 1.30 µm through the model along the circle); three left 20 of 20,
+    /// worst 0.760 µm. The fit takes three times as long (about 4.5 s on one core).
+    /// Tried and not kept: a Levenberg–Marquardt refinement of every weight after the solve
+    /// (the same slope-weighted error, 30 000 samples per axis): it fit the model 2–4× closer
+    /// along the circle (max 0.27–0.92 µm through the model against 0.9–1.44 µm) but left the
+    /// stage no better: 17 of 20 seeds within 0.82 µm after 20 iterations, 15 of 20 after 40.
+    /// Past the first fit's residual, what the circle shows is the model's mismatch to the
+    /// plant (the sweep's fit residual is 0.18 µm RMS, 1.0 µm max), which `pi-pim` carries too
+    /// (0.57–0.64 µm on these seeds).
     fn default() -> Self {
         PrefitConfig {
             steps: 600_000,
@@ -260,6 +281,7 @@ impl Default for PrefitConfig {
             solve_steps: 200_000,
             solve_weight_power: 2.0,
             solve_weight_range: (0.01, 100.0),
+            restarts: 3,
         }
     }
 }
@@ -315,9 +337,10 @@ pub struct PrefitReport {
     /// weighted by [`PrefitConfig::solve_weight`] (the squared slope ratio, so the steep part
     /// counts most). Without the solve, or on an axis the solve left alone (no unsaturated
     /// sample, or a system it could not solve), it is the unweighted RMS of the BPG steps
-    /// over their last tenth.
+    /// over their last tenth. With several attempts ([`PrefitConfig::restarts`]) it is the
+    /// kept attempt's figure, per axis.
     pub rms_duty: Axes<f64>,
-    /// Steps made per axis.
+    /// Steps made per axis, over all attempts.
     pub steps: usize,
 }
 
@@ -442,6 +465,44 @@ pub fn prefit(
         return None;
     }
     let models = [model.axes[0]?, model.axes[1]?];
+    // The first attempt fits `comp`'s own weights; each further one a net drawn afresh.
+    let mut best = comp.clone();
+    let mut report = fit_once(&mut best, &models, lffc, workspace, cfg, seed);
+    for k in 1..cfg.restarts.max(1) {
+        let attempt_seed = seed.wrapping_add((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let mut attempt = Compensator::new(comp.config(), attempt_seed);
+        let r = fit_once(&mut attempt, &models, lffc, workspace, cfg, attempt_seed);
+        for axis in 0..AXES {
+            if r.rms_duty[axis] < report.rms_duty[axis] {
+                if let Some(net) = attempt.state_net(axis) {
+                    if best.set_state_net(axis, net.clone()) {
+                        report.rms_duty[axis] = r.rms_duty[axis];
+                    }
+                }
+            }
+        }
+        report.steps += r.steps;
+    }
+    for axis in 0..AXES {
+        if let Some(net) = best.state_net(axis) {
+            comp.set_state_net(axis, net.clone());
+        }
+    }
+    comp.absorb_fit_stats(&best);
+    comp.set_learning_rate(PREFIT_ONLINE_LEARNING_RATE);
+    Some(report)
+}
+
+/// One attempt of [`prefit`]: the BPG steps and the output layer's solve on `comp`'s nets,
+/// with the virtual references drawn from `seed`.
+fn fit_once(
+    comp: &mut Compensator,
+    models: &[AxisModel; AXES],
+    lffc: &Axes<LffcConfig>,
+    workspace: &Workspace,
+    cfg: &PrefitConfig,
+    seed: u64,
+) -> PrefitReport {
     let mut rng = Rng::new(seed);
     let mut streams = [[Stream::default(); PREFIT_STREAMS]; AXES];
     let tail_start = cfg.steps - cfg.steps / 10;
@@ -479,17 +540,16 @@ pub fn prefit(
             &mut streams,
             &mut rng,
             cfg,
-            &models,
+            models,
             lffc,
             workspace,
             rms_duty,
         );
     }
-    comp.set_learning_rate(PREFIT_ONLINE_LEARNING_RATE);
-    Some(PrefitReport {
+    PrefitReport {
         rms_duty,
         steps: cfg.steps,
-    })
+    }
 }
 
 /// The output layer's weighted least squares (see [`PrefitConfig::solve_steps`]): with the
@@ -748,9 +808,11 @@ mod tests {
         let mut errors = [0.0; 2];
         let mut rms = [[0.0; AXES]; 2];
         for (i, solve_steps) in [0, 50_000].into_iter().enumerate() {
+            // One attempt: the solve's effect, not the choice among attempts.
             let cfg = PrefitConfig {
                 steps: 60_000,
                 solve_steps,
+                restarts: 1,
                 ..PrefitConfig::default()
             };
             let mut comp = Compensator::new(&nn, 3);
@@ -772,6 +834,77 @@ mod tests {
         assert_eq!(cfg.solve_weight(0.0, &line), 1.0);
         assert_eq!(cfg.solve_weight(1e3 * s_line, &line), 100.0);
         assert_eq!(cfg.solve_weight(1e-3 * s_line, &line), 0.01);
+    }
+
+    #[test]
+    fn restarts_keep_per_axis_the_attempt_with_the_lowest_residual() {
+        use crate::compensator::{NnConfig, NnVariant};
+        let (m, line, ws) = steep_model();
+        let model = HysteresisModel {
+            axes: [Some(m), Some(m)],
+            ..HysteresisModel::default()
+        };
+        let nn = NnConfig {
+            variant: NnVariant::State,
+            ..NnConfig::default()
+        };
+        let cfg = PrefitConfig {
+            steps: 20_000,
+            solve_steps: 20_000,
+            restarts: 4,
+            ..PrefitConfig::default()
+        };
+        let seed = 5;
+        let mut comp = Compensator::new(&nn, 3);
+        let report = prefit(&mut comp, &model, &[line; AXES], &ws, &cfg, seed).unwrap();
+        assert_eq!(report.steps, 4 * cfg.steps);
+        // The attempts, made again one by one: the first on the compensator's own weights,
+        // the others on nets drawn afresh.
+        let models = [m, m];
+        let mut attempts = Vec::new();
+        for k in 0..cfg.restarts {
+            let s = seed.wrapping_add((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+            let mut c = if k == 0 {
+                Compensator::new(&nn, 3)
+            } else {
+                Compensator::new(&nn, s)
+            };
+            let r = fit_once(&mut c, &models, &[line; AXES], &ws, &cfg, s);
+            attempts.push((r.rms_duty, c));
+        }
+        for axis in 0..AXES {
+            let (k, best) = attempts
+                .iter()
+                .enumerate()
+                .min_by(|a, b| a.1 .0[axis].total_cmp(&b.1 .0[axis]))
+                .unwrap();
+            assert_eq!(report.rms_duty[axis], best.0[axis], "axis {axis}");
+            assert_eq!(
+                comp.nets()[axis],
+                best.1.nets()[axis],
+                "axis {axis}: attempt {k}"
+            );
+        }
+        // The attempts differ, so the choice is a real one.
+        assert!(
+            attempts[0].0 != attempts[1].0,
+            "{:?}",
+            attempts.iter().map(|a| a.0).collect::<Vec<_>>()
+        );
+        assert!(comp.is_trained());
+        // One attempt is the compensator's own fit.
+        let mut one = Compensator::new(&nn, 3);
+        let r1 = prefit(
+            &mut one,
+            &model,
+            &[line; AXES],
+            &ws,
+            &PrefitConfig { restarts: 1, ..cfg },
+            seed,
+        )
+        .unwrap();
+        assert_eq!(r1.rms_duty, attempts[0].0);
+        assert_eq!(one.nets(), attempts[0].1.nets());
     }
 
     #[test]
@@ -804,6 +937,7 @@ mod tests {
                 steps: 60_000,
                 slope_weight_power: power,
                 solve_steps: 0,
+                restarts: 1,
                 ..PrefitConfig::default()
             };
             let mut comp = Compensator::new(&nn, 3);
