@@ -218,7 +218,14 @@ fn run() -> R<()> {
         let model = *b.stage().hysteresis().ok_or("no model")?;
         let mut comp = b.stage().compensator().clone();
         let lffc = b.stage().status().lffc;
-        let prefit = Default::default();
+        // `PREFIT_RESTARTS` overrides the first fit's attempts (`PrefitConfig::restarts`).
+        let mut prefit = pas_core::state_nn::PrefitConfig::default();
+        if let Some(n) = std::env::var("PREFIT_RESTARTS")
+            .ok()
+            .and_then(|v| v.parse().ok())
+        {
+            prefit.restarts = n;
+        }
         pas_core::state_nn::prefit(&mut comp, &model, &lffc, &cfg.workspace, &prefit, a.seed)
             .ok_or("the first fit")?;
         b.load_weights(comp)?;

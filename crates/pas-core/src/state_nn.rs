@@ -262,6 +262,14 @@ impl Default for PrefitConfig {
     /// worst 1.054 µm (seed 7: its x fit ended at twice the others' residual, 0.0129 against
     /// ~0.010 duty, and 1.30 µm through the model along the circle); three left 20 of 20,
     /// worst 0.760 µm. The fit takes three times as long (about 4.5 s on one core).
+    /// What it costs: the comparison's procedure (`examples/plant_study.rs state --plant 0`,
+    /// 300 s online, circle and sines of 5 µm; `PREFIT_RESTARTS=1` against the default),
+    /// seeds 1–5, worse axis max, µm: circle 0.62, 0.62, 1.18, 0.97, 0.50 → 0.53, 0.58, 0.68,
+    /// 0.95, 0.62 (the worst seed much better), but the 20 Hz sine 0.85, 1.14, 1.08, 0.90, 0.83
+    /// → 1.08, 1.08, 1.44, 0.95, 1.32: the residual weights the ridge (the squared slope ratio)
+    /// and says nothing of the driver's lag a fast reference meets, so the kept fit is the
+    /// better one at 2 Hz and not always at 20 Hz. `pi-pim` is ahead of the state NN at 20 Hz
+    /// either way (0.77 µm).
     /// Tried and not kept: a Levenberg–Marquardt refinement of every weight after the solve
     /// (the same slope-weighted error, 30 000 samples per axis): it fit the model 2–4× closer
     /// along the circle (max 0.27–0.92 µm through the model against 0.9–1.44 µm) but left the
