@@ -51,6 +51,18 @@ fn run(stage: &mut Stage, plant: &mut SimPlant, traj: Trajectory, learn: bool) -
     panic!("the trajectory did not end in {max_ticks} ticks");
 }
 
+/// Runs `traj` as a plain track (no correction) to its end.
+fn plain(stage: &mut Stage, plant: &mut SimPlant, traj: Trajectory) {
+    stage.apply(Command::Track(traj)).unwrap();
+    let max_ticks = ((traj.cycles() + 6.0) / traj.freq_hz() / DT) as usize + 100_000;
+    for _ in 0..max_ticks {
+        if let Some(StageEvent::TrackDone { .. }) = tick(stage, plant) {
+            return;
+        }
+    }
+    panic!("the track did not end in {max_ticks} ticks");
+}
+
 fn worst(p: &([f64; AXES], [f64; AXES])) -> (f64, f64) {
     (p.0[0].max(p.0[1]), p.1[0].max(p.1[1]))
 }
@@ -246,5 +258,42 @@ fn in_pi_pim_a_learned_20_hz_sine_applied_unchanged_tracks_as_the_last_learned_p
             "applied period {}: {m:.3} µm, the last learned periods {last:.3} µm",
             k + 1
         );
+    }
+}
+
+/// Issue 11's 20 Hz goal as `experiment`'s comparison reaches it: there the `pi-pim` stage
+/// has run the trajectories as plain tracks before it learns, and a plain 20 Hz track leaves
+/// the first learned period at 0.9 µm instead of 0.5. With the whole table updated at each
+/// period's end and the change at that phase handed to the PI's integral, the learning then
+/// settled into a period-two oscillation at the hand-over (the table's change correlated
+/// −1.00 with the previous period's, 0.004 duty at the period's start) and its last ten
+/// periods reached 0.55–0.62 µm on every seed (RMS 0.16–0.20, twice a fresh stage's).
+/// Updated bin by bin, the learning of seeds 1–3 stays within 0.5 µm in periods 41–50, and
+/// so does its correction applied unchanged for 30 periods (as the comparison measures it)
+/// in every period: the ramp-in carries the PI's integral to the learned one including what
+/// the PI integrates along the ramp (carried by the share alone, the integral started the
+/// first applied period 0.002 duty above it, and that period reached 0.55 µm on the ridge).
+#[test]
+fn in_pi_pim_after_a_plain_20_hz_track_the_20_hz_sine_is_learned_and_applied_within_half_a_micron()
+{
+    for seed in 1..=3 {
+        let (mut stage, mut plant) = pim(seed);
+        plain(&mut stage, &mut plant, sine(20.0, 30.0));
+        let periods = run(&mut stage, &mut plant, sine(20.0, 50.0), true);
+        let name = format!("seed {seed}: sine 20 Hz pi-pim after a plain track");
+        print(&name, &periods);
+        assert_eq!(periods.len(), 50);
+        for (k, p) in periods.iter().enumerate().skip(40) {
+            let (m, r) = worst(p);
+            assert!(m <= 0.5, "{name}: period {}: {m:.3} µm", k + 1);
+            assert!(r <= 0.12, "{name}: period {}: rms {r:.3} µm", k + 1);
+        }
+        let applied = run(&mut stage, &mut plant, sine(20.0, 30.0), false);
+        print(&format!("{name}, applied"), &applied);
+        assert_eq!(applied.len(), 30);
+        for (k, p) in applied.iter().enumerate() {
+            let (m, _) = worst(p);
+            assert!(m <= 0.5, "{name}: applied period {}: {m:.3} µm", k + 1);
+        }
     }
 }

@@ -48,13 +48,39 @@
 //!   or slowly, over the run's lowest: [`GUARD_DRIFT_SHARE`]), and each bin may move
 //!   at most [`IlcConfig::max_step_duty`] per period (without the limit `pi` drove the
 //!   ridge's corner past the encoder's speed at 10 Hz).
-//! - **A new table must not step the duty.** Its change at the phase where it takes over was
-//!   held by the PI's integral until then: the learn-track activity moves it out of the
-//!   integral in the same tick (`integral_shift_duty`), and the PI's range accounts for the
-//!   correction. Without that, `pi-lffc` at γ = 1 faulted on the first new table (a 0.1-duty
-//!   step on y, overspeed).
+//! - **A new table must not step the duty, nor kick the integral.** Replaced whole at a
+//!   period's end, the table stepped the duty by its change at that phase (`pi-lffc` at
+//!   γ = 1 faulted on the first new table: a 0.1-duty step on y, overspeed). Handing that
+//!   change to the PI's integral in the same tick kept the duty continuous, but the integral
+//!   then held a constant the new table did not ask for, the loop took it back over the next
+//!   period, and the learning learned that recovery as if it were repetitive: a period-two
+//!   oscillation at the hand-over. In `experiment`'s comparison (the `pi-pim` stage learns
+//!   the 20 Hz sine after running it as a plain track, which leaves the first learned period
+//!   at 0.9 µm instead of 0.5) the table's change at the period's start alternated by
+//!   ±0.004 duty, correlated −1.00 with the previous period's change from period 10 on, and
+//!   the last ten periods reached 0.55–0.62 µm (RMS 0.16–0.20 µm) on seeds 1–5; on a fresh
+//!   stage the same mode was there at a tenth of the size and slowly growing. Track learning
+//!   therefore updates **bin by bin** ([`Learner::per_bin`], a repetitive controller's
+//!   form): each bin as soon as its filter window has been observed, half a window behind
+//!   the observation, while the correction is read `lead` ahead of it — every bin is read
+//!   with the previous period's update, neighbours alike, so the duty never steps, and a
+//!   period's end only takes the table's mean out of every bin alike (a constant the
+//!   integral takes over exactly). The first period is still learned whole at its end, with
+//!   the hand-over (the feedback's mean, which `zero_mean` leaves to the integral, is known
+//!   only then; estimated from the bins seen so far it distorted the first table, and
+//!   `pi-lffc`'s circle ended at 0.28 µm instead of 0.25). Where the learning started, a
+//!   bin with one period's change more meets one without it: the duty moves there by the
+//!   last period's change of that bin, once a period, which vanishes as the learning
+//!   converges. The comparison's last ten learned periods: 0.49 / 0.50 µm max, RMS 0.09 /
+//!   0.085, on seeds 1–5 (`examples/ilc_compare.rs`). In `pi` and `pi-lffc` at 10–20 Hz,
+//!   where the feedback carries most of the duty and the guard halves the gain, the
+//!   learning now takes other paths: `pi-lffc` at 20 Hz ends better (0.38 / 0.12 µm max /
+//!   RMS after 50 periods, was 0.51 / 0.17), at 10 Hz worse (0.58 / 0.18, was 0.30 / 0.08;
+//!   without the guard 0.37 / 0.17), `pi` at 20 Hz worse (1.56 / 0.76, was 0.74 / 0.28).
 //! - **The constant part stays with the integral** ([`IlcConfig::zero_mean`]): in `pi` the
-//!   correction would otherwise have to carry the whole duty (~0.5) and hit its clamp.
+//!   correction would otherwise have to carry the whole duty (~0.5) and hit its clamp. Bin
+//!   by bin, the feedback is learned without its mean over the last period (the bins' last
+//!   visits), and what is left in the table's mean moves to the integral at a period's end.
 //! - **The lead.** 2 ms (driver lag + 0.75 ms) beat the driver lag alone in `pi-lffc` and
 //!   `pi-nn` and equalled it in `pi-pim`; 3–4 ms helped the circle in `pi-lffc` but not the
 //!   sine at 20 Hz.
@@ -72,8 +98,15 @@
 //!
 //! # Fixed size, no allocation
 //! The table has [`MAX_BINS`] bins per axis (fewer when a period has fewer ticks: at most one
-//! bin per tick), inline. Observing is O(1) per tick; the update and the filter run once per
-//! period, O(bins), in the tick that ends it.
+//! bin per tick), inline. Per period (scan learning): observing is O(1) per tick; the update
+//! and the filter run once per period, O(bins), in the tick that ends it. Bin by bin (track
+//! learning): leaving a bin costs the filter's window (17 bins at 20 Hz on the default
+//! stage), a period's end O(bins) for the mean.
+//!
+//! Where the learning started, a bin observed last in a period meets one observed first in
+//! the next: the filter's window there mixes bins updated once more on one side, which
+//! moves those few bins a few per cent more while the table still changes (none once it has
+//! converged).
 
 // Per-axis index loops mirror the per-DOF equations.
 #![allow(clippy::needless_range_loop)]
@@ -301,9 +334,34 @@ pub struct Learner {
     /// Largest change of a bin per period, duty.
     max_step: f64,
     corr: Correction,
-    /// Feedback summed per bin over the period in progress (scratch of the update after).
+    /// Per period: the feedback summed per bin over the period in progress (scratch of the
+    /// update after). Per bin ([`Learner::per_bin`]): `c + γ · (fb − dc)` of each bin, from
+    /// its last visit (what the filter averages).
     sum: [[f64; MAX_BINS]; AXES],
     count: [u32; MAX_BINS],
+    /// Updating bin by bin (`None`: once per period).
+    per_bin: Option<PerBin>,
+}
+
+/// The state of bin-by-bin updating ([`Learner::per_bin`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PerBin {
+    /// The bin being observed, its feedback summed and its samples.
+    bin: Option<usize>,
+    bin_sum: Axes<f64>,
+    bin_count: u32,
+    /// No period has ended yet: the first is learned per period (the feedback's mean is
+    /// not known before it ends).
+    first: bool,
+    /// Bins left (observed to their end) since the learning started or was flushed.
+    left: usize,
+    /// The mean feedback of each bin at its last visit (`seen`: visited at all), and their
+    /// sum over the visited bins: the feedback's mean over the last period, which
+    /// `zero_mean` learns without (it stays with the PI's integral).
+    fb_mean: [[f64; MAX_BINS]; AXES],
+    seen: [bool; MAX_BINS],
+    fb_sum: Axes<f64>,
+    seen_bins: usize,
 }
 
 impl Learner {
@@ -342,7 +400,36 @@ impl Learner {
             corr: start,
             sum: [[0.0; MAX_BINS]; AXES],
             count: [0; MAX_BINS],
+            per_bin: None,
         }
+    }
+
+    /// This learning updated bin by bin (track learning) after its first period (learned
+    /// whole at its end, as without): each bin is updated as soon as the feedback over its
+    /// filter's window has been observed, half a filter width behind the observation,
+    /// instead of the whole table at the end of a period. The correction is read `lead`
+    /// ahead of the observation, so every bin is read with the update of the period before,
+    /// neighbouring bins alike, and nothing needs to be handed to the PI's integral except
+    /// the table's mean ([`Learner::end_period`]). With `zero_mean` the feedback is learned
+    /// without its mean over the last period (the bins' last visits).
+    pub fn per_bin(mut self) -> Learner {
+        let n = self.corr.bins;
+        for a in 0..AXES {
+            // An unobserved bin's value in a window: its correction as it is.
+            self.sum[a][..n].copy_from_slice(&self.corr.duty[a][..n]);
+        }
+        self.per_bin = Some(PerBin {
+            first: true,
+            bin: None,
+            bin_sum: [0.0; AXES],
+            bin_count: 0,
+            left: 0,
+            fb_mean: [[0.0; MAX_BINS]; AXES],
+            seen: [false; MAX_BINS],
+            fb_sum: [0.0; AXES],
+            seen_bins: 0,
+        });
+        self
     }
 
     /// This learning with gain `gain` (in (0, 1]), with `zero_mean` the correction's mean
@@ -388,6 +475,10 @@ impl Learner {
         let n = self.corr.bins;
         let x = theta_rad.rem_euclid(TAU) / TAU * n as f64;
         let i = (x.floor() as usize) % n;
+        if self.per_bin.as_ref().is_some_and(|p| !p.first) {
+            self.observe_per_bin(i, feedback_duty);
+            return;
+        }
         for a in 0..AXES {
             if feedback_duty[a].is_finite() {
                 self.sum[a][i] += feedback_duty[a];
@@ -396,9 +487,165 @@ impl Learner {
         self.count[i] += 1;
     }
 
-    /// Ends a period: `c ← Q[c + γ · mean feedback]` per bin (a bin that saw no feedback
-    /// keeps its value), clamped, then the collected feedback is cleared. O(bins).
+    /// Bin by bin: the feedback at bin `i`. Leaving a bin (the phase only moves forward; a
+    /// bin skipped counts as left without feedback) stores its `c + γ · (fb − dc)` and
+    /// updates the bin half a filter width behind it.
+    fn observe_per_bin(&mut self, i: usize, feedback_duty: Axes<f64>) {
+        let n = self.corr.bins;
+        let pb = self.per_bin.as_mut().expect("per bin");
+        let mut at = match pb.bin {
+            Some(b) => b,
+            None => {
+                pb.bin = Some(i);
+                i
+            }
+        };
+        // At most one period of bins is left at once.
+        let mut steps = 0;
+        while at != i && steps < n {
+            self.leave_bin(at);
+            at = (at + 1) % n;
+            steps += 1;
+        }
+        let pb = self.per_bin.as_mut().expect("per bin");
+        pb.bin = Some(i);
+        for a in 0..AXES {
+            if feedback_duty[a].is_finite() {
+                pb.bin_sum[a] += feedback_duty[a];
+            }
+        }
+        pb.bin_count += 1;
+    }
+
+    /// Bin by bin: bin `y` is left with the feedback collected in it.
+    fn leave_bin(&mut self, y: usize) {
+        let n = self.corr.bins;
+        let pb = self.per_bin.as_mut().expect("per bin");
+        let count = std::mem::take(&mut pb.bin_count);
+        let sums = std::mem::take(&mut pb.bin_sum);
+        if count > 0 {
+            if !pb.seen[y] {
+                pb.seen[y] = true;
+                pb.seen_bins += 1;
+            } else {
+                for a in 0..AXES {
+                    pb.fb_sum[a] -= pb.fb_mean[a][y];
+                }
+            }
+            for a in 0..AXES {
+                let mean = sums[a] / f64::from(count);
+                pb.fb_mean[a][y] = mean;
+                pb.fb_sum[a] += mean;
+            }
+        }
+        pb.left += 1;
+        let left = pb.left;
+        for a in 0..AXES {
+            let pb = self.per_bin.as_ref().expect("per bin");
+            let dc = if self.zero_mean && pb.seen_bins > 0 {
+                pb.fb_sum[a] / pb.seen_bins as f64
+            } else {
+                0.0
+            };
+            let c = self.corr.duty[a][y];
+            self.sum[a][y] = if count > 0 {
+                c + self.gain * (pb.fb_mean[a][y] - dc)
+            } else {
+                c
+            };
+            // The bin whose window [x − h, x + h] ends here, if it was observed itself.
+            let h = self.half_width[a];
+            if left > h {
+                self.update_bin(a, (y + n - h) % n);
+            }
+        }
+    }
+
+    /// Bin by bin: `c[x] ← Q[raw](x)`, the change limited to the step, clamped.
+    fn update_bin(&mut self, a: usize, x: usize) {
+        let n = self.corr.bins;
+        let h = self.half_width[a];
+        let mut acc = 0.0;
+        for k in 0..=2 * h {
+            acc += self.sum[a][(x + n + k - h) % n];
+        }
+        let old = self.corr.duty[a][x];
+        let new = old + (acc / (2 * h + 1) as f64 - old).clamp(-self.max_step, self.max_step);
+        self.corr.duty[a][x] = new.clamp(-self.max_duty, self.max_duty);
+    }
+
+    /// Bin by bin: the learning ends; the bin in progress is left and the bins behind it
+    /// that wait for their window's end are updated with what was observed (the window
+    /// wraps to the start of the last period). Afterwards observing starts afresh.
+    pub fn flush(&mut self) {
+        let n = self.corr.bins;
+        let Some(pb) = self.per_bin.as_ref() else {
+            return;
+        };
+        let (false, Some(y)) = (pb.first, pb.bin) else {
+            return;
+        };
+        self.leave_bin(y);
+        let left = self.per_bin.as_ref().expect("per bin").left;
+        for a in 0..AXES {
+            let h = self.half_width[a];
+            // Bins y − h + 1 ..= y are waiting (those that were observed).
+            for j in (0..h.min(left)).rev() {
+                self.update_bin(a, (y + n - j) % n);
+            }
+        }
+        let pb = self.per_bin.as_mut().expect("per bin");
+        pb.bin = None;
+        pb.left = 0;
+    }
+
+    /// Ends a period. Per period (and bin by bin the first): `c ← Q[c + γ · mean feedback]`
+    /// per bin (a bin that saw no feedback keeps its value), clamped, then the collected
+    /// feedback is cleared, O(bins). Bin by bin ([`Learner::per_bin`]) the bins are already
+    /// updated: with `zero_mean` the table's mean is taken out of every bin alike (the
+    /// caller hands it to the integral, a change that is the same at every phase), O(bins).
     pub fn end_period(&mut self) {
+        let n = self.corr.bins;
+        if let Some(pb) = self.per_bin.as_mut().filter(|p| p.first) {
+            // The first period is learned whole (below); its feedback per bin is where the
+            // mean of the next period's starts.
+            for i in 0..n {
+                if self.count[i] > 0 {
+                    pb.seen[i] = true;
+                    pb.seen_bins += 1;
+                    for a in 0..AXES {
+                        let mean = self.sum[a][i] / f64::from(self.count[i]);
+                        pb.fb_mean[a][i] = mean;
+                        pb.fb_sum[a] += mean;
+                    }
+                }
+            }
+            pb.first = false;
+            self.end_period_whole();
+            for a in 0..AXES {
+                self.sum[a][..n].copy_from_slice(&self.corr.duty[a][..n]);
+            }
+            return;
+        }
+        if self.per_bin.is_some() {
+            if self.zero_mean {
+                for a in 0..AXES {
+                    let mean = self.corr.duty[a][..n].iter().sum::<f64>() / n as f64;
+                    for i in 0..n {
+                        self.corr.duty[a][i] =
+                            (self.corr.duty[a][i] - mean).clamp(-self.max_duty, self.max_duty);
+                        // The stored windows hold c: they move with it.
+                        self.sum[a][i] -= mean;
+                    }
+                }
+            }
+            return;
+        }
+        self.end_period_whole();
+    }
+
+    /// [`Learner::end_period`] per period.
+    fn end_period_whole(&mut self) {
         let n = self.corr.bins;
         for a in 0..AXES {
             // raw = c + γ·fb, into the scratch.
@@ -549,6 +796,97 @@ mod tests {
         assert!((l.output(0, 0.0, TAU, 1.0) - 1.0).abs() < 1e-12);
         assert!((l.output(0, 0.0, TAU, 0.5) - 0.5).abs() < 1e-12);
         assert_eq!(l.output(0, 0.0, 0.0, 1.0), 0.0);
+    }
+
+    /// A bin-by-bin learner over 100 bins of a 1 s period, lead 0.
+    fn per_bin(start: Correction, filter_s: f64, gain: f64, zero_mean: bool) -> Learner {
+        let cfg = IlcConfig {
+            lead_s: Some(0.0),
+            filter_s: Some(filter_s),
+            ..IlcConfig::default()
+        };
+        Learner::new(&cfg, start, 1.0, [0.0; 2], [600.0; 2])
+            .tuned(gain, zero_mean, 1.0)
+            .per_bin()
+    }
+
+    fn mid(k: usize) -> f64 {
+        (k as f64 + 0.5) / 100.0 * TAU
+    }
+
+    /// Bin by bin: the first period is learned at its end; from then on, entering bin k
+    /// leaves bin k − 1 and updates the bin whose filter window that completes, k − 1 − h:
+    /// nothing at or ahead of the observation changes (what the lead reads there is the
+    /// previous period's update).
+    #[test]
+    fn per_bin_updates_only_behind_the_observation() {
+        // A 30 ms filter over 10 ms bins: 3 bins, h = 1.
+        let mut l = per_bin(Correction::zero(100), 0.03, 0.5, false);
+        for period in 0..4 {
+            for k in 0..100 {
+                let before = *l.correction();
+                l.observe(mid(k), [0.02 * (1.0 + mid(k).cos()), -0.02]);
+                let changed: Vec<usize> = (0..100)
+                    .filter(|&i| l.correction().values(0)[i] != before.values(0)[i])
+                    .collect();
+                let expect = if period == 0 || (period == 1 && k < 2) {
+                    vec![]
+                } else {
+                    vec![(k + 98) % 100]
+                };
+                assert_eq!(changed, expect, "period {period}, bin {k}");
+            }
+            let before = *l.correction();
+            l.end_period();
+            let changed = (0..100)
+                .filter(|&i| l.correction().values(0)[i] != before.values(0)[i])
+                .count();
+            assert_eq!(changed, if period == 0 { 100 } else { 0 }, "{period}");
+        }
+    }
+
+    /// Without a filter each bin moves `gain · feedback` once a period (the first at its
+    /// end); `flush` updates the bins still waiting when the learning ends, after which
+    /// every bin has been updated once per period.
+    #[test]
+    fn per_bin_learns_gain_times_the_feedback_once_a_period() {
+        let mut l = per_bin(Correction::zero(100), 0.0, 0.5, false);
+        for _ in 0..3 {
+            for k in 0..100 {
+                l.observe(mid(k), [0.02, -0.04]);
+            }
+            l.end_period();
+        }
+        // The last bin waits for the next one to be entered.
+        assert!((l.correction().values(0)[99] - 0.02).abs() < 1e-12);
+        l.flush();
+        for i in 0..100 {
+            assert!(
+                (l.correction().values(0)[i] - 0.03).abs() < 1e-12,
+                "bin {i}"
+            );
+            assert!(
+                (l.correction().values(1)[i] + 0.06).abs() < 1e-12,
+                "bin {i}"
+            );
+        }
+    }
+
+    /// With `zero_mean` a constant feedback is not learned at all: in the first period its
+    /// mean is taken out at the end, from then on its mean over the last period as it is
+    /// observed.
+    #[test]
+    fn per_bin_keeps_the_mean_out_of_the_table() {
+        let mut l = per_bin(Correction::zero(100), 0.03, 1.0, true);
+        for _ in 0..3 {
+            for k in 0..100 {
+                l.observe(mid(k), [0.3, -0.2]);
+            }
+            l.end_period();
+        }
+        l.flush();
+        assert!(l.correction().peak(0) < 1e-12, "{}", l.correction().peak(0));
+        assert!(l.correction().peak(1) < 1e-12, "{}", l.correction().peak(1));
     }
 
     #[test]

@@ -10,10 +10,12 @@
 //! the previous tick's phase: the output it judges.
 //!
 //! Track learning's own settings ([`IlcConfig`]: `track_gain`, `track_lead_s`, `zero_mean`,
-//! `max_step_duty`, `guard`; why each, measured, in [`crate::ilc`]): the activity lowers the
-//! gain when a period's RMS error grows (the guard), and in the tick a period ends it moves
-//! the new table's change at that phase out of the PI's integral (`integral_shift_duty`),
-//! so the duty does not step. The stage runs it with the notch on the servo output when
+//! `max_step_duty`, `guard`; why each, measured, in [`crate::ilc`]): the table is updated bin
+//! by bin behind the observation ([`Learner::per_bin`]), the activity lowers the gain when a
+//! period's RMS error grows (the guard), and in the tick a period ends it moves the table's
+//! mean, taken out of every bin, into the PI's integral (`integral_shift_duty`), so the duty
+//! does not change; the last learned period's waiting bins are updated as it ends
+//! ([`Learner::flush`]). The stage runs it with the notch on the servo output when
 //! `learn.notch` is set, and switches the notch back off when it ends.
 //!
 //! # The integral's hand-over
@@ -26,9 +28,14 @@
 //! gave 0.75 µm in its first measured period (`examples/ilc_study.rs` with `ILC_APPLY`).
 //! So the learned correction keeps the integral's mean over its last learned period
 //! ([`LearnedCorrection::integral_duty`]), and a run that starts from one moves the integral
-//! from its value at the trajectory's start to it along the ramp-in, in step with the rate's
-//! share (as the correction fades in), adding nothing once the rate is full: the duty changes
-//! smoothly, and the first measured period starts where the learned ones did (0.49 µm).
+//! to it along the ramp-in, in step with the rate's share (as the correction fades in),
+//! adding nothing once the rate is full: the duty changes smoothly, and the first measured
+//! period starts where the learned ones did (0.49 µm). Each tick moves the share's step of
+//! what is still missing, not of the distance at the start: the PI integrates on its own
+//! along the ramp too, and in `experiment`'s comparison (`examples/ilc_compare.rs`, seed 1)
+//! the integral otherwise began the first applied period 0.002 duty above the learned one,
+//! which on the steep branch (200 µm per unit duty) was the count that took that period to
+//! 0.55 µm (the rest 0.43–0.50); with it 0.49 µm, seeds 1–5 all within 0.497 µm.
 //! The integral is kept with the stage's correction only, not saved with the weights: a
 //! correction loaded on another stage starts with the integral as it is.
 //!
@@ -118,26 +125,29 @@ pub struct LearnActivity {
     hand_over: Option<HandOver>,
 }
 
-/// The integral carried from its value at the trajectory's start (`from`, taken in its
-/// first tick) to the learned motion's (`to`), in proportion to the rate's share.
+/// The integral carried to the learned motion's (`to`) along the ramp-in, in proportion to
+/// the rate's share: each tick moves the share's step of what is still missing, so that
+/// what the PI integrates on its own along the ramp is taken up too and the integral is at
+/// `to` when the ramp ends.
 #[derive(Debug, Clone, Copy)]
 struct HandOver {
     to: Axes<f64>,
-    from: Option<Axes<f64>>,
     /// The share moved so far, 0..=1.
     share: f64,
 }
 
 impl HandOver {
     /// This tick's shift of the integral per axis, moving the share to `share` (clamped
-    /// to 0..=1; it never moves back); `integral` is the integral now (the start's, on the
-    /// first call).
+    /// to 0..=1; it never moves back); `integral` is the integral now.
     fn shift(&mut self, share: f64, integral: Axes<f64>) -> Axes<f64> {
-        let from = *self.from.get_or_insert(integral);
         let share = share.clamp(self.share, 1.0);
         let d = share - self.share;
+        let left = 1.0 - self.share;
         self.share = share;
-        [0, 1].map(|a| (self.to[a] - from[a]) * d)
+        if left <= 0.0 {
+            return [0.0; AXES];
+        }
+        [0, 1].map(|a| (self.to[a] - integral[a]) * d / left)
     }
 
     fn done(&self) -> bool {
@@ -180,7 +190,8 @@ impl LearnActivity {
                 default_lead_s,
                 mode_hz,
             )
-            .tuned(cfg.track_gain, cfg.zero_mean, cfg.max_step_duty),
+            .tuned(cfg.track_gain, cfg.zero_mean, cfg.max_step_duty)
+            .per_bin(),
             learning,
             mode: start.mode,
             periods_before: start.periods,
@@ -200,11 +211,7 @@ impl LearnActivity {
             hand_over: start
                 .integral_duty
                 .filter(|_| ramp_cycles > 0.0)
-                .map(|to| HandOver {
-                    to,
-                    from: None,
-                    share: 0.0,
-                }),
+                .map(|to| HandOver { to, share: 0.0 }),
         }
     }
 
@@ -300,10 +307,14 @@ impl LearnActivity {
                         let n = f64::from(self.integral_ticks);
                         self.integral_duty = Some(self.integral_sum.map(|v| v / n));
                     }
+                    if period.is_none() {
+                        // The last learned period: the bins waiting for their window's end.
+                        self.learner.flush();
+                    }
                     self.learner.end_period();
                     self.periods_learned += 1;
-                    // The new table takes over from this tick: what it adds at this phase
-                    // the PI's integral held until now, so it leaves the integral.
+                    // The table's mean left every bin alike: the integral takes it over in
+                    // this tick.
                     for axis in 0..AXES {
                         let new = self.learner.output(axis, theta, rate, scale);
                         step.integral_shift_duty[axis] += step.excitation_duty[axis] - new;
@@ -370,8 +381,9 @@ mod tests {
     }
 
     /// The test plant does not use the duty: a constant feedback of 0.01 duty is learned as
-    /// `gain · 0.01` per period (the mean kept), reported once per measured period, and the
-    /// correction is added to the duty (scaled by the ramps).
+    /// `gain · 0.01` per period (the mean kept; no filter, whose window mixes the bins of
+    /// the learning's first and last period where the two meet), reported once per measured
+    /// period, and the correction is added to the duty (scaled by the ramps).
     #[test]
     fn each_period_reports_and_learns_the_feedback() {
         let traj = circle(4.0);
@@ -379,6 +391,7 @@ mod tests {
         let cfg = IlcConfig {
             track_gain: 0.5,
             zero_mean: false,
+            filter_s: Some(0.0),
             ..IlcConfig::default()
         };
         let mut a = LearnActivity::new(
@@ -419,10 +432,12 @@ mod tests {
         }
         assert!(matches!(end, Some(StageEvent::TrackDone { .. })), "{end:?}");
         assert_eq!(cycles.iter().map(|c| c.0).collect::<Vec<_>>(), [1, 2, 3, 4]);
-        // Reported before each period's update: 0, then 0.005, 0.010, 0.015 (x), twice on y.
+        // The first period is learned at its end, reported before: 0; then bin by bin, as
+        // each period goes: 0.010, 0.015, 0.020 (x), twice on y.
         for (k, (_, peak)) in cycles.iter().enumerate() {
-            assert!((peak[0] - 0.005 * k as f64).abs() < 1e-9, "{cycles:?}");
-            assert!((peak[1] - 0.010 * k as f64).abs() < 1e-9, "{cycles:?}");
+            let expect = if k == 0 { 0.0 } else { 0.005 * (k + 1) as f64 };
+            assert!((peak[0] - expect).abs() < 1e-9, "{cycles:?}");
+            assert!((peak[1] - 2.0 * expect).abs() < 1e-9, "{cycles:?}");
         }
         let learned = a.learned();
         assert_eq!(learned.periods, 4);
@@ -431,9 +446,16 @@ mod tests {
     }
 
     /// A feedback that varies with the phase (here x: `0.01 · cos θ` of the reference's
-    /// angle about the centre, y: a constant 0.02) is learned with the default settings: y's constant part is
-    /// left to the PI's integral (zero mean), and at every period end the duty does not step:
-    /// what the new table adds at that phase leaves the integral in the same tick.
+    /// angle about the centre, y: a constant 0.02) is learned with the default settings: y's
+    /// constant part is left to the PI's integral (zero mean). The first period is learned
+    /// whole at its end, its change at that phase moved out of the integral in the same tick
+    /// (no step); from then on bin by bin, and a period's end takes only the table's mean
+    /// out of every bin alike into the integral (with the whole table replaced at each end,
+    /// its change at that phase went there: 0.005–0.01 duty on x). The duty moves by the
+    /// table's own slope per tick (0.01 · 2π over 2000 ticks: 3e-5), and by at most one
+    /// period's change of a bin (γ · 0.01 here) where the learning started: there a bin
+    /// with one period's change more meets one without it (here every period's change is
+    /// the same; in a learning that converges it goes to zero).
     #[test]
     fn the_mean_stays_with_the_integral_and_a_period_end_does_not_step_the_duty() {
         let traj = circle(4.0);
@@ -451,9 +473,10 @@ mod tests {
             [0.0; AXES],
             [600.0; AXES],
         );
-        let (mut ends, mut shifted) = (0, 0);
+        let mut ends = 0;
         let mut prev = [0.0; AXES];
-        let mut max_y: f64 = 0.0;
+        let (mut max_y, mut largest_shift) = (0.0f64, 0.0f64);
+        let mut largest_step = 0.0f64;
         for _ in 0..200_000 {
             let step = plant.advance(|ctx| {
                 let theta = (ctx.reference_um[1] - 9.0).atan2(ctx.reference_um[0] - 9.0);
@@ -463,35 +486,39 @@ mod tests {
             max_y = max_y.max(step.excitation_duty[1].abs());
             if matches!(step.event, Some(StageEvent::LearnCycle { .. })) {
                 ends += 1;
-                for axis in 0..AXES {
-                    // The correction's step is taken out of the integral (what is left is
-                    // the old table's change over one tick).
-                    let jump = step.excitation_duty[axis] - prev[axis];
-                    assert!(
-                        (jump + step.integral_shift_duty[axis]).abs() < 1e-4,
-                        "axis {axis}: {jump} vs {:?}",
-                        step.integral_shift_duty
-                    );
+                if ends > 1 {
+                    for axis in 0..AXES {
+                        largest_shift = largest_shift.max(step.integral_shift_duty[axis].abs());
+                    }
                 }
-                shifted += usize::from(step.integral_shift_duty[0].abs() > 5e-3);
             } else {
                 assert_eq!(step.integral_shift_duty, [0.0; AXES]);
             }
+            // What the duty changes by in one tick, the integral's shift included.
+            let jump = (0..AXES)
+                .map(|k| (step.excitation_duty[k] - prev[k] + step.integral_shift_duty[k]).abs())
+                .fold(0.0f64, f64::max);
+            largest_step = largest_step.max(jump);
             prev = step.excitation_duty;
             if step.end.is_some() {
                 break;
             }
         }
         assert_eq!(ends, 4);
-        assert!(shifted >= 3, "{shifted}");
+        assert!(
+            largest_step <= 0.005 + 1e-9,
+            "the duty stepped by {largest_step}"
+        );
+        assert!(largest_shift < 1e-4, "{largest_shift}");
         assert!(max_y < 1e-9, "the constant was learned: {max_y}");
         assert!(a.learned().correction.peak(0) > 0.005);
     }
 
     /// A correction with a learned integral: along the ramp-in the integral is carried from
     /// its value at the trajectory's start to the learned one, in small steps (the rate's
-    /// share per tick), and is there at the first measured tick; nothing is shifted during
-    /// the approach or after the ramp-in.
+    /// share per tick), and is there at the first measured tick, what the PI integrated on
+    /// its own along the ramp included (carried by the share alone it was not: 0.002 duty
+    /// above); nothing is shifted during the approach or after the ramp-in.
     #[test]
     fn the_ramp_in_carries_the_integral_to_the_learned_one() {
         let traj = circle(3.0);
@@ -511,7 +538,9 @@ mod tests {
             [0.0; AXES],
             [600.0; AXES],
         );
-        // The PI's integral as the stage keeps it: only the activity's shifts move it here.
+        // The PI's integral as the stage keeps it: the activity's shifts move it, and along
+        // the ramp-in the PI's own integration (1e-6 duty per tick, 0.002 over the ramp:
+        // what it added in the comparison's 20 Hz sine).
         let mut integral = [-0.016, 0.01];
         let (mut approach_ticks, mut ramp_ticks, mut measured) = (0, 0, 0);
         let mut largest_shift = 0.0f64;
@@ -529,12 +558,18 @@ mod tests {
                     approach_ticks += 1;
                     assert_eq!(step.integral_shift_duty, [0.0; AXES], "in the approach");
                 }
-                Some(t) if a.track.run().period_at(t).is_none() && measured == 0 => ramp_ticks += 1,
+                Some(t) if a.track.run().period_at(t).is_none() && measured == 0 => {
+                    ramp_ticks += 1;
+                    for i in &mut integral {
+                        *i += 1e-6;
+                    }
+                }
                 Some(_) => {
                     measured += 1;
+                    // Within the PI's own integration over the ramp's last tick.
                     for axis in 0..AXES {
                         assert!(
-                            (integral[axis] - start.integral_duty.unwrap()[axis]).abs() < 1e-12,
+                            (integral[axis] - start.integral_duty.unwrap()[axis]).abs() < 1.5e-6,
                             "tick {measured} of the measured periods: {integral:?}"
                         );
                     }
