@@ -696,11 +696,12 @@ impl Compensator {
         true
     }
 
-    /// Takes `other`'s update counts and trained flag (the fit's attempts were made on
-    /// copies). For [`crate::state_nn::prefit`].
-    pub(crate) fn absorb_fit_stats(&mut self, other: &Compensator) {
-        self.stats.updates = other.stats.updates;
-        self.trained |= other.trained;
+    /// Takes the update count of `axis` from `other`, the attempt whose net of that axis
+    /// was kept (the fit's attempts are made on copies). For [`crate::state_nn::prefit`].
+    pub(crate) fn take_fit_count(&mut self, axis: usize, other: &Compensator) {
+        if axis < AXES {
+            self.stats.updates[axis] = other.stats.updates[axis];
+        }
     }
 
     /// [`Compensator::output`] of [`NnVariant::State`]: the plays advance with the reference,

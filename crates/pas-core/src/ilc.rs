@@ -334,6 +334,8 @@ pub struct Learner {
     /// Largest change of a bin per period, duty.
     max_step: f64,
     corr: Correction,
+    /// The correction as it stood at the last period's end ([`Learner::period_correction`]).
+    period_corr: Correction,
     /// Per period: the feedback summed per bin over the period in progress (scratch of the
     /// update after). Per bin ([`Learner::per_bin`]): `c + γ · (fb − dc)` of each bin, from
     /// its last visit (what the filter averages).
@@ -398,6 +400,7 @@ impl Learner {
             zero_mean: false,
             max_step: f64::INFINITY,
             corr: start,
+            period_corr: start,
             sum: [[0.0; MAX_BINS]; AXES],
             count: [0; MAX_BINS],
             per_bin: None,
@@ -456,6 +459,16 @@ impl Learner {
     /// The correction in use.
     pub fn correction(&self) -> &Correction {
         &self.corr
+    }
+
+    /// The correction as it stood at the end of the last period (or at the start, before
+    /// one ended): what a learning that stops keeps. Bin by bin ([`Learner::per_bin`]) the
+    /// table in use holds part of the period in progress mid-period — the bins behind the
+    /// observation one period's change ahead of those in front, a seam where they meet that
+    /// a run applying the table would meet once every period; a period's whole change is
+    /// in the table only at its end. Per period the two are the same.
+    pub fn period_correction(&self) -> &Correction {
+        &self.period_corr
     }
 
     /// The duty correction of `axis` to add now, at phase `theta_rad` with phase rate
@@ -605,6 +618,11 @@ impl Learner {
     /// updated: with `zero_mean` the table's mean is taken out of every bin alike (the
     /// caller hands it to the integral, a change that is the same at every phase), O(bins).
     pub fn end_period(&mut self) {
+        self.end_period_inner();
+        self.period_corr = self.corr;
+    }
+
+    fn end_period_inner(&mut self) {
         let n = self.corr.bins;
         if let Some(pb) = self.per_bin.as_mut().filter(|p| p.first) {
             // The first period is learned whole (below); its feedback per bin is where the

@@ -259,8 +259,9 @@ impl Default for PrefitConfig {
     ///
     /// Three attempts ([`PrefitConfig::restarts`]), the same measurement over seeds 1–20
     /// (table in `examples/train_study.rs`): one attempt left 17 of 20 seeds within 0.82 µm,
-    /// worst 1.054 µm (seed 7: its x fit ended at twice the others' residual, 0.0129 against
-    /// ~0.010 duty, and 1.30 µm through the model along the circle); three left 20 of 20,
+    /// worst 1.054 µm (seed 7: its x fit's residual was 0.0129 duty against ~0.010 on the
+    /// other seeds, and along the circle through the model its RMS duty error was 0.0198 and
+    /// its position error up to 1.30 µm); three left 20 of 20,
     /// worst 0.760 µm. The fit takes three times as long (about 4.5 s on one core).
     /// What it costs: the comparison's procedure (`examples/plant_study.rs state --plant 0`,
     /// 300 s online, circle and sines of 5 µm; `PREFIT_RESTARTS=1` against the default),
@@ -485,6 +486,7 @@ pub fn prefit(
                 if let Some(net) = attempt.state_net(axis) {
                     if best.set_state_net(axis, net.clone()) {
                         report.rms_duty[axis] = r.rms_duty[axis];
+                        best.take_fit_count(axis, &attempt);
                     }
                 }
             }
@@ -493,10 +495,11 @@ pub fn prefit(
     }
     for axis in 0..AXES {
         if let Some(net) = best.state_net(axis) {
-            comp.set_state_net(axis, net.clone());
+            if comp.set_state_net(axis, net.clone()) {
+                comp.take_fit_count(axis, &best);
+            }
         }
     }
-    comp.absorb_fit_stats(&best);
     comp.set_learning_rate(PREFIT_ONLINE_LEARNING_RATE);
     Some(report)
 }

@@ -236,7 +236,9 @@ impl LearnActivity {
             trajectory: LearnedCorrection::key(&self.track.run().trajectory()),
             mode: self.mode,
             periods: self.periods_before + self.periods_learned,
-            correction: *self.learner.correction(),
+            // Whole periods only: a learning stopped mid-period keeps the table of its last
+            // period's end (bin by bin the table in use holds half a period's updates).
+            correction: *self.learner.period_correction(),
             integral_duty: self.integral_duty,
         }
     }
@@ -443,6 +445,82 @@ mod tests {
         assert_eq!(learned.periods, 4);
         assert!((learned.correction.peak(0) - 0.02).abs() < 1e-9);
         assert!((max_excitation - 0.02).abs() < 1e-6, "{max_excitation}");
+    }
+
+    /// A learning stopped mid-period keeps the table of its last whole period: bin by bin,
+    /// the table in use then holds the updates of the bins already passed (here half a
+    /// period's: 0.005 duty more on x than the bins ahead), a seam a run applying it would
+    /// meet every period.
+    #[test]
+    fn a_learning_stopped_mid_period_keeps_its_last_whole_period() {
+        let traj = circle(10.0);
+        let mut plant = TestPlant::at([5.0, 9.0]);
+        let cfg = IlcConfig {
+            track_gain: 0.5,
+            zero_mean: false,
+            filter_s: Some(0.0),
+            ..IlcConfig::default()
+        };
+        let mut a = LearnActivity::new(
+            traj,
+            [5.0, 9.0],
+            &[MoveLimits::GENTLE; AXES],
+            &[Shaper::identity(); AXES],
+            1.0,
+            &cfg,
+            &zero(&traj),
+            true,
+            [0.0; AXES],
+            [600.0; AXES],
+        );
+        let period_ticks = (0.2 / DT).round() as usize;
+        let mut at_third = None;
+        let mut after = 0;
+        for _ in 0..200_000 {
+            let step = plant.advance(|ctx| {
+                ctx.feedback_duty = [0.01, -0.02];
+                a.advance(ctx)
+            });
+            if let Some(StageEvent::LearnCycle { cycle: 3, .. }) = step.event {
+                at_third = Some(a.learned());
+            }
+            assert!(step.end.is_none(), "the trajectory ended");
+            if at_third.is_some() {
+                after += 1;
+                if after == period_ticks / 2 {
+                    break;
+                }
+            }
+        }
+        let at_third = at_third.expect("three periods");
+        assert_eq!(at_third.periods, 3);
+        // Mid-period the table in use has moved on some bins, the kept one has not.
+        let in_use = a.learner.correction().values(0);
+        let moved = in_use
+            .iter()
+            .zip(at_third.correction.values(0))
+            .filter(|(u, k)| (*u - *k).abs() > 1e-6)
+            .count();
+        assert!(
+            moved > in_use.len() / 4,
+            "{moved} of {} bins moved",
+            in_use.len()
+        );
+        let kept = a.learned();
+        assert_eq!(kept.periods, 3);
+        for axis in 0..AXES {
+            let differ = kept
+                .correction
+                .values(axis)
+                .iter()
+                .zip(at_third.correction.values(axis))
+                .filter(|(k, t)| k != t)
+                .count();
+            assert_eq!(
+                differ, 0,
+                "axis {axis}: {differ} bins differ from period 3's end"
+            );
+        }
     }
 
     /// A feedback that varies with the phase (here x: `0.01 · cos θ` of the reference's
