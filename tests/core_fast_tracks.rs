@@ -216,8 +216,8 @@ fn sine_on(
 
 /// Regression: on this stage the duty PI rang the 400 Hz, ζ 0.02 mode on the steep ridge of
 /// the hysteresis at 20 Hz: without the notch `pi-pim`'s sine here ended in an encoder jump
-/// (2.71 / 2.22 µm max error in `pas-cli experiment`'s comparison, where other tracks ran
-/// before it) and the state NN's, just fitted to the model, in an encoder overspeed
+/// (2.710 / 2.342 µm max error in `pas-cli experiment`'s comparison, docs/results.md, where
+/// other tracks ran before it; 0.893 / 0.875 there with the notch) and the state NN's, just fitted to the model, in an encoder overspeed
 /// (`encoder_read`). With the notch the lightly damped mode gets, both end.
 #[test]
 fn on_a_lightly_damped_stage_the_model_feedforwards_track_20_hz_without_ringing() {

@@ -41,6 +41,14 @@ pub fn status_human(s: &StatusResult) -> String {
             held.join(" ")
         ));
     }
+    if s.notch_on.iter().any(|&n| n) {
+        let on: Vec<&str> = AXIS_NAMES
+            .iter()
+            .zip(s.notch_on)
+            .filter_map(|(n, on)| on.then_some(*n))
+            .collect();
+        out.push_str(&format!("notch on: {}\n", on.join(" ")));
+    }
     let l = &s.loop_;
     let lat = &l.lateness_us;
     out.push_str(&format!(

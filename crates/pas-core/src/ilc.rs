@@ -145,8 +145,9 @@ pub struct IlcConfig {
     pub zero_mean: bool,
     /// Track learning runs with the notch on the servo output ([`crate::shaper::Notch`], at
     /// the axis's mode, the configured width) on both axes, whether `x.notch.enabled` is set
-    /// or not; the notch is switched back off when the learning ends. On the steep part of
-    /// the hysteresis the loop rings at the mode, which no learned correction removes.
+    /// or not; when the learning ends the notch goes back off unless `x.notch.enabled` or the
+    /// mode's damping below `notch.below_damping` (default 0.03) keeps it on. On the steep
+    /// part of the hysteresis the loop rings at the mode, which no learned correction removes.
     pub notch: bool,
     /// Track learning's growth guard: a period whose RMS error (on either axis) exceeds the
     /// previous period's by more than [`GUARD_SHARE`] plus [`GUARD_MARGIN_UM`], or the

@@ -125,9 +125,9 @@ pub const EI_VIBRATION: f64 = 0.05;
 /// the mode up to the encoder's speed: with the notch off, 300 s trainings (plateau stop off)
 /// peaked at 5.0–6.7 mm/s true speed (the encoder's limit is 6.1 mm/s) and faulted on 2 of 4
 /// seeds, the state NN's sine at 20 Hz faulted on 3 of 3 seeds (just fitted, or trained 300 s),
-/// `pi-pim`'s was 2.71 / 2.22 µm max error; with the notch at the mode: training peaks 2.0–3.8
-/// mm/s and no fault (4 seeds, both NN layouts), the state NN's 20 Hz sine 0.86 / 0.93 µm,
-/// `pi-pim`'s 0.89 / 0.88 µm. 0.03 lies between the two: an identified 0.045 (within the 30 %
+/// `pi-pim`'s was 2.710 / 2.342 µm max error in the comparison (docs/results.md, seed 1); with
+/// the notch at the mode: training peaks 2.0–3.8 mm/s and no fault (4 seeds, both NN layouts),
+/// the state NN's 20 Hz sine 0.86 / 0.93 µm, `pi-pim`'s 0.893 / 0.875 µm in the comparison. 0.03 lies between the two: an identified 0.045 (within the 30 %
 /// the identification is held to, `tests/core_identify.rs`) stays above it, an identified
 /// 0.02 below, so the default stage and the paper's figures run without the notch as before.
 pub const DEFAULT_NOTCH_BELOW_DAMPING: f64 = 0.03;

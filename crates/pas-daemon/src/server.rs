@@ -175,6 +175,7 @@ impl ServerState {
             activity: st.activity.to_wire(),
             referenced: st.referenced,
             hysteresis_model: st.hysteresis_model,
+            notch_on: st.notch_on,
             t_s: snap.t_s,
             loop_: LoopStatus {
                 rate_hz: self.rate_hz,

@@ -1184,6 +1184,10 @@ impl Stage {
             lffc: self.lffc(),
             referenced: self.referenced,
             hysteresis_model: self.hysteresis.axes.map(|a| a.is_some()),
+            notch_on: [
+                self.ctrl[0].notch().is_some(),
+                self.ctrl[1].notch().is_some(),
+            ],
         }
     }
 }

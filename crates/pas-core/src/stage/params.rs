@@ -555,7 +555,7 @@ impl Param {
                 pair("x.shaper.damping", "y.shaper.damping", a),
                 "",
                 Number,
-                "damping ratio of that mode",
+                "damping ratio of that mode (below notch.below_damping, default 0.03, it switches the notch on)",
                 Dynamics,
             ),
             Param::DriverLag(a) => s(
@@ -569,7 +569,7 @@ impl Param {
                 pair("x.notch.enabled", "y.notch.enabled", a),
                 "",
                 Bool,
-                "notch filter on the servo output (also on while the mode's damping is below notch.below_damping, 0.03)",
+                "notch filter on the servo output forced on (also on while the mode's damping is below notch.below_damping, default 0.03; status notch_on says whether it runs)",
                 Dynamics,
             ),
             Param::NotchWidth(a) => s(
@@ -1182,5 +1182,30 @@ mod tests {
         assert!(s.ctrl[0].notch().is_none(), "x keeps its mode");
         set(&mut s, Param::ModeDamping(Y), ParamValue::Number(0.05)).unwrap();
         assert!(s.ctrl[1].notch().is_none());
+    }
+
+    /// The status says whether a notch runs, which `x.notch.enabled` (only the forced one)
+    /// does not: on a ζ 0.02 stage the param reads false while the notch runs.
+    #[test]
+    fn the_status_says_whether_the_notch_runs_where_the_param_does_not() {
+        let mut light = StageConfig::default();
+        for m in &mut light.shaping.mode {
+            m.damping_ratio = 0.02;
+        }
+        let s = Stage::new(&light, FACTS, 1);
+        assert_eq!(s.status().notch_on, [true; AXES]);
+        for a in [X, Y] {
+            assert_eq!(s.param(Param::NotchEnabled(a)), ParamValue::Bool(false));
+        }
+        let mut s = holding();
+        assert_eq!(
+            s.status().notch_on,
+            [false; AXES],
+            "the default stage runs without"
+        );
+        set(&mut s, Param::ModeDamping(Y), ParamValue::Number(0.02)).unwrap();
+        assert_eq!(s.status().notch_on, [false, true]);
+        set(&mut s, Param::NotchEnabled(X), ParamValue::Bool(true)).unwrap();
+        assert_eq!(s.status().notch_on, [true, true]);
     }
 }

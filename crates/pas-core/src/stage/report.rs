@@ -282,6 +282,10 @@ pub struct StageStatus {
     pub referenced: Axes<bool>,
     /// Per axis: a hysteresis model for `pi-pim` is held.
     pub hysteresis_model: Axes<bool>,
+    /// Per axis: the notch filters the servo output now — `x.notch.enabled`, the mode's
+    /// damping below `notch.below_damping`, or a learning trajectory's `learn.notch`
+    /// (the controller's notch is present, whatever switched it on).
+    pub notch_on: Axes<bool>,
 }
 
 /// The most events the stage holds between two takes: a tick's events beyond it push out

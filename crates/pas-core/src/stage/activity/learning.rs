@@ -16,7 +16,8 @@
 //! mean, taken out of every bin, into the PI's integral (`integral_shift_duty`), so the duty
 //! does not change; the last learned period's waiting bins are updated as it ends
 //! ([`Learner::flush`]). The stage runs it with the notch on the servo output when
-//! `learn.notch` is set, and switches the notch back off when it ends.
+//! `learn.notch` is set; at its end the notch goes back off unless `x.notch.enabled` or the
+//! mode's damping below `notch.below_damping` (default 0.03) keeps it on.
 //!
 //! # The integral's hand-over
 //! The correction's mean stays with the PI's integral (`zero_mean`), and the integral the
