@@ -15,7 +15,7 @@
 //! closed-loop mode sweeps and fits the model after its calibration, before training, so that
 //! the gain schedule has a model), `PTP_MFB` (1: the model-linearized feedback on, 0: off,
 //! [`pas::core::model_feedback`]), `PTP_MFB_ALL` (1: also in pi / pi-lffc / pi-nn),
-//! `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th).
+//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_SLEW` (the limiter's duty slew limit, duty/s).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -177,11 +177,17 @@ fn main() {
     if let Some(v) = env("PTP_GS_FILTER") {
         cfg.gain_schedule.filter_s = v;
     }
+    if let Some(v) = env("PTP_SLEW") {
+        cfg.limiter.max_slew_duty_per_s = Some(v);
+    }
     if let Some(on) = env::<u32>("PTP_MFB") {
         cfg.model_feedback.enabled = on == 1;
     }
     if let Some(on) = env::<u32>("PTP_MFB_ALL") {
         cfg.model_feedback.other_modes = on == 1;
+    }
+    if let Some(on) = env::<u32>("PTP_MFB_FF") {
+        cfg.model_feedback.feedforward = on == 1;
     }
     if let Some(v) = env("PTP_MFB_KP") {
         cfg.model_feedback.kp = v;

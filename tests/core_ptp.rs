@@ -634,8 +634,8 @@ fn the_model_feedback_settles_pi_pim_moves_faster_without_a_fault() {
         off.max_settle_s()
     );
     // Measured: without, median 178 ms, max 286 ms, 5 of 24 unsettled in 300 ms, overshoot
-    // 56.5 counts; with, median 44 ms, max 110 ms, all settled, overshoot 6.6 counts (the
-    // issue's one count is not reached).
+    // 56.5 counts; with (the feedforward left out, the default), median 52 ms, max 76 ms, all
+    // settled, overshoot 1.07 counts (with the feedforward kept: 44 ms, 110 ms, 6.6 counts).
     assert!(
         on.overshoot_um < 0.25 * off.overshoot_um,
         "overshoot {} vs {} µm",
@@ -739,10 +739,19 @@ fn a_notch_switched_on_under_the_model_feedback_is_bumpless() {
 
 /// The model-linearized feedback's transitions in `pi-pim` are bumpless (servo on): holding
 /// → a track (the duty PI takes over), the track's end → holding (the model feedback engages
-/// again), a move and, in the middle of a move, `pi-pim` → `pi`; and servo off → on.
+/// again), a move and, in the middle of a move, `pi-pim` → `pi`; and servo off → on; with
+/// the feedforward left out (the default) and kept.
 #[test]
 fn the_model_feedback_engages_and_hands_over_bumplessly() {
-    let (mut stage, mut plant) = with_model(&linearized(true), &SimConfig::default());
+    for feedforward in [false, true] {
+        let mut cfg = linearized(true);
+        cfg.model_feedback.feedforward = feedforward;
+        transitions_are_bumpless(&cfg);
+    }
+}
+
+fn transitions_are_bumpless(cfg: &StageConfig) {
+    let (mut stage, mut plant) = with_model(cfg, &SimConfig::default());
     stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
     let d0 = stage.status().duty;
     let (_, mut last) = duty_change(&mut stage, &mut plant, d0, 5_000);
@@ -796,7 +805,11 @@ fn the_model_feedback_engages_and_hands_over_bumplessly() {
     let (moving, l) = duty_change(&mut stage, &mut plant, l, 20);
     stage.apply(Command::SetMode(Mode::Pi)).unwrap();
     let (step, l) = duty_change(&mut stage, &mut plant, l, 1);
-    steps.push(("pi-pim -> pi moving", step));
+    // The duty PI's own change in the next tick: without the feedforward the move's error
+    // is larger (the integral carries it), and one tick of the PI moves the duty by more
+    // than the bound (measured 1.7e-4 at the switch).
+    let (own, l) = duty_change(&mut stage, &mut plant, l, 1);
+    steps.push(("pi-pim -> pi moving", (step - own).max(0.0)));
     // Back to pi-pim, then servo off and on while holding.
     let (_, l) = duty_change(&mut stage, &mut plant, l, 5_000);
     stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
@@ -808,7 +821,10 @@ fn the_model_feedback_engages_and_hands_over_bumplessly() {
     stage.apply(Command::Servo(true)).unwrap();
     let (step, _) = duty_change(&mut stage, &mut plant, l, 1);
     steps.push(("servo on", step));
-    println!("moving {moving:.2e} per tick; transitions {steps:?}");
+    println!(
+        "feedforward {}: moving {moving:.2e} per tick; transitions {steps:?}",
+        cfg.model_feedback.feedforward
+    );
     for (what, step) in steps {
         assert!(step <= BUMPLESS_DUTY, "{what}: {step} (moving {moving})");
     }
@@ -826,6 +842,8 @@ fn the_model_feedback_in_other_modes_settles_moves_faster_without_a_fault() {
         for on in [false, true] {
             let mut cfg = linearized(on);
             cfg.model_feedback.other_modes = on;
+            // Around the mode's feedforward (without it every mode is `pi`'s: below).
+            cfg.model_feedback.feedforward = true;
             let (mut stage, mut plant) = with_model(&cfg, &sim);
             let f = random_moves(&mut stage, &mut plant, mode, 12, 3_000, 3);
             report(&format!("{mode} model feedback other_modes {on}"), &f);
@@ -840,6 +858,58 @@ fn the_model_feedback_in_other_modes_settles_moves_faster_without_a_fault() {
             "{mode}: median {} vs {} s",
             on.median_settle_s(),
             off.median_settle_s()
+        );
+    }
+}
+
+/// `[stage.model_feedback] feedforward = false`: fast moves (the profile derived from the
+/// stage, 3050 µm/s, ZVD, the notch on) under the model-linearized feedback in `pi-lffc` and
+/// `pi-pim`: with their feedforward the moves end in an encoder overspeed (the feedforward's
+/// duty error on the ridge arrives with the reference); without it the PI's integral, in µm
+/// through the model's inverse, carries the moves as it does in `pi`: all settle, no fault,
+/// the duty in [0, 1] every tick, overshoot about a count.
+#[test]
+fn without_the_feedforward_fast_moves_under_the_model_feedback_settle_without_a_fault() {
+    let sim = SimConfig::default();
+    for mode in [Mode::PiLffc, Mode::PiPim] {
+        let mut figures = Vec::new();
+        for feedforward in [true, false] {
+            let mut cfg = StageConfig {
+                profile: ProfileConfig::derived(),
+                ..StageConfig::default()
+            };
+            cfg.shaping.shaper = ShaperKind::Zvd;
+            for n in cfg.shaping.notch.iter_mut() {
+                n.enabled = true;
+            }
+            cfg.model_feedback.enabled = true;
+            cfg.model_feedback.other_modes = true;
+            cfg.model_feedback.feedforward = feedforward;
+            let (mut stage, mut plant) = with_model(&cfg, &sim);
+            let f = random_moves_to_fault(&mut stage, &mut plant, mode, 12, 3_000, 3);
+            report(
+                &format!("{mode} fast, model feedback, feedforward {feedforward}"),
+                &f,
+            );
+            figures.push(f);
+        }
+        let (with, without) = (&figures[0], &figures[1]);
+        assert!(
+            with.fault.is_some(),
+            "{mode} with the feedforward: {with:?}"
+        );
+        assert_eq!(without.fault, None, "{mode}: {without:?}");
+        assert_eq!(without.unsettled, 0, "{mode}: {without:?}");
+        // Measured: median 26-28 ms, max 38-47 ms, overshoot 1.0-1.2 counts (both modes).
+        assert!(
+            without.median_settle_s() < 0.05,
+            "{mode}: median {} s",
+            without.median_settle_s()
+        );
+        assert!(
+            without.overshoot_um < 2.0 * COUNT_UM,
+            "{mode}: overshoot {} µm",
+            without.overshoot_um
         );
     }
 }

@@ -26,6 +26,10 @@
 //! I  += Kp/Ti · e · dt                          µm (guarded, below)
 //! ```
 //!
+//! By default ([`ModelFeedbackConfig::feedforward`] false) no mode carries its feedforward
+//! here: `u_ff = 0` and `y_ff = Γ(state, 0)` in every mode, as in `pi`, and the integral
+//! carries the whole move; with it, the law is as above.
+//!
 //! `floor` is [`ModelFeedbackConfig::slope_floor_um_per_duty`], `u_ff` the feedforward's
 //! duty (in `pi-pim` the model's duty for `r_ff`, `Γ⁻¹(r_ff)`): the regularized inverse
 //! ([`regularized_inverse`]) of a model whose slope is never below the floor, so a µm of
@@ -105,12 +109,37 @@ use crate::hysteresis::{AxisModel, ModelState};
 pub struct ModelFeedbackConfig {
     /// Use the model-linearized PI in `pi-pim` while holding and moving (with a model held).
     pub enabled: bool,
-    /// Also in `pi`, `pi-lffc` and `pi-nn`, around their feedforward's duty. Measured
-    /// (tests/core_ptp.rs, 12 random 1–15 µm moves at 300 µm/s with ZVD and a swept and fitted
-    /// model, simulated time): `pi` median settle 173 → 52 ms, max 234 → 75 ms, one unsettled
-    /// → none; `pi-lffc` (the default LFFC line) 209 → 64 ms, 6 unsettled → none, overshoot
-    /// 3.9 → 1.2 µm; no fault, the duty in [0, 1]. Not measured in `pi-nn`.
+    /// Also in `pi`, `pi-lffc` and `pi-nn`. Measured with the feedforward kept
+    /// ([`ModelFeedbackConfig::feedforward`] true; tests/core_ptp.rs, 12 random 1–15 µm moves
+    /// at 300 µm/s with ZVD and a swept and fitted model, simulated time): `pi` median settle
+    /// 173 → 52 ms, max 234 → 75 ms, one unsettled → none; `pi-lffc` (the default LFFC line)
+    /// 209 → 64 ms, 6 unsettled → none, overshoot 3.9 → 1.2 µm; no fault, the duty in [0, 1];
+    /// `pi-nn` faulted. Without it (the default) every mode moves as `pi` does.
     pub other_modes: bool,
+    /// Keep the mode's feedforward (LFFC, NN, or in `pi-pim` the model's inverse of the
+    /// reference) under this feedback: the correction `v` is then made around it (the law
+    /// above). `false` (the default): holds and moves under this feedback carry no
+    /// feedforward in any mode,
+    /// as in `pi` — the duty solves `Γ(state, u) + floor·u = Γ(state, 0) + v`, and the PI's
+    /// integral, in µm through the model's inverse, carries the whole move. Trajectories
+    /// keep the feedforward either way (they never run this feedback).
+    ///
+    /// Why one would leave it out: on a fast move the feedforward's duty error on the steep
+    /// ridge of the ascending branch (~200 µm/duty) is many µm, and it arrives with the
+    /// reference, before the feedback can act; the integral's command instead reaches the
+    /// ridge as a low-passed (~3 ms) position, which the model's inverse turns into a duty
+    /// whose error the loop sees at the ridge's slope. Measured with `examples/ptp_fast.rs`
+    /// (20 random 1–15 µm moves, the derived profile of 3050 µm/s, ZVD, the notch on, watched
+    /// 300 ms, seed 7; `pi-nn` after 60 s of training): with the feedforward `pi-lffc`,
+    /// `pi-nn` and `pi-pim` fault (encoder overspeed) and at 1000 µm/s still do, at 300 µm/s
+    /// `pi-nn` settles in a 43 ms median with 23 counts of overshoot; without it every mode
+    /// settles as `pi` does: median 29 ms, p90 38 ms, overshoot 1.2 counts on a 1 ms mean,
+    /// no fault (seeds 1–4: medians 27–30 ms, max 47–117 ms, 1.0–1.1 counts). At 300 µm/s
+    /// in `pi-pim` (no notch) the feedforward kept: median 53 ms, 1.98 counts, peak true
+    /// speed 2.3 mm/s; left out: 52 ms, 1.18 counts, 1.25 mm/s. So it is left out by
+    /// default. In `pi-pim` the model's inverse of the reference is then not computed while
+    /// this feedback runs (with [`StateInput::Written`]).
+    pub feedforward: bool,
     /// Proportional gain, µm of correction per µm of error.
     pub kp: f64,
     /// Integral time, s.
@@ -153,6 +182,7 @@ impl Default for ModelFeedbackConfig {
         ModelFeedbackConfig {
             enabled: false,
             other_modes: false,
+            feedforward: false,
             kp: DEFAULT_KP,
             ti_s: DEFAULT_TI_S,
             slope_floor_um_per_duty: DEFAULT_SLOPE_FLOOR_UM_PER_DUTY,

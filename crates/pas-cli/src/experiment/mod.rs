@@ -263,7 +263,7 @@ mod tests {
             }
         }
         // The step responses: every mode with shaping off and on, every step in the table.
-        assert_eq!(r.steps.len(), 2 * 2 * 3, "{:?}", r.steps.len());
+        assert_eq!(r.steps.len(), 3 * 2 * 3, "{:?}", r.steps.len());
         for run in &r.steps {
             // A step up that faults or does not settle (or whose start was not reached)
             // skips its step down.
@@ -296,7 +296,7 @@ mod tests {
             .lines()
             .filter(|l| l.contains(" | off | ") || l.contains(" | zvd | "))
             .count();
-        assert_eq!(step_rows, 2 * 2 * 3 * steps::STEP_SIZES_UM.len(), "{md}");
+        assert_eq!(step_rows, 3 * 2 * 3 * steps::STEP_SIZES_UM.len(), "{md}");
         for section in [
             "Fig. 4",
             "Fig. 5",

@@ -4,7 +4,8 @@
 //! time by the stage's on-target rule (two counts held 10 ms by default) measured from the
 //! recorded encoder positions, the overshoot on the simulator's true position and on a 1 ms
 //! mean of the encoder, and the duty's range; with the gentle default move profile and with
-//! the fast one derived from the stage ([`Profile`]). This module owns the runs ([`steps`]),
+//! the fast one derived from the stage, alone and under the PI in µm through the hysteresis
+//! model ([`Profile`]). This module owns the runs ([`steps`]),
 //! their summary table and their figure ([`markdown`], [`figure`]).
 //!
 //! A step that latches a fault (an encoder overspeed: a fast move across the hysteresis
@@ -64,17 +65,23 @@ pub enum Profile {
     /// Limits derived from the stage ([`ProfileConfig::derived`]): half the encoder's speed,
     /// reached in one driver lag, no final approach.
     Fast,
+    /// [`Profile::Fast`] with the model-linearized feedback in every mode (its defaults: no
+    /// feedforward in holds and moves, [`pas_core::model_feedback`]) and the notch on both
+    /// axes, after the hysteresis sweep and fit (`calibrate --hysteresis`): the guide's
+    /// fastest moves.
+    FastModelFeedback,
 }
 
 impl Profile {
-    /// Both, in the order of the table.
-    pub const ALL: [Profile; 2] = [Profile::Gentle, Profile::Fast];
+    /// All, in the order of the table.
+    pub const ALL: [Profile; 3] = [Profile::Gentle, Profile::Fast, Profile::FastModelFeedback];
 
     /// The table's name.
     pub fn name(self) -> &'static str {
         match self {
             Profile::Gentle => "gentle",
             Profile::Fast => "fast",
+            Profile::FastModelFeedback => "fast, model feedback",
         }
     }
 }
@@ -150,8 +157,15 @@ pub fn plan(cfg: &StageConfig) -> Vec<(f64, Axes<f64>)> {
 pub fn config_with(cfg: &StageConfig, shaper: ShaperKind, profile: Profile) -> StageConfig {
     let mut c = cfg.clone();
     c.shaping.shaper = shaper;
-    if profile == Profile::Fast {
+    if profile != Profile::Gentle {
         c.profile = ProfileConfig::derived();
+    }
+    if profile == Profile::FastModelFeedback {
+        c.model_feedback.enabled = true;
+        c.model_feedback.other_modes = true;
+        for n in c.shaping.notch.iter_mut() {
+            n.enabled = true;
+        }
     }
     c
 }
@@ -351,6 +365,9 @@ pub fn run(
             let c = config_with(cfg, shaper, profile);
             let mut b = Bench::calibrated(&c, seed)?;
             b.load_weights(comp.clone())?;
+            if profile == Profile::FastModelFeedback {
+                super::pim::sweep_and_fit(&mut b)?;
+            }
             for mode in [Mode::Pi, Mode::PiLffc, Mode::PiNn] {
                 runs.push(steps(&mut b, &c, mode, profile)?);
                 progress(&format!(
@@ -466,7 +483,10 @@ pub fn markdown(runs: &[StepRun], resolution_um: f64, trained_s: f64, figures_re
          trained {trained_s:.0} s, two NNs) with the same PI gains; with the gentle default \
          move profile and with the fast one derived from the stage \
          (`stage.profile.derive_from_stage`: half the encoder's speed, reached in one driver \
-         lag, no final approach); with the moves' input shaping off and `zvd`; each \
+         lag, no final approach), and with the fast one under the PI in µm through the \
+         hysteresis model (`[stage.model_feedback]` on in every mode, no feedforward in the \
+         moves, the notch on; after `calibrate --hysteresis`'s sweep and fit: \
+         `docs/guide.md`'s fastest moves); with the moves' input shaping off and `zvd`; each \
          combination on a freshly calibrated stage. Settle time: from the command (the tick \
          that applied it) to the entry into ±2 encoder counts ({w} µm) that then held for \
          10 ms, from the encoder — the stage's on-target rule; the longest over both axes and \
@@ -580,9 +600,15 @@ fn verdict(runs: &[StepRun], resolution_um: f64) -> Vec<String> {
                     )
                 })
                 .collect();
+            let why = if profile == Profile::FastModelFeedback {
+                " (here no mode carries its feedforward in a move: `pi` and `pi-nn` are the \
+                 same controller, and differ only by the stage's history)"
+            } else {
+                ""
+            };
             out.push(format!(
                 "{} profile, shaping {}: {}. The paper's Figs. 9–10 contrast (PI overshoots by \
-                 more than a count, PI + NN does not) {}.",
+                 more than a count, PI + NN does not) {}{why}.",
                 profile.name(),
                 shaper_name(shaper),
                 figures.join("; "),

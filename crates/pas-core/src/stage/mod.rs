@@ -952,9 +952,15 @@ impl Stage {
                 if !self.pim_state[axis].started() {
                     self.pim_state[axis] = m.state_at(last);
                 }
-                let prev = self.pim_state[axis].last_input().unwrap_or(last);
-                nn[axis] = m.inverse(&self.pim_state[axis], ff_reference_um[axis], prev);
-                if !linear[axis] || self.cfg.model_feedback.state_input == StateInput::Feedforward {
+                let ff_observed =
+                    !linear[axis] || self.cfg.model_feedback.state_input == StateInput::Feedforward;
+                // Under the model feedback without the feedforward its duty is not used (nor,
+                // with the written duty advancing the state, observed).
+                if ff_observed || self.cfg.model_feedback.feedforward {
+                    let prev = self.pim_state[axis].last_input().unwrap_or(last);
+                    nn[axis] = m.inverse(&self.pim_state[axis], ff_reference_um[axis], prev);
+                }
+                if ff_observed {
                     m.observe(&mut self.pim_state[axis], nn[axis]);
                 }
             } else if let (true, Some(m)) = (linear[axis], &self.hysteresis.axes[axis]) {
@@ -1083,6 +1089,14 @@ impl Stage {
         dt_s: f64,
     ) -> crate::controller::Update {
         let (r, p) = (self.reference_um[axis], self.position_um[axis]);
+        // Under the model feedback without the mode's feedforward, every mode is `pi`'s
+        // ([`crate::model_feedback::ModelFeedbackConfig::feedforward`]).
+        let am = match am {
+            AxisMode::Linear(_) if !self.cfg.model_feedback.feedforward => {
+                AxisMode::Linear(Mode::Pi)
+            }
+            other => other,
+        };
         if am != self.prev_mode[axis] {
             if let (AxisMode::Linear(m), Some(model)) = (am, &self.hysteresis.axes[axis]) {
                 self.ctrl[axis].engage_linearized(
