@@ -296,10 +296,13 @@ fn bench_stage_pi_pim(c: &mut Criterion) {
 /// when the last has settled; with `model_feedback`, the PI in µm through the model's
 /// inverse (`[stage.model_feedback]`): per axis and tick the regularized inverse besides the
 /// feedforward's (one or two model evaluations when warm-started on slow motion, see
-/// `pas_core::model_feedback`'s cost).
-fn bench_pim_moves(c: &mut Criterion, name: &str, model_feedback: bool) {
+/// `pas_core::model_feedback`'s cost); with `feedforward`, around the reference's inverse
+/// (`[stage.model_feedback] feedforward`; without it, the default, the reference's inverse
+/// is not computed and the base is the model's output at duty 0).
+fn bench_pim_moves(c: &mut Criterion, name: &str, model_feedback: bool, feedforward: bool) {
     let mut cfg = StageConfig::default();
     cfg.model_feedback.enabled = model_feedback;
+    cfg.model_feedback.feedforward = feedforward;
     let mut stage = pim_stage_with(&cfg);
     stage.apply(Command::Stop).unwrap();
     let mut pos = stage.status().position_um;
@@ -325,8 +328,19 @@ fn bench_pim_moves(c: &mut Criterion, name: &str, model_feedback: bool) {
 }
 
 fn bench_stage_pi_pim_moves(c: &mut Criterion) {
-    bench_pim_moves(c, "stage_tick_2axis_pi_pim_moves", false);
-    bench_pim_moves(c, "stage_tick_2axis_pi_pim_moves_model_feedback", true);
+    bench_pim_moves(c, "stage_tick_2axis_pi_pim_moves", false, false);
+    bench_pim_moves(
+        c,
+        "stage_tick_2axis_pi_pim_moves_model_feedback",
+        true,
+        false,
+    );
+    bench_pim_moves(
+        c,
+        "stage_tick_2axis_pi_pim_moves_model_feedback_feedforward",
+        true,
+        true,
+    );
 }
 
 fn bench_stage_wave(c: &mut Criterion) {

@@ -42,6 +42,8 @@
 //! leave µm of error that the PI removes in tens to hundreds of ms.
 //!
 //! ## The model-linearized feedback in `pi-pim` (`PTP_MFB=1`, [`pas::core::model_feedback`])
+//! Measured with the feedforward kept (`PTP_MFB_FF=1`, the default then); without it (now
+//! the default) see `ModelFeedbackConfig::feedforward` and the guide's fastest moves.
 //! 20 moves (the sweep ends at ~7.5 s, the moves start at ~8 s), each watched 300 ms (`PTP_WATCH_MS=300`), ZVD, after the hysteresis sweep and fit;
 //! `PTP_V` sets the profile's speed (the derived profile's acceleration and jerk); defaults
 //! Kp 0.3 µm/µm, Ti 1 ms, slope floor 20 µm/duty, the state advanced with the duty written.

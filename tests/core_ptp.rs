@@ -803,13 +803,23 @@ fn transitions_are_bumpless(cfg: &StageConfig) {
         pas::core::stage::ActivityKind::Moving
     );
     let (moving, l) = duty_change(&mut stage, &mut plant, l, 20);
+    // The duty PI's engage writes the last duty plus its first tick's integration,
+    // `Ki·e·dt`: without the feedforward the move's error is larger (the integral carries
+    // the move; measured 1.7e-4 duty at the switch, e ≈ 1.6 µm), so that much, at the error
+    // before the switch plus 0.3 µm (a tick's motion and the encoder's noise), is allowed.
+    let before = stage.status();
+    let d0 = l;
     stage.apply(Command::SetMode(Mode::Pi)).unwrap();
-    let (step, l) = duty_change(&mut stage, &mut plant, l, 1);
-    // The duty PI's own change in the next tick: without the feedforward the move's error
-    // is larger (the integral carries it), and one tick of the PI moves the duty by more
-    // than the bound (measured 1.7e-4 at the switch).
-    let (own, l) = duty_change(&mut stage, &mut plant, l, 1);
-    steps.push(("pi-pim -> pi moving", (step - own).max(0.0)));
+    let (_, d1) = duty_change(&mut stage, &mut plant, d0, 1);
+    let bump = (0..AXES)
+        .map(|a| {
+            let e = (before.reference_um[a] - before.position_um[a]).abs() + 0.3;
+            let own = cfg.pi[a].ki_duty_per_um_s() * e * DT;
+            ((d1[a] - d0[a]).abs() - own).max(0.0)
+        })
+        .fold(0.0, f64::max);
+    steps.push(("pi-pim -> pi moving (beyond one integration)", bump));
+    let l = d1;
     // Back to pi-pim, then servo off and on while holding.
     let (_, l) = duty_change(&mut stage, &mut plant, l, 5_000);
     stage.apply(Command::SetMode(Mode::PiPim)).unwrap();
@@ -867,7 +877,7 @@ fn the_model_feedback_in_other_modes_settles_moves_faster_without_a_fault() {
 /// `pi-pim`: with their feedforward the moves end in an encoder overspeed (the feedforward's
 /// duty error on the ridge arrives with the reference); without it the PI's integral, in µm
 /// through the model's inverse, carries the moves as it does in `pi`: all settle, no fault,
-/// the duty in [0, 1] every tick, overshoot about a count.
+/// overshoot about a count (the duty's range is checked every tick by [`try_tick`]).
 #[test]
 fn without_the_feedforward_fast_moves_under_the_model_feedback_settle_without_a_fault() {
     let sim = SimConfig::default();

@@ -383,7 +383,13 @@ impl AxisController {
             Saturation::None
         };
         self.lin.integrate(cfg, error_um, dt_s, saturation);
-        let (p, i) = self.lin.split(c, v, u - ff);
+        // Without a feedforward (`pi`, or `model_feedback.feedforward` off) the feedback is
+        // the whole duty: its P share at the local slope.
+        let (p, i) = if ff == 0.0 {
+            self.lin.split_local(c, u)
+        } else {
+            self.lin.split(c, v, u - ff)
+        };
         self.last_feedback = l.duty - ff - self.excitation;
         self.last_correction_um = Some(c.total_um());
         Update {

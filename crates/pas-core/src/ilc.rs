@@ -337,6 +337,9 @@ pub struct Learner {
     corr: Correction,
     /// The correction as it stood at the last period's end ([`Learner::period_correction`]).
     period_corr: Correction,
+    /// Bin by bin, per axis: updates still due to the last period's trailing bins (whose
+    /// filter window ends in the next period), each copied into `period_corr` as it is made.
+    period_pending: Axes<usize>,
     /// Per period: the feedback summed per bin over the period in progress (scratch of the
     /// update after). Per bin ([`Learner::per_bin`]): `c + γ · (fb − dc)` of each bin, from
     /// its last visit (what the filter averages).
@@ -402,6 +405,7 @@ impl Learner {
             max_step: f64::INFINITY,
             corr: start,
             period_corr: start,
+            period_pending: [0; AXES],
             sum: [[0.0; MAX_BINS]; AXES],
             count: [0; MAX_BINS],
             per_bin: None,
@@ -466,8 +470,11 @@ impl Learner {
     /// one ended): what a learning that stops keeps. Bin by bin ([`Learner::per_bin`]) the
     /// table in use holds part of the period in progress mid-period — the bins behind the
     /// observation one period's change ahead of those in front, a seam where they meet that
-    /// a run applying the table would meet once every period; a period's whole change is
-    /// in the table only at its end. Per period the two are the same.
+    /// a run applying the table would meet once every period. A period's change is whole
+    /// half a filter window into the next: its last bins are updated when their window
+    /// ends, and those updates are taken into this table as they are made (a learning
+    /// stopped within that half window keeps them one period behind). Per period the two
+    /// are the same.
     pub fn period_correction(&self) -> &Correction {
         &self.period_corr
     }
@@ -586,6 +593,11 @@ impl Learner {
         let old = self.corr.duty[a][x];
         let new = old + (acc / (2 * h + 1) as f64 - old).clamp(-self.max_step, self.max_step);
         self.corr.duty[a][x] = new.clamp(-self.max_duty, self.max_duty);
+        if self.period_pending[a] > 0 {
+            // One of the last period's trailing bins: part of that period's table.
+            self.period_pending[a] -= 1;
+            self.period_corr.duty[a][x] = self.corr.duty[a][x];
+        }
     }
 
     /// Bin by bin: the learning ends; the bin in progress is left and the bins behind it
@@ -619,8 +631,17 @@ impl Learner {
     /// updated: with `zero_mean` the table's mean is taken out of every bin alike (the
     /// caller hands it to the integral, a change that is the same at every phase), O(bins).
     pub fn end_period(&mut self) {
+        // The first period is learned whole; after a later one its trailing bins are due.
+        let trailing = self.per_bin.as_ref().is_some_and(|p| !p.first);
         self.end_period_inner();
         self.period_corr = self.corr;
+        // The bin in progress and the h before it: each is updated when the window of the
+        // bin h after it ends, the first h + 1 updates of the next period.
+        self.period_pending = if trailing {
+            self.half_width.map(|h| h + 1)
+        } else {
+            [0; AXES]
+        };
     }
 
     fn end_period_inner(&mut self) {
@@ -861,6 +882,40 @@ mod tests {
                 .filter(|&i| l.correction().values(0)[i] != before.values(0)[i])
                 .count();
             assert_eq!(changed, if period == 0 { 100 } else { 0 }, "{period}");
+        }
+    }
+
+    /// Bin by bin, the table a stopped learning keeps ([`Learner::period_correction`]) is
+    /// the table at a period's end plus that period's last h + 1 bins as they are updated
+    /// early in the next one (their window ends there); the bins the next period updates
+    /// after those are not in it.
+    #[test]
+    fn the_period_table_takes_the_last_bins_of_its_period_as_they_are_updated() {
+        // h = 1: bins 98 and 99 are updated on entering bins 0 and 1, bin 0 on entering 2.
+        let mut l = per_bin(Correction::zero(100), 0.03, 0.5, false);
+        let fb = |k: usize| [0.02 * (1.0 + mid(k).cos()), -0.02];
+        for _ in 0..3 {
+            for k in 0..100 {
+                l.observe(mid(k), fb(k));
+            }
+            l.end_period();
+        }
+        let at_end = *l.period_correction();
+        assert_eq!(at_end, *l.correction());
+        for k in 0..3 {
+            l.observe(mid(k), fb(k));
+        }
+        let (kept, in_use) = (l.period_correction(), l.correction());
+        for a in 0..AXES {
+            for i in [98, 99] {
+                assert_ne!(kept.values(a)[i], at_end.values(a)[i], "axis {a} bin {i}");
+                assert_eq!(kept.values(a)[i], in_use.values(a)[i], "axis {a} bin {i}");
+            }
+            assert_ne!(in_use.values(a)[0], at_end.values(a)[0], "axis {a}");
+            assert_eq!(kept.values(a)[0], at_end.values(a)[0], "axis {a}");
+            for i in 1..98 {
+                assert_eq!(kept.values(a)[i], at_end.values(a)[i], "axis {a} bin {i}");
+            }
         }
     }
 

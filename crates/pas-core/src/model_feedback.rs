@@ -39,8 +39,10 @@
 //! mode wherever the stage is on the curve, so one tuning ([`ModelFeedbackConfig::default`])
 //! has the same bandwidth on the ridge and on the flat part; and the integrator holds a
 //! *position* correction (the model's error, ~0.1–1 µm), which stays right when the next move
-//! crosses the curve, instead of a duty that is wrong by 30× on the ridge. With `v = 0` the
-//! duty is the feedforward's, `u = u_ff`, in every mode. Otherwise `u` is `Γ⁻¹(y_ff + v)`
+//! crosses the curve, instead of a duty that is wrong by 30× on the ridge (without the
+//! feedforward, the default, it holds the whole position above `Γ(state, 0)` and the floor's
+//! `floor·u`). With the feedforward and `v = 0` the duty is the feedforward's, `u = u_ff`,
+//! in every mode. Otherwise `u` is `Γ⁻¹(y_ff + v)`
 //! (in `pi-pim` `Γ⁻¹(r_ff + v)`, in the other modes `Γ⁻¹(Γ(u_ff) + v)`) only where the
 //! model's slope between `u_ff` and `u` is well above the floor (the ridge, 200 µm/duty
 //! against the default floor's 20); on the flat part (~6 µm/duty) the floor dominates and
@@ -63,10 +65,13 @@
 //!
 //! # What the breakdown reports
 //! Recordings and status keep duty units: `nn` (or `lffc` + `nn`) is the feedforward's duty
-//! (in `pi-pim` the model's duty for `r_ff`, `Γ⁻¹(r_ff)`, as without this feedback); the
-//! feedback's duty `u − u_ff` is split into `p = Kp·e · (u − u_ff)/v`, the proportional
-//! term times the inverse's duty per µm over this tick's correction, and `i`, the rest (the
-//! integral's share, and the notch's effect when one is on). So `lffc + nn + p + i` is the
+//! (in `pi-pim` the model's duty for `r_ff`, `Γ⁻¹(r_ff)`, as without this feedback; 0
+//! without the feedforward, the default); the feedback's duty `u − u_ff` is split into
+//! `p = Kp·e · (u − u_ff)/v`, the proportional term times the inverse's duty per µm over
+//! this tick's correction, and `i`, the rest (the integral's share, and the notch's effect
+//! when one is on). Without a feedforward (`u_ff = 0`, `v` the whole position) that ratio
+//! would be the mean slope from duty 0: there `p = Kp·e / s`, `s` the regularized model's
+//! local secant slope of the last inverse ([`ModelFeedback::split_local`]). So `lffc + nn + p + i` is the
 //! duty before the limiter, as in every mode. The position terms themselves are
 //! [`ModelFeedback::integral_um`] and `Kp·e`.
 //!
@@ -92,12 +97,18 @@
 //! last tick's solution and secant slope; when the state was last advanced with that duty
 //! (not clipped, the state fed the duty written) its output is known and not evaluated again,
 //! so holding and slow motion cost one evaluation of the model, and a start that is not known
-//! one more; at most [`INVERSE_EVALUATIONS`]. In the other modes one forward evaluation
-//! `Γ(u_ff)` more; in a saturated tick one more for the correction achieved. Measured
+//! one more; at most [`INVERSE_EVALUATIONS`]. In the other modes, and in every mode
+//! without the feedforward (the default: `Γ(state, 0)`, while `pi-pim`'s inverse of the
+//! reference is then not computed), one forward evaluation more; in a saturated tick one
+//! more for the correction achieved. Measured with the feedforward kept
 //! (`cargo bench --bench core -- 'stage_tick_2axis_pi$|stage_tick_2axis_pi_pim'
 //! --warm-up-time 1 --measurement-time 3`, load average 6.8–8.5, criterion medians, two axes):
 //! `pi-pim` moves 784 ns, with this feedback 2769 ns before the known start, 2026 ns with it
 //! (at a 5e-3 µm tolerance; the 1e-3 µm kept was not measured again); `pi` 302–318 ns.
+//! Again (`cargo bench --bench core -- 'stage_tick_2axis_pi$|stage_tick_2axis_pi_pim_moves'
+//! --warm-up-time 1 --measurement-time 3`, load average 1.4–2.5): `pi` 173 ns, `pi-pim`
+//! moves 405 ns, with this feedback and the feedforward kept 986 ns, without it (the default)
+//! 431 ns.
 
 use serde::{Deserialize, Serialize};
 
@@ -519,6 +530,22 @@ impl ModelFeedback {
             }
         }
         let p = c.p_um * self.duty_per_um;
+        (p, feedback_duty - p)
+    }
+
+    /// [`ModelFeedback::split`] without a feedforward (its duty 0, the correction the whole
+    /// position): the proportional term's duty at the local slope of the regularized model,
+    /// the last inverse's secant (`p = c.p_um / slope`, 0 before one is known), `i` the
+    /// rest. The ratio of the whole duty to the whole correction would be the mean slope
+    /// from duty 0, several times the local one's inverse on the ridge.
+    #[inline]
+    pub fn split_local(&self, c: Correction, feedback_duty: f64) -> (f64, f64) {
+        let s = self.slope_um_per_duty;
+        let p = if s.is_finite() && s > 0.0 {
+            c.p_um / s
+        } else {
+            0.0
+        };
         (p, feedback_duty - p)
     }
 }

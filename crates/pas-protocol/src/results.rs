@@ -131,7 +131,8 @@ pub struct StatusResult {
     /// or weights that carry one). Absent in answers of daemons before it.
     #[serde(default)]
     pub hysteresis_model: Axes<bool>,
-    /// Per axis, whether the notch filters the servo output now: `x.notch.enabled`, or the
+    /// Per axis, whether the notch is in the servo path now (it filters the feedback
+    /// whenever the axis runs closed loop): `x.notch.enabled`, or the
     /// mode's damping below `notch.below_damping` (default 0.03), or a learning trajectory's
     /// `learn.notch`. Read-only; absent (false) in answers of daemons before it.
     #[serde(default)]

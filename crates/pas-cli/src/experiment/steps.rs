@@ -582,7 +582,10 @@ fn verdict(runs: &[StepRun], resolution_um: f64) -> Vec<String> {
             let faults = |mode| of(mode).filter(|st| st.faulted).count();
             let total = of(Mode::Pi).count();
             let (pi, nn) = (worst(Mode::Pi), worst(Mode::PiNn));
-            let contrast = if pi > resolution_um && nn <= resolution_um {
+            let contrast = if profile == Profile::FastModelFeedback {
+                // The same controller in both modes: no contrast to judge.
+                "cannot be judged here"
+            } else if pi > resolution_um && nn <= resolution_um {
                 "appears"
             } else if nn > resolution_um && pi <= resolution_um {
                 "does not appear; the opposite does: PI stays within a count, PI + NN overshoots"

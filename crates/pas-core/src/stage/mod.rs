@@ -37,7 +37,8 @@
 //!    duty over `mode_blend_s` (a raised cosine) instead of stepping it. With
 //!    `[stage.model_feedback]` on and a model held, `pi-pim` (and optionally the other PI
 //!    modes) holds and moves with the PI in position units through the model's inverse
-//!    ([`crate::model_feedback`]); the model's state then advances with the duty written.
+//!    ([`crate::model_feedback`]; by default without the mode's feedforward); the model's
+//!    state then advances with the duty written.
 //!
 //! # Stop
 //! `Stop` ends any activity in the tick it is applied — a training too — and holds: the

@@ -282,7 +282,8 @@ pub struct StageStatus {
     pub referenced: Axes<bool>,
     /// Per axis: a hysteresis model for `pi-pim` is held.
     pub hysteresis_model: Axes<bool>,
-    /// Per axis: the notch filters the servo output now — `x.notch.enabled`, the mode's
+    /// Per axis: the notch is in the servo path now (it filters the feedback whenever the
+    /// axis runs closed loop) — `x.notch.enabled`, the mode's
     /// damping below `notch.below_damping`, or a learning trajectory's `learn.notch`
     /// (the controller's notch is present, whatever switched it on).
     pub notch_on: Axes<bool>,

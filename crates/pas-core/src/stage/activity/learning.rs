@@ -509,6 +509,8 @@ mod tests {
         );
         let kept = a.learned();
         assert_eq!(kept.periods, 3);
+        // Without a filter only the period's last bin is updated after its end (when the
+        // next period leaves its first bin), and taken into the kept table.
         for axis in 0..AXES {
             let differ = kept
                 .correction
@@ -517,8 +519,8 @@ mod tests {
                 .zip(at_third.correction.values(axis))
                 .filter(|(k, t)| k != t)
                 .count();
-            assert_eq!(
-                differ, 0,
+            assert!(
+                differ <= 1,
                 "axis {axis}: {differ} bins differ from period 3's end"
             );
         }
