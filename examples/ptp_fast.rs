@@ -15,7 +15,7 @@
 //! closed-loop mode sweeps and fits the model after its calibration, before training, so that
 //! the gain schedule has a model), `PTP_MFB` (1: the model-linearized feedback on, 0: off,
 //! [`pas::core::model_feedback`]), `PTP_MFB_ALL` (1: also in pi / pi-lffc / pi-nn),
-//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_SLEW` (the limiter's duty slew limit, duty/s).
+//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_SLEW` (the limiter's duty slew limit, duty/s), `PTP_PLANT_HZ` / `PTP_PLANT_ZETA` / `PTP_PLANT_LAG` (a variant of the simulator: its flexure mode and driver lag on both axes, the stage's shaping mode and lag set to match).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -204,7 +204,26 @@ fn main() {
         cfg.model_feedback.ti_s = v;
     }
     let sweep = mode.uses_pim() || (mode.uses_pi() && env::<u32>("PTP_MODEL") != Some(0));
-    let sim = SimConfig::default();
+    let mut sim = SimConfig::default();
+    // A variant of the simulator; the stage's shaping mode and lag follow, as an applied
+    // identification would set them.
+    let plant_hz: Option<f64> = env("PTP_PLANT_HZ");
+    let plant_zeta: Option<f64> = env("PTP_PLANT_ZETA");
+    let plant_lag: Option<f64> = env("PTP_PLANT_LAG");
+    for (a, ax) in [&mut sim.x, &mut sim.y].into_iter().enumerate() {
+        if let Some(f) = plant_hz {
+            ax.mechanics.natural_frequency_hz = f;
+            cfg.shaping.mode[a].frequency_hz = f;
+        }
+        if let Some(z) = plant_zeta {
+            ax.mechanics.damping_ratio = z;
+            cfg.shaping.mode[a].damping_ratio = z;
+        }
+        if let Some(l) = plant_lag {
+            ax.driver.filter_time_constant_s = l;
+            cfg.shaping.driver_lag_s[a] = l;
+        }
+    }
     let mut plant = SimPlant::new(&sim, DT, seed);
     let mut stage = Stage::new(&cfg, plant.facts(), seed);
     let count_um = plant.facts().resolution_um;

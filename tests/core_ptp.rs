@@ -872,6 +872,58 @@ fn the_model_feedback_in_other_modes_settles_moves_faster_without_a_fault() {
     }
 }
 
+/// The guide's fastest moves: the profile derived from the stage, ZVD, the notch on both
+/// axes, the model-linearized feedback in every mode, with or without the feedforward.
+fn fastest(feedforward: bool) -> StageConfig {
+    let mut cfg = StageConfig {
+        profile: ProfileConfig::derived(),
+        ..StageConfig::default()
+    };
+    cfg.shaping.shaper = ShaperKind::Zvd;
+    for n in cfg.shaping.notch.iter_mut() {
+        n.enabled = true;
+    }
+    cfg.model_feedback.enabled = true;
+    cfg.model_feedback.other_modes = true;
+    cfg.model_feedback.feedforward = feedforward;
+    cfg
+}
+
+/// The guide's fastest moves on variants of the simulator (flexure modes of 300 and
+/// 1200 Hz, a mode damped ζ 0.01, a driver lag of 2.5 ms; the stage's shaping mode and lag
+/// set to match, as an applied identification sets them): random moves in `pi` never fault
+/// and all settle. Not held to the default stage's overshoot: measured (examples/ptp_fast.rs,
+/// 20 moves, seed 7) 9.9 counts at 300 Hz and 6.6 with the 2.5 ms lag, 1.0–1.7 elsewhere;
+/// medians 28–37 ms.
+#[test]
+fn the_fastest_moves_never_fault_on_variants() {
+    for (f_hz, zeta, lag_s) in [
+        (300.0, 0.05, None),
+        (1200.0, 0.05, None),
+        (600.0, 0.01, None),
+        (600.0, 0.05, Some(2.5e-3)),
+    ] {
+        let mut sim = SimConfig::default();
+        let mut cfg = fastest(false);
+        for (a, ax) in [&mut sim.x, &mut sim.y].into_iter().enumerate() {
+            ax.mechanics.natural_frequency_hz = f_hz;
+            ax.mechanics.damping_ratio = zeta;
+            cfg.shaping.mode[a] = ModeParams {
+                frequency_hz: f_hz,
+                damping_ratio: zeta,
+            };
+            if let Some(l) = lag_s {
+                ax.driver.filter_time_constant_s = l;
+                cfg.shaping.driver_lag_s[a] = l;
+            }
+        }
+        let (mut stage, mut plant) = with_model(&cfg, &sim);
+        let f = random_moves(&mut stage, &mut plant, Mode::Pi, 8, 3_000, 5);
+        report(&format!("{f_hz} Hz, ζ {zeta}, lag {lag_s:?}: fastest"), &f);
+        assert_eq!(f.unsettled, 0, "{f_hz} Hz, ζ {zeta}, lag {lag_s:?}: {f:?}");
+    }
+}
+
 /// `[stage.model_feedback] feedforward = false`: fast moves (the profile derived from the
 /// stage, 3050 µm/s, ZVD, the notch on) under the model-linearized feedback in `pi-lffc` and
 /// `pi-pim`: with their feedforward the moves end in an encoder overspeed (the feedforward's
@@ -884,18 +936,7 @@ fn without_the_feedforward_fast_moves_under_the_model_feedback_settle_without_a_
     for mode in [Mode::PiLffc, Mode::PiPim] {
         let mut figures = Vec::new();
         for feedforward in [true, false] {
-            let mut cfg = StageConfig {
-                profile: ProfileConfig::derived(),
-                ..StageConfig::default()
-            };
-            cfg.shaping.shaper = ShaperKind::Zvd;
-            for n in cfg.shaping.notch.iter_mut() {
-                n.enabled = true;
-            }
-            cfg.model_feedback.enabled = true;
-            cfg.model_feedback.other_modes = true;
-            cfg.model_feedback.feedforward = feedforward;
-            let (mut stage, mut plant) = with_model(&cfg, &sim);
+            let (mut stage, mut plant) = with_model(&fastest(feedforward), &sim);
             let f = random_moves_to_fault(&mut stage, &mut plant, mode, 12, 3_000, 3);
             report(
                 &format!("{mode} fast, model feedback, feedforward {feedforward}"),
