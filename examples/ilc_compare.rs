@@ -126,6 +126,20 @@ fn run(b: &mut Bench, cmd: Command, traj: &Trajectory, show_where: bool) -> Run 
     }
 }
 
+/// One line per period: max and RMS error per axis.
+fn print_periods(label: &str, what: &str, periods: &[([f64; AXES], [f64; AXES])]) {
+    for (k, p) in periods.iter().enumerate() {
+        println!(
+            "{label} {what} period {:3}: max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm",
+            k + 1,
+            p.0[0],
+            p.0[1],
+            p.1[0],
+            p.1[1]
+        );
+    }
+}
+
 fn main() {
     let which = std::env::args().nth(1).unwrap_or_else(|| "default".into());
     let plant = plants()
@@ -192,17 +206,7 @@ fn main() {
             false,
         );
         if !quiet {
-            for (k, p) in learned.periods.iter().enumerate() {
-                println!(
-                    "{} learning period {:3}: max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm",
-                    spec.label(),
-                    k + 1,
-                    p.0[0],
-                    p.0[1],
-                    p.1[0],
-                    p.1[1]
-                );
-            }
+            print_periods(&spec.label(), "learning", &learned.periods);
         }
         let n = learned.periods.len();
         let last10 = &learned.periods[n.saturating_sub(10)..];
@@ -215,17 +219,7 @@ fn main() {
             show_where,
         );
         if !quiet {
-            for (k, p) in applied.periods.iter().enumerate() {
-                println!(
-                    "{} applied period {:3}: max {:.3} / {:.3} µm, rms {:.3} / {:.3} µm",
-                    spec.label(),
-                    k + 1,
-                    p.0[0],
-                    p.0[1],
-                    p.1[0],
-                    p.1[1]
-                );
-            }
+            print_periods(&spec.label(), "applied", &applied.periods);
         }
         let worst_first = applied
             .periods

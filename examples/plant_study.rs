@@ -18,7 +18,7 @@
 //! What it measured on the other resonance is in the docs of
 //! `pas_core::shaper::DEFAULT_NOTCH_BELOW_DAMPING`.
 
-use pas_cli::experiment::compare::{plants, stage_config, MEASURE_S, SPECS};
+use pas_cli::experiment::compare::{plants, recover, stage_config, MEASURE_S, SPECS};
 use pas_cli::experiment::{centre, pim, Bench, RATE_HZ};
 use pas_core::compensator::NnVariant;
 use pas_core::stage::{Command, Sample, StageConfig, StageEvent};
@@ -29,10 +29,6 @@ type R<T> = Result<T, Box<dyn std::error::Error>>;
 
 /// Ticks kept for `--trace` (40 ms).
 const TRACE_TICKS: usize = 400;
-/// Resets tried to clear a latched fault (as the comparison's recovery).
-const RECOVER_TRIES: usize = 3;
-/// Time run after each reset, s.
-const RECOVER_S: f64 = 2.0;
 /// Longest a trajectory may take, s of plant time.
 const TRACK_MAX_S: f64 = 20.0;
 
@@ -83,17 +79,6 @@ fn parse_args() -> R<Args> {
     a.cfg = serde_json::from_value(cfg)?;
     a.cfg.validate().map_err(|e| e.to_string())?;
     Ok(a)
-}
-
-/// Clears a latched fault: reset and run, again while it comes back.
-fn recover(b: &mut Bench) {
-    for _ in 0..RECOVER_TRIES {
-        if b.stage().status().fault.is_none() {
-            return;
-        }
-        let _ = b.try_apply(Command::Reset);
-        b.run_for(RECOVER_S, |_| {});
-    }
 }
 
 /// Trains the NN online for `budget_s`; prints how it ended, the peak true speed per axis

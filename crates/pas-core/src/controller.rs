@@ -385,7 +385,7 @@ impl AxisController {
         self.lin.integrate(cfg, error_um, dt_s, saturation);
         // Without a feedforward (`pi`, or `model_feedback.feedforward` off) the feedback is
         // the whole duty: its P share at the local slope.
-        let (p, i) = if ff == 0.0 {
+        let (p, i) = if !mode.uses_feedforward() {
             self.lin.split_local(c, u)
         } else {
             self.lin.split(c, v, u - ff)

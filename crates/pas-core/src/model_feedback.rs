@@ -656,6 +656,38 @@ mod tests {
         assert!(u - origin <= 1.0 / floor + 1e-9, "{u}");
     }
 
+    /// Without a feedforward (origin 0, the correction the whole position) the P term's
+    /// duty is taken at the local slope of the regularized model (on the steep cell, its
+    /// secant plus the floor; within a factor of two), where the whole duty over the whole correction (the split
+    /// around a feedforward) gives the mean slope from duty 0, several times more duty.
+    #[test]
+    fn without_a_feedforward_the_split_takes_the_local_slope() {
+        let m = model();
+        let cfg = ModelFeedbackConfig::default();
+        let mut s = m.state_at(0.5);
+        m.observe(&mut s, 0.74);
+        let floor = cfg.slope_floor_um_per_duty;
+        let target = m.output(&s, 0.75) + floor * 0.75;
+        let mut fb = ModelFeedback::default();
+        let u = fb.inverse(&cfg, &m, &s, target, 0.0, 0.74);
+        assert!((u - 0.75).abs() < 1e-3, "{u}");
+        let c = Correction {
+            p_um: 0.3,
+            i_um: target - 0.3,
+        };
+        let (p, i) = fb.split_local(c, u);
+        assert!((p + i - u).abs() < 1e-12);
+        // The regularized model's ascending secant from the state's input to the solution.
+        let slope = (m.output(&s, 0.75) - m.output(&s, 0.74)) / 0.01 + floor;
+        assert!(slope > 100.0, "on the steep cell: {slope}");
+        let local = 0.3 / slope;
+        // The last inverse's secant is the local slope only roughly (its last bracket's):
+        // measured 131 against 220 µm/duty here.
+        assert!((0.5..2.0).contains(&(p / local)), "p {p}, local {local}");
+        let (whole, _) = ModelFeedback::default().split(c, target, u);
+        assert!(whole > 3.0 * p, "mean slope {whole} against local {p}");
+    }
+
     #[test]
     fn the_split_keeps_the_sum_and_holds_its_ratio_near_zero() {
         let mut fb = ModelFeedback::default();

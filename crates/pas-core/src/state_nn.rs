@@ -636,6 +636,7 @@ fn solve_output_layer(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::compensator::{NnConfig, NnVariant};
 
     #[test]
     fn play_offsets_carry_the_history_the_reference_does_not() {
@@ -677,11 +678,7 @@ mod tests {
     /// both branches would get the mean).
     #[test]
     fn state_nets_learn_a_branch_dependent_correction_and_keep_the_paper_variants() {
-        use crate::compensator::{NnConfig, NnVariant};
-        let cfg = NnConfig {
-            variant: NnVariant::State,
-            ..NnConfig::default()
-        };
+        let cfg = state_nn();
         let mut c = Compensator::new(&cfg, 3);
         assert_eq!(c.nets().len(), 2);
         assert_eq!(c.nets()[0].shape().inputs, 1 + STATE_PLAYS);
@@ -751,6 +748,22 @@ mod tests {
 
     /// The steep test model of [`slope_weighting_fits_the_steep_part_closer_in_position`]
     /// and an LFFC line through its ends.
+    /// The state layout's NN settings, the rest default.
+    fn state_nn() -> NnConfig {
+        NnConfig {
+            variant: NnVariant::State,
+            ..NnConfig::default()
+        }
+    }
+
+    /// A hysteresis model of `m` on both axes.
+    fn on_both_axes(m: crate::hysteresis::AxisModel) -> HysteresisModel {
+        HysteresisModel {
+            axes: [Some(m), Some(m)],
+            ..HysteresisModel::default()
+        }
+    }
+
     fn steep_model() -> (crate::hysteresis::AxisModel, LffcConfig, Workspace) {
         use crate::hysteresis::{cell_count, AxisModel};
         let mut w = vec![0.5; cell_count(8)];
@@ -768,7 +781,6 @@ mod tests {
 
     #[test]
     fn an_axis_with_no_unsaturated_sample_keeps_its_weights_through_the_solve() {
-        use crate::compensator::{NnConfig, NnVariant};
         use crate::hysteresis::{cell_count, AxisModel};
         let (m, line, ws) = steep_model();
         // y's model starts at 100 µm, above the workspace: every inverse is at duty 0.
@@ -777,10 +789,7 @@ mod tests {
             axes: [Some(m), Some(far)],
             ..HysteresisModel::default()
         };
-        let nn = NnConfig {
-            variant: NnVariant::State,
-            ..NnConfig::default()
-        };
+        let nn = state_nn();
         let cfg = PrefitConfig {
             steps: 20_000,
             solve_steps: 20_000,
@@ -806,16 +815,9 @@ mod tests {
 
     #[test]
     fn the_output_solve_fits_the_steep_part_closer_than_the_steps_alone() {
-        use crate::compensator::{NnConfig, NnVariant};
         let (m, line, ws) = steep_model();
-        let model = HysteresisModel {
-            axes: [Some(m), Some(m)],
-            ..HysteresisModel::default()
-        };
-        let nn = NnConfig {
-            variant: NnVariant::State,
-            ..NnConfig::default()
-        };
+        let model = on_both_axes(m);
+        let nn = state_nn();
         let mut errors = [0.0; 2];
         let mut rms = [[0.0; AXES]; 2];
         for (i, solve_steps) in [0, 50_000].into_iter().enumerate() {
@@ -849,16 +851,9 @@ mod tests {
 
     #[test]
     fn restarts_keep_per_axis_the_attempt_with_the_lowest_residual() {
-        use crate::compensator::{NnConfig, NnVariant};
         let (m, line, ws) = steep_model();
-        let model = HysteresisModel {
-            axes: [Some(m), Some(m)],
-            ..HysteresisModel::default()
-        };
-        let nn = NnConfig {
-            variant: NnVariant::State,
-            ..NnConfig::default()
-        };
+        let model = on_both_axes(m);
+        let nn = state_nn();
         let cfg = PrefitConfig {
             steps: 20_000,
             solve_steps: 20_000,
@@ -920,17 +915,13 @@ mod tests {
 
     #[test]
     fn slope_weighting_fits_the_steep_part_closer_in_position() {
-        use crate::compensator::{NnConfig, NnVariant};
         use crate::hysteresis::{cell_count, AxisModel};
         // A flat loop (≈ 15 µm per unit duty) with a steep reversible part of 12 µm over
         // 0.1 duty (≈ 135 µm per unit duty) at duty 0.5–0.6: the shape of this stage's ridge.
         let mut w = vec![0.5; cell_count(8)];
         w[4] = 120.0;
         let m = AxisModel::new(0.1, 0.1, 8, -1.0, 10.0, &w).unwrap();
-        let model = HysteresisModel {
-            axes: [Some(m), Some(m)],
-            ..HysteresisModel::default()
-        };
+        let model = on_both_axes(m);
         let ws = Workspace::default();
         let line = LffcConfig {
             b_min_um: ws.min_um[0],
@@ -938,10 +929,7 @@ mod tests {
             b_max_um: ws.max_um[0],
             dv_max: m.inverse(&m.state_at(0.7), ws.max_um[0], 0.7),
         };
-        let nn = NnConfig {
-            variant: NnVariant::State,
-            ..NnConfig::default()
-        };
+        let nn = state_nn();
         let mut errors = [0.0; 2];
         for (i, power) in [0.0, 1.0].into_iter().enumerate() {
             let cfg = PrefitConfig {

@@ -77,6 +77,11 @@ impl Mode {
     pub const fn uses_pim(self) -> bool {
         matches!(self, Mode::PiPim)
     }
+
+    /// Whether this mode has a feedforward (LFFC, NN or the inverse hysteresis model).
+    pub const fn uses_feedforward(self) -> bool {
+        self.uses_lffc() || self.uses_nn() || self.uses_pim()
+    }
 }
 
 impl fmt::Display for Mode {

@@ -369,7 +369,7 @@ fn run_one(b: &mut Bench, cfg: &StageConfig, mode: Mode, cmd: Command) -> Result
 /// Clears a latched fault for the next run: reset and run [`RECOVER_S`], again while the
 /// fault comes back (an encoder that lost its reading fails the first read after the reset
 /// too), at most [`RECOVER_TRIES`] times.
-fn recover(b: &mut Bench) {
+pub fn recover(b: &mut Bench) {
     for _ in 0..RECOVER_TRIES {
         if b.stage().status().fault.is_none() {
             return;

@@ -361,6 +361,23 @@ mod tests {
         }
     }
 
+    /// A learning of `traj` from zero, started at its start point [5, 9] µm, one ramp
+    /// cycle, gentle limits, no shaping, a 600 Hz mode.
+    fn learning(traj: Trajectory, cfg: &IlcConfig) -> LearnActivity {
+        LearnActivity::new(
+            traj,
+            [5.0, 9.0],
+            &[MoveLimits::GENTLE; AXES],
+            &[Shaper::identity(); AXES],
+            1.0,
+            cfg,
+            &zero(&traj),
+            true,
+            [0.0; AXES],
+            [600.0; AXES],
+        )
+    }
+
     fn zero(traj: &Trajectory) -> LearnedCorrection {
         LearnedCorrection {
             trajectory: LearnedCorrection::key(traj),
@@ -397,18 +414,7 @@ mod tests {
             filter_s: Some(0.0),
             ..IlcConfig::default()
         };
-        let mut a = LearnActivity::new(
-            traj,
-            [5.0, 9.0],
-            &[MoveLimits::GENTLE; AXES],
-            &[Shaper::identity(); AXES],
-            1.0,
-            &cfg,
-            &zero(&traj),
-            true,
-            [0.0; AXES],
-            [600.0; AXES],
-        );
+        let mut a = learning(traj, &cfg);
         let mut cycles = Vec::new();
         let mut end = None;
         let mut max_excitation: f64 = 0.0;
@@ -462,18 +468,7 @@ mod tests {
             filter_s: Some(0.0),
             ..IlcConfig::default()
         };
-        let mut a = LearnActivity::new(
-            traj,
-            [5.0, 9.0],
-            &[MoveLimits::GENTLE; AXES],
-            &[Shaper::identity(); AXES],
-            1.0,
-            &cfg,
-            &zero(&traj),
-            true,
-            [0.0; AXES],
-            [600.0; AXES],
-        );
+        let mut a = learning(traj, &cfg);
         let period_ticks = (0.2 / DT).round() as usize;
         let mut at_third = None;
         let mut after = 0;
@@ -542,18 +537,7 @@ mod tests {
         let traj = circle(4.0);
         let mut plant = TestPlant::at([5.0, 9.0]);
         let cfg = IlcConfig::default();
-        let mut a = LearnActivity::new(
-            traj,
-            [5.0, 9.0],
-            &[MoveLimits::GENTLE; AXES],
-            &[Shaper::identity(); AXES],
-            1.0,
-            &cfg,
-            &zero(&traj),
-            true,
-            [0.0; AXES],
-            [600.0; AXES],
-        );
+        let mut a = learning(traj, &cfg);
         let mut ends = 0;
         let mut prev = [0.0; AXES];
         let (mut max_y, mut largest_shift) = (0.0f64, 0.0f64);
@@ -709,18 +693,7 @@ mod tests {
     fn learning_keeps_the_integral_over_the_last_period() {
         let traj = circle(2.0);
         let mut plant = TestPlant::at([5.0, 9.0]);
-        let mut a = LearnActivity::new(
-            traj,
-            [5.0, 9.0],
-            &[MoveLimits::GENTLE; AXES],
-            &[Shaper::identity(); AXES],
-            1.0,
-            &IlcConfig::default(),
-            &zero(&traj),
-            true,
-            [0.0; AXES],
-            [600.0; AXES],
-        );
+        let mut a = learning(traj, &IlcConfig::default());
         let mut cycles = 0;
         for _ in 0..200_000 {
             let step = plant.advance(|ctx| {
@@ -754,18 +727,7 @@ mod tests {
         let run = |growth: f64| {
             let traj = circle(12.0);
             let mut plant = TestPlant::at([5.0, 9.0]);
-            let mut a = LearnActivity::new(
-                traj,
-                [5.0, 9.0],
-                &[MoveLimits::GENTLE; AXES],
-                &[Shaper::identity(); AXES],
-                1.0,
-                &IlcConfig::default(),
-                &zero(&traj),
-                true,
-                [0.0; AXES],
-                [600.0; AXES],
-            );
+            let mut a = learning(traj, &IlcConfig::default());
             let mut cycles = 0;
             let mut gains = Vec::new();
             for _ in 0..400_000 {
