@@ -15,7 +15,7 @@
 //! closed-loop mode sweeps and fits the model after its calibration, before training, so that
 //! the gain schedule has a model), `PTP_MFB` (1: the model-linearized feedback on, 0: off,
 //! [`pas::core::model_feedback`]), `PTP_MFB_ALL` (1: also in pi / pi-lffc / pi-nn),
-//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_SLEW` (the limiter's duty slew limit, duty/s), `PTP_PLANT_HZ` / `PTP_PLANT_ZETA` / `PTP_PLANT_LAG` (a variant of the simulator: its flexure mode and driver lag on both axes, the stage's shaping mode and lag set to match).
+//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_DUMP` (1: the fitted model's slopes along its range, 2: its heaviest cells), `PTP_SLEW` (the limiter's duty slew limit, duty/s), `PTP_PLANT_HZ` / `PTP_PLANT_ZETA` / `PTP_PLANT_LAG` (a variant of the simulator: its flexure mode and driver lag on both axes, the stage's shaping mode and lag set to match).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -286,6 +286,34 @@ fn main() {
                 fit.model.steepest_ascending_slope().unwrap_or(f64::NAN),
                 fit.model.linear()
             );
+            if env::<u32>("PTP_DUMP") == Some(2) {
+                // The cells of more than 30 µm/duty, with the middles of their ramps up (α)
+                // and down (β).
+                let m = fit.model;
+                println!(
+                    "  u_min {:.4} step {:.4} grid {} linear {:.1}",
+                    m.u_min(),
+                    m.step(),
+                    m.grid(),
+                    m.linear()
+                );
+                let mut i = 0;
+                for k in 0..m.grid() {
+                    for q in 0..m.grid() - k {
+                        let p = q + k;
+                        let w = m.weights()[i];
+                        if w > 30.0 {
+                            let mid = |j: usize| m.u_min() + (j as f64 + 0.5) * m.step();
+                            println!(
+                                "  cell k {k} q {q}: alpha {:.3} beta {:.3} w {w:.1}",
+                                mid(p),
+                                mid(q)
+                            );
+                        }
+                        i += 1;
+                    }
+                }
+            }
             if env::<u32>("PTP_DUMP") == Some(1) {
                 let m = fit.model;
                 let top = m.u_min() + m.grid() as f64 * m.step();

@@ -964,3 +964,43 @@ fn without_the_feedforward_fast_moves_under_the_model_feedback_settle_without_a_
         );
     }
 }
+
+/// The sweep's fit gives the cells it barely exercises no weight the plant does not have
+/// (`pas_core::hysteresis`, "Fit": the ridge scaled by each cell's exercised share): on the
+/// default stage with the plant and stage seeded 7 the model's steepest ascending slope on
+/// the swept paths stays near the plant's ridge (~200 µm/duty), and the guide's fastest
+/// moves, which take the duty below the swept range, settle in tens of ms. Before, one
+/// ridge for all: the corner cell of y took 1126 µm/duty, the steepest slope read 1282 and a
+/// move down to y = 1.2 µm took 186 ms (examples/ptp_fast.rs, seed 7).
+#[test]
+fn the_fit_gives_the_sweeps_barely_exercised_cells_no_weight() {
+    let sim = SimConfig::default();
+    let cfg = fastest(false);
+    let mut plant = SimPlant::new(&sim, DT, 7);
+    let mut stage = Stage::new(&cfg, plant.facts(), 7);
+    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
+    for _ in 0..10_000 {
+        tick(&mut stage, &mut plant);
+    }
+    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
+    stage.apply(Command::Servo(true)).unwrap();
+    let swept = sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
+        tick(s, &mut plant)
+    })
+    .expect("the sweep ends and fits");
+    for (axis, fit) in swept.fit.fits.iter().enumerate() {
+        let fit = fit.as_ref().expect("both axes fitted");
+        let steepest = fit.model.steepest_ascending_slope().unwrap();
+        println!(
+            "axis {axis}: residual RMS {:.3} µm, steepest ascending slope {steepest:.1} µm/duty",
+            fit.rms_um
+        );
+        assert!(steepest < 400.0, "axis {axis}: {steepest} µm/duty");
+        assert!(fit.rms_um < 0.25, "axis {axis}: {} µm", fit.rms_um);
+    }
+    let f = random_moves_to_fault(&mut stage, &mut plant, Mode::Pi, 20, 3_000, 7);
+    report("pi fast, model feedback, seed 7", &f);
+    assert_eq!(f.fault, None, "{f:?}");
+    assert_eq!(f.unsettled, 0, "{f:?}");
+    assert!(f.max_settle_s() < 0.08, "max {} s", f.max_settle_s());
+}

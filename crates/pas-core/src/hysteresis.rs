@@ -68,7 +68,19 @@
 //! `min ‖A·x − y‖` subject to `w_lin ≥ min_slope`, `w_c ≥ 0` is solved by
 //! [`crate::lsq::solve_lower_bounded`] (Lawson–Hanson) on the QR-reduced system (the same minimizer, a
 //! `cells × cells` problem instead of `samples × cells`). A small ridge keeps cells the sweep
-//! barely visits near zero. The residual (RMS and max, µm) is the fitted model's own output
+//! barely visits near zero: per cell, the base ridge divided by the share of the cell's ramp
+//! the fitted rows cross (at least [`MIN_EXERCISE`]). A cell whose ramp the rows cross fully
+//! keeps the base ridge; one they cross by 2% has 50× it. Why: the grid reaches half a step
+//! beyond the measured duty at each end, and the sweep turns at its ends, so the outermost
+//! cells (the major loop's corner, `α` at the top, `β` at the bottom) move only a few
+//! percent of their ramp in the fitted rows, at the turning points. With one ridge for all,
+//! the fit gave such a cell hundreds of µm per duty to explain what the turning points'
+//! creep left, at no cost in the residual (default stage, seed 7: 1126 µm/duty on y's
+//! corner cell, the model's steepest ascending slope 1282 µm/duty where the plant's ridge
+//! is ~200; with the scaled ridge 0 and 157, the residual RMS 0.179 µm either way), and a
+//! move that took the duty below the swept range met a descending slope of ~1200 µm/duty
+//! there: the model-linearized feedback then moved the duty by a thousandth per µm of
+//! correction and that move took 186 ms to settle instead of ~30. The residual (RMS and max, µm) is the fitted model's own output
 //! against the recorded positions.
 
 // Index loops over plays and cells mirror the model's subscripts.
@@ -93,6 +105,11 @@ pub const SWEEP_CAPACITY: usize = 4096;
 pub const INVERSE_ITERATIONS: usize = 48;
 /// The inverse stops when the model's output is this close to the reference, µm.
 pub const INVERSE_TOLERANCE_UM: f64 = 1e-6;
+
+/// The least share of a cell's ramp the fit counts as exercised: a cell whose ramp the
+/// fitted rows cross by a fraction `x` of it gets the ridge divided by `max(x, MIN_EXERCISE)`
+/// (see the module docs, "Fit").
+pub const MIN_EXERCISE: f64 = 0.01;
 
 /// The span of the slopes the gain schedule uses ([`AxisModel::secant_slopes`]), grid steps.
 pub const SLOPE_SPAN_STEPS: f64 = 0.5;
@@ -877,10 +894,16 @@ pub fn fit_axis(
         }
         b[row] = position_um[i];
     }
-    // Ridge rows on the cell weights, scaled to the data: sqrt(rows) · ridge · step.
+    // Ridge rows on the cell weights, scaled to the data: sqrt(rows) · ridge · step, and
+    // divided by how much of its ramp the fitted rows exercise (see the module docs).
     let lambda = cfg.ridge * (rows as f64).sqrt() * step;
     for c in 0..cells {
-        a[(rows + c, 2 + c)] = lambda;
+        let (lo_x, hi_x) = (0..rows).fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), r| {
+            let x = a[(r, 2 + c)];
+            (l.min(x), h.max(x))
+        });
+        let exercised = ((hi_x - lo_x) / step).max(MIN_EXERCISE);
+        a[(rows + c, 2 + c)] = lambda / exercised;
     }
     // Reduce by QR: ‖A·x − b‖² = ‖R·x − Qᵀb‖² + const.
     let qr = a.clone().qr();
