@@ -155,6 +155,23 @@ impl ServerState {
         }
     }
 
+    /// The status object for `conn`, from a snapshot no older than the last stage event
+    /// forwarded to it: the bridge broadcasts a tick's events before it republishes the
+    /// tick's snapshot, so a client that read an event (`train_done`) and asked for `status`
+    /// at once could be answered from the tick before (`training` still true). Waits for
+    /// that snapshot at most [`SNAPSHOT_CATCH_UP`] (a loop that stopped publishing, a fault
+    /// or a stalled host, is answered from the last one).
+    pub async fn status_after(&self, conn: &Conn) -> StatusResult {
+        snapshot_catch_up(
+            self.snapshot.clone(),
+            conn.last_event_t_s(),
+            SNAPSHOT_CATCH_UP,
+            |s: &Snapshot| s.t_s,
+        )
+        .await;
+        self.status(conn.id)
+    }
+
     /// The status object for connection `conn_id`.
     pub fn status(&self, conn_id: u64) -> StatusResult {
         let snap = self.snapshot();
@@ -619,6 +636,27 @@ fn moved_settle_s(target: &[Option<f64>; 2], per_axis: [f64; 2]) -> Option<f64> 
         .reduce(f64::max)
 }
 
+/// The longest a `status` waits for the snapshot of the last event its client was sent
+/// ([`ServerState::status_after`]).
+pub const SNAPSHOT_CATCH_UP: Duration = Duration::from_millis(500);
+
+/// Resolves once `rx` holds a value whose loop time (`t_s_of`) is at least `t_s`, or after
+/// `wait`; at once if it already does. Returns whether it caught up.
+pub(crate) async fn snapshot_catch_up<T>(
+    mut rx: watch::Receiver<T>,
+    t_s: f64,
+    wait: Duration,
+    t_s_of: impl Fn(&T) -> f64,
+) -> bool {
+    if t_s_of(&rx.borrow()) >= t_s {
+        return true;
+    }
+    matches!(
+        tokio::time::timeout(wait, rx.wait_for(|v| t_s_of(v) >= t_s)).await,
+        Ok(Ok(_))
+    )
+}
+
 /// Runs one parsed, authorised command and builds its result.
 /// `record` is the command as the recording keeps it: the arm that sends the command's own
 /// stage command takes it (so it is recorded with the tick that applied it); the caller
@@ -633,7 +671,7 @@ pub(crate) async fn run_command(
     let ok = |v: Value| Ok::<Value, ErrorBody>(v);
     match cmd {
         Command::Auth(_) => unreachable!("handled before"),
-        Command::Status => ok(typed(&state.status(conn.id))),
+        Command::Status => ok(typed(&state.status_after(conn).await)),
         Command::Move(p) => {
             let start = Instant::now();
             if let Some(t) = p.tolerance_um.filter(|t| *t < state.resolution_um) {
@@ -1164,6 +1202,26 @@ async fn snapshot_weights(state: &ServerState) -> Result<Box<pas_core::stage::We
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Regression: `status` right after an event could be answered from the snapshot before
+    /// the event's tick (tests/daemon_e2e.rs `train_and_track_events` read `training: true`
+    /// after `train_done` under load). The catch-up waits for the newer snapshot, returns
+    /// at once when it is there, and gives up after its wait when none comes.
+    #[tokio::test]
+    async fn status_waits_for_the_snapshot_of_the_last_event() {
+        let (tx, rx) = watch::channel(1.0_f64);
+        assert!(snapshot_catch_up(rx.clone(), 1.0, Duration::from_secs(5), |t| *t).await);
+        let publisher = tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(20)).await;
+            tx.send(1.5).unwrap();
+            tx
+        });
+        assert!(snapshot_catch_up(rx.clone(), 1.5, Duration::from_secs(5), |t| *t).await);
+        assert_eq!(*rx.borrow(), 1.5);
+        let _tx = publisher.await.unwrap();
+        // Nothing newer comes: answered after the wait, from what is there.
+        assert!(!snapshot_catch_up(rx.clone(), 2.0, Duration::from_millis(10), |t| *t).await);
+    }
 
     #[test]
     fn out_of_range_moves_are_explained_with_numbers() {

@@ -38,7 +38,7 @@
 //!   event, close.
 
 use crate::auth::parse_auth_line;
-use crate::bridge::Recorded;
+use crate::bridge::{Recorded, StageEventMsg};
 use crate::server::{run_command, typed, ServerState, Waits};
 use pas_protocol::event::Closing;
 use pas_protocol::{
@@ -77,6 +77,10 @@ pub struct Conn {
     pub authed: AtomicBool,
     /// Status event rate, mHz (0 = not subscribed).
     pub subscribe_mhz: AtomicU64,
+    /// Loop time of the last stage event the event pump forwarded to this client, s (the
+    /// bits of an `f64`; 0 before the first): a `status` it asks for next waits for a
+    /// snapshot at least that new ([`crate::server::ServerState::status_after`]).
+    pub last_event_t_s: AtomicU64,
     /// Pinged when `subscribe_mhz` changes.
     pub subscribe_changed: watch::Sender<()>,
     /// The connection's live sample stream (its own bounded queue, see [`crate::stream`]).
@@ -97,6 +101,20 @@ const PUMP_BARRIER_WAIT: Duration = Duration::from_millis(500);
 impl Conn {
     fn is_closed(&self) -> bool {
         *self.closed.borrow()
+    }
+
+    /// The loop time of the last stage event forwarded to this client, s (0 before one).
+    pub fn last_event_t_s(&self) -> f64 {
+        f64::from_bits(self.last_event_t_s.load(Ordering::Acquire))
+    }
+
+    /// Forwards a stage event's line to the client and notes its loop time.
+    fn forward_event(&self, out: &mpsc::Sender<String>, msg: &StageEventMsg) {
+        let _ = out.try_send(msg.line.to_string());
+        if msg.t_s > self.last_event_t_s() {
+            self.last_event_t_s
+                .store(msg.t_s.to_bits(), Ordering::Release);
+        }
     }
 
     /// Resolves once the event pump has forwarded (queued for the writer) every stage and
@@ -353,6 +371,7 @@ async fn serve(
         peer,
         authed: AtomicBool::new(state.auth.is_none()),
         subscribe_mhz: AtomicU64::new(0),
+        last_event_t_s: AtomicU64::new(0),
         subscribe_changed: sub_tx,
         stream,
         closed: closed_tx,
@@ -730,7 +749,7 @@ async fn event_pump(
                     Err(broadcast::error::RecvError::Closed) => return,
                 };
                 if wanted(&state, &conn) {
-                    let _ = out.try_send(msg.line.to_string());
+                    conn.forward_event(&out, &msg);
                 }
             }
             ev = daemon_events.recv() => {
@@ -759,7 +778,7 @@ async fn event_pump(
                     match events.try_recv() {
                         Ok(m) => {
                             if wanted(&state, &conn) {
-                                let _ = out.try_send(m.line.to_string());
+                                conn.forward_event(&out, &m);
                             }
                         }
                         Err(broadcast::error::TryRecvError::Lagged(_)) => continue,
