@@ -80,8 +80,8 @@
 //! is ~200; with the scaled ridge 0 and 157, the residual RMS 0.179 µm either way), and a
 //! move that took the duty below the swept range met a descending slope of ~1200 µm/duty
 //! there: the model-linearized feedback then moved the duty by a thousandth per µm of
-//! correction and that move took 186 ms to settle instead of ~30. The residual (RMS and max, µm) is the fitted model's own output
-//! against the recorded positions.
+//! correction and that move took 186 ms to settle instead of ~30. The residual (RMS and
+//! max, µm) is the fitted model's own output against the recorded positions.
 
 // Index loops over plays and cells mirror the model's subscripts.
 #![allow(clippy::needless_range_loop)]

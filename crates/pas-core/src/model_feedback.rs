@@ -145,7 +145,9 @@ pub struct ModelFeedbackConfig {
     /// `pi-nn` and `pi-pim` fault (encoder overspeed) and at 1000 µm/s still do, at 300 µm/s
     /// `pi-nn` settles in a 43 ms median with 23 counts of overshoot; without it every mode
     /// settles as `pi` does: median 29 ms, p90 38 ms, overshoot 1.2 counts on a 1 ms mean,
-    /// no fault (seeds 1–4: medians 27–30 ms, max 47–117 ms, 1.0–1.1 counts). At 300 µm/s
+    /// no fault (seeds 1–4: medians 27–30 ms, max 47–117 ms, 1.0–1.1 counts; since the fit's
+    /// ridge is scaled by each cell's exercise, [`crate::hysteresis`], the long tails are gone:
+    /// seeds 1–4 and 7, all four modes, medians 26.5–29.4 ms, max 37.6–49.8 ms). At 300 µm/s
     /// in `pi-pim` (no notch) the feedforward kept: median 53 ms, 1.98 counts, peak true
     /// speed 2.3 mm/s; left out: 52 ms, 1.18 counts, 1.25 mm/s. So it is left out by
     /// default. In `pi-pim` the model's inverse of the reference is then not computed while
