@@ -660,8 +660,9 @@ mod tests {
 
     /// Without a feedforward (origin 0, the correction the whole position) the P term's
     /// duty is taken at the local slope of the regularized model (on the steep cell, its
-    /// secant plus the floor; within a factor of two), where the whole duty over the whole correction (the split
-    /// around a feedforward) gives the mean slope from duty 0, several times more duty.
+    /// secant plus the floor; within a factor of two), where the whole duty over the whole
+    /// correction (the split around a feedforward) gives the mean slope from duty 0, several
+    /// times more duty.
     #[test]
     fn without_a_feedforward_the_split_takes_the_local_slope() {
         let m = model();

@@ -746,8 +746,6 @@ mod tests {
         worst
     }
 
-    /// The steep test model of [`slope_weighting_fits_the_steep_part_closer_in_position`]
-    /// and an LFFC line through its ends.
     /// The state layout's NN settings, the rest default.
     fn state_nn() -> NnConfig {
         NnConfig {
@@ -764,6 +762,8 @@ mod tests {
         }
     }
 
+    /// The steep test model of [`slope_weighting_fits_the_steep_part_closer_in_position`]
+    /// and an LFFC line through its ends.
     fn steep_model() -> (crate::hysteresis::AxisModel, LffcConfig, Workspace) {
         use crate::hysteresis::{cell_count, AxisModel};
         let mut w = vec![0.5; cell_count(8)];
