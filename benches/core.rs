@@ -158,6 +158,25 @@
 //! `MoveActivity::advance` 5 %: under 1 µs it needs a cheaper sigmoid, which changes the
 //! NN's outputs (not done here).
 //!
+//! The hysteresis fit's grid from 12 to 16 steps (`FitConfig::default`, 78 → 136 cells;
+//! the evaluation one step per play, 12 → 16): the two builds' binaries alternately, four
+//! runs (12, 16, 12, 16, then again for `pi`) at load average 1.0–1.6, `core --bench
+//! 'stage_tick_2axis_pi$|stage_tick_2axis_pi_pim' --warm-up-time 1 --measurement-time 3`,
+//! criterion medians (this host ran `pi` at 244–269 ns, against 164–215 ns in the runs
+//! above):
+//!
+//! | benchmark | 12 steps | 16 steps |
+//! | --- | --- | --- |
+//! | `stage_tick_2axis_pi` | 248 / 244 ns | 269 / 265 ns |
+//! | `stage_tick_2axis_pi_pim` | 690 / 607 / 604 / 598 ns | 751 / 728 / 827 / 742 ns |
+//! | `stage_tick_2axis_pi_pim_moves` | 713 / 691 / 701 / 687 ns | 835 / 831 / 816 / 775 ns |
+//! | `stage_tick_2axis_pi_pim_moves_model_feedback` | 776 / 769 / 770 / 812 ns | 933 / 891 / 1132 / 839 ns |
+//! | `stage_tick_2axis_pi_pim_moves_model_feedback_feedforward` | 1726 / 1792 / 1866 / 1799 ns | 2163 / 2082 / 2243 / 2214 ns |
+//!
+//! About +15–20 % on the ticks that evaluate the model; `pi-pim` stays under 1 µs. The
+//! fit's gain for it: residual RMS 0.16–0.18 → 0.07–0.09 µm, the 2 Hz circle's max error
+//! 0.57–0.64 → 0.39–0.48 µm (`pas_core::hysteresis::FitConfig`).
+//!
 //! [`AxisModel::new`]: pas::core::hysteresis::AxisModel::new
 
 // Per-axis index loops mirror the per-DOF equations.

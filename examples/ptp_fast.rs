@@ -15,7 +15,7 @@
 //! closed-loop mode sweeps and fits the model after its calibration, before training, so that
 //! the gain schedule has a model), `PTP_MFB` (1: the model-linearized feedback on, 0: off,
 //! [`pas::core::model_feedback`]), `PTP_MFB_ALL` (1: also in pi / pi-lffc / pi-nn),
-//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_DUMP` (1: the fitted model's slopes along its range, 2: its heaviest cells), `PTP_SLEW` (the limiter's duty slew limit, duty/s), `PTP_PLANT_HZ` / `PTP_PLANT_ZETA` / `PTP_PLANT_LAG` (a variant of the simulator: its flexure mode and driver lag on both axes, the stage's shaping mode and lag set to match).
+//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_DUMP` (1: the fitted model's slopes along its range, 2: its heaviest cells), `PTP_SLEW` (the limiter's duty slew limit, duty/s), `PTP_PLANT_HZ` / `PTP_PLANT_ZETA` / `PTP_PLANT_LAG` (a variant of the simulator: its flexure mode and driver lag on both axes, the stage's shaping mode and lag set to match), `PTP_GRID` (the hysteresis fit's grid size, `FitConfig::grid`).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -75,6 +75,21 @@
 //! slope floor is what keeps the loop stable after a reversal, where the model's own slope is
 //! its least one (2 µm/duty) and the plant's is several times more: without it (Kp 0.3,
 //! Ti 1 ms) the axes held a 100 Hz limit cycle of ±0.8 µm and 11 of 20 moves did not settle.
+//!
+//! ## The fit's grid (`PTP_GRID`)
+//! The guide's fastest moves (`PTP_MFB=1 PTP_MFB_ALL=1 PTP_NOTCH=1 PTP_WATCH_MS=300`, `pi`,
+//! 20 moves, seeds 1, 2, 7), settle median / max: 12 steps 27.0 / 46.5, 28.1 / 38.6, 28.6 /
+//! 37.6 ms; 16 steps (the default now) 26.4 / 36.0, 29.6 / 36.7, 27.9 / 34.9 ms; overshoot
+//! 1.05–1.26 counts either way, no fault. With 16 steps a lower slope floor is safe on these
+//! seeds (`PTP_MFB_FLOOR`, seeds 1–4 and 7: floor 10 medians 22.1–24.9 ms, max 28.5–33.1;
+//! 15: 24.4–27.7 / 30.7–34.8 ms), but seed 2's peak true speed climbs with it (20: 4.8, 15:
+//! 5.1, 12: 5.4, 10: 5.6–5.9 mm/s against the encoder's 6.1), so the default floor stays 20.
+//! With the feedforward (`PTP_MFB_FF=1`, `pi-pim`) a finer model is no cure: with 16, 20, 24
+//! or 32 steps (RMS residual 0.044 µm at 32) the derived profile still faults with an
+//! encoder overspeed on the first move up across the ridge (seeds 1 and 7), and at 1000 µm/s
+//! 32 steps overshoot more than 12 (15–20 counts against 6–12): the move up from a stop on
+//! the ridge jumps the duty across the flat start of the new branch and then meets the ridge
+//! through the driver's lag, where 0.005 duty is 1 µm.
 
 use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::rng::Rng;
@@ -272,10 +287,12 @@ fn main() {
     }
     if sweep {
         // The hysteresis sweep and fit, as `calibrate --hysteresis` does (the fit off the tick).
-        let swept = sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
-            tick(s, &mut plant).event
-        })
-        .expect("hysteresis sweep and fit");
+        let mut fit_cfg = FitConfig::default();
+        if let Some(g) = env("PTP_GRID") {
+            fit_cfg.grid = g;
+        }
+        let swept = sweep_and_fit(&mut stage, 600_000, &fit_cfg, |s| tick(s, &mut plant).event)
+            .expect("hysteresis sweep and fit");
         for (axis, fit) in swept.fit.fits.iter().enumerate() {
             let fit = fit.expect("both axes fitted");
             println!(

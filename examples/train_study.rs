@@ -61,6 +61,12 @@
 //! Before the output layer's solve (seeds 1–5): 0.490 / 0.625, 0.480 / 0.982,
 //! 0.540 / 0.766, 0.724 / 1.101, 0.774 / 0.664.
 //!
+//! The table is of the hysteresis fit's 12-step grid. With its 16 steps (the default since,
+//! `pas_core::hysteresis::FitConfig`), `--pim` as well, seeds 1–6, max error x / y: the
+//! state NN 0.604 / 0.657, 0.585 / 0.695, 0.473 / 0.523, 0.747 / 0.440, 0.456 / 0.717,
+//! 0.501 / 0.564 µm (the worse axis 0.52–0.75 µm, against 0.61–0.75 on these seeds with
+//! 12); `pi-pim` 0.39–0.48 µm (0.57–0.64 with 12).
+//!
 //! `TRAIN_STUDY_FAULT_TRACE=1` prints the last 20 ms before a fault, every 4th tick.
 //!
 //! The functions here ([`Sim`], [`Sim::calibrate`], [`Sim::track_circle`], [`Sim::train`])

@@ -139,15 +139,26 @@ impl Figures {
 }
 
 /// A stage on `sim` at the safe duty, servo on in `pi`; with `lffc`, calibrated; with
-/// `train_s`, trained that long.
+/// `train_s`, trained that long. Plant and stage seeded with 5 ([`prepared_seeded`]).
 fn prepared(
     cfg: &StageConfig,
     sim: &SimConfig,
     lffc: bool,
     train_s: Option<f64>,
 ) -> (Stage, SimPlant) {
-    let mut plant = SimPlant::new(sim, DT, 5);
-    let mut stage = Stage::new(cfg, plant.facts(), 5);
+    prepared_seeded(cfg, sim, lffc, train_s, 5)
+}
+
+/// [`prepared`] with the plant and the stage seeded with `seed`.
+fn prepared_seeded(
+    cfg: &StageConfig,
+    sim: &SimConfig,
+    lffc: bool,
+    train_s: Option<f64>,
+    seed: u64,
+) -> (Stage, SimPlant) {
+    let mut plant = SimPlant::new(sim, DT, seed);
+    let mut stage = Stage::new(cfg, plant.facts(), seed);
     stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
     for _ in 0..10_000 {
         tick(&mut stage, &mut plant);
@@ -483,7 +494,7 @@ fn the_lead_keeps_the_circle_no_worse() {
 // ---------------------------------------------------------------------------------------
 // The gain schedule (pas_core::gain_schedule): the PI's gains follow the plant's local slope.
 
-use pas::core::hysteresis::{sweep_and_fit, FitConfig};
+use pas::core::hysteresis::{sweep_and_fit, FitConfig, Swept};
 
 /// `cfg` with moves at 300 µm/s (the derived profile's acceleration and jerk), ZVD-shaped, and
 /// the gain schedule `on` or off.
@@ -507,12 +518,18 @@ fn scheduled(on: bool) -> StageConfig {
 /// A stage on `sim` prepared as [`prepared`] does, then swept and fitted as `calibrate
 /// --hysteresis` does (the fit off the tick), the model held.
 fn with_model(cfg: &StageConfig, sim: &SimConfig) -> (Stage, SimPlant) {
-    let (mut stage, mut plant) = prepared(cfg, sim, false, None);
-    sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
+    let (stage, plant, _) = with_model_seeded(cfg, sim, 5);
+    (stage, plant)
+}
+
+/// [`with_model`] seeded with `seed`, with the sweep and its fits.
+fn with_model_seeded(cfg: &StageConfig, sim: &SimConfig, seed: u64) -> (Stage, SimPlant, Swept) {
+    let (mut stage, mut plant) = prepared_seeded(cfg, sim, false, None, seed);
+    let swept = sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
         tick(s, &mut plant)
     })
     .expect("the sweep ends and fits");
-    (stage, plant)
+    (stage, plant, swept)
 }
 
 /// Random moves (1–15 µm, both axes, 300 µm/s, ZVD) in `pi` with the gain schedule settle
@@ -971,23 +988,15 @@ fn without_the_feedforward_fast_moves_under_the_model_feedback_settle_without_a_
 /// the swept paths stays near the plant's ridge (~200 µm/duty), and the guide's fastest
 /// moves, which take the duty below the swept range, settle in tens of ms. Before, one
 /// ridge for all: the corner cell of y took 1126 µm/duty, the steepest slope read 1282 and a
-/// move down to y = 1.2 µm took 186 ms (examples/ptp_fast.rs, seed 7).
+/// move down to y = 1.2 µm took 186 ms (examples/ptp_fast.rs, seed 7). The residual is
+/// held under 0.12 µm RMS: the default 16-step grid resolves the ridge, about 0.04 duty wide
+/// (seed 7: 0.067 / 0.088 µm), where the 12-step grid of before smeared it over two cells
+/// (0.161 / 0.179 µm; `pas_core::hysteresis::FitConfig`).
 #[test]
 fn the_fit_gives_the_sweeps_barely_exercised_cells_no_weight() {
     let sim = SimConfig::default();
     let cfg = fastest(false);
-    let mut plant = SimPlant::new(&sim, DT, 7);
-    let mut stage = Stage::new(&cfg, plant.facts(), 7);
-    stage.apply(Command::Drive { duty: [0.5; AXES] }).unwrap();
-    for _ in 0..10_000 {
-        tick(&mut stage, &mut plant);
-    }
-    stage.apply(Command::SetMode(Mode::Pi)).unwrap();
-    stage.apply(Command::Servo(true)).unwrap();
-    let swept = sweep_and_fit(&mut stage, 600_000, &FitConfig::default(), |s| {
-        tick(s, &mut plant)
-    })
-    .expect("the sweep ends and fits");
+    let (mut stage, mut plant, swept) = with_model_seeded(&cfg, &sim, 7);
     for (axis, fit) in swept.fit.fits.iter().enumerate() {
         let fit = fit.as_ref().expect("both axes fitted");
         let steepest = fit.model.steepest_ascending_slope().unwrap();
@@ -996,7 +1005,7 @@ fn the_fit_gives_the_sweeps_barely_exercised_cells_no_weight() {
             fit.rms_um
         );
         assert!(steepest < 400.0, "axis {axis}: {steepest} µm/duty");
-        assert!(fit.rms_um < 0.25, "axis {axis}: {} µm", fit.rms_um);
+        assert!(fit.rms_um < 0.12, "axis {axis}: {} µm", fit.rms_um);
     }
     let f = random_moves_to_fault(&mut stage, &mut plant, Mode::Pi, 20, 3_000, 7);
     report("pi fast, model feedback, seed 7", &f);

@@ -37,7 +37,7 @@
 //! way before any play changes cell or starts or stops following (the extent of the linear
 //! piece); a Newton step that stays within it lands on the root, which is then returned
 //! without evaluating there again. On a slow reference (the 2 Hz circle moves the duty by
-//! ~3e-4 per tick, a cell is ~0.06 wide) a tick therefore costs one evaluation: 1.02 on
+//! ~3e-4 per tick, a cell is ~0.034 wide) a tick therefore costs one evaluation: 1.02 on
 //! average on the unit test's fine random sweeps, 2.02 when every step was evaluated.
 //!
 //! # Evaluation
@@ -45,7 +45,7 @@
 //! edge, so its output lies in one of them, every cell below it full and every one above it
 //! empty. With the running sums of each play's weights (computed once, in
 //! [`AxisModel::new`]) a play's term is one sum plus the part of one cell: `M` steps per
-//! evaluation instead of a clamp for each of the `M·(M+1)/2` cells (12 instead of 78 on the
+//! evaluation instead of a clamp for each of the `M·(M+1)/2` cells (16 instead of 136 on the
 //! default grid). The unit tests keep the cell-by-cell sum as the reference. What does not
 //! change per tick is tabled in [`AxisModel::new`] (each play's radius and lower edge, its
 //! sums beside its weights), and the evaluation takes its inputs as finite (plain comparisons
@@ -151,12 +151,25 @@ pub struct FitConfig {
 }
 
 impl Default for FitConfig {
-    /// A 12-step grid (78 cells); a slope of at least 2 µm per duty (the plant's flattest
-    /// parts, just after a reversal, are near 0, but an inverse gain above 0.5 duty/µm would
-    /// make the feedforward jump on every encoder count); a ridge of 1e-4.
+    /// A 16-step grid ([`MAX_GRID`], 136 cells); a slope of at least 2 µm per duty (the
+    /// plant's flattest parts, just after a reversal, are near 0, but an inverse gain above
+    /// 0.5 duty/µm would make the feedforward jump on every encoder count); a ridge of 1e-4.
+    ///
+    /// Why 16 steps: the ridge of the upward branches is about 0.04 duty wide (10 → 15 µm
+    /// between duty 0.75 and 0.79 on the default stage), narrower than a step of the 12-step
+    /// grid used before (0.046 duty over the swept range; 0.034 with 16), which smeared it over
+    /// two cells.
+    /// Measured on the default simulated stage (the sweep of `calibrate --hysteresis`, seeds
+    /// 1, 2 and 7): the residual RMS 0.159–0.181 µm with 12 steps, 0.065–0.091 µm with 16; the
+    /// steepest ascending slope 157–162 µm/duty, 194–203 (the plant's ~200); `pi-pim`'s 2 Hz
+    /// circle (`examples/train_study.rs --pim`, seeds 1–6) 0.57–0.64 µm max error, 0.39–0.48
+    /// µm. The price is the evaluation's length, one step per play: the `pi-pim` ticks of
+    /// `benches/core.rs` 14–21 % longer (figures there). Finer grids fit closer still (32
+    /// steps: 0.044 µm RMS) but cost more per tick, and did not make fast moves with the
+    /// feedforward any better (see `examples/ptp_fast.rs`).
     fn default() -> Self {
         FitConfig {
-            grid: 12,
+            grid: 16,
             min_slope_um_per_duty: 2.0,
             ridge: 1e-4,
             min_samples: 200,

@@ -147,7 +147,8 @@ pub struct ModelFeedbackConfig {
     /// settles as `pi` does: median 29 ms, p90 38 ms, overshoot 1.2 counts on a 1 ms mean,
     /// no fault (seeds 1–4: medians 27–30 ms, max 47–117 ms, 1.0–1.1 counts; since the fit's
     /// ridge is scaled by each cell's exercise, [`crate::hysteresis`], the long tails are gone:
-    /// seeds 1–4 and 7, all four modes, medians 26.5–29.4 ms, max 37.6–49.8 ms). At 300 µm/s
+    /// seeds 1–4 and 7, all four modes, medians 26.5–29.4 ms, max 37.6–49.8 ms; with the
+    /// fit's 16-step grid, [`crate::hysteresis::FitConfig`], 26.1–29.7 / 34.9–45.5 ms). At 300 µm/s
     /// in `pi-pim` (no notch) the feedforward kept: median 53 ms, 1.98 counts, peak true
     /// speed 2.3 mm/s; left out: 52 ms, 1.18 counts, 1.25 mm/s. So it is left out by
     /// default. In `pi-pim` the model's inverse of the reference is then not computed while
@@ -566,6 +567,13 @@ mod tests {
         AxisModel::new(0.0, 0.1, grid, 0.0, 5.0, &w).unwrap()
     }
 
+    /// The state of [`model`] come up from rest at 0.5 to 0.74: on its steep cell.
+    fn on_the_steep_cell(m: &AxisModel) -> ModelState {
+        let mut s = m.state_at(0.5);
+        m.observe(&mut s, 0.74);
+        s
+    }
+
     #[test]
     fn the_defaults_are_valid_and_bad_gains_are_refused() {
         let cfg = ModelFeedbackConfig::default();
@@ -592,8 +600,7 @@ mod tests {
     fn engage_reproduces_the_last_duty() {
         let m = model();
         let cfg = ModelFeedbackConfig::default();
-        let mut s = m.state_at(0.5);
-        m.observe(&mut s, 0.74);
+        let s = on_the_steep_cell(&m);
         let mut fb = ModelFeedback::default();
         let y_ff = 4.2;
         let u_ff = 0.6;
@@ -667,8 +674,7 @@ mod tests {
     fn without_a_feedforward_the_split_takes_the_local_slope() {
         let m = model();
         let cfg = ModelFeedbackConfig::default();
-        let mut s = m.state_at(0.5);
-        m.observe(&mut s, 0.74);
+        let s = on_the_steep_cell(&m);
         let floor = cfg.slope_floor_um_per_duty;
         let target = m.output(&s, 0.75) + floor * 0.75;
         let mut fb = ModelFeedback::default();
