@@ -84,6 +84,15 @@
 //! seeds (`PTP_MFB_FLOOR`, seeds 1–4 and 7: floor 10 medians 22.1–24.9 ms, max 28.5–33.1;
 //! 15: 24.4–27.7 / 30.7–34.8 ms), but seed 2's peak true speed climbs with it (20: 4.8, 15:
 //! 5.1, 12: 5.4, 10: 5.6–5.9 mm/s against the encoder's 6.1), so the default floor stays 20.
+//! That peak (`PTP_VERBOSE=1` prints each move's peak true speed per axis) is seed 2's
+//! seventh move, y from 4.5 up to 17.0 µm at floor 10: the integral ramps the duty at ~8
+//! duty/s along the flat start of the branch (y 10.7 → 11.6 µm while the duty goes 0.783 →
+//! 0.805 in 2.5 ms), then the plant's ridge takes y from 11.6 to 15.5 µm in 1 ms with the
+//! written duty at 0.805–0.808 (the duty the driver delivers lags it by ~0.01): a duty
+//! ramped across the flat part at that rate meets the ridge at 5.6 mm/s. A rate limit safe
+//! on the ridge (~5 duty/s) would take tens of ms across the flat parts, whose duty span is
+//! 0.3 and more; only a model that places every branch's ridge to a few thousandths of duty
+//! lets the ramp slow down just before it.
 //! With the feedforward (`PTP_MFB_FF=1`, `pi-pim`) a finer model is no cure: with 16, 20, 24
 //! or 32 steps (RMS residual 0.044 µm at 32) the derived profile still faults with an
 //! encoder overspeed on the first move up across the ridge (seeds 1 and 7), and at 1000 µm/s
@@ -402,6 +411,7 @@ fn main() {
         let mut over = [0.0f64; AXES];
         let mut over_true = [0.0f64; AXES];
         let mut last_true = plant.true_position_um();
+        let mut move_vmax = [0.0f64; AXES];
         for k in 0..ticks_per_move {
             let t = tick(&mut stage, &mut plant);
             let p = t.sample.position_um;
@@ -431,6 +441,7 @@ fn main() {
                 dmin = dmin.min(t.duty[a]);
                 dmax = dmax.max(t.duty[a]);
                 vmax = vmax.max((tp[a] - last_true[a]).abs() / DT);
+                move_vmax[a] = move_vmax[a].max((tp[a] - last_true[a]).abs() / DT);
             }
             last_true = tp;
         }
@@ -463,14 +474,17 @@ fn main() {
         worst_over_true = worst_over_true.max(over_true[0].max(over_true[1]));
         if verbose {
             println!(
-                "{:5.2},{:5.2} -> {:5.2},{:5.2}: settle {} over {:.3} (true {:.3}) µm",
+                "{:5.2},{:5.2} -> {:5.2},{:5.2}: settle {} over {:.3} (true {:.3}) µm, \
+                 peak true speed {:.0} / {:.0} µm/s",
                 here[0],
                 here[1],
                 target[0],
                 target[1],
                 s.map_or("   --   ".to_string(), |s| format!("{:6.2} ms", s * 1e3)),
                 o,
-                over_true[0].max(over_true[1])
+                over_true[0].max(over_true[1]),
+                move_vmax[0],
+                move_vmax[1]
             );
         }
         here = target;
