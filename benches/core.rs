@@ -159,8 +159,8 @@
 //! NN's outputs (not done here).
 //!
 //! The hysteresis fit's grid from 12 to 16 steps (`FitConfig::default`, 78 → 136 cells;
-//! the evaluation one step per play, 12 → 16): the two builds' binaries alternately, four
-//! runs (12, 16, 12, 16, then again for `pi`) at load average 1.0–1.6, `core --bench
+//! the evaluation one step per play, 12 → 16): the two builds' binaries alternately, two
+//! rounds of 12, 16, 12, 16 (the second with `pi` as well) at load average 1.0–1.6, `core --bench
 //! 'stage_tick_2axis_pi$|stage_tick_2axis_pi_pim' --warm-up-time 1 --measurement-time 3`,
 //! criterion medians (this host ran `pi` at 244–269 ns, against 164–215 ns in the runs
 //! above):
@@ -173,7 +173,9 @@
 //! | `stage_tick_2axis_pi_pim_moves_model_feedback` | 776 / 769 / 770 / 812 ns | 933 / 891 / 1132 / 839 ns |
 //! | `stage_tick_2axis_pi_pim_moves_model_feedback_feedforward` | 1726 / 1792 / 1866 / 1799 ns | 2163 / 2082 / 2243 / 2214 ns |
 //!
-//! About +15–20 % on the ticks that evaluate the model; `pi-pim` stays under 1 µs. The
+//! On the medians of the four runs +18–23 % on the ticks that evaluate the model (`pi-pim`
+//! 606 → 747 ns, its moves 696 → 824, with the model feedback 773 → 912, with its
+//! feedforward too 1796 → 2189); `pi-pim` stays under 1 µs. The
 //! fit's gain for it: residual RMS 0.16–0.18 → 0.07–0.09 µm, the 2 Hz circle's max error
 //! 0.57–0.64 → 0.39–0.48 µm (`pas_core::hysteresis::FitConfig`).
 //!

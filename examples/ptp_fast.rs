@@ -96,9 +96,10 @@
 //! With the feedforward (`PTP_MFB_FF=1`, `pi-pim`) a finer model is no cure: with 16, 20, 24
 //! or 32 steps (RMS residual 0.044 µm at 32) the derived profile still faults with an
 //! encoder overspeed on the first move up across the ridge (seeds 1 and 7), and at 1000 µm/s
-//! 32 steps overshoot more than 12 (15–20 counts against 6–12): the move up from a stop on
-//! the ridge jumps the duty across the flat start of the new branch and then meets the ridge
-//! through the driver's lag, where 0.005 duty is 1 µm.
+//! 32 steps overshoot more than 12 (15–20 counts against 6–12). A move traced with 16 steps
+//! (seed 7, 1500 µm/s, floor 10, x up from a stop at 13.6 µm to 16.0 µm) shows how: the duty
+//! jumps across the flat start of the new branch (0.754 → 0.79 in 0.5 ms), then meets the
+//! ridge through the driver's lag, where 0.005 duty is 1 µm, and x overshoots to 17.6 µm.
 
 use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::rng::Rng;
@@ -440,11 +441,11 @@ fn main() {
                 }
                 dmin = dmin.min(t.duty[a]);
                 dmax = dmax.max(t.duty[a]);
-                vmax = vmax.max((tp[a] - last_true[a]).abs() / DT);
                 move_vmax[a] = move_vmax[a].max((tp[a] - last_true[a]).abs() / DT);
             }
             last_true = tp;
         }
+        vmax = vmax.max(move_vmax[0].max(move_vmax[1]));
         // Settled: the first tick that starts HOLD_TICKS readings in the window.
         let mut settle = [None; AXES];
         for a in 0..AXES {

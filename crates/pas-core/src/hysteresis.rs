@@ -164,7 +164,7 @@ impl Default for FitConfig {
     /// steepest ascending slope 157–162 µm/duty, 194–203 (the plant's ~200); `pi-pim`'s 2 Hz
     /// circle (`examples/train_study.rs --pim`, seeds 1–6) 0.57–0.64 µm max error, 0.39–0.48
     /// µm. The price is the evaluation's length, one step per play: the `pi-pim` ticks of
-    /// `benches/core.rs` 14–21 % longer (figures there). Finer grids fit closer still (32
+    /// `benches/core.rs` 18–23 % longer (medians of four runs; figures there). Finer grids fit closer still (32
     /// steps: 0.044 µm RMS) but cost more per tick, and did not make fast moves with the
     /// feedforward any better (see `examples/ptp_fast.rs`).
     fn default() -> Self {
