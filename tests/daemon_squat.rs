@@ -12,6 +12,9 @@
 //! - `idle_connections_are_closed_but_subscribers_are_not` — a silent connection and a
 //!   slowloris (bytes without a newline) are closed after `server.idle_timeout_s`; a
 //!   subscribed observer stays.
+//! - `a_connection_whose_training_runs_is_not_idle` — a `train` whose client only reads
+//!   progress events keeps the connection open; once it is over the connection is closed a
+//!   whole idle timeout after its `train_done`.
 //! - `a_closed_connection_frees_its_slot_at_once` — with `max_clients = 1`, 200 connections
 //!   one after the other (each closed before the next opens) all get the hello.
 //! - `auth_without_a_token_configured_is_answered_and_never_counted` — no token: `auth` is
@@ -278,9 +281,17 @@ fn a_connection_whose_training_runs_is_not_idle() {
         }
     }
     assert!(done, "no train_done within {:?}", common::WAIT);
-    // Once the activity is over the connection is idle again and is closed.
+    let ended = Instant::now();
+    // Once the activity is over the connection is idle again and is closed, after a whole
+    // idle timeout counted from the activity's end: not at the first idle check after it, which
+    // could come at once and close the connection before its `train_done` was written.
     let lines = lines_until_closed(&mut c, Duration::from_secs(10)).expect("closed when idle");
+    let idle_for = ended.elapsed();
     assert!(closing_reason(&lines).contains("idle"), "{lines:?}");
+    assert!(
+        idle_for >= Duration::from_millis(400),
+        "closed {idle_for:?} after train_done, with idle_timeout_s = 0.5"
+    );
 }
 
 #[test]

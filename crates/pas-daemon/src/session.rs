@@ -8,7 +8,9 @@
 //!   the hello and is closed.
 //! - No squatting: with a token, a connection that has not authenticated within
 //!   `server.auth_timeout_s` is closed; a connection idle for `server.idle_timeout_s` (no
-//!   request read, none running, not subscribed, no activity of its own running) is closed; TCP keepalive
+//!   request read, none running, not subscribed, no activity of its own running) is closed
+//!   (idle counted from the first idle-timer check that finds it no longer busy, so a close
+//!   never follows an activity's end at once); TCP keepalive
 //!   (`server.keepalive_s`) finds peers that vanished. Each close is announced by a
 //!   `{"event":"closing","reason":...}` line.
 //! - Before authentication nothing but a well-formed `auth` request is read: any other line is
@@ -534,6 +536,9 @@ struct Reader {
     auth_timer: Pin<Box<tokio::time::Sleep>>,
     idle_timer: Pin<Box<tokio::time::Sleep>>,
     last_read: tokio::time::Instant,
+    /// Whether the connection was busy (a request pending or running, subscribed, streaming,
+    /// its activity running) when the idle timer last fired.
+    was_busy: bool,
     auth_failures: u32,
 }
 
@@ -555,6 +560,7 @@ impl Reader {
                 idle_limit.map_or(auth_deadline, |l| now + l),
             )),
             last_read: now,
+            was_busy: false,
             auth_failures: 0,
         }
     }
@@ -579,9 +585,13 @@ impl Reader {
                         || conn.subscribe_mhz.load(Ordering::Relaxed) > 0
                         || conn.stream.is_active()
                         || runs_an_activity(state, conn);
-                    if busy {
+                    if busy || self.was_busy {
+                        // Busy now, or at the last check: idle at the most since now (an
+                        // activity that ended a moment ago gets the connection a whole idle
+                        // timeout, not a close at once, ahead of the activity's last event).
                         self.last_read = now;
                     }
+                    self.was_busy = busy;
                     if now < self.last_read + limit {
                         // Lines were read since the timer was armed: idle only from the last.
                         self.idle_timer.as_mut().reset(self.last_read + limit);
