@@ -15,7 +15,7 @@
 //! closed-loop mode sweeps and fits the model after its calibration, before training, so that
 //! the gain schedule has a model), `PTP_MFB` (1: the model-linearized feedback on, 0: off,
 //! [`pas::core::model_feedback`]), `PTP_MFB_ALL` (1: also in pi / pi-lffc / pi-nn),
-//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_DUMP` (1: the fitted model's slopes along its range, 2: its heaviest cells), `PTP_SLEW` (the limiter's duty slew limit, duty/s), `PTP_PLANT_HZ` / `PTP_PLANT_ZETA` / `PTP_PLANT_LAG` (a variant of the simulator: its flexure mode and driver lag on both axes, the stage's shaping mode and lag set to match), `PTP_GRID` (the hysteresis fit's grid size, `FitConfig::grid`).
+//! `PTP_MFB_FF` (0: the model feedback without the mode's feedforward), `PTP_MFB_KP` (µm/µm), `PTP_MFB_TI` (s), `PTP_MFB_FLOOR` (its slope floor, µm/duty), `PTP_MFB_STATE` (feedforward: the model's state advanced with the feedforward's duty), `PTP_SHOW_MOVE` (n: move n's ticks, every 5th), `PTP_DUMP` (1: the fitted model's slopes along its range, 2: its heaviest cells), `PTP_SLEW` (the limiter's duty slew limit, duty/s), `PTP_PLANT_HZ` / `PTP_PLANT_ZETA` / `PTP_PLANT_LAG` (a variant of the simulator: its flexure mode and driver lag on both axes, the stage's shaping mode and lag set to match), `PTP_GRID` (the hysteresis fit's grid size, `FitConfig::grid`), `PTP_STAGE_LAG` (the driver lag the stage is configured with, set after `PTP_PLANT_LAG`: a mismatch).
 
 //!
 //! What it measured (20 moves, each watched 1.5 s; `pi-nn` after calibrate and 60 s of
@@ -100,6 +100,35 @@
 //! (seed 7, 1500 µm/s, floor 10, x up from a stop at 13.6 µm to 16.0 µm) shows how: the duty
 //! jumps across the flat start of the new branch (0.754 → 0.79 in 0.5 ms), then meets the
 //! ridge through the driver's lag, where 0.005 duty is 1 µm, and x overshoots to 17.6 µm.
+//!
+//! ## The driver's lag against the configured one (`PTP_STAGE_LAG`)
+//! The guide's fastest moves (model feedback in `pi`, no feedforward, notch, 20 moves) with
+//! the stage configured for 1.25 ms and the plant's lag other, seeds 7 / 2, settle median /
+//! max, overshoot, peak true speed: plant 1.06 ms 28.6 / 35.9 ms, 1.08 counts, 2.7 mm/s and
+//! 29.7 / 38.4 ms, 1.06 counts, 4.1 mm/s; 1.44 ms 27.2 / 33.9 ms, 1.18 counts, 2.8 mm/s and
+//! 26.8 / 36.6 ms, 1.16 counts, 5.2 mm/s; 2.5 ms 29.2 / 45.8 ms, 6.5 counts and 31.0 / 58.4
+//! ms, 9.1 counts, 6.3 mm/s. So ±15 % costs nothing; twice the lag overshoots.
+//!
+//! ## Inverting the driver's lag (tried, not kept)
+//! The model feedback's duty written as the one whose filtered value lands on the law's duty
+//! in one tick (`d̂ + (u − d̂)/g`, `g = 1 − e^{−dt/τ}`, `d̂` the duty delivered, estimated
+//! through the configured lag; the model's state advanced with `d̂`) takes the lag out of the
+//! loop, and the loop then takes higher gains: Kp 0.5, Ti 0.5 ms (no feedforward, `pi`,
+//! seeds 1–4 and 7) settled with medians 14.0–16.0 ms, max 19.2–25.6 ms (the default: 26.4–
+//! 29.6 / 34.9–37.0 ms), overshoot 0.96–1.75 counts, peak true speed 3.6–5.4 mm/s; 13.5 ms
+//! at 1200 Hz, 14.2 at ζ 0.1, 16.1 with a 2.5 ms lag (all with the lag known). But it needs
+//! the lag to within about ±5 %: with the plant's lag 1.06, 1.1, 1.38 or 1.44 ms against
+//! 1.25 configured every such run faulted (encoder overspeed) on seed 7 or 2, in the first
+//! move up across the ridge, the written duty swinging by tenths from tick to tick (the
+//! inversion multiplies a duty change by `1/g` ≈ 13). Inverting part of the lag (0.6 or
+//! 0.9 ms of 1.25) or holding the delivered duty above a measured speed (3 or 3.5 mm/s) did
+//! not make those gains safe; the gains that were safe with ±15 % gave 20–24 ms. With the
+//! 300 Hz mode (27.6 ms, 23.7 counts) and 400 Hz at ζ 0.02 (46.3 ms, 14 counts) the gains
+//! were too high as well. `examples/ff_ceiling.rs` has the open-loop ceiling these moves
+//! are measured against.
+
+#[path = "common/moves.rs"]
+mod moves;
 
 use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::rng::Rng;
@@ -249,6 +278,10 @@ fn main() {
             cfg.shaping.driver_lag_s[a] = l;
         }
     }
+    if let Some(l) = env("PTP_STAGE_LAG") {
+        // The lag the stage believes in, after PTP_PLANT_LAG: a mismatch.
+        cfg.shaping.driver_lag_s = [l; AXES];
+    }
     let mut plant = SimPlant::new(&sim, DT, seed);
     let mut stage = Stage::new(&cfg, plant.facts(), seed);
     let count_um = plant.facts().resolution_um;
@@ -390,19 +423,7 @@ fn main() {
     let mut unsettled = 0;
     let show_move: Option<usize> = env("PTP_SHOW_MOVE");
     for move_index in 0..n_moves {
-        let mut target = [0.0; AXES];
-        for a in 0..AXES {
-            // 1–15 µm away, inside the workspace.
-            loop {
-                let len = 1.0 + 14.0 * rng.uniform();
-                let sign = if rng.uniform() < 0.5 { -1.0 } else { 1.0 };
-                let t = here[a] + sign * len;
-                if t >= ws.min_um[a] + 0.5 && t <= ws.max_um[a] - 0.5 {
-                    target[a] = t;
-                    break;
-                }
-            }
-        }
+        let target = moves::random_target(&mut rng, here, &ws);
         stage
             .apply(Command::Move {
                 target_um: [Some(target[0]), Some(target[1])],
@@ -447,25 +468,7 @@ fn main() {
         }
         vmax = vmax.max(move_vmax[0].max(move_vmax[1]));
         // Settled: the first tick that starts HOLD_TICKS readings in the window.
-        let mut settle = [None; AXES];
-        for a in 0..AXES {
-            let mut run = 0;
-            for (k, e) in enc.iter().enumerate() {
-                run = if (e[a] - target[a]).abs() <= window_um {
-                    run + 1
-                } else {
-                    0
-                };
-                if run == HOLD_TICKS {
-                    settle[a] = Some((k + 2 - HOLD_TICKS) as f64 * DT);
-                    break;
-                }
-            }
-        }
-        let s = match settle {
-            [Some(x), Some(y)] => Some(x.max(y)),
-            _ => None,
-        };
+        let s = moves::settle_time(&enc, target, window_um, HOLD_TICKS, DT);
         match s {
             Some(s) => settles.push(s),
             None => unsettled += 1,
