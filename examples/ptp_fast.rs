@@ -124,8 +124,15 @@
 //! 0.9 ms of 1.25) or holding the delivered duty above a measured speed (3 or 3.5 mm/s) did
 //! not make those gains safe; the gains that were safe with ±15 % gave 20–24 ms. With the
 //! 300 Hz mode (27.6 ms, 23.7 counts) and 400 Hz at ζ 0.02 (46.3 ms, 14 counts) the gains
-//! were too high as well. `examples/ff_ceiling.rs` has the open-loop ceiling these moves
-//! are measured against.
+//! were too high as well. With the feedforward kept (`pi-pim`, its inverse at the unled
+//! reference, the same inversion on the law's whole duty, and the anti-windup judging
+//! saturation on the duty delivered, not the one written) no move faulted and all settled
+//! (seeds 1, 2, 7), but with medians 13–25 ms and 4–10.5 counts of overshoot (0.5–1 µm true;
+//! about 0.5 µm of it is in the feedforward itself, open loop too). A lead taken on the
+//! feedforward's own duty change alone (`k·Δu_ff`, `k = 1/g − 1`) faulted: where the inverse
+//! jumps across the flat start of a branch that lead reaches 0.44 duty, the written duty
+//! clips at 1 and the delivered duty never makes up the clipped ticks.
+//! `examples/ff_ceiling.rs` has the open-loop ceiling these moves are measured against.
 
 #[path = "common/moves.rs"]
 mod moves;
