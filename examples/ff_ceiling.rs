@@ -22,9 +22,9 @@
 //!
 //! | inverse | settle median / max | end error median / max | peak true speed |
 //! | --- | --- | --- | --- |
-//! | oracle | 6.0–7.1 / 11.7–16.7 ms (1–4 of 20 not settled in 60 ms) | 0.008–0.010 / ≤ 0.017 µm | 3.0 mm/s |
-//! | oracle without the creep's share (`h = r − offset`) | none settled | 0.28 / 0.41 µm (seed 7) | 3.5 mm/s |
-//! | fitted model (16 steps) | 16–20 of 20 not settled | 0.18–0.21 / 0.33–0.60 µm | 3.6–4.3 mm/s |
+//! | oracle | 5.9–6.6 / 11.7–16.7 ms (1–3 of 20 not settled in 60 ms) | 0.008–0.010 / ≤ 0.017 µm | 3.0 mm/s |
+//! | oracle without the creep's share (`h = r − offset`) | none settled | 0.28 / 0.41 µm (seed 7, before the example compensated that share) | 3.5 mm/s |
+//! | fitted model (16 steps) | 16–20 of 20 not settled | 0.18–0.20 / 0.34–0.60 µm | 3.5–4.3 mm/s |
 //!
 //! No encoder fault in any of them. So on this simulator a move is about as fast as its
 //! reference when the feedforward is exact: a 15 µm move at 3050 µm/s is 9.2 ms of
@@ -34,8 +34,8 @@
 //! (κ below 1 made it worse: 0.98 → 0.31 µm median), with up to 0.5 µm of overshoot on the
 //! way; that is what a feedback loop has to remove, about 1.6× the settle window.
 //!
-//! Reference: a minimum-jerk move of `1.875·L / v` (at least 2 ms), through a ZVD shaper at
-//! the stage's configured mode. Settle: the first entry into ±2 counts of the encoder reading
+//! Reference: a minimum-jerk move of `1.875·L / v` (at least 2 ms), through the stage's ZVD
+//! shaper ([`pas::core::shaper::Shaper`]) at each axis's configured mode. Settle: the first entry into ±2 counts of the encoder reading
 //! held 10 ms, from the command; the end error is the true position's |error| 10 ms after the
 //! reference ends.
 
@@ -45,6 +45,7 @@ mod moves;
 use pas::core::hysteresis::{sweep_and_fit, FitConfig};
 use pas::core::rng::Rng;
 use pas::core::runner;
+use pas::core::shaper::{Shaper, ShaperKind};
 use pas::core::stage::{Command, Stage, StageConfig};
 use pas::core::{Mode, AXES};
 use pas::plant::sim::{SimConfig, SimPlant};
@@ -110,7 +111,6 @@ fn main() {
         plant.read_positions()
     };
     // Wipe both memories: the duty ramped to 1, then down to the middle of the workspace.
-    let mut states = [models[0].state_at(1.0), models[1].state_at(1.0)];
     let here_duty = plant.duty();
     for k in 0..4000 {
         let s = k as f64 / 4000.0;
@@ -120,9 +120,7 @@ fn main() {
     for _ in 0..2000 {
         let _ = write(&mut plant, [1.0; AXES]);
     }
-    for a in 0..AXES {
-        states[a] = models[a].state_at(delivered(&plant, a));
-    }
+    let mut states: [_; AXES] = std::array::from_fn(|a| models[a].state_at(delivered(&plant, a)));
     let mut duty = [1.0; AXES];
     // Down to ~9 µm on the model's inverse, slowly.
     for k in 0..6000 {
@@ -155,44 +153,37 @@ fn main() {
     let (mut unsettled, mut clipped, mut faults) = (0, 0usize, 0usize);
     let mut end_errors = Vec::new();
     let mut vmax = 0.0f64;
-    // ZVD at the configured mode.
-    let zvd: [[f64; 2]; 3] = {
-        let m = cfg.shaping.mode[0];
-        let z = m.damping_ratio;
-        let wd = 2.0 * std::f64::consts::PI * m.frequency_hz * (1.0 - z * z).sqrt();
-        let td = 2.0 * std::f64::consts::PI / wd;
-        let k = (-z * std::f64::consts::PI / (1.0 - z * z).sqrt()).exp();
-        let n = 1.0 + 2.0 * k + k * k;
-        [[0.0, 1.0 / n], [td / 2.0, 2.0 * k / n], [td, k * k / n]]
-    };
+    // ZVD at each axis's configured mode.
+    let zvd: [Shaper; AXES] =
+        std::array::from_fn(|a| Shaper::new(ShaperKind::Zvd, cfg.shaping.mode[a]));
     for move_index in 0..n_moves {
         let target = moves::random_target(&mut rng, here, &ws);
         let start = plant.true_position_um();
         let dur: [f64; AXES] =
             std::array::from_fn(|a| (1.875 * (target[a] - start[a]).abs() / v_max).max(2e-3));
         // The offset of the hysteresis output (creep, the model's error) at the start.
-        let tp = plant.true_position_um();
         let offset: [f64; AXES] = std::array::from_fn(|a| {
             if oracle {
                 // The creep elements' part of the position, held through the move.
-                tp[a] - instant[a] * plant.hysteresis(a).output_um()
+                start[a] - instant[a] * plant.hysteresis(a).output_um()
             } else {
-                tp[a] - models[a].output(&states[a], delivered(&plant, a))
+                start[a] - models[a].output(&states[a], delivered(&plant, a))
             }
         });
         let reference = |a: usize, t: f64| {
-            zvd.iter()
-                .map(|[ti, ai]| {
-                    ai * (start[a] + (target[a] - start[a]) * min_jerk((t - ti) / dur[a]))
+            zvd[a]
+                .shape(t, |t| {
+                    let p = start[a] + (target[a] - start[a]) * min_jerk(t / dur[a]);
+                    (p, 0.0)
                 })
-                .sum::<f64>()
+                .0
         };
         let mut enc = Vec::with_capacity(WATCH_TICKS);
-        let mut last_true = tp;
+        let mut last_true = start;
         let mut move_over = 0.0f64;
         let mut end_err = 0.0f64;
         let mut signed = [0.0f64; AXES];
-        let ref_end = dur[0].max(dur[1]) + zvd[2][0];
+        let ref_end = dur[0].max(dur[1]) + zvd[0].duration_s().max(zvd[1].duration_s());
         for k in 0..WATCH_TICKS {
             let t = (k + 1) as f64 * DT;
             for a in 0..AXES {

@@ -127,7 +127,7 @@
 //! were too high as well. With the feedforward kept (`pi-pim`, its inverse at the unled
 //! reference, the same inversion on the law's whole duty, and the anti-windup judging
 //! saturation on the duty delivered, not the one written) no move faulted and all settled
-//! (seeds 1, 2, 7), but with medians 13–25 ms and 4–10.5 counts of overshoot (0.5–1 µm true;
+//! (seeds 1, 2, 7), but with medians 13–25 ms and 4.5–10.5 counts of overshoot (0.47–0.95 µm true;
 //! about 0.5 µm of it is in the feedforward itself, open loop too). A lead taken on the
 //! feedforward's own duty change alone (`k·Δu_ff`, `k = 1/g − 1`) faulted: where the inverse
 //! jumps across the flat start of a branch that lead reaches 0.44 duty, the written duty
